@@ -1,0 +1,412 @@
+//! The exact LBF env: `reset` (SPEC_LBF §5), `step` (§6) and valid actions (§4).
+
+use super::config::{LbfConfig, LbfConfigError, LbfSpec};
+use super::state::{Action, ActionMask, Food, LbfState, LbfStateError, Pos};
+use crate::rng::numpy::NumpyGenerator;
+use thiserror::Error;
+
+/// lbforaging's spawn budget: attempts per player, and attempts shared by all food.
+const SPAWN_ATTEMPTS: usize = 1000;
+
+/// What a `step` reports besides the rewards ([`LbfEnv::rewards`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct StepOutcome {
+    /// All food collected, or `max_episode_steps` reached (lbforaging reports the limit here).
+    pub terminated: bool,
+    /// Always `false`: lbforaging 2.0.0 never truncates.
+    pub truncated: bool,
+}
+
+/// A `step` call the env cannot take.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum LbfStepError {
+    /// The joint action does not have one action per player.
+    #[error("the joint action has {got} actions but the env has {expected} players")]
+    ActionCount {
+        /// Players.
+        expected: usize,
+        /// Actions given.
+        got: usize,
+    },
+}
+
+/// Level-Based Foraging, step for step the same as `lbforaging==2.0.0`'s `ForagingEnv`.
+///
+/// Construct it with [`LbfEnv::new`], which performs the first `reset(seed)` on a
+/// fresh env. A later [`LbfEnv::reset`] on the same object behaves like the
+/// package's second reset, including the exclusion of the previous episode's
+/// player cells (SPEC_LBF §5 "stale positions").
+#[derive(Clone, Debug)]
+pub struct LbfEnv {
+    spec: LbfSpec,
+    rng: NumpyGenerator,
+    positions: Vec<Pos>,
+    levels: Vec<u32>,
+    /// `field[row * cols + col]`: the food level there, 0 for none.
+    field: Vec<u32>,
+    current_step: u64,
+    food_spawned: u32,
+    game_over: bool,
+    rewards: Vec<f64>,
+    /// Scratch for `step` (no allocation per step).
+    targets: Vec<Pos>,
+    loading: Vec<bool>,
+    perm: Vec<usize>,
+}
+
+impl LbfEnv {
+    /// A fresh env of `spec`, reset with `seed` (Python: `ForagingEnv(...)` then `reset(seed=seed)`).
+    pub fn new(spec: LbfSpec, seed: u64) -> Self {
+        let n = spec.players();
+        let mut env = Self {
+            field: vec![0; spec.rows() * spec.cols()],
+            rng: NumpyGenerator::from_seed(seed),
+            positions: Vec::with_capacity(n),
+            levels: vec![0; n],
+            current_step: 0,
+            food_spawned: 0,
+            game_over: false,
+            rewards: vec![0.0; n],
+            targets: vec![Pos::new(0, 0); n],
+            loading: vec![false; n],
+            perm: Vec::with_capacity(n.max(spec.max_num_food())),
+            spec,
+        };
+        env.spawn();
+        env
+    }
+
+    /// Validates `config` and builds a fresh env reset with `seed`.
+    pub fn from_config(config: &LbfConfig, seed: u64) -> Result<Self, LbfConfigError> {
+        Ok(Self::new(config.validate()?, seed))
+    }
+
+    /// `reset(seed)`: with `Some(seed)` the generator is re-seeded, with `None` it continues.
+    ///
+    /// The previous episode's positions still exclude cells while players are
+    /// placed, exactly as in the package.
+    pub fn reset(&mut self, seed: Option<u64>) {
+        if let Some(seed) = seed {
+            self.rng = NumpyGenerator::from_seed(seed);
+        }
+        self.spawn();
+    }
+
+    /// The validated config this env runs.
+    pub fn spec(&self) -> &LbfSpec {
+        &self.spec
+    }
+
+    /// Number of players.
+    pub fn n_agents(&self) -> usize {
+        self.spec.players()
+    }
+
+    /// The env's numpy generator (its state decides the next unseeded reset).
+    pub fn np_random(&self) -> &NumpyGenerator {
+        &self.rng
+    }
+
+    /// The spawn procedure of `reset`, in the package's RNG call order.
+    fn spawn(&mut self) {
+        let (n, rows, cols) = (self.spec.players(), self.spec.rows(), self.spec.cols());
+        self.field.fill(0);
+        // Players: a permutation of the level ranges, then cells by rejection.
+        // Stale positions of players not yet placed (from the previous episode) block cells too.
+        // A fresh env has no positions yet; on a second reset they hold the last episode's cells.
+        self.rng.permutation_into(&mut self.perm, n);
+        for i in 0..n {
+            let pi = self.perm[i];
+            let (lo, hi) = (self.spec.min_player_level()[pi], self.spec.max_player_level()[pi]);
+            let mut placed = false;
+            for _ in 0..SPAWN_ATTEMPTS {
+                let cell = self.draw_cell(0, rows, 0, cols);
+                if !self.positions.contains(&cell) {
+                    self.place_player(i, cell);
+                    self.levels[i] = self.draw(lo as usize, hi as usize + 1) as u32;
+                    placed = true;
+                    break;
+                }
+            }
+            if !placed && self.positions.len() <= i {
+                // The package leaves the player as it was. A fresh player has no cell then
+                // (Python would crash later); a validated config leaves a free cell, so the
+                // chance of 1000 misses in a row is below 1e-40. Take the first free cell.
+                let free = (0..rows * cols)
+                    .map(|k| Pos::new(k / cols, k % cols))
+                    .find(|c| !self.positions.contains(c))
+                    .unwrap_or(Pos::new(0, 0));
+                self.place_player(i, free);
+                self.levels[i] = lo;
+            }
+        }
+        // Food: levels from the episode's players unless fixed, one shared attempt budget.
+        let f = self.spec.max_num_food();
+        let derived_max = {
+            let mut sorted = self.levels.clone();
+            sorted.sort_unstable();
+            sorted.iter().take(3).sum::<u32>()
+        };
+        self.rng.permutation_into(&mut self.perm, f);
+        let (mut placed, mut attempts) = (0, 0);
+        while placed < f && attempts < SPAWN_ATTEMPTS {
+            attempts += 1;
+            let cell = self.draw_cell(1, rows - 1, 1, cols - 1);
+            if self.food_near(cell) || self.positions.contains(&cell) {
+                continue;
+            }
+            let slot = self.perm[placed];
+            let max = self.spec.max_food_level().map_or(derived_max, |m| m[slot]);
+            let min = if self.spec.config().force_coop { max } else { self.spec.min_food_level()[slot] };
+            let level = if min == max { min } else { self.draw(min as usize, max as usize + 1) as u32 };
+            self.field[cell.row * cols + cell.col] = level;
+            placed += 1;
+        }
+        self.food_spawned = self.field.iter().sum();
+        self.current_step = 0;
+        self.game_over = false;
+        self.rewards.fill(0.0);
+    }
+
+    fn place_player(&mut self, i: usize, cell: Pos) {
+        if i < self.positions.len() {
+            self.positions[i] = cell;
+        } else {
+            self.positions.push(cell);
+        }
+    }
+
+    /// `integers(lo, hi)`; the ranges here are never empty (checked by `LbfConfig::validate`).
+    fn draw(&mut self, lo: usize, hi: usize) -> usize {
+        self.rng.integers_usize(lo, hi).unwrap_or(lo)
+    }
+
+    /// `[integers(r0, r1), integers(c0, c1)]`, row first.
+    fn draw_cell(&mut self, r0: usize, r1: usize, c0: usize, c1: usize) -> Pos {
+        let row = self.draw(r0, r1);
+        let col = self.draw(c0, c1);
+        Pos::new(row, col)
+    }
+
+    /// The food spacing rule: food in the clipped 3x3 box, or in line within distance 2.
+    fn food_near(&self, cell: Pos) -> bool {
+        let (rows, cols) = (self.spec.rows(), self.spec.cols());
+        let at = |r: usize, c: usize| self.field[r * cols + c] > 0;
+        let (r0, r1) = (cell.row.saturating_sub(1), (cell.row + 1).min(rows - 1));
+        let (c0, c1) = (cell.col.saturating_sub(1), (cell.col + 1).min(cols - 1));
+        if (r0..=r1).any(|r| (c0..=c1).any(|c| at(r, c))) {
+            return true;
+        }
+        let (r0, r1) = (cell.row.saturating_sub(2), (cell.row + 2).min(rows - 1));
+        let (c0, c1) = (cell.col.saturating_sub(2), (cell.col + 2).min(cols - 1));
+        (r0..=r1).any(|r| at(r, cell.col)) || (c0..=c1).any(|c| at(cell.row, c))
+    }
+
+    /// Food level at a cell (0 for none).
+    pub fn food_at(&self, pos: Pos) -> u32 {
+        self.field[pos.row * self.spec.cols() + pos.col]
+    }
+
+    /// The valid actions of `player` in the current state (SPEC_LBF §4).
+    pub fn valid_actions(&self, player: usize) -> ActionMask {
+        let (rows, cols) = (self.spec.rows(), self.spec.cols());
+        let Pos { row: r, col: c } = self.positions[player];
+        let free = |r: usize, c: usize| self.field[r * cols + c] == 0;
+        let mut mask = ActionMask::default();
+        mask.insert(Action::None);
+        if r > 0 && free(r - 1, c) {
+            mask.insert(Action::North);
+        }
+        if r + 1 < rows && free(r + 1, c) {
+            mask.insert(Action::South);
+        }
+        if c > 0 && free(r, c - 1) {
+            mask.insert(Action::West);
+        }
+        if c + 1 < cols && free(r, c + 1) {
+            mask.insert(Action::East);
+        }
+        // The package clamps indices to the grid; a clamped index is the own cell, never food.
+        let adjacent = self.field[r.saturating_sub(1) * cols + c]
+            + self.field[(r + 1).min(rows - 1) * cols + c]
+            + self.field[r * cols + c.saturating_sub(1)]
+            + self.field[r * cols + (c + 1).min(cols - 1)];
+        if adjacent > 0 {
+            mask.insert(Action::Load);
+        }
+        mask
+    }
+
+    /// `actions[i]` if valid for player i, else NONE: what `step` applies.
+    pub fn effective_action(&self, player: usize, action: Action) -> Action {
+        if self.valid_actions(player).contains(action) { action } else { Action::None }
+    }
+
+    /// One step of the joint action (SPEC_LBF §6). Rewards are in [`LbfEnv::rewards`] afterwards.
+    pub fn step(&mut self, actions: &[Action]) -> Result<StepOutcome, LbfStepError> {
+        let n = self.spec.players();
+        if actions.len() != n {
+            return Err(LbfStepError::ActionCount { expected: n, got: actions.len() });
+        }
+        let cols = self.spec.cols();
+        self.current_step += 1;
+        self.rewards.fill(0.0);
+        // Masking and target claims, all on the pre-step state.
+        for i in 0..n {
+            let a = self.effective_action(i, actions[i]);
+            let Pos { row, col } = self.positions[i];
+            self.loading[i] = a == Action::Load;
+            self.targets[i] = match a {
+                Action::None | Action::Load => Pos::new(row, col),
+                Action::North => Pos::new(row - 1, col),
+                Action::South => Pos::new(row + 1, col),
+                Action::West => Pos::new(row, col - 1),
+                Action::East => Pos::new(row, col + 1),
+            };
+        }
+        // Simultaneous moves: a cell claimed by exactly one player is taken; nothing is re-checked.
+        for i in 0..n {
+            let t = self.targets[i];
+            if self.targets.iter().filter(|&&u| u == t).count() == 1 {
+                self.positions[i] = t;
+            }
+        }
+        // Loading groups, in index order (equal to Python's set order on reachable states, §6.5).
+        for i in 0..n {
+            if !self.loading[i] {
+                continue;
+            }
+            self.loading[i] = false;
+            let Some(food) = self.adjacent_food_location(self.positions[i]) else {
+                continue; // unreachable on valid states: LOAD was valid, so food is adjacent
+            };
+            let level_f = self.food_at(food);
+            let mut group_level = self.levels[i];
+            for q in 0..n {
+                if self.loading[q] && self.positions[q].is_orthogonal_neighbour(food) {
+                    group_level += self.levels[q];
+                }
+            }
+            let in_group = |env: &Self, q: usize| {
+                q == i || (env.loading[q] && env.positions[q].is_orthogonal_neighbour(food))
+            };
+            let success = level_f <= group_level;
+            for q in 0..n {
+                if !in_group(self, q) {
+                    continue;
+                }
+                if success {
+                    let num = f64::from(self.levels[q]) * f64::from(level_f);
+                    self.rewards[q] = if self.spec.config().normalize_reward {
+                        num / (f64::from(group_level) * f64::from(self.food_spawned))
+                    } else {
+                        num
+                    };
+                } else {
+                    self.rewards[q] -= self.spec.config().penalty;
+                }
+            }
+            for q in 0..n {
+                if q != i && in_group(self, q) {
+                    self.loading[q] = false;
+                }
+            }
+            if success {
+                self.field[food.row * cols + food.col] = 0;
+            }
+        }
+        let no_food = self.field.iter().all(|&v| v == 0);
+        self.game_over = no_food || self.spec.config().max_episode_steps <= self.current_step;
+        Ok(StepOutcome { terminated: self.game_over, truncated: false })
+    }
+
+    /// The package's probe order: up if `row > 1`, down, left if `col > 1`, right.
+    fn adjacent_food_location(&self, p: Pos) -> Option<Pos> {
+        let (rows, cols) = (self.spec.rows(), self.spec.cols());
+        let candidates = [
+            (p.row > 1).then(|| Pos::new(p.row - 1, p.col)),
+            (p.row + 1 < rows).then(|| Pos::new(p.row + 1, p.col)),
+            (p.col > 1).then(|| Pos::new(p.row, p.col - 1)),
+            (p.col + 1 < cols).then(|| Pos::new(p.row, p.col + 1)),
+        ];
+        candidates.into_iter().flatten().find(|&c| self.food_at(c) > 0)
+    }
+
+    /// The rewards of the last `step` (all 0.0 after a reset).
+    pub fn rewards(&self) -> &[f64] {
+        &self.rewards
+    }
+
+    /// Player positions by index.
+    pub fn positions(&self) -> &[Pos] {
+        &self.positions
+    }
+
+    /// Player levels by index.
+    pub fn levels(&self) -> &[u32] {
+        &self.levels
+    }
+
+    /// Steps since reset.
+    pub fn current_step(&self) -> u64 {
+        self.current_step
+    }
+
+    /// The reward normaliser of this episode.
+    pub fn food_spawned(&self) -> u32 {
+        self.food_spawned
+    }
+
+    /// The `_game_over` flag.
+    pub fn game_over(&self) -> bool {
+        self.game_over
+    }
+
+    /// Food still on the field, row-major.
+    pub fn food(&self) -> impl Iterator<Item = Food> + '_ {
+        let cols = self.spec.cols();
+        self.field
+            .iter()
+            .enumerate()
+            .filter(|(_, l)| **l > 0)
+            .map(move |(k, &level)| Food { pos: Pos::new(k / cols, k % cols), level })
+    }
+
+    /// A copy of the dynamic state.
+    pub fn state(&self) -> LbfState {
+        let mut s = LbfState::default();
+        self.state_into(&mut s);
+        s
+    }
+
+    /// Writes the dynamic state into `out`, reusing its buffers.
+    pub fn state_into(&self, out: &mut LbfState) {
+        out.current_step = self.current_step;
+        out.positions.clear();
+        out.positions.extend_from_slice(&self.positions);
+        out.levels.clear();
+        out.levels.extend_from_slice(&self.levels);
+        out.food.clear();
+        out.food.extend(self.food());
+        out.food_spawned = self.food_spawned;
+        out.game_over = self.game_over;
+    }
+
+    /// Puts the env into `state` (validated first). The numpy generator is untouched.
+    pub fn set_state(&mut self, state: &LbfState) -> Result<(), LbfStateError> {
+        state.validate(&self.spec)?;
+        let cols = self.spec.cols();
+        self.positions.clear();
+        self.positions.extend_from_slice(&state.positions);
+        self.levels.copy_from_slice(&state.levels);
+        self.field.fill(0);
+        for f in &state.food {
+            self.field[f.pos.row * cols + f.pos.col] = f.level;
+        }
+        self.current_step = state.current_step;
+        self.food_spawned = state.food_spawned;
+        self.game_over = state.game_over;
+        self.rewards.fill(0.0);
+        Ok(())
+    }
+}

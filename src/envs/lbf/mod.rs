@@ -1,0 +1,20 @@
+//! Level-Based Foraging, an exact port of `lbforaging==2.0.0` (see `../shared/SPEC_LBF.md`).
+//!
+//! - [`LbfConfig`] / [`LbfSpec`]: the constructor parameters, validated once.
+//! - [`parse_lbf_id`]: the registered gymnasium ids.
+//! - [`LbfEnv`]: `reset(seed)` bit-exact with numpy, `step`, valid actions, observations.
+//! - [`LbfState`]: the dynamic state (what a particle is), settable into an env.
+//! - [`heuristics`]: the package's H1–H4 agents.
+
+mod config;
+mod env;
+pub mod heuristics;
+mod ids;
+mod observe;
+mod state;
+
+pub use config::{LbfConfig, LbfConfigError, LbfSpec, LevelSpec};
+pub use env::{LbfEnv, LbfStepError, StepOutcome};
+pub use ids::{UnknownLbfId, parse_lbf_id, registered_lbf_ids};
+pub use observe::{agent_visible, view_origin};
+pub use state::{Action, ActionMask, Food, LbfState, LbfStateError, Pos};

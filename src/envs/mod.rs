@@ -1,0 +1,3 @@
+//! The test beds, each an exact port of its Python package.
+
+pub mod lbf;

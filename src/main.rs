@@ -1,0 +1,145 @@
+//! The `pfmarl` command line: `demo` (the default job) and `replay` (check recordings).
+
+use clap::{Parser, Subcommand};
+use pfmarl::envs::lbf::heuristics::HeuristicKind;
+use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
+use pfmarl::reference::{collect_files, replay_file};
+use pfmarl::rollout::{EpisodeStats, run_lbf_episode};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Particle-filter state estimation for multi-agent RL, on exact ports of
+/// Level-Based Foraging (lbforaging 2.0.0).
+#[derive(Parser)]
+#[command(name = "pfmarl", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a few LBF episodes with the H1-H4 heuristics and print a table.
+    ///
+    /// Every agent acts on its own partial observation; each row is one
+    /// heuristic playing all agents, over the same reset seeds.
+    Demo {
+        /// A registered lbforaging id, e.g. Foraging-2s-8x8-2p-2f-v3.
+        #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
+        env: String,
+        /// Episodes per heuristic.
+        #[arg(long, default_value_t = 20)]
+        episodes: u64,
+        /// Seed of the first episode (episode k uses seed + k).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Replay reference trajectories against the Rust env and report every mismatch.
+    ///
+    /// Accepts lbf-ref-jsonl-v1 files, plain or gzip (recorded with
+    /// scripts/record_lbf.py), and folders of them. Checks the reset state against
+    /// reset(seed), then every step: valid actions, effective actions, rewards
+    /// (bit-exact), flags, state and every observation. The last line is
+    /// `replay: <N> steps, <M> mismatches`. Exit status: 0 when nothing differs,
+    /// 1 on mismatches, 2 when a file cannot be read or is malformed.
+    Replay {
+        /// Files or folders (every *.jsonl and *.jsonl.gz below a folder).
+        #[arg(required = true)]
+        paths: Vec<PathBuf>,
+        /// Print only the summary, not each mismatch.
+        #[arg(long)]
+        quiet: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Demo { env, episodes, seed } => demo(&env, episodes, seed),
+        Command::Replay { paths, quiet } => replay(&paths, quiet),
+    }
+}
+
+fn demo(id: &str, episodes: u64, seed: u64) -> ExitCode {
+    let spec: LbfSpec = match parse_lbf_id(id).map(|c| c.validate()) {
+        Ok(Ok(spec)) => spec,
+        Ok(Err(e)) => return fail(&e.to_string()),
+        Err(e) => return fail(&e.to_string()),
+    };
+    if episodes == 0 {
+        return fail("--episodes must be at least 1");
+    }
+    println!("{id}: {episodes} episodes per heuristic, reset seeds {seed}..{}", seed + episodes - 1);
+    println!();
+    println!("| policy | mean return | mean steps | foods collected | all food collected |");
+    println!("|---|---|---|---|---|");
+    for kind in HeuristicKind::ALL {
+        let runs: Vec<EpisodeStats> =
+            (0..episodes).map(|k| run_lbf_episode(&spec, &[kind], seed + k, seed + k, 10_000)).collect();
+        let mean = |f: &dyn Fn(&EpisodeStats) -> f64| runs.iter().map(f).sum::<f64>() / runs.len() as f64;
+        let collected: usize = runs.iter().map(|r| r.foods_collected).sum();
+        let spawned: usize = runs.iter().map(|r| r.foods_spawned).sum();
+        let cleared = runs.iter().filter(|r| r.foods_collected == r.foods_spawned).count();
+        println!(
+            "| {kind} | {:.3} | {:.1} | {collected}/{spawned} | {cleared}/{} |",
+            mean(&|r| r.team_return),
+            mean(&|r| r.steps as f64),
+            runs.len()
+        );
+    }
+    println!();
+    println!("return: team sum of normalised rewards (1.0 = every food collected)");
+    ExitCode::SUCCESS
+}
+
+fn replay(paths: &[PathBuf], quiet: bool) -> ExitCode {
+    let mut files = Vec::new();
+    let mut errors = 0usize;
+    for path in paths {
+        match collect_files(path) {
+            Ok(found) if found.is_empty() => {
+                eprintln!("error: {}: no *.jsonl or *.jsonl.gz files in this folder", path.display());
+                errors += 1;
+            }
+            Ok(found) => files.extend(found),
+            Err(e) => {
+                eprintln!("error: {}: {e}", path.display());
+                errors += 1;
+            }
+        }
+    }
+    let (mut steps, mut mismatches) = (0u64, 0usize);
+    for file in &files {
+        match replay_file(file) {
+            Ok(report) => {
+                steps += report.steps;
+                mismatches += report.mismatches.len();
+                if !quiet {
+                    for m in &report.mismatches {
+                        println!("{}: {m}", file.display());
+                    }
+                }
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                errors += 1;
+            }
+        }
+    }
+    if errors > 0 {
+        println!("replay: {errors} input(s) could not be replayed (see the errors above)");
+    }
+    println!("replay: {steps} steps, {mismatches} mismatches");
+    if errors > 0 {
+        ExitCode::from(2)
+    } else if mismatches > 0 {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    }
+}
+
+fn fail(message: &str) -> ExitCode {
+    eprintln!("error: {message}");
+    ExitCode::from(2)
+}
