@@ -2,7 +2,7 @@
 
 use super::lines::{JsonLines, parse_as};
 use super::{Mismatch, ReplayError, ReplayReport};
-use crate::envs::lbf::{Action, Food, LbfConfig, LbfEnv, LbfState, Pos};
+use crate::envs::lbf::{Action, LbfConfig, LbfEnv, LbfState};
 use serde::{Deserialize, Serialize};
 
 #[derive(Deserialize)]
@@ -11,49 +11,10 @@ struct Header {
     seed: u64,
 }
 
-/// The state object `S` exactly as the files write it.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
-struct StateJson {
-    current_step: u64,
-    positions: Vec<[usize; 2]>,
-    levels: Vec<u32>,
-    food: Vec<[usize; 3]>,
-    food_spawned: u32,
-    game_over: bool,
-}
-
-impl StateJson {
-    fn from_state(s: &LbfState) -> Self {
-        Self {
-            current_step: s.current_step,
-            positions: s.positions.iter().map(|p| [p.row, p.col]).collect(),
-            levels: s.levels.clone(),
-            food: s.food.iter().map(|f| [f.pos.row, f.pos.col, f.level as usize]).collect(),
-            food_spawned: s.food_spawned,
-            game_over: s.game_over,
-        }
-    }
-
-    fn to_state(&self) -> LbfState {
-        LbfState {
-            current_step: self.current_step,
-            positions: self.positions.iter().map(|&[r, c]| Pos::new(r, c)).collect(),
-            levels: self.levels.clone(),
-            food: self
-                .food
-                .iter()
-                .map(|&[r, c, l]| Food { pos: Pos::new(r, c), level: l.min(u32::MAX as usize) as u32 })
-                .collect(),
-            food_spawned: self.food_spawned,
-            game_over: self.game_over,
-        }
-    }
-}
-
 #[derive(Deserialize)]
 struct ResetLine {
     seed: u64,
-    state: StateJson,
+    state: LbfState,
     valid_actions: Vec<Vec<u8>>,
     obs: Vec<Vec<f64>>,
 }
@@ -61,7 +22,7 @@ struct ResetLine {
 #[derive(Deserialize)]
 struct StepLine {
     t: u64,
-    state_before: StateJson,
+    state_before: LbfState,
     valid_actions: Vec<Vec<u8>>,
     actions: Vec<u64>,
     actions_effective: Vec<u8>,
@@ -69,7 +30,7 @@ struct StepLine {
     terminated: bool,
     truncated: bool,
     obs: Vec<Vec<f64>>,
-    state_after: StateJson,
+    state_after: LbfState,
 }
 
 #[derive(Deserialize)]
@@ -97,8 +58,8 @@ impl Checker {
         }
     }
 
-    fn state(&mut self, step: u64, prefix: &str, expected: &StateJson, env: &LbfEnv) {
-        let got = StateJson::from_state(&env.state());
+    fn state(&mut self, step: u64, prefix: &str, expected: &LbfState, env: &LbfEnv) {
+        let got = env.state();
         self.json(step, &format!("{prefix}.current_step"), &expected.current_step, &got.current_step);
         self.json(step, &format!("{prefix}.positions"), &expected.positions, &got.positions);
         self.json(step, &format!("{prefix}.levels"), &expected.levels, &got.levels);
@@ -261,10 +222,9 @@ pub(super) fn replay(
 }
 
 /// After a state mismatch, continue from the recorded state so later steps are still checked.
-fn resync(env: &mut LbfEnv, recorded: &StateJson, lines: &JsonLines, line: usize) -> Result<(), ReplayError> {
-    let state = recorded.to_state();
-    if env.state() != state {
-        env.set_state(&state)
+fn resync(env: &mut LbfEnv, recorded: &LbfState, lines: &JsonLines, line: usize) -> Result<(), ReplayError> {
+    if env.state() != *recorded {
+        env.set_state(recorded)
             .map_err(|e| lines.malformed(line, format!("the recorded state is not a valid LBF state: {e}")))?;
     }
     Ok(())

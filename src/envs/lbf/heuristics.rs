@@ -28,7 +28,8 @@ pub struct LbfView {
     pub own_level: u32,
     /// Visible food as `(row, col, level)`, row-major.
     pub food: Vec<(i64, i64, u32)>,
-    /// Visible players including the observer, as `(row, col, level)` (level 0 when unknown).
+    /// Visible players, the observer first, then the others by index, as
+    /// `(row, col, level)` (level 0 when unknown): the observation's agent slots.
     pub players: Vec<(i64, i64, u32)>,
 }
 
@@ -80,8 +81,9 @@ impl LbfView {
                 (r, c, f.level)
             })
             .collect();
-        let players = (0..env.n_agents())
-            .filter(|&j| j == agent || agent_visible(p, env.positions()[j], s))
+        let others = (0..env.n_agents()).filter(|&j| j != agent && agent_visible(p, env.positions()[j], s));
+        let players = std::iter::once(agent)
+            .chain(others)
             .map(|j| {
                 let (r, c) = local(env.positions()[j]);
                 (r, c, env.levels()[j])

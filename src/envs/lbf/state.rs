@@ -1,10 +1,12 @@
 //! The dynamic LBF state (SPEC_LBF §0), actions and action masks.
 
 use super::config::LbfSpec;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-/// A grid cell, `(row, col)`; row 0 is the top.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+/// A grid cell, `(row, col)`; row 0 is the top. Serialised as `[row, col]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(from = "(usize, usize)", into = "(usize, usize)")]
 pub struct Pos {
     /// Row, 0 at the top.
     pub row: usize,
@@ -24,8 +26,21 @@ impl Pos {
     }
 }
 
-/// A food item still on the field.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+impl From<(usize, usize)> for Pos {
+    fn from((row, col): (usize, usize)) -> Self {
+        Pos { row, col }
+    }
+}
+
+impl From<Pos> for (usize, usize) {
+    fn from(p: Pos) -> Self {
+        (p.row, p.col)
+    }
+}
+
+/// A food item still on the field. Serialised as `[row, col, level]`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(from = "(usize, usize, u32)", into = "(usize, usize, u32)")]
 pub struct Food {
     /// Its cell (never on the border).
     pub pos: Pos,
@@ -33,11 +48,24 @@ pub struct Food {
     pub level: u32,
 }
 
+impl From<(usize, usize, u32)> for Food {
+    fn from((row, col, level): (usize, usize, u32)) -> Self {
+        Food { pos: Pos { row, col }, level }
+    }
+}
+
+impl From<Food> for (usize, usize, u32) {
+    fn from(f: Food) -> Self {
+        (f.pos.row, f.pos.col, f.level)
+    }
+}
+
 /// The whole dynamic state: with the static config it determines everything `step` does.
 ///
 /// This is the state the reference files record and the particle filter
-/// estimates (a particle is one of these).
-#[derive(Clone, Debug, PartialEq, Eq, Hash, Default)]
+/// estimates (a particle is one of these). Its serde form is the reference
+/// files' state object `S` (REFERENCE_FORMAT.md §2.4).
+#[derive(Clone, Debug, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 pub struct LbfState {
     /// Steps taken since reset.
     pub current_step: u64,
