@@ -11,7 +11,9 @@ fn recorded_steps(id: &str, count: usize) -> (LbfEnv, Vec<(LbfState, Vec<Action>
     let spec = parse_lbf_id(id).unwrap().validate().unwrap();
     let mut env = LbfEnv::new(spec.clone(), 0);
     let n = env.n_agents();
-    let mut agents: Vec<_> = (0..n).map(|i| HeuristicAgent::new(HeuristicKind::H1, 1, i as u64)).collect();
+    let mut agents: Vec<_> = (0..n)
+        .map(|i| HeuristicAgent::new(HeuristicKind::H1, 1, i as u64))
+        .collect();
     let mut obs = vec![0.0; spec.vector_obs_len()];
     let mut out = Vec::with_capacity(count);
     let mut seed = 0;

@@ -11,7 +11,8 @@ Usage:
 
     python3 scripts/record_lbf.py --out tests/fixtures/lbf            # the committed set
     python3 scripts/record_lbf.py --out /tmp/lbf --seeds 100 101      # other seeds
-    python3 scripts/record_lbf.py --out /tmp/lbf --only coop-7p       # one named config
+    python3 scripts/record_lbf.py --out /tmp/lbf --only coop-7p-9x9   # one named config
+    python3 scripts/record_lbf.py --out /tmp/fuzz --fuzz 2000         # random configs (not committed)
 
 Every episode runs on a freshly constructed `ForagingEnv` (no stale positions,
 SPEC_LBF §5). Actions come from a seeded mix of controllers: `uniform` (0..5, so
@@ -231,6 +232,63 @@ def write_lines(path, lines):
         f.write(text)
 
 
+def random_config(rng):
+    """A random valid config for fuzzing (`--fuzz`): any size, sight, levels and options."""
+    rows, cols = int(rng.integers(3, 15)), int(rng.integers(3, 15))
+    if rng.random() < 0.5:
+        cols = rows
+    players = int(rng.integers(1, min(8, rows * cols)))
+    food = int(rng.integers(0, 9))
+    sight = int(rng.integers(0, max(rows, cols)))
+    if rows != cols:
+        sight = min(sight, (min(rows, cols) - 1) // 2)  # the package's bounds assert (SPEC_LBF §7.1)
+
+    def levels(n, lo, hi):
+        if rng.random() < 0.6:
+            return int(rng.integers(lo, hi + 1))
+        return [int(x) for x in rng.integers(lo, hi + 1, size=n)]
+
+    minpl = levels(players, 1, 3)
+    maxpl = [m + int(rng.integers(0, 3)) for m in (minpl if isinstance(minpl, list) else [minpl] * players)]
+    if rng.random() < 0.5 and len(set(maxpl)) == 1:
+        maxpl = maxpl[0]
+    maxfl = None
+    minfl = levels(food, 1, 2)
+    if rng.random() < 0.4:
+        mins = minfl if isinstance(minfl, list) else [minfl] * food
+        maxfl = [m + int(rng.integers(0, 4)) for m in mins]
+        if rng.random() < 0.5 and len(set(maxfl)) == 1:
+            maxfl = maxfl[0]
+    elif not isinstance(minfl, list):
+        minfl = 1
+    else:
+        minfl = [1] * food
+    return config(players, (rows, cols), food, sight, int(rng.integers(0, 60)), minpl=minpl, maxpl=maxpl,
+                  minfl=minfl, maxfl=maxfl, coop=bool(rng.random() < 0.25), norm=bool(rng.random() < 0.7),
+                  levels=bool(rng.random() < 0.7), penalty=float(rng.choice([0.0, 0.0, 0.1, 0.25, 1.5])))
+
+
+def fuzz(args, heuristics):
+    """Record `args.fuzz` episodes of random configs, seeds and controllers."""
+    rng = np.random.default_rng(args.fuzz_seed)
+    kinds = ["uniform", "valid", "H1", "H2", "H3", "H4"]
+    total = files = 0
+    while files < args.fuzz:
+        cfg = random_config(rng)
+        controllers = [str(rng.choice(kinds)) for _ in range(cfg["players"])]
+        seed = int(rng.integers(0, 2**63))
+        try:
+            lines = record_episode(f"fuzz{files}", cfg, controllers, float(rng.choice([0.0, 0.1, 0.3])), seed,
+                                   args.max_steps_recorded, heuristics)
+        except (AssertionError, ValueError):
+            continue  # a config the package itself cannot run (its asserts / level draws)
+        ext = ".jsonl" if args.plain else ".jsonl.gz"
+        write_lines(os.path.join(args.out, f"fuzz-{args.fuzz_seed}-{files}{ext}"), lines)
+        total += lines[-1]["steps"]
+        files += 1
+    print(f"recorded {files} fuzz episodes, {total} steps into {args.out}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="output folder (created)")
@@ -238,9 +296,14 @@ def main():
     ap.add_argument("--only", nargs="*", help="record only the configs with these names")
     ap.add_argument("--max-steps-recorded", type=int, default=200, help="recorder step cap")
     ap.add_argument("--plain", action="store_true", help="write .jsonl instead of .jsonl.gz")
+    ap.add_argument("--fuzz", type=int, default=0, help="record this many random-config episodes instead")
+    ap.add_argument("--fuzz-seed", type=int, default=0, help="seed of the random configs")
     args = ap.parse_args()
     heuristics = load_heuristics()
     os.makedirs(args.out, exist_ok=True)
+    if args.fuzz:
+        fuzz(args, heuristics)
+        return
     total = 0
     for name, cfg, controllers, eps in CONFIGS:
         if args.only and name not in args.only:

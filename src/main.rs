@@ -55,7 +55,11 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
-        Command::Demo { env, episodes, seed } => demo(&env, episodes, seed),
+        Command::Demo {
+            env,
+            episodes,
+            seed,
+        } => demo(&env, episodes, seed),
         Command::Replay { paths, quiet } => replay(&paths, quiet),
     }
 }
@@ -69,17 +73,25 @@ fn demo(id: &str, episodes: u64, seed: u64) -> ExitCode {
     if episodes == 0 {
         return fail("--episodes must be at least 1");
     }
-    println!("{id}: {episodes} episodes per heuristic, reset seeds {seed}..{}", seed + episodes - 1);
+    println!(
+        "{id}: {episodes} episodes per heuristic, reset seeds {seed}..{}",
+        seed + episodes - 1
+    );
     println!();
     println!("| policy | mean return | mean steps | foods collected | all food collected |");
     println!("|---|---|---|---|---|");
     for kind in HeuristicKind::ALL {
-        let runs: Vec<EpisodeStats> =
-            (0..episodes).map(|k| run_lbf_episode(&spec, &[kind], seed + k, seed + k, 10_000)).collect();
-        let mean = |f: &dyn Fn(&EpisodeStats) -> f64| runs.iter().map(f).sum::<f64>() / runs.len() as f64;
+        let runs: Vec<EpisodeStats> = (0..episodes)
+            .map(|k| run_lbf_episode(&spec, &[kind], seed + k, seed + k, 10_000))
+            .collect();
+        let mean =
+            |f: &dyn Fn(&EpisodeStats) -> f64| runs.iter().map(f).sum::<f64>() / runs.len() as f64;
         let collected: usize = runs.iter().map(|r| r.foods_collected).sum();
         let spawned: usize = runs.iter().map(|r| r.foods_spawned).sum();
-        let cleared = runs.iter().filter(|r| r.foods_collected == r.foods_spawned).count();
+        let cleared = runs
+            .iter()
+            .filter(|r| r.foods_collected == r.foods_spawned)
+            .count();
         println!(
             "| {kind} | {:.3} | {:.1} | {collected}/{spawned} | {cleared}/{} |",
             mean(&|r| r.team_return),
@@ -98,7 +110,10 @@ fn replay(paths: &[PathBuf], quiet: bool) -> ExitCode {
     for path in paths {
         match collect_files(path) {
             Ok(found) if found.is_empty() => {
-                eprintln!("error: {}: no *.jsonl or *.jsonl.gz files in this folder", path.display());
+                eprintln!(
+                    "error: {}: no *.jsonl or *.jsonl.gz files in this folder",
+                    path.display()
+                );
                 errors += 1;
             }
             Ok(found) => files.extend(found),

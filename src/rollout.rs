@@ -33,8 +33,9 @@ pub fn run_lbf_episode(
 ) -> EpisodeStats {
     let mut env = LbfEnv::new(spec.clone(), seed);
     let n = env.n_agents();
-    let mut agents: Vec<HeuristicAgent> =
-        (0..n).map(|i| HeuristicAgent::new(kinds[i % kinds.len()], policy_seed, i as u64)).collect();
+    let mut agents: Vec<HeuristicAgent> = (0..n)
+        .map(|i| HeuristicAgent::new(kinds[i % kinds.len()], policy_seed, i as u64))
+        .collect();
     let foods_spawned = env.food().count();
     let mut obs = vec![0.0f32; spec.vector_obs_len()];
     let mut view = LbfView::default();
@@ -48,12 +49,20 @@ pub fn run_lbf_episode(
             actions[i] = agent.act(&view, env.valid_actions(i));
         }
         // The joint action has one entry per player by construction.
-        let Ok(outcome) = env.step(&actions) else { break };
+        let Ok(outcome) = env.step(&actions) else {
+            break;
+        };
         team_return += env.rewards().iter().sum::<f64>();
         steps += 1;
         if outcome.terminated {
             break;
         }
     }
-    EpisodeStats { seed, team_return, steps, foods_collected: foods_spawned - env.food().count(), foods_spawned }
+    EpisodeStats {
+        seed,
+        team_return,
+        steps,
+        foods_collected: foods_spawned - env.food().count(),
+        foods_spawned,
+    }
 }

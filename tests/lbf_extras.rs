@@ -50,15 +50,25 @@ fn repeated_resets_of_one_env_match_the_package() {
                     }
                 }
             }
-            assert_eq!(env.state(), ep.state, "{} reset {k} (seed {:?})", seq.name, ep.seed);
+            assert_eq!(
+                env.state(),
+                ep.state,
+                "{} reset {k} (seed {:?})",
+                seq.name,
+                ep.seed
+            );
             for a in &ep.actions {
-                let actions: Vec<Action> = a.iter().map(|&c| Action::from_code(c).unwrap()).collect();
+                let actions: Vec<Action> =
+                    a.iter().map(|&c| Action::from_code(c).unwrap()).collect();
                 env.step(&actions).unwrap();
             }
         }
     }
     // The recordings must exercise the stale-position rule, or this test proves little.
-    assert!(differs_from_fresh >= 5, "only {differs_from_fresh} second resets differ from a fresh env");
+    assert!(
+        differs_from_fresh >= 5,
+        "only {differs_from_fresh} second resets differ from a fresh env"
+    );
 }
 
 #[derive(Deserialize)]
@@ -103,7 +113,11 @@ fn heuristic_decisions_match_the_package() {
                 }
             };
             let got = decide(kind, &view, env.valid_actions(case.agent));
-            assert_eq!(got, expected, "{} {kind} agent {} state {:?}", case.name, case.agent, case.state);
+            assert_eq!(
+                got, expected,
+                "{} {kind} agent {} state {:?}",
+                case.name, case.agent, case.state
+            );
             checked[usize::from(expected == Decision::Random)] += 1;
         }
     }

@@ -8,7 +8,11 @@ use std::path::Path;
 #[test]
 fn every_lbf_fixture_replays_without_mismatch() {
     let files = collect_files(Path::new("tests/fixtures/lbf")).unwrap();
-    assert!(files.len() >= 70, "expected the committed fixture set, found {} files", files.len());
+    assert!(
+        files.len() >= 70,
+        "expected the committed fixture set, found {} files",
+        files.len()
+    );
     let mut steps = 0;
     for file in &files {
         let report = replay_file(file).unwrap_or_else(|e| panic!("{e}"));
@@ -16,23 +20,36 @@ fn every_lbf_fixture_replays_without_mismatch() {
         for m in report.mismatches.iter().take(5) {
             eprintln!("{}: {m}", file.display());
         }
-        assert!(report.mismatches.is_empty(), "{}: {} mismatches", file.display(), report.mismatches.len());
+        assert!(
+            report.mismatches.is_empty(),
+            "{}: {} mismatches",
+            file.display(),
+            report.mismatches.len()
+        );
         steps += report.steps;
     }
     assert!(steps > 3000, "only {steps} steps replayed");
 }
 
 /// Rewrites a fixture through `edit` (on its parsed lines) into a temporary plain file.
-fn edited_fixture(name: &str, edit: impl FnOnce(&mut Vec<serde_json::Value>)) -> tempfile_path::TempPath {
+fn edited_fixture(
+    name: &str,
+    edit: impl FnOnce(&mut Vec<serde_json::Value>),
+) -> tempfile_path::TempPath {
     let text = {
         use std::io::Read;
         let mut s = String::new();
-        flate2::read::GzDecoder::new(std::fs::File::open(format!("tests/fixtures/lbf/{name}")).unwrap())
-            .read_to_string(&mut s)
-            .unwrap();
+        flate2::read::GzDecoder::new(
+            std::fs::File::open(format!("tests/fixtures/lbf/{name}")).unwrap(),
+        )
+        .read_to_string(&mut s)
+        .unwrap();
         s
     };
-    let mut lines: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let mut lines: Vec<serde_json::Value> = text
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     edit(&mut lines);
     let path = tempfile_path::TempPath::new(name);
     let mut f = std::fs::File::create(&path.0).unwrap();
@@ -66,7 +83,11 @@ fn a_changed_reward_or_observation_is_reported_as_a_mismatch() {
         lines[8]["obs"][1][0] = serde_json::json!(7);
     });
     let report = replay_file(&path.0).unwrap();
-    let fields: Vec<(u64, &str)> = report.mismatches.iter().map(|m| (m.step, m.field.as_str())).collect();
+    let fields: Vec<(u64, &str)> = report
+        .mismatches
+        .iter()
+        .map(|m| (m.step, m.field.as_str()))
+        .collect();
     // The recorded returns are untouched, and ours (0.0, not -0.0, added in) still equal them.
     assert_eq!(fields, [(3, "rewards"), (7, "obs[1]")]);
     assert_eq!(report.mismatches[0].expected, "[0.0, 0.0, 0.0, -0.0]");
@@ -78,21 +99,27 @@ fn broken_files_are_errors_naming_the_line() {
         lines.remove(4);
     });
     match replay_file(&gap.0) {
-        Err(ReplayError::Malformed { line: 5, message, .. }) => assert!(message.contains("was due"), "{message}"),
+        Err(ReplayError::Malformed {
+            line: 5, message, ..
+        }) => assert!(message.contains("was due"), "{message}"),
         other => panic!("expected a malformed-file error at line 5, got {other:?}"),
     }
     let cut = edited_fixture("2s-8x8-2p-2f-s7.jsonl.gz", |lines| {
         lines.pop();
     });
     match replay_file(&cut.0) {
-        Err(ReplayError::Malformed { message, .. }) => assert!(message.contains("without an end line"), "{message}"),
+        Err(ReplayError::Malformed { message, .. }) => {
+            assert!(message.contains("without an end line"), "{message}")
+        }
         other => panic!("expected a truncation error, got {other:?}"),
     }
     let bad_action = edited_fixture("2s-8x8-2p-2f-s42.jsonl.gz", |lines| {
         lines[2]["actions"][0] = serde_json::json!(6);
     });
     match replay_file(&bad_action.0) {
-        Err(ReplayError::Malformed { line: 3, message, .. }) => assert!(message.contains("0..=5"), "{message}"),
+        Err(ReplayError::Malformed {
+            line: 3, message, ..
+        }) => assert!(message.contains("0..=5"), "{message}"),
         other => panic!("expected an action error at line 3, got {other:?}"),
     }
     // A gzip stream cut in the middle.
@@ -100,7 +127,9 @@ fn broken_files_are_errors_naming_the_line() {
     let path = tempfile_path::TempPath::new("cut.jsonl.gz");
     std::fs::write(&path.0, &bytes[..bytes.len() / 2]).unwrap();
     match replay_file(&path.0) {
-        Err(ReplayError::Malformed { message, .. }) => assert!(message.contains("truncated"), "{message}"),
+        Err(ReplayError::Malformed { message, .. }) => {
+            assert!(message.contains("truncated"), "{message}")
+        }
         other => panic!("expected a truncation error, got {other:?}"),
     }
 }

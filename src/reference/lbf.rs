@@ -48,7 +48,12 @@ struct Checker {
 
 impl Checker {
     fn differ(&mut self, step: u64, field: impl Into<String>, expected: String, got: String) {
-        self.mismatches.push(Mismatch { step, field: field.into(), expected, got });
+        self.mismatches.push(Mismatch {
+            step,
+            field: field.into(),
+            expected,
+            got,
+        });
     }
 
     fn json<T: Serialize + PartialEq>(&mut self, step: u64, field: &str, expected: &T, got: &T) {
@@ -60,17 +65,43 @@ impl Checker {
 
     fn state(&mut self, step: u64, prefix: &str, expected: &LbfState, env: &LbfEnv) {
         let got = env.state();
-        self.json(step, &format!("{prefix}.current_step"), &expected.current_step, &got.current_step);
-        self.json(step, &format!("{prefix}.positions"), &expected.positions, &got.positions);
-        self.json(step, &format!("{prefix}.levels"), &expected.levels, &got.levels);
+        self.json(
+            step,
+            &format!("{prefix}.current_step"),
+            &expected.current_step,
+            &got.current_step,
+        );
+        self.json(
+            step,
+            &format!("{prefix}.positions"),
+            &expected.positions,
+            &got.positions,
+        );
+        self.json(
+            step,
+            &format!("{prefix}.levels"),
+            &expected.levels,
+            &got.levels,
+        );
         self.json(step, &format!("{prefix}.food"), &expected.food, &got.food);
-        self.json(step, &format!("{prefix}.food_spawned"), &expected.food_spawned, &got.food_spawned);
-        self.json(step, &format!("{prefix}.game_over"), &expected.game_over, &got.game_over);
+        self.json(
+            step,
+            &format!("{prefix}.food_spawned"),
+            &expected.food_spawned,
+            &got.food_spawned,
+        );
+        self.json(
+            step,
+            &format!("{prefix}.game_over"),
+            &expected.game_over,
+            &got.game_over,
+        );
     }
 
     fn valid_actions(&mut self, step: u64, expected: &[Vec<u8>], env: &LbfEnv) {
-        let got: Vec<Vec<u8>> =
-            (0..env.n_agents()).map(|i| env.valid_actions(i).iter().map(Action::code).collect()).collect();
+        let got: Vec<Vec<u8>> = (0..env.n_agents())
+            .map(|i| env.valid_actions(i).iter().map(Action::code).collect())
+            .collect();
         self.json(step, "valid_actions", &expected.to_vec(), &got);
     }
 
@@ -91,7 +122,11 @@ impl Checker {
 
     /// Bit-exact float comparison (so 0.0 and -0.0 differ, as REFERENCE_FORMAT §1 asks).
     fn floats(&mut self, step: u64, field: &str, expected: &[f64], got: &[f64]) {
-        let same = expected.len() == got.len() && expected.iter().zip(got).all(|(a, b)| a.to_bits() == b.to_bits());
+        let same = expected.len() == got.len()
+            && expected
+                .iter()
+                .zip(got)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
         if !same {
             self.differ(step, field, format!("{expected:?}"), format!("{got:?}"));
         }
@@ -113,19 +148,31 @@ pub(super) fn replay(
     let n = spec.players();
     let obs_len = spec.vector_obs_len();
     let Some((reset_no, reset)) = lines.next_as::<ResetLine>("reset")? else {
-        return Err(lines.malformed(header_line, "the file ends after the header (truncated?)".into()));
+        return Err(lines.malformed(
+            header_line,
+            "the file ends after the header (truncated?)".into(),
+        ));
     };
     let check_shape = |line: usize, valid: &[Vec<u8>], obs: &[Vec<f64>], lines: &JsonLines| {
         if valid.len() != n || obs.len() != n || obs.iter().any(|o| o.len() != obs_len) {
-            return Err(lines.malformed(line, format!("valid_actions and obs need {n} entries of length {obs_len}")));
+            return Err(lines.malformed(
+                line,
+                format!("valid_actions and obs need {n} entries of length {obs_len}"),
+            ));
         }
         Ok(())
     };
     if reset.seed != header.seed {
-        return Err(lines.malformed(reset_no, format!("reset.seed {} != header.seed {}", reset.seed, header.seed)));
+        return Err(lines.malformed(
+            reset_no,
+            format!("reset.seed {} != header.seed {}", reset.seed, header.seed),
+        ));
     }
     check_shape(reset_no, &reset.valid_actions, &reset.obs, lines)?;
-    let mut c = Checker { mismatches: Vec::new(), obs_buf: Vec::new() };
+    let mut c = Checker {
+        mismatches: Vec::new(),
+        obs_buf: Vec::new(),
+    };
     let mut env = LbfEnv::new(spec, header.seed);
     c.state(0, "reset.state", &reset.state, &env);
     resync(&mut env, &reset.state, lines, reset_no)?;
@@ -144,37 +191,59 @@ pub(super) fn replay(
                 "the file ends without an end line (truncated?)".into(),
             ));
         };
-        let kind = value.get("type").and_then(|v| v.as_str()).unwrap_or("").to_string();
+        let kind = value
+            .get("type")
+            .and_then(|v| v.as_str())
+            .unwrap_or("")
+            .to_string();
         match kind.as_str() {
             "step" => {
                 let s: StepLine = parse_as(&file, line_no, value, "step")?;
                 if last_terminated {
-                    return Err(lines.malformed(line_no, "a step line follows a terminated step".into()));
+                    return Err(
+                        lines.malformed(line_no, "a step line follows a terminated step".into())
+                    );
                 }
                 if s.t != steps + 1 {
-                    return Err(lines.malformed(line_no, format!("step t = {} where {} was due", s.t, steps + 1)));
+                    return Err(lines.malformed(
+                        line_no,
+                        format!("step t = {} where {} was due", s.t, steps + 1),
+                    ));
                 }
                 if s.state_before != prev_state {
-                    return Err(lines.malformed(line_no, "state_before differs from the previous state".into()));
+                    return Err(lines.malformed(
+                        line_no,
+                        "state_before differs from the previous state".into(),
+                    ));
                 }
                 if s.t == 1 && s.valid_actions != reset.valid_actions {
-                    return Err(lines.malformed(line_no, "valid_actions of step 1 differ from the reset's".into()));
+                    return Err(lines.malformed(
+                        line_no,
+                        "valid_actions of step 1 differ from the reset's".into(),
+                    ));
                 }
                 check_shape(line_no, &s.valid_actions, &s.obs, lines)?;
                 if s.actions.len() != n || s.actions_effective.len() != n || s.rewards.len() != n {
-                    return Err(lines.malformed(line_no, format!("actions, actions_effective and rewards need {n} entries")));
+                    return Err(lines.malformed(
+                        line_no,
+                        format!("actions, actions_effective and rewards need {n} entries"),
+                    ));
                 }
                 for (slot, &code) in actions.iter_mut().zip(&s.actions) {
-                    *slot = Action::from_code(code)
-                        .ok_or_else(|| lines.malformed(line_no, format!("action {code} is not in 0..=5")))?;
+                    *slot = Action::from_code(code).ok_or_else(|| {
+                        lines.malformed(line_no, format!("action {code} is not in 0..=5"))
+                    })?;
                 }
                 let t = s.t;
                 if t > 1 {
                     // Step 1's mask is the reset's, already checked.
                     c.valid_actions(t, &s.valid_actions, &env);
                 }
-                let effective: Vec<u8> =
-                    actions.iter().enumerate().map(|(i, &a)| env.effective_action(i, a).code()).collect();
+                let effective: Vec<u8> = actions
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &a)| env.effective_action(i, a).code())
+                    .collect();
                 c.json(t, "actions_effective", &s.actions_effective, &effective);
                 let outcome = env
                     .step(&actions)
@@ -195,7 +264,10 @@ pub(super) fn replay(
             "end" => {
                 let e: EndLine = parse_as(&file, line_no, value, "end")?;
                 if e.steps != steps {
-                    return Err(lines.malformed(line_no, format!("end.steps {} but {} step lines", e.steps, steps)));
+                    return Err(lines.malformed(
+                        line_no,
+                        format!("end.steps {} but {} step lines", e.steps, steps),
+                    ));
                 }
                 if e.returns.len() != n {
                     return Err(lines.malformed(line_no, format!("returns needs {n} entries")));
@@ -212,20 +284,35 @@ pub(super) fn replay(
                 if let Some((extra, _)) = lines.next_value()? {
                     return Err(lines.malformed(extra, "a line follows the end line".into()));
                 }
-                return Ok(ReplayReport { steps, mismatches: c.mismatches });
+                return Ok(ReplayReport {
+                    steps,
+                    mismatches: c.mismatches,
+                });
             }
             other => {
-                return Err(lines.malformed(line_no, format!("expected a step or end line, found type '{other}'")));
+                return Err(lines.malformed(
+                    line_no,
+                    format!("expected a step or end line, found type '{other}'"),
+                ));
             }
         }
     }
 }
 
 /// After a state mismatch, continue from the recorded state so later steps are still checked.
-fn resync(env: &mut LbfEnv, recorded: &LbfState, lines: &JsonLines, line: usize) -> Result<(), ReplayError> {
+fn resync(
+    env: &mut LbfEnv,
+    recorded: &LbfState,
+    lines: &JsonLines,
+    line: usize,
+) -> Result<(), ReplayError> {
     if env.state() != *recorded {
-        env.set_state(recorded)
-            .map_err(|e| lines.malformed(line, format!("the recorded state is not a valid LBF state: {e}")))?;
+        env.set_state(recorded).map_err(|e| {
+            lines.malformed(
+                line,
+                format!("the recorded state is not a valid LBF state: {e}"),
+            )
+        })?;
     }
     Ok(())
 }

@@ -18,17 +18,32 @@ pub struct JsonLines {
 impl JsonLines {
     /// Opens `path`; gzip is recognised by its magic bytes `1f 8b`, whatever the name.
     pub fn open(path: &Path) -> Result<Self, ReplayError> {
-        let io_err = |source| ReplayError::Io { file: path.to_path_buf(), source };
+        let io_err = |source| ReplayError::Io {
+            file: path.to_path_buf(),
+            source,
+        };
         let mut file = BufReader::new(File::open(path).map_err(io_err)?);
         let gzip = file.fill_buf().map_err(io_err)?.starts_with(&[0x1f, 0x8b]);
-        let reader: Box<dyn BufRead> =
-            if gzip { Box::new(BufReader::new(MultiGzDecoder::new(file))) } else { Box::new(file) };
-        Ok(Self { file: path.to_path_buf(), reader, line_no: 0, buf: String::new() })
+        let reader: Box<dyn BufRead> = if gzip {
+            Box::new(BufReader::new(MultiGzDecoder::new(file)))
+        } else {
+            Box::new(file)
+        };
+        Ok(Self {
+            file: path.to_path_buf(),
+            reader,
+            line_no: 0,
+            buf: String::new(),
+        })
     }
 
     /// An error at `line` of this file.
     pub fn malformed(&self, line: usize, message: String) -> ReplayError {
-        ReplayError::Malformed { file: self.file.clone(), line, message }
+        ReplayError::Malformed {
+            file: self.file.clone(),
+            line,
+            message,
+        }
     }
 
     /// The file being read.
@@ -49,7 +64,10 @@ impl JsonLines {
     }
 
     /// The next line parsed as `T`, or `None` at the end of the file.
-    pub fn next_as<T: DeserializeOwned>(&mut self, what: &str) -> Result<Option<(usize, T)>, ReplayError> {
+    pub fn next_as<T: DeserializeOwned>(
+        &mut self,
+        what: &str,
+    ) -> Result<Option<(usize, T)>, ReplayError> {
         match self.next_value()? {
             None => Ok(None),
             Some((line, value)) => Ok(Some((line, parse_as(&self.file, line, value, what)?))),
@@ -60,20 +78,27 @@ impl JsonLines {
         self.buf.clear();
         let mut bytes = Vec::new();
         let read = self.reader.read_until(b'\n', &mut bytes).map_err(|e| {
-            self.malformed(self.line_no + 1, format!("read failed (truncated or corrupt file?): {e}"))
+            self.malformed(
+                self.line_no + 1,
+                format!("read failed (truncated or corrupt file?): {e}"),
+            )
         })?;
         if read == 0 {
             return Ok(None);
         }
         self.line_no += 1;
         if bytes.last() != Some(&b'\n') {
-            return Err(self.malformed(self.line_no, "the last line has no newline: the file is truncated".into()));
+            return Err(self.malformed(
+                self.line_no,
+                "the last line has no newline: the file is truncated".into(),
+            ));
         }
         bytes.pop();
         if bytes.last() == Some(&b'\r') {
             bytes.pop();
         }
-        self.buf = String::from_utf8(bytes).map_err(|_| self.malformed(self.line_no, "not UTF-8 text".into()))?;
+        self.buf = String::from_utf8(bytes)
+            .map_err(|_| self.malformed(self.line_no, "not UTF-8 text".into()))?;
         if self.buf.trim().is_empty() {
             return Err(self.malformed(self.line_no, "blank line".into()));
         }

@@ -69,7 +69,11 @@ pub enum ReplayError {
 
 impl fmt::Display for Mismatch {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "step {}: {}: expected {}, got {}", self.step, self.field, self.expected, self.got)
+        write!(
+            f,
+            "step {}: {}: expected {}, got {}",
+            self.step, self.field, self.expected, self.got
+        )
     }
 }
 

@@ -39,7 +39,9 @@ impl SeedSequence {
             v ^ (v >> XSHIFT)
         };
         let mix = |x: u32, y: u32| {
-            let r = MIX_MULT_L.wrapping_mul(x).wrapping_sub(MIX_MULT_R.wrapping_mul(y));
+            let r = MIX_MULT_L
+                .wrapping_mul(x)
+                .wrapping_sub(MIX_MULT_R.wrapping_mul(y));
             r ^ (r >> XSHIFT)
         };
         let mut pool = [0u32; POOL_SIZE];
@@ -54,13 +56,7 @@ impl SeedSequence {
                 }
             }
         }
-        // Entropy longer than the pool is mixed in afterwards (never for <= 2 words).
-        for &word in words.iter().skip(POOL_SIZE) {
-            for dst in 0..POOL_SIZE {
-                let h = hashmix(word);
-                pool[dst] = mix(pool[dst], h);
-            }
-        }
+        // numpy mixes entropy words beyond the pool size in here; a u64 seed has at most 2.
         Self { pool }
     }
 
@@ -100,7 +96,11 @@ impl Pcg64 {
         let [s0, s1, i0, i1] = SeedSequence::new(seed).generate_state_u64::<4>();
         let initstate = (u128::from(s0) << 64) | u128::from(s1);
         let initseq = (u128::from(i0) << 64) | u128::from(i1);
-        let mut rng = Self { state: 0, inc: (initseq << 1) | 1, buffered_u32: None };
+        let mut rng = Self {
+            state: 0,
+            inc: (initseq << 1) | 1,
+            buffered_u32: None,
+        };
         rng.step();
         rng.state = rng.state.wrapping_add(initstate);
         rng.step();
@@ -138,7 +138,9 @@ pub struct NumpyGenerator {
 impl NumpyGenerator {
     /// `np.random.default_rng(seed)` / gymnasium's `np_random` after `reset(seed=seed)`.
     pub fn from_seed(seed: u64) -> Self {
-        Self { bits: Pcg64::from_seed(seed) }
+        Self {
+            bits: Pcg64::from_seed(seed),
+        }
     }
 
     /// The bit generator, for raw draws.
@@ -253,29 +255,71 @@ mod tests {
     #[test]
     fn seed_sequence_matches_numpy() {
         let cases: [(u64, [u64; 4]); 4] = [
-            (0, [0xdb2cd7e7b0f478be, 0xabf4641a2c71ba49, 0x20c6ed6d9d7b8d41, 0x2c4099de223c39d4]),
-            (42, [0x9f1e2e6dcd540ab7, 0xd57873dc79fb94b6, 0x7d282a1b64d420b7, 0x336579714692d5ff]),
+            (
+                0,
+                [
+                    0xdb2cd7e7b0f478be,
+                    0xabf4641a2c71ba49,
+                    0x20c6ed6d9d7b8d41,
+                    0x2c4099de223c39d4,
+                ],
+            ),
+            (
+                42,
+                [
+                    0x9f1e2e6dcd540ab7,
+                    0xd57873dc79fb94b6,
+                    0x7d282a1b64d420b7,
+                    0x336579714692d5ff,
+                ],
+            ),
             (
                 (1 << 32) + 5,
-                [0xf9c15bd6e249d9ac, 0xb2021b4036320ed7, 0x9388b47fe6dcf739, 0x5eeba8d9ad6439e1],
+                [
+                    0xf9c15bd6e249d9ac,
+                    0xb2021b4036320ed7,
+                    0x9388b47fe6dcf739,
+                    0x5eeba8d9ad6439e1,
+                ],
             ),
             (
                 12345678901234567890,
-                [0x3adce17e346514ac, 0x59e9bcc388fa7613, 0xf848c11a70fd2314, 0x2fce4134a50badc2],
+                [
+                    0x3adce17e346514ac,
+                    0x59e9bcc388fa7613,
+                    0xf848c11a70fd2314,
+                    0x2fce4134a50badc2,
+                ],
             ),
         ];
         for (seed, expected) in cases {
-            assert_eq!(SeedSequence::new(seed).generate_state_u64::<4>(), expected, "seed {seed}");
+            assert_eq!(
+                SeedSequence::new(seed).generate_state_u64::<4>(),
+                expected,
+                "seed {seed}"
+            );
         }
     }
 
     #[test]
     fn pcg64_raw_outputs_match_numpy() {
         let cases: [(u64, [u64; 3]); 4] = [
-            (0, [0xa30febcfd9c2825f, 0x4510bdf882d9d721, 0x0a7d3da94ecde8b8]),
-            (1, [0x8306bdf37922e4ff, 0xf35196bbc152a866, 0x24e7a4f608ec18cd]),
-            ((1 << 63) + 3, [0x6912e75480d2c229, 0x4fa28348b8b93650, 0xc8a6af6a9aad5ed1]),
-            (12345678901234567890, [0x0114e1b88d306508, 0xa700042781d3a29c, 0x9b9e0e7dc8c7370c]),
+            (
+                0,
+                [0xa30febcfd9c2825f, 0x4510bdf882d9d721, 0x0a7d3da94ecde8b8],
+            ),
+            (
+                1,
+                [0x8306bdf37922e4ff, 0xf35196bbc152a866, 0x24e7a4f608ec18cd],
+            ),
+            (
+                (1 << 63) + 3,
+                [0x6912e75480d2c229, 0x4fa28348b8b93650, 0xc8a6af6a9aad5ed1],
+            ),
+            (
+                12345678901234567890,
+                [0x0114e1b88d306508, 0xa700042781d3a29c, 0x9b9e0e7dc8c7370c],
+            ),
         ];
         for (seed, expected) in cases {
             let mut rng = Pcg64::from_seed(seed);

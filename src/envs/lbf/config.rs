@@ -119,7 +119,10 @@ impl LbfConfig {
             return Err(LbfConfigError::FieldTooSmall { rows, cols });
         }
         if n >= rows * cols {
-            return Err(LbfConfigError::TooManyPlayers { players: n, cells: rows * cols });
+            return Err(LbfConfigError::TooManyPlayers {
+                players: n,
+                cells: rows * cols,
+            });
         }
         if !self.penalty.is_finite() {
             return Err(LbfConfigError::BadPenalty(self.penalty));
@@ -144,7 +147,10 @@ impl LbfConfig {
             mins.sort_unstable();
             let lowest: u32 = mins.iter().take(3).sum();
             if let Some(&too_high) = min_fl.iter().find(|&&m| m > lowest) {
-                return Err(LbfConfigError::FoodMinAboveDerivedMax { min: too_high, lowest });
+                return Err(LbfConfigError::FoodMinAboveDerivedMax {
+                    min: too_high,
+                    lowest,
+                });
             }
         }
         let level_cols = if self.observe_agent_levels { 3 } else { 2 };
@@ -170,9 +176,12 @@ fn broadcast(
     match spec {
         LevelSpec::Scalar(v) => Ok(vec![*v; len]),
         LevelSpec::PerEntity(list) if list.len() == len => Ok(list.clone()),
-        LevelSpec::PerEntity(list) => {
-            Err(LbfConfigError::ListLength { param, per, expected: len, got: list.len() })
-        }
+        LevelSpec::PerEntity(list) => Err(LbfConfigError::ListLength {
+            param,
+            per,
+            expected: len,
+            got: list.len(),
+        }),
     }
 }
 
@@ -191,7 +200,13 @@ fn check_ordered(
 ) -> Result<(), LbfConfigError> {
     for (index, (&lo, &hi)) in min.iter().zip(max).enumerate() {
         if lo > hi {
-            return Err(LbfConfigError::MinAboveMax { min_param, max_param, index, min: lo, max: hi });
+            return Err(LbfConfigError::MinAboveMax {
+                min_param,
+                max_param,
+                index,
+                min: lo,
+                max: hi,
+            });
         }
     }
     Ok(())
@@ -220,7 +235,9 @@ pub enum LbfConfigError {
         cells: usize,
     },
     /// A per-entity list of the wrong length.
-    #[error("{param} has {got} entries but {per} is {expected}: give a scalar or exactly {expected} values")]
+    #[error(
+        "{param} has {got} entries but {per} is {expected}: give a scalar or exactly {expected} values"
+    )]
     ListLength {
         /// The parameter.
         param: &'static str,
@@ -240,7 +257,9 @@ pub enum LbfConfigError {
         index: usize,
     },
     /// A minimum above its maximum.
-    #[error("{min_param}[{index}] = {min} is above {max_param}[{index}] = {max}: lower the minimum or raise the maximum")]
+    #[error(
+        "{min_param}[{index}] = {min} is above {max_param}[{index}] = {max}: lower the minimum or raise the maximum"
+    )]
     MinAboveMax {
         /// The minimum's parameter.
         min_param: &'static str,
@@ -324,7 +343,11 @@ impl LbfSpec {
     }
     /// Values per agent entry in the vector observation: 3 with levels, else 2.
     pub fn agent_entry_len(&self) -> usize {
-        if self.config.observe_agent_levels { 3 } else { 2 }
+        if self.config.observe_agent_levels {
+            3
+        } else {
+            2
+        }
     }
     /// Length of one agent's vector observation: `3*max_num_food + K*n`.
     pub fn vector_obs_len(&self) -> usize {
@@ -340,7 +363,11 @@ impl LbfSpec {
     }
     /// Length of the observation the config selects (grid or vector).
     pub fn obs_len(&self) -> usize {
-        if self.config.grid_observation { self.grid_obs_len() } else { self.vector_obs_len }
+        if self.config.grid_observation {
+            self.grid_obs_len()
+        } else {
+            self.vector_obs_len
+        }
     }
 }
 
@@ -366,21 +393,33 @@ mod tests {
     fn impossible_configs_say_what_to_change() {
         let mut c = base();
         c.field_size = (2, 8);
-        assert_eq!(c.validate(), Err(LbfConfigError::FieldTooSmall { rows: 2, cols: 8 }));
+        assert_eq!(
+            c.validate(),
+            Err(LbfConfigError::FieldTooSmall { rows: 2, cols: 8 })
+        );
         let mut c = base();
         c.min_player_level = LevelSpec::PerEntity(vec![1, 2, 3]);
         let err = c.validate().unwrap_err();
         assert!(err.to_string().contains("exactly 2 values"), "{err}");
         let mut c = base();
         c.min_player_level = 3.into();
-        assert!(matches!(c.validate(), Err(LbfConfigError::MinAboveMax { index: 0, .. })));
+        assert!(matches!(
+            c.validate(),
+            Err(LbfConfigError::MinAboveMax { index: 0, .. })
+        ));
         let mut c = base();
         c.max_food_level = Some(LevelSpec::Scalar(0));
         c.min_food_level = LevelSpec::Scalar(1);
-        assert!(matches!(c.validate(), Err(LbfConfigError::MinAboveMax { .. })));
+        assert!(matches!(
+            c.validate(),
+            Err(LbfConfigError::MinAboveMax { .. })
+        ));
         let mut c = base();
         c.min_food_level = 3.into();
-        assert_eq!(c.validate(), Err(LbfConfigError::FoodMinAboveDerivedMax { min: 3, lowest: 2 }));
+        assert_eq!(
+            c.validate(),
+            Err(LbfConfigError::FoodMinAboveDerivedMax { min: 3, lowest: 2 })
+        );
         c.force_coop = true; // coop draws no food level, so the min does not matter
         assert!(c.validate().is_ok());
         let mut c = base();
@@ -389,7 +428,10 @@ mod tests {
         let mut c = base();
         c.field_size = (3, 3);
         c.players = 9;
-        assert!(matches!(c.validate(), Err(LbfConfigError::TooManyPlayers { .. })));
+        assert!(matches!(
+            c.validate(),
+            Err(LbfConfigError::TooManyPlayers { .. })
+        ));
         let mut c = base();
         c.penalty = f64::NAN;
         assert!(matches!(c.validate(), Err(LbfConfigError::BadPenalty(_))));

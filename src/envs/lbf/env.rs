@@ -117,7 +117,10 @@ impl LbfEnv {
         self.rng.permutation_into(&mut self.perm, n);
         for i in 0..n {
             let pi = self.perm[i];
-            let (lo, hi) = (self.spec.min_player_level()[pi], self.spec.max_player_level()[pi]);
+            let (lo, hi) = (
+                self.spec.min_player_level()[pi],
+                self.spec.max_player_level()[pi],
+            );
             let mut placed = false;
             for _ in 0..SPAWN_ATTEMPTS {
                 let cell = self.draw_cell(0, rows, 0, cols);
@@ -157,8 +160,16 @@ impl LbfEnv {
             }
             let slot = self.perm[placed];
             let max = self.spec.max_food_level().map_or(derived_max, |m| m[slot]);
-            let min = if self.spec.config().force_coop { max } else { self.spec.min_food_level()[slot] };
-            let level = if min == max { min } else { self.draw(min as usize, max as usize + 1) as u32 };
+            let min = if self.spec.config().force_coop {
+                max
+            } else {
+                self.spec.min_food_level()[slot]
+            };
+            let level = if min == max {
+                min
+            } else {
+                self.draw(min as usize, max as usize + 1) as u32
+            };
             self.field[cell.row * cols + cell.col] = level;
             placed += 1;
         }
@@ -239,21 +250,28 @@ impl LbfEnv {
 
     /// `actions[i]` if valid for player i, else NONE: what `step` applies.
     pub fn effective_action(&self, player: usize, action: Action) -> Action {
-        if self.valid_actions(player).contains(action) { action } else { Action::None }
+        if self.valid_actions(player).contains(action) {
+            action
+        } else {
+            Action::None
+        }
     }
 
     /// One step of the joint action (SPEC_LBF §6). Rewards are in [`LbfEnv::rewards`] afterwards.
     pub fn step(&mut self, actions: &[Action]) -> Result<StepOutcome, LbfStepError> {
         let n = self.spec.players();
         if actions.len() != n {
-            return Err(LbfStepError::ActionCount { expected: n, got: actions.len() });
+            return Err(LbfStepError::ActionCount {
+                expected: n,
+                got: actions.len(),
+            });
         }
         let cols = self.spec.cols();
         self.current_step += 1;
         self.rewards.fill(0.0);
         // Masking and target claims, all on the pre-step state.
-        for i in 0..n {
-            let a = self.effective_action(i, actions[i]);
+        for (i, &action) in actions.iter().enumerate() {
+            let a = self.effective_action(i, action);
             let Pos { row, col } = self.positions[i];
             self.loading[i] = a == Action::Load;
             self.targets[i] = match a {
@@ -317,7 +335,10 @@ impl LbfEnv {
         }
         let no_food = self.field.iter().all(|&v| v == 0);
         self.game_over = no_food || self.spec.config().max_episode_steps <= self.current_step;
-        Ok(StepOutcome { terminated: self.game_over, truncated: false })
+        Ok(StepOutcome {
+            terminated: self.game_over,
+            truncated: false,
+        })
     }
 
     /// The package's probe order: up if `row > 1`, down, left if `col > 1`, right.
@@ -329,7 +350,10 @@ impl LbfEnv {
             (p.col > 1).then(|| Pos::new(p.row, p.col - 1)),
             (p.col + 1 < cols).then(|| Pos::new(p.row, p.col + 1)),
         ];
-        candidates.into_iter().flatten().find(|&c| self.food_at(c) > 0)
+        candidates
+            .into_iter()
+            .flatten()
+            .find(|&c| self.food_at(c) > 0)
     }
 
     /// The rewards of the last `step` (all 0.0 after a reset).
@@ -369,7 +393,10 @@ impl LbfEnv {
             .iter()
             .enumerate()
             .filter(|(_, l)| **l > 0)
-            .map(move |(k, &level)| Food { pos: Pos::new(k / cols, k % cols), level })
+            .map(move |(k, &level)| Food {
+                pos: Pos::new(k / cols, k % cols),
+                level,
+            })
     }
 
     /// A copy of the dynamic state.

@@ -50,14 +50,19 @@ impl LbfView {
         self.food.clear();
         for t in obs[..3 * nf].chunks_exact(3) {
             if round(t[2]) >= 1 {
-                self.food.push((round(t[0]), round(t[1]), round(t[2]) as u32));
+                self.food
+                    .push((round(t[0]), round(t[1]), round(t[2]) as u32));
             }
         }
         let width = spec.agent_entry_len();
         self.players.clear();
         for e in obs[3 * nf..].chunks_exact(width) {
             if round(e[0]) >= 0 {
-                let level = if width == 3 { round(e[2]).max(0) as u32 } else { 0 };
+                let level = if width == 3 {
+                    round(e[2]).max(0) as u32
+                } else {
+                    0
+                };
                 self.players.push((round(e[0]), round(e[1]), level));
             }
         }
@@ -81,7 +86,8 @@ impl LbfView {
                 (r, c, f.level)
             })
             .collect();
-        let others = (0..env.n_agents()).filter(|&j| j != agent && agent_visible(p, env.positions()[j], s));
+        let others =
+            (0..env.n_agents()).filter(|&j| j != agent && agent_visible(p, env.positions()[j], s));
         let players = std::iter::once(agent)
             .chain(others)
             .map(|j| {
@@ -90,7 +96,12 @@ impl LbfView {
             })
             .collect();
         let own = local(p);
-        LbfView { own_pos: own, own_level: env.levels()[agent], food, players }
+        LbfView {
+            own_pos: own,
+            own_level: env.levels()[agent],
+            food,
+            players,
+        }
     }
 }
 
@@ -109,8 +120,12 @@ pub enum HeuristicKind {
 
 impl HeuristicKind {
     /// All four, in order.
-    pub const ALL: [HeuristicKind; 4] =
-        [HeuristicKind::H1, HeuristicKind::H2, HeuristicKind::H3, HeuristicKind::H4];
+    pub const ALL: [HeuristicKind; 4] = [
+        HeuristicKind::H1,
+        HeuristicKind::H2,
+        HeuristicKind::H3,
+        HeuristicKind::H4,
+    ];
 }
 
 impl fmt::Display for HeuristicKind {
@@ -127,7 +142,9 @@ impl FromStr for HeuristicKind {
             "H2" => Ok(HeuristicKind::H2),
             "H3" => Ok(HeuristicKind::H3),
             "H4" => Ok(HeuristicKind::H4),
-            _ => Err(format!("unknown heuristic '{s}': expected one of H1, H2, H3, H4")),
+            _ => Err(format!(
+                "unknown heuristic '{s}': expected one of H1, H2, H3, H4"
+            )),
         }
     }
 }
@@ -175,7 +192,10 @@ pub fn decide(kind: HeuristicKind, view: &LbfView, valid: ActionMask) -> Decisio
         (c > x, Action::East),
         (c < x, Action::West),
     ];
-    match steps.into_iter().find(|&(wanted, a)| wanted && valid.contains(a)) {
+    match steps
+        .into_iter()
+        .find(|&(wanted, a)| wanted && valid.contains(a))
+    {
         Some((_, a)) => Decision::Act(a),
         None => Decision::Random,
     }
@@ -184,7 +204,10 @@ pub fn decide(kind: HeuristicKind, view: &LbfView, valid: ActionMask) -> Decisio
 /// `np.rint(mean of visible players' positions)`: rounds half to even.
 fn players_centre(view: &LbfView) -> (f64, f64) {
     let n = view.players.len().max(1) as f64;
-    let (sr, sc) = view.players.iter().fold((0.0, 0.0), |(a, b), p| (a + p.0 as f64, b + p.1 as f64));
+    let (sr, sc) = view
+        .players
+        .iter()
+        .fold((0.0, 0.0), |(a, b), p| (a + p.0 as f64, b + p.1 as f64));
     ((sr / n).round_ties_even(), (sc / n).round_ties_even())
 }
 
@@ -198,7 +221,10 @@ pub struct HeuristicAgent {
 impl HeuristicAgent {
     /// A `kind` agent whose random fallback draws from stream `(seed, stream_index)`.
     pub fn new(kind: HeuristicKind, seed: u64, stream_index: u64) -> Self {
-        Self { kind, rng: stream(seed, stream_index) }
+        Self {
+            kind,
+            rng: stream(seed, stream_index),
+        }
     }
 
     /// Which heuristic this is.
@@ -222,10 +248,20 @@ impl HeuristicAgent {
 mod tests {
     use super::*;
 
-    fn view(own: (i64, i64), level: u32, food: &[(i64, i64, u32)], others: &[(i64, i64, u32)]) -> LbfView {
+    fn view(
+        own: (i64, i64),
+        level: u32,
+        food: &[(i64, i64, u32)],
+        others: &[(i64, i64, u32)],
+    ) -> LbfView {
         let mut players = vec![(own.0, own.1, level)];
         players.extend_from_slice(others);
-        LbfView { own_pos: own, own_level: level, food: food.to_vec(), players }
+        LbfView {
+            own_pos: own,
+            own_level: level,
+            food: food.to_vec(),
+            players,
+        }
     }
 
     fn all_moves() -> ActionMask {
@@ -235,13 +271,25 @@ mod tests {
     #[test]
     fn h1_goes_north_first_then_loads() {
         let v = view((2, 2), 1, &[(0, 3, 1)], &[]);
-        assert_eq!(decide(HeuristicKind::H1, &v, all_moves()), Decision::Act(Action::North));
+        assert_eq!(
+            decide(HeuristicKind::H1, &v, all_moves()),
+            Decision::Act(Action::North)
+        );
         let v = view((1, 3), 1, &[(0, 3, 1)], &[]);
-        assert_eq!(decide(HeuristicKind::H1, &v, all_moves()), Decision::Act(Action::Load));
+        assert_eq!(
+            decide(HeuristicKind::H1, &v, all_moves()),
+            Decision::Act(Action::Load)
+        );
         // North blocked: the next applicable rule (east) wins.
         let v = view((2, 2), 1, &[(0, 3, 1)], &[]);
-        assert_eq!(decide(HeuristicKind::H1, &v, ActionMask(0b1_0001)), Decision::Act(Action::East));
-        assert_eq!(decide(HeuristicKind::H1, &v, ActionMask(0b1)), Decision::Random);
+        assert_eq!(
+            decide(HeuristicKind::H1, &v, ActionMask(0b1_0001)),
+            Decision::Act(Action::East)
+        );
+        assert_eq!(
+            decide(HeuristicKind::H1, &v, ActionMask(0b1)),
+            Decision::Random
+        );
         let v = view((2, 2), 1, &[], &[]);
         assert_eq!(decide(HeuristicKind::H1, &v, all_moves()), Decision::Random);
     }
@@ -250,18 +298,30 @@ mod tests {
     fn ties_go_to_the_first_food_in_row_major_order() {
         // Both foods at squared distance 4; the first listed (row 0) wins.
         let v = view((2, 2), 1, &[(0, 2, 1), (4, 2, 1)], &[]);
-        assert_eq!(decide(HeuristicKind::H1, &v, all_moves()), Decision::Act(Action::North));
+        assert_eq!(
+            decide(HeuristicKind::H1, &v, all_moves()),
+            Decision::Act(Action::North)
+        );
     }
 
     #[test]
     fn h3_and_h4_filter_by_level() {
         let food = [(2, 0, 3), (2, 4, 1)];
         let v = view((2, 1), 1, &food, &[(2, 2, 2)]);
-        assert_eq!(decide(HeuristicKind::H1, &v, all_moves()), Decision::Act(Action::Load));
+        assert_eq!(
+            decide(HeuristicKind::H1, &v, all_moves()),
+            Decision::Act(Action::Load)
+        );
         // H3 (own level 1) skips the level-3 food and walks east.
-        assert_eq!(decide(HeuristicKind::H3, &v, all_moves()), Decision::Act(Action::East));
+        assert_eq!(
+            decide(HeuristicKind::H3, &v, all_moves()),
+            Decision::Act(Action::East)
+        );
         // H4: levels 1 + 2 = 3 reach both; centre (2, 1.5) rounds to (2, 2), equidistant, first wins.
-        assert_eq!(decide(HeuristicKind::H4, &v, all_moves()), Decision::Act(Action::Load));
+        assert_eq!(
+            decide(HeuristicKind::H4, &v, all_moves()),
+            Decision::Act(Action::Load)
+        );
     }
 
     #[test]

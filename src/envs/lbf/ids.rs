@@ -38,7 +38,11 @@ fn parse(id: &str) -> Option<LbfConfig> {
         parts.remove(0);
     }
     // An optional sight part, then exactly size, players, food.
-    let sight_part = if parts.len() == 4 { Some(parts.remove(0)) } else { None };
+    let sight_part = if parts.len() == 4 {
+        Some(parts.remove(0))
+    } else {
+        None
+    };
     let [size, players, food] = parts.as_slice() else {
         return None;
     };
@@ -116,7 +120,10 @@ mod tests {
         let c = parse_lbf_id("Foraging-2s-8x8-2p-2f-v3").unwrap();
         assert_eq!(c, LbfConfig::new(2, 1, 2, 1, None, (8, 8), 2, 2, 50, false));
         let c = parse_lbf_id("Foraging-10x10-3p-3f-coop-v3").unwrap();
-        assert_eq!((c.sight, c.players, c.max_num_food, c.force_coop), (10, 3, 3, true));
+        assert_eq!(
+            (c.sight, c.players, c.max_num_food, c.force_coop),
+            (10, 3, 3, true)
+        );
     }
 
     #[test]

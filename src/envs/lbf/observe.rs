@@ -14,7 +14,10 @@ pub fn view_origin(p: Pos, sight: usize) -> Pos {
 /// top/left edges agents up to `2*sight - p` beyond the radius are visible (§7.1).
 pub fn agent_visible(observer: Pos, other: Pos, sight: usize) -> bool {
     let o = view_origin(observer, sight);
-    other.row >= o.row && other.row - o.row <= 2 * sight && other.col >= o.col && other.col - o.col <= 2 * sight
+    other.row >= o.row
+        && other.row - o.row <= 2 * sight
+        && other.col >= o.col
+        && other.col - o.col <= 2 * sight
 }
 
 impl LbfEnv {
@@ -26,7 +29,11 @@ impl LbfEnv {
     /// `(-1, -1, 0)` (or pairs without levels). Coordinates are local to the view origin.
     pub fn vector_observation_into(&self, agent: usize, out: &mut [f32]) {
         let spec = self.spec();
-        assert_eq!(out.len(), spec.vector_obs_len(), "observation buffer length");
+        assert_eq!(
+            out.len(),
+            spec.vector_obs_len(),
+            "observation buffer length"
+        );
         let (rows, cols, s) = (spec.rows(), spec.cols(), spec.sight());
         let p = self.positions()[agent];
         let o = view_origin(p, s);
@@ -88,22 +95,35 @@ impl LbfEnv {
         out.fill(0.0);
         let plane = side * side;
         // Absolute cell of grid index u (or v), if inside the grid.
-        let abs = |centre: usize, u: usize, limit: usize| (centre + u).checked_sub(s).filter(|&x| x < limit);
+        let abs = |centre: usize, u: usize, limit: usize| {
+            (centre + u).checked_sub(s).filter(|&x| x < limit)
+        };
         for u in 0..side {
-            let Some(r) = abs(p.row, u, rows) else { continue };
+            let Some(r) = abs(p.row, u, rows) else {
+                continue;
+            };
             for v in 0..side {
-                let Some(c) = abs(p.col, v, cols) else { continue };
+                let Some(c) = abs(p.col, v, cols) else {
+                    continue;
+                };
                 let food = self.food_at(Pos::new(r, c));
                 out[plane + u * side + v] = food as f32;
                 out[2 * plane + u * side + v] = if food == 0 { 1.0 } else { 0.0 };
             }
         }
         for (j, &q) in self.positions().iter().enumerate() {
-            let (Some(u), Some(v)) = ((q.row + s).checked_sub(p.row), (q.col + s).checked_sub(p.col)) else {
+            let (Some(u), Some(v)) = (
+                (q.row + s).checked_sub(p.row),
+                (q.col + s).checked_sub(p.col),
+            ) else {
                 continue;
             };
             if u < side && v < side {
-                out[u * side + v] = if levels_observed { self.levels()[j] as f32 } else { 1.0 };
+                out[u * side + v] = if levels_observed {
+                    self.levels()[j] as f32
+                } else {
+                    1.0
+                };
                 out[2 * plane + u * side + v] = 0.0;
             }
         }

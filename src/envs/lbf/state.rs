@@ -50,7 +50,10 @@ pub struct Food {
 
 impl From<(usize, usize, u32)> for Food {
     fn from((row, col, level): (usize, usize, u32)) -> Self {
-        Food { pos: Pos { row, col }, level }
+        Food {
+            pos: Pos { row, col },
+            level,
+        }
     }
 }
 
@@ -117,7 +120,9 @@ pub enum LbfStateError {
         cols: usize,
     },
     /// Food on the border or outside the grid (lbforaging never spawns food there).
-    #[error("food at ({row}, {col}) is not in the interior of the grid (rows 1..{rows_inner}, cols 1..{cols_inner})")]
+    #[error(
+        "food at ({row}, {col}) is not in the interior of the grid (rows 1..{rows_inner}, cols 1..{cols_inner})"
+    )]
     FoodNotInterior {
         /// Its row.
         row: usize,
@@ -143,7 +148,9 @@ pub enum LbfStateError {
         player: usize,
     },
     /// Food not sorted row-major, or two food items on one cell.
-    #[error("food must be listed row-major with one item per cell; ({row}, {col}) is out of order or repeated")]
+    #[error(
+        "food must be listed row-major with one item per cell; ({row}, {col}) is out of order or repeated"
+    )]
     FoodOrder {
         /// The offending row.
         row: usize,
@@ -179,17 +186,33 @@ impl LbfState {
     /// Checks that this state could occur in an env of `spec` (SPEC_LBF §5, §6).
     pub fn validate(&self, spec: &LbfSpec) -> Result<(), LbfStateError> {
         let (n, rows, cols) = (spec.players(), spec.rows(), spec.cols());
-        for (what, got) in [("positions", self.positions.len()), ("levels", self.levels.len())] {
+        for (what, got) in [
+            ("positions", self.positions.len()),
+            ("levels", self.levels.len()),
+        ] {
             if got != n {
-                return Err(LbfStateError::PlayerCount { what, expected: n, got });
+                return Err(LbfStateError::PlayerCount {
+                    what,
+                    expected: n,
+                    got,
+                });
             }
         }
         if self.food.len() > spec.max_num_food() {
-            return Err(LbfStateError::TooMuchFood { got: self.food.len(), max: spec.max_num_food() });
+            return Err(LbfStateError::TooMuchFood {
+                got: self.food.len(),
+                max: spec.max_num_food(),
+            });
         }
         for (player, p) in self.positions.iter().enumerate() {
             if p.row >= rows || p.col >= cols {
-                return Err(LbfStateError::PlayerOutside { player, row: p.row, col: p.col, rows, cols });
+                return Err(LbfStateError::PlayerOutside {
+                    player,
+                    row: p.row,
+                    col: p.col,
+                    rows,
+                    cols,
+                });
             }
         }
         if let Some(player) = self.levels.iter().position(|&l| l == 0) {
@@ -199,7 +222,12 @@ impl LbfState {
         for (i, f) in self.food.iter().enumerate() {
             let Pos { row, col } = f.pos;
             if row == 0 || col == 0 || row + 1 >= rows || col + 1 >= cols {
-                return Err(LbfStateError::FoodNotInterior { row, col, rows_inner: rows - 1, cols_inner: cols - 1 });
+                return Err(LbfStateError::FoodNotInterior {
+                    row,
+                    col,
+                    rows_inner: rows - 1,
+                    cols_inner: cols - 1,
+                });
             }
             if f.level == 0 {
                 return Err(LbfStateError::FoodLevelZero { row, col });
@@ -218,7 +246,10 @@ impl LbfState {
             left += f.level;
         }
         if self.food_spawned < left {
-            return Err(LbfStateError::FoodSpawned { spawned: self.food_spawned, left });
+            return Err(LbfStateError::FoodSpawned {
+                spawned: self.food_spawned,
+                left,
+            });
         }
         Ok(())
     }
@@ -244,8 +275,14 @@ pub enum Action {
 
 impl Action {
     /// All actions in code order.
-    pub const ALL: [Action; 6] =
-        [Action::None, Action::North, Action::South, Action::West, Action::East, Action::Load];
+    pub const ALL: [Action; 6] = [
+        Action::None,
+        Action::North,
+        Action::South,
+        Action::West,
+        Action::East,
+        Action::Load,
+    ];
 
     /// The action with code `code`, or `None` outside 0..=5 (Python raises `ValueError`).
     pub fn from_code(code: u64) -> Option<Action> {
