@@ -18,6 +18,7 @@
 #![deny(missing_docs)]
 
 pub mod envs;
+pub mod filter;
 pub mod reference;
 pub mod rng;
 pub mod rollout;

@@ -5,16 +5,22 @@
 //! - [`LbfEnv`]: `reset(seed)` bit-exact with numpy, `step`, valid actions, observations.
 //! - [`LbfState`]: the dynamic state (what a particle is), settable into an env.
 //! - [`heuristics`]: the package's H1–H4 agents.
+//! - [`LbfModel`]: the particle-filter model (SoA [`particles`], SIMD [`kernels`]),
+//!   and [`LbfScalarModel`], the scalar reference path.
 
 mod config;
 mod env;
 pub mod heuristics;
 mod ids;
+pub mod kernels;
+mod model;
 mod observe;
+pub mod particles;
 mod state;
 
 pub use config::{LbfConfig, LbfConfigError, LbfSpec, LevelSpec};
 pub use env::{LbfEnv, LbfStepError, StepOutcome};
 pub use ids::{UnknownLbfId, parse_lbf_id, registered_lbf_ids};
+pub use model::{LbfModel, LbfModelError, LbfScalarModel, lbf_obs_layout};
 pub use observe::{agent_visible, view_origin};
 pub use state::{Action, ActionMask, Food, LbfState, LbfStateError, Pos};

@@ -1,0 +1,298 @@
+//! Batched, branch-free LBF kernels over [`LbfColumns`], 8 lanes at a time with `wide`.
+//!
+//! Data-dependent parts of the observation (the row-major order of the visible
+//! food, the compacted agent slots) are computed with lane masks and ranks, not
+//! per-lane branches. The squared distance is accumulated in the observation's
+//! entry order, so logits equal the scalar path's bit for bit.
+
+use super::particles::{LbfColumns, MAX_ENTITIES};
+use super::state::Action;
+use wide::f32x8;
+
+/// The static numbers a kernel needs.
+#[derive(Clone, Copy, Debug)]
+pub struct KernelShape {
+    /// Grid rows.
+    pub rows: usize,
+    /// Grid columns.
+    pub cols: usize,
+    /// View radius.
+    pub sight: usize,
+    /// Agents.
+    pub agents: usize,
+    /// Food slots.
+    pub foods: usize,
+    /// Whether agent entries carry levels.
+    pub levels: bool,
+}
+
+const LANES: usize = 8;
+
+#[inline(always)]
+fn load(b: &[u8], at: usize) -> f32x8 {
+    let s = &b[at..at + LANES];
+    f32x8::new([
+        s[0] as f32,
+        s[1] as f32,
+        s[2] as f32,
+        s[3] as f32,
+        s[4] as f32,
+        s[5] as f32,
+        s[6] as f32,
+        s[7] as f32,
+    ])
+}
+
+#[inline(always)]
+fn store(b: &mut [u8], at: usize, v: f32x8) {
+    for (dst, x) in b[at..at + LANES].iter_mut().zip(v.to_array()) {
+        *dst = x as u8;
+    }
+}
+
+#[inline(always)]
+fn ones(mask: f32x8) -> f32x8 {
+    mask & f32x8::ONE
+}
+
+/// Motion (SPEC_LBF §6): masking, simultaneous moves with swaps and overlaps,
+/// loading groups and food removal, for every particle at once.
+///
+/// Loading by groups of the adjacent loaders equals the package's set-order loop
+/// on every reachable state (no cell touches two foods), which mutation keeps.
+pub fn motion(shape: &KernelShape, batch: &mut LbfColumns, actions: &[Action]) {
+    let (n, nf) = (shape.agents, shape.foods);
+    let zero = f32x8::ZERO;
+    let rows_m1 = f32x8::splat(shape.rows as f32 - 1.0);
+    let cols_m1 = f32x8::splat(shape.cols as f32 - 1.0);
+    let offs = Offsets::of(batch);
+    let stride = batch.stride();
+    let bytes = batch.bytes_mut();
+    for lane in (0..stride).step_by(LANES) {
+        let mut ar = [zero; MAX_ENTITIES];
+        let mut ac = [zero; MAX_ENTITIES];
+        let mut al = [zero; MAX_ENTITIES];
+        let mut fr = [zero; MAX_ENTITIES];
+        let mut fc = [zero; MAX_ENTITIES];
+        let mut fl = [zero; MAX_ENTITIES];
+        for a in 0..n {
+            ar[a] = load(bytes, offs.ar + a * stride + lane);
+            ac[a] = load(bytes, offs.ac + a * stride + lane);
+            al[a] = load(bytes, offs.al + a * stride + lane);
+        }
+        for f in 0..nf {
+            fr[f] = load(bytes, offs.fr + f * stride + lane);
+            fc[f] = load(bytes, offs.fc + f * stride + lane);
+            fl[f] = load(bytes, offs.fl + f * stride + lane);
+        }
+        let alive: [f32x8; MAX_ENTITIES] = std::array::from_fn(|f| fl[f].simd_gt(zero));
+        let food_at = |r: f32x8, c: f32x8| {
+            let mut m = zero;
+            for f in 0..nf {
+                m |= alive[f] & fr[f].simd_eq(r) & fc[f].simd_eq(c);
+            }
+            m
+        };
+        let mut tr = [zero; MAX_ENTITIES];
+        let mut tc = [zero; MAX_ENTITIES];
+        let mut loader = [zero; MAX_ENTITIES];
+        for a in 0..n {
+            let (r, c) = (ar[a], ac[a]);
+            let (mut nr, mut nc) = (r, c);
+            match actions[a] {
+                Action::None => {}
+                Action::North => {
+                    let up = r - f32x8::ONE;
+                    nr = (r.simd_gt(zero) & !food_at(up, c)).select(up, r);
+                }
+                Action::South => {
+                    let down = r + f32x8::ONE;
+                    nr = (r.simd_lt(rows_m1) & !food_at(down, c)).select(down, r);
+                }
+                Action::West => {
+                    let left = c - f32x8::ONE;
+                    nc = (c.simd_gt(zero) & !food_at(r, left)).select(left, c);
+                }
+                Action::East => {
+                    let right = c + f32x8::ONE;
+                    nc = (c.simd_lt(cols_m1) & !food_at(r, right)).select(right, c);
+                }
+                Action::Load => {
+                    let mut adj = zero;
+                    for f in 0..nf {
+                        adj |=
+                            alive[f] & ((r - fr[f]).abs() + (c - fc[f]).abs()).simd_eq(f32x8::ONE);
+                    }
+                    loader[a] = adj;
+                }
+            }
+            tr[a] = nr;
+            tc[a] = nc;
+        }
+        // A cell claimed by exactly one agent is taken; the claim counts include the mover.
+        for a in 0..n {
+            let mut claims = zero;
+            for b in 0..n {
+                claims += ones(tr[b].simd_eq(tr[a]) & tc[b].simd_eq(tc[a]));
+            }
+            let moves = claims.simd_eq(f32x8::ONE);
+            ar[a] = moves.select(tr[a], ar[a]);
+            ac[a] = moves.select(tc[a], ac[a]);
+        }
+        for f in 0..nf {
+            let mut group = zero;
+            for a in 0..n {
+                let adjacent = ((ar[a] - fr[f]).abs() + (ac[a] - fc[f]).abs()).simd_eq(f32x8::ONE);
+                group += (loader[a] & adjacent) & al[a];
+            }
+            let eaten = alive[f] & group.simd_ge(fl[f]);
+            fl[f] = eaten.select(zero, fl[f]);
+        }
+        for a in 0..n {
+            store(bytes, offs.ar + a * stride + lane, ar[a]);
+            store(bytes, offs.ac + a * stride + lane, ac[a]);
+        }
+        for f in 0..nf {
+            store(bytes, offs.fl + f * stride + lane, fl[f]);
+        }
+    }
+}
+
+/// Inverse observation fused with the distance and Eq. 2: for every particle,
+/// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`, where `h_j` is agent j's
+/// exact vector observation (SPEC_LBF §7.1) and `o_j` its (noisy) observation.
+pub fn logits(shape: &KernelShape, batch: &LbfColumns, joint_obs: &[f32], out: &mut [f32]) {
+    let (n, nf) = (shape.agents, shape.foods);
+    let zero = f32x8::ZERO;
+    let minus1 = f32x8::splat(-1.0);
+    let s = f32x8::splat(shape.sight as f32);
+    let two_s = f32x8::splat(2.0 * shape.sight as f32);
+    let cols = f32x8::splat(shape.cols as f32);
+    let width = if shape.levels { 3 } else { 2 };
+    let obs_len = 3 * nf + width * n;
+    let offs = Offsets::of(batch);
+    let stride = batch.stride();
+    let bytes = batch.bytes();
+    let particles = batch.len();
+    let sq = |v: f32x8| v * v;
+    for lane in (0..stride).step_by(LANES) {
+        let mut ar = [zero; MAX_ENTITIES];
+        let mut ac = [zero; MAX_ENTITIES];
+        let mut al = [zero; MAX_ENTITIES];
+        let mut fr = [zero; MAX_ENTITIES];
+        let mut fc = [zero; MAX_ENTITIES];
+        let mut fl = [zero; MAX_ENTITIES];
+        for a in 0..n {
+            ar[a] = load(bytes, offs.ar + a * stride + lane);
+            ac[a] = load(bytes, offs.ac + a * stride + lane);
+            al[a] = load(bytes, offs.al + a * stride + lane);
+        }
+        for f in 0..nf {
+            fr[f] = load(bytes, offs.fr + f * stride + lane);
+            fc[f] = load(bytes, offs.fc + f * stride + lane);
+            fl[f] = load(bytes, offs.fl + f * stride + lane);
+        }
+        let key: [f32x8; MAX_ENTITIES] = std::array::from_fn(|f| fr[f] * cols + fc[f]);
+        let mut logit = zero;
+        for j in 0..n {
+            let o = &joint_obs[j * obs_len..(j + 1) * obs_len];
+            let (pr, pc) = (ar[j], ac[j]);
+            let (or, oc) = ((pr - s).max(zero), (pc - s).max(zero));
+            let mut vis = [zero; MAX_ENTITIES];
+            for f in 0..nf {
+                vis[f] = fl[f].simd_gt(zero)
+                    & (fr[f] - pr).abs().simd_le(s)
+                    & (fc[f] - pc).abs().simd_le(s);
+            }
+            let mut rank = [zero; MAX_ENTITIES];
+            for f in 0..nf {
+                for g in 0..nf {
+                    if g != f {
+                        rank[f] += ones(vis[g] & key[g].simd_lt(key[f]));
+                    }
+                }
+            }
+            let mut d2 = zero;
+            for k in 0..nf {
+                let slot = f32x8::splat(k as f32);
+                let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
+                for f in 0..nf {
+                    let m = vis[f] & rank[f].simd_eq(slot);
+                    hr = m.select(fr[f] - or, hr);
+                    hc = m.select(fc[f] - oc, hc);
+                    hl = m.select(fl[f], hl);
+                }
+                d2 += sq(hr - f32x8::splat(o[3 * k]));
+                d2 += sq(hc - f32x8::splat(o[3 * k + 1]));
+                d2 += sq(hl - f32x8::splat(o[3 * k + 2]));
+            }
+            // Agent slots: self first, then the visible others by index, compacted.
+            let mut slot_of = [zero; MAX_ENTITIES];
+            let mut seen = [zero; MAX_ENTITIES];
+            let mut count = f32x8::ONE;
+            for b in 0..n {
+                if b == j {
+                    continue;
+                }
+                let (lr, lc) = (ar[b] - or, ac[b] - oc);
+                seen[b] =
+                    lr.simd_ge(zero) & lr.simd_le(two_s) & lc.simd_ge(zero) & lc.simd_le(two_s);
+                slot_of[b] = count;
+                count += ones(seen[b]);
+            }
+            let base = 3 * nf;
+            for m in 0..n {
+                let (hr, hc, hl) = if m == 0 {
+                    (pr - or, pc - oc, al[j])
+                } else {
+                    let slot = f32x8::splat(m as f32);
+                    let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
+                    for b in 0..n {
+                        if b != j {
+                            let mm = seen[b] & slot_of[b].simd_eq(slot);
+                            hr = mm.select(ar[b] - or, hr);
+                            hc = mm.select(ac[b] - oc, hc);
+                            hl = mm.select(al[b], hl);
+                        }
+                    }
+                    (hr, hc, hl)
+                };
+                let e = base + width * m;
+                d2 += sq(hr - f32x8::splat(o[e]));
+                d2 += sq(hc - f32x8::splat(o[e + 1]));
+                if shape.levels {
+                    d2 += sq(hl - f32x8::splat(o[e + 2]));
+                }
+            }
+            logit += f32x8::ONE / (f32x8::ONE + d2).sqrt();
+        }
+        let values = logit.to_array();
+        let end = (lane + LANES).min(particles);
+        if lane < end {
+            out[lane..end].copy_from_slice(&values[..end - lane]);
+        }
+    }
+}
+
+/// The start of each field's first column.
+struct Offsets {
+    ar: usize,
+    ac: usize,
+    al: usize,
+    fr: usize,
+    fc: usize,
+    fl: usize,
+}
+
+impl Offsets {
+    fn of(b: &LbfColumns) -> Self {
+        Self {
+            ar: b.agent_row(0),
+            ac: b.agent_col(0),
+            al: b.agent_level(0),
+            fr: b.food_row(0),
+            fc: b.food_col(0),
+            fl: b.food_level(0),
+        }
+    }
+}

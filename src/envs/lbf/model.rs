@@ -1,0 +1,505 @@
+//! LBF as a particle-filter [`Model`]: the SIMD kernels, and the scalar reference
+//! path that does the same with the exact env's `step` and observation.
+
+use super::config::LbfSpec;
+use super::env::LbfEnv;
+use super::kernels::{self, KernelShape};
+use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
+use super::state::{Action, LbfState};
+use crate::filter::noise::unit;
+use crate::filter::{EntityGroup, Model, MutationRates, ObsLayout};
+use crate::rng::uniform_index;
+use rand_xoshiro::Xoshiro256PlusPlus;
+use rand_xoshiro::rand_core::Rng;
+use std::ops::Range;
+use thiserror::Error;
+
+/// A spec the batched kernels cannot hold.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum LbfModelError {
+    /// Too many agents or food slots for the fixed kernel scratch.
+    #[error(
+        "the particle filter supports at most {max} agents and {max} food slots (got {agents} and {foods})"
+    )]
+    TooManyEntities {
+        /// The limit.
+        max: usize,
+        /// Agents asked for.
+        agents: usize,
+        /// Food slots asked for.
+        foods: usize,
+    },
+    /// A grid side or level that does not fit the `u8` columns.
+    #[error("grid sides and levels must be below 256 for the u8 particle columns")]
+    TooLarge,
+}
+
+/// The LBF model with batched SIMD kernels.
+#[derive(Clone, Debug)]
+pub struct LbfModel {
+    spec: LbfSpec,
+    shape: KernelShape,
+    agent_levels: (u8, u8),
+    food_levels: (u8, u8),
+}
+
+impl LbfModel {
+    /// The model of `spec`.
+    pub fn new(spec: LbfSpec) -> Result<Self, LbfModelError> {
+        let (n, nf) = (spec.players(), spec.max_num_food());
+        if n > MAX_ENTITIES || nf > MAX_ENTITIES {
+            return Err(LbfModelError::TooManyEntities {
+                max: MAX_ENTITIES,
+                agents: n,
+                foods: nf,
+            });
+        }
+        let max_pl = *spec.max_player_level().iter().max().unwrap_or(&1);
+        let mut sorted_max = spec.max_player_level().to_vec();
+        sorted_max.sort_unstable();
+        let food_max = match spec.max_food_level() {
+            Some(m) => *m.iter().max().unwrap_or(&1),
+            None => sorted_max.iter().take(3).sum(),
+        };
+        if spec.rows() > 255 || spec.cols() > 255 || max_pl > 255 || food_max > 255 {
+            return Err(LbfModelError::TooLarge);
+        }
+        let min_pl = *spec.min_player_level().iter().min().unwrap_or(&1);
+        let food_min = *spec.min_food_level().iter().min().unwrap_or(&1);
+        let shape = KernelShape {
+            rows: spec.rows(),
+            cols: spec.cols(),
+            sight: spec.sight(),
+            agents: n,
+            foods: nf,
+            levels: spec.config().observe_agent_levels,
+        };
+        Ok(Self {
+            spec,
+            shape,
+            agent_levels: (min_pl as u8, max_pl as u8),
+            food_levels: (food_min.min(food_max) as u8, food_max as u8),
+        })
+    }
+
+    /// The env spec.
+    pub fn spec(&self) -> &LbfSpec {
+        &self.spec
+    }
+
+    /// Where the entities sit in an observation, for the noise model's misses:
+    /// the food triples, and the agent slots after the observer's own.
+    pub fn obs_layout(&self) -> ObsLayout {
+        lbf_obs_layout(&self.spec)
+    }
+
+    /// Whether particle `p` keeps the invariants of reachable states.
+    pub fn is_valid(&self, p: &LbfParticle) -> bool {
+        p.to_state(self.shape.agents, self.shape.foods, 0)
+            .validate(&self.spec)
+            .is_ok()
+            && (0..self.shape.foods).all(|f| {
+                p.fl[f] == 0
+                    || (0..f).all(|g| p.fl[g] == 0 || (p.fr[g], p.fc[g]) != (p.fr[f], p.fc[f]))
+            })
+    }
+
+    fn seen_by_any(&self, p: &LbfParticle, r: u8, c: u8) -> bool {
+        let s = self.shape.sight;
+        (0..self.shape.agents)
+            .any(|a| usize::from(p.ar[a].abs_diff(r)) <= s && usize::from(p.ac[a].abs_diff(c)) <= s)
+    }
+
+    /// The spawn spacing rule against the other live foods (excluding slot `skip`).
+    fn food_cell_ok(&self, p: &LbfParticle, r: u8, c: u8, skip: usize) -> bool {
+        let (rows, cols) = (self.shape.rows as u8, self.shape.cols as u8);
+        if r == 0 || c == 0 || r + 1 >= rows || c + 1 >= cols {
+            return false;
+        }
+        if (0..self.shape.agents).any(|a| (p.ar[a], p.ac[a]) == (r, c)) {
+            return false;
+        }
+        (0..self.shape.foods)
+            .filter(|&g| g != skip && p.fl[g] > 0)
+            .all(|g| {
+                let (dr, dc) = (p.fr[g].abs_diff(r), p.fc[g].abs_diff(c));
+                !(dr <= 1 && dc <= 1) && !(dr == 0 && dc <= 2) && !(dc == 0 && dr <= 2)
+            })
+    }
+
+    fn agent_cell_ok(&self, p: &LbfParticle, a: usize, r: u8, c: u8) -> bool {
+        usize::from(r) < self.shape.rows
+            && usize::from(c) < self.shape.cols
+            && (0..self.shape.foods).all(|f| p.fl[f] == 0 || (p.fr[f], p.fc[f]) != (r, c))
+            && (0..self.shape.agents).all(|b| b == a || (p.ar[b], p.ac[b]) != (r, c))
+    }
+
+    /// One mutated copy (DESIGN.md §2.5), every change kept inside reachable states.
+    fn mutate_one(&self, p: &mut LbfParticle, rates: &MutationRates, rng: &mut Xoshiro256PlusPlus) {
+        let (n, nf) = (self.shape.agents, self.shape.foods);
+        let live: u32 = (0..nf).map(|f| u32::from(p.fl[f] > 0)).sum();
+        // An agent, or the k-th live food.
+        let pick = |p: &LbfParticle, rng: &mut Xoshiro256PlusPlus| {
+            let k = uniform_index(rng, n + live as usize);
+            if k < n {
+                (true, k)
+            } else {
+                (false, nth_live(p, nf, k - n))
+            }
+        };
+        if unit(rng) < f64::from(rates.step) {
+            let (is_agent, e) = pick(p, rng);
+            let (dr, dc) = [(-1i16, 0i16), (1, 0), (0, -1), (0, 1)][uniform_index(rng, 4)];
+            if is_agent {
+                let (r, c) = (i16::from(p.ar[e]) + dr, i16::from(p.ac[e]) + dc);
+                if r >= 0 && c >= 0 && self.agent_cell_ok(p, e, r as u8, c as u8) {
+                    (p.ar[e], p.ac[e]) = (r as u8, c as u8);
+                }
+            } else {
+                let (r, c) = (i16::from(p.fr[e]) + dr, i16::from(p.fc[e]) + dc);
+                if r >= 0 && c >= 0 && self.food_cell_ok(p, r as u8, c as u8, e) {
+                    (p.fr[e], p.fc[e]) = (r as u8, c as u8);
+                }
+            }
+        }
+        if unit(rng) < f64::from(rates.attribute) {
+            let (is_agent, e) = pick(p, rng);
+            let up = rng.next_u64() & 1 == 1;
+            let (level, (lo, hi)) = if is_agent {
+                (&mut p.al[e], self.agent_levels)
+            } else {
+                (&mut p.fl[e], self.food_levels)
+            };
+            if up && *level < hi {
+                *level += 1;
+            } else if !up && *level > lo.max(1) {
+                *level -= 1;
+            }
+        }
+        if unit(rng) < f64::from(rates.redraw) && live > 0 {
+            let f = nth_live(p, nf, uniform_index(rng, live as usize));
+            if !self.seen_by_any(p, p.fr[f], p.fc[f]) {
+                for _ in 0..8 {
+                    let r = 1 + uniform_index(rng, self.shape.rows - 2) as u8;
+                    let c = 1 + uniform_index(rng, self.shape.cols - 2) as u8;
+                    if !self.seen_by_any(p, r, c) && self.food_cell_ok(p, r, c, f) {
+                        (p.fr[f], p.fc[f]) = (r, c);
+                        break;
+                    }
+                }
+            }
+        }
+    }
+
+    /// A particle from the reset distribution: the exact spawn procedure on a fresh seed.
+    fn prior_particle(&self, rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
+        LbfParticle::from_state(&LbfEnv::new(self.spec.clone(), rng.next_u64()).state())
+    }
+
+    /// A prior particle moved to agree with the first joint observation: each agent's
+    /// own level and its position where the view pins it down (near the top/left
+    /// edges the local coordinate is the absolute one), then the food each agent
+    /// sees placed relative to it; prior food that an agent would see is dropped.
+    fn observed_particle(&self, joint_obs: &[f32], rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
+        let (n, nf, s) = (self.shape.agents, self.shape.foods, self.shape.sight);
+        let (rows, cols) = (self.shape.rows, self.shape.cols);
+        let len = self.spec.vector_obs_len();
+        let width = self.spec.agent_entry_len();
+        let round = |v: f32, hi: usize| v.round().clamp(0.0, hi as f32) as usize;
+        let prior = self.prior_particle(rng);
+        let mut p = prior;
+        for a in 0..n {
+            let o = &joint_obs[a * len..(a + 1) * len];
+            let self_slot = 3 * nf;
+            let pin = |local: usize, side: usize, rng: &mut Xoshiro256PlusPlus| {
+                if local < s.min(side - 1) {
+                    local
+                } else {
+                    s.min(side - 1) + uniform_index(rng, side - s.min(side - 1))
+                }
+            };
+            p.ar[a] = pin(round(o[self_slot], rows - 1), rows, rng) as u8;
+            p.ac[a] = pin(round(o[self_slot + 1], cols - 1), cols, rng) as u8;
+            if width == 3 {
+                let (lo, hi) = self.agent_levels;
+                p.al[a] =
+                    round(o[self_slot + 2], 255).clamp(usize::from(lo), usize::from(hi)) as u8;
+            }
+        }
+        for f in 0..nf {
+            p.fl[f] = 0;
+        }
+        let mut next = 0;
+        for a in 0..n {
+            let o = &joint_obs[a * len..(a + 1) * len];
+            let (or, oc) = (
+                usize::from(p.ar[a]).saturating_sub(s),
+                usize::from(p.ac[a]).saturating_sub(s),
+            );
+            for k in 0..nf {
+                let level = o[3 * k + 2].round();
+                if level < 1.0 || next >= nf {
+                    continue;
+                }
+                let r = (or + round(o[3 * k], rows)).min(rows - 1) as u8;
+                let c = (oc + round(o[3 * k + 1], cols)).min(cols - 1) as u8;
+                let (lo, hi) = self.food_levels;
+                let level = (level as usize).clamp(usize::from(lo.max(1)), usize::from(hi)) as u8;
+                let duplicate = (0..next).any(|g| (p.fr[g], p.fc[g]) == (r, c));
+                if !duplicate && self.food_cell_ok(&p, r, c, usize::MAX) {
+                    (p.fr[next], p.fc[next], p.fl[next]) = (r, c, level);
+                    next += 1;
+                }
+            }
+        }
+        for f in 0..nf {
+            let (r, c) = (prior.fr[f], prior.fc[f]);
+            if next < nf
+                && prior.fl[f] > 0
+                && !self.seen_by_any(&p, r, c)
+                && self.food_cell_ok(&p, r, c, usize::MAX)
+            {
+                (p.fr[next], p.fc[next], p.fl[next]) = (r, c, prior.fl[f]);
+                next += 1;
+            }
+        }
+        // Agents placed on food by their own views give way to the food.
+        for a in 0..n {
+            if !self.agent_cell_ok(&p, a, p.ar[a], p.ac[a]) {
+                (p.ar[a], p.ac[a]) = (prior.ar[a], prior.ac[a]);
+                if !self.agent_cell_ok(&p, a, p.ar[a], p.ac[a]) {
+                    for f in 0..nf {
+                        if p.fl[f] > 0 && (p.fr[f], p.fc[f]) == (p.ar[a], p.ac[a]) {
+                            p.fl[f] = 0;
+                        }
+                    }
+                }
+            }
+        }
+        if self.is_valid(&p) { p } else { prior }
+    }
+}
+
+/// The k-th live food slot of `p` (k < number of live foods).
+fn nth_live(p: &LbfParticle, foods: usize, k: usize) -> usize {
+    (0..foods).filter(|&f| p.fl[f] > 0).nth(k).unwrap_or(0)
+}
+
+/// The entity layout of an LBF vector observation (see [`LbfModel::obs_layout`]).
+pub fn lbf_obs_layout(spec: &LbfSpec) -> ObsLayout {
+    let nf = spec.max_num_food();
+    let agent_pad = if spec.agent_entry_len() == 3 {
+        vec![-1.0, -1.0, 0.0]
+    } else {
+        vec![-1.0, -1.0]
+    };
+    ObsLayout {
+        groups: vec![
+            EntityGroup {
+                offset: 0,
+                slots: nf,
+                padding: vec![-1.0, -1.0, 0.0],
+                first_missable: 0,
+            },
+            EntityGroup {
+                offset: 3 * nf,
+                slots: spec.players(),
+                padding: agent_pad,
+                first_missable: 1,
+            },
+        ],
+    }
+}
+
+impl Model for LbfModel {
+    type Batch = LbfColumns;
+    type Action = Action;
+    type State = LbfState;
+
+    fn n_agents(&self) -> usize {
+        self.shape.agents
+    }
+
+    fn obs_len(&self) -> usize {
+        self.spec.vector_obs_len()
+    }
+
+    fn new_batch(&self, particles: usize) -> LbfColumns {
+        LbfColumns::new(particles, self.shape.agents, self.shape.foods)
+    }
+
+    fn sample_prior(&self, batch: &mut LbfColumns, rng: &mut Xoshiro256PlusPlus) {
+        for i in 0..batch.len() {
+            let p = self.prior_particle(rng);
+            batch.set(i, &p);
+        }
+    }
+
+    fn sample_from_observation(
+        &self,
+        batch: &mut LbfColumns,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        for i in 0..batch.len() {
+            let p = self.observed_particle(joint_obs, rng);
+            batch.set(i, &p);
+        }
+    }
+
+    fn motion(&self, batch: &mut LbfColumns, joint_action: &[Action]) {
+        kernels::motion(&self.shape, batch, joint_action);
+    }
+
+    fn logits(&self, batch: &LbfColumns, joint_obs: &[f32], logits: &mut [f32]) {
+        kernels::logits(&self.shape, batch, joint_obs, logits);
+    }
+
+    fn mutate(
+        &self,
+        batch: &mut LbfColumns,
+        range: Range<usize>,
+        rates: &MutationRates,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        for i in range {
+            let mut p = batch.get(i);
+            self.mutate_one(&mut p, rates, rng);
+            batch.set(i, &p);
+        }
+    }
+
+    fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {
+        dst.gather_from(src, indices);
+    }
+
+    fn state(&self, batch: &LbfColumns, i: usize) -> LbfState {
+        batch
+            .get(i)
+            .to_state(self.shape.agents, self.shape.foods, 0)
+    }
+
+    fn key(&self, batch: &LbfColumns, i: usize, out: &mut Vec<u8>) {
+        let p = batch.get(i);
+        for a in 0..self.shape.agents {
+            out.extend_from_slice(&[p.ar[a], p.ac[a], p.al[a]]);
+        }
+        let mut food = [(u8::MAX, u8::MAX, 0u8); MAX_ENTITIES];
+        for f in 0..self.shape.foods {
+            if p.fl[f] > 0 {
+                food[f] = (p.fr[f], p.fc[f], p.fl[f]);
+            }
+        }
+        food[..self.shape.foods].sort_unstable();
+        for &(r, c, l) in &food[..self.shape.foods] {
+            out.extend_from_slice(&[r, c, l]);
+        }
+    }
+
+    fn bytes_per_particle(&self) -> usize {
+        3 * (self.shape.agents + self.shape.foods)
+    }
+}
+
+/// The scalar reference path: the same update, particle by particle, with the exact
+/// env's `step` and vector observation. Slow on purpose; the batched kernels are
+/// tested and measured against it.
+#[derive(Clone, Debug)]
+pub struct LbfScalarModel {
+    inner: LbfModel,
+}
+
+impl LbfScalarModel {
+    /// The scalar model of `spec`.
+    pub fn new(spec: LbfSpec) -> Result<Self, LbfModelError> {
+        Ok(Self {
+            inner: LbfModel::new(spec)?,
+        })
+    }
+}
+
+impl Model for LbfScalarModel {
+    type Batch = LbfColumns;
+    type Action = Action;
+    type State = LbfState;
+
+    fn n_agents(&self) -> usize {
+        self.inner.n_agents()
+    }
+    fn obs_len(&self) -> usize {
+        self.inner.obs_len()
+    }
+    fn new_batch(&self, particles: usize) -> LbfColumns {
+        self.inner.new_batch(particles)
+    }
+    fn sample_prior(&self, batch: &mut LbfColumns, rng: &mut Xoshiro256PlusPlus) {
+        self.inner.sample_prior(batch, rng)
+    }
+    fn sample_from_observation(
+        &self,
+        batch: &mut LbfColumns,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        self.inner.sample_from_observation(batch, joint_obs, rng)
+    }
+
+    fn motion(&self, batch: &mut LbfColumns, joint_action: &[Action]) {
+        let (n, nf) = (self.inner.shape.agents, self.inner.shape.foods);
+        let mut env = LbfEnv::new(self.inner.spec.clone(), 0);
+        let mut state = LbfState::default();
+        for i in 0..batch.len() {
+            batch.get(i).write_state(n, nf, 0, &mut state);
+            // Particles keep the invariants (mutation and init check them), so this holds.
+            if env.set_state(&state).is_ok() && env.step(joint_action).is_ok() {
+                env.state_into(&mut state);
+                batch.set(i, &LbfParticle::from_state(&state));
+            }
+        }
+    }
+
+    fn logits(&self, batch: &LbfColumns, joint_obs: &[f32], logits: &mut [f32]) {
+        let (n, nf) = (self.inner.shape.agents, self.inner.shape.foods);
+        let len = self.inner.obs_len();
+        let mut env = LbfEnv::new(self.inner.spec.clone(), 0);
+        let mut state = LbfState::default();
+        let mut h = vec![0.0f32; len];
+        for (i, out) in logits.iter_mut().enumerate().take(batch.len()) {
+            batch.get(i).write_state(n, nf, 0, &mut state);
+            let _ = env.set_state(&state);
+            let mut logit = 0.0f32;
+            for j in 0..n {
+                env.vector_observation_into(j, &mut h);
+                let mut d2 = 0.0f32;
+                for (hv, ov) in h.iter().zip(&joint_obs[j * len..(j + 1) * len]) {
+                    let d = hv - ov;
+                    d2 += d * d;
+                }
+                logit += 1.0 / (1.0 + d2).sqrt();
+            }
+            *out = logit;
+        }
+    }
+
+    fn mutate(
+        &self,
+        batch: &mut LbfColumns,
+        range: Range<usize>,
+        rates: &MutationRates,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        self.inner.mutate(batch, range, rates, rng)
+    }
+    fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {
+        self.inner.gather(src, indices, dst)
+    }
+    fn state(&self, batch: &LbfColumns, i: usize) -> LbfState {
+        self.inner.state(batch, i)
+    }
+    fn key(&self, batch: &LbfColumns, i: usize, out: &mut Vec<u8>) {
+        self.inner.key(batch, i, out)
+    }
+    fn bytes_per_particle(&self) -> usize {
+        self.inner.bytes_per_particle()
+    }
+}

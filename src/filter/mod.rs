@@ -1,0 +1,18 @@
+//! The particle filter of the paper (Algorithm 1, DESIGN.md §2), env-agnostic.
+//!
+//! - [`Model`]: the batched kernels a test bed provides (motion, logits, mutation, gather).
+//! - [`ParticleFilter`]: J particles and weights; [`ParticleFilter::update`] is one step.
+//! - [`FilterBank`]: B filters on a rayon pool, bit-identical for any thread count.
+//! - [`NoiseModel`]: the observation noise the filter is fed.
+
+mod bank;
+mod model;
+pub mod noise;
+mod particle_filter;
+
+pub use bank::{BankError, FilterBank};
+pub use model::{Model, MutationRates};
+pub use noise::{EntityGroup, NoiseModel, ObsLayout};
+pub use particle_filter::{
+    FilterConfig, FilterConfigError, InitMode, ParticleFilter, blend_weights, select_top,
+};

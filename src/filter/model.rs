@@ -1,0 +1,81 @@
+//! The seam between the filter and a test bed: batched kernels over a particle batch.
+
+use rand_xoshiro::Xoshiro256PlusPlus;
+use std::ops::Range;
+
+/// Per-copy probabilities of the mutation kinds (DESIGN.md §2.5).
+///
+/// Each refilled copy independently gets each kind with its probability; what a
+/// kind means is the model's (LBF: move an entity one cell, change a level within
+/// its range, re-draw an unseen food).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MutationRates {
+    /// Move one entity (an agent, a food, a shelf...) one cell.
+    pub step: f32,
+    /// Change an attribute within its range (a level, a direction, a request...).
+    pub attribute: f32,
+    /// Re-draw an entity that no agent sees in the particle.
+    pub redraw: f32,
+}
+
+impl Default for MutationRates {
+    /// The documented defaults (see docs/filter.md).
+    fn default() -> Self {
+        Self {
+            step: 0.5,
+            attribute: 0.2,
+            redraw: 0.3,
+        }
+    }
+}
+
+/// What a test bed provides to the particle filter: batched kernels over its
+/// structure-of-arrays particle batch. The filter knows nothing else of the env.
+///
+/// Kernels take their buffers as arguments and allocate nothing, so a filter
+/// update allocates nothing in steady state.
+pub trait Model: Clone + Send + Sync {
+    /// The particle storage (structure of arrays).
+    type Batch: Send + Sync;
+    /// One agent's action.
+    type Action: Copy + Send + Sync;
+    /// A full env state, as estimates report it.
+    type State: Clone + PartialEq;
+
+    /// Number of agents.
+    fn n_agents(&self) -> usize;
+    /// Length of one agent's observation vector (the joint observation is `n_agents` of them).
+    fn obs_len(&self) -> usize;
+    /// A batch with room for `particles` particles.
+    fn new_batch(&self, particles: usize) -> Self::Batch;
+    /// Fills the batch from the env's reset distribution.
+    fn sample_prior(&self, batch: &mut Self::Batch, rng: &mut Xoshiro256PlusPlus);
+    /// Fills the batch with states consistent with a first joint observation, the rest from the prior.
+    fn sample_from_observation(
+        &self,
+        batch: &mut Self::Batch,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    );
+    /// Motion model: every particle takes the joint action.
+    fn motion(&self, batch: &mut Self::Batch, joint_action: &[Self::Action]);
+    /// Inverse observation fused with the distance and Eq. 2:
+    /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`.
+    fn logits(&self, batch: &Self::Batch, joint_obs: &[f32], logits: &mut [f32]);
+    /// Mutates the particles in `range` in place.
+    fn mutate(
+        &self,
+        batch: &mut Self::Batch,
+        range: Range<usize>,
+        rates: &MutationRates,
+        rng: &mut Xoshiro256PlusPlus,
+    );
+    /// `dst[k] = src[indices[k]]` for every k.
+    fn gather(&self, src: &Self::Batch, indices: &[u32], dst: &mut Self::Batch);
+    /// Particle `i` as a full state.
+    fn state(&self, batch: &Self::Batch, i: usize) -> Self::State;
+    /// A canonical identity of particle `i` (equal bytes iff equal states), appended to `out`.
+    fn key(&self, batch: &Self::Batch, i: usize, out: &mut Vec<u8>);
+    /// Bytes one particle occupies in one batch.
+    fn bytes_per_particle(&self) -> usize;
+}

@@ -1,0 +1,208 @@
+//! The observation noise model (DESIGN.md §3): misses, Gaussian noise, rounding.
+
+use rand_xoshiro::Xoshiro256PlusPlus;
+use rand_xoshiro::rand_core::Rng;
+use thiserror::Error;
+
+/// A run of entity slots in an observation vector (e.g. LBF's food triples).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EntityGroup {
+    /// Index of the first slot's first value.
+    pub offset: usize,
+    /// Number of slots.
+    pub slots: usize,
+    /// The value of an empty slot, one per entry (its length is the slot width).
+    pub padding: Vec<f32>,
+    /// Slots before this one can never be missed (LBF: the observer itself, slot 0).
+    pub first_missable: usize,
+}
+
+/// Where the entities sit in one agent's observation vector, for misses.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct ObsLayout {
+    /// The entity groups; every group keeps its visible slots first, then padding.
+    pub groups: Vec<EntityGroup>,
+}
+
+/// Noise applied to each agent's clean observation, per step, from a seeded stream.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct NoiseModel {
+    /// Standard deviation of the additive Gaussian on every entry.
+    pub sigma: f32,
+    /// Probability that a visible entity is reported as unseen (its slot dropped, the rest compacted).
+    pub miss_prob: f32,
+    /// Round every entry to the nearest integer after the noise.
+    pub round: bool,
+}
+
+/// A noise model that cannot be used, and what to change.
+#[derive(Debug, Error, PartialEq)]
+pub enum NoiseError {
+    /// sigma negative or not finite.
+    #[error("noise sigma = {0} must be a finite number >= 0")]
+    Sigma(f32),
+    /// miss probability outside [0, 1].
+    #[error("miss probability = {0} must be in [0, 1]")]
+    Miss(f32),
+}
+
+impl NoiseModel {
+    /// Gaussian noise of `sigma` only.
+    pub fn gaussian(sigma: f32) -> Self {
+        Self {
+            sigma,
+            miss_prob: 0.0,
+            round: false,
+        }
+    }
+
+    /// Checks the parameters.
+    pub fn validate(&self) -> Result<(), NoiseError> {
+        if !(self.sigma.is_finite() && self.sigma >= 0.0) {
+            return Err(NoiseError::Sigma(self.sigma));
+        }
+        if !(0.0..=1.0).contains(&self.miss_prob) {
+            return Err(NoiseError::Miss(self.miss_prob));
+        }
+        Ok(())
+    }
+
+    /// One agent's noisy observation of `clean` into `out` (same length).
+    pub fn apply(
+        &self,
+        layout: &ObsLayout,
+        clean: &[f32],
+        out: &mut [f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        out.copy_from_slice(clean);
+        if self.miss_prob > 0.0 {
+            for g in &layout.groups {
+                let w = g.padding.len();
+                let mut write = g.first_missable;
+                for slot in g.first_missable..g.slots {
+                    let at = g.offset + slot * w;
+                    let visible = out[at..at + w] != g.padding[..];
+                    if visible && unit(rng) >= f64::from(self.miss_prob) {
+                        out.copy_within(at..at + w, g.offset + write * w);
+                        write += 1;
+                    }
+                }
+                for slot in write..g.slots {
+                    let at = g.offset + slot * w;
+                    out[at..at + w].copy_from_slice(&g.padding);
+                }
+            }
+        }
+        if self.sigma > 0.0 {
+            let mut k = 0;
+            while k < out.len() {
+                let (a, b) = standard_normal_pair(rng);
+                out[k] += self.sigma * a as f32;
+                if k + 1 < out.len() {
+                    out[k + 1] += self.sigma * b as f32;
+                }
+                k += 2;
+            }
+        }
+        if self.round {
+            for v in out.iter_mut() {
+                *v = v.round();
+            }
+        }
+    }
+}
+
+/// A uniform draw in [0, 1) with 53 random bits.
+pub fn unit(rng: &mut Xoshiro256PlusPlus) -> f64 {
+    (rng.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+}
+
+/// Two independent standard normal draws (Marsaglia's polar method).
+pub fn standard_normal_pair(rng: &mut Xoshiro256PlusPlus) -> (f64, f64) {
+    loop {
+        let u = 2.0 * unit(rng) - 1.0;
+        let v = 2.0 * unit(rng) - 1.0;
+        let s = u * u + v * v;
+        if s > 0.0 && s < 1.0 {
+            let f = (-2.0 * s.ln() / s).sqrt();
+            return (u * f, v * f);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::stream;
+
+    fn layout() -> ObsLayout {
+        ObsLayout {
+            groups: vec![EntityGroup {
+                offset: 0,
+                slots: 3,
+                padding: vec![-1.0, -1.0, 0.0],
+                first_missable: 0,
+            }],
+        }
+    }
+
+    #[test]
+    fn gaussian_noise_has_the_asked_spread() {
+        let mut rng = stream(3, 0);
+        let noise = NoiseModel::gaussian(0.5);
+        let clean = vec![2.0f32; 10_000];
+        let mut out = vec![0.0; clean.len()];
+        noise.apply(&ObsLayout::default(), &clean, &mut out, &mut rng);
+        let n = out.len() as f64;
+        let mean = out.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+        let var = out
+            .iter()
+            .map(|&v| (f64::from(v) - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        assert!((mean - 2.0).abs() < 0.02, "mean {mean}");
+        assert!((var.sqrt() - 0.5).abs() < 0.02, "sd {}", var.sqrt());
+    }
+
+    #[test]
+    fn a_miss_drops_the_slot_and_compacts() {
+        let mut rng = stream(1, 1);
+        let noise = NoiseModel {
+            sigma: 0.0,
+            miss_prob: 1.0,
+            round: false,
+        };
+        let clean = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0, -1.0, 0.0];
+        let mut out = [0.0; 9];
+        noise.apply(&layout(), &clean, &mut out, &mut rng);
+        assert_eq!(out, [-1.0, -1.0, 0.0, -1.0, -1.0, 0.0, -1.0, -1.0, 0.0]);
+        let mut keep_first = layout();
+        keep_first.groups[0].first_missable = 1;
+        noise.apply(&keep_first, &clean, &mut out, &mut rng);
+        assert_eq!(out, [1.0, 2.0, 3.0, -1.0, -1.0, 0.0, -1.0, -1.0, 0.0]);
+    }
+
+    #[test]
+    fn rounding_and_validation() {
+        let mut rng = stream(2, 0);
+        let noise = NoiseModel {
+            sigma: 0.2,
+            miss_prob: 0.0,
+            round: true,
+        };
+        let clean = [3.0f32; 64];
+        let mut out = [0.0; 64];
+        noise.apply(&ObsLayout::default(), &clean, &mut out, &mut rng);
+        assert!(out.iter().all(|v| v.fract() == 0.0));
+        assert!(NoiseModel::gaussian(-1.0).validate().is_err());
+        assert!(
+            NoiseModel {
+                miss_prob: 1.5,
+                ..NoiseModel::default()
+            }
+            .validate()
+            .is_err()
+        );
+    }
+}

@@ -1,0 +1,331 @@
+//! The paper's Algorithm 1, made precise in DESIGN.md §2.
+
+use super::model::{Model, MutationRates};
+use crate::rng::stream;
+use rand_xoshiro::Xoshiro256PlusPlus;
+use std::cmp::Ordering;
+use thiserror::Error;
+use wide::f32x8;
+
+/// How the particles are first drawn (DESIGN.md §2.6).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum InitMode {
+    /// From the env's reset distribution only.
+    Prior,
+    /// Consistent with the first joint observation, the rest from the prior.
+    Observation,
+}
+
+/// The filter's hyperparameters, validated by [`FilterConfig::validate`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FilterConfig {
+    /// Number of particles J.
+    pub particles: usize,
+    /// Weight memory of Eq. 3: `w <- alpha*w + (1-alpha)*softmax(logits)`, in `[0, 1)`.
+    pub alpha: f32,
+    /// Fraction of particles kept each update, in `(0, 1]`; the rest are refilled.
+    pub beta: f32,
+    /// Mutation probabilities of a refilled copy.
+    pub mutation: MutationRates,
+    /// How particles are first drawn.
+    pub init: InitMode,
+    /// Root seed of the filter's random stream.
+    pub seed: u64,
+}
+
+impl Default for FilterConfig {
+    /// The documented defaults (docs/filter.md).
+    fn default() -> Self {
+        Self {
+            particles: 1024,
+            alpha: 0.5,
+            beta: 0.75,
+            mutation: MutationRates::default(),
+            init: InitMode::Observation,
+            seed: 0,
+        }
+    }
+}
+
+/// A filter config that cannot work, and what to change.
+#[derive(Debug, Error, PartialEq)]
+pub enum FilterConfigError {
+    /// `particles == 0`.
+    #[error("particles (J) must be at least 1")]
+    NoParticles,
+    /// More particles than the u32 index space.
+    #[error("particles (J) = {0} is too large: at most 2^31")]
+    TooManyParticles(usize),
+    /// `alpha` outside `[0, 1)`.
+    #[error("alpha = {0} must be in [0, 1): 1 would ignore every observation")]
+    Alpha(f32),
+    /// `beta` outside `(0, 1]`.
+    #[error("beta = {0} must be in (0, 1]: the fraction of particles kept each update")]
+    Beta(f32),
+    /// A mutation probability outside `[0, 1]`.
+    #[error("mutation rate {name} = {value} must be in [0, 1]")]
+    MutationRate {
+        /// Which rate.
+        name: &'static str,
+        /// Its value.
+        value: f32,
+    },
+}
+
+impl FilterConfig {
+    /// Checks every field.
+    pub fn validate(&self) -> Result<(), FilterConfigError> {
+        if self.particles == 0 {
+            return Err(FilterConfigError::NoParticles);
+        }
+        if self.particles > 1 << 31 {
+            return Err(FilterConfigError::TooManyParticles(self.particles));
+        }
+        if !(0.0..1.0).contains(&self.alpha) {
+            return Err(FilterConfigError::Alpha(self.alpha));
+        }
+        if !(self.beta > 0.0 && self.beta <= 1.0) {
+            return Err(FilterConfigError::Beta(self.beta));
+        }
+        let m = self.mutation;
+        for (name, value) in [
+            ("step", m.step),
+            ("attribute", m.attribute),
+            ("redraw", m.redraw),
+        ] {
+            if !(0.0..=1.0).contains(&value) {
+                return Err(FilterConfigError::MutationRate { name, value });
+            }
+        }
+        Ok(())
+    }
+
+    /// K = round(beta * J), the particles kept (at least 1).
+    pub fn kept(&self) -> usize {
+        ((self.beta as f64 * self.particles as f64).round() as usize).clamp(1, self.particles)
+    }
+}
+
+/// One particle filter: J particles of a [`Model`] and their weights.
+#[derive(Clone)]
+pub struct ParticleFilter<M: Model> {
+    model: M,
+    config: FilterConfig,
+    rng: Xoshiro256PlusPlus,
+    front: M::Batch,
+    back: M::Batch,
+    weights: Vec<f32>,
+    back_weights: Vec<f32>,
+    logits: Vec<f32>,
+    order: Vec<u32>,
+    gather: Vec<u32>,
+    updates: u64,
+}
+
+impl<M: Model> ParticleFilter<M> {
+    /// A filter whose particles are drawn as `config.init` says, using stream
+    /// `(config.seed, stream_index)`; `first_obs` is the joint observation at reset.
+    pub fn new(
+        model: M,
+        config: FilterConfig,
+        stream_index: u64,
+        first_obs: &[f32],
+    ) -> Result<Self, FilterConfigError> {
+        config.validate()?;
+        let j = config.particles;
+        let mut rng = stream(config.seed, stream_index);
+        let mut front = model.new_batch(j);
+        match config.init {
+            InitMode::Prior => model.sample_prior(&mut front, &mut rng),
+            InitMode::Observation => model.sample_from_observation(&mut front, first_obs, &mut rng),
+        }
+        Ok(Self {
+            back: model.new_batch(j),
+            front,
+            model,
+            config,
+            rng,
+            weights: vec![1.0 / j as f32; j],
+            back_weights: vec![0.0; j],
+            logits: vec![0.0; j],
+            order: (0..j as u32).collect(),
+            gather: vec![0; j],
+            updates: 0,
+        })
+    }
+
+    /// One update (Algorithm 1): motion, logits (Eq. 2), weights (Eq. 3), top-beta
+    /// selection and refill with mutated copies of the best. Allocates nothing.
+    pub fn update(&mut self, joint_action: &[M::Action], joint_obs: &[f32]) {
+        let j = self.config.particles;
+        self.model.motion(&mut self.front, joint_action);
+        self.model.logits(&self.front, joint_obs, &mut self.logits);
+        let min_w = blend_weights(&mut self.weights, &mut self.logits, self.config.alpha);
+        let kept = self.config.kept();
+        let refill = j - kept;
+        select_top(&self.weights, &mut self.order, kept, refill);
+        // New set: the K kept, then copies of the M best at weight min_w.
+        self.gather[..kept].copy_from_slice(&self.order[..kept]);
+        self.gather[kept..].copy_from_slice(&self.order[..refill]);
+        self.model.gather(&self.front, &self.gather, &mut self.back);
+        for (w, &i) in self.back_weights[..kept]
+            .iter_mut()
+            .zip(&self.gather[..kept])
+        {
+            *w = self.weights[i as usize];
+        }
+        self.back_weights[kept..].fill(min_w);
+        self.model.mutate(
+            &mut self.back,
+            kept..j,
+            &self.config.mutation,
+            &mut self.rng,
+        );
+        std::mem::swap(&mut self.front, &mut self.back);
+        std::mem::swap(&mut self.weights, &mut self.back_weights);
+        self.updates += 1;
+    }
+
+    /// The model.
+    pub fn model(&self) -> &M {
+        &self.model
+    }
+
+    /// The config.
+    pub fn config(&self) -> &FilterConfig {
+        &self.config
+    }
+
+    /// The current particles.
+    pub fn particles(&self) -> &M::Batch {
+        &self.front
+    }
+
+    /// The current (un-normalised) weights; selection only uses their order.
+    pub fn weights(&self) -> &[f32] {
+        &self.weights
+    }
+
+    /// Updates done since construction.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The index of the highest-weight particle (ties: lower index).
+    pub fn map_index(&self) -> usize {
+        let mut best = 0;
+        for (i, &w) in self.weights.iter().enumerate() {
+            if w > self.weights[best] {
+                best = i;
+            }
+        }
+        best
+    }
+
+    /// The MAP estimate: the highest-weight particle (the paper's).
+    pub fn map_estimate(&self) -> M::State {
+        self.model.state(&self.front, self.map_index())
+    }
+
+    /// The weighted mode: identical particles pooled, their weights summed; the
+    /// state of largest total (ties: the one whose first particle has the lower index).
+    pub fn mode_estimate(&self) -> (M::State, f32) {
+        let j = self.config.particles;
+        let mut keys = Vec::new();
+        let mut bounds = Vec::with_capacity(j + 1);
+        bounds.push(0);
+        for i in 0..j {
+            self.model.key(&self.front, i, &mut keys);
+            bounds.push(keys.len());
+        }
+        let key = |i: usize| &keys[bounds[i]..bounds[i + 1]];
+        let mut idx: Vec<usize> = (0..j).collect();
+        idx.sort_by(|&a, &b| key(a).cmp(key(b)).then(a.cmp(&b)));
+        let (mut best, mut best_w) = (idx[0], f32::NEG_INFINITY);
+        let mut start = 0;
+        while start < j {
+            let mut end = start;
+            let mut total = 0.0f64;
+            while end < j && key(idx[end]) == key(idx[start]) {
+                total += f64::from(self.weights[idx[end]]);
+                end += 1;
+            }
+            let first = idx[start]; // the lowest index of the group
+            let total = total as f32;
+            if total > best_w || (total == best_w && first < best) {
+                best = first;
+                best_w = total;
+            }
+            start = end;
+        }
+        let sum: f32 = self.weights.iter().sum();
+        (self.model.state(&self.front, best), best_w / sum)
+    }
+}
+
+/// Eq. 3: `w_i <- alpha*w_i + (1-alpha)*softmax(logits)_i`, the max subtracted
+/// before `exp`. `logits` is overwritten with `exp(logit - max)`. Returns `min_i w_i`.
+pub fn blend_weights(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32 {
+    let j = weights.len();
+    let logits = &mut logits[..j];
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let chunks = j / 8;
+    let mut sum = f32x8::ZERO;
+    for c in logits.chunks_exact_mut(8) {
+        let e = (load8(c) - f32x8::splat(max)).exp();
+        c.copy_from_slice(&e.to_array());
+        sum += e;
+    }
+    let mut total = sum.reduce_add();
+    for l in &mut logits[8 * chunks..] {
+        *l = (*l - max).exp();
+        total += *l;
+    }
+    let scale = (1.0 - alpha) / total;
+    let mut min_w = f32x8::splat(f32::INFINITY);
+    for (w, e) in weights.chunks_exact_mut(8).zip(logits.chunks_exact(8)) {
+        let nw = load8(w) * f32x8::splat(alpha) + load8(e) * f32x8::splat(scale);
+        w.copy_from_slice(&nw.to_array());
+        min_w = min_w.min(nw);
+    }
+    let mut min_w = min_w.to_array().into_iter().fold(f32::INFINITY, f32::min);
+    for (w, &e) in weights[8 * chunks..].iter_mut().zip(&logits[8 * chunks..]) {
+        *w = alpha * *w + e * scale;
+        min_w = min_w.min(*w);
+    }
+    min_w
+}
+
+/// Eight lanes from a slice of at least 8.
+#[inline(always)]
+fn load8(s: &[f32]) -> f32x8 {
+    f32x8::new([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]])
+}
+
+/// The selection order: higher weight first, ties by lower index (a total order).
+fn better(weights: &[f32], a: u32, b: u32) -> Ordering {
+    weights[b as usize]
+        .total_cmp(&weights[a as usize])
+        .then(a.cmp(&b))
+}
+
+/// Partial selection (O(J), never a full sort): afterwards `order[..kept]` holds the
+/// `kept` highest-weight indices and `order[..best]` the `best` highest, in no
+/// particular order within each set.
+pub fn select_top(weights: &[f32], order: &mut [u32], kept: usize, best: usize) {
+    for (k, o) in order.iter_mut().enumerate() {
+        *o = k as u32;
+    }
+    let j = order.len();
+    if kept < j {
+        order.select_nth_unstable_by(kept, |&a, &b| better(weights, a, b));
+    }
+    if best == 0 || best == kept {
+        return;
+    }
+    if best < kept {
+        order[..kept].select_nth_unstable_by(best, |&a, &b| better(weights, a, b));
+    } else if best < j {
+        order[kept..].select_nth_unstable_by(best - kept, |&a, &b| better(weights, a, b));
+    }
+}

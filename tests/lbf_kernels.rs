@@ -1,0 +1,165 @@
+//! The batched SIMD kernels, lane by lane against the scalar reference path
+//! (the exact env's `step` and observation) on random reachable states.
+
+use pfmarl::envs::lbf::particles::LbfParticle;
+use pfmarl::envs::lbf::{
+    Action, LbfConfig, LbfEnv, LbfModel, LbfScalarModel, LbfSpec, LbfState, lbf_obs_layout,
+};
+use pfmarl::filter::{Model, MutationRates, NoiseModel};
+use pfmarl::rng::stream;
+use proptest::prelude::*;
+
+fn config_strategy() -> impl Strategy<Value = LbfConfig> {
+    (
+        3usize..11,
+        1usize..6,
+        0usize..6,
+        0usize..10,
+        any::<[bool; 2]>(),
+        1u32..3,
+    )
+        .prop_filter("players < cells", |(s, p, ..)| *p < s * s)
+        .prop_map(|(side, players, food, sight, [coop, levels], spread)| {
+            let mut c = LbfConfig::new(
+                players,
+                1,
+                1 + spread,
+                1,
+                None,
+                (side, side),
+                food,
+                sight,
+                500,
+                coop,
+            );
+            c.observe_agent_levels = levels;
+            c
+        })
+}
+
+/// Reachable states: resets of many seeds, each walked a few random steps.
+fn reachable_states(spec: &LbfSpec, seed: u64, count: usize) -> Vec<LbfState> {
+    let mut rng = stream(seed, 99);
+    let n = spec.players();
+    let mut states = Vec::with_capacity(count);
+    let mut env = LbfEnv::new(spec.clone(), seed);
+    while states.len() < count {
+        if rand_step(&mut rng, 10) == 0 {
+            env = LbfEnv::new(spec.clone(), seed.wrapping_add(states.len() as u64));
+        }
+        let actions: Vec<Action> = (0..n)
+            .map(|_| Action::ALL[rand_step(&mut rng, 6)])
+            .collect();
+        env.step(&actions).unwrap();
+        states.push(env.state());
+    }
+    states
+}
+
+fn rand_step(rng: &mut rand_xoshiro::Xoshiro256PlusPlus, k: usize) -> usize {
+    pfmarl::rng::uniform_index(rng, k)
+}
+
+fn canonical(model: &LbfModel, batch: &<LbfModel as Model>::Batch, i: usize) -> LbfState {
+    model.state(batch, i)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 200, ..ProptestConfig::default() })]
+
+    #[test]
+    fn motion_and_logits_equal_the_scalar_path(
+        config in config_strategy(),
+        seed in any::<u64>(),
+        j in 1usize..70,
+        codes in prop::collection::vec(0usize..6, 5),
+        sigma in prop::sample::select(vec![0.0f32, 0.3, 1.0]),
+    ) {
+        let spec = config.validate().unwrap();
+        let simd = LbfModel::new(spec.clone()).unwrap();
+        let scalar = LbfScalarModel::new(spec.clone()).unwrap();
+        let n = spec.players();
+        let states = reachable_states(&spec, seed, j);
+        let mut a = simd.new_batch(j);
+        for (i, s) in states.iter().enumerate() {
+            a.set(i, &LbfParticle::from_state(s));
+        }
+        let mut b = a.clone();
+        let actions: Vec<Action> = codes[..n].iter().map(|&c| Action::ALL[c]).collect();
+        simd.motion(&mut a, &actions);
+        scalar.motion(&mut b, &actions);
+        for i in 0..j {
+            prop_assert_eq!(canonical(&simd, &a, i), canonical(&simd, &b, i), "lane {} of {}", i, j);
+        }
+        // A joint observation: the clean one of some state, with noise.
+        let mut obs_env = LbfEnv::new(spec.clone(), seed ^ 1);
+        obs_env.set_state(&states[j / 2]).unwrap();
+        let len = spec.vector_obs_len();
+        let mut joint = vec![0.0; n * len];
+        let mut rng = stream(seed, 5);
+        let mut clean = vec![0.0; len];
+        for agent in 0..n {
+            obs_env.vector_observation_into(agent, &mut clean);
+            NoiseModel::gaussian(sigma).apply(&lbf_obs_layout(&spec), &clean, &mut joint[agent * len..(agent + 1) * len], &mut rng);
+        }
+        let (mut la, mut lb) = (vec![0.0f32; j], vec![0.0f32; j]);
+        simd.logits(&a, &joint, &mut la);
+        scalar.logits(&b, &joint, &mut lb);
+        for i in 0..j {
+            prop_assert_eq!(la[i].to_bits(), lb[i].to_bits(), "lane {}: {} vs {}", i, la[i], lb[i]);
+        }
+    }
+
+    #[test]
+    fn mutation_and_init_keep_particles_reachable(config in config_strategy(), seed in any::<u64>()) {
+        let spec = config.validate().unwrap();
+        let model = LbfModel::new(spec.clone()).unwrap();
+        let j = 40;
+        let mut rng = stream(seed, 0);
+        let mut batch = model.new_batch(j);
+        model.sample_prior(&mut batch, &mut rng);
+        let rates = MutationRates { step: 1.0, attribute: 1.0, redraw: 1.0 };
+        for _ in 0..20 {
+            model.mutate(&mut batch, 0..j, &rates, &mut rng);
+        }
+        for i in 0..j {
+            prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
+        }
+        // Seeded from an observation (noisy, so rounding and clamping are exercised).
+        let env = LbfEnv::new(spec.clone(), seed);
+        let len = spec.vector_obs_len();
+        let mut joint = vec![0.0; spec.players() * len];
+        for a in 0..spec.players() {
+            let mut clean = vec![0.0; len];
+            env.vector_observation_into(a, &mut clean);
+            NoiseModel::gaussian(0.7).apply(&lbf_obs_layout(&spec), &clean, &mut joint[a * len..(a + 1) * len], &mut rng);
+        }
+        model.sample_from_observation(&mut batch, &joint, &mut rng);
+        for i in 0..j {
+            prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
+        }
+    }
+}
+
+#[test]
+fn full_sight_clean_observation_seeds_the_true_state() {
+    for seed in 0..20 {
+        let mut c = LbfConfig::new(3, 1, 3, 1, None, (7, 7), 3, 6, 50, false);
+        c.observe_agent_levels = true;
+        let spec = c.validate().unwrap();
+        let model = LbfModel::new(spec.clone()).unwrap();
+        let env = LbfEnv::new(spec.clone(), seed);
+        let len = spec.vector_obs_len();
+        let mut joint = vec![0.0; 3 * len];
+        for a in 0..3 {
+            env.vector_observation_into(a, &mut joint[a * len..(a + 1) * len]);
+        }
+        let mut batch = model.new_batch(16);
+        model.sample_from_observation(&mut batch, &joint, &mut stream(seed, 3));
+        let mut truth = env.state();
+        truth.food_spawned = truth.food.iter().map(|f| f.level).sum();
+        for i in 0..16 {
+            assert_eq!(model.state(&batch, i), truth, "seed {seed} particle {i}");
+        }
+    }
+}
