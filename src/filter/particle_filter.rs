@@ -7,6 +7,9 @@ use std::cmp::Ordering;
 use thiserror::Error;
 use wide::f32x8;
 
+/// Distinguishes a filter's init stream from its update stream.
+const INIT_STREAM_SALT: u64 = 0x1417_0000_0000_0001;
+
 /// How the particles are first drawn (DESIGN.md §2.6).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum InitMode {
@@ -132,19 +135,32 @@ impl<M: Model> ParticleFilter<M> {
         first_obs: &[f32],
     ) -> Result<Self, FilterConfigError> {
         config.validate()?;
-        let j = config.particles;
-        let mut rng = stream(config.seed, stream_index);
-        let mut front = model.new_batch(j);
+        let mut front = model.new_batch(config.particles);
+        // The init draws come from a stream of their own, so the update stream does
+        // not depend on how many draws the init took.
+        let mut rng = stream(config.seed ^ INIT_STREAM_SALT, stream_index);
         match config.init {
             InitMode::Prior => model.sample_prior(&mut front, &mut rng),
             InitMode::Observation => model.sample_from_observation(&mut front, first_obs, &mut rng),
         }
+        Self::with_particles(model, config, stream_index, front)
+    }
+
+    /// A filter over given particles (uniform weights), e.g. from a custom initialisation.
+    pub fn with_particles(
+        model: M,
+        config: FilterConfig,
+        stream_index: u64,
+        particles: M::Batch,
+    ) -> Result<Self, FilterConfigError> {
+        config.validate()?;
+        let j = config.particles;
         Ok(Self {
             back: model.new_batch(j),
-            front,
+            front: particles,
             model,
             config,
-            rng,
+            rng: stream(config.seed, stream_index),
             weights: vec![1.0 / j as f32; j],
             back_weights: vec![0.0; j],
             logits: vec![0.0; j],
@@ -327,5 +343,114 @@ pub fn select_top(weights: &[f32], order: &mut [u32], kept: usize, best: usize) 
         order[..kept].select_nth_unstable_by(best, |&a, &b| better(weights, a, b));
     } else if best < j {
         order[kept..].select_nth_unstable_by(best - kept, |&a, &b| better(weights, a, b));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blend_matches_eq3_by_hand() {
+        // logits of the hand case in tests/filter_engine.rs; weights uniform, alpha 0.5.
+        let mut logits = [
+            2.0f32,
+            2.0 / 2f32.sqrt(),
+            2.0 / 3f32.sqrt(),
+            2.0 / 20f32.sqrt(),
+        ];
+        let mut w = [0.25f32; 4];
+        let min_w = blend_weights(&mut w, &mut logits, 0.5);
+        // Computed in float64 with numpy: 0.5*0.25 + 0.5*softmax(logits).
+        let expected = [
+            0.3525049855750723,
+            0.2516447237052508,
+            0.22269717964659574,
+            0.17315311107308118,
+        ];
+        for (got, want) in w.iter().zip(expected) {
+            assert!((f64::from(*got) - want).abs() < 1e-6, "{got} vs {want}");
+        }
+        assert_eq!(min_w, w[3]);
+    }
+
+    #[test]
+    fn blend_is_the_same_on_the_simd_body_and_the_tail() {
+        // 19 lanes: two 8-lane chunks and a 3-lane tail, identical values.
+        let mut logits = [1.5f32; 19];
+        let mut w = [0.1f32; 19];
+        blend_weights(&mut w, &mut logits, 0.25);
+        assert!(w.iter().all(|&x| (x - w[0]).abs() < 1e-7), "{w:?}");
+        assert!((w[0] - (0.025 + 0.75 / 19.0)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn selection_is_partial_and_ties_go_to_the_lower_index() {
+        let w = [0.3f32, 0.5, 0.5, 0.5, 0.1, 0.9];
+        let mut order = [0u32; 6];
+        select_top(&w, &mut order, 3, 2);
+        let mut kept: Vec<u32> = order[..3].to_vec();
+        kept.sort();
+        assert_eq!(kept, [1, 2, 5]); // 3 loses the tie with 1 and 2
+        let mut best: Vec<u32> = order[..2].to_vec();
+        best.sort();
+        assert_eq!(best, [1, 5]);
+        // More copies than kept: the best 4 are the kept 2 and the next 2.
+        select_top(&w, &mut order, 2, 4);
+        let mut best: Vec<u32> = order[..4].to_vec();
+        best.sort();
+        assert_eq!(best, [1, 2, 3, 5]);
+    }
+
+    #[test]
+    fn configs_are_validated() {
+        let ok = FilterConfig::default();
+        assert!(ok.validate().is_ok());
+        assert_eq!(
+            FilterConfig { particles: 0, ..ok }.validate(),
+            Err(FilterConfigError::NoParticles)
+        );
+        assert!(FilterConfig { alpha: 1.0, ..ok }.validate().is_err());
+        assert!(FilterConfig { alpha: -0.1, ..ok }.validate().is_err());
+        assert!(FilterConfig { beta: 0.0, ..ok }.validate().is_err());
+        assert!(FilterConfig { beta: 1.5, ..ok }.validate().is_err());
+        assert!(
+            FilterConfig {
+                beta: f32::NAN,
+                ..ok
+            }
+            .validate()
+            .is_err()
+        );
+        let bad = MutationRates {
+            step: 2.0,
+            ..MutationRates::default()
+        };
+        assert!(
+            FilterConfig {
+                mutation: bad,
+                ..ok
+            }
+            .validate()
+            .is_err()
+        );
+        assert_eq!(
+            FilterConfig {
+                particles: 10,
+                beta: 0.75,
+                ..ok
+            }
+            .kept(),
+            8
+        );
+        assert_eq!(
+            FilterConfig {
+                particles: 10,
+                beta: 0.01,
+                ..ok
+            }
+            .kept(),
+            1
+        );
     }
 }

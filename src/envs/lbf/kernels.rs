@@ -5,6 +5,9 @@
 //! per-lane branches. The squared distance is accumulated in the observation's
 //! entry order, so logits equal the scalar path's bit for bit.
 
+// Lanes of each entity field are parallel arrays indexed together by entity.
+#![allow(clippy::needless_range_loop)]
+
 use super::particles::{LbfColumns, MAX_ENTITIES};
 use super::state::Action;
 use wide::f32x8;

@@ -1,6 +1,9 @@
 //! LBF as a particle-filter [`Model`]: the SIMD kernels, and the scalar reference
 //! path that does the same with the exact env's `step` and observation.
 
+// Entities are parallel fixed-size arrays (rows, cols, levels) indexed together.
+#![allow(clippy::needless_range_loop)]
+
 use super::config::LbfSpec;
 use super::env::LbfEnv;
 use super::kernels::{self, KernelShape};
@@ -123,7 +126,8 @@ impl LbfModel {
             .filter(|&g| g != skip && p.fl[g] > 0)
             .all(|g| {
                 let (dr, dc) = (p.fr[g].abs_diff(r), p.fc[g].abs_diff(c));
-                !(dr <= 1 && dc <= 1) && !(dr == 0 && dc <= 2) && !(dc == 0 && dr <= 2)
+                let near = (dr <= 1 && dc <= 1) || (dr == 0 && dc <= 2) || (dc == 0 && dr <= 2);
+                !near
             })
     }
 
@@ -205,7 +209,11 @@ impl LbfModel {
         let (rows, cols) = (self.shape.rows, self.shape.cols);
         let len = self.spec.vector_obs_len();
         let width = self.spec.agent_entry_len();
-        let round = |v: f32, hi: usize| v.round().clamp(0.0, hi as f32) as usize;
+        // Dithered rounding: floor or ceil with probability by proximity, so particles
+        // spread over the integer states a noisy value is close to.
+        let round = |v: f32, hi: usize, rng: &mut Xoshiro256PlusPlus| {
+            (v + unit(rng) as f32 - 0.5).round().clamp(0.0, hi as f32) as usize
+        };
         let prior = self.prior_particle(rng);
         let mut p = prior;
         for a in 0..n {
@@ -218,12 +226,14 @@ impl LbfModel {
                     s.min(side - 1) + uniform_index(rng, side - s.min(side - 1))
                 }
             };
-            p.ar[a] = pin(round(o[self_slot], rows - 1), rows, rng) as u8;
-            p.ac[a] = pin(round(o[self_slot + 1], cols - 1), cols, rng) as u8;
+            let local = round(o[self_slot], rows - 1, rng);
+            p.ar[a] = pin(local, rows, rng) as u8;
+            let local = round(o[self_slot + 1], cols - 1, rng);
+            p.ac[a] = pin(local, cols, rng) as u8;
             if width == 3 {
                 let (lo, hi) = self.agent_levels;
                 p.al[a] =
-                    round(o[self_slot + 2], 255).clamp(usize::from(lo), usize::from(hi)) as u8;
+                    round(o[self_slot + 2], 255, rng).clamp(usize::from(lo), usize::from(hi)) as u8;
             }
         }
         for f in 0..nf {
@@ -237,14 +247,14 @@ impl LbfModel {
                 usize::from(p.ac[a]).saturating_sub(s),
             );
             for k in 0..nf {
-                let level = o[3 * k + 2].round();
-                if level < 1.0 || next >= nf {
+                let level = round(o[3 * k + 2], 255, rng);
+                if level < 1 || next >= nf {
                     continue;
                 }
-                let r = (or + round(o[3 * k], rows)).min(rows - 1) as u8;
-                let c = (oc + round(o[3 * k + 1], cols)).min(cols - 1) as u8;
+                let r = (or + round(o[3 * k], rows, rng)).min(rows - 1) as u8;
+                let c = (oc + round(o[3 * k + 1], cols, rng)).min(cols - 1) as u8;
                 let (lo, hi) = self.food_levels;
-                let level = (level as usize).clamp(usize::from(lo.max(1)), usize::from(hi)) as u8;
+                let level = level.clamp(usize::from(lo.max(1)), usize::from(hi)) as u8;
                 let duplicate = (0..next).any(|g| (p.fr[g], p.fc[g]) == (r, c));
                 if !duplicate && self.food_cell_ok(&p, r, c, usize::MAX) {
                     (p.fr[next], p.fc[next], p.fl[next]) = (r, c, level);

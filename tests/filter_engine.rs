@@ -1,0 +1,239 @@
+//! The particle filter on LBF: a hand-computed J = 4 update, thread-count
+//! independence of the bank, and tracking of real episodes.
+
+use pfmarl::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
+use pfmarl::envs::lbf::particles::LbfParticle;
+use pfmarl::envs::lbf::{
+    Action, Food, LbfConfig, LbfEnv, LbfModel, LbfState, Pos, lbf_obs_layout, parse_lbf_id,
+};
+use pfmarl::filter::{
+    FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel, ParticleFilter,
+};
+use pfmarl::rng::stream;
+
+fn state(a0: (usize, usize), a1: (usize, usize), food: &[(usize, usize, u32)]) -> LbfState {
+    LbfState {
+        current_step: 0,
+        positions: vec![Pos::new(a0.0, a0.1), Pos::new(a1.0, a1.1)],
+        levels: vec![1, 1],
+        food: food
+            .iter()
+            .map(|&(r, c, level)| Food {
+                pos: Pos::new(r, c),
+                level,
+            })
+            .collect(),
+        food_spawned: 1,
+        game_over: false,
+    }
+}
+
+#[test]
+fn a_hand_computed_update_of_four_particles() {
+    // 5x5, 2 players, 1 food, full sight: observations are absolute, so distances are easy.
+    let spec = LbfConfig::new(2, 1, 1, 1, None, (5, 5), 1, 4, 50, false)
+        .validate()
+        .unwrap();
+    let model = LbfModel::new(spec.clone()).unwrap();
+    let truth = state((0, 0), (4, 4), &[(2, 2, 1)]);
+    let particles = [
+        truth.clone(),                       // d = 0 for both agents: logit 2
+        state((0, 0), (4, 4), &[(2, 3, 1)]), // food one column off: d^2 = 1 each: 2/sqrt(2)
+        state((0, 0), (3, 3), &[(2, 2, 1)]), // agent 1 off by (1,1): d^2 = 2 each: 2/sqrt(3)
+        state((0, 0), (4, 4), &[]),          // food missing: d^2 = 3^2+3^2+1 each: 2/sqrt(20)
+    ];
+    let mut batch = model.new_batch(4);
+    for (i, p) in particles.iter().enumerate() {
+        batch.set(i, &LbfParticle::from_state(p));
+    }
+    let mut env = LbfEnv::new(spec.clone(), 0);
+    env.set_state(&truth).unwrap();
+    let len = spec.vector_obs_len();
+    let mut obs = vec![0.0; 2 * len];
+    for a in 0..2 {
+        env.vector_observation_into(a, &mut obs[a * len..(a + 1) * len]);
+    }
+    // Eq. 2 on the kernel.
+    let mut logits = [0.0f32; 4];
+    model.logits(&batch, &obs, &mut logits);
+    let expected = [
+        2.0,
+        2.0 / 2f32.sqrt(),
+        2.0 / 3f32.sqrt(),
+        2.0 / 20f32.sqrt(),
+    ];
+    for (g, e) in logits.iter().zip(expected) {
+        assert!((g - e).abs() < 1e-6, "{logits:?}");
+    }
+    // One update with NONE actions (the states do not move), alpha 0.5, beta 0.5, no mutation.
+    let config = FilterConfig {
+        particles: 4,
+        alpha: 0.5,
+        beta: 0.5,
+        mutation: MutationRates {
+            step: 0.0,
+            attribute: 0.0,
+            redraw: 0.0,
+        },
+        init: InitMode::Prior,
+        seed: 1,
+    };
+    let mut filter = ParticleFilter::with_particles(model.clone(), config, 0, batch).unwrap();
+    filter.update(&[Action::None, Action::None], &obs);
+    // Eq. 3 from uniform weights: 0.5*0.25 + 0.5*softmax (numpy, float64).
+    let w_all = [
+        0.3525049855750723,
+        0.2516447237052508,
+        0.22269717964659574,
+        0.17315311107308118,
+    ];
+    // Kept: particles 0 and 1 with their weights; refilled: copies of 0 and 1 at min_w = w_all[3].
+    let mut got: Vec<(LbfState, f32)> = (0..4)
+        .map(|i| (model.state(filter.particles(), i), filter.weights()[i]))
+        .collect();
+    got[..2].sort_by(|a, b| b.1.total_cmp(&a.1));
+    let norm = |s: &LbfState| LbfState {
+        food_spawned: s.food.iter().map(|f| f.level).sum(),
+        ..s.clone()
+    };
+    assert_eq!(got[0].0, norm(&particles[0]));
+    assert_eq!(got[1].0, norm(&particles[1]));
+    assert!((f64::from(got[0].1) - w_all[0]).abs() < 1e-6);
+    assert!((f64::from(got[1].1) - w_all[1]).abs() < 1e-6);
+    let copies: Vec<&LbfState> = got[2..].iter().map(|g| &g.0).collect();
+    assert!(copies.contains(&&norm(&particles[0])) && copies.contains(&&norm(&particles[1])));
+    for g in &got[2..] {
+        assert!(
+            (f64::from(g.1) - w_all[3]).abs() < 1e-6,
+            "refill weight {}",
+            g.1
+        );
+    }
+    assert_eq!(filter.map_estimate(), norm(&truth));
+    let (mode, share) = filter.mode_estimate();
+    assert_eq!(mode, norm(&truth));
+    assert!(share > 0.4, "{share}");
+}
+
+/// A heuristic episode of `id`: the joint actions and noisy joint observations per step.
+struct Trajectory {
+    states: Vec<LbfState>,
+    actions: Vec<Vec<Action>>,
+    obs: Vec<Vec<f32>>,
+}
+
+fn trajectory(id: &str, seed: u64, sigma: f32, steps: usize) -> Trajectory {
+    let spec = parse_lbf_id(id).unwrap().validate().unwrap();
+    let mut env = LbfEnv::new(spec.clone(), seed);
+    let n = env.n_agents();
+    let len = spec.vector_obs_len();
+    let noise = NoiseModel::gaussian(sigma);
+    let layout = lbf_obs_layout(&spec);
+    let mut rng = stream(seed, 77);
+    let mut agents: Vec<_> = (0..n)
+        .map(|i| HeuristicAgent::new(HeuristicKind::H1, seed, i as u64))
+        .collect();
+    let observe = |env: &LbfEnv, rng: &mut _| {
+        let mut joint = vec![0.0; n * len];
+        let mut clean = vec![0.0; len];
+        for a in 0..n {
+            env.vector_observation_into(a, &mut clean);
+            noise.apply(&layout, &clean, &mut joint[a * len..(a + 1) * len], rng);
+        }
+        joint
+    };
+    let mut t = Trajectory {
+        states: vec![env.state()],
+        actions: Vec::new(),
+        obs: vec![observe(&env, &mut rng)],
+    };
+    for _ in 0..steps {
+        let mut clean = vec![0.0; len];
+        let actions: Vec<Action> = (0..n)
+            .map(|i| {
+                env.vector_observation_into(i, &mut clean);
+                agents[i].act(
+                    &LbfView::from_vector_obs(&clean, &spec),
+                    env.valid_actions(i),
+                )
+            })
+            .collect();
+        let done = env.step(&actions).unwrap().terminated;
+        t.actions.push(actions);
+        t.states.push(env.state());
+        t.obs.push(observe(&env, &mut rng));
+        if done {
+            break;
+        }
+    }
+    t
+}
+
+#[test]
+fn one_and_two_threads_give_identical_banks() {
+    let id = "Foraging-2s-8x8-2p-2f-v3";
+    let spec = parse_lbf_id(id).unwrap().validate().unwrap();
+    let model = LbfModel::new(spec).unwrap();
+    let trajs: Vec<Trajectory> = (0..6).map(|b| trajectory(id, b, 0.5, 12)).collect();
+    let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
+    let config = FilterConfig {
+        particles: 300,
+        seed: 9,
+        ..FilterConfig::default()
+    };
+    let first: Vec<f32> = trajs.iter().flat_map(|t| t.obs[0].clone()).collect();
+    let mut banks: Vec<FilterBank<LbfModel>> = [1, 2]
+        .iter()
+        .map(|&threads| FilterBank::new(model.clone(), config, 6, threads, &first).unwrap())
+        .collect();
+    for k in 0..steps {
+        let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
+        let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+        for bank in &mut banks {
+            bank.update(&actions, &obs).unwrap();
+        }
+    }
+    for (f1, f2) in banks[0].filters().iter().zip(banks[1].filters()) {
+        let bits = |f: &ParticleFilter<LbfModel>| {
+            f.weights().iter().map(|w| w.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(bits(f1), bits(f2));
+        assert_eq!(f1.particles().bytes(), f2.particles().bytes());
+        assert_eq!(f1.mode_estimate(), f2.mode_estimate());
+    }
+}
+
+#[test]
+fn the_filter_tracks_a_full_sight_episode() {
+    // Full sight and little noise: the estimate should find the true state.
+    let id = "Foraging-8x8-2p-2f-v3";
+    let spec = parse_lbf_id(id).unwrap().validate().unwrap();
+    let model = LbfModel::new(spec).unwrap();
+    let (mut map_exact, mut mode_exact, mut total) = (0, 0, 0);
+    for seed in 0..8 {
+        let t = trajectory(id, seed, 0.3, 30);
+        let config = FilterConfig {
+            particles: 512,
+            seed,
+            ..FilterConfig::default()
+        };
+        let mut filter = ParticleFilter::new(model.clone(), config, 0, &t.obs[0]).unwrap();
+        for k in 0..t.actions.len() {
+            filter.update(&t.actions[k], &t.obs[k + 1]);
+            let mut truth = t.states[k + 1].clone();
+            truth.current_step = 0;
+            truth.food_spawned = truth.food.iter().map(|f| f.level).sum();
+            truth.game_over = false;
+            if k >= 10 {
+                map_exact += usize::from(filter.map_estimate() == truth);
+                mode_exact += usize::from(filter.mode_estimate().0 == truth);
+                total += 1;
+            }
+        }
+    }
+    eprintln!("from step 10 on: MAP exact {map_exact}, mode exact {mode_exact} of {total}");
+    assert!(
+        mode_exact * 10 >= total * 8,
+        "mode exact in {mode_exact} of {total} steps"
+    );
+}
