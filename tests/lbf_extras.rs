@@ -44,10 +44,10 @@ fn repeated_resets_of_one_env_match_the_package() {
         for (k, ep) in seq.episodes.iter().enumerate() {
             if k > 0 {
                 env.reset(ep.seed);
-                if let Some(seed) = ep.seed {
-                    if LbfEnv::new(spec.clone(), seed).state() != ep.state {
-                        differs_from_fresh += 1;
-                    }
+                if let Some(seed) = ep.seed
+                    && LbfEnv::new(spec.clone(), seed).state() != ep.state
+                {
+                    differs_from_fresh += 1;
                 }
             }
             assert_eq!(
