@@ -17,6 +17,7 @@
 //! these (see `docs/architecture.md`).
 #![deny(missing_docs)]
 
+pub mod benchmark;
 pub mod envs;
 pub mod filter;
 pub mod reference;

@@ -1,12 +1,41 @@
 //! The `pfmarl` command line: `demo` (the default job) and `replay` (check recordings).
 
 use clap::{Parser, Subcommand};
+use pfmarl::benchmark::{self, BenchConfig};
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
 use pfmarl::reference::{collect_files, replay_file};
 use pfmarl::rollout::{EpisodeStats, run_lbf_episode};
+use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// Counts heap allocations so `pfmarl bench` can report allocations per update.
+struct CountingAllocator;
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: every call is forwarded unchanged to the system allocator; the only
+// addition is a relaxed counter increment, which cannot affect memory safety.
+unsafe impl GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: the caller upholds `alloc`'s contract, passed through as is.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` was returned by `System` for this layout.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: as for `alloc` and `dealloc`.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: CountingAllocator = CountingAllocator;
 
 /// Particle-filter state estimation for multi-agent RL, on exact ports of
 /// Level-Based Foraging (lbforaging 2.0.0).
@@ -33,6 +62,38 @@ enum Command {
         /// Seed of the first episode (episode k uses seed + k).
         #[arg(long, default_value_t = 0)]
         seed: u64,
+    },
+    /// Measure particle-updates per second of a filter bank (DESIGN.md §5).
+    ///
+    /// The reference workload: 64 filters x 4096 particles on
+    /// Foraging-2s-8x8-2p-2f-v3, sigma 0.5, on heuristic (H1) trajectories recorded
+    /// first. The SIMD bank on --threads, the SIMD bank on 1 thread and the scalar
+    /// reference path on 1 thread are alternated round by round; medians are shown.
+    Bench {
+        /// An LBF id.
+        #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
+        env: String,
+        /// Filters in the bank.
+        #[arg(long, default_value_t = 64)]
+        filters: usize,
+        /// Particles per filter.
+        #[arg(long, default_value_t = 4096)]
+        particles: usize,
+        /// Threads of the main variant.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Observation noise sigma.
+        #[arg(long, default_value_t = 0.5)]
+        sigma: f32,
+        /// Run exactly N bank updates of the main variant only (fixed work, to time the process from outside).
+        #[arg(long)]
+        updates: Option<usize>,
+        /// Alternation rounds.
+        #[arg(long, default_value_t = 5)]
+        rounds: usize,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
     },
     /// Replay reference trajectories against the Rust env and report every mismatch.
     ///
@@ -61,6 +122,28 @@ fn main() -> ExitCode {
             seed,
         } => demo(&env, episodes, seed),
         Command::Replay { paths, quiet } => replay(&paths, quiet),
+        Command::Bench {
+            env,
+            filters,
+            particles,
+            threads,
+            sigma,
+            updates,
+            rounds,
+            json,
+        } => {
+            let cfg = BenchConfig {
+                env,
+                filters,
+                particles,
+                threads,
+                sigma,
+                updates,
+                rounds,
+                seed: 0,
+            };
+            bench(&cfg, json)
+        }
     }
 }
 
@@ -152,6 +235,57 @@ fn replay(paths: &[PathBuf], quiet: bool) -> ExitCode {
     } else {
         ExitCode::SUCCESS
     }
+}
+
+fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
+    let report = match benchmark::run(cfg, &|| ALLOCATIONS.load(Ordering::Relaxed)) {
+        Ok(r) => r,
+        Err(e) => return fail(&e.to_string()),
+    };
+    if json {
+        println!("{}", serde_json::to_string(&report).unwrap_or_default());
+        return ExitCode::SUCCESS;
+    }
+    let opt =
+        |v: Option<f64>, scale: f64| v.map_or("-".to_string(), |x| format!("{:.2}", x / scale));
+    println!(
+        "{}: {} filters x {} particles, {} ({} bank updates timed)",
+        report.env, report.filters, report.particles, report.isa, report.bank_updates_timed
+    );
+    println!();
+    println!("| figure | value |");
+    println!("|---|---|");
+    println!(
+        "| SIMD bank, {} threads | {:.2} M particle-updates/s |",
+        report.threads,
+        report.updates_per_s / 1e6
+    );
+    println!(
+        "| SIMD bank, 1 thread | {} M particle-updates/s |",
+        opt(report.updates_per_s_1t, 1e6)
+    );
+    println!(
+        "| scalar reference, 1 thread | {} M particle-updates/s |",
+        opt(report.scalar_updates_per_s_1t, 1e6)
+    );
+    println!(
+        "| SIMD / scalar (1 thread) | {} |",
+        opt(report.ratio_simd_vs_scalar, 1.0)
+    );
+    println!(
+        "| {} threads / 1 thread | {} |",
+        report.threads,
+        opt(report.ratio_2t_vs_1t, 1.0)
+    );
+    println!(
+        "| particle storage | {} bytes/particle (+{} scratch) |",
+        report.bytes_per_particle, report.scratch_bytes_per_particle
+    );
+    println!(
+        "| allocations per bank update | {:.2} |",
+        report.allocations_per_update
+    );
+    ExitCode::SUCCESS
 }
 
 fn fail(message: &str) -> ExitCode {

@@ -110,6 +110,38 @@ fn a_hand_computed_update_of_four_particles() {
         );
     }
     assert_eq!(filter.map_estimate(), norm(&truth));
+
+    // beta = 1/4 (K = 1 < M = 3): the new set goes through the second buffer:
+    // the best particle kept, then copies of the 3 best at min_w.
+    let mut batch = model.new_batch(4);
+    for (i, p) in particles.iter().enumerate() {
+        batch.set(i, &LbfParticle::from_state(p));
+    }
+    let mut low_beta = ParticleFilter::with_particles(
+        model.clone(),
+        FilterConfig {
+            beta: 0.25,
+            ..config
+        },
+        0,
+        batch,
+    )
+    .unwrap();
+    low_beta.update(&[Action::None, Action::None], &obs);
+    assert_eq!(model.state(low_beta.particles(), 0), norm(&particles[0]));
+    assert!((f64::from(low_beta.weights()[0]) - w_all[0]).abs() < 1e-6);
+    let mut copies: Vec<LbfState> = (1..4)
+        .map(|i| model.state(low_beta.particles(), i))
+        .collect();
+    copies.sort_by_key(|s| format!("{s:?}"));
+    let mut best3: Vec<LbfState> = particles[..3].iter().map(norm).collect();
+    best3.sort_by_key(|s| format!("{s:?}"));
+    assert_eq!(copies, best3);
+    assert!(
+        low_beta.weights()[1..]
+            .iter()
+            .all(|&w| (f64::from(w) - w_all[3]).abs() < 1e-6)
+    );
     let (mode, share) = filter.mode_estimate();
     assert_eq!(mode, norm(&truth));
     assert!(share > 0.4, "{share}");

@@ -119,9 +119,13 @@ proptest! {
         let mut batch = model.new_batch(j);
         model.sample_prior(&mut batch, &mut rng);
         let rates = MutationRates { step: 1.0, attribute: 1.0, redraw: 1.0 };
+        let all: Vec<u32> = (0..j as u32).collect();
         for _ in 0..20 {
-            model.mutate(&mut batch, 0..j, &rates, &mut rng);
+            model.refill(&mut batch, &all, &all, &rates, &mut rng);
         }
+        // Copies onto other slots too.
+        let (from, to): (Vec<u32>, Vec<u32>) = ((0..20).collect(), (20..40).collect());
+        model.refill(&mut batch, &from, &to, &rates, &mut rng);
         for i in 0..j {
             prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
         }

@@ -1,7 +1,6 @@
 //! The seam between the filter and a test bed: batched kernels over a particle batch.
 
 use rand_xoshiro::Xoshiro256PlusPlus;
-use std::ops::Range;
 
 /// Per-copy probabilities of the mutation kinds (DESIGN.md §2.5).
 ///
@@ -62,11 +61,13 @@ pub trait Model: Clone + Send + Sync {
     /// Inverse observation fused with the distance and Eq. 2:
     /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`.
     fn logits(&self, batch: &Self::Batch, joint_obs: &[f32], logits: &mut [f32]);
-    /// Mutates the particles in `range` in place.
-    fn mutate(
+    /// Refill: `batch[targets[t]] = mutate(batch[sources[t]])` for every t, in order.
+    /// No target is a later source (`sources[t] == targets[t]` mutates in place).
+    fn refill(
         &self,
         batch: &mut Self::Batch,
-        range: Range<usize>,
+        sources: &[u32],
+        targets: &[u32],
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     );

@@ -3,7 +3,6 @@
 use super::model::{Model, MutationRates};
 use crate::rng::stream;
 use rand_xoshiro::Xoshiro256PlusPlus;
-use std::cmp::Ordering;
 use thiserror::Error;
 use wide::f32x8;
 
@@ -120,8 +119,10 @@ pub struct ParticleFilter<M: Model> {
     weights: Vec<f32>,
     back_weights: Vec<f32>,
     logits: Vec<f32>,
+    keys: Vec<u64>,
     order: Vec<u32>,
     gather: Vec<u32>,
+    slots: Vec<u32>,
     updates: u64,
 }
 
@@ -164,14 +165,19 @@ impl<M: Model> ParticleFilter<M> {
             weights: vec![1.0 / j as f32; j],
             back_weights: vec![0.0; j],
             logits: vec![0.0; j],
+            keys: vec![0; j],
             order: (0..j as u32).collect(),
             gather: vec![0; j],
+            slots: vec![0; j],
             updates: 0,
         })
     }
 
     /// One update (Algorithm 1): motion, logits (Eq. 2), weights (Eq. 3), top-beta
     /// selection and refill with mutated copies of the best. Allocates nothing.
+    ///
+    /// When beta >= 1/2 (M <= K) the refill happens in place; otherwise the new set
+    /// is gathered into the second buffer and the buffers swap.
     pub fn update(&mut self, joint_action: &[M::Action], joint_obs: &[f32]) {
         let j = self.config.particles;
         self.model.motion(&mut self.front, joint_action);
@@ -179,26 +185,48 @@ impl<M: Model> ParticleFilter<M> {
         let min_w = blend_weights(&mut self.weights, &mut self.logits, self.config.alpha);
         let kept = self.config.kept();
         let refill = j - kept;
-        select_top(&self.weights, &mut self.order, kept, refill);
-        // New set: the K kept, then copies of the M best at weight min_w.
-        self.gather[..kept].copy_from_slice(&self.order[..kept]);
-        self.gather[kept..].copy_from_slice(&self.order[..refill]);
-        self.model.gather(&self.front, &self.gather, &mut self.back);
-        for (w, &i) in self.back_weights[..kept]
-            .iter_mut()
-            .zip(&self.gather[..kept])
-        {
-            *w = self.weights[i as usize];
+        select_top(&self.weights, &mut self.keys, &mut self.order, kept, refill);
+        if refill <= kept {
+            // The M best are all kept, so the M dropped slots can be overwritten in
+            // place: only M particles move, instead of a gather of all J.
+            let (best, dropped) = (&self.order[..refill], &self.order[kept..]);
+            self.model.refill(
+                &mut self.front,
+                best,
+                dropped,
+                &self.config.mutation,
+                &mut self.rng,
+            );
+            for &i in dropped {
+                self.weights[i as usize] = min_w;
+            }
+        } else {
+            // Some of the M best are dropped ones: build the new set in the second buffer.
+            self.gather[..kept].copy_from_slice(&self.order[..kept]);
+            self.gather[kept..].copy_from_slice(&self.order[..refill]);
+            self.model.gather(&self.front, &self.gather, &mut self.back);
+            for (w, &i) in self.back_weights[..kept]
+                .iter_mut()
+                .zip(&self.gather[..kept])
+            {
+                *w = self.weights[i as usize];
+            }
+            self.back_weights[kept..].fill(min_w);
+            // Mutate the copies where they now are (slots K..J of the second buffer).
+            for (t, slot) in self.slots[..refill].iter_mut().enumerate() {
+                *slot = (kept + t) as u32;
+            }
+            let slots = &self.slots[..refill];
+            self.model.refill(
+                &mut self.back,
+                slots,
+                slots,
+                &self.config.mutation,
+                &mut self.rng,
+            );
+            std::mem::swap(&mut self.front, &mut self.back);
+            std::mem::swap(&mut self.weights, &mut self.back_weights);
         }
-        self.back_weights[kept..].fill(min_w);
-        self.model.mutate(
-            &mut self.back,
-            kept..j,
-            &self.config.mutation,
-            &mut self.rng,
-        );
-        std::mem::swap(&mut self.front, &mut self.back);
-        std::mem::swap(&mut self.weights, &mut self.back_weights);
         self.updates += 1;
     }
 
@@ -318,31 +346,32 @@ fn load8(s: &[f32]) -> f32x8 {
     f32x8::new([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]])
 }
 
-/// The selection order: higher weight first, ties by lower index (a total order).
-fn better(weights: &[f32], a: u32, b: u32) -> Ordering {
-    weights[b as usize]
-        .total_cmp(&weights[a as usize])
-        .then(a.cmp(&b))
+/// The selection key of particle `i`: ascending keys are descending weights, ties by
+/// lower index. Weights are non-negative, so their bit patterns order like their values.
+#[inline(always)]
+fn selection_key(weight: f32, i: usize) -> u64 {
+    (u64::from(!weight.to_bits()) << 32) | i as u64
 }
 
 /// Partial selection (O(J), never a full sort): afterwards `order[..kept]` holds the
 /// `kept` highest-weight indices and `order[..best]` the `best` highest, in no
-/// particular order within each set.
-pub fn select_top(weights: &[f32], order: &mut [u32], kept: usize, best: usize) {
-    for (k, o) in order.iter_mut().enumerate() {
-        *o = k as u32;
-    }
+/// particular order within each set. Ties go to the lower index. `keys` is scratch
+/// of the same length: selecting on plain `u64` keys avoids an indirect load per comparison.
+pub fn select_top(weights: &[f32], keys: &mut [u64], order: &mut [u32], kept: usize, best: usize) {
     let j = order.len();
+    for (i, (k, &w)) in keys.iter_mut().zip(weights).enumerate() {
+        *k = selection_key(w, i);
+    }
     if kept < j {
-        order.select_nth_unstable_by(kept, |&a, &b| better(weights, a, b));
+        keys.select_nth_unstable(kept);
     }
-    if best == 0 || best == kept {
-        return;
+    if best > 0 && best < kept {
+        keys[..kept].select_nth_unstable(best);
+    } else if best > kept && best < j {
+        keys[kept..].select_nth_unstable(best - kept);
     }
-    if best < kept {
-        order[..kept].select_nth_unstable_by(best, |&a, &b| better(weights, a, b));
-    } else if best < j {
-        order[kept..].select_nth_unstable_by(best - kept, |&a, &b| better(weights, a, b));
+    for (o, &k) in order.iter_mut().zip(keys.iter()) {
+        *o = k as u32;
     }
 }
 
@@ -388,7 +417,8 @@ mod tests {
     fn selection_is_partial_and_ties_go_to_the_lower_index() {
         let w = [0.3f32, 0.5, 0.5, 0.5, 0.1, 0.9];
         let mut order = [0u32; 6];
-        select_top(&w, &mut order, 3, 2);
+        let mut keys = [0u64; 6];
+        select_top(&w, &mut keys, &mut order, 3, 2);
         let mut kept: Vec<u32> = order[..3].to_vec();
         kept.sort();
         assert_eq!(kept, [1, 2, 5]); // 3 loses the tie with 1 and 2
@@ -396,7 +426,7 @@ mod tests {
         best.sort();
         assert_eq!(best, [1, 5]);
         // More copies than kept: the best 4 are the kept 2 and the next 2.
-        select_top(&w, &mut order, 2, 4);
+        select_top(&w, &mut keys, &mut order, 2, 4);
         let mut best: Vec<u32> = order[..4].to_vec();
         best.sort();
         assert_eq!(best, [1, 2, 3, 5]);

@@ -10,7 +10,7 @@
 
 use super::particles::{LbfColumns, MAX_ENTITIES};
 use super::state::Action;
-use wide::f32x8;
+use wide::{f32x8, i16x8, i32x8, u8x16};
 
 /// The static numbers a kernel needs.
 #[derive(Clone, Copy, Debug)]
@@ -29,28 +29,65 @@ pub struct KernelShape {
     pub levels: bool,
 }
 
-const LANES: usize = 8;
+/// Marks the runtime-sized instantiation of a kernel.
+const DYN: usize = usize::MAX;
 
+/// Entity counts: compile-time constants in the specialised kernels (so loops
+/// unroll and lanes stay in registers), the shape's values in the `DYN` one.
 #[inline(always)]
-fn load(b: &[u8], at: usize) -> f32x8 {
-    let s = &b[at..at + LANES];
-    f32x8::new([
-        s[0] as f32,
-        s[1] as f32,
-        s[2] as f32,
-        s[3] as f32,
-        s[4] as f32,
-        s[5] as f32,
-        s[6] as f32,
-        s[7] as f32,
-    ])
+fn counts<const N: usize, const F: usize>(shape: &KernelShape) -> (usize, usize) {
+    (
+        if N == DYN { shape.agents } else { N },
+        if F == DYN { shape.foods } else { F },
+    )
 }
 
+/// Calls the kernel specialised for the shape's entity counts (1-4 agents, 0-4
+/// food slots, which cover the common configs), else the runtime-sized one.
+macro_rules! dispatch {
+    ($shape:expr, $kernel:ident($($arg:expr),*)) => {
+        match ($shape.agents, $shape.foods) {
+            (1, 0) => $kernel::<1, 0>($($arg),*),
+            (1, 1) => $kernel::<1, 1>($($arg),*),
+            (1, 2) => $kernel::<1, 2>($($arg),*),
+            (1, 3) => $kernel::<1, 3>($($arg),*),
+            (1, 4) => $kernel::<1, 4>($($arg),*),
+            (2, 0) => $kernel::<2, 0>($($arg),*),
+            (2, 1) => $kernel::<2, 1>($($arg),*),
+            (2, 2) => $kernel::<2, 2>($($arg),*),
+            (2, 3) => $kernel::<2, 3>($($arg),*),
+            (2, 4) => $kernel::<2, 4>($($arg),*),
+            (3, 0) => $kernel::<3, 0>($($arg),*),
+            (3, 1) => $kernel::<3, 1>($($arg),*),
+            (3, 2) => $kernel::<3, 2>($($arg),*),
+            (3, 3) => $kernel::<3, 3>($($arg),*),
+            (3, 4) => $kernel::<3, 4>($($arg),*),
+            (4, 0) => $kernel::<4, 0>($($arg),*),
+            (4, 1) => $kernel::<4, 1>($($arg),*),
+            (4, 2) => $kernel::<4, 2>($($arg),*),
+            (4, 3) => $kernel::<4, 3>($($arg),*),
+            (4, 4) => $kernel::<4, 4>($($arg),*),
+            _ => $kernel::<DYN, DYN>($($arg),*),
+        }
+    };
+}
+
+const LANES: usize = 8;
+
+/// Eight `u8` lanes widened to `f32x8` (zero-extend, then convert: 3 instructions on AVX2).
+#[inline(always)]
+fn load(b: &[u8], at: usize) -> f32x8 {
+    let mut bytes = [0u8; 16];
+    bytes[..LANES].copy_from_slice(&b[at..at + LANES]);
+    f32x8::from_i32x8(i32x8::from_i16x8(i16x8::from_u8x16_low(u8x16::new(bytes))))
+}
+
+/// Eight lanes narrowed back to `u8` (every value is a whole number in 0..=255).
 #[inline(always)]
 fn store(b: &mut [u8], at: usize, v: f32x8) {
-    for (dst, x) in b[at..at + LANES].iter_mut().zip(v.to_array()) {
-        *dst = x as u8;
-    }
+    let words = i16x8::from_i32x8_truncate(v.trunc_int());
+    let bytes = u8x16::narrow_i16x8(words, words).to_array();
+    b[at..at + LANES].copy_from_slice(&bytes[..LANES]);
 }
 
 #[inline(always)]
@@ -64,7 +101,15 @@ fn ones(mask: f32x8) -> f32x8 {
 /// Loading by groups of the adjacent loaders equals the package's set-order loop
 /// on every reachable state (no cell touches two foods), which mutation keeps.
 pub fn motion(shape: &KernelShape, batch: &mut LbfColumns, actions: &[Action]) {
-    let (n, nf) = (shape.agents, shape.foods);
+    dispatch!(shape, motion_impl(shape, batch, actions))
+}
+
+fn motion_impl<const N: usize, const F: usize>(
+    shape: &KernelShape,
+    batch: &mut LbfColumns,
+    actions: &[Action],
+) {
+    let (n, nf) = counts::<N, F>(shape);
     let zero = f32x8::ZERO;
     let rows_m1 = f32x8::splat(shape.rows as f32 - 1.0);
     let cols_m1 = f32x8::splat(shape.cols as f32 - 1.0);
@@ -89,13 +134,7 @@ pub fn motion(shape: &KernelShape, batch: &mut LbfColumns, actions: &[Action]) {
             fl[f] = load(bytes, offs.fl + f * stride + lane);
         }
         let alive: [f32x8; MAX_ENTITIES] = std::array::from_fn(|f| fl[f].simd_gt(zero));
-        let food_at = |r: f32x8, c: f32x8| {
-            let mut m = zero;
-            for f in 0..nf {
-                m |= alive[f] & fr[f].simd_eq(r) & fc[f].simd_eq(c);
-            }
-            m
-        };
+        let food_at = |r: f32x8, c: f32x8| food_at(&alive, &fr, &fc, nf, r, c);
         let mut tr = [zero; MAX_ENTITIES];
         let mut tc = [zero; MAX_ENTITIES];
         let mut loader = [zero; MAX_ENTITIES];
@@ -161,11 +200,37 @@ pub fn motion(shape: &KernelShape, batch: &mut LbfColumns, actions: &[Action]) {
     }
 }
 
+/// The lanes where a live food sits at `(r, c)`.
+#[inline(always)]
+fn food_at(
+    alive: &[f32x8; MAX_ENTITIES],
+    fr: &[f32x8; MAX_ENTITIES],
+    fc: &[f32x8; MAX_ENTITIES],
+    nf: usize,
+    r: f32x8,
+    c: f32x8,
+) -> f32x8 {
+    let mut m = f32x8::ZERO;
+    for f in 0..nf {
+        m |= alive[f] & fr[f].simd_eq(r) & fc[f].simd_eq(c);
+    }
+    m
+}
+
 /// Inverse observation fused with the distance and Eq. 2: for every particle,
 /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`, where `h_j` is agent j's
 /// exact vector observation (SPEC_LBF §7.1) and `o_j` its (noisy) observation.
 pub fn logits(shape: &KernelShape, batch: &LbfColumns, joint_obs: &[f32], out: &mut [f32]) {
-    let (n, nf) = (shape.agents, shape.foods);
+    dispatch!(shape, logits_impl(shape, batch, joint_obs, out))
+}
+
+fn logits_impl<const N: usize, const F: usize>(
+    shape: &KernelShape,
+    batch: &LbfColumns,
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    let (n, nf) = counts::<N, F>(shape);
     let zero = f32x8::ZERO;
     let minus1 = f32x8::splat(-1.0);
     let s = f32x8::splat(shape.sight as f32);
@@ -177,7 +242,6 @@ pub fn logits(shape: &KernelShape, batch: &LbfColumns, joint_obs: &[f32], out: &
     let stride = batch.stride();
     let bytes = batch.bytes();
     let particles = batch.len();
-    let sq = |v: f32x8| v * v;
     for lane in (0..stride).step_by(LANES) {
         let mut ar = [zero; MAX_ENTITIES];
         let mut ac = [zero; MAX_ENTITIES];
@@ -275,6 +339,11 @@ pub fn logits(shape: &KernelShape, batch: &LbfColumns, joint_obs: &[f32], out: &
             out[lane..end].copy_from_slice(&values[..end - lane]);
         }
     }
+}
+
+#[inline(always)]
+fn sq(v: f32x8) -> f32x8 {
+    v * v
 }
 
 /// The start of each field's first column.

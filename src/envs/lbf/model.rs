@@ -14,7 +14,6 @@ use crate::filter::{EntityGroup, Model, MutationRates, ObsLayout};
 use crate::rng::uniform_index;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
-use std::ops::Range;
 use thiserror::Error;
 
 /// A spec the batched kernels cannot hold.
@@ -139,7 +138,14 @@ impl LbfModel {
     }
 
     /// One mutated copy (DESIGN.md §2.5), every change kept inside reachable states.
-    fn mutate_one(&self, p: &mut LbfParticle, rates: &MutationRates, rng: &mut Xoshiro256PlusPlus) {
+    /// `fire` says which kinds apply (step, attribute, redraw); `bits` are spare random bits.
+    fn mutate_one(
+        &self,
+        p: &mut LbfParticle,
+        fire: [bool; 3],
+        bits: u64,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
         let (n, nf) = (self.shape.agents, self.shape.foods);
         let live: u32 = (0..nf).map(|f| u32::from(p.fl[f] > 0)).sum();
         // An agent, or the k-th live food.
@@ -151,9 +157,9 @@ impl LbfModel {
                 (false, nth_live(p, nf, k - n))
             }
         };
-        if unit(rng) < f64::from(rates.step) {
+        if fire[0] {
             let (is_agent, e) = pick(p, rng);
-            let (dr, dc) = [(-1i16, 0i16), (1, 0), (0, -1), (0, 1)][uniform_index(rng, 4)];
+            let (dr, dc) = [(-1i16, 0i16), (1, 0), (0, -1), (0, 1)][(bits & 3) as usize];
             if is_agent {
                 let (r, c) = (i16::from(p.ar[e]) + dr, i16::from(p.ac[e]) + dc);
                 if r >= 0 && c >= 0 && self.agent_cell_ok(p, e, r as u8, c as u8) {
@@ -166,9 +172,9 @@ impl LbfModel {
                 }
             }
         }
-        if unit(rng) < f64::from(rates.attribute) {
+        if fire[1] {
             let (is_agent, e) = pick(p, rng);
-            let up = rng.next_u64() & 1 == 1;
+            let up = bits & 4 != 0;
             let (level, (lo, hi)) = if is_agent {
                 (&mut p.al[e], self.agent_levels)
             } else {
@@ -180,7 +186,7 @@ impl LbfModel {
                 *level -= 1;
             }
         }
-        if unit(rng) < f64::from(rates.redraw) && live > 0 {
+        if fire[2] && live > 0 {
             let f = nth_live(p, nf, uniform_index(rng, live as usize));
             if !self.seen_by_any(p, p.fr[f], p.fc[f]) {
                 for _ in 0..8 {
@@ -365,17 +371,36 @@ impl Model for LbfModel {
         kernels::logits(&self.shape, batch, joint_obs, logits);
     }
 
-    fn mutate(
+    fn refill(
         &self,
         batch: &mut LbfColumns,
-        range: Range<usize>,
+        sources: &[u32],
+        targets: &[u32],
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        for i in range {
-            let mut p = batch.get(i);
-            self.mutate_one(&mut p, rates, rng);
-            batch.set(i, &p);
+        // One draw decides the kinds: three 16-bit uniforms against the rates.
+        let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
+        let t = [
+            threshold(rates.step),
+            threshold(rates.attribute),
+            threshold(rates.redraw),
+        ];
+        for (&from, &to) in sources.iter().zip(targets) {
+            let bits = rng.next_u64();
+            let fire = [
+                (bits & 0xFFFF) < t[0],
+                ((bits >> 16) & 0xFFFF) < t[1],
+                ((bits >> 32) & 0xFFFF) < t[2],
+            ];
+            if fire == [false; 3] && from == to {
+                continue;
+            }
+            let mut p = batch.get(from as usize);
+            if fire != [false; 3] {
+                self.mutate_one(&mut p, fire, bits >> 48, rng);
+            }
+            batch.set(to as usize, &p);
         }
     }
 
@@ -491,14 +516,15 @@ impl Model for LbfScalarModel {
         }
     }
 
-    fn mutate(
+    fn refill(
         &self,
         batch: &mut LbfColumns,
-        range: Range<usize>,
+        sources: &[u32],
+        targets: &[u32],
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.inner.mutate(batch, range, rates, rng)
+        self.inner.refill(batch, sources, targets, rates, rng)
     }
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {
         self.inner.gather(src, indices, dst)

@@ -1,0 +1,337 @@
+//! The `pfmarl bench` report: particle-updates per second of a filter bank on the
+//! reference workload (DESIGN.md §5), with the variants alternated in one run.
+
+use crate::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
+use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfScalarModel, lbf_obs_layout, parse_lbf_id};
+use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel};
+use crate::rng::stream;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use std::time::Instant;
+
+/// What to measure.
+#[derive(Clone, Debug)]
+pub struct BenchConfig {
+    /// An LBF id.
+    pub env: String,
+    /// Filters in the bank (one per env).
+    pub filters: usize,
+    /// Particles per filter.
+    pub particles: usize,
+    /// Threads of the main variant.
+    pub threads: usize,
+    /// Observation noise.
+    pub sigma: f32,
+    /// With `Some(n)`: run exactly n bank updates of the main variant and nothing else.
+    pub updates: Option<usize>,
+    /// Alternation rounds of the comparison (medians are reported).
+    pub rounds: usize,
+    /// Seed of the trajectories and filters.
+    pub seed: u64,
+}
+
+impl Default for BenchConfig {
+    /// The reference workload of DESIGN.md §5.
+    fn default() -> Self {
+        Self {
+            env: "Foraging-2s-8x8-2p-2f-v3".into(),
+            filters: 64,
+            particles: 4096,
+            threads: 2,
+            sigma: 0.5,
+            updates: None,
+            rounds: 5,
+            seed: 0,
+        }
+    }
+}
+
+/// The figures `pfmarl bench --json` prints.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    /// The env id.
+    pub env: String,
+    /// Particles per filter.
+    pub particles: usize,
+    /// Filters in the bank.
+    pub filters: usize,
+    /// Threads of the main variant.
+    pub threads: usize,
+    /// The SIMD instruction set the build targets.
+    pub isa: String,
+    /// Particle-updates per second of the SIMD bank on `threads` threads (median).
+    pub updates_per_s: f64,
+    /// The same on one thread.
+    pub updates_per_s_1t: Option<f64>,
+    /// The scalar reference path on one thread.
+    pub scalar_updates_per_s_1t: Option<f64>,
+    /// `updates_per_s_1t / scalar_updates_per_s_1t`.
+    pub ratio_simd_vs_scalar: Option<f64>,
+    /// `updates_per_s / updates_per_s_1t`.
+    pub ratio_2t_vs_1t: Option<f64>,
+    /// Particle storage: state columns and weight, both buffers of the double buffer.
+    pub bytes_per_particle: usize,
+    /// Per-update scratch per particle (logits, selection keys and order, gather indices).
+    pub scratch_bytes_per_particle: usize,
+    /// Heap allocations per bank update in the timed SIMD runs.
+    pub allocations_per_update: f64,
+    /// Bank updates timed for `updates_per_s`.
+    pub bank_updates_timed: usize,
+    /// Per-round rates of the main variant (particle-updates/s), for the spread.
+    pub rounds_updates_per_s: Vec<f64>,
+}
+
+/// Why the bench cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// A bad id, config or sizes.
+    #[error("{0}")]
+    Input(String),
+}
+
+/// Pre-recorded joint actions and noisy joint observations for every filter.
+struct Workload {
+    steps: usize,
+    /// `actions[k]`: every filter's joint action of step k, filter after filter.
+    actions: Vec<Vec<Action>>,
+    /// `obs[k]`: every filter's joint observation after step k (`obs[0]` at reset).
+    obs: Vec<Vec<f32>>,
+}
+
+/// Heuristic (H1) episodes, one per filter, continued past termination with a new
+/// reset so every filter has `steps` steps.
+fn record(
+    env_id: &str,
+    filters: usize,
+    steps: usize,
+    sigma: f32,
+    seed: u64,
+) -> Result<Workload, BenchError> {
+    let spec = parse_lbf_id(env_id)
+        .map_err(|e| BenchError::Input(e.to_string()))?
+        .validate()
+        .map_err(|e| BenchError::Input(e.to_string()))?;
+    let n = spec.players();
+    let len = spec.vector_obs_len();
+    let noise = NoiseModel::gaussian(sigma);
+    noise
+        .validate()
+        .map_err(|e| BenchError::Input(e.to_string()))?;
+    let layout = lbf_obs_layout(&spec);
+    let mut w = Workload {
+        steps,
+        actions: vec![Vec::new(); steps],
+        obs: vec![Vec::new(); steps + 1],
+    };
+    let mut clean = vec![0.0; len];
+    let mut noisy = vec![0.0; len];
+    for b in 0..filters {
+        let mut env = LbfEnv::new(spec.clone(), seed + b as u64);
+        let mut rng = stream(seed, 1000 + b as u64);
+        let mut agents: Vec<_> = (0..n)
+            .map(|i| HeuristicAgent::new(HeuristicKind::H1, seed + b as u64, i as u64))
+            .collect();
+        let mut observe = |env: &LbfEnv, out: &mut Vec<f32>, rng: &mut _| {
+            for a in 0..n {
+                env.vector_observation_into(a, &mut clean);
+                noise.apply(&layout, &clean, &mut noisy, rng);
+                out.extend_from_slice(&noisy);
+            }
+        };
+        observe(&env, &mut w.obs[0], &mut rng);
+        let mut view = LbfView::default();
+        let mut resets = 0;
+        for k in 0..steps {
+            let mut own = vec![0.0; len];
+            let actions: Vec<Action> = (0..n)
+                .map(|i| {
+                    env.vector_observation_into(i, &mut own);
+                    view.fill_from_vector_obs(&own, &spec);
+                    agents[i].act(&view, env.valid_actions(i))
+                })
+                .collect();
+            w.actions[k].extend_from_slice(&actions);
+            let done = env
+                .step(&actions)
+                .map_err(|e| BenchError::Input(e.to_string()))?
+                .terminated;
+            if done {
+                resets += 1;
+                env.reset(Some(seed + (resets * filters + b) as u64));
+            }
+            observe(&env, &mut w.obs[k + 1], &mut rng);
+        }
+    }
+    Ok(w)
+}
+
+/// Runs `count` bank updates cycling over the workload; returns the seconds taken.
+/// A bank of fewer filters than the workload uses the first ones.
+fn run_updates<M: Model<Action = Action>>(
+    bank: &mut FilterBank<M>,
+    w: &Workload,
+    count: usize,
+) -> f64 {
+    let b = bank.filters().len();
+    let model = bank.filters()[0].model();
+    let (per_a, per_o) = (model.n_agents(), model.n_agents() * model.obs_len());
+    let start = Instant::now();
+    for k in 0..count {
+        let step = k % w.steps;
+        // Lengths are consistent by construction, so the update cannot fail.
+        let _ = bank.update(&w.actions[step][..per_a * b], &w.obs[step + 1][..per_o * b]);
+    }
+    start.elapsed().as_secs_f64()
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        (v[m - 1] + v[m]) / 2.0
+    }
+}
+
+/// The instruction set `wide` compiled to.
+pub fn isa() -> &'static str {
+    if cfg!(all(target_feature = "avx2", target_feature = "fma")) {
+        "x86-64-v3 (AVX2+FMA)"
+    } else if cfg!(target_feature = "avx") {
+        "AVX"
+    } else if cfg!(target_feature = "sse4.1") {
+        "SSE4.1"
+    } else if cfg!(target_arch = "x86_64") {
+        "SSE2"
+    } else if cfg!(target_arch = "aarch64") {
+        "NEON"
+    } else {
+        "scalar"
+    }
+}
+
+/// Measures the bank. `allocations` reads a process-wide allocation counter (or 0).
+pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchReport, BenchError> {
+    if cfg.filters == 0 || cfg.particles == 0 || cfg.threads == 0 || cfg.rounds == 0 {
+        return Err(BenchError::Input(
+            "--filters, --particles, --threads and --rounds must be at least 1".into(),
+        ));
+    }
+    let steps = 48;
+    let w = record(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
+    let spec = parse_lbf_id(&cfg.env)
+        .map_err(|e| BenchError::Input(e.to_string()))?
+        .validate()
+        .map_err(|e| BenchError::Input(e.to_string()))?;
+    let model = LbfModel::new(spec.clone()).map_err(|e| BenchError::Input(e.to_string()))?;
+    let filter_cfg = FilterConfig {
+        particles: cfg.particles,
+        seed: cfg.seed,
+        ..FilterConfig::default()
+    };
+    let bank_err = |e: crate::filter::BankError| BenchError::Input(e.to_string());
+    let work = (cfg.filters * cfg.particles) as f64;
+    let bytes = 2 * (model.bytes_per_particle() + 4);
+    let scratch = 20;
+
+    let mut main = FilterBank::new(
+        model.clone(),
+        filter_cfg,
+        cfg.filters,
+        cfg.threads,
+        &w.obs[0],
+    )
+    .map_err(bank_err)?;
+    // Warm up and size the timed runs to about 0.3 s each.
+    let t1 = run_updates(&mut main, &w, 2) / 2.0;
+    let per_round = ((0.3 / t1.max(1e-6)).ceil() as usize).clamp(3, 10_000);
+
+    if let Some(n) = cfg.updates {
+        let before = allocations();
+        let secs = run_updates(&mut main, &w, n);
+        let allocs = (allocations() - before) as f64 / n.max(1) as f64;
+        return Ok(BenchReport {
+            env: cfg.env.clone(),
+            particles: cfg.particles,
+            filters: cfg.filters,
+            threads: cfg.threads,
+            isa: isa().into(),
+            updates_per_s: work * n as f64 / secs,
+            updates_per_s_1t: None,
+            scalar_updates_per_s_1t: None,
+            ratio_simd_vs_scalar: None,
+            ratio_2t_vs_1t: None,
+            bytes_per_particle: bytes,
+            scratch_bytes_per_particle: scratch,
+            allocations_per_update: allocs,
+            bank_updates_timed: n,
+            rounds_updates_per_s: vec![work * n as f64 / secs],
+        });
+    }
+
+    let mut single =
+        FilterBank::new(model.clone(), filter_cfg, cfg.filters, 1, &w.obs[0]).map_err(bank_err)?;
+    // The scalar path is far slower: a few filters suffice, the rate is per particle.
+    let scalar_filters = cfg.filters.min(4);
+    let scalar_model = LbfScalarModel::new(spec).map_err(|e| BenchError::Input(e.to_string()))?;
+    let mut scalar = FilterBank::new(
+        scalar_model,
+        filter_cfg,
+        scalar_filters,
+        1,
+        &w.obs[0][..w.obs[0].len() / cfg.filters * scalar_filters],
+    )
+    .map_err(bank_err)?;
+    let scalar_work = (scalar_filters * cfg.particles) as f64;
+    let ts = run_updates(&mut scalar, &w, 1);
+    let scalar_per_round = ((0.3 / ts.max(1e-6)).ceil() as usize).clamp(1, 1000);
+
+    let bar = ProgressBar::new(cfg.rounds as u64);
+    bar.set_style(
+        ProgressStyle::with_template("bench {bar:30} round {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let (mut rate_main, mut rate_1t, mut rate_scalar) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut allocs, mut timed) = (0usize, 0usize);
+    for _ in 0..cfg.rounds {
+        let before = allocations();
+        let s = run_updates(&mut main, &w, per_round);
+        allocs += allocations() - before;
+        timed += per_round;
+        rate_main.push(work * per_round as f64 / s);
+        let s = run_updates(&mut single, &w, per_round);
+        rate_1t.push(work * per_round as f64 / s);
+        let s = run_updates(&mut scalar, &w, scalar_per_round);
+        rate_scalar.push(scalar_work * scalar_per_round as f64 / s);
+        bar.set_message(format!(
+            "{:.1} M/s",
+            rate_main.last().copied().unwrap_or(0.0) / 1e6
+        ));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let rounds = rate_main.clone();
+    let (m, one, sc) = (
+        median(&mut rate_main),
+        median(&mut rate_1t),
+        median(&mut rate_scalar),
+    );
+    Ok(BenchReport {
+        env: cfg.env.clone(),
+        particles: cfg.particles,
+        filters: cfg.filters,
+        threads: cfg.threads,
+        isa: isa().into(),
+        updates_per_s: m,
+        updates_per_s_1t: Some(one),
+        scalar_updates_per_s_1t: Some(sc),
+        ratio_simd_vs_scalar: Some(one / sc),
+        ratio_2t_vs_1t: Some(m / one),
+        bytes_per_particle: bytes,
+        scratch_bytes_per_particle: scratch,
+        allocations_per_update: allocs as f64 / timed.max(1) as f64,
+        bank_updates_timed: timed,
+        rounds_updates_per_s: rounds,
+    })
+}
