@@ -71,7 +71,8 @@ pub struct BenchReport {
     pub ratio_2t_vs_1t: Option<f64>,
     /// Particle storage: state columns and weight, both buffers of the double buffer.
     pub bytes_per_particle: usize,
-    /// Per-update scratch per particle (logits, selection keys and order, gather indices).
+    /// Per-update scratch per particle (logits, selection keys and order, gather and slot
+    /// indices, the refill records of both buffers).
     pub scratch_bytes_per_particle: usize,
     /// Heap allocations per bank update in the timed SIMD runs.
     pub allocations_per_update: f64,
@@ -233,7 +234,8 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
     let bank_err = |e: crate::filter::BankError| BenchError::Input(e.to_string());
     let work = (cfg.filters * cfg.particles) as f64;
     let bytes = 2 * (model.bytes_per_particle() + 4);
-    let scratch = 20;
+    // logits 4 + selection keys 8 + order 4 + gather 4 + slots 4, and the refill records of both buffers.
+    let scratch = 24 + 2 * model.bytes_per_particle();
 
     let mut main = FilterBank::new(
         model.clone(),

@@ -386,22 +386,23 @@ impl Model for LbfModel {
             threshold(rates.attribute),
             threshold(rates.redraw),
         ];
-        for (&from, &to) in sources.iter().zip(targets) {
+        // Column passes into records, the random-access mutation on records, column passes back.
+        let count = sources.len().min(targets.len());
+        batch.load_records(&sources[..count]);
+        for k in 0..count {
             let bits = rng.next_u64();
             let fire = [
                 (bits & 0xFFFF) < t[0],
                 ((bits >> 16) & 0xFFFF) < t[1],
                 ((bits >> 32) & 0xFFFF) < t[2],
             ];
-            if fire == [false; 3] && from == to {
-                continue;
-            }
-            let mut p = batch.get(from as usize);
             if fire != [false; 3] {
+                let mut p = batch.record(k);
                 self.mutate_one(&mut p, fire, bits >> 48, rng);
+                batch.set_record(k, &p);
             }
-            batch.set(to as usize, &p);
         }
+        batch.store_records(&targets[..count]);
     }
 
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {

@@ -27,6 +27,11 @@ pub struct LbfColumns {
     agents: usize,
     foods: usize,
     data: Vec<Block>,
+    /// Row-major records (one particle after another) for the random-access work
+    /// of a refill: copying columns to records one column at a time keeps every
+    /// pass inside one column, where reading particle by particle would touch a
+    /// cache line per column for each particle.
+    records: Vec<u8>,
 }
 
 /// One particle read out of the columns (fixed capacity, no allocation).
@@ -61,6 +66,7 @@ impl LbfColumns {
             agents,
             foods,
             data: vec![Block([0; LANE_BLOCK]); columns * stride / LANE_BLOCK],
+            records: vec![0; columns * particles],
         }
     }
 
@@ -171,6 +177,50 @@ impl LbfColumns {
         }
     }
 
+    /// Copies particle `indices[k]` into record k, for every k, one column at a time.
+    pub fn load_records(&mut self, indices: &[u32]) {
+        let (cols, stride) = (self.columns(), self.stride);
+        let bytes: &[u8] = bytemuck::cast_slice(&self.data);
+        for c in 0..cols {
+            let column = &bytes[c * stride..(c + 1) * stride];
+            for (k, &i) in indices.iter().enumerate() {
+                self.records[k * cols + c] = column[i as usize];
+            }
+        }
+    }
+
+    /// Writes record k into particle `indices[k]`, for every k, one column at a time.
+    pub fn store_records(&mut self, indices: &[u32]) {
+        let (cols, stride) = (self.columns(), self.stride);
+        let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut self.data);
+        for c in 0..cols {
+            let column = &mut bytes[c * stride..(c + 1) * stride];
+            for (k, &i) in indices.iter().enumerate() {
+                column[i as usize] = self.records[k * cols + c];
+            }
+        }
+    }
+
+    /// Record k as a particle.
+    pub fn record(&self, k: usize) -> LbfParticle {
+        let cols = self.columns();
+        LbfParticle::from_record(
+            &self.records[k * cols..(k + 1) * cols],
+            self.agents,
+            self.foods,
+        )
+    }
+
+    /// Overwrites record k.
+    pub fn set_record(&mut self, k: usize, p: &LbfParticle) {
+        let cols = self.columns();
+        p.write_record(
+            &mut self.records[k * cols..(k + 1) * cols],
+            self.agents,
+            self.foods,
+        );
+    }
+
     /// `dst[k] = src[indices[k]]`, column by column.
     pub fn gather_from(&mut self, src: &LbfColumns, indices: &[u32]) {
         let stride = self.stride;
@@ -186,6 +236,41 @@ impl LbfColumns {
 }
 
 impl LbfParticle {
+    /// A particle from a record laid out like the columns (agent rows, cols, levels,
+    /// then food rows, cols, levels).
+    pub fn from_record(rec: &[u8], agents: usize, foods: usize) -> Self {
+        // Element loops, not `copy_from_slice`: these copies are a few bytes, and a
+        // runtime-length slice copy becomes a `memmove` call.
+        let mut p = LbfParticle::default();
+        let (n, f) = (agents, foods);
+        for a in 0..n {
+            p.ar[a] = rec[a];
+            p.ac[a] = rec[n + a];
+            p.al[a] = rec[2 * n + a];
+        }
+        for k in 0..f {
+            p.fr[k] = rec[3 * n + k];
+            p.fc[k] = rec[3 * n + f + k];
+            p.fl[k] = rec[3 * n + 2 * f + k];
+        }
+        p
+    }
+
+    /// The record of this particle (see [`LbfParticle::from_record`]).
+    pub fn write_record(&self, rec: &mut [u8], agents: usize, foods: usize) {
+        let (n, f) = (agents, foods);
+        for a in 0..n {
+            rec[a] = self.ar[a];
+            rec[n + a] = self.ac[a];
+            rec[2 * n + a] = self.al[a];
+        }
+        for k in 0..f {
+            rec[3 * n + k] = self.fr[k];
+            rec[3 * n + f + k] = self.fc[k];
+            rec[3 * n + 2 * f + k] = self.fl[k];
+        }
+    }
+
     /// The particle as an env state (food row-major). `food_spawned` is not estimated:
     /// it is set to the sum of the food levels left, the least valid value.
     pub fn to_state(&self, agents: usize, foods: usize, current_step: u64) -> LbfState {
