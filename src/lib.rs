@@ -7,14 +7,17 @@
 //! - [`envs::lbf`]: Level-Based Foraging, step for step the same as
 //!   `lbforaging==2.0.0` (config and ids, `reset(seed)` bit-exact with numpy,
 //!   `step`, masks, observations, the H1–H4 heuristics, a settable state).
-//! - [`rng`](crate::rng): numpy's PCG64 generator emulated bit for bit, and pfmarl's own
+//! - [`rng`]: numpy's PCG64 generator emulated bit for bit, and pfmarl's own
 //!   seeded `Xoshiro256PlusPlus` streams.
 //! - [`reference`](crate::reference): reading the reference trajectories recorded from the Python
 //!   packages and replaying them against the ports, mismatch by mismatch.
-//! - [`rollout`](crate::rollout): running episodes with heuristic agents (what `pfmarl demo` prints).
+//! - [`filter`]: the particle filter (Algorithm 1) over a [`filter::Model`]'s batched
+//!   kernels, a [`filter::FilterBank`] of filters on a rayon pool, the noise model.
+//!   `envs::lbf::LbfModel` is LBF's SoA/SIMD model.
+//! - [`rollout`]: running episodes with heuristic agents (what `pfmarl demo` prints).
+//! - [`benchmark`]: the `pfmarl bench` report.
 //!
-//! The particle filter, the warehouse env and the experiment harness build on
-//! these (see `docs/architecture.md`).
+//! See `docs/architecture.md` for the design decisions.
 #![deny(missing_docs)]
 
 pub mod benchmark;
