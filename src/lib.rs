@@ -9,7 +9,7 @@
 //!   `step`, masks, observations, the H1–H4 heuristics, a settable state).
 //! - [`rng`]: numpy's PCG64 generator emulated bit for bit, and pfmarl's own
 //!   seeded `Xoshiro256PlusPlus` streams.
-//! - [`reference`](crate::reference): reading the reference trajectories recorded from the Python
+//! - [`reference`](mod@crate::reference): reading the reference trajectories recorded from the Python
 //!   packages and replaying them against the ports, mismatch by mismatch.
 //! - [`filter`]: the particle filter (Algorithm 1) over a [`filter::Model`]'s batched
 //!   kernels, a [`filter::FilterBank`] of filters on a rayon pool, the noise model.
