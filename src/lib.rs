@@ -23,6 +23,7 @@
 pub mod benchmark;
 pub mod envs;
 pub mod filter;
+pub mod harness;
 pub mod reference;
 pub mod rng;
 pub mod rollout;

@@ -4,6 +4,8 @@ use clap::{Parser, Subcommand};
 use pfmarl::benchmark::{self, BenchConfig};
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
+use pfmarl::filter::{FilterConfig, NoiseModel};
+use pfmarl::harness::{self, Condition, EstimateKind, EvalConfig};
 use pfmarl::reference::{collect_files, replay_file};
 use pfmarl::rollout::{EpisodeStats, run_lbf_episode};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -46,23 +48,76 @@ struct Cli {
     command: Command,
 }
 
+#[derive(Parser)]
+struct EvalArgs {
+    /// A registered lbforaging id.
+    #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
+    env: String,
+    /// Heuristics, assigned to agents in turn (e.g. H1 or H1,H4).
+    #[arg(long, default_value = "H1", value_delimiter = ',')]
+    policy: Vec<String>,
+    /// Gaussian noise sigma on every observation entry.
+    #[arg(long, default_value_t = 0.5)]
+    noise_sigma: f32,
+    /// Probability that a visible entity is reported as unseen.
+    #[arg(long, default_value_t = 0.0)]
+    miss_prob: f32,
+    /// Particles per filter (J).
+    #[arg(long, default_value_t = 1024)]
+    particles: usize,
+    /// Weight memory alpha of Eq. 3, in [0, 1).
+    #[arg(long, default_value_t = 0.5)]
+    alpha: f32,
+    /// Fraction kept per update beta, in (0, 1].
+    #[arg(long, default_value_t = 0.75)]
+    beta: f32,
+    /// The estimate the filtered agents act on: map or mode.
+    #[arg(long, default_value = "mode")]
+    estimate: String,
+    /// Episodes per condition.
+    #[arg(long, default_value_t = 200)]
+    episodes: usize,
+    /// Seed (episode k resets with seed + k; noise, policies and filters derive from it).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Threads of the filter bank.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Conditions to run.
+    #[arg(
+        long,
+        default_value = "oracle,noisy,filtered,rounded",
+        value_delimiter = ','
+    )]
+    conditions: Vec<String>,
+    /// Folder for results.json (created if missing).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
 #[derive(Subcommand)]
 enum Command {
-    /// Run a few LBF episodes with the H1-H4 heuristics and print a table.
+    /// A short evaluation on Foraging-2s-8x8-2p-2f-v3: H1 agents acting on the clean,
+    /// the noisy (sigma 0.5), the filtered and the rounded observation, as a table.
     ///
-    /// Every agent acts on its own partial observation; each row is one
-    /// heuristic playing all agents, over the same reset seeds.
+    /// The same as `pfmarl eval` with its defaults and 100 episodes; then a table
+    /// of the four heuristics on clean observations.
     Demo {
-        /// A registered lbforaging id, e.g. Foraging-2s-8x8-2p-2f-v3.
-        #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
-        env: String,
-        /// Episodes per heuristic.
-        #[arg(long, default_value_t = 20)]
-        episodes: u64,
-        /// Seed of the first episode (episode k uses seed + k).
+        /// Episodes per condition.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Seed of the first episode (episode k resets with seed + k).
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Rewards of agents acting on the clean (oracle), noisy, filtered and rounded
+    /// observation, on the same env seeds; prints a Markdown table, writes results.json.
+    ///
+    /// filtered: each agent acts on h_j(estimate), the exact observation of the
+    /// filter's estimate (MAP or weighted mode); rounded: the noisy observation
+    /// rounded and clipped to the valid range. Estimation quality is measured
+    /// against the true state every step.
+    Eval(EvalArgs),
     /// Measure particle-updates per second of a filter bank (DESIGN.md §5).
     ///
     /// The reference workload: 64 filters x 4096 particles on
@@ -116,11 +171,23 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
-        Command::Demo {
-            env,
-            episodes,
-            seed,
-        } => demo(&env, episodes, seed),
+        Command::Demo { episodes, seed } => {
+            let args = EvalArgs::parse_from([
+                "eval",
+                "--episodes",
+                &episodes.to_string(),
+                "--seed",
+                &seed.to_string(),
+            ]);
+            let code = eval(&args);
+            if code == ExitCode::SUCCESS {
+                println!();
+                heuristics_table("Foraging-2s-8x8-2p-2f-v3", 20, seed)
+            } else {
+                code
+            }
+        }
+        Command::Eval(args) => eval(&args),
         Command::Replay { paths, quiet } => replay(&paths, quiet),
         Command::Bench {
             env,
@@ -147,7 +214,95 @@ fn main() -> ExitCode {
     }
 }
 
-fn demo(id: &str, episodes: u64, seed: u64) -> ExitCode {
+fn eval(args: &EvalArgs) -> ExitCode {
+    let policies: Result<Vec<HeuristicKind>, String> =
+        args.policy.iter().map(|p| p.parse()).collect();
+    let policies = match policies {
+        Ok(p) => p,
+        Err(e) => return fail(&e),
+    };
+    let estimate: EstimateKind = match args.estimate.parse() {
+        Ok(e) => e,
+        Err(e) => return fail(&e),
+    };
+    let mut conditions = Vec::new();
+    for name in &args.conditions {
+        match Condition::ALL
+            .iter()
+            .find(|c| c.name() == name.to_ascii_lowercase())
+        {
+            Some(&c) => conditions.push(c),
+            None => {
+                return fail(&format!(
+                    "unknown condition '{name}': expected oracle, noisy, filtered or rounded"
+                ));
+            }
+        }
+    }
+    if let Some(out) = &args.out {
+        let probe = out.join(".pfmarl-write-test");
+        if let Err(e) = std::fs::create_dir_all(out).and_then(|_| std::fs::write(&probe, b"")) {
+            return fail(&format!("cannot write to --out {}: {e}", out.display()));
+        }
+        let _ = std::fs::remove_file(probe);
+    }
+    let cfg = EvalConfig {
+        env: args.env.clone(),
+        policies,
+        noise: NoiseModel {
+            sigma: args.noise_sigma,
+            miss_prob: args.miss_prob,
+            round: false,
+        },
+        filter: FilterConfig {
+            particles: args.particles,
+            alpha: args.alpha,
+            beta: args.beta,
+            ..FilterConfig::default()
+        },
+        estimate,
+        episodes: args.episodes,
+        seed: args.seed,
+        threads: args.threads,
+        conditions,
+        progress: true,
+    };
+    let start = std::time::Instant::now();
+    let report = match harness::run(&cfg) {
+        Ok(r) => r,
+        Err(e) => return fail(&e.to_string()),
+    };
+    println!(
+        "{}: {} episodes per condition, policies {}, noise sigma {}, J = {}, alpha {}, beta {}, estimate {:?}, seed {}",
+        report.env,
+        report.episodes,
+        report.policies.join(","),
+        report.noise_sigma,
+        report.particles,
+        report.alpha,
+        report.beta,
+        report.estimate,
+        report.seed
+    );
+    println!();
+    print!("{}", harness::markdown_table(&report));
+    println!();
+    println!(
+        "({:.1} s; return = team sum of normalised rewards, 1.0 = all food collected)",
+        start.elapsed().as_secs_f64()
+    );
+    if let Some(out) = &args.out {
+        let path = out.join("results.json");
+        let text = serde_json::to_string_pretty(&report).unwrap_or_default();
+        if let Err(e) = std::fs::write(&path, text) {
+            return fail(&format!("cannot write {}: {e}", path.display()));
+        }
+        println!("wrote {}", path.display());
+    }
+    ExitCode::SUCCESS
+}
+
+fn heuristics_table(id: &str, episodes: u64, seed: u64) -> ExitCode {
     let spec: LbfSpec = match parse_lbf_id(id).map(|c| c.validate()) {
         Ok(Ok(spec)) => spec,
         Ok(Err(e)) => return fail(&e.to_string()),

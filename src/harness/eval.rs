@@ -1,0 +1,485 @@
+//! Episodes under the observation conditions, on the same env seeds, and the metrics.
+
+use super::stats::MeanCi;
+use crate::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
+use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout, parse_lbf_id};
+use crate::filter::{FilterBank, FilterConfig, NoiseModel};
+use crate::rng::stream;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::fmt;
+use std::str::FromStr;
+use thiserror::Error;
+
+/// What the agents act on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Condition {
+    /// The clean observation.
+    Oracle,
+    /// The noisy observation of the noise model.
+    Noisy,
+    /// `h_j(estimate)`: the exact observation of the filter's estimate.
+    Filtered,
+    /// The noisy observation rounded and clipped to the valid range.
+    Rounded,
+}
+
+impl Condition {
+    /// The three conditions of the paper, then the rounding baseline.
+    pub const ALL: [Condition; 4] = [
+        Condition::Oracle,
+        Condition::Noisy,
+        Condition::Filtered,
+        Condition::Rounded,
+    ];
+
+    /// Its name in tables and `results.json`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Condition::Oracle => "oracle",
+            Condition::Noisy => "noisy",
+            Condition::Filtered => "filtered",
+            Condition::Rounded => "rounded",
+        }
+    }
+}
+
+impl fmt::Display for Condition {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Which estimate the filtered condition hands to the policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EstimateKind {
+    /// The highest-weight particle (the paper's).
+    Map,
+    /// The weighted mode (identical particles pooled).
+    Mode,
+}
+
+impl FromStr for EstimateKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "map" => Ok(EstimateKind::Map),
+            "mode" => Ok(EstimateKind::Mode),
+            _ => Err(format!("unknown estimate '{s}': expected map or mode")),
+        }
+    }
+}
+
+/// One evaluation.
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    /// An LBF id.
+    pub env: String,
+    /// Heuristics assigned to agents in turn (agent i plays `policies[i % len]`).
+    pub policies: Vec<HeuristicKind>,
+    /// The observation noise.
+    pub noise: NoiseModel,
+    /// The filter (its `seed` is replaced by the evaluation seed).
+    pub filter: FilterConfig,
+    /// The estimate of the filtered condition.
+    pub estimate: EstimateKind,
+    /// Episodes per condition.
+    pub episodes: usize,
+    /// Seed: episode e resets with `seed + e`; noise, policies and filters derive from it.
+    pub seed: u64,
+    /// Threads of the filter bank.
+    pub threads: usize,
+    /// The conditions to run.
+    pub conditions: Vec<Condition>,
+    /// Show a progress bar on stderr (hidden anyway when stderr is not a terminal).
+    pub progress: bool,
+}
+
+/// An evaluation that cannot run, and what to change.
+#[derive(Debug, Error)]
+pub enum EvalError {
+    /// A bad argument.
+    #[error("{0}")]
+    Input(String),
+}
+
+/// How well an estimate (or a rounded observation) matched the truth, per step.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct EstimationStats {
+    /// Fraction of steps whose estimated state equals the true one (positions, levels, food).
+    pub state_exact_rate: Option<f64>,
+    /// Fraction of steps with every agent position right.
+    pub agent_position_exact_rate: Option<f64>,
+    /// Fraction of steps with the food (positions and levels) right.
+    pub food_exact_rate: Option<f64>,
+    /// Mean Euclidean error of the agent positions, in cells.
+    pub mean_position_error: Option<f64>,
+    /// Fraction of agent observations handed to the policy that equal the clean observation.
+    pub observation_exact_rate: f64,
+    /// `state_exact_rate` by step index (step 0 = the estimate at reset).
+    pub state_exact_by_step: Vec<f64>,
+}
+
+/// The figures of one condition.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ConditionResult {
+    /// Mean team return (sum over agents).
+    pub mean_return: f64,
+    /// Its 95% interval.
+    pub ci95: [f64; 2],
+    /// Mean episode length.
+    pub mean_length: f64,
+    /// Mean foods collected per episode.
+    pub mean_foods: f64,
+    /// Estimation quality (filtered and rounded only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub estimation: Option<EstimationStats>,
+}
+
+/// The result of [`run`], as `results.json` holds it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EvalReport {
+    /// The env id.
+    pub env: String,
+    /// Episodes per condition.
+    pub episodes: usize,
+    /// The seed.
+    pub seed: u64,
+    /// The policies, agent by agent in turn.
+    pub policies: Vec<String>,
+    /// Noise sigma.
+    pub noise_sigma: f32,
+    /// Particles per filter.
+    pub particles: usize,
+    /// Filter alpha.
+    pub alpha: f32,
+    /// Filter beta.
+    pub beta: f32,
+    /// The filtered condition's estimate.
+    pub estimate: EstimateKind,
+    /// One entry per condition name.
+    pub conditions: BTreeMap<String, ConditionResult>,
+}
+
+/// Per-episode lock-step state of one condition.
+struct Episode {
+    env: LbfEnv,
+    agents: Vec<HeuristicAgent>,
+    noise_rng: Xoshiro256PlusPlus,
+    clean: Vec<f32>,
+    noisy: Vec<f32>,
+    done: bool,
+    team_return: f64,
+    steps: u64,
+    foods_at_reset: usize,
+}
+
+/// Runs every condition of `cfg` and summarises it.
+pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
+    let input = |e: String| EvalError::Input(e);
+    let spec = parse_lbf_id(&cfg.env)
+        .map_err(|e| input(e.to_string()))?
+        .validate()
+        .map_err(|e| input(e.to_string()))?;
+    cfg.noise.validate().map_err(|e| input(e.to_string()))?;
+    let filter = FilterConfig {
+        seed: cfg.seed,
+        ..cfg.filter
+    };
+    filter.validate().map_err(|e| input(e.to_string()))?;
+    if cfg.episodes == 0 {
+        return Err(input("--episodes must be at least 1".into()));
+    }
+    if cfg.policies.is_empty() {
+        return Err(input("give at least one policy (H1, H2, H3 or H4)".into()));
+    }
+    if cfg.threads == 0 {
+        return Err(input("--threads must be at least 1".into()));
+    }
+    let mut conditions = BTreeMap::new();
+    for &condition in &cfg.conditions {
+        let result = run_condition(cfg, &spec, filter, condition)?;
+        conditions.insert(condition.name().to_string(), result);
+    }
+    Ok(EvalReport {
+        env: cfg.env.clone(),
+        episodes: cfg.episodes,
+        seed: cfg.seed,
+        policies: cfg.policies.iter().map(|k| k.to_string()).collect(),
+        noise_sigma: cfg.noise.sigma,
+        particles: filter.particles,
+        alpha: filter.alpha,
+        beta: filter.beta,
+        estimate: cfg.estimate,
+        conditions,
+    })
+}
+
+/// Stream salts: the noise and the policies' fallback are the same in every condition.
+const NOISE_SALT: u64 = 0x4E01_5E00;
+const POLICY_SALT: u64 = 0x9011_C700;
+
+fn run_condition(
+    cfg: &EvalConfig,
+    spec: &LbfSpec,
+    filter: FilterConfig,
+    condition: Condition,
+) -> Result<ConditionResult, EvalError> {
+    let n = spec.players();
+    let len = spec.vector_obs_len();
+    let layout = lbf_obs_layout(spec);
+    let step_cap = spec.config().max_episode_steps.min(10_000);
+    let mut episodes: Vec<Episode> = (0..cfg.episodes)
+        .map(|e| {
+            let env = LbfEnv::new(spec.clone(), cfg.seed + e as u64);
+            let foods_at_reset = env.food().count();
+            let agents = (0..n)
+                .map(|i| {
+                    HeuristicAgent::new(
+                        cfg.policies[i % cfg.policies.len()],
+                        cfg.seed ^ POLICY_SALT,
+                        (e * n + i) as u64,
+                    )
+                })
+                .collect();
+            Episode {
+                env,
+                agents,
+                noise_rng: stream(cfg.seed ^ NOISE_SALT, e as u64),
+                clean: vec![0.0; n * len],
+                noisy: vec![0.0; n * len],
+                done: false,
+                team_return: 0.0,
+                steps: 0,
+                foods_at_reset,
+            }
+        })
+        .collect();
+    for ep in &mut episodes {
+        observe(ep, &cfg.noise, &layout, len);
+    }
+    let mut bank = if condition == Condition::Filtered {
+        let model = LbfModel::new(spec.clone()).map_err(|e| EvalError::Input(e.to_string()))?;
+        let first: Vec<f32> = episodes
+            .iter()
+            .flat_map(|ep| ep.noisy.iter().copied())
+            .collect();
+        Some(
+            FilterBank::new(model, filter, cfg.episodes, cfg.threads, &first)
+                .map_err(|e| EvalError::Input(e.to_string()))?,
+        )
+    } else {
+        None
+    };
+    let bar = if cfg.progress {
+        ProgressBar::new(step_cap)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>8} {bar:30} step {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(condition.name());
+    let mut quality = Quality::default();
+    let mut scratch = LbfEnv::new(spec.clone(), 0);
+    let mut policy_obs = vec![0.0f32; len];
+    let mut view = LbfView::default();
+    let mut joint_actions = vec![Action::None; cfg.episodes * n];
+    let mut joint_obs = vec![0.0f32; cfg.episodes * n * len];
+    let mut step = 0usize;
+    while episodes.iter().any(|ep| !ep.done) {
+        // The estimate each active episode acts on (filtered), and its quality.
+        let estimates: Vec<Option<LbfState>> = match &bank {
+            Some(bank) => episodes
+                .iter()
+                .zip(bank.filters())
+                .map(|(ep, f)| {
+                    (!ep.done).then(|| match cfg.estimate {
+                        EstimateKind::Map => f.map_estimate(),
+                        EstimateKind::Mode => f.mode_estimate().0,
+                    })
+                })
+                .collect(),
+            None => vec![None; episodes.len()],
+        };
+        for (e, ep) in episodes.iter_mut().enumerate() {
+            if ep.done {
+                continue;
+            }
+            let truth = ep.env.state();
+            if let Some(est) = &estimates[e] {
+                quality.state(step, est, &truth);
+                // An estimate is a particle, so it is a valid state.
+                let _ = scratch.set_state(est);
+            }
+            for i in 0..n {
+                let clean = &ep.clean[i * len..(i + 1) * len];
+                match condition {
+                    Condition::Oracle => policy_obs.copy_from_slice(clean),
+                    Condition::Noisy => {
+                        policy_obs.copy_from_slice(&ep.noisy[i * len..(i + 1) * len])
+                    }
+                    Condition::Rounded => {
+                        round_and_clip(spec, &ep.noisy[i * len..(i + 1) * len], &mut policy_obs)
+                    }
+                    Condition::Filtered => scratch.vector_observation_into(i, &mut policy_obs),
+                }
+                if matches!(condition, Condition::Filtered | Condition::Rounded) {
+                    quality.observation(policy_obs == clean);
+                }
+                view.fill_from_vector_obs(&policy_obs, spec);
+                joint_actions[e * n + i] = ep.agents[i].act(&view, ep.env.valid_actions(i));
+            }
+        }
+        for (e, ep) in episodes.iter_mut().enumerate() {
+            if ep.done {
+                continue;
+            }
+            let outcome = ep
+                .env
+                .step(&joint_actions[e * n..(e + 1) * n])
+                .map_err(|err| EvalError::Input(err.to_string()))?;
+            ep.team_return += ep.env.rewards().iter().sum::<f64>();
+            ep.steps += 1;
+            ep.done = outcome.terminated || ep.steps >= step_cap;
+            observe(ep, &cfg.noise, &layout, len);
+        }
+        if let Some(bank) = &mut bank {
+            for (e, ep) in episodes.iter().enumerate() {
+                // Finished episodes get a NONE step on their last observation (their filters are no longer read).
+                if ep.done {
+                    joint_actions[e * n..(e + 1) * n].fill(Action::None);
+                }
+                joint_obs[e * n * len..(e + 1) * n * len].copy_from_slice(&ep.noisy);
+            }
+            bank.update(&joint_actions, &joint_obs)
+                .map_err(|err| EvalError::Input(err.to_string()))?;
+        }
+        step += 1;
+        bar.set_position(step as u64);
+        bar.set_message(format!(
+            "{} running",
+            episodes.iter().filter(|ep| !ep.done).count()
+        ));
+    }
+    bar.finish_and_clear();
+    let returns: Vec<f64> = episodes.iter().map(|ep| ep.team_return).collect();
+    let summary = MeanCi::of(&returns);
+    let mean =
+        |f: &dyn Fn(&Episode) -> f64| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64;
+    let estimation = match condition {
+        Condition::Filtered => Some(quality.finish(true)),
+        Condition::Rounded => Some(quality.finish(false)),
+        _ => None,
+    };
+    Ok(ConditionResult {
+        mean_return: summary.mean,
+        ci95: summary.ci95,
+        mean_length: mean(&|ep| ep.steps as f64),
+        mean_foods: mean(&|ep| (ep.foods_at_reset - ep.env.food().count()) as f64),
+        estimation,
+    })
+}
+
+/// Clean and noisy joint observations of the episode's current state.
+fn observe(ep: &mut Episode, noise: &NoiseModel, layout: &crate::filter::ObsLayout, len: usize) {
+    for i in 0..ep.env.n_agents() {
+        ep.env
+            .vector_observation_into(i, &mut ep.clean[i * len..(i + 1) * len]);
+        let (clean, noisy) = (
+            &ep.clean[i * len..(i + 1) * len],
+            &mut ep.noisy[i * len..(i + 1) * len],
+        );
+        noise.apply(layout, clean, noisy, &mut ep.noise_rng);
+    }
+}
+
+/// The rounding baseline: nearest integer, clipped to each entry's range
+/// (coordinates -1..=view extent, levels 0..=the largest possible level).
+pub fn round_and_clip(spec: &LbfSpec, noisy: &[f32], out: &mut [f32]) {
+    let extent = (2 * spec.sight()).min(spec.rows().max(spec.cols()) - 1) as f32;
+    let max_pl = spec.max_player_level().iter().copied().max().unwrap_or(1);
+    let mut sorted = spec.max_player_level().to_vec();
+    sorted.sort_unstable();
+    let max_food = spec
+        .max_food_level()
+        .map_or(sorted.iter().take(3).sum(), |m| {
+            m.iter().copied().max().unwrap_or(1)
+        });
+    let nf = spec.max_num_food();
+    let width = spec.agent_entry_len();
+    for (k, (o, &v)) in out.iter_mut().zip(noisy).enumerate() {
+        let (is_level, level_max) = if k < 3 * nf {
+            (k % 3 == 2, max_food as f32)
+        } else {
+            (width == 3 && (k - 3 * nf) % 3 == 2, max_pl as f32)
+        };
+        *o = if is_level {
+            v.round().clamp(0.0, level_max)
+        } else {
+            v.round().clamp(-1.0, extent)
+        };
+    }
+}
+
+/// Accumulates estimation quality.
+#[derive(Default)]
+struct Quality {
+    steps: usize,
+    state_exact: usize,
+    agents_exact: usize,
+    food_exact: usize,
+    position_error: f64,
+    position_count: usize,
+    obs_total: usize,
+    obs_exact: usize,
+    by_step: Vec<(usize, usize)>,
+}
+
+impl Quality {
+    fn state(&mut self, step: usize, est: &LbfState, truth: &LbfState) {
+        let agents = est.positions == truth.positions;
+        let food = est.food == truth.food;
+        let exact = agents && food && est.levels == truth.levels;
+        self.steps += 1;
+        self.state_exact += usize::from(exact);
+        self.agents_exact += usize::from(agents);
+        self.food_exact += usize::from(food);
+        for (a, b) in est.positions.iter().zip(&truth.positions) {
+            let (dr, dc) = (a.row as f64 - b.row as f64, a.col as f64 - b.col as f64);
+            self.position_error += (dr * dr + dc * dc).sqrt();
+            self.position_count += 1;
+        }
+        if self.by_step.len() <= step {
+            self.by_step.resize(step + 1, (0, 0));
+        }
+        self.by_step[step].0 += usize::from(exact);
+        self.by_step[step].1 += 1;
+    }
+
+    fn observation(&mut self, exact: bool) {
+        self.obs_total += 1;
+        self.obs_exact += usize::from(exact);
+    }
+
+    fn finish(&self, has_state: bool) -> EstimationStats {
+        let rate = |k: usize| (has_state && self.steps > 0).then(|| k as f64 / self.steps as f64);
+        EstimationStats {
+            state_exact_rate: rate(self.state_exact),
+            agent_position_exact_rate: rate(self.agents_exact),
+            food_exact_rate: rate(self.food_exact),
+            mean_position_error: (has_state && self.position_count > 0)
+                .then(|| self.position_error / self.position_count as f64),
+            observation_exact_rate: self.obs_exact as f64 / self.obs_total.max(1) as f64,
+            state_exact_by_step: self
+                .by_step
+                .iter()
+                .map(|&(x, t)| x as f64 / t.max(1) as f64)
+                .collect(),
+        }
+    }
+}
