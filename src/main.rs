@@ -57,22 +57,22 @@ struct EvalArgs {
     #[arg(long, default_value = "H1", value_delimiter = ',')]
     policy: Vec<String>,
     /// Gaussian noise sigma on every observation entry.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     noise_sigma: f32,
     /// Probability that a visible entity is reported as unseen.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     miss_prob: f32,
     /// Particles per filter (J).
     #[arg(long, default_value_t = 1024)]
     particles: usize,
     /// Weight memory alpha of Eq. 3, in [0, 1).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     alpha: f32,
     /// Fraction kept per update beta, in (0, 1].
-    #[arg(long, default_value_t = 0.75)]
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     beta: f32,
     /// The estimate the filtered agents act on: map or mode.
-    #[arg(long, default_value = "mode")]
+    #[arg(long, default_value = "map")]
     estimate: String,
     /// Episodes per condition.
     #[arg(long, default_value_t = 200)]
@@ -118,6 +118,21 @@ enum Command {
     /// rounded and clipped to the valid range. Estimation quality is measured
     /// against the true state every step.
     Eval(EvalArgs),
+    /// Runs `eval` for each value of one parameter and prints one table.
+    ///
+    /// --param sigma|particles|alpha|beta with --values (comma list); every other
+    /// option is an `eval` option and stays fixed. Writes sweep.json with --out.
+    Sweep {
+        /// The parameter to sweep: sigma, particles, alpha or beta.
+        #[arg(long)]
+        param: String,
+        /// Its values, comma separated.
+        #[arg(long, value_delimiter = ',', required = true)]
+        values: Vec<f64>,
+        /// The fixed evaluation options.
+        #[command(flatten)]
+        eval: EvalArgs,
+    },
     /// Measure particle-updates per second of a filter bank (DESIGN.md §5).
     ///
     /// The reference workload: 64 filters x 4096 particles on
@@ -188,6 +203,11 @@ fn main() -> ExitCode {
             }
         }
         Command::Eval(args) => eval(&args),
+        Command::Sweep {
+            param,
+            values,
+            eval,
+        } => sweep(&param, &values, &eval),
         Command::Replay { paths, quiet } => replay(&paths, quiet),
         Command::Bench {
             env,
@@ -215,58 +235,13 @@ fn main() -> ExitCode {
 }
 
 fn eval(args: &EvalArgs) -> ExitCode {
-    let policies: Result<Vec<HeuristicKind>, String> =
-        args.policy.iter().map(|p| p.parse()).collect();
-    let policies = match policies {
-        Ok(p) => p,
+    let cfg = match eval_config(args) {
+        Ok(cfg) => cfg,
         Err(e) => return fail(&e),
     };
-    let estimate: EstimateKind = match args.estimate.parse() {
-        Ok(e) => e,
-        Err(e) => return fail(&e),
-    };
-    let mut conditions = Vec::new();
-    for name in &args.conditions {
-        match Condition::ALL
-            .iter()
-            .find(|c| c.name() == name.to_ascii_lowercase())
-        {
-            Some(&c) => conditions.push(c),
-            None => {
-                return fail(&format!(
-                    "unknown condition '{name}': expected oracle, noisy, filtered or rounded"
-                ));
-            }
-        }
+    if let Err(e) = check_out_dir(args.out.as_deref()) {
+        return fail(&e);
     }
-    if let Some(out) = &args.out {
-        let probe = out.join(".pfmarl-write-test");
-        if let Err(e) = std::fs::create_dir_all(out).and_then(|_| std::fs::write(&probe, b"")) {
-            return fail(&format!("cannot write to --out {}: {e}", out.display()));
-        }
-        let _ = std::fs::remove_file(probe);
-    }
-    let cfg = EvalConfig {
-        env: args.env.clone(),
-        policies,
-        noise: NoiseModel {
-            sigma: args.noise_sigma,
-            miss_prob: args.miss_prob,
-            round: false,
-        },
-        filter: FilterConfig {
-            particles: args.particles,
-            alpha: args.alpha,
-            beta: args.beta,
-            ..FilterConfig::default()
-        },
-        estimate,
-        episodes: args.episodes,
-        seed: args.seed,
-        threads: args.threads,
-        conditions,
-        progress: true,
-    };
     let start = std::time::Instant::now();
     let report = match harness::run(&cfg) {
         Ok(r) => r,
@@ -293,13 +268,147 @@ fn eval(args: &EvalArgs) -> ExitCode {
     );
     if let Some(out) = &args.out {
         let path = out.join("results.json");
-        let text = serde_json::to_string_pretty(&report).unwrap_or_default();
-        if let Err(e) = std::fs::write(&path, text) {
+        if let Err(e) = std::fs::write(
+            &path,
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        ) {
             return fail(&format!("cannot write {}: {e}", path.display()));
         }
         println!("wrote {}", path.display());
     }
     ExitCode::SUCCESS
+}
+
+/// Creates `out` and checks it can be written, before any long run.
+fn check_out_dir(out: Option<&std::path::Path>) -> Result<(), String> {
+    let Some(out) = out else { return Ok(()) };
+    let probe = out.join(".pfmarl-write-test");
+    std::fs::create_dir_all(out)
+        .and_then(|_| std::fs::write(&probe, b""))
+        .map_err(|e| format!("cannot write to --out {}: {e}", out.display()))?;
+    let _ = std::fs::remove_file(probe);
+    Ok(())
+}
+
+fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
+    if let Err(e) = check_out_dir(args.out.as_deref()) {
+        return fail(&e);
+    }
+    let base = match eval_config(args) {
+        Ok(cfg) => cfg,
+        Err(e) => return fail(&e),
+    };
+    let mut reports = Vec::new();
+    println!(
+        "{}: sweep of {param}, {} episodes per condition and value",
+        base.env, base.episodes
+    );
+    println!();
+    println!(
+        "| {param} | oracle | noisy | filtered | rounded | filtered state exact | filtered obs exact | rounded obs exact |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    for &v in values {
+        let mut cfg = base.clone();
+        match param {
+            "sigma" => cfg.noise.sigma = v as f32,
+            "particles" => cfg.filter.particles = v as usize,
+            "alpha" => cfg.filter.alpha = v as f32,
+            "beta" => cfg.filter.beta = v as f32,
+            other => {
+                return fail(&format!(
+                    "unknown --param '{other}': expected sigma, particles, alpha or beta"
+                ));
+            }
+        }
+        cfg.progress = false;
+        let report = match harness::run(&cfg) {
+            Ok(r) => r,
+            Err(e) => return fail(&format!("{param} = {v}: {e}")),
+        };
+        let cell = |name: &str| {
+            report.conditions.get(name).map_or("-".to_string(), |r| {
+                format!("{:.3} [{:.3}, {:.3}]", r.mean_return, r.ci95[0], r.ci95[1])
+            })
+        };
+        let est = |name: &str, f: &dyn Fn(&harness::EstimationStats) -> Option<f64>| {
+            report
+                .conditions
+                .get(name)
+                .and_then(|r| r.estimation.as_ref())
+                .and_then(f)
+                .map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x))
+        };
+        println!(
+            "| {v} | {} | {} | {} | {} | {} | {} | {} |",
+            cell("oracle"),
+            cell("noisy"),
+            cell("filtered"),
+            cell("rounded"),
+            est("filtered", &|e| e.state_exact_rate),
+            est("filtered", &|e| Some(e.observation_exact_rate)),
+            est("rounded", &|e| Some(e.observation_exact_rate)),
+        );
+        reports.push(serde_json::json!({ "value": v, "report": report }));
+    }
+    if let Some(out) = &args.out {
+        let path = out.join("sweep.json");
+        let doc = serde_json::json!({ "param": param, "values": values, "runs": reports });
+        if let Err(e) = std::fs::write(
+            &path,
+            serde_json::to_string_pretty(&doc).unwrap_or_default(),
+        ) {
+            return fail(&format!("cannot write {}: {e}", path.display()));
+        }
+        println!();
+        println!("wrote {}", path.display());
+    }
+    ExitCode::SUCCESS
+}
+
+/// The evaluation config an `eval`/`sweep` command line asks for.
+fn eval_config(args: &EvalArgs) -> Result<EvalConfig, String> {
+    let policies = args
+        .policy
+        .iter()
+        .map(|p| p.parse())
+        .collect::<Result<Vec<HeuristicKind>, String>>()?;
+    let estimate: EstimateKind = args.estimate.parse()?;
+    let mut conditions = Vec::new();
+    for name in &args.conditions {
+        match Condition::ALL
+            .iter()
+            .find(|c| c.name() == name.to_ascii_lowercase())
+        {
+            Some(&c) => conditions.push(c),
+            None => {
+                return Err(format!(
+                    "unknown condition '{name}': expected oracle, noisy, filtered or rounded"
+                ));
+            }
+        }
+    }
+    Ok(EvalConfig {
+        env: args.env.clone(),
+        policies,
+        noise: NoiseModel {
+            sigma: args.noise_sigma,
+            miss_prob: args.miss_prob,
+            round: false,
+        },
+        filter: FilterConfig {
+            particles: args.particles,
+            alpha: args.alpha,
+            beta: args.beta,
+            ..FilterConfig::default()
+        },
+        estimate,
+        episodes: args.episodes,
+        seed: args.seed,
+        threads: args.threads,
+        conditions,
+        progress: true,
+    })
 }
 
 fn heuristics_table(id: &str, episodes: u64, seed: u64) -> ExitCode {

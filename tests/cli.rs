@@ -42,19 +42,71 @@ fn replay_of_a_missing_or_foreign_file_fails_clearly() {
 }
 
 #[test]
-fn demo_prints_a_table_and_refuses_unknown_ids() {
-    let (code, stdout, _) = pfmarl(&["demo", "--episodes", "3"]);
-    assert_eq!(code, 0);
-    for kind in ["| H1 |", "| H2 |", "| H3 |", "| H4 |"] {
-        assert!(stdout.contains(kind), "{stdout}");
+fn demo_prints_the_condition_table() {
+    let (code, stdout, _) = pfmarl(&["demo", "--episodes", "4"]);
+    assert_eq!(code, 0, "{stdout}");
+    for row in [
+        "| oracle |",
+        "| noisy |",
+        "| filtered |",
+        "| rounded |",
+        "| H1 |",
+        "| H4 |",
+    ] {
+        assert!(stdout.contains(row), "{row} missing in {stdout}");
     }
-    let (code, _, stderr) = pfmarl(&["demo", "--env", "Foraging-20x20-2p-2f-v3"]);
-    assert_eq!(code, 2);
-    assert!(
-        stderr.contains("Foraging[-2s]-{s}x{s}-{p}p-{f}f[-coop]-v3"),
-        "{stderr}"
-    );
-    let (code, _, stderr) = pfmarl(&["demo", "--episodes", "0"]);
-    assert_eq!(code, 2);
-    assert!(stderr.contains("--episodes"), "{stderr}");
+}
+
+#[test]
+fn eval_refuses_bad_input_with_a_clear_message() {
+    let cases: [(&[&str], &str); 6] = [
+        (
+            &["--env", "Foraging-20x20-2p-2f-v3"],
+            "Foraging[-2s]-{s}x{s}-{p}p-{f}f[-coop]-v3",
+        ),
+        (&["--noise-sigma", "-1"], "sigma"),
+        (&["--particles", "0"], "particles (J) must be at least 1"),
+        (&["--policy", "H9"], "unknown heuristic 'H9'"),
+        (&["--out", "Cargo.toml/x"], "cannot write to --out"),
+        (&["--alpha", "1"], "alpha"),
+    ];
+    for (args, message) in cases {
+        let mut all = vec!["eval", "--episodes", "2"];
+        all.extend_from_slice(args);
+        let (code, _, stderr) = pfmarl(&all);
+        assert_eq!(code, 2, "{args:?}: {stderr}");
+        assert!(stderr.contains(message), "{args:?}: {stderr}");
+    }
+}
+
+#[test]
+fn eval_writes_results_json() {
+    let dir = std::env::temp_dir().join(format!("pfmarl-eval-{}", std::process::id()));
+    let (code, stdout, stderr) = pfmarl(&[
+        "eval",
+        "--episodes",
+        "3",
+        "--particles",
+        "64",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{stdout}{stderr}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    assert_eq!(json["env"], "Foraging-2s-8x8-2p-2f-v3");
+    assert_eq!(json["episodes"], 3);
+    assert_eq!(json["seed"], 0);
+    for c in ["oracle", "noisy", "filtered", "rounded"] {
+        let r = &json["conditions"][c];
+        assert!(
+            r["mean_return"].is_number() && r["mean_length"].is_number(),
+            "{c}: {r}"
+        );
+        let ci = r["ci95"].as_array().unwrap();
+        assert!(ci[0].as_f64().unwrap() <= ci[1].as_f64().unwrap());
+    }
+    assert!(json["conditions"]["filtered"]["estimation"]["state_exact_rate"].is_number());
+    assert!(json["conditions"]["oracle"].get("estimation").is_none());
+    let _ = std::fs::remove_dir_all(dir);
 }

@@ -41,7 +41,7 @@ impl Default for FilterConfig {
         Self {
             particles: 1024,
             alpha: 0.5,
-            beta: 0.75,
+            beta: 0.5,
             mutation: MutationRates::default(),
             init: InitMode::Observation,
             seed: 0,

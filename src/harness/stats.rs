@@ -42,14 +42,16 @@ impl MeanCi {
     }
 }
 
-/// The 97.5% quantile of Student's t with `df` degrees of freedom (Cornish-Fisher
-/// expansion around the normal quantile; within 0.3% of the exact value for df >= 3).
+/// The 97.5% quantile of Student's t with `df` degrees of freedom: a table up to
+/// df 10, then the Cornish-Fisher expansion around the normal quantile (within 0.01%).
 pub fn t_975(df: usize) -> f64 {
     let z = 1.959_963_984_540_054_f64;
     match df {
         0 => f64::INFINITY,
-        1 => 12.706_204_736,
-        2 => 4.302_652_730,
+        1..=10 => [
+            12.706_205, 4.302_653, 3.182_446, 2.776_445, 2.570_582, 2.446_912, 2.364_624,
+            2.306_004, 2.262_157, 2.228_139,
+        ][df - 1],
         _ => {
             let d = df as f64;
             z + (z.powi(3) + z) / (4.0 * d)
@@ -87,7 +89,7 @@ mod tests {
         // mean 2, sample sd 1 (values 1, 2, 3), n 3: half width t(2) * 1/sqrt(3).
         let m = MeanCi::of(&[1.0, 2.0, 3.0]);
         assert_eq!(m.mean, 2.0);
-        let half = 4.302652730 / 3f64.sqrt();
+        let half = 4.302653 / 3f64.sqrt();
         assert!((m.ci95[1] - 2.0 - half).abs() < 1e-9);
         assert_eq!(MeanCi::of(&[5.0]).ci95, [5.0, 5.0]);
     }

@@ -1,0 +1,89 @@
+//! The experiment harness: determinism, and what the conditions must show.
+
+use pfmarl::envs::lbf::heuristics::HeuristicKind;
+use pfmarl::envs::lbf::parse_lbf_id;
+use pfmarl::filter::{FilterConfig, NoiseModel};
+use pfmarl::harness::{Condition, EstimateKind, EvalConfig, round_and_clip, run};
+
+fn config(sigma: f32, threads: usize) -> EvalConfig {
+    EvalConfig {
+        env: "Foraging-2s-8x8-2p-2f-v3".into(),
+        policies: vec![HeuristicKind::H1],
+        noise: NoiseModel::gaussian(sigma),
+        filter: FilterConfig {
+            particles: 256,
+            ..FilterConfig::default()
+        },
+        estimate: EstimateKind::Map,
+        episodes: 24,
+        seed: 5,
+        threads,
+        conditions: Condition::ALL.to_vec(),
+        progress: false,
+    }
+}
+
+#[test]
+fn a_seed_gives_the_same_report_on_one_or_two_threads() {
+    let a = run(&config(0.5, 1)).unwrap();
+    let b = run(&config(0.5, 2)).unwrap();
+    let c = run(&config(0.5, 2)).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(b, c);
+}
+
+#[test]
+fn without_noise_noisy_and_rounded_equal_oracle() {
+    let r = run(&config(0.0, 2)).unwrap();
+    let oracle = &r.conditions["oracle"];
+    assert_eq!(r.conditions["noisy"].mean_return, oracle.mean_return);
+    assert_eq!(r.conditions["rounded"].mean_return, oracle.mean_return);
+    assert_eq!(
+        r.conditions["rounded"]
+            .estimation
+            .as_ref()
+            .unwrap()
+            .observation_exact_rate,
+        1.0
+    );
+}
+
+#[test]
+fn strong_noise_hurts_and_the_filter_recovers() {
+    // sigma 1.0: the noisy agents lose reward; acting on the filter's estimate wins
+    // most of it back (docs/results.md has the 200-episode figures).
+    let mut cfg = config(1.0, 2);
+    cfg.episodes = 60;
+    cfg.filter.particles = 512;
+    let r = run(&cfg).unwrap();
+    let (oracle, noisy, filtered) = (
+        r.conditions["oracle"].mean_return,
+        r.conditions["noisy"].mean_return,
+        r.conditions["filtered"].mean_return,
+    );
+    assert!(noisy < 0.85 * oracle, "noisy {noisy} vs oracle {oracle}");
+    assert!(
+        filtered > noisy + 0.05,
+        "filtered {filtered} vs noisy {noisy}"
+    );
+}
+
+#[test]
+fn rounding_clips_to_the_valid_ranges() {
+    let spec = parse_lbf_id("Foraging-2s-8x8-2p-2f-v3")
+        .unwrap()
+        .validate()
+        .unwrap();
+    // Food triples (row, col, level) x 2, then agents (row, col, level) x 2.
+    let noisy = [
+        -3.2, 9.7, 7.4, 1.4, 2.6, -0.6, 2.2, 1.5, 3.9, 4.49, 4.51, 0.2,
+    ];
+    let mut out = [0.0f32; 12];
+    round_and_clip(&spec, &noisy, &mut out);
+    // Coordinates within -1..=4 (2*sight), food levels 0..=4 (sum of the 3 lowest max
+    // player levels), agent levels 0..=2.
+    assert_eq!(
+        out,
+        [-1.0, 4.0, 4.0, 1.0, 3.0, 0.0, 2.0, 2.0, 2.0, 4.0, 4.0, 0.0]
+    );
+}
