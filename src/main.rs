@@ -275,6 +275,13 @@ fn eval(args: &EvalArgs) -> ExitCode {
             return fail(&format!("cannot write {}: {e}", path.display()));
         }
         println!("wrote {}", path.display());
+        match harness::plots::plot_eval(&report, out) {
+            Ok(()) => println!(
+                "wrote {}/returns.{{png,svg}} and estimation.{{png,svg}}",
+                out.display()
+            ),
+            Err(e) => eprintln!("warning: plots not written: {e}"),
+        }
     }
     ExitCode::SUCCESS
 }
@@ -299,6 +306,7 @@ fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
         Err(e) => return fail(&e),
     };
     let mut reports = Vec::new();
+    let mut runs = Vec::new();
     println!(
         "{}: sweep of {param}, {} episodes per condition and value",
         base.env, base.episodes
@@ -349,7 +357,8 @@ fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
             est("filtered", &|e| Some(e.observation_exact_rate)),
             est("rounded", &|e| Some(e.observation_exact_rate)),
         );
-        reports.push(serde_json::json!({ "value": v, "report": report }));
+        reports.push(serde_json::json!({ "value": v, "report": &report }));
+        runs.push((v, report));
     }
     if let Some(out) = &args.out {
         let path = out.join("sweep.json");
@@ -362,6 +371,13 @@ fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
         }
         println!();
         println!("wrote {}", path.display());
+        match harness::plots::plot_sweep(param, &runs, out) {
+            Ok(()) => println!(
+                "wrote {}/sweep_return.{{png,svg}} and sweep_estimation.{{png,svg}}",
+                out.display()
+            ),
+            Err(e) => eprintln!("warning: plots not written: {e}"),
+        }
     }
     ExitCode::SUCCESS
 }

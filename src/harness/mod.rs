@@ -3,6 +3,7 @@
 //! the same env seeds, with returns, confidence intervals and estimation quality.
 
 mod eval;
+pub mod plots;
 pub mod stats;
 
 pub use eval::{

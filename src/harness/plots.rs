@@ -1,0 +1,318 @@
+//! PNG and SVG figures of evaluations and sweeps, with plotters.
+//!
+//! Text needs a font: plotters' `ab_glyph` backend renders from font bytes, so no
+//! system font library is needed, only a TrueType file: `$PFMARL_FONT`, else DejaVu
+//! Sans where Debian puts it (the machine image ships it).
+
+use super::{Condition, EvalReport};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::path::Path;
+use std::sync::OnceLock;
+
+const FONT_PATHS: [&str; 2] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+];
+
+/// Registers the font once; the error says where a font was looked for.
+fn ensure_font() -> Result<(), String> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let candidates: Vec<String> = std::env::var("PFMARL_FONT")
+            .into_iter()
+            .chain(FONT_PATHS.iter().map(|s| s.to_string()))
+            .collect();
+        for path in &candidates {
+            if let Ok(bytes) = std::fs::read(path) {
+                // plotters keeps fonts for the whole process: leaking the bytes once is the intent.
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                return plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+                    .map_err(|_| format!("{path} is not a usable font"));
+            }
+        }
+        Err(format!(
+            "no font for the plot labels: set PFMARL_FONT to a .ttf file (looked in {})",
+            candidates.join(", ")
+        ))
+    })
+    .clone()
+}
+
+fn err(e: impl std::fmt::Display) -> String {
+    e.to_string()
+}
+
+/// One named, coloured line of points.
+type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+
+/// Colours by condition.
+fn colour(c: Condition) -> RGBColor {
+    match c {
+        Condition::Oracle => RGBColor(40, 110, 180),
+        Condition::Noisy => RGBColor(210, 80, 60),
+        Condition::Filtered => RGBColor(40, 150, 80),
+        Condition::Rounded => RGBColor(150, 110, 40),
+    }
+}
+
+/// Mean return per condition with its 95% interval (`<dir>/returns.{png,svg}`), and the
+/// filtered state-exact rate by step (`<dir>/estimation.{png,svg}`).
+pub fn plot_eval(report: &EvalReport, dir: &Path) -> Result<(), String> {
+    let conds: Vec<(Condition, f64, [f64; 2])> = Condition::ALL
+        .iter()
+        .filter_map(|&c| {
+            report
+                .conditions
+                .get(c.name())
+                .map(|r| (c, r.mean_return, r.ci95))
+        })
+        .collect();
+    let top = conds.iter().map(|c| c.2[1]).fold(0.0f64, f64::max).max(0.1) * 1.15;
+    let title = format!(
+        "{}: team return, sigma {}, J = {}",
+        report.env, report.noise_sigma, report.particles
+    );
+    both_returns(&dir.join("returns"), &title, &conds, top)?;
+    if let Some(est) = report
+        .conditions
+        .get("filtered")
+        .and_then(|r| r.estimation.as_ref())
+    {
+        let series: Vec<(f64, f64)> = est
+            .state_exact_by_step
+            .iter()
+            .enumerate()
+            .map(|(k, &v)| (k as f64, v))
+            .collect();
+        let obs = est.observation_exact_rate;
+        let title = format!(
+            "{}: filtered estimate exact, by step (obs exact {:.0}%)",
+            report.env,
+            obs * 100.0
+        );
+        both_lines(
+            &dir.join("estimation"),
+            &title,
+            "step",
+            "state exact rate",
+            &[(
+                "filtered (state exact)",
+                colour(Condition::Filtered),
+                series,
+            )],
+            1.0,
+        )?;
+    }
+    Ok(())
+}
+
+/// The returns chart as `<stem>.png` and `<stem>.svg`.
+fn both_returns(
+    stem: &Path,
+    title: &str,
+    conds: &[(Condition, f64, [f64; 2])],
+    top: f64,
+) -> Result<(), String> {
+    ensure_font()?;
+    {
+        let png = stem.with_extension("png");
+        let root = BitMapBackend::new(&png, (800, 500)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        draw_bars(&root, title, conds, top)?;
+        root.present().map_err(err)?;
+    }
+    let svg = stem.with_extension("svg");
+    let root = SVGBackend::new(&svg, (800, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    draw_bars(&root, title, conds, top)?;
+    root.present().map_err(err)
+}
+
+fn draw_bars<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    conds: &[(Condition, f64, [f64; 2])],
+    top: f64,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    let k = conds.len().max(1) as f64;
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 20))
+        .margin(15)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(-0.5..k - 0.5, 0.0..top)
+        .map_err(err)?;
+    let names: Vec<&str> = conds.iter().map(|c| c.0.name()).collect();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(conds.len())
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                names
+                    .get(i as usize)
+                    .map_or(String::new(), |s| s.to_string())
+            } else {
+                String::new()
+            }
+        })
+        .y_desc("mean team return (95% CI)")
+        .draw()
+        .map_err(err)?;
+    for (i, &(c, mean, ci)) in conds.iter().enumerate() {
+        let x = i as f64;
+        chart
+            .draw_series(std::iter::once(Rectangle::new(
+                [(x - 0.3, 0.0), (x + 0.3, mean)],
+                colour(c).filled(),
+            )))
+            .map_err(err)?;
+        let bar = [(x, ci[0]), (x, ci[1])];
+        let cap =
+            |y: f64| PathElement::new(vec![(x - 0.1, y), (x + 0.1, y)], BLACK.stroke_width(2));
+        chart
+            .draw_series([
+                PathElement::new(bar.to_vec(), BLACK.stroke_width(2)),
+                cap(ci[0]),
+                cap(ci[1]),
+            ])
+            .map_err(err)?;
+    }
+    Ok(())
+}
+
+/// A line chart as `<stem>.png` and `<stem>.svg`.
+fn both_lines(
+    stem: &Path,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[Series],
+    top: f64,
+) -> Result<(), String> {
+    ensure_font()?;
+    {
+        let png = stem.with_extension("png");
+        let root = BitMapBackend::new(&png, (800, 500)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        draw_lines(&root, title, x_desc, y_desc, series, top)?;
+        root.present().map_err(err)?;
+    }
+    let svg = stem.with_extension("svg");
+    let root = SVGBackend::new(&svg, (800, 500)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    draw_lines(&root, title, x_desc, y_desc, series, top)?;
+    root.present().map_err(err)
+}
+
+fn draw_lines<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    x_desc: &str,
+    y_desc: &str,
+    series: &[Series],
+    top: f64,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    let xs = series.iter().flat_map(|s| s.2.iter().map(|p| p.0));
+    let (lo, hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+        (a.min(x), b.max(x))
+    });
+    let (lo, hi) = if lo.is_finite() && hi > lo {
+        (lo, hi)
+    } else {
+        (0.0, 1.0)
+    };
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 20))
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(55)
+        .build_cartesian_2d(lo..hi, 0.0..top)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .draw()
+        .map_err(err)?;
+    for (name, c, points) in series {
+        let c = *c;
+        chart
+            .draw_series(LineSeries::new(points.iter().copied(), c.stroke_width(2)))
+            .map_err(err)?
+            .label(*name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        chart
+            .draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled())))
+            .map_err(err)?;
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    Ok(())
+}
+
+/// Return of every condition against the swept value (`<dir>/sweep_return.{png,svg}`), and
+/// the filtered and rounded observation-exact rates (`<dir>/sweep_estimation.{png,svg}`).
+pub fn plot_sweep(param: &str, runs: &[(f64, EvalReport)], dir: &Path) -> Result<(), String> {
+    let Some((_, first)) = runs.first() else {
+        return Ok(());
+    };
+    let mut returns = Vec::new();
+    let mut top = 0.1f64;
+    for c in Condition::ALL {
+        let pts: Vec<(f64, f64)> = runs
+            .iter()
+            .filter_map(|(v, r)| r.conditions.get(c.name()).map(|x| (*v, x.mean_return)))
+            .collect();
+        top = pts.iter().map(|p| p.1).fold(top, f64::max);
+        if !pts.is_empty() {
+            returns.push((c.name(), colour(c), pts));
+        }
+    }
+    both_lines(
+        &dir.join("sweep_return"),
+        &format!("{}: mean team return against {param}", first.env),
+        param,
+        "mean team return",
+        &returns,
+        top * 1.15,
+    )?;
+    let mut quality = Vec::new();
+    for c in [Condition::Filtered, Condition::Rounded] {
+        let pts: Vec<(f64, f64)> = runs
+            .iter()
+            .filter_map(|(v, r)| {
+                r.conditions
+                    .get(c.name())
+                    .and_then(|x| x.estimation.as_ref())
+                    .map(|e| (*v, e.observation_exact_rate))
+            })
+            .collect();
+        if !pts.is_empty() {
+            quality.push((c.name(), colour(c), pts));
+        }
+    }
+    if !quality.is_empty() {
+        both_lines(
+            &dir.join("sweep_estimation"),
+            &format!("{}: observations exact against {param}", first.env),
+            param,
+            "obs exact rate",
+            &quality,
+            1.0,
+        )?;
+    }
+    Ok(())
+}
