@@ -14,6 +14,7 @@
 //! - [`filter`]: the particle filter (Algorithm 1) over a [`filter::Model`]'s batched
 //!   kernels, a [`filter::FilterBank`] of filters on a rayon pool, the noise model.
 //!   `envs::lbf::LbfModel` is LBF's SoA/SIMD model.
+//! - [`policy`]: the [`policy::Policy`] trait agents act through (heuristics now, learned later).
 //! - [`rollout`]: running episodes with heuristic agents (what `pfmarl demo` prints).
 //! - [`benchmark`]: the `pfmarl bench` report.
 //!
@@ -24,6 +25,7 @@ pub mod benchmark;
 pub mod envs;
 pub mod filter;
 pub mod harness;
+pub mod policy;
 pub mod reference;
 pub mod rng;
 pub mod rollout;

@@ -120,10 +120,11 @@ enum Command {
     Eval(EvalArgs),
     /// Runs `eval` for each value of one parameter and prints one table.
     ///
-    /// --param sigma|particles|alpha|beta with --values (comma list); every other
+    /// --param sigma|particles|alpha|beta|step|attribute|redraw (the last three are the
+    /// mutation rates) with --values (comma list); every other
     /// option is an `eval` option and stays fixed. Writes sweep.json with --out.
     Sweep {
-        /// The parameter to sweep: sigma, particles, alpha or beta.
+        /// The parameter to sweep: sigma, particles, alpha, beta, or a mutation rate (step, attribute, redraw).
         #[arg(long)]
         param: String,
         /// Its values, comma separated.
@@ -323,9 +324,12 @@ fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
             "particles" => cfg.filter.particles = v as usize,
             "alpha" => cfg.filter.alpha = v as f32,
             "beta" => cfg.filter.beta = v as f32,
+            "step" => cfg.filter.mutation.step = v as f32,
+            "attribute" => cfg.filter.mutation.attribute = v as f32,
+            "redraw" => cfg.filter.mutation.redraw = v as f32,
             other => {
                 return fail(&format!(
-                    "unknown --param '{other}': expected sigma, particles, alpha or beta"
+                    "unknown --param '{other}': expected sigma, particles, alpha, beta, step, attribute or redraw"
                 ));
             }
         }

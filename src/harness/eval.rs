@@ -1,9 +1,10 @@
 //! Episodes under the observation conditions, on the same env seeds, and the metrics.
 
 use super::stats::MeanCi;
-use crate::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
+use crate::envs::lbf::heuristics::HeuristicKind;
 use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout, parse_lbf_id};
 use crate::filter::{FilterBank, FilterConfig, NoiseModel};
+use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
 use crate::rng::stream;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -167,7 +168,7 @@ pub struct EvalReport {
 /// Per-episode lock-step state of one condition.
 struct Episode {
     env: LbfEnv,
-    agents: Vec<HeuristicAgent>,
+    agents: Vec<BoxedLbfPolicy>,
     noise_rng: Xoshiro256PlusPlus,
     clean: Vec<f32>,
     noisy: Vec<f32>,
@@ -238,11 +239,14 @@ fn run_condition(
             let foods_at_reset = env.food().count();
             let agents = (0..n)
                 .map(|i| {
-                    HeuristicAgent::new(
-                        cfg.policies[i % cfg.policies.len()],
+                    let kind = cfg.policies[i % cfg.policies.len()];
+                    let policy = LbfHeuristicPolicy::new(
+                        kind,
+                        spec,
                         cfg.seed ^ POLICY_SALT,
                         (e * n + i) as u64,
-                    )
+                    );
+                    Box::new(policy) as BoxedLbfPolicy
                 })
                 .collect();
             Episode {
@@ -287,7 +291,6 @@ fn run_condition(
     let mut quality = Quality::default();
     let mut scratch = LbfEnv::new(spec.clone(), 0);
     let mut policy_obs = vec![0.0f32; len];
-    let mut view = LbfView::default();
     let mut joint_actions = vec![Action::None; cfg.episodes * n];
     let mut joint_obs = vec![0.0f32; cfg.episodes * n * len];
     let mut step = 0usize;
@@ -331,8 +334,7 @@ fn run_condition(
                 if matches!(condition, Condition::Filtered | Condition::Rounded) {
                     quality.observation(policy_obs == clean);
                 }
-                view.fill_from_vector_obs(&policy_obs, spec);
-                joint_actions[e * n + i] = ep.agents[i].act(&view, ep.env.valid_actions(i));
+                joint_actions[e * n + i] = ep.agents[i].act(&policy_obs, ep.env.valid_actions(i));
             }
         }
         for (e, ep) in episodes.iter_mut().enumerate() {
