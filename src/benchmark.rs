@@ -69,7 +69,7 @@ pub struct BenchReport {
     pub ratio_simd_vs_scalar: Option<f64>,
     /// `updates_per_s / updates_per_s_1t`.
     pub ratio_2t_vs_1t: Option<f64>,
-    /// Particle storage: state columns and weight, both buffers of the double buffer.
+    /// Particle storage: state columns and weight (times two when the filter keeps a second buffer).
     pub bytes_per_particle: usize,
     /// Per-update scratch per particle (logits, selection keys and order, gather and slot
     /// indices, the refill records of both buffers).
@@ -233,9 +233,16 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
     };
     let bank_err = |e: crate::filter::BankError| BenchError::Input(e.to_string());
     let work = (cfg.filters * cfg.particles) as f64;
-    let bytes = 2 * (model.bytes_per_particle() + 4);
-    // logits 4 + selection keys 8 + order 4 + gather 4 + slots 4, and the refill records of both buffers.
-    let scratch = 24 + 2 * model.bytes_per_particle();
+    // The second buffer exists only when beta < 1/2 (see ParticleFilter::update).
+    let kept = filter_cfg.kept();
+    let buffers = if filter_cfg.particles - kept > kept {
+        2
+    } else {
+        1
+    };
+    let bytes = buffers * (model.bytes_per_particle() + 4);
+    // logits 4 + selection keys 8 + order 4, the refill records, and gather + slot indices with a second buffer.
+    let scratch = 16 + buffers * model.bytes_per_particle() + if buffers == 2 { 8 } else { 0 };
 
     let mut main = FilterBank::new(
         model.clone(),

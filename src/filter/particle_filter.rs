@@ -115,15 +115,22 @@ pub struct ParticleFilter<M: Model> {
     config: FilterConfig,
     rng: Xoshiro256PlusPlus,
     front: M::Batch,
-    back: M::Batch,
+    /// The second buffer, only for beta < 1/2 (M > K), where the refill cannot be in place.
+    back: Option<SecondBuffer<M::Batch>>,
     weights: Vec<f32>,
-    back_weights: Vec<f32>,
     logits: Vec<f32>,
     keys: Vec<u64>,
     order: Vec<u32>,
+    updates: u64,
+}
+
+/// The double buffer of the gather path, with its index scratch.
+#[derive(Clone)]
+struct SecondBuffer<B> {
+    batch: B,
+    weights: Vec<f32>,
     gather: Vec<u32>,
     slots: Vec<u32>,
-    updates: u64,
 }
 
 impl<M: Model> ParticleFilter<M> {
@@ -156,19 +163,23 @@ impl<M: Model> ParticleFilter<M> {
     ) -> Result<Self, FilterConfigError> {
         config.validate()?;
         let j = config.particles;
+        let needs_second_buffer = j - config.kept() > config.kept();
+        let back = needs_second_buffer.then(|| SecondBuffer {
+            batch: model.new_batch(j),
+            weights: vec![0.0; j],
+            gather: vec![0; j],
+            slots: vec![0; j],
+        });
         Ok(Self {
-            back: model.new_batch(j),
+            back,
             front: particles,
             model,
             config,
             rng: stream(config.seed, stream_index),
             weights: vec![1.0 / j as f32; j],
-            back_weights: vec![0.0; j],
             logits: vec![0.0; j],
             keys: vec![0; j],
             order: (0..j as u32).collect(),
-            gather: vec![0; j],
-            slots: vec![0; j],
             updates: 0,
         })
     }
@@ -177,7 +188,8 @@ impl<M: Model> ParticleFilter<M> {
     /// selection and refill with mutated copies of the best. Allocates nothing.
     ///
     /// When beta >= 1/2 (M <= K) the refill happens in place; otherwise the new set
-    /// is gathered into the second buffer and the buffers swap.
+    /// is gathered into the second buffer (allocated only for such configs) and the
+    /// buffers swap.
     pub fn update(&mut self, joint_action: &[M::Action], joint_obs: &[f32]) {
         let j = self.config.particles;
         self.model.motion(&mut self.front, joint_action);
@@ -200,32 +212,30 @@ impl<M: Model> ParticleFilter<M> {
             for &i in dropped {
                 self.weights[i as usize] = min_w;
             }
-        } else {
+        } else if let Some(back) = &mut self.back {
             // Some of the M best are dropped ones: build the new set in the second buffer.
-            self.gather[..kept].copy_from_slice(&self.order[..kept]);
-            self.gather[kept..].copy_from_slice(&self.order[..refill]);
-            self.model.gather(&self.front, &self.gather, &mut self.back);
-            for (w, &i) in self.back_weights[..kept]
-                .iter_mut()
-                .zip(&self.gather[..kept])
-            {
+            back.gather[..kept].copy_from_slice(&self.order[..kept]);
+            back.gather[kept..].copy_from_slice(&self.order[..refill]);
+            self.model
+                .gather(&self.front, &back.gather, &mut back.batch);
+            for (w, &i) in back.weights[..kept].iter_mut().zip(&back.gather[..kept]) {
                 *w = self.weights[i as usize];
             }
-            self.back_weights[kept..].fill(min_w);
+            back.weights[kept..].fill(min_w);
             // Mutate the copies where they now are (slots K..J of the second buffer).
-            for (t, slot) in self.slots[..refill].iter_mut().enumerate() {
+            for (t, slot) in back.slots[..refill].iter_mut().enumerate() {
                 *slot = (kept + t) as u32;
             }
-            let slots = &self.slots[..refill];
+            let slots = &back.slots[..refill];
             self.model.refill(
-                &mut self.back,
+                &mut back.batch,
                 slots,
                 slots,
                 &self.config.mutation,
                 &mut self.rng,
             );
-            std::mem::swap(&mut self.front, &mut self.back);
-            std::mem::swap(&mut self.weights, &mut self.back_weights);
+            std::mem::swap(&mut self.front, &mut back.batch);
+            std::mem::swap(&mut self.weights, &mut back.weights);
         }
         self.updates += 1;
     }
