@@ -97,7 +97,8 @@ fn kernels(c: &mut Criterion) {
 
 criterion_group! {
     name = benches;
-    config = Criterion::default().sample_size(20).measurement_time(std::time::Duration::from_secs(1)).warm_up_time(std::time::Duration::from_millis(300));
+    // No HTML plots: plotters is built with our ab_glyph text backend, which has no font registered here.
+    config = Criterion::default().without_plots().sample_size(20).measurement_time(std::time::Duration::from_secs(1)).warm_up_time(std::time::Duration::from_millis(300));
     targets = kernels
 }
 criterion_main!(benches);

@@ -68,5 +68,10 @@ fn step_and_observe(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, step_and_observe);
+criterion_group! {
+    name = benches;
+    // No HTML plots: plotters is built with our ab_glyph text backend, which has no font registered here.
+    config = Criterion::default().without_plots();
+    targets = step_and_observe
+}
 criterion_main!(benches);
