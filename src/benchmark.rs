@@ -71,8 +71,8 @@ pub struct BenchReport {
     pub ratio_2t_vs_1t: Option<f64>,
     /// Particle storage: state columns and weight (times two when the filter keeps a second buffer).
     pub bytes_per_particle: usize,
-    /// Per-update scratch per particle (logits, selection keys and order, gather and slot
-    /// indices, the refill records of both buffers).
+    /// Per-update scratch per particle (logits, selection keys and order; gather and slot
+    /// indices with a second buffer).
     pub scratch_bytes_per_particle: usize,
     /// Heap allocations per bank update in the timed SIMD runs.
     pub allocations_per_update: f64,
@@ -241,8 +241,8 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
         1
     };
     let bytes = buffers * (model.bytes_per_particle() + 4);
-    // logits 4 + selection keys 8 + order 4, the refill records, and gather + slot indices with a second buffer.
-    let scratch = 16 + buffers * model.bytes_per_particle() + if buffers == 2 { 8 } else { 0 };
+    // logits 4 + selection keys 8 + order 4, and gather + slot indices with a second buffer.
+    let scratch = 16 + if buffers == 2 { 8 } else { 0 };
 
     let mut main = FilterBank::new(
         model.clone(),

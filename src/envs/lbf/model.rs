@@ -386,10 +386,11 @@ impl Model for LbfModel {
             threshold(rates.attribute),
             threshold(rates.redraw),
         ];
-        // Column passes into records, the random-access mutation on records, column passes back.
+        // Copy every source onto its target column by column, then mutate the copies
+        // on which some kind fires, particle by particle.
         let count = sources.len().min(targets.len());
-        batch.load_records(&sources[..count]);
-        for k in 0..count {
+        batch.copy_within(&sources[..count], &targets[..count]);
+        for &to in &targets[..count] {
             let bits = rng.next_u64();
             let fire = [
                 (bits & 0xFFFF) < t[0],
@@ -397,12 +398,11 @@ impl Model for LbfModel {
                 ((bits >> 32) & 0xFFFF) < t[2],
             ];
             if fire != [false; 3] {
-                let mut p = batch.record(k);
+                let mut p = batch.get(to as usize);
                 self.mutate_one(&mut p, fire, bits >> 48, rng);
-                batch.set_record(k, &p);
+                batch.set(to as usize, &p);
             }
         }
-        batch.store_records(&targets[..count]);
     }
 
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {

@@ -27,15 +27,13 @@ pub struct LbfColumns {
     agents: usize,
     foods: usize,
     data: Vec<Block>,
-    /// Row-major records (one particle after another) for the random-access work
-    /// of a refill: copying columns to records one column at a time keeps every
-    /// pass inside one column, where reading particle by particle would touch a
-    /// cache line per column for each particle.
-    records: Vec<u8>,
+    /// For column c, where its value sits in an [`LbfParticle`] viewed as bytes.
+    particle_offset: [u8; 6 * MAX_ENTITIES],
 }
 
 /// One particle read out of the columns (fixed capacity, no allocation).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Pod, Zeroable)]
 pub struct LbfParticle {
     /// Agent rows.
     pub ar: [u8; MAX_ENTITIES],
@@ -66,7 +64,7 @@ impl LbfColumns {
             agents,
             foods,
             data: vec![Block([0; LANE_BLOCK]); columns * stride / LANE_BLOCK],
-            records: vec![0; columns * particles],
+            particle_offset: particle_offsets(agents, foods),
         }
     }
 
@@ -137,88 +135,56 @@ impl LbfColumns {
 
     /// Particle `i`.
     pub fn get(&self, i: usize) -> LbfParticle {
-        let b = self.bytes();
+        assert!(i < self.stride, "particle {i} out of range");
         let mut p = LbfParticle::default();
-        for a in 0..self.agents {
-            p.ar[a] = b[self.agent_row(a) + i];
-            p.ac[a] = b[self.agent_col(a) + i];
-            p.al[a] = b[self.agent_level(a) + i];
-        }
-        for f in 0..self.foods {
-            p.fr[f] = b[self.food_row(f) + i];
-            p.fc[f] = b[self.food_col(f) + i];
-            p.fl[f] = b[self.food_level(f) + i];
+        let out: &mut [u8; 6 * MAX_ENTITIES] = bytemuck::cast_mut(&mut p);
+        let bytes = self.bytes();
+        debug_assert_eq!(bytes.len(), self.columns() * self.stride);
+        for (c, &off) in self.particle_offset[..self.columns()].iter().enumerate() {
+            // SAFETY: c < columns and i < stride (asserted above), and the columns are
+            // `columns * stride` bytes, so `c * stride + i` is in bounds.
+            out[usize::from(off)] = unsafe { *bytes.get_unchecked(c * self.stride + i) };
         }
         p
     }
 
     /// Writes particle `i`.
     pub fn set(&mut self, i: usize, p: &LbfParticle) {
-        let (n, f) = (self.agents, self.foods);
-        let offsets: [usize; 6] = [
-            self.agent_row(0),
-            self.agent_col(0),
-            self.agent_level(0),
-            self.food_row(0),
-            self.food_col(0),
-            self.food_level(0),
-        ];
+        let src: &[u8; 6 * MAX_ENTITIES] = bytemuck::cast_ref(p);
+        let (stride, cols) = (self.stride, self.columns());
+        assert!(i < stride, "particle {i} out of range");
+        let offsets = self.particle_offset;
+        let bytes = self.bytes_mut();
+        debug_assert_eq!(bytes.len(), cols * stride);
+        for (c, &off) in offsets[..cols].iter().enumerate() {
+            // SAFETY: c < columns and i < stride (asserted above), and the columns are
+            // `columns * stride` bytes, so `c * stride + i` is in bounds.
+            unsafe { *bytes.get_unchecked_mut(c * stride + i) = src[usize::from(off)] };
+        }
+    }
+
+    /// `self[targets[t]] = self[sources[t]]` for every t, one column at a time (each
+    /// pass stays inside one column instead of touching every column per particle).
+    pub fn copy_within(&mut self, sources: &[u32], targets: &[u32]) {
         let stride = self.stride;
-        let b = self.bytes_mut();
-        for a in 0..n {
-            b[offsets[0] + a * stride + i] = p.ar[a];
-            b[offsets[1] + a * stride + i] = p.ac[a];
-            b[offsets[2] + a * stride + i] = p.al[a];
-        }
-        for k in 0..f {
-            b[offsets[3] + k * stride + i] = p.fr[k];
-            b[offsets[4] + k * stride + i] = p.fc[k];
-            b[offsets[5] + k * stride + i] = p.fl[k];
-        }
-    }
-
-    /// Copies particle `indices[k]` into record k, for every k, one column at a time.
-    pub fn load_records(&mut self, indices: &[u32]) {
-        let (cols, stride) = (self.columns(), self.stride);
-        let bytes: &[u8] = bytemuck::cast_slice(&self.data);
-        for c in 0..cols {
-            let column = &bytes[c * stride..(c + 1) * stride];
-            for (k, &i) in indices.iter().enumerate() {
-                self.records[k * cols + c] = column[i as usize];
-            }
-        }
-    }
-
-    /// Writes record k into particle `indices[k]`, for every k, one column at a time.
-    pub fn store_records(&mut self, indices: &[u32]) {
-        let (cols, stride) = (self.columns(), self.stride);
-        let bytes: &mut [u8] = bytemuck::cast_slice_mut(&mut self.data);
-        for c in 0..cols {
-            let column = &mut bytes[c * stride..(c + 1) * stride];
-            for (k, &i) in indices.iter().enumerate() {
-                column[i as usize] = self.records[k * cols + c];
-            }
-        }
-    }
-
-    /// Record k as a particle.
-    pub fn record(&self, k: usize) -> LbfParticle {
         let cols = self.columns();
-        LbfParticle::from_record(
-            &self.records[k * cols..(k + 1) * cols],
-            self.agents,
-            self.foods,
-        )
-    }
-
-    /// Overwrites record k.
-    pub fn set_record(&mut self, k: usize, p: &LbfParticle) {
-        let cols = self.columns();
-        p.write_record(
-            &mut self.records[k * cols..(k + 1) * cols],
-            self.agents,
-            self.foods,
+        // One check of every index up front keeps the per-byte loop free of bounds checks.
+        assert!(
+            sources
+                .iter()
+                .chain(targets)
+                .all(|&i| (i as usize) < stride),
+            "particle index out of range"
         );
+        let bytes = self.bytes_mut();
+        for column in bytes.chunks_exact_mut(stride).take(cols) {
+            for (&from, &to) in sources.iter().zip(targets) {
+                // SAFETY: every index is below `stride` (asserted above), the column's length.
+                unsafe {
+                    *column.get_unchecked_mut(to as usize) = *column.get_unchecked(from as usize)
+                };
+            }
+        }
     }
 
     /// `dst[k] = src[indices[k]]`, column by column.
@@ -235,42 +201,62 @@ impl LbfColumns {
     }
 }
 
+/// Column c's byte offset inside an [`LbfParticle`] (fields of `MAX_ENTITIES` bytes, in
+/// the columns' order: agent rows, cols, levels, food rows, cols, levels).
+fn particle_offsets(agents: usize, foods: usize) -> [u8; 6 * MAX_ENTITIES] {
+    let mut off = [0u8; 6 * MAX_ENTITIES];
+    let mut c = 0;
+    for (field, count) in [
+        (0, agents),
+        (1, agents),
+        (2, agents),
+        (3, foods),
+        (4, foods),
+        (5, foods),
+    ] {
+        for e in 0..count {
+            off[c] = (field * MAX_ENTITIES + e) as u8;
+            c += 1;
+        }
+    }
+    off
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn get_set_and_copy_within_round_trip() {
+        // 70 particles (two 64-lane blocks), 3 agents and 2 food slots.
+        let mut b = LbfColumns::new(70, 3, 2);
+        for i in 0..70 {
+            let mut p = LbfParticle::default();
+            for a in 0..3 {
+                (p.ar[a], p.ac[a], p.al[a]) = (i as u8, a as u8, 1 + a as u8);
+            }
+            for f in 0..2 {
+                (p.fr[f], p.fc[f], p.fl[f]) = (f as u8 + 1, i as u8, 2);
+            }
+            b.set(i, &p);
+        }
+        assert_eq!(b.get(69).ar[..3], [69, 69, 69]);
+        assert_eq!(b.get(5).fc[..2], [5, 5]);
+        b.copy_within(&[69, 3], &[0, 68]);
+        assert_eq!(b.get(0), b.get(69));
+        assert_eq!(b.get(68), b.get(3));
+        assert_eq!(b.get(1).ar[0], 1); // untouched
+    }
+
+    #[test]
+    #[should_panic(expected = "out of range")]
+    fn copy_within_refuses_bad_indices() {
+        let mut b = LbfColumns::new(10, 1, 1);
+        b.copy_within(&[64], &[0]);
+    }
+}
+
 impl LbfParticle {
-    /// A particle from a record laid out like the columns (agent rows, cols, levels,
-    /// then food rows, cols, levels).
-    pub fn from_record(rec: &[u8], agents: usize, foods: usize) -> Self {
-        // Element loops, not `copy_from_slice`: these copies are a few bytes, and a
-        // runtime-length slice copy becomes a `memmove` call.
-        let mut p = LbfParticle::default();
-        let (n, f) = (agents, foods);
-        for a in 0..n {
-            p.ar[a] = rec[a];
-            p.ac[a] = rec[n + a];
-            p.al[a] = rec[2 * n + a];
-        }
-        for k in 0..f {
-            p.fr[k] = rec[3 * n + k];
-            p.fc[k] = rec[3 * n + f + k];
-            p.fl[k] = rec[3 * n + 2 * f + k];
-        }
-        p
-    }
-
-    /// The record of this particle (see [`LbfParticle::from_record`]).
-    pub fn write_record(&self, rec: &mut [u8], agents: usize, foods: usize) {
-        let (n, f) = (agents, foods);
-        for a in 0..n {
-            rec[a] = self.ar[a];
-            rec[n + a] = self.ac[a];
-            rec[2 * n + a] = self.al[a];
-        }
-        for k in 0..f {
-            rec[3 * n + k] = self.fr[k];
-            rec[3 * n + f + k] = self.fc[k];
-            rec[3 * n + 2 * f + k] = self.fl[k];
-        }
-    }
-
     /// The particle as an env state (food row-major). `food_spawned` is not estimated:
     /// it is set to the sum of the food levels left, the least valid value.
     pub fn to_state(&self, agents: usize, foods: usize, current_step: u64) -> LbfState {
