@@ -222,40 +222,6 @@ fn particle_offsets(agents: usize, foods: usize) -> [u8; 6 * MAX_ENTITIES] {
     off
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn get_set_and_copy_within_round_trip() {
-        // 70 particles (two 64-lane blocks), 3 agents and 2 food slots.
-        let mut b = LbfColumns::new(70, 3, 2);
-        for i in 0..70 {
-            let mut p = LbfParticle::default();
-            for a in 0..3 {
-                (p.ar[a], p.ac[a], p.al[a]) = (i as u8, a as u8, 1 + a as u8);
-            }
-            for f in 0..2 {
-                (p.fr[f], p.fc[f], p.fl[f]) = (f as u8 + 1, i as u8, 2);
-            }
-            b.set(i, &p);
-        }
-        assert_eq!(b.get(69).ar[..3], [69, 69, 69]);
-        assert_eq!(b.get(5).fc[..2], [5, 5]);
-        b.copy_within(&[69, 3], &[0, 68]);
-        assert_eq!(b.get(0), b.get(69));
-        assert_eq!(b.get(68), b.get(3));
-        assert_eq!(b.get(1).ar[0], 1); // untouched
-    }
-
-    #[test]
-    #[should_panic(expected = "out of range")]
-    fn copy_within_refuses_bad_indices() {
-        let mut b = LbfColumns::new(10, 1, 1);
-        b.copy_within(&[64], &[0]);
-    }
-}
-
 impl LbfParticle {
     /// The particle as an env state (food row-major). `food_spawned` is not estimated:
     /// it is set to the sum of the food levels left, the least valid value.
@@ -313,5 +279,39 @@ impl LbfParticle {
             p.fl[f] = food.level.min(255) as u8;
         }
         p
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn get_set_and_copy_within_round_trip() {
+        // 70 particles (two 64-lane blocks), 3 agents and 2 food slots.
+        let mut b = LbfColumns::new(70, 3, 2);
+        for i in 0..70 {
+            let mut p = LbfParticle::default();
+            for a in 0..3 {
+                (p.ar[a], p.ac[a], p.al[a]) = (i as u8, a as u8, 1 + a as u8);
+            }
+            for f in 0..2 {
+                (p.fr[f], p.fc[f], p.fl[f]) = (f as u8 + 1, i as u8, 2);
+            }
+            b.set(i, &p);
+        }
+        assert_eq!(b.get(69).ar[..3], [69, 69, 69]);
+        assert_eq!(b.get(5).fc[..2], [5, 5]);
+        b.copy_within(&[69, 3], &[0, 68]);
+        assert_eq!(b.get(0), b.get(69));
+        assert_eq!(b.get(68), b.get(3));
+        assert_eq!(b.get(1).ar[0], 1); // untouched
+    }
+
+    #[test]
+    #[should_panic(expected = "out of range")]
+    fn copy_within_refuses_bad_indices() {
+        let mut b = LbfColumns::new(10, 1, 1);
+        b.copy_within(&[64], &[0]);
     }
 }
