@@ -21,6 +21,7 @@
 //! See `docs/architecture.md` for the design decisions.
 #![deny(missing_docs)]
 
+pub mod alloc_count;
 pub mod benchmark;
 pub mod envs;
 pub mod filter;

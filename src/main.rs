@@ -1,6 +1,7 @@
 //! The `pfmarl` command line: `demo` (the default job) and `replay` (check recordings).
 
 use clap::{Parser, Subcommand};
+use pfmarl::alloc_count::{CountingAllocator, allocations};
 use pfmarl::benchmark::{self, BenchConfig};
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
@@ -8,34 +9,10 @@ use pfmarl::filter::{FilterConfig, NoiseModel};
 use pfmarl::harness::{self, Condition, EstimateKind, EvalConfig};
 use pfmarl::reference::{collect_files, replay_file};
 use pfmarl::rollout::{EpisodeStats, run_lbf_episode};
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// Counts heap allocations so `pfmarl bench` can report allocations per update.
-struct CountingAllocator;
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: every call is forwarded unchanged to the system allocator; the only
-// addition is a relaxed counter increment, which cannot affect memory safety.
-unsafe impl GlobalAlloc for CountingAllocator {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: the caller upholds `alloc`'s contract, passed through as is.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` was returned by `System` for this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: as for `alloc` and `dealloc`.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
 static GLOBAL: CountingAllocator = CountingAllocator;
 
@@ -522,7 +499,7 @@ fn replay(paths: &[PathBuf], quiet: bool) -> ExitCode {
 }
 
 fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
-    let report = match benchmark::run(cfg, &|| ALLOCATIONS.load(Ordering::Relaxed)) {
+    let report = match benchmark::run(cfg, &allocations) {
         Ok(r) => r,
         Err(e) => return fail(&e.to_string()),
     };

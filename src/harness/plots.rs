@@ -107,6 +107,24 @@ pub fn plot_eval(report: &EvalReport, dir: &Path) -> Result<(), String> {
     Ok(())
 }
 
+/// Draws the same chart into `<stem>.png` and `<stem>.svg` (`$draw` is called with each root).
+macro_rules! png_and_svg {
+    ($stem:expr, $draw:expr) => {{
+        ensure_font()?;
+        let (png, svg) = ($stem.with_extension("png"), $stem.with_extension("svg"));
+        {
+            let root = BitMapBackend::new(&png, (800, 500)).into_drawing_area();
+            root.fill(&WHITE).map_err(err)?;
+            $draw(&root)?;
+            root.present().map_err(err)?;
+        }
+        let root = SVGBackend::new(&svg, (800, 500)).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        $draw(&root)?;
+        root.present().map_err(err)
+    }};
+}
+
 /// The returns chart as `<stem>.png` and `<stem>.svg`.
 fn both_returns(
     stem: &Path,
@@ -114,19 +132,7 @@ fn both_returns(
     conds: &[(Condition, f64, [f64; 2])],
     top: f64,
 ) -> Result<(), String> {
-    ensure_font()?;
-    {
-        let png = stem.with_extension("png");
-        let root = BitMapBackend::new(&png, (800, 500)).into_drawing_area();
-        root.fill(&WHITE).map_err(err)?;
-        draw_bars(&root, title, conds, top)?;
-        root.present().map_err(err)?;
-    }
-    let svg = stem.with_extension("svg");
-    let root = SVGBackend::new(&svg, (800, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    draw_bars(&root, title, conds, top)?;
-    root.present().map_err(err)
+    png_and_svg!(stem, |root| draw_bars(root, title, conds, top))
 }
 
 fn draw_bars<DB: DrawingBackend>(
@@ -195,19 +201,9 @@ fn both_lines(
     series: &[Series],
     top: f64,
 ) -> Result<(), String> {
-    ensure_font()?;
-    {
-        let png = stem.with_extension("png");
-        let root = BitMapBackend::new(&png, (800, 500)).into_drawing_area();
-        root.fill(&WHITE).map_err(err)?;
-        draw_lines(&root, title, x_desc, y_desc, series, top)?;
-        root.present().map_err(err)?;
-    }
-    let svg = stem.with_extension("svg");
-    let root = SVGBackend::new(&svg, (800, 500)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    draw_lines(&root, title, x_desc, y_desc, series, top)?;
-    root.present().map_err(err)
+    png_and_svg!(stem, |root| draw_lines(
+        root, title, x_desc, y_desc, series, top
+    ))
 }
 
 fn draw_lines<DB: DrawingBackend>(

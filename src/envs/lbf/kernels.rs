@@ -117,22 +117,14 @@ fn motion_impl<const N: usize, const F: usize>(
     let stride = batch.stride();
     let bytes = batch.bytes_mut();
     for lane in (0..stride).step_by(LANES) {
-        let mut ar = [zero; MAX_ENTITIES];
-        let mut ac = [zero; MAX_ENTITIES];
-        let mut al = [zero; MAX_ENTITIES];
-        let mut fr = [zero; MAX_ENTITIES];
-        let mut fc = [zero; MAX_ENTITIES];
-        let mut fl = [zero; MAX_ENTITIES];
-        for a in 0..n {
-            ar[a] = load(bytes, offs.ar + a * stride + lane);
-            ac[a] = load(bytes, offs.ac + a * stride + lane);
-            al[a] = load(bytes, offs.al + a * stride + lane);
-        }
-        for f in 0..nf {
-            fr[f] = load(bytes, offs.fr + f * stride + lane);
-            fc[f] = load(bytes, offs.fc + f * stride + lane);
-            fl[f] = load(bytes, offs.fl + f * stride + lane);
-        }
+        let Lanes {
+            mut ar,
+            mut ac,
+            al,
+            fr,
+            fc,
+            mut fl,
+        } = Lanes::load(bytes, &offs, stride, lane, n, nf);
         let alive: [f32x8; MAX_ENTITIES] = std::array::from_fn(|f| fl[f].simd_gt(zero));
         let food_at = |r: f32x8, c: f32x8| food_at(&alive, &fr, &fc, nf, r, c);
         let mut tr = [zero; MAX_ENTITIES];
@@ -243,22 +235,14 @@ fn logits_impl<const N: usize, const F: usize>(
     let bytes = batch.bytes();
     let particles = batch.len();
     for lane in (0..stride).step_by(LANES) {
-        let mut ar = [zero; MAX_ENTITIES];
-        let mut ac = [zero; MAX_ENTITIES];
-        let mut al = [zero; MAX_ENTITIES];
-        let mut fr = [zero; MAX_ENTITIES];
-        let mut fc = [zero; MAX_ENTITIES];
-        let mut fl = [zero; MAX_ENTITIES];
-        for a in 0..n {
-            ar[a] = load(bytes, offs.ar + a * stride + lane);
-            ac[a] = load(bytes, offs.ac + a * stride + lane);
-            al[a] = load(bytes, offs.al + a * stride + lane);
-        }
-        for f in 0..nf {
-            fr[f] = load(bytes, offs.fr + f * stride + lane);
-            fc[f] = load(bytes, offs.fc + f * stride + lane);
-            fl[f] = load(bytes, offs.fl + f * stride + lane);
-        }
+        let Lanes {
+            ar,
+            ac,
+            al,
+            fr,
+            fc,
+            fl,
+        } = Lanes::load(bytes, &offs, stride, lane, n, nf);
         let key: [f32x8; MAX_ENTITIES] = std::array::from_fn(|f| fr[f] * cols + fc[f]);
         let mut logit = zero;
         for j in 0..n {
@@ -344,6 +328,43 @@ fn logits_impl<const N: usize, const F: usize>(
 #[inline(always)]
 fn sq(v: f32x8) -> f32x8 {
     v * v
+}
+
+/// Eight particles' fields as lanes (entries past the entity counts stay zero).
+struct Lanes {
+    ar: [f32x8; MAX_ENTITIES],
+    ac: [f32x8; MAX_ENTITIES],
+    al: [f32x8; MAX_ENTITIES],
+    fr: [f32x8; MAX_ENTITIES],
+    fc: [f32x8; MAX_ENTITIES],
+    fl: [f32x8; MAX_ENTITIES],
+}
+
+impl Lanes {
+    /// Lanes `lane..lane+8` of every field column.
+    #[inline(always)]
+    fn load(bytes: &[u8], offs: &Offsets, stride: usize, lane: usize, n: usize, nf: usize) -> Self {
+        let zero = [f32x8::ZERO; MAX_ENTITIES];
+        let mut l = Lanes {
+            ar: zero,
+            ac: zero,
+            al: zero,
+            fr: zero,
+            fc: zero,
+            fl: zero,
+        };
+        for a in 0..n {
+            l.ar[a] = load(bytes, offs.ar + a * stride + lane);
+            l.ac[a] = load(bytes, offs.ac + a * stride + lane);
+            l.al[a] = load(bytes, offs.al + a * stride + lane);
+        }
+        for f in 0..nf {
+            l.fr[f] = load(bytes, offs.fr + f * stride + lane);
+            l.fc[f] = load(bytes, offs.fc + f * stride + lane);
+            l.fl[f] = load(bytes, offs.fl + f * stride + lane);
+        }
+        l
+    }
 }
 
 /// The start of each field's first column.
