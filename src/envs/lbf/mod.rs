@@ -21,6 +21,6 @@ mod state;
 pub use config::{LbfConfig, LbfConfigError, LbfSpec, LevelSpec};
 pub use env::{LbfEnv, LbfStepError, StepOutcome};
 pub use ids::{UnknownLbfId, parse_lbf_id, registered_lbf_ids};
-pub use model::{LbfModel, LbfModelError, LbfScalarModel, lbf_obs_layout};
+pub use model::{LbfMarginals, LbfModel, LbfModelError, LbfScalarModel, lbf_obs_layout};
 pub use observe::{agent_visible, view_origin};
 pub use state::{Action, ActionMask, Food, LbfState, LbfStateError, Pos};

@@ -540,3 +540,106 @@ impl Model for LbfScalarModel {
         self.inner.bytes_per_particle()
     }
 }
+
+/// Weighted per-cell marginals of a particle set (DESIGN.md §2.7), row-major `rows*cols`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LbfMarginals {
+    /// Probability that a food item stands on each cell.
+    pub food: Vec<f64>,
+    /// Per agent, the probability of standing on each cell.
+    pub agents: Vec<Vec<f64>>,
+}
+
+impl LbfModel {
+    /// Weighted marginals: the normalised weight vector (1 x J) times the J x cells
+    /// indicator matrix of each entity kind, as `faer` matrix products.
+    pub fn marginals(&self, batch: &LbfColumns, weights: &[f32]) -> LbfMarginals {
+        use faer::linalg::matmul::matmul;
+        use faer::{Accum, Mat, Par};
+        let (rows, cols) = (self.shape.rows, self.shape.cols);
+        let cells = rows * cols;
+        let j = batch.len().min(weights.len());
+        let total: f64 = weights[..j].iter().map(|&w| f64::from(w)).sum();
+        let w = Mat::<f64>::from_fn(1, j, |_, i| {
+            f64::from(weights[i]) / total.max(f64::MIN_POSITIVE)
+        });
+        // One indicator column block per entity kind: food, then agent 0, 1, ...
+        let kinds = 1 + self.shape.agents;
+        let mut indicator = Mat::<f64>::zeros(j, kinds * cells);
+        for i in 0..j {
+            let p = batch.get(i);
+            for f in 0..self.shape.foods {
+                if p.fl[f] > 0 {
+                    indicator[(i, usize::from(p.fr[f]) * cols + usize::from(p.fc[f]))] = 1.0;
+                }
+            }
+            for a in 0..self.shape.agents {
+                indicator[(
+                    i,
+                    (1 + a) * cells + usize::from(p.ar[a]) * cols + usize::from(p.ac[a]),
+                )] = 1.0;
+            }
+        }
+        let mut out = Mat::<f64>::zeros(1, kinds * cells);
+        matmul(
+            out.as_mut(),
+            Accum::Replace,
+            w.as_ref(),
+            indicator.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        let block = |k: usize| {
+            (0..cells)
+                .map(|c| out[(0, k * cells + c)])
+                .collect::<Vec<f64>>()
+        };
+        LbfMarginals {
+            food: block(0),
+            agents: (1..kinds).map(block).collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod marginal_tests {
+    use super::*;
+    use crate::envs::lbf::{Food, LbfConfig, Pos};
+
+    #[test]
+    fn marginals_by_hand() {
+        let spec = LbfConfig::new(2, 1, 1, 1, None, (5, 5), 2, 4, 50, false)
+            .validate()
+            .unwrap();
+        let model = LbfModel::new(spec).unwrap();
+        let mut batch = model.new_batch(2);
+        let state = |a0: (usize, usize), food: &[(usize, usize)]| LbfState {
+            current_step: 0,
+            positions: vec![Pos::new(a0.0, a0.1), Pos::new(4, 4)],
+            levels: vec![1, 1],
+            food: food
+                .iter()
+                .map(|&(r, c)| Food {
+                    pos: Pos::new(r, c),
+                    level: 1,
+                })
+                .collect(),
+            food_spawned: 2,
+            game_over: false,
+        };
+        batch.set(0, &LbfParticle::from_state(&state((0, 0), &[(2, 2)])));
+        batch.set(
+            1,
+            &LbfParticle::from_state(&state((0, 1), &[(2, 2), (1, 3)])),
+        );
+        // Weights 3 : 1 -> 0.75 and 0.25 (to f32 precision).
+        let m = model.marginals(&batch, &[0.3, 0.1]);
+        let at = |v: &[f64], r: usize, c: usize| v[r * 5 + c];
+        assert!((at(&m.food, 2, 2) - 1.0).abs() < 1e-6);
+        assert!((at(&m.food, 1, 3) - 0.25).abs() < 1e-6);
+        assert!((at(&m.agents[0], 0, 0) - 0.75).abs() < 1e-6);
+        assert!((at(&m.agents[0], 0, 1) - 0.25).abs() < 1e-6);
+        assert!((at(&m.agents[1], 4, 4) - 1.0).abs() < 1e-6);
+        assert!((m.agents[0].iter().sum::<f64>() - 1.0).abs() < 1e-6);
+    }
+}
