@@ -20,17 +20,15 @@ fn setup(id: &str, j: usize) -> (LbfModel, Vec<f32>, ParticleFilter<LbfModel>) {
     let len = spec.vector_obs_len();
     let n = spec.players();
     let mut obs = vec![0.0; n * len];
-    let mut clean = vec![0.0; len];
-    let mut rng = stream(5, 5);
-    for a in 0..n {
-        env.vector_observation_into(a, &mut clean);
-        NoiseModel::gaussian(0.5).apply(
-            &lbf_obs_layout(&spec),
-            &clean,
-            &mut obs[a * len..(a + 1) * len],
-            &mut rng,
-        );
-    }
+    let mut clean = vec![0.0; n * len];
+    env.joint_vector_observation_into(&mut clean);
+    NoiseModel::gaussian(0.5).apply_joint(
+        &lbf_obs_layout(&spec),
+        len,
+        &clean,
+        &mut obs,
+        &mut stream(5, 5),
+    );
     let config = FilterConfig {
         particles: j,
         ..FilterConfig::default()

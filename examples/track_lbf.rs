@@ -47,13 +47,11 @@ fn main() {
     let noise = NoiseModel::gaussian(sigma);
     let layout = lbf_obs_layout(&spec);
     let mut noise_rng = stream(seed, 1);
-    let mut clean = vec![0.0; len];
+    let mut clean = vec![0.0; n * len];
     let mut joint = vec![0.0; n * len];
     let mut observe = |env: &LbfEnv, joint: &mut [f32], rng: &mut _| {
-        for a in 0..n {
-            env.vector_observation_into(a, &mut clean);
-            noise.apply(&layout, &clean, &mut joint[a * len..(a + 1) * len], rng);
-        }
+        env.joint_vector_observation_into(&mut clean);
+        noise.apply_joint(&layout, len, &clean, joint, rng);
     };
     observe(&env, &mut joint, &mut noise_rng);
     let model = LbfModel::new(spec.clone()).expect("registered ids fit the kernels");

@@ -124,8 +124,8 @@ fn record(
         actions: vec![Vec::new(); steps],
         obs: vec![Vec::new(); steps + 1],
     };
-    let mut clean = vec![0.0; len];
-    let mut noisy = vec![0.0; len];
+    let mut clean = vec![0.0; n * len];
+    let mut noisy = vec![0.0; n * len];
     for b in 0..filters {
         let mut env = LbfEnv::new(spec.clone(), seed + b as u64);
         let mut rng = stream(seed, 1000 + b as u64);
@@ -133,11 +133,9 @@ fn record(
             .map(|i| HeuristicAgent::new(HeuristicKind::H1, seed + b as u64, i as u64))
             .collect();
         let mut observe = |env: &LbfEnv, out: &mut Vec<f32>, rng: &mut _| {
-            for a in 0..n {
-                env.vector_observation_into(a, &mut clean);
-                noise.apply(&layout, &clean, &mut noisy, rng);
-                out.extend_from_slice(&noisy);
-            }
+            env.joint_vector_observation_into(&mut clean);
+            noise.apply_joint(&layout, len, &clean, &mut noisy, rng);
+            out.extend_from_slice(&noisy);
         };
         observe(&env, &mut w.obs[0], &mut rng);
         let mut view = LbfView::default();

@@ -23,17 +23,15 @@ fn update_allocates_nothing_in_steady_state() {
     let env = LbfEnv::new(spec.clone(), 4);
     let len = spec.vector_obs_len();
     let mut obs = vec![0.0; 3 * len];
-    let mut clean = vec![0.0; len];
-    let mut rng = stream(1, 1);
-    for a in 0..3 {
-        env.vector_observation_into(a, &mut clean);
-        NoiseModel::gaussian(0.5).apply(
-            &lbf_obs_layout(&spec),
-            &clean,
-            &mut obs[a * len..(a + 1) * len],
-            &mut rng,
-        );
-    }
+    let mut clean = vec![0.0; 3 * len];
+    env.joint_vector_observation_into(&mut clean);
+    NoiseModel::gaussian(0.5).apply_joint(
+        &lbf_obs_layout(&spec),
+        len,
+        &clean,
+        &mut obs,
+        &mut stream(1, 1),
+    );
     let actions = [Action::North, Action::West, Action::Load];
     let config = FilterConfig {
         particles: 1000,

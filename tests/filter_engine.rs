@@ -50,9 +50,7 @@ fn a_hand_computed_update_of_four_particles() {
     env.set_state(&truth).unwrap();
     let len = spec.vector_obs_len();
     let mut obs = vec![0.0; 2 * len];
-    for a in 0..2 {
-        env.vector_observation_into(a, &mut obs[a * len..(a + 1) * len]);
-    }
+    env.joint_vector_observation_into(&mut obs);
     // Eq. 2 on the kernel.
     let mut logits = [0.0f32; 4];
     model.logits(&batch, &obs, &mut logits);
@@ -167,11 +165,9 @@ fn trajectory(id: &str, seed: u64, sigma: f32, steps: usize) -> Trajectory {
         .collect();
     let observe = |env: &LbfEnv, rng: &mut _| {
         let mut joint = vec![0.0; n * len];
-        let mut clean = vec![0.0; len];
-        for a in 0..n {
-            env.vector_observation_into(a, &mut clean);
-            noise.apply(&layout, &clean, &mut joint[a * len..(a + 1) * len], rng);
-        }
+        let mut clean = vec![0.0; n * len];
+        env.joint_vector_observation_into(&mut clean);
+        noise.apply_joint(&layout, len, &clean, &mut joint, rng);
         joint
     };
     let mut t = Trajectory {

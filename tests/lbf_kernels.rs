@@ -97,11 +97,9 @@ proptest! {
         let len = spec.vector_obs_len();
         let mut joint = vec![0.0; n * len];
         let mut rng = stream(seed, 5);
-        let mut clean = vec![0.0; len];
-        for agent in 0..n {
-            obs_env.vector_observation_into(agent, &mut clean);
-            NoiseModel::gaussian(sigma).apply(&lbf_obs_layout(&spec), &clean, &mut joint[agent * len..(agent + 1) * len], &mut rng);
-        }
+        let mut clean = vec![0.0; n * len];
+        obs_env.joint_vector_observation_into(&mut clean);
+        NoiseModel::gaussian(sigma).apply_joint(&lbf_obs_layout(&spec), len, &clean, &mut joint, &mut rng);
         let (mut la, mut lb) = (vec![0.0f32; j], vec![0.0f32; j]);
         simd.logits(&a, &joint, &mut la);
         scalar.logits(&b, &joint, &mut lb);
@@ -133,11 +131,9 @@ proptest! {
         let env = LbfEnv::new(spec.clone(), seed);
         let len = spec.vector_obs_len();
         let mut joint = vec![0.0; spec.players() * len];
-        for a in 0..spec.players() {
-            let mut clean = vec![0.0; len];
-            env.vector_observation_into(a, &mut clean);
-            NoiseModel::gaussian(0.7).apply(&lbf_obs_layout(&spec), &clean, &mut joint[a * len..(a + 1) * len], &mut rng);
-        }
+        let mut clean = vec![0.0; spec.players() * len];
+        env.joint_vector_observation_into(&mut clean);
+        NoiseModel::gaussian(0.7).apply_joint(&lbf_obs_layout(&spec), len, &clean, &mut joint, &mut rng);
         model.sample_from_observation(&mut batch, &joint, &mut rng);
         for i in 0..j {
             prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
@@ -155,9 +151,7 @@ fn full_sight_clean_observation_seeds_the_true_state() {
         let env = LbfEnv::new(spec.clone(), seed);
         let len = spec.vector_obs_len();
         let mut joint = vec![0.0; 3 * len];
-        for a in 0..3 {
-            env.vector_observation_into(a, &mut joint[a * len..(a + 1) * len]);
-        }
+        env.joint_vector_observation_into(&mut joint);
         let mut batch = model.new_batch(16);
         model.sample_from_observation(&mut batch, &joint, &mut stream(seed, 3));
         let mut truth = env.state();

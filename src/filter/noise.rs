@@ -67,6 +67,24 @@ impl NoiseModel {
         Ok(())
     }
 
+    /// A noisy joint observation: each agent's slice of `clean` (agent after agent,
+    /// `obs_len` values each) through [`NoiseModel::apply`], in agent order.
+    pub fn apply_joint(
+        &self,
+        layout: &ObsLayout,
+        obs_len: usize,
+        clean: &[f32],
+        out: &mut [f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        for (c, o) in clean
+            .chunks_exact(obs_len)
+            .zip(out.chunks_exact_mut(obs_len))
+        {
+            self.apply(layout, c, o, rng);
+        }
+    }
+
     /// One agent's noisy observation of `clean` into `out` (same length).
     pub fn apply(
         &self,

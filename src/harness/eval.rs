@@ -389,15 +389,8 @@ fn run_condition(
 
 /// Clean and noisy joint observations of the episode's current state.
 fn observe(ep: &mut Episode, noise: &NoiseModel, layout: &crate::filter::ObsLayout, len: usize) {
-    for i in 0..ep.env.n_agents() {
-        ep.env
-            .vector_observation_into(i, &mut ep.clean[i * len..(i + 1) * len]);
-        let (clean, noisy) = (
-            &ep.clean[i * len..(i + 1) * len],
-            &mut ep.noisy[i * len..(i + 1) * len],
-        );
-        noise.apply(layout, clean, noisy, &mut ep.noise_rng);
-    }
+    ep.env.joint_vector_observation_into(&mut ep.clean);
+    noise.apply_joint(layout, len, &ep.clean, &mut ep.noisy, &mut ep.noise_rng);
 }
 
 /// The rounding baseline: nearest integer, clipped to each entry's range

@@ -77,6 +77,20 @@ impl LbfEnv {
         }
     }
 
+    /// Every agent's vector observation, agent after agent: the joint observation
+    /// (`out` has `n_agents * vector_obs_len` values).
+    pub fn joint_vector_observation_into(&self, out: &mut [f32]) {
+        let len = self.spec().vector_obs_len();
+        assert_eq!(
+            out.len(),
+            self.n_agents() * len,
+            "joint observation buffer length"
+        );
+        for (agent, obs) in out.chunks_exact_mut(len).enumerate() {
+            self.vector_observation_into(agent, obs);
+        }
+    }
+
     /// Agent `agent`'s grid observation (§7.3), written into `out` as `[channel][u][v]`.
     ///
     /// The layout the package's code describes; it cannot be constructed in
