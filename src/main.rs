@@ -1,4 +1,4 @@
-//! The `pfmarl` command line: `demo` (the default job) and `replay` (check recordings).
+//! The `pfmarl` command line: `demo` (the default job) and `replay` (check recordings of LBF and RWARE).
 
 use clap::{Parser, Subcommand};
 use pfmarl::alloc_count::{CountingAllocator, allocations};
@@ -145,10 +145,12 @@ enum Command {
     },
     /// Replay reference trajectories against the Rust env and report every mismatch.
     ///
-    /// Accepts lbf-ref-jsonl-v1 files, plain or gzip (recorded with
-    /// scripts/record_lbf.py), and folders of them. Checks the reset state against
-    /// reset(seed), then every step: valid actions, effective actions, rewards
-    /// (bit-exact), flags, state and every observation. The last line is
+    /// Accepts lbf-ref-jsonl-v1 files (scripts/record_lbf.py), rware-trajectory/1
+    /// files and RWARE case files (scripts/record_rware.py), plain or gzip, and
+    /// folders of them; the first line says which. Checks the map and the reset
+    /// state against reset(seed), then every step from its recorded state_before:
+    /// effective actions, rewards (bit-exact), flags, deliveries, the state
+    /// after (numpy RNG state included) and every observation. The last line is
     /// `replay: <N> steps, <M> mismatches`. Exit status: 0 when nothing differs,
     /// 1 on mismatches, 2 when a file cannot be read or is malformed.
     Replay {

@@ -83,13 +83,19 @@ fn a_changed_reward_or_observation_is_reported_as_a_mismatch() {
         lines[8]["obs"][1][0] = serde_json::json!(7);
     });
     let report = replay_file(&path.0).unwrap();
-    let fields: Vec<(u64, &str)> = report
+    let fields: Vec<(String, &str)> = report
         .mismatches
         .iter()
-        .map(|m| (m.step, m.field.as_str()))
+        .map(|m| (m.step.to_string(), m.field.as_str()))
         .collect();
     // The recorded returns are untouched, and ours (0.0, not -0.0, added in) still equal them.
-    assert_eq!(fields, [(3, "rewards"), (7, "obs[1]")]);
+    assert_eq!(
+        fields,
+        [
+            ("step 3".to_string(), "rewards"),
+            ("step 7".to_string(), "obs[1]")
+        ]
+    );
     assert_eq!(report.mismatches[0].expected, "[0.0, 0.0, 0.0, -0.0]");
 }
 

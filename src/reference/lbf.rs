@@ -1,7 +1,7 @@
 //! Replay of `lbf-ref-jsonl-v1` files (REFERENCE_FORMAT.md §2) against [`LbfEnv`].
 
 use super::lines::{JsonLines, parse_as};
-use super::{Mismatch, ReplayError, ReplayReport};
+use super::{Mismatch, ReplayError, ReplayReport, StepLabel};
 use crate::envs::lbf::{Action, LbfConfig, LbfEnv, LbfState};
 use serde::{Deserialize, Serialize};
 
@@ -47,23 +47,35 @@ struct Checker {
 }
 
 impl Checker {
-    fn differ(&mut self, step: u64, field: impl Into<String>, expected: String, got: String) {
+    fn differ(
+        &mut self,
+        step: &StepLabel,
+        field: impl Into<String>,
+        expected: String,
+        got: String,
+    ) {
         self.mismatches.push(Mismatch {
-            step,
+            step: step.clone(),
             field: field.into(),
             expected,
             got,
         });
     }
 
-    fn json<T: Serialize + PartialEq>(&mut self, step: u64, field: &str, expected: &T, got: &T) {
+    fn json<T: Serialize + PartialEq>(
+        &mut self,
+        step: &StepLabel,
+        field: &str,
+        expected: &T,
+        got: &T,
+    ) {
         if expected != got {
             let show = |v: &T| serde_json::to_string(v).unwrap_or_default();
             self.differ(step, field, show(expected), show(got));
         }
     }
 
-    fn state(&mut self, step: u64, prefix: &str, expected: &LbfState, env: &LbfEnv) {
+    fn state(&mut self, step: &StepLabel, prefix: &str, expected: &LbfState, env: &LbfEnv) {
         let got = env.state();
         self.json(
             step,
@@ -98,14 +110,14 @@ impl Checker {
         );
     }
 
-    fn valid_actions(&mut self, step: u64, expected: &[Vec<u8>], env: &LbfEnv) {
+    fn valid_actions(&mut self, step: &StepLabel, expected: &[Vec<u8>], env: &LbfEnv) {
         let got: Vec<Vec<u8>> = (0..env.n_agents())
             .map(|i| env.valid_actions(i).iter().map(Action::code).collect())
             .collect();
         self.json(step, "valid_actions", &expected.to_vec(), &got);
     }
 
-    fn observations(&mut self, step: u64, expected: &[Vec<f64>], env: &LbfEnv) {
+    fn observations(&mut self, step: &StepLabel, expected: &[Vec<f64>], env: &LbfEnv) {
         self.obs_buf.resize(env.spec().vector_obs_len(), 0.0);
         for (i, exp) in expected.iter().enumerate() {
             env.vector_observation_into(i, &mut self.obs_buf);
@@ -121,7 +133,7 @@ impl Checker {
     }
 
     /// Bit-exact float comparison (so 0.0 and -0.0 differ, as REFERENCE_FORMAT §1 asks).
-    fn floats(&mut self, step: u64, field: &str, expected: &[f64], got: &[f64]) {
+    fn floats(&mut self, step: &StepLabel, field: &str, expected: &[f64], got: &[f64]) {
         let same = expected.len() == got.len()
             && expected
                 .iter()
@@ -174,10 +186,10 @@ pub(super) fn replay(
         obs_buf: Vec::new(),
     };
     let mut env = LbfEnv::new(spec, header.seed);
-    c.state(0, "reset.state", &reset.state, &env);
+    c.state(&StepLabel::Reset, "reset.state", &reset.state, &env);
     resync(&mut env, &reset.state, lines, reset_no)?;
-    c.valid_actions(0, &reset.valid_actions, &env);
-    c.observations(0, &reset.obs, &env);
+    c.valid_actions(&StepLabel::Reset, &reset.valid_actions, &env);
+    c.observations(&StepLabel::Reset, &reset.obs, &env);
 
     let mut prev_state = reset.state;
     let mut returns = vec![0.0f64; n];
@@ -237,26 +249,41 @@ pub(super) fn replay(
                 let t = s.t;
                 if t > 1 {
                     // Step 1's mask is the reset's, already checked.
-                    c.valid_actions(t, &s.valid_actions, &env);
+                    c.valid_actions(&StepLabel::Step(t), &s.valid_actions, &env);
                 }
                 let effective: Vec<u8> = actions
                     .iter()
                     .enumerate()
                     .map(|(i, &a)| env.effective_action(i, a).code())
                     .collect();
-                c.json(t, "actions_effective", &s.actions_effective, &effective);
+                c.json(
+                    &StepLabel::Step(t),
+                    "actions_effective",
+                    &s.actions_effective,
+                    &effective,
+                );
                 let outcome = env
                     .step(&actions)
                     .map_err(|e| lines.malformed(line_no, e.to_string()))?;
-                c.floats(t, "rewards", &s.rewards, env.rewards());
+                c.floats(&StepLabel::Step(t), "rewards", &s.rewards, env.rewards());
                 for (acc, r) in returns.iter_mut().zip(env.rewards()) {
                     *acc += r;
                 }
-                c.json(t, "terminated", &s.terminated, &outcome.terminated);
-                c.json(t, "truncated", &s.truncated, &outcome.truncated);
-                c.state(t, "state_after", &s.state_after, &env);
+                c.json(
+                    &StepLabel::Step(t),
+                    "terminated",
+                    &s.terminated,
+                    &outcome.terminated,
+                );
+                c.json(
+                    &StepLabel::Step(t),
+                    "truncated",
+                    &s.truncated,
+                    &outcome.truncated,
+                );
+                c.state(&StepLabel::Step(t), "state_after", &s.state_after, &env);
                 resync(&mut env, &s.state_after, lines, line_no)?;
-                c.observations(t, &s.obs, &env);
+                c.observations(&StepLabel::Step(t), &s.obs, &env);
                 last_terminated = s.terminated;
                 prev_state = s.state_after;
                 steps = t;
@@ -272,7 +299,7 @@ pub(super) fn replay(
                 if e.returns.len() != n {
                     return Err(lines.malformed(line_no, format!("returns needs {n} entries")));
                 }
-                c.floats(steps, "end.returns", &e.returns, &returns);
+                c.floats(&StepLabel::End, "end.returns", &e.returns, &returns);
                 let reason = if !last_terminated {
                     "max_steps_recorded"
                 } else if env.food().next().is_none() {
@@ -280,7 +307,12 @@ pub(super) fn replay(
                 } else {
                     "max_episode_steps"
                 };
-                c.json(steps, "end.end_reason", &e.end_reason, &reason.to_string());
+                c.json(
+                    &StepLabel::End,
+                    "end.end_reason",
+                    &e.end_reason,
+                    &reason.to_string(),
+                );
                 if let Some((extra, _)) = lines.next_value()? {
                     return Err(lines.malformed(extra, "a line follows the end line".into()));
                 }

@@ -7,6 +7,7 @@
 
 mod lbf;
 mod lines;
+mod rware;
 
 pub use lines::JsonLines;
 
@@ -14,11 +15,43 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
+/// Where in a file a mismatch was found (REFERENCE_FORMAT §5.4).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum StepLabel {
+    /// The LBF reset check.
+    Reset,
+    /// The RWARE static and reset checks.
+    Initial,
+    /// A step line, by its `t`.
+    Step(u64),
+    /// The end line's totals.
+    End,
+    /// An RWARE case line: 1-based line number and case name.
+    Case {
+        /// 1-based line number.
+        line: usize,
+        /// The case's `name`.
+        name: String,
+    },
+}
+
+impl fmt::Display for StepLabel {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            StepLabel::Reset => write!(f, "reset"),
+            StepLabel::Initial => write!(f, "initial"),
+            StepLabel::Step(t) => write!(f, "step {t}"),
+            StepLabel::End => write!(f, "end"),
+            StepLabel::Case { line, name } => write!(f, "line {line} ({name})"),
+        }
+    }
+}
+
 /// One difference between a recording and the Rust env.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Mismatch {
-    /// The step index (`t` of the step line; 0 for the reset, T for the end line).
-    pub step: u64,
+    /// Where: a step, the reset/initial checks, the end line or a case.
+    pub step: StepLabel,
     /// Which field, e.g. `state_after.positions` or `obs[1]`.
     pub field: String,
     /// The recorded value.
@@ -71,7 +104,7 @@ impl fmt::Display for Mismatch {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "step {}: {}: expected {}, got {}",
+            "{}: {}: expected {}, got {}",
             self.step, self.field, self.expected, self.got
         )
     }
@@ -87,10 +120,8 @@ pub fn replay_file(path: &Path) -> Result<ReplayReport, ReplayError> {
     let format = first.get("format").and_then(|v| v.as_str()).unwrap_or("");
     match (kind, format) {
         ("header", "lbf-ref-jsonl-v1") => lbf::replay(&mut lines, line_no, first),
-        ("header", "rware-trajectory/1") | ("case", _) => Err(ReplayError::Unsupported {
-            file: path.to_path_buf(),
-            message: "an RWARE recording: the warehouse env is not ported yet".into(),
-        }),
+        ("header", "rware-trajectory/1") => rware::replay_trajectory(&mut lines, line_no, first),
+        ("case", _) => rware::replay_cases(&mut lines, line_no, first),
         _ => Err(lines.malformed(
             line_no,
             "the first line is neither an lbf-ref-jsonl-v1 / rware-trajectory/1 header nor an RWARE case".into(),

@@ -83,9 +83,24 @@ impl SeedSequence {
 pub struct Pcg64 {
     state: u128,
     inc: u128,
-    /// numpy's `has_uint32`/`uinteger`: the high half of the last 64-bit draw,
-    /// waiting to be handed out by the next `next_u32`.
-    buffered_u32: Option<u32>,
+    /// numpy's `has_uint32`: a buffered high half is waiting for the next `next_u32`.
+    has_uint32: bool,
+    /// numpy's `uinteger`: the last buffered half. numpy never clears it, and the
+    /// RWARE reference files record the stale value, so it is kept as numpy keeps it.
+    uinteger: u32,
+}
+
+/// The complete numpy PCG64 bit-generator state, as `bit_generator.state` shows it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Pcg64State {
+    /// The 128-bit LCG state.
+    pub state: u128,
+    /// The 128-bit increment (always odd).
+    pub inc: u128,
+    /// Whether a buffered 32-bit half is waiting.
+    pub has_uint32: bool,
+    /// The buffered half (stale when `has_uint32` is false).
+    pub uinteger: u32,
 }
 
 const PCG_MULT: u128 = 0x2360_ED05_1FC6_5DA4_4385_DF64_9FCC_F645;
@@ -99,12 +114,33 @@ impl Pcg64 {
         let mut rng = Self {
             state: 0,
             inc: (initseq << 1) | 1,
-            buffered_u32: None,
+            has_uint32: false,
+            uinteger: 0,
         };
         rng.step();
         rng.state = rng.state.wrapping_add(initstate);
         rng.step();
         rng
+    }
+
+    /// The full state, numpy's `bit_generator.state` in typed form.
+    pub fn state(&self) -> Pcg64State {
+        Pcg64State {
+            state: self.state,
+            inc: self.inc,
+            has_uint32: self.has_uint32,
+            uinteger: self.uinteger,
+        }
+    }
+
+    /// Restores a state saved by [`Pcg64::state`] or read from a reference file.
+    pub fn from_state(s: Pcg64State) -> Self {
+        Self {
+            state: s.state,
+            inc: s.inc,
+            has_uint32: s.has_uint32,
+            uinteger: s.uinteger,
+        }
     }
 
     fn step(&mut self) {
@@ -120,11 +156,13 @@ impl Pcg64 {
 
     /// numpy's `next_uint32`: the low half of a fresh 64-bit draw, then its high half.
     pub fn next_u32(&mut self) -> u32 {
-        if let Some(high) = self.buffered_u32.take() {
-            return high;
+        if self.has_uint32 {
+            self.has_uint32 = false;
+            return self.uinteger;
         }
         let word = self.next_u64();
-        self.buffered_u32 = Some((word >> 32) as u32);
+        self.has_uint32 = true;
+        self.uinteger = (word >> 32) as u32;
         word as u32
     }
 }
@@ -143,6 +181,18 @@ impl NumpyGenerator {
         }
     }
 
+    /// A generator continuing from a saved bit-generator state.
+    pub fn from_state(state: Pcg64State) -> Self {
+        Self {
+            bits: Pcg64::from_state(state),
+        }
+    }
+
+    /// The bit-generator state (numpy's `bit_generator.state`).
+    pub fn state(&self) -> Pcg64State {
+        self.bits.state()
+    }
+
     /// The bit generator, for raw draws.
     pub fn bit_generator(&mut self) -> &mut Pcg64 {
         &mut self.bits
@@ -156,24 +206,68 @@ impl NumpyGenerator {
             return None;
         }
         // numpy works with the inclusive range `rng = high - 1 - low`.
-        let rng = (high as i128 - 1 - low as i128) as u64;
-        let offset = if rng == 0 {
-            0 // a unit range consumes no randomness
-        } else if rng < u64::from(u32::MAX) {
-            u64::from(self.bounded_lemire_u32(rng as u32))
-        } else if rng == u64::from(u32::MAX) {
-            u64::from(self.bits.next_u32())
-        } else if rng == u64::MAX {
-            self.bits.next_u64()
-        } else {
-            self.bounded_lemire_u64(rng)
-        };
+        let offset = self.bounded((high as i128 - 1 - low as i128) as u64);
         Some((low as i128 + offset as i128) as i64)
     }
 
     /// `integers(low, high)` on non-negative ranges, as `usize`; `None` if `low >= high`.
     pub fn integers_usize(&mut self, low: usize, high: usize) -> Option<usize> {
         self.integers(low as i64, high as i64).map(|v| v as usize)
+    }
+
+    /// numpy's `random_bounded_uint64(0, max)` (Lemire, unmasked): uniform on `0..=max`.
+    ///
+    /// `max = 0` consumes nothing. This is the draw behind `choice` (SPEC_RWARE §6.1).
+    pub fn bounded(&mut self, max: u64) -> u64 {
+        if max == 0 {
+            0
+        } else if max < u64::from(u32::MAX) {
+            u64::from(self.bounded_lemire_u32(max as u32))
+        } else if max == u64::from(u32::MAX) {
+            u64::from(self.bits.next_u32())
+        } else if max == u64::MAX {
+            self.bits.next_u64()
+        } else {
+            self.bounded_lemire_u64(max)
+        }
+    }
+
+    /// `choice(n, size=k, replace=False)` into `out` (SPEC_RWARE §6.2).
+    ///
+    /// Floyd's algorithm then a shuffle of the k picks when `n <= 10000` or
+    /// `k <= n / 50`, otherwise a tail shuffle of `0..n`. `None` when `k > n`
+    /// (numpy raises `ValueError`).
+    pub fn choice_without_replacement(
+        &mut self,
+        n: usize,
+        k: usize,
+        out: &mut Vec<usize>,
+    ) -> Option<()> {
+        out.clear();
+        if k > n {
+            return None;
+        }
+        if n > 10_000 && k > n / 50 {
+            out.extend(0..n);
+            let first = (n - k).max(1);
+            for i in (first..n).rev() {
+                let j = self.bounded(i as u64) as usize;
+                out.swap(i, j);
+            }
+            out.drain(..n - k);
+            return Some(());
+        }
+        for j in n - k..n {
+            let v = self.bounded(j as u64) as usize;
+            // k is small here (a few dozen at most), so a linear membership test wins.
+            let pick = if out.contains(&v) { j } else { v };
+            out.push(pick);
+        }
+        for i in (1..k).rev() {
+            let j = self.bounded(i as u64) as usize;
+            out.swap(i, j);
+        }
+        Some(())
     }
 
     /// numpy's `buffered_bounded_lemire_uint32` for an inclusive range `rng`.
@@ -354,6 +448,42 @@ mod tests {
                 0, 29, 20, 15, 3, 31, 30, 10, 34, 21, 4, 6, 36, 35, 8
             ]
         );
+    }
+
+    #[test]
+    fn choice_and_full_state_match_numpy() {
+        let mut g = NumpyGenerator::from_seed(11);
+        let mut out = Vec::new();
+        g.choice_without_replacement(110, 5, &mut out).unwrap();
+        assert_eq!(out, [13, 64, 14, 86, 54]);
+        g.choice_without_replacement(32, 16, &mut out).unwrap();
+        assert_eq!(
+            out,
+            [2, 28, 23, 25, 1, 22, 14, 11, 17, 18, 4, 7, 24, 10, 15, 16]
+        );
+        // The buffer was consumed, but numpy keeps the stale half.
+        let expected = Pcg64State {
+            state: 0x7782a442f53a00de2d58df9124a80692,
+            inc: 0x5f8ac07ffe071c3b00016928186734b,
+            has_uint32: false,
+            uinteger: 2358260322,
+        };
+        assert_eq!(g.state(), expected);
+        let dirs: Vec<u64> = (0..3).map(|_| g.bounded(3)).collect();
+        assert_eq!(dirs, [3, 3, 0]);
+        assert!(g.state().has_uint32);
+        assert_eq!(g.state().uinteger, 878361448);
+        // A restored state continues identically.
+        let mut copy = NumpyGenerator::from_state(g.state());
+        assert_eq!(copy.bounded(1000), g.bounded(1000));
+
+        // The tail-shuffle branch (n > 10000 and k > n / 50).
+        let mut g = NumpyGenerator::from_seed(5);
+        g.choice_without_replacement(20000, 500, &mut out).unwrap();
+        assert_eq!(out.len(), 500);
+        assert_eq!(out[..6], [18134, 18689, 1322, 2064, 372, 16640]);
+        assert_eq!(g.integers(0, 100), Some(83));
+        assert_eq!(g.choice_without_replacement(3, 4, &mut out), None);
     }
 
     #[test]

@@ -1,0 +1,173 @@
+//! pfmarl's own warehouse agent (rware ships none): fetch the nearest requested
+//! shelf, carry it to the nearest goal, put it back on the nearest free shelf cell.
+//!
+//! Paths are breadth-first over the map, ignoring other robots (the env's
+//! collision rules sort them out); a loaded robot avoids standing shelves, as
+//! the env forces it to. Ties between equally short moves are broken by the
+//! caller's seeded stream, so a run is reproducible. See `docs/rware.md`.
+
+use std::collections::VecDeque;
+
+use rand_xoshiro::rand_core::Rng;
+
+use super::env::RwareEnv;
+use super::state::{Action, Cell, Direction};
+use crate::rng::uniform_index;
+
+/// What the robot is heading for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Goal {
+    /// An unloaded robot walks to a requested standing shelf.
+    Fetch(Cell),
+    /// A loaded robot with a requested shelf walks to a goal cell.
+    Deliver(Cell),
+    /// A loaded robot with an unrequested shelf walks to a free shelf cell.
+    Return(Cell),
+    /// Nothing useful to do (no requested shelf is free).
+    Idle,
+}
+
+/// Reusable BFS scratch for [`decide`].
+#[derive(Clone, Debug, Default)]
+pub struct HeuristicScratch {
+    dist: Vec<u32>,
+    queue: VecDeque<Cell>,
+}
+
+const FAR: u32 = u32::MAX;
+
+fn neighbour(env: &RwareEnv, c: Cell, d: Direction) -> Option<Cell> {
+    let l = &env.spec().layout;
+    match d {
+        Direction::Up => (c.y > 0).then(|| Cell::new(c.x, c.y - 1)),
+        Direction::Down => (c.y + 1 < l.height).then(|| Cell::new(c.x, c.y + 1)),
+        Direction::Left => (c.x > 0).then(|| Cell::new(c.x - 1, c.y)),
+        Direction::Right => (c.x + 1 < l.width).then(|| Cell::new(c.x + 1, c.y)),
+    }
+}
+
+/// Where agent `agent` is heading, from the full state of `env`.
+pub fn goal_of(env: &RwareEnv, agent: usize, scratch: &mut HeuristicScratch) -> Goal {
+    let here = env.agent_cell(agent);
+    let l = &env.spec().layout;
+    match env.agent_carrying(agent) {
+        None => {
+            let carried: Vec<usize> = (0..env.n_agents())
+                .filter_map(|a| env.agent_carrying(a))
+                .collect();
+            let targets: Vec<Cell> = env
+                .request_queue()
+                .filter(|s| !carried.contains(s))
+                .map(|s| env.shelf_cells()[s - 1])
+                .collect();
+            nearest(env, here, &targets, false, scratch).map_or(Goal::Idle, Goal::Fetch)
+        }
+        Some(s) if env.is_requested(s) => {
+            nearest(env, here, &l.goals, true, scratch).map_or(Goal::Idle, Goal::Deliver)
+        }
+        Some(_) => {
+            let free: Vec<Cell> = l
+                .highways
+                .iter()
+                .enumerate()
+                .filter(|&(i, &h)| {
+                    let c = Cell::new(i % l.width, i / l.width);
+                    !h && (c == here || env.shelf_at(c).is_none())
+                })
+                .map(|(i, _)| Cell::new(i % l.width, i / l.width))
+                .collect();
+            nearest(env, here, &free, true, scratch).map_or(Goal::Idle, Goal::Return)
+        }
+    }
+}
+
+/// Whether a robot (loaded or not) may enter `c` by the env's rules, ignoring robots.
+fn passable(env: &RwareEnv, c: Cell, loaded: bool, from_agent_cell: Cell) -> bool {
+    !loaded || c == from_agent_cell || env.shelf_at(c).is_none()
+}
+
+/// Breadth-first distances to `to` (entering cells by the passability rule).
+fn distances_to(env: &RwareEnv, to: Cell, loaded: bool, own: Cell, scratch: &mut HeuristicScratch) {
+    let l = &env.spec().layout;
+    scratch.dist.clear();
+    scratch.dist.resize(l.width * l.height, FAR);
+    scratch.queue.clear();
+    scratch.dist[l.index(to)] = 0;
+    scratch.queue.push_back(to);
+    while let Some(c) = scratch.queue.pop_front() {
+        // A robot steps from n into c, so c must be enterable; n is where it stands.
+        if !passable(env, c, loaded, own) {
+            continue;
+        }
+        let d = scratch.dist[l.index(c)];
+        for dir in Direction::ALL {
+            if let Some(n) = neighbour(env, c, dir) {
+                let i = l.index(n);
+                if scratch.dist[i] == FAR {
+                    scratch.dist[i] = d + 1;
+                    scratch.queue.push_back(n);
+                }
+            }
+        }
+    }
+}
+
+/// The reachable target with the shortest path from `from` (first in list order on ties).
+fn nearest(
+    env: &RwareEnv,
+    from: Cell,
+    targets: &[Cell],
+    loaded: bool,
+    scratch: &mut HeuristicScratch,
+) -> Option<Cell> {
+    distances_to(env, from, loaded, from, scratch);
+    let l = &env.spec().layout;
+    targets
+        .iter()
+        .copied()
+        .filter(|&t| scratch.dist[l.index(t)] != FAR && passable(env, t, loaded, from))
+        .min_by_key(|&t| scratch.dist[l.index(t)])
+}
+
+/// The heuristic action for `agent`, ties broken by `rng`.
+pub fn decide(
+    env: &RwareEnv,
+    agent: usize,
+    rng: &mut impl Rng,
+    scratch: &mut HeuristicScratch,
+) -> Action {
+    let here = env.agent_cell(agent);
+    let goal = goal_of(env, agent, scratch);
+    let loaded = env.agent_carrying(agent).is_some();
+    let target = match goal {
+        Goal::Idle => return Action::Noop,
+        Goal::Fetch(t) | Goal::Return(t) if t == here => return Action::ToggleLoad,
+        Goal::Deliver(t) if t == here => return Action::Noop, // delivered on arrival; wait for the swap
+        Goal::Fetch(t) | Goal::Deliver(t) | Goal::Return(t) => t,
+    };
+    distances_to(env, target, loaded, here, scratch);
+    let l = &env.spec().layout;
+    let own = scratch.dist[l.index(here)];
+    let mut best = [Direction::Up; 4];
+    let mut n_best = 0;
+    for dir in Direction::ALL {
+        let closer = neighbour(env, here, dir)
+            .is_some_and(|n| scratch.dist[l.index(n)] < own && passable(env, n, loaded, here));
+        if closer {
+            best[n_best] = dir;
+            n_best += 1;
+        }
+    }
+    if n_best == 0 {
+        return Action::Noop;
+    }
+    let facing = env.agent_dir(agent);
+    if best[..n_best].contains(&facing) {
+        return Action::Forward;
+    }
+    let want = best[uniform_index(rng, n_best)];
+    // A turn towards `want`; facing away, either turn is as good (seeded).
+    let right =
+        facing.clockwise() == want || (facing.anticlockwise() != want && rng.next_u64() & 1 == 0);
+    if right { Action::Right } else { Action::Left }
+}

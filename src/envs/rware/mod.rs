@@ -1,0 +1,26 @@
+//! The Multi-Robot Warehouse, an exact port of `rware==2.0.0` (see `../shared/SPEC_RWARE.md`).
+//!
+//! - [`RwareConfig`] / [`RwareSpec`] / [`Layout`]: the constructor parameters and the map, validated once.
+//! - [`parse_rware_id`]: the 228 registered gymnasium ids.
+//! - [`RwareEnv`]: `reset(seed)` bit-exact with numpy, `step` (collision
+//!   resolution including the networkx/CPython tie-break, in [`collision`]),
+//!   observations (FLATTENED, DICT, IMAGE).
+//! - [`RwareState`]: the dynamic state in the reference files' form, settable into an env.
+//! - [`heuristic`]: pfmarl's own fetch-deliver-return agent (the package ships none).
+
+pub mod collision;
+mod config;
+mod env;
+pub mod heuristic;
+mod ids;
+mod observe;
+pub mod pyset;
+mod state;
+
+pub use config::{
+    ImageLayer, Layout, ObservationType, RewardType, RwareConfig, RwareConfigError, RwareSpec,
+};
+pub use env::{Delivery, RwareEnv, RwareStepError, StepOutcome};
+pub use ids::{UnknownRwareId, parse_rware_id, registered_rware_ids};
+pub use observe::{CELL_FEATURES, DictObservation, DictSensor, SELF_FEATURES};
+pub use state::{Action, AgentState, Cell, Direction, RwareState, RwareStateError};
