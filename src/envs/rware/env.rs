@@ -467,6 +467,15 @@ impl RwareEnv {
         (id != 0).then_some(id as usize)
     }
 
+    /// Id (1-based) of a shelf standing (not carried) at a cell, if any.
+    pub fn standing_shelf_at(&self, cell: Cell) -> Option<usize> {
+        let shelf = self.shelf_at(cell)?;
+        let carried = self
+            .agent_at(cell)
+            .is_some_and(|a| self.agent_carrying(a - 1) == Some(shelf));
+        (!carried).then_some(shelf)
+    }
+
     /// The complete dynamic state, in the reference files' form.
     pub fn state(&self) -> RwareState {
         let bits = self.spec.config.msg_bits;

@@ -81,9 +81,10 @@ pub fn goal_of(env: &RwareEnv, agent: usize, scratch: &mut HeuristicScratch) -> 
     }
 }
 
-/// Whether a robot (loaded or not) may enter `c` by the env's rules, ignoring robots.
+/// Whether a robot (loaded or not) may enter `c` by the env's rules, ignoring
+/// robots: a loaded one never enters a standing shelf's cell (carried shelves move on).
 fn passable(env: &RwareEnv, c: Cell, loaded: bool, from_agent_cell: Cell) -> bool {
-    !loaded || c == from_agent_cell || env.shelf_at(c).is_none()
+    !loaded || c == from_agent_cell || env.standing_shelf_at(c).is_none()
 }
 
 /// Breadth-first distances to `to` (entering cells by the passability rule).
@@ -166,8 +167,143 @@ pub fn decide(
         return Action::Forward;
     }
     let want = best[uniform_index(rng, n_best)];
-    // A turn towards `want`; facing away, either turn is as good (seeded).
+    turn_towards(facing, want, rng)
+}
+
+/// The heuristic for every agent, with a way out of deadlocks.
+///
+/// Paths ignore other robots, so two robots can block each other forever (face
+/// to face in a one-wide shelf row). A robot whose FORWARD has failed
+/// [`UNBLOCK_AFTER`] times in a row yields unless the robot in its way has a
+/// higher id: it wanders off for 1 to [`MAX_DETOUR_MOVES`] random free cells
+/// (seeded), then replans. The fixed priority keeps two yielding robots from
+/// backing off in step forever in a one-wide aisle.
+#[derive(Clone, Debug, Default)]
+pub struct RwareHeuristic {
+    scratch: HeuristicScratch,
+    intended: Vec<Action>,
+    blocked: Vec<u32>,
+    /// Per robot: heading of the current detour move, moves left, steps left.
+    detour: Vec<Option<(Direction, u8, u8)>>,
+    /// Per robot: detour moves still to pick once the current move lands.
+    remaining: Vec<u8>,
+}
+
+/// Failed FORWARDs in a row before a robot steps aside.
+pub const UNBLOCK_AFTER: u32 = 2;
+/// The longest detour, in moves.
+pub const MAX_DETOUR_MOVES: usize = 4;
+/// Steps one detour move may take (up to two turns and the move).
+const STEPS_PER_MOVE: u8 = 3;
+
+/// The turn from `facing` towards `want` (either turn when facing away).
+fn turn_towards(facing: Direction, want: Direction, rng: &mut impl Rng) -> Action {
     let right =
         facing.clockwise() == want || (facing.anticlockwise() != want && rng.next_u64() & 1 == 0);
     if right { Action::Right } else { Action::Left }
+}
+
+impl RwareHeuristic {
+    /// A heuristic with empty memory (call [`Self::reset`] at episode starts).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Forgets the blocked counters and detours (a new episode).
+    pub fn reset(&mut self) {
+        self.intended.clear();
+        self.blocked.clear();
+        self.detour.clear();
+        self.remaining.clear();
+    }
+
+    /// One joint action into `out` (length n), after the env's last step.
+    pub fn act_into(&mut self, env: &RwareEnv, rng: &mut impl Rng, out: &mut [Action]) {
+        let n = env.n_agents();
+        if self.intended.len() != n {
+            self.intended = vec![Action::Noop; n];
+            self.blocked = vec![0; n];
+            self.detour = vec![None; n];
+            self.remaining = vec![0; n];
+        }
+        for (i, slot) in out.iter_mut().enumerate().take(n) {
+            let failed =
+                self.intended[i] == Action::Forward && env.effective_actions()[i] == Action::Noop;
+            self.blocked[i] = if failed { self.blocked[i] + 1 } else { 0 };
+            if self.blocked[i] >= UNBLOCK_AFTER {
+                self.blocked[i] = 0;
+                let here = env.agent_cell(i);
+                let blocker = neighbour(env, here, env.agent_dir(i)).and_then(|c| env.agent_at(c));
+                if blocker.is_none_or(|b| b - 1 < i) {
+                    let moves = 1 + uniform_index(rng, MAX_DETOUR_MOVES) as u8;
+                    self.detour[i] = self.pick_detour(env, i, rng, moves);
+                }
+            }
+            let action = match self.detour[i] {
+                Some((want, moves, steps)) => {
+                    let facing = env.agent_dir(i);
+                    if facing == want {
+                        // Drive; the next move (if any) is picked after this one lands.
+                        self.detour[i] = None;
+                        if moves > 1 {
+                            self.pending_moves(i, moves - 1);
+                        }
+                        Action::Forward
+                    } else if steps <= 1 {
+                        self.detour[i] = None;
+                        decide(env, i, rng, &mut self.scratch)
+                    } else {
+                        self.detour[i] = Some((want, moves, steps - 1));
+                        turn_towards(facing, want, rng)
+                    }
+                }
+                None if self.remaining[i] > 0 => {
+                    let moves = self.remaining[i];
+                    self.remaining[i] = 0;
+                    self.detour[i] = self.pick_detour(env, i, rng, moves);
+                    match self.detour[i] {
+                        Some((want, ..)) if want == env.agent_dir(i) => {
+                            self.detour[i] = None;
+                            if moves > 1 {
+                                self.pending_moves(i, moves - 1);
+                            }
+                            Action::Forward
+                        }
+                        Some((want, ..)) => turn_towards(env.agent_dir(i), want, rng),
+                        None => decide(env, i, rng, &mut self.scratch),
+                    }
+                }
+                None => decide(env, i, rng, &mut self.scratch),
+            };
+            self.intended[i] = action;
+            *slot = action;
+        }
+    }
+
+    fn pending_moves(&mut self, agent: usize, moves: u8) {
+        self.remaining[agent] = moves;
+    }
+
+    /// A random neighbouring cell the robot may enter and no robot stands on.
+    fn pick_detour(
+        &self,
+        env: &RwareEnv,
+        agent: usize,
+        rng: &mut impl Rng,
+        moves: u8,
+    ) -> Option<(Direction, u8, u8)> {
+        let here = env.agent_cell(agent);
+        let loaded = env.agent_carrying(agent).is_some();
+        let mut options = [Direction::Up; 4];
+        let mut k = 0;
+        for dir in Direction::ALL {
+            let free = neighbour(env, here, dir)
+                .is_some_and(|c| env.agent_at(c).is_none() && passable(env, c, loaded, here));
+            if free {
+                options[k] = dir;
+                k += 1;
+            }
+        }
+        (k > 0).then(|| (options[uniform_index(rng, k)], moves, STEPS_PER_MOVE))
+    }
 }
