@@ -9,6 +9,7 @@ so recording twice gives identical bytes.
     python3 scripts/record_rware.py --out tests/fixtures/rware
     python3 scripts/record_rware.py --out /tmp/rfuzz --fuzz 200 --fuzz-seed 1
     python3 scripts/record_rware.py --pysets tests/data/cpython_set_orders.jsonl.gz
+    python3 scripts/record_rware.py --obs-variants tests/data/rware_obs_variants.jsonl.gz
 
 The policy mixes a scripted heuristic (fetch the nearest requested shelf, carry it
 to the nearest goal, put it down on the nearest free shelf cell; BFS paths that
@@ -605,6 +606,62 @@ def has_equal_depth_tie(cfg, st, actions):
     return kind
 
 
+# ----------------------------------------------------------------------------- other observation types
+
+
+def obs_variant_json(o):
+    """DICT / IMAGE / IMAGE_DICT observations as plain JSON."""
+    if isinstance(o, dict) and "sensors" in o:
+        me = o["self"]
+        return {
+            "self": {
+                "location": [int(v) for v in me["location"]],
+                "carrying_shelf": int(me["carrying_shelf"][0]),
+                "direction": int(me["direction"]),
+                "on_highway": int(me["on_highway"][0]),
+            },
+            "sensors": [{
+                "has_agent": int(c["has_agent"][0]),
+                "direction": int(c["direction"]),
+                "local_message": None if c["local_message"] is None else [int(b) for b in c["local_message"]],
+                "has_shelf": int(c["has_shelf"][0]),
+                "shelf_requested": int(c["shelf_requested"][0]),
+            } for c in o["sensors"]],
+        }
+    if isinstance(o, dict):
+        return {"image": [num(v) for v in np.asarray(o["image"]).reshape(-1)],
+                "features": [num(v) for v in o["features"]]}
+    return {"image": [num(v) for v in np.asarray(o).reshape(-1)]}
+
+
+def record_obs_variants(path):
+    """States after random play with the package's DICT, IMAGE and IMAGE_DICT observations."""
+    from rware.warehouse import ObservationType
+    variants = [
+        ("DICT", base_config(3, 8, 1, 3, 3, msg_bits=1), {}),
+        ("DICT", base_config(3, 8, 2, 4, 4, sensor_range=2, normalised_coordinates=True), {}),
+        ("IMAGE", base_config(3, 8, 2, 4, 4, sensor_range=2), {}),
+        ("IMAGE", base_config(3, 8, 1, 5, 3), {"image_observation_directional": False}),
+        ("IMAGE_DICT", base_config(5, 8, 2, 6, 6, sensor_range=3), {}),
+    ]
+    lines = []
+    for k, (kind, cfg, extra) in enumerate(variants):
+        cfg = dict(cfg, observation_type=kind, **extra)
+        kw = dict(cfg, reward_type=RewardType[cfg["reward_type"]], observation_type=ObservationType[kind])
+        env = Warehouse(**kw)
+        rng = np.random.default_rng(k)
+        obs, _ = env.reset(seed=k)
+        for t in range(40):
+            if t % 4 == 0:
+                lines.append({"type": "obs_variant", "config": cfg, "state": dump_state(env),
+                              "obs": [obs_variant_json(o) for o in obs]})
+            acts = [int(a) for a in rng.integers(5, size=env.n_agents)]
+            if env.msg_bits:
+                acts = [[a] + [int(b) for b in rng.integers(2, size=env.msg_bits)] for a in acts]
+            obs, *_ = env.step(acts)
+    write_lines(path, lines)
+
+
 # ----------------------------------------------------------------------------- CPython sets
 
 
@@ -632,9 +689,13 @@ def main():
     ap.add_argument("--fuzz", type=int, default=0, help="instead: N random-config episodes")
     ap.add_argument("--fuzz-seed", type=int, default=0)
     ap.add_argument("--pysets", help="write CPython set iteration orders to this file and exit")
+    ap.add_argument("--obs-variants", help="write DICT/IMAGE/IMAGE_DICT observations to this file and exit")
     args = ap.parse_args()
     if args.pysets:
         record_pysets(args.pysets, 400, 7)
+        return
+    if args.obs_variants:
+        record_obs_variants(args.obs_variants)
         return
     if not args.out:
         ap.error("--out is required")
