@@ -26,9 +26,11 @@ fn dict_json(o: &DictObservation) -> Value {
 #[test]
 fn dict_and_image_observations_match_the_package() {
     let mut text = String::new();
-    flate2::read::GzDecoder::new(std::fs::File::open("tests/data/rware_obs_variants.jsonl.gz").unwrap())
-        .read_to_string(&mut text)
-        .unwrap();
+    flate2::read::GzDecoder::new(
+        std::fs::File::open("tests/data/rware_obs_variants.jsonl.gz").unwrap(),
+    )
+    .read_to_string(&mut text)
+    .unwrap();
     let mut seen = std::collections::BTreeMap::new();
     for line in text.lines() {
         let v: Value = serde_json::from_str(line).unwrap();
@@ -46,17 +48,33 @@ fn dict_and_image_observations_match_the_package() {
                     if config.observation_type == ObservationType::Image {
                         json!({ "image": img })
                     } else {
-                        let f: Vec<f64> = env.image_features(i).iter().map(|&x| f64::from(x)).collect();
+                        let f: Vec<f64> = env
+                            .image_features(i)
+                            .iter()
+                            .map(|&x| f64::from(x))
+                            .collect();
                         json!({ "image": img, "features": f })
                     }
                 }
                 ObservationType::Flattened => unreachable!(),
             };
             // The recorder writes whole floats as ints; compare as numbers.
-            let norm = |v: &Value| serde_json::to_string(v).unwrap().replace(".0,", ",").replace(".0]", "]");
-            assert_eq!(norm(&got), norm(expected), "{:?} agent {i}", config.observation_type);
+            let norm = |v: &Value| {
+                serde_json::to_string(v)
+                    .unwrap()
+                    .replace(".0,", ",")
+                    .replace(".0]", "]")
+            };
+            assert_eq!(
+                norm(&got),
+                norm(expected),
+                "{:?} agent {i}",
+                config.observation_type
+            );
         }
-        *seen.entry(format!("{:?}", config.observation_type)).or_insert(0) += 1;
+        *seen
+            .entry(format!("{:?}", config.observation_type))
+            .or_insert(0) += 1;
     }
     assert_eq!(seen.len(), 3, "{seen:?}");
     assert!(seen.values().all(|&n| n >= 10), "{seen:?}");
