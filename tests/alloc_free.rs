@@ -2,7 +2,11 @@
 
 use pfmarl::alloc_count::{CountingAllocator, allocations};
 use pfmarl::envs::lbf::{Action, LbfEnv, LbfModel, lbf_obs_layout, parse_lbf_id};
-use pfmarl::filter::{FilterBank, FilterConfig, NoiseModel, ParticleFilter};
+use pfmarl::envs::rware::heuristic::RwareHeuristic;
+use pfmarl::envs::rware::{
+    Action as RwareAction, RwareCommand, RwareEnv, RwareModel, parse_rware_id,
+};
+use pfmarl::filter::{FilterBank, FilterConfig, NoiseModel, ObsLayout, ParticleFilter};
 use pfmarl::rng::stream;
 
 #[global_allocator]
@@ -56,4 +60,50 @@ fn update_allocates_nothing_in_steady_state() {
     }
     let per_update = (allocations() - before) / 20;
     assert_eq!(per_update, 0, "allocations per bank update");
+
+    // RWARE: noisy observations of a heuristic episode on tiny-2ag. (One test
+    // function, because the counter is global and tests run in parallel threads.)
+    let spec = parse_rware_id("rware-tiny-2ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let mut env = RwareEnv::new(spec.clone(), 1);
+    let mut agent = RwareHeuristic::new();
+    let (mut rng, mut noise_rng) = (stream(1, 2), stream(1, 3));
+    let len = spec.obs_len();
+    let (mut clean, mut noisy) = (vec![0.0f32; 2 * len], vec![0.0f32; 2 * len]);
+    let mut observe = |env: &RwareEnv, noisy: &mut Vec<f32>| {
+        env.joint_observation_into(&mut clean);
+        NoiseModel::gaussian(0.5).apply_joint(
+            &ObsLayout::default(),
+            len,
+            &clean,
+            noisy,
+            &mut noise_rng,
+        );
+    };
+    observe(&env, &mut noisy);
+    let (mut acts, mut obs) = (Vec::new(), vec![noisy.clone()]);
+    let mut a = vec![RwareAction::Noop; 2];
+    for _ in 0..12 {
+        agent.act_into(&env, &mut rng, &mut a);
+        env.step(&a).unwrap();
+        observe(&env, &mut noisy);
+        acts.push(a.iter().map(|&x| RwareCommand::from(x)).collect::<Vec<_>>());
+        obs.push(noisy.clone());
+    }
+    let model = RwareModel::new(spec).unwrap();
+    let mut filter = ParticleFilter::new(model, config, 0, &obs[0]).unwrap();
+    // Warm up on the whole cycle: the exact-lane scratch grows on first use.
+    for k in 0..12 {
+        filter.update(&acts[k], &obs[k + 1]);
+    }
+    let before = allocations();
+    for round in 0..3 {
+        for k in 0..12 {
+            let _ = round;
+            filter.update(&acts[k], &obs[k + 1]);
+        }
+    }
+    assert_eq!(allocations() - before, 0, "allocations in 36 RWARE updates");
 }

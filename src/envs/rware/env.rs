@@ -76,6 +76,14 @@ pub enum RwareStepError {
     },
 }
 
+/// Where a delivery's new request comes from.
+enum Redraw<'a> {
+    /// The env's numpy generator (the package's behaviour).
+    Numpy,
+    /// A caller's draw: an index into the candidates.
+    Custom(&'a mut dyn FnMut(usize) -> usize),
+}
+
 /// The Multi-Robot Warehouse, step for step `rware==2.0.0`.
 #[derive(Clone, Debug)]
 pub struct RwareEnv {
@@ -244,6 +252,28 @@ impl RwareEnv {
         actions: &[Action],
         messages: &[u8],
     ) -> Result<StepOutcome, RwareStepError> {
+        self.step_inner(actions, messages, Redraw::Numpy)
+    }
+
+    /// `step` with the new request after a delivery drawn by `redraw(count)`
+    /// (an index into the `count` unrequested shelves, in id order) instead of
+    /// the env's numpy stream. Particles carry their own stream, so the filter's
+    /// scalar reference path steps them through this.
+    pub fn step_with_redraw(
+        &mut self,
+        actions: &[Action],
+        messages: &[u8],
+        redraw: &mut dyn FnMut(usize) -> usize,
+    ) -> Result<StepOutcome, RwareStepError> {
+        self.step_inner(actions, messages, Redraw::Custom(redraw))
+    }
+
+    fn step_inner(
+        &mut self,
+        actions: &[Action],
+        messages: &[u8],
+        mut redraw: Redraw<'_>,
+    ) -> Result<StepOutcome, RwareStepError> {
         let n = self.agents.len();
         let bits = self.spec.config.msg_bits;
         if actions.len() != n {
@@ -351,7 +381,10 @@ impl RwareEnv {
             }
             let shelf = shelf_id - 1;
             let candidates = self.shelves.len() - self.queue.len();
-            let pick = self.rng.bounded(candidates as u64 - 1) as usize;
+            let pick = match &mut redraw {
+                Redraw::Numpy => self.rng.bounded(candidates as u64 - 1) as usize,
+                Redraw::Custom(f) => f(candidates),
+            };
             let new_request = (0..self.shelves.len() as u32)
                 .filter(|&s| !self.requested[s as usize])
                 .nth(pick)

@@ -7,13 +7,17 @@
 //!   observations (FLATTENED, DICT, IMAGE).
 //! - [`RwareState`]: the dynamic state in the reference files' form, settable into an env.
 //! - [`heuristic`]: pfmarl's own fetch-deliver-return agent (the package ships none).
+//! - [`RwareModel`]: the particle-filter model (SoA [`particles`], batched kernels),
+//!   and [`RwareScalarModel`], the scalar reference path.
 
 pub mod collision;
 mod config;
 mod env;
 pub mod heuristic;
 mod ids;
+mod model;
 mod observe;
+pub mod particles;
 pub mod pyset;
 mod state;
 
@@ -22,5 +26,6 @@ pub use config::{
 };
 pub use env::{Delivery, RwareEnv, RwareStepError, StepOutcome};
 pub use ids::{UnknownRwareId, parse_rware_id, registered_rware_ids};
+pub use model::{RwareCommand, RwareModel, RwareModelError, RwareScalarModel};
 pub use observe::{CELL_FEATURES, DictObservation, DictSensor, SELF_FEATURES};
 pub use state::{Action, AgentState, Cell, Direction, RwareState, RwareStateError};

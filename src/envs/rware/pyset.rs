@@ -29,6 +29,8 @@ pub fn tuple_hash(x: u64, y: u64) -> u64 {
 pub struct PySetOrder {
     /// `(hash, key)` per slot.
     table: Vec<Option<(u64, u32)>>,
+    /// The previous table during a resize (kept, so resizes stop allocating once warm).
+    spare: Vec<Option<(u64, u32)>>,
     used: usize,
 }
 
@@ -43,6 +45,7 @@ impl PySetOrder {
     pub fn new() -> Self {
         Self {
             table: vec![None; MIN_SIZE],
+            spare: Vec::new(),
             used: 0,
         }
     }
@@ -67,8 +70,10 @@ impl PySetOrder {
             while size <= 4 * self.used {
                 size <<= 1;
             }
-            let old = std::mem::replace(&mut self.table, vec![None; size]);
-            for (h, k) in old.into_iter().flatten() {
+            std::mem::swap(&mut self.table, &mut self.spare);
+            self.table.clear();
+            self.table.resize(size, None);
+            for &(h, k) in self.spare.iter().flatten() {
                 Self::place(&mut self.table, h, k);
             }
         }

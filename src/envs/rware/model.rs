@@ -1,0 +1,1031 @@
+//! RWARE as a particle-filter [`Model`]: batched motion and fused inverse
+//! observation + distance + Eq. 2 over [`RwareColumns`], mutation, and the
+//! scalar reference path that does the same with the exact env.
+//!
+//! Motion: targets, the interaction test and the moves and turns of
+//! non-interacting lanes run on `i32x8` lanes; a lane where two agents
+//! interact (a shared target, or a target another agent stands on), or where
+//! an agent toggles its load or may deliver, takes the exact per-particle step
+//! (the same collision resolver as the env), so every lane equals the env.
+//! A delivered request is replaced from the particle's own SplitMix64 stream:
+//! the filter cannot know the env's numpy state.
+//!
+//! Logits: a window cell's block of the FLATTENED observation takes one of
+//! `(1 + 4n) × 3` values (which agent and heading, no / unrequested /
+//! requested shelf), so its squared distance to the observed block is looked
+//! up in a table built once per update; a particle then costs a few compares
+//! and one lookup per window cell. The scalar path sums the same blocks in the
+//! same order from the exact observation, so both agree bit for bit.
+
+// Entities are parallel fixed-size arrays indexed together.
+#![allow(clippy::needless_range_loop)]
+
+use std::cell::RefCell;
+
+use rand_xoshiro::Xoshiro256PlusPlus;
+use rand_xoshiro::rand_core::Rng;
+use thiserror::Error;
+use wide::{f32x8, i32x8};
+
+use super::config::{RewardType, RwareSpec};
+use super::env::RwareEnv;
+use super::particles::{
+    LANES, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS, RwareColumns, RwareParticle, RwareShape,
+    bit, set_bit, splitmix,
+};
+use super::state::{Action, Cell, RwareState};
+use crate::filter::noise::unit;
+use crate::filter::{Model, MutationRates};
+use crate::rng::uniform_index;
+
+/// One agent's part of a joint action: the action and its message bits (bit k = bit k+1).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RwareCommand {
+    /// The action.
+    pub action: Action,
+    /// The message bits, lowest bit first.
+    pub message: u64,
+}
+
+impl From<Action> for RwareCommand {
+    fn from(action: Action) -> Self {
+        Self { action, message: 0 }
+    }
+}
+
+/// A spec the particle columns cannot hold.
+#[derive(Debug, Error, PartialEq, Eq)]
+pub enum RwareModelError {
+    /// Too many entities for the fixed-capacity particle record.
+    #[error(
+        "the RWARE particle filter supports at most {MAX_AGENTS} agents, {MAX_SHELVES} shelves, a queue of {MAX_QUEUE}, maps of {} cells and sides below 256 (got {agents} agents, {shelves} shelves, queue {queue}, {cells} cells)",
+        64 * MAX_WORDS
+    )]
+    TooLarge {
+        /// Agents.
+        agents: usize,
+        /// Shelves.
+        shelves: usize,
+        /// Queue length.
+        queue: usize,
+        /// Map cells.
+        cells: usize,
+    },
+}
+
+/// The RWARE model with batched kernels.
+#[derive(Clone, Debug)]
+pub struct RwareModel {
+    spec: RwareSpec,
+    shape: RwareShape,
+    width: usize,
+    height: usize,
+    highway: [u64; MAX_WORDS],
+    goals: Vec<usize>,
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    msg_bits: usize,
+    side: usize,
+    obs_len: usize,
+    codes: usize,
+}
+
+// Table of block distances per (observer, window cell, cell code), rebuilt per update.
+thread_local! {
+    static TABLE: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+#[inline]
+fn sq(v: f32) -> f32 {
+    v * v
+}
+
+impl RwareModel {
+    /// The model of `spec`.
+    pub fn new(spec: RwareSpec) -> Result<Self, RwareModelError> {
+        let l = &spec.layout;
+        let c = &spec.config;
+        let cells = l.width * l.height;
+        let words = cells.div_ceil(64);
+        if c.n_agents > MAX_AGENTS
+            || l.n_shelves() > MAX_SHELVES
+            || c.request_queue_size > MAX_QUEUE
+            || words > MAX_WORDS
+            || l.width > 255
+            || l.height > 255
+        {
+            return Err(RwareModelError::TooLarge {
+                agents: c.n_agents,
+                shelves: l.n_shelves(),
+                queue: c.request_queue_size,
+                cells,
+            });
+        }
+        let mut highway = [0u64; MAX_WORDS];
+        for (i, &h) in l.highways.iter().enumerate() {
+            set_bit(&mut highway, i, h);
+        }
+        let coord = |v: usize, extent: usize| {
+            if c.normalised_coordinates {
+                (v as f64 / (extent - 1) as f64) as f32
+            } else {
+                v as f32
+            }
+        };
+        let side = 2 * c.sensor_range + 1;
+        Ok(Self {
+            shape: RwareShape {
+                agents: c.n_agents,
+                shelves: l.n_shelves(),
+                queue: c.request_queue_size,
+                words,
+            },
+            width: l.width,
+            height: l.height,
+            highway,
+            goals: l.goals.iter().map(|g| l.index(*g)).collect(),
+            xs: (0..l.width).map(|x| coord(x, l.width)).collect(),
+            ys: (0..l.height).map(|y| coord(y, l.height)).collect(),
+            msg_bits: c.msg_bits,
+            side,
+            obs_len: spec.obs_len(),
+            codes: (1 + 4 * c.n_agents) * 3,
+            spec,
+        })
+    }
+
+    /// The config and map.
+    pub fn spec(&self) -> &RwareSpec {
+        &self.spec
+    }
+
+    /// The particle shape.
+    pub fn shape(&self) -> RwareShape {
+        self.shape
+    }
+
+    fn is_highway(&self, cell: usize) -> bool {
+        bit(&self.highway, cell)
+    }
+
+    /// Whether a particle keeps the invariants of play (agents and shelves on
+    /// distinct cells, standing shelves off highways, grids in step, queue distinct).
+    pub fn is_valid(&self, p: &RwareParticle) -> bool {
+        let sh = &self.shape;
+        let mut check = *p;
+        check.rebuild_grids(sh, self.width);
+        if check.standing[..sh.words] != p.standing[..sh.words]
+            || check.requested[..sh.words] != p.requested[..sh.words]
+        {
+            return false;
+        }
+        let state = p.to_state(sh, self.msg_bits, &vec![0; sh.agents * self.msg_bits]);
+        state.validate(&self.spec).is_ok()
+    }
+
+    /// Shelf id standing at `cell` (scan; pickups are rare).
+    fn standing_shelf_at(&self, p: &RwareParticle, cell: usize) -> Option<u8> {
+        if !bit(&p.standing, cell) {
+            return None;
+        }
+        let (x, y) = ((cell % self.width) as u8, (cell / self.width) as u8);
+        (0..self.shape.shelves)
+            .find(|&s| {
+                p.sx[s] == x
+                    && p.sy[s] == y
+                    && !p.carry[..self.shape.agents].contains(&(s as u8 + 1))
+            })
+            .map(|s| s as u8 + 1)
+    }
+
+    /// A new request after a delivery: the k-th shelf not in the queue, k from the particle's stream.
+    fn redraw(&self, p: &mut RwareParticle) -> u8 {
+        let (s, q) = (self.shape.shelves, self.shape.queue);
+        let k = uniform_u64(splitmix(&mut p.rng), s - q);
+        let mut seen = 0;
+        for id in 1..=s as u8 {
+            if !p.is_queued(id, q) {
+                if seen == k {
+                    return id;
+                }
+                seen += 1;
+            }
+        }
+        unreachable!("k < S - q candidates")
+    }
+
+    fn set_queue_entry(&self, p: &mut RwareParticle, slot: usize, new: u8) {
+        let old = p.queue[slot];
+        p.queue[slot] = new;
+        for (id, on) in [(old, false), (new, true)] {
+            let s = id as usize - 1;
+            if !p.carry[..self.shape.agents].contains(&id) {
+                let cell = p.sy[s] as usize * self.width + p.sx[s] as usize;
+                set_bit(&mut p.requested, cell, on);
+            }
+        }
+    }
+
+    /// Deliveries in goal order (SPEC_RWARE §8.4), replacements from the particle's stream.
+    fn deliver(&self, p: &mut RwareParticle) {
+        let n = self.shape.agents;
+        for &goal in &self.goals {
+            let Some(a) = (0..n).find(|&a| p.y[a] as usize * self.width + p.x[a] as usize == goal)
+            else {
+                continue;
+            };
+            let s = p.carry[a];
+            if s == 0 || !p.is_queued(s, self.shape.queue) {
+                continue;
+            }
+            let slot = p.queue[..self.shape.queue]
+                .iter()
+                .position(|&v| v == s)
+                .expect("queued");
+            let new = self.redraw(p);
+            self.set_queue_entry(p, slot, new);
+            if self.spec.config.reward_type == RewardType::TwoStage {
+                p.delivered[a] = 1;
+            }
+        }
+    }
+
+    /// The exact step of one particle (SPEC_RWARE §8), as the env does it.
+    fn step_particle(
+        &self,
+        p: &mut RwareParticle,
+        actions: &[RwareCommand],
+        batch_scratch: &mut Scratch<'_>,
+    ) {
+        let n = self.shape.agents;
+        let w = self.width;
+        let mut eff = [Action::Noop; MAX_AGENTS];
+        batch_scratch.starts.clear();
+        batch_scratch.targets.clear();
+        for a in 0..n {
+            eff[a] = actions[a].action;
+            let start = Cell::new(p.x[a] as usize, p.y[a] as usize);
+            let mut target = if eff[a] == Action::Forward {
+                self.ahead(start, p.dir[a])
+            } else {
+                start
+            };
+            if p.carry[a] != 0 && target != start && bit(&p.standing, target.y * w + target.x) {
+                eff[a] = Action::Noop;
+                target = start;
+            }
+            batch_scratch.starts.push(start);
+            batch_scratch.targets.push(target);
+        }
+        let committed = batch_scratch.resolver.resolve(
+            batch_scratch.starts.as_slice(),
+            batch_scratch.targets.as_slice(),
+        );
+        for a in 0..n {
+            if !committed[a] {
+                eff[a] = Action::Noop;
+            }
+        }
+        for a in 0..n {
+            let cell = p.y[a] as usize * w + p.x[a] as usize;
+            match eff[a] {
+                Action::Forward => {
+                    let t = batch_scratch.targets[a];
+                    p.x[a] = t.x as u8;
+                    p.y[a] = t.y as u8;
+                    if p.carry[a] != 0 {
+                        let s = p.carry[a] as usize - 1;
+                        p.sx[s] = p.x[a];
+                        p.sy[s] = p.y[a];
+                    }
+                }
+                Action::Left => p.dir[a] = ANTICLOCKWISE[p.dir[a] as usize],
+                Action::Right => p.dir[a] = CLOCKWISE[p.dir[a] as usize],
+                Action::ToggleLoad if p.carry[a] == 0 => {
+                    if let Some(s) = self.standing_shelf_at(p, cell) {
+                        p.carry[a] = s;
+                        set_bit(&mut p.standing, cell, false);
+                        set_bit(&mut p.requested, cell, false);
+                    }
+                }
+                Action::ToggleLoad => {
+                    if !self.is_highway(cell) {
+                        let s = p.carry[a] as usize - 1;
+                        p.sx[s] = p.x[a];
+                        p.sy[s] = p.y[a];
+                        set_bit(&mut p.standing, cell, true);
+                        if p.is_queued(p.carry[a], self.shape.queue) {
+                            set_bit(&mut p.requested, cell, true);
+                        }
+                        p.carry[a] = 0;
+                        p.delivered[a] = 0;
+                    }
+                }
+                Action::Noop => {}
+            }
+        }
+        self.deliver(p);
+    }
+
+    fn ahead(&self, c: Cell, dir: u8) -> Cell {
+        match dir {
+            0 => Cell::new(c.x, c.y.saturating_sub(1)),
+            1 => Cell::new(c.x, (c.y + 1).min(self.height - 1)),
+            2 => Cell::new(c.x.saturating_sub(1), c.y),
+            _ => Cell::new((c.x + 1).min(self.width - 1), c.y),
+        }
+    }
+
+    /// Batched motion over 8-lane chunks (see the module docs).
+    fn motion_batched(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
+        let n = self.shape.agents;
+        self.store_messages(batch, actions);
+        let scalar_all = actions.iter().any(|c| c.action == Action::ToggleLoad);
+        let stride = batch.stride();
+        let (wmax, hmax) = (
+            i32x8::splat(self.width as i32 - 1),
+            i32x8::splat(self.height as i32 - 1),
+        );
+        let zero = i32x8::splat(0);
+        let mut xs = [zero; MAX_AGENTS];
+        let mut ys = [zero; MAX_AGENTS];
+        let mut dirs = [zero; MAX_AGENTS];
+        let mut carry = [zero; MAX_AGENTS];
+        let mut tx = [zero; MAX_AGENTS];
+        let mut ty = [zero; MAX_AGENTS];
+        for base in (0..stride).step_by(LANES) {
+            let lanes = (batch.len().saturating_sub(base)).min(LANES);
+            if lanes == 0 {
+                break;
+            }
+            for a in 0..n {
+                xs[a] = load(batch.col(batch.agent_col(0, a)), base);
+                ys[a] = load(batch.col(batch.agent_col(1, a)), base);
+                dirs[a] = load(batch.col(batch.agent_col(2, a)), base);
+                carry[a] = load(batch.col(batch.agent_col(3, a)), base);
+                if actions[a].action == Action::Forward {
+                    let d = dirs[a];
+                    let dy = d.simd_eq(i32x8::splat(1)).select(i32x8::splat(1), zero)
+                        - d.simd_eq(zero).select(i32x8::splat(1), zero);
+                    let dx = d.simd_eq(i32x8::splat(3)).select(i32x8::splat(1), zero)
+                        - d.simd_eq(i32x8::splat(2)).select(i32x8::splat(1), zero);
+                    tx[a] = (xs[a] + dx).max(zero).min(wmax);
+                    ty[a] = (ys[a] + dy).max(zero).min(hmax);
+                } else {
+                    tx[a] = xs[a];
+                    ty[a] = ys[a];
+                }
+            }
+            // Lanes that need the exact step: interactions, loaded movers (cancellation
+            // needs the shelf grid), or a loaded agent arriving on a goal.
+            let mut slow = i32x8::splat(0);
+            for a in 0..n {
+                let moving = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                let loaded = carry[a].simd_gt(zero);
+                slow |= moving & loaded;
+                // A parked carrier on a goal delivers whenever its shelf is requested.
+                for &g in &self.goals {
+                    let (gx, gy) = (
+                        i32x8::splat((g % self.width) as i32),
+                        i32x8::splat((g / self.width) as i32),
+                    );
+                    slow |= loaded & tx[a].simd_eq(gx) & ty[a].simd_eq(gy);
+                }
+                for b in a + 1..n {
+                    let same_target = tx[a].simd_eq(tx[b]) & ty[a].simd_eq(ty[b]);
+                    let a_onto_b = tx[a].simd_eq(xs[b]) & ty[a].simd_eq(ys[b]) & moving;
+                    let moving_b = !(tx[b].simd_eq(xs[b]) & ty[b].simd_eq(ys[b]));
+                    let b_onto_a = tx[b].simd_eq(xs[a]) & ty[b].simd_eq(ys[a]) & moving_b;
+                    slow |= same_target | a_onto_b | b_onto_a;
+                }
+            }
+            let slow = slow.to_array();
+            for a in 0..n {
+                let new_dir = match actions[a].action {
+                    Action::Left => turn(dirs[a], &ANTICLOCKWISE),
+                    Action::Right => turn(dirs[a], &CLOCKWISE),
+                    _ => dirs[a],
+                };
+                let keep = i32x8::from(slow) | i32x8::splat(if scalar_all { -1 } else { 0 });
+                let nx = keep.select(xs[a], tx[a]).to_array();
+                let ny = keep.select(ys[a], ty[a]).to_array();
+                let nd = keep.select(dirs[a], new_dir).to_array();
+                let (cx, cy, cd) = (
+                    batch.agent_col(0, a),
+                    batch.agent_col(1, a),
+                    batch.agent_col(2, a),
+                );
+                for l in 0..lanes {
+                    batch.col_mut(cx)[base + l] = nx[l] as u8;
+                    batch.col_mut(cy)[base + l] = ny[l] as u8;
+                    batch.col_mut(cd)[base + l] = nd[l] as u8;
+                }
+            }
+            for l in 0..lanes {
+                if scalar_all || slow[l] != 0 {
+                    let i = base + l;
+                    let mut p = batch.get(i);
+                    let mut scratch = Scratch {
+                        resolver: &mut batch.scratch,
+                        starts: &mut batch.starts,
+                        targets: &mut batch.targets,
+                    };
+                    self.step_particle(&mut p, actions, &mut scratch);
+                    batch.set(i, &p);
+                }
+            }
+        }
+    }
+
+    fn store_messages(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
+        let m = self.msg_bits;
+        for (a, c) in actions.iter().enumerate() {
+            for k in 0..m {
+                batch.messages[a * m + k] = (c.message >> k & 1) as u8;
+            }
+        }
+    }
+
+    /// The distance table for a joint observation: per observer j, window cell k and
+    /// cell code, the squared distance of that block (entries summed in order).
+    fn fill_table(&self, joint_obs: &[f32], messages: &[u8], table: &mut Vec<f32>) {
+        let n = self.shape.agents;
+        let cells = self.side * self.side;
+        let m = self.msg_bits;
+        let block = 7 + m;
+        table.clear();
+        table.resize(n * cells * self.codes, 0.0);
+        let mut h = [0.0f32; 7 + 64];
+        for j in 0..n {
+            let obs = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
+            for k in 0..cells {
+                let o = &obs[8 + k * block..8 + (k + 1) * block];
+                for code in 0..self.codes {
+                    let (agent_code, shelf_code) = (code / 3, code % 3);
+                    h[..block].fill(0.0);
+                    if agent_code == 0 {
+                        h[1] = 1.0;
+                    } else {
+                        let (b, d) = ((agent_code - 1) / 4, (agent_code - 1) % 4);
+                        h[0] = 1.0;
+                        h[1 + d] = 1.0;
+                        for bitk in 0..m {
+                            h[5 + bitk] = f32::from(messages[b * m + bitk]);
+                        }
+                    }
+                    if shelf_code > 0 {
+                        h[5 + m] = 1.0;
+                        h[6 + m] = f32::from(u8::from(shelf_code == 2));
+                    }
+                    let mut acc = 0.0f32;
+                    for e in 0..block {
+                        acc += sq(h[e] - o[e]);
+                    }
+                    table[(j * cells + k) * self.codes + code] = acc;
+                }
+            }
+        }
+    }
+
+    /// Squared distance of observer j's self block: `(((x + y) + carrying) + dir) + highway`,
+    /// with the direction part `((d0 + d1) + d2) + d3`.
+    #[inline]
+    fn self_distance(
+        &self,
+        o: &[f32],
+        x: usize,
+        y: usize,
+        carrying: bool,
+        dir: usize,
+        highway: bool,
+    ) -> f32 {
+        let mut dirpart = 0.0f32;
+        for k in 0..4 {
+            dirpart += sq(f32::from(u8::from(k == dir)) - o[3 + k]);
+        }
+        sq(self.xs[x] - o[0])
+            + sq(self.ys[y] - o[1])
+            + sq(f32::from(u8::from(carrying)) - o[2])
+            + dirpart
+            + sq(f32::from(u8::from(highway)) - o[7])
+    }
+
+    fn logits_batched(&self, batch: &RwareColumns, joint_obs: &[f32], out: &mut [f32]) {
+        TABLE.with(|t| {
+            let mut table = t.borrow_mut();
+            self.fill_table(joint_obs, &batch.messages, &mut table);
+            let n = self.shape.agents;
+            let cells = self.side * self.side;
+            let r = self.spec.config.sensor_range as isize;
+            let (w, h) = (self.width as isize, self.height as isize);
+            let q = self.shape.queue;
+            let mut d = [0.0f32; LANES];
+            for base in (0..batch.len()).step_by(LANES) {
+                let lanes = (batch.len() - base).min(LANES);
+                let mut acc = f32x8::splat(0.0);
+                for j in 0..n {
+                    let obs = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
+                    let tab = &table[j * cells * self.codes..(j + 1) * cells * self.codes];
+                    for l in 0..lanes {
+                        let i = base + l;
+                        let ax = |f: usize, a: usize| batch.col(batch.agent_col(f, a))[i];
+                        let (x, y) = (ax(0, j) as usize, ax(1, j) as usize);
+                        let cell = y * self.width + x;
+                        let mut dist = self.self_distance(
+                            obs,
+                            x,
+                            y,
+                            ax(3, j) != 0,
+                            ax(2, j) as usize,
+                            self.is_highway(cell),
+                        );
+                        let mut k = 0;
+                        for dy in -r..=r {
+                            for dx in -r..=r {
+                                let (cx, cy) = (x as isize + dx, y as isize + dy);
+                                let code = if cx < 0 || cy < 0 || cx >= w || cy >= h {
+                                    0
+                                } else {
+                                    let c = (cy * w + cx) as usize;
+                                    let mut agent_code = 0;
+                                    let mut shelf_code = 0;
+                                    for b in 0..n {
+                                        if ax(0, b) as isize == cx && ax(1, b) as isize == cy {
+                                            agent_code = 1 + 4 * b + ax(2, b) as usize;
+                                            let s = ax(3, b);
+                                            if s != 0 {
+                                                shelf_code =
+                                                    1 + usize::from(queued(batch, i, s, q));
+                                            }
+                                        }
+                                    }
+                                    let word = c >> 6;
+                                    if batch.standing_word(word, i) >> (c & 63) & 1 == 1 {
+                                        shelf_code = 1
+                                            + (batch.requested_word(word, i) >> (c & 63) & 1)
+                                                as usize;
+                                    }
+                                    agent_code * 3 + shelf_code
+                                };
+                                dist += tab[k * self.codes + code];
+                                k += 1;
+                            }
+                        }
+                        d[l] = dist;
+                    }
+                    d[lanes..].fill(0.0);
+                    acc += f32x8::splat(1.0) / (f32x8::splat(1.0) + f32x8::from(d)).sqrt();
+                }
+                out[base..base + lanes].copy_from_slice(&acc.to_array()[..lanes]);
+            }
+        });
+    }
+
+    fn prior_particle(&self, rng: &mut Xoshiro256PlusPlus) -> RwareParticle {
+        let mut p = RwareParticle::default();
+        let sh = self.shape;
+        let cells = self.width * self.height;
+        for a in 0..sh.agents {
+            loop {
+                let c = uniform_index(rng, cells);
+                let (x, y) = ((c % self.width) as u8, (c / self.width) as u8);
+                if !(0..a).any(|b| p.x[b] == x && p.y[b] == y) {
+                    p.x[a] = x;
+                    p.y[a] = y;
+                    break;
+                }
+            }
+            p.dir[a] = uniform_index(rng, 4) as u8;
+        }
+        for (s, home) in self.spec.layout.shelf_home.iter().enumerate() {
+            p.sx[s] = home.x as u8;
+            p.sy[s] = home.y as u8;
+        }
+        self.random_queue(&mut p, rng);
+        p.rng = rng.next_u64();
+        p.rebuild_grids(&sh, self.width);
+        p
+    }
+
+    fn random_queue(&self, p: &mut RwareParticle, rng: &mut Xoshiro256PlusPlus) {
+        for k in 0..self.shape.queue {
+            loop {
+                let s = uniform_index(rng, self.shape.shelves) as u8 + 1;
+                if !p.queue[..k].contains(&s) {
+                    p.queue[k] = s;
+                    break;
+                }
+            }
+        }
+    }
+
+    /// A particle read off a first joint observation: each agent's own block gives
+    /// its cell, heading and load; requested shelves seen in the windows start the queue.
+    fn observed_particle(&self, joint_obs: &[f32], rng: &mut Xoshiro256PlusPlus) -> RwareParticle {
+        let mut p = self.prior_particle(rng);
+        let sh = self.shape;
+        let r = self.spec.config.sensor_range as isize;
+        let block = 7 + self.msg_bits;
+        let decode = |v: f32, extent: usize| {
+            let raw = if self.spec.config.normalised_coordinates {
+                v * (extent - 1) as f32
+            } else {
+                v
+            };
+            raw.round().clamp(0.0, (extent - 1) as f32) as u8
+        };
+        let mut seen_requests = [0u8; MAX_QUEUE];
+        let mut nseen = 0;
+        for a in 0..sh.agents {
+            let o = &joint_obs[a * self.obs_len..(a + 1) * self.obs_len];
+            let (x, y) = (decode(o[0], self.width), decode(o[1], self.height));
+            if !(0..a).any(|b| p.x[b] == x && p.y[b] == y) {
+                p.x[a] = x;
+                p.y[a] = y;
+            }
+            p.dir[a] = (0..4)
+                .max_by(|&i, &j| o[3 + i].total_cmp(&o[3 + j]))
+                .unwrap_or(0) as u8;
+            let mut k = 0;
+            for dy in -r..=r {
+                for dx in -r..=r {
+                    let (cx, cy) = (p.x[a] as isize + dx, p.y[a] as isize + dy);
+                    let b = &o[8 + k * block..8 + (k + 1) * block];
+                    k += 1;
+                    if cx < 0 || cy < 0 || cx >= self.width as isize || cy >= self.height as isize {
+                        continue;
+                    }
+                    if b[5 + self.msg_bits] > 0.5 && b[6 + self.msg_bits] > 0.5 {
+                        let home = Cell::new(cx as usize, cy as usize);
+                        if let Some(s) = self.spec.layout.shelf_home.iter().position(|&h| h == home)
+                        {
+                            let id = s as u8 + 1;
+                            if nseen < sh.queue && !seen_requests[..nseen].contains(&id) {
+                                seen_requests[nseen] = id;
+                                nseen += 1;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        // Seen requests first, then random distinct shelves.
+        let mut k = 0;
+        for &id in &seen_requests[..nseen] {
+            p.queue[k] = id;
+            k += 1;
+        }
+        while k < sh.queue {
+            let s = uniform_index(rng, sh.shelves) as u8 + 1;
+            if !p.queue[..k].contains(&s) {
+                p.queue[k] = s;
+                k += 1;
+            }
+        }
+        p.rebuild_grids(&sh, self.width);
+        p
+    }
+
+    /// One mutated copy (DESIGN.md §2.5): `fire` = [step, attribute, redraw].
+    fn mutate_one(&self, p: &mut RwareParticle, fire: [bool; 3], rng: &mut Xoshiro256PlusPlus) {
+        let sh = self.shape;
+        let w = self.width;
+        p.rng = rng.next_u64(); // a copy gets its own future redraws
+        if fire[0] {
+            // Move an agent one cell, onto a free cell it may enter.
+            let a = uniform_index(rng, sh.agents);
+            let dir = uniform_index(rng, 4) as u8;
+            let here = Cell::new(p.x[a] as usize, p.y[a] as usize);
+            let t = self.ahead(here, dir);
+            let occupied = (0..sh.agents).any(|b| p.x[b] as usize == t.x && p.y[b] as usize == t.y);
+            let blocked = p.carry[a] != 0 && bit(&p.standing, t.y * w + t.x);
+            if !occupied && !blocked {
+                p.x[a] = t.x as u8;
+                p.y[a] = t.y as u8;
+                if p.carry[a] != 0 {
+                    let s = p.carry[a] as usize - 1;
+                    p.sx[s] = p.x[a];
+                    p.sy[s] = p.y[a];
+                }
+            }
+        }
+        if fire[1] {
+            if rng.next_u64() & 1 == 0 || sh.queue == 0 || sh.shelves <= sh.queue {
+                let a = uniform_index(rng, sh.agents);
+                p.dir[a] = uniform_index(rng, 4) as u8;
+            } else {
+                let slot = uniform_index(rng, sh.queue);
+                let new = self.redraw(p);
+                self.set_queue_entry(p, slot, new);
+            }
+        }
+        if fire[2] {
+            // Toggle a load where the env would allow it.
+            let a = uniform_index(rng, sh.agents);
+            let cell = p.y[a] as usize * w + p.x[a] as usize;
+            if p.carry[a] == 0 {
+                if let Some(s) = self.standing_shelf_at(p, cell) {
+                    p.carry[a] = s;
+                    set_bit(&mut p.standing, cell, false);
+                    set_bit(&mut p.requested, cell, false);
+                }
+            } else if !self.is_highway(cell) && !bit(&p.standing, cell) {
+                let s = p.carry[a] as usize - 1;
+                p.sx[s] = p.x[a];
+                p.sy[s] = p.y[a];
+                set_bit(&mut p.standing, cell, true);
+                if p.is_queued(p.carry[a], sh.queue) {
+                    set_bit(&mut p.requested, cell, true);
+                }
+                p.carry[a] = 0;
+                p.delivered[a] = 0;
+            }
+        }
+    }
+}
+
+/// Borrowed scratch for one exact particle step.
+struct Scratch<'a> {
+    resolver: &'a mut super::collision::CollisionResolver,
+    starts: &'a mut Vec<Cell>,
+    targets: &'a mut Vec<Cell>,
+}
+
+const CLOCKWISE: [u8; 4] = [3, 2, 0, 1]; // UP->RIGHT, DOWN->LEFT, LEFT->UP, RIGHT->DOWN
+const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOWN, RIGHT->UP
+
+fn turn(d: i32x8, table: &[u8; 4]) -> i32x8 {
+    let mut out = i32x8::splat(i32::from(table[0]));
+    for k in 1..4 {
+        out = d
+            .simd_eq(i32x8::splat(k as i32))
+            .select(i32x8::splat(i32::from(table[k])), out);
+    }
+    out
+}
+
+#[inline]
+fn load(col: &[u8], base: usize) -> i32x8 {
+    let mut v = [0i32; LANES];
+    for (slot, &b) in v.iter_mut().zip(&col[base..base + LANES]) {
+        *slot = i32::from(b);
+    }
+    i32x8::from(v)
+}
+
+#[inline]
+fn queued(batch: &RwareColumns, i: usize, s: u8, q: usize) -> bool {
+    let base = 5 * batch.shape().agents + 2 * batch.shape().shelves;
+    (0..q).any(|k| batch.col(base + k)[i] == s)
+}
+
+/// Uniform in `0..len` from one 64-bit word (multiply-shift).
+#[inline]
+fn uniform_u64(word: u64, len: usize) -> usize {
+    ((u128::from(word) * len as u128) >> 64) as usize
+}
+
+impl Model for RwareModel {
+    type Batch = RwareColumns;
+    type Action = RwareCommand;
+    type State = RwareState;
+
+    fn n_agents(&self) -> usize {
+        self.shape.agents
+    }
+
+    fn obs_len(&self) -> usize {
+        self.obs_len
+    }
+
+    fn new_batch(&self, particles: usize) -> RwareColumns {
+        RwareColumns::new(
+            particles,
+            self.shape,
+            self.msg_bits,
+            self.width,
+            self.height,
+        )
+    }
+
+    fn sample_prior(&self, batch: &mut RwareColumns, rng: &mut Xoshiro256PlusPlus) {
+        for i in 0..batch.len() {
+            let p = self.prior_particle(rng);
+            batch.set(i, &p);
+        }
+    }
+
+    fn sample_from_observation(
+        &self,
+        batch: &mut RwareColumns,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        for i in 0..batch.len() {
+            let mut p = self.observed_particle(joint_obs, rng);
+            // Half the particles are perturbed, so a misread cell or heading can be recovered.
+            if i % 2 == 1 {
+                self.mutate_one(&mut p, [true, true, false], rng);
+            }
+            batch.set(i, &p);
+        }
+    }
+
+    fn motion(&self, batch: &mut RwareColumns, joint_action: &[RwareCommand]) {
+        self.motion_batched(batch, joint_action);
+    }
+
+    fn logits(&self, batch: &RwareColumns, joint_obs: &[f32], logits: &mut [f32]) {
+        self.logits_batched(batch, joint_obs, logits);
+    }
+
+    fn refill(
+        &self,
+        batch: &mut RwareColumns,
+        sources: &[u32],
+        targets: &[u32],
+        rates: &MutationRates,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        for (&from, &to) in sources.iter().zip(targets) {
+            let mut p = batch.get(from as usize);
+            let fire = [
+                unit(rng) < f64::from(rates.step),
+                unit(rng) < f64::from(rates.attribute),
+                unit(rng) < f64::from(rates.redraw),
+            ];
+            self.mutate_one(&mut p, fire, rng);
+            batch.set(to as usize, &p);
+        }
+    }
+
+    fn gather(&self, src: &RwareColumns, indices: &[u32], dst: &mut RwareColumns) {
+        dst.gather_from(src, indices);
+    }
+
+    fn state(&self, batch: &RwareColumns, i: usize) -> RwareState {
+        batch
+            .get(i)
+            .to_state(&self.shape, self.msg_bits, &batch.messages)
+    }
+
+    fn key(&self, batch: &RwareColumns, i: usize, out: &mut Vec<u8>) {
+        let p = batch.get(i);
+        let sh = self.shape;
+        for a in 0..sh.agents {
+            out.extend_from_slice(&[p.x[a], p.y[a], p.dir[a], p.carry[a], p.delivered[a]]);
+        }
+        for s in 0..sh.shelves {
+            if p.carry[..sh.agents].contains(&(s as u8 + 1)) {
+                out.extend_from_slice(&[u8::MAX, u8::MAX]);
+            } else {
+                out.extend_from_slice(&[p.sx[s], p.sy[s]]);
+            }
+        }
+        out.extend_from_slice(&p.queue[..sh.queue]);
+    }
+
+    fn bytes_per_particle(&self) -> usize {
+        5 * self.shape.agents
+            + 2 * self.shape.shelves
+            + self.shape.queue
+            + 8 * (2 * self.shape.words + 1)
+    }
+}
+
+/// The scalar reference path: the same update, particle by particle, with the
+/// exact env's `step` and FLATTENED observation. Slow on purpose.
+#[derive(Clone, Debug)]
+pub struct RwareScalarModel {
+    inner: RwareModel,
+}
+
+impl RwareScalarModel {
+    /// The scalar model of `spec`.
+    pub fn new(spec: RwareSpec) -> Result<Self, RwareModelError> {
+        Ok(Self {
+            inner: RwareModel::new(spec)?,
+        })
+    }
+
+    /// The batched model it shadows.
+    pub fn inner(&self) -> &RwareModel {
+        &self.inner
+    }
+
+    /// Squared distances of the exact observation of `env` to `joint_obs`, grouped
+    /// as the batched kernel groups them (self block, then window blocks in order).
+    pub fn distances(&self, env: &RwareEnv, joint_obs: &[f32], obs: &mut [f32], out: &mut [f32]) {
+        let m = &self.inner;
+        let block = 7 + m.msg_bits;
+        for j in 0..m.shape.agents {
+            env.observe_into(j, obs);
+            let o = &joint_obs[j * m.obs_len..(j + 1) * m.obs_len];
+            let mut dirpart = 0.0f32;
+            for k in 0..4 {
+                dirpart += sq(obs[3 + k] - o[3 + k]);
+            }
+            let mut dist = sq(obs[0] - o[0])
+                + sq(obs[1] - o[1])
+                + sq(obs[2] - o[2])
+                + dirpart
+                + sq(obs[7] - o[7]);
+            for k in 0..m.side * m.side {
+                let at = 8 + k * block;
+                let mut acc = 0.0f32;
+                for e in 0..block {
+                    acc += sq(obs[at + e] - o[at + e]);
+                }
+                dist += acc;
+            }
+            out[j] = dist;
+        }
+    }
+}
+
+impl Model for RwareScalarModel {
+    type Batch = RwareColumns;
+    type Action = RwareCommand;
+    type State = RwareState;
+
+    fn n_agents(&self) -> usize {
+        self.inner.n_agents()
+    }
+    fn obs_len(&self) -> usize {
+        self.inner.obs_len()
+    }
+    fn new_batch(&self, particles: usize) -> RwareColumns {
+        self.inner.new_batch(particles)
+    }
+    fn sample_prior(&self, batch: &mut RwareColumns, rng: &mut Xoshiro256PlusPlus) {
+        self.inner.sample_prior(batch, rng)
+    }
+    fn sample_from_observation(
+        &self,
+        batch: &mut RwareColumns,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        self.inner.sample_from_observation(batch, joint_obs, rng)
+    }
+
+    fn motion(&self, batch: &mut RwareColumns, joint_action: &[RwareCommand]) {
+        let m = &self.inner;
+        m.store_messages(batch, joint_action);
+        let mut env = RwareEnv::new(m.spec.clone(), 0);
+        let actions: Vec<Action> = joint_action.iter().map(|c| c.action).collect();
+        let bits: Vec<u8> = batch.messages.clone();
+        for i in 0..batch.len() {
+            let p = batch.get(i);
+            let state = p.to_state(&m.shape, m.msg_bits, &batch.messages);
+            let mut stream = p.rng;
+            let mut redraw = |count: usize| uniform_u64(splitmix(&mut stream), count);
+            if env.set_state(&state).is_err()
+                || env.step_with_redraw(&actions, &bits, &mut redraw).is_err()
+            {
+                continue; // particles keep the invariants, so this does not happen
+            }
+            let q = RwareParticle::from_state(&env.state(), &m.shape, m.width, stream);
+            batch.set(i, &q);
+        }
+    }
+
+    fn logits(&self, batch: &RwareColumns, joint_obs: &[f32], logits: &mut [f32]) {
+        let m = &self.inner;
+        let mut env = RwareEnv::new(m.spec.clone(), 0);
+        let mut obs = vec![0.0f32; m.obs_len];
+        let mut d = vec![0.0f32; m.shape.agents];
+        for (i, out) in logits.iter_mut().enumerate().take(batch.len()) {
+            let state = m.state(batch, i);
+            if env.set_state(&state).is_err() {
+                *out = 0.0;
+                continue;
+            }
+            self.distances(&env, joint_obs, &mut obs, &mut d);
+            *out = d.iter().map(|&v| 1.0 / (1.0 + v).sqrt()).sum();
+        }
+    }
+
+    fn refill(
+        &self,
+        batch: &mut RwareColumns,
+        sources: &[u32],
+        targets: &[u32],
+        rates: &MutationRates,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        self.inner.refill(batch, sources, targets, rates, rng)
+    }
+    fn gather(&self, src: &RwareColumns, indices: &[u32], dst: &mut RwareColumns) {
+        self.inner.gather(src, indices, dst)
+    }
+    fn state(&self, batch: &RwareColumns, i: usize) -> RwareState {
+        self.inner.state(batch, i)
+    }
+    fn key(&self, batch: &RwareColumns, i: usize, out: &mut Vec<u8>) {
+        self.inner.key(batch, i, out)
+    }
+    fn bytes_per_particle(&self) -> usize {
+        self.inner.bytes_per_particle()
+    }
+}

@@ -1,0 +1,387 @@
+//! RWARE particles as structure-of-arrays columns, and the scalar access to one particle.
+//!
+//! `u8` columns (J padded to a multiple of 8 lanes): agent x, y, dir, carried
+//! shelf id (0 = none), has_delivered (n each); shelf x, y (S each; a carried
+//! shelf's entry follows its carrier, so equal states have equal bytes); the request queue
+//! (q shelf ids). `u64` columns: a bit grid of standing shelves and one of
+//! standing *requested* shelves (H·W bits each), kept in step with the shelves
+//! so the observation kernel tests a cell with one bit; and the particle's own
+//! RNG state (SplitMix64), which draws the new request after a delivery.
+
+// Entities are parallel fixed-size arrays indexed together.
+#![allow(clippy::needless_range_loop)]
+
+use super::state::{AgentState, Cell, Direction, RwareState};
+use crate::rng::numpy::Pcg64State;
+
+/// Most agents a particle holds.
+pub const MAX_AGENTS: usize = 16;
+/// Most shelves (ids are `u8`).
+pub const MAX_SHELVES: usize = 255;
+/// Longest request queue.
+pub const MAX_QUEUE: usize = 64;
+/// Most 64-bit words per bit grid (maps up to 1024 cells).
+pub const MAX_WORDS: usize = 16;
+/// Lane padding unit.
+pub const LANES: usize = 8;
+
+/// The shape of a batch: entity counts and grid words.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RwareShape {
+    /// Agents n.
+    pub agents: usize,
+    /// Shelves S.
+    pub shelves: usize,
+    /// Queue length q.
+    pub queue: usize,
+    /// 64-bit words per bit grid.
+    pub words: usize,
+}
+
+impl RwareShape {
+    fn u8_columns(&self) -> usize {
+        5 * self.agents + 2 * self.shelves + self.queue
+    }
+    fn u64_columns(&self) -> usize {
+        2 * self.words + 1
+    }
+}
+
+/// A batch of RWARE particles.
+#[derive(Clone, Debug)]
+pub struct RwareColumns {
+    particles: usize,
+    stride: usize,
+    shape: RwareShape,
+    bytes: Vec<u8>,
+    words: Vec<u64>,
+    /// The agents' message bits (shared: the joint action sets them).
+    pub(super) messages: Vec<u8>,
+    /// Scratch for the exact collision resolution of interacting lanes.
+    pub(super) scratch: super::collision::CollisionResolver,
+    pub(super) starts: Vec<Cell>,
+    pub(super) targets: Vec<Cell>,
+}
+
+/// One particle read out of the columns (fixed capacity, no allocation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RwareParticle {
+    /// Agent columns.
+    pub x: [u8; MAX_AGENTS],
+    /// Agent rows.
+    pub y: [u8; MAX_AGENTS],
+    /// Agent headings (Direction values).
+    pub dir: [u8; MAX_AGENTS],
+    /// Carried shelf id, 0 = none.
+    pub carry: [u8; MAX_AGENTS],
+    /// TWO_STAGE flags.
+    pub delivered: [u8; MAX_AGENTS],
+    /// Shelf columns (a carried shelf's is its carrier's).
+    pub sx: [u8; MAX_SHELVES],
+    /// Shelf rows (a carried shelf's is its carrier's).
+    pub sy: [u8; MAX_SHELVES],
+    /// Requested shelf ids, queue order.
+    pub queue: [u8; MAX_QUEUE],
+    /// Standing-shelf bit grid.
+    pub standing: [u64; MAX_WORDS],
+    /// Standing-requested-shelf bit grid.
+    pub requested: [u64; MAX_WORDS],
+    /// SplitMix64 state of the particle's own stream.
+    pub rng: u64,
+}
+
+impl Default for RwareParticle {
+    fn default() -> Self {
+        Self {
+            x: [0; MAX_AGENTS],
+            y: [0; MAX_AGENTS],
+            dir: [0; MAX_AGENTS],
+            carry: [0; MAX_AGENTS],
+            delivered: [0; MAX_AGENTS],
+            sx: [0; MAX_SHELVES],
+            sy: [0; MAX_SHELVES],
+            queue: [0; MAX_QUEUE],
+            standing: [0; MAX_WORDS],
+            requested: [0; MAX_WORDS],
+            rng: 0,
+        }
+    }
+}
+
+/// Bit `cell` of a grid.
+#[inline]
+pub fn bit(grid: &[u64], cell: usize) -> bool {
+    grid[cell >> 6] >> (cell & 63) & 1 == 1
+}
+
+/// Sets or clears bit `cell`.
+#[inline]
+pub fn set_bit(grid: &mut [u64], cell: usize, on: bool) {
+    let mask = 1u64 << (cell & 63);
+    if on {
+        grid[cell >> 6] |= mask;
+    } else {
+        grid[cell >> 6] &= !mask;
+    }
+}
+
+/// SplitMix64: the particle's stream (one u64 of state, copied with the particle).
+#[inline]
+pub fn splitmix(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+impl RwareParticle {
+    /// Whether shelf id `s` is in the queue.
+    pub fn is_queued(&self, s: u8, q: usize) -> bool {
+        self.queue[..q].contains(&s)
+    }
+
+    /// Rebuilds both bit grids from the shelves, carriers and queue.
+    pub fn rebuild_grids(&mut self, shape: &RwareShape, width: usize) {
+        self.standing[..shape.words].fill(0);
+        self.requested[..shape.words].fill(0);
+        let mut carried = [false; MAX_SHELVES];
+        for a in 0..shape.agents {
+            if self.carry[a] != 0 {
+                carried[self.carry[a] as usize - 1] = true;
+            }
+        }
+        for s in 0..shape.shelves {
+            if !carried[s] {
+                let cell = self.sy[s] as usize * width + self.sx[s] as usize;
+                set_bit(&mut self.standing, cell, true);
+                if self.is_queued(s as u8 + 1, shape.queue) {
+                    set_bit(&mut self.requested, cell, true);
+                }
+            }
+        }
+    }
+
+    /// The particle as an env state (counters and numpy RNG zero: a particle has none).
+    pub fn to_state(&self, shape: &RwareShape, msg_bits: usize, messages: &[u8]) -> RwareState {
+        let agents = (0..shape.agents)
+            .map(|a| AgentState {
+                x: self.x[a] as usize,
+                y: self.y[a] as usize,
+                dir: Direction::from_code(u64::from(self.dir[a])).unwrap_or_default(),
+                carrying: (self.carry[a] != 0).then_some(self.carry[a] as usize),
+                has_delivered: self.delivered[a] != 0,
+                message: (msg_bits > 0)
+                    .then(|| messages[a * msg_bits..(a + 1) * msg_bits].to_vec()),
+            })
+            .collect::<Vec<_>>();
+        let mut shelves: Vec<Cell> = (0..shape.shelves)
+            .map(|s| Cell::new(self.sx[s] as usize, self.sy[s] as usize))
+            .collect();
+        for a in &agents {
+            if let Some(s) = a.carrying {
+                shelves[s - 1] = a.cell();
+            }
+        }
+        RwareState {
+            agents,
+            shelves,
+            request_queue: self.queue[..shape.queue]
+                .iter()
+                .map(|&s| s as usize)
+                .collect(),
+            cur_steps: 0,
+            cur_inactive_steps: 0,
+            rng: Pcg64State {
+                state: 0,
+                inc: 1,
+                has_uint32: false,
+                uinteger: 0,
+            },
+        }
+    }
+
+    /// A particle from an env state (which must fit the shape), with stream `rng`.
+    pub fn from_state(state: &RwareState, shape: &RwareShape, width: usize, rng: u64) -> Self {
+        let mut p = Self::default();
+        for (a, s) in state.agents.iter().enumerate() {
+            p.x[a] = s.x as u8;
+            p.y[a] = s.y as u8;
+            p.dir[a] = s.dir.code();
+            p.carry[a] = s.carrying.map_or(0, |c| c as u8);
+            p.delivered[a] = u8::from(s.has_delivered);
+        }
+        for (s, c) in state.shelves.iter().enumerate() {
+            p.sx[s] = c.x as u8;
+            p.sy[s] = c.y as u8;
+        }
+        for (k, &s) in state.request_queue.iter().enumerate() {
+            p.queue[k] = s as u8;
+        }
+        p.rng = rng;
+        p.rebuild_grids(shape, width);
+        p
+    }
+}
+
+impl RwareColumns {
+    /// Room for `particles` particles of `shape`, with `msg_bits` message bits per agent.
+    pub fn new(
+        particles: usize,
+        shape: RwareShape,
+        msg_bits: usize,
+        width: usize,
+        height: usize,
+    ) -> Self {
+        let stride = particles.div_ceil(LANES).max(1) * LANES;
+        Self {
+            particles,
+            stride,
+            shape,
+            bytes: vec![0; shape.u8_columns() * stride],
+            words: vec![0; shape.u64_columns() * stride],
+            messages: vec![0; shape.agents * msg_bits],
+            scratch: super::collision::CollisionResolver::new(width, height),
+            starts: Vec::with_capacity(shape.agents),
+            targets: Vec::with_capacity(shape.agents),
+        }
+    }
+
+    /// Particles held (J).
+    pub fn len(&self) -> usize {
+        self.particles
+    }
+
+    /// True when the batch holds no particle.
+    pub fn is_empty(&self) -> bool {
+        self.particles == 0
+    }
+
+    /// Lanes per column.
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    /// The entity counts.
+    pub fn shape(&self) -> RwareShape {
+        self.shape
+    }
+
+    /// The `u8` column `c` (see the module docs for the order).
+    #[inline]
+    pub fn col(&self, c: usize) -> &[u8] {
+        &self.bytes[c * self.stride..(c + 1) * self.stride]
+    }
+
+    /// The `u8` column `c`, mutable.
+    #[inline]
+    pub fn col_mut(&mut self, c: usize) -> &mut [u8] {
+        &mut self.bytes[c * self.stride..(c + 1) * self.stride]
+    }
+
+    /// Column index of agent field `f` (0 x, 1 y, 2 dir, 3 carry, 4 delivered) of agent `a`.
+    #[inline]
+    pub fn agent_col(&self, f: usize, a: usize) -> usize {
+        f * self.shape.agents + a
+    }
+
+    /// Word `w` of particle `i`'s standing grid.
+    #[inline]
+    pub fn standing_word(&self, w: usize, i: usize) -> u64 {
+        self.words[w * self.stride + i]
+    }
+
+    /// Word `w` of particle `i`'s requested grid.
+    #[inline]
+    pub fn requested_word(&self, w: usize, i: usize) -> u64 {
+        self.words[(self.shape.words + w) * self.stride + i]
+    }
+
+    /// Particle `i`.
+    pub fn get(&self, i: usize) -> RwareParticle {
+        let mut p = RwareParticle::default();
+        let sh = self.shape;
+        let s = self.stride;
+        let b = &self.bytes;
+        for a in 0..sh.agents {
+            p.x[a] = b[a * s + i];
+            p.y[a] = b[(sh.agents + a) * s + i];
+            p.dir[a] = b[(2 * sh.agents + a) * s + i];
+            p.carry[a] = b[(3 * sh.agents + a) * s + i];
+            p.delivered[a] = b[(4 * sh.agents + a) * s + i];
+        }
+        let base = 5 * sh.agents;
+        for k in 0..sh.shelves {
+            p.sx[k] = b[(base + k) * s + i];
+            p.sy[k] = b[(base + sh.shelves + k) * s + i];
+        }
+        let base = base + 2 * sh.shelves;
+        for k in 0..sh.queue {
+            p.queue[k] = b[(base + k) * s + i];
+        }
+        for w in 0..sh.words {
+            p.standing[w] = self.words[w * s + i];
+            p.requested[w] = self.words[(sh.words + w) * s + i];
+        }
+        p.rng = self.words[2 * sh.words * s + i];
+        p
+    }
+
+    /// Writes particle `i`.
+    pub fn set(&mut self, i: usize, p: &RwareParticle) {
+        let sh = self.shape;
+        let s = self.stride;
+        let b = &mut self.bytes;
+        for a in 0..sh.agents {
+            b[a * s + i] = p.x[a];
+            b[(sh.agents + a) * s + i] = p.y[a];
+            b[(2 * sh.agents + a) * s + i] = p.dir[a];
+            b[(3 * sh.agents + a) * s + i] = p.carry[a];
+            b[(4 * sh.agents + a) * s + i] = p.delivered[a];
+        }
+        let base = 5 * sh.agents;
+        for k in 0..sh.shelves {
+            b[(base + k) * s + i] = p.sx[k];
+            b[(base + sh.shelves + k) * s + i] = p.sy[k];
+        }
+        let base = base + 2 * sh.shelves;
+        for k in 0..sh.queue {
+            b[(base + k) * s + i] = p.queue[k];
+        }
+        for w in 0..sh.words {
+            self.words[w * s + i] = p.standing[w];
+            self.words[(sh.words + w) * s + i] = p.requested[w];
+        }
+        self.words[2 * sh.words * s + i] = p.rng;
+    }
+
+    /// `self[k] = src[indices[k]]`, column by column.
+    pub fn gather_from(&mut self, src: &RwareColumns, indices: &[u32]) {
+        let s = self.stride;
+        let t = src.stride;
+        for c in 0..self.shape.u8_columns() {
+            let (dst, from) = (
+                &mut self.bytes[c * s..(c + 1) * s],
+                &src.bytes[c * t..(c + 1) * t],
+            );
+            for (d, &k) in dst.iter_mut().zip(indices) {
+                *d = from[k as usize];
+            }
+        }
+        for c in 0..self.shape.u64_columns() {
+            let (dst, from) = (
+                &mut self.words[c * s..(c + 1) * s],
+                &src.words[c * t..(c + 1) * t],
+            );
+            for (d, &k) in dst.iter_mut().zip(indices) {
+                *d = from[k as usize];
+            }
+        }
+        self.messages.copy_from_slice(&src.messages);
+    }
+
+    /// Bytes one particle occupies.
+    pub fn bytes_per_particle(&self) -> usize {
+        self.shape.u8_columns() + 8 * self.shape.u64_columns()
+    }
+}

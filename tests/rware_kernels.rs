@@ -1,0 +1,295 @@
+//! The RWARE batched kernels lane by lane against the scalar reference path
+//! (the exact env's step and FLATTENED observation), on dense random states;
+//! mutation validity; determinism over threads (no allocation: tests/alloc_free.rs).
+
+use pfmarl::envs::rware::particles::RwareParticle;
+use pfmarl::envs::rware::{
+    Action, RewardType, RwareCommand, RwareConfig, RwareEnv, RwareModel, RwareScalarModel,
+    RwareSpec, RwareState,
+};
+use pfmarl::filter::{
+    FilterBank, FilterConfig, Model, MutationRates, NoiseModel, ObsLayout, ParticleFilter,
+};
+use pfmarl::rng::{stream, uniform_index};
+use proptest::prelude::*;
+
+fn config_strategy() -> impl Strategy<Value = RwareConfig> {
+    (
+        prop_oneof![Just((3usize, 1usize)), Just((3, 2)), Just((1, 2))],
+        3usize..9,
+        1usize..7,
+        1usize..5,
+        0usize..3,
+        1usize..3,
+        0usize..3,
+        any::<bool>(),
+    )
+        .prop_map(|((cols, rows), height, n, q, bits, r, reward, norm)| {
+            let reward = [
+                RewardType::Global,
+                RewardType::Individual,
+                RewardType::TwoStage,
+            ][reward];
+            let mut c =
+                RwareConfig::new(cols, height, rows, n, bits, r, q, None, Some(500), reward);
+            let shelves = 2 * height * cols * rows - 2 * height;
+            c.request_queue_size = q.min(shelves.saturating_sub(1));
+            c.normalised_coordinates = norm;
+            c
+        })
+}
+
+/// Dense states: agents packed around a random cell, some loaded under shelves,
+/// some walked a few random steps (so carried shelves leave their homes).
+fn dense_states(spec: &RwareSpec, seed: u64, count: usize) -> Vec<RwareState> {
+    let mut rng = stream(seed, 5);
+    let (w, h) = (spec.layout.width, spec.layout.height);
+    let mut out = Vec::with_capacity(count);
+    while out.len() < count {
+        let mut env = RwareEnv::new(spec.clone(), seed + out.len() as u64);
+        let mut state = env.state();
+        let (cx, cy) = (uniform_index(&mut rng, w), uniform_index(&mut rng, h));
+        let mut used: Vec<(usize, usize)> = Vec::new();
+        for a in 0..state.agents.len() {
+            let mut cell = (
+                (cx + uniform_index(&mut rng, 3)).min(w - 1),
+                (cy + uniform_index(&mut rng, 3)).min(h - 1),
+            );
+            while used.contains(&cell) {
+                cell = (
+                    (cell.0 + 1) % w,
+                    if cell.0 + 1 == w {
+                        (cell.1 + 1) % h
+                    } else {
+                        cell.1
+                    },
+                );
+            }
+            used.push(cell);
+            state.agents[a].x = cell.0;
+            state.agents[a].y = cell.1;
+            let shelf = state.shelves.iter().position(|s| (s.x, s.y) == cell);
+            state.agents[a].carrying = if uniform_index(&mut rng, 2) == 0 {
+                shelf.map(|s| s + 1)
+            } else {
+                None
+            };
+        }
+        env.set_state(&state).unwrap();
+        for _ in 0..uniform_index(&mut rng, 6) {
+            let acts: Vec<Action> = (0..state.agents.len())
+                .map(|_| Action::ALL[uniform_index(&mut rng, 5)])
+                .collect();
+            env.step(&acts).unwrap();
+        }
+        out.push(env.state());
+    }
+    out
+}
+
+fn batch_of(
+    model: &RwareModel,
+    states: &[RwareState],
+    seed: u64,
+) -> pfmarl::envs::rware::particles::RwareColumns {
+    let mut batch = model.new_batch(states.len());
+    let mut rng = stream(seed, 11);
+    for (i, s) in states.iter().enumerate() {
+        let p = RwareParticle::from_state(
+            s,
+            &model.shape(),
+            model.spec().layout.width,
+            rand_u64(&mut rng),
+        );
+        batch.set(i, &p);
+    }
+    batch
+}
+
+fn rand_u64(rng: &mut rand_xoshiro::Xoshiro256PlusPlus) -> u64 {
+    use rand_xoshiro::rand_core::Rng;
+    rng.next_u64()
+}
+
+fn commands(spec: &RwareSpec, rng: &mut rand_xoshiro::Xoshiro256PlusPlus) -> Vec<RwareCommand> {
+    (0..spec.config.n_agents)
+        .map(|_| {
+            // FORWARD-heavy, so that trains, swaps and contests happen.
+            let k = uniform_index(rng, 8);
+            RwareCommand {
+                action: if k >= 5 {
+                    Action::Forward
+                } else {
+                    Action::ALL[k]
+                },
+                message: rand_u64(rng),
+            }
+        })
+        .collect()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 120, ..ProptestConfig::default() })]
+
+    /// Motion and logits equal the exact env lane by lane (motion exactly, logits bit for bit).
+    #[test]
+    fn kernels_equal_the_scalar_path(config in config_strategy(), seed in 0u64..1_000_000, lanes in 1usize..41) {
+        let spec = config.build().unwrap();
+        let model = RwareModel::new(spec.clone()).unwrap();
+        let scalar = RwareScalarModel::new(spec.clone()).unwrap();
+        let states = dense_states(&spec, seed, lanes);
+        let mut fast = batch_of(&model, &states, seed);
+        let mut slow = batch_of(&model, &states, seed);
+        let mut rng = stream(seed, 3);
+        let n = spec.config.n_agents;
+        let len = spec.obs_len();
+        let mut obs = vec![0.0f32; n * len];
+        let noise = NoiseModel::gaussian(0.4);
+        for _ in 0..6 {
+            let cmds = commands(&spec, &mut rng);
+            model.motion(&mut fast, &cmds);
+            scalar.motion(&mut slow, &cmds);
+            for i in 0..lanes {
+                prop_assert_eq!(fast.get(i), slow.get(i), "lane {}", i);
+                prop_assert!(model.is_valid(&fast.get(i)), "lane {} invalid", i);
+            }
+            // A noisy observation of some lane's exact state.
+            let mut env = RwareEnv::new(spec.clone(), 0);
+            env.set_state(&model.state(&fast, uniform_index(&mut rng, lanes))).unwrap();
+            let mut clean = vec![0.0f32; n * len];
+            env.joint_observation_into(&mut clean);
+            noise.apply_joint(&ObsLayout::default(), len, &clean, &mut obs, &mut rng);
+            let (mut lf, mut ls) = (vec![0.0f32; lanes], vec![0.0f32; lanes]);
+            model.logits(&fast, &obs, &mut lf);
+            scalar.logits(&slow, &obs, &mut ls);
+            for i in 0..lanes {
+                prop_assert_eq!(lf[i].to_bits(), ls[i].to_bits(), "lane {}: {} vs {}", i, lf[i], ls[i]);
+            }
+        }
+    }
+
+    /// Mutation and both initialisations keep every particle a valid state.
+    #[test]
+    fn mutation_and_init_keep_particles_valid(config in config_strategy(), seed in 0u64..1_000_000) {
+        let spec = config.build().unwrap();
+        let model = RwareModel::new(spec.clone()).unwrap();
+        let mut rng = stream(seed, 8);
+        let mut batch = model.new_batch(64);
+        model.sample_prior(&mut batch, &mut rng);
+        let env = RwareEnv::new(spec.clone(), seed);
+        let mut obs = vec![0.0f32; spec.config.n_agents * spec.obs_len()];
+        env.joint_observation_into(&mut obs);
+        let mut from_obs = model.new_batch(64);
+        model.sample_from_observation(&mut from_obs, &obs, &mut rng);
+        let rates = MutationRates { step: 0.9, attribute: 0.9, redraw: 0.9 };
+        let idx: Vec<u32> = (0..64).collect();
+        for b in [&mut batch, &mut from_obs] {
+            for _ in 0..20 {
+                model.refill(b, &idx, &idx, &rates, &mut rng);
+                for i in 0..64 {
+                    prop_assert!(model.is_valid(&b.get(i)), "particle {} invalid: {:?}", i, model.state(b, i));
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn observation_init_reads_the_agents_off_a_clean_observation() {
+    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-4ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let model = RwareModel::new(spec.clone()).unwrap();
+    let env = RwareEnv::new(spec.clone(), 3);
+    let mut obs = vec![0.0f32; 4 * spec.obs_len()];
+    env.joint_observation_into(&mut obs);
+    let mut batch = model.new_batch(32);
+    model.sample_from_observation(&mut batch, &obs, &mut stream(1, 1));
+    let truth = env.state();
+    // Even particles are the unperturbed reading: every agent's cell and heading exact.
+    for i in (0..32).step_by(2) {
+        let s = model.state(&batch, i);
+        for (a, t) in s.agents.iter().zip(&truth.agents) {
+            assert_eq!((a.x, a.y, a.dir), (t.x, t.y, t.dir), "particle {i}");
+        }
+    }
+}
+
+pub fn tiny_trajectory(seed: u64, steps: usize) -> (Vec<Vec<RwareCommand>>, Vec<Vec<f32>>) {
+    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let mut env = RwareEnv::new(spec.clone(), seed);
+    let mut agent = pfmarl::envs::rware::heuristic::RwareHeuristic::new();
+    let mut rng = stream(seed, 2);
+    let mut noise_rng = stream(seed, 3);
+    let len = spec.obs_len();
+    let noise = NoiseModel::gaussian(0.5);
+    let mut clean = vec![0.0f32; 2 * len];
+    let mut noisy = vec![0.0f32; 2 * len];
+    let (mut acts, mut obs) = (Vec::new(), Vec::new());
+    env.joint_observation_into(&mut clean);
+    noise.apply_joint(
+        &ObsLayout::default(),
+        len,
+        &clean,
+        &mut noisy,
+        &mut noise_rng,
+    );
+    obs.push(noisy.clone());
+    let mut a = vec![Action::Noop; 2];
+    for _ in 0..steps {
+        agent.act_into(&env, &mut rng, &mut a);
+        env.step(&a).unwrap();
+        env.joint_observation_into(&mut clean);
+        noise.apply_joint(
+            &ObsLayout::default(),
+            len,
+            &clean,
+            &mut noisy,
+            &mut noise_rng,
+        );
+        acts.push(a.iter().map(|&x| RwareCommand::from(x)).collect());
+        obs.push(noisy.clone());
+    }
+    (acts, obs)
+}
+
+#[test]
+fn one_and_two_threads_give_identical_banks() {
+    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let model = RwareModel::new(spec).unwrap();
+    let trajs: Vec<_> = (0..5).map(|s| tiny_trajectory(s, 15)).collect();
+    let config = FilterConfig {
+        particles: 200,
+        seed: 4,
+        ..FilterConfig::default()
+    };
+    let first: Vec<f32> = trajs.iter().flat_map(|t| t.1[0].clone()).collect();
+    let mut banks: Vec<FilterBank<RwareModel>> = [1, 2]
+        .iter()
+        .map(|&th| FilterBank::new(model.clone(), config, 5, th, &first).unwrap())
+        .collect();
+    for k in 0..15 {
+        let actions: Vec<RwareCommand> = trajs.iter().flat_map(|t| t.0[k].clone()).collect();
+        let obs: Vec<f32> = trajs.iter().flat_map(|t| t.1[k + 1].clone()).collect();
+        for bank in &mut banks {
+            bank.update(&actions, &obs).unwrap();
+        }
+    }
+    for (f1, f2) in banks[0].filters().iter().zip(banks[1].filters()) {
+        let bits = |f: &ParticleFilter<RwareModel>| {
+            f.weights().iter().map(|w| w.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(bits(f1), bits(f2));
+        for i in 0..200 {
+            assert_eq!(f1.particles().get(i), f2.particles().get(i));
+        }
+        assert_eq!(f1.mode_estimate(), f2.mode_estimate());
+    }
+}
