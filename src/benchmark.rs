@@ -3,7 +3,11 @@
 
 use crate::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
 use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfScalarModel, lbf_obs_layout, parse_lbf_id};
-use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel};
+use crate::envs::rware::heuristic::RwareHeuristic;
+use crate::envs::rware::{
+    Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareScalarModel, parse_rware_id,
+};
+use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
 use crate::rng::stream;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -12,7 +16,7 @@ use std::time::Instant;
 /// What to measure.
 #[derive(Clone, Debug)]
 pub struct BenchConfig {
-    /// An LBF id.
+    /// An LBF id (`Foraging-...`) or an RWARE id (`rware-...`).
     pub env: String,
     /// Filters in the bank (one per env).
     pub filters: usize,
@@ -91,23 +95,23 @@ pub enum BenchError {
 }
 
 /// Pre-recorded joint actions and noisy joint observations for every filter.
-struct Workload {
+struct Workload<A> {
     steps: usize,
     /// `actions[k]`: every filter's joint action of step k, filter after filter.
-    actions: Vec<Vec<Action>>,
+    actions: Vec<Vec<A>>,
     /// `obs[k]`: every filter's joint observation after step k (`obs[0]` at reset).
     obs: Vec<Vec<f32>>,
 }
 
 /// Heuristic (H1) episodes, one per filter, continued past termination with a new
 /// reset so every filter has `steps` steps.
-fn record(
+fn record_lbf(
     env_id: &str,
     filters: usize,
     steps: usize,
     sigma: f32,
     seed: u64,
-) -> Result<Workload, BenchError> {
+) -> Result<Workload<Action>, BenchError> {
     let spec = parse_lbf_id(env_id)
         .map_err(|e| BenchError::Input(e.to_string()))?
         .validate()
@@ -164,13 +168,58 @@ fn record(
     Ok(w)
 }
 
+/// Episodes of pfmarl's RWARE heuristic, one per filter, reset when done.
+fn record_rware(
+    env_id: &str,
+    filters: usize,
+    steps: usize,
+    sigma: f32,
+    seed: u64,
+) -> Result<Workload<RwareCommand>, BenchError> {
+    let input = |e: String| BenchError::Input(e);
+    let spec = parse_rware_id(env_id)
+        .map_err(|e| input(e.to_string()))?
+        .build()
+        .map_err(|e| input(e.to_string()))?;
+    let noise = NoiseModel::gaussian(sigma);
+    noise.validate().map_err(|e| input(e.to_string()))?;
+    let (n, len) = (spec.n_agents(), spec.obs_len());
+    let mut w = Workload {
+        steps,
+        actions: vec![Vec::new(); steps],
+        obs: vec![Vec::new(); steps + 1],
+    };
+    let (mut clean, mut noisy) = (vec![0.0; n * len], vec![0.0; n * len]);
+    let layout = ObsLayout::default();
+    for b in 0..filters {
+        let mut env = RwareEnv::new(spec.clone(), seed + b as u64);
+        let mut rng = stream(seed, 1000 + b as u64);
+        let mut agent = RwareHeuristic::new();
+        let mut observe = |env: &RwareEnv, out: &mut Vec<f32>, rng: &mut _| {
+            env.joint_observation_into(&mut clean);
+            noise.apply_joint(&layout, len, &clean, &mut noisy, rng);
+            out.extend_from_slice(&noisy);
+        };
+        observe(&env, &mut w.obs[0], &mut rng);
+        let mut actions = vec![RwareAction::Noop; n];
+        let mut resets = 0;
+        for k in 0..steps {
+            agent.act_into(&env, &mut rng, &mut actions);
+            w.actions[k].extend(actions.iter().map(|&a| RwareCommand::from(a)));
+            if env.step(&actions).map_err(|e| input(e.to_string()))?.done {
+                resets += 1;
+                env.reset(Some(seed + (resets * filters + b) as u64));
+                agent.reset();
+            }
+            observe(&env, &mut w.obs[k + 1], &mut rng);
+        }
+    }
+    Ok(w)
+}
+
 /// Runs `count` bank updates cycling over the workload; returns the seconds taken.
 /// A bank of fewer filters than the workload uses the first ones.
-fn run_updates<M: Model<Action = Action>>(
-    bank: &mut FilterBank<M>,
-    w: &Workload,
-    count: usize,
-) -> f64 {
+fn run_updates<M: Model>(bank: &mut FilterBank<M>, w: &Workload<M::Action>, count: usize) -> f64 {
     let b = bank.filters().len();
     let model = bank.filters()[0].model();
     let (per_a, per_o) = (model.n_agents(), model.n_agents() * model.obs_len());
@@ -218,12 +267,35 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
         ));
     }
     let steps = 48;
-    let w = record(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
+    let input = |e: String| BenchError::Input(e);
+    if cfg.env.starts_with("rware-") {
+        let w = record_rware(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
+        let spec = parse_rware_id(&cfg.env)
+            .map_err(|e| input(e.to_string()))?
+            .build()
+            .map_err(|e| input(e.to_string()))?;
+        let model = RwareModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
+        let scalar = RwareScalarModel::new(spec).map_err(|e| input(e.to_string()))?;
+        return measure(cfg, model, scalar, &w, allocations);
+    }
+    let w = record_lbf(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
     let spec = parse_lbf_id(&cfg.env)
-        .map_err(|e| BenchError::Input(e.to_string()))?
+        .map_err(|e| input(e.to_string()))?
         .validate()
-        .map_err(|e| BenchError::Input(e.to_string()))?;
-    let model = LbfModel::new(spec.clone()).map_err(|e| BenchError::Input(e.to_string()))?;
+        .map_err(|e| input(e.to_string()))?;
+    let model = LbfModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
+    let scalar = LbfScalarModel::new(spec).map_err(|e| input(e.to_string()))?;
+    measure(cfg, model, scalar, &w, allocations)
+}
+
+/// The timed comparison for one model and its scalar reference path.
+fn measure<M: Model, S: Model<Action = M::Action>>(
+    cfg: &BenchConfig,
+    model: M,
+    scalar_model: S,
+    w: &Workload<M::Action>,
+    allocations: &dyn Fn() -> usize,
+) -> Result<BenchReport, BenchError> {
     let filter_cfg = FilterConfig {
         particles: cfg.particles,
         seed: cfg.seed,
@@ -251,12 +323,12 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
     )
     .map_err(bank_err)?;
     // Warm up and size the timed runs to about 0.3 s each.
-    let t1 = run_updates(&mut main, &w, 2) / 2.0;
+    let t1 = run_updates(&mut main, w, 2) / 2.0;
     let per_round = ((0.3 / t1.max(1e-6)).ceil() as usize).clamp(3, 10_000);
 
     if let Some(n) = cfg.updates {
         let before = allocations();
-        let secs = run_updates(&mut main, &w, n);
+        let secs = run_updates(&mut main, w, n);
         let allocs = (allocations() - before) as f64 / n.max(1) as f64;
         return Ok(BenchReport {
             env: cfg.env.clone(),
@@ -281,7 +353,6 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
         FilterBank::new(model.clone(), filter_cfg, cfg.filters, 1, &w.obs[0]).map_err(bank_err)?;
     // The scalar path is far slower: a few filters suffice, the rate is per particle.
     let scalar_filters = cfg.filters.min(4);
-    let scalar_model = LbfScalarModel::new(spec).map_err(|e| BenchError::Input(e.to_string()))?;
     let mut scalar = FilterBank::new(
         scalar_model,
         filter_cfg,
@@ -291,7 +362,7 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
     )
     .map_err(bank_err)?;
     let scalar_work = (scalar_filters * cfg.particles) as f64;
-    let ts = run_updates(&mut scalar, &w, 1);
+    let ts = run_updates(&mut scalar, w, 1);
     let scalar_per_round = ((0.3 / ts.max(1e-6)).ceil() as usize).clamp(1, 1000);
 
     let bar = ProgressBar::new(cfg.rounds as u64);
@@ -303,13 +374,13 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
     let (mut allocs, mut timed) = (0usize, 0usize);
     for _ in 0..cfg.rounds {
         let before = allocations();
-        let s = run_updates(&mut main, &w, per_round);
+        let s = run_updates(&mut main, w, per_round);
         allocs += allocations() - before;
         timed += per_round;
         rate_main.push(work * per_round as f64 / s);
-        let s = run_updates(&mut single, &w, per_round);
+        let s = run_updates(&mut single, w, per_round);
         rate_1t.push(work * per_round as f64 / s);
-        let s = run_updates(&mut scalar, &w, scalar_per_round);
+        let s = run_updates(&mut scalar, w, scalar_per_round);
         rate_scalar.push(scalar_work * scalar_per_round as f64 / s);
         bar.set_message(format!(
             "{:.1} M/s",

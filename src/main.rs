@@ -27,7 +27,7 @@ struct Cli {
 
 #[derive(Parser)]
 struct EvalArgs {
-    /// A registered lbforaging id.
+    /// A registered lbforaging id (Foraging-...) or rware id (rware-...).
     #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
     env: String,
     /// Heuristics, assigned to agents in turn (e.g. H1 or H1,H4).
@@ -36,9 +36,12 @@ struct EvalArgs {
     /// Gaussian noise sigma on every observation entry.
     #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     noise_sigma: f32,
-    /// Probability that a visible entity is reported as unseen.
+    /// Probability that a visible entity is reported as unseen (LBF).
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     miss_prob: f32,
+    /// Probability that a binary observation feature is inverted (RWARE: all but x, y).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    flip_prob: f32,
     /// Particles per filter (J).
     #[arg(long, default_value_t = 1024)]
     particles: usize,
@@ -242,10 +245,13 @@ fn eval(args: &EvalArgs) -> ExitCode {
     println!();
     print!("{}", harness::markdown_table(&report));
     println!();
-    println!(
-        "({:.1} s; return = team sum of normalised rewards, 1.0 = all food collected)",
-        start.elapsed().as_secs_f64()
-    );
+    let meaning = if report.env.starts_with("rware-") {
+        "return = team sum of rewards (INDIVIDUAL: one per delivery); the heuristic plans on a \
+         state decoded from the observation (oracle, noisy, rounded) or on the filter's estimate"
+    } else {
+        "return = team sum of normalised rewards, 1.0 = all food collected"
+    };
+    println!("({:.1} s; {meaning})", start.elapsed().as_secs_f64());
     if let Some(out) = &args.out {
         let path = out.join("results.json");
         if let Err(e) = std::fs::write(
@@ -394,6 +400,7 @@ fn eval_config(args: &EvalArgs) -> Result<EvalConfig, String> {
             sigma: args.noise_sigma,
             miss_prob: args.miss_prob,
             round: false,
+            flip_prob: args.flip_prob,
         },
         filter: FilterConfig {
             particles: args.particles,

@@ -87,3 +87,78 @@ fn rounding_clips_to_the_valid_ranges() {
         [-1.0, 4.0, 4.0, 1.0, 3.0, 0.0, 2.0, 2.0, 2.0, 4.0, 4.0, 0.0]
     );
 }
+
+fn rware_config(sigma: f32, threads: usize) -> EvalConfig {
+    EvalConfig {
+        env: "rware-tiny-2ag-v2".into(),
+        episodes: 6,
+        ..config(sigma, threads)
+    }
+}
+
+#[test]
+fn rware_reports_are_deterministic_over_threads() {
+    let a = run(&rware_config(0.5, 1)).unwrap();
+    let b = run(&rware_config(0.5, 2)).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(a.policies, ["rware-heuristic"]);
+    for c in Condition::ALL {
+        assert_eq!(a.conditions[c.name()].mean_length, 500.0, "{c}");
+    }
+}
+
+#[test]
+fn rware_without_noise_noisy_and_rounded_equal_oracle_and_the_filter_remembers_requests() {
+    let r = run(&rware_config(0.0, 2)).unwrap();
+    let oracle = &r.conditions["oracle"];
+    assert_eq!(r.conditions["noisy"], *oracle);
+    assert_eq!(r.conditions["rounded"], *oracle);
+    // Clean observations put every robot at its true cell and heading.
+    assert_eq!(
+        oracle.estimation.as_ref().unwrap().mean_position_error,
+        Some(0.0)
+    );
+    // The memoryless decoder forgets unseen requests; the particles do not, so the
+    // robots deliver more on the filter's estimate than on the clean decoded view.
+    let filtered = &r.conditions["filtered"];
+    assert!(
+        filtered.mean_foods > oracle.mean_foods,
+        "{} vs {}",
+        filtered.mean_foods,
+        oracle.mean_foods
+    );
+}
+
+#[test]
+fn rware_decoding_reads_clean_observations_exactly_and_stays_valid() {
+    use pfmarl::envs::rware::{RwareEnv, parse_rware_id};
+    use pfmarl::harness::decode_rware_observation;
+    let spec = parse_rware_id("rware-small-4ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let mut rng = pfmarl::rng::stream(3, 3);
+    for seed in 0..20 {
+        let env = RwareEnv::new(spec.clone(), seed);
+        let mut obs = vec![0.0f32; 4 * spec.obs_len()];
+        env.joint_observation_into(&mut obs);
+        let truth = env.state();
+        let s = decode_rware_observation(&spec, &obs, &truth, &mut rng);
+        s.validate(&spec).unwrap();
+        for (a, t) in s.agents.iter().zip(&truth.agents) {
+            assert_eq!((a.x, a.y, a.dir), (t.x, t.y, t.dir));
+        }
+        // Garbage in, a valid state out.
+        let noisy: Vec<f32> = obs
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v + ((i * 7919) % 13) as f32 - 6.0)
+            .collect();
+        decode_rware_observation(&spec, &noisy, &truth, &mut rng)
+            .validate(&spec)
+            .unwrap();
+    }
+    let mut bad = rware_config(0.5, 1);
+    bad.noise.miss_prob = 0.1;
+    assert!(run(&bad).unwrap_err().to_string().contains("flip-prob"));
+}

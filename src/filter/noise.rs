@@ -22,6 +22,8 @@ pub struct EntityGroup {
 pub struct ObsLayout {
     /// The entity groups; every group keeps its visible slots first, then padding.
     pub groups: Vec<EntityGroup>,
+    /// Indices of 0/1 features, which the flip noise may invert (RWARE: all but x, y).
+    pub binary: Vec<usize>,
 }
 
 /// Noise applied to each agent's clean observation, per step, from a seeded stream.
@@ -33,6 +35,8 @@ pub struct NoiseModel {
     pub miss_prob: f32,
     /// Round every entry to the nearest integer after the noise.
     pub round: bool,
+    /// Probability that a binary feature (see [`ObsLayout::binary`]) is inverted, before the Gaussian.
+    pub flip_prob: f32,
 }
 
 /// A noise model that cannot be used, and what to change.
@@ -44,6 +48,9 @@ pub enum NoiseError {
     /// miss probability outside [0, 1].
     #[error("miss probability = {0} must be in [0, 1]")]
     Miss(f32),
+    /// flip probability outside [0, 1].
+    #[error("flip probability = {0} must be in [0, 1]")]
+    Flip(f32),
 }
 
 impl NoiseModel {
@@ -53,6 +60,7 @@ impl NoiseModel {
             sigma,
             miss_prob: 0.0,
             round: false,
+            flip_prob: 0.0,
         }
     }
 
@@ -63,6 +71,9 @@ impl NoiseModel {
         }
         if !(0.0..=1.0).contains(&self.miss_prob) {
             return Err(NoiseError::Miss(self.miss_prob));
+        }
+        if !(0.0..=1.0).contains(&self.flip_prob) {
+            return Err(NoiseError::Flip(self.flip_prob));
         }
         Ok(())
     }
@@ -109,6 +120,13 @@ impl NoiseModel {
                 for slot in write..g.slots {
                     let at = g.offset + slot * w;
                     out[at..at + w].copy_from_slice(&g.padding);
+                }
+            }
+        }
+        if self.flip_prob > 0.0 {
+            for &k in &layout.binary {
+                if unit(rng) < f64::from(self.flip_prob) {
+                    out[k] = 1.0 - out[k];
                 }
             }
         }
@@ -162,7 +180,45 @@ mod tests {
                 padding: vec![-1.0, -1.0, 0.0],
                 first_missable: 0,
             }],
+            binary: Vec::new(),
         }
+    }
+
+    #[test]
+    fn flips_invert_only_binary_features() {
+        let mut rng = stream(4, 0);
+        let noise = NoiseModel {
+            flip_prob: 1.0,
+            ..NoiseModel::default()
+        };
+        let layout = ObsLayout {
+            groups: Vec::new(),
+            binary: vec![1, 2],
+        };
+        let mut out = [0.0; 4];
+        noise.apply(&layout, &[5.0, 0.0, 1.0, 3.0], &mut out, &mut rng);
+        assert_eq!(out, [5.0, 1.0, 0.0, 3.0]);
+        let half = NoiseModel {
+            flip_prob: 0.5,
+            ..NoiseModel::default()
+        };
+        let layout = ObsLayout {
+            groups: Vec::new(),
+            binary: (0..10_000).collect(),
+        };
+        let clean = vec![0.0f32; 10_000];
+        let mut out = vec![0.0f32; 10_000];
+        half.apply(&layout, &clean, &mut out, &mut rng);
+        let flipped = out.iter().filter(|&&v| v == 1.0).count();
+        assert!((4_800..5_200).contains(&flipped), "{flipped}");
+        assert!(
+            NoiseModel {
+                flip_prob: -0.1,
+                ..NoiseModel::default()
+            }
+            .validate()
+            .is_err()
+        );
     }
 
     #[test]
@@ -190,6 +246,7 @@ mod tests {
             sigma: 0.0,
             miss_prob: 1.0,
             round: false,
+            flip_prob: 0.0,
         };
         let clean = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, -1.0, -1.0, 0.0];
         let mut out = [0.0; 9];
@@ -208,6 +265,7 @@ mod tests {
             sigma: 0.2,
             miss_prob: 0.0,
             round: true,
+            flip_prob: 0.0,
         };
         let clean = [3.0f32; 64];
         let mut out = [0.0; 64];

@@ -77,9 +77,10 @@ impl FromStr for EstimateKind {
 /// One evaluation.
 #[derive(Clone, Debug)]
 pub struct EvalConfig {
-    /// An LBF id.
+    /// An LBF id, or an RWARE id (`rware-...`).
     pub env: String,
-    /// Heuristics assigned to agents in turn (agent i plays `policies[i % len]`).
+    /// LBF heuristics assigned to agents in turn (agent i plays `policies[i % len]`);
+    /// RWARE agents always play pfmarl's warehouse heuristic.
     pub policies: Vec<HeuristicKind>,
     /// The observation noise.
     pub noise: NoiseModel,
@@ -114,7 +115,8 @@ pub struct EstimationStats {
     pub state_exact_rate: Option<f64>,
     /// Fraction of steps with every agent position right.
     pub agent_position_exact_rate: Option<f64>,
-    /// Fraction of steps with the food (positions and levels) right.
+    /// Fraction of steps with the food (positions and levels) right; RWARE: the
+    /// request queue (as a set) and every shelf cell right.
     pub food_exact_rate: Option<f64>,
     /// Mean Euclidean error of the agent positions, in cells.
     pub mean_position_error: Option<f64>,
@@ -133,7 +135,7 @@ pub struct ConditionResult {
     pub ci95: [f64; 2],
     /// Mean episode length.
     pub mean_length: f64,
-    /// Mean foods collected per episode.
+    /// Mean foods collected (LBF) or shelves delivered (RWARE) per episode.
     pub mean_foods: f64,
     /// Estimation quality (filtered and rounded only).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -180,6 +182,9 @@ struct Episode {
 
 /// Runs every condition of `cfg` and summarises it.
 pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
+    if cfg.env.starts_with("rware-") {
+        return super::eval_rware::run(cfg);
+    }
     let input = |e: String| EvalError::Input(e);
     let spec = parse_lbf_id(&cfg.env)
         .map_err(|e| input(e.to_string()))?
@@ -220,8 +225,8 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
 }
 
 /// Stream salts: the noise and the policies' fallback are the same in every condition.
-const NOISE_SALT: u64 = 0x4E01_5E00;
-const POLICY_SALT: u64 = 0x9011_C700;
+pub(super) const NOISE_SALT: u64 = 0x4E01_5E00;
+pub(super) const POLICY_SALT: u64 = 0x9011_C700;
 
 fn run_condition(
     cfg: &EvalConfig,

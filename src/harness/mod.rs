@@ -3,6 +3,7 @@
 //! the same env seeds, with returns, confidence intervals and estimation quality.
 
 mod eval;
+mod eval_rware;
 pub mod plots;
 pub mod stats;
 
@@ -10,11 +11,16 @@ pub use eval::{
     Condition, ConditionResult, EstimateKind, EstimationStats, EvalConfig, EvalError, EvalReport,
     round_and_clip, run,
 };
+pub use eval_rware::decode as decode_rware_observation;
 
 /// The report as a Markdown table, one row per condition.
 pub fn markdown_table(report: &EvalReport) -> String {
     let mut out = String::new();
-    out.push_str("| condition | mean return | 95% CI | foods | length | state exact | agents exact | food exact | pos. error | obs exact |\n");
+    if report.env.starts_with("rware-") {
+        out.push_str("| condition | mean return | 95% CI | deliveries | length | state exact | agents exact | shelves+queue exact | pos. error | obs exact |\n");
+    } else {
+        out.push_str("| condition | mean return | 95% CI | foods | length | state exact | agents exact | food exact | pos. error | obs exact |\n");
+    }
     out.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
     for c in Condition::ALL {
         let Some(r) = report.conditions.get(c.name()) else {

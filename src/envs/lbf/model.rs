@@ -324,6 +324,7 @@ pub fn lbf_obs_layout(spec: &LbfSpec) -> ObsLayout {
                 first_missable: 1,
             },
         ],
+        binary: Vec::new(),
     }
 }
 

@@ -219,6 +219,20 @@ impl RwareHeuristic {
 
     /// One joint action into `out` (length n), after the env's last step.
     pub fn act_into(&mut self, env: &RwareEnv, rng: &mut impl Rng, out: &mut [Action]) {
+        self.act_on(env, env.effective_actions(), rng, out);
+    }
+
+    /// One joint action planned on `belief` (a state the agents believe in, e.g. a
+    /// filter estimate loaded into an env), where `last_effective` are the actions
+    /// the real env carried out last step (a robot knows whether it moved).
+    pub fn act_on(
+        &mut self,
+        belief: &RwareEnv,
+        last_effective: &[Action],
+        rng: &mut impl Rng,
+        out: &mut [Action],
+    ) {
+        let env = belief;
         let n = env.n_agents();
         if self.intended.len() != n {
             self.intended = vec![Action::Noop; n];
@@ -227,8 +241,7 @@ impl RwareHeuristic {
             self.remaining = vec![0; n];
         }
         for (i, slot) in out.iter_mut().enumerate().take(n) {
-            let failed =
-                self.intended[i] == Action::Forward && env.effective_actions()[i] == Action::Noop;
+            let failed = self.intended[i] == Action::Forward && last_effective[i] == Action::Noop;
             self.blocked[i] = if failed { self.blocked[i] + 1 } else { 0 };
             if self.blocked[i] >= UNBLOCK_AFTER {
                 self.blocked[i] = 0;

@@ -27,5 +27,5 @@ pub use config::{
 pub use env::{Delivery, RwareEnv, RwareStepError, StepOutcome};
 pub use ids::{UnknownRwareId, parse_rware_id, registered_rware_ids};
 pub use model::{RwareCommand, RwareModel, RwareModelError, RwareScalarModel};
-pub use observe::{CELL_FEATURES, DictObservation, DictSensor, SELF_FEATURES};
+pub use observe::{CELL_FEATURES, DictObservation, DictSensor, SELF_FEATURES, rware_obs_layout};
 pub use state::{Action, AgentState, Cell, Direction, RwareState, RwareStateError};

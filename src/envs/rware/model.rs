@@ -91,8 +91,9 @@ pub struct RwareModel {
 }
 
 // Table of block distances per (observer, window cell, cell code), rebuilt per update.
+// With it, the per-cell codes of one particle's window.
 thread_local! {
-    static TABLE: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    static TABLE: RefCell<(Vec<f32>, Vec<usize>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
 #[inline]
@@ -512,67 +513,117 @@ impl RwareModel {
 
     fn logits_batched(&self, batch: &RwareColumns, joint_obs: &[f32], out: &mut [f32]) {
         TABLE.with(|t| {
-            let mut table = t.borrow_mut();
-            self.fill_table(joint_obs, &batch.messages, &mut table);
-            let n = self.shape.agents;
+            let (table, code) = &mut *t.borrow_mut();
+            self.fill_table(joint_obs, &batch.messages, table);
+            code.resize(self.side * self.side, 0);
+            let sh = self.shape;
+            let n = sh.agents;
             let cells = self.side * self.side;
-            let r = self.spec.config.sensor_range as isize;
-            let (w, h) = (self.width as isize, self.height as isize);
-            let q = self.shape.queue;
+            let r = self.spec.config.sensor_range as i32;
+            let side = self.side as i32;
+            let (w, h) = (self.width as i32, self.height as i32);
+            let stride = batch.stride();
+            let col = |c: usize| &batch.col(c)[..stride];
+            let empty: &[u8] = &[];
+            let (mut cx, mut cy, mut cd, mut cc) = (
+                [empty; MAX_AGENTS],
+                [empty; MAX_AGENTS],
+                [empty; MAX_AGENTS],
+                [empty; MAX_AGENTS],
+            );
+            for a in 0..n {
+                cx[a] = col(batch.agent_col(0, a));
+                cy[a] = col(batch.agent_col(1, a));
+                cd[a] = col(batch.agent_col(2, a));
+                cc[a] = col(batch.agent_col(3, a));
+            }
+            let queue_base = 5 * n + 2 * sh.shelves;
+            let mut queues = [empty; MAX_QUEUE];
+            for k in 0..sh.queue {
+                queues[k] = col(queue_base + k);
+            }
+            let queues = &queues[..sh.queue];
             let mut d = [0.0f32; LANES];
+            let (mut ax, mut ay, mut ad, mut carried) = (
+                [0i32; MAX_AGENTS],
+                [0i32; MAX_AGENTS],
+                [0usize; MAX_AGENTS],
+                [0usize; MAX_AGENTS],
+            );
+            let (mut sw, mut rw) = ([0u64; MAX_WORDS], [0u64; MAX_WORDS]);
             for base in (0..batch.len()).step_by(LANES) {
                 let lanes = (batch.len() - base).min(LANES);
                 let mut acc = f32x8::splat(0.0);
-                for j in 0..n {
-                    let obs = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
-                    let tab = &table[j * cells * self.codes..(j + 1) * cells * self.codes];
-                    for l in 0..lanes {
-                        let i = base + l;
-                        let ax = |f: usize, a: usize| batch.col(batch.agent_col(f, a))[i];
-                        let (x, y) = (ax(0, j) as usize, ax(1, j) as usize);
-                        let cell = y * self.width + x;
+                let mut dist_lanes = [[0.0f32; LANES]; MAX_AGENTS];
+                for l in 0..lanes {
+                    let i = base + l;
+                    for a in 0..n {
+                        ax[a] = i32::from(cx[a][i]);
+                        ay[a] = i32::from(cy[a][i]);
+                        ad[a] = usize::from(cd[a][i]);
+                        let s = cc[a][i];
+                        // Shelf part of the carrier's cell: none, unrequested or requested.
+                        carried[a] = if s == 0 {
+                            0
+                        } else {
+                            1 + usize::from(queues.iter().any(|q| q[i] == s))
+                        };
+                    }
+                    for word in 0..sh.words {
+                        sw[word] = batch.standing_word(word, i);
+                        rw[word] = batch.requested_word(word, i);
+                    }
+                    for j in 0..n {
+                        let obs = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
+                        let (x, y) = (ax[j], ay[j]);
+                        let cell = (y * w + x) as usize;
                         let mut dist = self.self_distance(
                             obs,
-                            x,
-                            y,
-                            ax(3, j) != 0,
-                            ax(2, j) as usize,
+                            x as usize,
+                            y as usize,
+                            carried[j] != 0,
+                            ad[j],
                             self.is_highway(cell),
                         );
+                        // Shelf codes of the window (off-map cells read as empty).
                         let mut k = 0;
                         for dy in -r..=r {
+                            let yy = y + dy;
                             for dx in -r..=r {
-                                let (cx, cy) = (x as isize + dx, y as isize + dy);
-                                let code = if cx < 0 || cy < 0 || cx >= w || cy >= h {
+                                let xx = x + dx;
+                                code[k] = if xx < 0 || yy < 0 || xx >= w || yy >= h {
                                     0
                                 } else {
-                                    let c = (cy * w + cx) as usize;
-                                    let mut agent_code = 0;
-                                    let mut shelf_code = 0;
-                                    for b in 0..n {
-                                        if ax(0, b) as isize == cx && ax(1, b) as isize == cy {
-                                            agent_code = 1 + 4 * b + ax(2, b) as usize;
-                                            let s = ax(3, b);
-                                            if s != 0 {
-                                                shelf_code =
-                                                    1 + usize::from(queued(batch, i, s, q));
-                                            }
-                                        }
+                                    let c = (yy * w + xx) as usize;
+                                    let (word, shift) = (c >> 6, c & 63);
+                                    if sw[word] >> shift & 1 == 1 {
+                                        1 + (rw[word] >> shift & 1) as usize
+                                    } else {
+                                        0
                                     }
-                                    let word = c >> 6;
-                                    if batch.standing_word(word, i) >> (c & 63) & 1 == 1 {
-                                        shelf_code = 1
-                                            + (batch.requested_word(word, i) >> (c & 63) & 1)
-                                                as usize;
-                                    }
-                                    agent_code * 3 + shelf_code
                                 };
-                                dist += tab[k * self.codes + code];
                                 k += 1;
                             }
                         }
-                        d[l] = dist;
+                        // Agents inside the window: a carrier's cell shows its shelf (there is
+                        // no standing one); an unloaded agent keeps the standing shelf it is under.
+                        for b in 0..n {
+                            let (ox, oy) = (ax[b] - x + r, ay[b] - y + r);
+                            if ox >= 0 && oy >= 0 && ox < side && oy < side {
+                                let k = (oy * side + ox) as usize;
+                                let shelf = if carried[b] != 0 { carried[b] } else { code[k] };
+                                code[k] = (1 + 4 * b + ad[b]) * 3 + shelf;
+                            }
+                        }
+                        let tab = &table[j * cells * self.codes..(j + 1) * cells * self.codes];
+                        for (k, &c) in code[..cells].iter().enumerate() {
+                            dist += tab[k * self.codes + c];
+                        }
+                        dist_lanes[j][l] = dist;
                     }
+                }
+                for j in 0..n {
+                    d.copy_from_slice(&dist_lanes[j]);
                     d[lanes..].fill(0.0);
                     acc += f32x8::splat(1.0) / (f32x8::splat(1.0) + f32x8::from(d)).sqrt();
                 }
@@ -771,12 +822,6 @@ fn load(col: &[u8], base: usize) -> i32x8 {
         *slot = i32::from(b);
     }
     i32x8::from(v)
-}
-
-#[inline]
-fn queued(batch: &RwareColumns, i: usize, s: u8, q: usize) -> bool {
-    let base = 5 * batch.shape().agents + 2 * batch.shape().shelves;
-    (0..q).any(|k| batch.col(base + k)[i] == s)
 }
 
 /// Uniform in `0..len` from one 64-bit word (multiply-shift).

@@ -1,9 +1,10 @@
 //! Observations (SPEC_RWARE §9): the FLATTENED vector, the DICT form as a typed
 //! struct, and the IMAGE crops of the layers that work in the package.
 
-use super::config::ImageLayer;
+use super::config::{ImageLayer, RwareSpec};
 use super::env::RwareEnv;
 use super::state::{Cell, Direction};
+use crate::filter::ObsLayout;
 
 /// Values per window cell without messages: has_agent, direction one-hot, has_shelf, requested.
 pub const CELL_FEATURES: usize = 7;
@@ -252,5 +253,14 @@ impl RwareEnv {
         f[4] = f32::from(u8::from(self.spec().layout.is_highway(a.cell)));
         f[5] = f32::from(u8::from(a.carrying.is_some()));
         f
+    }
+}
+
+/// The noise layout of a FLATTENED observation: every entry but the self x, y is
+/// a 0/1 feature that the flip noise may invert; there are no entity slots to miss.
+pub fn rware_obs_layout(spec: &RwareSpec) -> ObsLayout {
+    ObsLayout {
+        groups: Vec::new(),
+        binary: (2..spec.obs_len()).collect(),
     }
 }

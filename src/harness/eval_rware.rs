@@ -1,0 +1,429 @@
+//! The evaluation on RWARE: robots planning with pfmarl's warehouse heuristic on
+//! what they believe the state is.
+//!
+//! The heuristic plans on a full state (it walks to shelves it cannot see), so each
+//! condition hands it a belief state: oracle, noisy and rounded decode the joint
+//! FLATTENED observation (clean, noisy, noisy rounded) into a state with the
+//! decoder below; filtered hands over the filter's estimate. The decoder has no
+//! memory: requests it does not see now are unknown to it (it fills the queue with
+//! random shelves), where the filter's particles remember what was seen.
+
+use super::eval::{
+    Condition, ConditionResult, EstimateKind, EstimationStats, EvalConfig, EvalError, EvalReport,
+    NOISE_SALT, POLICY_SALT,
+};
+use super::stats::MeanCi;
+use crate::envs::rware::heuristic::RwareHeuristic;
+use crate::envs::rware::{
+    Action, AgentState, Cell, Direction, RwareCommand, RwareEnv, RwareModel, RwareSpec, RwareState,
+    parse_rware_id, rware_obs_layout,
+};
+use crate::filter::{FilterBank, FilterConfig, NoiseModel, ObsLayout};
+use crate::rng::{stream, uniform_index};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use std::collections::BTreeMap;
+
+/// Salt of the decoder's stream (the random fill of unseen requests).
+const DECODE_SALT: u64 = 0xDEC0_DE00;
+
+struct Episode {
+    env: RwareEnv,
+    agent: RwareHeuristic,
+    policy_rng: Xoshiro256PlusPlus,
+    noise_rng: Xoshiro256PlusPlus,
+    decode_rng: Xoshiro256PlusPlus,
+    clean: Vec<f32>,
+    noisy: Vec<f32>,
+    done: bool,
+    team_return: f64,
+    steps: u64,
+    deliveries: usize,
+}
+
+/// Runs every condition of `cfg` on an RWARE id.
+pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
+    let input = |e: String| EvalError::Input(e);
+    let spec = parse_rware_id(&cfg.env)
+        .map_err(|e| input(e.to_string()))?
+        .build()
+        .map_err(|e| input(e.to_string()))?;
+    cfg.noise.validate().map_err(|e| input(e.to_string()))?;
+    if cfg.noise.miss_prob > 0.0 {
+        return Err(input(
+            "--miss-prob has no entity slots to drop in RWARE observations; use --flip-prob".into(),
+        ));
+    }
+    let filter = FilterConfig {
+        seed: cfg.seed,
+        ..cfg.filter
+    };
+    filter.validate().map_err(|e| input(e.to_string()))?;
+    if cfg.episodes == 0 || cfg.threads == 0 {
+        return Err(input("--episodes and --threads must be at least 1".into()));
+    }
+    let mut conditions = BTreeMap::new();
+    for &condition in &cfg.conditions {
+        let result = run_condition(cfg, &spec, filter, condition)?;
+        conditions.insert(condition.name().to_string(), result);
+    }
+    Ok(EvalReport {
+        env: cfg.env.clone(),
+        episodes: cfg.episodes,
+        seed: cfg.seed,
+        policies: vec!["rware-heuristic".into()],
+        noise_sigma: cfg.noise.sigma,
+        particles: filter.particles,
+        alpha: filter.alpha,
+        beta: filter.beta,
+        estimate: cfg.estimate,
+        conditions,
+    })
+}
+
+fn observe(ep: &mut Episode, noise: &NoiseModel, layout: &ObsLayout, len: usize) {
+    ep.env.joint_observation_into(&mut ep.clean);
+    noise.apply_joint(layout, len, &ep.clean, &mut ep.noisy, &mut ep.noise_rng);
+}
+
+fn run_condition(
+    cfg: &EvalConfig,
+    spec: &RwareSpec,
+    filter: FilterConfig,
+    condition: Condition,
+) -> Result<ConditionResult, EvalError> {
+    let n = spec.n_agents();
+    let len = spec.obs_len();
+    let layout = rware_obs_layout(spec);
+    let step_cap = spec
+        .config
+        .max_steps
+        .filter(|&m| m > 0)
+        .unwrap_or(500)
+        .min(10_000);
+    let mut episodes: Vec<Episode> = (0..cfg.episodes)
+        .map(|e| Episode {
+            env: RwareEnv::new(spec.clone(), cfg.seed + e as u64),
+            agent: RwareHeuristic::new(),
+            policy_rng: stream(cfg.seed ^ POLICY_SALT, e as u64),
+            noise_rng: stream(cfg.seed ^ NOISE_SALT, e as u64),
+            decode_rng: stream(cfg.seed ^ DECODE_SALT, e as u64),
+            clean: vec![0.0; n * len],
+            noisy: vec![0.0; n * len],
+            done: false,
+            team_return: 0.0,
+            steps: 0,
+            deliveries: 0,
+        })
+        .collect();
+    for ep in &mut episodes {
+        observe(ep, &cfg.noise, &layout, len);
+    }
+    let mut bank = if condition == Condition::Filtered {
+        let model = RwareModel::new(spec.clone()).map_err(|e| EvalError::Input(e.to_string()))?;
+        let first: Vec<f32> = episodes
+            .iter()
+            .flat_map(|ep| ep.noisy.iter().copied())
+            .collect();
+        Some(
+            FilterBank::new(model, filter, cfg.episodes, cfg.threads, &first)
+                .map_err(|e| EvalError::Input(e.to_string()))?,
+        )
+    } else {
+        None
+    };
+    let bar = if cfg.progress {
+        ProgressBar::new(step_cap)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>8} {bar:30} step {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(condition.name());
+    let mut quality = Quality::default();
+    let mut belief = RwareEnv::new(spec.clone(), 0);
+    let mut rounded = vec![0.0f32; n * len];
+    let mut belief_obs = vec![0.0f32; len];
+    let mut actions = vec![Action::Noop; n];
+    let mut commands = vec![RwareCommand::default(); cfg.episodes * n];
+    let mut joint_obs = vec![0.0f32; cfg.episodes * n * len];
+    let mut step = 0usize;
+    while episodes.iter().any(|ep| !ep.done) {
+        for (e, ep) in episodes.iter_mut().enumerate() {
+            if ep.done {
+                continue;
+            }
+            let truth = ep.env.state();
+            let state = match condition {
+                Condition::Filtered => {
+                    let f = &bank.as_ref().expect("filtered has a bank").filters()[e];
+                    match cfg.estimate {
+                        EstimateKind::Map => f.map_estimate(),
+                        EstimateKind::Mode => f.mode_estimate().0,
+                    }
+                }
+                Condition::Oracle => decode(spec, &ep.clean, &truth, &mut ep.decode_rng),
+                Condition::Noisy => {
+                    let trunc: Vec<f32> = ep.noisy.iter().map(|v| v.trunc()).collect();
+                    decode(spec, &trunc, &truth, &mut ep.decode_rng)
+                }
+                Condition::Rounded => {
+                    for (r, v) in rounded.iter_mut().zip(&ep.noisy) {
+                        *r = v.round();
+                    }
+                    decode(spec, &rounded, &truth, &mut ep.decode_rng)
+                }
+            };
+            // A belief carries the true counters and RNG (they do not affect planning).
+            let state = RwareState {
+                cur_steps: truth.cur_steps,
+                cur_inactive_steps: truth.cur_inactive_steps,
+                rng: truth.rng,
+                ..state
+            };
+            if belief.set_state(&state).is_err() {
+                return Err(EvalError::Input(
+                    "internal: a belief state broke the invariants of play".into(),
+                ));
+            }
+            quality.state(step, &state, &truth);
+            for i in 0..n {
+                belief.observe_into(i, &mut belief_obs);
+                quality.observation(belief_obs == ep.clean[i * len..(i + 1) * len]);
+            }
+            let last = ep.env.effective_actions().to_vec();
+            ep.agent
+                .act_on(&belief, &last, &mut ep.policy_rng, &mut actions);
+            let outcome = ep
+                .env
+                .step(&actions)
+                .map_err(|err| EvalError::Input(err.to_string()))?;
+            ep.team_return += ep.env.rewards().iter().sum::<f64>();
+            ep.deliveries += outcome.deliveries;
+            ep.steps += 1;
+            ep.done = outcome.done || ep.steps >= step_cap;
+            for (c, &a) in commands[e * n..(e + 1) * n].iter_mut().zip(&actions) {
+                *c = RwareCommand::from(a);
+            }
+            observe(ep, &cfg.noise, &layout, len);
+        }
+        if let Some(bank) = &mut bank {
+            for (e, ep) in episodes.iter().enumerate() {
+                if ep.done {
+                    commands[e * n..(e + 1) * n].fill(RwareCommand::default());
+                }
+                joint_obs[e * n * len..(e + 1) * n * len].copy_from_slice(&ep.noisy);
+            }
+            bank.update(&commands, &joint_obs)
+                .map_err(|err| EvalError::Input(err.to_string()))?;
+        }
+        step += 1;
+        bar.set_position(step as u64);
+        bar.set_message(format!(
+            "{} running",
+            episodes.iter().filter(|ep| !ep.done).count()
+        ));
+    }
+    bar.finish_and_clear();
+    let returns: Vec<f64> = episodes.iter().map(|ep| ep.team_return).collect();
+    let summary = MeanCi::of(&returns);
+    let mean =
+        |f: &dyn Fn(&Episode) -> f64| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64;
+    Ok(ConditionResult {
+        mean_return: summary.mean,
+        ci95: summary.ci95,
+        mean_length: mean(&|ep| ep.steps as f64),
+        mean_foods: mean(&|ep| ep.deliveries as f64),
+        estimation: Some(quality.finish()),
+    })
+}
+
+/// A valid state read off a joint FLATTENED observation (values already cleaned
+/// up by the condition): each robot's own block gives its cell (clipped into the
+/// map), heading (largest one-hot entry) and load; shelves stand at home unless
+/// carried; requested shelves seen in any window start the queue, the rest is
+/// filled with random shelves (the decoder has no memory). Robots decoded onto an
+/// occupied cell are moved to the nearest free one.
+pub fn decode(
+    spec: &RwareSpec,
+    joint_obs: &[f32],
+    truth: &RwareState,
+    rng: &mut Xoshiro256PlusPlus,
+) -> RwareState {
+    let l = &spec.layout;
+    let c = &spec.config;
+    let n = c.n_agents;
+    let len = spec.obs_len();
+    let r = c.sensor_range as isize;
+    let block = 7 + c.msg_bits;
+    let coord = |v: f32, extent: usize| {
+        let raw = if c.normalised_coordinates {
+            v * (extent - 1) as f32
+        } else {
+            v
+        };
+        raw.round().clamp(0.0, (extent - 1) as f32) as usize
+    };
+    let mut shelves = l.shelf_home.clone();
+    let mut carried = vec![false; shelves.len()];
+    let mut agents: Vec<AgentState> = Vec::with_capacity(n);
+    for a in 0..n {
+        let o = &joint_obs[a * len..(a + 1) * len];
+        let mut cell = Cell::new(coord(o[0], l.width), coord(o[1], l.height));
+        if agents.iter().any(|b| b.cell() == cell) {
+            cell = nearest_free(l.width, l.height, cell, &agents);
+        }
+        let dir = (0..4)
+            .max_by(|&i, &j| o[3 + i].total_cmp(&o[3 + j]))
+            .unwrap_or(0);
+        let loaded = o[2] >= 0.5;
+        let mut carrying = None;
+        if loaded {
+            // The shelf at home here, else the nearest free home shelf.
+            let here = shelves
+                .iter()
+                .position(|&s| s == cell)
+                .filter(|&s| !carried[s]);
+            let pick = here.or_else(|| {
+                (0..shelves.len())
+                    .filter(|&s| !carried[s] && !agents.iter().any(|b| b.cell() == shelves[s]))
+                    .min_by_key(|&s| shelves[s].manhattan(cell))
+            });
+            if let Some(s) = pick {
+                // A standing shelf there must be the carried one (shelves never share cells).
+                let blocked = shelves
+                    .iter()
+                    .enumerate()
+                    .any(|(t, &p)| t != s && p == cell && !carried[t]);
+                if !blocked {
+                    carried[s] = true;
+                    shelves[s] = cell;
+                    carrying = Some(s + 1);
+                }
+            }
+        }
+        agents.push(AgentState {
+            x: cell.x,
+            y: cell.y,
+            dir: Direction::from_code(dir as u64).unwrap_or_default(),
+            carrying,
+            has_delivered: false,
+            message: (c.msg_bits > 0).then(|| truth.agents[a].message.clone().unwrap_or_default()),
+        });
+    }
+    // Requests seen in the windows.
+    let mut queue: Vec<usize> = Vec::with_capacity(c.request_queue_size);
+    for a in 0..n {
+        let o = &joint_obs[a * len..(a + 1) * len];
+        let me = agents[a].cell();
+        let mut k = 0;
+        for dy in -r..=r {
+            for dx in -r..=r {
+                let b = &o[8 + k * block..8 + (k + 1) * block];
+                k += 1;
+                let (x, y) = (me.x as isize + dx, me.y as isize + dy);
+                if x < 0 || y < 0 || x >= l.width as isize || y >= l.height as isize {
+                    continue;
+                }
+                if b[5 + c.msg_bits] >= 0.5 && b[6 + c.msg_bits] >= 0.5 {
+                    let cell = Cell::new(x as usize, y as usize);
+                    let seen = shelves.iter().position(|&p| p == cell);
+                    let room = queue.len() < c.request_queue_size;
+                    if let Some(s) = seen.filter(|s| room && !queue.contains(&(s + 1))) {
+                        queue.push(s + 1);
+                    }
+                }
+            }
+        }
+    }
+    while queue.len() < c.request_queue_size {
+        let s = uniform_index(rng, shelves.len()) + 1;
+        if !queue.contains(&s) {
+            queue.push(s);
+        }
+    }
+    RwareState {
+        agents,
+        shelves,
+        request_queue: queue,
+        cur_steps: truth.cur_steps,
+        cur_inactive_steps: truth.cur_inactive_steps,
+        rng: truth.rng,
+    }
+}
+
+fn nearest_free(width: usize, height: usize, from: Cell, agents: &[AgentState]) -> Cell {
+    (0..width * height)
+        .map(|i| Cell::new(i % width, i / width))
+        .filter(|&c| !agents.iter().any(|b| b.cell() == c))
+        .min_by_key(|&c| (c.manhattan(from), c.y, c.x))
+        .unwrap_or(from)
+}
+
+#[derive(Default)]
+struct Quality {
+    steps: usize,
+    state_exact: usize,
+    agents_exact: usize,
+    shelves_exact: usize,
+    position_error: f64,
+    position_count: usize,
+    obs_total: usize,
+    obs_exact: usize,
+    by_step: Vec<(usize, usize)>,
+}
+
+impl Quality {
+    fn state(&mut self, step: usize, est: &RwareState, truth: &RwareState) {
+        let pose = |s: &RwareState| {
+            s.agents
+                .iter()
+                .map(|a| (a.x, a.y, a.dir, a.carrying))
+                .collect::<Vec<_>>()
+        };
+        let agents = pose(est) == pose(truth);
+        let mut q1 = est.request_queue.clone();
+        let mut q2 = truth.request_queue.clone();
+        q1.sort_unstable();
+        q2.sort_unstable();
+        let shelves = q1 == q2 && est.shelves == truth.shelves;
+        self.steps += 1;
+        self.state_exact += usize::from(agents && shelves);
+        self.agents_exact += usize::from(agents);
+        self.shelves_exact += usize::from(shelves);
+        for (a, b) in est.agents.iter().zip(&truth.agents) {
+            let (dx, dy) = (a.x as f64 - b.x as f64, a.y as f64 - b.y as f64);
+            self.position_error += (dx * dx + dy * dy).sqrt();
+            self.position_count += 1;
+        }
+        if self.by_step.len() <= step {
+            self.by_step.resize(step + 1, (0, 0));
+        }
+        self.by_step[step].0 += usize::from(agents && shelves);
+        self.by_step[step].1 += 1;
+    }
+
+    fn observation(&mut self, exact: bool) {
+        self.obs_total += 1;
+        self.obs_exact += usize::from(exact);
+    }
+
+    fn finish(&self) -> EstimationStats {
+        let rate = |k: usize| (self.steps > 0).then(|| k as f64 / self.steps as f64);
+        EstimationStats {
+            state_exact_rate: rate(self.state_exact),
+            agent_position_exact_rate: rate(self.agents_exact),
+            food_exact_rate: rate(self.shelves_exact),
+            mean_position_error: (self.position_count > 0)
+                .then(|| self.position_error / self.position_count as f64),
+            observation_exact_rate: self.obs_exact as f64 / self.obs_total.max(1) as f64,
+            state_exact_by_step: self
+                .by_step
+                .iter()
+                .map(|&(x, t)| x as f64 / t.max(1) as f64)
+                .collect(),
+        }
+    }
+}
