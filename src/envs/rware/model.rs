@@ -30,8 +30,8 @@ use wide::{f32x8, i32x8};
 use super::config::{RewardType, RwareSpec};
 use super::env::RwareEnv;
 use super::particles::{
-    LANES, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS, RwareColumns, RwareParticle, RwareShape,
-    bit, set_bit, splitmix,
+    CARRY, DELIVERED, DIR, LANES, Lane, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS, ParticleFields,
+    RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
 use crate::filter::noise::unit;
@@ -184,28 +184,32 @@ impl RwareModel {
         state.validate(&self.spec).is_ok()
     }
 
+    fn is_queued<P: ParticleFields>(&self, p: &P, s: u8) -> bool {
+        (0..self.shape.queue).any(|k| p.queue(k) == s)
+    }
+
+    fn is_carried<P: ParticleFields>(&self, p: &P, s: u8) -> bool {
+        (0..self.shape.agents).any(|a| p.agent(CARRY, a) == s)
+    }
+
     /// Shelf id standing at `cell` (scan; pickups are rare).
-    fn standing_shelf_at(&self, p: &RwareParticle, cell: usize) -> Option<u8> {
-        if !bit(&p.standing, cell) {
+    fn standing_shelf_at<P: ParticleFields>(&self, p: &P, cell: usize) -> Option<u8> {
+        if !p.grid(false, cell) {
             return None;
         }
-        let (x, y) = ((cell % self.width) as u8, (cell / self.width) as u8);
+        let at = ((cell % self.width) as u8, (cell / self.width) as u8);
         (0..self.shape.shelves)
-            .find(|&s| {
-                p.sx[s] == x
-                    && p.sy[s] == y
-                    && !p.carry[..self.shape.agents].contains(&(s as u8 + 1))
-            })
+            .find(|&s| p.shelf(s) == at && !self.is_carried(p, s as u8 + 1))
             .map(|s| s as u8 + 1)
     }
 
     /// A new request after a delivery: the k-th shelf not in the queue, k from the particle's stream.
-    fn redraw(&self, p: &mut RwareParticle) -> u8 {
+    fn redraw<P: ParticleFields>(&self, p: &mut P) -> u8 {
         let (s, q) = (self.shape.shelves, self.shape.queue);
-        let k = uniform_u64(splitmix(&mut p.rng), s - q);
+        let k = uniform_u64(splitmix(p.stream()), s - q);
         let mut seen = 0;
         for id in 1..=s as u8 {
-            if !p.is_queued(id, q) {
+            if !self.is_queued(p, id) {
                 if seen == k {
                     return id;
                 }
@@ -215,14 +219,13 @@ impl RwareModel {
         unreachable!("k < S - q candidates")
     }
 
-    fn set_queue_entry(&self, p: &mut RwareParticle, slot: usize, new: u8) {
-        let old = p.queue[slot];
-        p.queue[slot] = new;
+    fn set_queue_entry<P: ParticleFields>(&self, p: &mut P, slot: usize, new: u8) {
+        let old = p.queue(slot);
+        p.set_queue(slot, new);
         for (id, on) in [(old, false), (new, true)] {
-            let s = id as usize - 1;
-            if !p.carry[..self.shape.agents].contains(&id) {
-                let cell = p.sy[s] as usize * self.width + p.sx[s] as usize;
-                set_bit(&mut p.requested, cell, on);
+            if !self.is_carried(p, id) {
+                let (x, y) = p.shelf(id as usize - 1);
+                p.set_grid(true, y as usize * self.width + x as usize, on);
             }
         }
     }
@@ -236,7 +239,7 @@ impl RwareModel {
                 continue;
             };
             let s = p.carry[a];
-            if s == 0 || !p.is_queued(s, self.shape.queue) {
+            if s == 0 || !self.is_queued(p, s) {
                 continue;
             }
             let slot = p.queue[..self.shape.queue]
@@ -738,32 +741,32 @@ impl RwareModel {
     }
 
     /// One mutated copy (DESIGN.md §2.5): `fire` = [step, attribute, redraw].
-    fn mutate_one(&self, p: &mut RwareParticle, fire: [bool; 3], rng: &mut Xoshiro256PlusPlus) {
+    fn mutate_one<P: ParticleFields>(&self, p: &mut P, fire: [bool; 3], rng: &mut Xoshiro256PlusPlus) {
         let sh = self.shape;
         let w = self.width;
-        p.rng = rng.next_u64(); // a copy gets its own future redraws
+        *p.stream() = rng.next_u64(); // a copy gets its own future redraws
         if fire[0] {
             // Move an agent one cell, onto a free cell it may enter.
             let a = uniform_index(rng, sh.agents);
             let dir = uniform_index(rng, 4) as u8;
-            let here = Cell::new(p.x[a] as usize, p.y[a] as usize);
+            let here = Cell::new(p.agent(X, a) as usize, p.agent(Y, a) as usize);
             let t = self.ahead(here, dir);
-            let occupied = (0..sh.agents).any(|b| p.x[b] as usize == t.x && p.y[b] as usize == t.y);
-            let blocked = p.carry[a] != 0 && bit(&p.standing, t.y * w + t.x);
+            let (tx, ty) = (t.x as u8, t.y as u8);
+            let occupied = (0..sh.agents).any(|b| p.agent(X, b) == tx && p.agent(Y, b) == ty);
+            let carry = p.agent(CARRY, a);
+            let blocked = carry != 0 && p.grid(false, t.y * w + t.x);
             if !occupied && !blocked {
-                p.x[a] = t.x as u8;
-                p.y[a] = t.y as u8;
-                if p.carry[a] != 0 {
-                    let s = p.carry[a] as usize - 1;
-                    p.sx[s] = p.x[a];
-                    p.sy[s] = p.y[a];
+                p.set_agent(X, a, tx);
+                p.set_agent(Y, a, ty);
+                if carry != 0 {
+                    p.set_shelf(carry as usize - 1, tx, ty);
                 }
             }
         }
         if fire[1] {
             if rng.next_u64() & 1 == 0 || sh.queue == 0 || sh.shelves <= sh.queue {
                 let a = uniform_index(rng, sh.agents);
-                p.dir[a] = uniform_index(rng, 4) as u8;
+                p.set_agent(DIR, a, uniform_index(rng, 4) as u8);
             } else {
                 let slot = uniform_index(rng, sh.queue);
                 let new = self.redraw(p);
@@ -773,23 +776,23 @@ impl RwareModel {
         if fire[2] {
             // Toggle a load where the env would allow it.
             let a = uniform_index(rng, sh.agents);
-            let cell = p.y[a] as usize * w + p.x[a] as usize;
-            if p.carry[a] == 0 {
+            let (x, y) = (p.agent(X, a), p.agent(Y, a));
+            let cell = y as usize * w + x as usize;
+            let carry = p.agent(CARRY, a);
+            if carry == 0 {
                 if let Some(s) = self.standing_shelf_at(p, cell) {
-                    p.carry[a] = s;
-                    set_bit(&mut p.standing, cell, false);
-                    set_bit(&mut p.requested, cell, false);
+                    p.set_agent(CARRY, a, s);
+                    p.set_grid(false, cell, false);
+                    p.set_grid(true, cell, false);
                 }
-            } else if !self.is_highway(cell) && !bit(&p.standing, cell) {
-                let s = p.carry[a] as usize - 1;
-                p.sx[s] = p.x[a];
-                p.sy[s] = p.y[a];
-                set_bit(&mut p.standing, cell, true);
-                if p.is_queued(p.carry[a], sh.queue) {
-                    set_bit(&mut p.requested, cell, true);
+            } else if !self.is_highway(cell) && !p.grid(false, cell) {
+                p.set_shelf(carry as usize - 1, x, y);
+                p.set_grid(false, cell, true);
+                if self.is_queued(p, carry) {
+                    p.set_grid(true, cell, true);
                 }
-                p.carry[a] = 0;
-                p.delivered[a] = 0;
+                p.set_agent(CARRY, a, 0);
+                p.set_agent(DELIVERED, a, 0);
             }
         }
     }
@@ -893,14 +896,16 @@ impl Model for RwareModel {
         rng: &mut Xoshiro256PlusPlus,
     ) {
         for (&from, &to) in sources.iter().zip(targets) {
-            let mut p = batch.get(from as usize);
+            if from != to {
+                batch.copy_lane(from as usize, to as usize);
+            }
             let fire = [
                 unit(rng) < f64::from(rates.step),
                 unit(rng) < f64::from(rates.attribute),
                 unit(rng) < f64::from(rates.redraw),
             ];
-            self.mutate_one(&mut p, fire, rng);
-            batch.set(to as usize, &p);
+            let mut lane = Lane { batch, i: to as usize };
+            self.mutate_one(&mut lane, fire, rng);
         }
     }
 

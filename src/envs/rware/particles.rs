@@ -385,3 +385,122 @@ impl RwareColumns {
         self.shape.u8_columns() + 8 * self.shape.u64_columns()
     }
 }
+
+/// Agent field columns, in [`RwareColumns::agent_col`] order.
+pub(super) const X: usize = 0;
+pub(super) const Y: usize = 1;
+pub(super) const DIR: usize = 2;
+pub(super) const CARRY: usize = 3;
+pub(super) const DELIVERED: usize = 4;
+
+/// Field access to one particle, held as a record or read straight from the
+/// columns: the mutation and delivery code is written once against it, so a
+/// refill mutates a copied lane in place instead of round-tripping a record.
+pub(super) trait ParticleFields {
+    fn agent(&self, field: usize, a: usize) -> u8;
+    fn set_agent(&mut self, field: usize, a: usize, v: u8);
+    fn shelf(&self, s: usize) -> (u8, u8);
+    fn set_shelf(&mut self, s: usize, x: u8, y: u8);
+    fn queue(&self, k: usize) -> u8;
+    fn set_queue(&mut self, k: usize, v: u8);
+    /// Bit `cell` of the standing grid (`requested == false`) or the requested one.
+    fn grid(&self, requested: bool, cell: usize) -> bool;
+    fn set_grid(&mut self, requested: bool, cell: usize, on: bool);
+    fn stream(&mut self) -> &mut u64;
+}
+
+impl ParticleFields for RwareParticle {
+    fn agent(&self, field: usize, a: usize) -> u8 {
+        [&self.x, &self.y, &self.dir, &self.carry, &self.delivered][field][a]
+    }
+    fn set_agent(&mut self, field: usize, a: usize, v: u8) {
+        [&mut self.x, &mut self.y, &mut self.dir, &mut self.carry, &mut self.delivered][field][a] = v;
+    }
+    fn shelf(&self, s: usize) -> (u8, u8) {
+        (self.sx[s], self.sy[s])
+    }
+    fn set_shelf(&mut self, s: usize, x: u8, y: u8) {
+        self.sx[s] = x;
+        self.sy[s] = y;
+    }
+    fn queue(&self, k: usize) -> u8 {
+        self.queue[k]
+    }
+    fn set_queue(&mut self, k: usize, v: u8) {
+        self.queue[k] = v;
+    }
+    fn grid(&self, requested: bool, cell: usize) -> bool {
+        bit(if requested { &self.requested } else { &self.standing }, cell)
+    }
+    fn set_grid(&mut self, requested: bool, cell: usize, on: bool) {
+        set_bit(if requested { &mut self.requested } else { &mut self.standing }, cell, on)
+    }
+    fn stream(&mut self) -> &mut u64 {
+        &mut self.rng
+    }
+}
+
+/// Lane `i` of a batch, accessed in place.
+pub(super) struct Lane<'a> {
+    pub batch: &'a mut RwareColumns,
+    pub i: usize,
+}
+
+impl ParticleFields for Lane<'_> {
+    fn agent(&self, field: usize, a: usize) -> u8 {
+        let b = &self.batch;
+        b.bytes[(field * b.shape.agents + a) * b.stride + self.i]
+    }
+    fn set_agent(&mut self, field: usize, a: usize, v: u8) {
+        let b = &mut self.batch;
+        b.bytes[(field * b.shape.agents + a) * b.stride + self.i] = v;
+    }
+    fn shelf(&self, s: usize) -> (u8, u8) {
+        let b = &self.batch;
+        let base = 5 * b.shape.agents;
+        (b.bytes[(base + s) * b.stride + self.i], b.bytes[(base + b.shape.shelves + s) * b.stride + self.i])
+    }
+    fn set_shelf(&mut self, s: usize, x: u8, y: u8) {
+        let b = &mut self.batch;
+        let base = 5 * b.shape.agents;
+        b.bytes[(base + s) * b.stride + self.i] = x;
+        b.bytes[(base + b.shape.shelves + s) * b.stride + self.i] = y;
+    }
+    fn queue(&self, k: usize) -> u8 {
+        let b = &self.batch;
+        b.bytes[(5 * b.shape.agents + 2 * b.shape.shelves + k) * b.stride + self.i]
+    }
+    fn set_queue(&mut self, k: usize, v: u8) {
+        let b = &mut self.batch;
+        b.bytes[(5 * b.shape.agents + 2 * b.shape.shelves + k) * b.stride + self.i] = v;
+    }
+    fn grid(&self, requested: bool, cell: usize) -> bool {
+        let b = &self.batch;
+        let c = usize::from(requested) * b.shape.words + (cell >> 6);
+        b.words[c * b.stride + self.i] >> (cell & 63) & 1 == 1
+    }
+    fn set_grid(&mut self, requested: bool, cell: usize, on: bool) {
+        let b = &mut self.batch;
+        let c = usize::from(requested) * b.shape.words + (cell >> 6);
+        let w = &mut b.words[c * b.stride + self.i];
+        let mask = 1u64 << (cell & 63);
+        *w = if on { *w | mask } else { *w & !mask };
+    }
+    fn stream(&mut self) -> &mut u64 {
+        let b = &mut self.batch;
+        &mut b.words[2 * b.shape.words * b.stride + self.i]
+    }
+}
+
+impl RwareColumns {
+    /// Copies particle `from` over particle `to`, column by column.
+    pub fn copy_lane(&mut self, from: usize, to: usize) {
+        let s = self.stride;
+        for c in 0..self.shape.u8_columns() {
+            self.bytes[c * s + to] = self.bytes[c * s + from];
+        }
+        for c in 0..self.shape.u64_columns() {
+            self.words[c * s + to] = self.words[c * s + from];
+        }
+    }
+}
