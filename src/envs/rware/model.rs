@@ -30,8 +30,8 @@ use wide::{f32x8, i32x8};
 use super::config::{RewardType, RwareSpec};
 use super::env::RwareEnv;
 use super::particles::{
-    CARRY, DELIVERED, DIR, LANES, Lane, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS, ParticleFields,
-    RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
+    CARRY, DELIVERED, DIR, LANES, Lane, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS,
+    ParticleFields, RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
 use crate::filter::noise::unit;
@@ -93,7 +93,8 @@ pub struct RwareModel {
 // Table of block distances per (observer, window cell, cell code), rebuilt per update.
 // With it, the per-cell codes of one particle's window.
 thread_local! {
-    static TABLE: RefCell<(Vec<f32>, Vec<usize>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+    static TABLE: RefCell<(Vec<f32>, Vec<usize>, Vec<f32>)> =
+        const { RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
 }
 
 #[inline]
@@ -491,33 +492,43 @@ impl RwareModel {
         }
     }
 
-    /// Squared distance of observer j's self block: `(((x + y) + carrying) + dir) + highway`,
-    /// with the direction part `((d0 + d1) + d2) + d3`.
-    #[inline]
-    fn self_distance(
-        &self,
-        o: &[f32],
-        x: usize,
-        y: usize,
-        carrying: bool,
-        dir: usize,
-        highway: bool,
-    ) -> f32 {
-        let mut dirpart = 0.0f32;
-        for k in 0..4 {
-            dirpart += sq(f32::from(u8::from(k == dir)) - o[3 + k]);
+    /// Parts of observer j's self-block distance, per value: x (W), y (H),
+    /// carrying (2), direction (4, each `((d0 + d1) + d2) + d3`), highway (2).
+    /// The kernel adds them as `(((x + y) + carrying) + dir) + highway`.
+    fn fill_self_table(&self, joint_obs: &[f32], out: &mut Vec<f32>) {
+        let per = self.width + self.height + 8;
+        out.clear();
+        out.resize(self.shape.agents * per, 0.0);
+        for j in 0..self.shape.agents {
+            let o = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
+            let t = &mut out[j * per..(j + 1) * per];
+            for x in 0..self.width {
+                t[x] = sq(self.xs[x] - o[0]);
+            }
+            for y in 0..self.height {
+                t[self.width + y] = sq(self.ys[y] - o[1]);
+            }
+            let rest = &mut t[self.width + self.height..];
+            rest[0] = sq(0.0 - o[2]);
+            rest[1] = sq(1.0 - o[2]);
+            for d in 0..4 {
+                let mut dirpart = 0.0f32;
+                for k in 0..4 {
+                    dirpart += sq(f32::from(u8::from(k == d)) - o[3 + k]);
+                }
+                rest[2 + d] = dirpart;
+            }
+            rest[6] = sq(0.0 - o[7]);
+            rest[7] = sq(1.0 - o[7]);
         }
-        sq(self.xs[x] - o[0])
-            + sq(self.ys[y] - o[1])
-            + sq(f32::from(u8::from(carrying)) - o[2])
-            + dirpart
-            + sq(f32::from(u8::from(highway)) - o[7])
     }
 
     fn logits_batched(&self, batch: &RwareColumns, joint_obs: &[f32], out: &mut [f32]) {
         TABLE.with(|t| {
-            let (table, code) = &mut *t.borrow_mut();
+            let (table, code, self_table) = &mut *t.borrow_mut();
             self.fill_table(joint_obs, &batch.messages, table);
+            self.fill_self_table(joint_obs, self_table);
+            let per_self = self.width + self.height + 8;
             code.resize(self.side * self.side, 0);
             let sh = self.shape;
             let n = sh.agents;
@@ -577,41 +588,39 @@ impl RwareModel {
                         rw[word] = batch.requested_word(word, i);
                     }
                     for j in 0..n {
-                        let obs = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
                         let (x, y) = (ax[j], ay[j]);
                         let cell = (y * w + x) as usize;
-                        let mut dist = self.self_distance(
-                            obs,
-                            x as usize,
-                            y as usize,
-                            carried[j] != 0,
-                            ad[j],
-                            self.is_highway(cell),
-                        );
+                        let st = &self_table[j * per_self..(j + 1) * per_self];
+                        let rest = &st[self.width + self.height..];
+                        let mut dist = st[x as usize] + st[self.width + y as usize];
+                        dist += rest[usize::from(carried[j] != 0)];
+                        dist += rest[2 + ad[j]];
+                        dist += rest[6 + usize::from(self.is_highway(cell))];
                         // Shelf codes of the window (off-map cells read as empty).
-                        let mut k = 0;
-                        for dy in -r..=r {
-                            let yy = y + dy;
-                            for dx in -r..=r {
-                                let xx = x + dx;
-                                code[k] = if xx < 0 || yy < 0 || xx >= w || yy >= h {
+                        let (x0, y0) = (x - r, y - r);
+                        for dy in 0..side {
+                            let yy = y0 + dy;
+                            let row = &mut code[(dy * side) as usize..((dy + 1) * side) as usize];
+                            if yy < 0 || yy >= h {
+                                row.fill(0);
+                                continue;
+                            }
+                            for (dx, slot) in row.iter_mut().enumerate() {
+                                let xx = x0 + dx as i32;
+                                *slot = if xx < 0 || xx >= w {
                                     0
                                 } else {
                                     let c = (yy * w + xx) as usize;
                                     let (word, shift) = (c >> 6, c & 63);
-                                    if sw[word] >> shift & 1 == 1 {
-                                        1 + (rw[word] >> shift & 1) as usize
-                                    } else {
-                                        0
-                                    }
+                                    let standing = (sw[word] >> shift & 1) as usize;
+                                    standing * (1 + (rw[word] >> shift & 1) as usize)
                                 };
-                                k += 1;
                             }
                         }
                         // Agents inside the window: a carrier's cell shows its shelf (there is
                         // no standing one); an unloaded agent keeps the standing shelf it is under.
                         for b in 0..n {
-                            let (ox, oy) = (ax[b] - x + r, ay[b] - y + r);
+                            let (ox, oy) = (ax[b] - x0, ay[b] - y0);
                             if ox >= 0 && oy >= 0 && ox < side && oy < side {
                                 let k = (oy * side + ox) as usize;
                                 let shelf = if carried[b] != 0 { carried[b] } else { code[k] };
@@ -741,7 +750,12 @@ impl RwareModel {
     }
 
     /// One mutated copy (DESIGN.md §2.5): `fire` = [step, attribute, redraw].
-    fn mutate_one<P: ParticleFields>(&self, p: &mut P, fire: [bool; 3], rng: &mut Xoshiro256PlusPlus) {
+    fn mutate_one<P: ParticleFields>(
+        &self,
+        p: &mut P,
+        fire: [bool; 3],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
         let sh = self.shape;
         let w = self.width;
         *p.stream() = rng.next_u64(); // a copy gets its own future redraws
@@ -904,7 +918,10 @@ impl Model for RwareModel {
                 unit(rng) < f64::from(rates.attribute),
                 unit(rng) < f64::from(rates.redraw),
             ];
-            let mut lane = Lane { batch, i: to as usize };
+            let mut lane = Lane {
+                batch,
+                i: to as usize,
+            };
             self.mutate_one(&mut lane, fire, rng);
         }
     }

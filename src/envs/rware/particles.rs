@@ -414,7 +414,13 @@ impl ParticleFields for RwareParticle {
         [&self.x, &self.y, &self.dir, &self.carry, &self.delivered][field][a]
     }
     fn set_agent(&mut self, field: usize, a: usize, v: u8) {
-        [&mut self.x, &mut self.y, &mut self.dir, &mut self.carry, &mut self.delivered][field][a] = v;
+        [
+            &mut self.x,
+            &mut self.y,
+            &mut self.dir,
+            &mut self.carry,
+            &mut self.delivered,
+        ][field][a] = v;
     }
     fn shelf(&self, s: usize) -> (u8, u8) {
         (self.sx[s], self.sy[s])
@@ -430,10 +436,25 @@ impl ParticleFields for RwareParticle {
         self.queue[k] = v;
     }
     fn grid(&self, requested: bool, cell: usize) -> bool {
-        bit(if requested { &self.requested } else { &self.standing }, cell)
+        bit(
+            if requested {
+                &self.requested
+            } else {
+                &self.standing
+            },
+            cell,
+        )
     }
     fn set_grid(&mut self, requested: bool, cell: usize, on: bool) {
-        set_bit(if requested { &mut self.requested } else { &mut self.standing }, cell, on)
+        set_bit(
+            if requested {
+                &mut self.requested
+            } else {
+                &mut self.standing
+            },
+            cell,
+            on,
+        )
     }
     fn stream(&mut self) -> &mut u64 {
         &mut self.rng
@@ -458,7 +479,10 @@ impl ParticleFields for Lane<'_> {
     fn shelf(&self, s: usize) -> (u8, u8) {
         let b = &self.batch;
         let base = 5 * b.shape.agents;
-        (b.bytes[(base + s) * b.stride + self.i], b.bytes[(base + b.shape.shelves + s) * b.stride + self.i])
+        (
+            b.bytes[(base + s) * b.stride + self.i],
+            b.bytes[(base + b.shape.shelves + s) * b.stride + self.i],
+        )
     }
     fn set_shelf(&mut self, s: usize, x: u8, y: u8) {
         let b = &mut self.batch;
