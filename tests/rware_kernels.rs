@@ -179,8 +179,11 @@ proptest! {
         let env = RwareEnv::new(spec.clone(), seed);
         let mut obs = vec![0.0f32; spec.config.n_agents * spec.obs_len()];
         env.joint_observation_into(&mut obs);
+        // Heavy noise decodes agents onto shared cells; init must still separate them.
+        let mut noisy = vec![0.0f32; obs.len()];
+        NoiseModel::gaussian(2.0).apply_joint(&ObsLayout::default(), spec.obs_len(), &obs, &mut noisy, &mut rng);
         let mut from_obs = model.new_batch(64);
-        model.sample_from_observation(&mut from_obs, &obs, &mut rng);
+        model.sample_from_observation(&mut from_obs, &noisy, &mut rng);
         let rates = MutationRates { step: 0.9, attribute: 0.9, redraw: 0.9 };
         let idx: Vec<u32> = (0..64).collect();
         for b in [&mut batch, &mut from_obs] {

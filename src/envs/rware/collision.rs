@@ -113,6 +113,10 @@ impl CollisionResolver {
         self.agent_of.clear();
         for (i, (&s, &t)) in starts.iter().zip(targets).enumerate() {
             let from = self.node(s);
+            assert_eq!(
+                self.succ[from as usize], NONE,
+                "two agents start on one cell: states must keep agents on distinct cells"
+            );
             let to = self.node(t);
             self.succ[from as usize] = to;
             self.agent_of[from as usize] = i as u32;

@@ -701,10 +701,24 @@ impl RwareModel {
         let mut nseen = 0;
         for a in 0..sh.agents {
             let o = &joint_obs[a * self.obs_len..(a + 1) * self.obs_len];
+            // The decoded cell if no earlier agent took it, else the prior's cell if
+            // free, else a random free one: agents must stay on distinct cells.
+            let taken =
+                |p: &RwareParticle, x: u8, y: u8| (0..a).any(|b| p.x[b] == x && p.y[b] == y);
             let (x, y) = (decode(o[0], self.width), decode(o[1], self.height));
-            if !(0..a).any(|b| p.x[b] == x && p.y[b] == y) {
+            if !taken(&p, x, y) {
                 p.x[a] = x;
                 p.y[a] = y;
+            } else if taken(&p, p.x[a], p.y[a]) {
+                loop {
+                    let c = uniform_index(rng, self.width * self.height);
+                    let (x, y) = ((c % self.width) as u8, (c / self.width) as u8);
+                    if !taken(&p, x, y) {
+                        p.x[a] = x;
+                        p.y[a] = y;
+                        break;
+                    }
+                }
             }
             p.dir[a] = (0..4)
                 .max_by(|&i, &j| o[3 + i].total_cmp(&o[3 + j]))
