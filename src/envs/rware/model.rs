@@ -25,13 +25,13 @@ use std::cell::RefCell;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
 use thiserror::Error;
-use wide::{f32x8, i32x8};
+use wide::{f32x8, i32x8, u32x8};
 
 use super::config::{RewardType, RwareSpec};
 use super::env::RwareEnv;
 use super::particles::{
-    CARRY, DELIVERED, DIR, LANES, Lane, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS,
-    ParticleFields, RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
+    CARRY, DELIVERED, DIR, LANES, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS, ParticleFields,
+    RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
 use crate::filter::noise::unit;
@@ -90,11 +90,10 @@ pub struct RwareModel {
     codes: usize,
 }
 
-// Table of block distances per (observer, window cell, cell code), rebuilt per update.
-// With it, the per-cell codes of one particle's window.
+// Tables rebuilt per update: block distances per (observer, window cell, cell code),
+// and the parts of each observer's self-block distance.
 thread_local! {
-    static TABLE: RefCell<(Vec<f32>, Vec<usize>, Vec<f32>)> =
-        const { RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+    static TABLE: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
 }
 
 #[inline]
@@ -232,98 +231,95 @@ impl RwareModel {
     }
 
     /// Deliveries in goal order (SPEC_RWARE §8.4), replacements from the particle's stream.
-    fn deliver(&self, p: &mut RwareParticle) {
+    fn deliver<P: ParticleFields>(&self, p: &mut P) {
         let n = self.shape.agents;
         for &goal in &self.goals {
-            let Some(a) = (0..n).find(|&a| p.y[a] as usize * self.width + p.x[a] as usize == goal)
-            else {
+            let at_goal =
+                |a: usize| p.agent(Y, a) as usize * self.width + p.agent(X, a) as usize == goal;
+            let Some(a) = (0..n).find(|&a| at_goal(a)) else {
                 continue;
             };
-            let s = p.carry[a];
+            let s = p.agent(CARRY, a);
             if s == 0 || !self.is_queued(p, s) {
                 continue;
             }
-            let slot = p.queue[..self.shape.queue]
-                .iter()
-                .position(|&v| v == s)
+            let slot = (0..self.shape.queue)
+                .find(|&k| p.queue(k) == s)
                 .expect("queued");
             let new = self.redraw(p);
             self.set_queue_entry(p, slot, new);
             if self.spec.config.reward_type == RewardType::TwoStage {
-                p.delivered[a] = 1;
+                p.set_agent(DELIVERED, a, 1);
             }
         }
     }
 
     /// The exact step of one particle (SPEC_RWARE §8), as the env does it.
-    fn step_particle(
+    fn step_particle<P: ParticleFields>(
         &self,
-        p: &mut RwareParticle,
+        p: &mut P,
         actions: &[RwareCommand],
-        batch_scratch: &mut Scratch<'_>,
+        scratch: &mut Scratch<'_>,
     ) {
         let n = self.shape.agents;
         let w = self.width;
         let mut eff = [Action::Noop; MAX_AGENTS];
-        batch_scratch.starts.clear();
-        batch_scratch.targets.clear();
+        scratch.starts.clear();
+        scratch.targets.clear();
         for a in 0..n {
             eff[a] = actions[a].action;
-            let start = Cell::new(p.x[a] as usize, p.y[a] as usize);
+            let start = Cell::new(p.agent(X, a) as usize, p.agent(Y, a) as usize);
             let mut target = if eff[a] == Action::Forward {
-                self.ahead(start, p.dir[a])
+                self.ahead(start, p.agent(DIR, a))
             } else {
                 start
             };
-            if p.carry[a] != 0 && target != start && bit(&p.standing, target.y * w + target.x) {
+            if p.agent(CARRY, a) != 0 && target != start && p.grid(false, target.y * w + target.x) {
                 eff[a] = Action::Noop;
                 target = start;
             }
-            batch_scratch.starts.push(start);
-            batch_scratch.targets.push(target);
+            scratch.starts.push(start);
+            scratch.targets.push(target);
         }
-        let committed = batch_scratch.resolver.resolve(
-            batch_scratch.starts.as_slice(),
-            batch_scratch.targets.as_slice(),
-        );
+        let committed = scratch
+            .resolver
+            .resolve(scratch.starts.as_slice(), scratch.targets.as_slice());
         for a in 0..n {
             if !committed[a] {
                 eff[a] = Action::Noop;
             }
         }
         for a in 0..n {
-            let cell = p.y[a] as usize * w + p.x[a] as usize;
+            let (x, y) = (p.agent(X, a), p.agent(Y, a));
+            let cell = y as usize * w + x as usize;
+            let carry = p.agent(CARRY, a);
             match eff[a] {
                 Action::Forward => {
-                    let t = batch_scratch.targets[a];
-                    p.x[a] = t.x as u8;
-                    p.y[a] = t.y as u8;
-                    if p.carry[a] != 0 {
-                        let s = p.carry[a] as usize - 1;
-                        p.sx[s] = p.x[a];
-                        p.sy[s] = p.y[a];
+                    let t = scratch.targets[a];
+                    p.set_agent(X, a, t.x as u8);
+                    p.set_agent(Y, a, t.y as u8);
+                    if carry != 0 {
+                        p.set_shelf(carry as usize - 1, t.x as u8, t.y as u8);
                     }
                 }
-                Action::Left => p.dir[a] = ANTICLOCKWISE[p.dir[a] as usize],
-                Action::Right => p.dir[a] = CLOCKWISE[p.dir[a] as usize],
-                Action::ToggleLoad if p.carry[a] == 0 => {
+                Action::Left => p.set_agent(DIR, a, ANTICLOCKWISE[p.agent(DIR, a) as usize]),
+                Action::Right => p.set_agent(DIR, a, CLOCKWISE[p.agent(DIR, a) as usize]),
+                Action::ToggleLoad if carry == 0 => {
                     if let Some(s) = self.standing_shelf_at(p, cell) {
-                        p.carry[a] = s;
-                        set_bit(&mut p.standing, cell, false);
-                        set_bit(&mut p.requested, cell, false);
+                        p.set_agent(CARRY, a, s);
+                        p.set_grid(false, cell, false);
+                        p.set_grid(true, cell, false);
                     }
                 }
                 Action::ToggleLoad => {
                     if !self.is_highway(cell) {
-                        let s = p.carry[a] as usize - 1;
-                        p.sx[s] = p.x[a];
-                        p.sy[s] = p.y[a];
-                        set_bit(&mut p.standing, cell, true);
-                        if p.is_queued(p.carry[a], self.shape.queue) {
-                            set_bit(&mut p.requested, cell, true);
+                        p.set_shelf(carry as usize - 1, x, y);
+                        p.set_grid(false, cell, true);
+                        if self.is_queued(p, carry) {
+                            p.set_grid(true, cell, true);
                         }
-                        p.carry[a] = 0;
-                        p.delivered[a] = 0;
+                        p.set_agent(CARRY, a, 0);
+                        p.set_agent(DELIVERED, a, 0);
                     }
                 }
                 Action::Noop => {}
@@ -428,15 +424,8 @@ impl RwareModel {
             }
             for l in 0..lanes {
                 if scalar_all || slow[l] != 0 {
-                    let i = base + l;
-                    let mut p = batch.get(i);
-                    let mut scratch = Scratch {
-                        resolver: &mut batch.scratch,
-                        starts: &mut batch.starts,
-                        targets: &mut batch.targets,
-                    };
-                    self.step_particle(&mut p, actions, &mut scratch);
-                    batch.set(i, &p);
+                    let (mut lane, mut scratch) = batch.lane_with_scratch(base + l);
+                    self.step_particle(&mut lane, actions, &mut scratch);
                 }
             }
         }
@@ -525,119 +514,121 @@ impl RwareModel {
 
     fn logits_batched(&self, batch: &RwareColumns, joint_obs: &[f32], out: &mut [f32]) {
         TABLE.with(|t| {
-            let (table, code, self_table) = &mut *t.borrow_mut();
+            let (table, self_table) = &mut *t.borrow_mut();
             self.fill_table(joint_obs, &batch.messages, table);
             self.fill_self_table(joint_obs, self_table);
             let per_self = self.width + self.height + 8;
-            code.resize(self.side * self.side, 0);
             let sh = self.shape;
             let n = sh.agents;
             let cells = self.side * self.side;
+            let codes = self.codes;
             let r = self.spec.config.sensor_range as i32;
-            let side = self.side as i32;
             let (w, h) = (self.width as i32, self.height as i32);
-            let stride = batch.stride();
-            let col = |c: usize| &batch.col(c)[..stride];
-            let empty: &[u8] = &[];
-            let (mut cx, mut cy, mut cd, mut cc) = (
-                [empty; MAX_AGENTS],
-                [empty; MAX_AGENTS],
-                [empty; MAX_AGENTS],
-                [empty; MAX_AGENTS],
-            );
-            for a in 0..n {
-                cx[a] = col(batch.agent_col(0, a));
-                cy[a] = col(batch.agent_col(1, a));
-                cd[a] = col(batch.agent_col(2, a));
-                cc[a] = col(batch.agent_col(3, a));
+            let words32 = 2 * sh.words;
+            let zero = i32x8::splat(0);
+            let one = i32x8::splat(1);
+            let ones_u = u32x8::splat(1);
+            let (wv, hv) = (i32x8::splat(w), i32x8::splat(h));
+            // The static highway grid as splatted 32-bit words.
+            let mut hw32 = [u32x8::splat(0); 2 * MAX_WORDS];
+            for m in 0..words32 {
+                hw32[m] = u32x8::splat((self.highway[m / 2] >> (32 * (m % 2))) as u32);
             }
-            let queue_base = 5 * n + 2 * sh.shelves;
-            let mut queues = [empty; MAX_QUEUE];
-            for k in 0..sh.queue {
-                queues[k] = col(queue_base + k);
-            }
-            let queues = &queues[..sh.queue];
-            let mut d = [0.0f32; LANES];
             let (mut ax, mut ay, mut ad, mut carried) = (
-                [0i32; MAX_AGENTS],
-                [0i32; MAX_AGENTS],
-                [0usize; MAX_AGENTS],
-                [0usize; MAX_AGENTS],
+                [zero; MAX_AGENTS],
+                [zero; MAX_AGENTS],
+                [zero; MAX_AGENTS],
+                [zero; MAX_AGENTS],
             );
-            let (mut sw, mut rw) = ([0u64; MAX_WORDS], [0u64; MAX_WORDS]);
+            let mut sw = [u32x8::splat(0); 2 * MAX_WORDS];
+            let mut rw = [u32x8::splat(0); 2 * MAX_WORDS];
+            let queue_base = 5 * n + 2 * sh.shelves;
+            // Eight table reads (written out: `array::from_fn` costs a loop per gather).
+            let gather = |tab: &[f32], idx: i32x8| {
+                let i = idx.to_array().map(|v| v as usize);
+                f32x8::from([
+                    tab[i[0]], tab[i[1]], tab[i[2]], tab[i[3]], tab[i[4]], tab[i[5]], tab[i[6]],
+                    tab[i[7]],
+                ])
+            };
             for base in (0..batch.len()).step_by(LANES) {
                 let lanes = (batch.len() - base).min(LANES);
-                let mut acc = f32x8::splat(0.0);
-                let mut dist_lanes = [[0.0f32; LANES]; MAX_AGENTS];
-                for l in 0..lanes {
-                    let i = base + l;
-                    for a in 0..n {
-                        ax[a] = i32::from(cx[a][i]);
-                        ay[a] = i32::from(cy[a][i]);
-                        ad[a] = usize::from(cd[a][i]);
-                        let s = cc[a][i];
-                        // Shelf part of the carrier's cell: none, unrequested or requested.
-                        carried[a] = if s == 0 {
-                            0
-                        } else {
-                            1 + usize::from(queues.iter().any(|q| q[i] == s))
-                        };
+                for a in 0..n {
+                    ax[a] = load(batch.col(batch.agent_col(X, a)), base);
+                    ay[a] = load(batch.col(batch.agent_col(Y, a)), base);
+                    ad[a] = load(batch.col(batch.agent_col(DIR, a)), base);
+                    let carry = load(batch.col(batch.agent_col(CARRY, a)), base);
+                    let mut queued = zero;
+                    for k in 0..sh.queue {
+                        queued |= load(batch.col(queue_base + k), base).simd_eq(carry);
                     }
-                    for word in 0..sh.words {
-                        sw[word] = batch.standing_word(word, i);
-                        rw[word] = batch.requested_word(word, i);
-                    }
-                    for j in 0..n {
-                        let (x, y) = (ax[j], ay[j]);
-                        let cell = (y * w + x) as usize;
-                        let st = &self_table[j * per_self..(j + 1) * per_self];
-                        let rest = &st[self.width + self.height..];
-                        let mut dist = st[x as usize] + st[self.width + y as usize];
-                        dist += rest[usize::from(carried[j] != 0)];
-                        dist += rest[2 + ad[j]];
-                        dist += rest[6 + usize::from(self.is_highway(cell))];
-                        // Shelf codes of the window (off-map cells read as empty).
-                        let (x0, y0) = (x - r, y - r);
-                        for dy in 0..side {
-                            let yy = y0 + dy;
-                            let row = &mut code[(dy * side) as usize..((dy + 1) * side) as usize];
-                            if yy < 0 || yy >= h {
-                                row.fill(0);
-                                continue;
-                            }
-                            for (dx, slot) in row.iter_mut().enumerate() {
-                                let xx = x0 + dx as i32;
-                                *slot = if xx < 0 || xx >= w {
-                                    0
-                                } else {
-                                    let c = (yy * w + xx) as usize;
-                                    let (word, shift) = (c >> 6, c & 63);
-                                    let standing = (sw[word] >> shift & 1) as usize;
-                                    standing * (1 + (rw[word] >> shift & 1) as usize)
-                                };
-                            }
-                        }
-                        // Agents inside the window: a carrier's cell shows its shelf (there is
-                        // no standing one); an unloaded agent keeps the standing shelf it is under.
-                        for b in 0..n {
-                            let (ox, oy) = (ax[b] - x0, ay[b] - y0);
-                            if ox >= 0 && oy >= 0 && ox < side && oy < side {
-                                let k = (oy * side + ox) as usize;
-                                let shelf = if carried[b] != 0 { carried[b] } else { code[k] };
-                                code[k] = (1 + 4 * b + ad[b]) * 3 + shelf;
-                            }
-                        }
-                        let tab = &table[j * cells * self.codes..(j + 1) * cells * self.codes];
-                        for (k, &c) in code[..cells].iter().enumerate() {
-                            dist += tab[k * self.codes + c];
-                        }
-                        dist_lanes[j][l] = dist;
-                    }
+                    // Shelf part of the carrier's cell: 0 none, 1 unrequested, 2 requested.
+                    carried[a] = carry.simd_gt(zero).select(one + (queued & one), zero);
                 }
+                for word in 0..sh.words {
+                    let (s8, r8) = (
+                        batch.standing_lanes(word, base),
+                        batch.requested_lanes(word, base),
+                    );
+                    sw[2 * word] = u32x8::from(s8.map(|v| v as u32));
+                    sw[2 * word + 1] = u32x8::from(s8.map(|v| (v >> 32) as u32));
+                    rw[2 * word] = u32x8::from(r8.map(|v| v as u32));
+                    rw[2 * word + 1] = u32x8::from(r8.map(|v| (v >> 32) as u32));
+                }
+                // Bit `cell` (lanes) of a grid held as 32-bit words.
+                let bit_of = |grid: &[u32x8], cell: i32x8| {
+                    let wi = cell >> 5_u32;
+                    let mut word = grid[0];
+                    for m in 1..words32 {
+                        word = bytemuck::cast::<i32x8, u32x8>(wi.simd_eq(i32x8::splat(m as i32)))
+                            .select(grid[m], word);
+                    }
+                    let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
+                    bytemuck::cast::<u32x8, i32x8>((word >> shift) & ones_u)
+                };
+                let mut acc = f32x8::splat(0.0);
                 for j in 0..n {
-                    d.copy_from_slice(&dist_lanes[j]);
-                    d[lanes..].fill(0.0);
-                    acc += f32x8::splat(1.0) / (f32x8::splat(1.0) + f32x8::from(d)).sqrt();
+                    let st = &self_table[j * per_self..(j + 1) * per_self];
+                    let rest = &st[self.width + self.height..];
+                    let (x, y) = (ax[j], ay[j]);
+                    // Self block: (((x + y) + carrying) + dir) + highway, as the scalar path.
+                    let mut dist = gather(st, x) + gather(&st[self.width..], y);
+                    dist += carried[j].simd_gt(zero).select_f32(rest[1], rest[0]);
+                    let mut dirpart = f32x8::splat(rest[2]);
+                    for d in 1..4 {
+                        let m = bytemuck::cast::<i32x8, f32x8>(ad[j].simd_eq(i32x8::splat(d)));
+                        dirpart = m.select(f32x8::splat(rest[2 + d as usize]), dirpart);
+                    }
+                    dist += dirpart;
+                    let hw = bit_of(&hw32, y * wv + x);
+                    dist += hw.simd_eq(one).select_f32(rest[7], rest[6]);
+                    let tab = &table[j * cells * codes..(j + 1) * cells * codes];
+                    let mut k = 0usize;
+                    let side = 2 * r + 1;
+                    for dy in 0..side {
+                        let cy = y + i32x8::splat(dy - r);
+                        let row_in = cy.simd_ge(zero) & cy.simd_lt(hv);
+                        for dx in 0..side {
+                            let cx = x + i32x8::splat(dx - r);
+                            let inmap = row_in & cx.simd_ge(zero) & cx.simd_lt(wv);
+                            let cell = (cy * wv + cx) & inmap;
+                            let standing = bit_of(&sw[..], cell);
+                            let shelf = standing + (standing & bit_of(&rw[..], cell));
+                            let mut code = shelf;
+                            for b in 0..n {
+                                let here = ax[b].simd_eq(cx) & ay[b].simd_eq(cy);
+                                let own_shelf = carried[b].simd_gt(zero).select(carried[b], shelf);
+                                let agent_code = (i32x8::splat(1 + 4 * b as i32) + ad[b])
+                                    * i32x8::splat(3)
+                                    + own_shelf;
+                                code = here.select(agent_code, code);
+                            }
+                            code &= inmap;
+                            dist += gather(&tab[k * codes..(k + 1) * codes], code);
+                            k += 1;
+                        }
+                    }
+                    acc += f32x8::splat(1.0) / (f32x8::splat(1.0) + dist).sqrt();
                 }
                 out[base..base + lanes].copy_from_slice(&acc.to_array()[..lanes]);
             }
@@ -826,15 +817,22 @@ impl RwareModel {
     }
 }
 
-/// Borrowed scratch for one exact particle step.
-struct Scratch<'a> {
-    resolver: &'a mut super::collision::CollisionResolver,
-    starts: &'a mut Vec<Cell>,
-    targets: &'a mut Vec<Cell>,
-}
+pub(super) use super::particles::Scratch;
 
 const CLOCKWISE: [u8; 4] = [3, 2, 0, 1]; // UP->RIGHT, DOWN->LEFT, LEFT->UP, RIGHT->DOWN
 const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOWN, RIGHT->UP
+
+/// `select` between two splatted floats on an `i32x8` mask.
+trait SelectF32 {
+    fn select_f32(self, if_true: f32, if_false: f32) -> f32x8;
+}
+
+impl SelectF32 for i32x8 {
+    #[inline]
+    fn select_f32(self, if_true: f32, if_false: f32) -> f32x8 {
+        bytemuck::cast::<i32x8, f32x8>(self).select(f32x8::splat(if_true), f32x8::splat(if_false))
+    }
+}
 
 fn turn(d: i32x8, table: &[u8; 4]) -> i32x8 {
     let mut out = i32x8::splat(i32::from(table[0]));
@@ -932,11 +930,7 @@ impl Model for RwareModel {
                 unit(rng) < f64::from(rates.attribute),
                 unit(rng) < f64::from(rates.redraw),
             ];
-            let mut lane = Lane {
-                batch,
-                i: to as usize,
-            };
-            self.mutate_one(&mut lane, fire, rng);
+            self.mutate_one(&mut batch.lane(to as usize), fire, rng);
         }
     }
 

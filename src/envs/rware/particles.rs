@@ -297,6 +297,24 @@ impl RwareColumns {
         self.words[(self.shape.words + w) * self.stride + i]
     }
 
+    /// Word `w` of the standing grid of the 8 particles from `base` (a multiple of 8).
+    #[inline]
+    pub fn standing_lanes(&self, w: usize, base: usize) -> [u64; LANES] {
+        let at = w * self.stride + base;
+        self.words[at..at + LANES]
+            .try_into()
+            .expect("stride is a multiple of 8")
+    }
+
+    /// Word `w` of the requested grid of the 8 particles from `base`.
+    #[inline]
+    pub fn requested_lanes(&self, w: usize, base: usize) -> [u64; LANES] {
+        let at = (self.shape.words + w) * self.stride + base;
+        self.words[at..at + LANES]
+            .try_into()
+            .expect("stride is a multiple of 8")
+    }
+
     /// Particle `i`.
     pub fn get(&self, i: usize) -> RwareParticle {
         let mut p = RwareParticle::default();
@@ -463,56 +481,82 @@ impl ParticleFields for RwareParticle {
 
 /// Lane `i` of a batch, accessed in place.
 pub(super) struct Lane<'a> {
-    pub batch: &'a mut RwareColumns,
-    pub i: usize,
+    bytes: &'a mut [u8],
+    words: &'a mut [u64],
+    shape: RwareShape,
+    stride: usize,
+    i: usize,
+}
+
+/// Borrowed scratch for one exact particle step.
+pub(super) struct Scratch<'a> {
+    pub resolver: &'a mut super::collision::CollisionResolver,
+    pub starts: &'a mut Vec<Cell>,
+    pub targets: &'a mut Vec<Cell>,
+}
+
+impl RwareColumns {
+    /// Lane `i`, for in-place access.
+    pub(super) fn lane(&mut self, i: usize) -> Lane<'_> {
+        self.lane_with_scratch(i).0
+    }
+
+    /// Lane `i` and the exact-step scratch, borrowed apart.
+    pub(super) fn lane_with_scratch(&mut self, i: usize) -> (Lane<'_>, Scratch<'_>) {
+        (
+            Lane {
+                bytes: &mut self.bytes,
+                words: &mut self.words,
+                shape: self.shape,
+                stride: self.stride,
+                i,
+            },
+            Scratch {
+                resolver: &mut self.scratch,
+                starts: &mut self.starts,
+                targets: &mut self.targets,
+            },
+        )
+    }
 }
 
 impl ParticleFields for Lane<'_> {
     fn agent(&self, field: usize, a: usize) -> u8 {
-        let b = &self.batch;
-        b.bytes[(field * b.shape.agents + a) * b.stride + self.i]
+        self.bytes[(field * self.shape.agents + a) * self.stride + self.i]
     }
     fn set_agent(&mut self, field: usize, a: usize, v: u8) {
-        let b = &mut self.batch;
-        b.bytes[(field * b.shape.agents + a) * b.stride + self.i] = v;
+        self.bytes[(field * self.shape.agents + a) * self.stride + self.i] = v;
     }
     fn shelf(&self, s: usize) -> (u8, u8) {
-        let b = &self.batch;
-        let base = 5 * b.shape.agents;
+        let base = 5 * self.shape.agents;
         (
-            b.bytes[(base + s) * b.stride + self.i],
-            b.bytes[(base + b.shape.shelves + s) * b.stride + self.i],
+            self.bytes[(base + s) * self.stride + self.i],
+            self.bytes[(base + self.shape.shelves + s) * self.stride + self.i],
         )
     }
     fn set_shelf(&mut self, s: usize, x: u8, y: u8) {
-        let b = &mut self.batch;
-        let base = 5 * b.shape.agents;
-        b.bytes[(base + s) * b.stride + self.i] = x;
-        b.bytes[(base + b.shape.shelves + s) * b.stride + self.i] = y;
+        let base = 5 * self.shape.agents;
+        self.bytes[(base + s) * self.stride + self.i] = x;
+        self.bytes[(base + self.shape.shelves + s) * self.stride + self.i] = y;
     }
     fn queue(&self, k: usize) -> u8 {
-        let b = &self.batch;
-        b.bytes[(5 * b.shape.agents + 2 * b.shape.shelves + k) * b.stride + self.i]
+        self.bytes[(5 * self.shape.agents + 2 * self.shape.shelves + k) * self.stride + self.i]
     }
     fn set_queue(&mut self, k: usize, v: u8) {
-        let b = &mut self.batch;
-        b.bytes[(5 * b.shape.agents + 2 * b.shape.shelves + k) * b.stride + self.i] = v;
+        self.bytes[(5 * self.shape.agents + 2 * self.shape.shelves + k) * self.stride + self.i] = v;
     }
     fn grid(&self, requested: bool, cell: usize) -> bool {
-        let b = &self.batch;
-        let c = usize::from(requested) * b.shape.words + (cell >> 6);
-        b.words[c * b.stride + self.i] >> (cell & 63) & 1 == 1
+        let c = usize::from(requested) * self.shape.words + (cell >> 6);
+        self.words[c * self.stride + self.i] >> (cell & 63) & 1 == 1
     }
     fn set_grid(&mut self, requested: bool, cell: usize, on: bool) {
-        let b = &mut self.batch;
-        let c = usize::from(requested) * b.shape.words + (cell >> 6);
-        let w = &mut b.words[c * b.stride + self.i];
+        let c = usize::from(requested) * self.shape.words + (cell >> 6);
+        let w = &mut self.words[c * self.stride + self.i];
         let mask = 1u64 << (cell & 63);
         *w = if on { *w | mask } else { *w & !mask };
     }
     fn stream(&mut self) -> &mut u64 {
-        let b = &mut self.batch;
-        &mut b.words[2 * b.shape.words * b.stride + self.i]
+        &mut self.words[2 * self.shape.words * self.stride + self.i]
     }
 }
 
@@ -520,11 +564,12 @@ impl RwareColumns {
     /// Copies particle `from` over particle `to`, column by column.
     pub fn copy_lane(&mut self, from: usize, to: usize) {
         let s = self.stride;
-        for c in 0..self.shape.u8_columns() {
-            self.bytes[c * s + to] = self.bytes[c * s + from];
+        assert!(from < s && to < s, "lane out of range");
+        for col in self.bytes.chunks_exact_mut(s) {
+            col[to] = col[from];
         }
-        for c in 0..self.shape.u64_columns() {
-            self.words[c * s + to] = self.words[c * s + from];
+        for col in self.words.chunks_exact_mut(s) {
+            col[to] = col[from];
         }
     }
 }
