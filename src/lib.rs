@@ -28,5 +28,6 @@ pub mod filter;
 pub mod harness;
 pub mod policy;
 pub mod reference;
+pub mod rl;
 pub mod rng;
 pub mod rollout;

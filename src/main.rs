@@ -156,6 +156,48 @@ enum Command {
     /// after (numpy RNG state included) and every observation. The last line is
     /// `replay: <N> steps, <M> mismatches`. Exit status: 0 when nothing differs,
     /// 1 on mismatches, 2 when a file cannot be read or is malformed.
+    /// Train a shared PPO policy (independent PPO, agent one-hot in the input) on an
+    /// LBF id under one observation condition, over B envs in lock step with their
+    /// filter bank. Writes curve.csv, curve.{png,svg}, policy.json (format pfmarl-ppo/1)
+    /// and train.json (the curve, throughput and a final evaluation over held episodes).
+    Train {
+        /// A registered lbforaging id.
+        #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
+        env: String,
+        /// What the agents see: oracle, noisy, filtered or rounded.
+        #[arg(long, default_value = "oracle")]
+        condition: String,
+        /// Gaussian noise sigma on every observation entry.
+        #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
+        noise_sigma: f32,
+        /// Total env steps (summed over the envs).
+        #[arg(long, default_value_t = 200_000)]
+        steps: u64,
+        /// Envs stepped in lock step.
+        #[arg(long, default_value_t = 16)]
+        envs: usize,
+        /// Particles per filter (filtered condition).
+        #[arg(long, default_value_t = 1024)]
+        particles: usize,
+        /// Steps per env per PPO rollout.
+        #[arg(long, default_value_t = 64)]
+        rollout: usize,
+        /// Adam step size.
+        #[arg(long, default_value_t = 3e-4)]
+        lr: f32,
+        /// Held-out episodes of the final evaluation.
+        #[arg(long, default_value_t = 100)]
+        eval_episodes: usize,
+        /// Seed (envs, noise, policy, filters).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Threads of the filter bank.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Output folder (created if missing).
+        #[arg(long)]
+        out: PathBuf,
+    },
     Replay {
         /// Files or folders (every *.jsonl and *.jsonl.gz below a folder).
         #[arg(required = true)]
@@ -192,6 +234,50 @@ fn main() -> ExitCode {
             eval,
         } => sweep(&param, &values, &eval),
         Command::Replay { paths, quiet } => replay(&paths, quiet),
+        Command::Train {
+            env,
+            condition,
+            noise_sigma,
+            steps,
+            envs,
+            particles,
+            rollout,
+            lr,
+            eval_episodes,
+            seed,
+            threads,
+            out,
+        } => {
+            let Some(&condition) = Condition::ALL
+                .iter()
+                .find(|c| c.name() == condition.to_ascii_lowercase())
+            else {
+                return fail(&format!(
+                    "unknown condition '{condition}': expected oracle, noisy, filtered or rounded"
+                ));
+            };
+            let cfg = pfmarl::rl::train::TrainConfig {
+                env,
+                condition,
+                noise: NoiseModel::gaussian(noise_sigma),
+                steps,
+                envs,
+                seed,
+                threads,
+                filter: FilterConfig {
+                    particles,
+                    ..FilterConfig::default()
+                },
+                ppo: pfmarl::rl::ppo::PpoConfig {
+                    rollout,
+                    lr,
+                    ..Default::default()
+                },
+                eval_episodes,
+                progress: true,
+            };
+            train(&cfg, &out)
+        }
         Command::Bench {
             env,
             filters,
@@ -454,6 +540,79 @@ fn heuristics_table(id: &str, episodes: u64, seed: u64) -> ExitCode {
     }
     println!();
     println!("return: team sum of normalised rewards (1.0 = every food collected)");
+    ExitCode::SUCCESS
+}
+
+fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCode {
+    if let Err(e) = std::fs::create_dir_all(out) {
+        return fail(&format!("cannot create {}: {e}", out.display()));
+    }
+    let (agent, report) = match pfmarl::rl::train::train(cfg) {
+        Ok(r) => r,
+        Err(e) => return fail(&e),
+    };
+    let mut csv = String::from(
+        "env_steps,update,episodes,mean_return,policy_loss,value_loss,entropy,clip_fraction\n",
+    );
+    for p in &report.curve {
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{}\n",
+            p.env_steps,
+            p.update,
+            p.episodes,
+            p.mean_return,
+            p.stats.policy_loss,
+            p.stats.value_loss,
+            p.stats.entropy,
+            p.stats.clip_fraction
+        ));
+    }
+    let checkpoint = agent.checkpoint(&report.env, &report.condition, report.env_steps);
+    let writes = [
+        ("curve.csv", csv),
+        (
+            "policy.json",
+            serde_json::to_string(&checkpoint).unwrap_or_default(),
+        ),
+        (
+            "train.json",
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        ),
+    ];
+    for (name, text) in writes {
+        if let Err(e) = std::fs::write(out.join(name), text) {
+            return fail(&format!("cannot write {}: {e}", out.join(name).display()));
+        }
+    }
+    let points: Vec<(f64, f64)> = report
+        .curve
+        .iter()
+        .filter(|p| p.mean_return.is_finite())
+        .map(|p| (p.env_steps as f64, p.mean_return))
+        .collect();
+    if let Err(e) = harness::plots::plot_curves(
+        &out.join("curve"),
+        &format!("{}: PPO on {} observations", report.env, report.condition),
+        &[(cfg.condition, points)],
+    ) {
+        eprintln!("warning: plot not written: {e}");
+    }
+    println!(
+        "{} / {}: {} env steps in {:.1} s ({:.0} env steps/s); final return over {} held episodes {:.3} [{:.3}, {:.3}]",
+        report.env,
+        report.condition,
+        report.env_steps,
+        report.seconds,
+        report.env_steps_per_s,
+        cfg.eval_episodes,
+        report.final_return,
+        report.final_ci95[0],
+        report.final_ci95[1]
+    );
+    println!(
+        "wrote {}/{{curve.csv,curve.png,curve.svg,policy.json,train.json}}",
+        out.display()
+    );
     ExitCode::SUCCESS
 }
 

@@ -120,6 +120,34 @@ impl<M: Model> FilterBank<M> {
         Ok(())
     }
 
+    /// Starts filter `b` afresh for a new episode from its first joint observation.
+    ///
+    /// Its stream is keyed by `(b, episode)`, so a run stays bit-identical whatever
+    /// the thread count and whichever filters reset when.
+    pub fn reset_filter(
+        &mut self,
+        b: usize,
+        episode: u64,
+        first_obs: &[f32],
+    ) -> Result<(), BankError> {
+        let Some(old) = self.filters.get(b) else {
+            return Err(BankError::Length {
+                what: "filter index",
+                expected: self.filters.len(),
+                got: b,
+            });
+        };
+        let (model, config) = (old.model().clone(), *old.config());
+        check_len(
+            "first_obs",
+            model.n_agents() * model.obs_len(),
+            first_obs.len(),
+        )?;
+        let stream_index = (episode << 32) | b as u64;
+        self.filters[b] = ParticleFilter::new(model, config, stream_index, first_obs)?;
+        Ok(())
+    }
+
     /// The filters, in order.
     pub fn filters(&self) -> &[ParticleFilter<M>] {
         &self.filters

@@ -312,3 +312,28 @@ pub fn plot_sweep(param: &str, runs: &[(f64, EvalReport)], dir: &Path) -> Result
     }
     Ok(())
 }
+
+/// Learning curves (mean team return of recent episodes against env steps), one line
+/// per condition, as `<stem>.{png,svg}`.
+pub fn plot_curves(
+    stem: &Path,
+    title: &str,
+    curves: &[(Condition, Vec<(f64, f64)>)],
+) -> Result<(), String> {
+    let series: Vec<Series> = curves
+        .iter()
+        .map(|(c, pts)| (c.name(), colour(*c), pts.clone()))
+        .collect();
+    let top = series
+        .iter()
+        .flat_map(|s| s.2.iter().map(|p| p.1))
+        .fold(0.1f64, f64::max);
+    both_lines(
+        stem,
+        title,
+        "env steps",
+        "mean team return",
+        &series,
+        top * 1.15,
+    )
+}

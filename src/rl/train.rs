@@ -1,0 +1,449 @@
+//! Training and evaluating the shared PPO policy on LBF, over B envs in lock step
+//! with their filter bank (the filtered condition updates every filter each step).
+
+use indicatif::{ProgressBar, ProgressStyle};
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::Serialize;
+
+use super::ppo::{PpoAgent, PpoConfig, Rollout, UpdateStats, gae};
+use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, lbf_obs_layout, parse_lbf_id};
+use crate::filter::{FilterBank, FilterConfig, NoiseModel, ObsLayout};
+use crate::harness::stats::MeanCi;
+use crate::harness::{Condition, round_and_clip};
+use crate::rng::stream;
+
+/// One training run.
+#[derive(Clone, Debug)]
+pub struct TrainConfig {
+    /// An LBF id.
+    pub env: String,
+    /// What the agents see while training.
+    pub condition: Condition,
+    /// Observation noise.
+    pub noise: NoiseModel,
+    /// Total env steps (summed over the envs).
+    pub steps: u64,
+    /// Envs stepped in lock step.
+    pub envs: usize,
+    /// Seed of envs, noise, policy and filters.
+    pub seed: u64,
+    /// Threads of the filter bank.
+    pub threads: usize,
+    /// The filter (filtered condition).
+    pub filter: FilterConfig,
+    /// PPO hyper-parameters.
+    pub ppo: PpoConfig,
+    /// Held-out episodes of the final evaluation.
+    pub eval_episodes: usize,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+/// One point of the learning curve.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CurvePoint {
+    /// Env steps so far (all envs).
+    pub env_steps: u64,
+    /// PPO updates so far.
+    pub update: usize,
+    /// Episodes finished so far.
+    pub episodes: usize,
+    /// Mean team return of the episodes finished since the previous point (NaN if none).
+    pub mean_return: f64,
+    /// The update's statistics.
+    pub stats: UpdateStats,
+}
+
+/// What a run produced.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    /// The env id.
+    pub env: String,
+    /// The training condition.
+    pub condition: String,
+    /// Env steps trained.
+    pub env_steps: u64,
+    /// Wall-clock seconds of training.
+    pub seconds: f64,
+    /// Training throughput.
+    pub env_steps_per_s: f64,
+    /// The learning curve.
+    pub curve: Vec<CurvePoint>,
+    /// Final evaluation: mean team return over held episodes, same condition.
+    pub final_return: f64,
+    /// Its 95% interval.
+    pub final_ci95: [f64; 2],
+}
+
+/// Salts of the streams of a run.
+const TRAIN_NOISE: u64 = 0x7EA1_0001;
+const TRAIN_POLICY: u64 = 0x7EA1_0002;
+const EVAL_SEED_OFFSET: u64 = 1 << 40;
+
+/// B LBF envs, their noise and (filtered) filter bank, and the policy inputs of the
+/// chosen condition.
+pub struct Runner {
+    spec: LbfSpec,
+    condition: Condition,
+    noise: NoiseModel,
+    layout: ObsLayout,
+    envs: Vec<LbfEnv>,
+    noise_rngs: Vec<Xoshiro256PlusPlus>,
+    clean: Vec<f32>,
+    noisy: Vec<f32>,
+    bank: Option<FilterBank<LbfModel>>,
+    scratch: LbfEnv,
+    episodes_started: u64,
+    seed: u64,
+    /// Team return of each env's running episode.
+    pub running_return: Vec<f64>,
+}
+
+impl Runner {
+    /// B envs reset with seeds `seed + e`.
+    pub fn new(
+        spec: &LbfSpec,
+        condition: Condition,
+        noise: NoiseModel,
+        filter: FilterConfig,
+        envs: usize,
+        threads: usize,
+        seed: u64,
+    ) -> Result<Self, String> {
+        noise.validate().map_err(|e| e.to_string())?;
+        let n = spec.players();
+        let len = spec.vector_obs_len();
+        let mut r = Self {
+            spec: spec.clone(),
+            condition,
+            noise,
+            layout: lbf_obs_layout(spec),
+            envs: (0..envs)
+                .map(|e| LbfEnv::new(spec.clone(), seed + e as u64))
+                .collect(),
+            noise_rngs: (0..envs)
+                .map(|e| stream(seed ^ TRAIN_NOISE, e as u64))
+                .collect(),
+            clean: vec![0.0; envs * n * len],
+            noisy: vec![0.0; envs * n * len],
+            bank: None,
+            scratch: LbfEnv::new(spec.clone(), 0),
+            episodes_started: envs as u64,
+            seed,
+            running_return: vec![0.0; envs],
+        };
+        for e in 0..envs {
+            r.observe(e);
+        }
+        if condition == Condition::Filtered {
+            let model = LbfModel::new(spec.clone()).map_err(|e| e.to_string())?;
+            let filter = FilterConfig { seed, ..filter };
+            r.bank = Some(
+                FilterBank::new(model, filter, envs, threads, &r.noisy)
+                    .map_err(|e| e.to_string())?,
+            );
+        }
+        Ok(r)
+    }
+
+    fn per_env(&self) -> usize {
+        self.spec.players() * self.spec.vector_obs_len()
+    }
+
+    fn observe(&mut self, e: usize) {
+        let per = self.per_env();
+        let len = self.spec.vector_obs_len();
+        self.envs[e].joint_vector_observation_into(&mut self.clean[e * per..(e + 1) * per]);
+        let (clean, noisy) = (
+            &self.clean[e * per..(e + 1) * per],
+            &mut self.noisy[e * per..(e + 1) * per],
+        );
+        self.noise
+            .apply_joint(&self.layout, len, clean, noisy, &mut self.noise_rngs[e]);
+    }
+
+    /// Every agent's policy input (envs x agents x obs_len), as the condition says.
+    pub fn policy_obs(&mut self, out: &mut [f32]) {
+        let n = self.spec.players();
+        let len = self.spec.vector_obs_len();
+        let per = n * len;
+        for e in 0..self.envs.len() {
+            let range = e * per..(e + 1) * per;
+            match self.condition {
+                Condition::Oracle => out[range.clone()].copy_from_slice(&self.clean[range]),
+                Condition::Noisy => out[range.clone()].copy_from_slice(&self.noisy[range]),
+                Condition::Rounded => {
+                    for i in 0..n {
+                        let r = e * per + i * len..e * per + (i + 1) * len;
+                        round_and_clip(&self.spec, &self.noisy[r.clone()], &mut out[r]);
+                    }
+                }
+                Condition::Filtered => {
+                    let bank = self.bank.as_ref().expect("filtered has a bank");
+                    let est = bank.filters()[e].map_estimate();
+                    // An estimate is a particle, so it is a valid state.
+                    let _ = self.scratch.set_state(&est);
+                    self.scratch.joint_vector_observation_into(&mut out[range]);
+                }
+            }
+        }
+    }
+
+    /// Steps every env; finished episodes are reset (fresh seeds) and their team
+    /// returns pushed to `finished`. Writes per-agent rewards and done flags.
+    pub fn step(
+        &mut self,
+        actions: &[Action],
+        rewards: &mut [f32],
+        dones: &mut [bool],
+        finished: &mut Vec<f64>,
+    ) -> Result<(), String> {
+        let n = self.spec.players();
+        for (e, env) in self.envs.iter_mut().enumerate() {
+            let out = env
+                .step(&actions[e * n..(e + 1) * n])
+                .map_err(|x| x.to_string())?;
+            for i in 0..n {
+                rewards[e * n + i] = env.rewards()[i] as f32;
+            }
+            self.running_return[e] += env.rewards().iter().sum::<f64>();
+            dones[e] = out.terminated || out.truncated;
+        }
+        for e in 0..self.envs.len() {
+            self.observe(e);
+        }
+        if let Some(bank) = &mut self.bank {
+            bank.update(actions, &self.noisy)
+                .map_err(|x| x.to_string())?;
+        }
+        for (e, &done) in dones.iter().enumerate().take(self.envs.len()) {
+            if done {
+                finished.push(self.running_return[e]);
+                self.running_return[e] = 0.0;
+                let episode = self.episodes_started;
+                self.episodes_started += 1;
+                self.envs[e].reset(Some(self.seed.wrapping_add(episode)));
+                self.observe(e);
+                let per = self.per_env();
+                if let Some(bank) = &mut self.bank {
+                    bank.reset_filter(e, episode, &self.noisy[e * per..(e + 1) * per])
+                        .map_err(|x| x.to_string())?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn spec_of(id: &str) -> Result<LbfSpec, String> {
+    if id.starts_with("rware-") {
+        return Err(
+            "pfmarl train supports LBF ids so far (RWARE training is not built yet)".into(),
+        );
+    }
+    parse_lbf_id(id)
+        .map_err(|e| e.to_string())?
+        .validate()
+        .map_err(|e| e.to_string())
+}
+
+/// Trains a shared PPO policy; returns it with the learning curve and final evaluation.
+pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
+    let spec = spec_of(&cfg.env)?;
+    if cfg.envs == 0 || cfg.threads == 0 || cfg.steps == 0 || cfg.ppo.rollout == 0 {
+        return Err("--envs, --threads, --steps and the rollout length must be at least 1".into());
+    }
+    let (n, len) = (spec.players(), spec.vector_obs_len());
+    let b = cfg.envs;
+    let rows = b * n;
+    let mut rng = stream(cfg.seed ^ TRAIN_POLICY, 0);
+    let mut agent = PpoAgent::new(cfg.ppo.clone(), len, n, Action::ALL.len(), &mut rng);
+    let mut runner = Runner::new(
+        &spec,
+        cfg.condition,
+        cfg.noise,
+        cfg.filter,
+        b,
+        cfg.threads,
+        cfg.seed,
+    )?;
+    let t_len = cfg.ppo.rollout;
+    let updates = (cfg.steps as usize).div_ceil(t_len * b);
+    let agents: Vec<usize> = (0..rows).map(|r| r % n).collect();
+    let (mut obs, mut inputs) = (vec![0.0f32; rows * len], Vec::new());
+    let (mut rewards, mut dones_env) = (vec![0.0f32; rows], vec![false; b]);
+    let mut actions = vec![Action::None; rows];
+    let mut finished = Vec::new();
+    let mut curve = Vec::new();
+    let mut episodes = 0usize;
+    let bar = if cfg.progress {
+        ProgressBar::new(updates as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("train {bar:30} update {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let start = std::time::Instant::now();
+    let mut env_steps = 0u64;
+    for update in 0..updates {
+        // Buffers indexed [t][row].
+        let mut roll = Rollout::default();
+        let mut values = vec![0.0f32; t_len * rows];
+        let mut rew = vec![0.0f32; t_len * rows];
+        let mut done = vec![false; t_len * rows];
+        for t in 0..t_len {
+            runner.policy_obs(&mut obs);
+            agent.inputs(&obs, &agents, &mut inputs);
+            let logits = agent.logits(&inputs, rows);
+            let v = agent.values(&inputs, rows);
+            let picks = agent.sample(&logits, false, &mut rng);
+            for (r, &(a, lp)) in picks.iter().enumerate() {
+                actions[r] = Action::ALL[a];
+                roll.obs.extend_from_slice(&obs[r * len..(r + 1) * len]);
+                roll.agent.push(agents[r]);
+                roll.actions.push(a);
+                roll.logp.push(lp);
+            }
+            values[t * rows..(t + 1) * rows].copy_from_slice(&v);
+            runner.step(&actions, &mut rewards, &mut dones_env, &mut finished)?;
+            rew[t * rows..(t + 1) * rows].copy_from_slice(&rewards);
+            for r in 0..rows {
+                done[t * rows + r] = dones_env[r / n];
+            }
+            env_steps += b as u64;
+        }
+        // Bootstrap and GAE per (env, agent) sequence.
+        runner.policy_obs(&mut obs);
+        agent.inputs(&obs, &agents, &mut inputs);
+        let last = agent.values(&inputs, rows);
+        roll.advantages = vec![0.0; t_len * rows];
+        roll.returns = vec![0.0; t_len * rows];
+        let (mut sr, mut sv, mut sd, mut sa, mut sret) = (
+            vec![0.0f32; t_len],
+            vec![0.0f32; t_len],
+            vec![false; t_len],
+            vec![0.0f32; t_len],
+            vec![0.0f32; t_len],
+        );
+        for r in 0..rows {
+            for t in 0..t_len {
+                sr[t] = rew[t * rows + r];
+                sv[t] = values[t * rows + r];
+                sd[t] = done[t * rows + r];
+            }
+            gae(
+                &sr,
+                &sv,
+                &sd,
+                last[r],
+                cfg.ppo.gamma,
+                cfg.ppo.lambda,
+                &mut sa,
+                &mut sret,
+            );
+            for t in 0..t_len {
+                roll.advantages[t * rows + r] = sa[t];
+                roll.returns[t * rows + r] = sret[t];
+            }
+        }
+        let stats = agent.update(&roll, &mut rng);
+        agent.norm.update(&roll.obs, len);
+        episodes += finished.len();
+        let mean_return = if finished.is_empty() {
+            f64::NAN
+        } else {
+            finished.iter().sum::<f64>() / finished.len() as f64
+        };
+        finished.clear();
+        curve.push(CurvePoint {
+            env_steps,
+            update: update + 1,
+            episodes,
+            mean_return,
+            stats,
+        });
+        bar.inc(1);
+        bar.set_message(format!(
+            "{:.0} steps/s, return {:.3}",
+            env_steps as f64 / start.elapsed().as_secs_f64(),
+            mean_return
+        ));
+    }
+    bar.finish_and_clear();
+    let seconds = start.elapsed().as_secs_f64();
+    let eval = evaluate(
+        &mut agent,
+        &cfg.env,
+        cfg.condition,
+        cfg.noise,
+        cfg.filter,
+        cfg.eval_episodes,
+        cfg.seed + EVAL_SEED_OFFSET,
+        cfg.threads,
+    )?;
+    Ok((
+        agent,
+        TrainReport {
+            env: cfg.env.clone(),
+            condition: cfg.condition.name().into(),
+            env_steps,
+            seconds,
+            env_steps_per_s: env_steps as f64 / seconds.max(1e-9),
+            curve,
+            final_return: eval.mean,
+            final_ci95: eval.ci95,
+        },
+    ))
+}
+
+/// Mean team return of `episodes` episodes (seeds from `seed`) with the policy acting
+/// (sampled actions) on the condition's inputs.
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate(
+    agent: &mut PpoAgent,
+    env: &str,
+    condition: Condition,
+    noise: NoiseModel,
+    filter: FilterConfig,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+) -> Result<MeanCi, String> {
+    let spec = spec_of(env)?;
+    let (n, len) = (spec.players(), spec.vector_obs_len());
+    if agent.obs_len != len || agent.n_agents != n {
+        return Err(format!(
+            "the policy was trained for {} agents with observations of {}, but {env} has {n} and {len}",
+            agent.n_agents, agent.obs_len
+        ));
+    }
+    let b = episodes.clamp(1, 64);
+    let mut runner = Runner::new(&spec, condition, noise, filter, b, threads, seed)?;
+    let rows = b * n;
+    let agents: Vec<usize> = (0..rows).map(|r| r % n).collect();
+    let mut rng = stream(seed ^ TRAIN_POLICY, 1);
+    let (mut obs, mut inputs) = (vec![0.0f32; rows * len], Vec::new());
+    let (mut rewards, mut dones) = (vec![0.0f32; rows], vec![false; b]);
+    let mut actions = vec![Action::None; rows];
+    let mut finished = Vec::new();
+    let cap = 100 * spec.config().max_episode_steps.max(1) as usize * episodes.div_ceil(b);
+    let mut steps = 0;
+    while finished.len() < episodes && steps < cap {
+        runner.policy_obs(&mut obs);
+        agent.inputs(&obs, &agents, &mut inputs);
+        let logits = agent.logits(&inputs, rows);
+        for (r, (a, _)) in agent
+            .sample(&logits, false, &mut rng)
+            .into_iter()
+            .enumerate()
+        {
+            actions[r] = Action::ALL[a];
+        }
+        runner.step(&actions, &mut rewards, &mut dones, &mut finished)?;
+        steps += 1;
+    }
+    finished.truncate(episodes);
+    Ok(MeanCi::of(&finished))
+}
