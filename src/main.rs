@@ -25,12 +25,13 @@ struct Cli {
     command: Command,
 }
 
-#[derive(Parser)]
+#[derive(Parser, Clone)]
 struct EvalArgs {
     /// A registered lbforaging id (Foraging-...) or rware id (rware-...).
     #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
     env: String,
-    /// Heuristics, assigned to agents in turn (e.g. H1 or H1,H4).
+    /// Heuristics, assigned to agents in turn (e.g. H1 or H1,H4), or the folder of a
+    /// policy trained by `pfmarl train` (its policy.json).
     #[arg(long, default_value = "H1", value_delimiter = ',')]
     policy: Vec<String>,
     /// Gaussian noise sigma on every observation entry.
@@ -198,6 +199,49 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// The paper's comparison in one command: train PPO under each condition with
+    /// several seeds on each env, then write experiment.md (mean final return with a
+    /// 95% interval over seeds), experiment.json and curves_<env>.{png,svg} to --out.
+    Experiment {
+        /// Env ids (LBF).
+        #[arg(
+            long,
+            default_value = "Foraging-2s-8x8-2p-2f-v3,Foraging-2s-10x10-3p-3f-v3",
+            value_delimiter = ','
+        )]
+        envs: Vec<String>,
+        /// Conditions.
+        #[arg(
+            long,
+            default_value = "oracle,noisy,filtered,rounded",
+            value_delimiter = ','
+        )]
+        conditions: Vec<String>,
+        /// Seeds per env and condition.
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Env steps per run.
+        #[arg(long, default_value_t = 300_000)]
+        steps: u64,
+        /// Observation noise sigma.
+        #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
+        noise_sigma: f32,
+        /// Envs per run.
+        #[arg(long, default_value_t = 16)]
+        envs_per_run: usize,
+        /// Particles per filter.
+        #[arg(long, default_value_t = 1024)]
+        particles: usize,
+        /// Held episodes per final evaluation.
+        #[arg(long, default_value_t = 200)]
+        eval_episodes: usize,
+        /// Threads of the filter bank.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+    },
     Replay {
         /// Files or folders (every *.jsonl and *.jsonl.gz below a folder).
         #[arg(required = true)]
@@ -234,6 +278,71 @@ fn main() -> ExitCode {
             eval,
         } => sweep(&param, &values, &eval),
         Command::Replay { paths, quiet } => replay(&paths, quiet),
+        Command::Experiment {
+            envs,
+            conditions,
+            seeds,
+            steps,
+            noise_sigma,
+            envs_per_run,
+            particles,
+            eval_episodes,
+            threads,
+            out,
+        } => {
+            let mut parsed = Vec::new();
+            for name in &conditions {
+                match Condition::ALL
+                    .iter()
+                    .find(|c| c.name() == name.to_ascii_lowercase())
+                {
+                    Some(&c) => parsed.push(c),
+                    None => {
+                        return fail(&format!(
+                            "unknown condition '{name}': expected oracle, noisy, filtered or rounded"
+                        ));
+                    }
+                }
+            }
+            let cfg = pfmarl::rl::experiment::ExperimentConfig {
+                envs,
+                conditions: parsed,
+                seeds,
+                steps,
+                sigma: noise_sigma,
+                envs_per_run,
+                threads,
+                particles,
+                eval_episodes,
+                out,
+            };
+            let runs = (cfg.envs.len() * cfg.conditions.len()) as u64 * cfg.seeds;
+            let bar = indicatif::ProgressBar::new(runs);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "experiment {bar:30} run {pos}/{len} {msg}",
+                )
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            let start = std::time::Instant::now();
+            let result = pfmarl::rl::experiment::run(&cfg, &|msg| {
+                bar.set_message(msg.to_string());
+                bar.inc(1);
+            });
+            bar.finish_and_clear();
+            match result {
+                Ok(md) => {
+                    print!("{md}");
+                    println!(
+                        "({:.0} s; wrote {}/experiment.{{md,json}} and curves_<env>.{{png,svg}})",
+                        start.elapsed().as_secs_f64(),
+                        cfg.out.display()
+                    );
+                    ExitCode::SUCCESS
+                }
+                Err(e) => fail(&e),
+            }
+        }
         Command::Train {
             env,
             condition,
@@ -304,6 +413,12 @@ fn main() -> ExitCode {
 }
 
 fn eval(args: &EvalArgs) -> ExitCode {
+    if let [dir] = args.policy.as_slice() {
+        let path = std::path::Path::new(dir).join("policy.json");
+        if path.exists() {
+            return eval_trained(args, &path);
+        }
+    }
     let cfg = match eval_config(args) {
         Ok(cfg) => cfg,
         Err(e) => return fail(&e),
@@ -540,6 +655,68 @@ fn heuristics_table(id: &str, episodes: u64, seed: u64) -> ExitCode {
     }
     println!();
     println!("return: team sum of normalised rewards (1.0 = every food collected)");
+    ExitCode::SUCCESS
+}
+
+/// `pfmarl eval --policy DIR`: a trained policy under each asked condition.
+fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) => return fail(&format!("cannot read {}: {e}", path.display())),
+    };
+    let checkpoint: pfmarl::rl::ppo::Checkpoint = match serde_json::from_str(&text) {
+        Ok(c) => c,
+        Err(e) => {
+            return fail(&format!(
+                "{}: not a pfmarl-ppo/1 checkpoint: {e}",
+                path.display()
+            ));
+        }
+    };
+    let mut agent = match pfmarl::rl::ppo::PpoAgent::from_checkpoint(&checkpoint) {
+        Ok(a) => a,
+        Err(e) => return fail(&format!("{}: {e}", path.display())),
+    };
+    let cfg = match eval_config(&EvalArgs {
+        policy: vec!["H1".into()],
+        ..args.clone()
+    }) {
+        Ok(c) => c,
+        Err(e) => return fail(&e),
+    };
+    println!(
+        "{}: policy trained on {} observations ({} env steps), {} episodes per condition, noise sigma {}, seed {}",
+        cfg.env,
+        checkpoint.condition,
+        checkpoint.env_steps,
+        cfg.episodes,
+        cfg.noise.sigma,
+        cfg.seed
+    );
+    println!();
+    println!("| condition | mean return | 95% CI |");
+    println!("|---|---|---|");
+    for &c in &cfg.conditions {
+        match pfmarl::rl::train::evaluate(
+            &mut agent,
+            &cfg.env,
+            c,
+            cfg.noise,
+            cfg.filter,
+            cfg.episodes,
+            cfg.seed,
+            cfg.threads,
+        ) {
+            Ok(r) => println!(
+                "| {} | {:.3} | [{:.3}, {:.3}] |",
+                c.name(),
+                r.mean,
+                r.ci95[0],
+                r.ci95[1]
+            ),
+            Err(e) => return fail(&e),
+        }
+    }
     ExitCode::SUCCESS
 }
 

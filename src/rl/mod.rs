@@ -3,6 +3,7 @@
 //! and evaluation over env banks with their filter bank ([`train`]).
 
 pub mod adam;
+pub mod experiment;
 pub mod mlp;
 pub mod ppo;
 pub mod train;

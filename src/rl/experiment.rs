@@ -1,0 +1,149 @@
+//! `pfmarl experiment`: the paper's comparison in one command. For every env,
+//! train under each observation condition with several seeds, then write one
+//! table (mean final return over seeds, 95% interval) and one plot of learning
+//! curves per env.
+
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use super::ppo::PpoConfig;
+use super::train::{TrainConfig, TrainReport, train};
+use crate::filter::{FilterConfig, NoiseModel};
+use crate::harness::Condition;
+use crate::harness::plots::plot_curves;
+use crate::harness::stats::MeanCi;
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct ExperimentConfig {
+    /// Env ids.
+    pub envs: Vec<String>,
+    /// Conditions.
+    pub conditions: Vec<Condition>,
+    /// Seeds per (env, condition): 0..seeds.
+    pub seeds: u64,
+    /// Env steps per run.
+    pub steps: u64,
+    /// Observation noise sigma.
+    pub sigma: f32,
+    /// Envs per run.
+    pub envs_per_run: usize,
+    /// Filter-bank threads.
+    pub threads: usize,
+    /// Particles (filtered).
+    pub particles: usize,
+    /// Held episodes of each final evaluation.
+    pub eval_episodes: usize,
+    /// Output folder.
+    pub out: PathBuf,
+}
+
+/// One (env, condition) cell of the table.
+#[derive(Clone, Debug, Serialize)]
+pub struct Cell {
+    /// Env id.
+    pub env: String,
+    /// Condition name.
+    pub condition: String,
+    /// Final returns, one per seed.
+    pub final_returns: Vec<f64>,
+    /// Their mean.
+    pub mean: f64,
+    /// 95% interval over seeds.
+    pub ci95: [f64; 2],
+    /// Mean training throughput.
+    pub env_steps_per_s: f64,
+}
+
+/// Runs everything; returns the Markdown table (also written to `experiment.md`).
+pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, String> {
+    std::fs::create_dir_all(&cfg.out)
+        .map_err(|e| format!("cannot create {}: {e}", cfg.out.display()))?;
+    let mut cells = Vec::new();
+    for env in &cfg.envs {
+        let mut curves = Vec::new();
+        for &condition in &cfg.conditions {
+            let mut reports: Vec<TrainReport> = Vec::new();
+            for seed in 0..cfg.seeds {
+                progress(&format!("{env} / {} / seed {seed}", condition.name()));
+                let (_, report) = train(&TrainConfig {
+                    env: env.clone(),
+                    condition,
+                    noise: NoiseModel::gaussian(cfg.sigma),
+                    steps: cfg.steps,
+                    envs: cfg.envs_per_run,
+                    seed,
+                    threads: cfg.threads,
+                    filter: FilterConfig {
+                        particles: cfg.particles,
+                        ..FilterConfig::default()
+                    },
+                    ppo: PpoConfig::default(),
+                    eval_episodes: cfg.eval_episodes,
+                    progress: false,
+                })?;
+                reports.push(report);
+            }
+            let finals: Vec<f64> = reports.iter().map(|r| r.final_return).collect();
+            let summary = MeanCi::of(&finals);
+            // The mean curve over seeds (every seed has the same x values).
+            let points: Vec<(f64, f64)> = (0..reports[0].curve.len())
+                .filter_map(|k| {
+                    let ys: Vec<f64> = reports
+                        .iter()
+                        .map(|r| r.curve[k].mean_return)
+                        .filter(|v| v.is_finite())
+                        .collect();
+                    (!ys.is_empty()).then(|| {
+                        (
+                            reports[0].curve[k].env_steps as f64,
+                            ys.iter().sum::<f64>() / ys.len() as f64,
+                        )
+                    })
+                })
+                .collect();
+            curves.push((condition, points));
+            cells.push(Cell {
+                env: env.clone(),
+                condition: condition.name().into(),
+                final_returns: finals,
+                mean: summary.mean,
+                ci95: summary.ci95,
+                env_steps_per_s: reports.iter().map(|r| r.env_steps_per_s).sum::<f64>()
+                    / reports.len() as f64,
+            });
+        }
+        let stem = cfg.out.join(format!("curves_{env}"));
+        if let Err(e) = plot_curves(
+            &stem,
+            &format!("{env}: PPO learning curves, sigma {}", cfg.sigma),
+            &curves,
+        ) {
+            eprintln!("warning: plot not written: {e}");
+        }
+    }
+    let mut md = String::from(
+        "| env | condition | mean final return | 95% CI (seeds) | per seed | train env steps/s |\n|---|---|---|---|---|---|\n",
+    );
+    for c in &cells {
+        let per: Vec<String> = c.final_returns.iter().map(|v| format!("{v:.3}")).collect();
+        md.push_str(&format!(
+            "| {} | {} | {:.3} | [{:.3}, {:.3}] | {} | {:.0} |\n",
+            c.env,
+            c.condition,
+            c.mean,
+            c.ci95[0],
+            c.ci95[1],
+            per.join(", "),
+            c.env_steps_per_s
+        ));
+    }
+    std::fs::write(cfg.out.join("experiment.md"), &md).map_err(|e| e.to_string())?;
+    std::fs::write(
+        cfg.out.join("experiment.json"),
+        serde_json::to_string_pretty(&cells).unwrap_or_default(),
+    )
+    .map_err(|e| e.to_string())?;
+    Ok(md)
+}
