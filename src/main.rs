@@ -158,11 +158,11 @@ enum Command {
     /// `replay: <N> steps, <M> mismatches`. Exit status: 0 when nothing differs,
     /// 1 on mismatches, 2 when a file cannot be read or is malformed.
     /// Train a shared PPO policy (independent PPO, agent one-hot in the input) on an
-    /// LBF id under one observation condition, over B envs in lock step with their
+    /// LBF or RWARE id under one observation condition, over B envs in lock step with their
     /// filter bank. Writes curve.csv, curve.{png,svg}, policy.json (format pfmarl-ppo/1)
     /// and train.json (the curve, throughput and a final evaluation over held episodes).
     Train {
-        /// A registered lbforaging id.
+        /// A registered lbforaging or rware id.
         #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
         env: String,
         /// What the agents see: oracle, noisy, filtered or rounded.

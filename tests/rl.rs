@@ -227,3 +227,42 @@ fn report_obs_len() -> usize {
         .unwrap()
         .vector_obs_len()
 }
+
+#[test]
+fn rware_training_runs_and_repeats_under_the_filter() {
+    let cfg = TrainConfig {
+        env: "rware-tiny-2ag-v2".into(),
+        condition: Condition::Filtered,
+        noise: NoiseModel::gaussian(0.5),
+        steps: 4_096,
+        envs: 4,
+        seed: 1,
+        threads: 2,
+        filter: FilterConfig {
+            particles: 64,
+            ..FilterConfig::default()
+        },
+        ppo: PpoConfig {
+            rollout: 32,
+            ..PpoConfig::default()
+        },
+        eval_episodes: 2,
+        progress: false,
+    };
+    let (agent, a) = train(&cfg).unwrap();
+    let (_, b) = train(&TrainConfig {
+        threads: 1,
+        ..cfg.clone()
+    })
+    .unwrap();
+    assert_eq!(agent.n_actions, 5);
+    assert_eq!(a.env_steps, 4_096);
+    let curve = |r: &pfmarl::rl::train::TrainReport| {
+        r.curve
+            .iter()
+            .map(|p| (p.stats.policy_loss.to_bits(), p.stats.value_loss.to_bits()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(curve(&a), curve(&b), "1 and 2 threads train identically");
+    assert_eq!(a.final_return, b.final_return);
+}

@@ -1,5 +1,6 @@
-//! Training and evaluating the shared PPO policy on LBF, over B envs in lock step
-//! with their filter bank (the filtered condition updates every filter each step).
+//! Training and evaluating the shared PPO policy on LBF or RWARE, over B envs in
+//! lock step with their filter bank (the filtered condition updates every filter
+//! each step).
 
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -7,6 +8,10 @@ use serde::Serialize;
 
 use super::ppo::{PpoAgent, PpoConfig, Rollout, UpdateStats, gae};
 use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, lbf_obs_layout, parse_lbf_id};
+use crate::envs::rware::{
+    Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareSpec, parse_rware_id,
+    rware_obs_layout,
+};
 use crate::filter::{FilterBank, FilterConfig, NoiseModel, ObsLayout};
 use crate::harness::stats::MeanCi;
 use crate::harness::{Condition, round_and_clip};
@@ -15,7 +20,7 @@ use crate::rng::stream;
 /// One training run.
 #[derive(Clone, Debug)]
 pub struct TrainConfig {
-    /// An LBF id.
+    /// An LBF id or an RWARE id.
     pub env: String,
     /// What the agents see while training.
     pub condition: Condition,
@@ -82,7 +87,7 @@ const EVAL_SEED_OFFSET: u64 = 1 << 40;
 
 /// B LBF envs, their noise and (filtered) filter bank, and the policy inputs of the
 /// chosen condition.
-pub struct Runner {
+pub struct LbfRunner {
     spec: LbfSpec,
     condition: Condition,
     noise: NoiseModel,
@@ -99,7 +104,7 @@ pub struct Runner {
     pub running_return: Vec<f64>,
 }
 
-impl Runner {
+impl LbfRunner {
     /// B envs reset with seeds `seed + e`.
     pub fn new(
         spec: &LbfSpec,
@@ -193,12 +198,13 @@ impl Runner {
     /// returns pushed to `finished`. Writes per-agent rewards and done flags.
     pub fn step(
         &mut self,
-        actions: &[Action],
+        picks: &[usize],
         rewards: &mut [f32],
         dones: &mut [bool],
         finished: &mut Vec<f64>,
     ) -> Result<(), String> {
         let n = self.spec.players();
+        let actions: Vec<Action> = picks.iter().map(|&a| Action::ALL[a]).collect();
         for (e, env) in self.envs.iter_mut().enumerate() {
             let out = env
                 .step(&actions[e * n..(e + 1) * n])
@@ -213,7 +219,7 @@ impl Runner {
             self.observe(e);
         }
         if let Some(bank) = &mut self.bank {
-            bank.update(actions, &self.noisy)
+            bank.update(&actions, &self.noisy)
                 .map_err(|x| x.to_string())?;
         }
         for (e, &done) in dones.iter().enumerate().take(self.envs.len()) {
@@ -235,31 +241,270 @@ impl Runner {
     }
 }
 
-fn spec_of(id: &str) -> Result<LbfSpec, String> {
-    if id.starts_with("rware-") {
-        return Err(
-            "pfmarl train supports LBF ids so far (RWARE training is not built yet)".into(),
+/// B RWARE envs, their noise and (filtered) filter bank, and the policy inputs of
+/// the chosen condition (the FLATTENED vectors; rounded = rounded and clipped).
+pub struct RwareRunner {
+    spec: RwareSpec,
+    condition: Condition,
+    noise: NoiseModel,
+    layout: ObsLayout,
+    envs: Vec<RwareEnv>,
+    noise_rngs: Vec<Xoshiro256PlusPlus>,
+    clean: Vec<f32>,
+    noisy: Vec<f32>,
+    bank: Option<FilterBank<RwareModel>>,
+    scratch: RwareEnv,
+    episodes_started: u64,
+    seed: u64,
+    running_return: Vec<f64>,
+}
+
+impl RwareRunner {
+    fn new(
+        spec: &RwareSpec,
+        condition: Condition,
+        noise: NoiseModel,
+        filter: FilterConfig,
+        envs: usize,
+        threads: usize,
+        seed: u64,
+    ) -> Result<Self, String> {
+        noise.validate().map_err(|e| e.to_string())?;
+        let per = spec.n_agents() * spec.obs_len();
+        let mut r = Self {
+            spec: spec.clone(),
+            condition,
+            noise,
+            layout: rware_obs_layout(spec),
+            envs: (0..envs)
+                .map(|e| RwareEnv::new(spec.clone(), seed + e as u64))
+                .collect(),
+            noise_rngs: (0..envs)
+                .map(|e| stream(seed ^ TRAIN_NOISE, e as u64))
+                .collect(),
+            clean: vec![0.0; envs * per],
+            noisy: vec![0.0; envs * per],
+            bank: None,
+            scratch: RwareEnv::new(spec.clone(), 0),
+            episodes_started: envs as u64,
+            seed,
+            running_return: vec![0.0; envs],
+        };
+        for e in 0..envs {
+            r.observe(e);
+        }
+        if condition == Condition::Filtered {
+            let model = RwareModel::new(spec.clone()).map_err(|e| e.to_string())?;
+            let filter = FilterConfig { seed, ..filter };
+            r.bank = Some(
+                FilterBank::new(model, filter, envs, threads, &r.noisy)
+                    .map_err(|e| e.to_string())?,
+            );
+        }
+        Ok(r)
+    }
+
+    fn observe(&mut self, e: usize) {
+        let per = self.spec.n_agents() * self.spec.obs_len();
+        self.envs[e].joint_observation_into(&mut self.clean[e * per..(e + 1) * per]);
+        let (clean, noisy) = (
+            &self.clean[e * per..(e + 1) * per],
+            &mut self.noisy[e * per..(e + 1) * per],
+        );
+        self.noise.apply_joint(
+            &self.layout,
+            self.spec.obs_len(),
+            clean,
+            noisy,
+            &mut self.noise_rngs[e],
         );
     }
-    parse_lbf_id(id)
-        .map_err(|e| e.to_string())?
-        .validate()
-        .map_err(|e| e.to_string())
+
+    fn policy_obs(&mut self, out: &mut [f32]) {
+        let len = self.spec.obs_len();
+        let per = self.spec.n_agents() * len;
+        let (w, h) = (
+            self.spec.layout.width as f32,
+            self.spec.layout.height as f32,
+        );
+        let norm = self.spec.config.normalised_coordinates;
+        for e in 0..self.envs.len() {
+            let range = e * per..(e + 1) * per;
+            match self.condition {
+                Condition::Oracle => out[range.clone()].copy_from_slice(&self.clean[range]),
+                Condition::Noisy => out[range.clone()].copy_from_slice(&self.noisy[range]),
+                Condition::Rounded => {
+                    for (k, (o, v)) in out[range.clone()]
+                        .iter_mut()
+                        .zip(&self.noisy[range])
+                        .enumerate()
+                    {
+                        let hi = match (k % len, norm) {
+                            (0, false) => w - 1.0,
+                            (1, false) => h - 1.0,
+                            _ => 1.0,
+                        };
+                        *o = v.round().clamp(0.0, hi);
+                    }
+                }
+                Condition::Filtered => {
+                    let bank = self.bank.as_ref().expect("filtered has a bank");
+                    let est = bank.filters()[e].map_estimate();
+                    // An estimate is a particle, so it is a valid state.
+                    let _ = self.scratch.set_state(&est);
+                    self.scratch.joint_observation_into(&mut out[range]);
+                }
+            }
+        }
+    }
+
+    fn step(
+        &mut self,
+        picks: &[usize],
+        rewards: &mut [f32],
+        dones: &mut [bool],
+        finished: &mut Vec<f64>,
+    ) -> Result<(), String> {
+        let n = self.spec.n_agents();
+        let actions: Vec<RwareAction> = picks.iter().map(|&a| RwareAction::ALL[a]).collect();
+        for (e, env) in self.envs.iter_mut().enumerate() {
+            let out = env
+                .step(&actions[e * n..(e + 1) * n])
+                .map_err(|x| x.to_string())?;
+            for i in 0..n {
+                rewards[e * n + i] = env.rewards()[i] as f32;
+            }
+            self.running_return[e] += env.rewards().iter().sum::<f64>();
+            dones[e] = out.done;
+        }
+        for e in 0..self.envs.len() {
+            self.observe(e);
+        }
+        if let Some(bank) = &mut self.bank {
+            let commands: Vec<RwareCommand> =
+                actions.iter().map(|&a| RwareCommand::from(a)).collect();
+            bank.update(&commands, &self.noisy)
+                .map_err(|x| x.to_string())?;
+        }
+        let per = n * self.spec.obs_len();
+        for (e, &done) in dones.iter().enumerate().take(self.envs.len()) {
+            if done {
+                finished.push(self.running_return[e]);
+                self.running_return[e] = 0.0;
+                let episode = self.episodes_started;
+                self.episodes_started += 1;
+                self.envs[e].reset(Some(self.seed.wrapping_add(episode)));
+                self.observe(e);
+                if let Some(bank) = &mut self.bank {
+                    bank.reset_filter(e, episode, &self.noisy[e * per..(e + 1) * per])
+                        .map_err(|x| x.to_string())?;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The env bank of a run: LBF or RWARE, chosen by the id.
+pub enum Runner {
+    /// Level-Based Foraging.
+    Lbf(Box<LbfRunner>),
+    /// The warehouse.
+    Rware(Box<RwareRunner>),
+}
+
+impl Runner {
+    /// B envs of `id` reset with seeds `seed + e`.
+    pub fn new(
+        id: &str,
+        condition: Condition,
+        noise: NoiseModel,
+        filter: FilterConfig,
+        envs: usize,
+        threads: usize,
+        seed: u64,
+    ) -> Result<Self, String> {
+        if id.starts_with("rware-") {
+            let spec = parse_rware_id(id)
+                .map_err(|e| e.to_string())?
+                .build()
+                .map_err(|e| e.to_string())?;
+            return Ok(Self::Rware(Box::new(RwareRunner::new(
+                &spec, condition, noise, filter, envs, threads, seed,
+            )?)));
+        }
+        let spec = parse_lbf_id(id)
+            .map_err(|e| e.to_string())?
+            .validate()
+            .map_err(|e| e.to_string())?;
+        Ok(Self::Lbf(Box::new(LbfRunner::new(
+            &spec, condition, noise, filter, envs, threads, seed,
+        )?)))
+    }
+
+    /// Agents per env.
+    pub fn n_agents(&self) -> usize {
+        match self {
+            Self::Lbf(r) => r.spec.players(),
+            Self::Rware(r) => r.spec.n_agents(),
+        }
+    }
+
+    /// One agent's observation length.
+    pub fn obs_len(&self) -> usize {
+        match self {
+            Self::Lbf(r) => r.spec.vector_obs_len(),
+            Self::Rware(r) => r.spec.obs_len(),
+        }
+    }
+
+    /// Actions per agent.
+    pub fn n_actions(&self) -> usize {
+        match self {
+            Self::Lbf(_) => Action::ALL.len(),
+            Self::Rware(_) => RwareAction::ALL.len(),
+        }
+    }
+
+    /// Longest episode.
+    pub fn max_episode_steps(&self) -> usize {
+        match self {
+            Self::Lbf(r) => r.spec.config().max_episode_steps.max(1) as usize,
+            Self::Rware(r) => r.spec.config.max_steps.filter(|&m| m > 0).unwrap_or(500) as usize,
+        }
+    }
+
+    /// Every agent's policy input (envs x agents x obs_len).
+    pub fn policy_obs(&mut self, out: &mut [f32]) {
+        match self {
+            Self::Lbf(r) => r.policy_obs(out),
+            Self::Rware(r) => r.policy_obs(out),
+        }
+    }
+
+    /// Steps every env with action indices; see [`LbfRunner::step`].
+    pub fn step(
+        &mut self,
+        picks: &[usize],
+        rewards: &mut [f32],
+        dones: &mut [bool],
+        finished: &mut Vec<f64>,
+    ) -> Result<(), String> {
+        match self {
+            Self::Lbf(r) => r.step(picks, rewards, dones, finished),
+            Self::Rware(r) => r.step(picks, rewards, dones, finished),
+        }
+    }
 }
 
 /// Trains a shared PPO policy; returns it with the learning curve and final evaluation.
 pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
-    let spec = spec_of(&cfg.env)?;
     if cfg.envs == 0 || cfg.threads == 0 || cfg.steps == 0 || cfg.ppo.rollout == 0 {
         return Err("--envs, --threads, --steps and the rollout length must be at least 1".into());
     }
-    let (n, len) = (spec.players(), spec.vector_obs_len());
     let b = cfg.envs;
-    let rows = b * n;
-    let mut rng = stream(cfg.seed ^ TRAIN_POLICY, 0);
-    let mut agent = PpoAgent::new(cfg.ppo.clone(), len, n, Action::ALL.len(), &mut rng);
     let mut runner = Runner::new(
-        &spec,
+        &cfg.env,
         cfg.condition,
         cfg.noise,
         cfg.filter,
@@ -267,12 +512,16 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
         cfg.threads,
         cfg.seed,
     )?;
+    let (n, len) = (runner.n_agents(), runner.obs_len());
+    let rows = b * n;
+    let mut rng = stream(cfg.seed ^ TRAIN_POLICY, 0);
+    let mut agent = PpoAgent::new(cfg.ppo.clone(), len, n, runner.n_actions(), &mut rng);
     let t_len = cfg.ppo.rollout;
     let updates = (cfg.steps as usize).div_ceil(t_len * b);
     let agents: Vec<usize> = (0..rows).map(|r| r % n).collect();
     let (mut obs, mut inputs) = (vec![0.0f32; rows * len], Vec::new());
     let (mut rewards, mut dones_env) = (vec![0.0f32; rows], vec![false; b]);
-    let mut actions = vec![Action::None; rows];
+    let mut actions = vec![0usize; rows];
     let mut finished = Vec::new();
     let mut curve = Vec::new();
     let mut episodes = 0usize;
@@ -300,7 +549,7 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
             let v = agent.values(&inputs, rows);
             let picks = agent.sample(&logits, false, &mut rng);
             for (r, &(a, lp)) in picks.iter().enumerate() {
-                actions[r] = Action::ALL[a];
+                actions[r] = a;
                 roll.obs.extend_from_slice(&obs[r * len..(r + 1) * len]);
                 roll.agent.push(agents[r]);
                 roll.actions.push(a);
@@ -411,24 +660,23 @@ pub fn evaluate(
     seed: u64,
     threads: usize,
 ) -> Result<MeanCi, String> {
-    let spec = spec_of(env)?;
-    let (n, len) = (spec.players(), spec.vector_obs_len());
-    if agent.obs_len != len || agent.n_agents != n {
+    let b = episodes.clamp(1, 64);
+    let mut runner = Runner::new(env, condition, noise, filter, b, threads, seed)?;
+    let (n, len) = (runner.n_agents(), runner.obs_len());
+    if agent.obs_len != len || agent.n_agents != n || agent.n_actions != runner.n_actions() {
         return Err(format!(
             "the policy was trained for {} agents with observations of {}, but {env} has {n} and {len}",
             agent.n_agents, agent.obs_len
         ));
     }
-    let b = episodes.clamp(1, 64);
-    let mut runner = Runner::new(&spec, condition, noise, filter, b, threads, seed)?;
     let rows = b * n;
     let agents: Vec<usize> = (0..rows).map(|r| r % n).collect();
     let mut rng = stream(seed ^ TRAIN_POLICY, 1);
     let (mut obs, mut inputs) = (vec![0.0f32; rows * len], Vec::new());
     let (mut rewards, mut dones) = (vec![0.0f32; rows], vec![false; b]);
-    let mut actions = vec![Action::None; rows];
+    let mut actions = vec![0usize; rows];
     let mut finished = Vec::new();
-    let cap = 100 * spec.config().max_episode_steps.max(1) as usize * episodes.div_ceil(b);
+    let cap = 100 * runner.max_episode_steps() * episodes.div_ceil(b);
     let mut steps = 0;
     while finished.len() < episodes && steps < cap {
         runner.policy_obs(&mut obs);
@@ -439,7 +687,7 @@ pub fn evaluate(
             .into_iter()
             .enumerate()
         {
-            actions[r] = Action::ALL[a];
+            actions[r] = a;
         }
         runner.step(&actions, &mut rewards, &mut dones, &mut finished)?;
         steps += 1;
