@@ -543,14 +543,7 @@ impl RwareModel {
             let mut sw = [u32x8::splat(0); 2 * MAX_WORDS];
             let mut rw = [u32x8::splat(0); 2 * MAX_WORDS];
             let queue_base = 5 * n + 2 * sh.shelves;
-            // Eight table reads (written out: `array::from_fn` costs a loop per gather).
-            let gather = |tab: &[f32], idx: i32x8| {
-                let i = idx.to_array().map(|v| v as usize);
-                f32x8::from([
-                    tab[i[0]], tab[i[1]], tab[i[2]], tab[i[3]], tab[i[4]], tab[i[5]], tab[i[6]],
-                    tab[i[7]],
-                ])
-            };
+            let gather = gather_lanes;
             for base in (0..batch.len()).step_by(LANES) {
                 let lanes = (batch.len() - base).min(LANES);
                 for a in 0..n {
@@ -821,6 +814,37 @@ pub(super) use super::particles::Scratch;
 
 const CLOCKWISE: [u8; 4] = [3, 2, 0, 1]; // UP->RIGHT, DOWN->LEFT, LEFT->UP, RIGHT->DOWN
 const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOWN, RIGHT->UP
+
+/// `tab[idx[l]]` for the 8 lanes. Every index is checked against `tab` first (one
+/// vector compare), so a bad index panics instead of reading out of bounds.
+#[inline]
+fn gather_lanes(tab: &[f32], idx: i32x8) -> f32x8 {
+    let outside = idx.simd_lt(i32x8::splat(0)) | idx.simd_gt(i32x8::splat(tab.len() as i32 - 1));
+    assert!(
+        !bytemuck::cast::<i32x8, f32x8>(outside).any(),
+        "table index out of range"
+    );
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    {
+        use std::arch::x86_64::{__m256, __m256i, _mm256_i32gather_ps};
+        let idx: __m256i = bytemuck::cast(idx);
+        // SAFETY: AVX2 is enabled at compile time (the cfg above), and every lane's
+        // index was just checked to lie in 0..tab.len(), so each of the 8 reads of
+        // `tab.as_ptr() + 4 * idx[l]` bytes is inside `tab`. `__m256` and `f32x8`
+        // are both 32 bytes of 8 f32 lanes.
+        unsafe {
+            let v: __m256 = _mm256_i32gather_ps::<4>(tab.as_ptr(), idx);
+            std::mem::transmute::<__m256, f32x8>(v)
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    {
+        let i = idx.to_array().map(|v| v as usize);
+        f32x8::from([
+            tab[i[0]], tab[i[1]], tab[i[2]], tab[i[3]], tab[i[4]], tab[i[5]], tab[i[6]], tab[i[7]],
+        ])
+    }
+}
 
 /// `select` between two splatted floats on an `i32x8` mask.
 trait SelectF32 {
@@ -1102,5 +1126,21 @@ impl Model for RwareScalarModel {
     }
     fn bytes_per_particle(&self) -> usize {
         self.inner.bytes_per_particle()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gather_reads_the_indexed_entries_and_refuses_bad_indices() {
+        let tab: Vec<f32> = (0..20).map(|v| v as f32 * 1.5).collect();
+        let got = gather_lanes(&tab, i32x8::from([0, 19, 3, 3, 7, 11, 2, 18])).to_array();
+        assert_eq!(got, [0.0, 28.5, 4.5, 4.5, 10.5, 16.5, 3.0, 27.0]);
+        for bad in [[0, 1, 2, 3, 4, 5, 6, 20], [-1, 0, 0, 0, 0, 0, 0, 0]] {
+            let r = std::panic::catch_unwind(|| gather_lanes(&tab, i32x8::from(bad)));
+            assert!(r.is_err(), "{bad:?} must be refused");
+        }
     }
 }
