@@ -12,7 +12,7 @@ use crate::envs::rware::{
     Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareSpec, parse_rware_id,
     rware_obs_layout,
 };
-use crate::filter::{FilterBank, FilterConfig, NoiseModel, ObsLayout};
+use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
 use crate::harness::stats::MeanCi;
 use crate::harness::{Condition, round_and_clip};
 use crate::rng::stream;
@@ -85,29 +85,203 @@ const TRAIN_NOISE: u64 = 0x7EA1_0001;
 const TRAIN_POLICY: u64 = 0x7EA1_0002;
 const EVAL_SEED_OFFSET: u64 = 1 << 40;
 
-/// B LBF envs, their noise and (filtered) filter bank, and the policy inputs of the
-/// chosen condition.
-pub struct LbfRunner {
-    spec: LbfSpec,
+/// What the runner needs of a test bed: its env, its filter model and the few
+/// env-specific steps (observe, step, reset, the rounded input, the estimate's input).
+pub trait TestBed: Sized {
+    /// The exact env.
+    type Env: Clone;
+    /// The filter model.
+    type Model: Model<State = Self::State>;
+    /// Full env state (what an estimate is).
+    type State;
+    /// A fresh env reset with `seed`.
+    fn make_env(&self, seed: u64) -> Self::Env;
+    /// Agents per env.
+    fn n_agents(&self) -> usize;
+    /// One agent's observation length.
+    fn obs_len(&self) -> usize;
+    /// Actions per agent.
+    fn n_actions(&self) -> usize;
+    /// Longest episode.
+    fn max_episode_steps(&self) -> usize;
+    /// The noise layout of an observation.
+    fn layout(&self) -> ObsLayout;
+    /// The filter model.
+    fn model(&self) -> Result<Self::Model, String>;
+    /// The joint observation of `env`.
+    fn observe(&self, env: &Self::Env, out: &mut [f32]);
+    /// Steps with action indices; writes per-agent rewards, returns the team reward and `done`.
+    fn step(
+        &self,
+        env: &mut Self::Env,
+        picks: &[usize],
+        rewards: &mut [f32],
+    ) -> Result<(f64, bool), String>;
+    /// `reset(seed)` on an env.
+    fn reset(&self, env: &mut Self::Env, seed: u64);
+    /// The rounded condition's input from one env's noisy joint observation.
+    fn rounded(&self, noisy: &[f32], out: &mut [f32]);
+    /// The joint observation of an estimate (loaded into `scratch`).
+    fn estimate_obs(&self, scratch: &mut Self::Env, estimate: &Self::State, out: &mut [f32]);
+    /// The filter's action for an index.
+    fn command(&self, pick: usize) -> <Self::Model as Model>::Action;
+}
+
+/// Level-Based Foraging as a [`TestBed`].
+pub struct Lbf(LbfSpec);
+
+impl TestBed for Lbf {
+    type Env = LbfEnv;
+    type Model = LbfModel;
+    type State = crate::envs::lbf::LbfState;
+    fn make_env(&self, seed: u64) -> LbfEnv {
+        LbfEnv::new(self.0.clone(), seed)
+    }
+    fn n_agents(&self) -> usize {
+        self.0.players()
+    }
+    fn obs_len(&self) -> usize {
+        self.0.vector_obs_len()
+    }
+    fn n_actions(&self) -> usize {
+        Action::ALL.len()
+    }
+    fn max_episode_steps(&self) -> usize {
+        self.0.config().max_episode_steps.max(1) as usize
+    }
+    fn layout(&self) -> ObsLayout {
+        lbf_obs_layout(&self.0)
+    }
+    fn model(&self) -> Result<LbfModel, String> {
+        LbfModel::new(self.0.clone()).map_err(|e| e.to_string())
+    }
+    fn observe(&self, env: &LbfEnv, out: &mut [f32]) {
+        env.joint_vector_observation_into(out);
+    }
+    fn step(
+        &self,
+        env: &mut LbfEnv,
+        picks: &[usize],
+        rewards: &mut [f32],
+    ) -> Result<(f64, bool), String> {
+        let actions: Vec<Action> = picks.iter().map(|&p| Action::ALL[p]).collect();
+        let out = env.step(&actions).map_err(|x| x.to_string())?;
+        for (r, v) in rewards.iter_mut().zip(env.rewards()) {
+            *r = *v as f32;
+        }
+        Ok((env.rewards().iter().sum(), out.terminated || out.truncated))
+    }
+    fn reset(&self, env: &mut LbfEnv, seed: u64) {
+        env.reset(Some(seed));
+    }
+    fn rounded(&self, noisy: &[f32], out: &mut [f32]) {
+        let len = self.obs_len();
+        for (o, v) in out.chunks_exact_mut(len).zip(noisy.chunks_exact(len)) {
+            round_and_clip(&self.0, v, o);
+        }
+    }
+    fn estimate_obs(&self, scratch: &mut LbfEnv, estimate: &Self::State, out: &mut [f32]) {
+        // An estimate is a particle, so it is a valid state.
+        let _ = scratch.set_state(estimate);
+        scratch.joint_vector_observation_into(out);
+    }
+    fn command(&self, pick: usize) -> Action {
+        Action::ALL[pick]
+    }
+}
+
+/// The warehouse as a [`TestBed`] (FLATTENED inputs; rounded = rounded and clipped).
+pub struct Rware(RwareSpec);
+
+impl TestBed for Rware {
+    type Env = RwareEnv;
+    type Model = RwareModel;
+    type State = crate::envs::rware::RwareState;
+    fn make_env(&self, seed: u64) -> RwareEnv {
+        RwareEnv::new(self.0.clone(), seed)
+    }
+    fn n_agents(&self) -> usize {
+        self.0.n_agents()
+    }
+    fn obs_len(&self) -> usize {
+        self.0.obs_len()
+    }
+    fn n_actions(&self) -> usize {
+        RwareAction::ALL.len()
+    }
+    fn max_episode_steps(&self) -> usize {
+        self.0.config.max_steps.filter(|&m| m > 0).unwrap_or(500) as usize
+    }
+    fn layout(&self) -> ObsLayout {
+        rware_obs_layout(&self.0)
+    }
+    fn model(&self) -> Result<RwareModel, String> {
+        RwareModel::new(self.0.clone()).map_err(|e| e.to_string())
+    }
+    fn observe(&self, env: &RwareEnv, out: &mut [f32]) {
+        env.joint_observation_into(out);
+    }
+    fn step(
+        &self,
+        env: &mut RwareEnv,
+        picks: &[usize],
+        rewards: &mut [f32],
+    ) -> Result<(f64, bool), String> {
+        let actions: Vec<RwareAction> = picks.iter().map(|&a| RwareAction::ALL[a]).collect();
+        let out = env.step(&actions).map_err(|x| x.to_string())?;
+        for (r, v) in rewards.iter_mut().zip(env.rewards()) {
+            *r = *v as f32;
+        }
+        Ok((env.rewards().iter().sum(), out.done))
+    }
+    fn reset(&self, env: &mut RwareEnv, seed: u64) {
+        env.reset(Some(seed));
+    }
+    fn rounded(&self, noisy: &[f32], out: &mut [f32]) {
+        let len = self.obs_len();
+        let (w, h) = (self.0.layout.width as f32, self.0.layout.height as f32);
+        let norm = self.0.config.normalised_coordinates;
+        for (k, (o, v)) in out.iter_mut().zip(noisy).enumerate() {
+            let hi = match (k % len, norm) {
+                (0, false) => w - 1.0,
+                (1, false) => h - 1.0,
+                _ => 1.0,
+            };
+            *o = v.round().clamp(0.0, hi);
+        }
+    }
+    fn estimate_obs(&self, scratch: &mut RwareEnv, estimate: &Self::State, out: &mut [f32]) {
+        // An estimate is a particle, so it is a valid state.
+        let _ = scratch.set_state(estimate);
+        scratch.joint_observation_into(out);
+    }
+    fn command(&self, pick: usize) -> RwareCommand {
+        RwareCommand::from(RwareAction::ALL[pick])
+    }
+}
+
+/// B envs of one test bed, their noise and (filtered) filter bank, and the policy
+/// inputs of the chosen condition.
+pub struct BankRunner<B: TestBed> {
+    bed: B,
     condition: Condition,
     noise: NoiseModel,
     layout: ObsLayout,
-    envs: Vec<LbfEnv>,
+    envs: Vec<B::Env>,
     noise_rngs: Vec<Xoshiro256PlusPlus>,
     clean: Vec<f32>,
     noisy: Vec<f32>,
-    bank: Option<FilterBank<LbfModel>>,
-    scratch: LbfEnv,
+    bank: Option<FilterBank<B::Model>>,
+    scratch: B::Env,
+    commands: Vec<<B::Model as Model>::Action>,
     episodes_started: u64,
     seed: u64,
-    /// Team return of each env's running episode.
-    pub running_return: Vec<f64>,
+    running_return: Vec<f64>,
 }
 
-impl LbfRunner {
-    /// B envs reset with seeds `seed + e`.
-    pub fn new(
-        spec: &LbfSpec,
+impl<B: TestBed> BankRunner<B> {
+    fn new(
+        bed: B,
         condition: Condition,
         noise: NoiseModel,
         filter: FilterConfig,
@@ -116,33 +290,31 @@ impl LbfRunner {
         seed: u64,
     ) -> Result<Self, String> {
         noise.validate().map_err(|e| e.to_string())?;
-        let n = spec.players();
-        let len = spec.vector_obs_len();
+        let per = bed.n_agents() * bed.obs_len();
         let mut r = Self {
-            spec: spec.clone(),
             condition,
             noise,
-            layout: lbf_obs_layout(spec),
-            envs: (0..envs)
-                .map(|e| LbfEnv::new(spec.clone(), seed + e as u64))
-                .collect(),
+            layout: bed.layout(),
+            envs: (0..envs).map(|e| bed.make_env(seed + e as u64)).collect(),
             noise_rngs: (0..envs)
                 .map(|e| stream(seed ^ TRAIN_NOISE, e as u64))
                 .collect(),
-            clean: vec![0.0; envs * n * len],
-            noisy: vec![0.0; envs * n * len],
+            clean: vec![0.0; envs * per],
+            noisy: vec![0.0; envs * per],
             bank: None,
-            scratch: LbfEnv::new(spec.clone(), 0),
+            scratch: bed.make_env(0),
+            commands: Vec::with_capacity(envs * bed.n_agents()),
             episodes_started: envs as u64,
             seed,
             running_return: vec![0.0; envs],
+            bed,
         };
         for e in 0..envs {
             r.observe(e);
         }
         if condition == Condition::Filtered {
-            let model = LbfModel::new(spec.clone()).map_err(|e| e.to_string())?;
             let filter = FilterConfig { seed, ..filter };
+            let model = r.bed.model()?;
             r.bank = Some(
                 FilterBank::new(model, filter, envs, threads, &r.noisy)
                     .map_err(|e| e.to_string())?,
@@ -152,168 +324,20 @@ impl LbfRunner {
     }
 
     fn per_env(&self) -> usize {
-        self.spec.players() * self.spec.vector_obs_len()
+        self.bed.n_agents() * self.bed.obs_len()
     }
 
     fn observe(&mut self, e: usize) {
         let per = self.per_env();
-        let len = self.spec.vector_obs_len();
-        self.envs[e].joint_vector_observation_into(&mut self.clean[e * per..(e + 1) * per]);
-        let (clean, noisy) = (
-            &self.clean[e * per..(e + 1) * per],
-            &mut self.noisy[e * per..(e + 1) * per],
-        );
-        self.noise
-            .apply_joint(&self.layout, len, clean, noisy, &mut self.noise_rngs[e]);
-    }
-
-    /// Every agent's policy input (envs x agents x obs_len), as the condition says.
-    pub fn policy_obs(&mut self, out: &mut [f32]) {
-        let n = self.spec.players();
-        let len = self.spec.vector_obs_len();
-        let per = n * len;
-        for e in 0..self.envs.len() {
-            let range = e * per..(e + 1) * per;
-            match self.condition {
-                Condition::Oracle => out[range.clone()].copy_from_slice(&self.clean[range]),
-                Condition::Noisy => out[range.clone()].copy_from_slice(&self.noisy[range]),
-                Condition::Rounded => {
-                    for i in 0..n {
-                        let r = e * per + i * len..e * per + (i + 1) * len;
-                        round_and_clip(&self.spec, &self.noisy[r.clone()], &mut out[r]);
-                    }
-                }
-                Condition::Filtered => {
-                    let bank = self.bank.as_ref().expect("filtered has a bank");
-                    let est = bank.filters()[e].map_estimate();
-                    // An estimate is a particle, so it is a valid state.
-                    let _ = self.scratch.set_state(&est);
-                    self.scratch.joint_vector_observation_into(&mut out[range]);
-                }
-            }
-        }
-    }
-
-    /// Steps every env; finished episodes are reset (fresh seeds) and their team
-    /// returns pushed to `finished`. Writes per-agent rewards and done flags.
-    pub fn step(
-        &mut self,
-        picks: &[usize],
-        rewards: &mut [f32],
-        dones: &mut [bool],
-        finished: &mut Vec<f64>,
-    ) -> Result<(), String> {
-        let n = self.spec.players();
-        let actions: Vec<Action> = picks.iter().map(|&a| Action::ALL[a]).collect();
-        for (e, env) in self.envs.iter_mut().enumerate() {
-            let out = env
-                .step(&actions[e * n..(e + 1) * n])
-                .map_err(|x| x.to_string())?;
-            for i in 0..n {
-                rewards[e * n + i] = env.rewards()[i] as f32;
-            }
-            self.running_return[e] += env.rewards().iter().sum::<f64>();
-            dones[e] = out.terminated || out.truncated;
-        }
-        for e in 0..self.envs.len() {
-            self.observe(e);
-        }
-        if let Some(bank) = &mut self.bank {
-            bank.update(&actions, &self.noisy)
-                .map_err(|x| x.to_string())?;
-        }
-        for (e, &done) in dones.iter().enumerate().take(self.envs.len()) {
-            if done {
-                finished.push(self.running_return[e]);
-                self.running_return[e] = 0.0;
-                let episode = self.episodes_started;
-                self.episodes_started += 1;
-                self.envs[e].reset(Some(self.seed.wrapping_add(episode)));
-                self.observe(e);
-                let per = self.per_env();
-                if let Some(bank) = &mut self.bank {
-                    bank.reset_filter(e, episode, &self.noisy[e * per..(e + 1) * per])
-                        .map_err(|x| x.to_string())?;
-                }
-            }
-        }
-        Ok(())
-    }
-}
-
-/// B RWARE envs, their noise and (filtered) filter bank, and the policy inputs of
-/// the chosen condition (the FLATTENED vectors; rounded = rounded and clipped).
-pub struct RwareRunner {
-    spec: RwareSpec,
-    condition: Condition,
-    noise: NoiseModel,
-    layout: ObsLayout,
-    envs: Vec<RwareEnv>,
-    noise_rngs: Vec<Xoshiro256PlusPlus>,
-    clean: Vec<f32>,
-    noisy: Vec<f32>,
-    bank: Option<FilterBank<RwareModel>>,
-    scratch: RwareEnv,
-    episodes_started: u64,
-    seed: u64,
-    running_return: Vec<f64>,
-}
-
-impl RwareRunner {
-    fn new(
-        spec: &RwareSpec,
-        condition: Condition,
-        noise: NoiseModel,
-        filter: FilterConfig,
-        envs: usize,
-        threads: usize,
-        seed: u64,
-    ) -> Result<Self, String> {
-        noise.validate().map_err(|e| e.to_string())?;
-        let per = spec.n_agents() * spec.obs_len();
-        let mut r = Self {
-            spec: spec.clone(),
-            condition,
-            noise,
-            layout: rware_obs_layout(spec),
-            envs: (0..envs)
-                .map(|e| RwareEnv::new(spec.clone(), seed + e as u64))
-                .collect(),
-            noise_rngs: (0..envs)
-                .map(|e| stream(seed ^ TRAIN_NOISE, e as u64))
-                .collect(),
-            clean: vec![0.0; envs * per],
-            noisy: vec![0.0; envs * per],
-            bank: None,
-            scratch: RwareEnv::new(spec.clone(), 0),
-            episodes_started: envs as u64,
-            seed,
-            running_return: vec![0.0; envs],
-        };
-        for e in 0..envs {
-            r.observe(e);
-        }
-        if condition == Condition::Filtered {
-            let model = RwareModel::new(spec.clone()).map_err(|e| e.to_string())?;
-            let filter = FilterConfig { seed, ..filter };
-            r.bank = Some(
-                FilterBank::new(model, filter, envs, threads, &r.noisy)
-                    .map_err(|e| e.to_string())?,
-            );
-        }
-        Ok(r)
-    }
-
-    fn observe(&mut self, e: usize) {
-        let per = self.spec.n_agents() * self.spec.obs_len();
-        self.envs[e].joint_observation_into(&mut self.clean[e * per..(e + 1) * per]);
+        self.bed
+            .observe(&self.envs[e], &mut self.clean[e * per..(e + 1) * per]);
         let (clean, noisy) = (
             &self.clean[e * per..(e + 1) * per],
             &mut self.noisy[e * per..(e + 1) * per],
         );
         self.noise.apply_joint(
             &self.layout,
-            self.spec.obs_len(),
+            self.bed.obs_len(),
             clean,
             noisy,
             &mut self.noise_rngs[e],
@@ -321,38 +345,20 @@ impl RwareRunner {
     }
 
     fn policy_obs(&mut self, out: &mut [f32]) {
-        let len = self.spec.obs_len();
-        let per = self.spec.n_agents() * len;
-        let (w, h) = (
-            self.spec.layout.width as f32,
-            self.spec.layout.height as f32,
-        );
-        let norm = self.spec.config.normalised_coordinates;
+        let per = self.per_env();
         for e in 0..self.envs.len() {
             let range = e * per..(e + 1) * per;
             match self.condition {
                 Condition::Oracle => out[range.clone()].copy_from_slice(&self.clean[range]),
                 Condition::Noisy => out[range.clone()].copy_from_slice(&self.noisy[range]),
-                Condition::Rounded => {
-                    for (k, (o, v)) in out[range.clone()]
-                        .iter_mut()
-                        .zip(&self.noisy[range])
-                        .enumerate()
-                    {
-                        let hi = match (k % len, norm) {
-                            (0, false) => w - 1.0,
-                            (1, false) => h - 1.0,
-                            _ => 1.0,
-                        };
-                        *o = v.round().clamp(0.0, hi);
-                    }
-                }
+                Condition::Rounded => self
+                    .bed
+                    .rounded(&self.noisy[range.clone()], &mut out[range]),
                 Condition::Filtered => {
                     let bank = self.bank.as_ref().expect("filtered has a bank");
                     let est = bank.filters()[e].map_estimate();
-                    // An estimate is a particle, so it is a valid state.
-                    let _ = self.scratch.set_state(&est);
-                    self.scratch.joint_observation_into(&mut out[range]);
+                    self.bed
+                        .estimate_obs(&mut self.scratch, &est, &mut out[range]);
                 }
             }
         }
@@ -365,35 +371,35 @@ impl RwareRunner {
         dones: &mut [bool],
         finished: &mut Vec<f64>,
     ) -> Result<(), String> {
-        let n = self.spec.n_agents();
-        let actions: Vec<RwareAction> = picks.iter().map(|&a| RwareAction::ALL[a]).collect();
+        let n = self.bed.n_agents();
         for (e, env) in self.envs.iter_mut().enumerate() {
-            let out = env
-                .step(&actions[e * n..(e + 1) * n])
-                .map_err(|x| x.to_string())?;
-            for i in 0..n {
-                rewards[e * n + i] = env.rewards()[i] as f32;
-            }
-            self.running_return[e] += env.rewards().iter().sum::<f64>();
-            dones[e] = out.done;
+            let (team, done) = self.bed.step(
+                env,
+                &picks[e * n..(e + 1) * n],
+                &mut rewards[e * n..(e + 1) * n],
+            )?;
+            self.running_return[e] += team;
+            dones[e] = done;
         }
         for e in 0..self.envs.len() {
             self.observe(e);
         }
         if let Some(bank) = &mut self.bank {
-            let commands: Vec<RwareCommand> =
-                actions.iter().map(|&a| RwareCommand::from(a)).collect();
-            bank.update(&commands, &self.noisy)
+            self.commands.clear();
+            self.commands
+                .extend(picks.iter().map(|&p| self.bed.command(p)));
+            bank.update(&self.commands, &self.noisy)
                 .map_err(|x| x.to_string())?;
         }
-        let per = n * self.spec.obs_len();
+        let per = self.per_env();
         for (e, &done) in dones.iter().enumerate().take(self.envs.len()) {
             if done {
                 finished.push(self.running_return[e]);
                 self.running_return[e] = 0.0;
                 let episode = self.episodes_started;
                 self.episodes_started += 1;
-                self.envs[e].reset(Some(self.seed.wrapping_add(episode)));
+                self.bed
+                    .reset(&mut self.envs[e], self.seed.wrapping_add(episode));
                 self.observe(e);
                 if let Some(bank) = &mut self.bank {
                     bank.reset_filter(e, episode, &self.noisy[e * per..(e + 1) * per])
@@ -408,9 +414,19 @@ impl RwareRunner {
 /// The env bank of a run: LBF or RWARE, chosen by the id.
 pub enum Runner {
     /// Level-Based Foraging.
-    Lbf(Box<LbfRunner>),
+    Lbf(Box<BankRunner<Lbf>>),
     /// The warehouse.
-    Rware(Box<RwareRunner>),
+    Rware(Box<BankRunner<Rware>>),
+}
+
+/// Calls the same method on whichever bank the runner holds.
+macro_rules! on_bank {
+    ($self:expr, $r:ident => $body:expr) => {
+        match $self {
+            Runner::Lbf($r) => $body,
+            Runner::Rware($r) => $body,
+        }
+    };
 }
 
 impl Runner {
@@ -429,60 +445,51 @@ impl Runner {
                 .map_err(|e| e.to_string())?
                 .build()
                 .map_err(|e| e.to_string())?;
-            return Ok(Self::Rware(Box::new(RwareRunner::new(
-                &spec, condition, noise, filter, envs, threads, seed,
-            )?)));
+            let r = BankRunner::new(Rware(spec), condition, noise, filter, envs, threads, seed)?;
+            return Ok(Self::Rware(Box::new(r)));
         }
         let spec = parse_lbf_id(id)
             .map_err(|e| e.to_string())?
             .validate()
             .map_err(|e| e.to_string())?;
-        Ok(Self::Lbf(Box::new(LbfRunner::new(
-            &spec, condition, noise, filter, envs, threads, seed,
+        Ok(Self::Lbf(Box::new(BankRunner::new(
+            Lbf(spec),
+            condition,
+            noise,
+            filter,
+            envs,
+            threads,
+            seed,
         )?)))
     }
 
     /// Agents per env.
     pub fn n_agents(&self) -> usize {
-        match self {
-            Self::Lbf(r) => r.spec.players(),
-            Self::Rware(r) => r.spec.n_agents(),
-        }
+        on_bank!(self, r => r.bed.n_agents())
     }
 
     /// One agent's observation length.
     pub fn obs_len(&self) -> usize {
-        match self {
-            Self::Lbf(r) => r.spec.vector_obs_len(),
-            Self::Rware(r) => r.spec.obs_len(),
-        }
+        on_bank!(self, r => r.bed.obs_len())
     }
 
     /// Actions per agent.
     pub fn n_actions(&self) -> usize {
-        match self {
-            Self::Lbf(_) => Action::ALL.len(),
-            Self::Rware(_) => RwareAction::ALL.len(),
-        }
+        on_bank!(self, r => r.bed.n_actions())
     }
 
     /// Longest episode.
     pub fn max_episode_steps(&self) -> usize {
-        match self {
-            Self::Lbf(r) => r.spec.config().max_episode_steps.max(1) as usize,
-            Self::Rware(r) => r.spec.config.max_steps.filter(|&m| m > 0).unwrap_or(500) as usize,
-        }
+        on_bank!(self, r => r.bed.max_episode_steps())
     }
 
-    /// Every agent's policy input (envs x agents x obs_len).
+    /// Every agent's policy input (envs x agents x obs_len), as the condition says.
     pub fn policy_obs(&mut self, out: &mut [f32]) {
-        match self {
-            Self::Lbf(r) => r.policy_obs(out),
-            Self::Rware(r) => r.policy_obs(out),
-        }
+        on_bank!(self, r => r.policy_obs(out))
     }
 
-    /// Steps every env with action indices; see [`LbfRunner::step`].
+    /// Steps every env with action indices; finished episodes are reset (fresh
+    /// seeds) and their team returns pushed to `finished`.
     pub fn step(
         &mut self,
         picks: &[usize],
@@ -490,10 +497,7 @@ impl Runner {
         dones: &mut [bool],
         finished: &mut Vec<f64>,
     ) -> Result<(), String> {
-        match self {
-            Self::Lbf(r) => r.step(picks, rewards, dones, finished),
-            Self::Rware(r) => r.step(picks, rewards, dones, finished),
-        }
+        on_bank!(self, r => r.step(picks, rewards, dones, finished))
     }
 }
 
