@@ -377,13 +377,34 @@ impl RwareModel {
                     ty[a] = ys[a];
                 }
             }
-            // Lanes that need the exact step: interactions, loaded movers (cancellation
-            // needs the shelf grid), or a loaded agent arriving on a goal.
+            // Loaded-agent cancellation (SPEC_RWARE §8.1) on the start-of-step grid: a
+            // loaded mover whose target holds a standing shelf stays (lane by lane, only
+            // where someone loaded moves).
+            for a in 0..n {
+                let loaded_mover =
+                    carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                let m = loaded_mover.to_array();
+                if m[..lanes].iter().all(|&v| v == 0) {
+                    continue;
+                }
+                let (mut ntx, mut nty) = (tx[a].to_array(), ty[a].to_array());
+                let (xa, ya) = (xs[a].to_array(), ys[a].to_array());
+                for l in 0..lanes {
+                    let c = nty[l] as usize * self.width + ntx[l] as usize;
+                    if m[l] != 0 && batch.standing_word(c >> 6, base + l) >> (c & 63) & 1 == 1 {
+                        ntx[l] = xa[l];
+                        nty[l] = ya[l];
+                    }
+                }
+                tx[a] = i32x8::from(ntx);
+                ty[a] = i32x8::from(nty);
+            }
+            // Lanes that need the exact step: interactions (a shared target, or a target
+            // another agent stands on), or a loaded agent on a goal (a delivery).
             let mut slow = i32x8::splat(0);
             for a in 0..n {
                 let moving = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
                 let loaded = carry[a].simd_gt(zero);
-                slow |= moving & loaded;
                 // A parked carrier on a goal delivers whenever its shelf is requested.
                 for &g in &self.goals {
                     let (gx, gy) = (
@@ -401,6 +422,13 @@ impl RwareModel {
                 }
             }
             let slow = slow.to_array();
+            // Lanes where some loaded agent moves (its shelf's coordinates follow).
+            let mut moved_loaded = i32x8::splat(0);
+            for a in 0..n {
+                moved_loaded |=
+                    carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+            }
+            let carried_moves = moved_loaded.to_array().map(|v| v != 0);
             for a in 0..n {
                 let new_dir = match actions[a].action {
                     Action::Left => turn(dirs[a], &ANTICLOCKWISE),
@@ -426,6 +454,16 @@ impl RwareModel {
                 if scalar_all || slow[l] != 0 {
                     let (mut lane, mut scratch) = batch.lane_with_scratch(base + l);
                     self.step_particle(&mut lane, actions, &mut scratch);
+                } else if carried_moves[l] {
+                    // A carried shelf moves with its carrier.
+                    let mut lane = batch.lane(base + l);
+                    for a in 0..n {
+                        let s = lane.agent(CARRY, a);
+                        if s != 0 {
+                            let (x, y) = (lane.agent(X, a), lane.agent(Y, a));
+                            lane.set_shelf(s as usize - 1, x, y);
+                        }
+                    }
                 }
             }
         }
