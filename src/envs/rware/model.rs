@@ -230,6 +230,27 @@ impl RwareModel {
         }
     }
 
+    /// Agent `a` picks up the standing shelf at its cell, if there is one.
+    fn pick_up<P: ParticleFields>(&self, p: &mut P, a: usize, cell: usize) {
+        if let Some(s) = self.standing_shelf_at(p, cell) {
+            p.set_agent(CARRY, a, s);
+            p.set_grid(false, cell, false);
+            p.set_grid(true, cell, false);
+        }
+    }
+
+    /// Agent `a` puts its shelf down at its cell (the caller checked the highway rule).
+    fn put_down<P: ParticleFields>(&self, p: &mut P, a: usize, cell: usize) {
+        let carry = p.agent(CARRY, a);
+        p.set_shelf(carry as usize - 1, p.agent(X, a), p.agent(Y, a));
+        p.set_grid(false, cell, true);
+        if self.is_queued(p, carry) {
+            p.set_grid(true, cell, true);
+        }
+        p.set_agent(CARRY, a, 0);
+        p.set_agent(DELIVERED, a, 0);
+    }
+
     /// Deliveries in goal order (SPEC_RWARE §8.4), replacements from the particle's stream.
     fn deliver<P: ParticleFields>(&self, p: &mut P) {
         let n = self.shape.agents;
@@ -304,22 +325,10 @@ impl RwareModel {
                 }
                 Action::Left => p.set_agent(DIR, a, ANTICLOCKWISE[p.agent(DIR, a) as usize]),
                 Action::Right => p.set_agent(DIR, a, CLOCKWISE[p.agent(DIR, a) as usize]),
-                Action::ToggleLoad if carry == 0 => {
-                    if let Some(s) = self.standing_shelf_at(p, cell) {
-                        p.set_agent(CARRY, a, s);
-                        p.set_grid(false, cell, false);
-                        p.set_grid(true, cell, false);
-                    }
-                }
+                Action::ToggleLoad if carry == 0 => self.pick_up(p, a, cell),
                 Action::ToggleLoad => {
                     if !self.is_highway(cell) {
-                        p.set_shelf(carry as usize - 1, x, y);
-                        p.set_grid(false, cell, true);
-                        if self.is_queued(p, carry) {
-                            p.set_grid(true, cell, true);
-                        }
-                        p.set_agent(CARRY, a, 0);
-                        p.set_agent(DELIVERED, a, 0);
+                        self.put_down(p, a, cell);
                     }
                 }
                 Action::Noop => {}
@@ -830,19 +839,9 @@ impl RwareModel {
             let cell = y as usize * w + x as usize;
             let carry = p.agent(CARRY, a);
             if carry == 0 {
-                if let Some(s) = self.standing_shelf_at(p, cell) {
-                    p.set_agent(CARRY, a, s);
-                    p.set_grid(false, cell, false);
-                    p.set_grid(true, cell, false);
-                }
+                self.pick_up(p, a, cell);
             } else if !self.is_highway(cell) && !p.grid(false, cell) {
-                p.set_shelf(carry as usize - 1, x, y);
-                p.set_grid(false, cell, true);
-                if self.is_queued(p, carry) {
-                    p.set_grid(true, cell, true);
-                }
-                p.set_agent(CARRY, a, 0);
-                p.set_agent(DELIVERED, a, 0);
+                self.put_down(p, a, cell);
             }
         }
     }
