@@ -180,6 +180,11 @@ enum Command {
         /// Particles per filter (filtered condition).
         #[arg(long, default_value_t = 1024)]
         particles: usize,
+        /// What the filtered condition hands the policy: map (the MAP particle's exact
+        /// observation) or mean[:K] (the weighted mean of the exact observations of the
+        /// K heaviest particles; K = 32 by default).
+        #[arg(long, default_value = "map")]
+        filtered_input: String,
         /// Steps per env per PPO rollout.
         #[arg(long, default_value_t = 64)]
         rollout: usize,
@@ -210,7 +215,9 @@ enum Command {
             value_delimiter = ','
         )]
         envs: Vec<String>,
-        /// Conditions.
+        /// Conditions: oracle, noisy, filtered (the MAP particle's observation),
+        /// filtered-mean[:K] (the weighted mean observation of the K heaviest
+        /// particles, K = 32 by default) and rounded.
         #[arg(
             long,
             default_value = "oracle,noisy,filtered,rounded",
@@ -292,16 +299,9 @@ fn main() -> ExitCode {
         } => {
             let mut parsed = Vec::new();
             for name in &conditions {
-                match Condition::ALL
-                    .iter()
-                    .find(|c| c.name() == name.to_ascii_lowercase())
-                {
-                    Some(&c) => parsed.push(c),
-                    None => {
-                        return fail(&format!(
-                            "unknown condition '{name}': expected oracle, noisy, filtered or rounded"
-                        ));
-                    }
+                match name.parse::<pfmarl::rl::experiment::Arm>() {
+                    Ok(arm) => parsed.push(arm),
+                    Err(e) => return fail(&e),
                 }
             }
             let cfg = pfmarl::rl::experiment::ExperimentConfig {
@@ -350,6 +350,7 @@ fn main() -> ExitCode {
             steps,
             envs,
             particles,
+            filtered_input,
             rollout,
             lr,
             eval_episodes,
@@ -365,9 +366,14 @@ fn main() -> ExitCode {
                     "unknown condition '{condition}': expected oracle, noisy, filtered or rounded"
                 ));
             };
+            let filtered_input = match filtered_input.parse::<pfmarl::rl::train::FilteredInput>() {
+                Ok(i) => i,
+                Err(e) => return fail(&e),
+            };
             let cfg = pfmarl::rl::train::TrainConfig {
                 env,
                 condition,
+                filtered_input,
                 noise: NoiseModel::gaussian(noise_sigma),
                 steps,
                 envs,
@@ -684,11 +690,17 @@ fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode {
         Ok(c) => c,
         Err(e) => return fail(&e),
     };
+    // The filtered condition hands over what the policy was trained on.
+    let filtered_input: pfmarl::rl::train::FilteredInput = match checkpoint.filtered_input.parse() {
+        Ok(i) => i,
+        Err(e) => return fail(&format!("{}: {e}", path.display())),
+    };
     println!(
-        "{}: policy trained on {} observations ({} env steps), {} episodes per condition, noise sigma {}, seed {}",
+        "{}: policy trained on {} observations ({} env steps), filtered input {}, {} episodes per condition, noise sigma {}, seed {}",
         cfg.env,
         checkpoint.condition,
         checkpoint.env_steps,
+        filtered_input.name(),
         cfg.episodes,
         cfg.noise.sigma,
         cfg.seed
@@ -703,6 +715,7 @@ fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode {
             c,
             cfg.noise,
             cfg.filter,
+            filtered_input,
             cfg.episodes,
             cfg.seed,
             cfg.threads,
@@ -744,7 +757,8 @@ fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCod
             p.stats.clip_fraction
         ));
     }
-    let checkpoint = agent.checkpoint(&report.env, &report.condition, report.env_steps);
+    let mut checkpoint = agent.checkpoint(&report.env, &report.condition, report.env_steps);
+    checkpoint.filtered_input = report.filtered_input.clone();
     let writes = [
         ("curve.csv", csv),
         (
@@ -770,7 +784,7 @@ fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCod
     if let Err(e) = harness::plots::plot_curves(
         &out.join("curve"),
         &format!("{}: PPO on {} observations", report.env, report.condition),
-        &[(cfg.condition, points)],
+        &[(cfg.condition, report.condition.clone(), points)],
     ) {
         eprintln!("warning: plot not written: {e}");
     }

@@ -6,7 +6,7 @@ use pfmarl::harness::Condition;
 use pfmarl::rl::adam::{Adam, clip_grad_norm};
 use pfmarl::rl::mlp::{Mlp, MlpCache};
 use pfmarl::rl::ppo::{Checkpoint, PpoAgent, PpoConfig, gae, policy_loss};
-use pfmarl::rl::train::{TrainConfig, evaluate, train};
+use pfmarl::rl::train::{FilteredInput, Runner, TrainConfig, evaluate, train};
 use pfmarl::rng::stream;
 
 /// Central differences in f64 of a scalar function of the parameters.
@@ -180,6 +180,7 @@ fn a_short_training_run_beats_random_play() {
         seed: 3,
         threads: 1,
         filter: FilterConfig::default(),
+        filtered_input: FilteredInput::Map,
         ppo: PpoConfig::default(),
         eval_episodes: 64,
         progress: false,
@@ -198,6 +199,7 @@ fn a_short_training_run_beats_random_play() {
         Condition::Oracle,
         cfg.noise,
         cfg.filter,
+        FilteredInput::Map,
         64,
         1 << 41,
         1,
@@ -242,6 +244,7 @@ fn rware_training_runs_and_repeats_under_the_filter() {
             particles: 64,
             ..FilterConfig::default()
         },
+        filtered_input: FilteredInput::Mean(8),
         ppo: PpoConfig {
             rollout: 32,
             ..PpoConfig::default()
@@ -265,4 +268,60 @@ fn rware_training_runs_and_repeats_under_the_filter() {
     };
     assert_eq!(curve(&a), curve(&b), "1 and 2 threads train identically");
     assert_eq!(a.final_return, b.final_return);
+}
+
+/// Policy inputs of `steps` lock steps of a filtered runner under fixed random actions.
+fn filtered_inputs(id: &str, input: FilteredInput, steps: usize) -> Vec<Vec<f32>> {
+    let filter = FilterConfig {
+        particles: 128,
+        ..FilterConfig::default()
+    };
+    let noise = NoiseModel::gaussian(0.7);
+    let mut runner = Runner::new(id, Condition::Filtered, noise, filter, input, 3, 1, 5).unwrap();
+    let rows = 3 * runner.n_agents();
+    let mut obs = vec![0.0f32; rows * runner.obs_len()];
+    let (mut rewards, mut dones, mut finished) = (vec![0.0; rows], vec![false; 3], Vec::new());
+    let mut out = Vec::new();
+    for t in 0..steps {
+        runner.policy_obs(&mut obs);
+        out.push(obs.clone());
+        let picks: Vec<usize> = (0..rows)
+            .map(|r| (t * 7 + r * 3) % runner.n_actions())
+            .collect();
+        runner
+            .step(&picks, &mut rewards, &mut dones, &mut finished)
+            .unwrap();
+    }
+    out
+}
+
+#[test]
+fn the_mean_input_of_one_particle_is_the_map_input() {
+    for id in ["Foraging-2s-8x8-2p-2f-v3", "rware-tiny-2ag-v2"] {
+        let map = filtered_inputs(id, FilteredInput::Map, 30);
+        assert_eq!(filtered_inputs(id, FilteredInput::Mean(1), 30), map, "{id}");
+        // More particles give a different, softer input: some entries fall between
+        // the values an exact observation can take.
+        let mean = filtered_inputs(id, FilteredInput::Mean(16), 30);
+        assert_ne!(mean, map, "{id}");
+        assert!(
+            mean.iter().flatten().any(|v| v.fract() != 0.0),
+            "{id}: no averaged entry"
+        );
+    }
+}
+
+#[test]
+fn filtered_inputs_parse_and_refuse_bad_ones() {
+    assert_eq!("map".parse::<FilteredInput>(), Ok(FilteredInput::Map));
+    assert_eq!("MEAN".parse::<FilteredInput>(), Ok(FilteredInput::Mean(32)));
+    assert_eq!(
+        "mean:5".parse::<FilteredInput>(),
+        Ok(FilteredInput::Mean(5))
+    );
+    for bad in ["mean:0", "mean:", "mean:x", "mode", ""] {
+        let err = bad.parse::<FilteredInput>().unwrap_err();
+        assert!(err.contains("expected map, mean or mean:K"), "{bad}: {err}");
+    }
+    assert_eq!(FilteredInput::Mean(5).name(), "mean:5");
 }

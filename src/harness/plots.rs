@@ -315,14 +315,27 @@ pub fn plot_sweep(param: &str, runs: &[(f64, EvalReport)], dir: &Path) -> Result
 
 /// Learning curves (mean team return of recent episodes against env steps), one line
 /// per condition, as `<stem>.{png,svg}`.
+///
+/// Each curve is (condition, label, points); a second curve of the same condition (a
+/// variant, such as the filtered `mean` input) gets a darker shade of its colour.
 pub fn plot_curves(
     stem: &Path,
     title: &str,
-    curves: &[(Condition, Vec<(f64, f64)>)],
+    curves: &[(Condition, String, Vec<(f64, f64)>)],
 ) -> Result<(), String> {
     let series: Vec<Series> = curves
         .iter()
-        .map(|(c, pts)| (c.name(), colour(*c), pts.clone()))
+        .enumerate()
+        .map(|(k, (c, label, pts))| {
+            let earlier = curves[..k].iter().filter(|x| x.0 == *c).count() as u8;
+            let RGBColor(r, g, b) = colour(*c);
+            let shade = |v: u8| v / (1 + earlier);
+            (
+                label.as_str(),
+                RGBColor(shade(r), shade(g), shade(b)),
+                pts.clone(),
+            )
+        })
         .collect();
     let top = series
         .iter()

@@ -8,19 +8,71 @@ use std::path::PathBuf;
 use serde::Serialize;
 
 use super::ppo::PpoConfig;
-use super::train::{TrainConfig, TrainReport, train};
+use super::train::{FilteredInput, TrainConfig, TrainReport, train};
 use crate::filter::{FilterConfig, NoiseModel};
 use crate::harness::Condition;
 use crate::harness::plots::plot_curves;
 use crate::harness::stats::MeanCi;
+
+/// One row of the comparison: a condition and, for filtered, what it hands the policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Arm {
+    /// The observation condition.
+    pub condition: Condition,
+    /// The filtered condition's policy input (ignored by the others).
+    pub input: FilteredInput,
+}
+
+impl Arm {
+    /// `oracle`, `noisy`, `rounded`, `filtered` (MAP input) or `filtered-mean[:K]`.
+    pub fn label(&self) -> String {
+        match (self.condition, self.input) {
+            (Condition::Filtered, FilteredInput::Mean(k))
+                if k == FilteredInput::DEFAULT_MEAN_PARTICLES =>
+            {
+                "filtered-mean".into()
+            }
+            (Condition::Filtered, FilteredInput::Mean(k)) => format!("filtered-mean:{k}"),
+            (c, _) => c.name().into(),
+        }
+    }
+}
+
+impl std::str::FromStr for Arm {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let lower = s.to_ascii_lowercase();
+        if let Some(rest) = lower.strip_prefix("filtered-") {
+            if let Ok(input @ FilteredInput::Mean(_)) = rest.parse::<FilteredInput>() {
+                return Ok(Arm {
+                    condition: Condition::Filtered,
+                    input,
+                });
+            }
+        }
+        Condition::ALL
+            .iter()
+            .find(|c| c.name() == lower)
+            .map(|&condition| Arm {
+                condition,
+                input: FilteredInput::Map,
+            })
+            .ok_or_else(|| {
+                format!(
+                    "unknown condition '{s}': expected oracle, noisy, filtered, filtered-mean, filtered-mean:K or rounded"
+                )
+            })
+    }
+}
 
 /// What to run.
 #[derive(Clone, Debug)]
 pub struct ExperimentConfig {
     /// Env ids.
     pub envs: Vec<String>,
-    /// Conditions.
-    pub conditions: Vec<Condition>,
+    /// Conditions (rows of the table).
+    pub conditions: Vec<Arm>,
     /// Seeds per (env, condition): 0..seeds.
     pub seeds: u64,
     /// Env steps per run.
@@ -63,13 +115,15 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, St
     let mut cells = Vec::new();
     for env in &cfg.envs {
         let mut curves = Vec::new();
-        for &condition in &cfg.conditions {
+        for &arm in &cfg.conditions {
+            let condition = arm.condition;
             let mut reports: Vec<TrainReport> = Vec::new();
             for seed in 0..cfg.seeds {
-                progress(&format!("{env} / {} / seed {seed}", condition.name()));
+                progress(&format!("{env} / {} / seed {seed}", arm.label()));
                 let (_, report) = train(&TrainConfig {
                     env: env.clone(),
                     condition,
+                    filtered_input: arm.input,
                     noise: NoiseModel::gaussian(cfg.sigma),
                     steps: cfg.steps,
                     envs: cfg.envs_per_run,
@@ -103,10 +157,10 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, St
                     })
                 })
                 .collect();
-            curves.push((condition, points));
+            curves.push((condition, arm.label(), points));
             cells.push(Cell {
                 env: env.clone(),
-                condition: condition.name().into(),
+                condition: arm.label(),
                 final_returns: finals,
                 mean: summary.mean,
                 ci95: summary.ci95,

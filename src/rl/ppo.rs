@@ -412,6 +412,10 @@ pub struct Checkpoint {
     pub env: String,
     /// The observation condition it was trained under.
     pub condition: String,
+    /// What the filtered condition handed the policy (`map` or `mean:K`); `map` when
+    /// absent (checkpoints written before the field existed).
+    #[serde(default = "map_input")]
+    pub filtered_input: String,
     /// Env steps trained.
     pub env_steps: u64,
     /// Hyper-parameters.
@@ -430,6 +434,10 @@ pub struct Checkpoint {
     pub norm: RunningNorm,
 }
 
+fn map_input() -> String {
+    "map".into()
+}
+
 /// The checkpoint format tag.
 pub const CHECKPOINT_FORMAT: &str = "pfmarl-ppo/1";
 
@@ -440,6 +448,7 @@ impl PpoAgent {
             format: CHECKPOINT_FORMAT.into(),
             env: env.into(),
             condition: condition.into(),
+            filtered_input: map_input(),
             env_steps,
             config: self.config.clone(),
             obs_len: self.obs_len,

@@ -36,6 +36,8 @@ pub struct TrainConfig {
     pub threads: usize,
     /// The filter (filtered condition).
     pub filter: FilterConfig,
+    /// What the filtered condition hands the policy.
+    pub filtered_input: FilteredInput,
     /// PPO hyper-parameters.
     pub ppo: PpoConfig,
     /// Held-out episodes of the final evaluation.
@@ -66,6 +68,8 @@ pub struct TrainReport {
     pub env: String,
     /// The training condition.
     pub condition: String,
+    /// What the filtered condition handed the policy.
+    pub filtered_input: String,
     /// Env steps trained.
     pub env_steps: u64,
     /// Wall-clock seconds of training.
@@ -78,6 +82,51 @@ pub struct TrainReport {
     pub final_return: f64,
     /// Its 95% interval.
     pub final_ci95: [f64; 2],
+}
+
+/// What the filtered condition hands the policy: the exact observation of the MAP
+/// particle, or the weight-averaged exact observations of the `K` heaviest particles.
+///
+/// The mean exists because a learned policy, unlike a heuristic, can use a soft input:
+/// where the particles disagree, the mean says so (values between cells), where the
+/// MAP states one guess with full confidence. `K` bounds the cost (K observations per
+/// env per step, against J for the full posterior mean).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum FilteredInput {
+    /// `h_j(MAP particle)`.
+    Map,
+    /// `sum_i w_i h_j(x_i) / sum_i w_i` over the `K` heaviest particles.
+    Mean(usize),
+}
+
+impl FilteredInput {
+    /// The default `K` of `mean`.
+    pub const DEFAULT_MEAN_PARTICLES: usize = 32;
+
+    /// `map`, or `mean:K`.
+    pub fn name(&self) -> String {
+        match self {
+            Self::Map => "map".into(),
+            Self::Mean(k) => format!("mean:{k}"),
+        }
+    }
+}
+
+impl std::str::FromStr for FilteredInput {
+    type Err = String;
+
+    /// `map`, `mean` (K = 32) or `mean:K` with K >= 1.
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("unknown filtered input '{s}': expected map, mean or mean:K (K >= 1)");
+        match s.to_ascii_lowercase().as_str() {
+            "map" => Ok(Self::Map),
+            "mean" => Ok(Self::Mean(Self::DEFAULT_MEAN_PARTICLES)),
+            other => match other.strip_prefix("mean:").map(str::parse::<usize>) {
+                Some(Ok(k)) if k >= 1 => Ok(Self::Mean(k)),
+                _ => Err(bad()),
+            },
+        }
+    }
 }
 
 /// Salts of the streams of a run.
@@ -272,7 +321,11 @@ pub struct BankRunner<B: TestBed> {
     clean: Vec<f32>,
     noisy: Vec<f32>,
     bank: Option<FilterBank<B::Model>>,
+    filtered_input: FilteredInput,
     scratch: B::Env,
+    /// Particle indices and one joint observation (the `mean` input).
+    order: Vec<u32>,
+    joint: Vec<f32>,
     commands: Vec<<B::Model as Model>::Action>,
     episodes_started: u64,
     seed: u64,
@@ -280,11 +333,13 @@ pub struct BankRunner<B: TestBed> {
 }
 
 impl<B: TestBed> BankRunner<B> {
+    #[allow(clippy::too_many_arguments)]
     fn new(
         bed: B,
         condition: Condition,
         noise: NoiseModel,
         filter: FilterConfig,
+        filtered_input: FilteredInput,
         envs: usize,
         threads: usize,
         seed: u64,
@@ -302,7 +357,10 @@ impl<B: TestBed> BankRunner<B> {
             clean: vec![0.0; envs * per],
             noisy: vec![0.0; envs * per],
             bank: None,
+            filtered_input,
             scratch: bed.make_env(0),
+            order: Vec::new(),
+            joint: vec![0.0; per],
             commands: Vec::with_capacity(envs * bed.n_agents()),
             episodes_started: envs as u64,
             seed,
@@ -356,9 +414,43 @@ impl<B: TestBed> BankRunner<B> {
                     .rounded(&self.noisy[range.clone()], &mut out[range]),
                 Condition::Filtered => {
                     let bank = self.bank.as_ref().expect("filtered has a bank");
-                    let est = bank.filters()[e].map_estimate();
-                    self.bed
-                        .estimate_obs(&mut self.scratch, &est, &mut out[range]);
+                    let f = &bank.filters()[e];
+                    match self.filtered_input {
+                        FilteredInput::Map => {
+                            let est = f.map_estimate();
+                            self.bed
+                                .estimate_obs(&mut self.scratch, &est, &mut out[range]);
+                        }
+                        FilteredInput::Mean(k) => {
+                            let w = f.weights();
+                            let k = k.min(w.len());
+                            self.order.clear();
+                            self.order.extend(0..w.len() as u32);
+                            // The K heaviest, ties to the lower index (like the filter's selection).
+                            let heavier = |a: &u32, b: &u32| {
+                                w[*b as usize].total_cmp(&w[*a as usize]).then(a.cmp(b))
+                            };
+                            if k < w.len() {
+                                self.order.select_nth_unstable_by(k - 1, heavier);
+                            }
+                            let dst = &mut out[range];
+                            dst.fill(0.0);
+                            let mut total = 0.0f32;
+                            for &i in &self.order[..k] {
+                                let state = f.model().state(f.particles(), i as usize);
+                                self.bed
+                                    .estimate_obs(&mut self.scratch, &state, &mut self.joint);
+                                let wi = w[i as usize];
+                                total += wi;
+                                for (d, &x) in dst.iter_mut().zip(&self.joint) {
+                                    *d += wi * x;
+                                }
+                            }
+                            if total > 0.0 {
+                                dst.iter_mut().for_each(|d| *d /= total);
+                            }
+                        }
+                    }
                 }
             }
         }
@@ -431,11 +523,13 @@ macro_rules! on_bank {
 
 impl Runner {
     /// B envs of `id` reset with seeds `seed + e`.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         id: &str,
         condition: Condition,
         noise: NoiseModel,
         filter: FilterConfig,
+        filtered_input: FilteredInput,
         envs: usize,
         threads: usize,
         seed: u64,
@@ -445,7 +539,16 @@ impl Runner {
                 .map_err(|e| e.to_string())?
                 .build()
                 .map_err(|e| e.to_string())?;
-            let r = BankRunner::new(Rware(spec), condition, noise, filter, envs, threads, seed)?;
+            let r = BankRunner::new(
+                Rware(spec),
+                condition,
+                noise,
+                filter,
+                filtered_input,
+                envs,
+                threads,
+                seed,
+            )?;
             return Ok(Self::Rware(Box::new(r)));
         }
         let spec = parse_lbf_id(id)
@@ -457,6 +560,7 @@ impl Runner {
             condition,
             noise,
             filter,
+            filtered_input,
             envs,
             threads,
             seed,
@@ -512,6 +616,7 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
         cfg.condition,
         cfg.noise,
         cfg.filter,
+        cfg.filtered_input,
         b,
         cfg.threads,
         cfg.seed,
@@ -632,6 +737,7 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
         cfg.condition,
         cfg.noise,
         cfg.filter,
+        cfg.filtered_input,
         cfg.eval_episodes,
         cfg.seed + EVAL_SEED_OFFSET,
         cfg.threads,
@@ -641,6 +747,7 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
         TrainReport {
             env: cfg.env.clone(),
             condition: cfg.condition.name().into(),
+            filtered_input: cfg.filtered_input.name(),
             env_steps,
             seconds,
             env_steps_per_s: env_steps as f64 / seconds.max(1e-9),
@@ -660,12 +767,22 @@ pub fn evaluate(
     condition: Condition,
     noise: NoiseModel,
     filter: FilterConfig,
+    filtered_input: FilteredInput,
     episodes: usize,
     seed: u64,
     threads: usize,
 ) -> Result<MeanCi, String> {
     let b = episodes.clamp(1, 64);
-    let mut runner = Runner::new(env, condition, noise, filter, b, threads, seed)?;
+    let mut runner = Runner::new(
+        env,
+        condition,
+        noise,
+        filter,
+        filtered_input,
+        b,
+        threads,
+        seed,
+    )?;
     let (n, len) = (runner.n_agents(), runner.obs_len());
     if agent.obs_len != len || agent.n_agents != n || agent.n_actions != runner.n_actions() {
         return Err(format!(
