@@ -55,6 +55,10 @@ struct EvalArgs {
     /// The estimate the filtered agents act on: map or mode.
     #[arg(long, default_value = "map")]
     estimate: String,
+    /// With a trained --policy DIR: what the filtered condition hands it, map or
+    /// mean[:K] (default: what it was trained on).
+    #[arg(long)]
+    filtered_input: Option<String>,
     /// Episodes per condition.
     #[arg(long, default_value_t = 200)]
     episodes: usize,
@@ -425,6 +429,11 @@ fn eval(args: &EvalArgs) -> ExitCode {
             return eval_trained(args, &path);
         }
     }
+    if args.filtered_input.is_some() {
+        return fail(
+            "--filtered-input applies to a trained policy (--policy DIR with a policy.json); heuristics use --estimate",
+        );
+    }
     let cfg = match eval_config(args) {
         Ok(cfg) => cfg,
         Err(e) => return fail(&e),
@@ -690,10 +699,16 @@ fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode {
         Ok(c) => c,
         Err(e) => return fail(&e),
     };
-    // The filtered condition hands over what the policy was trained on.
-    let filtered_input: pfmarl::rl::train::FilteredInput = match checkpoint.filtered_input.parse() {
-        Ok(i) => i,
-        Err(e) => return fail(&format!("{}: {e}", path.display())),
+    // The filtered condition hands over what the policy was trained on, unless asked.
+    let filtered_input: pfmarl::rl::train::FilteredInput = match &args.filtered_input {
+        Some(asked) => match asked.parse() {
+            Ok(i) => i,
+            Err(e) => return fail(&e),
+        },
+        None => match checkpoint.filtered_input.parse() {
+            Ok(i) => i,
+            Err(e) => return fail(&format!("{}: {e}", path.display())),
+        },
     };
     println!(
         "{}: policy trained on {} observations ({} env steps), filtered input {}, {} episodes per condition, noise sigma {}, seed {}",

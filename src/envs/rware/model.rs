@@ -251,6 +251,16 @@ impl RwareModel {
         p.set_agent(DELIVERED, a, 0);
     }
 
+    /// TOGGLE_LOAD of agent `a` at `cell` (carrying `carry`): pick up the shelf
+    /// below, or put the load down off the highways.
+    fn toggle_load<P: ParticleFields>(&self, p: &mut P, a: usize, cell: usize, carry: u8) {
+        if carry == 0 {
+            self.pick_up(p, a, cell);
+        } else if !self.is_highway(cell) {
+            self.put_down(p, a, cell);
+        }
+    }
+
     /// Deliveries in goal order (SPEC_RWARE §8.4), replacements from the particle's stream.
     fn deliver<P: ParticleFields>(&self, p: &mut P) {
         let n = self.shape.agents;
@@ -325,12 +335,7 @@ impl RwareModel {
                 }
                 Action::Left => p.set_agent(DIR, a, ANTICLOCKWISE[p.agent(DIR, a) as usize]),
                 Action::Right => p.set_agent(DIR, a, CLOCKWISE[p.agent(DIR, a) as usize]),
-                Action::ToggleLoad if carry == 0 => self.pick_up(p, a, cell),
-                Action::ToggleLoad => {
-                    if !self.is_highway(cell) {
-                        self.put_down(p, a, cell);
-                    }
-                }
+                Action::ToggleLoad => self.toggle_load(p, a, cell, carry),
                 Action::Noop => {}
             }
         }
@@ -350,7 +355,19 @@ impl RwareModel {
     fn motion_batched(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
         let n = self.shape.agents;
         self.store_messages(batch, actions);
-        let scalar_all = actions.iter().any(|c| c.action == Action::ToggleLoad);
+        // A toggling agent stays put, so it joins the collision pass as a standing
+        // agent; on a lane without interactions its pick-up or put-down is applied
+        // after the moves (it cannot deliver: shelves never stand on goals, and a
+        // put-down is refused on the highways the goals lie on).
+        let mut togglers = [0usize; MAX_AGENTS];
+        let mut n_toggle = 0;
+        for (a, c) in actions.iter().enumerate() {
+            if c.action == Action::ToggleLoad {
+                togglers[n_toggle] = a;
+                n_toggle += 1;
+            }
+        }
+        let togglers = &togglers[..n_toggle];
         let stride = batch.stride();
         let (wmax, hmax) = (
             i32x8::splat(self.width as i32 - 1),
@@ -444,7 +461,7 @@ impl RwareModel {
                     Action::Right => turn(dirs[a], &CLOCKWISE),
                     _ => dirs[a],
                 };
-                let keep = i32x8::from(slow) | i32x8::splat(if scalar_all { -1 } else { 0 });
+                let keep = i32x8::from(slow);
                 let nx = keep.select(xs[a], tx[a]).to_array();
                 let ny = keep.select(ys[a], ty[a]).to_array();
                 let nd = keep.select(dirs[a], new_dir).to_array();
@@ -460,12 +477,14 @@ impl RwareModel {
                 }
             }
             for l in 0..lanes {
-                if scalar_all || slow[l] != 0 {
+                if slow[l] != 0 {
                     let (mut lane, mut scratch) = batch.lane_with_scratch(base + l);
                     self.step_particle(&mut lane, actions, &mut scratch);
-                } else if carried_moves[l] {
+                    continue;
+                }
+                let mut lane = batch.lane(base + l);
+                if carried_moves[l] {
                     // A carried shelf moves with its carrier.
-                    let mut lane = batch.lane(base + l);
                     for a in 0..n {
                         let s = lane.agent(CARRY, a);
                         if s != 0 {
@@ -473,6 +492,11 @@ impl RwareModel {
                             lane.set_shelf(s as usize - 1, x, y);
                         }
                     }
+                }
+                for &a in togglers {
+                    let cell = lane.agent(Y, a) as usize * self.width + lane.agent(X, a) as usize;
+                    let carry = lane.agent(CARRY, a);
+                    self.toggle_load(&mut lane, a, cell, carry);
                 }
             }
         }
@@ -589,7 +613,7 @@ impl RwareModel {
             );
             let mut sw = [u32x8::splat(0); 2 * MAX_WORDS];
             let mut rw = [u32x8::splat(0); 2 * MAX_WORDS];
-            let queue_base = 5 * n + 2 * sh.shelves;
+            let queue_base = 5 * n;
             let gather = gather_lanes;
             for base in (0..batch.len()).step_by(LANES) {
                 let lanes = (batch.len() - base).min(LANES);

@@ -1,9 +1,12 @@
 //! RWARE particles as structure-of-arrays columns, and the scalar access to one particle.
 //!
 //! `u8` columns (J padded to a multiple of 8 lanes): agent x, y, dir, carried
-//! shelf id (0 = none), has_delivered (n each); shelf x, y (S each; a carried
-//! shelf's entry follows its carrier, so equal states have equal bytes); the request queue
-//! (q shelf ids). `u64` columns: a bit grid of standing shelves and one of
+//! shelf id (0 = none), has_delivered (n each); the request queue (q shelf ids).
+//! Shelf positions are one record per particle instead (x, y interleaved, 2S bytes; a
+//! carried shelf's entry follows its carrier, so equal states have equal bytes): no
+//! batched kernel reads them, while a refill copy, a pickup's shelf search and a
+//! put-down do, and those touch one record instead of 2S columns' cache lines.
+//! `u64` columns: a bit grid of standing shelves and one of
 //! standing *requested* shelves (H·W bits each), kept in step with the shelves
 //! so the observation kernel tests a cell with one bit; and the particle's own
 //! RNG state (SplitMix64), which draws the new request after a delivery.
@@ -40,7 +43,11 @@ pub struct RwareShape {
 
 impl RwareShape {
     fn u8_columns(&self) -> usize {
-        5 * self.agents + 2 * self.shelves + self.queue
+        5 * self.agents + self.queue
+    }
+    /// Bytes of one particle's shelf record.
+    fn shelf_record(&self) -> usize {
+        2 * self.shelves
     }
     fn u64_columns(&self) -> usize {
         2 * self.words + 1
@@ -54,6 +61,8 @@ pub struct RwareColumns {
     stride: usize,
     shape: RwareShape,
     bytes: Vec<u8>,
+    /// Shelf records, particle `i` at `i * 2S..(i + 1) * 2S`.
+    shelf_xy: Vec<u8>,
     words: Vec<u64>,
     /// The agents' message bits (shared: the joint action sets them).
     pub(super) messages: Vec<u8>,
@@ -239,6 +248,7 @@ impl RwareColumns {
             stride,
             shape,
             bytes: vec![0; shape.u8_columns() * stride],
+            shelf_xy: vec![0; shape.shelf_record() * stride],
             words: vec![0; shape.u64_columns() * stride],
             messages: vec![0; shape.agents * msg_bits],
             scratch: super::collision::CollisionResolver::new(width, height),
@@ -328,12 +338,11 @@ impl RwareColumns {
             p.carry[a] = b[(3 * sh.agents + a) * s + i];
             p.delivered[a] = b[(4 * sh.agents + a) * s + i];
         }
-        let base = 5 * sh.agents;
-        for k in 0..sh.shelves {
-            p.sx[k] = b[(base + k) * s + i];
-            p.sy[k] = b[(base + sh.shelves + k) * s + i];
+        let rec = &self.shelf_xy[i * sh.shelf_record()..(i + 1) * sh.shelf_record()];
+        for (k, xy) in rec.chunks_exact(2).enumerate() {
+            (p.sx[k], p.sy[k]) = (xy[0], xy[1]);
         }
-        let base = base + 2 * sh.shelves;
+        let base = 5 * sh.agents;
         for k in 0..sh.queue {
             p.queue[k] = b[(base + k) * s + i];
         }
@@ -357,12 +366,11 @@ impl RwareColumns {
             b[(3 * sh.agents + a) * s + i] = p.carry[a];
             b[(4 * sh.agents + a) * s + i] = p.delivered[a];
         }
-        let base = 5 * sh.agents;
-        for k in 0..sh.shelves {
-            b[(base + k) * s + i] = p.sx[k];
-            b[(base + sh.shelves + k) * s + i] = p.sy[k];
+        let rec = &mut self.shelf_xy[i * sh.shelf_record()..(i + 1) * sh.shelf_record()];
+        for (k, xy) in rec.chunks_exact_mut(2).enumerate() {
+            (xy[0], xy[1]) = (p.sx[k], p.sy[k]);
         }
-        let base = base + 2 * sh.shelves;
+        let base = 5 * sh.agents;
         for k in 0..sh.queue {
             b[(base + k) * s + i] = p.queue[k];
         }
@@ -386,6 +394,11 @@ impl RwareColumns {
                 *d = from[k as usize];
             }
         }
+        let rec = self.shape.shelf_record();
+        for (d, &k) in self.shelf_xy.chunks_exact_mut(rec).zip(indices) {
+            let k = k as usize;
+            d.copy_from_slice(&src.shelf_xy[k * rec..(k + 1) * rec]);
+        }
         for c in 0..self.shape.u64_columns() {
             let (dst, from) = (
                 &mut self.words[c * s..(c + 1) * s],
@@ -400,7 +413,7 @@ impl RwareColumns {
 
     /// Bytes one particle occupies.
     pub fn bytes_per_particle(&self) -> usize {
-        self.shape.u8_columns() + 8 * self.shape.u64_columns()
+        self.shape.u8_columns() + self.shape.shelf_record() + 8 * self.shape.u64_columns()
     }
 }
 
@@ -482,6 +495,7 @@ impl ParticleFields for RwareParticle {
 /// Lane `i` of a batch, accessed in place.
 pub(super) struct Lane<'a> {
     bytes: &'a mut [u8],
+    shelf_xy: &'a mut [u8],
     words: &'a mut [u64],
     shape: RwareShape,
     stride: usize,
@@ -506,6 +520,7 @@ impl RwareColumns {
         (
             Lane {
                 bytes: &mut self.bytes,
+                shelf_xy: &mut self.shelf_xy,
                 words: &mut self.words,
                 shape: self.shape,
                 stride: self.stride,
@@ -528,22 +543,18 @@ impl ParticleFields for Lane<'_> {
         self.bytes[(field * self.shape.agents + a) * self.stride + self.i] = v;
     }
     fn shelf(&self, s: usize) -> (u8, u8) {
-        let base = 5 * self.shape.agents;
-        (
-            self.bytes[(base + s) * self.stride + self.i],
-            self.bytes[(base + self.shape.shelves + s) * self.stride + self.i],
-        )
+        let at = self.i * self.shape.shelf_record() + 2 * s;
+        (self.shelf_xy[at], self.shelf_xy[at + 1])
     }
     fn set_shelf(&mut self, s: usize, x: u8, y: u8) {
-        let base = 5 * self.shape.agents;
-        self.bytes[(base + s) * self.stride + self.i] = x;
-        self.bytes[(base + self.shape.shelves + s) * self.stride + self.i] = y;
+        let at = self.i * self.shape.shelf_record() + 2 * s;
+        (self.shelf_xy[at], self.shelf_xy[at + 1]) = (x, y);
     }
     fn queue(&self, k: usize) -> u8 {
-        self.bytes[(5 * self.shape.agents + 2 * self.shape.shelves + k) * self.stride + self.i]
+        self.bytes[(5 * self.shape.agents + k) * self.stride + self.i]
     }
     fn set_queue(&mut self, k: usize, v: u8) {
-        self.bytes[(5 * self.shape.agents + 2 * self.shape.shelves + k) * self.stride + self.i] = v;
+        self.bytes[(5 * self.shape.agents + k) * self.stride + self.i] = v;
     }
     fn grid(&self, requested: bool, cell: usize) -> bool {
         let c = usize::from(requested) * self.shape.words + (cell >> 6);
@@ -568,6 +579,9 @@ impl RwareColumns {
         for col in self.bytes.chunks_exact_mut(s) {
             col[to] = col[from];
         }
+        let rec = self.shape.shelf_record();
+        self.shelf_xy
+            .copy_within(from * rec..(from + 1) * rec, to * rec);
         for col in self.words.chunks_exact_mut(s) {
             col[to] = col[from];
         }
