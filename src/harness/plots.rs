@@ -46,6 +46,9 @@ fn err(e: impl std::fmt::Display) -> String {
 /// One named, coloured line of points.
 type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
 
+/// One learning curve: its condition (colour), label and (x, y) points.
+pub type Curve = (Condition, String, Vec<(f64, f64)>);
+
 /// Colours by condition.
 fn colour(c: Condition) -> RGBColor {
     match c {
@@ -318,11 +321,7 @@ pub fn plot_sweep(param: &str, runs: &[(f64, EvalReport)], dir: &Path) -> Result
 ///
 /// Each curve is (condition, label, points); a second curve of the same condition (a
 /// variant, such as the filtered `mean` input) gets a darker shade of its colour.
-pub fn plot_curves(
-    stem: &Path,
-    title: &str,
-    curves: &[(Condition, String, Vec<(f64, f64)>)],
-) -> Result<(), String> {
+pub fn plot_curves(stem: &Path, title: &str, curves: &[Curve]) -> Result<(), String> {
     let series: Vec<Series> = curves
         .iter()
         .enumerate()

@@ -43,13 +43,14 @@ impl std::str::FromStr for Arm {
 
     fn from_str(s: &str) -> Result<Self, String> {
         let lower = s.to_ascii_lowercase();
-        if let Some(rest) = lower.strip_prefix("filtered-") {
-            if let Ok(input @ FilteredInput::Mean(_)) = rest.parse::<FilteredInput>() {
-                return Ok(Arm {
-                    condition: Condition::Filtered,
-                    input,
-                });
-            }
+        if let Some(Ok(input @ FilteredInput::Mean(_))) = lower
+            .strip_prefix("filtered-")
+            .map(str::parse::<FilteredInput>)
+        {
+            return Ok(Arm {
+                condition: Condition::Filtered,
+                input,
+            });
         }
         Condition::ALL
             .iter()
