@@ -310,9 +310,70 @@ impl CollisionResolver {
     }
 }
 
+/// Two agents' resolution in closed form (what [`CollisionResolver::resolve`] returns
+/// for them), or `None` when both move onto one free cell: two queues of depth 1 tie,
+/// and node order decides, so that case is left to the full resolver.
+///
+/// With two agents on distinct cells the graph is small enough to list: both moving
+/// into each other's cell is a 2-cycle (both frozen); a mover onto a standing agent is
+/// blocked by its self-loop; a mover onto an agent that moves on elsewhere follows it
+/// (a train into a free cell); anything else is unhindered.
+pub fn resolve_two(starts: [Cell; 2], targets: [Cell; 2]) -> Option<[bool; 2]> {
+    let moving = [targets[0] != starts[0], targets[1] != starts[1]];
+    if moving[0] && moving[1] {
+        if targets[0] == targets[1] {
+            return None;
+        }
+        if targets[0] == starts[1] && targets[1] == starts[0] {
+            return Some([false, false]);
+        }
+    }
+    let blocked = |a: usize, b: usize| moving[a] && !moving[b] && targets[a] == starts[b];
+    Some([!blocked(0, 1), !blocked(1, 0)])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every pair of distinct starts on a 4x4 map with every target among the start
+    /// and its four neighbours (clipped to the map, as the env clips).
+    #[test]
+    fn the_closed_form_for_two_agents_equals_the_resolver() {
+        let mut resolver = CollisionResolver::new(4, 4);
+        let cells: Vec<Cell> = (0..16).map(|k| Cell::new(k % 4, k / 4)).collect();
+        let options = |c: Cell| {
+            [
+                c,
+                Cell::new(c.x, c.y.saturating_sub(1)),
+                Cell::new(c.x, (c.y + 1).min(3)),
+                Cell::new(c.x.saturating_sub(1), c.y),
+                Cell::new((c.x + 1).min(3), c.y),
+            ]
+        };
+        let (mut closed, mut left) = (0, 0);
+        for &a in &cells {
+            for &b in cells.iter().filter(|&&b| b != a) {
+                for ta in options(a) {
+                    for tb in options(b) {
+                        let full = resolver.resolve(&[a, b], &[ta, tb]).to_vec();
+                        match resolve_two([a, b], [ta, tb]) {
+                            Some(c) => {
+                                assert_eq!(c.to_vec(), full, "{a:?}->{ta:?}, {b:?}->{tb:?}");
+                                closed += 1;
+                            }
+                            None => {
+                                assert!(ta == tb && ta != a && tb != b);
+                                left += 1;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert_eq!(closed + left, 16 * 15 * 25);
+        assert!(left > 0 && closed > 20 * left);
+    }
 
     type Move = ((usize, usize), (usize, usize));
 

@@ -27,6 +27,7 @@ use rand_xoshiro::rand_core::Rng;
 use thiserror::Error;
 use wide::{f32x8, i32x8, u32x8};
 
+use super::collision::resolve_two;
 use super::config::{RewardType, RwareSpec};
 use super::env::RwareEnv;
 use super::particles::{
@@ -312,9 +313,17 @@ impl RwareModel {
             scratch.starts.push(start);
             scratch.targets.push(target);
         }
-        let committed = scratch
-            .resolver
-            .resolve(scratch.starts.as_slice(), scratch.targets.as_slice());
+        // Two agents: the closed form, unless they contest one free cell.
+        let pair = match (scratch.starts.as_slice(), scratch.targets.as_slice()) {
+            (&[s0, s1], &[t0, t1]) => resolve_two([s0, s1], [t0, t1]),
+            _ => None,
+        };
+        let committed: &[bool] = match &pair {
+            Some(c) => c,
+            None => scratch
+                .resolver
+                .resolve(scratch.starts.as_slice(), scratch.targets.as_slice()),
+        };
         for a in 0..n {
             if !committed[a] {
                 eff[a] = Action::Noop;
