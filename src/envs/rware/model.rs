@@ -609,10 +609,13 @@ impl RwareModel {
             let one = i32x8::splat(1);
             let ones_u = u32x8::splat(1);
             let (wv, hv) = (i32x8::splat(w), i32x8::splat(h));
-            // The static highway grid as splatted 32-bit words.
-            let mut hw32 = [u32x8::splat(0); 2 * MAX_WORDS];
+            // Bit grids as 32-bit words, lane-major (`[word * 8 + lane]`), so one gather
+            // reads every lane's word of a cell: the static highway grid (the same in
+            // every lane) and, per chunk, the standing and requested grids.
+            let mut hw32 = [0u32; 2 * MAX_WORDS * LANES];
             for m in 0..words32 {
-                hw32[m] = u32x8::splat((self.highway[m / 2] >> (32 * (m % 2))) as u32);
+                hw32[m * LANES..(m + 1) * LANES]
+                    .fill((self.highway[m / 2] >> (32 * (m % 2))) as u32);
             }
             let (mut ax, mut ay, mut ad, mut carried) = (
                 [zero; MAX_AGENTS],
@@ -620,10 +623,20 @@ impl RwareModel {
                 [zero; MAX_AGENTS],
                 [zero; MAX_AGENTS],
             );
-            let mut sw = [u32x8::splat(0); 2 * MAX_WORDS];
-            let mut rw = [u32x8::splat(0); 2 * MAX_WORDS];
+            let mut sw = [0u32; 2 * MAX_WORDS * LANES];
+            let mut rw = [0u32; 2 * MAX_WORDS * LANES];
             let queue_base = 5 * n;
             let gather = gather_lanes;
+            let lane_ids = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
+            // Bit `cell` (lanes) of a lane-major grid of `words32` words.
+            let bit_of = |grid: &[u32], cell: i32x8| {
+                let word = gather_words(
+                    &grid[..words32 * LANES],
+                    (cell >> 5_u32 << 3_u32) + lane_ids,
+                );
+                let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
+                bytemuck::cast::<u32x8, i32x8>((word >> shift) & ones_u)
+            };
             for base in (0..batch.len()).step_by(LANES) {
                 let lanes = (batch.len() - base).min(LANES);
                 for a in 0..n {
@@ -643,22 +656,14 @@ impl RwareModel {
                         batch.standing_lanes(word, base),
                         batch.requested_lanes(word, base),
                     );
-                    sw[2 * word] = u32x8::from(s8.map(|v| v as u32));
-                    sw[2 * word + 1] = u32x8::from(s8.map(|v| (v >> 32) as u32));
-                    rw[2 * word] = u32x8::from(r8.map(|v| v as u32));
-                    rw[2 * word + 1] = u32x8::from(r8.map(|v| (v >> 32) as u32));
-                }
-                // Bit `cell` (lanes) of a grid held as 32-bit words.
-                let bit_of = |grid: &[u32x8], cell: i32x8| {
-                    let wi = cell >> 5_u32;
-                    let mut word = grid[0];
-                    for m in 1..words32 {
-                        word = bytemuck::cast::<i32x8, u32x8>(wi.simd_eq(i32x8::splat(m as i32)))
-                            .select(grid[m], word);
+                    let (lo, hi) = (2 * word * LANES, (2 * word + 1) * LANES);
+                    for l in 0..LANES {
+                        sw[lo + l] = s8[l] as u32;
+                        sw[hi + l] = (s8[l] >> 32) as u32;
+                        rw[lo + l] = r8[l] as u32;
+                        rw[hi + l] = (r8[l] >> 32) as u32;
                     }
-                    let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
-                    bytemuck::cast::<u32x8, i32x8>((word >> shift) & ones_u)
-                };
+                }
                 let mut acc = f32x8::splat(0.0);
                 for j in 0..n {
                     let st = &self_table[j * per_self..(j + 1) * per_self];
@@ -685,8 +690,8 @@ impl RwareModel {
                             let cx = x + i32x8::splat(dx - r);
                             let inmap = row_in & cx.simd_ge(zero) & cx.simd_lt(wv);
                             let cell = (cy * wv + cx) & inmap;
-                            let standing = bit_of(&sw[..], cell);
-                            let shelf = standing + (standing & bit_of(&rw[..], cell));
+                            let standing = bit_of(&sw, cell);
+                            let shelf = standing + (standing & bit_of(&rw, cell));
                             let mut code = shelf;
                             for b in 0..n {
                                 let here = ax[b].simd_eq(cx) & ay[b].simd_eq(cy);
@@ -911,6 +916,36 @@ fn gather_lanes(tab: &[f32], idx: i32x8) -> f32x8 {
     {
         let i = idx.to_array().map(|v| v as usize);
         f32x8::from([
+            tab[i[0]], tab[i[1]], tab[i[2]], tab[i[3]], tab[i[4]], tab[i[5]], tab[i[6]], tab[i[7]],
+        ])
+    }
+}
+
+/// `tab[idx[l]]` for the 8 lanes, of `u32` words; bad indices panic as in [`gather_lanes`].
+#[inline]
+fn gather_words(tab: &[u32], idx: i32x8) -> u32x8 {
+    let outside = idx.simd_lt(i32x8::splat(0)) | idx.simd_gt(i32x8::splat(tab.len() as i32 - 1));
+    assert!(
+        !bytemuck::cast::<i32x8, f32x8>(outside).any(),
+        "table index out of range"
+    );
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    {
+        use std::arch::x86_64::{__m256i, _mm256_i32gather_epi32};
+        let idx: __m256i = bytemuck::cast(idx);
+        // SAFETY: AVX2 is enabled at compile time (the cfg above), and every lane's
+        // index was just checked to lie in 0..tab.len(), so each of the 8 reads of
+        // 4 bytes at `tab.as_ptr() + 4 * idx[l]` is inside `tab`; u32 and i32 have
+        // the same size and alignment. `__m256i` and `u32x8` are both 32 bytes.
+        unsafe {
+            let v = _mm256_i32gather_epi32::<4>(tab.as_ptr().cast::<i32>(), idx);
+            bytemuck::cast::<__m256i, u32x8>(v)
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    {
+        let i = idx.to_array().map(|v| v as usize);
+        u32x8::from([
             tab[i[0]], tab[i[1]], tab[i[2]], tab[i[3]], tab[i[4]], tab[i[5]], tab[i[6]], tab[i[7]],
         ])
     }
@@ -1210,6 +1245,14 @@ mod tests {
         assert_eq!(got, [0.0, 28.5, 4.5, 4.5, 10.5, 16.5, 3.0, 27.0]);
         for bad in [[0, 1, 2, 3, 4, 5, 6, 20], [-1, 0, 0, 0, 0, 0, 0, 0]] {
             let r = std::panic::catch_unwind(|| gather_lanes(&tab, i32x8::from(bad)));
+            assert!(r.is_err(), "{bad:?} must be refused");
+        }
+        let words: Vec<u32> = (0..20).map(|v| 0xFFFF_FFF0 - v * 3).collect();
+        let got = gather_words(&words, i32x8::from([0, 19, 3, 3, 7, 11, 2, 18])).to_array();
+        let want = [0, 19, 3, 3, 7, 11, 2, 18].map(|k: u32| 0xFFFF_FFF0 - k * 3);
+        assert_eq!(got, want);
+        for bad in [[0, 1, 2, 3, 4, 5, 6, 20], [-1, 0, 0, 0, 0, 0, 0, 0]] {
+            let r = std::panic::catch_unwind(|| gather_words(&words, i32x8::from(bad)));
             assert!(r.is_err(), "{bad:?} must be refused");
         }
     }
