@@ -80,3 +80,48 @@ pub trait Model: Clone + Send + Sync {
     /// Bytes one particle occupies in one batch.
     fn bytes_per_particle(&self) -> usize;
 }
+
+/// Copies particle `sources[k]` onto particle `targets[k]` in every column of a
+/// structure-of-arrays buffer (`columns` is whole columns of `stride` lanes). Column by
+/// column, so each pass stays inside one column's cache lines, and the pairs must not
+/// chain (no target is a later source), as in a refill.
+///
+/// # Panics
+/// If an index is not below `stride`, or `columns` is not whole columns.
+pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], targets: &[u32]) {
+    assert!(
+        stride > 0 && columns.len().is_multiple_of(stride),
+        "columns must be whole columns of the stride"
+    );
+    // One check of every index up front keeps the per-lane loop free of bounds checks.
+    assert!(
+        sources
+            .iter()
+            .chain(targets)
+            .all(|&i| (i as usize) < stride),
+        "particle index out of range"
+    );
+    for column in columns.chunks_exact_mut(stride) {
+        for (&from, &to) in sources.iter().zip(targets) {
+            // SAFETY: every index is below `stride` (asserted above), the column's length.
+            unsafe {
+                *column.get_unchecked_mut(to as usize) = *column.get_unchecked(from as usize)
+            };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::copy_lanes;
+
+    #[test]
+    fn copy_lanes_copies_every_column_and_refuses_bad_indices() {
+        // Two columns of 4 lanes: column c, lane i holds 10 c + i.
+        let mut cols: Vec<u16> = (0..8).map(|k| 10 * (k / 4) + k % 4).collect();
+        copy_lanes(&mut cols, 4, &[0, 3], &[2, 1]);
+        assert_eq!(cols, [0, 3, 0, 3, 10, 13, 10, 13]);
+        let r = std::panic::catch_unwind(move || copy_lanes(&mut cols, 4, &[4], &[0]));
+        assert!(r.is_err());
+    }
+}

@@ -166,25 +166,13 @@ impl LbfColumns {
     /// `self[targets[t]] = self[sources[t]]` for every t, one column at a time (each
     /// pass stays inside one column instead of touching every column per particle).
     pub fn copy_within(&mut self, sources: &[u32], targets: &[u32]) {
-        let stride = self.stride;
-        let cols = self.columns();
-        // One check of every index up front keeps the per-byte loop free of bounds checks.
-        assert!(
-            sources
-                .iter()
-                .chain(targets)
-                .all(|&i| (i as usize) < stride),
-            "particle index out of range"
+        let (stride, cols) = (self.stride, self.columns());
+        crate::filter::copy_lanes(
+            &mut self.bytes_mut()[..cols * stride],
+            stride,
+            sources,
+            targets,
         );
-        let bytes = self.bytes_mut();
-        for column in bytes.chunks_exact_mut(stride).take(cols) {
-            for (&from, &to) in sources.iter().zip(targets) {
-                // SAFETY: every index is below `stride` (asserted above), the column's length.
-                unsafe {
-                    *column.get_unchecked_mut(to as usize) = *column.get_unchecked(from as usize)
-                };
-            }
-        }
     }
 
     /// `dst[k] = src[indices[k]]`, column by column.

@@ -1050,10 +1050,9 @@ impl Model for RwareModel {
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        for (&from, &to) in sources.iter().zip(targets) {
-            if from != to {
-                batch.copy_lane(from as usize, to as usize);
-            }
+        let count = sources.len().min(targets.len());
+        batch.copy_within(&sources[..count], &targets[..count]);
+        for &to in &targets[..count] {
             let fire = [
                 unit(rng) < f64::from(rates.step),
                 unit(rng) < f64::from(rates.attribute),

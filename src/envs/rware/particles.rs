@@ -572,18 +572,17 @@ impl ParticleFields for Lane<'_> {
 }
 
 impl RwareColumns {
-    /// Copies particle `from` over particle `to`, column by column.
-    pub fn copy_lane(&mut self, from: usize, to: usize) {
+    /// `sources[k]` copied onto `targets[k]` (pairs that do not chain, as in a
+    /// refill), column by column and record by record.
+    pub fn copy_within(&mut self, sources: &[u32], targets: &[u32]) {
         let s = self.stride;
-        assert!(from < s && to < s, "lane out of range");
-        for col in self.bytes.chunks_exact_mut(s) {
-            col[to] = col[from];
-        }
+        crate::filter::copy_lanes(&mut self.bytes, s, sources, targets);
+        crate::filter::copy_lanes(&mut self.words, s, sources, targets);
         let rec = self.shape.shelf_record();
-        self.shelf_xy
-            .copy_within(from * rec..(from + 1) * rec, to * rec);
-        for col in self.words.chunks_exact_mut(s) {
-            col[to] = col[from];
+        for (&from, &to) in sources.iter().zip(targets) {
+            let (from, to) = (from as usize, to as usize);
+            self.shelf_xy
+                .copy_within(from * rec..(from + 1) * rec, to * rec);
         }
     }
 }
