@@ -479,16 +479,18 @@ impl RwareModel {
                     batch.agent_col(1, a),
                     batch.agent_col(2, a),
                 );
-                for l in 0..lanes {
-                    batch.col_mut(cx)[base + l] = nx[l] as u8;
-                    batch.col_mut(cy)[base + l] = ny[l] as u8;
-                    batch.col_mut(cd)[base + l] = nd[l] as u8;
+                for (col, v) in [(cx, nx), (cy, ny), (cd, nd)] {
+                    let bytes = v.map(|x| x as u8);
+                    batch.col_mut(col)[base..base + lanes].copy_from_slice(&bytes[..lanes]);
                 }
             }
             for l in 0..lanes {
                 if slow[l] != 0 {
                     let (mut lane, mut scratch) = batch.lane_with_scratch(base + l);
                     self.step_particle(&mut lane, actions, &mut scratch);
+                    continue;
+                }
+                if !carried_moves[l] && togglers.is_empty() {
                     continue;
                 }
                 let mut lane = batch.lane(base + l);
