@@ -666,6 +666,12 @@ impl RwareModel {
                         rw[hi + l] = (r8[l] >> 32) as u32;
                     }
                 }
+                // Per agent: is it loaded, and its cell code without the shelf part.
+                let (mut loaded, mut agent_base) = ([zero; MAX_AGENTS], [zero; MAX_AGENTS]);
+                for b in 0..n {
+                    loaded[b] = carried[b].simd_gt(zero);
+                    agent_base[b] = (i32x8::splat(1 + 4 * b as i32) + ad[b]) * i32x8::splat(3);
+                }
                 let mut acc = f32x8::splat(0.0);
                 for j in 0..n {
                     let st = &self_table[j * per_self..(j + 1) * per_self];
@@ -697,11 +703,8 @@ impl RwareModel {
                             let mut code = shelf;
                             for b in 0..n {
                                 let here = ax[b].simd_eq(cx) & ay[b].simd_eq(cy);
-                                let own_shelf = carried[b].simd_gt(zero).select(carried[b], shelf);
-                                let agent_code = (i32x8::splat(1 + 4 * b as i32) + ad[b])
-                                    * i32x8::splat(3)
-                                    + own_shelf;
-                                code = here.select(agent_code, code);
+                                let own_shelf = loaded[b].select(carried[b], shelf);
+                                code = here.select(agent_base[b] + own_shelf, code);
                             }
                             code &= inmap;
                             dist += gather(&tab[k * codes..(k + 1) * codes], code);
@@ -892,22 +895,30 @@ pub(super) use super::particles::Scratch;
 const CLOCKWISE: [u8; 4] = [3, 2, 0, 1]; // UP->RIGHT, DOWN->LEFT, LEFT->UP, RIGHT->DOWN
 const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOWN, RIGHT->UP
 
-/// `tab[idx[l]]` for the 8 lanes. Every index is checked against `tab` first (one
-/// vector compare), so a bad index panics instead of reading out of bounds.
+/// `tab[idx[l]]` for the 8 lanes. Indices are clamped into `tab` (two vector ops), so
+/// a bad index can never read out of bounds; debug builds panic on one. The kernels'
+/// indices are in range by construction, and the lane-by-lane tests against the
+/// scalar path would see a clamped read as a wrong logit.
 #[inline]
 fn gather_lanes(tab: &[f32], idx: i32x8) -> f32x8 {
-    let outside = idx.simd_lt(i32x8::splat(0)) | idx.simd_gt(i32x8::splat(tab.len() as i32 - 1));
-    assert!(
-        !bytemuck::cast::<i32x8, f32x8>(outside).any(),
+    debug_assert!(
+        idx.to_array()
+            .iter()
+            .all(|&k| k >= 0 && (k as usize) < tab.len()),
         "table index out of range"
     );
+    // Clamped into the table: no lane can read outside it, whatever the caller passed.
+    assert!(!tab.is_empty() && tab.len() <= i32::MAX as usize);
+    let idx = idx
+        .max(i32x8::splat(0))
+        .min(i32x8::splat(tab.len() as i32 - 1));
     #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
     {
         use std::arch::x86_64::{__m256, __m256i, _mm256_i32gather_ps};
         let idx: __m256i = bytemuck::cast(idx);
         // SAFETY: AVX2 is enabled at compile time (the cfg above), and every lane's
-        // index was just checked to lie in 0..tab.len(), so each of the 8 reads of
-        // `tab.as_ptr() + 4 * idx[l]` bytes is inside `tab`. `__m256` and `f32x8`
+        // index was just clamped into 0..tab.len() (tab is not empty), so each of the
+        // 8 reads of `tab.as_ptr() + 4 * idx[l]` bytes is inside `tab`. `__m256` and `f32x8`
         // are both 32 bytes of 8 f32 lanes.
         unsafe {
             let v: __m256 = _mm256_i32gather_ps::<4>(tab.as_ptr(), idx);
@@ -923,20 +934,26 @@ fn gather_lanes(tab: &[f32], idx: i32x8) -> f32x8 {
     }
 }
 
-/// `tab[idx[l]]` for the 8 lanes, of `u32` words; bad indices panic as in [`gather_lanes`].
+/// `tab[idx[l]]` for the 8 lanes, of `u32` words; indices clamped as in [`gather_lanes`].
 #[inline]
 fn gather_words(tab: &[u32], idx: i32x8) -> u32x8 {
-    let outside = idx.simd_lt(i32x8::splat(0)) | idx.simd_gt(i32x8::splat(tab.len() as i32 - 1));
-    assert!(
-        !bytemuck::cast::<i32x8, f32x8>(outside).any(),
+    debug_assert!(
+        idx.to_array()
+            .iter()
+            .all(|&k| k >= 0 && (k as usize) < tab.len()),
         "table index out of range"
     );
+    // Clamped into the table: no lane can read outside it, whatever the caller passed.
+    assert!(!tab.is_empty() && tab.len() <= i32::MAX as usize);
+    let idx = idx
+        .max(i32x8::splat(0))
+        .min(i32x8::splat(tab.len() as i32 - 1));
     #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
     {
         use std::arch::x86_64::{__m256i, _mm256_i32gather_epi32};
         let idx: __m256i = bytemuck::cast(idx);
         // SAFETY: AVX2 is enabled at compile time (the cfg above), and every lane's
-        // index was just checked to lie in 0..tab.len(), so each of the 8 reads of
+        // index was just clamped into 0..tab.len() (tab is not empty), so each of the 8 reads of
         // 4 bytes at `tab.as_ptr() + 4 * idx[l]` is inside `tab`; u32 and i32 have
         // the same size and alignment. `__m256i` and `u32x8` are both 32 bytes.
         unsafe {
@@ -1240,21 +1257,34 @@ mod tests {
     use super::*;
 
     #[test]
-    fn gather_reads_the_indexed_entries_and_refuses_bad_indices() {
+    fn gathers_read_the_indexed_entries_and_never_outside_the_table() {
         let tab: Vec<f32> = (0..20).map(|v| v as f32 * 1.5).collect();
         let got = gather_lanes(&tab, i32x8::from([0, 19, 3, 3, 7, 11, 2, 18])).to_array();
         assert_eq!(got, [0.0, 28.5, 4.5, 4.5, 10.5, 16.5, 3.0, 27.0]);
-        for bad in [[0, 1, 2, 3, 4, 5, 6, 20], [-1, 0, 0, 0, 0, 0, 0, 0]] {
+        // Out-of-range indices panic in debug builds and read the nearest entry otherwise.
+        for (bad, last) in [
+            ([0, 1, 2, 3, 4, 5, 6, 20], 27.0 + 1.5),
+            ([0, 0, 0, 0, 0, 0, 0, -1], 0.0),
+        ] {
             let r = std::panic::catch_unwind(|| gather_lanes(&tab, i32x8::from(bad)));
-            assert!(r.is_err(), "{bad:?} must be refused");
+            match r {
+                Err(_) => assert!(cfg!(debug_assertions), "{bad:?}"),
+                Ok(v) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
+            }
         }
         let words: Vec<u32> = (0..20).map(|v| 0xFFFF_FFF0 - v * 3).collect();
         let got = gather_words(&words, i32x8::from([0, 19, 3, 3, 7, 11, 2, 18])).to_array();
         let want = [0, 19, 3, 3, 7, 11, 2, 18].map(|k: u32| 0xFFFF_FFF0 - k * 3);
         assert_eq!(got, want);
-        for bad in [[0, 1, 2, 3, 4, 5, 6, 20], [-1, 0, 0, 0, 0, 0, 0, 0]] {
+        for (bad, last) in [
+            ([0, 1, 2, 3, 4, 5, 6, 20], words[19]),
+            ([0, 0, 0, 0, 0, 0, 0, -1], words[0]),
+        ] {
             let r = std::panic::catch_unwind(|| gather_words(&words, i32x8::from(bad)));
-            assert!(r.is_err(), "{bad:?} must be refused");
+            match r {
+                Err(_) => assert!(cfg!(debug_assertions), "{bad:?}"),
+                Ok(v) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
+            }
         }
     }
 }
