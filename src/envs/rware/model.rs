@@ -1256,6 +1256,9 @@ impl Model for RwareScalarModel {
 mod tests {
     use super::*;
 
+    /// Whether debug assertions are on (a bad index panics then).
+    const DEBUG: bool = cfg!(debug_assertions);
+
     #[test]
     fn gathers_read_the_indexed_entries_and_never_outside_the_table() {
         let tab: Vec<f32> = (0..20).map(|v| v as f32 * 1.5).collect();
@@ -1267,9 +1270,10 @@ mod tests {
             ([0, 0, 0, 0, 0, 0, 0, -1], 0.0),
         ] {
             let r = std::panic::catch_unwind(|| gather_lanes(&tab, i32x8::from(bad)));
-            match r {
-                Err(_) => assert!(cfg!(debug_assertions), "{bad:?}"),
-                Ok(v) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
+            match (r, DEBUG) {
+                (Err(_), true) => {}
+                (Ok(v), false) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
+                (r, _) => panic!("{bad:?}: {:?} with debug assertions {DEBUG}", r.is_ok()),
             }
         }
         let words: Vec<u32> = (0..20).map(|v| 0xFFFF_FFF0 - v * 3).collect();
@@ -1281,9 +1285,10 @@ mod tests {
             ([0, 0, 0, 0, 0, 0, 0, -1], words[0]),
         ] {
             let r = std::panic::catch_unwind(|| gather_words(&words, i32x8::from(bad)));
-            match r {
-                Err(_) => assert!(cfg!(debug_assertions), "{bad:?}"),
-                Ok(v) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
+            match (r, DEBUG) {
+                (Err(_), true) => {}
+                (Ok(v), false) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
+                (r, _) => panic!("{bad:?}: {:?} with debug assertions {DEBUG}", r.is_ok()),
             }
         }
     }
