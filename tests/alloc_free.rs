@@ -85,7 +85,7 @@ fn update_allocates_nothing_in_steady_state() {
     observe(&env, &mut noisy);
     let (mut acts, mut obs) = (Vec::new(), vec![noisy.clone()]);
     let mut a = vec![RwareAction::Noop; 2];
-    for _ in 0..12 {
+    for _ in 0..150 {
         agent.act_into(&env, &mut rng, &mut a);
         env.step(&a).unwrap();
         observe(&env, &mut noisy);
@@ -93,17 +93,24 @@ fn update_allocates_nothing_in_steady_state() {
         obs.push(noisy.clone());
     }
     let model = RwareModel::new(spec).unwrap();
+    let config = FilterConfig {
+        particles: 2048,
+        ..config
+    };
     let mut filter = ParticleFilter::new(model, config, 0, &obs[0]).unwrap();
-    // Warm up on the whole cycle: the exact-lane scratch grows on first use.
-    for k in 0..12 {
+    // Warm up on the first steps only (the observation tables reach their size), then
+    // measure on later ones: scratch that grows on a rare first event (a contest for
+    // a cell, a tie) would show here.
+    for k in 0..10 {
         filter.update(&acts[k], &obs[k + 1]);
     }
     let before = allocations();
-    for round in 0..3 {
-        for k in 0..12 {
-            let _ = round;
-            filter.update(&acts[k], &obs[k + 1]);
-        }
+    for k in 10..150 {
+        filter.update(&acts[k], &obs[k + 1]);
     }
-    assert_eq!(allocations() - before, 0, "allocations in 36 RWARE updates");
+    assert_eq!(
+        allocations() - before,
+        0,
+        "allocations in 140 RWARE updates"
+    );
 }

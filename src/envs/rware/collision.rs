@@ -58,6 +58,33 @@ impl CollisionResolver {
         }
     }
 
+    /// Scratch for a `width × height` map sized for `agents` agents up front, so that
+    /// resolving never allocates (a particle filter's steady state must not).
+    pub fn for_agents(width: usize, height: usize, agents: usize) -> Self {
+        let nodes = 2 * agents + 1;
+        let v = || Vec::<u32>::with_capacity(nodes);
+        Self {
+            width,
+            node_of_cell: vec![NONE; width * height],
+            nodes: Vec::with_capacity(nodes),
+            succ: v(),
+            agent_of: v(),
+            pred_start: v(),
+            preds: v(),
+            fill: v(),
+            seen: Vec::with_capacity(nodes),
+            walk_mark: v(),
+            component: v(),
+            tree: v(),
+            depth: v(),
+            rank: v(),
+            set_a: PySetOrder::with_room(nodes),
+            set_b: PySetOrder::with_room(nodes),
+            committed: Vec::with_capacity(nodes),
+            stats: TieStats::default(),
+        }
+    }
+
     /// Which agents may carry out their action: `committed[i]` for agent i.
     ///
     /// `starts[i]` is agent i's cell and `targets[i]` its intended cell after

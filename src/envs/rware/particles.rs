@@ -251,7 +251,7 @@ impl RwareColumns {
             shelf_xy: vec![0; shape.shelf_record() * stride],
             words: vec![0; shape.u64_columns() * stride],
             messages: vec![0; shape.agents * msg_bits],
-            scratch: super::collision::CollisionResolver::new(width, height),
+            scratch: super::collision::CollisionResolver::for_agents(width, height, shape.agents),
             starts: Vec::with_capacity(shape.agents),
             targets: Vec::with_capacity(shape.agents),
         }

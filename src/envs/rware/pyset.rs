@@ -50,6 +50,16 @@ impl PySetOrder {
         }
     }
 
+    /// An empty set whose tables never reallocate while it holds at most `keys` keys.
+    pub fn with_room(keys: usize) -> Self {
+        // CPython resizes at 3/5 fill to 4x the used count: 8 * keys + 8 slots bound every table.
+        let slots = 8 * keys + MIN_SIZE;
+        let mut set = Self::new();
+        set.table.reserve(slots);
+        set.spare.reserve(slots);
+        set
+    }
+
     /// Empties the set, back to 8 slots.
     pub fn clear(&mut self) {
         self.table.clear();
