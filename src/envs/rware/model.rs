@@ -35,7 +35,6 @@ use super::particles::{
     RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
-use crate::filter::noise::unit;
 use crate::filter::{Model, MutationRates};
 use crate::rng::uniform_index;
 
@@ -208,16 +207,7 @@ impl RwareModel {
     fn redraw<P: ParticleFields>(&self, p: &mut P) -> u8 {
         let (s, q) = (self.shape.shelves, self.shape.queue);
         let k = uniform_u64(splitmix(p.stream()), s - q);
-        let mut seen = 0;
-        for id in 1..=s as u8 {
-            if !self.is_queued(p, id) {
-                if seen == k {
-                    return id;
-                }
-                seen += 1;
-            }
-        }
-        unreachable!("k < S - q candidates")
+        kth_unqueued(p, q, k as u64)
     }
 
     fn set_queue_entry<P: ParticleFields>(&self, p: &mut P, slot: usize, new: u8) {
@@ -892,6 +882,24 @@ impl RwareModel {
 
 pub(super) use super::particles::Scratch;
 
+/// The `k`-th (from 0) shelf id in 1..=S that is not among the `q` queued ids (which
+/// are distinct): start at `k + 1` and step over every queued id at or below it, in
+/// ascending order. O(q log q) instead of a scan of all S ids.
+fn kth_unqueued<P: ParticleFields>(p: &P, q: usize, k: u64) -> u8 {
+    let mut queued = [0u8; MAX_QUEUE];
+    for (slot, v) in queued[..q].iter_mut().enumerate() {
+        *v = p.queue(slot);
+    }
+    queued[..q].sort_unstable();
+    let mut id = k + 1;
+    for &taken in &queued[..q] {
+        if u64::from(taken) <= id {
+            id += 1;
+        }
+    }
+    id as u8
+}
+
 const CLOCKWISE: [u8; 4] = [3, 2, 0, 1]; // UP->RIGHT, DOWN->LEFT, LEFT->UP, RIGHT->DOWN
 const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOWN, RIGHT->UP
 
@@ -1071,11 +1079,19 @@ impl Model for RwareModel {
     ) {
         let count = sources.len().min(targets.len());
         batch.copy_within(&sources[..count], &targets[..count]);
+        // One draw decides the kinds: three 16-bit uniforms against the rates.
+        let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
+        let t = [
+            threshold(rates.step),
+            threshold(rates.attribute),
+            threshold(rates.redraw),
+        ];
         for &to in &targets[..count] {
+            let bits = rng.next_u64();
             let fire = [
-                unit(rng) < f64::from(rates.step),
-                unit(rng) < f64::from(rates.attribute),
-                unit(rng) < f64::from(rates.redraw),
+                (bits & 0xFFFF) < t[0],
+                ((bits >> 16) & 0xFFFF) < t[1],
+                ((bits >> 32) & 0xFFFF) < t[2],
             ];
             self.mutate_one(&mut batch.lane(to as usize), fire, rng);
         }
@@ -1258,6 +1274,36 @@ mod tests {
 
     /// Whether debug assertions are on (a bad index panics then).
     const DEBUG: bool = cfg!(debug_assertions);
+
+    /// The k-th free shelf id equals a scan of all ids, on random queues.
+    #[test]
+    fn kth_unqueued_equals_a_scan() {
+        let mut rng = crate::rng::stream(4, 4);
+        for _ in 0..2000 {
+            let shelves = 2 + uniform_index(&mut rng, 60);
+            let q = uniform_index(&mut rng, shelves.min(MAX_QUEUE));
+            let mut p = RwareParticle::default();
+            let mut k = 0;
+            while k < q {
+                let id = 1 + uniform_index(&mut rng, shelves) as u8;
+                if !p.queue[..k].contains(&id) {
+                    p.queue[k] = id;
+                    k += 1;
+                }
+            }
+            let free: Vec<u8> = (1..=shelves as u8)
+                .filter(|id| !p.queue[..q].contains(id))
+                .collect();
+            for (k, &want) in free.iter().enumerate() {
+                assert_eq!(
+                    kth_unqueued(&p, q, k as u64),
+                    want,
+                    "{:?} k {k}",
+                    &p.queue[..q]
+                );
+            }
+        }
+    }
 
     #[test]
     fn gathers_read_the_indexed_entries_and_never_outside_the_table() {
