@@ -210,7 +210,8 @@ enum Command {
     },
     /// The paper's comparison in one command: train PPO under each condition with
     /// several seeds on each env, then write experiment.md (mean final return with a
-    /// 95% interval over seeds), experiment.json and curves_<env>.{png,svg} to --out.
+    /// 95% interval over seeds, and the same policies acting on the filter's MAP input),
+    /// experiment.json and curves_<env>.{png,svg} to --out.
     Experiment {
         /// Env ids (LBF).
         #[arg(

@@ -122,3 +122,51 @@ fn eval_writes_results_json() {
     }
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn experiment_writes_its_table_and_refuses_unknown_conditions() {
+    let dir = std::env::temp_dir().join(format!("pfmarl-exp-{}", std::process::id()));
+    let out = dir.to_str().unwrap();
+    let (code, stdout, stderr) = pfmarl(&[
+        "experiment",
+        "--envs",
+        "Foraging-8x8-2p-2f-v3",
+        "--conditions",
+        "noisy,filtered-mean:4",
+        "--seeds",
+        "2",
+        "--steps",
+        "1024",
+        "--eval-episodes",
+        "4",
+        "--particles",
+        "32",
+        "--out",
+        out,
+    ]);
+    assert_eq!(code, 0, "{stderr}");
+    let md = std::fs::read_to_string(dir.join("experiment.md")).unwrap();
+    assert!(
+        md.starts_with("| env | condition | mean final return |"),
+        "{md}"
+    );
+    assert!(md.contains("| acting on filtered (MAP) |"), "{md}");
+    for row in [
+        "| Foraging-8x8-2p-2f-v3 | noisy |",
+        "| Foraging-8x8-2p-2f-v3 | filtered-mean:4 |",
+    ] {
+        assert!(
+            md.contains(row) && stdout.contains(row),
+            "{row} missing: {md}"
+        );
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("experiment.json")).unwrap())
+            .unwrap();
+    assert_eq!(json[1]["on_filtered"].as_array().unwrap().len(), 2);
+    let _ = std::fs::remove_dir_all(&dir);
+
+    let (code, _, stderr) = pfmarl(&["experiment", "--conditions", "oracle,psychic", "--out", out]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("unknown condition 'psychic'"), "{stderr}");
+}

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use serde::Serialize;
 
 use super::ppo::PpoConfig;
-use super::train::{FilteredInput, TrainConfig, TrainReport, train};
+use super::train::{EVAL_SEED_OFFSET, FilteredInput, TrainConfig, TrainReport, evaluate, train};
 use crate::filter::{FilterConfig, NoiseModel};
 use crate::harness::Condition;
 use crate::harness::plots::plot_curves;
@@ -107,6 +107,13 @@ pub struct Cell {
     pub ci95: [f64; 2],
     /// Mean training throughput.
     pub env_steps_per_s: f64,
+    /// The same policies acting on the filter's MAP input (same held episodes), one
+    /// per seed: what the filter is worth to a policy trained on this condition.
+    pub on_filtered: Vec<f64>,
+    /// Their mean and 95% interval over seeds.
+    pub on_filtered_mean: f64,
+    /// The interval.
+    pub on_filtered_ci95: [f64; 2],
 }
 
 /// Runs everything; returns the Markdown table (also written to `experiment.md`).
@@ -119,25 +126,41 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, St
         for &arm in &cfg.conditions {
             let condition = arm.condition;
             let mut reports: Vec<TrainReport> = Vec::new();
+            let mut on_filtered = Vec::new();
             for seed in 0..cfg.seeds {
                 progress(&format!("{env} / {} / seed {seed}", arm.label()));
-                let (_, report) = train(&TrainConfig {
+                let filter = FilterConfig {
+                    particles: cfg.particles,
+                    ..FilterConfig::default()
+                };
+                let noise = NoiseModel::gaussian(cfg.sigma);
+                let (mut agent, report) = train(&TrainConfig {
                     env: env.clone(),
                     condition,
                     filtered_input: arm.input,
-                    noise: NoiseModel::gaussian(cfg.sigma),
+                    noise,
                     steps: cfg.steps,
                     envs: cfg.envs_per_run,
                     seed,
                     threads: cfg.threads,
-                    filter: FilterConfig {
-                        particles: cfg.particles,
-                        ..FilterConfig::default()
-                    },
+                    filter,
                     ppo: PpoConfig::default(),
                     eval_episodes: cfg.eval_episodes,
                     progress: false,
                 })?;
+                // The trained policy on the filter's input, on its final evaluation's episodes.
+                let filtered = evaluate(
+                    &mut agent,
+                    env,
+                    Condition::Filtered,
+                    noise,
+                    filter,
+                    FilteredInput::Map,
+                    cfg.eval_episodes,
+                    seed + EVAL_SEED_OFFSET,
+                    cfg.threads,
+                )?;
+                on_filtered.push(filtered.mean);
                 reports.push(report);
             }
             let finals: Vec<f64> = reports.iter().map(|r| r.final_return).collect();
@@ -159,7 +182,11 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, St
                 })
                 .collect();
             curves.push((condition, arm.label(), points));
+            let on = MeanCi::of(&on_filtered);
             cells.push(Cell {
+                on_filtered,
+                on_filtered_mean: on.mean,
+                on_filtered_ci95: on.ci95,
                 env: env.clone(),
                 condition: arm.label(),
                 final_returns: finals,
@@ -179,19 +206,22 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, St
         }
     }
     let mut md = String::from(
-        "| env | condition | mean final return | 95% CI (seeds) | per seed | train env steps/s |\n|---|---|---|---|---|---|\n",
+        "| env | condition | mean final return | 95% CI (seeds) | per seed | train env steps/s | acting on filtered (MAP) | 95% CI |\n|---|---|---|---|---|---|---|---|\n",
     );
     for c in &cells {
         let per: Vec<String> = c.final_returns.iter().map(|v| format!("{v:.3}")).collect();
         md.push_str(&format!(
-            "| {} | {} | {:.3} | [{:.3}, {:.3}] | {} | {:.0} |\n",
+            "| {} | {} | {:.3} | [{:.3}, {:.3}] | {} | {:.0} | {:.3} | [{:.3}, {:.3}] |\n",
             c.env,
             c.condition,
             c.mean,
             c.ci95[0],
             c.ci95[1],
             per.join(", "),
-            c.env_steps_per_s
+            c.env_steps_per_s,
+            c.on_filtered_mean,
+            c.on_filtered_ci95[0],
+            c.on_filtered_ci95[1],
         ));
     }
     std::fs::write(cfg.out.join("experiment.md"), &md).map_err(|e| e.to_string())?;

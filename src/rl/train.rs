@@ -132,7 +132,9 @@ impl std::str::FromStr for FilteredInput {
 /// Salts of the streams of a run.
 const TRAIN_NOISE: u64 = 0x7EA1_0001;
 const TRAIN_POLICY: u64 = 0x7EA1_0002;
-const EVAL_SEED_OFFSET: u64 = 1 << 40;
+/// Held episodes of a run's final evaluation reset from `seed + EVAL_SEED_OFFSET`
+/// (disjoint from the training episodes' seeds).
+pub const EVAL_SEED_OFFSET: u64 = 1 << 40;
 
 /// What the runner needs of a test bed: its env, its filter model and the few
 /// env-specific steps (observe, step, reset, the rounded input, the estimate's input).
