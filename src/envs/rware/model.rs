@@ -82,6 +82,8 @@ pub struct RwareModel {
     height: usize,
     highway: [u64; MAX_WORDS],
     goals: Vec<usize>,
+    /// The goals as (x, y), so the motion kernel splats them without a division.
+    goal_xy: Vec<(i32, i32)>,
     xs: Vec<f32>,
     ys: Vec<f32>,
     msg_bits: usize,
@@ -145,6 +147,7 @@ impl RwareModel {
             height: l.height,
             highway,
             goals: l.goals.iter().map(|g| l.index(*g)).collect(),
+            goal_xy: l.goals.iter().map(|g| (g.x as i32, g.y as i32)).collect(),
             xs: (0..l.width).map(|x| coord(x, l.width)).collect(),
             ys: (0..l.height).map(|y| coord(y, l.height)).collect(),
             msg_bits: c.msg_bits,
@@ -379,11 +382,22 @@ impl RwareModel {
         let mut carry = [zero; MAX_AGENTS];
         let mut tx = [zero; MAX_AGENTS];
         let mut ty = [zero; MAX_AGENTS];
+        let (one, two) = (i32x8::splat(1), i32x8::splat(2));
+        let wv = i32x8::splat(self.width as i32);
+        let stride_v = i32x8::splat(stride as i32);
+        let lane_ids = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
+        // Which half of a u64 comes first in memory.
+        let high_first = i32x8::splat(i32::from(cfg!(target_endian = "big")));
         for base in (0..stride).step_by(LANES) {
             let lanes = (batch.len().saturating_sub(base)).min(LANES);
             if lanes == 0 {
                 break;
             }
+            let base_v = i32x8::splat(base as i32);
+            // The standing grid as 32-bit halves: u64 word `w` of lane `i` is halves
+            // `2 (w stride + i)` and `+ 1` (low first on little-endian targets). Re-borrowed per chunk, because
+            // the exact lanes below write the batch.
+            let standing = batch.standing_halves();
             for a in 0..n {
                 xs[a] = load(batch.col(batch.agent_col(0, a)), base);
                 ys[a] = load(batch.col(batch.agent_col(1, a)), base);
@@ -403,26 +417,23 @@ impl RwareModel {
                 }
             }
             // Loaded-agent cancellation (SPEC_RWARE §8.1) on the start-of-step grid: a
-            // loaded mover whose target holds a standing shelf stays (lane by lane, only
-            // where someone loaded moves).
+            // loaded mover whose target holds a standing shelf stays. One gather reads
+            // every lane's grid word of its target cell.
             for a in 0..n {
                 let loaded_mover =
                     carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
-                let m = loaded_mover.to_array();
-                if m[..lanes].iter().all(|&v| v == 0) {
+                if !bytemuck::cast::<i32x8, f32x8>(loaded_mover).any() {
                     continue;
                 }
-                let (mut ntx, mut nty) = (tx[a].to_array(), ty[a].to_array());
-                let (xa, ya) = (xs[a].to_array(), ys[a].to_array());
-                for l in 0..lanes {
-                    let c = nty[l] as usize * self.width + ntx[l] as usize;
-                    if m[l] != 0 && batch.standing_word(c >> 6, base + l) >> (c & 63) & 1 == 1 {
-                        ntx[l] = xa[l];
-                        nty[l] = ya[l];
-                    }
-                }
-                tx[a] = i32x8::from(ntx);
-                ty[a] = i32x8::from(nty);
+                let cell = ty[a] * wv + tx[a];
+                let word = ((cell >> 6_u32) * stride_v + base_v + lane_ids) * two
+                    + (((cell >> 5_u32) & one) ^ high_first);
+                let bits = gather_words(standing, word);
+                let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
+                let on = bytemuck::cast::<u32x8, i32x8>((bits >> shift) & u32x8::splat(1));
+                let blocked = loaded_mover & on.simd_eq(one);
+                tx[a] = blocked.select(xs[a], tx[a]);
+                ty[a] = blocked.select(ys[a], ty[a]);
             }
             // Lanes that need the exact step: interactions (a shared target, or a target
             // another agent stands on), or a loaded agent on a goal (a delivery).
@@ -431,12 +442,9 @@ impl RwareModel {
                 let moving = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
                 let loaded = carry[a].simd_gt(zero);
                 // A parked carrier on a goal delivers whenever its shelf is requested.
-                for &g in &self.goals {
-                    let (gx, gy) = (
-                        i32x8::splat((g % self.width) as i32),
-                        i32x8::splat((g / self.width) as i32),
-                    );
-                    slow |= loaded & tx[a].simd_eq(gx) & ty[a].simd_eq(gy);
+                for &(gx, gy) in &self.goal_xy {
+                    slow |=
+                        loaded & tx[a].simd_eq(i32x8::splat(gx)) & ty[a].simd_eq(i32x8::splat(gy));
                 }
                 for b in a + 1..n {
                     let same_target = tx[a].simd_eq(tx[b]) & ty[a].simd_eq(ty[b]);

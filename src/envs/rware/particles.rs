@@ -307,6 +307,14 @@ impl RwareColumns {
         self.words[(self.shape.words + w) * self.stride + i]
     }
 
+    /// The standing-grid columns as 32-bit halves: word `w` of particle `i` is halves
+    /// `2 (w stride + i)` and `2 (w stride + i) + 1`, the low one first on little-endian
+    /// targets.
+    #[inline]
+    pub fn standing_halves(&self) -> &[u32] {
+        bytemuck::cast_slice(&self.words[..self.shape.words * self.stride])
+    }
+
     /// Word `w` of the standing grid of the 8 particles from `base` (a multiple of 8).
     #[inline]
     pub fn standing_lanes(&self, w: usize, base: usize) -> [u64; LANES] {
