@@ -454,13 +454,16 @@ impl RwareModel {
                     slow |= same_target | a_onto_b | b_onto_a;
                 }
             }
-            let slow = slow.to_array();
             // Lanes where some loaded agent moves (its shelf's coordinates follow).
             let mut moved_loaded = i32x8::splat(0);
             for a in 0..n {
                 moved_loaded |=
                     carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
             }
+            // Whether any lane of the chunk needs per-lane work after the stores.
+            let lane_work =
+                bytemuck::cast::<i32x8, f32x8>(slow | moved_loaded).any() || !togglers.is_empty();
+            let slow = slow.to_array();
             let carried_moves = moved_loaded.to_array().map(|v| v != 0);
             for a in 0..n {
                 let new_dir = match actions[a].action {
@@ -481,6 +484,9 @@ impl RwareModel {
                     let bytes = v.map(|x| x as u8);
                     batch.col_mut(col)[base..base + lanes].copy_from_slice(&bytes[..lanes]);
                 }
+            }
+            if !lane_work {
+                continue;
             }
             for l in 0..lanes {
                 if slow[l] != 0 {
