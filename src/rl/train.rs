@@ -311,6 +311,15 @@ impl TestBed for Rware {
     }
 }
 
+/// What a runner hands the policy, and how it is made.
+#[derive(Clone, Copy, Debug)]
+struct Inputs {
+    condition: Condition,
+    noise: NoiseModel,
+    filter: FilterConfig,
+    filtered_input: FilteredInput,
+}
+
 /// B envs of one test bed, their noise and (filtered) filter bank, and the policy
 /// inputs of the chosen condition.
 pub struct BankRunner<B: TestBed> {
@@ -335,17 +344,13 @@ pub struct BankRunner<B: TestBed> {
 }
 
 impl<B: TestBed> BankRunner<B> {
-    #[allow(clippy::too_many_arguments)]
-    fn new(
-        bed: B,
-        condition: Condition,
-        noise: NoiseModel,
-        filter: FilterConfig,
-        filtered_input: FilteredInput,
-        envs: usize,
-        threads: usize,
-        seed: u64,
-    ) -> Result<Self, String> {
+    fn new(bed: B, inputs: Inputs, envs: usize, threads: usize, seed: u64) -> Result<Self, String> {
+        let Inputs {
+            condition,
+            noise,
+            filter,
+            filtered_input,
+        } = inputs;
         noise.validate().map_err(|e| e.to_string())?;
         let per = bed.n_agents() * bed.obs_len();
         let mut r = Self {
@@ -536,37 +541,26 @@ impl Runner {
         threads: usize,
         seed: u64,
     ) -> Result<Self, String> {
+        let inputs = Inputs {
+            condition,
+            noise,
+            filter,
+            filtered_input,
+        };
         if id.starts_with("rware-") {
             let spec = parse_rware_id(id)
                 .map_err(|e| e.to_string())?
                 .build()
                 .map_err(|e| e.to_string())?;
-            let r = BankRunner::new(
-                Rware(spec),
-                condition,
-                noise,
-                filter,
-                filtered_input,
-                envs,
-                threads,
-                seed,
-            )?;
+            let r = BankRunner::new(Rware(spec), inputs, envs, threads, seed)?;
             return Ok(Self::Rware(Box::new(r)));
         }
         let spec = parse_lbf_id(id)
             .map_err(|e| e.to_string())?
             .validate()
             .map_err(|e| e.to_string())?;
-        Ok(Self::Lbf(Box::new(BankRunner::new(
-            Lbf(spec),
-            condition,
-            noise,
-            filter,
-            filtered_input,
-            envs,
-            threads,
-            seed,
-        )?)))
+        let r = BankRunner::new(Lbf(spec), inputs, envs, threads, seed)?;
+        Ok(Self::Lbf(Box::new(r)))
     }
 
     /// Agents per env.

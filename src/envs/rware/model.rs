@@ -931,40 +931,11 @@ const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOW
 /// scalar path would see a clamped read as a wrong logit.
 #[inline]
 fn gather_lanes(tab: &[f32], idx: i32x8) -> f32x8 {
-    debug_assert!(
-        idx.to_array()
-            .iter()
-            .all(|&k| k >= 0 && (k as usize) < tab.len()),
-        "table index out of range"
-    );
-    // Clamped into the table: no lane can read outside it, whatever the caller passed.
-    assert!(!tab.is_empty() && tab.len() <= i32::MAX as usize);
-    let idx = idx
-        .max(i32x8::splat(0))
-        .min(i32x8::splat(tab.len() as i32 - 1));
-    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
-    {
-        use std::arch::x86_64::{__m256, __m256i, _mm256_i32gather_ps};
-        let idx: __m256i = bytemuck::cast(idx);
-        // SAFETY: AVX2 is enabled at compile time (the cfg above), and every lane's
-        // index was just clamped into 0..tab.len() (tab is not empty), so each of the
-        // 8 reads of `tab.as_ptr() + 4 * idx[l]` bytes is inside `tab`. `__m256` and `f32x8`
-        // are both 32 bytes of 8 f32 lanes.
-        unsafe {
-            let v: __m256 = _mm256_i32gather_ps::<4>(tab.as_ptr(), idx);
-            std::mem::transmute::<__m256, f32x8>(v)
-        }
-    }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
-    {
-        let i = idx.to_array().map(|v| v as usize);
-        f32x8::from([
-            tab[i[0]], tab[i[1]], tab[i[2]], tab[i[3]], tab[i[4]], tab[i[5]], tab[i[6]], tab[i[7]],
-        ])
-    }
+    // The same 32-bit gather: an f32 is read as its bits.
+    bytemuck::cast::<u32x8, f32x8>(gather_words(bytemuck::cast_slice(tab), idx))
 }
 
-/// `tab[idx[l]]` for the 8 lanes, of `u32` words; indices clamped as in [`gather_lanes`].
+/// `tab[idx[l]]` for the 8 lanes, of 32-bit words; indices clamped as in [`gather_lanes`].
 #[inline]
 fn gather_words(tab: &[u32], idx: i32x8) -> u32x8 {
     debug_assert!(
