@@ -17,7 +17,7 @@ fn config_strategy() -> impl Strategy<Value = RwareConfig> {
     (
         prop_oneof![Just((3usize, 1usize)), Just((3, 2)), Just((1, 2))],
         3usize..9,
-        1usize..7,
+        1usize..9,
         1usize..5,
         0usize..3,
         1usize..3,

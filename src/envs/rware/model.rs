@@ -599,16 +599,46 @@ impl RwareModel {
     }
 
     fn logits_batched(&self, batch: &RwareColumns, joint_obs: &[f32], out: &mut [f32]) {
+        // Common shapes get their own copy of the kernel, with the agent and window
+        // loops unrolled; 0 means "read it at run time".
+        let shaped = match (self.shape.agents, self.spec.config.sensor_range) {
+            (1, 1) => Self::logits_shaped::<1, 1>,
+            (2, 1) => Self::logits_shaped::<2, 1>,
+            (3, 1) => Self::logits_shaped::<3, 1>,
+            (4, 1) => Self::logits_shaped::<4, 1>,
+            (6, 1) => Self::logits_shaped::<6, 1>,
+            (8, 1) => Self::logits_shaped::<8, 1>,
+            (2, 2) => Self::logits_shaped::<2, 2>,
+            _ => Self::logits_shaped::<0, 0>,
+        };
+        shaped(self, batch, joint_obs, out);
+    }
+
+    /// The logits kernel for `N` agents and sensor range `R` (0: the model's own).
+    fn logits_shaped<const N: usize, const R: usize>(
+        &self,
+        batch: &RwareColumns,
+        joint_obs: &[f32],
+        out: &mut [f32],
+    ) {
         TABLE.with(|t| {
             let (table, self_table) = &mut *t.borrow_mut();
             self.fill_table(joint_obs, &batch.messages, table);
             self.fill_self_table(joint_obs, self_table);
             let per_self = self.width + self.height + 8;
             let sh = self.shape;
-            let n = sh.agents;
-            let cells = self.side * self.side;
+            assert!(
+                N == 0 || N == sh.agents,
+                "kernel shape must match the model"
+            );
+            let n = if N > 0 { N } else { sh.agents };
+            let r = if R > 0 {
+                R as i32
+            } else {
+                self.spec.config.sensor_range as i32
+            };
+            let cells = ((2 * r + 1) * (2 * r + 1)) as usize;
             let codes = self.codes;
-            let r = self.spec.config.sensor_range as i32;
             let (w, h) = (self.width as i32, self.height as i32);
             let words32 = 2 * sh.words;
             let zero = i32x8::splat(0);
