@@ -355,7 +355,26 @@ impl RwareModel {
 
     /// Batched motion over 8-lane chunks (see the module docs).
     fn motion_batched(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
-        let n = self.shape.agents;
+        // As for the logits: common agent counts get an unrolled copy.
+        let shaped = match self.shape.agents {
+            1 => Self::motion_shaped::<1>,
+            2 => Self::motion_shaped::<2>,
+            3 => Self::motion_shaped::<3>,
+            4 => Self::motion_shaped::<4>,
+            6 => Self::motion_shaped::<6>,
+            8 => Self::motion_shaped::<8>,
+            _ => Self::motion_shaped::<0>,
+        };
+        shaped(self, batch, actions);
+    }
+
+    /// The motion kernel for `N` agents (0: the model's own count).
+    fn motion_shaped<const N: usize>(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
+        assert!(
+            N == 0 || N == self.shape.agents,
+            "kernel shape must match the model"
+        );
+        let n = if N > 0 { N } else { self.shape.agents };
         self.store_messages(batch, actions);
         // A toggling agent stays put, so it joins the collision pass as a standing
         // agent; on a lane without interactions its pick-up or put-down is applied
