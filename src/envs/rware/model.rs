@@ -454,23 +454,43 @@ impl RwareModel {
                 tx[a] = blocked.select(xs[a], tx[a]);
                 ty[a] = blocked.select(ys[a], ty[a]);
             }
-            // Lanes that need the exact step: interactions (a shared target, or a target
-            // another agent stands on), or a loaded agent on a goal (a delivery).
             let mut slow = i32x8::splat(0);
+            if n == 2 {
+                // Two agents: the collision resolution on the lanes, in the closed form of
+                // `resolve_two` (tested against the resolver): a swap freezes both, a mover
+                // onto a standing agent stays, a mover onto an agent that moves on follows
+                // it. Only a contest for one free cell (a tie of two queues) is left to
+                // the exact step.
+                let moving = |a: usize| !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                let (m0, m1) = (moving(0), moving(1));
+                let onto_1 = m0 & tx[0].simd_eq(xs[1]) & ty[0].simd_eq(ys[1]);
+                let onto_0 = m1 & tx[1].simd_eq(xs[0]) & ty[1].simd_eq(ys[0]);
+                let swap = onto_1 & onto_0;
+                slow |= m0 & m1 & tx[0].simd_eq(tx[1]) & ty[0].simd_eq(ty[1]);
+                for (a, frozen) in [(0, swap | (onto_1 & !m1)), (1, swap | (onto_0 & !m0))] {
+                    tx[a] = frozen.select(xs[a], tx[a]);
+                    ty[a] = frozen.select(ys[a], ty[a]);
+                }
+            } else {
+                // Lanes that need the exact step: interactions (a shared target, or a
+                // target another agent stands on).
+                for a in 0..n {
+                    let moving = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                    for b in a + 1..n {
+                        let same_target = tx[a].simd_eq(tx[b]) & ty[a].simd_eq(ty[b]);
+                        let a_onto_b = tx[a].simd_eq(xs[b]) & ty[a].simd_eq(ys[b]) & moving;
+                        let moving_b = !(tx[b].simd_eq(xs[b]) & ty[b].simd_eq(ys[b]));
+                        let b_onto_a = tx[b].simd_eq(xs[a]) & ty[b].simd_eq(ys[a]) & moving_b;
+                        slow |= same_target | a_onto_b | b_onto_a;
+                    }
+                }
+            }
+            // A loaded agent that ends the move on a goal may deliver: exact step.
             for a in 0..n {
-                let moving = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
                 let loaded = carry[a].simd_gt(zero);
-                // A parked carrier on a goal delivers whenever its shelf is requested.
                 for &(gx, gy) in &self.goal_xy {
                     slow |=
                         loaded & tx[a].simd_eq(i32x8::splat(gx)) & ty[a].simd_eq(i32x8::splat(gy));
-                }
-                for b in a + 1..n {
-                    let same_target = tx[a].simd_eq(tx[b]) & ty[a].simd_eq(ty[b]);
-                    let a_onto_b = tx[a].simd_eq(xs[b]) & ty[a].simd_eq(ys[b]) & moving;
-                    let moving_b = !(tx[b].simd_eq(xs[b]) & ty[b].simd_eq(ys[b]));
-                    let b_onto_a = tx[b].simd_eq(xs[a]) & ty[b].simd_eq(ys[a]) & moving_b;
-                    slow |= same_target | a_onto_b | b_onto_a;
                 }
             }
             // Lanes where some loaded agent moves (its shelf's coordinates follow).
