@@ -296,3 +296,75 @@ fn one_and_two_threads_give_identical_banks() {
         assert_eq!(f1.mode_estimate(), f2.mode_estimate());
     }
 }
+
+/// Hand-built collision patterns on tiny-4ag (all agents FORWARD, unloaded), batched
+/// against the exact env: a 4-cycle rotates, a swap with a follower freezes, a train
+/// into a free cell moves, a queue behind a standing agent stays, a contest is decided.
+#[test]
+fn batched_motion_resolves_hand_built_collision_patterns() {
+    use pfmarl::envs::rware::Direction::{Down, Left, Right, Up};
+    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-4ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let model = RwareModel::new(spec.clone()).unwrap();
+    let scalar = RwareScalarModel::new(spec.clone()).unwrap();
+    let base = RwareEnv::new(spec.clone(), 0).state();
+    type Pose = (usize, usize, pfmarl::envs::rware::Direction);
+    let patterns: [(&str, [Pose; 4], [(usize, usize); 4]); 5] = [
+        (
+            "4-cycle",
+            [(4, 4, Right), (5, 4, Down), (5, 5, Left), (4, 5, Up)],
+            [(5, 4), (5, 5), (4, 5), (4, 4)],
+        ),
+        (
+            "swap with a follower",
+            [(4, 4, Right), (5, 4, Left), (3, 4, Right), (8, 8, Up)],
+            [(4, 4), (5, 4), (3, 4), (8, 7)],
+        ),
+        (
+            "train into a free cell",
+            [(4, 4, Right), (5, 4, Right), (6, 4, Right), (3, 4, Right)],
+            [(5, 4), (6, 4), (7, 4), (4, 4)],
+        ),
+        (
+            "queue behind a standing agent",
+            [(4, 4, Right), (5, 4, Right), (6, 4, Up), (1, 1, Down)],
+            [(5, 4), (6, 4), (6, 3), (1, 2)],
+        ),
+        (
+            "contest for one cell",
+            [(4, 4, Right), (6, 4, Left), (5, 3, Down), (5, 5, Up)],
+            [(0, 0), (0, 0), (0, 0), (0, 0)],
+        ),
+    ];
+    for (name, poses, want) in patterns {
+        let mut state = base.clone();
+        for (agent, &(x, y, dir)) in state.agents.iter_mut().zip(&poses) {
+            (agent.x, agent.y, agent.dir, agent.carrying) = (x, y, dir, None);
+        }
+        let mut fast = batch_of(&model, std::slice::from_ref(&state), 1);
+        let mut slow = batch_of(&model, std::slice::from_ref(&state), 1);
+        let mut cmds = vec![RwareCommand::from(Action::Forward); 4];
+        if name == "queue behind a standing agent" {
+            cmds[2] = RwareCommand::from(Action::Noop); // agent 2 stands: 0 and 1 queue behind it
+        }
+        model.motion(&mut fast, &cmds);
+        scalar.motion(&mut slow, &cmds);
+        assert_eq!(fast.get(0), slow.get(0), "{name}");
+        let p = fast.get(0);
+        let got: Vec<(usize, usize)> = (0..4).map(|a| (p.x[a] as usize, p.y[a] as usize)).collect();
+        if name == "queue behind a standing agent" {
+            assert_eq!(got, [(4, 4), (5, 4), (6, 4), (1, 2)], "{name}");
+        } else if name != "contest for one cell" {
+            assert_eq!(got, want, "{name}");
+        } else {
+            // Exactly one of the four contenders enters (5, 4).
+            assert_eq!(
+                got.iter().filter(|&&c| c == (5, 4)).count(),
+                1,
+                "{name}: {got:?}"
+            );
+        }
+    }
+}

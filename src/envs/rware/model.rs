@@ -471,6 +471,58 @@ impl RwareModel {
                     tx[a] = frozen.select(xs[a], tx[a]);
                     ty[a] = frozen.select(ys[a], ty[a]);
                 }
+            } else if n <= 4 {
+                // Three or four agents: the functional graph on the lanes. Each agent's
+                // one out-edge goes to the agent standing on its target (itself when it
+                // stands still) or nowhere (a free cell); pointer following from a mover
+                // ends at a free cell (its train moves), at a standing agent (blocked), or
+                // back at the mover after k steps (a cycle: rotates when k >= 3, frozen
+                // when k = 2); a mover that never comes back hangs off a cycle (blocked).
+                // Where two movers share a target the tree branches and the longest queue
+                // (with ties by node order) decides: those lanes take the exact step.
+                let none = i32x8::splat(-1);
+                let mut moving = [zero; MAX_AGENTS];
+                let mut next = [none; MAX_AGENTS];
+                for a in 0..n {
+                    moving[a] = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                }
+                for a in 0..n {
+                    for b in 0..n {
+                        let on = tx[a].simd_eq(xs[b]) & ty[a].simd_eq(ys[b]);
+                        next[a] = on.select(i32x8::splat(b as i32), next[a]);
+                    }
+                    for b in a + 1..n {
+                        slow |= moving[a] & moving[b] & tx[a].simd_eq(tx[b]) & ty[a].simd_eq(ty[b]);
+                    }
+                }
+                // `table[cur]` per lane (cur = -1 gives `missing`).
+                let pick = |table: &[i32x8], cur: i32x8, missing: i32x8| {
+                    let mut v = missing;
+                    for (b, t) in table.iter().enumerate().take(n) {
+                        v = cur.simd_eq(i32x8::splat(b as i32)).select(*t, v);
+                    }
+                    v
+                };
+                let mut commit = [zero; MAX_AGENTS];
+                for a in 0..n {
+                    let me = i32x8::splat(a as i32);
+                    let (mut cur, mut done) = (next[a], !moving[a]);
+                    for k in 1..=n {
+                        // (A walk that reaches a standing agent stays on it, its own
+                        // successor, and so never counts as free or home: blocked.)
+                        let free = cur.simd_eq(none) & !done;
+                        let home = cur.simd_eq(me) & !done;
+                        let rotates = if k >= 3 { home } else { zero };
+                        commit[a] |= free | rotates;
+                        done |= free | home;
+                        cur = pick(&next, cur, none);
+                    }
+                }
+                for a in 0..n {
+                    let frozen = moving[a] & !commit[a];
+                    tx[a] = frozen.select(xs[a], tx[a]);
+                    ty[a] = frozen.select(ys[a], ty[a]);
+                }
             } else {
                 // Lanes that need the exact step: interactions (a shared target, or a
                 // target another agent stands on).
