@@ -311,7 +311,8 @@ fn batched_motion_resolves_hand_built_collision_patterns() {
     let scalar = RwareScalarModel::new(spec.clone()).unwrap();
     let base = RwareEnv::new(spec.clone(), 0).state();
     type Pose = (usize, usize, pfmarl::envs::rware::Direction);
-    let patterns: [(&str, [Pose; 4], [(usize, usize); 4]); 5] = [
+    type Pattern = (&'static str, [Pose; 4], [(usize, usize); 4]);
+    let patterns: [Pattern; 5] = [
         (
             "4-cycle",
             [(4, 4, Right), (5, 4, Down), (5, 5, Left), (4, 5, Up)],
