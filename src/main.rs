@@ -213,7 +213,7 @@ enum Command {
     /// 95% interval over seeds, and the same policies acting on the filter's MAP input),
     /// experiment.json and curves_<env>.{png,svg} to --out.
     Experiment {
-        /// Env ids (LBF).
+        /// Env ids (LBF or RWARE; RWARE needs millions of steps, e.g. --steps 3000000).
         #[arg(
             long,
             default_value = "Foraging-2s-8x8-2p-2f-v3,Foraging-2s-10x10-3p-3f-v3",
