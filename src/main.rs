@@ -213,10 +213,10 @@ enum Command {
     /// 95% interval over seeds, and the same policies acting on the filter's MAP input),
     /// experiment.json and curves_<env>.{png,svg} to --out.
     Experiment {
-        /// Env ids (LBF or RWARE; RWARE needs millions of steps, e.g. --steps 3000000).
+        /// Env ids, LBF or RWARE (the paper's three by default).
         #[arg(
             long,
-            default_value = "Foraging-2s-8x8-2p-2f-v3,Foraging-2s-10x10-3p-3f-v3",
+            default_value = "Foraging-2s-8x8-2p-2f-v3,Foraging-2s-10x10-3p-3f-v3,rware-tiny-2ag-v2",
             value_delimiter = ','
         )]
         envs: Vec<String>,
@@ -232,9 +232,13 @@ enum Command {
         /// Seeds per env and condition.
         #[arg(long, default_value_t = 3)]
         seeds: u64,
-        /// Env steps per run.
+        /// Env steps per run on LBF ids.
         #[arg(long, default_value_t = 300_000)]
         steps: u64,
+        /// Env steps per run on RWARE ids (sparse rewards: PPO needs about 2M to learn
+        /// tiny-2ag from exact observations).
+        #[arg(long, default_value_t = 3_000_000)]
+        rware_steps: u64,
         /// Observation noise sigma.
         #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
         noise_sigma: f32,
@@ -295,6 +299,7 @@ fn main() -> ExitCode {
             conditions,
             seeds,
             steps,
+            rware_steps,
             noise_sigma,
             envs_per_run,
             particles,
@@ -314,6 +319,7 @@ fn main() -> ExitCode {
                 conditions: parsed,
                 seeds,
                 steps,
+                rware_steps,
                 sigma: noise_sigma,
                 envs_per_run,
                 threads,

@@ -130,15 +130,17 @@ fn experiment_writes_its_table_and_refuses_unknown_conditions() {
     let (code, stdout, stderr) = pfmarl(&[
         "experiment",
         "--envs",
-        "Foraging-8x8-2p-2f-v3",
+        "Foraging-8x8-2p-2f-v3,rware-tiny-2ag-v2",
         "--conditions",
         "noisy,filtered-mean:4",
         "--seeds",
         "2",
         "--steps",
-        "1024",
+        "2048",
+        "--rware-steps",
+        "512",
         "--eval-episodes",
-        "4",
+        "2",
         "--particles",
         "32",
         "--out",
@@ -164,6 +166,10 @@ fn experiment_writes_its_table_and_refuses_unknown_conditions() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("experiment.json")).unwrap())
             .unwrap();
     assert_eq!(json[1]["on_filtered"].as_array().unwrap().len(), 2);
+    // Each env family trains for its own budget, in whole rollouts of 16 envs x 64 steps.
+    assert_eq!(json[0]["env_steps"], 2048);
+    assert_eq!(json[2]["env"], "rware-tiny-2ag-v2");
+    assert_eq!(json[2]["env_steps"], 1024);
     let _ = std::fs::remove_dir_all(&dir);
 
     let (code, _, stderr) = pfmarl(&["experiment", "--conditions", "oracle,psychic", "--out", out]);

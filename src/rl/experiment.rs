@@ -76,8 +76,10 @@ pub struct ExperimentConfig {
     pub conditions: Vec<Arm>,
     /// Seeds per (env, condition): 0..seeds.
     pub seeds: u64,
-    /// Env steps per run.
+    /// Env steps per run on LBF ids.
     pub steps: u64,
+    /// Env steps per run on RWARE ids.
+    pub rware_steps: u64,
     /// Observation noise sigma.
     pub sigma: f32,
     /// Envs per run.
@@ -105,6 +107,8 @@ pub struct Cell {
     pub mean: f64,
     /// 95% interval over seeds.
     pub ci95: [f64; 2],
+    /// Env steps trained per run.
+    pub env_steps: u64,
     /// Mean training throughput.
     pub env_steps_per_s: f64,
     /// The same policies acting on the filter's MAP input (same held episodes), one
@@ -139,7 +143,11 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, St
                     condition,
                     filtered_input: arm.input,
                     noise,
-                    steps: cfg.steps,
+                    steps: if env.starts_with("rware-") {
+                        cfg.rware_steps
+                    } else {
+                        cfg.steps
+                    },
                     envs: cfg.envs_per_run,
                     seed,
                     threads: cfg.threads,
@@ -187,6 +195,7 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, St
                 on_filtered,
                 on_filtered_mean: on.mean,
                 on_filtered_ci95: on.ci95,
+                env_steps: reports[0].env_steps,
                 env: env.clone(),
                 condition: arm.label(),
                 final_returns: finals,
