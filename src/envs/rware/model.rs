@@ -2,11 +2,12 @@
 //! observation + distance + Eq. 2 over [`RwareColumns`], mutation, and the
 //! scalar reference path that does the same with the exact env.
 //!
-//! Motion: targets, the interaction test and the moves and turns of
-//! non-interacting lanes run on `i32x8` lanes; a lane where two agents
-//! interact (a shared target, or a target another agent stands on), or where
-//! an agent toggles its load or may deliver, takes the exact per-particle step
-//! (the same collision resolver as the env), so every lane equals the env.
+//! Motion: targets, the loaded-agent cancellation, the collision resolution (a
+//! closed form for two agents, pointer following over the functional graph for
+//! any other count) and the moves and turns run on `i32x8` lanes; a lane where
+//! two movers share a target (the longest queue wins, ties by node order) or a
+//! loaded agent may deliver takes the exact per-particle step (the same collision
+//! resolver as the env), so every lane equals the env.
 //! A delivered request is replaced from the particle's own SplitMix64 stream:
 //! the filter cannot know the env's numpy state.
 //!
@@ -471,8 +472,8 @@ impl RwareModel {
                     tx[a] = frozen.select(xs[a], tx[a]);
                     ty[a] = frozen.select(ys[a], ty[a]);
                 }
-            } else if n <= 4 {
-                // Three or four agents: the functional graph on the lanes. Each agent's
+            } else {
+                // Any other count: the functional graph on the lanes. Each agent's
                 // one out-edge goes to the agent standing on its target (itself when it
                 // stands still) or nowhere (a free cell); pointer following from a mover
                 // ends at a free cell (its train moves), at a standing agent (blocked), or
@@ -505,8 +506,15 @@ impl RwareModel {
                 };
                 let mut commit = [zero; MAX_AGENTS];
                 for a in 0..n {
+                    // A mover onto a free cell commits; only movers onto another agent's
+                    // cell need the walk (and chunks without any skip it).
+                    let onto_agent = moving[a] & !next[a].simd_eq(none);
+                    commit[a] = moving[a] & !onto_agent;
+                    if !bytemuck::cast::<i32x8, f32x8>(onto_agent).any() {
+                        continue;
+                    }
                     let me = i32x8::splat(a as i32);
-                    let (mut cur, mut done) = (next[a], !moving[a]);
+                    let (mut cur, mut done) = (next[a], !onto_agent);
                     for k in 1..=n {
                         // (A walk that reaches a standing agent stays on it, its own
                         // successor, and so never counts as free or home: blocked.)
@@ -522,19 +530,6 @@ impl RwareModel {
                     let frozen = moving[a] & !commit[a];
                     tx[a] = frozen.select(xs[a], tx[a]);
                     ty[a] = frozen.select(ys[a], ty[a]);
-                }
-            } else {
-                // Lanes that need the exact step: interactions (a shared target, or a
-                // target another agent stands on).
-                for a in 0..n {
-                    let moving = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
-                    for b in a + 1..n {
-                        let same_target = tx[a].simd_eq(tx[b]) & ty[a].simd_eq(ty[b]);
-                        let a_onto_b = tx[a].simd_eq(xs[b]) & ty[a].simd_eq(ys[b]) & moving;
-                        let moving_b = !(tx[b].simd_eq(xs[b]) & ty[b].simd_eq(ys[b]));
-                        let b_onto_a = tx[b].simd_eq(xs[a]) & ty[b].simd_eq(ys[a]) & moving_b;
-                        slow |= same_target | a_onto_b | b_onto_a;
-                    }
                 }
             }
             // A loaded agent that ends the move on a goal may deliver: exact step.
