@@ -819,15 +819,8 @@ impl RwareModel {
                             let cx = x + i32x8::splat(dx - r);
                             let inmap = row_in & cx.simd_ge(zero) & cx.simd_lt(wv);
                             let cell = (row_start + cx) & inmap;
-                            // One word index and shift for both grids.
-                            let at = (cell >> 5_u32 << 3_u32) + lane_ids;
-                            let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
-                            let bit = |grid: &[u32]| {
-                                let word = gather_words(&grid[..words32 * LANES], at);
-                                bytemuck::cast::<u32x8, i32x8>((word >> shift) & ones_u)
-                            };
-                            let standing = bit(&sw);
-                            let shelf = standing + (standing & bit(&rw));
+                            let standing = bit_of(&sw, cell);
+                            let shelf = standing + (standing & bit_of(&rw, cell));
                             let mut code = shelf;
                             for b in 0..n {
                                 let here = ax[b].simd_eq(cx) & ay[b].simd_eq(cy);
