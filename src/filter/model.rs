@@ -82,9 +82,10 @@ pub trait Model: Clone + Send + Sync {
 }
 
 /// Copies particle `sources[k]` onto particle `targets[k]` in every column of a
-/// structure-of-arrays buffer (`columns` is whole columns of `stride` lanes). Column by
-/// column, so each pass stays inside one column's cache lines, and the pairs must not
-/// chain (no target is a later source), as in a refill.
+/// structure-of-arrays buffer (`columns` is whole columns of `stride` lanes). Four
+/// columns per pass: each pair's indices are loaded once per four lanes moved, and
+/// each pass stays inside four columns' cache lines. The pairs must not chain (no
+/// target is a later source), as in a refill.
 ///
 /// # Panics
 /// If an index is not below `stride`, or `columns` is not whole columns.
@@ -101,9 +102,26 @@ pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], ta
             .all(|&i| (i as usize) < stride),
         "particle index out of range"
     );
-    for column in columns.chunks_exact_mut(stride) {
+    const PASS: usize = 4;
+    let mut groups = columns.chunks_exact_mut(PASS * stride);
+    for group in &mut groups {
+        let (a, rest) = group.split_at_mut(stride);
+        let (b, rest) = rest.split_at_mut(stride);
+        let (c, d) = rest.split_at_mut(stride);
+        let mut pass: [&mut [T]; PASS] = [a, b, c, d];
         for (&from, &to) in sources.iter().zip(targets) {
-            // SAFETY: every index is below `stride` (asserted above), the column's length.
+            for column in &mut pass {
+                // SAFETY: every index is below `stride` (asserted above), and each
+                // column of the pass is exactly `stride` long (`chunks_exact_mut`).
+                unsafe {
+                    *column.get_unchecked_mut(to as usize) = *column.get_unchecked(from as usize)
+                };
+            }
+        }
+    }
+    for column in groups.into_remainder().chunks_exact_mut(stride) {
+        for (&from, &to) in sources.iter().zip(targets) {
+            // SAFETY: as above; the remainder is whole columns of `stride`.
             unsafe {
                 *column.get_unchecked_mut(to as usize) = *column.get_unchecked(from as usize)
             };
@@ -117,10 +135,14 @@ mod tests {
 
     #[test]
     fn copy_lanes_copies_every_column_and_refuses_bad_indices() {
-        // Two columns of 4 lanes: column c, lane i holds 10 c + i.
-        let mut cols: Vec<u16> = (0..8).map(|k| 10 * (k / 4) + k % 4).collect();
+        // Six columns of 4 lanes (one four-column pass and a remainder of two):
+        // column c, lane i holds 10 c + i.
+        let mut cols: Vec<u16> = (0..24).map(|k| 10 * (k / 4) + k % 4).collect();
         copy_lanes(&mut cols, 4, &[0, 3], &[2, 1]);
-        assert_eq!(cols, [0, 3, 0, 3, 10, 13, 10, 13]);
+        let want: Vec<u16> = (0..6u16)
+            .flat_map(|c| [10 * c, 10 * c + 3, 10 * c, 10 * c + 3])
+            .collect();
+        assert_eq!(cols, want);
         let r = std::panic::catch_unwind(move || copy_lanes(&mut cols, 4, &[4], &[0]));
         assert!(r.is_err());
     }

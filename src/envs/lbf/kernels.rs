@@ -8,7 +8,7 @@
 // Lanes of each entity field are parallel arrays indexed together by entity.
 #![allow(clippy::needless_range_loop)]
 
-use super::particles::{LbfColumns, MAX_ENTITIES};
+use super::particles::LbfColumns;
 use super::state::Action;
 use wide::{f32x8, i16x8, i32x8, u8x16};
 
@@ -30,12 +30,12 @@ pub struct KernelShape {
 }
 
 /// Marks the runtime-sized instantiation of a kernel.
-const DYN: usize = usize::MAX;
+pub(crate) const DYN: usize = usize::MAX;
 
 /// Entity counts: compile-time constants in the specialised kernels (so loops
 /// unroll and lanes stay in registers), the shape's values in the `DYN` one.
 #[inline(always)]
-fn counts<const N: usize, const F: usize>(shape: &KernelShape) -> (usize, usize) {
+pub(crate) fn counts<const N: usize, const F: usize>(shape: &KernelShape) -> (usize, usize) {
     (
         if N == DYN { shape.agents } else { N },
         if F == DYN { shape.foods } else { F },
@@ -47,52 +47,136 @@ fn counts<const N: usize, const F: usize>(shape: &KernelShape) -> (usize, usize)
 macro_rules! dispatch {
     ($shape:expr, $kernel:ident($($arg:expr),*)) => {
         match ($shape.agents, $shape.foods) {
-            (1, 0) => $kernel::<1, 0>($($arg),*),
-            (1, 1) => $kernel::<1, 1>($($arg),*),
-            (1, 2) => $kernel::<1, 2>($($arg),*),
-            (1, 3) => $kernel::<1, 3>($($arg),*),
-            (1, 4) => $kernel::<1, 4>($($arg),*),
-            (2, 0) => $kernel::<2, 0>($($arg),*),
-            (2, 1) => $kernel::<2, 1>($($arg),*),
-            (2, 2) => $kernel::<2, 2>($($arg),*),
-            (2, 3) => $kernel::<2, 3>($($arg),*),
-            (2, 4) => $kernel::<2, 4>($($arg),*),
-            (3, 0) => $kernel::<3, 0>($($arg),*),
-            (3, 1) => $kernel::<3, 1>($($arg),*),
-            (3, 2) => $kernel::<3, 2>($($arg),*),
-            (3, 3) => $kernel::<3, 3>($($arg),*),
-            (3, 4) => $kernel::<3, 4>($($arg),*),
-            (4, 0) => $kernel::<4, 0>($($arg),*),
-            (4, 1) => $kernel::<4, 1>($($arg),*),
-            (4, 2) => $kernel::<4, 2>($($arg),*),
-            (4, 3) => $kernel::<4, 3>($($arg),*),
-            (4, 4) => $kernel::<4, 4>($($arg),*),
-            _ => $kernel::<DYN, DYN>($($arg),*),
+            (1, 0) => $kernel::<1, 0, 1, 0>($($arg),*),
+            (1, 1) => $kernel::<1, 1, 1, 1>($($arg),*),
+            (1, 2) => $kernel::<1, 2, 1, 2>($($arg),*),
+            (1, 3) => $kernel::<1, 3, 1, 3>($($arg),*),
+            (1, 4) => $kernel::<1, 4, 1, 4>($($arg),*),
+            (2, 0) => $kernel::<2, 0, 2, 0>($($arg),*),
+            (2, 1) => $kernel::<2, 1, 2, 1>($($arg),*),
+            (2, 2) => $kernel::<2, 2, 2, 2>($($arg),*),
+            (2, 3) => $kernel::<2, 3, 2, 3>($($arg),*),
+            (2, 4) => $kernel::<2, 4, 2, 4>($($arg),*),
+            (3, 0) => $kernel::<3, 0, 3, 0>($($arg),*),
+            (3, 1) => $kernel::<3, 1, 3, 1>($($arg),*),
+            (3, 2) => $kernel::<3, 2, 3, 2>($($arg),*),
+            (3, 3) => $kernel::<3, 3, 3, 3>($($arg),*),
+            (3, 4) => $kernel::<3, 4, 3, 4>($($arg),*),
+            (4, 0) => $kernel::<4, 0, 4, 0>($($arg),*),
+            (4, 1) => $kernel::<4, 1, 4, 1>($($arg),*),
+            (4, 2) => $kernel::<4, 2, 4, 2>($($arg),*),
+            (4, 3) => $kernel::<4, 3, 4, 3>($($arg),*),
+            (4, 4) => $kernel::<4, 4, 4, 4>($($arg),*),
+            _ => $kernel::<
+                { $crate::envs::lbf::kernels::DYN },
+                { $crate::envs::lbf::kernels::DYN },
+                { $crate::envs::lbf::particles::MAX_ENTITIES },
+                { $crate::envs::lbf::particles::MAX_ENTITIES },
+            >($($arg),*),
         }
     };
 }
 
+pub(crate) use dispatch;
+
 const LANES: usize = 8;
 
-/// Eight `u8` lanes widened to `f32x8` (zero-extend, then convert: 3 instructions on AVX2).
+/// Eight `u8` lanes of one column.
+type Chunk = [u8; LANES];
+
+/// Eight `u8` lanes widened to `f32x8` (zero-extend, then convert: 2 instructions on AVX2).
 #[inline(always)]
-fn load(b: &[u8], at: usize) -> f32x8 {
+fn widen(chunk: &Chunk) -> f32x8 {
     let mut bytes = [0u8; 16];
-    bytes[..LANES].copy_from_slice(&b[at..at + LANES]);
+    bytes[..LANES].copy_from_slice(chunk);
     f32x8::from_i32x8(i32x8::from_i16x8(i16x8::from_u8x16_low(u8x16::new(bytes))))
 }
 
 /// Eight lanes narrowed back to `u8` (every value is a whole number in 0..=255).
 #[inline(always)]
-fn store(b: &mut [u8], at: usize, v: f32x8) {
+fn narrow(v: f32x8) -> Chunk {
     let words = i16x8::from_i32x8_truncate(v.trunc_int());
     let bytes = u8x16::narrow_i16x8(words, words).to_array();
-    b[at..at + LANES].copy_from_slice(&bytes[..LANES]);
+    let mut chunk = [0u8; LANES];
+    chunk.copy_from_slice(&bytes[..LANES]);
+    chunk
 }
 
 #[inline(always)]
 fn ones(mask: f32x8) -> f32x8 {
     mask & f32x8::ONE
+}
+
+/// The batch's columns as 8-lane chunks, one slice per field and entity, each
+/// exactly `stride / 8` chunks long (so indexing by chunk needs no bounds check in
+/// the loop). `A` and `G` are the agent and food capacities of the arrays; slots
+/// past the batch's counts hold empty slices.
+struct Columns<C, const A: usize, const G: usize> {
+    ar: [C; A],
+    ac: [C; A],
+    al: [C; A],
+    fr: [C; G],
+    fc: [C; G],
+    fl: [C; G],
+}
+
+impl<C, const A: usize, const G: usize> Columns<C, A, G> {
+    /// Splits `columns` (whole columns of `stride` bytes in the batch's order) into
+    /// per-field chunk slices; `empty` fills the unused slots.
+    fn split<I: Iterator<Item = C>>(
+        mut columns: I,
+        n: usize,
+        nf: usize,
+        empty: impl Fn() -> C,
+    ) -> Self {
+        let mut take = |count: usize, k: usize| {
+            if k < count {
+                columns.next().unwrap_or_else(&empty)
+            } else {
+                empty()
+            }
+        };
+        let ar = std::array::from_fn(|a| take(n, a));
+        let ac = std::array::from_fn(|a| take(n, a));
+        let al = std::array::from_fn(|a| take(n, a));
+        let fr = std::array::from_fn(|f| take(nf, f));
+        let fc = std::array::from_fn(|f| take(nf, f));
+        let fl = std::array::from_fn(|f| take(nf, f));
+        Self {
+            ar,
+            ac,
+            al,
+            fr,
+            fc,
+            fl,
+        }
+    }
+}
+
+/// Read-only chunk views of a batch.
+fn chunks<const A: usize, const G: usize>(
+    batch: &LbfColumns,
+    n: usize,
+    nf: usize,
+) -> Columns<&[Chunk], A, G> {
+    let (stride, count) = (batch.stride(), batch.columns());
+    let columns = batch.bytes()[..count * stride]
+        .chunks_exact(stride)
+        .map(|c| c.as_chunks::<LANES>().0);
+    Columns::split(columns, n, nf, || &[])
+}
+
+/// Mutable chunk views of a batch.
+fn chunks_mut<const A: usize, const G: usize>(
+    batch: &mut LbfColumns,
+    n: usize,
+    nf: usize,
+) -> Columns<&mut [Chunk], A, G> {
+    let (stride, count) = (batch.stride(), batch.columns());
+    let columns = batch.bytes_mut()[..count * stride]
+        .chunks_exact_mut(stride)
+        .map(|c| c.as_chunks_mut::<LANES>().0);
+    Columns::split(columns, n, nf, || &mut [])
 }
 
 /// Motion (SPEC_LBF §6): masking, simultaneous moves with swaps and overlaps,
@@ -104,7 +188,7 @@ pub fn motion(shape: &KernelShape, batch: &mut LbfColumns, actions: &[Action]) {
     dispatch!(shape, motion_impl(shape, batch, actions))
 }
 
-fn motion_impl<const N: usize, const F: usize>(
+fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     shape: &KernelShape,
     batch: &mut LbfColumns,
     actions: &[Action],
@@ -113,10 +197,11 @@ fn motion_impl<const N: usize, const F: usize>(
     let zero = f32x8::ZERO;
     let rows_m1 = f32x8::splat(shape.rows as f32 - 1.0);
     let cols_m1 = f32x8::splat(shape.cols as f32 - 1.0);
-    let offs = Offsets::of(batch);
-    let stride = batch.stride();
-    let bytes = batch.bytes_mut();
-    for lane in (0..stride).step_by(LANES) {
+    let chunk_count = batch.stride() / LANES;
+    let cols = chunks_mut::<A, G>(batch, n, nf);
+    let actions: [Action; A] =
+        std::array::from_fn(|a| actions.get(a).copied().unwrap_or(Action::None));
+    for k in 0..chunk_count {
         let Lanes {
             mut ar,
             mut ac,
@@ -124,12 +209,12 @@ fn motion_impl<const N: usize, const F: usize>(
             fr,
             fc,
             mut fl,
-        } = Lanes::load(bytes, &offs, stride, lane, n, nf);
-        let alive: [f32x8; MAX_ENTITIES] = std::array::from_fn(|f| fl[f].simd_gt(zero));
+        } = Lanes::<A, G>::load(&cols, k, n, nf);
+        let alive: [f32x8; G] = std::array::from_fn(|f| fl[f].simd_gt(zero));
         let food_at = |r: f32x8, c: f32x8| food_at(&alive, &fr, &fc, nf, r, c);
-        let mut tr = [zero; MAX_ENTITIES];
-        let mut tc = [zero; MAX_ENTITIES];
-        let mut loader = [zero; MAX_ENTITIES];
+        let mut tr = [zero; A];
+        let mut tc = [zero; A];
+        let mut loader = [zero; A];
         for a in 0..n {
             let (r, c) = (ar[a], ac[a]);
             let (mut nr, mut nc) = (r, c);
@@ -183,21 +268,21 @@ fn motion_impl<const N: usize, const F: usize>(
             fl[f] = eaten.select(zero, fl[f]);
         }
         for a in 0..n {
-            store(bytes, offs.ar + a * stride + lane, ar[a]);
-            store(bytes, offs.ac + a * stride + lane, ac[a]);
+            cols.ar[a][k] = narrow(ar[a]);
+            cols.ac[a][k] = narrow(ac[a]);
         }
         for f in 0..nf {
-            store(bytes, offs.fl + f * stride + lane, fl[f]);
+            cols.fl[f][k] = narrow(fl[f]);
         }
     }
 }
 
 /// The lanes where a live food sits at `(r, c)`.
 #[inline(always)]
-fn food_at(
-    alive: &[f32x8; MAX_ENTITIES],
-    fr: &[f32x8; MAX_ENTITIES],
-    fc: &[f32x8; MAX_ENTITIES],
+fn food_at<const G: usize>(
+    alive: &[f32x8; G],
+    fr: &[f32x8; G],
+    fc: &[f32x8; G],
     nf: usize,
     r: f32x8,
     c: f32x8,
@@ -216,7 +301,7 @@ pub fn logits(shape: &KernelShape, batch: &LbfColumns, joint_obs: &[f32], out: &
     dispatch!(shape, logits_impl(shape, batch, joint_obs, out))
 }
 
-fn logits_impl<const N: usize, const F: usize>(
+fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     shape: &KernelShape,
     batch: &LbfColumns,
     joint_obs: &[f32],
@@ -227,14 +312,13 @@ fn logits_impl<const N: usize, const F: usize>(
     let minus1 = f32x8::splat(-1.0);
     let s = f32x8::splat(shape.sight as f32);
     let two_s = f32x8::splat(2.0 * shape.sight as f32);
-    let cols = f32x8::splat(shape.cols as f32);
+    let grid_cols = f32x8::splat(shape.cols as f32);
     let width = if shape.levels { 3 } else { 2 };
     let obs_len = 3 * nf + width * n;
-    let offs = Offsets::of(batch);
-    let stride = batch.stride();
-    let bytes = batch.bytes();
     let particles = batch.len();
-    for lane in (0..stride).step_by(LANES) {
+    let cols = chunks::<A, G>(batch, n, nf);
+    let (full, tail) = out[..particles].as_chunks_mut::<LANES>();
+    for k in 0..full.len() + usize::from(!tail.is_empty()) {
         let Lanes {
             ar,
             ac,
@@ -242,20 +326,20 @@ fn logits_impl<const N: usize, const F: usize>(
             fr,
             fc,
             fl,
-        } = Lanes::load(bytes, &offs, stride, lane, n, nf);
-        let key: [f32x8; MAX_ENTITIES] = std::array::from_fn(|f| fr[f] * cols + fc[f]);
+        } = Lanes::<A, G>::load(&cols, k, n, nf);
+        let key: [f32x8; G] = std::array::from_fn(|f| fr[f] * grid_cols + fc[f]);
         let mut logit = zero;
         for j in 0..n {
             let o = &joint_obs[j * obs_len..(j + 1) * obs_len];
             let (pr, pc) = (ar[j], ac[j]);
-            let (or, oc) = ((pr - s).max(zero), (pc - s).max(zero));
-            let mut vis = [zero; MAX_ENTITIES];
+            let (or, oc) = ((pr - s).fast_max(zero), (pc - s).fast_max(zero));
+            let mut vis = [zero; G];
             for f in 0..nf {
                 vis[f] = fl[f].simd_gt(zero)
                     & (fr[f] - pr).abs().simd_le(s)
                     & (fc[f] - pc).abs().simd_le(s);
             }
-            let mut rank = [zero; MAX_ENTITIES];
+            let mut rank = [zero; G];
             for f in 0..nf {
                 for g in 0..nf {
                     if g != f {
@@ -264,22 +348,22 @@ fn logits_impl<const N: usize, const F: usize>(
                 }
             }
             let mut d2 = zero;
-            for k in 0..nf {
-                let slot = f32x8::splat(k as f32);
+            for slot in 0..nf {
+                let slot_v = f32x8::splat(slot as f32);
                 let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
                 for f in 0..nf {
-                    let m = vis[f] & rank[f].simd_eq(slot);
+                    let m = vis[f] & rank[f].simd_eq(slot_v);
                     hr = m.select(fr[f] - or, hr);
                     hc = m.select(fc[f] - oc, hc);
                     hl = m.select(fl[f], hl);
                 }
-                d2 += sq(hr - f32x8::splat(o[3 * k]));
-                d2 += sq(hc - f32x8::splat(o[3 * k + 1]));
-                d2 += sq(hl - f32x8::splat(o[3 * k + 2]));
+                d2 += sq(hr - f32x8::splat(o[3 * slot]));
+                d2 += sq(hc - f32x8::splat(o[3 * slot + 1]));
+                d2 += sq(hl - f32x8::splat(o[3 * slot + 2]));
             }
             // Agent slots: self first, then the visible others by index, compacted.
-            let mut slot_of = [zero; MAX_ENTITIES];
-            let mut seen = [zero; MAX_ENTITIES];
+            let mut slot_of = [zero; A];
+            let mut seen = [zero; A];
             let mut count = f32x8::ONE;
             for b in 0..n {
                 if b == j {
@@ -318,9 +402,9 @@ fn logits_impl<const N: usize, const F: usize>(
             logit += f32x8::ONE / (f32x8::ONE + d2).sqrt();
         }
         let values = logit.to_array();
-        let end = (lane + LANES).min(particles);
-        if lane < end {
-            out[lane..end].copy_from_slice(&values[..end - lane]);
+        match full.get_mut(k) {
+            Some(chunk) => *chunk = values,
+            None => tail.copy_from_slice(&values[..tail.len()]),
         }
     }
 }
@@ -331,61 +415,44 @@ fn sq(v: f32x8) -> f32x8 {
 }
 
 /// Eight particles' fields as lanes (entries past the entity counts stay zero).
-struct Lanes {
-    ar: [f32x8; MAX_ENTITIES],
-    ac: [f32x8; MAX_ENTITIES],
-    al: [f32x8; MAX_ENTITIES],
-    fr: [f32x8; MAX_ENTITIES],
-    fc: [f32x8; MAX_ENTITIES],
-    fl: [f32x8; MAX_ENTITIES],
+struct Lanes<const A: usize, const G: usize> {
+    ar: [f32x8; A],
+    ac: [f32x8; A],
+    al: [f32x8; A],
+    fr: [f32x8; G],
+    fc: [f32x8; G],
+    fl: [f32x8; G],
 }
 
-impl Lanes {
-    /// Lanes `lane..lane+8` of every field column.
+impl<const A: usize, const G: usize> Lanes<A, G> {
+    /// Chunk `k` of every field column.
     #[inline(always)]
-    fn load(bytes: &[u8], offs: &Offsets, stride: usize, lane: usize, n: usize, nf: usize) -> Self {
-        let zero = [f32x8::ZERO; MAX_ENTITIES];
-        let mut l = Lanes {
-            ar: zero,
-            ac: zero,
-            al: zero,
-            fr: zero,
-            fc: zero,
-            fl: zero,
+    fn load<C: AsRef<[Chunk]>>(cols: &Columns<C, A, G>, k: usize, n: usize, nf: usize) -> Self {
+        let agents = |c: &[C; A]| {
+            std::array::from_fn(|a| {
+                if a < n {
+                    widen(&c[a].as_ref()[k])
+                } else {
+                    f32x8::ZERO
+                }
+            })
         };
-        for a in 0..n {
-            l.ar[a] = load(bytes, offs.ar + a * stride + lane);
-            l.ac[a] = load(bytes, offs.ac + a * stride + lane);
-            l.al[a] = load(bytes, offs.al + a * stride + lane);
-        }
-        for f in 0..nf {
-            l.fr[f] = load(bytes, offs.fr + f * stride + lane);
-            l.fc[f] = load(bytes, offs.fc + f * stride + lane);
-            l.fl[f] = load(bytes, offs.fl + f * stride + lane);
-        }
-        l
-    }
-}
-
-/// The start of each field's first column.
-struct Offsets {
-    ar: usize,
-    ac: usize,
-    al: usize,
-    fr: usize,
-    fc: usize,
-    fl: usize,
-}
-
-impl Offsets {
-    fn of(b: &LbfColumns) -> Self {
-        Self {
-            ar: b.agent_row(0),
-            ac: b.agent_col(0),
-            al: b.agent_level(0),
-            fr: b.food_row(0),
-            fc: b.food_col(0),
-            fl: b.food_level(0),
+        let foods = |c: &[C; G]| {
+            std::array::from_fn(|f| {
+                if f < nf {
+                    widen(&c[f].as_ref()[k])
+                } else {
+                    f32x8::ZERO
+                }
+            })
+        };
+        Lanes {
+            ar: agents(&cols.ar),
+            ac: agents(&cols.ac),
+            al: agents(&cols.al),
+            fr: foods(&cols.fr),
+            fc: foods(&cols.fc),
+            fl: foods(&cols.fl),
         }
     }
 }

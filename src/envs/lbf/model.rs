@@ -106,47 +106,72 @@ impl LbfModel {
             })
     }
 
-    fn seen_by_any(&self, p: &LbfParticle, r: u8, c: u8) -> bool {
+    /// Whether one of the first `n` agents sees cell `(r, c)`. The entity counts
+    /// are parameters so the refill's constant counts unroll the loops.
+    #[inline(always)]
+    fn seen_by_any(&self, p: &LbfParticle, r: u8, c: u8, n: usize) -> bool {
         let s = self.shape.sight;
-        (0..self.shape.agents)
+        (0..n)
             .any(|a| usize::from(p.ar[a].abs_diff(r)) <= s && usize::from(p.ac[a].abs_diff(c)) <= s)
     }
 
     /// The spawn spacing rule against the other live foods (excluding slot `skip`).
-    fn food_cell_ok(&self, p: &LbfParticle, r: u8, c: u8, skip: usize) -> bool {
+    #[inline(always)]
+    fn food_cell_ok(
+        &self,
+        p: &LbfParticle,
+        r: u8,
+        c: u8,
+        skip: usize,
+        (n, nf): (usize, usize),
+    ) -> bool {
         let (rows, cols) = (self.shape.rows as u8, self.shape.cols as u8);
         if r == 0 || c == 0 || r + 1 >= rows || c + 1 >= cols {
             return false;
         }
-        if (0..self.shape.agents).any(|a| (p.ar[a], p.ac[a]) == (r, c)) {
+        if (0..n).any(|a| (p.ar[a], p.ac[a]) == (r, c)) {
             return false;
         }
-        (0..self.shape.foods)
-            .filter(|&g| g != skip && p.fl[g] > 0)
-            .all(|g| {
-                let (dr, dc) = (p.fr[g].abs_diff(r), p.fc[g].abs_diff(c));
-                let near = (dr <= 1 && dc <= 1) || (dr == 0 && dc <= 2) || (dc == 0 && dr <= 2);
-                !near
-            })
+        (0..nf).filter(|&g| g != skip && p.fl[g] > 0).all(|g| {
+            let (dr, dc) = (p.fr[g].abs_diff(r), p.fc[g].abs_diff(c));
+            let near = (dr <= 1 && dc <= 1) || (dr == 0 && dc <= 2) || (dc == 0 && dr <= 2);
+            !near
+        })
     }
 
-    fn agent_cell_ok(&self, p: &LbfParticle, a: usize, r: u8, c: u8) -> bool {
+    #[inline(always)]
+    fn agent_cell_ok(
+        &self,
+        p: &LbfParticle,
+        a: usize,
+        r: u8,
+        c: u8,
+        (n, nf): (usize, usize),
+    ) -> bool {
         usize::from(r) < self.shape.rows
             && usize::from(c) < self.shape.cols
-            && (0..self.shape.foods).all(|f| p.fl[f] == 0 || (p.fr[f], p.fc[f]) != (r, c))
-            && (0..self.shape.agents).all(|b| b == a || (p.ar[b], p.ac[b]) != (r, c))
+            && (0..nf).all(|f| p.fl[f] == 0 || (p.fr[f], p.fc[f]) != (r, c))
+            && (0..n).all(|b| b == a || (p.ar[b], p.ac[b]) != (r, c))
     }
 
     /// One mutated copy (DESIGN.md §2.5), every change kept inside reachable states.
-    /// `fire` says which kinds apply (step, attribute, redraw); `bits` are spare random bits.
+    /// `fire` says which kinds apply (step, attribute, redraw); `bits` are spare random bits;
+    /// `counts` are the agents and food slots. Every value changed is also handed to
+    /// `commit` with its column (in [`LbfColumns`] order), so the caller writes back
+    /// only what changed.
+    #[inline(always)]
     fn mutate_one(
         &self,
         p: &mut LbfParticle,
         fire: [bool; 3],
         bits: u64,
         rng: &mut Xoshiro256PlusPlus,
+        counts: (usize, usize),
+        mut commit: impl FnMut(usize, u8),
     ) {
-        let (n, nf) = (self.shape.agents, self.shape.foods);
+        let (n, nf) = counts;
+        let (agent_row, agent_col, agent_level) = (0, n, 2 * n);
+        let (food_row, food_col, food_level) = (3 * n, 3 * n + nf, 3 * n + 2 * nf);
         let live: u32 = (0..nf).map(|f| u32::from(p.fl[f] > 0)).sum();
         // An agent, or the k-th live food.
         let pick = |p: &LbfParticle, rng: &mut Xoshiro256PlusPlus| {
@@ -162,38 +187,46 @@ impl LbfModel {
             let (dr, dc) = [(-1i16, 0i16), (1, 0), (0, -1), (0, 1)][(bits & 3) as usize];
             if is_agent {
                 let (r, c) = (i16::from(p.ar[e]) + dr, i16::from(p.ac[e]) + dc);
-                if r >= 0 && c >= 0 && self.agent_cell_ok(p, e, r as u8, c as u8) {
+                if r >= 0 && c >= 0 && self.agent_cell_ok(p, e, r as u8, c as u8, counts) {
                     (p.ar[e], p.ac[e]) = (r as u8, c as u8);
+                    commit(agent_row + e, r as u8);
+                    commit(agent_col + e, c as u8);
                 }
             } else {
                 let (r, c) = (i16::from(p.fr[e]) + dr, i16::from(p.fc[e]) + dc);
-                if r >= 0 && c >= 0 && self.food_cell_ok(p, r as u8, c as u8, e) {
+                if r >= 0 && c >= 0 && self.food_cell_ok(p, r as u8, c as u8, e, counts) {
                     (p.fr[e], p.fc[e]) = (r as u8, c as u8);
+                    commit(food_row + e, r as u8);
+                    commit(food_col + e, c as u8);
                 }
             }
         }
         if fire[1] {
             let (is_agent, e) = pick(p, rng);
             let up = bits & 4 != 0;
-            let (level, (lo, hi)) = if is_agent {
-                (&mut p.al[e], self.agent_levels)
+            let (level, (lo, hi), column) = if is_agent {
+                (&mut p.al[e], self.agent_levels, agent_level + e)
             } else {
-                (&mut p.fl[e], self.food_levels)
+                (&mut p.fl[e], self.food_levels, food_level + e)
             };
             if up && *level < hi {
                 *level += 1;
+                commit(column, *level);
             } else if !up && *level > lo.max(1) {
                 *level -= 1;
+                commit(column, *level);
             }
         }
         if fire[2] && live > 0 {
             let f = nth_live(p, nf, uniform_index(rng, live as usize));
-            if !self.seen_by_any(p, p.fr[f], p.fc[f]) {
+            if !self.seen_by_any(p, p.fr[f], p.fc[f], n) {
                 for _ in 0..8 {
                     let r = 1 + uniform_index(rng, self.shape.rows - 2) as u8;
                     let c = 1 + uniform_index(rng, self.shape.cols - 2) as u8;
-                    if !self.seen_by_any(p, r, c) && self.food_cell_ok(p, r, c, f) {
+                    if !self.seen_by_any(p, r, c, n) && self.food_cell_ok(p, r, c, f, counts) {
                         (p.fr[f], p.fc[f]) = (r, c);
+                        commit(food_row + f, r);
+                        commit(food_col + f, c);
                         break;
                     }
                 }
@@ -262,7 +295,7 @@ impl LbfModel {
                 let (lo, hi) = self.food_levels;
                 let level = level.clamp(usize::from(lo.max(1)), usize::from(hi)) as u8;
                 let duplicate = (0..next).any(|g| (p.fr[g], p.fc[g]) == (r, c));
-                if !duplicate && self.food_cell_ok(&p, r, c, usize::MAX) {
+                if !duplicate && self.food_cell_ok(&p, r, c, usize::MAX, (n, nf)) {
                     (p.fr[next], p.fc[next], p.fl[next]) = (r, c, level);
                     next += 1;
                 }
@@ -272,8 +305,8 @@ impl LbfModel {
             let (r, c) = (prior.fr[f], prior.fc[f]);
             if next < nf
                 && prior.fl[f] > 0
-                && !self.seen_by_any(&p, r, c)
-                && self.food_cell_ok(&p, r, c, usize::MAX)
+                && !self.seen_by_any(&p, r, c, n)
+                && self.food_cell_ok(&p, r, c, usize::MAX, (n, nf))
             {
                 (p.fr[next], p.fc[next], p.fl[next]) = (r, c, prior.fl[f]);
                 next += 1;
@@ -281,9 +314,9 @@ impl LbfModel {
         }
         // Agents placed on food by their own views give way to the food.
         for a in 0..n {
-            if !self.agent_cell_ok(&p, a, p.ar[a], p.ac[a]) {
+            if !self.agent_cell_ok(&p, a, p.ar[a], p.ac[a], (n, nf)) {
                 (p.ar[a], p.ac[a]) = (prior.ar[a], prior.ac[a]);
-                if !self.agent_cell_ok(&p, a, p.ar[a], p.ac[a]) {
+                if !self.agent_cell_ok(&p, a, p.ar[a], p.ac[a], (n, nf)) {
                     for f in 0..nf {
                         if p.fl[f] > 0 && (p.fr[f], p.fc[f]) == (p.ar[a], p.ac[a]) {
                             p.fl[f] = 0;
@@ -293,6 +326,46 @@ impl LbfModel {
             }
         }
         if self.is_valid(&p) { p } else { prior }
+    }
+}
+
+/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
+/// every source is copied onto its target column by column, then each copy on
+/// which some kind fires is read (the column loops unrolled), mutated, and only the
+/// changed values written back.
+fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
+    model: &LbfModel,
+    batch: &mut LbfColumns,
+    sources: &[u32],
+    targets: &[u32],
+    rates: &MutationRates,
+    rng: &mut Xoshiro256PlusPlus,
+) {
+    let counts = kernels::counts::<N, F>(&model.shape);
+    let (n, nf) = counts;
+    // One draw decides the kinds: three 16-bit uniforms against the rates.
+    let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
+    let t = [
+        threshold(rates.step),
+        threshold(rates.attribute),
+        threshold(rates.redraw),
+    ];
+    let count = sources.len().min(targets.len());
+    batch.copy_within(&sources[..count], &targets[..count]);
+    for &to in &targets[..count] {
+        let bits = rng.next_u64();
+        let fire = [
+            (bits & 0xFFFF) < t[0],
+            ((bits >> 16) & 0xFFFF) < t[1],
+            ((bits >> 32) & 0xFFFF) < t[2],
+        ];
+        if fire != [false; 3] {
+            let to = to as usize;
+            let mut p = batch.read(to, n, nf);
+            model.mutate_one(&mut p, fire, bits >> 48, rng, counts, |column, value| {
+                batch.set_value(to, column, value)
+            });
+        }
     }
 }
 
@@ -380,30 +453,10 @@ impl Model for LbfModel {
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        // One draw decides the kinds: three 16-bit uniforms against the rates.
-        let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
-        let t = [
-            threshold(rates.step),
-            threshold(rates.attribute),
-            threshold(rates.redraw),
-        ];
-        // Copy every source onto its target column by column, then mutate the copies
-        // on which some kind fires, particle by particle.
-        let count = sources.len().min(targets.len());
-        batch.copy_within(&sources[..count], &targets[..count]);
-        for &to in &targets[..count] {
-            let bits = rng.next_u64();
-            let fire = [
-                (bits & 0xFFFF) < t[0],
-                ((bits >> 16) & 0xFFFF) < t[1],
-                ((bits >> 32) & 0xFFFF) < t[2],
-            ];
-            if fire != [false; 3] {
-                let mut p = batch.get(to as usize);
-                self.mutate_one(&mut p, fire, bits >> 48, rng);
-                batch.set(to as usize, &p);
-            }
-        }
+        kernels::dispatch!(
+            self.shape,
+            refill_shaped(self, batch, sources, targets, rates, rng)
+        )
     }
 
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {
