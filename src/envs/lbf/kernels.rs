@@ -79,6 +79,28 @@ macro_rules! dispatch {
 
 pub(crate) use dispatch;
 
+/// `for $j in 0..$n $body`, written out for n = 1..=4 so that `$j` is a constant in
+/// each copy (the observer's index then folds away in the agent-slot selects).
+macro_rules! unroll {
+    ($n:expr, $j:ident, $body:block) => {
+        match $n {
+            1 => unroll!(@ $j, $body, 0),
+            2 => unroll!(@ $j, $body, 0, 1),
+            3 => unroll!(@ $j, $body, 0, 1, 2),
+            4 => unroll!(@ $j, $body, 0, 1, 2, 3),
+            _ => {
+                for $j in 0..$n $body
+            }
+        }
+    };
+    (@ $j:ident, $body:block, $($k:literal),*) => {{
+        $({
+            let $j: usize = $k;
+            $body
+        })*
+    }};
+}
+
 const LANES: usize = 8;
 
 /// Eight `u8` lanes of one column.
@@ -215,7 +237,7 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         let mut tr = [zero; A];
         let mut tc = [zero; A];
         let mut loader = [zero; A];
-        for a in 0..n {
+        unroll!(n, a, {
             let (r, c) = (ar[a], ac[a]);
             let (mut nr, mut nc) = (r, c);
             match actions[a] {
@@ -247,9 +269,9 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
             }
             tr[a] = nr;
             tc[a] = nc;
-        }
+        });
         // A cell claimed by exactly one agent is taken; the claim counts include the mover.
-        for a in 0..n {
+        unroll!(n, a, {
             let mut claims = zero;
             for b in 0..n {
                 claims += ones(tr[b].simd_eq(tr[a]) & tc[b].simd_eq(tc[a]));
@@ -257,7 +279,7 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
             let moves = claims.simd_eq(f32x8::ONE);
             ar[a] = moves.select(tr[a], ar[a]);
             ac[a] = moves.select(tc[a], ac[a]);
-        }
+        });
         for f in 0..nf {
             let mut group = zero;
             for a in 0..n {
@@ -329,7 +351,7 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         } = Lanes::<A, G>::load(&cols, k, n, nf);
         let key: [f32x8; G] = std::array::from_fn(|f| fr[f] * grid_cols + fc[f]);
         let mut logit = zero;
-        for j in 0..n {
+        unroll!(n, j, {
             let o = &joint_obs[j * obs_len..(j + 1) * obs_len];
             let (pr, pc) = (ar[j], ac[j]);
             let (or, oc) = ((pr - s).fast_max(zero), (pc - s).fast_max(zero));
@@ -400,7 +422,7 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                 }
             }
             logit += f32x8::ONE / (f32x8::ONE + d2).sqrt();
-        }
+        });
         let values = logit.to_array();
         match full.get_mut(k) {
             Some(chunk) => *chunk = values,
