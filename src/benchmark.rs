@@ -22,6 +22,9 @@ pub struct BenchConfig {
     pub filters: usize,
     /// Particles per filter.
     pub particles: usize,
+    /// Fraction of particles kept each update (the rest are refilled), as in
+    /// [`FilterConfig::beta`]; 1 turns the refill off, e.g. to measure the kernels alone.
+    pub beta: f32,
     /// Threads of the main variant.
     pub threads: usize,
     /// Observation noise.
@@ -41,6 +44,7 @@ impl Default for BenchConfig {
             env: "Foraging-2s-8x8-2p-2f-v3".into(),
             filters: 64,
             particles: 4096,
+            beta: FilterConfig::default().beta,
             threads: 2,
             sigma: 0.5,
             updates: None,
@@ -57,6 +61,8 @@ pub struct BenchReport {
     pub env: String,
     /// Particles per filter.
     pub particles: usize,
+    /// Fraction kept each update.
+    pub beta: f32,
     /// Filters in the bank.
     pub filters: usize,
     /// Threads of the main variant.
@@ -298,6 +304,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
 ) -> Result<BenchReport, BenchError> {
     let filter_cfg = FilterConfig {
         particles: cfg.particles,
+        beta: cfg.beta,
         seed: cfg.seed,
         ..FilterConfig::default()
     };
@@ -333,6 +340,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         return Ok(BenchReport {
             env: cfg.env.clone(),
             particles: cfg.particles,
+            beta: cfg.beta,
             filters: cfg.filters,
             threads: cfg.threads,
             isa: isa().into(),
@@ -398,6 +406,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     Ok(BenchReport {
         env: cfg.env.clone(),
         particles: cfg.particles,
+        beta: cfg.beta,
         filters: cfg.filters,
         threads: cfg.threads,
         isa: isa().into(),

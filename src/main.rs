@@ -135,6 +135,10 @@ enum Command {
         /// Particles per filter.
         #[arg(long, default_value_t = 4096)]
         particles: usize,
+        /// Fraction of particles kept each update, in (0, 1]; 1 turns the refill
+        /// off (the kernels, weights and selection alone). Default: the filter's.
+        #[arg(long, default_value_t = pfmarl::filter::FilterConfig::default().beta)]
+        beta: f32,
         /// Threads of the main variant.
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -408,6 +412,7 @@ fn main() -> ExitCode {
             env,
             filters,
             particles,
+            beta,
             threads,
             sigma,
             updates,
@@ -418,6 +423,7 @@ fn main() -> ExitCode {
                 env,
                 filters,
                 particles,
+                beta,
                 threads,
                 sigma,
                 updates,
@@ -891,8 +897,13 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
     let opt =
         |v: Option<f64>, scale: f64| v.map_or("-".to_string(), |x| format!("{:.2}", x / scale));
     println!(
-        "{}: {} filters x {} particles, {} ({} bank updates timed)",
-        report.env, report.filters, report.particles, report.isa, report.bank_updates_timed
+        "{}: {} filters x {} particles, beta {}, {} ({} bank updates timed)",
+        report.env,
+        report.filters,
+        report.particles,
+        report.beta,
+        report.isa,
+        report.bank_updates_timed
     );
     println!();
     println!("| figure | value |");

@@ -176,3 +176,32 @@ fn experiment_writes_its_table_and_refuses_unknown_conditions() {
     assert_eq!(code, 2);
     assert!(stderr.contains("unknown condition 'psychic'"), "{stderr}");
 }
+
+#[test]
+fn bench_json_reports_the_workload_and_refuses_a_bad_beta() {
+    let args = [
+        "bench",
+        "--json",
+        "--updates",
+        "2",
+        "--filters",
+        "2",
+        "--particles",
+        "256",
+        "--beta",
+        "1",
+    ];
+    let (code, stdout, stderr) = pfmarl(&args);
+    assert_eq!(code, 0, "{stderr}");
+    let report: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(report["env"], "Foraging-2s-8x8-2p-2f-v3");
+    assert_eq!(report["particles"], 256);
+    assert_eq!(report["filters"], 2);
+    assert_eq!(report["beta"], 1.0);
+    assert!(report["updates_per_s"].as_f64().unwrap() > 0.0);
+    for bad in ["0", "1.5", "nan"] {
+        let (code, _, stderr) = pfmarl(&["bench", "--updates", "1", "--beta", bad]);
+        assert_eq!(code, 2, "beta {bad}");
+        assert!(stderr.contains("beta"), "{stderr}");
+    }
+}
