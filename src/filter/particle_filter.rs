@@ -322,8 +322,17 @@ impl<M: Model> ParticleFilter<M> {
 pub fn blend_weights(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32 {
     let j = weights.len();
     let logits = &mut logits[..j];
-    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let chunks = j / 8;
+    let mut max8 = f32x8::splat(f32::NEG_INFINITY);
+    for c in logits.chunks_exact(8) {
+        max8 = max8.max(load8(c));
+    }
+    let max = logits[8 * chunks..].iter().copied().fold(
+        max8.to_array()
+            .into_iter()
+            .fold(f32::NEG_INFINITY, f32::max),
+        f32::max,
+    );
     let mut sum = f32x8::ZERO;
     for c in logits.chunks_exact_mut(8) {
         let e = (load8(c) - f32x8::splat(max)).exp();
