@@ -31,3 +31,4 @@ pub mod reference;
 pub mod rl;
 pub mod rng;
 pub mod rollout;
+pub mod simd;

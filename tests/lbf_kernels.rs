@@ -109,6 +109,44 @@ proptest! {
     }
 
     #[test]
+    fn lane_refill_equals_the_scalar_refill(
+        config in config_strategy(),
+        seed in any::<u64>(),
+        j in 2usize..90,
+        rates in (0.0f32..=1.0, 0.0f32..=1.0, 0.0f32..=1.0),
+        in_place in any::<bool>(),
+    ) {
+        let spec = config.validate().unwrap();
+        let simd = LbfModel::new(spec.clone()).unwrap();
+        let scalar = LbfScalarModel::new(spec.clone()).unwrap();
+        let states = reachable_states(&spec, seed, j);
+        let mut a = simd.new_batch(j);
+        for (i, s) in states.iter().enumerate() {
+            a.set(i, &LbfParticle::from_state(s));
+        }
+        let mut b = a.clone();
+        // Rates near 1 too, so every kind fires often; sources never an earlier target.
+        let rates = MutationRates { step: rates.0, attribute: rates.1, redraw: rates.2 };
+        let (from, to): (Vec<u32>, Vec<u32>) = if in_place {
+            ((0..j as u32).collect(), (0..j as u32).collect())
+        } else {
+            let half = (j / 2) as u32;
+            ((0..half).collect(), (half..2 * half).collect())
+        };
+        for round in 0..3u64 {
+            let (mut ra, mut rb) = (stream(seed, round), stream(seed, round));
+            simd.refill(&mut a, &from, &to, &rates, &mut ra);
+            scalar.refill(&mut b, &from, &to, &rates, &mut rb);
+            for i in 0..j {
+                prop_assert_eq!(a.get(i), b.get(i), "round {} particle {}", round, i);
+            }
+        }
+        for i in 0..j {
+            prop_assert!(simd.is_valid(&a.get(i)), "{:?}", simd.state(&a, i));
+        }
+    }
+
+    #[test]
     fn mutation_and_init_keep_particles_reachable(config in config_strategy(), seed in any::<u64>()) {
         let spec = config.validate().unwrap();
         let model = LbfModel::new(spec.clone()).unwrap();

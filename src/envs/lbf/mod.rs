@@ -14,6 +14,7 @@ pub mod heuristics;
 mod ids;
 pub mod kernels;
 mod model;
+pub mod mutation;
 mod observe;
 pub mod particles;
 mod state;

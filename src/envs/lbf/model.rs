@@ -7,14 +7,17 @@
 use super::config::LbfSpec;
 use super::env::LbfEnv;
 use super::kernels::{self, KernelShape};
-use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
+use super::mutation::{self, IntLanes, LaneRng, MutationParams, lane_words};
+use super::particles::{LANE_BLOCK, LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
 use crate::filter::noise::unit;
 use crate::filter::{EntityGroup, Model, MutationRates, ObsLayout};
 use crate::rng::uniform_index;
+use crate::simd::gather_bytes;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
 use thiserror::Error;
+use wide::i32x8;
 
 /// A spec the batched kernels cannot hold.
 #[derive(Debug, Error, PartialEq, Eq)]
@@ -106,130 +109,42 @@ impl LbfModel {
             })
     }
 
-    /// Whether one of the first `n` agents sees cell `(r, c)`. The entity counts
-    /// are parameters so the refill's constant counts unroll the loops.
-    #[inline(always)]
-    fn seen_by_any(&self, p: &LbfParticle, r: u8, c: u8, n: usize) -> bool {
-        let s = self.shape.sight;
-        (0..n)
-            .any(|a| usize::from(p.ar[a].abs_diff(r)) <= s && usize::from(p.ac[a].abs_diff(c)) <= s)
-    }
-
-    /// The spawn spacing rule against the other live foods (excluding slot `skip`).
-    #[inline(always)]
-    fn food_cell_ok(
-        &self,
-        p: &LbfParticle,
-        r: u8,
-        c: u8,
-        skip: usize,
-        (n, nf): (usize, usize),
-    ) -> bool {
-        let (rows, cols) = (self.shape.rows as u8, self.shape.cols as u8);
-        if r == 0 || c == 0 || r + 1 >= rows || c + 1 >= cols {
-            return false;
+    /// The mutation's view of the env (with no kind firing: the init uses its cell rules).
+    fn mutation_params(&self, rates: &MutationRates) -> MutationParams {
+        let t = MutationParams::threshold;
+        MutationParams {
+            rows: self.shape.rows as i32,
+            cols: self.shape.cols as i32,
+            sight: self.shape.sight.min(i32::MAX as usize) as i32,
+            agent_levels: (
+                i32::from(self.agent_levels.0),
+                i32::from(self.agent_levels.1),
+            ),
+            food_levels: (i32::from(self.food_levels.0), i32::from(self.food_levels.1)),
+            thresholds: [t(rates.step), t(rates.attribute), t(rates.redraw)],
         }
-        if (0..n).any(|a| (p.ar[a], p.ac[a]) == (r, c)) {
-            return false;
-        }
-        (0..nf).filter(|&g| g != skip && p.fl[g] > 0).all(|g| {
-            let (dr, dc) = (p.fr[g].abs_diff(r), p.fc[g].abs_diff(c));
-            let near = (dr <= 1 && dc <= 1) || (dr == 0 && dc <= 2) || (dc == 0 && dr <= 2);
-            !near
-        })
     }
 
-    #[inline(always)]
-    fn agent_cell_ok(
+    /// The refill of the scalar reference path (and of batches too large for 32-bit
+    /// gather offsets): [`mutation::mutate`] particle by particle, on the same words
+    /// the lane refill draws, so both give the same particles.
+    fn refill_scalar(
         &self,
-        p: &LbfParticle,
-        a: usize,
-        r: u8,
-        c: u8,
-        (n, nf): (usize, usize),
-    ) -> bool {
-        usize::from(r) < self.shape.rows
-            && usize::from(c) < self.shape.cols
-            && (0..nf).all(|f| p.fl[f] == 0 || (p.fr[f], p.fc[f]) != (r, c))
-            && (0..n).all(|b| b == a || (p.ar[b], p.ac[b]) != (r, c))
-    }
-
-    /// One mutated copy (DESIGN.md §2.5), every change kept inside reachable states.
-    /// `fire` says which kinds apply (step, attribute, redraw); `bits` are spare random bits;
-    /// `counts` are the agents and food slots. Every value changed is also handed to
-    /// `commit` with its column (in [`LbfColumns`] order), so the caller writes back
-    /// only what changed.
-    #[inline(always)]
-    fn mutate_one(
-        &self,
-        p: &mut LbfParticle,
-        fire: [bool; 3],
-        bits: u64,
+        batch: &mut LbfColumns,
+        sources: &[u32],
+        targets: &[u32],
+        rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
-        counts: (usize, usize),
-        mut commit: impl FnMut(usize, u8),
     ) {
-        let (n, nf) = counts;
-        let (agent_row, agent_col, agent_level) = (0, n, 2 * n);
-        let (food_row, food_col, food_level) = (3 * n, 3 * n + nf, 3 * n + 2 * nf);
-        let live: u32 = (0..nf).map(|f| u32::from(p.fl[f] > 0)).sum();
-        // An agent, or the k-th live food.
-        let pick = |p: &LbfParticle, rng: &mut Xoshiro256PlusPlus| {
-            let k = uniform_index(rng, n + live as usize);
-            if k < n {
-                (true, k)
-            } else {
-                (false, nth_live(p, nf, k - n))
-            }
-        };
-        if fire[0] {
-            let (is_agent, e) = pick(p, rng);
-            let (dr, dc) = [(-1i16, 0i16), (1, 0), (0, -1), (0, 1)][(bits & 3) as usize];
-            if is_agent {
-                let (r, c) = (i16::from(p.ar[e]) + dr, i16::from(p.ac[e]) + dc);
-                if r >= 0 && c >= 0 && self.agent_cell_ok(p, e, r as u8, c as u8, counts) {
-                    (p.ar[e], p.ac[e]) = (r as u8, c as u8);
-                    commit(agent_row + e, r as u8);
-                    commit(agent_col + e, c as u8);
-                }
-            } else {
-                let (r, c) = (i16::from(p.fr[e]) + dr, i16::from(p.fc[e]) + dc);
-                if r >= 0 && c >= 0 && self.food_cell_ok(p, r as u8, c as u8, e, counts) {
-                    (p.fr[e], p.fc[e]) = (r as u8, c as u8);
-                    commit(food_row + e, r as u8);
-                    commit(food_col + e, c as u8);
-                }
-            }
-        }
-        if fire[1] {
-            let (is_agent, e) = pick(p, rng);
-            let up = bits & 4 != 0;
-            let (level, (lo, hi), column) = if is_agent {
-                (&mut p.al[e], self.agent_levels, agent_level + e)
-            } else {
-                (&mut p.fl[e], self.food_levels, food_level + e)
-            };
-            if up && *level < hi {
-                *level += 1;
-                commit(column, *level);
-            } else if !up && *level > lo.max(1) {
-                *level -= 1;
-                commit(column, *level);
-            }
-        }
-        if fire[2] && live > 0 {
-            let f = nth_live(p, nf, uniform_index(rng, live as usize));
-            if !self.seen_by_any(p, p.fr[f], p.fc[f], n) {
-                for _ in 0..8 {
-                    let r = 1 + uniform_index(rng, self.shape.rows - 2) as u8;
-                    let c = 1 + uniform_index(rng, self.shape.cols - 2) as u8;
-                    if !self.seen_by_any(p, r, c, n) && self.food_cell_ok(p, r, c, f, counts) {
-                        (p.fr[f], p.fc[f]) = (r, c);
-                        commit(food_row + f, r);
-                        commit(food_col + f, c);
-                        break;
-                    }
-                }
+        let params = self.mutation_params(rates);
+        let counts = (self.shape.agents, self.shape.foods);
+        let mut words = LaneRng::seeded(rng);
+        for (from, to) in sources.chunks(8).zip(targets.chunks(8)) {
+            let w = words.words();
+            for (l, (&s, &t)) in from.iter().zip(to).enumerate() {
+                let mut p = batch.get(s as usize);
+                mutation::mutate(&params, &mut p, &lane_words(&w, l), counts);
+                batch.set(t as usize, &p);
             }
         }
     }
@@ -253,6 +168,7 @@ impl LbfModel {
         let round = |v: f32, hi: usize, rng: &mut Xoshiro256PlusPlus| {
             (v + unit(rng) as f32 - 0.5).round().clamp(0.0, hi as f32) as usize
         };
+        let cell_rules = self.mutation_params(&MutationRates::default());
         let prior = self.prior_particle(rng);
         let mut p = prior;
         for a in 0..n {
@@ -295,7 +211,16 @@ impl LbfModel {
                 let (lo, hi) = self.food_levels;
                 let level = level.clamp(usize::from(lo.max(1)), usize::from(hi)) as u8;
                 let duplicate = (0..next).any(|g| (p.fr[g], p.fc[g]) == (r, c));
-                if !duplicate && self.food_cell_ok(&p, r, c, usize::MAX, (n, nf)) {
+                if !duplicate
+                    && mutation::food_cell_ok(
+                        &cell_rules,
+                        &p,
+                        r.into(),
+                        c.into(),
+                        usize::MAX,
+                        (n, nf),
+                    )
+                {
                     (p.fr[next], p.fc[next], p.fl[next]) = (r, c, level);
                     next += 1;
                 }
@@ -305,8 +230,8 @@ impl LbfModel {
             let (r, c) = (prior.fr[f], prior.fc[f]);
             if next < nf
                 && prior.fl[f] > 0
-                && !self.seen_by_any(&p, r, c, n)
-                && self.food_cell_ok(&p, r, c, usize::MAX, (n, nf))
+                && !mutation::seen_by_any(&cell_rules, &p, r.into(), c.into(), n)
+                && mutation::food_cell_ok(&cell_rules, &p, r.into(), c.into(), usize::MAX, (n, nf))
             {
                 (p.fr[next], p.fc[next], p.fl[next]) = (r, c, prior.fl[f]);
                 next += 1;
@@ -314,9 +239,17 @@ impl LbfModel {
         }
         // Agents placed on food by their own views give way to the food.
         for a in 0..n {
-            if !self.agent_cell_ok(&p, a, p.ar[a], p.ac[a], (n, nf)) {
+            if !mutation::agent_cell_ok(&cell_rules, &p, a, p.ar[a].into(), p.ac[a].into(), (n, nf))
+            {
                 (p.ar[a], p.ac[a]) = (prior.ar[a], prior.ac[a]);
-                if !self.agent_cell_ok(&p, a, p.ar[a], p.ac[a], (n, nf)) {
+                if !mutation::agent_cell_ok(
+                    &cell_rules,
+                    &p,
+                    a,
+                    p.ar[a].into(),
+                    p.ac[a].into(),
+                    (n, nf),
+                ) {
                     for f in 0..nf {
                         if p.fl[f] > 0 && (p.fr[f], p.fc[f]) == (p.ar[a], p.ac[a]) {
                             p.fl[f] = 0;
@@ -329,10 +262,10 @@ impl LbfModel {
     }
 }
 
-/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
-/// every source is copied onto its target column by column, then each copy on
-/// which some kind fires is read (the column loops unrolled), mutated, and only the
-/// changed values written back.
+/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts), 8
+/// copies at a time: the sources' columns are gathered into lanes (one AVX2 byte
+/// gather per column), [`mutation::mutate_lanes`] mutates all 8 with masks, and the
+/// lanes are written to the targets.
 fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
     model: &LbfModel,
     batch: &mut LbfColumns,
@@ -341,37 +274,67 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
     rates: &MutationRates,
     rng: &mut Xoshiro256PlusPlus,
 ) {
-    let counts = kernels::counts::<N, F>(&model.shape);
-    let (n, nf) = counts;
-    // One draw decides the kinds: three 16-bit uniforms against the rates.
-    let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
-    let t = [
-        threshold(rates.step),
-        threshold(rates.attribute),
-        threshold(rates.redraw),
-    ];
+    let (n, nf) = kernels::counts::<N, F>(&model.shape);
     let count = sources.len().min(targets.len());
-    batch.copy_within(&sources[..count], &targets[..count]);
-    for &to in &targets[..count] {
-        let bits = rng.next_u64();
-        let fire = [
-            (bits & 0xFFFF) < t[0],
-            ((bits >> 16) & 0xFFFF) < t[1],
-            ((bits >> 32) & 0xFFFF) < t[2],
+    let (sources, targets) = (&sources[..count], &targets[..count]);
+    let (stride, columns) = (batch.stride(), batch.columns());
+    // One check of every index up front keeps the per-lane writes free of bounds checks.
+    assert!(
+        sources
+            .iter()
+            .chain(targets)
+            .all(|&i| (i as usize) < stride),
+        "particle index out of range"
+    );
+    if columns * stride + LANE_BLOCK > i32::MAX as usize {
+        return model.refill_scalar(batch, sources, targets, rates, rng);
+    }
+    let params = model.mutation_params(rates);
+    let mut words = LaneRng::seeded(rng);
+    let data = batch.padded_bytes_mut();
+    let zero = i32x8::splat(0);
+    for (from, to) in sources.chunks(8).zip(targets.chunks(8)) {
+        let w = words.words();
+        let src = i32x8::from(std::array::from_fn(|l| {
+            from.get(l).copied().unwrap_or(from[0]) as i32
+        }));
+        let column = |c: usize| gather_bytes(data, src + i32x8::splat((c * stride) as i32));
+        let mut p = IntLanes::<A, G> {
+            ar: std::array::from_fn(|a| if a < n { column(a) } else { zero }),
+            ac: std::array::from_fn(|a| if a < n { column(n + a) } else { zero }),
+            al: std::array::from_fn(|a| if a < n { column(2 * n + a) } else { zero }),
+            fr: std::array::from_fn(|f| if f < nf { column(3 * n + f) } else { zero }),
+            fc: std::array::from_fn(|f| if f < nf { column(3 * n + nf + f) } else { zero }),
+            fl: std::array::from_fn(|f| {
+                if f < nf {
+                    column(3 * n + 2 * nf + f)
+                } else {
+                    zero
+                }
+            }),
+        };
+        mutation::mutate_lanes(&params, &mut p, &w, (n, nf));
+        let fields = [
+            (&p.ar[..n], 0),
+            (&p.ac[..n], n),
+            (&p.al[..n], 2 * n),
+            (&p.fr[..nf], 3 * n),
+            (&p.fc[..nf], 3 * n + nf),
+            (&p.fl[..nf], 3 * n + 2 * nf),
         ];
-        if fire != [false; 3] {
-            let to = to as usize;
-            let mut p = batch.read(to, n, nf);
-            model.mutate_one(&mut p, fire, bits >> 48, rng, counts, |column, value| {
-                batch.set_value(to, column, value)
-            });
+        for (lanes, first) in fields {
+            for (e, v) in lanes.iter().enumerate() {
+                let values = v.to_array();
+                let base = (first + e) * stride;
+                for (&t, &value) in to.iter().zip(&values) {
+                    // SAFETY: `first + e` is a column (below `columns`, as the field
+                    // offsets are the batch's layout), t < stride (asserted above), and
+                    // `data` holds `columns * stride` bytes and the padding block.
+                    unsafe { *data.get_unchecked_mut(base + t as usize) = value as u8 };
+                }
+            }
         }
     }
-}
-
-/// The k-th live food slot of `p` (k < number of live foods).
-fn nth_live(p: &LbfParticle, foods: usize, k: usize) -> usize {
-    (0..foods).filter(|&f| p.fl[f] > 0).nth(k).unwrap_or(0)
 }
 
 /// The entity layout of an LBF vector observation (see [`LbfModel::obs_layout`]).
@@ -579,7 +542,8 @@ impl Model for LbfScalarModel {
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.inner.refill(batch, sources, targets, rates, rng)
+        self.inner
+            .refill_scalar(batch, sources, targets, rates, rng)
     }
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {
         self.inner.gather(src, indices, dst)

@@ -63,7 +63,9 @@ impl LbfColumns {
             stride,
             agents,
             foods,
-            data: vec![Block([0; LANE_BLOCK]); columns * stride / LANE_BLOCK],
+            // One block of tail padding, so that byte gathers (4-byte reads) of the
+            // last column stay inside the buffer.
+            data: vec![Block([0; LANE_BLOCK]); columns * stride / LANE_BLOCK + 1],
             particle_offset: particle_offsets(agents, foods),
         }
     }
@@ -94,12 +96,23 @@ impl LbfColumns {
     }
 
     /// All columns, back to back.
+    #[inline]
     pub fn bytes(&self) -> &[u8] {
-        bytemuck::cast_slice(&self.data)
+        let len = self.columns() * self.stride;
+        &bytemuck::cast_slice(&self.data)[..len]
     }
 
     /// All columns, back to back, mutable.
+    #[inline]
     pub fn bytes_mut(&mut self) -> &mut [u8] {
+        let len = self.columns() * self.stride;
+        &mut bytemuck::cast_slice_mut(&mut self.data)[..len]
+    }
+
+    /// All columns and the 64-byte tail padding block, for byte gathers (each reads
+    /// 4 bytes at its offset; see [`crate::simd::gather_bytes`]).
+    #[inline]
+    pub fn padded_bytes_mut(&mut self) -> &mut [u8] {
         bytemuck::cast_slice_mut(&mut self.data)
     }
 

@@ -38,6 +38,7 @@ use super::particles::{
 use super::state::{Action, Cell, RwareState};
 use crate::filter::{Model, MutationRates};
 use crate::rng::uniform_index;
+use crate::simd::gather_words;
 
 /// One agent's part of a joint action: the action and its message bits (bit k = bit k+1).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -1044,42 +1045,6 @@ fn gather_lanes(tab: &[f32], idx: i32x8) -> f32x8 {
     bytemuck::cast::<u32x8, f32x8>(gather_words(bytemuck::cast_slice(tab), idx))
 }
 
-/// `tab[idx[l]]` for the 8 lanes, of 32-bit words; indices clamped as in [`gather_lanes`].
-#[inline]
-fn gather_words(tab: &[u32], idx: i32x8) -> u32x8 {
-    debug_assert!(
-        idx.to_array()
-            .iter()
-            .all(|&k| k >= 0 && (k as usize) < tab.len()),
-        "table index out of range"
-    );
-    // Clamped into the table: no lane can read outside it, whatever the caller passed.
-    assert!(!tab.is_empty() && tab.len() <= i32::MAX as usize);
-    let idx = idx
-        .max(i32x8::splat(0))
-        .min(i32x8::splat(tab.len() as i32 - 1));
-    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
-    {
-        use std::arch::x86_64::{__m256i, _mm256_i32gather_epi32};
-        let idx: __m256i = bytemuck::cast(idx);
-        // SAFETY: AVX2 is enabled at compile time (the cfg above), and every lane's
-        // index was just clamped into 0..tab.len() (tab is not empty), so each of the 8 reads of
-        // 4 bytes at `tab.as_ptr() + 4 * idx[l]` is inside `tab`; u32 and i32 have
-        // the same size and alignment. `__m256i` and `u32x8` are both 32 bytes.
-        unsafe {
-            let v = _mm256_i32gather_epi32::<4>(tab.as_ptr().cast::<i32>(), idx);
-            bytemuck::cast::<__m256i, u32x8>(v)
-        }
-    }
-    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
-    {
-        let i = idx.to_array().map(|v| v as usize);
-        u32x8::from([
-            tab[i[0]], tab[i[1]], tab[i[2]], tab[i[3]], tab[i[4]], tab[i[5]], tab[i[6]], tab[i[7]],
-        ])
-    }
-}
-
 /// `select` between two splatted floats on an `i32x8` mask.
 trait SelectF32 {
     fn select_f32(self, if_true: f32, if_false: f32) -> f32x8;
@@ -1418,21 +1383,6 @@ mod tests {
             ([0, 0, 0, 0, 0, 0, 0, -1], 0.0),
         ] {
             let r = std::panic::catch_unwind(|| gather_lanes(&tab, i32x8::from(bad)));
-            match (r, DEBUG) {
-                (Err(_), true) => {}
-                (Ok(v), false) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
-                (r, _) => panic!("{bad:?}: {:?} with debug assertions {DEBUG}", r.is_ok()),
-            }
-        }
-        let words: Vec<u32> = (0..20).map(|v| 0xFFFF_FFF0 - v * 3).collect();
-        let got = gather_words(&words, i32x8::from([0, 19, 3, 3, 7, 11, 2, 18])).to_array();
-        let want = [0, 19, 3, 3, 7, 11, 2, 18].map(|k: u32| 0xFFFF_FFF0 - k * 3);
-        assert_eq!(got, want);
-        for (bad, last) in [
-            ([0, 1, 2, 3, 4, 5, 6, 20], words[19]),
-            ([0, 0, 0, 0, 0, 0, 0, -1], words[0]),
-        ] {
-            let r = std::panic::catch_unwind(|| gather_words(&words, i32x8::from(bad)));
             match (r, DEBUG) {
                 (Err(_), true) => {}
                 (Ok(v), false) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
