@@ -7,7 +7,7 @@
 use super::config::LbfSpec;
 use super::env::LbfEnv;
 use super::kernels::{self, KernelShape};
-use super::mutation::{self, IntLanes, LaneRng, MutationParams, lane_words};
+use super::mutation::{self, GROUP, IntLanes, LaneRng, MutationParams, V, copy_draws, lane_of};
 use super::particles::{LANE_BLOCK, LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
 use crate::filter::noise::unit;
@@ -115,7 +115,8 @@ impl LbfModel {
         MutationParams {
             rows: self.shape.rows as i32,
             cols: self.shape.cols as i32,
-            sight: self.shape.sight.min(i32::MAX as usize) as i32,
+            // Beyond 255 every cell of a (< 256) grid is in view; clamped so lanes hold it.
+            sight: self.shape.sight.min(255) as i32,
             agent_levels: (
                 i32::from(self.agent_levels.0),
                 i32::from(self.agent_levels.1),
@@ -138,12 +139,12 @@ impl LbfModel {
     ) {
         let params = self.mutation_params(rates);
         let counts = (self.shape.agents, self.shape.foods);
-        let mut words = LaneRng::seeded(rng);
-        for (from, to) in sources.chunks(8).zip(targets.chunks(8)) {
-            let w = words.words();
-            for (l, (&s, &t)) in from.iter().zip(to).enumerate() {
+        let mut lanes = LaneRng::seeded(rng);
+        for (from, to) in sources.chunks(GROUP).zip(targets.chunks(GROUP)) {
+            let draws = lanes.draws();
+            for (c, (&s, &t)) in from.iter().zip(to).enumerate() {
                 let mut p = batch.get(s as usize);
-                mutation::mutate(&params, &mut p, &lane_words(&w, l), counts);
+                mutation::mutate(&params, &mut p, &copy_draws(&draws, c), counts);
                 batch.set(t as usize, &p);
             }
         }
@@ -262,10 +263,10 @@ impl LbfModel {
     }
 }
 
-/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts), 8
-/// copies at a time: the sources' columns are gathered into lanes (one AVX2 byte
-/// gather per column), [`mutation::mutate_lanes`] mutates all 8 with masks, and the
-/// lanes are written to the targets.
+/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts), 16
+/// copies at a time: the sources' columns are gathered into `i16` lanes (two AVX2
+/// byte gathers per column), [`mutation::mutate_lanes`] mutates all 16 with masks, and
+/// the lanes are written to the targets.
 fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
     model: &LbfModel,
     batch: &mut LbfColumns,
@@ -290,15 +291,24 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
         return model.refill_scalar(batch, sources, targets, rates, rng);
     }
     let params = model.mutation_params(rates);
-    let mut words = LaneRng::seeded(rng);
+    let mut lanes = LaneRng::seeded(rng);
     let data = batch.padded_bytes_mut();
-    let zero = i32x8::splat(0);
-    for (from, to) in sources.chunks(8).zip(targets.chunks(8)) {
-        let w = words.words();
-        let src = i32x8::from(std::array::from_fn(|l| {
-            from.get(l).copied().unwrap_or(from[0]) as i32
-        }));
-        let column = |c: usize| gather_bytes(data, src + i32x8::splat((c * stride) as i32));
+    let zero = V::splat(0);
+    for (from, to) in sources.chunks(GROUP).zip(targets.chunks(GROUP)) {
+        let draws = lanes.draws();
+        // Copies 0..8 in the low halves of the 32-bit lanes, 8..16 in the high ones
+        // (see `lane_of`); a short last group repeats its first source.
+        let src = |half: usize| {
+            i32x8::from(std::array::from_fn(|l| {
+                from.get(8 * half + l).copied().unwrap_or(from[0]) as i32
+            }))
+        };
+        let (low, high) = (src(0), src(1));
+        let column = |c: usize| {
+            let base = i32x8::splat((c * stride) as i32);
+            let v = gather_bytes(data, low + base) | (gather_bytes(data, high + base) << 16);
+            bytemuck::cast::<i32x8, V>(v)
+        };
         let mut p = IntLanes::<A, G> {
             ar: std::array::from_fn(|a| if a < n { column(a) } else { zero }),
             ac: std::array::from_fn(|a| if a < n { column(n + a) } else { zero }),
@@ -313,25 +323,57 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
                 }
             }),
         };
-        mutation::mutate_lanes(&params, &mut p, &w, (n, nf));
-        let fields = [
-            (&p.ar[..n], 0),
-            (&p.ac[..n], n),
-            (&p.al[..n], 2 * n),
-            (&p.fr[..nf], 3 * n),
-            (&p.fc[..nf], 3 * n + nf),
-            (&p.fl[..nf], 3 * n + 2 * nf),
-        ];
-        for (lanes, first) in fields {
-            for (e, v) in lanes.iter().enumerate() {
-                let values = v.to_array();
-                let base = (first + e) * stride;
-                for (&t, &value) in to.iter().zip(&values) {
-                    // SAFETY: `first + e` is a column (below `columns`, as the field
-                    // offsets are the batch's layout), t < stride (asserted above), and
-                    // `data` holds `columns * stride` bytes and the padding block.
-                    unsafe { *data.get_unchecked_mut(base + t as usize) = value as u8 };
-                }
+        mutation::mutate_lanes(&params, &mut p, &draws, (n, nf));
+        // The lanes as arrays, then written copy by copy (each copy's index loaded
+        // once; a full group has 16 copies, so that loop has constant bounds).
+        let lanes = Scatter::<A, G> {
+            ar: p.ar.map(|v| v.to_array()),
+            ac: p.ac.map(|v| v.to_array()),
+            al: p.al.map(|v| v.to_array()),
+            fr: p.fr.map(|v| v.to_array()),
+            fc: p.fc.map(|v| v.to_array()),
+            fl: p.fl.map(|v| v.to_array()),
+        };
+        match <&[u32; GROUP]>::try_from(to) {
+            Ok(full) => lanes.write(data, stride, (n, nf), full),
+            Err(_) => lanes.write(data, stride, (n, nf), to),
+        }
+    }
+}
+
+/// A mutated group's lanes as arrays, for writing copy by copy.
+struct Scatter<const A: usize, const G: usize> {
+    ar: [[i16; GROUP]; A],
+    ac: [[i16; GROUP]; A],
+    al: [[i16; GROUP]; A],
+    fr: [[i16; GROUP]; G],
+    fc: [[i16; GROUP]; G],
+    fl: [[i16; GROUP]; G],
+}
+
+impl<const A: usize, const G: usize> Scatter<A, G> {
+    /// Copy c to particle `to[c]`, in every column. Every `to[c]` must be below `stride`
+    /// and `data` must hold the batch's `3 (n + nf)` columns of `stride` bytes.
+    #[inline(always)]
+    fn write(&self, data: &mut [u8], stride: usize, (n, nf): (usize, usize), to: &[u32]) {
+        assert!(data.len() >= 3 * (n + nf) * stride);
+        for (c, &t) in to.iter().enumerate() {
+            let (lane, t) = (lane_of(c), t as usize);
+            assert!(t < stride, "particle {t} out of range");
+            let mut put = |column: usize, v: i16| {
+                // SAFETY: column < 3 (n + nf) and t < stride (both asserted), so the
+                // index is inside the columns.
+                unsafe { *data.get_unchecked_mut(column * stride + t) = v as u8 };
+            };
+            for a in 0..n {
+                put(a, self.ar[a][lane]);
+                put(n + a, self.ac[a][lane]);
+                put(2 * n + a, self.al[a][lane]);
+            }
+            for f in 0..nf {
+                put(3 * n + f, self.fr[f][lane]);
+                put(3 * n + nf + f, self.fc[f][lane]);
+                put(3 * n + 2 * nf + f, self.fl[f][lane]);
             }
         }
     }

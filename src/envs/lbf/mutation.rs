@@ -1,16 +1,15 @@
-//! The refill's mutation (DESIGN.md §2.5) as a pure function of a particle and eight
-//! random 32-bit words, written twice: per particle ([`mutate`]), the definition and
-//! the scalar reference path's; and over 8 copies in SIMD lanes ([`mutate_lanes`]),
-//! with lane masks instead of branches, so that the refill's random choices cost no
-//! mispredicted branches. `tests/lbf_kernels.rs` checks the two equal lane by lane.
+//! The refill's mutation (DESIGN.md §2.5) as a pure function of a particle and 16
+//! random 16-bit draws, written twice: per particle ([`mutate`]), the definition and
+//! the scalar reference path's; and over 16 copies in the `i16` lanes of AVX2 registers
+//! ([`mutate_lanes`]), with lane masks instead of branches, so that the refill's random
+//! choices cost no mispredicted branches. `tests/lbf_kernels.rs` checks the two equal.
 //!
-//! The words, as 16-bit halves (lo, hi):
-//! - w0: does the step fire (lo < threshold), does the attribute fire (hi);
-//! - w1: does the redraw fire (lo); hi bits 0-1 the step's direction, bit 2 up or down;
-//! - w2: the step's entity (lo), the attribute's entity (hi), each uniform over the
-//!   n agents and the live foods as `(u16 * count) >> 16`;
-//! - w3: the food to redraw (lo), then four tries of an unseen cell, one (row, col) pair
-//!   of 16-bit draws each: w3 hi, w4 lo; w4 hi, w5 lo; w5 hi, w6 lo; w6 hi, w7 lo.
+//! The draws d0..d15 of a copy, each used as a 15-bit value `d >> 1`:
+//! - d0, d1, d2: the step, the attribute and the redraw fire when below `rate * 32768`;
+//! - d3: bits 1-2 the step's direction, bit 3 up or down;
+//! - d4, d5: the step's and the attribute's entity, each uniform over the n agents and
+//!   the live foods as `(d * count) >> 15`; d6: the food to redraw, over the live ones;
+//! - d7..d14: four tries of an unseen cell for the redraw, a (row, col) pair each.
 //!
 //! Every change keeps the particle inside the reachable states: an agent steps onto
 //! a free cell of the grid, a food onto a cell the spawn rule allows (inside the
@@ -21,10 +20,13 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::particles::{LbfParticle, MAX_ENTITIES};
-use wide::{i32x8, u32x8};
+use wide::{i16x16, u32x8};
 
-/// Random 32-bit words one copy's mutation consumes.
-pub const WORDS: usize = 8;
+/// Random 16-bit draws one copy's mutation consumes.
+pub const DRAWS: usize = 16;
+
+/// Copies mutated together in the lanes.
+pub const GROUP: usize = 16;
 
 /// Tries of an unseen cell for a redraw.
 const TRIES: usize = 4;
@@ -46,32 +48,37 @@ pub struct MutationParams {
     /// Food level range (lowest, highest; a level never goes below 1).
     pub food_levels: (i32, i32),
     /// Fire thresholds of the step, attribute and redraw kinds: a kind fires when its
-    /// 16-bit draw is below `rate * 65536` (so rate 1 always fires, 0 never).
+    /// 15-bit draw is below `rate * 32768` (so rate 1 always fires, 0 never).
     pub thresholds: [i32; 3],
 }
 
 impl MutationParams {
-    /// The 16-bit threshold of a rate in [0, 1].
+    /// The 15-bit threshold of a rate in [0, 1].
     pub fn threshold(rate: f32) -> i32 {
-        (f64::from(rate.clamp(0.0, 1.0)) * 65536.0) as i32
+        (f64::from(rate.clamp(0.0, 1.0)) * 32768.0) as i32
     }
 }
 
-/// `(draw * count) >> 16`: a uniform index below `count` from a 16-bit draw.
+/// A draw's 15-bit value.
 #[inline(always)]
-fn pick(draw: u32, count: i32) -> i32 {
-    ((draw as i64 * i64::from(count)) >> 16) as i32
+fn bits15(draw: u16) -> i32 {
+    i32::from(draw >> 1)
+}
+
+/// `(d * count) >> 15`: a uniform index below `count` from a 15-bit value.
+#[inline(always)]
+fn pick(d: i32, count: i32) -> i32 {
+    (d * count) >> 15
 }
 
 /// Mutates one particle (`n` agents, `nf` food slots) with its eight words.
 pub fn mutate(
     params: &MutationParams,
     p: &mut LbfParticle,
-    w: &[u32; WORDS],
+    draws: &[u16; DRAWS],
     (n, nf): (usize, usize),
 ) {
-    let lo = |k: usize| w[k] & 0xFFFF;
-    let hi = |k: usize| w[k] >> 16;
+    let d = |k: usize| bits15(draws[k]);
     let [t_step, t_attr, t_redraw] = params.thresholds;
     let live = (0..nf).filter(|&f| p.fl[f] > 0).count() as i32;
     let total = n as i32 + live;
@@ -82,9 +89,9 @@ pub fn mutate(
             (false, nth_live(p, nf, (k - n as i32) as usize))
         }
     };
-    if (lo(0) as i32) < t_step {
-        let (is_agent, e) = entity(p, pick(lo(2), total));
-        let (dr, dc) = DIRS[(hi(1) & 3) as usize];
+    if d(0) < t_step {
+        let (is_agent, e) = entity(p, pick(d(4), total));
+        let (dr, dc) = DIRS[(d(3) & 3) as usize];
         if is_agent {
             let (r, c) = (i32::from(p.ar[e]) + dr, i32::from(p.ac[e]) + dc);
             if agent_cell_ok(params, p, e, r, c, (n, nf)) {
@@ -97,9 +104,9 @@ pub fn mutate(
             }
         }
     }
-    if (hi(0) as i32) < t_attr {
-        let (is_agent, e) = entity(p, pick(hi(2), total));
-        let up = hi(1) & 4 != 0;
+    if d(1) < t_attr {
+        let (is_agent, e) = entity(p, pick(d(5), total));
+        let up = d(3) & 4 != 0;
         let ((low, high), level) = if is_agent {
             (params.agent_levels, &mut p.al[e])
         } else {
@@ -112,12 +119,12 @@ pub fn mutate(
             *level -= 1;
         }
     }
-    if (lo(1) as i32) < t_redraw && live > 0 {
-        let f = nth_live(p, nf, pick(lo(3), live) as usize);
+    if d(2) < t_redraw && live > 0 {
+        let f = nth_live(p, nf, pick(d(6), live) as usize);
         if !seen_by_any(params, p, i32::from(p.fr[f]), i32::from(p.fc[f]), n) {
             for t in 0..TRIES {
-                let r = 1 + pick(hi(try_row_word(t)), params.rows - 2);
-                let c = 1 + pick(lo(4 + t), params.cols - 2);
+                let r = 1 + pick(d(7 + 2 * t), params.rows - 2);
+                let c = 1 + pick(d(8 + 2 * t), params.cols - 2);
                 if !seen_by_any(params, p, r, c, n) && food_cell_ok(params, p, r, c, f, (n, nf)) {
                     (p.fr[f], p.fc[f]) = (r as u8, c as u8);
                     break;
@@ -125,13 +132,6 @@ pub fn mutate(
             }
         }
     }
-}
-
-/// The row draw of redraw try `t`: w3 hi, w4 hi, w5 hi, w6 hi (the col draws are the
-/// lo halves of w4..w7).
-#[inline(always)]
-fn try_row_word(t: usize) -> usize {
-    3 + t
 }
 
 /// The k-th live food slot (k below the live count).
@@ -193,43 +193,53 @@ pub(super) fn food_cell_ok(
     })
 }
 
-/// Eight copies' fields as `i32` lanes (what byte gathers give), `A` agent and `G`
-/// food slots of capacity.
+/// The lane vector of the mutation: 16 copies, values below 256 (cells, levels, counts).
+pub type V = i16x16;
+
+/// Sixteen copies' fields as `i16` lanes, `A` agent and `G` food slots of capacity.
+/// Copy c sits in lane [`lane_of`]`(c)`.
 pub struct IntLanes<const A: usize, const G: usize> {
     /// Agent rows.
-    pub ar: [i32x8; A],
+    pub ar: [V; A],
     /// Agent columns.
-    pub ac: [i32x8; A],
+    pub ac: [V; A],
     /// Agent levels.
-    pub al: [i32x8; A],
+    pub al: [V; A],
     /// Food rows.
-    pub fr: [i32x8; G],
+    pub fr: [V; G],
     /// Food columns.
-    pub fc: [i32x8; G],
+    pub fc: [V; G],
     /// Food levels (0: no food).
-    pub fl: [i32x8; G],
+    pub fl: [V; G],
 }
 
-/// [`mutate`] on 8 copies at once: lane l takes words `w[k]` lane l. `n` and `nf` are
-/// the entity counts (constants in the specialised refill, so the loops unroll).
+/// [`mutate`] on 16 copies at once: draw k of copy c is lane [`lane_of`]`(c)` of
+/// `draws[k]`. `n` and `nf` are the entity counts (constants in the specialised
+/// refill, so the loops unroll).
 #[inline(always)]
 pub fn mutate_lanes<const A: usize, const G: usize>(
     params: &MutationParams,
     p: &mut IntLanes<A, G>,
-    w: &[u32x8; WORDS],
+    draws: &[V; DRAWS],
     (n, nf): (usize, usize),
 ) {
-    let splat = i32x8::splat;
+    // Every value fits in i16 (cells and levels below 256, sight clamped by the caller).
+    let splat = |v: i32| V::splat(v as i16);
     let zero = splat(0);
     let one = splat(1);
-    let lo = |k: usize| bytemuck::cast::<u32x8, i32x8>(w[k] & u32x8::splat(0xFFFF));
-    let hi = |k: usize| bytemuck::cast::<u32x8, i32x8>(w[k] >> 16);
-    // (draw * count) >> 16, exact in i32: draw < 2^16 and count <= 2 * MAX_ENTITIES.
-    let pick = |draw: i32x8, count: i32x8| (draw * count) >> 16;
+    let d = |k: usize| (draws[k] >> 1) & splat(0x7FFF);
+    // (d * count) >> 15 as the high half of d * 2 count.
+    let pick = |d: V, count: V| d.mul_keep_high(count + count);
+    let fires = |d: V, threshold: i32| {
+        if threshold > i32::from(i16::MAX) {
+            !zero
+        } else {
+            d.simd_lt(splat(threshold))
+        }
+    };
     let [t_step, t_attr, t_redraw] = params.thresholds;
 
-    let alive: [i32x8; G] =
-        std::array::from_fn(|f| if f < nf { p.fl[f].simd_gt(zero) } else { zero });
+    let alive: [V; G] = std::array::from_fn(|f| if f < nf { p.fl[f].simd_gt(zero) } else { zero });
     // rank[f]: the live foods before slot f.
     let mut rank = [zero; G];
     let mut live = zero;
@@ -240,7 +250,7 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     let total = splat(n as i32) + live;
     let n_v = splat(n as i32);
     // The agent and food slots an entity draw k selects (exactly one of them).
-    let select = |k: i32x8| -> ([i32x8; A], [i32x8; G]) {
+    let select = |k: V| -> ([V; A], [V; G]) {
         let agents = std::array::from_fn(|a| {
             if a < n {
                 k.simd_eq(splat(a as i32))
@@ -259,9 +269,9 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     };
 
     // Step.
-    let fire = lo(0).simd_lt(splat(t_step));
-    let (sa, sf) = select(pick(lo(2), total));
-    let dir = hi(1) & splat(3);
+    let fire = fires(d(0), t_step);
+    let (sa, sf) = select(pick(d(4), total));
+    let dir = d(3) & splat(3);
     let dr = dir.simd_eq(zero).select(splat(-1), dir.simd_eq(one) & one);
     let dc = dir
         .simd_eq(splat(2))
@@ -276,7 +286,7 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
         c0 |= sf[f] & p.fc[f];
     }
     let (r, c) = (r0 + dr, c0 + dc);
-    let is_agent = pick(lo(2), total).simd_lt(n_v);
+    let is_agent = pick(d(4), total).simd_lt(n_v);
     let agent_ok = {
         let mut ok = r.simd_gt(splat(-1))
             & r.simd_lt(splat(params.rows))
@@ -304,8 +314,8 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     }
 
     // Attribute.
-    let fire = hi(0).simd_lt(splat(t_attr));
-    let k = pick(hi(2), total);
+    let fire = fires(d(1), t_attr);
+    let k = pick(d(5), total);
     let (sa, sf) = select(k);
     let mut level = zero;
     for a in 0..n {
@@ -318,7 +328,7 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     let high = is_agent.select(splat(params.agent_levels.1), splat(params.food_levels.1));
     let low = is_agent.select(splat(params.agent_levels.0), splat(params.food_levels.0));
     let low = low.max(one);
-    let up = (hi(1) & splat(4)).simd_eq(splat(4));
+    let up = (d(3) & splat(4)).simd_eq(splat(4));
     let inc = up & level.simd_lt(high);
     let dec = !up & level.simd_gt(low);
     let new = level + (inc & one) - (dec & one);
@@ -333,9 +343,9 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     if nf == 0 {
         return;
     }
-    let fire = lo(1).simd_lt(splat(t_redraw)) & live.simd_gt(zero);
-    let k = pick(lo(3), live);
-    let sf: [i32x8; G] = std::array::from_fn(|f| {
+    let fire = fires(d(2), t_redraw) & live.simd_gt(zero);
+    let k = pick(d(6), live);
+    let sf: [V; G] = std::array::from_fn(|f| {
         if f < nf {
             alive[f] & rank[f].simd_eq(k)
         } else {
@@ -351,8 +361,8 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     let mut done = zero;
     let (rows_m2, cols_m2) = (splat(params.rows - 2), splat(params.cols - 2));
     for t in 0..TRIES {
-        let rt = one + pick(hi(try_row_word(t)), rows_m2);
-        let ct = one + pick(lo(4 + t), cols_m2);
+        let rt = one + pick(d(7 + 2 * t), rows_m2);
+        let ct = one + pick(d(8 + 2 * t), cols_m2);
         let ok = !seen_by_any_lanes(params, p, rt, ct, n)
             & food_cell_ok_lanes(params, p, rt, ct, &sf, &alive, (n, nf));
         let take = go & !done & ok;
@@ -372,12 +382,12 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
 fn seen_by_any_lanes<const A: usize, const G: usize>(
     params: &MutationParams,
     p: &IntLanes<A, G>,
-    r: i32x8,
-    c: i32x8,
+    r: V,
+    c: V,
     n: usize,
-) -> i32x8 {
-    let s1 = i32x8::splat(params.sight + 1);
-    let mut seen = i32x8::splat(0);
+) -> V {
+    let s1 = V::splat((params.sight + 1) as i16);
+    let mut seen = V::splat(0);
     for a in 0..n {
         seen |= (p.ar[a] - r).abs().simd_lt(s1) & (p.ac[a] - c).abs().simd_lt(s1);
     }
@@ -389,13 +399,13 @@ fn seen_by_any_lanes<const A: usize, const G: usize>(
 fn food_cell_ok_lanes<const A: usize, const G: usize>(
     params: &MutationParams,
     p: &IntLanes<A, G>,
-    r: i32x8,
-    c: i32x8,
-    skip: &[i32x8; G],
-    alive: &[i32x8; G],
+    r: V,
+    c: V,
+    skip: &[V; G],
+    alive: &[V; G],
     (n, nf): (usize, usize),
-) -> i32x8 {
-    let splat = i32x8::splat;
+) -> V {
+    let splat = |v: i32| V::splat(v as i16);
     let (zero, one, two) = (splat(0), splat(1), splat(2));
     let mut ok = r.simd_gt(zero)
         & c.simd_gt(zero)
@@ -457,16 +467,24 @@ impl LaneRng {
         out
     }
 
-    /// The words of the next group of 8 copies: `w[k]` lane l is copy l's word k.
+    /// The draws of the next group of 16 copies: `draws[k]` lane [`lane_of`]`(c)` is
+    /// copy c's draw k (each 32-bit word is two 16-bit draws).
     #[inline(always)]
-    pub fn words(&mut self) -> [u32x8; WORDS] {
-        std::array::from_fn(|_| self.next_words())
+    pub fn draws(&mut self) -> [V; DRAWS] {
+        std::array::from_fn(|_| bytemuck::cast::<u32x8, V>(self.next_words()))
     }
 }
 
-/// Copy l's words out of a group's lanes.
-pub fn lane_words(w: &[u32x8; WORDS], l: usize) -> [u32; WORDS] {
-    std::array::from_fn(|k| w[k].to_array()[l])
+/// The lane of copy c (0..16) in a group: copies 0..8 in the low halves of the 32-bit
+/// lanes (as two 8-lane byte gathers combine: low | high << 16), 8..16 in the high.
+#[inline(always)]
+pub fn lane_of(copy: usize) -> usize {
+    2 * (copy % 8) + copy / 8
+}
+
+/// Copy c's draws out of a group's lanes.
+pub fn copy_draws(draws: &[V; DRAWS], copy: usize) -> [u16; DRAWS] {
+    std::array::from_fn(|k| draws[k].to_array()[lane_of(copy)] as u16)
 }
 
 /// Entity capacities must fit the lanes' fixed arrays.
@@ -507,19 +525,22 @@ mod tests {
     fn picks_are_uniform_indices_below_the_count() {
         for count in 1..=32 {
             let mut seen = vec![0u32; count as usize];
-            for draw in 0..65536u32 {
+            for draw in 0..32768i32 {
                 let k = pick(draw, count);
                 assert!((0..count).contains(&k));
                 seen[k as usize] += 1;
+                // The lanes' high-half product gives the same index.
+                let lane = V::splat(draw as i16).mul_keep_high(V::splat(2 * count as i16));
+                assert_eq!(i32::from(lane.to_array()[0]), k);
             }
-            // Each index gets 65536 / count draws, give or take one.
+            // Each index gets 32768 / count values, give or take one.
             assert!(
-                seen.iter().all(|&s| s.abs_diff(65536 / count as u32) <= 1),
+                seen.iter().all(|&s| s.abs_diff(32768 / count as u32) <= 1),
                 "{seen:?}"
             );
         }
-        assert_eq!(MutationParams::threshold(1.0), 65536);
+        assert_eq!(MutationParams::threshold(1.0), 32768);
         assert_eq!(MutationParams::threshold(0.0), 0);
-        assert_eq!(MutationParams::threshold(0.5), 32768);
+        assert_eq!(MutationParams::threshold(0.5), 16384);
     }
 }
