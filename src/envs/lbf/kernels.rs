@@ -10,7 +10,7 @@
 
 use super::particles::LbfColumns;
 use super::state::Action;
-use wide::{f32x8, i16x8, i32x8, u8x16};
+use wide::{f32x8, i8x16, i16x8, i16x16, i32x8, u8x16};
 
 /// The static numbers a kernel needs.
 #[derive(Clone, Copy, Debug)]
@@ -103,6 +103,9 @@ macro_rules! unroll {
 
 const LANES: usize = 8;
 
+/// Lanes of the `i16x16` kernels.
+const WIDE: usize = 16;
+
 /// Eight `u8` lanes of one column.
 type Chunk = [u8; LANES];
 
@@ -112,16 +115,6 @@ fn widen(chunk: &Chunk) -> f32x8 {
     let mut bytes = [0u8; 16];
     bytes[..LANES].copy_from_slice(chunk);
     f32x8::from_i32x8(i32x8::from_i16x8(i16x8::from_u8x16_low(u8x16::new(bytes))))
-}
-
-/// Eight lanes narrowed back to `u8` (every value is a whole number in 0..=255).
-#[inline(always)]
-fn narrow(v: f32x8) -> Chunk {
-    let words = i16x8::from_i32x8_truncate(v.trunc_int());
-    let bytes = u8x16::narrow_i16x8(words, words).to_array();
-    let mut chunk = [0u8; LANES];
-    chunk.copy_from_slice(&bytes[..LANES]);
-    chunk
 }
 
 #[inline(always)]
@@ -188,16 +181,16 @@ fn chunks<const A: usize, const G: usize>(
     Columns::split(columns, n, nf, || &[])
 }
 
-/// Mutable chunk views of a batch.
-fn chunks_mut<const A: usize, const G: usize>(
+/// Mutable chunk views of a batch, `W` lanes per chunk.
+fn chunks_mut<const A: usize, const G: usize, const W: usize>(
     batch: &mut LbfColumns,
     n: usize,
     nf: usize,
-) -> Columns<&mut [Chunk], A, G> {
+) -> Columns<&mut [[u8; W]], A, G> {
     let (stride, count) = (batch.stride(), batch.columns());
     let columns = batch.bytes_mut()[..count * stride]
         .chunks_exact_mut(stride)
-        .map(|c| c.as_chunks_mut::<LANES>().0);
+        .map(|c| c.as_chunks_mut::<W>().0);
     Columns::split(columns, n, nf, || &mut [])
 }
 
@@ -216,24 +209,38 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     actions: &[Action],
 ) {
     let (n, nf) = counts::<N, F>(shape);
-    let zero = f32x8::ZERO;
-    let rows_m1 = f32x8::splat(shape.rows as f32 - 1.0);
-    let cols_m1 = f32x8::splat(shape.cols as f32 - 1.0);
-    let chunk_count = batch.stride() / LANES;
-    let cols = chunks_mut::<A, G>(batch, n, nf);
+    // Sixteen lanes of i16: every value (cells, levels, their sums) is below 2^15.
+    let zero = i16x16::splat(0);
+    let one = i16x16::splat(1);
+    let rows_m1 = i16x16::splat(shape.rows as i16 - 1);
+    let cols_m1 = i16x16::splat(shape.cols as i16 - 1);
+    let chunk_count = batch.stride() / WIDE;
+    let cols = chunks_mut::<A, G, WIDE>(batch, n, nf);
     let actions: [Action; A] =
         std::array::from_fn(|a| actions.get(a).copied().unwrap_or(Action::None));
+    let widen = |c: &[u8; WIDE]| i16x16::from(u8x16::new(*c));
+    let agents = |c: &[&mut [[u8; WIDE]]; A], k: usize| -> [i16x16; A] {
+        std::array::from_fn(|a| if a < n { widen(&c[a][k]) } else { zero })
+    };
+    let foods = |c: &[&mut [[u8; WIDE]]; G], k: usize| -> [i16x16; G] {
+        std::array::from_fn(|f| if f < nf { widen(&c[f][k]) } else { zero })
+    };
+    let narrow = |v: i16x16| -> [u8; WIDE] { bytemuck::cast(i8x16::from_i16x16_truncate(v)) };
     for k in 0..chunk_count {
-        let Lanes {
-            mut ar,
-            mut ac,
-            al,
-            fr,
-            fc,
-            mut fl,
-        } = Lanes::<A, G>::load(&cols, k, n, nf);
-        let alive: [f32x8; G] = std::array::from_fn(|f| fl[f].simd_gt(zero));
-        let food_at = |r: f32x8, c: f32x8| food_at(&alive, &fr, &fc, nf, r, c);
+        let (mut ar, mut ac, al) = (
+            agents(&cols.ar, k),
+            agents(&cols.ac, k),
+            agents(&cols.al, k),
+        );
+        let (fr, fc, mut fl) = (foods(&cols.fr, k), foods(&cols.fc, k), foods(&cols.fl, k));
+        let alive: [i16x16; G] = std::array::from_fn(|f| fl[f].simd_gt(zero));
+        let food_at = |r: i16x16, c: i16x16| {
+            let mut m = zero;
+            for f in 0..nf {
+                m |= alive[f] & fr[f].simd_eq(r) & fc[f].simd_eq(c);
+            }
+            m
+        };
         let mut tr = [zero; A];
         let mut tc = [zero; A];
         let mut loader = [zero; A];
@@ -243,26 +250,25 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
             match actions[a] {
                 Action::None => {}
                 Action::North => {
-                    let up = r - f32x8::ONE;
+                    let up = r - one;
                     nr = (r.simd_gt(zero) & !food_at(up, c)).select(up, r);
                 }
                 Action::South => {
-                    let down = r + f32x8::ONE;
+                    let down = r + one;
                     nr = (r.simd_lt(rows_m1) & !food_at(down, c)).select(down, r);
                 }
                 Action::West => {
-                    let left = c - f32x8::ONE;
+                    let left = c - one;
                     nc = (c.simd_gt(zero) & !food_at(r, left)).select(left, c);
                 }
                 Action::East => {
-                    let right = c + f32x8::ONE;
+                    let right = c + one;
                     nc = (c.simd_lt(cols_m1) & !food_at(r, right)).select(right, c);
                 }
                 Action::Load => {
                     let mut adj = zero;
                     for f in 0..nf {
-                        adj |=
-                            alive[f] & ((r - fr[f]).abs() + (c - fc[f]).abs()).simd_eq(f32x8::ONE);
+                        adj |= alive[f] & ((r - fr[f]).abs() + (c - fc[f]).abs()).simd_eq(one);
                     }
                     loader[a] = adj;
                 }
@@ -274,19 +280,19 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         unroll!(n, a, {
             let mut claims = zero;
             for b in 0..n {
-                claims += ones(tr[b].simd_eq(tr[a]) & tc[b].simd_eq(tc[a]));
+                claims += tr[b].simd_eq(tr[a]) & tc[b].simd_eq(tc[a]) & one;
             }
-            let moves = claims.simd_eq(f32x8::ONE);
+            let moves = claims.simd_eq(one);
             ar[a] = moves.select(tr[a], ar[a]);
             ac[a] = moves.select(tc[a], ac[a]);
         });
         for f in 0..nf {
             let mut group = zero;
             for a in 0..n {
-                let adjacent = ((ar[a] - fr[f]).abs() + (ac[a] - fc[f]).abs()).simd_eq(f32x8::ONE);
+                let adjacent = ((ar[a] - fr[f]).abs() + (ac[a] - fc[f]).abs()).simd_eq(one);
                 group += (loader[a] & adjacent) & al[a];
             }
-            let eaten = alive[f] & group.simd_ge(fl[f]);
+            let eaten = alive[f] & !group.simd_lt(fl[f]);
             fl[f] = eaten.select(zero, fl[f]);
         }
         for a in 0..n {
@@ -297,23 +303,6 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
             cols.fl[f][k] = narrow(fl[f]);
         }
     }
-}
-
-/// The lanes where a live food sits at `(r, c)`.
-#[inline(always)]
-fn food_at<const G: usize>(
-    alive: &[f32x8; G],
-    fr: &[f32x8; G],
-    fc: &[f32x8; G],
-    nf: usize,
-    r: f32x8,
-    c: f32x8,
-) -> f32x8 {
-    let mut m = f32x8::ZERO;
-    for f in 0..nf {
-        m |= alive[f] & fr[f].simd_eq(r) & fc[f].simd_eq(c);
-    }
-    m
 }
 
 /// Inverse observation fused with the distance and Eq. 2: for every particle,
