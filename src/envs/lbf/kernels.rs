@@ -1,4 +1,4 @@
-//! Batched, branch-free LBF kernels over [`LbfColumns`], 8 lanes at a time with `wide`.
+//! Batched, branch-free LBF kernels over [`LbfColumns`], 16 `i16` lanes at a time with `wide`.
 //!
 //! Data-dependent parts of the observation (the row-major order of the visible
 //! food, the compacted agent slots) are computed with lane masks and ranks, not
@@ -101,29 +101,11 @@ macro_rules! unroll {
     }};
 }
 
-const LANES: usize = 8;
-
 /// Lanes of the `i16x16` kernels.
 const WIDE: usize = 16;
 
-/// Eight `u8` lanes of one column.
-type Chunk = [u8; LANES];
-
-/// Eight `u8` lanes widened to `f32x8` (zero-extend, then convert: 2 instructions on AVX2).
-#[inline(always)]
-fn widen(chunk: &Chunk) -> f32x8 {
-    let mut bytes = [0u8; 16];
-    bytes[..LANES].copy_from_slice(chunk);
-    f32x8::from_i32x8(i32x8::from_i16x8(i16x8::from_u8x16_low(u8x16::new(bytes))))
-}
-
-#[inline(always)]
-fn ones(mask: f32x8) -> f32x8 {
-    mask & f32x8::ONE
-}
-
-/// The batch's columns as 8-lane chunks, one slice per field and entity, each
-/// exactly `stride / 8` chunks long (so indexing by chunk needs no bounds check in
+/// The batch's columns as chunks of lanes, one slice per field and entity, each
+/// exactly `stride / W` chunks long (so indexing by chunk needs no bounds check in
 /// the loop). `A` and `G` are the agent and food capacities of the arrays; slots
 /// past the batch's counts hold empty slices.
 struct Columns<C, const A: usize, const G: usize> {
@@ -168,16 +150,16 @@ impl<C, const A: usize, const G: usize> Columns<C, A, G> {
     }
 }
 
-/// Read-only chunk views of a batch.
-fn chunks<const A: usize, const G: usize>(
+/// Read-only chunk views of a batch, `W` lanes per chunk.
+fn chunks<const A: usize, const G: usize, const W: usize>(
     batch: &LbfColumns,
     n: usize,
     nf: usize,
-) -> Columns<&[Chunk], A, G> {
+) -> Columns<&[[u8; W]], A, G> {
     let (stride, count) = (batch.stride(), batch.columns());
     let columns = batch.bytes()[..count * stride]
         .chunks_exact(stride)
-        .map(|c| c.as_chunks::<LANES>().0);
+        .map(|c| c.as_chunks::<W>().0);
     Columns::split(columns, n, nf, || &[])
 }
 
@@ -319,48 +301,57 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     out: &mut [f32],
 ) {
     let (n, nf) = counts::<N, F>(shape);
-    let zero = f32x8::ZERO;
-    let minus1 = f32x8::splat(-1.0);
-    let s = f32x8::splat(shape.sight as f32);
-    let two_s = f32x8::splat(2.0 * shape.sight as f32);
-    let grid_cols = f32x8::splat(shape.cols as f32);
+    // The observation's entries are small integers: computed in 16 i16 lanes, then
+    // widened to two f32x8 halves for the distance, summed in the entry order.
+    let splat = |v: usize| i16x16::splat(v.min(255) as i16);
+    let zero = i16x16::splat(0);
+    let one = i16x16::splat(1);
+    let minus1 = i16x16::splat(-1);
+    // A sight of 255 or more sees every cell of a (< 256) grid.
+    let s = splat(shape.sight);
+    let two_s = s + s;
     let width = if shape.levels { 3 } else { 2 };
     let obs_len = 3 * nf + width * n;
     let particles = batch.len();
-    let cols = chunks::<A, G>(batch, n, nf);
-    let (full, tail) = out[..particles].as_chunks_mut::<LANES>();
-    for k in 0..full.len() + usize::from(!tail.is_empty()) {
-        let Lanes {
-            ar,
-            ac,
-            al,
-            fr,
-            fc,
-            fl,
-        } = Lanes::<A, G>::load(&cols, k, n, nf);
-        let key: [f32x8; G] = std::array::from_fn(|f| fr[f] * grid_cols + fc[f]);
-        let mut logit = zero;
+    let cols = chunks::<A, G, WIDE>(batch, n, nf);
+    let widen = |c: &[u8; WIDE]| i16x16::from(u8x16::new(*c));
+    let agents = |c: &[&[[u8; WIDE]]; A], k: usize| -> [i16x16; A] {
+        std::array::from_fn(|a| if a < n { widen(&c[a][k]) } else { zero })
+    };
+    let foods = |c: &[&[[u8; WIDE]]; G], k: usize| -> [i16x16; G] {
+        std::array::from_fn(|f| if f < nf { widen(&c[f][k]) } else { zero })
+    };
+    for k in 0..particles.div_ceil(WIDE) {
+        let (ar, ac, al) = (
+            agents(&cols.ar, k),
+            agents(&cols.ac, k),
+            agents(&cols.al, k),
+        );
+        let (fr, fc, fl) = (foods(&cols.fr, k), foods(&cols.fc, k), foods(&cols.fl, k));
+        let alive: [i16x16; G] = std::array::from_fn(|f| fl[f].simd_gt(zero));
+        let mut logit = [f32x8::ZERO; 2];
         unroll!(n, j, {
             let o = &joint_obs[j * obs_len..(j + 1) * obs_len];
             let (pr, pc) = (ar[j], ac[j]);
-            let (or, oc) = ((pr - s).fast_max(zero), (pc - s).fast_max(zero));
+            let (or, oc) = ((pr - s).max(zero), (pc - s).max(zero));
             let mut vis = [zero; G];
             for f in 0..nf {
-                vis[f] = fl[f].simd_gt(zero)
-                    & (fr[f] - pr).abs().simd_le(s)
-                    & (fc[f] - pc).abs().simd_le(s);
+                vis[f] = alive[f] & !(fr[f] - pr).abs().simd_gt(s) & !(fc[f] - pc).abs().simd_gt(s);
             }
+            // Visible food in row-major order: rank = visible foods before it.
             let mut rank = [zero; G];
             for f in 0..nf {
                 for g in 0..nf {
                     if g != f {
-                        rank[f] += ones(vis[g] & key[g].simd_lt(key[f]));
+                        let before =
+                            fr[g].simd_lt(fr[f]) | (fr[g].simd_eq(fr[f]) & fc[g].simd_lt(fc[f]));
+                        rank[f] += vis[g] & before & one;
                     }
                 }
             }
-            let mut d2 = zero;
+            let mut d2 = [f32x8::ZERO; 2];
             for slot in 0..nf {
-                let slot_v = f32x8::splat(slot as f32);
+                let slot_v = i16x16::splat(slot as i16);
                 let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
                 for f in 0..nf {
                     let m = vis[f] & rank[f].simd_eq(slot_v);
@@ -368,30 +359,30 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                     hc = m.select(fc[f] - oc, hc);
                     hl = m.select(fl[f], hl);
                 }
-                d2 += sq(hr - f32x8::splat(o[3 * slot]));
-                d2 += sq(hc - f32x8::splat(o[3 * slot + 1]));
-                d2 += sq(hl - f32x8::splat(o[3 * slot + 2]));
+                add_sq(&mut d2, hr, o[3 * slot]);
+                add_sq(&mut d2, hc, o[3 * slot + 1]);
+                add_sq(&mut d2, hl, o[3 * slot + 2]);
             }
             // Agent slots: self first, then the visible others by index, compacted.
             let mut slot_of = [zero; A];
             let mut seen = [zero; A];
-            let mut count = f32x8::ONE;
+            let mut count = one;
             for b in 0..n {
                 if b == j {
                     continue;
                 }
                 let (lr, lc) = (ar[b] - or, ac[b] - oc);
                 seen[b] =
-                    lr.simd_ge(zero) & lr.simd_le(two_s) & lc.simd_ge(zero) & lc.simd_le(two_s);
+                    !lr.simd_lt(zero) & !lr.simd_gt(two_s) & !lc.simd_lt(zero) & !lc.simd_gt(two_s);
                 slot_of[b] = count;
-                count += ones(seen[b]);
+                count += seen[b] & one;
             }
             let base = 3 * nf;
             for m in 0..n {
                 let (hr, hc, hl) = if m == 0 {
                     (pr - or, pc - oc, al[j])
                 } else {
-                    let slot = f32x8::splat(m as f32);
+                    let slot = i16x16::splat(m as i16);
                     let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
                     for b in 0..n {
                         if b != j {
@@ -404,66 +395,34 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                     (hr, hc, hl)
                 };
                 let e = base + width * m;
-                d2 += sq(hr - f32x8::splat(o[e]));
-                d2 += sq(hc - f32x8::splat(o[e + 1]));
+                add_sq(&mut d2, hr, o[e]);
+                add_sq(&mut d2, hc, o[e + 1]);
                 if shape.levels {
-                    d2 += sq(hl - f32x8::splat(o[e + 2]));
+                    add_sq(&mut d2, hl, o[e + 2]);
                 }
             }
-            logit += f32x8::ONE / (f32x8::ONE + d2).sqrt();
+            for (l, d) in logit.iter_mut().zip(d2) {
+                *l += f32x8::ONE / (f32x8::ONE + d).sqrt();
+            }
         });
-        let values = logit.to_array();
-        match full.get_mut(k) {
-            Some(chunk) => *chunk = values,
-            None => tail.copy_from_slice(&values[..tail.len()]),
-        }
+        let start = WIDE * k;
+        let end = (start + WIDE).min(particles);
+        let values: [f32; WIDE] = bytemuck::cast(logit);
+        out[start..end].copy_from_slice(&values[..end - start]);
+    }
+}
+
+/// `d2 += (h - o)^2` on both f32 halves of 16 integer lanes (h exact in f32), the
+/// same operations, in the same order, as the scalar path's distance.
+#[inline(always)]
+fn add_sq(d2: &mut [f32x8; 2], h: i16x16, o: f32) {
+    let halves: [i16x8; 2] = bytemuck::cast(h);
+    for (d, half) in d2.iter_mut().zip(halves) {
+        *d += sq(f32x8::from_i32x8(i32x8::from_i16x8(half)) - f32x8::splat(o));
     }
 }
 
 #[inline(always)]
 fn sq(v: f32x8) -> f32x8 {
     v * v
-}
-
-/// Eight particles' fields as lanes (entries past the entity counts stay zero).
-struct Lanes<const A: usize, const G: usize> {
-    ar: [f32x8; A],
-    ac: [f32x8; A],
-    al: [f32x8; A],
-    fr: [f32x8; G],
-    fc: [f32x8; G],
-    fl: [f32x8; G],
-}
-
-impl<const A: usize, const G: usize> Lanes<A, G> {
-    /// Chunk `k` of every field column.
-    #[inline(always)]
-    fn load<C: AsRef<[Chunk]>>(cols: &Columns<C, A, G>, k: usize, n: usize, nf: usize) -> Self {
-        let agents = |c: &[C; A]| {
-            std::array::from_fn(|a| {
-                if a < n {
-                    widen(&c[a].as_ref()[k])
-                } else {
-                    f32x8::ZERO
-                }
-            })
-        };
-        let foods = |c: &[C; G]| {
-            std::array::from_fn(|f| {
-                if f < nf {
-                    widen(&c[f].as_ref()[k])
-                } else {
-                    f32x8::ZERO
-                }
-            })
-        };
-        Lanes {
-            ar: agents(&cols.ar),
-            ac: agents(&cols.ac),
-            al: agents(&cols.al),
-            fr: foods(&cols.fr),
-            fc: foods(&cols.fc),
-            fl: foods(&cols.fl),
-        }
-    }
 }
