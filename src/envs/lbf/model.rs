@@ -357,23 +357,29 @@ impl<const A: usize, const G: usize> Scatter<A, G> {
     #[inline(always)]
     fn write(&self, data: &mut [u8], stride: usize, (n, nf): (usize, usize), to: &[u32]) {
         assert!(data.len() >= 3 * (n + nf) * stride);
+        assert!(to.iter().all(|&t| (t as usize) < stride), "particle index out of range");
+        let columns = data.as_mut_ptr();
+        // Column c of a copy at `q + c * stride`: the offsets of the fields' first columns.
+        let (s_ac, s_al) = (n * stride, 2 * n * stride);
+        let (s_fr, s_fc, s_fl) = (3 * n * stride, (3 * n + nf) * stride, (3 * n + 2 * nf) * stride);
         for (c, &t) in to.iter().enumerate() {
-            let (lane, t) = (lane_of(c), t as usize);
-            assert!(t < stride, "particle {t} out of range");
-            let mut put = |column: usize, v: i16| {
-                // SAFETY: column < 3 (n + nf) and t < stride (both asserted), so the
-                // index is inside the columns.
-                unsafe { *data.get_unchecked_mut(column * stride + t) = v as u8 };
-            };
-            for a in 0..n {
-                put(a, self.ar[a][lane]);
-                put(n + a, self.ac[a][lane]);
-                put(2 * n + a, self.al[a][lane]);
-            }
-            for f in 0..nf {
-                put(3 * n + f, self.fr[f][lane]);
-                put(3 * n + nf + f, self.fc[f][lane]);
-                put(3 * n + 2 * nf + f, self.fl[f][lane]);
+            let lane = lane_of(c);
+            // SAFETY: t < stride and every column below 3 (n + nf) (both asserted above),
+            // so each `t + column * stride` is inside `data`.
+            unsafe {
+                let q = columns.add(t as usize);
+                for a in 0..n {
+                    let at = q.add(a * stride);
+                    *at = self.ar[a][lane] as u8;
+                    *at.add(s_ac) = self.ac[a][lane] as u8;
+                    *at.add(s_al) = self.al[a][lane] as u8;
+                }
+                for f in 0..nf {
+                    let at = q.add(f * stride);
+                    *at.add(s_fr) = self.fr[f][lane] as u8;
+                    *at.add(s_fc) = self.fc[f][lane] as u8;
+                    *at.add(s_fl) = self.fl[f][lane] as u8;
+                }
             }
         }
     }
