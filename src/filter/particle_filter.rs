@@ -4,7 +4,7 @@ use super::model::{Model, MutationRates};
 use crate::rng::stream;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use thiserror::Error;
-use wide::f32x8;
+use wide::{f32x8, i32x8};
 
 /// Distinguishes a filter's init stream from its update stream.
 const INIT_STREAM_SALT: u64 = 0x1417_0000_0000_0001;
@@ -335,7 +335,7 @@ pub fn blend_weights(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32
     );
     let mut sum = f32x8::ZERO;
     for c in logits.chunks_exact_mut(8) {
-        let e = (load8(c) - f32x8::splat(max)).exp();
+        let e = exp_nonpositive(load8(c) - f32x8::splat(max));
         c.copy_from_slice(&e.to_array());
         sum += e;
     }
@@ -357,6 +357,29 @@ pub fn blend_weights(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32
         min_w = min_w.min(*w);
     }
     min_w
+}
+
+/// `exp(x)` for `x <= 0` (what the softmax takes after the max subtraction), within
+/// about 2 ulp of `f32::exp` down to -87 (below: a subnormal-or-zero result, here the
+/// value at -87, which is negligible next to the max's exp(0) = 1). A short range
+/// reduction and polynomial: `wide`'s general `exp` checks ranges the softmax never
+/// reaches and costs several times more.
+#[inline(always)]
+pub fn exp_nonpositive(x: f32x8) -> f32x8 {
+    let x = x.fast_max(f32x8::splat(-87.0));
+    // exp(x) = 2^k e^r, k = round(x log2 e), r = x - k ln 2 in two parts (Cody-Waite),
+    // so that r keeps its precision for large |x|; |r| <= ln 2 / 2.
+    let k = (x * f32x8::splat(std::f32::consts::LOG2_E)).round();
+    let r = (-k).mul_add(f32x8::splat(0.693_359_4), x);
+    let r = (-k).mul_add(f32x8::splat(-2.121_944_4e-4), r);
+    // e^r, Taylor terms to degree 6 (relative error about 1.2e-7 on |r| <= ln 2 / 2).
+    let c = [1.0, 1.0, 0.5, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0, 1.0 / 720.0];
+    let mut p = f32x8::splat(c[6]);
+    for &ci in c[..6].iter().rev() {
+        p = p.mul_add(r, f32x8::splat(ci));
+    }
+    let scale = bytemuck::cast::<i32x8, f32x8>((k.round_int() + i32x8::splat(127)) << 23);
+    p * scale
 }
 
 /// Eight lanes from a slice of at least 8.
@@ -397,6 +420,24 @@ pub fn select_top(weights: &[f32], keys: &mut [u64], order: &mut [u32], kept: us
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exp_nonpositive_is_within_two_ulp_of_exp() {
+        // Error in units of want * epsilon (between a half and one ulp of want).
+        let mut worst = 0.0f64;
+        for i in 0..=86_000 {
+            let x = -(i as f32) * 0.001;
+            let got = exp_nonpositive(f32x8::splat(x)).to_array()[0];
+            let want = x.exp();
+            let ulp = f64::from(want) * f64::from(f32::EPSILON);
+            worst = worst.max((f64::from(got) - f64::from(want)).abs() / ulp);
+        }
+        assert!(worst <= 2.5, "{worst} ulp");
+        assert_eq!(exp_nonpositive(f32x8::splat(0.0)).to_array()[0], 1.0);
+        // Far below the range: tiny and finite.
+        let v = exp_nonpositive(f32x8::splat(-1e4)).to_array()[0];
+        assert!(v > 0.0 && v < 1e-37);
+    }
 
     #[test]
     fn blend_matches_eq3_by_hand() {
