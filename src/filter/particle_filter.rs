@@ -373,7 +373,15 @@ pub fn exp_nonpositive(x: f32x8) -> f32x8 {
     let r = (-k).mul_add(f32x8::splat(0.693_359_4), x);
     let r = (-k).mul_add(f32x8::splat(-2.121_944_4e-4), r);
     // e^r, Taylor terms to degree 6 (relative error about 1.2e-7 on |r| <= ln 2 / 2).
-    let c = [1.0, 1.0, 0.5, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0, 1.0 / 720.0];
+    let c = [
+        1.0,
+        1.0,
+        0.5,
+        1.0 / 6.0,
+        1.0 / 24.0,
+        1.0 / 120.0,
+        1.0 / 720.0,
+    ];
     let mut p = f32x8::splat(c[6]);
     for &ci in c[..6].iter().rev() {
         p = p.mul_add(r, f32x8::splat(ci));

@@ -357,11 +357,18 @@ impl<const A: usize, const G: usize> Scatter<A, G> {
     #[inline(always)]
     fn write(&self, data: &mut [u8], stride: usize, (n, nf): (usize, usize), to: &[u32]) {
         assert!(data.len() >= 3 * (n + nf) * stride);
-        assert!(to.iter().all(|&t| (t as usize) < stride), "particle index out of range");
+        assert!(
+            to.iter().all(|&t| (t as usize) < stride),
+            "particle index out of range"
+        );
         let columns = data.as_mut_ptr();
         // Column c of a copy at `q + c * stride`: the offsets of the fields' first columns.
         let (s_ac, s_al) = (n * stride, 2 * n * stride);
-        let (s_fr, s_fc, s_fl) = (3 * n * stride, (3 * n + nf) * stride, (3 * n + 2 * nf) * stride);
+        let (s_fr, s_fc, s_fl) = (
+            3 * n * stride,
+            (3 * n + nf) * stride,
+            (3 * n + 2 * nf) * stride,
+        );
         for (c, &t) in to.iter().enumerate() {
             let lane = lane_of(c);
             // SAFETY: t < stride and every column below 3 (n + nf) (both asserted above),

@@ -1,10 +1,10 @@
 //! LBF particles as structure-of-arrays columns, and the scalar access to one particle.
 //!
-//! One `u8` column per state field, each 64-byte aligned and padded to a multiple
-//! of 64 lanes: agent rows, cols, levels (n each), then food rows, cols, levels (F
-//! each; level 0 = eaten or never placed). `u8` keeps a 2-agent, 2-food particle
-//! at 12 bytes; kernels widen 8 lanes at a time to `f32x8`, where every value
-//! (all below 256) is exact.
+//! One `u8` column per state field, each 64-byte aligned and padded to an odd
+//! multiple of 64 lanes (so that lane i of every column does not land in one cache
+//! set): agent rows, cols, levels (n each), then food rows, cols, levels (F each;
+//! level 0 = eaten or never placed). `u8` keeps a 2-agent, 2-food particle at 12
+//! bytes; kernels widen 16 lanes at a time to `i16x16` (every value is below 256).
 
 use super::state::{Food, LbfState, Pos};
 use bytemuck::{Pod, Zeroable};
@@ -56,7 +56,11 @@ impl LbfColumns {
             agents <= MAX_ENTITIES && foods <= MAX_ENTITIES,
             "checked by LbfModel::new"
         );
-        let stride = particles.div_ceil(LANE_BLOCK).max(1) * LANE_BLOCK;
+        // An odd number of 64-lane blocks per column: with a power-of-two stride (J =
+        // 4096, say) every column's lane i would fall in the same L1 set, and a refill
+        // touching lane i of 12-18 columns would evict itself (8-way to 12-way caches).
+        let blocks = particles.div_ceil(LANE_BLOCK).max(1);
+        let stride = (blocks | 1) * LANE_BLOCK;
         let columns = 3 * (agents + foods);
         Self {
             particles,
@@ -80,7 +84,8 @@ impl LbfColumns {
         self.particles == 0
     }
 
-    /// Lanes per column (J padded to a multiple of 64).
+    /// Lanes per column: J padded to an odd multiple of 64 (so columns do not alias
+    /// in the cache).
     pub fn stride(&self) -> usize {
         self.stride
     }
