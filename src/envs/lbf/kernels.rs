@@ -10,7 +10,7 @@
 
 use super::particles::LbfColumns;
 use super::state::Action;
-use wide::{f32x8, i8x16, i16x8, i16x16, i32x8, u8x16};
+use wide::{f32x8, i8x16, i16x8, i16x16, i32x8, u8x16, u32x8};
 
 /// The static numbers a kernel needs.
 #[derive(Clone, Copy, Debug)]
@@ -27,6 +27,8 @@ pub struct KernelShape {
     pub foods: usize,
     /// Whether agent entries carry levels.
     pub levels: bool,
+    /// The highest level an agent or a food can have.
+    pub max_level: usize,
 }
 
 /// Marks the runtime-sized instantiation of a kernel.
@@ -321,6 +323,31 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     let foods = |c: &[&[[u8; WIDE]]; G], k: usize| -> [i16x16; G] {
         std::array::from_fn(|f| if f < nf { widen(&c[f][k]) } else { zero })
     };
+    // When every entry takes at most 8 values (-1 to 6: a view of sight <= 3 and levels
+    // <= 6), each entry's squared difference (h - o)^2 comes from an 8-lane table,
+    // computed once per call with the scalar path's operations: one permute per 8
+    // lanes instead of a widen, convert, subtract and multiply.
+    let lut = N != DYN && shape.sight <= 3 && shape.max_level <= 6;
+    let mut tables = [[u32x8::splat(0); LUT_ENTRIES]; LUT_AGENTS];
+    if lut {
+        for (j, agent) in tables.iter_mut().enumerate().take(n) {
+            for (e, table) in agent.iter_mut().enumerate().take(obs_len) {
+                let o = joint_obs[j * obs_len + e];
+                *table = u32x8::from(std::array::from_fn(|v| {
+                    let d = (v as f32 - 1.0) - o;
+                    (d * d).to_bits()
+                }));
+            }
+        }
+    }
+    let lut = lut && n <= LUT_AGENTS && obs_len <= LUT_ENTRIES;
+    let add = |d2: &mut [f32x8; 2], h: i16x16, j: usize, e: usize| {
+        if lut {
+            add_table(d2, h, &tables[j][e]);
+        } else {
+            add_sq(d2, h, joint_obs[j * obs_len + e]);
+        }
+    };
     for k in 0..particles.div_ceil(WIDE) {
         let (ar, ac, al) = (
             agents(&cols.ar, k),
@@ -331,7 +358,6 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         let alive: [i16x16; G] = std::array::from_fn(|f| fl[f].simd_gt(zero));
         let mut logit = [f32x8::ZERO; 2];
         unroll!(n, j, {
-            let o = &joint_obs[j * obs_len..(j + 1) * obs_len];
             let (pr, pc) = (ar[j], ac[j]);
             let (or, oc) = ((pr - s).max(zero), (pc - s).max(zero));
             let mut vis = [zero; G];
@@ -359,9 +385,9 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                     hc = m.select(fc[f] - oc, hc);
                     hl = m.select(fl[f], hl);
                 }
-                add_sq(&mut d2, hr, o[3 * slot]);
-                add_sq(&mut d2, hc, o[3 * slot + 1]);
-                add_sq(&mut d2, hl, o[3 * slot + 2]);
+                add(&mut d2, hr, j, 3 * slot);
+                add(&mut d2, hc, j, 3 * slot + 1);
+                add(&mut d2, hl, j, 3 * slot + 2);
             }
             // Agent slots: self first, then the visible others by index, compacted.
             let mut slot_of = [zero; A];
@@ -395,10 +421,10 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                     (hr, hc, hl)
                 };
                 let e = base + width * m;
-                add_sq(&mut d2, hr, o[e]);
-                add_sq(&mut d2, hc, o[e + 1]);
+                add(&mut d2, hr, j, e);
+                add(&mut d2, hc, j, e + 1);
                 if shape.levels {
-                    add_sq(&mut d2, hl, o[e + 2]);
+                    add(&mut d2, hl, j, e + 2);
                 }
             }
             for (l, d) in logit.iter_mut().zip(d2) {
@@ -409,6 +435,22 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         let end = (start + WIDE).min(particles);
         let values: [f32; WIDE] = bytemuck::cast(logit);
         out[start..end].copy_from_slice(&values[..end - start]);
+    }
+}
+
+/// Agents and entries per agent the logits' tables hold (the specialised shapes: up to
+/// 4 agents, 4 food slots).
+const LUT_AGENTS: usize = 4;
+const LUT_ENTRIES: usize = 3 * 4 + 3 * 4;
+
+/// `d2 += table[h + 1]` on both f32 halves of 16 integer lanes in -1..=6: the table
+/// holds `(h - o)^2` as f32 bits, so the sum is the scalar path's, bit for bit.
+#[inline(always)]
+fn add_table(d2: &mut [f32x8; 2], h: i16x16, table: &u32x8) {
+    let halves: [i16x8; 2] = bytemuck::cast(h + i16x16::splat(1));
+    for (d, half) in d2.iter_mut().zip(halves) {
+        let idx = bytemuck::cast::<i32x8, u32x8>(i32x8::from_i16x8(half));
+        *d += bytemuck::cast::<u32x8, f32x8>(table.shuffle(idx));
     }
 }
 

@@ -78,6 +78,7 @@ impl LbfModel {
             agents: n,
             foods: nf,
             levels: spec.config().observe_agent_levels,
+            max_level: max_pl.max(food_max) as usize,
         };
         Ok(Self {
             spec,
