@@ -4,7 +4,7 @@ use super::model::{Model, MutationRates};
 use crate::rng::stream;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use thiserror::Error;
-use wide::{f32x8, i32x8};
+use wide::{f32x8, i32x8, u32x8};
 
 /// Distinguishes a filter's init stream from its update stream.
 const INIT_STREAM_SALT: u64 = 0x1417_0000_0000_0001;
@@ -409,20 +409,157 @@ fn selection_key(weight: f32, i: usize) -> u64 {
 /// of the same length: selecting on plain `u64` keys avoids an indirect load per comparison.
 pub fn select_top(weights: &[f32], keys: &mut [u64], order: &mut [u32], kept: usize, best: usize) {
     let j = order.len();
-    for (i, (k, &w)) in keys.iter_mut().zip(weights).enumerate() {
-        *k = selection_key(w, i);
-    }
-    if kept < j {
+    if kept >= j {
+        for (i, o) in order.iter_mut().enumerate() {
+            *o = i as u32;
+        }
+    } else if !split_by_sample(weights, keys, order, kept) {
+        for (i, (k, &w)) in keys.iter_mut().zip(weights).enumerate() {
+            *k = selection_key(w, i);
+        }
         keys.select_nth_unstable(kept);
+        for (o, &k) in order.iter_mut().zip(keys.iter()) {
+            *o = k as u32;
+        }
     }
     if best > 0 && best < kept {
-        keys[..kept].select_nth_unstable(best);
+        refine(weights, keys, &mut order[..kept], best);
     } else if best > kept && best < j {
-        keys[kept..].select_nth_unstable(best - kept);
+        refine(weights, keys, &mut order[kept..], best - kept);
     }
-    for (o, &k) in order.iter_mut().zip(keys.iter()) {
-        *o = k as u32;
+}
+
+/// Reorders `part` so that its `k` highest-weight indices come first.
+fn refine(weights: &[f32], keys: &mut [u64], part: &mut [u32], k: usize) {
+    let keys = &mut keys[..part.len()];
+    for (key, &i) in keys.iter_mut().zip(part.iter()) {
+        *key = selection_key(weights[i as usize], i as usize);
     }
+    keys.select_nth_unstable(k);
+    for (o, &key) in part.iter_mut().zip(keys.iter()) {
+        *o = key as u32;
+    }
+}
+
+/// For each 8-bit mask, the lanes of its set bits in order (a left-pack permutation).
+static LEFT_PACK: [[u32; 8]; 256] = left_pack_table();
+
+const fn left_pack_table() -> [[u32; 8]; 256] {
+    let mut table = [[0u32; 8]; 256];
+    let mut mask = 0;
+    while mask < 256 {
+        let (mut lane, mut k) = (0, 0);
+        while lane < 8 {
+            if mask & (1 << lane) != 0 {
+                table[mask][k] = lane as u32;
+                k += 1;
+            }
+            lane += 1;
+        }
+        mask += 1;
+    }
+    table
+}
+
+/// `idx` lanes selected by the low 8 bits of `mask`, packed to the front of `out[..8]`;
+/// returns how many.
+#[inline(always)]
+fn left_pack(out: &mut [u32], idx: u32x8, mask: u32) -> usize {
+    let mask = mask & 0xFF;
+    let packed = idx.shuffle(u32x8::from(LEFT_PACK[mask as usize]));
+    out[..8].copy_from_slice(&packed.to_array());
+    mask.count_ones() as usize
+}
+
+/// The split of [`select_top`] in one vectorised pass, nearly always: two weights from
+/// a sorted sample of 256 bracket the k-th; 8 weights at a time, the indices above the
+/// bracket are left-packed to the front of `order`, those below to the back half of
+/// `keys` (viewed as `u32`), and the few inside get their exact keys at the front of
+/// `keys`, where `select_nth_unstable` finishes the split (ties by lower index).
+/// Returns false, with nothing decided, when the bracket missed or `order` is short;
+/// the caller then selects over all keys.
+fn split_by_sample(weights: &[f32], keys: &mut [u64], order: &mut [u32], k: usize) -> bool {
+    const SAMPLE: usize = 256;
+    const MARGIN: usize = 16;
+    let j = order.len();
+    if j < 4 * SAMPLE || k == 0 || k >= j || weights.len() < j || keys.len() < j {
+        return false;
+    }
+    // Weights are non-negative: their bits order like their values, as i32 too.
+    let bits = |i: usize| weights[i].to_bits() as i32;
+    // The sample in descending order; only its two bracketing ranks are needed.
+    let mut sample: [i32; SAMPLE] =
+        std::array::from_fn(|s| -bits(s * j / SAMPLE + j / (2 * SAMPLE)));
+    let q = k * SAMPLE / j;
+    // Surely kept: above `hi`; surely dropped: below `lo` (the bounds themselves are inside).
+    let hi = if q >= MARGIN {
+        -*sample.select_nth_unstable(q - MARGIN).1
+    } else {
+        i32::MAX
+    };
+    let lo = if q + MARGIN < SAMPLE {
+        -*sample.select_nth_unstable(q + MARGIN).1
+    } else {
+        -1
+    };
+    // `keys` as 2j words: the inside's indices at words 0.. (later widened in place to
+    // u64 keys at words 0..2m), the dropped indices from word j on. Before chunk c both
+    // counts are at most 8c <= j - 8, so every 8-lane store stays in its half.
+    let words: &mut [u32] = bytemuck::cast_slice_mut(&mut keys[..j]);
+    let (mut front, mut outs, mut inside) = (0usize, 0usize, 0usize);
+    let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
+    let (hi_v, lo_v) = (i32x8::splat(hi), i32x8::splat(lo));
+    for (c, chunk) in weights[..j].as_chunks::<8>().0.iter().enumerate() {
+        let w = bytemuck::cast::<[f32; 8], i32x8>(*chunk);
+        let in_mask = bytemuck::cast::<i32x8, u32x8>(w.simd_gt(hi_v)).to_bitmask();
+        let out_mask = bytemuck::cast::<i32x8, u32x8>(w.simd_lt(lo_v)).to_bitmask();
+        let idx = iota + u32x8::splat(8 * c as u32);
+        front += left_pack(&mut order[front..], idx, in_mask);
+        outs += left_pack(&mut words[j + outs..], idx, out_mask);
+        inside += left_pack(&mut words[inside..], idx, !(in_mask | out_mask));
+    }
+    for i in 8 * (j / 8)..j {
+        let b = bits(i);
+        if b > hi {
+            order[front] = i as u32;
+            front += 1;
+        } else if b < lo {
+            words[j + outs] = i as u32;
+            outs += 1;
+        } else {
+            words[inside] = i as u32;
+            inside += 1;
+        }
+    }
+    if 2 * inside > j {
+        return false;
+    }
+    // Widen the inside's indices to keys, last first: key t lands on words 2t and
+    // 2t + 1, at or after index t, so no index is overwritten before it is read.
+    for t in (0..inside).rev() {
+        let i = words[t] as usize;
+        let key = selection_key(weights[i], i);
+        words[2 * t] = key as u32;
+        words[2 * t + 1] = (key >> 32) as u32;
+    }
+    if front > k || front + inside < k {
+        return false;
+    }
+    // The inside's k - front best join the kept; the rest of it and the dropped follow.
+    let need = k - front;
+    let (inside_keys, dropped) = words.split_at_mut(j);
+    let inside_keys: &mut [u64] = bytemuck::cast_slice_mut(&mut inside_keys[..2 * inside]);
+    if need < inside {
+        inside_keys.select_nth_unstable(need);
+    }
+    for (o, &key) in order[front..front + inside]
+        .iter_mut()
+        .zip(inside_keys.iter())
+    {
+        *o = key as u32;
+    }
+    order[front + inside..].copy_from_slice(&dropped[..outs]);
+    true
 }
 
 #[cfg(test)]
@@ -498,6 +635,52 @@ mod tests {
         let mut best: Vec<u32> = order[..4].to_vec();
         best.sort();
         assert_eq!(best, [1, 2, 3, 5]);
+    }
+
+    #[test]
+    fn selection_equals_a_full_sort_on_large_sets_with_ties() {
+        // Sizes around the vectorised split's threshold and tails, many ties; the kept
+        // and best sets checked against a sort by (weight descending, index).
+        for (seed, levels, j) in [
+            (1u64, 7u64, 1000),
+            (2, 1000, 1031),
+            (3, 1, 1024),
+            (4, 50, 4096),
+            (5, 3, 2053),
+        ] {
+            let mut x = seed;
+            let w: Vec<f32> = (0..j)
+                .map(|_| {
+                    x = x
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    ((x >> 33) % levels) as f32 / levels as f32
+                })
+                .collect();
+            let mut sorted: Vec<u32> = (0..j as u32).collect();
+            sorted.sort_by(|&a, &b| w[b as usize].total_cmp(&w[a as usize]).then(a.cmp(&b)));
+            for (kept, best) in [
+                (j / 2, j / 2),
+                (3 * j / 4, j / 3),
+                (j / 4, 3 * j / 5),
+                (1, 1),
+                (j - 1, j - 1),
+            ] {
+                let mut order = vec![0u32; j];
+                let mut keys = vec![0u64; j];
+                select_top(&w, &mut keys, &mut order, kept, best);
+                for (n, what) in [(kept, "kept"), (best, "best")] {
+                    let mut got: Vec<u32> = order[..n].to_vec();
+                    got.sort();
+                    let mut want: Vec<u32> = sorted[..n].to_vec();
+                    want.sort();
+                    assert_eq!(got, want, "levels {levels} j {j} {what} {n}");
+                }
+                let mut all = order.clone();
+                all.sort();
+                assert_eq!(all, (0..j as u32).collect::<Vec<u32>>(), "a permutation");
+            }
+        }
     }
 
     #[test]
