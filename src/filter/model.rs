@@ -81,6 +81,20 @@ pub trait Model: Clone + Send + Sync {
     fn bytes_per_particle(&self) -> usize;
 }
 
+/// Checks every refill index once, up front, so that per-lane loops can skip bounds checks.
+///
+/// # Panics
+/// If an index of `sources` or `targets` is not below `stride`.
+pub fn assert_lane_indices(sources: &[u32], targets: &[u32], stride: usize) {
+    assert!(
+        sources
+            .iter()
+            .chain(targets)
+            .all(|&i| (i as usize) < stride),
+        "particle index out of range"
+    );
+}
+
 /// Copies particle `sources[k]` onto particle `targets[k]` in every column of a
 /// structure-of-arrays buffer (`columns` is whole columns of `stride` lanes). Four
 /// columns per pass: each pair's indices are loaded once per four lanes moved, and
@@ -95,13 +109,7 @@ pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], ta
         "columns must be whole columns of the stride"
     );
     // One check of every index up front keeps the per-lane loop free of bounds checks.
-    assert!(
-        sources
-            .iter()
-            .chain(targets)
-            .all(|&i| (i as usize) < stride),
-        "particle index out of range"
-    );
+    assert_lane_indices(sources, targets, stride);
     const PASS: usize = 4;
     let mut groups = columns.chunks_exact_mut(PASS * stride);
     for group in &mut groups {

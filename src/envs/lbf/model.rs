@@ -281,13 +281,7 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
     let (sources, targets) = (&sources[..count], &targets[..count]);
     let (stride, columns) = (batch.stride(), batch.columns());
     // One check of every index up front keeps the per-lane writes free of bounds checks.
-    assert!(
-        sources
-            .iter()
-            .chain(targets)
-            .all(|&i| (i as usize) < stride),
-        "particle index out of range"
-    );
+    crate::filter::assert_lane_indices(sources, targets, stride);
     if columns * stride + LANE_BLOCK > i32::MAX as usize {
         return model.refill_scalar(batch, sources, targets, rates, rng);
     }

@@ -223,18 +223,6 @@ impl LbfColumns {
         self.bytes_mut()[column * stride + i] = value;
     }
 
-    /// `self[targets[t]] = self[sources[t]]` for every t, one column at a time (each
-    /// pass stays inside one column instead of touching every column per particle).
-    pub fn copy_within(&mut self, sources: &[u32], targets: &[u32]) {
-        let (stride, cols) = (self.stride, self.columns());
-        crate::filter::copy_lanes(
-            &mut self.bytes_mut()[..cols * stride],
-            stride,
-            sources,
-            targets,
-        );
-    }
-
     /// `dst[k] = src[indices[k]]`, column by column.
     pub fn gather_from(&mut self, src: &LbfColumns, indices: &[u32]) {
         let stride = self.stride;
@@ -335,8 +323,8 @@ mod tests {
     use super::*;
 
     #[test]
-    fn get_set_and_copy_within_round_trip() {
-        // 70 particles (two 64-lane blocks), 3 agents and 2 food slots.
+    fn get_and_set_round_trip() {
+        // 70 particles (more than one 64-lane block), 3 agents and 2 food slots.
         let mut b = LbfColumns::new(70, 3, 2);
         for i in 0..70 {
             let mut p = LbfParticle::default();
@@ -350,16 +338,21 @@ mod tests {
         }
         assert_eq!(b.get(69).ar[..3], [69, 69, 69]);
         assert_eq!(b.get(5).fc[..2], [5, 5]);
-        b.copy_within(&[69, 3], &[0, 68]);
-        assert_eq!(b.get(0), b.get(69));
-        assert_eq!(b.get(68), b.get(3));
-        assert_eq!(b.get(1).ar[0], 1); // untouched
+        assert_eq!(b.get(1).ar[0], 1);
     }
 
     #[test]
-    #[should_panic(expected = "out of range")]
-    fn copy_within_refuses_bad_indices() {
-        let mut b = LbfColumns::new(10, 1, 1);
-        b.copy_within(&[64], &[0]);
+    fn strides_are_odd_multiples_of_the_lane_block() {
+        // Power-of-two particle counts get one more block, so columns do not alias.
+        for (j, stride) in [
+            (1, 64),
+            (64, 64),
+            (70, 192),
+            (128, 192),
+            (4096, 4160),
+            (4100, 4160),
+        ] {
+            assert_eq!(LbfColumns::new(j, 2, 2).stride(), stride, "J = {j}");
+        }
     }
 }
