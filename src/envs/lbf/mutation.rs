@@ -37,7 +37,7 @@ const DIRS: [(i32, i32); 4] = [(-1, 0), (1, 0), (0, -1), (0, 1)];
 /// What a mutation needs of the env and the filter's rates.
 #[derive(Clone, Copy, Debug)]
 pub struct MutationParams {
-    /// Grid rows and columns.
+    /// Grid rows.
     pub rows: i32,
     /// Grid columns.
     pub cols: i32,
@@ -487,8 +487,9 @@ pub fn copy_draws(draws: &[V; DRAWS], copy: usize) -> [u16; DRAWS] {
     std::array::from_fn(|k| draws[k].to_array()[lane_of(copy)] as u16)
 }
 
-/// Entity capacities must fit the lanes' fixed arrays.
-const _: () = assert!(MAX_ENTITIES <= 16);
+/// The lanes' picks multiply a 15-bit draw by twice a count of at most 2 MAX_ENTITIES
+/// entities; that product's high half must be an index below the count, in i16 lanes.
+const _: () = assert!(4 * MAX_ENTITIES <= i16::MAX as usize);
 
 #[cfg(test)]
 mod tests {
