@@ -329,9 +329,13 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
             fc: p.fc.map(|v| v.to_array()),
             fl: p.fl.map(|v| v.to_array()),
         };
-        match <&[u32; GROUP]>::try_from(to) {
-            Ok(full) => lanes.write(data, stride, (n, nf), full),
-            Err(_) => lanes.write(data, stride, (n, nf), to),
+        // SAFETY: every target is below `stride` (assert_lane_indices above), and `data`
+        // is the batch's padded buffer of `columns * stride` bytes and more.
+        unsafe {
+            match <&[u32; GROUP]>::try_from(to) {
+                Ok(full) => lanes.write(data, stride, (n, nf), full),
+                Err(_) => lanes.write(data, stride, (n, nf), to),
+            }
         }
     }
 }
@@ -347,15 +351,17 @@ struct Scatter<const A: usize, const G: usize> {
 }
 
 impl<const A: usize, const G: usize> Scatter<A, G> {
-    /// Copy c to particle `to[c]`, in every column. Every `to[c]` must be below `stride`
-    /// and `data` must hold the batch's `3 (n + nf)` columns of `stride` bytes.
+    /// Copy c to particle `to[c]`, in every column.
+    ///
+    /// # Safety
+    /// Every `to[c]` must be below `stride` (the refill checks all its indices once,
+    /// up front, instead of once per group here).
+    ///
+    /// # Panics
+    /// If `data` is shorter than the batch's `3 (n + nf)` columns of `stride` bytes.
     #[inline(always)]
-    fn write(&self, data: &mut [u8], stride: usize, (n, nf): (usize, usize), to: &[u32]) {
+    unsafe fn write(&self, data: &mut [u8], stride: usize, (n, nf): (usize, usize), to: &[u32]) {
         assert!(data.len() >= 3 * (n + nf) * stride);
-        assert!(
-            to.iter().all(|&t| (t as usize) < stride),
-            "particle index out of range"
-        );
         let columns = data.as_mut_ptr();
         // Column c of a copy at `q + c * stride`: the offsets of the fields' first columns.
         let (s_ac, s_al) = (n * stride, 2 * n * stride);
@@ -366,8 +372,8 @@ impl<const A: usize, const G: usize> Scatter<A, G> {
         );
         for (c, &t) in to.iter().enumerate() {
             let lane = lane_of(c);
-            // SAFETY: t < stride and every column below 3 (n + nf) (both asserted above),
-            // so each `t + column * stride` is inside `data`.
+            // SAFETY: t < stride (the caller's contract) and every column is below
+            // 3 (n + nf) (asserted above), so each `t + column * stride` is inside `data`.
             unsafe {
                 let q = columns.add(t as usize);
                 for a in 0..n {

@@ -181,48 +181,6 @@ impl LbfColumns {
         }
     }
 
-    /// Particle `i` read from the first `n` agent and `nf` food columns only (the
-    /// refill passes the shape's constants here, so the column loop unrolls).
-    ///
-    /// # Panics
-    /// If `i` is past the stride or the counts are not the batch's.
-    #[inline(always)]
-    pub fn read(&self, i: usize, n: usize, nf: usize) -> LbfParticle {
-        let stride = self.stride;
-        assert!(
-            i < stride && n == self.agents && nf == self.foods,
-            "particle {i} out of range"
-        );
-        let b = self.bytes();
-        // SAFETY: every index is `column * stride + i` with column < 3 (n + nf) =
-        // columns (the counts are the batch's, asserted) and i < stride (asserted),
-        // and the buffer holds `columns * stride` bytes.
-        let at = |c: usize| unsafe { *b.get_unchecked(c * stride + i) };
-        let mut p = LbfParticle::default();
-        for a in 0..n {
-            p.ar[a] = at(a);
-            p.ac[a] = at(n + a);
-            p.al[a] = at(2 * n + a);
-        }
-        for f in 0..nf {
-            p.fr[f] = at(3 * n + f);
-            p.fc[f] = at(3 * n + nf + f);
-            p.fl[f] = at(3 * n + 2 * nf + f);
-        }
-        p
-    }
-
-    /// Sets one value: particle `i`, column `column` (in the batch's column order).
-    ///
-    /// # Panics
-    /// If `i` is past the stride or `column` past the columns.
-    #[inline(always)]
-    pub fn set_value(&mut self, i: usize, column: usize, value: u8) {
-        let stride = self.stride;
-        assert!(i < stride, "particle {i} out of range");
-        self.bytes_mut()[column * stride + i] = value;
-    }
-
     /// `dst[k] = src[indices[k]]`, column by column.
     pub fn gather_from(&mut self, src: &LbfColumns, indices: &[u32]) {
         let stride = self.stride;
