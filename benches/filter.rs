@@ -4,7 +4,7 @@
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use pfmarl::envs::lbf::{Action, LbfEnv, LbfModel, lbf_obs_layout, parse_lbf_id};
 use pfmarl::filter::{
-    FilterConfig, Model, MutationRates, NoiseModel, ParticleFilter, blend_weights, select_top,
+    FilterConfig, Kept, Model, MutationRates, NoiseModel, ParticleFilter, blend_weights, select_top,
 };
 use pfmarl::rng::stream;
 use std::hint::black_box;
@@ -77,12 +77,19 @@ fn kernels(c: &mut Criterion) {
             });
             let mut rng = stream(1, 2);
             let rates = MutationRates::default();
-            let (from, to): (Vec<u32>, Vec<u32>) = (
-                (0..(j - kept) as u32).collect(),
-                (kept as u32..j as u32).collect(),
-            );
+            let from: Vec<u32> = (0..(j - kept) as u32).collect();
             group.bench_with_input(BenchmarkId::new("refill_quarter", j), &j, |b, _| {
-                b.iter(|| model.refill(black_box(&mut dst), &from, &to, &rates, &mut rng))
+                b.iter(|| model.refill(black_box(&mut dst), &from, kept, &rates, &mut rng))
+            });
+            // A compaction keeping every other particle.
+            let mask = vec![0x5555_5555_5555_5555u64; j.div_ceil(64)];
+            let indices: Vec<u32> = (0..j as u32).step_by(2).collect();
+            let half = Kept {
+                mask: &mask,
+                indices: &indices,
+            };
+            group.bench_with_input(BenchmarkId::new("compact_half", j), &j, |b, _| {
+                b.iter(|| model.compact(black_box(&mut dst), &half))
             });
             let mut f = filter.clone();
             group.bench_with_input(BenchmarkId::new("update", j), &j, |b, _| {

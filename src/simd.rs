@@ -1,4 +1,4 @@
-//! SIMD primitives `wide` does not provide: AVX2 gathers, with the indices clamped
+//! SIMD primitives `wide` does not provide: an AVX2 gather, with the indices clamped
 //! so that no lane can ever read outside its table.
 
 use wide::{i32x8, u32x8};
@@ -23,26 +23,6 @@ pub fn gather_words(tab: &[u32], idx: i32x8) -> u32x8 {
     // each 4-byte read at byte 4 * idx[l] of `tab` is inside `tab`.
     let v = unsafe { gather32::<4, _>(tab, idx) };
     bytemuck::cast::<i32x8, u32x8>(v)
-}
-
-/// `bytes[at[l]]` for the 8 lanes, zero-extended to 32 bits: a byte gather, e.g. one
-/// field of eight particles from a structure-of-arrays column (`at[l] = column *
-/// stride + i_l`). Each lane reads 4 bytes, so offsets are clamped to `bytes.len() - 4`:
-/// `bytes` must extend at least 3 bytes past the last offset a caller reads (pad the
-/// buffer); debug builds panic on an offset past that.
-#[inline]
-pub fn gather_bytes(bytes: &[u8], at: i32x8) -> i32x8 {
-    assert!(bytes.len() >= 4 && bytes.len() <= i32::MAX as usize);
-    let last = bytes.len() as i32 - 4;
-    debug_assert!(
-        at.to_array().iter().all(|&k| (0..=last).contains(&k)),
-        "byte offset out of range"
-    );
-    let at = at.max(i32x8::splat(0)).min(i32x8::splat(last));
-    // SAFETY: every offset is in 0..=len-4 (clamped above), so each 4-byte read at
-    // byte at[l] of `bytes` is inside `bytes`.
-    let v = unsafe { gather32::<1, _>(bytes, at) };
-    v & i32x8::splat(0xFF)
 }
 
 /// Eight 32-bit reads at byte `SCALE * idx[l]` of `table` (unaligned is fine).
@@ -91,26 +71,6 @@ mod tests {
             match (r, DEBUG) {
                 (Err(_), true) => {}
                 (Ok(v), false) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
-                (r, _) => panic!("{bad:?}: {:?} with debug assertions {DEBUG}", r.is_ok()),
-            }
-        }
-    }
-
-    #[test]
-    fn byte_gathers_read_single_bytes_and_never_outside_the_buffer() {
-        let bytes: Vec<u8> = (0..40).map(|v| 200 - v as u8).collect();
-        let at = [0, 36, 5, 5, 17, 9, 1, 30];
-        let got = gather_bytes(&bytes, i32x8::from(at)).to_array();
-        assert_eq!(got, at.map(|k| i32::from(bytes[k as usize])));
-        // 37 would read bytes 37..41: clamped to 36 (release) or a panic (debug).
-        for (bad, last) in [
-            ([0, 0, 0, 0, 0, 0, 0, 37], bytes[36]),
-            ([0, 0, 0, 0, 0, 0, 0, -1], bytes[0]),
-        ] {
-            let r = std::panic::catch_unwind(|| gather_bytes(&bytes, i32x8::from(bad)));
-            match (r, DEBUG) {
-                (Err(_), true) => {}
-                (Ok(v), false) => assert_eq!(v.to_array()[7], i32::from(last), "{bad:?}"),
                 (r, _) => panic!("{bad:?}: {:?} with debug assertions {DEBUG}", r.is_ok()),
             }
         }

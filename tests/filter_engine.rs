@@ -145,6 +145,65 @@ fn a_hand_computed_update_of_four_particles() {
     assert!(share > 0.4, "{share}");
 }
 
+#[test]
+fn after_an_update_the_kept_lead_in_index_order_and_the_copies_follow() {
+    // The four particles of the hand-computed case, shuffled: best first are the
+    // truth (slot 2), then the food-off one (slot 1), then the agent-off one (slot 3).
+    let spec = LbfConfig::new(2, 1, 1, 1, None, (5, 5), 1, 4, 50, false)
+        .validate()
+        .unwrap();
+    let model = LbfModel::new(spec.clone()).unwrap();
+    let truth = state((0, 0), (4, 4), &[(2, 2, 1)]);
+    let particles = [
+        state((0, 0), (4, 4), &[]),
+        state((0, 0), (4, 4), &[(2, 3, 1)]),
+        truth.clone(),
+        state((0, 0), (3, 3), &[(2, 2, 1)]),
+    ];
+    let mut env = LbfEnv::new(spec.clone(), 0);
+    env.set_state(&truth).unwrap();
+    let mut obs = vec![0.0; 2 * spec.vector_obs_len()];
+    env.joint_vector_observation_into(&mut obs);
+    let norm = |s: &LbfState| LbfState {
+        food_spawned: s.food.iter().map(|f| f.level).sum(),
+        ..s.clone()
+    };
+    // (beta, the slots' particles afterwards): K = 2 keeps slots 1 and 2 and copies
+    // both; K = 3 keeps slots 1, 2, 3 and copies the best (slot 2, now at 1).
+    for (beta, want) in [(0.5, [1, 2, 1, 2]), (0.75, [1, 2, 3, 2])] {
+        let mut batch = model.new_batch(4);
+        for (i, p) in particles.iter().enumerate() {
+            batch.set(i, &LbfParticle::from_state(p));
+        }
+        let config = FilterConfig {
+            particles: 4,
+            alpha: 0.5,
+            beta,
+            mutation: MutationRates {
+                step: 0.0,
+                attribute: 0.0,
+                redraw: 0.0,
+            },
+            init: InitMode::Prior,
+            seed: 1,
+        };
+        let mut filter = ParticleFilter::with_particles(model.clone(), config, 0, batch).unwrap();
+        filter.update(&[Action::None, Action::None], &obs);
+        for (slot, &from) in want.iter().enumerate() {
+            assert_eq!(
+                model.state(filter.particles(), slot),
+                norm(&particles[from]),
+                "beta {beta}, slot {slot}"
+            );
+        }
+        let w = filter.weights();
+        let kept = config.kept();
+        assert!(w[..kept].iter().all(|&x| x > w[kept]), "{w:?}");
+        assert!(w[kept..].iter().all(|&x| x == w[kept]), "{w:?}");
+        assert!(w[0] < w[1], "slot 1 holds the best: {w:?}");
+    }
+}
+
 /// A heuristic episode of `id`: the joint actions and noisy joint observations per step.
 struct Trajectory {
     states: Vec<LbfState>,

@@ -114,7 +114,7 @@ proptest! {
         seed in any::<u64>(),
         j in 2usize..90,
         rates in (0.0f32..=1.0, 0.0f32..=1.0, 0.0f32..=1.0),
-        in_place in any::<bool>(),
+        shape in 0usize..3,
     ) {
         let spec = config.validate().unwrap();
         let simd = LbfModel::new(spec.clone()).unwrap();
@@ -125,18 +125,19 @@ proptest! {
             a.set(i, &LbfParticle::from_state(s));
         }
         let mut b = a.clone();
-        // Rates near 1 too, so every kind fires often; sources never an earlier target.
+        // Rates near 1 too, so every kind fires often.
         let rates = MutationRates { step: rates.0, attribute: rates.1, redraw: rates.2 };
-        let (from, to): (Vec<u32>, Vec<u32>) = if in_place {
-            ((0..j as u32).collect(), (0..j as u32).collect())
-        } else {
-            let half = (j / 2) as u32;
-            ((0..half).collect(), (half..2 * half).collect())
+        // In place, a whole prefix, or scattered sources (reversed, with repeats).
+        let half = j / 2;
+        let (from, at): (Vec<u32>, usize) = match shape {
+            0 => ((0..j as u32).collect(), 0),
+            1 => ((0..half as u32).collect(), half),
+            _ => ((0..j - half).map(|t| (half - 1 - t % half) as u32).collect(), half),
         };
         for round in 0..3u64 {
             let (mut ra, mut rb) = (stream(seed, round), stream(seed, round));
-            simd.refill(&mut a, &from, &to, &rates, &mut ra);
-            scalar.refill(&mut b, &from, &to, &rates, &mut rb);
+            simd.refill(&mut a, &from, at, &rates, &mut ra);
+            scalar.refill(&mut b, &from, at, &rates, &mut rb);
             for i in 0..j {
                 prop_assert_eq!(a.get(i), b.get(i), "round {} particle {}", round, i);
             }
@@ -157,11 +158,11 @@ proptest! {
         let rates = MutationRates { step: 1.0, attribute: 1.0, redraw: 1.0 };
         let all: Vec<u32> = (0..j as u32).collect();
         for _ in 0..20 {
-            model.refill(&mut batch, &all, &all, &rates, &mut rng);
+            model.refill(&mut batch, &all, 0, &rates, &mut rng);
         }
         // Copies onto other slots too.
-        let (from, to): (Vec<u32>, Vec<u32>) = ((0..20).collect(), (20..40).collect());
-        model.refill(&mut batch, &from, &to, &rates, &mut rng);
+        let from: Vec<u32> = (0..20).collect();
+        model.refill(&mut batch, &from, 20, &rates, &mut rng);
         for i in 0..j {
             prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
         }

@@ -188,7 +188,7 @@ proptest! {
         let idx: Vec<u32> = (0..64).collect();
         for b in [&mut batch, &mut from_obs] {
             for _ in 0..20 {
-                model.refill(b, &idx, &idx, &rates, &mut rng);
+                model.refill(b, &idx, 0, &rates, &mut rng);
                 for i in 0..64 {
                     prop_assert!(model.is_valid(&b.get(i)), "particle {} invalid: {:?}", i, model.state(b, i));
                 }

@@ -61,13 +61,17 @@ pub trait Model: Clone + Send + Sync {
     /// Inverse observation fused with the distance and Eq. 2:
     /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`.
     fn logits(&self, batch: &Self::Batch, joint_obs: &[f32], logits: &mut [f32]);
-    /// Refill: `batch[targets[t]] = mutate(batch[sources[t]])` for every t, in order.
-    /// No target is a later source (`sources[t] == targets[t]` mutates in place).
+    /// Selection's move: the kept particles go to slots `0..K` in index order (slot t
+    /// gets particle `kept.indices[t]`); what slots `K..` hold afterwards is unspecified.
+    fn compact(&self, batch: &mut Self::Batch, kept: &Kept<'_>);
+    /// Refill: slot `at + t` becomes a mutated copy of slot `sources[t]`, for every t,
+    /// in order. Each source is below `at`, or is the slot itself (`at + t`: mutated in
+    /// place). Copies that land side by side let the mutation run over whole lanes.
     fn refill(
         &self,
         batch: &mut Self::Batch,
         sources: &[u32],
-        targets: &[u32],
+        at: usize,
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     );
@@ -81,35 +85,58 @@ pub trait Model: Clone + Send + Sync {
     fn bytes_per_particle(&self) -> usize;
 }
 
-/// Checks every refill index once, up front, so that per-lane loops can skip bounds checks.
+/// The particles a selection keeps, as a bit mask and as a list (one set, two views:
+/// a model compacts by whichever suits its columns).
+#[derive(Clone, Copy, Debug)]
+pub struct Kept<'a> {
+    /// Bit `i % 64` of word `i / 64` is set iff particle i is kept.
+    pub mask: &'a [u64],
+    /// The kept particles, ascending.
+    pub indices: &'a [u32],
+}
+
+impl Kept<'_> {
+    /// Whether particle `i` is kept.
+    pub fn contains(&self, i: usize) -> bool {
+        self.mask
+            .get(i / 64)
+            .is_some_and(|w| w >> (i % 64) & 1 == 1)
+    }
+}
+
+/// Checks a refill's indices once, up front, so that per-lane loops can skip bounds
+/// checks: every source and every target `at..at + sources.len()` below `stride`.
 ///
 /// # Panics
-/// If an index of `sources` or `targets` is not below `stride`.
-pub fn assert_lane_indices(sources: &[u32], targets: &[u32], stride: usize) {
+/// If an index is not below `stride`.
+pub fn assert_lane_indices(sources: &[u32], at: usize, stride: usize) {
+    // The largest source by a fold that vectorises, instead of a per-index test.
+    let largest = sources.iter().copied().fold(0, u32::max);
     assert!(
-        sources
-            .iter()
-            .chain(targets)
-            .all(|&i| (i as usize) < stride),
+        (sources.is_empty() || (largest as usize) < stride)
+            && at
+                .checked_add(sources.len())
+                .is_some_and(|end| end <= stride),
         "particle index out of range"
     );
 }
 
-/// Copies particle `sources[k]` onto particle `targets[k]` in every column of a
-/// structure-of-arrays buffer (`columns` is whole columns of `stride` lanes). Four
-/// columns per pass: each pair's indices are loaded once per four lanes moved, and
+/// Copies lane `sources[t]` onto lane `at + t` in every column of a
+/// structure-of-arrays buffer (`columns` is whole columns of `stride` lanes), t in
+/// order. Four columns per pass: each index is loaded once per four lanes moved, and
 /// each pass stays inside four columns' cache lines. The pairs must not chain (no
-/// target is a later source), as in a refill.
+/// target is a later source): true of a refill (sources below `at`) and of a
+/// compaction (`at = 0`, sources ascending, so `sources[t] >= t`).
 ///
 /// # Panics
 /// If an index is not below `stride`, or `columns` is not whole columns.
-pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], targets: &[u32]) {
+pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], at: usize) {
     assert!(
         stride > 0 && columns.len().is_multiple_of(stride),
         "columns must be whole columns of the stride"
     );
     // One check of every index up front keeps the per-lane loop free of bounds checks.
-    assert_lane_indices(sources, targets, stride);
+    assert_lane_indices(sources, at, stride);
     const PASS: usize = 4;
     let mut groups = columns.chunks_exact_mut(PASS * stride);
     for group in &mut groups {
@@ -117,22 +144,18 @@ pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], ta
         let (b, rest) = rest.split_at_mut(stride);
         let (c, d) = rest.split_at_mut(stride);
         let mut pass: [&mut [T]; PASS] = [a, b, c, d];
-        for (&from, &to) in sources.iter().zip(targets) {
+        for (to, &from) in (at..).zip(sources) {
             for column in &mut pass {
-                // SAFETY: every index is below `stride` (asserted above), and each
-                // column of the pass is exactly `stride` long (`chunks_exact_mut`).
-                unsafe {
-                    *column.get_unchecked_mut(to as usize) = *column.get_unchecked(from as usize)
-                };
+                // SAFETY: every source and target is below `stride` (asserted above),
+                // and each column of the pass is exactly `stride` long (`chunks_exact_mut`).
+                unsafe { *column.get_unchecked_mut(to) = *column.get_unchecked(from as usize) };
             }
         }
     }
     for column in groups.into_remainder().chunks_exact_mut(stride) {
-        for (&from, &to) in sources.iter().zip(targets) {
+        for (to, &from) in (at..).zip(sources) {
             // SAFETY: as above; the remainder is whole columns of `stride`.
-            unsafe {
-                *column.get_unchecked_mut(to as usize) = *column.get_unchecked(from as usize)
-            };
+            unsafe { *column.get_unchecked_mut(to) = *column.get_unchecked(from as usize) };
         }
     }
 }
@@ -146,12 +169,18 @@ mod tests {
         // Six columns of 4 lanes (one four-column pass and a remainder of two):
         // column c, lane i holds 10 c + i.
         let mut cols: Vec<u16> = (0..24).map(|k| 10 * (k / 4) + k % 4).collect();
-        copy_lanes(&mut cols, 4, &[0, 3], &[2, 1]);
+        copy_lanes(&mut cols, 4, &[0, 1], 2);
         let want: Vec<u16> = (0..6u16)
-            .flat_map(|c| [10 * c, 10 * c + 3, 10 * c, 10 * c + 3])
+            .flat_map(|c| [10 * c, 10 * c + 1, 10 * c, 10 * c + 1])
             .collect();
         assert_eq!(cols, want);
-        let r = std::panic::catch_unwind(move || copy_lanes(&mut cols, 4, &[4], &[0]));
-        assert!(r.is_err());
+        // A compaction: lanes 1 and 3 to the front.
+        copy_lanes(&mut cols, 4, &[1, 3], 0);
+        assert_eq!(&cols[..4], &[1, 1, 0, 1]);
+        for bad in [(&[4u32][..], 0), (&[0][..], 4), (&[0, 1][..], 3)] {
+            let mut c = cols.clone();
+            let r = std::panic::catch_unwind(move || copy_lanes(&mut c, 4, bad.0, bad.1));
+            assert!(r.is_err(), "{bad:?}");
+        }
     }
 }

@@ -1,6 +1,6 @@
 //! The paper's Algorithm 1, made precise in DESIGN.md §2.
 
-use super::model::{Model, MutationRates};
+use super::model::{Kept, Model, MutationRates};
 use crate::rng::stream;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use thiserror::Error;
@@ -121,6 +121,14 @@ pub struct ParticleFilter<M: Model> {
     logits: Vec<f32>,
     keys: Vec<u64>,
     order: Vec<u32>,
+    /// The selection as sets: kept, and (when M < K) the M best; bit i of word i / 64.
+    kept_mask: Vec<u64>,
+    best_mask: Vec<u64>,
+    /// The kept indices, ascending; then the copies' sources.
+    kept: Vec<u32>,
+    sources: Vec<u32>,
+    /// 0..J, the sources of copies of a whole prefix (and of in-place mutations).
+    slots: Vec<u32>,
     updates: u64,
 }
 
@@ -130,7 +138,6 @@ struct SecondBuffer<B> {
     batch: B,
     weights: Vec<f32>,
     gather: Vec<u32>,
-    slots: Vec<u32>,
 }
 
 impl<M: Model> ParticleFilter<M> {
@@ -168,7 +175,6 @@ impl<M: Model> ParticleFilter<M> {
             batch: model.new_batch(j),
             weights: vec![0.0; j],
             gather: vec![0; j],
-            slots: vec![0; j],
         });
         Ok(Self {
             back,
@@ -180,6 +186,11 @@ impl<M: Model> ParticleFilter<M> {
             logits: vec![0.0; j],
             keys: vec![0; j],
             order: (0..j as u32).collect(),
+            kept_mask: vec![0; j.div_ceil(64)],
+            best_mask: vec![0; j.div_ceil(64)],
+            kept: vec![0; j],
+            sources: vec![0; j],
+            slots: (0..j as u32).collect(),
             updates: 0,
         })
     }
@@ -187,9 +198,10 @@ impl<M: Model> ParticleFilter<M> {
     /// One update (Algorithm 1): motion, logits (Eq. 2), weights (Eq. 3), top-beta
     /// selection and refill with mutated copies of the best. Allocates nothing.
     ///
-    /// When beta >= 1/2 (M <= K) the refill happens in place; otherwise the new set
-    /// is gathered into the second buffer (allocated only for such configs) and the
-    /// buffers swap.
+    /// Afterwards slots `0..K` hold the kept particles in index order and slots `K..J`
+    /// the copies, so the mutation runs over contiguous lanes. When beta >= 1/2
+    /// (M <= K) this happens in place; otherwise the new set is gathered into the
+    /// second buffer (allocated only for such configs) and the buffers swap.
     pub fn update(&mut self, joint_action: &[M::Action], joint_obs: &[f32]) {
         let j = self.config.particles;
         self.model.motion(&mut self.front, joint_action);
@@ -198,24 +210,46 @@ impl<M: Model> ParticleFilter<M> {
         let kept = self.config.kept();
         let refill = j - kept;
         select_top(&self.weights, &mut self.keys, &mut self.order, kept, refill);
+        mark(&mut self.kept_mask, &self.order[..kept]);
         if refill <= kept {
-            // The M best are all kept, so the M dropped slots can be overwritten in
-            // place: only M particles move, instead of a gather of all J.
-            let (best, dropped) = (&self.order[..refill], &self.order[kept..]);
+            // The kept weights move to the front with their particles.
+            let listed = pack_kept(&self.kept_mask, &mut self.weights, &mut self.kept);
+            debug_assert_eq!(listed, kept);
+            self.weights[kept..].fill(min_w);
+            // The M best are all kept: compact the kept to the front, then copy the
+            // best of them onto slots K..J (a whole prefix when M = K, beta = 1/2).
+            let sources = if refill == kept {
+                &self.slots[..refill]
+            } else {
+                mark(&mut self.best_mask, &self.order[..refill]);
+                let mut m = 0;
+                for (t, &i) in self.kept[..kept].iter().enumerate() {
+                    self.sources[m] = t as u32;
+                    m += usize::from(bit(&self.best_mask, i as usize));
+                }
+                debug_assert_eq!(m, refill);
+                &self.sources[..refill]
+            };
+            let survivors = Kept {
+                mask: &self.kept_mask,
+                indices: &self.kept[..kept],
+            };
+            self.model.compact(&mut self.front, &survivors);
             self.model.refill(
                 &mut self.front,
-                best,
-                dropped,
+                sources,
+                kept,
                 &self.config.mutation,
                 &mut self.rng,
             );
-            for &i in dropped {
-                self.weights[i as usize] = min_w;
-            }
         } else if let Some(back) = &mut self.back {
-            // Some of the M best are dropped ones: build the new set in the second buffer.
-            back.gather[..kept].copy_from_slice(&self.order[..kept]);
-            back.gather[kept..].copy_from_slice(&self.order[..refill]);
+            // Some of the M best are dropped ones: build the new set in the second
+            // buffer, the kept and then the best, each in index order.
+            let listed = list_marked(&self.kept_mask, j, &mut back.gather[..kept]);
+            debug_assert_eq!(listed, kept);
+            mark(&mut self.best_mask, &self.order[..refill]);
+            let listed = list_marked(&self.best_mask, j, &mut back.gather[kept..]);
+            debug_assert_eq!(listed, refill);
             self.model
                 .gather(&self.front, &back.gather, &mut back.batch);
             for (w, &i) in back.weights[..kept].iter_mut().zip(&back.gather[..kept]) {
@@ -223,14 +257,10 @@ impl<M: Model> ParticleFilter<M> {
             }
             back.weights[kept..].fill(min_w);
             // Mutate the copies where they now are (slots K..J of the second buffer).
-            for (t, slot) in back.slots[..refill].iter_mut().enumerate() {
-                *slot = (kept + t) as u32;
-            }
-            let slots = &back.slots[..refill];
             self.model.refill(
                 &mut back.batch,
-                slots,
-                slots,
+                &self.slots[kept..],
+                kept,
                 &self.config.mutation,
                 &mut self.rng,
             );
@@ -394,6 +424,84 @@ pub fn exp_nonpositive(x: f32x8) -> f32x8 {
 #[inline(always)]
 fn load8(s: &[f32]) -> f32x8 {
     f32x8::new([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]])
+}
+
+/// Sets exactly the bits of `indices` in `mask` (bit i of word i / 64).
+fn mark(mask: &mut [u64], indices: &[u32]) {
+    mask.fill(0);
+    for &i in indices {
+        mask[i as usize / 64] |= 1 << (i % 64);
+    }
+}
+
+/// Whether bit `i` of `mask` is set.
+#[inline(always)]
+fn bit(mask: &[u64], i: usize) -> bool {
+    mask[i / 64] >> (i % 64) & 1 == 1
+}
+
+/// The set bits of `mask` below `weights.len()`, ascending, into `out`, and their
+/// weights moved to the front of `weights` (in place: the packed front never passes
+/// the chunk being read); returns how many. Eight lanes at a time by left-packing.
+///
+/// # Panics
+/// If `out` is shorter than `weights` or `mask` does not cover it.
+fn pack_kept(mask: &[u64], weights: &mut [f32], out: &mut [u32]) -> usize {
+    let j = weights.len();
+    assert!(out.len() >= j && mask.len() * 64 >= j);
+    let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
+    let mut count = 0;
+    for chunk in 0..j / 8 {
+        let bits = (mask[chunk / 8] >> (8 * (chunk % 8))) as usize & 0xFF;
+        let perm = u32x8::from(LEFT_PACK[bits]);
+        let i = 8 * chunk;
+        let idx = (iota + u32x8::splat(i as u32)).shuffle(perm);
+        let w = bytemuck::cast::<[f32; 8], u32x8>(weights[i..i + 8].try_into().expect("8 lanes"));
+        // count <= i, so both 8-lane stores end by i + 8 <= j.
+        out[count..count + 8].copy_from_slice(&idx.to_array());
+        weights[count..count + 8]
+            .copy_from_slice(&bytemuck::cast::<u32x8, [f32; 8]>(w.shuffle(perm)));
+        count += bits.count_ones() as usize;
+    }
+    for i in 8 * (j / 8)..j {
+        if bit(mask, i) {
+            out[count] = i as u32;
+            weights[count] = weights[i];
+            count += 1;
+        }
+    }
+    count
+}
+
+/// The set bits of `mask` below `j`, ascending, into `out`; returns how many. Eight
+/// bits at a time by left-packing, wherever `out` has room for a full 8-lane store.
+fn list_marked(mask: &[u64], j: usize, out: &mut [u32]) -> usize {
+    let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
+    let mut count = 0;
+    for chunk in 0..j / 8 {
+        let bits = (mask[chunk / 8] >> (8 * (chunk % 8))) as u32 & 0xFF;
+        if count + 8 <= out.len() {
+            count += left_pack(
+                &mut out[count..],
+                iota + u32x8::splat(8 * chunk as u32),
+                bits,
+            );
+        } else {
+            for lane in 0..8 {
+                if bits >> lane & 1 == 1 {
+                    out[count] = (8 * chunk + lane) as u32;
+                    count += 1;
+                }
+            }
+        }
+    }
+    for i in 8 * (j / 8)..j {
+        if bit(mask, i) {
+            out[count] = i as u32;
+            count += 1;
+        }
+    }
+    count
 }
 
 /// The selection key of particle `i`: ascending keys are descending weights, ties by

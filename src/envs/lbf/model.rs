@@ -7,17 +7,16 @@
 use super::config::LbfSpec;
 use super::env::LbfEnv;
 use super::kernels::{self, KernelShape};
-use super::mutation::{self, GROUP, IntLanes, LaneRng, MutationParams, V, copy_draws, lane_of};
-use super::particles::{LANE_BLOCK, LbfColumns, LbfParticle, MAX_ENTITIES};
+use super::mutation::{self, GROUP, IntLanes, LaneRng, MutationParams, V, copy_draws};
+use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
 use crate::filter::noise::unit;
-use crate::filter::{EntityGroup, Model, MutationRates, ObsLayout};
+use crate::filter::{EntityGroup, Kept, Model, MutationRates, ObsLayout};
 use crate::rng::uniform_index;
-use crate::simd::gather_bytes;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
 use thiserror::Error;
-use wide::i32x8;
+use wide::{i8x16, u8x16};
 
 /// A spec the batched kernels cannot hold.
 #[derive(Debug, Error, PartialEq, Eq)]
@@ -127,26 +126,31 @@ impl LbfModel {
         }
     }
 
-    /// The refill of the scalar reference path (and of batches too large for 32-bit
-    /// gather offsets): [`mutation::mutate`] particle by particle, on the same words
-    /// the lane refill draws, so both give the same particles.
+    /// The refill of the scalar reference path: the copies made particle by
+    /// particle, then [`mutation::mutate`] on each, on the same words the lane refill
+    /// draws (group by group of 16 side-by-side copies), so both give the same particles.
     fn refill_scalar(
         &self,
         batch: &mut LbfColumns,
         sources: &[u32],
-        targets: &[u32],
+        at: usize,
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
         let params = self.mutation_params(rates);
         let counts = (self.shape.agents, self.shape.foods);
+        for (to, &from) in (at..).zip(sources) {
+            let p = batch.get(from as usize);
+            batch.set(to, &p);
+        }
         let mut lanes = LaneRng::seeded(rng);
-        for (from, to) in sources.chunks(GROUP).zip(targets.chunks(GROUP)) {
+        let end = at + sources.len();
+        for start in (at..end).step_by(GROUP) {
             let draws = lanes.draws();
-            for (c, (&s, &t)) in from.iter().zip(to).enumerate() {
-                let mut p = batch.get(s as usize);
+            for (c, slot) in (start..end.min(start + GROUP)).enumerate() {
+                let mut p = batch.get(slot);
                 mutation::mutate(&params, &mut p, &copy_draws(&draws, c), counts);
-                batch.set(t as usize, &p);
+                batch.set(slot, &p);
             }
         }
     }
@@ -264,46 +268,49 @@ impl LbfModel {
     }
 }
 
-/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts), 16
-/// copies at a time: the sources' columns are gathered into `i16` lanes (two AVX2
-/// byte gathers per column), [`mutation::mutate_lanes`] mutates all 16 with masks, and
-/// the lanes are written to the targets.
+/// [`Model::compact`] for `N` agents and `F` food slots: the column count a constant,
+/// so the byte shuffles of a chunk unroll over the columns.
+fn compact_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
+    model: &LbfModel,
+    batch: &mut LbfColumns,
+    kept: &Kept<'_>,
+) {
+    let (n, nf) = kernels::counts::<N, F>(&model.shape);
+    let count = batch.compact_columns(kept.mask, 3 * (n + nf));
+    debug_assert_eq!(count, kept.indices.len());
+}
+
+/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
+/// the sources are copied onto slots `at..`, then 16 side-by-side copies at a time are
+/// loaded into `i16` lanes, mutated with masks by [`mutation::mutate_lanes`] and
+/// stored back, so no lane is gathered or scattered.
 fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
     model: &LbfModel,
     batch: &mut LbfColumns,
     sources: &[u32],
-    targets: &[u32],
+    at: usize,
     rates: &MutationRates,
     rng: &mut Xoshiro256PlusPlus,
 ) {
     let (n, nf) = kernels::counts::<N, F>(&model.shape);
-    let count = sources.len().min(targets.len());
-    let (sources, targets) = (&sources[..count], &targets[..count]);
-    let (stride, columns) = (batch.stride(), batch.columns());
-    // One check of every index up front keeps the per-lane writes free of bounds checks.
-    crate::filter::assert_lane_indices(sources, targets, stride);
-    if columns * stride + LANE_BLOCK > i32::MAX as usize {
-        return model.refill_scalar(batch, sources, targets, rates, rng);
-    }
+    batch.copy_lanes_to(sources, at);
     let params = model.mutation_params(rates);
     let mut lanes = LaneRng::seeded(rng);
+    let stride = batch.stride();
+    // The padded buffer: a short last group reads (never writes) up to 15 lanes past
+    // the copies, at most into the 64-byte tail block after the last column.
     let data = batch.padded_bytes_mut();
     let zero = V::splat(0);
-    for (from, to) in sources.chunks(GROUP).zip(targets.chunks(GROUP)) {
+    let end = at + sources.len();
+    for start in (at..end).step_by(GROUP) {
+        let len = GROUP.min(end - start);
         let draws = lanes.draws();
-        // Copies 0..8 in the low halves of the 32-bit lanes, 8..16 in the high ones
-        // (see `lane_of`); a short last group repeats its first source.
-        let src = |half: usize| {
-            i32x8::from(std::array::from_fn(|l| {
-                from.get(8 * half + l).copied().unwrap_or(from[0]) as i32
-            }))
+        let load = |data: &[u8], c: usize| {
+            let at = c * stride + start;
+            let bytes: [u8; GROUP] = data[at..at + GROUP].try_into().expect("16 lanes");
+            V::from(u8x16::new(bytes))
         };
-        let (low, high) = (src(0), src(1));
-        let column = |c: usize| {
-            let base = i32x8::splat((c * stride) as i32);
-            let v = gather_bytes(data, low + base) | (gather_bytes(data, high + base) << 16);
-            bytemuck::cast::<i32x8, V>(v)
-        };
+        let column = |c: usize| load(data, c);
         let mut p = IntLanes::<A, G> {
             ar: std::array::from_fn(|a| if a < n { column(a) } else { zero }),
             ac: std::array::from_fn(|a| if a < n { column(n + a) } else { zero }),
@@ -319,76 +326,25 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
             }),
         };
         mutation::mutate_lanes(&params, &mut p, &draws, (n, nf));
-        // The lanes as arrays, then written copy by copy (each copy's index loaded
-        // once; a full group has 16 copies, so that loop has constant bounds).
-        let lanes = Scatter::<A, G> {
-            ar: p.ar.map(|v| v.to_array()),
-            ac: p.ac.map(|v| v.to_array()),
-            al: p.al.map(|v| v.to_array()),
-            fr: p.fr.map(|v| v.to_array()),
-            fc: p.fc.map(|v| v.to_array()),
-            fl: p.fl.map(|v| v.to_array()),
+        // Every value is below 256, so the low byte of each i16 lane is the value.
+        let mut store = |c: usize, v: V| {
+            let bytes: [u8; GROUP] = bytemuck::cast(i8x16::from_i16x16_truncate(v));
+            let at = c * stride + start;
+            if len == GROUP {
+                data[at..at + GROUP].copy_from_slice(&bytes);
+            } else {
+                data[at..at + len].copy_from_slice(&bytes[..len]);
+            }
         };
-        // SAFETY: every target is below `stride` (assert_lane_indices above), and `data`
-        // is the batch's padded buffer of `columns * stride` bytes and more.
-        unsafe {
-            match <&[u32; GROUP]>::try_from(to) {
-                Ok(full) => lanes.write(data, stride, (n, nf), full),
-                Err(_) => lanes.write(data, stride, (n, nf), to),
-            }
+        for a in 0..n {
+            store(a, p.ar[a]);
+            store(n + a, p.ac[a]);
+            store(2 * n + a, p.al[a]);
         }
-    }
-}
-
-/// A mutated group's lanes as arrays, for writing copy by copy.
-struct Scatter<const A: usize, const G: usize> {
-    ar: [[i16; GROUP]; A],
-    ac: [[i16; GROUP]; A],
-    al: [[i16; GROUP]; A],
-    fr: [[i16; GROUP]; G],
-    fc: [[i16; GROUP]; G],
-    fl: [[i16; GROUP]; G],
-}
-
-impl<const A: usize, const G: usize> Scatter<A, G> {
-    /// Copy c to particle `to[c]`, in every column.
-    ///
-    /// # Safety
-    /// Every `to[c]` must be below `stride` (the refill checks all its indices once,
-    /// up front, instead of once per group here).
-    ///
-    /// # Panics
-    /// If `data` is shorter than the batch's `3 (n + nf)` columns of `stride` bytes.
-    #[inline(always)]
-    unsafe fn write(&self, data: &mut [u8], stride: usize, (n, nf): (usize, usize), to: &[u32]) {
-        assert!(data.len() >= 3 * (n + nf) * stride);
-        let columns = data.as_mut_ptr();
-        // Column c of a copy at `q + c * stride`: the offsets of the fields' first columns.
-        let (s_ac, s_al) = (n * stride, 2 * n * stride);
-        let (s_fr, s_fc, s_fl) = (
-            3 * n * stride,
-            (3 * n + nf) * stride,
-            (3 * n + 2 * nf) * stride,
-        );
-        for (c, &t) in to.iter().enumerate() {
-            let lane = lane_of(c);
-            // SAFETY: t < stride (the caller's contract) and every column is below
-            // 3 (n + nf) (asserted above), so each `t + column * stride` is inside `data`.
-            unsafe {
-                let q = columns.add(t as usize);
-                for a in 0..n {
-                    let at = q.add(a * stride);
-                    *at = self.ar[a][lane] as u8;
-                    *at.add(s_ac) = self.ac[a][lane] as u8;
-                    *at.add(s_al) = self.al[a][lane] as u8;
-                }
-                for f in 0..nf {
-                    let at = q.add(f * stride);
-                    *at.add(s_fr) = self.fr[f][lane] as u8;
-                    *at.add(s_fc) = self.fc[f][lane] as u8;
-                    *at.add(s_fl) = self.fl[f][lane] as u8;
-                }
-            }
+        for f in 0..nf {
+            store(3 * n + f, p.fr[f]);
+            store(3 * n + nf + f, p.fc[f]);
+            store(3 * n + 2 * nf + f, p.fl[f]);
         }
     }
 }
@@ -464,17 +420,21 @@ impl Model for LbfModel {
         kernels::logits(&self.shape, batch, joint_obs, logits);
     }
 
+    fn compact(&self, batch: &mut LbfColumns, kept: &Kept<'_>) {
+        kernels::dispatch!(self.shape, compact_shaped(self, batch, kept))
+    }
+
     fn refill(
         &self,
         batch: &mut LbfColumns,
         sources: &[u32],
-        targets: &[u32],
+        at: usize,
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
         kernels::dispatch!(
             self.shape,
-            refill_shaped(self, batch, sources, targets, rates, rng)
+            refill_shaped(self, batch, sources, at, rates, rng)
         )
     }
 
@@ -590,16 +550,22 @@ impl Model for LbfScalarModel {
         }
     }
 
+    fn compact(&self, batch: &mut LbfColumns, kept: &Kept<'_>) {
+        for (t, &i) in kept.indices.iter().enumerate() {
+            let p = batch.get(i as usize);
+            batch.set(t, &p);
+        }
+    }
+
     fn refill(
         &self,
         batch: &mut LbfColumns,
         sources: &[u32],
-        targets: &[u32],
+        at: usize,
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.inner
-            .refill_scalar(batch, sources, targets, rates, rng)
+        self.inner.refill_scalar(batch, sources, at, rates, rng)
     }
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {
         self.inner.gather(src, indices, dst)

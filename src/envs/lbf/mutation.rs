@@ -197,7 +197,7 @@ pub(super) fn food_cell_ok(
 pub type V = i16x16;
 
 /// Sixteen copies' fields as `i16` lanes, `A` agent and `G` food slots of capacity.
-/// Copy c sits in lane [`lane_of`]`(c)`.
+/// Copy c of a group sits in lane c.
 pub struct IntLanes<const A: usize, const G: usize> {
     /// Agent rows.
     pub ar: [V; A],
@@ -213,7 +213,7 @@ pub struct IntLanes<const A: usize, const G: usize> {
     pub fl: [V; G],
 }
 
-/// [`mutate`] on 16 copies at once: draw k of copy c is lane [`lane_of`]`(c)` of
+/// [`mutate`] on 16 copies at once: draw k of copy c is lane c of
 /// `draws[k]`. `n` and `nf` are the entity counts (constants in the specialised
 /// refill, so the loops unroll).
 #[inline(always)]
@@ -467,24 +467,17 @@ impl LaneRng {
         out
     }
 
-    /// The draws of the next group of 16 copies: `draws[k]` lane [`lane_of`]`(c)` is
-    /// copy c's draw k (each 32-bit word is two 16-bit draws).
+    /// The draws of the next group of 16 copies: `draws[k]` lane c is copy c's draw k
+    /// (each 32-bit word is two 16-bit draws, for copies 2l and 2l + 1).
     #[inline(always)]
     pub fn draws(&mut self) -> [V; DRAWS] {
         std::array::from_fn(|_| bytemuck::cast::<u32x8, V>(self.next_words()))
     }
 }
 
-/// The lane of copy c (0..16) in a group: copies 0..8 in the low halves of the 32-bit
-/// lanes (as two 8-lane byte gathers combine: low | high << 16), 8..16 in the high.
-#[inline(always)]
-pub fn lane_of(copy: usize) -> usize {
-    2 * (copy % 8) + copy / 8
-}
-
 /// Copy c's draws out of a group's lanes.
 pub fn copy_draws(draws: &[V; DRAWS], copy: usize) -> [u16; DRAWS] {
-    std::array::from_fn(|k| draws[k].to_array()[lane_of(copy)] as u16)
+    std::array::from_fn(|k| draws[k].to_array()[copy] as u16)
 }
 
 /// The lanes' picks multiply a 15-bit draw by twice a count of at most 2 MAX_ENTITIES

@@ -8,6 +8,7 @@
 
 use super::state::{Food, LbfState, Pos};
 use bytemuck::{Pod, Zeroable};
+use wide::u8x16;
 
 /// Most agents and food slots a batch supports (fixed-size scratch in the kernels).
 pub const MAX_ENTITIES: usize = 16;
@@ -67,8 +68,8 @@ impl LbfColumns {
             stride,
             agents,
             foods,
-            // One block of tail padding, so that byte gathers (4-byte reads) of the
-            // last column stay inside the buffer.
+            // One block of tail padding, so that 16-lane loads of a short last group
+            // of the last column stay inside the buffer.
             data: vec![Block([0; LANE_BLOCK]); columns * stride / LANE_BLOCK + 1],
             particle_offset: particle_offsets(agents, foods),
         }
@@ -114,8 +115,8 @@ impl LbfColumns {
         &mut bytemuck::cast_slice_mut(&mut self.data)[..len]
     }
 
-    /// All columns and the 64-byte tail padding block, for byte gathers (each reads
-    /// 4 bytes at its offset; see [`crate::simd::gather_bytes`]).
+    /// All columns and the 64-byte tail padding block, for whole-lane loads that may
+    /// run up to 63 bytes past the last column's lanes.
     #[inline]
     pub fn padded_bytes_mut(&mut self) -> &mut [u8] {
         bytemuck::cast_slice_mut(&mut self.data)
@@ -181,6 +182,90 @@ impl LbfColumns {
         }
     }
 
+    /// Keeps the particles whose bit is set in `mask` (bit `i % 64` of word `i / 64`),
+    /// moved to the front of every column in index order; returns how many. Eight lanes
+    /// at a time: one byte shuffle per column packs a chunk's kept bytes together.
+    /// Bytes past the kept count are left unspecified.
+    ///
+    /// # Panics
+    /// If `mask` has fewer than `len().div_ceil(64)` words.
+    pub fn compact(&mut self, mask: &[u64]) -> usize {
+        self.compact_columns(mask, self.columns())
+    }
+
+    /// [`LbfColumns::compact`] with the column count as an argument, so that a caller
+    /// that knows it as a constant gets the per-chunk column loop unrolled.
+    ///
+    /// # Panics
+    /// If `columns` is not the batch's column count, or `mask` is short.
+    #[inline(always)]
+    pub(super) fn compact_columns(&mut self, mask: &[u64], columns: usize) -> usize {
+        let (j, stride) = (self.particles, self.stride);
+        assert_eq!(columns, self.columns());
+        assert!(mask.len() * 64 >= j, "the mask must cover every particle");
+        let data = self.bytes_mut();
+        let base = data.as_mut_ptr();
+        let mut out = 0;
+        for chunk in 0..j / 8 {
+            let bits = (mask[chunk / 8] >> (8 * (chunk % 8))) as u8;
+            let shuffle = u8x16::from(PACK_BYTES[usize::from(bits)]);
+            let i = 8 * chunk;
+            for c in 0..columns {
+                // SAFETY: out <= i and i + 8 <= j <= stride, so both 8-byte accesses
+                // stay inside column c (`data` is `columns * stride` bytes). The store
+                // may overwrite lanes out + kept .. i + 8, all of which are read already.
+                unsafe {
+                    let src = base.add(c * stride + i);
+                    let lanes = u64::from_le_bytes(src.cast::<[u8; 8]>().read_unaligned());
+                    let packed = bytemuck::cast::<[u64; 2], u8x16>([lanes, 0]).shuffle(shuffle);
+                    let packed = bytemuck::cast::<u8x16, [u64; 2]>(packed)[0];
+                    let dst = base.add(c * stride + out);
+                    dst.cast::<[u8; 8]>().write_unaligned(packed.to_le_bytes());
+                }
+            }
+            out += bits.count_ones() as usize;
+        }
+        for i in 8 * (j / 8)..j {
+            if mask[i / 64] >> (i % 64) & 1 == 1 {
+                for c in 0..columns {
+                    data[c * stride + out] = data[c * stride + i];
+                }
+                out += 1;
+            }
+        }
+        out
+    }
+
+    /// Lane `sources[t]` copied onto lane `at + t` in every column, t in order; a
+    /// whole-prefix copy (`sources` = 0, 1, ...) is one `copy_within` per column, an
+    /// in-place one (`sources[t] = at + t`) nothing. The pairs must not chain: each
+    /// source is below `at` or is its own target.
+    ///
+    /// # Panics
+    /// If an index is not below the stride.
+    pub fn copy_lanes_to(&mut self, sources: &[u32], at: usize) {
+        let (stride, m) = (self.stride, sources.len());
+        // A fold, not `all`: no early exit, so it vectorises (the runs are the usual case).
+        let run = |start: usize| {
+            sources
+                .iter()
+                .zip(start as u32..)
+                .fold(true, |run, (&s, k)| run & (s == k))
+        };
+        let data = self.bytes_mut();
+        if m == 0 || run(at) {
+            crate::filter::assert_lane_indices(sources, at, stride);
+        } else if run(sources[0] as usize) {
+            crate::filter::assert_lane_indices(sources, at, stride);
+            let from = sources[0] as usize;
+            for column in data.chunks_exact_mut(stride) {
+                column.copy_within(from..from + m, at);
+            }
+        } else {
+            crate::filter::copy_lanes(data, stride, sources, at);
+        }
+    }
+
     /// `dst[k] = src[indices[k]]`, column by column.
     pub fn gather_from(&mut self, src: &LbfColumns, indices: &[u32]) {
         let stride = self.stride;
@@ -193,6 +278,27 @@ impl LbfColumns {
             }
         }
     }
+}
+
+/// For each 8-bit mask, the byte shuffle that packs the bytes of its set bits (of 8)
+/// to the front, in order (the other lanes: 0x80, which zeroes).
+static PACK_BYTES: [[u8; 16]; 256] = pack_bytes_table();
+
+const fn pack_bytes_table() -> [[u8; 16]; 256] {
+    let mut table = [[0x80u8; 16]; 256];
+    let mut mask = 0;
+    while mask < 256 {
+        let (mut lane, mut k) = (0, 0);
+        while lane < 8 {
+            if mask & (1 << lane) != 0 {
+                table[mask][k] = lane as u8;
+                k += 1;
+            }
+            lane += 1;
+        }
+        mask += 1;
+    }
+    table
 }
 
 /// Column c's byte offset inside an [`LbfParticle`] (fields of `MAX_ENTITIES` bytes, in
@@ -297,6 +403,68 @@ mod tests {
         assert_eq!(b.get(69).ar[..3], [69, 69, 69]);
         assert_eq!(b.get(5).fc[..2], [5, 5]);
         assert_eq!(b.get(1).ar[0], 1);
+    }
+
+    #[test]
+    fn compaction_keeps_the_marked_particles_in_order() {
+        // 8-lane chunks and a scalar tail (J = 77), with random masks, against a
+        // particle-by-particle compaction.
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        for (agents, foods) in [(1, 1), (2, 2), (3, 4)] {
+            for density in [0u64, 1, 2, 3] {
+                let j = 77;
+                let mut b = LbfColumns::new(j, agents, foods);
+                for i in 0..j {
+                    let v: [u8; 6 * MAX_ENTITIES] = std::array::from_fn(|_| next() as u8);
+                    b.set(i, bytemuck::cast_ref(&v));
+                }
+                // density 0: none kept; 3: most kept.
+                let mask: Vec<u64> = (0..2)
+                    .map(|_| match density {
+                        0 => 0,
+                        1 => next() & next(),
+                        2 => next(),
+                        _ => next() | next(),
+                    })
+                    .collect();
+                let before: Vec<LbfParticle> = (0..j).map(|i| b.get(i)).collect();
+                let want: Vec<LbfParticle> = (0..j)
+                    .filter(|&i| mask[i / 64] >> (i % 64) & 1 == 1)
+                    .map(|i| before[i])
+                    .collect();
+                assert_eq!(b.compact(&mask), want.len());
+                for (t, p) in want.iter().enumerate() {
+                    assert_eq!(b.get(t), *p, "slot {t}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn lane_copies_cover_prefix_in_place_and_scattered_sources() {
+        let mut b = LbfColumns::new(40, 1, 1);
+        for i in 0..40 {
+            let mut p = LbfParticle::default();
+            (p.ar[0], p.fl[0]) = (i as u8, 100 + i as u8);
+            b.set(i, &p);
+        }
+        b.copy_lanes_to(&[0, 1, 2], 10); // a prefix
+        b.copy_lanes_to(&[20, 21], 20); // in place
+        b.copy_lanes_to(&[5, 3], 30); // scattered
+        let rows: Vec<u8> = (0..40).map(|i| b.get(i).ar[0]).collect();
+        let mut want: Vec<u8> = (0..40).collect();
+        want[10..13].copy_from_slice(&[0, 1, 2]);
+        want[30..32].copy_from_slice(&[5, 3]);
+        assert_eq!(rows, want);
+        assert_eq!(b.get(31).fl[0], 103);
+        let r = std::panic::catch_unwind(move || b.copy_lanes_to(&[0, 1], b.stride() - 1));
+        assert!(r.is_err());
     }
 
     #[test]

@@ -36,7 +36,7 @@ use super::particles::{
     RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
-use crate::filter::{Model, MutationRates};
+use crate::filter::{Kept, Model, MutationRates};
 use crate::rng::uniform_index;
 use crate::simd::gather_words;
 
@@ -1136,16 +1136,19 @@ impl Model for RwareModel {
         self.logits_batched(batch, joint_obs, logits);
     }
 
+    fn compact(&self, batch: &mut RwareColumns, kept: &Kept<'_>) {
+        batch.copy_within(kept.indices, 0);
+    }
+
     fn refill(
         &self,
         batch: &mut RwareColumns,
         sources: &[u32],
-        targets: &[u32],
+        at: usize,
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        let count = sources.len().min(targets.len());
-        batch.copy_within(&sources[..count], &targets[..count]);
+        batch.copy_within(sources, at);
         // One draw decides the kinds: three 16-bit uniforms against the rates.
         let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
         let t = [
@@ -1153,14 +1156,14 @@ impl Model for RwareModel {
             threshold(rates.attribute),
             threshold(rates.redraw),
         ];
-        for &to in &targets[..count] {
+        for to in at..at + sources.len() {
             let bits = rng.next_u64();
             let fire = [
                 (bits & 0xFFFF) < t[0],
                 ((bits >> 16) & 0xFFFF) < t[1],
                 ((bits >> 32) & 0xFFFF) < t[2],
             ];
-            self.mutate_one(&mut batch.lane(to as usize), fire, rng);
+            self.mutate_one(&mut batch.lane(to), fire, rng);
         }
     }
 
@@ -1311,15 +1314,18 @@ impl Model for RwareScalarModel {
         }
     }
 
+    fn compact(&self, batch: &mut RwareColumns, kept: &Kept<'_>) {
+        self.inner.compact(batch, kept)
+    }
     fn refill(
         &self,
         batch: &mut RwareColumns,
         sources: &[u32],
-        targets: &[u32],
+        at: usize,
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.inner.refill(batch, sources, targets, rates, rng)
+        self.inner.refill(batch, sources, at, rates, rng)
     }
     fn gather(&self, src: &RwareColumns, indices: &[u32], dst: &mut RwareColumns) {
         self.inner.gather(src, indices, dst)

@@ -580,17 +580,19 @@ impl ParticleFields for Lane<'_> {
 }
 
 impl RwareColumns {
-    /// `sources[k]` copied onto `targets[k]` (pairs that do not chain, as in a
-    /// refill), column by column and record by record.
-    pub fn copy_within(&mut self, sources: &[u32], targets: &[u32]) {
+    /// Lane `sources[t]` copied onto lane `at + t` (pairs that do not chain, as in a
+    /// refill or a compaction), column by column and record by record.
+    pub fn copy_within(&mut self, sources: &[u32], at: usize) {
         let s = self.stride;
-        crate::filter::copy_lanes(&mut self.bytes, s, sources, targets);
-        crate::filter::copy_lanes(&mut self.words, s, sources, targets);
+        crate::filter::copy_lanes(&mut self.bytes, s, sources, at);
+        crate::filter::copy_lanes(&mut self.words, s, sources, at);
         let rec = self.shape.shelf_record();
-        for (&from, &to) in sources.iter().zip(targets) {
-            let (from, to) = (from as usize, to as usize);
-            self.shelf_xy
-                .copy_within(from * rec..(from + 1) * rec, to * rec);
+        for (to, &from) in (at..).zip(sources) {
+            let from = from as usize;
+            if from != to {
+                self.shelf_xy
+                    .copy_within(from * rec..(from + 1) * rec, to * rec);
+            }
         }
     }
 }
