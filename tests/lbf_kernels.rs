@@ -116,35 +116,7 @@ proptest! {
         rates in (0.0f32..=1.0, 0.0f32..=1.0, 0.0f32..=1.0),
         shape in 0usize..3,
     ) {
-        let spec = config.validate().unwrap();
-        let simd = LbfModel::new(spec.clone()).unwrap();
-        let scalar = LbfScalarModel::new(spec.clone()).unwrap();
-        let states = reachable_states(&spec, seed, j);
-        let mut a = simd.new_batch(j);
-        for (i, s) in states.iter().enumerate() {
-            a.set(i, &LbfParticle::from_state(s));
-        }
-        let mut b = a.clone();
-        // Rates near 1 too, so every kind fires often.
-        let rates = MutationRates { step: rates.0, attribute: rates.1, redraw: rates.2 };
-        // In place, a whole prefix, or scattered sources (reversed, with repeats).
-        let half = j / 2;
-        let (from, at): (Vec<u32>, usize) = match shape {
-            0 => ((0..j as u32).collect(), 0),
-            1 => ((0..half as u32).collect(), half),
-            _ => ((0..j - half).map(|t| (half - 1 - t % half) as u32).collect(), half),
-        };
-        for round in 0..3u64 {
-            let (mut ra, mut rb) = (stream(seed, round), stream(seed, round));
-            simd.refill(&mut a, &from, at, &rates, &mut ra);
-            scalar.refill(&mut b, &from, at, &rates, &mut rb);
-            for i in 0..j {
-                prop_assert_eq!(a.get(i), b.get(i), "round {} particle {}", round, i);
-            }
-        }
-        for i in 0..j {
-            prop_assert!(simd.is_valid(&a.get(i)), "{:?}", simd.state(&a, i));
-        }
+        check_refill(&config, seed, j, rates, shape)?;
     }
 
     #[test]
@@ -197,6 +169,76 @@ fn full_sight_clean_observation_seeds_the_true_state() {
         truth.food_spawned = truth.food.iter().map(|f| f.level).sum();
         for i in 0..16 {
             assert_eq!(model.state(&batch, i), truth, "seed {seed} particle {i}");
+        }
+    }
+}
+
+/// The lane refill (on `i8` or `i16` lanes, as the config allows) against the scalar
+/// one: in place, onto a whole prefix's copies, or from scattered sources (`shape` 0-2).
+fn check_refill(
+    config: &LbfConfig,
+    seed: u64,
+    j: usize,
+    rates: (f32, f32, f32),
+    shape: usize,
+) -> Result<(), TestCaseError> {
+    let spec = config.validate().unwrap();
+    let simd = LbfModel::new(spec.clone()).unwrap();
+    let scalar = LbfScalarModel::new(spec.clone()).unwrap();
+    let states = reachable_states(&spec, seed, j);
+    let mut a = simd.new_batch(j);
+    for (i, s) in states.iter().enumerate() {
+        a.set(i, &LbfParticle::from_state(s));
+    }
+    let mut b = a.clone();
+    // Rates near 1 too, so every kind fires often.
+    let rates = MutationRates {
+        step: rates.0,
+        attribute: rates.1,
+        redraw: rates.2,
+    };
+    let half = j / 2;
+    let (from, at): (Vec<u32>, usize) = match shape {
+        0 => ((0..j as u32).collect(), 0),
+        1 => ((0..half as u32).collect(), half),
+        _ => (
+            (0..j - half)
+                .map(|t| (half - 1 - t % half) as u32)
+                .collect(),
+            half,
+        ),
+    };
+    for round in 0..3u64 {
+        let (mut ra, mut rb) = (stream(seed, round), stream(seed, round));
+        simd.refill(&mut a, &from, at, &rates, &mut ra);
+        scalar.refill(&mut b, &from, at, &rates, &mut rb);
+        for i in 0..j {
+            prop_assert_eq!(a.get(i), b.get(i), "round {} particle {}", round, i);
+        }
+    }
+    for i in 0..j {
+        prop_assert!(simd.is_valid(&a.get(i)), "{:?}", simd.state(&a, i));
+    }
+    Ok(())
+}
+
+#[test]
+fn the_16_lane_refill_of_large_grids_and_levels_equals_the_scalar_refill() {
+    // Beyond 127 the values no longer fit i8 lanes: a 130-row grid, 140 columns, and a
+    // level range up to 200 take the i16 path. Rates 1 and 0.6 so every kind fires.
+    let mut tall = LbfConfig::new(3, 1, 3, 1, None, (130, 9), 3, 4, 500, false);
+    tall.observe_agent_levels = true;
+    let wide_grid = LbfConfig::new(2, 1, 2, 1, None, (9, 140), 2, 200, 500, false);
+    let levels = LbfConfig::new(1, 150, 200, 1, None, (8, 8), 2, 2, 500, false);
+    for config in [tall, wide_grid, levels] {
+        for seed in 0..6 {
+            for (rates, shape) in [
+                ((1.0, 1.0, 1.0), 0),
+                ((0.6, 0.6, 0.6), 1),
+                ((1.0, 0.5, 1.0), 2),
+            ] {
+                check_refill(&config, seed, 45, rates, shape).unwrap();
+            }
         }
     }
 }

@@ -7,7 +7,7 @@
 use super::config::LbfSpec;
 use super::env::LbfEnv;
 use super::kernels::{self, KernelShape};
-use super::mutation::{self, GROUP, IntLanes, LaneRng, MutationParams, V, copy_draws};
+use super::mutation::{self, GROUP, IntLanes, LaneRng, Lanes, MutationParams, V, copy_draws};
 use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
 use crate::filter::noise::unit;
@@ -16,7 +16,7 @@ use crate::rng::uniform_index;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
 use thiserror::Error;
-use wide::{i8x16, u8x16};
+use wide::i8x32;
 
 /// A spec the batched kernels cannot hold.
 #[derive(Debug, Error, PartialEq, Eq)]
@@ -45,6 +45,8 @@ pub struct LbfModel {
     shape: KernelShape,
     agent_levels: (u8, u8),
     food_levels: (u8, u8),
+    /// Every cell coordinate and level is below 128, so the mutation runs in `i8` lanes.
+    byte_lanes: bool,
 }
 
 impl LbfModel {
@@ -79,11 +81,14 @@ impl LbfModel {
             levels: spec.config().observe_agent_levels,
             max_level: max_pl.max(food_max) as usize,
         };
+        let byte_lanes =
+            spec.rows() <= 127 && spec.cols() <= 127 && max_pl <= 127 && food_max <= 127;
         Ok(Self {
             spec,
             shape,
             agent_levels: (min_pl as u8, max_pl as u8),
             food_levels: (food_min.min(food_max) as u8, food_max as u8),
+            byte_lanes,
         })
     }
 
@@ -281,9 +286,10 @@ fn compact_shaped<const N: usize, const F: usize, const A: usize, const G: usize
 }
 
 /// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
-/// the sources are copied onto slots `at..`, then 16 side-by-side copies at a time are
-/// loaded into `i16` lanes, mutated with masks by [`mutation::mutate_lanes`] and
-/// stored back, so no lane is gathered or scattered.
+/// the sources are copied onto slots `at..`, then the side-by-side copies are mutated
+/// in lanes, 32 at a time in `i8` lanes when every value fits them (grids and levels up
+/// to 127), else 16 at a time in `i16` lanes. Both take the same draws (see
+/// [`mutation::Lanes::Draws`]), so they give the same particles.
 fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
     model: &LbfModel,
     batch: &mut LbfColumns,
@@ -292,26 +298,45 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
     rates: &MutationRates,
     rng: &mut Xoshiro256PlusPlus,
 ) {
-    let (n, nf) = kernels::counts::<N, F>(&model.shape);
     batch.copy_lanes_to(sources, at);
+    let copies = at..at + sources.len();
     let params = model.mutation_params(rates);
+    if model.byte_lanes {
+        // Every cell is within 126 of every other, so a sight of 126 sees them all.
+        let params = MutationParams {
+            sight: params.sight.min(126),
+            ..params
+        };
+        mutate_copies::<i8x32, N, F, A, G>(model, batch, copies, &params, rng);
+    } else {
+        mutate_copies::<V, N, F, A, G>(model, batch, copies, &params, rng);
+    }
+}
+
+/// The lane mutation of the side-by-side copies `copies`, `L::WIDTH` at a time: each
+/// column's bytes loaded as lanes, [`mutation::mutate_lanes`], and stored back, so no
+/// lane is gathered or scattered.
+#[inline(always)]
+fn mutate_copies<L: Lanes, const N: usize, const F: usize, const A: usize, const G: usize>(
+    model: &LbfModel,
+    batch: &mut LbfColumns,
+    copies: std::ops::Range<usize>,
+    params: &MutationParams,
+    rng: &mut Xoshiro256PlusPlus,
+) {
+    let (n, nf) = kernels::counts::<N, F>(&model.shape);
     let mut lanes = LaneRng::seeded(rng);
     let stride = batch.stride();
-    // The padded buffer: a short last group reads (never writes) up to 15 lanes past
+    // The padded buffer: a short last group reads (never writes) up to 31 lanes past
     // the copies, at most into the 64-byte tail block after the last column.
     let data = batch.padded_bytes_mut();
-    let zero = V::splat(0);
-    let end = at + sources.len();
-    for start in (at..end).step_by(GROUP) {
-        let len = GROUP.min(end - start);
-        let draws = lanes.draws();
-        let load = |data: &[u8], c: usize| {
-            let at = c * stride + start;
-            let bytes: [u8; GROUP] = data[at..at + GROUP].try_into().expect("16 lanes");
-            V::from(u8x16::new(bytes))
-        };
-        let column = |c: usize| load(data, c);
-        let mut p = IntLanes::<A, G> {
+    let zero = L::splat(0);
+    let width = L::WIDTH;
+    for start in copies.clone().step_by(width) {
+        let len = width.min(copies.end - start);
+        let draws = L::draws(&mut lanes);
+        let column = |c: usize| L::load(&data[c * stride + start..]);
+        let mut p = IntLanes::<L, A, G> {
             ar: std::array::from_fn(|a| if a < n { column(a) } else { zero }),
             ac: std::array::from_fn(|a| if a < n { column(n + a) } else { zero }),
             al: std::array::from_fn(|a| if a < n { column(2 * n + a) } else { zero }),
@@ -325,16 +350,10 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
                 }
             }),
         };
-        mutation::mutate_lanes(&params, &mut p, &draws, (n, nf));
-        // Every value is below 256, so the low byte of each i16 lane is the value.
-        let mut store = |c: usize, v: V| {
-            let bytes: [u8; GROUP] = bytemuck::cast(i8x16::from_i16x16_truncate(v));
+        mutation::mutate_lanes(params, &mut p, &draws, (n, nf));
+        let mut store = |c: usize, v: L| {
             let at = c * stride + start;
-            if len == GROUP {
-                data[at..at + GROUP].copy_from_slice(&bytes);
-            } else {
-                data[at..at + len].copy_from_slice(&bytes[..len]);
-            }
+            v.store(&mut data[at..at + len]);
         };
         for a in 0..n {
             store(a, p.ar[a]);

@@ -20,7 +20,8 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::particles::{LbfParticle, MAX_ENTITIES};
-use wide::{i16x16, u32x8};
+use std::ops::{Add, AddAssign, BitAnd, BitAndAssign, BitOr, BitOrAssign, Not, Sub};
+use wide::{i8x16, i8x32, i16x16, u8x16, u32x8};
 
 /// Random 16-bit draws one copy's mutation consumes.
 pub const DRAWS: usize = 16;
@@ -193,53 +194,273 @@ pub(super) fn food_cell_ok(
     })
 }
 
-/// The lane vector of the mutation: 16 copies, values below 256 (cells, levels, counts).
+/// The 16-lane vector of the mutation: values below 256 (cells, levels, counts).
 pub type V = i16x16;
 
-/// Sixteen copies' fields as `i16` lanes, `A` agent and `G` food slots of capacity.
-/// Copy c of a group sits in lane c.
-pub struct IntLanes<const A: usize, const G: usize> {
-    /// Agent rows.
-    pub ar: [V; A],
-    /// Agent columns.
-    pub ac: [V; A],
-    /// Agent levels.
-    pub al: [V; A],
-    /// Food rows.
-    pub fr: [V; G],
-    /// Food columns.
-    pub fc: [V; G],
-    /// Food levels (0: no food).
-    pub fl: [V; G],
+/// The lane types the mutation runs on: `i16x16` (16 copies, any value below 256) and
+/// `i8x32` (32 copies, every value below 128, which holds for every grid and level
+/// range up to 127). One body of lane code serves both (see [`mutate_lanes`]).
+pub trait Lanes:
+    Copy
+    + BitAnd<Output = Self>
+    + BitOr<Output = Self>
+    + Not<Output = Self>
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + BitAndAssign
+    + BitOrAssign
+    + AddAssign
+{
+    /// Copies per vector.
+    const WIDTH: usize;
+    /// A group's random draws: 16 per copy.
+    type Draws;
+    /// Every lane `v` (which must fit the lanes).
+    fn splat(v: i32) -> Self;
+    /// Lane masks (all ones where true).
+    fn eq(self, rhs: Self) -> Self;
+    /// Lane masks of `self > rhs`.
+    fn gt(self, rhs: Self) -> Self;
+    /// Lane masks of `self < rhs`.
+    fn lt(self, rhs: Self) -> Self;
+    /// `if_true` where `self` is all ones, else `if_false`.
+    fn choose(self, if_true: Self, if_false: Self) -> Self;
+    /// Lane-wise absolute value.
+    fn abs(self) -> Self;
+    /// Lane-wise maximum.
+    fn max(self, rhs: Self) -> Self;
+    /// The next group's draws from the lane streams.
+    fn draws(rng: &mut LaneRng) -> Self::Draws;
+    /// What the draws decide for each copy, given its entity counts.
+    fn decide(
+        params: &MutationParams,
+        draws: &Self::Draws,
+        total: Self,
+        live: Self,
+    ) -> Decisions<Self>;
+    /// `WIDTH` bytes (values below the lanes' limit) as lanes.
+    fn load(bytes: &[u8]) -> Self;
+    /// The lanes' low bytes into `out` (at most `WIDTH` of them).
+    fn store(self, out: &mut [u8]);
 }
 
-/// [`mutate`] on 16 copies at once: draw k of copy c is lane c of
-/// `draws[k]`. `n` and `nf` are the entity counts (constants in the specialised
-/// refill, so the loops unroll).
-#[inline(always)]
-pub fn mutate_lanes<const A: usize, const G: usize>(
-    params: &MutationParams,
-    p: &mut IntLanes<A, G>,
-    draws: &[V; DRAWS],
-    (n, nf): (usize, usize),
-) {
-    // Every value fits in i16 (cells and levels below 256, sight clamped by the caller).
-    let splat = |v: i32| V::splat(v as i16);
-    let zero = splat(0);
-    let one = splat(1);
-    let d = |k: usize| (draws[k] >> 1) & splat(0x7FFF);
-    // (d * count) >> 15 as the high half of d * 2 count.
-    let pick = |d: V, count: V| d.mul_keep_high(count + count);
-    let fires = |d: V, threshold: i32| {
-        if threshold > i32::from(i16::MAX) {
-            !zero
-        } else {
-            d.simd_lt(splat(threshold))
+/// The draws' decisions for a group of copies (see the module docs for which draw is which).
+pub struct Decisions<L> {
+    /// The step, attribute and redraw kinds fire (lane masks).
+    pub fire: [L; 3],
+    /// Bits 0-1 the step's direction, bit 2 up (1) or down.
+    pub dir: L,
+    /// The step's and the attribute's entity, over the agents and then the live foods.
+    pub step_pick: L,
+    /// See `step_pick`.
+    pub attr_pick: L,
+    /// The food to redraw, over the live ones.
+    pub redraw_pick: L,
+    /// The redraw's candidate cells (row, col).
+    pub tries: [(L, L); TRIES],
+}
+
+macro_rules! lane_ops {
+    ($t:ty) => {
+        #[inline(always)]
+        fn eq(self, rhs: Self) -> Self {
+            self.simd_eq(rhs)
+        }
+        #[inline(always)]
+        fn gt(self, rhs: Self) -> Self {
+            self.simd_gt(rhs)
+        }
+        #[inline(always)]
+        fn lt(self, rhs: Self) -> Self {
+            self.simd_lt(rhs)
+        }
+        #[inline(always)]
+        fn choose(self, if_true: Self, if_false: Self) -> Self {
+            self.select(if_true, if_false)
+        }
+        #[inline(always)]
+        fn abs(self) -> Self {
+            <$t>::abs(self)
+        }
+        #[inline(always)]
+        fn max(self, rhs: Self) -> Self {
+            <$t>::max(self, rhs)
         }
     };
-    let [t_step, t_attr, t_redraw] = params.thresholds;
+}
 
-    let alive: [V; G] = std::array::from_fn(|f| if f < nf { p.fl[f].simd_gt(zero) } else { zero });
+impl Lanes for i16x16 {
+    const WIDTH: usize = 16;
+    type Draws = [V; DRAWS];
+    lane_ops!(i16x16);
+
+    #[inline(always)]
+    fn splat(v: i32) -> Self {
+        i16x16::splat(v as i16)
+    }
+
+    #[inline(always)]
+    fn draws(rng: &mut LaneRng) -> Self::Draws {
+        rng.draws()
+    }
+
+    #[inline(always)]
+    fn decide(
+        params: &MutationParams,
+        draws: &Self::Draws,
+        total: Self,
+        live: Self,
+    ) -> Decisions<Self> {
+        let splat = <Self as Lanes>::splat;
+        let d = |k: usize| (draws[k] >> 1) & splat(0x7FFF);
+        // (d * count) >> 15 as the high half of d * 2 count.
+        let pick = |d: V, count: V| d.mul_keep_high(count + count);
+        let fires = |d: V, threshold: i32| {
+            if threshold > i32::from(i16::MAX) {
+                !splat(0)
+            } else {
+                d.simd_lt(splat(threshold))
+            }
+        };
+        let [t_step, t_attr, t_redraw] = params.thresholds;
+        let (rows_m2, cols_m2) = (splat(params.rows - 2), splat(params.cols - 2));
+        Decisions {
+            fire: [
+                fires(d(0), t_step),
+                fires(d(1), t_attr),
+                fires(d(2), t_redraw),
+            ],
+            dir: d(3) & splat(7),
+            step_pick: pick(d(4), total),
+            attr_pick: pick(d(5), total),
+            redraw_pick: pick(d(6), live),
+            tries: std::array::from_fn(|t| {
+                (
+                    splat(1) + pick(d(7 + 2 * t), rows_m2),
+                    splat(1) + pick(d(8 + 2 * t), cols_m2),
+                )
+            }),
+        }
+    }
+
+    #[inline(always)]
+    fn load(bytes: &[u8]) -> Self {
+        let bytes: [u8; 16] = bytes[..16].try_into().expect("16 lanes");
+        i16x16::from(u8x16::new(bytes))
+    }
+
+    #[inline(always)]
+    fn store(self, out: &mut [u8]) {
+        let bytes: [u8; 16] = bytemuck::cast(i8x16::from_i16x16_truncate(self));
+        if out.len() == 16 {
+            out.copy_from_slice(&bytes);
+        } else {
+            out.copy_from_slice(&bytes[..out.len()]);
+        }
+    }
+}
+
+impl Lanes for i8x32 {
+    const WIDTH: usize = 32;
+    /// Copies 0..16 draw from the first set, 16..32 from the second: the same draws
+    /// two 16-lane groups would take.
+    type Draws = [[V; DRAWS]; 2];
+    lane_ops!(i8x32);
+
+    #[inline(always)]
+    fn splat(v: i32) -> Self {
+        i8x32::splat(v as i8)
+    }
+
+    #[inline(always)]
+    fn draws(rng: &mut LaneRng) -> Self::Draws {
+        [rng.draws(), rng.draws()]
+    }
+
+    /// The 15-bit arithmetic in `i16` halves, narrowed back to bytes.
+    #[inline(always)]
+    fn decide(
+        params: &MutationParams,
+        draws: &Self::Draws,
+        total: Self,
+        live: Self,
+    ) -> Decisions<Self> {
+        let widen = |v: Self| -> [V; 2] {
+            let halves: [i8x16; 2] = bytemuck::cast(v);
+            halves.map(V::from)
+        };
+        let narrow = |lo: V, hi: V| -> Self {
+            bytemuck::cast([
+                i8x16::from_i16x16_truncate(lo),
+                i8x16::from_i16x16_truncate(hi),
+            ])
+        };
+        let (total, live) = (widen(total), widen(live));
+        let [lo, hi] = [0, 1].map(|h| <V as Lanes>::decide(params, &draws[h], total[h], live[h]));
+        Decisions {
+            fire: std::array::from_fn(|k| narrow(lo.fire[k], hi.fire[k])),
+            dir: narrow(lo.dir, hi.dir),
+            step_pick: narrow(lo.step_pick, hi.step_pick),
+            attr_pick: narrow(lo.attr_pick, hi.attr_pick),
+            redraw_pick: narrow(lo.redraw_pick, hi.redraw_pick),
+            tries: std::array::from_fn(|t| {
+                (
+                    narrow(lo.tries[t].0, hi.tries[t].0),
+                    narrow(lo.tries[t].1, hi.tries[t].1),
+                )
+            }),
+        }
+    }
+
+    #[inline(always)]
+    fn load(bytes: &[u8]) -> Self {
+        let bytes: [u8; 32] = bytes[..32].try_into().expect("32 lanes");
+        bytemuck::cast(bytes)
+    }
+
+    #[inline(always)]
+    fn store(self, out: &mut [u8]) {
+        let bytes: [u8; 32] = bytemuck::cast(self);
+        if out.len() == 32 {
+            out.copy_from_slice(&bytes);
+        } else {
+            out.copy_from_slice(&bytes[..out.len()]);
+        }
+    }
+}
+
+/// A group of copies' fields as lanes, `A` agent and `G` food slots of capacity.
+/// Copy c of a group sits in lane c.
+pub struct IntLanes<L, const A: usize, const G: usize> {
+    /// Agent rows.
+    pub ar: [L; A],
+    /// Agent columns.
+    pub ac: [L; A],
+    /// Agent levels.
+    pub al: [L; A],
+    /// Food rows.
+    pub fr: [L; G],
+    /// Food columns.
+    pub fc: [L; G],
+    /// Food levels (0: no food).
+    pub fl: [L; G],
+}
+
+/// [`mutate`] on a group of copies at once: copy c in lane c, with the draws of
+/// [`Lanes::Draws`]. `n` and `nf` are the entity counts (constants in the specialised
+/// refill, so the loops unroll).
+#[inline(always)]
+pub fn mutate_lanes<L: Lanes, const A: usize, const G: usize>(
+    params: &MutationParams,
+    p: &mut IntLanes<L, A, G>,
+    draws: &L::Draws,
+    (n, nf): (usize, usize),
+) {
+    let splat = L::splat;
+    let zero = splat(0);
+    let one = splat(1);
+
+    let alive: [L; G] = std::array::from_fn(|f| if f < nf { p.fl[f].gt(zero) } else { zero });
     // rank[f]: the live foods before slot f.
     let mut rank = [zero; G];
     let mut live = zero;
@@ -247,20 +468,15 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
         rank[f] = live;
         live += alive[f] & one;
     }
-    let total = splat(n as i32) + live;
     let n_v = splat(n as i32);
+    let total = n_v + live;
+    let decided = L::decide(params, draws, total, live);
     // The agent and food slots an entity draw k selects (exactly one of them).
-    let select = |k: V| -> ([V; A], [V; G]) {
-        let agents = std::array::from_fn(|a| {
-            if a < n {
-                k.simd_eq(splat(a as i32))
-            } else {
-                zero
-            }
-        });
+    let select = |k: L| -> ([L; A], [L; G]) {
+        let agents = std::array::from_fn(|a| if a < n { k.eq(splat(a as i32)) } else { zero });
         let foods = std::array::from_fn(|f| {
             if f < nf {
-                alive[f] & rank[f].simd_eq(k - n_v)
+                alive[f] & rank[f].eq(k - n_v)
             } else {
                 zero
             }
@@ -269,13 +485,11 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     };
 
     // Step.
-    let fire = fires(d(0), t_step);
-    let (sa, sf) = select(pick(d(4), total));
-    let dir = d(3) & splat(3);
-    let dr = dir.simd_eq(zero).select(splat(-1), dir.simd_eq(one) & one);
-    let dc = dir
-        .simd_eq(splat(2))
-        .select(splat(-1), dir.simd_eq(splat(3)) & one);
+    let k = decided.step_pick;
+    let (sa, sf) = select(k);
+    let dir = decided.dir & splat(3);
+    let dr = dir.eq(zero).choose(splat(-1), dir.eq(one) & one);
+    let dc = dir.eq(splat(2)).choose(splat(-1), dir.eq(splat(3)) & one);
     let (mut r0, mut c0) = (zero, zero);
     for a in 0..n {
         r0 |= sa[a] & p.ar[a];
@@ -286,36 +500,34 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
         c0 |= sf[f] & p.fc[f];
     }
     let (r, c) = (r0 + dr, c0 + dc);
-    let is_agent = pick(d(4), total).simd_lt(n_v);
+    let is_agent = k.lt(n_v);
     let agent_ok = {
-        let mut ok = r.simd_gt(splat(-1))
-            & r.simd_lt(splat(params.rows))
-            & c.simd_gt(splat(-1))
-            & c.simd_lt(splat(params.cols));
+        let mut ok =
+            r.gt(splat(-1)) & r.lt(splat(params.rows)) & c.gt(splat(-1)) & c.lt(splat(params.cols));
         for f in 0..nf {
-            ok &= !(alive[f] & p.fr[f].simd_eq(r) & p.fc[f].simd_eq(c));
+            ok &= !(alive[f] & p.fr[f].eq(r) & p.fc[f].eq(c));
         }
         for b in 0..n {
-            ok &= !(!sa[b] & p.ar[b].simd_eq(r) & p.ac[b].simd_eq(c));
+            ok &= !(!sa[b] & p.ar[b].eq(r) & p.ac[b].eq(c));
         }
         ok
     };
     let food_ok = food_cell_ok_lanes(params, p, r, c, &sf, &alive, (n, nf));
-    let apply = fire & is_agent.select(agent_ok, food_ok);
+    let apply = decided.fire[0] & is_agent.choose(agent_ok, food_ok);
     for a in 0..n {
         let m = apply & sa[a];
-        p.ar[a] = m.select(r, p.ar[a]);
-        p.ac[a] = m.select(c, p.ac[a]);
+        p.ar[a] = m.choose(r, p.ar[a]);
+        p.ac[a] = m.choose(c, p.ac[a]);
     }
     for f in 0..nf {
         let m = apply & sf[f];
-        p.fr[f] = m.select(r, p.fr[f]);
-        p.fc[f] = m.select(c, p.fc[f]);
+        p.fr[f] = m.choose(r, p.fr[f]);
+        p.fc[f] = m.choose(c, p.fc[f]);
     }
 
     // Attribute.
-    let fire = fires(d(1), t_attr);
-    let k = pick(d(5), total);
+    let fire = decided.fire[1];
+    let k = decided.attr_pick;
     let (sa, sf) = select(k);
     let mut level = zero;
     for a in 0..n {
@@ -324,30 +536,30 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     for f in 0..nf {
         level |= sf[f] & p.fl[f];
     }
-    let is_agent = k.simd_lt(n_v);
-    let high = is_agent.select(splat(params.agent_levels.1), splat(params.food_levels.1));
-    let low = is_agent.select(splat(params.agent_levels.0), splat(params.food_levels.0));
+    let is_agent = k.lt(n_v);
+    let high = is_agent.choose(splat(params.agent_levels.1), splat(params.food_levels.1));
+    let low = is_agent.choose(splat(params.agent_levels.0), splat(params.food_levels.0));
     let low = low.max(one);
-    let up = (d(3) & splat(4)).simd_eq(splat(4));
-    let inc = up & level.simd_lt(high);
-    let dec = !up & level.simd_gt(low);
+    let up = (decided.dir & splat(4)).eq(splat(4));
+    let inc = up & level.lt(high);
+    let dec = !up & level.gt(low);
     let new = level + (inc & one) - (dec & one);
     for a in 0..n {
-        p.al[a] = (fire & sa[a]).select(new, p.al[a]);
+        p.al[a] = (fire & sa[a]).choose(new, p.al[a]);
     }
     for f in 0..nf {
-        p.fl[f] = (fire & sf[f]).select(new, p.fl[f]);
+        p.fl[f] = (fire & sf[f]).choose(new, p.fl[f]);
     }
 
     // Redraw of a food no agent sees.
     if nf == 0 {
         return;
     }
-    let fire = fires(d(2), t_redraw) & live.simd_gt(zero);
-    let k = pick(d(6), live);
-    let sf: [V; G] = std::array::from_fn(|f| {
+    let fire = decided.fire[2] & live.gt(zero);
+    let k = decided.redraw_pick;
+    let sf: [L; G] = std::array::from_fn(|f| {
         if f < nf {
-            alive[f] & rank[f].simd_eq(k)
+            alive[f] & rank[f].eq(k)
         } else {
             zero
         }
@@ -359,66 +571,61 @@ pub fn mutate_lanes<const A: usize, const G: usize>(
     }
     let go = fire & !seen_by_any_lanes(params, p, rf, cf, n);
     let mut done = zero;
-    let (rows_m2, cols_m2) = (splat(params.rows - 2), splat(params.cols - 2));
-    for t in 0..TRIES {
-        let rt = one + pick(d(7 + 2 * t), rows_m2);
-        let ct = one + pick(d(8 + 2 * t), cols_m2);
+    for &(rt, ct) in &decided.tries {
         let ok = !seen_by_any_lanes(params, p, rt, ct, n)
             & food_cell_ok_lanes(params, p, rt, ct, &sf, &alive, (n, nf));
         let take = go & !done & ok;
-        rf = take.select(rt, rf);
-        cf = take.select(ct, cf);
+        rf = take.choose(rt, rf);
+        cf = take.choose(ct, cf);
         done |= ok;
     }
     for f in 0..nf {
         let m = go & sf[f];
-        p.fr[f] = m.select(rf, p.fr[f]);
-        p.fc[f] = m.select(cf, p.fc[f]);
+        p.fr[f] = m.choose(rf, p.fr[f]);
+        p.fc[f] = m.choose(cf, p.fc[f]);
     }
 }
 
 /// The lanes where one of the `n` agents sees `(r, c)`.
 #[inline(always)]
-fn seen_by_any_lanes<const A: usize, const G: usize>(
+fn seen_by_any_lanes<L: Lanes, const A: usize, const G: usize>(
     params: &MutationParams,
-    p: &IntLanes<A, G>,
-    r: V,
-    c: V,
+    p: &IntLanes<L, A, G>,
+    r: L,
+    c: L,
     n: usize,
-) -> V {
-    let s1 = V::splat((params.sight + 1) as i16);
-    let mut seen = V::splat(0);
+) -> L {
+    // The caller clamps sight so that sight + 1 fits the lanes (see the refill).
+    let s1 = L::splat(params.sight + 1);
+    let mut seen = L::splat(0);
     for a in 0..n {
-        seen |= (p.ar[a] - r).abs().simd_lt(s1) & (p.ac[a] - c).abs().simd_lt(s1);
+        seen |= (p.ar[a] - r).abs().lt(s1) & (p.ac[a] - c).abs().lt(s1);
     }
     seen
 }
 
 /// [`food_cell_ok`] on the lanes, `skip` the food slot mask that moves.
 #[inline(always)]
-fn food_cell_ok_lanes<const A: usize, const G: usize>(
+fn food_cell_ok_lanes<L: Lanes, const A: usize, const G: usize>(
     params: &MutationParams,
-    p: &IntLanes<A, G>,
-    r: V,
-    c: V,
-    skip: &[V; G],
-    alive: &[V; G],
+    p: &IntLanes<L, A, G>,
+    r: L,
+    c: L,
+    skip: &[L; G],
+    alive: &[L; G],
     (n, nf): (usize, usize),
-) -> V {
-    let splat = |v: i32| V::splat(v as i16);
+) -> L {
+    let splat = L::splat;
     let (zero, one, two) = (splat(0), splat(1), splat(2));
-    let mut ok = r.simd_gt(zero)
-        & c.simd_gt(zero)
-        & r.simd_lt(splat(params.rows - 1))
-        & c.simd_lt(splat(params.cols - 1));
+    let mut ok =
+        r.gt(zero) & c.gt(zero) & r.lt(splat(params.rows - 1)) & c.lt(splat(params.cols - 1));
     for a in 0..n {
-        ok &= !(p.ar[a].simd_eq(r) & p.ac[a].simd_eq(c));
+        ok &= !(p.ar[a].eq(r) & p.ac[a].eq(c));
     }
     for g in 0..nf {
         let (dr, dc) = ((p.fr[g] - r).abs(), (p.fc[g] - c).abs());
-        let near = (!dr.simd_gt(one) & !dc.simd_gt(one))
-            | (dr.simd_eq(zero) & !dc.simd_gt(two))
-            | (dc.simd_eq(zero) & !dr.simd_gt(two));
+        let near =
+            (!dr.gt(one) & !dc.gt(one)) | (dr.eq(zero) & !dc.gt(two)) | (dc.eq(zero) & !dr.gt(two));
         ok &= !(near & alive[g] & !skip[g]);
     }
     ok
