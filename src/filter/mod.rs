@@ -11,8 +11,9 @@ pub mod noise;
 mod particle_filter;
 
 pub use bank::{BankError, FilterBank};
-pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes};
+pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
 pub use noise::{EntityGroup, NoiseModel, ObsLayout};
 pub use particle_filter::{
     FilterConfig, FilterConfigError, InitMode, ParticleFilter, blend_weights, select_top,
+    threshold_key,
 };

@@ -1,6 +1,7 @@
 //! The seam between the filter and a test bed: batched kernels over a particle batch.
 
 use rand_xoshiro::Xoshiro256PlusPlus;
+use wide::u32x8;
 
 /// Per-copy probabilities of the mutation kinds (DESIGN.md §2.5).
 ///
@@ -121,6 +122,28 @@ pub fn assert_lane_indices(sources: &[u32], at: usize, stride: usize) {
     );
 }
 
+/// Whether `sources` is `start, start + 1, ...`: 8 indices per compare, no early exit
+/// (the runs, a refill's usual sources, are read to the end anyway).
+pub fn is_run(sources: &[u32], start: usize) -> bool {
+    let Ok(start) = u32::try_from(start) else {
+        return false;
+    };
+    let (chunks, tail) = sources.as_chunks::<8>();
+    let mut want = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]) + u32x8::splat(start);
+    let mut differ = u32x8::splat(0);
+    for chunk in chunks {
+        differ |= u32x8::from(*chunk) ^ want;
+        want += u32x8::splat(8);
+    }
+    let next = start.wrapping_add(8 * chunks.len() as u32);
+    differ == u32x8::splat(0)
+        && tail
+            .iter()
+            .zip(0u32..)
+            .all(|(&s, k)| s == next.wrapping_add(k))
+        && (sources.len() as u64) + u64::from(start) <= u64::from(u32::MAX) + 1
+}
+
 /// Copies lane `sources[t]` onto lane `at + t` in every column of a
 /// structure-of-arrays buffer (`columns` is whole columns of `stride` lanes), t in
 /// order. Four columns per pass: each index is loaded once per four lanes moved, and
@@ -163,6 +186,22 @@ pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], at
 #[cfg(test)]
 mod tests {
     use super::copy_lanes;
+
+    #[test]
+    fn runs_are_told_from_near_runs() {
+        use super::is_run;
+        let run: Vec<u32> = (5..42).collect();
+        assert!(is_run(&run, 5) && is_run(&run[..8], 5) && is_run(&[], 9));
+        assert!(!is_run(&run, 4) && !is_run(&run, 6));
+        for k in [0, 7, 8, 20, 36] {
+            let mut near = run.clone();
+            near[k] += 1;
+            assert!(!is_run(&near, 5), "changed at {k}");
+        }
+        // No wrap past u32::MAX counts as a run.
+        assert!(!is_run(&[u32::MAX, 0], u32::MAX as usize));
+        assert!(!is_run(&[0], usize::MAX));
+    }
 
     #[test]
     fn copy_lanes_copies_every_column_and_refuses_bad_indices() {

@@ -120,7 +120,6 @@ pub struct ParticleFilter<M: Model> {
     weights: Vec<f32>,
     logits: Vec<f32>,
     keys: Vec<u64>,
-    order: Vec<u32>,
     /// The selection as sets: kept, and (when M < K) the M best; bit i of word i / 64.
     kept_mask: Vec<u64>,
     best_mask: Vec<u64>,
@@ -185,7 +184,6 @@ impl<M: Model> ParticleFilter<M> {
             weights: vec![1.0 / j as f32; j],
             logits: vec![0.0; j],
             keys: vec![0; j],
-            order: (0..j as u32).collect(),
             kept_mask: vec![0; j.div_ceil(64)],
             best_mask: vec![0; j.div_ceil(64)],
             kept: vec![0; j],
@@ -209,27 +207,32 @@ impl<M: Model> ParticleFilter<M> {
         let min_w = blend_weights(&mut self.weights, &mut self.logits, self.config.alpha);
         let kept = self.config.kept();
         let refill = j - kept;
-        select_top(&self.weights, &mut self.keys, &mut self.order, kept, refill);
-        mark(&mut self.kept_mask, &self.order[..kept]);
+        // The kept are the particles whose selection key is at most the K-th's.
+        let kept_key = threshold_key(&self.weights, &mut self.keys, kept);
         if refill <= kept {
-            // The kept weights move to the front with their particles.
-            let listed = pack_kept(&self.kept_mask, &mut self.weights, &mut self.kept);
+            // The M best are all kept: compact the kept (and their weights) to the
+            // front, then copy the best of them onto slots K..J (a whole prefix when
+            // M = K, beta = 1/2).
+            let listed = pack_kept(
+                &mut self.weights,
+                kept_key,
+                &mut self.kept_mask,
+                &mut self.kept,
+            );
             debug_assert_eq!(listed, kept);
-            self.weights[kept..].fill(min_w);
-            // The M best are all kept: compact the kept to the front, then copy the
-            // best of them onto slots K..J (a whole prefix when M = K, beta = 1/2).
-            let sources = if refill == kept {
+            let sources = if refill == kept || refill == 0 {
                 &self.slots[..refill]
             } else {
-                mark(&mut self.best_mask, &self.order[..refill]);
-                let mut m = 0;
-                for (t, &i) in self.kept[..kept].iter().enumerate() {
-                    self.sources[m] = t as u32;
-                    m += usize::from(bit(&self.best_mask, i as usize));
-                }
-                debug_assert_eq!(m, refill);
+                // Compaction keeps the index order, so ties between the kept still go
+                // to the lower (original) index.
+                let front = &self.weights[..kept];
+                let best_key = threshold_key(front, &mut self.keys, refill);
+                mark_at_most(front, best_key, &mut self.best_mask);
+                let listed = list_marked(&self.best_mask, kept, &mut self.sources);
+                debug_assert_eq!(listed, refill);
                 &self.sources[..refill]
             };
+            self.weights[kept..].fill(min_w);
             let survivors = Kept {
                 mask: &self.kept_mask,
                 indices: &self.kept[..kept],
@@ -245,9 +248,11 @@ impl<M: Model> ParticleFilter<M> {
         } else if let Some(back) = &mut self.back {
             // Some of the M best are dropped ones: build the new set in the second
             // buffer, the kept and then the best, each in index order.
+            mark_at_most(&self.weights, kept_key, &mut self.kept_mask);
             let listed = list_marked(&self.kept_mask, j, &mut back.gather[..kept]);
             debug_assert_eq!(listed, kept);
-            mark(&mut self.best_mask, &self.order[..refill]);
+            let best_key = threshold_key(&self.weights, &mut self.keys, refill);
+            mark_at_most(&self.weights, best_key, &mut self.best_mask);
             let listed = list_marked(&self.best_mask, j, &mut back.gather[kept..]);
             debug_assert_eq!(listed, refill);
             self.model
@@ -426,35 +431,58 @@ fn load8(s: &[f32]) -> f32x8 {
     f32x8::new([s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7]])
 }
 
-/// Sets exactly the bits of `indices` in `mask` (bit i of word i / 64).
-fn mark(mask: &mut [u64], indices: &[u32]) {
-    mask.fill(0);
-    for &i in indices {
-        mask[i as usize / 64] |= 1 << (i % 64);
-    }
-}
-
 /// Whether bit `i` of `mask` is set.
 #[inline(always)]
 fn bit(mask: &[u64], i: usize) -> bool {
     mask[i / 64] >> (i % 64) & 1 == 1
 }
 
-/// The set bits of `mask` below `weights.len()`, ascending, into `out`, and their
+/// The lanes of 8 weights at `i..i + 8` whose selection key is at most `threshold`, as
+/// the low 8 bits: weight above the threshold's, or equal to it at an index at most its.
+#[inline(always)]
+fn at_most(w: &[f32], i: usize, threshold: u64) -> u32 {
+    // Weights are non-negative, so their bits order like their values, as i32 too.
+    let t_bits = i32x8::splat(!((threshold >> 32) as u32) as i32);
+    let t_index = i32x8::splat((threshold as u32) as i32);
+    let bits = bytemuck::cast::<[f32; 8], i32x8>(w[i..i + 8].try_into().expect("8 lanes"));
+    let idx = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]) + i32x8::splat(i as i32);
+    let hit = bits.simd_gt(t_bits) | (bits.simd_eq(t_bits) & !idx.simd_gt(t_index));
+    bytemuck::cast::<i32x8, u32x8>(hit).to_bitmask()
+}
+
+/// Sets in `mask` exactly the bits of the particles whose selection key is at most
+/// `threshold` (bit i of word i / 64), 8 weights per compare.
+fn mark_at_most(weights: &[f32], threshold: u64, mask: &mut [u64]) {
+    let j = weights.len();
+    mask.fill(0);
+    for chunk in 0..j / 8 {
+        mask[chunk / 8] |= u64::from(at_most(weights, 8 * chunk, threshold)) << (8 * (chunk % 8));
+    }
+    for i in 8 * (j / 8)..j {
+        if selection_key(weights[i], i) <= threshold {
+            mask[i / 64] |= 1 << (i % 64);
+        }
+    }
+}
+
+/// The kept particles (selection key at most `threshold`) in one pass, 8 weights at a
+/// time: their bits set in `mask`, their indices ascending into `out`, and their
 /// weights moved to the front of `weights` (in place: the packed front never passes
-/// the chunk being read); returns how many. Eight lanes at a time by left-packing.
+/// the chunk being read); returns how many.
 ///
 /// # Panics
 /// If `out` is shorter than `weights` or `mask` does not cover it.
-fn pack_kept(mask: &[u64], weights: &mut [f32], out: &mut [u32]) -> usize {
+fn pack_kept(weights: &mut [f32], threshold: u64, mask: &mut [u64], out: &mut [u32]) -> usize {
     let j = weights.len();
     assert!(out.len() >= j && mask.len() * 64 >= j);
+    mask.fill(0);
     let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
     let mut count = 0;
     for chunk in 0..j / 8 {
-        let bits = (mask[chunk / 8] >> (8 * (chunk % 8))) as usize & 0xFF;
-        let perm = u32x8::from(LEFT_PACK[bits]);
         let i = 8 * chunk;
+        let bits = at_most(weights, i, threshold);
+        mask[chunk / 8] |= u64::from(bits) << (8 * (chunk % 8));
+        let perm = u32x8::from(LEFT_PACK[bits as usize]);
         let idx = (iota + u32x8::splat(i as u32)).shuffle(perm);
         let w = bytemuck::cast::<[f32; 8], u32x8>(weights[i..i + 8].try_into().expect("8 lanes"));
         // count <= i, so both 8-lane stores end by i + 8 <= j.
@@ -464,7 +492,8 @@ fn pack_kept(mask: &[u64], weights: &mut [f32], out: &mut [u32]) -> usize {
         count += bits.count_ones() as usize;
     }
     for i in 8 * (j / 8)..j {
-        if bit(mask, i) {
+        if selection_key(weights[i], i) <= threshold {
+            mask[i / 64] |= 1 << (i % 64);
             out[count] = i as u32;
             weights[count] = weights[i];
             count += 1;
@@ -511,23 +540,51 @@ fn selection_key(weight: f32, i: usize) -> u64 {
     (u64::from(!weight.to_bits()) << 32) | i as u64
 }
 
+/// The selection key of the k-th highest weight (1 <= k <= J, ties by lower index):
+/// particle i is among the k highest iff its key is at most this one. O(J), never a
+/// full sort: nearly always a sample brackets the k-th and one vectorised pass leaves
+/// only the few weights inside the bracket to `select_nth_unstable`
+/// ([`threshold_by_sample`]); otherwise `select_nth_unstable` over all keys. `keys`
+/// is scratch of at least J.
+///
+/// # Panics
+/// If k is 0 or above J, or `keys` is short.
+pub fn threshold_key(weights: &[f32], keys: &mut [u64], k: usize) -> u64 {
+    let j = weights.len();
+    assert!(
+        (1..=j).contains(&k) && keys.len() >= j,
+        "k must be in 1..=J"
+    );
+    if let Some(t) = threshold_by_sample(weights, keys, k) {
+        return t;
+    }
+    for (i, (key, &w)) in keys.iter_mut().zip(weights).enumerate() {
+        *key = selection_key(w, i);
+    }
+    *keys[..j].select_nth_unstable(k - 1).1
+}
+
 /// Partial selection (O(J), never a full sort): afterwards `order[..kept]` holds the
 /// `kept` highest-weight indices and `order[..best]` the `best` highest, in no
 /// particular order within each set. Ties go to the lower index. `keys` is scratch
-/// of the same length: selecting on plain `u64` keys avoids an indirect load per comparison.
+/// of the same length. (The filter itself works from [`threshold_key`] and masks.)
 pub fn select_top(weights: &[f32], keys: &mut [u64], order: &mut [u32], kept: usize, best: usize) {
     let j = order.len();
-    if kept >= j {
+    if kept == 0 || kept >= j {
         for (i, o) in order.iter_mut().enumerate() {
             *o = i as u32;
         }
-    } else if !split_by_sample(weights, keys, order, kept) {
-        for (i, (k, &w)) in keys.iter_mut().zip(weights).enumerate() {
-            *k = selection_key(w, i);
-        }
-        keys.select_nth_unstable(kept);
-        for (o, &k) in order.iter_mut().zip(keys.iter()) {
-            *o = k as u32;
+    } else {
+        let threshold = threshold_key(&weights[..j], keys, kept);
+        let (mut front, mut back) = (0, kept);
+        for (i, &w) in weights[..j].iter().enumerate() {
+            if selection_key(w, i) <= threshold {
+                order[front] = i as u32;
+                front += 1;
+            } else {
+                order[back] = i as u32;
+                back += 1;
+            }
         }
     }
     if best > 0 && best < kept {
@@ -579,27 +636,25 @@ fn left_pack(out: &mut [u32], idx: u32x8, mask: u32) -> usize {
     mask.count_ones() as usize
 }
 
-/// The split of [`select_top`] in one vectorised pass, nearly always: two weights from
-/// a sorted sample of 256 bracket the k-th; 8 weights at a time, the indices above the
-/// bracket are left-packed to the front of `order`, those below to the back half of
-/// `keys` (viewed as `u32`), and the few inside get their exact keys at the front of
-/// `keys`, where `select_nth_unstable` finishes the split (ties by lower index).
-/// Returns false, with nothing decided, when the bracket missed or `order` is short;
-/// the caller then selects over all keys.
-fn split_by_sample(weights: &[f32], keys: &mut [u64], order: &mut [u32], k: usize) -> bool {
+/// [`threshold_key`] in one vectorised pass, nearly always: two weights from a sorted
+/// sample of 256 bracket the k-th; 8 weights at a time, those above the bracket are
+/// counted and the indices of those inside it left-packed to the front of `keys`
+/// (viewed as `u32`), where they are widened to keys and `select_nth_unstable` picks
+/// the k-th. Returns None, with nothing decided, when the bracket missed or J is small.
+fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u64> {
     const SAMPLE: usize = 256;
     const MARGIN: usize = 16;
-    let j = order.len();
-    if j < 4 * SAMPLE || k == 0 || k >= j || weights.len() < j || keys.len() < j {
-        return false;
+    let j = weights.len();
+    if j < 4 * SAMPLE || k == 0 || k > j || keys.len() < j {
+        return None;
     }
     // Weights are non-negative: their bits order like their values, as i32 too.
     let bits = |i: usize| weights[i].to_bits() as i32;
     // The sample in descending order; only its two bracketing ranks are needed.
     let mut sample: [i32; SAMPLE] =
         std::array::from_fn(|s| -bits(s * j / SAMPLE + j / (2 * SAMPLE)));
-    let q = k * SAMPLE / j;
-    // Surely kept: above `hi`; surely dropped: below `lo` (the bounds themselves are inside).
+    let q = (k - 1) * SAMPLE / j;
+    // Surely among the k: above `hi`; surely not: below `lo` (the bounds are inside).
     let hi = if q >= MARGIN {
         -*sample.select_nth_unstable(q - MARGIN).1
     } else {
@@ -610,37 +665,34 @@ fn split_by_sample(weights: &[f32], keys: &mut [u64], order: &mut [u32], k: usiz
     } else {
         -1
     };
-    // `keys` as 2j words: the inside's indices at words 0.. (later widened in place to
-    // u64 keys at words 0..2m), the dropped indices from word j on. Before chunk c both
-    // counts are at most 8c <= j - 8, so every 8-lane store stays in its half.
+    // `keys` as 2j words: the inside's indices at words 0.., later widened in place to
+    // u64 keys. Before chunk c at most 8c are listed, so every 8-lane store fits.
     let words: &mut [u32] = bytemuck::cast_slice_mut(&mut keys[..j]);
-    let (mut front, mut outs, mut inside) = (0usize, 0usize, 0usize);
+    let (mut above, mut inside) = (0usize, 0usize);
     let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
     let (hi_v, lo_v) = (i32x8::splat(hi), i32x8::splat(lo));
-    for (c, chunk) in weights[..j].as_chunks::<8>().0.iter().enumerate() {
+    for (c, chunk) in weights.as_chunks::<8>().0.iter().enumerate() {
         let w = bytemuck::cast::<[f32; 8], i32x8>(*chunk);
-        let in_mask = bytemuck::cast::<i32x8, u32x8>(w.simd_gt(hi_v)).to_bitmask();
-        let out_mask = bytemuck::cast::<i32x8, u32x8>(w.simd_lt(lo_v)).to_bitmask();
-        let idx = iota + u32x8::splat(8 * c as u32);
-        front += left_pack(&mut order[front..], idx, in_mask);
-        outs += left_pack(&mut words[j + outs..], idx, out_mask);
-        inside += left_pack(&mut words[inside..], idx, !(in_mask | out_mask));
+        let up = w.simd_gt(hi_v);
+        let in_mask = bytemuck::cast::<i32x8, u32x8>(!(up | w.simd_lt(lo_v))).to_bitmask();
+        above += bytemuck::cast::<i32x8, u32x8>(up).to_bitmask().count_ones() as usize;
+        inside += left_pack(
+            &mut words[inside..],
+            iota + u32x8::splat(8 * c as u32),
+            in_mask,
+        );
     }
     for i in 8 * (j / 8)..j {
         let b = bits(i);
         if b > hi {
-            order[front] = i as u32;
-            front += 1;
-        } else if b < lo {
-            words[j + outs] = i as u32;
-            outs += 1;
-        } else {
+            above += 1;
+        } else if b >= lo {
             words[inside] = i as u32;
             inside += 1;
         }
     }
-    if 2 * inside > j {
-        return false;
+    if above >= k || above + inside < k {
+        return None;
     }
     // Widen the inside's indices to keys, last first: key t lands on words 2t and
     // 2t + 1, at or after index t, so no index is overwritten before it is read.
@@ -650,24 +702,8 @@ fn split_by_sample(weights: &[f32], keys: &mut [u64], order: &mut [u32], k: usiz
         words[2 * t] = key as u32;
         words[2 * t + 1] = (key >> 32) as u32;
     }
-    if front > k || front + inside < k {
-        return false;
-    }
-    // The inside's k - front best join the kept; the rest of it and the dropped follow.
-    let need = k - front;
-    let (inside_keys, dropped) = words.split_at_mut(j);
-    let inside_keys: &mut [u64] = bytemuck::cast_slice_mut(&mut inside_keys[..2 * inside]);
-    if need < inside {
-        inside_keys.select_nth_unstable(need);
-    }
-    for (o, &key) in order[front..front + inside]
-        .iter_mut()
-        .zip(inside_keys.iter())
-    {
-        *o = key as u32;
-    }
-    order[front + inside..].copy_from_slice(&dropped[..outs]);
-    true
+    let inside_keys: &mut [u64] = bytemuck::cast_slice_mut(&mut words[..2 * inside]);
+    Some(*inside_keys.select_nth_unstable(k - above - 1).1)
 }
 
 #[cfg(test)]
@@ -773,11 +809,18 @@ mod tests {
                 (j / 4, 3 * j / 5),
                 (1, 1),
                 (j - 1, j - 1),
+                (j - 1, j),
             ] {
                 let mut order = vec![0u32; j];
                 let mut keys = vec![0u64; j];
                 select_top(&w, &mut keys, &mut order, kept, best);
                 for (n, what) in [(kept, "kept"), (best, "best")] {
+                    let t = sorted[n - 1] as usize;
+                    assert_eq!(
+                        threshold_key(&w, &mut keys, n),
+                        selection_key(w[t], t),
+                        "threshold: levels {levels} j {j} {what} {n}"
+                    );
                     let mut got: Vec<u32> = order[..n].to_vec();
                     got.sort();
                     let mut want: Vec<u32> = sorted[..n].to_vec();

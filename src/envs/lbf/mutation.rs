@@ -386,8 +386,8 @@ impl Lanes for i8x32 {
         live: Self,
     ) -> Decisions<Self> {
         let widen = |v: Self| -> [V; 2] {
-            let halves: [i8x16; 2] = bytemuck::cast(v);
-            halves.map(V::from)
+            let [lo, hi]: [i8x16; 2] = bytemuck::cast(v);
+            [V::from(lo), V::from(hi)]
         };
         let narrow = |lo: V, hi: V| -> Self {
             bytemuck::cast([
@@ -396,7 +396,9 @@ impl Lanes for i8x32 {
             ])
         };
         let (total, live) = (widen(total), widen(live));
-        let [lo, hi] = [0, 1].map(|h| <V as Lanes>::decide(params, &draws[h], total[h], live[h]));
+        // Two calls rather than `[0, 1].map(..)`, which was left as an out-of-line closure.
+        let lo = <V as Lanes>::decide(params, &draws[0], total[0], live[0]);
+        let hi = <V as Lanes>::decide(params, &draws[1], total[1], live[1]);
         Decisions {
             fire: std::array::from_fn(|k| narrow(lo.fire[k], hi.fire[k])),
             dir: narrow(lo.dir, hi.dir),

@@ -245,19 +245,16 @@ impl LbfColumns {
     /// If an index is not below the stride.
     pub fn copy_lanes_to(&mut self, sources: &[u32], at: usize) {
         let (stride, m) = (self.stride, sources.len());
-        // A fold, not `all`: no early exit, so it vectorises (the runs are the usual case).
-        let run = |start: usize| {
-            sources
-                .iter()
-                .zip(start as u32..)
-                .fold(true, |run, (&s, k)| run & (s == k))
-        };
+        let in_range = |start: usize| start.checked_add(m).is_some_and(|end| end <= stride);
         let data = self.bytes_mut();
-        if m == 0 || run(at) {
-            crate::filter::assert_lane_indices(sources, at, stride);
-        } else if run(sources[0] as usize) {
-            crate::filter::assert_lane_indices(sources, at, stride);
+        if m == 0 || crate::filter::is_run(sources, at) {
+            assert!(in_range(at), "particle index out of range");
+        } else if crate::filter::is_run(sources, sources[0] as usize) {
             let from = sources[0] as usize;
+            assert!(
+                in_range(from) && in_range(at),
+                "particle index out of range"
+            );
             for column in data.chunks_exact_mut(stride) {
                 column.copy_within(from..from + m, at);
             }
