@@ -81,8 +81,9 @@ pub struct BenchReport {
     pub ratio_2t_vs_1t: Option<f64>,
     /// Particle storage: state columns and weight (times two when the filter keeps a second buffer).
     pub bytes_per_particle: usize,
-    /// Per-update scratch per particle (logits, selection keys and order; gather and slot
-    /// indices with a second buffer).
+    /// Per-update scratch per particle, rounded up (logits, selection keys, the kept and
+    /// copy-source indices, the slot numbers and the selection masks; the gather indices
+    /// with a second buffer): [`crate::filter::ParticleFilter::scratch_bytes`] / J.
     pub scratch_bytes_per_particle: usize,
     /// Heap allocations per bank update in the timed SIMD runs.
     pub allocations_per_update: f64,
@@ -318,8 +319,6 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         1
     };
     let bytes = buffers * (model.bytes_per_particle() + 4);
-    // logits 4 + selection keys 8 + order 4, and gather + slot indices with a second buffer.
-    let scratch = 16 + if buffers == 2 { 8 } else { 0 };
 
     let mut main = FilterBank::new(
         model.clone(),
@@ -329,6 +328,9 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         &w.obs[0],
     )
     .map_err(bank_err)?;
+    let scratch = main.filters()[0]
+        .scratch_bytes()
+        .div_ceil(filter_cfg.particles);
     // Warm up and size the timed runs to about 0.3 s each.
     let t1 = run_updates(&mut main, w, 2) / 2.0;
     let per_round = ((0.3 / t1.max(1e-6)).ceil() as usize).clamp(3, 10_000);

@@ -295,6 +295,19 @@ impl<M: Model> ParticleFilter<M> {
         &self.weights
     }
 
+    /// Bytes of per-update scratch the filter holds beside its particles and weights:
+    /// logits, selection keys, masks and index lists (and the second buffer's gather
+    /// indices). Allocated once, at construction.
+    pub fn scratch_bytes(&self) -> usize {
+        let words = |v: &Vec<u32>| 4 * v.len();
+        4 * self.logits.len()
+            + 8 * (self.keys.len() + self.kept_mask.len() + self.best_mask.len())
+            + words(&self.kept)
+            + words(&self.sources)
+            + words(&self.slots)
+            + self.back.as_ref().map_or(0, |b| words(&b.gather))
+    }
+
     /// Updates done since construction.
     pub fn updates(&self) -> u64 {
         self.updates
