@@ -663,18 +663,19 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     }
     // Weights are non-negative: their bits order like their values, as i32 too.
     let bits = |i: usize| weights[i].to_bits() as i32;
-    // The sample in descending order; only its two bracketing ranks are needed.
+    // The sample in descending order (one sort: cheaper than two selections on 256).
     let mut sample: [i32; SAMPLE] =
         std::array::from_fn(|s| -bits(s * j / SAMPLE + j / (2 * SAMPLE)));
+    sample.sort_unstable();
     let q = (k - 1) * SAMPLE / j;
     // Surely among the k: above `hi`; surely not: below `lo` (the bounds are inside).
     let hi = if q >= MARGIN {
-        -*sample.select_nth_unstable(q - MARGIN).1
+        -sample[q - MARGIN]
     } else {
         i32::MAX
     };
     let lo = if q + MARGIN < SAMPLE {
-        -*sample.select_nth_unstable(q + MARGIN).1
+        -sample[q + MARGIN]
     } else {
         -1
     };

@@ -333,8 +333,10 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         for (j, agent) in tables.iter_mut().enumerate().take(n) {
             for (e, table) in agent.iter_mut().enumerate().take(obs_len) {
                 let o = joint_obs[j * obs_len + e];
+                // Entry value h sits at index h & 7 (-1 at 7): see `add_table`.
                 *table = u32x8::from(std::array::from_fn(|v| {
-                    let d = (v as f32 - 1.0) - o;
+                    let h = if v == 7 { -1.0 } else { v as f32 };
+                    let d = h - o;
                     (d * d).to_bits()
                 }));
             }
@@ -433,7 +435,13 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         });
         let start = WIDE * k;
         let end = (start + WIDE).min(particles);
-        let values: [f32; WIDE] = bytemuck::cast(logit);
+        let values: [f32; WIDE] = if lut {
+            // The table path sums even particles in the first half, odd in the second.
+            let (even, odd) = (logit[0].to_array(), logit[1].to_array());
+            std::array::from_fn(|i| if i % 2 == 0 { even[i / 2] } else { odd[i / 2] })
+        } else {
+            bytemuck::cast(logit)
+        };
         out[start..end].copy_from_slice(&values[..end - start]);
     }
 }
@@ -443,14 +451,30 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
 const LUT_AGENTS: usize = 4;
 const LUT_ENTRIES: usize = 3 * 4 + 3 * 4;
 
-/// `d2 += table[h + 1]` on both f32 halves of 16 integer lanes in -1..=6: the table
-/// holds `(h - o)^2` as f32 bits, so the sum is the scalar path's, bit for bit.
+/// `d2 += table[h & 7]` for 16 integer lanes in -1..=6, the even particles' sums in
+/// `d2[0]` and the odd ones' in `d2[1]`: viewed as 32-bit words, lane pairs hold an even
+/// particle's value in the low half and the next odd one's in the high half, so one
+/// shift is all the widening a table index needs. The table holds `(h - o)^2` as f32
+/// bits (-1 at index 7), so each particle's sum is the scalar path's, bit for bit.
 #[inline(always)]
 fn add_table(d2: &mut [f32x8; 2], h: i16x16, table: &u32x8) {
-    let halves: [i16x8; 2] = bytemuck::cast(h + i16x16::splat(1));
-    for (d, half) in d2.iter_mut().zip(halves) {
-        let idx = bytemuck::cast::<i32x8, u32x8>(i32x8::from_i16x8(half));
-        *d += bytemuck::cast::<u32x8, f32x8>(table.shuffle(idx));
+    let words = bytemuck::cast::<i16x16, u32x8>(h);
+    for (d, idx) in d2.iter_mut().zip([words, words >> 16]) {
+        *d += bytemuck::cast::<u32x8, f32x8>(lookup8(table, idx));
+    }
+}
+
+/// `table[idx & 7]` in every lane. AVX2's permute reads only the low 3 bits of each
+/// index; other targets' `shuffle` zeroes lanes of larger indices, so they mask first.
+#[inline(always)]
+fn lookup8(table: &u32x8, idx: u32x8) -> u32x8 {
+    #[cfg(target_feature = "avx2")]
+    {
+        table.shuffle(idx)
+    }
+    #[cfg(not(target_feature = "avx2"))]
+    {
+        table.shuffle(idx & u32x8::splat(7))
     }
 }
 
