@@ -75,37 +75,7 @@ proptest! {
         codes in prop::collection::vec(0usize..6, 5),
         sigma in prop::sample::select(vec![0.0f32, 0.3, 1.0]),
     ) {
-        let spec = config.validate().unwrap();
-        let simd = LbfModel::new(spec.clone()).unwrap();
-        let scalar = LbfScalarModel::new(spec.clone()).unwrap();
-        let n = spec.players();
-        let states = reachable_states(&spec, seed, j);
-        let mut a = simd.new_batch(j);
-        for (i, s) in states.iter().enumerate() {
-            a.set(i, &LbfParticle::from_state(s));
-        }
-        let mut b = a.clone();
-        let actions: Vec<Action> = codes[..n].iter().map(|&c| Action::ALL[c]).collect();
-        simd.motion(&mut a, &actions);
-        scalar.motion(&mut b, &actions);
-        for i in 0..j {
-            prop_assert_eq!(canonical(&simd, &a, i), canonical(&simd, &b, i), "lane {} of {}", i, j);
-        }
-        // A joint observation: the clean one of some state, with noise.
-        let mut obs_env = LbfEnv::new(spec.clone(), seed ^ 1);
-        obs_env.set_state(&states[j / 2]).unwrap();
-        let len = spec.vector_obs_len();
-        let mut joint = vec![0.0; n * len];
-        let mut rng = stream(seed, 5);
-        let mut clean = vec![0.0; n * len];
-        obs_env.joint_vector_observation_into(&mut clean);
-        NoiseModel::gaussian(sigma).apply_joint(&lbf_obs_layout(&spec), len, &clean, &mut joint, &mut rng);
-        let (mut la, mut lb) = (vec![0.0f32; j], vec![0.0f32; j]);
-        simd.logits(&a, &joint, &mut la);
-        scalar.logits(&b, &joint, &mut lb);
-        for i in 0..j {
-            prop_assert_eq!(la[i].to_bits(), lb[i].to_bits(), "lane {}: {} vs {}", i, la[i], lb[i]);
-        }
+        check_motion_and_logits(&config, seed, j, &codes, sigma)?;
     }
 
     #[test]
@@ -239,6 +209,100 @@ fn the_16_lane_refill_of_large_grids_and_levels_equals_the_scalar_refill() {
             ] {
                 check_refill(&config, seed, 45, rates, shape).unwrap();
             }
+        }
+    }
+}
+
+/// The batched motion and logits (on `i8` or `i16` lanes, as the config allows) against
+/// the scalar path, lane by lane and bit for bit.
+fn check_motion_and_logits(
+    config: &LbfConfig,
+    seed: u64,
+    j: usize,
+    codes: &[usize],
+    sigma: f32,
+) -> Result<(), TestCaseError> {
+    let spec = config.validate().unwrap();
+    let simd = LbfModel::new(spec.clone()).unwrap();
+    let scalar = LbfScalarModel::new(spec.clone()).unwrap();
+    let n = spec.players();
+    let states = reachable_states(&spec, seed, j);
+    let mut a = simd.new_batch(j);
+    for (i, s) in states.iter().enumerate() {
+        a.set(i, &LbfParticle::from_state(s));
+    }
+    let mut b = a.clone();
+    let actions: Vec<Action> = codes[..n].iter().map(|&c| Action::ALL[c]).collect();
+    simd.motion(&mut a, &actions);
+    scalar.motion(&mut b, &actions);
+    for i in 0..j {
+        prop_assert_eq!(
+            canonical(&simd, &a, i),
+            canonical(&simd, &b, i),
+            "lane {} of {}",
+            i,
+            j
+        );
+    }
+    // A joint observation: the clean one of some state, with noise.
+    let mut obs_env = LbfEnv::new(spec.clone(), seed ^ 1);
+    obs_env.set_state(&states[j / 2]).unwrap();
+    let len = spec.vector_obs_len();
+    let mut joint = vec![0.0; n * len];
+    let mut rng = stream(seed, 5);
+    let mut clean = vec![0.0; n * len];
+    obs_env.joint_vector_observation_into(&mut clean);
+    NoiseModel::gaussian(sigma).apply_joint(
+        &lbf_obs_layout(&spec),
+        len,
+        &clean,
+        &mut joint,
+        &mut rng,
+    );
+    let (mut la, mut lb) = (vec![0.0f32; j], vec![0.0f32; j]);
+    simd.logits(&a, &joint, &mut la);
+    scalar.logits(&b, &joint, &mut lb);
+    for i in 0..j {
+        prop_assert_eq!(
+            la[i].to_bits(),
+            lb[i].to_bits(),
+            "lane {}: {} vs {}",
+            i,
+            la[i],
+            lb[i]
+        );
+    }
+    Ok(())
+}
+
+#[test]
+fn motion_and_logits_at_the_edges_of_the_lane_ranges_equal_the_scalar_path() {
+    // Beyond 127 the values no longer fit i8 lanes: the first three configs take the
+    // i16 path.
+    let mut tall = LbfConfig::new(3, 1, 3, 1, None, (130, 9), 3, 4, 500, false);
+    tall.observe_agent_levels = true;
+    let wide_grid = LbfConfig::new(2, 1, 2, 1, None, (9, 140), 2, 200, 500, false);
+    let levels = LbfConfig::new(1, 150, 200, 1, None, (8, 8), 2, 2, 500, false);
+    // And one that stays on i8 lanes with levels up to 120: three loaders sum to more
+    // than 127, so the loading group's sum must saturate, not wrap.
+    let heavy = LbfConfig::new(
+        3,
+        90,
+        120,
+        100,
+        Some(120u32.into()),
+        (5, 5),
+        2,
+        2,
+        500,
+        true,
+    );
+    for config in [tall, wide_grid, levels, heavy] {
+        for seed in 0..8 {
+            let codes: Vec<usize> = (0..5).map(|k| (seed as usize + 2 * k) % 6).collect();
+            check_motion_and_logits(&config, seed, 69, &codes, 0.3).unwrap();
+            // Everyone loads: groups of two and three loaders.
+            check_motion_and_logits(&config, seed, 69, &[5; 5], 0.3).unwrap();
         }
     }
 }

@@ -557,7 +557,7 @@ fn selection_key(weight: f32, i: usize) -> u64 {
 /// particle i is among the k highest iff its key is at most this one. O(J), never a
 /// full sort: nearly always a sample brackets the k-th and one vectorised pass leaves
 /// only the few weights inside the bracket to `select_nth_unstable`
-/// ([`threshold_by_sample`]); otherwise `select_nth_unstable` over all keys. `keys`
+/// (`threshold_by_sample`); otherwise `select_nth_unstable` over all keys. `keys`
 /// is scratch of at least J.
 ///
 /// # Panics

@@ -8,9 +8,10 @@
 // Lanes of each entity field are parallel arrays indexed together by entity.
 #![allow(clippy::needless_range_loop)]
 
+use super::lanes::Lanes;
 use super::particles::LbfColumns;
 use super::state::Action;
-use wide::{f32x8, i8x16, i16x8, i16x16, i32x8, u8x16, u32x8};
+use wide::{f32x8, i8x32, i16x8, i16x16, i32x8, u8x16, u32x8};
 
 /// The static numbers a kernel needs.
 #[derive(Clone, Copy, Debug)]
@@ -29,6 +30,14 @@ pub struct KernelShape {
     pub levels: bool,
     /// The highest level an agent or a food can have.
     pub max_level: usize,
+}
+
+impl KernelShape {
+    /// Every cell coordinate and level is below 128, so the kernels that run on
+    /// [`Lanes`] take 32 particles at a time in `i8x32` instead of 16 in `i16x16`.
+    pub fn byte_lanes(&self) -> bool {
+        self.rows <= 127 && self.cols <= 127 && self.max_level <= 127
+    }
 }
 
 /// Marks the runtime-sized instantiation of a kernel.
@@ -165,19 +174,6 @@ fn chunks<const A: usize, const G: usize, const W: usize>(
     Columns::split(columns, n, nf, || &[])
 }
 
-/// Mutable chunk views of a batch, `W` lanes per chunk.
-fn chunks_mut<const A: usize, const G: usize, const W: usize>(
-    batch: &mut LbfColumns,
-    n: usize,
-    nf: usize,
-) -> Columns<&mut [[u8; W]], A, G> {
-    let (stride, count) = (batch.stride(), batch.columns());
-    let columns = batch.bytes_mut()[..count * stride]
-        .chunks_exact_mut(stride)
-        .map(|c| c.as_chunks_mut::<W>().0);
-    Columns::split(columns, n, nf, || &mut [])
-}
-
 /// Motion (SPEC_LBF §6): masking, simultaneous moves with swaps and overlaps,
 /// loading groups and food removal, for every particle at once.
 ///
@@ -192,36 +188,50 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     batch: &mut LbfColumns,
     actions: &[Action],
 ) {
+    if shape.byte_lanes() {
+        motion_lanes::<i8x32, N, F, A, G>(shape, batch, actions)
+    } else {
+        motion_lanes::<i16x16, N, F, A, G>(shape, batch, actions)
+    }
+}
+
+/// [`motion`] on `L::WIDTH` particles at a time.
+#[inline(always)]
+fn motion_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const G: usize>(
+    shape: &KernelShape,
+    batch: &mut LbfColumns,
+    actions: &[Action],
+) {
     let (n, nf) = counts::<N, F>(shape);
-    // Sixteen lanes of i16: every value (cells, levels, their sums) is below 2^15.
-    let zero = i16x16::splat(0);
-    let one = i16x16::splat(1);
-    let rows_m1 = i16x16::splat(shape.rows as i16 - 1);
-    let cols_m1 = i16x16::splat(shape.cols as i16 - 1);
-    let chunk_count = batch.stride() / WIDE;
-    let cols = chunks_mut::<A, G, WIDE>(batch, n, nf);
+    // Cells and levels fit the lanes (`byte_lanes` for i8); claim counts are at most
+    // n, and a loading group's level sum saturates (it is only compared with a level).
+    let splat = L::splat;
+    let zero = splat(0);
+    let one = splat(1);
+    let rows_m1 = splat(shape.rows as i32 - 1);
+    let cols_m1 = splat(shape.cols as i32 - 1);
+    let (stride, width) = (batch.stride(), L::WIDTH);
+    let count = batch.columns();
+    let columns = batch.bytes_mut()[..count * stride].chunks_exact_mut(stride);
+    let cols = Columns::<&mut [u8], A, G>::split(columns, n, nf, || &mut []);
     let actions: [Action; A] =
         std::array::from_fn(|a| actions.get(a).copied().unwrap_or(Action::None));
-    let widen = |c: &[u8; WIDE]| i16x16::from(u8x16::new(*c));
-    let agents = |c: &[&mut [[u8; WIDE]]; A], k: usize| -> [i16x16; A] {
-        std::array::from_fn(|a| if a < n { widen(&c[a][k]) } else { zero })
-    };
-    let foods = |c: &[&mut [[u8; WIDE]]; G], k: usize| -> [i16x16; G] {
-        std::array::from_fn(|f| if f < nf { widen(&c[f][k]) } else { zero })
-    };
-    let narrow = |v: i16x16| -> [u8; WIDE] { bytemuck::cast(i8x16::from_i16x16_truncate(v)) };
-    for k in 0..chunk_count {
-        let (mut ar, mut ac, al) = (
-            agents(&cols.ar, k),
-            agents(&cols.ac, k),
-            agents(&cols.al, k),
-        );
-        let (fr, fc, mut fl) = (foods(&cols.fr, k), foods(&cols.fc, k), foods(&cols.fl, k));
-        let alive: [i16x16; G] = std::array::from_fn(|f| fl[f].simd_gt(zero));
-        let food_at = |r: i16x16, c: i16x16| {
+    // The stride is a multiple of 64 lanes, so the chunks cover it exactly.
+    for at in (0..stride).step_by(width) {
+        let load = |c: &[u8]| L::load(&c[at..at + width]);
+        let agents = |c: &[&mut [u8]; A]| -> [L; A] {
+            std::array::from_fn(|a| if a < n { load(c[a]) } else { zero })
+        };
+        let foods = |c: &[&mut [u8]; G]| -> [L; G] {
+            std::array::from_fn(|f| if f < nf { load(c[f]) } else { zero })
+        };
+        let (mut ar, mut ac, al) = (agents(&cols.ar), agents(&cols.ac), agents(&cols.al));
+        let (fr, fc, mut fl) = (foods(&cols.fr), foods(&cols.fc), foods(&cols.fl));
+        let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
+        let food_at = |r: L, c: L| {
             let mut m = zero;
             for f in 0..nf {
-                m |= alive[f] & fr[f].simd_eq(r) & fc[f].simd_eq(c);
+                m |= alive[f] & fr[f].eq(r) & fc[f].eq(c);
             }
             m
         };
@@ -235,24 +245,25 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                 Action::None => {}
                 Action::North => {
                     let up = r - one;
-                    nr = (r.simd_gt(zero) & !food_at(up, c)).select(up, r);
+                    nr = (r.gt(zero) & !food_at(up, c)).choose(up, r);
                 }
                 Action::South => {
                     let down = r + one;
-                    nr = (r.simd_lt(rows_m1) & !food_at(down, c)).select(down, r);
+                    nr = (r.lt(rows_m1) & !food_at(down, c)).choose(down, r);
                 }
                 Action::West => {
                     let left = c - one;
-                    nc = (c.simd_gt(zero) & !food_at(r, left)).select(left, c);
+                    nc = (c.gt(zero) & !food_at(r, left)).choose(left, c);
                 }
                 Action::East => {
                     let right = c + one;
-                    nc = (c.simd_lt(cols_m1) & !food_at(r, right)).select(right, c);
+                    nc = (c.lt(cols_m1) & !food_at(r, right)).choose(right, c);
                 }
                 Action::Load => {
+                    // |dr| + |dc| may wrap in i8 lanes (up to 252), but never to 1.
                     let mut adj = zero;
                     for f in 0..nf {
-                        adj |= alive[f] & ((r - fr[f]).abs() + (c - fc[f]).abs()).simd_eq(one);
+                        adj |= alive[f] & ((r - fr[f]).abs() + (c - fc[f]).abs()).eq(one);
                     }
                     loader[a] = adj;
                 }
@@ -264,27 +275,27 @@ fn motion_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         unroll!(n, a, {
             let mut claims = zero;
             for b in 0..n {
-                claims += tr[b].simd_eq(tr[a]) & tc[b].simd_eq(tc[a]) & one;
+                claims += tr[b].eq(tr[a]) & tc[b].eq(tc[a]) & one;
             }
-            let moves = claims.simd_eq(one);
-            ar[a] = moves.select(tr[a], ar[a]);
-            ac[a] = moves.select(tc[a], ac[a]);
+            let moves = claims.eq(one);
+            ar[a] = moves.choose(tr[a], ar[a]);
+            ac[a] = moves.choose(tc[a], ac[a]);
         });
         for f in 0..nf {
             let mut group = zero;
             for a in 0..n {
-                let adjacent = ((ar[a] - fr[f]).abs() + (ac[a] - fc[f]).abs()).simd_eq(one);
-                group += (loader[a] & adjacent) & al[a];
+                let adjacent = ((ar[a] - fr[f]).abs() + (ac[a] - fc[f]).abs()).eq(one);
+                group = group.saturating_add((loader[a] & adjacent) & al[a]);
             }
-            let eaten = alive[f] & !group.simd_lt(fl[f]);
-            fl[f] = eaten.select(zero, fl[f]);
+            let eaten = alive[f] & !group.lt(fl[f]);
+            fl[f] = eaten.choose(zero, fl[f]);
         }
         for a in 0..n {
-            cols.ar[a][k] = narrow(ar[a]);
-            cols.ac[a][k] = narrow(ac[a]);
+            ar[a].store(&mut cols.ar[a][at..at + width]);
+            ac[a].store(&mut cols.ac[a][at..at + width]);
         }
         for f in 0..nf {
-            cols.fl[f][k] = narrow(fl[f]);
+            fl[f].store(&mut cols.fl[f][at..at + width]);
         }
     }
 }

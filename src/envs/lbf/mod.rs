@@ -13,6 +13,7 @@ mod env;
 pub mod heuristics;
 mod ids;
 pub mod kernels;
+pub mod lanes;
 mod model;
 pub mod mutation;
 mod observe;

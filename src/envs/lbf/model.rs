@@ -7,7 +7,9 @@
 use super::config::LbfSpec;
 use super::env::LbfEnv;
 use super::kernels::{self, KernelShape};
-use super::mutation::{self, GROUP, IntLanes, LaneRng, Lanes, MutationParams, V, copy_draws};
+use super::mutation::{
+    self, GROUP, IntLanes, LaneRng, MutationLanes, MutationParams, V, copy_draws,
+};
 use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
 use crate::filter::noise::unit;
@@ -317,7 +319,13 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
 /// column's bytes loaded as lanes, [`mutation::mutate_lanes`], and stored back, so no
 /// lane is gathered or scattered.
 #[inline(always)]
-fn mutate_copies<L: Lanes, const N: usize, const F: usize, const A: usize, const G: usize>(
+fn mutate_copies<
+    L: MutationLanes,
+    const N: usize,
+    const F: usize,
+    const A: usize,
+    const G: usize,
+>(
     model: &LbfModel,
     batch: &mut LbfColumns,
     copies: std::ops::Range<usize>,

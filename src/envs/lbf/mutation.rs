@@ -19,9 +19,9 @@
 // Entities are parallel fixed-size arrays (rows, cols, levels) indexed together.
 #![allow(clippy::needless_range_loop)]
 
+pub use super::lanes::Lanes;
 use super::particles::{LbfParticle, MAX_ENTITIES};
-use std::ops::{Add, AddAssign, BitAnd, BitAndAssign, BitOr, BitOrAssign, Not, Sub};
-use wide::{i8x16, i8x32, i16x16, u8x16, u32x8};
+use wide::{i8x16, i8x32, i16x16, u32x8};
 
 /// Random 16-bit draws one copy's mutation consumes.
 pub const DRAWS: usize = 16;
@@ -197,38 +197,11 @@ pub(super) fn food_cell_ok(
 /// The 16-lane vector of the mutation: values below 256 (cells, levels, counts).
 pub type V = i16x16;
 
-/// The lane types the mutation runs on: `i16x16` (16 copies, any value below 256) and
-/// `i8x32` (32 copies, every value below 128, which holds for every grid and level
-/// range up to 127). One body of lane code serves both (see [`mutate_lanes`]).
-pub trait Lanes:
-    Copy
-    + BitAnd<Output = Self>
-    + BitOr<Output = Self>
-    + Not<Output = Self>
-    + Add<Output = Self>
-    + Sub<Output = Self>
-    + BitAndAssign
-    + BitOrAssign
-    + AddAssign
-{
-    /// Copies per vector.
-    const WIDTH: usize;
+/// The mutation's lane types ([`Lanes`]: `i16x16`, 16 copies; `i8x32`, 32 copies when
+/// every value is below 128): how a group draws its random numbers and what they decide.
+pub trait MutationLanes: Lanes {
     /// A group's random draws: 16 per copy.
     type Draws;
-    /// Every lane `v` (which must fit the lanes).
-    fn splat(v: i32) -> Self;
-    /// Lane masks (all ones where true).
-    fn eq(self, rhs: Self) -> Self;
-    /// Lane masks of `self > rhs`.
-    fn gt(self, rhs: Self) -> Self;
-    /// Lane masks of `self < rhs`.
-    fn lt(self, rhs: Self) -> Self;
-    /// `if_true` where `self` is all ones, else `if_false`.
-    fn choose(self, if_true: Self, if_false: Self) -> Self;
-    /// Lane-wise absolute value.
-    fn abs(self) -> Self;
-    /// Lane-wise maximum.
-    fn max(self, rhs: Self) -> Self;
     /// The next group's draws from the lane streams.
     fn draws(rng: &mut LaneRng) -> Self::Draws;
     /// What the draws decide for each copy, given its entity counts.
@@ -238,10 +211,6 @@ pub trait Lanes:
         total: Self,
         live: Self,
     ) -> Decisions<Self>;
-    /// `WIDTH` bytes (values below the lanes' limit) as lanes.
-    fn load(bytes: &[u8]) -> Self;
-    /// The lanes' low bytes into `out` (at most `WIDTH` of them).
-    fn store(self, out: &mut [u8]);
 }
 
 /// The draws' decisions for a group of copies (see the module docs for which draw is which).
@@ -260,44 +229,8 @@ pub struct Decisions<L> {
     pub tries: [(L, L); TRIES],
 }
 
-macro_rules! lane_ops {
-    ($t:ty) => {
-        #[inline(always)]
-        fn eq(self, rhs: Self) -> Self {
-            self.simd_eq(rhs)
-        }
-        #[inline(always)]
-        fn gt(self, rhs: Self) -> Self {
-            self.simd_gt(rhs)
-        }
-        #[inline(always)]
-        fn lt(self, rhs: Self) -> Self {
-            self.simd_lt(rhs)
-        }
-        #[inline(always)]
-        fn choose(self, if_true: Self, if_false: Self) -> Self {
-            self.select(if_true, if_false)
-        }
-        #[inline(always)]
-        fn abs(self) -> Self {
-            <$t>::abs(self)
-        }
-        #[inline(always)]
-        fn max(self, rhs: Self) -> Self {
-            <$t>::max(self, rhs)
-        }
-    };
-}
-
-impl Lanes for i16x16 {
-    const WIDTH: usize = 16;
+impl MutationLanes for i16x16 {
     type Draws = [V; DRAWS];
-    lane_ops!(i16x16);
-
-    #[inline(always)]
-    fn splat(v: i32) -> Self {
-        i16x16::splat(v as i16)
-    }
 
     #[inline(always)]
     fn draws(rng: &mut LaneRng) -> Self::Draws {
@@ -342,35 +275,12 @@ impl Lanes for i16x16 {
             }),
         }
     }
-
-    #[inline(always)]
-    fn load(bytes: &[u8]) -> Self {
-        let bytes: [u8; 16] = bytes[..16].try_into().expect("16 lanes");
-        i16x16::from(u8x16::new(bytes))
-    }
-
-    #[inline(always)]
-    fn store(self, out: &mut [u8]) {
-        let bytes: [u8; 16] = bytemuck::cast(i8x16::from_i16x16_truncate(self));
-        if out.len() == 16 {
-            out.copy_from_slice(&bytes);
-        } else {
-            out.copy_from_slice(&bytes[..out.len()]);
-        }
-    }
 }
 
-impl Lanes for i8x32 {
-    const WIDTH: usize = 32;
+impl MutationLanes for i8x32 {
     /// Copies 0..16 draw from the first set, 16..32 from the second: the same draws
     /// two 16-lane groups would take.
     type Draws = [[V; DRAWS]; 2];
-    lane_ops!(i8x32);
-
-    #[inline(always)]
-    fn splat(v: i32) -> Self {
-        i8x32::splat(v as i8)
-    }
 
     #[inline(always)]
     fn draws(rng: &mut LaneRng) -> Self::Draws {
@@ -397,8 +307,8 @@ impl Lanes for i8x32 {
         };
         let (total, live) = (widen(total), widen(live));
         // Two calls rather than `[0, 1].map(..)`, which was left as an out-of-line closure.
-        let lo = <V as Lanes>::decide(params, &draws[0], total[0], live[0]);
-        let hi = <V as Lanes>::decide(params, &draws[1], total[1], live[1]);
+        let lo = <V as MutationLanes>::decide(params, &draws[0], total[0], live[0]);
+        let hi = <V as MutationLanes>::decide(params, &draws[1], total[1], live[1]);
         Decisions {
             fire: std::array::from_fn(|k| narrow(lo.fire[k], hi.fire[k])),
             dir: narrow(lo.dir, hi.dir),
@@ -411,22 +321,6 @@ impl Lanes for i8x32 {
                     narrow(lo.tries[t].1, hi.tries[t].1),
                 )
             }),
-        }
-    }
-
-    #[inline(always)]
-    fn load(bytes: &[u8]) -> Self {
-        let bytes: [u8; 32] = bytes[..32].try_into().expect("32 lanes");
-        bytemuck::cast(bytes)
-    }
-
-    #[inline(always)]
-    fn store(self, out: &mut [u8]) {
-        let bytes: [u8; 32] = bytemuck::cast(self);
-        if out.len() == 32 {
-            out.copy_from_slice(&bytes);
-        } else {
-            out.copy_from_slice(&bytes[..out.len()]);
         }
     }
 }
@@ -449,10 +343,10 @@ pub struct IntLanes<L, const A: usize, const G: usize> {
 }
 
 /// [`mutate`] on a group of copies at once: copy c in lane c, with the draws of
-/// [`Lanes::Draws`]. `n` and `nf` are the entity counts (constants in the specialised
+/// [`MutationLanes::Draws`]. `n` and `nf` are the entity counts (constants in the specialised
 /// refill, so the loops unroll).
 #[inline(always)]
-pub fn mutate_lanes<L: Lanes, const A: usize, const G: usize>(
+pub fn mutate_lanes<L: MutationLanes, const A: usize, const G: usize>(
     params: &MutationParams,
     p: &mut IntLanes<L, A, G>,
     draws: &L::Draws,

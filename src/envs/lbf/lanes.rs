@@ -1,0 +1,129 @@
+//! The integer lane types the LBF kernels run on, behind one trait: `i16x16` (16
+//! particles, any value below 256) and `i8x32` (32 particles, when every cell
+//! coordinate and level is below 128, as on every grid up to 127x127). One body of
+//! lane code serves both; a model picks `i8x32` when its spec allows.
+
+use std::ops::{Add, AddAssign, BitAnd, BitAndAssign, BitOr, BitOrAssign, Not, Sub};
+use wide::{i8x16, i8x32, i16x16, u8x16};
+
+/// Integer lanes: `WIDTH` particles per vector, lane masks all ones where true.
+pub trait Lanes:
+    Copy
+    + BitAnd<Output = Self>
+    + BitOr<Output = Self>
+    + Not<Output = Self>
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + BitAndAssign
+    + BitOrAssign
+    + AddAssign
+{
+    /// Lanes per vector.
+    const WIDTH: usize;
+    /// Every lane `v` (which must fit the lanes).
+    fn splat(v: i32) -> Self;
+    /// Lane masks (all ones where true).
+    fn eq(self, rhs: Self) -> Self;
+    /// Lane masks of `self > rhs`.
+    fn gt(self, rhs: Self) -> Self;
+    /// Lane masks of `self < rhs`.
+    fn lt(self, rhs: Self) -> Self;
+    /// `if_true` where `self` is all ones, else `if_false`.
+    fn choose(self, if_true: Self, if_false: Self) -> Self;
+    /// Lane-wise absolute value.
+    fn abs(self) -> Self;
+    /// Lane-wise maximum.
+    fn max(self, rhs: Self) -> Self;
+    /// Lane-wise addition that stops at the lanes' largest value (a sum compared with a
+    /// value below it stays right).
+    fn saturating_add(self, rhs: Self) -> Self;
+    /// `WIDTH` bytes (values below the lanes' limit) as lanes.
+    fn load(bytes: &[u8]) -> Self;
+    /// The lanes' low bytes into `out` (at most `WIDTH` of them).
+    fn store(self, out: &mut [u8]);
+}
+
+macro_rules! lane_ops {
+    ($t:ty) => {
+        #[inline(always)]
+        fn eq(self, rhs: Self) -> Self {
+            self.simd_eq(rhs)
+        }
+        #[inline(always)]
+        fn gt(self, rhs: Self) -> Self {
+            self.simd_gt(rhs)
+        }
+        #[inline(always)]
+        fn lt(self, rhs: Self) -> Self {
+            self.simd_lt(rhs)
+        }
+        #[inline(always)]
+        fn choose(self, if_true: Self, if_false: Self) -> Self {
+            self.select(if_true, if_false)
+        }
+        #[inline(always)]
+        fn abs(self) -> Self {
+            <$t>::abs(self)
+        }
+        #[inline(always)]
+        fn max(self, rhs: Self) -> Self {
+            <$t>::max(self, rhs)
+        }
+        #[inline(always)]
+        fn saturating_add(self, rhs: Self) -> Self {
+            <$t>::saturating_add(self, rhs)
+        }
+    };
+}
+
+impl Lanes for i16x16 {
+    const WIDTH: usize = 16;
+    lane_ops!(i16x16);
+
+    #[inline(always)]
+    fn splat(v: i32) -> Self {
+        i16x16::splat(v as i16)
+    }
+
+    #[inline(always)]
+    fn load(bytes: &[u8]) -> Self {
+        let bytes: [u8; 16] = bytes[..16].try_into().expect("16 lanes");
+        i16x16::from(u8x16::new(bytes))
+    }
+
+    #[inline(always)]
+    fn store(self, out: &mut [u8]) {
+        let bytes: [u8; 16] = bytemuck::cast(i8x16::from_i16x16_truncate(self));
+        if out.len() == 16 {
+            out.copy_from_slice(&bytes);
+        } else {
+            out.copy_from_slice(&bytes[..out.len()]);
+        }
+    }
+}
+
+impl Lanes for i8x32 {
+    const WIDTH: usize = 32;
+    lane_ops!(i8x32);
+
+    #[inline(always)]
+    fn splat(v: i32) -> Self {
+        i8x32::splat(v as i8)
+    }
+
+    #[inline(always)]
+    fn load(bytes: &[u8]) -> Self {
+        let bytes: [u8; 32] = bytes[..32].try_into().expect("32 lanes");
+        bytemuck::cast(bytes)
+    }
+
+    #[inline(always)]
+    fn store(self, out: &mut [u8]) {
+        let bytes: [u8; 32] = bytemuck::cast(self);
+        if out.len() == 32 {
+            out.copy_from_slice(&bytes);
+        } else {
+            out.copy_from_slice(&bytes[..out.len()]);
+        }
+    }
+}
