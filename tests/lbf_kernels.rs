@@ -277,8 +277,8 @@ fn check_motion_and_logits(
 
 #[test]
 fn motion_and_logits_at_the_edges_of_the_lane_ranges_equal_the_scalar_path() {
-    // Beyond 127 the values no longer fit i8 lanes: the first three configs take the
-    // i16 path.
+    // Beyond 127 the values no longer fit i8 lanes: the first three configs and the
+    // last take the i16 path.
     let mut tall = LbfConfig::new(3, 1, 3, 1, None, (130, 9), 3, 4, 500, false);
     tall.observe_agent_levels = true;
     let wide_grid = LbfConfig::new(2, 1, 2, 1, None, (9, 140), 2, 200, 500, false);
@@ -297,7 +297,10 @@ fn motion_and_logits_at_the_edges_of_the_lane_ranges_equal_the_scalar_path() {
         500,
         true,
     );
-    for config in [tall, wide_grid, levels, heavy] {
+    // A tall grid seen through a sight of 2 with small levels: the i16 lanes' table path.
+    let mut tall_near = LbfConfig::new(2, 1, 2, 1, None, (130, 7), 2, 2, 500, false);
+    tall_near.observe_agent_levels = true;
+    for config in [tall, wide_grid, levels, heavy, tall_near] {
         for seed in 0..8 {
             let codes: Vec<usize> = (0..5).map(|k| (seed as usize + 2 * k) % 6).collect();
             check_motion_and_logits(&config, seed, 69, &codes, 0.3).unwrap();

@@ -11,7 +11,7 @@
 use super::lanes::Lanes;
 use super::particles::LbfColumns;
 use super::state::Action;
-use wide::{f32x8, i8x32, i16x8, i16x16, i32x8, u8x16, u32x8};
+use wide::{f32x8, i8x32, i16x16, u32x8};
 
 /// The static numbers a kernel needs.
 #[derive(Clone, Copy, Debug)]
@@ -112,13 +112,9 @@ macro_rules! unroll {
     }};
 }
 
-/// Lanes of the `i16x16` kernels.
-const WIDE: usize = 16;
-
-/// The batch's columns as chunks of lanes, one slice per field and entity, each
-/// exactly `stride / W` chunks long (so indexing by chunk needs no bounds check in
-/// the loop). `A` and `G` are the agent and food capacities of the arrays; slots
-/// past the batch's counts hold empty slices.
+/// The batch's columns, one slice of `stride` lanes per field and entity. `A` and `G`
+/// are the agent and food capacities of the arrays; slots past the batch's counts hold
+/// empty slices.
 struct Columns<C, const A: usize, const G: usize> {
     ar: [C; A],
     ac: [C; A],
@@ -159,19 +155,6 @@ impl<C, const A: usize, const G: usize> Columns<C, A, G> {
             fl,
         }
     }
-}
-
-/// Read-only chunk views of a batch, `W` lanes per chunk.
-fn chunks<const A: usize, const G: usize, const W: usize>(
-    batch: &LbfColumns,
-    n: usize,
-    nf: usize,
-) -> Columns<&[[u8; W]], A, G> {
-    let (stride, count) = (batch.stride(), batch.columns());
-    let columns = batch.bytes()[..count * stride]
-        .chunks_exact(stride)
-        .map(|c| c.as_chunks::<W>().0);
-    Columns::split(columns, n, nf, || &[])
 }
 
 /// Motion (SPEC_LBF §6): masking, simultaneous moves with swaps and overlaps,
@@ -313,31 +296,45 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     joint_obs: &[f32],
     out: &mut [f32],
 ) {
+    if shape.byte_lanes() {
+        logits_lanes::<i8x32, N, F, A, G>(shape, batch, joint_obs, out)
+    } else {
+        logits_lanes::<i16x16, N, F, A, G>(shape, batch, joint_obs, out)
+    }
+}
+
+/// [`logits`] on `L::WIDTH` particles at a time.
+#[inline(always)]
+fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const G: usize>(
+    shape: &KernelShape,
+    batch: &LbfColumns,
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
     let (n, nf) = counts::<N, F>(shape);
-    // The observation's entries are small integers: computed in 16 i16 lanes, then
-    // widened to two f32x8 halves for the distance, summed in the entry order.
-    let splat = |v: usize| i16x16::splat(v.min(255) as i16);
-    let zero = i16x16::splat(0);
-    let one = i16x16::splat(1);
-    let minus1 = i16x16::splat(-1);
-    // A sight of 255 or more sees every cell of a (< 256) grid.
-    let s = splat(shape.sight);
-    let two_s = s + s;
+    // The observation's entries are small integers: computed in integer lanes, then
+    // turned into f32 only for the distance, summed in the entry order.
+    let splat = L::splat;
+    let zero = splat(0);
+    let one = splat(1);
+    let minus1 = splat(-1);
+    // A sight of 126 or more sees every cell of a grid of up to 127 (i8 lanes), 255
+    // every cell of one below 256 (i16); twice the sight saturates likewise.
+    let limit = if L::WIDTH == 32 { 126 } else { 255 };
+    let s = splat(shape.sight.min(limit) as i32);
+    let two_s = s.saturating_add(s);
     let width = if shape.levels { 3 } else { 2 };
     let obs_len = 3 * nf + width * n;
     let particles = batch.len();
-    let cols = chunks::<A, G, WIDE>(batch, n, nf);
-    let widen = |c: &[u8; WIDE]| i16x16::from(u8x16::new(*c));
-    let agents = |c: &[&[[u8; WIDE]]; A], k: usize| -> [i16x16; A] {
-        std::array::from_fn(|a| if a < n { widen(&c[a][k]) } else { zero })
-    };
-    let foods = |c: &[&[[u8; WIDE]]; G], k: usize| -> [i16x16; G] {
-        std::array::from_fn(|f| if f < nf { widen(&c[f][k]) } else { zero })
-    };
+    let (stride, count) = (batch.stride(), batch.columns());
+    let columns = batch.bytes()[..count * stride].chunks_exact(stride);
+    let cols = Columns::<&[u8], A, G>::split(columns, n, nf, || &[]);
+    // Lanes per 32-bit word, and f32 vectors per lane vector.
+    let per_word = L::WIDTH / 8;
     // When every entry takes at most 8 values (-1 to 6: a view of sight <= 3 and levels
     // <= 6), each entry's squared difference (h - o)^2 comes from an 8-lane table,
-    // computed once per call with the scalar path's operations: one permute per 8
-    // lanes instead of a widen, convert, subtract and multiply.
+    // computed once per call with the scalar path's operations: a shift and a permute
+    // per 8 lanes instead of a widen, convert, subtract and multiply.
     let lut = N != DYN && shape.sight <= 3 && shape.max_level <= 6;
     let mut tables = [[u32x8::splat(0); LUT_ENTRIES]; LUT_AGENTS];
     if lut {
@@ -354,49 +351,51 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
         }
     }
     let lut = lut && n <= LUT_AGENTS && obs_len <= LUT_ENTRIES;
-    let add = |d2: &mut [f32x8; 2], h: i16x16, j: usize, e: usize| {
+    let add = |d2: &mut [f32x8; 4], h: L, j: usize, e: usize| {
         if lut {
             add_table(d2, h, &tables[j][e]);
         } else {
             add_sq(d2, h, joint_obs[j * obs_len + e]);
         }
     };
-    for k in 0..particles.div_ceil(WIDE) {
-        let (ar, ac, al) = (
-            agents(&cols.ar, k),
-            agents(&cols.ac, k),
-            agents(&cols.al, k),
-        );
-        let (fr, fc, fl) = (foods(&cols.fr, k), foods(&cols.fc, k), foods(&cols.fl, k));
-        let alive: [i16x16; G] = std::array::from_fn(|f| fl[f].simd_gt(zero));
-        let mut logit = [f32x8::ZERO; 2];
+    for start in (0..particles).step_by(L::WIDTH) {
+        let load = |c: &[u8]| L::load(&c[start..start + L::WIDTH]);
+        let agents = |c: &[&[u8]; A]| -> [L; A] {
+            std::array::from_fn(|a| if a < n { load(c[a]) } else { zero })
+        };
+        let foods = |c: &[&[u8]; G]| -> [L; G] {
+            std::array::from_fn(|f| if f < nf { load(c[f]) } else { zero })
+        };
+        let (ar, ac, al) = (agents(&cols.ar), agents(&cols.ac), agents(&cols.al));
+        let (fr, fc, fl) = (foods(&cols.fr), foods(&cols.fc), foods(&cols.fl));
+        let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
+        let mut logit = [f32x8::ZERO; 4];
         unroll!(n, j, {
             let (pr, pc) = (ar[j], ac[j]);
             let (or, oc) = ((pr - s).max(zero), (pc - s).max(zero));
             let mut vis = [zero; G];
             for f in 0..nf {
-                vis[f] = alive[f] & !(fr[f] - pr).abs().simd_gt(s) & !(fc[f] - pc).abs().simd_gt(s);
+                vis[f] = alive[f] & !(fr[f] - pr).abs().gt(s) & !(fc[f] - pc).abs().gt(s);
             }
             // Visible food in row-major order: rank = visible foods before it.
             let mut rank = [zero; G];
             for f in 0..nf {
                 for g in 0..nf {
                     if g != f {
-                        let before =
-                            fr[g].simd_lt(fr[f]) | (fr[g].simd_eq(fr[f]) & fc[g].simd_lt(fc[f]));
+                        let before = fr[g].lt(fr[f]) | (fr[g].eq(fr[f]) & fc[g].lt(fc[f]));
                         rank[f] += vis[g] & before & one;
                     }
                 }
             }
-            let mut d2 = [f32x8::ZERO; 2];
+            let mut d2 = [f32x8::ZERO; 4];
             for slot in 0..nf {
-                let slot_v = i16x16::splat(slot as i16);
+                let slot_v = splat(slot as i32);
                 let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
                 for f in 0..nf {
-                    let m = vis[f] & rank[f].simd_eq(slot_v);
-                    hr = m.select(fr[f] - or, hr);
-                    hc = m.select(fc[f] - oc, hc);
-                    hl = m.select(fl[f], hl);
+                    let m = vis[f] & rank[f].eq(slot_v);
+                    hr = m.choose(fr[f] - or, hr);
+                    hc = m.choose(fc[f] - oc, hc);
+                    hl = m.choose(fl[f], hl);
                 }
                 add(&mut d2, hr, j, 3 * slot);
                 add(&mut d2, hc, j, 3 * slot + 1);
@@ -411,8 +410,7 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                     continue;
                 }
                 let (lr, lc) = (ar[b] - or, ac[b] - oc);
-                seen[b] =
-                    !lr.simd_lt(zero) & !lr.simd_gt(two_s) & !lc.simd_lt(zero) & !lc.simd_gt(two_s);
+                seen[b] = !lr.lt(zero) & !lr.gt(two_s) & !lc.lt(zero) & !lc.gt(two_s);
                 slot_of[b] = count;
                 count += seen[b] & one;
             }
@@ -421,14 +419,14 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                 let (hr, hc, hl) = if m == 0 {
                     (pr - or, pc - oc, al[j])
                 } else {
-                    let slot = i16x16::splat(m as i16);
+                    let slot = splat(m as i32);
                     let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
                     for b in 0..n {
                         if b != j {
-                            let mm = seen[b] & slot_of[b].simd_eq(slot);
-                            hr = mm.select(ar[b] - or, hr);
-                            hc = mm.select(ac[b] - oc, hc);
-                            hl = mm.select(al[b], hl);
+                            let mm = seen[b] & slot_of[b].eq(slot);
+                            hr = mm.choose(ar[b] - or, hr);
+                            hc = mm.choose(ac[b] - oc, hc);
+                            hl = mm.choose(al[b], hl);
                         }
                     }
                     (hr, hc, hl)
@@ -440,19 +438,24 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
                     add(&mut d2, hl, j, e + 2);
                 }
             }
-            for (l, d) in logit.iter_mut().zip(d2) {
+            for (l, d) in logit.iter_mut().zip(d2).take(per_word) {
                 *l += f32x8::ONE / (f32x8::ONE + d).sqrt();
             }
         });
-        let start = WIDE * k;
-        let end = (start + WIDE).min(particles);
-        let values: [f32; WIDE] = if lut {
-            // The table path sums even particles in the first half, odd in the second.
-            let (even, odd) = (logit[0].to_array(), logit[1].to_array());
-            std::array::from_fn(|i| if i % 2 == 0 { even[i / 2] } else { odd[i / 2] })
+        let end = (start + L::WIDTH).min(particles);
+        let mut values = [0.0f32; 32];
+        if lut {
+            // The table path sums lane g of every word in `logit[g]` (see `add_table`).
+            for (g, v) in logit.iter().enumerate().take(per_word) {
+                for (w, x) in v.to_array().into_iter().enumerate() {
+                    values[per_word * w + g] = x;
+                }
+            }
         } else {
-            bytemuck::cast(logit)
-        };
+            for (g, v) in logit.iter().enumerate().take(per_word) {
+                values[8 * g..8 * g + 8].copy_from_slice(&v.to_array());
+            }
+        }
         out[start..end].copy_from_slice(&values[..end - start]);
     }
 }
@@ -462,15 +465,16 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
 const LUT_AGENTS: usize = 4;
 const LUT_ENTRIES: usize = 3 * 4 + 3 * 4;
 
-/// `d2 += table[h & 7]` for 16 integer lanes in -1..=6, the even particles' sums in
-/// `d2[0]` and the odd ones' in `d2[1]`: viewed as 32-bit words, lane pairs hold an even
-/// particle's value in the low half and the next odd one's in the high half, so one
-/// shift is all the widening a table index needs. The table holds `(h - o)^2` as f32
-/// bits (-1 at index 7), so each particle's sum is the scalar path's, bit for bit.
+/// `d2 += table[h & 7]` for integer lanes in -1..=6, lane g of every 32-bit word
+/// (`WIDTH / 8` lanes per word) summed in `d2[g]`: viewed as words, the lanes need only
+/// a shift each to become table indices. The table holds `(h - o)^2` as f32 bits (-1
+/// at index 7), so each particle's sum is the scalar path's, bit for bit.
 #[inline(always)]
-fn add_table(d2: &mut [f32x8; 2], h: i16x16, table: &u32x8) {
-    let words = bytemuck::cast::<i16x16, u32x8>(h);
-    for (d, idx) in d2.iter_mut().zip([words, words >> 16]) {
+fn add_table<L: Lanes>(d2: &mut [f32x8; 4], h: L, table: &u32x8) {
+    let per_word = L::WIDTH / 8;
+    let words = h.to_words();
+    for (g, d) in d2.iter_mut().enumerate().take(per_word) {
+        let idx = words >> (32 / per_word * g) as u32;
         *d += bytemuck::cast::<u32x8, f32x8>(lookup8(table, idx));
     }
 }
@@ -489,13 +493,13 @@ fn lookup8(table: &u32x8, idx: u32x8) -> u32x8 {
     }
 }
 
-/// `d2 += (h - o)^2` on both f32 halves of 16 integer lanes (h exact in f32), the
-/// same operations, in the same order, as the scalar path's distance.
+/// `d2 += (h - o)^2` on the lanes as f32, 8 at a time in lane order (h exact in f32),
+/// the same operations, in the same order, as the scalar path's distance.
 #[inline(always)]
-fn add_sq(d2: &mut [f32x8; 2], h: i16x16, o: f32) {
-    let halves: [i16x8; 2] = bytemuck::cast(h);
-    for (d, half) in d2.iter_mut().zip(halves) {
-        *d += sq(f32x8::from_i32x8(i32x8::from_i16x8(half)) - f32x8::splat(o));
+fn add_sq<L: Lanes>(d2: &mut [f32x8; 4], h: L, o: f32) {
+    let values = h.to_f32();
+    for (d, v) in d2.iter_mut().zip(values).take(L::WIDTH / 8) {
+        *d += sq(v - f32x8::splat(o));
     }
 }
 

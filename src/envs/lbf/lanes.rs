@@ -4,7 +4,7 @@
 //! lane code serves both; a model picks `i8x32` when its spec allows.
 
 use std::ops::{Add, AddAssign, BitAnd, BitAndAssign, BitOr, BitOrAssign, Not, Sub};
-use wide::{i8x16, i8x32, i16x16, u8x16};
+use wide::{f32x8, i8x16, i8x32, i16x8, i16x16, i32x8, u8x16, u32x8};
 
 /// Integer lanes: `WIDTH` particles per vector, lane masks all ones where true.
 pub trait Lanes:
@@ -37,6 +37,10 @@ pub trait Lanes:
     /// Lane-wise addition that stops at the lanes' largest value (a sum compared with a
     /// value below it stays right).
     fn saturating_add(self, rhs: Self) -> Self;
+    /// The lanes as 8 32-bit words (lane pairs or quadruples per word, low lane first).
+    fn to_words(self) -> u32x8;
+    /// The lanes as floats, 8 per vector in lane order (the first `WIDTH / 8` entries).
+    fn to_f32(self) -> [f32x8; 4];
     /// `WIDTH` bytes (values below the lanes' limit) as lanes.
     fn load(bytes: &[u8]) -> Self;
     /// The lanes' low bytes into `out` (at most `WIDTH` of them).
@@ -73,12 +77,23 @@ macro_rules! lane_ops {
         fn saturating_add(self, rhs: Self) -> Self {
             <$t>::saturating_add(self, rhs)
         }
+        #[inline(always)]
+        fn to_words(self) -> u32x8 {
+            bytemuck::cast(self)
+        }
     };
 }
 
 impl Lanes for i16x16 {
     const WIDTH: usize = 16;
     lane_ops!(i16x16);
+
+    #[inline(always)]
+    fn to_f32(self) -> [f32x8; 4] {
+        let [lo, hi]: [i16x8; 2] = bytemuck::cast(self);
+        let f = |h: i16x8| f32x8::from_i32x8(i32x8::from_i16x8(h));
+        [f(lo), f(hi), f32x8::ZERO, f32x8::ZERO]
+    }
 
     #[inline(always)]
     fn splat(v: i32) -> Self {
@@ -105,6 +120,13 @@ impl Lanes for i16x16 {
 impl Lanes for i8x32 {
     const WIDTH: usize = 32;
     lane_ops!(i8x32);
+
+    #[inline(always)]
+    fn to_f32(self) -> [f32x8; 4] {
+        let [lo, hi]: [i8x16; 2] = bytemuck::cast(self);
+        let (x, y) = (i16x16::from(lo).to_f32(), i16x16::from(hi).to_f32());
+        [x[0], x[1], y[0], y[1]]
+    }
 
     #[inline(always)]
     fn splat(v: i32) -> Self {
