@@ -1,7 +1,7 @@
 //! SIMD primitives `wide` does not provide: an AVX2 gather, with the indices clamped
-//! so that no lane can ever read outside its table.
+//! so that no lane can ever read outside its table, and a two-register narrowing.
 
-use wide::{i32x8, u32x8};
+use wide::{i8x32, i16x16, i32x8, u32x8};
 
 /// `tab[idx[l]]` for the 8 lanes, of 32-bit words. Indices are clamped into `tab`
 /// (two vector ops), so a bad index can never read out of bounds; debug builds
@@ -51,11 +51,60 @@ unsafe fn gather32<const SCALE: i32, T: bytemuck::Pod>(table: &[T], idx: i32x8) 
     }
 }
 
+/// Two vectors of 16 `i16` lanes narrowed to one of 32 `i8` lanes, `lo`'s first, each
+/// value saturated to -128..=127 (callers pass values that fit). On AVX2 one pack and
+/// one lane permute; `wide`'s per-half truncation costs about three times that.
+#[inline(always)]
+pub fn narrow_pair(lo: i16x16, hi: i16x16) -> i8x32 {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    {
+        use std::arch::x86_64::{__m256i, _mm256_packs_epi16, _mm256_permute4x64_epi64};
+        let (a, b): (__m256i, __m256i) = (bytemuck::cast(lo), bytemuck::cast(hi));
+        // SAFETY: AVX2 is enabled at compile time (the cfg above), and both intrinsics
+        // only compute on registers. The pack interleaves the 128-bit halves (lo's
+        // first 8, hi's first 8, lo's last 8, hi's last 8); the permute restores order.
+        // `__m256i` and `i8x32` are both 32 bytes.
+        unsafe {
+            bytemuck::cast::<__m256i, i8x32>(_mm256_permute4x64_epi64::<0b11_01_10_00>(
+                _mm256_packs_epi16(a, b),
+            ))
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    {
+        let (a, b) = (lo.to_array(), hi.to_array());
+        let sat = |v: i16| v.clamp(-128, 127) as i8;
+        let halves = [
+            wide::i8x16::from(std::array::from_fn::<i8, 16, _>(|k| sat(a[k]))),
+            wide::i8x16::from(std::array::from_fn::<i8, 16, _>(|k| sat(b[k]))),
+        ];
+        bytemuck::cast(halves)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     const DEBUG: bool = cfg!(debug_assertions);
+
+    #[test]
+    fn narrowing_a_pair_keeps_lane_order_and_saturates() {
+        let lo = i16x16::from(std::array::from_fn::<i16, 16, _>(|k| k as i16 - 3));
+        let hi = i16x16::from(std::array::from_fn::<i16, 16, _>(|k| 100 + 2 * k as i16));
+        let got = narrow_pair(lo, hi).to_array();
+        let want: [i8; 32] = std::array::from_fn(|k| {
+            if k < 16 {
+                k as i8 - 3
+            } else {
+                (100 + 2 * (k as i16 - 16)).min(127) as i8
+            }
+        });
+        assert_eq!(got, want);
+        let extremes = narrow_pair(i16x16::splat(-1000), i16x16::splat(-1)).to_array();
+        assert_eq!(&extremes[..16], &[-128; 16]);
+        assert_eq!(&extremes[16..], &[-1; 16]);
+    }
 
     #[test]
     fn word_gathers_read_the_indexed_entries_and_never_outside_the_table() {

@@ -299,12 +299,7 @@ impl MutationLanes for i8x32 {
             let [lo, hi]: [i8x16; 2] = bytemuck::cast(v);
             [V::from(lo), V::from(hi)]
         };
-        let narrow = |lo: V, hi: V| -> Self {
-            bytemuck::cast([
-                i8x16::from_i16x16_truncate(lo),
-                i8x16::from_i16x16_truncate(hi),
-            ])
-        };
+        let narrow = crate::simd::narrow_pair;
         let (total, live) = (widen(total), widen(live));
         // Two calls rather than `[0, 1].map(..)`, which was left as an out-of-line closure.
         let lo = <V as MutationLanes>::decide(params, &draws[0], total[0], live[0]);
