@@ -205,23 +205,54 @@ impl LbfColumns {
         assert!(mask.len() * 64 >= j, "the mask must cover every particle");
         let data = self.bytes_mut();
         let base = data.as_mut_ptr();
+        /// Lanes `i..i + 8` at `src` packed by `shuffle` to the 8 bytes at `dst`.
+        ///
+        /// # Safety
+        /// Both 8-byte ranges must lie inside one allocation.
+        #[inline(always)]
+        unsafe fn pack(src: *const u8, dst: *mut u8, shuffle: u8x16) {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let lanes = u64::from_le_bytes(src.cast::<[u8; 8]>().read_unaligned());
+                let packed = bytemuck::cast::<[u64; 2], u8x16>([lanes, 0]).shuffle(shuffle);
+                let packed = bytemuck::cast::<u8x16, [u64; 2]>(packed)[0];
+                dst.cast::<[u8; 8]>().write_unaligned(packed.to_le_bytes());
+            }
+        }
+        // Column c's chunk at lane i packed to lane `out`.
+        // SAFETY (every call): out <= i and i + 8 <= j <= stride, so both 8-byte ranges
+        // stay inside column c (`data` is `columns * stride` bytes). The store may
+        // overwrite lanes out + kept .. i + 8, all of which are read already.
+        let chunk_to = |c: usize, i: usize, out: usize, shuffle: u8x16| {
+            let column = c * stride;
+            debug_assert!(out <= i && i + 8 <= j && c < columns);
+            // SAFETY: see above; `pack`'s ranges are column + i and column + out.
+            unsafe { pack(base.add(column + i), base.add(column + out), shuffle) }
+        };
         let mut out = 0;
-        for chunk in 0..j / 8 {
+        // Whole mask words first: the 8 chunks' shuffles and destinations worked out
+        // once, then each column packed chunk after chunk.
+        for (w, &word) in mask[..j / 64].iter().enumerate() {
+            let mut shuffles = [u8x16::splat(0); 8];
+            let mut starts = [0usize; 8];
+            for k in 0..8 {
+                let bits = (word >> (8 * k)) as u8;
+                shuffles[k] = u8x16::from(PACK_BYTES[usize::from(bits)]);
+                starts[k] = out;
+                out += bits.count_ones() as usize;
+            }
+            for c in 0..columns {
+                for k in 0..8 {
+                    // starts[k] <= 64 w + 8 k (the kept before a chunk), as `chunk_to` needs.
+                    chunk_to(c, 64 * w + 8 * k, starts[k], shuffles[k]);
+                }
+            }
+        }
+        for chunk in 8 * (j / 64)..j / 8 {
             let bits = (mask[chunk / 8] >> (8 * (chunk % 8))) as u8;
             let shuffle = u8x16::from(PACK_BYTES[usize::from(bits)]);
-            let i = 8 * chunk;
             for c in 0..columns {
-                // SAFETY: out <= i and i + 8 <= j <= stride, so both 8-byte accesses
-                // stay inside column c (`data` is `columns * stride` bytes). The store
-                // may overwrite lanes out + kept .. i + 8, all of which are read already.
-                unsafe {
-                    let src = base.add(c * stride + i);
-                    let lanes = u64::from_le_bytes(src.cast::<[u8; 8]>().read_unaligned());
-                    let packed = bytemuck::cast::<[u64; 2], u8x16>([lanes, 0]).shuffle(shuffle);
-                    let packed = bytemuck::cast::<u8x16, [u64; 2]>(packed)[0];
-                    let dst = base.add(c * stride + out);
-                    dst.cast::<[u8; 8]>().write_unaligned(packed.to_le_bytes());
-                }
+                chunk_to(c, 8 * chunk, out, shuffle);
             }
             out += bits.count_ones() as usize;
         }
