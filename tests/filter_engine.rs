@@ -169,8 +169,13 @@ fn after_an_update_the_kept_lead_in_index_order_and_the_copies_follow() {
         ..s.clone()
     };
     // (beta, the slots' particles afterwards): K = 2 keeps slots 1 and 2 and copies
-    // both; K = 3 keeps slots 1, 2, 3 and copies the best (slot 2, now at 1).
-    for (beta, want) in [(0.5, [1, 2, 1, 2]), (0.75, [1, 2, 3, 2])] {
+    // both; K = 3 keeps slots 1, 2, 3 and copies the best (slot 2, now at 1); K = 4
+    // keeps everything where it is.
+    for (beta, want) in [
+        (0.5, [1, 2, 1, 2]),
+        (0.75, [1, 2, 3, 2]),
+        (1.0, [0, 1, 2, 3]),
+    ] {
         let mut batch = model.new_batch(4);
         for (i, p) in particles.iter().enumerate() {
             batch.set(i, &LbfParticle::from_state(p));
@@ -198,6 +203,11 @@ fn after_an_update_the_kept_lead_in_index_order_and_the_copies_follow() {
         }
         let w = filter.weights();
         let kept = config.kept();
+        if kept == 4 {
+            // beta = 1: every particle stays in its slot with its blended weight.
+            assert!(w[2] > w[1] && w[1] > w[3] && w[3] > w[0], "{w:?}");
+            continue;
+        }
         assert!(w[..kept].iter().all(|&x| x > w[kept]), "{w:?}");
         assert!(w[kept..].iter().all(|&x| x == w[kept]), "{w:?}");
         assert!(w[0] < w[1], "slot 1 holds the best: {w:?}");

@@ -207,6 +207,11 @@ impl<M: Model> ParticleFilter<M> {
         let min_w = blend_weights(&mut self.weights, &mut self.logits, self.config.alpha);
         let kept = self.config.kept();
         let refill = j - kept;
+        if kept == j {
+            // beta = 1: every particle is kept with its weight, in its slot.
+            self.updates += 1;
+            return;
+        }
         // The kept are the particles whose selection key is at most the K-th's.
         let kept_key = threshold_key(&self.weights, &mut self.keys, kept);
         if refill <= kept {
