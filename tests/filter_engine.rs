@@ -28,14 +28,25 @@ fn state(a0: (usize, usize), a1: (usize, usize), food: &[(usize, usize, u32)]) -
     }
 }
 
-#[test]
-fn a_hand_computed_update_of_four_particles() {
-    // 5x5, 2 players, 1 food, full sight: observations are absolute, so distances are easy.
+/// The hand-computed cases' world: 5x5, 2 players, 1 food, full sight (observations are
+/// absolute, so distances are easy): the model, the true state and the clean
+/// joint observation of it.
+fn five_by_five() -> (LbfModel, LbfState, Vec<f32>) {
     let spec = LbfConfig::new(2, 1, 1, 1, None, (5, 5), 1, 4, 50, false)
         .validate()
         .unwrap();
     let model = LbfModel::new(spec.clone()).unwrap();
     let truth = state((0, 0), (4, 4), &[(2, 2, 1)]);
+    let mut env = LbfEnv::new(spec.clone(), 0);
+    env.set_state(&truth).unwrap();
+    let mut obs = vec![0.0; 2 * spec.vector_obs_len()];
+    env.joint_vector_observation_into(&mut obs);
+    (model, truth, obs)
+}
+
+#[test]
+fn a_hand_computed_update_of_four_particles() {
+    let (model, truth, obs) = five_by_five();
     let particles = [
         truth.clone(),                       // d = 0 for both agents: logit 2
         state((0, 0), (4, 4), &[(2, 3, 1)]), // food one column off: d^2 = 1 each: 2/sqrt(2)
@@ -46,11 +57,6 @@ fn a_hand_computed_update_of_four_particles() {
     for (i, p) in particles.iter().enumerate() {
         batch.set(i, &LbfParticle::from_state(p));
     }
-    let mut env = LbfEnv::new(spec.clone(), 0);
-    env.set_state(&truth).unwrap();
-    let len = spec.vector_obs_len();
-    let mut obs = vec![0.0; 2 * len];
-    env.joint_vector_observation_into(&mut obs);
     // Eq. 2 on the kernel.
     let mut logits = [0.0f32; 4];
     model.logits(&batch, &obs, &mut logits);
@@ -149,21 +155,13 @@ fn a_hand_computed_update_of_four_particles() {
 fn after_an_update_the_kept_lead_in_index_order_and_the_copies_follow() {
     // The four particles of the hand-computed case, shuffled: best first are the
     // truth (slot 2), then the food-off one (slot 1), then the agent-off one (slot 3).
-    let spec = LbfConfig::new(2, 1, 1, 1, None, (5, 5), 1, 4, 50, false)
-        .validate()
-        .unwrap();
-    let model = LbfModel::new(spec.clone()).unwrap();
-    let truth = state((0, 0), (4, 4), &[(2, 2, 1)]);
+    let (model, truth, obs) = five_by_five();
     let particles = [
         state((0, 0), (4, 4), &[]),
         state((0, 0), (4, 4), &[(2, 3, 1)]),
         truth.clone(),
         state((0, 0), (3, 3), &[(2, 2, 1)]),
     ];
-    let mut env = LbfEnv::new(spec.clone(), 0);
-    env.set_state(&truth).unwrap();
-    let mut obs = vec![0.0; 2 * spec.vector_obs_len()];
-    env.joint_vector_observation_into(&mut obs);
     let norm = |s: &LbfState| LbfState {
         food_spawned: s.food.iter().map(|f| f.level).sum(),
         ..s.clone()
