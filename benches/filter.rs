@@ -86,6 +86,7 @@ fn kernels(c: &mut Criterion) {
             let indices: Vec<u32> = (0..j as u32).step_by(2).collect();
             let half = Kept {
                 mask: &mask,
+                len: indices.len(),
                 indices: &indices,
             };
             group.bench_with_input(BenchmarkId::new("compact_half", j), &j, |b, _| {

@@ -5,7 +5,7 @@ use pfmarl::envs::lbf::particles::LbfParticle;
 use pfmarl::envs::lbf::{
     Action, LbfConfig, LbfEnv, LbfModel, LbfScalarModel, LbfSpec, LbfState, lbf_obs_layout,
 };
-use pfmarl::filter::{Model, MutationRates, NoiseModel};
+use pfmarl::filter::{FilterConfig, InitMode, Model, MutationRates, NoiseModel, ParticleFilter};
 use pfmarl::rng::stream;
 use proptest::prelude::*;
 
@@ -306,6 +306,65 @@ fn motion_and_logits_at_the_edges_of_the_lane_ranges_equal_the_scalar_path() {
             check_motion_and_logits(&config, seed, 69, &codes, 0.3).unwrap();
             // Everyone loads: groups of two and three loaders.
             check_motion_and_logits(&config, seed, 69, &[5; 5], 0.3).unwrap();
+        }
+    }
+}
+
+#[test]
+fn whole_updates_of_the_simd_and_scalar_filters_agree_particle_for_particle() {
+    // Motion, logits, weights, selection, compaction (by mask on the SIMD model, by index
+    // list on the scalar one) and refill, end to end: the same particles in the same
+    // slots, byte for byte, with bit-equal weights after every update. J = 300 leaves partial lane
+    // groups and chunks; beta 0.25 takes the second buffer, 0.75 the best-of-kept path;
+    // the 130-row grid the i16 lanes.
+    let small = LbfConfig::new(2, 1, 2, 1, None, (8, 8), 2, 2, 50, false);
+    let tall = LbfConfig::new(2, 1, 2, 1, None, (130, 7), 2, 2, 50, false);
+    for (config, beta) in [
+        (small.clone(), 0.5),
+        (small, 0.25),
+        (tall.clone(), 0.75),
+        (tall, 0.5),
+    ] {
+        let spec = config.validate().unwrap();
+        let simd = LbfModel::new(spec.clone()).unwrap();
+        let scalar = LbfScalarModel::new(spec.clone()).unwrap();
+        let mut env = LbfEnv::new(spec.clone(), 3);
+        let len = spec.vector_obs_len();
+        let n = spec.players();
+        let mut clean = vec![0.0; n * len];
+        let mut obs = vec![0.0; n * len];
+        let mut rng = stream(11, 0);
+        env.joint_vector_observation_into(&mut clean);
+        let noise = NoiseModel::gaussian(0.5);
+        noise.apply_joint(&lbf_obs_layout(&spec), len, &clean, &mut obs, &mut rng);
+        let config = FilterConfig {
+            particles: 300,
+            beta,
+            init: InitMode::Observation,
+            seed: 5,
+            ..FilterConfig::default()
+        };
+        let mut a = ParticleFilter::new(simd.clone(), config, 0, &obs).unwrap();
+        let mut b = ParticleFilter::new(scalar, config, 0, &obs).unwrap();
+        for step in 0..6 {
+            let actions: Vec<Action> = (0..n).map(|k| Action::ALL[(step + 2 * k) % 6]).collect();
+            env.step(&actions).unwrap();
+            env.joint_vector_observation_into(&mut clean);
+            noise.apply_joint(&lbf_obs_layout(&spec), len, &clean, &mut obs, &mut rng);
+            a.update(&actions, &obs);
+            b.update(&actions, &obs);
+            for i in 0..300 {
+                assert_eq!(
+                    a.particles().get(i),
+                    b.particles().get(i),
+                    "beta {beta} step {step} slot {i}"
+                );
+                assert_eq!(
+                    a.weights()[i].to_bits(),
+                    b.weights()[i].to_bits(),
+                    "weight {i}"
+                );
+            }
         }
     }
 }

@@ -62,8 +62,11 @@ pub trait Model: Clone + Send + Sync {
     /// Inverse observation fused with the distance and Eq. 2:
     /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`.
     fn logits(&self, batch: &Self::Batch, joint_obs: &[f32], logits: &mut [f32]);
+    /// Whether [`Model::compact`] reads `kept.indices` (when false the filter leaves the
+    /// list empty and saves writing it; the mask is always there).
+    const KEPT_LIST: bool = true;
     /// Selection's move: the kept particles go to slots `0..K` in index order (slot t
-    /// gets particle `kept.indices[t]`); what slots `K..` hold afterwards is unspecified.
+    /// gets the t-th kept particle); what slots `K..` hold afterwards is unspecified.
     fn compact(&self, batch: &mut Self::Batch, kept: &Kept<'_>);
     /// Refill: slot `at + t` becomes a mutated copy of slot `sources[t]`, for every t,
     /// in order. Each source is below `at`, or is the slot itself (`at + t`: mutated in
@@ -92,7 +95,9 @@ pub trait Model: Clone + Send + Sync {
 pub struct Kept<'a> {
     /// Bit `i % 64` of word `i / 64` is set iff particle i is kept.
     pub mask: &'a [u64],
-    /// The kept particles, ascending.
+    /// How many are kept (K).
+    pub len: usize,
+    /// The kept particles, ascending (empty for a model whose `KEPT_LIST` is false).
     pub indices: &'a [u32],
 }
 

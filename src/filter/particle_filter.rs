@@ -223,6 +223,7 @@ impl<M: Model> ParticleFilter<M> {
                 kept_key,
                 &mut self.kept_mask,
                 &mut self.kept,
+                M::KEPT_LIST,
             );
             debug_assert_eq!(listed, kept);
             let sources = if refill == kept || refill == 0 {
@@ -240,7 +241,8 @@ impl<M: Model> ParticleFilter<M> {
             self.weights[kept..].fill(min_w);
             let survivors = Kept {
                 mask: &self.kept_mask,
-                indices: &self.kept[..kept],
+                len: kept,
+                indices: &self.kept[..if M::KEPT_LIST { kept } else { 0 }],
             };
             self.model.compact(&mut self.front, &survivors);
             self.model.refill(
@@ -484,15 +486,22 @@ fn mark_at_most(weights: &[f32], threshold: u64, mask: &mut [u64]) {
 }
 
 /// The kept particles (selection key at most `threshold`) in one pass, 8 weights at a
-/// time: their bits set in `mask`, their indices ascending into `out`, and their
+/// time: their bits set in `mask`, their indices ascending into `out` (if `list`), and their
 /// weights moved to the front of `weights` (in place: the packed front never passes
 /// the chunk being read); returns how many.
 ///
 /// # Panics
 /// If `out` is shorter than `weights` or `mask` does not cover it.
-fn pack_kept(weights: &mut [f32], threshold: u64, mask: &mut [u64], out: &mut [u32]) -> usize {
+#[inline(always)]
+fn pack_kept(
+    weights: &mut [f32],
+    threshold: u64,
+    mask: &mut [u64],
+    out: &mut [u32],
+    list: bool,
+) -> usize {
     let j = weights.len();
-    assert!(out.len() >= j && mask.len() * 64 >= j);
+    assert!((!list || out.len() >= j) && mask.len() * 64 >= j);
     mask.fill(0);
     let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
     let mut count = 0;
@@ -501,10 +510,12 @@ fn pack_kept(weights: &mut [f32], threshold: u64, mask: &mut [u64], out: &mut [u
         let bits = at_most(weights, i, threshold);
         mask[chunk / 8] |= u64::from(bits) << (8 * (chunk % 8));
         let perm = u32x8::from(LEFT_PACK[bits as usize]);
-        let idx = (iota + u32x8::splat(i as u32)).shuffle(perm);
         let w = bytemuck::cast::<[f32; 8], u32x8>(weights[i..i + 8].try_into().expect("8 lanes"));
         // count <= i, so both 8-lane stores end by i + 8 <= j.
-        out[count..count + 8].copy_from_slice(&idx.to_array());
+        if list {
+            let idx = (iota + u32x8::splat(i as u32)).shuffle(perm);
+            out[count..count + 8].copy_from_slice(&idx.to_array());
+        }
         weights[count..count + 8]
             .copy_from_slice(&bytemuck::cast::<u32x8, [f32; 8]>(w.shuffle(perm)));
         count += bits.count_ones() as usize;
@@ -512,7 +523,9 @@ fn pack_kept(weights: &mut [f32], threshold: u64, mask: &mut [u64], out: &mut [u
     for i in 8 * (j / 8)..j {
         if selection_key(weights[i], i) <= threshold {
             mask[i / 64] |= 1 << (i % 64);
-            out[count] = i as u32;
+            if list {
+                out[count] = i as u32;
+            }
             weights[count] = weights[i];
             count += 1;
         }

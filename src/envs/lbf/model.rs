@@ -284,7 +284,7 @@ fn compact_shaped<const N: usize, const F: usize, const A: usize, const G: usize
 ) {
     let (n, nf) = kernels::counts::<N, F>(&model.shape);
     let count = batch.compact_columns(kept.mask, 3 * (n + nf));
-    debug_assert_eq!(count, kept.indices.len());
+    debug_assert_eq!(count, kept.len);
 }
 
 /// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
@@ -447,6 +447,9 @@ impl Model for LbfModel {
         kernels::logits(&self.shape, batch, joint_obs, logits);
     }
 
+    /// The compaction works from the mask alone.
+    const KEPT_LIST: bool = false;
+
     fn compact(&self, batch: &mut LbfColumns, kept: &Kept<'_>) {
         kernels::dispatch!(self.shape, compact_shaped(self, batch, kept))
     }
@@ -545,11 +548,30 @@ impl Model for LbfScalarModel {
         let mut env = LbfEnv::new(self.inner.spec.clone(), 0);
         let mut state = LbfState::default();
         for i in 0..batch.len() {
-            batch.get(i).write_state(n, nf, 0, &mut state);
+            let before = batch.get(i);
+            before.write_state(n, nf, 0, &mut state);
             // Particles keep the invariants (mutation and init check them), so this holds.
             if env.set_state(&state).is_ok() && env.step(joint_action).is_ok() {
                 env.state_into(&mut state);
-                batch.set(i, &LbfParticle::from_state(&state));
+                // Written back slot by slot, as the lanes do: agents keep their index,
+                // and a food keeps its slot, its level dropping to 0 once eaten (food
+                // never moves in a step), so both paths mutate the same slots later.
+                let mut after = before;
+                for (a, (pos, &level)) in state.positions.iter().zip(&state.levels).enumerate() {
+                    (after.ar[a], after.ac[a]) = (pos.row as u8, pos.col as u8);
+                    after.al[a] = level.min(255) as u8;
+                }
+                for f in 0..nf {
+                    let at = (usize::from(before.fr[f]), usize::from(before.fc[f]));
+                    let still = state
+                        .food
+                        .iter()
+                        .find(|food| (food.pos.row, food.pos.col) == at);
+                    if before.fl[f] > 0 {
+                        after.fl[f] = still.map_or(0, |food| food.level.min(255) as u8);
+                    }
+                }
+                batch.set(i, &after);
             }
         }
     }
