@@ -1,7 +1,8 @@
 //! The refill's mutation (DESIGN.md §2.5) as a pure function of a particle and 16
 //! random 16-bit draws, written twice: per particle ([`mutate`]), the definition and
-//! the scalar reference path's; and over 16 copies in the `i16` lanes of AVX2 registers
-//! ([`mutate_lanes`]), with lane masks instead of branches, so that the refill's random
+//! the scalar reference path's; and over a group of copies in the lanes of AVX2
+//! registers ([`mutate_lanes`]: 32 copies in `i8x32`, or 16 in `i16x16` when values
+//! exceed 127), with lane masks instead of branches, so that the refill's random
 //! choices cost no mispredicted branches. `tests/lbf_kernels.rs` checks the two equal.
 //!
 //! The draws d0..d15 of a copy, each used as a 15-bit value `d >> 1`:
