@@ -508,16 +508,17 @@ fn food_cell_ok_lanes<L: Lanes, const A: usize, const G: usize>(
     (n, nf): (usize, usize),
 ) -> L {
     let splat = L::splat;
-    let (zero, one, two) = (splat(0), splat(1), splat(2));
+    let (zero, three) = (splat(0), splat(3));
     let mut ok =
         r.gt(zero) & c.gt(zero) & r.lt(splat(params.rows - 1)) & c.lt(splat(params.cols - 1));
     for a in 0..n {
         ok &= !(p.ar[a].eq(r) & p.ac[a].eq(c));
     }
     for g in 0..nf {
+        // Adjacent (Chebyshev 1) or two in line is exactly |dr| + |dc| <= 2; the sum
+        // saturates, so it cannot wrap below 3 in i8 lanes.
         let (dr, dc) = ((p.fr[g] - r).abs(), (p.fc[g] - c).abs());
-        let near =
-            (!dr.gt(one) & !dc.gt(one)) | (dr.eq(zero) & !dc.gt(two)) | (dc.eq(zero) & !dr.gt(two));
+        let near = dr.saturating_add(dc).lt(three);
         ok &= !(near & alive[g] & !skip[g]);
     }
     ok
