@@ -44,6 +44,30 @@ fn five_by_five() -> (LbfModel, LbfState, Vec<f32>) {
     (model, truth, obs)
 }
 
+/// The hand-computed cases' filter: 4 particles, alpha 0.5, no mutation.
+fn hand_config(beta: f32) -> FilterConfig {
+    FilterConfig {
+        particles: 4,
+        alpha: 0.5,
+        beta,
+        mutation: MutationRates {
+            step: 0.0,
+            attribute: 0.0,
+            redraw: 0.0,
+        },
+        init: InitMode::Prior,
+        seed: 1,
+    }
+}
+
+/// A state as an estimate reports it (`food_spawned` is the food left, not estimated).
+fn norm(s: &LbfState) -> LbfState {
+    LbfState {
+        food_spawned: s.food.iter().map(|f| f.level).sum(),
+        ..s.clone()
+    }
+}
+
 #[test]
 fn a_hand_computed_update_of_four_particles() {
     let (model, truth, obs) = five_by_five();
@@ -70,18 +94,7 @@ fn a_hand_computed_update_of_four_particles() {
         assert!((g - e).abs() < 1e-6, "{logits:?}");
     }
     // One update with NONE actions (the states do not move), alpha 0.5, beta 0.5, no mutation.
-    let config = FilterConfig {
-        particles: 4,
-        alpha: 0.5,
-        beta: 0.5,
-        mutation: MutationRates {
-            step: 0.0,
-            attribute: 0.0,
-            redraw: 0.0,
-        },
-        init: InitMode::Prior,
-        seed: 1,
-    };
+    let config = hand_config(0.5);
     let mut filter = ParticleFilter::with_particles(model.clone(), config, 0, batch).unwrap();
     filter.update(&[Action::None, Action::None], &obs);
     // Eq. 3 from uniform weights: 0.5*0.25 + 0.5*softmax (numpy, float64).
@@ -96,10 +109,6 @@ fn a_hand_computed_update_of_four_particles() {
         .map(|i| (model.state(filter.particles(), i), filter.weights()[i]))
         .collect();
     got[..2].sort_by(|a, b| b.1.total_cmp(&a.1));
-    let norm = |s: &LbfState| LbfState {
-        food_spawned: s.food.iter().map(|f| f.level).sum(),
-        ..s.clone()
-    };
     assert_eq!(got[0].0, norm(&particles[0]));
     assert_eq!(got[1].0, norm(&particles[1]));
     assert!((f64::from(got[0].1) - w_all[0]).abs() < 1e-6);
@@ -162,10 +171,6 @@ fn after_an_update_the_kept_lead_in_index_order_and_the_copies_follow() {
         truth.clone(),
         state((0, 0), (3, 3), &[(2, 2, 1)]),
     ];
-    let norm = |s: &LbfState| LbfState {
-        food_spawned: s.food.iter().map(|f| f.level).sum(),
-        ..s.clone()
-    };
     // (beta, the slots' particles afterwards): K = 2 keeps slots 1 and 2 and copies
     // both; K = 3 keeps slots 1, 2, 3 and copies the best (slot 2, now at 1); K = 4
     // keeps everything where it is.
@@ -178,18 +183,7 @@ fn after_an_update_the_kept_lead_in_index_order_and_the_copies_follow() {
         for (i, p) in particles.iter().enumerate() {
             batch.set(i, &LbfParticle::from_state(p));
         }
-        let config = FilterConfig {
-            particles: 4,
-            alpha: 0.5,
-            beta,
-            mutation: MutationRates {
-                step: 0.0,
-                attribute: 0.0,
-                redraw: 0.0,
-            },
-            init: InitMode::Prior,
-            seed: 1,
-        };
+        let config = hand_config(beta);
         let mut filter = ParticleFilter::with_particles(model.clone(), config, 0, batch).unwrap();
         filter.update(&[Action::None, Action::None], &obs);
         for (slot, &from) in want.iter().enumerate() {

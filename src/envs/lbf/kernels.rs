@@ -318,10 +318,8 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     let zero = splat(0);
     let one = splat(1);
     let minus1 = splat(-1);
-    // A sight of 126 or more sees every cell of a grid of up to 127 (i8 lanes), 255
-    // every cell of one below 256 (i16); twice the sight saturates likewise.
-    let limit = if L::WIDTH == 32 { 126 } else { 255 };
-    let s = splat(shape.sight.min(limit) as i32);
+    // Larger sights see no more cells (`Lanes::FULL_SIGHT`); twice the sight saturates.
+    let s = splat(shape.sight.min(L::FULL_SIGHT) as i32);
     let two_s = s.saturating_add(s);
     let width = if shape.levels { 3 } else { 2 };
     let obs_len = 3 * nf + width * n;

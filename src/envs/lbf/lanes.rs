@@ -20,6 +20,10 @@ pub trait Lanes:
 {
     /// Lanes per vector.
     const WIDTH: usize;
+    /// A sight that sees every cell of any grid these lanes serve (every cell is within
+    /// it of every other). Kernels clamp larger sights to it, so that a sight and its
+    /// neighbours (sight + 1, twice the sight, saturating) fit the lanes.
+    const FULL_SIGHT: usize;
     /// Every lane `v` (which must fit the lanes).
     fn splat(v: i32) -> Self;
     /// Lane masks (all ones where true).
@@ -86,6 +90,8 @@ macro_rules! lane_ops {
 
 impl Lanes for i16x16 {
     const WIDTH: usize = 16;
+    /// Grids below 256 (the `u8` columns).
+    const FULL_SIGHT: usize = 255;
     lane_ops!(i16x16);
 
     #[inline(always)]
@@ -119,6 +125,8 @@ impl Lanes for i16x16 {
 
 impl Lanes for i8x32 {
     const WIDTH: usize = 32;
+    /// Grids up to 127 (`KernelShape::byte_lanes`).
+    const FULL_SIGHT: usize = 126;
     lane_ops!(i8x32);
 
     #[inline(always)]

@@ -47,8 +47,6 @@ pub struct LbfModel {
     shape: KernelShape,
     agent_levels: (u8, u8),
     food_levels: (u8, u8),
-    /// Every cell coordinate and level is below 128, so the mutation runs in `i8` lanes.
-    byte_lanes: bool,
 }
 
 impl LbfModel {
@@ -83,14 +81,11 @@ impl LbfModel {
             levels: spec.config().observe_agent_levels,
             max_level: max_pl.max(food_max) as usize,
         };
-        let byte_lanes =
-            spec.rows() <= 127 && spec.cols() <= 127 && max_pl <= 127 && food_max <= 127;
         Ok(Self {
             spec,
             shape,
             agent_levels: (min_pl as u8, max_pl as u8),
             food_levels: (food_min.min(food_max) as u8, food_max as u8),
-            byte_lanes,
         })
     }
 
@@ -303,12 +298,7 @@ fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>
     batch.copy_lanes_to(sources, at);
     let copies = at..at + sources.len();
     let params = model.mutation_params(rates);
-    if model.byte_lanes {
-        // Every cell is within 126 of every other, so a sight of 126 sees them all.
-        let params = MutationParams {
-            sight: params.sight.min(126),
-            ..params
-        };
+    if model.shape.byte_lanes() {
         mutate_copies::<i8x32, N, F, A, G>(model, batch, copies, &params, rng);
     } else {
         mutate_copies::<V, N, F, A, G>(model, batch, copies, &params, rng);
@@ -333,6 +323,11 @@ fn mutate_copies<
     rng: &mut Xoshiro256PlusPlus,
 ) {
     let (n, nf) = kernels::counts::<N, F>(&model.shape);
+    // Larger sights see no more cells, and sight + 1 must fit the lanes.
+    let params = &MutationParams {
+        sight: params.sight.min(L::FULL_SIGHT as i32),
+        ..*params
+    };
     let mut lanes = LaneRng::seeded(rng);
     let stride = batch.stride();
     // The padded buffer: a short last group reads (never writes) up to 31 lanes past

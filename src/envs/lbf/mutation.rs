@@ -487,7 +487,7 @@ fn seen_by_any_lanes<L: Lanes, const A: usize, const G: usize>(
     c: L,
     n: usize,
 ) -> L {
-    // The caller clamps sight so that sight + 1 fits the lanes (see the refill).
+    // The refill clamps the sight to `Lanes::FULL_SIGHT`, so sight + 1 fits the lanes.
     let s1 = L::splat(params.sight + 1);
     let mut seen = L::splat(0);
     for a in 0..n {
