@@ -312,23 +312,12 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     out: &mut [f32],
 ) {
     let (n, nf) = counts::<N, F>(shape);
-    // The observation's entries are small integers: computed in integer lanes, then
-    // turned into f32 only for the distance, summed in the entry order.
-    let splat = L::splat;
-    let zero = splat(0);
-    let one = splat(1);
-    let minus1 = splat(-1);
-    // Larger sights see no more cells (`Lanes::FULL_SIGHT`); twice the sight saturates.
-    let s = splat(shape.sight.min(L::FULL_SIGHT) as i32);
-    let two_s = s.saturating_add(s);
     let width = if shape.levels { 3 } else { 2 };
     let obs_len = 3 * nf + width * n;
     let particles = batch.len();
     let (stride, count) = (batch.stride(), batch.columns());
     let columns = batch.bytes()[..count * stride].chunks_exact(stride);
     let cols = Columns::<&[u8], A, G>::split(columns, n, nf, || &[]);
-    // Lanes per 32-bit word, and f32 vectors per lane vector.
-    let per_word = L::WIDTH / 8;
     // When every entry takes at most 8 values (-1 to 6: a view of sight <= 3 and levels
     // <= 6), each entry's squared difference (h - o)^2 comes from an 8-lane table,
     // computed once per call with the scalar path's operations: a shift and a permute
@@ -348,9 +337,47 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
             }
         }
     }
-    let lut = lut && n <= LUT_AGENTS && obs_len <= LUT_ENTRIES;
+    if lut && n <= LUT_AGENTS && obs_len <= LUT_ENTRIES {
+        logits_groups::<L, N, F, A, G, true>(shape, &cols, &tables, joint_obs, particles, out);
+    } else {
+        logits_groups::<L, N, F, A, G, false>(shape, &cols, &tables, joint_obs, particles, out);
+    }
+}
+
+/// The loop of [`logits_lanes`] over groups of `L::WIDTH` particles, with the table
+/// path (`LUT`) chosen once per call rather than at every entry.
+#[inline(always)]
+fn logits_groups<
+    L: Lanes,
+    const N: usize,
+    const F: usize,
+    const A: usize,
+    const G: usize,
+    const LUT: bool,
+>(
+    shape: &KernelShape,
+    cols: &Columns<&[u8], A, G>,
+    tables: &[[u32x8; LUT_ENTRIES]; LUT_AGENTS],
+    joint_obs: &[f32],
+    particles: usize,
+    out: &mut [f32],
+) {
+    let (n, nf) = counts::<N, F>(shape);
+    // The observation's entries are small integers: computed in integer lanes, then
+    // turned into f32 only for the distance, summed in the entry order.
+    let splat = L::splat;
+    let zero = splat(0);
+    let one = splat(1);
+    let minus1 = splat(-1);
+    // Larger sights see no more cells (`Lanes::FULL_SIGHT`); twice the sight saturates.
+    let s = splat(shape.sight.min(L::FULL_SIGHT) as i32);
+    let two_s = s.saturating_add(s);
+    let width = if shape.levels { 3 } else { 2 };
+    let obs_len = 3 * nf + width * n;
+    // Lanes per 32-bit word, and f32 vectors per lane vector.
+    let per_word = L::WIDTH / 8;
     let add = |d2: &mut [f32x8; 4], h: L, j: usize, e: usize| {
-        if lut {
+        if LUT {
             add_table(d2, h, &tables[j][e]);
         } else {
             add_sq(d2, h, joint_obs[j * obs_len + e]);
@@ -442,7 +469,7 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
         });
         let end = (start + L::WIDTH).min(particles);
         let mut values = [0.0f32; 32];
-        if lut {
+        if LUT {
             // The table path sums lane g of every word in `logit[g]` (see `add_table`).
             for (g, v) in logit.iter().enumerate().take(per_word) {
                 for (w, x) in v.to_array().into_iter().enumerate() {
@@ -454,7 +481,12 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
                 values[8 * g..8 * g + 8].copy_from_slice(&v.to_array());
             }
         }
-        out[start..end].copy_from_slice(&values[..end - start]);
+        if end - start == L::WIDTH {
+            // A whole group: a fixed-length copy, so no call to memcpy.
+            out[start..start + L::WIDTH].copy_from_slice(&values[..L::WIDTH]);
+        } else {
+            out[start..end].copy_from_slice(&values[..end - start]);
+        }
     }
 }
 

@@ -10,7 +10,7 @@ use super::kernels::{self, KernelShape};
 use super::mutation::{
     self, GROUP, IntLanes, LaneRng, MutationLanes, MutationParams, V, copy_draws,
 };
-use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
+use super::particles::{LaneWindow, LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
 use crate::filter::noise::unit;
 use crate::filter::{EntityGroup, Kept, Model, MutationRates, ObsLayout};
@@ -286,7 +286,7 @@ fn compact_shaped<const N: usize, const F: usize, const A: usize, const G: usize
 /// the sources are copied onto slots `at..`, then the side-by-side copies are mutated
 /// in lanes, 32 at a time in `i8` lanes when every value fits them (grids and levels up
 /// to 127), else 16 at a time in `i16` lanes. Both take the same draws (see
-/// [`mutation::Lanes::Draws`]), so they give the same particles.
+/// [`MutationLanes::decide`]), so they give the same particles.
 fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
     model: &LbfModel,
     batch: &mut LbfColumns,
@@ -329,7 +329,9 @@ fn mutate_copies<
         ..*params
     };
     let mut lanes = LaneRng::seeded(rng);
-    let stride = batch.stride();
+    // The column count as the shape's constant, so the window's column checks fold.
+    let layout = (batch.stride(), 3 * (n + nf));
+    assert_eq!(layout.1, batch.columns(), "batch and shape differ");
     // The padded buffer: a short last group reads (never writes) up to 31 lanes past
     // the copies, at most into the 64-byte tail block after the last column.
     let data = batch.padded_bytes_mut();
@@ -337,8 +339,8 @@ fn mutate_copies<
     let width = L::WIDTH;
     for start in copies.clone().step_by(width) {
         let len = width.min(copies.end - start);
-        let draws = L::draws(&mut lanes);
-        let column = |c: usize| L::load(&data[c * stride + start..]);
+        let mut window = LaneWindow::new(&mut *data, layout, start, width);
+        let column = |c: usize| L::load(window.get(c));
         let mut p = IntLanes::<L, A, G> {
             ar: std::array::from_fn(|a| if a < n { column(a) } else { zero }),
             ac: std::array::from_fn(|a| if a < n { column(n + a) } else { zero }),
@@ -353,11 +355,8 @@ fn mutate_copies<
                 }
             }),
         };
-        mutation::mutate_lanes(params, &mut p, &draws, (n, nf));
-        let mut store = |c: usize, v: L| {
-            let at = c * stride + start;
-            v.store(&mut data[at..at + len]);
-        };
+        mutation::mutate_lanes(params, &mut p, &mut lanes, (n, nf));
+        let mut store = |c: usize, v: L| v.store(&mut window.get_mut(c)[..len]);
         for a in 0..n {
             store(a, p.ar[a]);
             store(n + a, p.ac[a]);

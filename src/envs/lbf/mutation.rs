@@ -10,7 +10,8 @@
 //! - d3: bits 1-2 the step's direction, bit 3 up or down;
 //! - d4, d5: the step's and the attribute's entity, each uniform over the n agents and
 //!   the live foods as `(d * count) >> 15`; d6: the food to redraw, over the live ones;
-//! - d7..d14: four tries of an unseen cell for the redraw, a (row, col) pair each.
+//! - d7..d14: four tries of an unseen cell for the redraw, a (row, col) pair each;
+//! - d15: not used.
 //!
 //! Every change keeps the particle inside the reachable states: an agent steps onto
 //! a free cell of the grid, a food onto a cell the spawn rule allows (inside the
@@ -199,16 +200,15 @@ pub(super) fn food_cell_ok(
 pub type V = i16x16;
 
 /// The mutation's lane types ([`Lanes`]: `i16x16`, 16 copies; `i8x32`, 32 copies when
-/// every value is below 128): how a group draws its random numbers and what they decide.
+/// every value is below 128): what a group's random draws decide.
 pub trait MutationLanes: Lanes {
-    /// A group's random draws: 16 per copy.
-    type Draws;
-    /// The next group's draws from the lane streams.
-    fn draws(rng: &mut LaneRng) -> Self::Draws;
-    /// What the draws decide for each copy, given its entity counts.
+    /// What the next group's draws decide for each copy, given its entity counts.
+    /// The draws come off the lane streams in order, 16 copies' draw k at a time
+    /// ([`LaneRng::draws`]' order), each turned into its decision at once, so that no
+    /// group of raw draws is held (and spilled) while the others are made.
     fn decide(
         params: &MutationParams,
-        draws: &Self::Draws,
+        rng: &mut LaneRng,
         total: Self,
         live: Self,
     ) -> Decisions<Self>;
@@ -231,22 +231,16 @@ pub struct Decisions<L> {
 }
 
 impl MutationLanes for i16x16 {
-    type Draws = [V; DRAWS];
-
-    #[inline(always)]
-    fn draws(rng: &mut LaneRng) -> Self::Draws {
-        rng.draws()
-    }
-
     #[inline(always)]
     fn decide(
         params: &MutationParams,
-        draws: &Self::Draws,
+        rng: &mut LaneRng,
         total: Self,
         live: Self,
     ) -> Decisions<Self> {
         let splat = <Self as Lanes>::splat;
-        let d = |k: usize| (draws[k] >> 1) & splat(0x7FFF);
+        // Draw k of every copy, as its 15-bit value, for k = 0, 1, 2, ... in turn.
+        let mut next = || (bytemuck::cast::<u32x8, V>(rng.next_words()) >> 1) & splat(0x7FFF);
         // (d * count) >> 15 as the high half of d * 2 count.
         let pick = |d: V, count: V| d.mul_keep_high(count + count);
         let fires = |d: V, threshold: i32| {
@@ -258,41 +252,38 @@ impl MutationLanes for i16x16 {
         };
         let [t_step, t_attr, t_redraw] = params.thresholds;
         let (rows_m2, cols_m2) = (splat(params.rows - 2), splat(params.cols - 2));
-        Decisions {
+        // Struct fields are evaluated in the order written: d0, d1, ..., d6.
+        let mut decided = Decisions {
             fire: [
-                fires(d(0), t_step),
-                fires(d(1), t_attr),
-                fires(d(2), t_redraw),
+                fires(next(), t_step),
+                fires(next(), t_attr),
+                fires(next(), t_redraw),
             ],
-            dir: d(3) & splat(7),
-            step_pick: pick(d(4), total),
-            attr_pick: pick(d(5), total),
-            redraw_pick: pick(d(6), live),
-            tries: std::array::from_fn(|t| {
-                (
-                    splat(1) + pick(d(7 + 2 * t), rows_m2),
-                    splat(1) + pick(d(8 + 2 * t), cols_m2),
-                )
-            }),
+            dir: next() & splat(7),
+            step_pick: pick(next(), total),
+            attr_pick: pick(next(), total),
+            redraw_pick: pick(next(), live),
+            tries: [(splat(0), splat(0)); TRIES],
+        };
+        // d7..d14 (a loop, not `array::from_fn`, whose closure was left out of line).
+        for (row, col) in &mut decided.tries {
+            *row = splat(1) + pick(next(), rows_m2);
+            *col = splat(1) + pick(next(), cols_m2);
         }
+        // d15 is drawn and not used: a copy takes DRAWS draws, as the scalar path's.
+        next();
+        decided
     }
 }
 
 impl MutationLanes for i8x32 {
-    /// Copies 0..16 draw from the first set, 16..32 from the second: the same draws
-    /// two 16-lane groups would take.
-    type Draws = [[V; DRAWS]; 2];
-
-    #[inline(always)]
-    fn draws(rng: &mut LaneRng) -> Self::Draws {
-        [rng.draws(), rng.draws()]
-    }
-
-    /// The 15-bit arithmetic in `i16` halves, narrowed back to bytes.
+    /// Copies 0..16 take the first 16 draws of every kind, 16..32 the next 16: the
+    /// same draws two 16-lane groups would take. The 15-bit arithmetic is done in
+    /// `i16` halves, narrowed back to bytes.
     #[inline(always)]
     fn decide(
         params: &MutationParams,
-        draws: &Self::Draws,
+        rng: &mut LaneRng,
         total: Self,
         live: Self,
     ) -> Decisions<Self> {
@@ -303,8 +294,8 @@ impl MutationLanes for i8x32 {
         let narrow = crate::simd::narrow_pair;
         let (total, live) = (widen(total), widen(live));
         // Two calls rather than `[0, 1].map(..)`, which was left as an out-of-line closure.
-        let lo = <V as MutationLanes>::decide(params, &draws[0], total[0], live[0]);
-        let hi = <V as MutationLanes>::decide(params, &draws[1], total[1], live[1]);
+        let lo = <V as MutationLanes>::decide(params, rng, total[0], live[0]);
+        let hi = <V as MutationLanes>::decide(params, rng, total[1], live[1]);
         Decisions {
             fire: std::array::from_fn(|k| narrow(lo.fire[k], hi.fire[k])),
             dir: narrow(lo.dir, hi.dir),
@@ -338,14 +329,14 @@ pub struct IntLanes<L, const A: usize, const G: usize> {
     pub fl: [L; G],
 }
 
-/// [`mutate`] on a group of copies at once: copy c in lane c, with the draws of
-/// [`MutationLanes::Draws`]. `n` and `nf` are the entity counts (constants in the specialised
-/// refill, so the loops unroll).
+/// [`mutate`] on a group of copies at once: copy c in lane c, with the group's draws
+/// taken from `rng` (see [`MutationLanes::decide`]). `n` and `nf` are the entity counts
+/// (constants in the specialised refill, so the loops unroll).
 #[inline(always)]
 pub fn mutate_lanes<L: MutationLanes, const A: usize, const G: usize>(
     params: &MutationParams,
     p: &mut IntLanes<L, A, G>,
-    draws: &L::Draws,
+    rng: &mut LaneRng,
     (n, nf): (usize, usize),
 ) {
     let splat = L::splat;
@@ -362,7 +353,7 @@ pub fn mutate_lanes<L: MutationLanes, const A: usize, const G: usize>(
     }
     let n_v = splat(n as i32);
     let total = n_v + live;
-    let decided = L::decide(params, draws, total, live);
+    let decided = L::decide(params, rng, total, live);
     // The agent and food slots an entity draw k selects (exactly one of them).
     let select = |k: L| -> ([L; A], [L; G]) {
         let agents = std::array::from_fn(|a| if a < n { k.eq(splat(a as i32)) } else { zero });

@@ -10,6 +10,71 @@ use super::state::{Food, LbfState, Pos};
 use bytemuck::{Pod, Zeroable};
 use wide::u8x16;
 
+/// One group's lanes, `width` bytes at the same start in every column of a padded
+/// batch buffer, bounds-checked once when the window is taken rather than at every
+/// column's load and store (the refill touches all columns of each group).
+pub(crate) struct LaneWindow<'a> {
+    base: *mut u8,
+    stride: usize,
+    columns: usize,
+    width: usize,
+    _data: std::marker::PhantomData<&'a mut [u8]>,
+}
+
+impl<'a> LaneWindow<'a> {
+    /// The window at lane `start` of `columns` columns `stride` bytes apart in `data`.
+    ///
+    /// # Panics
+    /// If a column's `width` bytes at `start` run past `data`.
+    #[inline(always)]
+    pub(crate) fn new(
+        data: &'a mut [u8],
+        (stride, columns): (usize, usize),
+        start: usize,
+        width: usize,
+    ) -> Self {
+        let end = columns
+            .checked_sub(1)
+            .and_then(|last| last.checked_mul(stride))
+            .and_then(|last| last.checked_add(start))
+            .and_then(|first| first.checked_add(width));
+        assert!(
+            end.is_some_and(|end| end <= data.len()),
+            "lane window out of range"
+        );
+        Self {
+            base: data.as_mut_ptr().wrapping_add(start),
+            stride,
+            columns,
+            width,
+            _data: std::marker::PhantomData,
+        }
+    }
+
+    /// Column `c`'s bytes in the window.
+    ///
+    /// # Panics
+    /// If `c` is not a column (a constant check when the column count is one).
+    #[inline(always)]
+    pub(crate) fn get(&self, c: usize) -> &[u8] {
+        assert!(c < self.columns, "column out of range");
+        // SAFETY: `new` checked that c * stride + width bytes past `base` lie in the
+        // buffer for every c < columns, and `self` borrows the buffer for 'a.
+        unsafe { std::slice::from_raw_parts(self.base.add(c * self.stride), self.width) }
+    }
+
+    /// Column `c`'s bytes in the window, mutable.
+    ///
+    /// # Panics
+    /// As [`LaneWindow::get`].
+    #[inline(always)]
+    pub(crate) fn get_mut(&mut self, c: usize) -> &mut [u8] {
+        assert!(c < self.columns, "column out of range");
+        // SAFETY: as in `get`; `&mut self` makes this the one live slice of the window.
+        unsafe { std::slice::from_raw_parts_mut(self.base.add(c * self.stride), self.width) }
+    }
+}
+
 /// Most agents and food slots a batch supports (fixed-size scratch in the kernels).
 pub const MAX_ENTITIES: usize = 16;
 
