@@ -480,6 +480,32 @@ mod tests {
     use super::*;
 
     #[test]
+    fn lane_windows_read_and_write_each_columns_own_bytes() {
+        // Three columns of stride 8 in a 24-byte buffer, byte = 10 * column + lane.
+        let mut data: Vec<u8> = (0..24u8).map(|i| 10 * (i / 8) + i % 8).collect();
+        let mut window = LaneWindow::new(&mut data, (8, 3), 5, 3);
+        assert_eq!(window.get(0), &[5, 6, 7]);
+        assert_eq!(window.get(2), &[25, 26, 27]);
+        window.get_mut(1).copy_from_slice(&[0, 1, 2]);
+        assert_eq!(&data[8..16], &[10, 11, 12, 13, 14, 0, 1, 2]);
+        // The last column's bytes end exactly at the buffer's end: the largest window.
+        let _ = LaneWindow::new(&mut data, (8, 3), 0, 8);
+        // One byte further, a column index past the last, or no columns: refused.
+        for (start, width, columns) in [(1, 8, 3), (17, 8, 1), (0, 1, 0)] {
+            let taken = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                let _ = LaneWindow::new(&mut data, (8, columns), start, width);
+            }));
+            assert!(
+                taken.is_err(),
+                "start {start} width {width} columns {columns}"
+            );
+        }
+        let window = LaneWindow::new(&mut data, (8, 3), 0, 8);
+        let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| window.get(3).len()));
+        assert!(read.is_err());
+    }
+
+    #[test]
     fn get_and_set_round_trip() {
         // 70 particles (more than one 64-lane block), 3 agents and 2 food slots.
         let mut b = LbfColumns::new(70, 3, 2);
