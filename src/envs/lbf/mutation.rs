@@ -395,7 +395,8 @@ pub fn mutate_lanes<L: MutationLanes, const A: usize, const G: usize>(
         }
         ok
     };
-    let food_ok = food_cell_ok_lanes(params, p, r, c, &sf, &alive, (n, nf));
+    let food_ok =
+        inside_border_lanes(params, r, c) & food_cell_free_lanes(p, r, c, &sf, &alive, (n, nf));
     let apply = decided.fire[0] & is_agent.choose(agent_ok, food_ok);
     for a in 0..n {
         let m = apply & sa[a];
@@ -454,9 +455,10 @@ pub fn mutate_lanes<L: MutationLanes, const A: usize, const G: usize>(
     }
     let go = fire & !seen_by_any_lanes(params, p, rf, cf, n);
     let mut done = zero;
+    // The tries' cells are inside the border by construction (1 + pick(d, rows - 2)).
     for &(rt, ct) in &decided.tries {
         let ok = !seen_by_any_lanes(params, p, rt, ct, n)
-            & food_cell_ok_lanes(params, p, rt, ct, &sf, &alive, (n, nf));
+            & food_cell_free_lanes(p, rt, ct, &sf, &alive, (n, nf));
         let take = go & !done & ok;
         rf = take.choose(rt, rf);
         cf = take.choose(ct, cf);
@@ -487,10 +489,17 @@ fn seen_by_any_lanes<L: Lanes, const A: usize, const G: usize>(
     seen
 }
 
-/// [`food_cell_ok`] on the lanes, `skip` the food slot mask that moves.
+/// The lanes where `(r, c)` is inside the border, as a food must be ([`food_cell_ok`]).
 #[inline(always)]
-fn food_cell_ok_lanes<L: Lanes, const A: usize, const G: usize>(
-    params: &MutationParams,
+fn inside_border_lanes<L: Lanes>(params: &MutationParams, r: L, c: L) -> L {
+    let (zero, splat) = (L::splat(0), L::splat);
+    r.gt(zero) & c.gt(zero) & r.lt(splat(params.rows - 1)) & c.lt(splat(params.cols - 1))
+}
+
+/// The rest of [`food_cell_ok`] on the lanes (off the agents, spaced from the other
+/// live foods), `skip` the food slot mask that moves.
+#[inline(always)]
+fn food_cell_free_lanes<L: Lanes, const A: usize, const G: usize>(
     p: &IntLanes<L, A, G>,
     r: L,
     c: L,
@@ -498,10 +507,8 @@ fn food_cell_ok_lanes<L: Lanes, const A: usize, const G: usize>(
     alive: &[L; G],
     (n, nf): (usize, usize),
 ) -> L {
-    let splat = L::splat;
-    let (zero, three) = (splat(0), splat(3));
-    let mut ok =
-        r.gt(zero) & c.gt(zero) & r.lt(splat(params.rows - 1)) & c.lt(splat(params.cols - 1));
+    let three = L::splat(3);
+    let mut ok = !L::splat(0);
     for a in 0..n {
         ok &= !(p.ar[a].eq(r) & p.ac[a].eq(c));
     }

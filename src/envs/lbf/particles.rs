@@ -284,32 +284,52 @@ impl LbfColumns {
                 dst.cast::<[u8; 8]>().write_unaligned(packed.to_le_bytes());
             }
         }
-        // Column c's chunk at lane i packed to lane `out`.
-        // SAFETY (every call): out <= i and i + 8 <= j <= stride, so both 8-byte ranges
-        // stay inside column c (`data` is `columns * stride` bytes). The store may
-        // overwrite lanes out + kept .. i + 8, all of which are read already.
+        /// Lanes `i..i + 16` at `src` packed by `shuffle` to the 16 bytes at `dst`.
+        ///
+        /// # Safety
+        /// Both 16-byte ranges must lie inside one allocation.
+        #[inline(always)]
+        unsafe fn pack16(src: *const u8, dst: *mut u8, shuffle: u8x16) {
+            // SAFETY: the caller's contract.
+            unsafe {
+                let lanes = u8x16::new(src.cast::<[u8; 16]>().read_unaligned());
+                dst.cast::<[u8; 16]>()
+                    .write_unaligned(lanes.shuffle(shuffle).to_array());
+            }
+        }
+        // Column c's chunk of 8 (or, `pack16`, 16) lanes at lane i packed to lane `out`.
+        // SAFETY (every call): out <= i and i + 8 <= j <= stride (i + 16 <= j for
+        // 16 lanes), so both ranges stay inside column c (`data` is `columns * stride`
+        // bytes). The store may overwrite lanes out + kept .. i + 16, all of which are
+        // read already.
         let chunk_to = |c: usize, i: usize, out: usize, shuffle: u8x16| {
             let column = c * stride;
             debug_assert!(out <= i && i + 8 <= j && c < columns);
             // SAFETY: see above; `pack`'s ranges are column + i and column + out.
             unsafe { pack(base.add(column + i), base.add(column + out), shuffle) }
         };
+        let pair_to = |c: usize, i: usize, out: usize, shuffle: u8x16| {
+            let column = c * stride;
+            debug_assert!(out <= i && i + 16 <= j && c < columns);
+            // SAFETY: see above; `pack16`'s ranges are column + i and column + out.
+            unsafe { pack16(base.add(column + i), base.add(column + out), shuffle) }
+        };
         let mut out = 0;
-        // Whole mask words first: the 8 chunks' shuffles and destinations worked out
-        // once, then each column packed chunk after chunk.
+        // Whole mask words first: the shuffles of the 4 pairs of chunks (16 lanes each)
+        // and their destinations worked out once, then each column packed pair after pair.
         for (w, &word) in mask[..j / 64].iter().enumerate() {
-            let mut shuffles = [u8x16::splat(0); 8];
-            let mut starts = [0usize; 8];
-            for k in 0..8 {
-                let bits = (word >> (8 * k)) as u8;
-                shuffles[k] = u8x16::from(PACK_BYTES[usize::from(bits)]);
+            let mut shuffles = [u8x16::splat(0); 4];
+            let mut starts = [0usize; 4];
+            for k in 0..4 {
+                let bits = (word >> (16 * k)) as u16;
+                shuffles[k] = pack_pair_shuffle(bits);
                 starts[k] = out;
                 out += bits.count_ones() as usize;
             }
             for c in 0..columns {
-                for k in 0..8 {
-                    // starts[k] <= 64 w + 8 k (the kept before a chunk), as `chunk_to` needs.
-                    chunk_to(c, 64 * w + 8 * k, starts[k], shuffles[k]);
+                for k in 0..4 {
+                    // starts[k] <= 64 w + 16 k (the kept before a pair), as `pair_to` needs.
+                    pair_to(c, 64 * w + 16 * k, starts[k], shuffles[k]);
                 }
             }
         }
@@ -390,6 +410,51 @@ const fn pack_bytes_table() -> [[u8; 16]; 256] {
             lane += 1;
         }
         mask += 1;
+    }
+    table
+}
+
+/// The byte shuffle that packs the bytes of the set bits of a 16-bit mask (of 16
+/// lanes) to the front, in order (the other lanes zero): the two 8-lane shuffles side
+/// by side, the second's indices moved up 8 lanes, then closed up over the first's
+/// unused lanes.
+#[inline(always)]
+fn pack_pair_shuffle(bits: u16) -> u8x16 {
+    let [low, high] = bits.to_le_bytes();
+    let first = u64::from_le_bytes(first_half(&PACK_BYTES[usize::from(low)]));
+    // Entries are 0..=7 or 0x80, so the bytewise + 8 never carries.
+    let second =
+        u64::from_le_bytes(first_half(&PACK_BYTES[usize::from(high)])) + 0x0808_0808_0808_0808;
+    let side_by_side = bytemuck::cast::<[u64; 2], u8x16>([first, second]);
+    side_by_side.shuffle(u8x16::from(CLOSE_UP[low.count_ones() as usize]))
+}
+
+/// The first 8 bytes of a shuffle.
+#[inline(always)]
+fn first_half(shuffle: &[u8; 16]) -> [u8; 8] {
+    let mut half = [0; 8];
+    half.copy_from_slice(&shuffle[..8]);
+    half
+}
+
+/// For each count p of 0..=8: the shuffle that keeps lanes 0..p and moves lanes
+/// 8..16 down to p..p + 8 (the rest zero).
+static CLOSE_UP: [[u8; 16]; 9] = close_up_table();
+
+const fn close_up_table() -> [[u8; 16]; 9] {
+    let mut table = [[0x80u8; 16]; 9];
+    let mut p = 0;
+    while p <= 8 {
+        let mut t = 0;
+        while t < 16 {
+            if t < p {
+                table[p][t] = t as u8;
+            } else if t < p + 8 {
+                table[p][t] = (t + 8 - p) as u8;
+            }
+            t += 1;
+        }
+        p += 1;
     }
     table
 }
