@@ -424,9 +424,9 @@ pub fn exp_nonpositive(x: f32x8) -> f32x8 {
     let x = x.fast_max(f32x8::splat(-87.0));
     // exp(x) = 2^k e^r, k = round(x log2 e), r = x - k ln 2 in two parts (Cody-Waite),
     // so that r keeps its precision for large |x|; |r| <= ln 2 / 2.
-    let k = (x * f32x8::splat(std::f32::consts::LOG2_E)).round();
-    let r = (-k).mul_add(f32x8::splat(0.693_359_4), x);
-    let r = (-k).mul_add(f32x8::splat(-2.121_944_4e-4), r);
+    let m = neg_round_nonpositive(x * f32x8::splat(std::f32::consts::LOG2_E));
+    let r = m.mul_add(f32x8::splat(0.693_359_4), x);
+    let r = m.mul_add(f32x8::splat(-2.121_944_4e-4), r);
     // e^r, Taylor terms to degree 6 (relative error about 1.2e-7 on |r| <= ln 2 / 2).
     let c = [
         1.0,
@@ -441,8 +441,19 @@ pub fn exp_nonpositive(x: f32x8) -> f32x8 {
     for &ci in c[..6].iter().rev() {
         p = p.mul_add(r, f32x8::splat(ci));
     }
-    let scale = bytemuck::cast::<i32x8, f32x8>((k.round_int() + i32x8::splat(127)) << 23);
+    // 2^k with k = -m, an integer in -126..=0.
+    let scale = bytemuck::cast::<i32x8, f32x8>((i32x8::splat(127) - m.fast_round_int()) << 23);
     p * scale
+}
+
+/// `-y.round()` (half away from zero, as `f32::round`) for `-2^23 < y <= 0`, in five
+/// operations where `f32x8::round`'s general case (any sign, any size) takes eleven:
+/// `trunc(|y| + 0.5)`, except that 0.5's predecessor, which the addition rounds up
+/// to 1, gives 0.
+#[inline(always)]
+fn neg_round_nonpositive(y: f32x8) -> f32x8 {
+    let a = -y;
+    (a + f32x8::HALF).trunc() & a.simd_ne(f32x8::splat(0.5f32.next_down()))
 }
 
 /// Eight lanes from a slice of at least 8.
@@ -758,6 +769,25 @@ mod tests {
         // Far below the range: tiny and finite.
         let v = exp_nonpositive(f32x8::splat(-1e4)).to_array()[0];
         assert!(v > 0.0 && v < 1e-37);
+    }
+
+    #[test]
+    fn neg_round_nonpositive_is_minus_f32_round() {
+        // Every f32 from -0 down to -126 at a stride of 7 bit patterns, then the
+        // halves and their neighbours, where rounding turns.
+        let mut ys: Vec<f32> = (0x8000_0000u32..=(-126.0f32).to_bits())
+            .step_by(7)
+            .map(f32::from_bits)
+            .collect();
+        for h in 0..126 {
+            let half = -(h as f32) - 0.5;
+            ys.extend([half, half.next_up(), half.next_down(), -(h as f32)]);
+        }
+        ys.extend([0.0, -0.5f32.next_down(), -0.5f32.next_down().next_down()]);
+        for y in ys {
+            let got = neg_round_nonpositive(f32x8::splat(y)).to_array()[0];
+            assert_eq!(got, -y.round(), "y = {y:e}");
+        }
     }
 
     #[test]
