@@ -679,20 +679,23 @@ fn left_pack(out: &mut [u32], idx: u32x8, mask: u32) -> usize {
 }
 
 /// [`threshold_key`] in one vectorised pass, nearly always: two weights from a sorted
-/// sample of 256 bracket the k-th; 8 weights at a time, those above the bracket are
+/// sample of 128 bracket the k-th; 8 weights at a time, those above the bracket are
 /// counted and the indices of those inside it left-packed to the front of `keys`
 /// (viewed as `u32`), where they are widened to keys and `select_nth_unstable` picks
 /// the k-th. Returns None, with nothing decided, when the bracket missed or J is small.
 fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u64> {
-    const SAMPLE: usize = 256;
-    const MARGIN: usize = 16;
+    // 128 +- 10 (rather than 256 +- 16) halves the sort for a quarter more weights
+    // inside: 77.0 -> 75.0 instructions per particle-update on the bench workload,
+    // where the bracket missed in 0.2-0.6% of selections (sigma 0.2-1, beta 0.25-0.75).
+    const SAMPLE: usize = 128;
+    const MARGIN: usize = 10;
     let j = weights.len();
     if j < 4 * SAMPLE || k == 0 || k > j || keys.len() < j {
         return None;
     }
     // Weights are non-negative: their bits order like their values, as i32 too.
     let bits = |i: usize| weights[i].to_bits() as i32;
-    // The sample in descending order (one sort: cheaper than two selections on 256).
+    // The sample in descending order (one sort).
     let mut sample: [i32; SAMPLE] =
         std::array::from_fn(|s| -bits(s * j / SAMPLE + j / (2 * SAMPLE)));
     sample.sort_unstable();
