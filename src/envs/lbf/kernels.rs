@@ -394,7 +394,10 @@ fn logits_groups<
         let (ar, ac, al) = (agents(&cols.ar), agents(&cols.ac), agents(&cols.al));
         let (fr, fc, fl) = (foods(&cols.fr), foods(&cols.fc), foods(&cols.fl));
         let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
-        let mut logit = [f32x8::ZERO; 4];
+        // Sums start at -0.0, which adds as the identity (-0 + x = x for every x, +0
+        // included), so the first add folds away; the scalar path's 0.0 start gives the
+        // same sums, as its terms are never -0.
+        let mut logit = [f32x8::splat(-0.0); 4];
         unroll!(n, j, {
             let (pr, pc) = (ar[j], ac[j]);
             let (or, oc) = ((pr - s).max(zero), (pc - s).max(zero));
@@ -412,7 +415,7 @@ fn logits_groups<
                     }
                 }
             }
-            let mut d2 = [f32x8::ZERO; 4];
+            let mut d2 = [f32x8::splat(-0.0); 4];
             for slot in 0..nf {
                 let slot_v = splat(slot as i32);
                 let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
