@@ -9,7 +9,8 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::lanes::Lanes;
-use super::particles::LbfColumns;
+use super::mutation::IntLanes;
+use super::particles::{LaneView, LaneWindow, LbfColumns};
 use super::state::Action;
 use wide::{f32x8, i8x32, i16x16, u32x8};
 
@@ -112,51 +113,6 @@ macro_rules! unroll {
     }};
 }
 
-/// The batch's columns, one slice of `stride` lanes per field and entity. `A` and `G`
-/// are the agent and food capacities of the arrays; slots past the batch's counts hold
-/// empty slices.
-struct Columns<C, const A: usize, const G: usize> {
-    ar: [C; A],
-    ac: [C; A],
-    al: [C; A],
-    fr: [C; G],
-    fc: [C; G],
-    fl: [C; G],
-}
-
-impl<C, const A: usize, const G: usize> Columns<C, A, G> {
-    /// Splits `columns` (whole columns of `stride` bytes in the batch's order) into
-    /// per-field chunk slices; `empty` fills the unused slots.
-    fn split<I: Iterator<Item = C>>(
-        mut columns: I,
-        n: usize,
-        nf: usize,
-        empty: impl Fn() -> C,
-    ) -> Self {
-        let mut take = |count: usize, k: usize| {
-            if k < count {
-                columns.next().unwrap_or_else(&empty)
-            } else {
-                empty()
-            }
-        };
-        let ar = std::array::from_fn(|a| take(n, a));
-        let ac = std::array::from_fn(|a| take(n, a));
-        let al = std::array::from_fn(|a| take(n, a));
-        let fr = std::array::from_fn(|f| take(nf, f));
-        let fc = std::array::from_fn(|f| take(nf, f));
-        let fl = std::array::from_fn(|f| take(nf, f));
-        Self {
-            ar,
-            ac,
-            al,
-            fr,
-            fc,
-            fl,
-        }
-    }
-}
-
 /// Motion (SPEC_LBF §6): masking, simultaneous moves with swaps and overlaps,
 /// loading groups and food removal, for every particle at once.
 ///
@@ -194,22 +150,18 @@ fn motion_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     let rows_m1 = splat(shape.rows as i32 - 1);
     let cols_m1 = splat(shape.cols as i32 - 1);
     let (stride, width) = (batch.stride(), L::WIDTH);
-    let count = batch.columns();
-    let columns = batch.bytes_mut()[..count * stride].chunks_exact_mut(stride);
-    let cols = Columns::<&mut [u8], A, G>::split(columns, n, nf, || &mut []);
+    // The column count as the shape's constant, so the window's column checks fold.
+    let layout = (stride, 3 * (n + nf));
+    assert_eq!(layout.1, batch.columns(), "batch and shape differ");
+    let data = batch.bytes_mut();
     let actions: [Action; A] =
         std::array::from_fn(|a| actions.get(a).copied().unwrap_or(Action::None));
     // The stride is a multiple of 64 lanes, so the chunks cover it exactly.
     for at in (0..stride).step_by(width) {
-        let load = |c: &[u8]| L::load(&c[at..at + width]);
-        let agents = |c: &[&mut [u8]; A]| -> [L; A] {
-            std::array::from_fn(|a| if a < n { load(c[a]) } else { zero })
-        };
-        let foods = |c: &[&mut [u8]; G]| -> [L; G] {
-            std::array::from_fn(|f| if f < nf { load(c[f]) } else { zero })
-        };
-        let (mut ar, mut ac, al) = (agents(&cols.ar), agents(&cols.ac), agents(&cols.al));
-        let (fr, fc, mut fl) = (foods(&cols.fr), foods(&cols.fc), foods(&cols.fl));
+        let mut window = LaneWindow::new(&mut *data, layout, at, width);
+        let p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
+        let (mut ar, mut ac, al) = (p.ar, p.ac, p.al);
+        let (fr, fc, mut fl) = (p.fr, p.fc, p.fl);
         let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
         let food_at = |r: L, c: L| {
             let mut m = zero;
@@ -273,12 +225,13 @@ fn motion_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
             let eaten = alive[f] & !group.lt(fl[f]);
             fl[f] = eaten.choose(zero, fl[f]);
         }
+        // Motion changes agent cells and food levels only (columns as in `IntLanes`).
         for a in 0..n {
-            ar[a].store(&mut cols.ar[a][at..at + width]);
-            ac[a].store(&mut cols.ac[a][at..at + width]);
+            ar[a].store(window.get_mut(a));
+            ac[a].store(window.get_mut(n + a));
         }
         for f in 0..nf {
-            fl[f].store(&mut cols.fl[f][at..at + width]);
+            fl[f].store(window.get_mut(3 * n + 2 * nf + f));
         }
     }
 }
@@ -314,10 +267,8 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     let (n, nf) = counts::<N, F>(shape);
     let width = if shape.levels { 3 } else { 2 };
     let obs_len = 3 * nf + width * n;
-    let particles = batch.len();
-    let (stride, count) = (batch.stride(), batch.columns());
-    let columns = batch.bytes()[..count * stride].chunks_exact(stride);
-    let cols = Columns::<&[u8], A, G>::split(columns, n, nf, || &[]);
+    let layout = (batch.stride(), 3 * (n + nf));
+    assert_eq!(layout.1, batch.columns(), "batch and shape differ");
     // When every entry takes at most 8 values (-1 to 6: a view of sight <= 3 and levels
     // <= 6), each entry's squared difference (h - o)^2 comes from an 8-lane table,
     // computed once per call with the scalar path's operations: a shift and a permute
@@ -338,9 +289,9 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
         }
     }
     if lut && n <= LUT_AGENTS && obs_len <= LUT_ENTRIES {
-        logits_groups::<L, N, F, A, G, true>(shape, &cols, &tables, joint_obs, particles, out);
+        logits_groups::<L, N, F, A, G, true>(shape, batch, layout, &tables, joint_obs, out);
     } else {
-        logits_groups::<L, N, F, A, G, false>(shape, &cols, &tables, joint_obs, particles, out);
+        logits_groups::<L, N, F, A, G, false>(shape, batch, layout, &tables, joint_obs, out);
     }
 }
 
@@ -356,12 +307,13 @@ fn logits_groups<
     const LUT: bool,
 >(
     shape: &KernelShape,
-    cols: &Columns<&[u8], A, G>,
+    batch: &LbfColumns,
+    layout: (usize, usize),
     tables: &[[u32x8; LUT_ENTRIES]; LUT_AGENTS],
     joint_obs: &[f32],
-    particles: usize,
     out: &mut [f32],
 ) {
+    let (particles, bytes) = (batch.len(), batch.bytes());
     let (n, nf) = counts::<N, F>(shape);
     // The observation's entries are small integers: computed in integer lanes, then
     // turned into f32 only for the distance, summed in the entry order.
@@ -384,15 +336,10 @@ fn logits_groups<
         }
     };
     for start in (0..particles).step_by(L::WIDTH) {
-        let load = |c: &[u8]| L::load(&c[start..start + L::WIDTH]);
-        let agents = |c: &[&[u8]; A]| -> [L; A] {
-            std::array::from_fn(|a| if a < n { load(c[a]) } else { zero })
-        };
-        let foods = |c: &[&[u8]; G]| -> [L; G] {
-            std::array::from_fn(|f| if f < nf { load(c[f]) } else { zero })
-        };
-        let (ar, ac, al) = (agents(&cols.ar), agents(&cols.ac), agents(&cols.al));
-        let (fr, fc, fl) = (foods(&cols.fr), foods(&cols.fc), foods(&cols.fl));
+        // Lanes past the particles are read (the stride is a multiple of 64), not used.
+        let window = LaneView::new(bytes, layout, start, L::WIDTH);
+        let p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
+        let (ar, ac, al, fr, fc, fl) = (p.ar, p.ac, p.al, p.fr, p.fc, p.fl);
         let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
         // Sums start at -0.0, which adds as the identity (-0 + x = x for every x, +0
         // included), so the first add folds away; the scalar path's 0.0 start gives the

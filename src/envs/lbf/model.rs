@@ -335,38 +335,13 @@ fn mutate_copies<
     // The padded buffer: a short last group reads (never writes) up to 31 lanes past
     // the copies, at most into the 64-byte tail block after the last column.
     let data = batch.padded_bytes_mut();
-    let zero = L::splat(0);
     let width = L::WIDTH;
     for start in copies.clone().step_by(width) {
         let len = width.min(copies.end - start);
         let mut window = LaneWindow::new(&mut *data, layout, start, width);
-        let column = |c: usize| L::load(window.get(c));
-        let mut p = IntLanes::<L, A, G> {
-            ar: std::array::from_fn(|a| if a < n { column(a) } else { zero }),
-            ac: std::array::from_fn(|a| if a < n { column(n + a) } else { zero }),
-            al: std::array::from_fn(|a| if a < n { column(2 * n + a) } else { zero }),
-            fr: std::array::from_fn(|f| if f < nf { column(3 * n + f) } else { zero }),
-            fc: std::array::from_fn(|f| if f < nf { column(3 * n + nf + f) } else { zero }),
-            fl: std::array::from_fn(|f| {
-                if f < nf {
-                    column(3 * n + 2 * nf + f)
-                } else {
-                    zero
-                }
-            }),
-        };
+        let mut p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
         mutation::mutate_lanes(params, &mut p, &mut lanes, (n, nf));
-        let mut store = |c: usize, v: L| v.store(&mut window.get_mut(c)[..len]);
-        for a in 0..n {
-            store(a, p.ar[a]);
-            store(n + a, p.ac[a]);
-            store(2 * n + a, p.al[a]);
-        }
-        for f in 0..nf {
-            store(3 * n + f, p.fr[f]);
-            store(3 * n + nf + f, p.fc[f]);
-            store(3 * n + 2 * nf + f, p.fl[f]);
-        }
+        p.store(|c, v| v.store(&mut window.get_mut(c)[..len]), (n, nf));
     }
 }
 

@@ -10,9 +10,20 @@ use super::state::{Food, LbfState, Pos};
 use bytemuck::{Pod, Zeroable};
 use wide::u8x16;
 
-/// One group's lanes, `width` bytes at the same start in every column of a padded
-/// batch buffer, bounds-checked once when the window is taken rather than at every
-/// column's load and store (the refill touches all columns of each group).
+/// Whether every one of `columns` columns `stride` bytes apart holds `width` bytes
+/// at `start` inside a buffer of `len` bytes.
+fn window_fits(len: usize, (stride, columns): (usize, usize), start: usize, width: usize) -> bool {
+    columns
+        .checked_sub(1)
+        .and_then(|last| last.checked_mul(stride))
+        .and_then(|last| last.checked_add(start))
+        .and_then(|first| first.checked_add(width))
+        .is_some_and(|end| end <= len)
+}
+
+/// One group's lanes, `width` bytes at the same start in every column of a batch
+/// buffer, bounds-checked once when the window is taken rather than at every
+/// column's load and store (the kernels touch all columns of each group).
 pub(crate) struct LaneWindow<'a> {
     base: *mut u8,
     stride: usize,
@@ -29,23 +40,18 @@ impl<'a> LaneWindow<'a> {
     #[inline(always)]
     pub(crate) fn new(
         data: &'a mut [u8],
-        (stride, columns): (usize, usize),
+        layout: (usize, usize),
         start: usize,
         width: usize,
     ) -> Self {
-        let end = columns
-            .checked_sub(1)
-            .and_then(|last| last.checked_mul(stride))
-            .and_then(|last| last.checked_add(start))
-            .and_then(|first| first.checked_add(width));
         assert!(
-            end.is_some_and(|end| end <= data.len()),
+            window_fits(data.len(), layout, start, width),
             "lane window out of range"
         );
         Self {
             base: data.as_mut_ptr().wrapping_add(start),
-            stride,
-            columns,
+            stride: layout.0,
+            columns: layout.1,
             width,
             _data: std::marker::PhantomData,
         }
@@ -72,6 +78,48 @@ impl<'a> LaneWindow<'a> {
         assert!(c < self.columns, "column out of range");
         // SAFETY: as in `get`; `&mut self` makes this the one live slice of the window.
         unsafe { std::slice::from_raw_parts_mut(self.base.add(c * self.stride), self.width) }
+    }
+}
+
+/// [`LaneWindow`] over a shared buffer: reads only.
+pub(crate) struct LaneView<'a> {
+    base: *const u8,
+    stride: usize,
+    columns: usize,
+    width: usize,
+    _data: std::marker::PhantomData<&'a [u8]>,
+}
+
+impl<'a> LaneView<'a> {
+    /// As [`LaneWindow::new`].
+    ///
+    /// # Panics
+    /// If a column's `width` bytes at `start` run past `data`.
+    #[inline(always)]
+    pub(crate) fn new(data: &'a [u8], layout: (usize, usize), start: usize, width: usize) -> Self {
+        assert!(
+            window_fits(data.len(), layout, start, width),
+            "lane window out of range"
+        );
+        Self {
+            base: data.as_ptr().wrapping_add(start),
+            stride: layout.0,
+            columns: layout.1,
+            width,
+            _data: std::marker::PhantomData,
+        }
+    }
+
+    /// Column `c`'s bytes in the window.
+    ///
+    /// # Panics
+    /// If `c` is not a column.
+    #[inline(always)]
+    pub(crate) fn get(&self, c: usize) -> &'a [u8] {
+        assert!(c < self.columns, "column out of range");
+        // SAFETY: `new` checked that c * stride + width bytes past `base` lie in the
+        // buffer for every c < columns, which stays borrowed (shared) for 'a.
+        unsafe { std::slice::from_raw_parts(self.base.add(c * self.stride), self.width) }
     }
 }
 
@@ -567,6 +615,23 @@ mod tests {
         }
         let window = LaneWindow::new(&mut data, (8, 3), 0, 8);
         let read = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| window.get(3).len()));
+        assert!(read.is_err());
+        // The shared view reads the same bytes and refuses the same ranges.
+        let view = LaneView::new(&data, (8, 3), 5, 3);
+        assert_eq!(view.get(1), &[0, 1, 2]);
+        assert_eq!(view.get(2), &[25, 26, 27]);
+        for (start, width, columns) in [(1, 8, 3), (17, 8, 1), (0, 1, 0)] {
+            let taken = std::panic::catch_unwind(|| {
+                LaneView::new(&data, (8, columns), start, width)
+                    .get(0)
+                    .len()
+            });
+            assert!(
+                taken.is_err(),
+                "start {start} width {width} columns {columns}"
+            );
+        }
+        let read = std::panic::catch_unwind(|| LaneView::new(&data, (8, 3), 0, 8).get(3).len());
         assert!(read.is_err());
     }
 
