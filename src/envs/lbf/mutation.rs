@@ -500,10 +500,12 @@ pub fn mutate_lanes<L: MutationLanes, const A: usize, const G: usize>(
     }
     let go = fire & !seen_by_any_lanes(params, p, rf, cf, n);
     let mut done = zero;
-    // The tries' cells are inside the border by construction (1 + pick(d, rows - 2)).
+    // A try's cell must pass food_cell_ok and be unseen. It is inside the border by
+    // construction (1 + pick(d, rows - 2)), and an unseen cell has no agent on it (an
+    // agent sees its own cell), so only the spacing from the other foods is left.
     for &(rt, ct) in &decided.tries {
         let ok = !seen_by_any_lanes(params, p, rt, ct, n)
-            & food_cell_free_lanes(p, rt, ct, &sf, &alive, (n, nf));
+            & spaced_from_foods_lanes(p, rt, ct, &sf, &alive, nf);
         let take = go & !done & ok;
         rf = take.choose(rt, rf);
         cf = take.choose(ct, cf);
@@ -552,11 +554,26 @@ fn food_cell_free_lanes<L: Lanes, const A: usize, const G: usize>(
     alive: &[L; G],
     (n, nf): (usize, usize),
 ) -> L {
-    let three = L::splat(3);
-    let mut ok = !L::splat(0);
+    let mut ok = spaced_from_foods_lanes(p, r, c, skip, alive, nf);
     for a in 0..n {
         ok &= !(p.ar[a].eq(r) & p.ac[a].eq(c));
     }
+    ok
+}
+
+/// The lanes where `(r, c)` is spaced from every live food but the `skip` slot (not
+/// adjacent, not two in line), as a food's cell must be.
+#[inline(always)]
+fn spaced_from_foods_lanes<L: Lanes, const A: usize, const G: usize>(
+    p: &IntLanes<L, A, G>,
+    r: L,
+    c: L,
+    skip: &[L; G],
+    alive: &[L; G],
+    nf: usize,
+) -> L {
+    let three = L::splat(3);
+    let mut ok = !L::splat(0);
     for g in 0..nf {
         // Adjacent (Chebyshev 1) or two in line is exactly |dr| + |dc| <= 2; the sum
         // saturates, so it cannot wrap below 3 in i8 lanes.
