@@ -218,13 +218,16 @@ impl<M: Model> ParticleFilter<M> {
             // The M best are all kept: compact the kept (and their weights) to the
             // front, then copy the best of them onto slots K..J (a whole prefix when
             // M = K, beta = 1/2).
+            // The logits are spent: their buffer takes the packed weights.
             let listed = pack_kept(
-                &mut self.weights,
+                &self.weights,
+                &mut self.logits,
                 kept_key,
                 &mut self.kept_mask,
                 &mut self.kept,
                 M::KEPT_LIST,
             );
+            std::mem::swap(&mut self.weights, &mut self.logits);
             debug_assert_eq!(listed, kept);
             let sources = if refill == kept || refill == 0 {
                 &self.slots[..refill]
@@ -472,10 +475,16 @@ fn bit(mask: &[u64], i: usize) -> bool {
 /// the low 8 bits: weight above the threshold's, or equal to it at an index at most its.
 #[inline(always)]
 fn at_most(w: &[f32], i: usize, threshold: u64) -> u32 {
+    at_most_chunk(w[i..i + 8].try_into().expect("8 lanes"), i, threshold)
+}
+
+/// [`at_most`] of the 8 weights `chunk`, particles `i..i + 8`.
+#[inline(always)]
+fn at_most_chunk(chunk: [f32; 8], i: usize, threshold: u64) -> u32 {
     // Weights are non-negative, so their bits order like their values, as i32 too.
     let t_bits = i32x8::splat(!((threshold >> 32) as u32) as i32);
     let t_index = i32x8::splat((threshold as u32) as i32);
-    let bits = bytemuck::cast::<[f32; 8], i32x8>(w[i..i + 8].try_into().expect("8 lanes"));
+    let bits = bytemuck::cast::<[f32; 8], i32x8>(chunk);
     let idx = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]) + i32x8::splat(i as i32);
     let hit = bits.simd_gt(t_bits) | (bits.simd_eq(t_bits) & !idx.simd_gt(t_index));
     bytemuck::cast::<i32x8, u32x8>(hit).to_bitmask()
@@ -498,46 +507,60 @@ fn mark_at_most(weights: &[f32], threshold: u64, mask: &mut [u64]) {
 
 /// The kept particles (selection key at most `threshold`) in one pass, 8 weights at a
 /// time: their bits set in `mask`, their indices ascending into `out` (if `list`), and their
-/// weights moved to the front of `weights` (in place: the packed front never passes
-/// the chunk being read); returns how many.
+/// weights packed, in index order, to the front of `packed`; returns how many.
 ///
 /// # Panics
-/// If `out` is shorter than `weights` or `mask` does not cover it.
+/// If `packed` (or `out`, if `list`) is shorter than `weights`, or `mask` does not
+/// cover it.
 #[inline(always)]
 fn pack_kept(
-    weights: &mut [f32],
+    weights: &[f32],
+    packed: &mut [f32],
     threshold: u64,
     mask: &mut [u64],
     out: &mut [u32],
     list: bool,
 ) -> usize {
     let j = weights.len();
-    assert!((!list || out.len() >= j) && mask.len() * 64 >= j);
+    assert!(packed.len() >= j && (!list || out.len() >= j) && mask.len() * 64 >= j);
     mask.fill(0);
     let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
     let mut count = 0;
-    for chunk in 0..j / 8 {
-        let i = 8 * chunk;
-        let bits = at_most(weights, i, threshold);
-        mask[chunk / 8] |= u64::from(bits) << (8 * (chunk % 8));
+    // Chunk i's kept weights (and indices) packed on at `count`; count <= i, so both
+    // 8-lane stores end by i + 8 <= j.
+    let mut pack = |chunk: [f32; 8], i: usize, count: &mut usize| -> u32 {
+        let bits = at_most_chunk(chunk, i, threshold);
         let perm = u32x8::from(LEFT_PACK[bits as usize]);
-        let w = bytemuck::cast::<[f32; 8], u32x8>(weights[i..i + 8].try_into().expect("8 lanes"));
-        // count <= i, so both 8-lane stores end by i + 8 <= j.
         if list {
             let idx = (iota + u32x8::splat(i as u32)).shuffle(perm);
-            out[count..count + 8].copy_from_slice(&idx.to_array());
+            out[*count..*count + 8].copy_from_slice(&idx.to_array());
         }
-        weights[count..count + 8]
-            .copy_from_slice(&bytemuck::cast::<u32x8, [f32; 8]>(w.shuffle(perm)));
-        count += bits.count_ones() as usize;
+        let w = bytemuck::cast::<[f32; 8], u32x8>(chunk).shuffle(perm);
+        packed[*count..*count + 8].copy_from_slice(&bytemuck::cast::<u32x8, [f32; 8]>(w));
+        *count += bits.count_ones() as usize;
+        bits
+    };
+    // Whole mask words: 8 chunks each, the word built in a register.
+    let (blocks, rest) = weights.as_chunks::<64>();
+    for (w, (block, word)) in blocks.iter().zip(mask.iter_mut()).enumerate() {
+        let (chunks, _) = block.as_chunks::<8>();
+        for (k, &chunk) in chunks.iter().enumerate() {
+            *word |= u64::from(pack(chunk, 64 * w + 8 * k, &mut count)) << (8 * k);
+        }
     }
-    for i in 8 * (j / 8)..j {
-        if selection_key(weights[i], i) <= threshold {
+    let (chunks, tail) = rest.as_chunks::<8>();
+    for (k, &chunk) in chunks.iter().enumerate() {
+        let i = 64 * blocks.len() + 8 * k;
+        mask[i / 64] |= u64::from(pack(chunk, i, &mut count)) << (i % 64);
+    }
+    for (t, &w) in tail.iter().enumerate() {
+        let i = j - tail.len() + t;
+        if selection_key(w, i) <= threshold {
             mask[i / 64] |= 1 << (i % 64);
             if list {
                 out[count] = i as u32;
             }
-            weights[count] = weights[i];
+            packed[count] = w;
             count += 1;
         }
     }
@@ -714,20 +737,23 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     // `keys` as 2j words: the inside's indices at words 0.., later widened in place to
     // u64 keys. Before chunk c at most 8c are listed, so every 8-lane store fits.
     let words: &mut [u32] = bytemuck::cast_slice_mut(&mut keys[..j]);
-    let (mut above, mut inside) = (0usize, 0usize);
+    let mut inside = 0usize;
+    // Per-lane counts of the weights above the bracket (a true compare lane is -1).
+    let mut above_lanes = i32x8::splat(0);
     let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
     let (hi_v, lo_v) = (i32x8::splat(hi), i32x8::splat(lo));
     for (c, chunk) in weights.as_chunks::<8>().0.iter().enumerate() {
         let w = bytemuck::cast::<[f32; 8], i32x8>(*chunk);
         let up = w.simd_gt(hi_v);
         let in_mask = bytemuck::cast::<i32x8, u32x8>(!(up | w.simd_lt(lo_v))).to_bitmask();
-        above += bytemuck::cast::<i32x8, u32x8>(up).to_bitmask().count_ones() as usize;
+        above_lanes -= up;
         inside += left_pack(
             &mut words[inside..],
             iota + u32x8::splat(8 * c as u32),
             in_mask,
         );
     }
+    let mut above: usize = above_lanes.to_array().iter().map(|&a| a as usize).sum();
     for i in 8 * (j / 8)..j {
         let b = bits(i);
         if b > hi {
@@ -895,6 +921,37 @@ mod tests {
                 let mut all = order.clone();
                 all.sort();
                 assert_eq!(all, (0..j as u32).collect::<Vec<u32>>(), "a permutation");
+            }
+        }
+    }
+
+    #[test]
+    fn pack_kept_packs_the_kept_particles_in_index_order() {
+        use rand_xoshiro::rand_core::Rng;
+        let mut rng = crate::rng::stream(11, 3);
+        // Whole mask words, a rest of whole chunks, a scalar tail, and J below a chunk.
+        for j in [5, 64, 100, 1000, 4096 + 13] {
+            // Few distinct values, so ties straddle the threshold.
+            let weights: Vec<f32> = (0..j).map(|_| (rng.next_u32() % 7) as f32 * 0.25).collect();
+            let mut keys = vec![0u64; j];
+            for k in [1, j / 3 + 1, j] {
+                let threshold = threshold_key(&weights, &mut keys, k);
+                let want: Vec<usize> = (0..j)
+                    .filter(|&i| selection_key(weights[i], i) <= threshold)
+                    .collect();
+                let mut packed = vec![-1.0f32; j];
+                let mut mask = vec![0u64; j.div_ceil(64)];
+                let mut list = vec![0u32; j];
+                let count = pack_kept(&weights, &mut packed, threshold, &mut mask, &mut list, true);
+                assert_eq!(count, k, "J = {j}");
+                assert_eq!(count, want.len());
+                let want_w: Vec<f32> = want.iter().map(|&i| weights[i]).collect();
+                assert_eq!(&packed[..count], &want_w[..], "J = {j}, k = {k}");
+                let want_l: Vec<u32> = want.iter().map(|&i| i as u32).collect();
+                assert_eq!(&list[..count], &want_l[..]);
+                for i in 0..j {
+                    assert_eq!(bit(&mask, i), want.contains(&i), "J = {j}, bit {i}");
+                }
             }
         }
     }
