@@ -1,7 +1,8 @@
 //! SIMD primitives `wide` does not provide: an AVX2 gather, with the indices clamped
-//! so that no lane can ever read outside its table, and a two-register narrowing.
+//! so that no lane can ever read outside its table, a two-register narrowing, and a
+//! four-register interleave.
 
-use wide::{i8x32, i16x16, i32x8, u32x8};
+use wide::{f32x8, i8x32, i16x16, i32x8, u32x8};
 
 /// `tab[idx[l]]` for the 8 lanes, of 32-bit words. Indices are clamped into `tab`
 /// (two vector ops), so a bad index can never read out of bounds; debug builds
@@ -82,11 +83,61 @@ pub fn narrow_pair(lo: i16x16, hi: i16x16) -> i8x32 {
     }
 }
 
+/// Four vectors interleaved lane by lane: `out[4 w + g] = v[g][w]` (a 4 x 8 transpose).
+/// On AVX one unpack, shuffle and 128-bit permute stage each, 12 operations, where
+/// 32 lane stores and reloads did it before.
+#[inline(always)]
+pub fn interleave4(v: [f32x8; 4]) -> [f32; 32] {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx"))]
+    {
+        use std::arch::x86_64::{
+            __m256, _mm256_permute2f128_ps, _mm256_shuffle_ps, _mm256_unpackhi_ps,
+            _mm256_unpacklo_ps,
+        };
+        let [a, b, c, d]: [__m256; 4] = v.map(bytemuck::cast::<f32x8, __m256>);
+        // SAFETY: AVX is enabled at compile time (the cfg above), and the intrinsics
+        // only compute on registers. Within each 128-bit half: the unpacks pair v0
+        // with v1 and v2 with v3, the shuffles join the pairs into the 4-lane groups
+        // of words w (low half) and w + 4 (high half); the permutes put the halves
+        // in order. `__m256` and `f32x8` are both 32 bytes.
+        let out: [__m256; 4] = unsafe {
+            let (ab_lo, ab_hi) = (_mm256_unpacklo_ps(a, b), _mm256_unpackhi_ps(a, b));
+            let (cd_lo, cd_hi) = (_mm256_unpacklo_ps(c, d), _mm256_unpackhi_ps(c, d));
+            let w0 = _mm256_shuffle_ps::<0b01_00_01_00>(ab_lo, cd_lo); // words 0, 4
+            let w1 = _mm256_shuffle_ps::<0b11_10_11_10>(ab_lo, cd_lo); // words 1, 5
+            let w2 = _mm256_shuffle_ps::<0b01_00_01_00>(ab_hi, cd_hi); // words 2, 6
+            let w3 = _mm256_shuffle_ps::<0b11_10_11_10>(ab_hi, cd_hi); // words 3, 7
+            [
+                _mm256_permute2f128_ps::<0x20>(w0, w1),
+                _mm256_permute2f128_ps::<0x20>(w2, w3),
+                _mm256_permute2f128_ps::<0x31>(w0, w1),
+                _mm256_permute2f128_ps::<0x31>(w2, w3),
+            ]
+        };
+        bytemuck::cast(out)
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx")))]
+    {
+        let v = v.map(|x| x.to_array());
+        std::array::from_fn(|k| v[k % 4][k / 4])
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     const DEBUG: bool = cfg!(debug_assertions);
+
+    #[test]
+    fn interleave4_transposes_four_vectors() {
+        let v: [f32x8; 4] = std::array::from_fn(|g| {
+            f32x8::from(std::array::from_fn::<f32, 8, _>(|w| (10 * g + w) as f32))
+        });
+        let got = interleave4(v);
+        let want: [f32; 32] = std::array::from_fn(|k| (10 * (k % 4) + k / 4) as f32);
+        assert_eq!(got, want);
+    }
 
     #[test]
     fn narrowing_a_pair_keeps_lane_order_and_saturates() {

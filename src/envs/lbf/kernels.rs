@@ -419,8 +419,10 @@ fn logits_groups<
         });
         let end = (start + L::WIDTH).min(particles);
         let mut values = [0.0f32; 32];
-        if LUT {
+        if LUT && per_word == 4 {
             // The table path sums lane g of every word in `logit[g]` (see `add_table`).
+            values = crate::simd::interleave4(logit);
+        } else if LUT {
             for (g, v) in logit.iter().enumerate().take(per_word) {
                 for (w, x) in v.to_array().into_iter().enumerate() {
                     values[per_word * w + g] = x;
