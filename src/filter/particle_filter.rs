@@ -734,9 +734,12 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     } else {
         -1
     };
-    // `keys` as 2j words: the inside's indices at words 0.., later widened in place to
-    // u64 keys. Before chunk c at most 8c are listed, so every 8-lane store fits.
+    // `keys` as 2j words: the inside's indices listed in the upper j words, then widened
+    // to u64 keys in the lower j (room for j / 2 keys; a larger inside, which a bracket
+    // of 20 in 128 makes rare, takes the full selection). Before chunk c at most 8c are
+    // listed, so every 8-lane store fits.
     let words: &mut [u32] = bytemuck::cast_slice_mut(&mut keys[..j]);
+    let (front, listed) = words.split_at_mut(j);
     let mut inside = 0usize;
     // Per-lane counts of the weights above the bracket (a true compare lane is -1).
     let mut above_lanes = i32x8::splat(0);
@@ -748,7 +751,7 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
         let in_mask = bytemuck::cast::<i32x8, u32x8>(!(up | w.simd_lt(lo_v))).to_bitmask();
         above_lanes -= up;
         inside += left_pack(
-            &mut words[inside..],
+            &mut listed[inside..],
             iota + u32x8::splat(8 * c as u32),
             in_mask,
         );
@@ -759,22 +762,18 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
         if b > hi {
             above += 1;
         } else if b >= lo {
-            words[inside] = i as u32;
+            listed[inside] = i as u32;
             inside += 1;
         }
     }
-    if above >= k || above + inside < k {
+    if above >= k || above + inside < k || 2 * inside > j {
         return None;
     }
-    // Widen the inside's indices to keys, last first: key t lands on words 2t and
-    // 2t + 1, at or after index t, so no index is overwritten before it is read.
-    for t in (0..inside).rev() {
-        let i = words[t] as usize;
-        let key = selection_key(weights[i], i);
-        words[2 * t] = key as u32;
-        words[2 * t + 1] = (key >> 32) as u32;
+    // The lower words start at keys[0], so they are u64-aligned.
+    let inside_keys: &mut [u64] = bytemuck::cast_slice_mut(&mut front[..2 * inside]);
+    for (key, &i) in inside_keys.iter_mut().zip(&listed[..inside]) {
+        *key = selection_key(weights[i as usize], i as usize);
     }
-    let inside_keys: &mut [u64] = bytemuck::cast_slice_mut(&mut words[..2 * inside]);
     Some(*inside_keys.select_nth_unstable(k - above - 1).1)
 }
 
