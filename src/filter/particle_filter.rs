@@ -769,12 +769,43 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     if above >= k || above + inside < k || 2 * inside > j {
         return None;
     }
-    // The lower words start at keys[0], so they are u64-aligned.
-    let inside_keys: &mut [u64] = bytemuck::cast_slice_mut(&mut front[..2 * inside]);
-    for (key, &i) in inside_keys.iter_mut().zip(&listed[..inside]) {
-        *key = selection_key(weights[i as usize], i as usize);
+    // The inside's key of rank k - above - 1 (keys ascend as weights descend). One
+    // counting pass buckets the inside by weight bits, 256 buckets over lo..=hi with
+    // the highest weights first (so buckets order like keys); only the bucket holding
+    // that rank is widened to keys for `select_nth_unstable`.
+    let listed = &listed[..inside];
+    // Inside weights' bits b are in max(lo, 0)..=hi (weights are non-negative), so
+    // hi - b fits a u32, and the span's top 8 significant bits index the buckets.
+    let top = hi as u32;
+    let span = top - lo.max(0) as u32;
+    let shift = (u32::BITS - span.leading_zeros()).saturating_sub(8);
+    #[inline(always)]
+    fn bucket(weights: &[f32], i: u32, top: u32, shift: u32) -> usize {
+        ((top - weights[i as usize].to_bits()) >> shift) as usize
     }
-    Some(*inside_keys.select_nth_unstable(k - above - 1).1)
+    let bucket = |i: u32| bucket(weights, i, top, shift);
+    let mut counts = [0u32; 256];
+    for &i in listed {
+        counts[bucket(i) & 255] += 1;
+    }
+    let mut rank = k - above - 1;
+    let mut chosen = 0;
+    while rank >= counts[chosen] as usize {
+        rank -= counts[chosen] as usize;
+        chosen += 1;
+    }
+    // The lower words start at keys[0], so they are u64-aligned; the bucket holds at
+    // most `inside` <= j / 2 keys.
+    let bucket_keys: &mut [u64] =
+        bytemuck::cast_slice_mut(&mut front[..2 * counts[chosen] as usize]);
+    let mut n = 0;
+    for &i in listed {
+        if bucket(i) == chosen {
+            bucket_keys[n] = selection_key(weights[i as usize], i as usize);
+            n += 1;
+        }
+    }
+    Some(*bucket_keys.select_nth_unstable(rank).1)
 }
 
 #[cfg(test)]
@@ -920,6 +951,32 @@ mod tests {
                 let mut all = order.clone();
                 all.sort();
                 assert_eq!(all, (0..j as u32).collect::<Vec<u32>>(), "a permutation");
+            }
+        }
+    }
+
+    #[test]
+    fn threshold_keys_of_weights_spread_over_many_exponents_equal_a_sort() {
+        use rand_xoshiro::rand_core::Rng;
+        let mut rng = crate::rng::stream(5, 9);
+        for j in [512, 4096, 5000] {
+            // exp(-20 u): weights from 1 down to about 2e-9, so the bracket spans
+            // many exponents and the bucketing shifts by many bits; a few zeros too.
+            let w: Vec<f32> = (0..j)
+                .map(|i| {
+                    let u = (rng.next_u32() >> 8) as f32 / (1 << 24) as f32;
+                    if i % 97 == 0 { 0.0 } else { (-20.0 * u).exp() }
+                })
+                .collect();
+            let mut sorted: Vec<u64> = (0..j).map(|i| selection_key(w[i], i)).collect();
+            sorted.sort_unstable();
+            let mut keys = vec![0u64; j];
+            for k in [1, 2, 11, j / 7, j / 2, j - 13, j - 1, j] {
+                assert_eq!(
+                    threshold_key(&w, &mut keys, k),
+                    sorted[k - 1],
+                    "J = {j}, k = {k}"
+                );
             }
         }
     }
