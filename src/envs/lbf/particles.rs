@@ -10,15 +10,47 @@ use super::state::{Food, LbfState, Pos};
 use bytemuck::{Pod, Zeroable};
 use wide::u8x16;
 
-/// Whether every one of `columns` columns `stride` bytes apart holds `width` bytes
-/// at `start` inside a buffer of `len` bytes.
-fn window_fits(len: usize, (stride, columns): (usize, usize), start: usize, width: usize) -> bool {
-    columns
-        .checked_sub(1)
-        .and_then(|last| last.checked_mul(stride))
-        .and_then(|last| last.checked_add(start))
-        .and_then(|first| first.checked_add(width))
-        .is_some_and(|end| end <= len)
+/// The shape of a lane window: `width` bytes at the same start in each of `columns`
+/// columns `stride` bytes apart, checked to fit its buffer when taken.
+#[derive(Clone, Copy)]
+struct WindowSpan {
+    stride: usize,
+    columns: usize,
+    width: usize,
+}
+
+impl WindowSpan {
+    /// The span at lane `start` of a buffer of `len` bytes.
+    ///
+    /// # Panics
+    /// If a column's `width` bytes at `start` run past the buffer.
+    #[inline(always)]
+    fn checked(len: usize, (stride, columns): (usize, usize), start: usize, width: usize) -> Self {
+        let end = columns
+            .checked_sub(1)
+            .and_then(|last| last.checked_mul(stride))
+            .and_then(|last| last.checked_add(start))
+            .and_then(|first| first.checked_add(width));
+        assert!(
+            end.is_some_and(|end| end <= len),
+            "lane window out of range"
+        );
+        Self {
+            stride,
+            columns,
+            width,
+        }
+    }
+
+    /// Column `c`'s offset from the window's start.
+    ///
+    /// # Panics
+    /// If `c` is not a column (a constant check when the column count is one).
+    #[inline(always)]
+    fn offset(self, c: usize) -> usize {
+        assert!(c < self.columns, "column out of range");
+        c * self.stride
+    }
 }
 
 /// One group's lanes, `width` bytes at the same start in every column of a batch
@@ -26,14 +58,12 @@ fn window_fits(len: usize, (stride, columns): (usize, usize), start: usize, widt
 /// column's load and store (the kernels touch all columns of each group).
 pub(crate) struct LaneWindow<'a> {
     base: *mut u8,
-    stride: usize,
-    columns: usize,
-    width: usize,
+    span: WindowSpan,
     _data: std::marker::PhantomData<&'a mut [u8]>,
 }
 
 impl<'a> LaneWindow<'a> {
-    /// The window at lane `start` of `columns` columns `stride` bytes apart in `data`.
+    /// The window at lane `start` of the columns `layout` = (stride, count) in `data`.
     ///
     /// # Panics
     /// If a column's `width` bytes at `start` run past `data`.
@@ -44,15 +74,11 @@ impl<'a> LaneWindow<'a> {
         start: usize,
         width: usize,
     ) -> Self {
-        assert!(
-            window_fits(data.len(), layout, start, width),
-            "lane window out of range"
-        );
+        let span = WindowSpan::checked(data.len(), layout, start, width);
+        let base = data.as_mut_ptr().wrapping_add(start);
         Self {
-            base: data.as_mut_ptr().wrapping_add(start),
-            stride: layout.0,
-            columns: layout.1,
-            width,
+            base,
+            span,
             _data: std::marker::PhantomData,
         }
     }
@@ -60,13 +86,13 @@ impl<'a> LaneWindow<'a> {
     /// Column `c`'s bytes in the window.
     ///
     /// # Panics
-    /// If `c` is not a column (a constant check when the column count is one).
+    /// If `c` is not a column.
     #[inline(always)]
     pub(crate) fn get(&self, c: usize) -> &[u8] {
-        assert!(c < self.columns, "column out of range");
-        // SAFETY: `new` checked that c * stride + width bytes past `base` lie in the
-        // buffer for every c < columns, and `self` borrows the buffer for 'a.
-        unsafe { std::slice::from_raw_parts(self.base.add(c * self.stride), self.width) }
+        // SAFETY: `checked` made sure that offset(c) + width bytes past `base` lie in
+        // the buffer for every column c (`offset` panics for others), and `self`
+        // borrows the buffer for 'a.
+        unsafe { std::slice::from_raw_parts(self.base.add(self.span.offset(c)), self.span.width) }
     }
 
     /// Column `c`'s bytes in the window, mutable.
@@ -75,18 +101,17 @@ impl<'a> LaneWindow<'a> {
     /// As [`LaneWindow::get`].
     #[inline(always)]
     pub(crate) fn get_mut(&mut self, c: usize) -> &mut [u8] {
-        assert!(c < self.columns, "column out of range");
         // SAFETY: as in `get`; `&mut self` makes this the one live slice of the window.
-        unsafe { std::slice::from_raw_parts_mut(self.base.add(c * self.stride), self.width) }
+        unsafe {
+            std::slice::from_raw_parts_mut(self.base.add(self.span.offset(c)), self.span.width)
+        }
     }
 }
 
 /// [`LaneWindow`] over a shared buffer: reads only.
 pub(crate) struct LaneView<'a> {
     base: *const u8,
-    stride: usize,
-    columns: usize,
-    width: usize,
+    span: WindowSpan,
     _data: std::marker::PhantomData<&'a [u8]>,
 }
 
@@ -97,15 +122,11 @@ impl<'a> LaneView<'a> {
     /// If a column's `width` bytes at `start` run past `data`.
     #[inline(always)]
     pub(crate) fn new(data: &'a [u8], layout: (usize, usize), start: usize, width: usize) -> Self {
-        assert!(
-            window_fits(data.len(), layout, start, width),
-            "lane window out of range"
-        );
+        let span = WindowSpan::checked(data.len(), layout, start, width);
+        let base = data.as_ptr().wrapping_add(start);
         Self {
-            base: data.as_ptr().wrapping_add(start),
-            stride: layout.0,
-            columns: layout.1,
-            width,
+            base,
+            span,
             _data: std::marker::PhantomData,
         }
     }
@@ -116,10 +137,8 @@ impl<'a> LaneView<'a> {
     /// If `c` is not a column.
     #[inline(always)]
     pub(crate) fn get(&self, c: usize) -> &'a [u8] {
-        assert!(c < self.columns, "column out of range");
-        // SAFETY: `new` checked that c * stride + width bytes past `base` lie in the
-        // buffer for every c < columns, which stays borrowed (shared) for 'a.
-        unsafe { std::slice::from_raw_parts(self.base.add(c * self.stride), self.width) }
+        // SAFETY: as in `LaneWindow::get`; the buffer stays borrowed (shared) for 'a.
+        unsafe { std::slice::from_raw_parts(self.base.add(self.span.offset(c)), self.span.width) }
     }
 }
 
