@@ -351,35 +351,66 @@ impl LbfColumns {
                 dst.cast::<[u8; 8]>().write_unaligned(packed.to_le_bytes());
             }
         }
-        /// Lanes `i..i + 16` at `src` packed by `shuffle` to the 16 bytes at `dst`.
+        /// Lanes `i..i + 32` at `src` packed as two 16-lane halves, by `shuffles[0]` to
+        /// the 16 bytes at `dst[0]` and then by `shuffles[1]` to those at `dst[1]` (one
+        /// 256-bit byte shuffle on AVX2).
         ///
         /// # Safety
-        /// Both 16-byte ranges must lie inside one allocation.
+        /// The 32 bytes at `src` and the 16 at each `dst` must lie inside one allocation.
         #[inline(always)]
-        unsafe fn pack16(src: *const u8, dst: *mut u8, shuffle: u8x16) {
-            // SAFETY: the caller's contract.
-            unsafe {
-                let lanes = u8x16::new(src.cast::<[u8; 16]>().read_unaligned());
-                dst.cast::<[u8; 16]>()
-                    .write_unaligned(lanes.shuffle(shuffle).to_array());
+        unsafe fn pack32(src: *const u8, dst: [*mut u8; 2], shuffles: [u8x16; 2]) {
+            #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+            {
+                use std::arch::x86_64::{
+                    __m256i, _mm_storeu_si128, _mm256_castsi256_si128, _mm256_extracti128_si256,
+                    _mm256_loadu_si256, _mm256_shuffle_epi8,
+                };
+                // SAFETY: AVX2 is enabled at compile time (the cfg above); the caller's
+                // contract covers the 32-byte read and both 16-byte writes, which are
+                // made in order (the second may overwrite the first's unused tail).
+                unsafe {
+                    let lanes = _mm256_loadu_si256(src.cast::<__m256i>());
+                    let packed = _mm256_shuffle_epi8(lanes, bytemuck::cast(shuffles));
+                    _mm_storeu_si128(dst[0].cast(), _mm256_castsi256_si128(packed));
+                    _mm_storeu_si128(dst[1].cast(), _mm256_extracti128_si256::<1>(packed));
+                }
+            }
+            #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+            {
+                // SAFETY: the caller's contract, half by half (both halves read first).
+                unsafe {
+                    let halves = [
+                        u8x16::new(src.cast::<[u8; 16]>().read_unaligned()),
+                        u8x16::new(src.add(16).cast::<[u8; 16]>().read_unaligned()),
+                    ];
+                    for h in 0..2 {
+                        dst[h]
+                            .cast::<[u8; 16]>()
+                            .write_unaligned(halves[h].shuffle(shuffles[h]).to_array());
+                    }
+                }
             }
         }
-        // Column c's chunk of 8 (or, `pack16`, 16) lanes at lane i packed to lane `out`.
-        // SAFETY (every call): out <= i and i + 8 <= j <= stride (i + 16 <= j for
-        // 16 lanes), so both ranges stay inside column c (`data` is `columns * stride`
-        // bytes). The store may overwrite lanes out + kept .. i + 16, all of which are
-        // read already.
+        // Column c's chunk of 8 lanes at lane i packed to lane `out`.
+        // SAFETY (every call): out <= i and i + 8 <= j <= stride, so both ranges stay
+        // inside column c (`data` is `columns * stride` bytes). The store may overwrite
+        // lanes out + kept .. i + 8, all of which are read already.
         let chunk_to = |c: usize, i: usize, out: usize, shuffle: u8x16| {
             let column = c * stride;
             debug_assert!(out <= i && i + 8 <= j && c < columns);
             // SAFETY: see above; `pack`'s ranges are column + i and column + out.
             unsafe { pack(base.add(column + i), base.add(column + out), shuffle) }
         };
-        let pair_to = |c: usize, i: usize, out: usize, shuffle: u8x16| {
+        // Two pairs (32 lanes at i) packed to lanes `out[0]` and `out[1]`, with
+        // out[0] <= out[1] <= i + 16 and i + 32 <= j, so that as above both stores stay
+        // in column c and overwrite only lanes already read.
+        let pairs_to = |c: usize, i: usize, out: [usize; 2], shuffles: [u8x16; 2]| {
             let column = c * stride;
-            debug_assert!(out <= i && i + 16 <= j && c < columns);
-            // SAFETY: see above; `pack16`'s ranges are column + i and column + out.
-            unsafe { pack16(base.add(column + i), base.add(column + out), shuffle) }
+            debug_assert!(out[0] <= i && out[1] <= i + 16 && i + 32 <= j && c < columns);
+            let dst = out.map(|o| base.wrapping_add(column + o));
+            // SAFETY: see above; `pack32`'s ranges are column + i (32 bytes) and
+            // column + out[h] (16 bytes each).
+            unsafe { pack32(base.add(column + i), dst, shuffles) }
         };
         let mut out = 0;
         // Whole mask words first: the shuffles of the 4 pairs of chunks (16 lanes each)
@@ -394,9 +425,15 @@ impl LbfColumns {
                 out += bits.count_ones() as usize;
             }
             for c in 0..columns {
-                for k in 0..4 {
-                    // starts[k] <= 64 w + 16 k (the kept before a pair), as `pair_to` needs.
-                    pair_to(c, 64 * w + 16 * k, starts[k], shuffles[k]);
+                for h in 0..2 {
+                    // starts[k] <= 64 w + 16 k (the kept before a pair), as `pairs_to` needs.
+                    let (k0, k1) = (2 * h, 2 * h + 1);
+                    pairs_to(
+                        c,
+                        64 * w + 32 * h,
+                        [starts[k0], starts[k1]],
+                        [shuffles[k0], shuffles[k1]],
+                    );
                 }
             }
         }
