@@ -8,8 +8,7 @@
 // Lanes of each entity field are parallel arrays indexed together by entity.
 #![allow(clippy::needless_range_loop)]
 
-use super::lanes::Lanes;
-use super::mutation::IntLanes;
+use super::lanes::{IntLanes, Lanes};
 use super::particles::{LaneView, LaneWindow, LbfColumns};
 use super::state::Action;
 use wide::{f32x8, i8x32, i16x16, u32x8};

@@ -21,7 +21,7 @@
 // Entities are parallel fixed-size arrays (rows, cols, levels) indexed together.
 #![allow(clippy::needless_range_loop)]
 
-pub use super::lanes::Lanes;
+pub use super::lanes::{IntLanes, Lanes};
 use super::particles::{LbfParticle, MAX_ENTITIES};
 use wide::{i8x16, i8x32, i16x16, u32x8};
 
@@ -308,68 +308,6 @@ impl MutationLanes for i8x32 {
                     narrow(lo.tries[t].1, hi.tries[t].1),
                 )
             }),
-        }
-    }
-}
-
-/// A group of copies' fields as lanes, `A` agent and `G` food slots of capacity.
-/// Copy c of a group sits in lane c.
-pub struct IntLanes<L, const A: usize, const G: usize> {
-    /// Agent rows.
-    pub ar: [L; A],
-    /// Agent columns.
-    pub ac: [L; A],
-    /// Agent levels.
-    pub al: [L; A],
-    /// Food rows.
-    pub fr: [L; G],
-    /// Food columns.
-    pub fc: [L; G],
-    /// Food levels (0: no food).
-    pub fl: [L; G],
-}
-
-impl<L: Lanes, const A: usize, const G: usize> IntLanes<L, A, G> {
-    /// A group's fields from a batch's columns in their order (agent rows, columns
-    /// and levels, then food rows, columns and levels): `column(c)` loads column c's
-    /// lanes. Slots past the `n` agents and `nf` foods are zero.
-    #[inline(always)]
-    pub fn load(column: impl Fn(usize) -> L, (n, nf): (usize, usize)) -> Self {
-        let zero = L::splat(0);
-        let agents = |field: usize| {
-            std::array::from_fn(|a| if a < n { column(field * n + a) } else { zero })
-        };
-        let foods = |field: usize| {
-            std::array::from_fn(|f| {
-                if f < nf {
-                    column(3 * n + field * nf + f)
-                } else {
-                    zero
-                }
-            })
-        };
-        Self {
-            ar: agents(0),
-            ac: agents(1),
-            al: agents(2),
-            fr: foods(0),
-            fc: foods(1),
-            fl: foods(2),
-        }
-    }
-
-    /// Every field back through `store(c, lanes)`, column c as in [`IntLanes::load`].
-    #[inline(always)]
-    pub fn store(&self, mut store: impl FnMut(usize, L), (n, nf): (usize, usize)) {
-        for a in 0..n {
-            store(a, self.ar[a]);
-            store(n + a, self.ac[a]);
-            store(2 * n + a, self.al[a]);
-        }
-        for f in 0..nf {
-            store(3 * n + f, self.fr[f]);
-            store(3 * n + nf + f, self.fc[f]);
-            store(3 * n + 2 * nf + f, self.fl[f]);
         }
     }
 }
