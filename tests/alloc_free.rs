@@ -52,7 +52,7 @@ fn update_allocates_nothing_in_steady_state() {
     // The bank on one thread too (rayon's own bookkeeping may allocate on other threads).
     let joint: Vec<f32> = obs.iter().cycle().take(4 * obs.len()).copied().collect();
     let all_actions: Vec<Action> = actions.iter().cycle().take(12).copied().collect();
-    let mut bank = FilterBank::new(model, config, 4, 1, &joint).unwrap();
+    let mut bank = FilterBank::new(model.clone(), config, 4, 1, &joint).unwrap();
     bank.update(&all_actions, &joint).unwrap();
     let before = allocations();
     for _ in 0..20 {
@@ -60,6 +60,20 @@ fn update_allocates_nothing_in_steady_state() {
     }
     let per_update = (allocations() - before) / 20;
     assert_eq!(per_update, 0, "allocations per bank update");
+
+    // On two threads the caller hands its worker one job per update, a small box
+    // (rayon's spawn); nothing else may allocate, filters included.
+    let mut bank = FilterBank::new(model, config, 4, 2, &joint).unwrap();
+    bank.update(&all_actions, &joint).unwrap();
+    let before = allocations();
+    for _ in 0..20 {
+        bank.update(&all_actions, &joint).unwrap();
+    }
+    let total = allocations() - before;
+    assert!(
+        total <= 25,
+        "{total} allocations in 20 two-thread bank updates"
+    );
 
     // RWARE: noisy observations of a heuristic episode on tiny-2ag. (One test
     // function, because the counter is global and tests run in parallel threads.)

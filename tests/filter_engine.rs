@@ -259,7 +259,7 @@ fn trajectory(id: &str, seed: u64, sigma: f32, steps: usize) -> Trajectory {
 }
 
 #[test]
-fn one_and_two_threads_give_identical_banks() {
+fn one_two_and_three_threads_give_identical_banks() {
     let id = "Foraging-2s-8x8-2p-2f-v3";
     let spec = parse_lbf_id(id).unwrap().validate().unwrap();
     let model = LbfModel::new(spec).unwrap();
@@ -271,7 +271,8 @@ fn one_and_two_threads_give_identical_banks() {
         ..FilterConfig::default()
     };
     let first: Vec<f32> = trajs.iter().flat_map(|t| t.obs[0].clone()).collect();
-    let mut banks: Vec<FilterBank<LbfModel>> = [1, 2]
+    // Three threads on this 2-core machine: more threads than cores changes nothing.
+    let mut banks: Vec<FilterBank<LbfModel>> = [1, 2, 3]
         .iter()
         .map(|&threads| FilterBank::new(model.clone(), config, 6, threads, &first).unwrap())
         .collect();
@@ -282,13 +283,14 @@ fn one_and_two_threads_give_identical_banks() {
             bank.update(&actions, &obs).unwrap();
         }
     }
-    for (f1, f2) in banks[0].filters().iter().zip(banks[1].filters()) {
-        let bits = |f: &ParticleFilter<LbfModel>| {
-            f.weights().iter().map(|w| w.to_bits()).collect::<Vec<_>>()
-        };
-        assert_eq!(bits(f1), bits(f2));
-        assert_eq!(f1.particles().bytes(), f2.particles().bytes());
-        assert_eq!(f1.mode_estimate(), f2.mode_estimate());
+    let bits =
+        |f: &ParticleFilter<LbfModel>| f.weights().iter().map(|w| w.to_bits()).collect::<Vec<_>>();
+    for other in &banks[1..] {
+        for (f1, f2) in banks[0].filters().iter().zip(other.filters()) {
+            assert_eq!(bits(f1), bits(f2));
+            assert_eq!(f1.particles().bytes(), f2.particles().bytes());
+            assert_eq!(f1.mode_estimate(), f2.mode_estimate());
+        }
     }
 }
 

@@ -2,7 +2,8 @@
 
 use super::model::Model;
 use super::particle_filter::{FilterConfig, FilterConfigError, ParticleFilter};
-use rayon::prelude::*;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Mutex, PoisonError};
 use thiserror::Error;
 
 /// Why a bank cannot be built or updated.
@@ -45,9 +46,13 @@ pub enum BankError {
 ///
 /// Filter b draws from stream `(config.seed, b)`, and filters share nothing, so
 /// every result is bit-identical whatever the thread count.
+///
+/// The calling thread updates filters itself, beside `threads - 1` pool workers
+/// (none for one thread): handing a whole update to the pool and sleeping until it
+/// ends cost about 0.1 ms per bank update on this VM, 6-9% of a reference update.
 pub struct FilterBank<M: Model> {
     filters: Vec<ParticleFilter<M>>,
-    pool: rayon::ThreadPool,
+    helpers: Option<rayon::ThreadPool>,
     threads: usize,
 }
 
@@ -67,29 +72,35 @@ impl<M: Model> FilterBank<M> {
         }
         let per = model.n_agents() * model.obs_len();
         check_len("first_obs", filters * per, first_obs.len())?;
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .map_err(|e| BankError::Pool {
-                threads,
-                message: e.to_string(),
-            })?;
-        let built: Result<Vec<_>, _> = pool.install(|| {
-            (0..filters)
-                .into_par_iter()
-                .map(|b| {
-                    ParticleFilter::new(
-                        model.clone(),
-                        config,
-                        b as u64,
-                        &first_obs[b * per..(b + 1) * per],
-                    )
-                })
-                .collect()
+        let helpers = if threads == 1 {
+            None
+        } else {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads - 1)
+                .build()
+                .map_err(|e| BankError::Pool {
+                    threads,
+                    message: e.to_string(),
+                })?;
+            Some(pool)
+        };
+        let mut built: Vec<Option<Result<ParticleFilter<M>, FilterConfigError>>> =
+            (0..filters).map(|_| None).collect();
+        for_each_shared(helpers.as_ref(), &mut built, |b, slot| {
+            *slot = Some(ParticleFilter::new(
+                model.clone(),
+                config,
+                b as u64,
+                &first_obs[b * per..(b + 1) * per],
+            ));
         });
+        let filters = built
+            .into_iter()
+            .map(|f| f.expect("for_each_shared visits every filter"))
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
-            filters: built?,
-            pool,
+            filters,
+            helpers,
             threads,
         })
     }
@@ -108,14 +119,11 @@ impl<M: Model> FilterBank<M> {
         let per = n * first.model().obs_len();
         check_len("joint_actions", self.filters.len() * n, joint_actions.len())?;
         check_len("joint_obs", self.filters.len() * per, joint_obs.len())?;
-        let filters = &mut self.filters;
-        self.pool.install(|| {
-            filters.par_iter_mut().enumerate().for_each(|(b, f)| {
-                f.update(
-                    &joint_actions[b * n..(b + 1) * n],
-                    &joint_obs[b * per..(b + 1) * per],
-                );
-            })
+        for_each_shared(self.helpers.as_ref(), &mut self.filters, |b, f| {
+            f.update(
+                &joint_actions[b * n..(b + 1) * n],
+                &joint_obs[b * per..(b + 1) * per],
+            );
         });
         Ok(())
     }
@@ -153,11 +161,65 @@ impl<M: Model> FilterBank<M> {
         &self.filters
     }
 
-    /// Threads in the pool.
+    /// Threads that update the filters: the caller's and the pool's.
     pub fn threads(&self) -> usize {
         self.threads
     }
 }
+
+/// Runs `f(i, &mut items[i])` for every item, on the calling thread and on every
+/// worker of `helpers` (if any), each claiming the next unclaimed item as it comes
+/// free. Which thread runs an item changes nothing in what `f` does to it.
+///
+/// The caller works instead of sleeping until the pool is done, so a bank update
+/// costs no wake-up of the caller; claiming one item at a time balances the threads
+/// to within one item, however late a worker wakes or however slow its vCPU runs.
+fn for_each_shared<T: Send>(
+    helpers: Option<&rayon::ThreadPool>,
+    items: &mut [T],
+    f: impl Fn(usize, &mut T) + Sync,
+) {
+    let Some(pool) = helpers else {
+        for (i, item) in items.iter_mut().enumerate() {
+            f(i, item);
+        }
+        return;
+    };
+    let queue = Mutex::new(items.iter_mut().enumerate());
+    let claim_all = || {
+        loop {
+            // Holding the lock only to take the next item: a poisoned lock (a panic
+            // in another thread's `f`) still hands out items; the scope re-raises it.
+            let next = queue.lock().unwrap_or_else(PoisonError::into_inner).next();
+            let Some((i, item)) = next else { break };
+            f(i, item);
+        }
+    };
+    let workers = pool.current_num_threads();
+    let running = AtomicUsize::new(workers);
+    pool.in_place_scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|_| {
+                claim_all();
+                running.fetch_sub(1, Ordering::Release);
+            });
+        }
+        claim_all();
+        // Every item is claimed: wait for the workers' last ones by spinning (they
+        // take about one item's time), so that the scope's end rarely has to block
+        // and be woken. Bounded, in case a worker has not been scheduled at all.
+        for _ in 0..SPIN_LIMIT {
+            if running.load(Ordering::Acquire) == 0 {
+                break;
+            }
+            std::hint::spin_loop();
+        }
+    });
+}
+
+/// Spins (a pause each, tens of ns) the caller waits for the workers before it
+/// blocks: a few ms, several reference filter updates.
+const SPIN_LIMIT: usize = 100_000;
 
 fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), BankError> {
     if expected == got {
@@ -168,5 +230,61 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), Bank
             expected,
             got,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn for_each_shared_visits_every_item_once_with_its_index() {
+        let pools: Vec<Option<rayon::ThreadPool>> = [0, 1, 3]
+            .iter()
+            .map(|&workers| {
+                (workers > 0).then(|| {
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(workers)
+                        .build()
+                        .unwrap()
+                })
+            })
+            .collect();
+        for pool in &pools {
+            for len in [0, 1, 7, 100] {
+                // Each item counts its visits and records the index it was given.
+                let mut items: Vec<(usize, usize)> = vec![(0, usize::MAX); len];
+                for_each_shared(pool.as_ref(), &mut items, |i, item| {
+                    item.0 += 1;
+                    item.1 = i;
+                });
+                for (i, &(visits, index)) in items.iter().enumerate() {
+                    assert_eq!((visits, index), (1, i), "len {len}, item {i}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn for_each_shared_uses_the_workers() {
+        // Items that each take a while: with one worker beside the caller, both
+        // threads should take some (the claiming balances them).
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let mut items: Vec<Option<std::thread::ThreadId>> = vec![None; 40];
+        for_each_shared(Some(&pool), &mut items, |_, item| {
+            std::thread::sleep(std::time::Duration::from_millis(2));
+            *item = Some(std::thread::current().id());
+        });
+        let caller = std::thread::current().id();
+        let by_caller = items.iter().filter(|t| **t == Some(caller)).count();
+        assert!(items.iter().all(Option::is_some));
+        assert!(
+            by_caller > 0 && by_caller < items.len(),
+            "{by_caller} of {} items on the caller",
+            items.len()
+        );
     }
 }
