@@ -196,24 +196,28 @@ fn for_each_shared<T: Send>(
         }
     };
     let workers = pool.current_num_threads();
-    let running = AtomicUsize::new(workers);
-    pool.in_place_scope(|scope| {
-        for _ in 0..workers {
-            scope.spawn(|_| {
-                claim_all();
-                running.fetch_sub(1, Ordering::Release);
-            });
-        }
-        claim_all();
-        // Every item is claimed: wait for the workers' last ones by spinning (they
-        // take about one item's time), so that the scope's end rarely has to block
-        // and be woken. Bounded, in case a worker has not been scheduled at all.
+    // Threads done claiming; each waits (spinning) for all, so that the workers leave
+    // with the caller and are still awake, not asleep, when the next call hands out
+    // its jobs, and the caller's wait at the scope's end rarely blocks.
+    let done = AtomicUsize::new(0);
+    let finish = || {
+        done.fetch_add(1, Ordering::AcqRel);
         for _ in 0..SPIN_LIMIT {
-            if running.load(Ordering::Acquire) == 0 {
+            if done.load(Ordering::Acquire) > workers {
                 break;
             }
             std::hint::spin_loop();
         }
+    };
+    pool.in_place_scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|_| {
+                claim_all();
+                finish();
+            });
+        }
+        claim_all();
+        finish();
     });
 }
 
