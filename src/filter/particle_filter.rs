@@ -381,16 +381,11 @@ pub fn blend_weights(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32
     let j = weights.len();
     let logits = &mut logits[..j];
     let chunks = j / 8;
-    let mut max8 = f32x8::splat(f32::NEG_INFINITY);
-    for c in logits.chunks_exact(8) {
-        max8 = max8.max(load8(c));
-    }
-    let max = logits[8 * chunks..].iter().copied().fold(
-        max8.to_array()
-            .into_iter()
-            .fold(f32::NEG_INFINITY, f32::max),
-        f32::max,
-    );
+    // The max and min in four independent lanes-wide accumulators with plain
+    // `vmaxps`/`vminps`: `f32x8::max`'s NaN handling adds a compare and a blend to one
+    // serial chain. Neither logits nor weights are NaN, and a max or min is the same in
+    // any order.
+    let max = fold_lanes(logits, f32::NEG_INFINITY, f32x8::fast_max, f32::max);
     let mut sum = f32x8::ZERO;
     for c in logits.chunks_exact_mut(8) {
         let e = exp_nonpositive(load8(c) - f32x8::splat(max));
@@ -403,18 +398,48 @@ pub fn blend_weights(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32
         total += *l;
     }
     let scale = (1.0 - alpha) / total;
-    let mut min_w = f32x8::splat(f32::INFINITY);
-    for (w, e) in weights.chunks_exact_mut(8).zip(logits.chunks_exact(8)) {
-        let nw = load8(w) * f32x8::splat(alpha) + load8(e) * f32x8::splat(scale);
-        w.copy_from_slice(&nw.to_array());
-        min_w = min_w.min(nw);
+    let (alpha8, scale8) = (f32x8::splat(alpha), f32x8::splat(scale));
+    let mut min_w = [f32x8::splat(f32::INFINITY); 4];
+    let (groups, _) = weights.as_chunks_mut::<32>();
+    for (g, e) in groups.iter_mut().zip(logits.as_chunks::<32>().0) {
+        for (k, m) in min_w.iter_mut().enumerate() {
+            let nw = load8(&g[8 * k..]) * alpha8 + load8(&e[8 * k..]) * scale8;
+            g[8 * k..8 * k + 8].copy_from_slice(&nw.to_array());
+            *m = m.fast_min(nw);
+        }
     }
-    let mut min_w = min_w.to_array().into_iter().fold(f32::INFINITY, f32::min);
-    for (w, &e) in weights[8 * chunks..].iter_mut().zip(&logits[8 * chunks..]) {
+    let lanes = min_w[0]
+        .fast_min(min_w[1])
+        .fast_min(min_w[2].fast_min(min_w[3]));
+    let mut min_w = lanes.to_array().into_iter().fold(f32::INFINITY, f32::min);
+    let tail = 32 * (j / 32);
+    for (w, &e) in weights[tail..].iter_mut().zip(&logits[tail..]) {
         *w = alpha * *w + e * scale;
         min_w = min_w.min(*w);
     }
     min_w
+}
+
+/// `values` folded by `pick` (an order-free max or min), 32 at a time in four
+/// accumulators, then the tail; `start` is the identity.
+#[inline(always)]
+fn fold_lanes(
+    values: &[f32],
+    start: f32,
+    pick: impl Fn(f32x8, f32x8) -> f32x8,
+    pick1: impl Fn(f32, f32) -> f32,
+) -> f32 {
+    let mut acc = [f32x8::splat(start); 4];
+    let (groups, rest) = values.as_chunks::<32>();
+    for g in groups {
+        for (k, a) in acc.iter_mut().enumerate() {
+            *a = pick(*a, load8(&g[8 * k..]));
+        }
+    }
+    let lanes = pick(pick(acc[0], acc[1]), pick(acc[2], acc[3]));
+    rest.iter()
+        .copied()
+        .fold(lanes.to_array().into_iter().fold(start, &pick1), pick1)
 }
 
 /// `exp(x)` for `x <= 0` (what the softmax takes after the max subtraction), within
@@ -881,6 +906,32 @@ mod tests {
         blend_weights(&mut w, &mut logits, 0.25);
         assert!(w.iter().all(|&x| (x - w[0]).abs() < 1e-7), "{w:?}");
         assert!((w[0] - (0.025 + 0.75 / 19.0)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn blend_finds_the_max_and_the_min_at_every_length() {
+        // Lengths around the 8- and 32-lane blocks; the max and min anywhere, the
+        // tail included. exp(max - max) is exactly 1, so the max's slot shows it.
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32
+        };
+        for j in [1, 7, 8, 9, 31, 32, 33, 63, 100, 1000, 4096, 4103] {
+            for spot in [0, j / 2, j - 1] {
+                let mut logits: Vec<f32> = (0..j).map(|_| 2.0 * next()).collect();
+                let mut w: Vec<f32> = (0..j).map(|_| 0.5 + next()).collect();
+                logits[spot] = 3.0;
+                w[(spot + 1) % j] = 0.01;
+                let min_w = blend_weights(&mut w, &mut logits, 0.5);
+                assert_eq!(logits[spot], 1.0, "J {j}, max at {spot}");
+                assert!(logits.iter().all(|&e| e <= 1.0));
+                let want = w.iter().copied().fold(f32::INFINITY, f32::min);
+                assert_eq!(min_w, want, "J {j}");
+            }
+        }
     }
 
     #[test]
