@@ -809,20 +809,29 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
         ((top - weights[i as usize].to_bits()) >> shift) as usize
     }
     let bucket = |i: u32| bucket(weights, i, top, shift);
-    let mut counts = [0u32; 256];
-    for &i in listed {
-        counts[bucket(i) & 255] += 1;
+    // Four histograms, the listed taken in turn: nearby weights share buckets, and
+    // increments of one counter in a row wait on each other's store.
+    let mut counts = [[0u32; 256]; 4];
+    let (quads, rest) = listed.as_chunks::<4>();
+    for quad in quads {
+        for (h, &i) in counts.iter_mut().zip(quad) {
+            h[bucket(i) & 255] += 1;
+        }
     }
+    for &i in rest {
+        counts[0][bucket(i) & 255] += 1;
+    }
+    let count = |b: usize| counts.iter().map(|h| h[b] as usize).sum::<usize>();
     let mut rank = k - above - 1;
     let mut chosen = 0;
-    while rank >= counts[chosen] as usize {
-        rank -= counts[chosen] as usize;
+    while rank >= count(chosen) {
+        rank -= count(chosen);
         chosen += 1;
     }
+    let chosen_count = count(chosen);
     // The lower words start at keys[0], so they are u64-aligned; the bucket holds at
     // most `inside` <= j / 2 keys.
-    let bucket_keys: &mut [u64] =
-        bytemuck::cast_slice_mut(&mut front[..2 * counts[chosen] as usize]);
+    let bucket_keys: &mut [u64] = bytemuck::cast_slice_mut(&mut front[..2 * chosen_count]);
     let mut n = 0;
     for &i in listed {
         if bucket(i) == chosen {
