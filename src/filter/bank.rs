@@ -202,11 +202,16 @@ fn for_each_shared<T: Send>(
     let done = AtomicUsize::new(0);
     let finish = || {
         done.fetch_add(1, Ordering::AcqRel);
-        for _ in 0..SPIN_LIMIT {
+        for round in 0..SPINS + YIELDS {
             if done.load(Ordering::Acquire) > workers {
                 break;
             }
-            std::hint::spin_loop();
+            if round < SPINS {
+                std::hint::spin_loop();
+            } else {
+                // More threads than free cores: let the others run.
+                std::thread::yield_now();
+            }
         }
     };
     pool.in_place_scope(|scope| {
@@ -221,9 +226,13 @@ fn for_each_shared<T: Send>(
     });
 }
 
-/// Spins (a pause each, tens of ns) the caller waits for the workers before it
-/// blocks: a few ms, several reference filter updates.
-const SPIN_LIMIT: usize = 100_000;
+/// Pauses (tens of ns each) a thread spins at the end for the others: about one
+/// reference filter update, the usual wait. After them it yields, so that threads
+/// beyond the free cores (`--threads 3` on two) get the core they wait for.
+const SPINS: usize = 1_000;
+
+/// Yields a thread waits at the end before it leaves, and the scope blocks instead.
+const YIELDS: usize = 1_000;
 
 fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), BankError> {
     if expected == got {
