@@ -232,6 +232,7 @@ fn check_motion_and_logits(
         a.set(i, &LbfParticle::from_state(s));
     }
     let mut b = a.clone();
+    let mut fused = a.clone();
     let actions: Vec<Action> = codes[..n].iter().map(|&c| Action::ALL[c]).collect();
     simd.motion(&mut a, &actions);
     scalar.motion(&mut b, &actions);
@@ -272,6 +273,13 @@ fn check_motion_and_logits(
             lb[i]
         );
     }
+    // The fused pass (what a filter update runs) against the two kernels in turn:
+    // the same bytes, padding lanes included, and the same logit bits.
+    let mut lf = vec![0.0f32; j];
+    simd.motion_logits(&mut fused, &actions, &joint, &mut lf);
+    prop_assert!(fused.bytes() == a.bytes(), "fused motion differs");
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    prop_assert_eq!(bits(&lf), bits(&la));
     Ok(())
 }
 

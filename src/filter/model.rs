@@ -62,6 +62,18 @@ pub trait Model: Clone + Send + Sync {
     /// Inverse observation fused with the distance and Eq. 2:
     /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`.
     fn logits(&self, batch: &Self::Batch, joint_obs: &[f32], logits: &mut [f32]);
+    /// [`Model::motion`] then [`Model::logits`], what an update starts with; a model
+    /// may fuse the two into one pass over the batch, with the same results.
+    fn motion_logits(
+        &self,
+        batch: &mut Self::Batch,
+        joint_action: &[Self::Action],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    ) {
+        self.motion(batch, joint_action);
+        self.logits(batch, joint_obs, logits);
+    }
     /// Whether [`Model::compact`] reads `kept.indices` (when false the filter leaves the
     /// list empty and saves writing it; the mask is always there).
     const KEPT_LIST: bool = true;

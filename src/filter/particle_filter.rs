@@ -202,8 +202,8 @@ impl<M: Model> ParticleFilter<M> {
     /// second buffer (allocated only for such configs) and the buffers swap.
     pub fn update(&mut self, joint_action: &[M::Action], joint_obs: &[f32]) {
         let j = self.config.particles;
-        self.model.motion(&mut self.front, joint_action);
-        self.model.logits(&self.front, joint_obs, &mut self.logits);
+        self.model
+            .motion_logits(&mut self.front, joint_action, joint_obs, &mut self.logits);
         let min_w = blend_weights(&mut self.weights, &mut self.logits, self.config.alpha);
         let kept = self.config.kept();
         let refill = j - kept;

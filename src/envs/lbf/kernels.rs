@@ -141,97 +141,131 @@ fn motion_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     actions: &[Action],
 ) {
     let (n, nf) = counts::<N, F>(shape);
+    let moves = Moves::<L, A>::new(shape, actions);
+    // The column count as the shape's constant, so the window's column checks fold.
+    let layout = (batch.stride(), 3 * (n + nf));
+    assert_eq!(layout.1, batch.columns(), "batch and shape differ");
+    let (stride, data) = (batch.stride(), batch.bytes_mut());
+    // The stride is a multiple of 64 lanes, so the chunks cover it exactly.
+    for at in (0..stride).step_by(L::WIDTH) {
+        let mut window = LaneWindow::new(&mut *data, layout, at, L::WIDTH);
+        let mut p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
+        move_group(&mut p, &moves, (n, nf));
+        store_moved(&p, &mut window, (n, nf));
+    }
+}
+
+/// What [`move_group`] takes from a call's shape and joint action, worked out once.
+struct Moves<L, const A: usize> {
+    rows_m1: L,
+    cols_m1: L,
+    actions: [Action; A],
+}
+
+impl<L: Lanes, const A: usize> Moves<L, A> {
+    #[inline(always)]
+    fn new(shape: &KernelShape, actions: &[Action]) -> Self {
+        Self {
+            rows_m1: L::splat(shape.rows as i32 - 1),
+            cols_m1: L::splat(shape.cols as i32 - 1),
+            actions: std::array::from_fn(|a| actions.get(a).copied().unwrap_or(Action::None)),
+        }
+    }
+}
+
+/// One step of motion on a group's lanes, in registers.
+#[inline(always)]
+fn move_group<L: Lanes, const A: usize, const G: usize>(
+    p: &mut IntLanes<L, A, G>,
+    moves: &Moves<L, A>,
+    (n, nf): (usize, usize),
+) {
     // Cells and levels fit the lanes (`byte_lanes` for i8); claim counts are at most
     // n, and a loading group's level sum saturates (it is only compared with a level).
     let splat = L::splat;
     let zero = splat(0);
     let one = splat(1);
-    let rows_m1 = splat(shape.rows as i32 - 1);
-    let cols_m1 = splat(shape.cols as i32 - 1);
-    let (stride, width) = (batch.stride(), L::WIDTH);
-    // The column count as the shape's constant, so the window's column checks fold.
-    let layout = (stride, 3 * (n + nf));
-    assert_eq!(layout.1, batch.columns(), "batch and shape differ");
-    let data = batch.bytes_mut();
-    let actions: [Action; A] =
-        std::array::from_fn(|a| actions.get(a).copied().unwrap_or(Action::None));
-    // The stride is a multiple of 64 lanes, so the chunks cover it exactly.
-    for at in (0..stride).step_by(width) {
-        let mut window = LaneWindow::new(&mut *data, layout, at, width);
-        let p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
-        let (mut ar, mut ac, al) = (p.ar, p.ac, p.al);
-        let (fr, fc, mut fl) = (p.fr, p.fc, p.fl);
-        let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
-        let food_at = |r: L, c: L| {
-            let mut m = zero;
-            for f in 0..nf {
-                m |= alive[f] & fr[f].eq(r) & fc[f].eq(c);
-            }
-            m
-        };
-        let mut tr = [zero; A];
-        let mut tc = [zero; A];
-        let mut loader = [zero; A];
-        unroll!(n, a, {
-            let (r, c) = (ar[a], ac[a]);
-            let (mut nr, mut nc) = (r, c);
-            match actions[a] {
-                Action::None => {}
-                Action::North => {
-                    let up = r - one;
-                    nr = (r.gt(zero) & !food_at(up, c)).choose(up, r);
-                }
-                Action::South => {
-                    let down = r + one;
-                    nr = (r.lt(rows_m1) & !food_at(down, c)).choose(down, r);
-                }
-                Action::West => {
-                    let left = c - one;
-                    nc = (c.gt(zero) & !food_at(r, left)).choose(left, c);
-                }
-                Action::East => {
-                    let right = c + one;
-                    nc = (c.lt(cols_m1) & !food_at(r, right)).choose(right, c);
-                }
-                Action::Load => {
-                    // |dr| + |dc| may wrap in i8 lanes (up to 252), but never to 1.
-                    let mut adj = zero;
-                    for f in 0..nf {
-                        adj |= alive[f] & ((r - fr[f]).abs() + (c - fc[f]).abs()).eq(one);
-                    }
-                    loader[a] = adj;
-                }
-            }
-            tr[a] = nr;
-            tc[a] = nc;
-        });
-        // A cell claimed by exactly one agent is taken; the claim counts include the mover.
-        unroll!(n, a, {
-            let mut claims = zero;
-            for b in 0..n {
-                claims += tr[b].eq(tr[a]) & tc[b].eq(tc[a]) & one;
-            }
-            let moves = claims.eq(one);
-            ar[a] = moves.choose(tr[a], ar[a]);
-            ac[a] = moves.choose(tc[a], ac[a]);
-        });
+    let (rows_m1, cols_m1, actions) = (moves.rows_m1, moves.cols_m1, &moves.actions);
+    let (ar, ac, al) = (&mut p.ar, &mut p.ac, &p.al);
+    let (fr, fc, fl) = (&p.fr, &p.fc, &mut p.fl);
+    let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
+    let food_at = |r: L, c: L| {
+        let mut m = zero;
         for f in 0..nf {
-            let mut group = zero;
-            for a in 0..n {
-                let adjacent = ((ar[a] - fr[f]).abs() + (ac[a] - fc[f]).abs()).eq(one);
-                group = group.saturating_add((loader[a] & adjacent) & al[a]);
-            }
-            let eaten = alive[f] & !group.lt(fl[f]);
-            fl[f] = eaten.choose(zero, fl[f]);
+            m |= alive[f] & fr[f].eq(r) & fc[f].eq(c);
         }
-        // Motion changes agent cells and food levels only (columns as in `IntLanes`).
+        m
+    };
+    let mut tr = [zero; A];
+    let mut tc = [zero; A];
+    let mut loader = [zero; A];
+    unroll!(n, a, {
+        let (r, c) = (ar[a], ac[a]);
+        let (mut nr, mut nc) = (r, c);
+        match actions[a] {
+            Action::None => {}
+            Action::North => {
+                let up = r - one;
+                nr = (r.gt(zero) & !food_at(up, c)).choose(up, r);
+            }
+            Action::South => {
+                let down = r + one;
+                nr = (r.lt(rows_m1) & !food_at(down, c)).choose(down, r);
+            }
+            Action::West => {
+                let left = c - one;
+                nc = (c.gt(zero) & !food_at(r, left)).choose(left, c);
+            }
+            Action::East => {
+                let right = c + one;
+                nc = (c.lt(cols_m1) & !food_at(r, right)).choose(right, c);
+            }
+            Action::Load => {
+                // |dr| + |dc| may wrap in i8 lanes (up to 252), but never to 1.
+                let mut adj = zero;
+                for f in 0..nf {
+                    adj |= alive[f] & ((r - fr[f]).abs() + (c - fc[f]).abs()).eq(one);
+                }
+                loader[a] = adj;
+            }
+        }
+        tr[a] = nr;
+        tc[a] = nc;
+    });
+    // A cell claimed by exactly one agent is taken; the claim counts include the mover.
+    unroll!(n, a, {
+        let mut claims = zero;
+        for b in 0..n {
+            claims += tr[b].eq(tr[a]) & tc[b].eq(tc[a]) & one;
+        }
+        let taken = claims.eq(one);
+        ar[a] = taken.choose(tr[a], ar[a]);
+        ac[a] = taken.choose(tc[a], ac[a]);
+    });
+    for f in 0..nf {
+        let mut group = zero;
         for a in 0..n {
-            ar[a].store(window.get_mut(a));
-            ac[a].store(window.get_mut(n + a));
+            let adjacent = ((ar[a] - fr[f]).abs() + (ac[a] - fc[f]).abs()).eq(one);
+            group = group.saturating_add((loader[a] & adjacent) & al[a]);
         }
-        for f in 0..nf {
-            fl[f].store(window.get_mut(3 * n + 2 * nf + f));
-        }
+        let eaten = alive[f] & !group.lt(fl[f]);
+        fl[f] = eaten.choose(zero, fl[f]);
+    }
+}
+
+/// Stores what motion changes, agent cells and food levels (columns as in `IntLanes`).
+#[inline(always)]
+fn store_moved<L: Lanes, const A: usize, const G: usize>(
+    p: &IntLanes<L, A, G>,
+    window: &mut LaneWindow<'_>,
+    (n, nf): (usize, usize),
+) {
+    for a in 0..n {
+        p.ar[a].store(window.get_mut(a));
+        p.ac[a].store(window.get_mut(n + a));
+    }
+    for f in 0..nf {
+        p.fl[f].store(window.get_mut(3 * n + 2 * nf + f));
     }
 }
 
@@ -264,14 +298,30 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     out: &mut [f32],
 ) {
     let (n, nf) = counts::<N, F>(shape);
-    let width = if shape.levels { 3 } else { 2 };
-    let obs_len = 3 * nf + width * n;
     let layout = (batch.stride(), 3 * (n + nf));
     assert_eq!(layout.1, batch.columns(), "batch and shape differ");
-    // When every entry takes at most 8 values (-1 to 6: a view of sight <= 3 and levels
-    // <= 6), each entry's squared difference (h - o)^2 comes from an 8-lane table,
-    // computed once per call with the scalar path's operations: a shift and a permute
-    // per 8 lanes instead of a widen, convert, subtract and multiply.
+    let (lut, tables) = entry_tables::<N, F>(shape, joint_obs);
+    let inputs = LogitInputs::<L>::new(shape, &tables, joint_obs);
+    if lut {
+        logits_groups::<L, N, F, A, G, true>(shape, batch, layout, &inputs, out);
+    } else {
+        logits_groups::<L, N, F, A, G, false>(shape, batch, layout, &inputs, out);
+    }
+}
+
+/// Whether the table path applies, and its tables. When every entry takes at most 8
+/// values (-1 to 6: a view of sight <= 3 and levels <= 6), each entry's squared
+/// difference (h - o)^2 comes from an 8-lane table, computed once per call with the
+/// scalar path's operations: a shift and a permute per 8 lanes instead of a widen,
+/// convert, subtract and multiply.
+#[inline(always)]
+fn entry_tables<const N: usize, const F: usize>(
+    shape: &KernelShape,
+    joint_obs: &[f32],
+) -> (bool, [[u32x8; LUT_ENTRIES]; LUT_AGENTS]) {
+    let (n, nf) = counts::<N, F>(shape);
+    let width = if shape.levels { 3 } else { 2 };
+    let obs_len = 3 * nf + width * n;
     let lut = N != DYN && shape.sight <= 3 && shape.max_level <= 6;
     let mut tables = [[u32x8::splat(0); LUT_ENTRIES]; LUT_AGENTS];
     if lut {
@@ -287,10 +337,85 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
             }
         }
     }
-    if lut && n <= LUT_AGENTS && obs_len <= LUT_ENTRIES {
-        logits_groups::<L, N, F, A, G, true>(shape, batch, layout, &tables, joint_obs, out);
-    } else {
-        logits_groups::<L, N, F, A, G, false>(shape, batch, layout, &tables, joint_obs, out);
+    (lut && n <= LUT_AGENTS && obs_len <= LUT_ENTRIES, tables)
+}
+
+/// [`motion`] then [`logits`] in one pass: each group is moved in registers, stored,
+/// and its logits computed from the same registers. The same values as the two
+/// kernels one after the other (a group's motion reads only its own lanes), with one
+/// load of the group instead of two, and motion's integer work beside the logits'
+/// square roots and divisions, which hold up one port.
+pub fn motion_logits(
+    shape: &KernelShape,
+    batch: &mut LbfColumns,
+    actions: &[Action],
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    dispatch!(
+        shape,
+        motion_logits_impl(shape, batch, actions, joint_obs, out)
+    )
+}
+
+fn motion_logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
+    shape: &KernelShape,
+    batch: &mut LbfColumns,
+    actions: &[Action],
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    let (lut, tables) = entry_tables::<N, F>(shape, joint_obs);
+    match (shape.byte_lanes(), lut) {
+        (true, true) => {
+            moved_logits::<i8x32, N, F, A, G, true>(shape, batch, actions, &tables, joint_obs, out)
+        }
+        (true, false) => {
+            moved_logits::<i8x32, N, F, A, G, false>(shape, batch, actions, &tables, joint_obs, out)
+        }
+        (false, true) => {
+            moved_logits::<i16x16, N, F, A, G, true>(shape, batch, actions, &tables, joint_obs, out)
+        }
+        (false, false) => moved_logits::<i16x16, N, F, A, G, false>(
+            shape, batch, actions, &tables, joint_obs, out,
+        ),
+    }
+}
+
+/// The loop of [`motion_logits`] on `L::WIDTH` particles at a time.
+#[inline(always)]
+fn moved_logits<
+    L: Lanes,
+    const N: usize,
+    const F: usize,
+    const A: usize,
+    const G: usize,
+    const LUT: bool,
+>(
+    shape: &KernelShape,
+    batch: &mut LbfColumns,
+    actions: &[Action],
+    tables: &[[u32x8; LUT_ENTRIES]; LUT_AGENTS],
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    let (n, nf) = counts::<N, F>(shape);
+    let moves = Moves::<L, A>::new(shape, actions);
+    let inputs = LogitInputs::<L>::new(shape, tables, joint_obs);
+    let layout = (batch.stride(), 3 * (n + nf));
+    assert_eq!(layout.1, batch.columns(), "batch and shape differ");
+    let (stride, particles) = (batch.stride(), batch.len());
+    let data = batch.bytes_mut();
+    // Motion covers the whole stride (as `motion` does); logits only the particles.
+    for at in (0..stride).step_by(L::WIDTH) {
+        let mut window = LaneWindow::new(&mut *data, layout, at, L::WIDTH);
+        let mut p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
+        move_group(&mut p, &moves, (n, nf));
+        store_moved(&p, &mut window, (n, nf));
+        if at < particles {
+            let values = logit_group::<L, A, G, LUT>(&p, &inputs, (n, nf));
+            store_logits::<L>(&values, out, at, particles);
+        }
     }
 }
 
@@ -308,23 +433,68 @@ fn logits_groups<
     shape: &KernelShape,
     batch: &LbfColumns,
     layout: (usize, usize),
-    tables: &[[u32x8; LUT_ENTRIES]; LUT_AGENTS],
-    joint_obs: &[f32],
+    inputs: &LogitInputs<'_, L>,
     out: &mut [f32],
 ) {
     let (particles, bytes) = (batch.len(), batch.bytes());
     let (n, nf) = counts::<N, F>(shape);
+    for start in (0..particles).step_by(L::WIDTH) {
+        // Lanes past the particles are read (the stride is a multiple of 64), not used.
+        let window = LaneView::new(bytes, layout, start, L::WIDTH);
+        let p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
+        let values = logit_group::<L, A, G, LUT>(&p, inputs, (n, nf));
+        store_logits::<L>(&values, out, start, particles);
+    }
+}
+
+/// What [`logit_group`] takes from a call's shape and joint observation, worked out once.
+struct LogitInputs<'a, L> {
+    /// The sight (clamped to `Lanes::FULL_SIGHT`) and twice it, saturated.
+    s: L,
+    two_s: L,
+    levels: bool,
+    obs_len: usize,
+    tables: &'a [[u32x8; LUT_ENTRIES]; LUT_AGENTS],
+    joint_obs: &'a [f32],
+}
+
+impl<'a, L: Lanes> LogitInputs<'a, L> {
+    #[inline(always)]
+    fn new(
+        shape: &KernelShape,
+        tables: &'a [[u32x8; LUT_ENTRIES]; LUT_AGENTS],
+        joint_obs: &'a [f32],
+    ) -> Self {
+        // Larger sights see no more cells (`Lanes::FULL_SIGHT`); twice the sight saturates.
+        let s = L::splat(shape.sight.min(L::FULL_SIGHT) as i32);
+        let width = if shape.levels { 3 } else { 2 };
+        Self {
+            s,
+            two_s: s.saturating_add(s),
+            levels: shape.levels,
+            obs_len: 3 * shape.foods + width * shape.agents,
+            tables,
+            joint_obs,
+        }
+    }
+}
+
+/// A group's logits, in particle order (the first `L::WIDTH` values).
+#[inline(always)]
+fn logit_group<L: Lanes, const A: usize, const G: usize, const LUT: bool>(
+    p: &IntLanes<L, A, G>,
+    inputs: &LogitInputs<'_, L>,
+    (n, nf): (usize, usize),
+) -> [f32; 32] {
     // The observation's entries are small integers: computed in integer lanes, then
     // turned into f32 only for the distance, summed in the entry order.
     let splat = L::splat;
     let zero = splat(0);
     let one = splat(1);
     let minus1 = splat(-1);
-    // Larger sights see no more cells (`Lanes::FULL_SIGHT`); twice the sight saturates.
-    let s = splat(shape.sight.min(L::FULL_SIGHT) as i32);
-    let two_s = s.saturating_add(s);
-    let width = if shape.levels { 3 } else { 2 };
-    let obs_len = 3 * nf + width * n;
+    let (s, two_s, obs_len) = (inputs.s, inputs.two_s, inputs.obs_len);
+    let (tables, joint_obs) = (inputs.tables, inputs.joint_obs);
+    let width = if inputs.levels { 3 } else { 2 };
     // Lanes per 32-bit word, and f32 vectors per lane vector.
     let per_word = L::WIDTH / 8;
     let add = |d2: &mut [f32x8; 4], h: L, j: usize, e: usize| {
@@ -334,110 +504,111 @@ fn logits_groups<
             add_sq(d2, h, joint_obs[j * obs_len + e]);
         }
     };
-    for start in (0..particles).step_by(L::WIDTH) {
-        // Lanes past the particles are read (the stride is a multiple of 64), not used.
-        let window = LaneView::new(bytes, layout, start, L::WIDTH);
-        let p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
-        let (ar, ac, al, fr, fc, fl) = (p.ar, p.ac, p.al, p.fr, p.fc, p.fl);
-        let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
-        // Sums start at -0.0, which adds as the identity (-0 + x = x for every x, +0
-        // included), so the first add folds away; the scalar path's 0.0 start gives the
-        // same sums, as its terms are never -0.
-        let mut logit = [f32x8::splat(-0.0); 4];
-        unroll!(n, j, {
-            let (pr, pc) = (ar[j], ac[j]);
-            let (or, oc) = ((pr - s).max(zero), (pc - s).max(zero));
-            let mut vis = [zero; G];
-            for f in 0..nf {
-                vis[f] = alive[f] & !(fr[f] - pr).abs().gt(s) & !(fc[f] - pc).abs().gt(s);
-            }
-            // Visible food in row-major order: rank = visible foods before it.
-            let mut rank = [zero; G];
-            for f in 0..nf {
-                for g in 0..nf {
-                    if g != f {
-                        let before = fr[g].lt(fr[f]) | (fr[g].eq(fr[f]) & fc[g].lt(fc[f]));
-                        rank[f] += vis[g] & before & one;
-                    }
+    let (ar, ac, al, fr, fc, fl) = (&p.ar, &p.ac, &p.al, &p.fr, &p.fc, &p.fl);
+    let alive: [L; G] = std::array::from_fn(|f| fl[f].gt(zero));
+    // Sums start at -0.0, which adds as the identity (-0 + x = x for every x, +0
+    // included), so the first add folds away; the scalar path's 0.0 start gives the
+    // same sums, as its terms are never -0.
+    let mut logit = [f32x8::splat(-0.0); 4];
+    unroll!(n, j, {
+        let (pr, pc) = (ar[j], ac[j]);
+        let (or, oc) = ((pr - s).max(zero), (pc - s).max(zero));
+        let mut vis = [zero; G];
+        for f in 0..nf {
+            vis[f] = alive[f] & !(fr[f] - pr).abs().gt(s) & !(fc[f] - pc).abs().gt(s);
+        }
+        // Visible food in row-major order: rank = visible foods before it.
+        let mut rank = [zero; G];
+        for f in 0..nf {
+            for g in 0..nf {
+                if g != f {
+                    let before = fr[g].lt(fr[f]) | (fr[g].eq(fr[f]) & fc[g].lt(fc[f]));
+                    rank[f] += vis[g] & before & one;
                 }
             }
-            let mut d2 = [f32x8::splat(-0.0); 4];
-            for slot in 0..nf {
-                let slot_v = splat(slot as i32);
+        }
+        let mut d2 = [f32x8::splat(-0.0); 4];
+        for slot in 0..nf {
+            let slot_v = splat(slot as i32);
+            let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
+            for f in 0..nf {
+                let m = vis[f] & rank[f].eq(slot_v);
+                hr = m.choose(fr[f] - or, hr);
+                hc = m.choose(fc[f] - oc, hc);
+                hl = m.choose(fl[f], hl);
+            }
+            add(&mut d2, hr, j, 3 * slot);
+            add(&mut d2, hc, j, 3 * slot + 1);
+            add(&mut d2, hl, j, 3 * slot + 2);
+        }
+        // Agent slots: self first, then the visible others by index, compacted.
+        let mut slot_of = [zero; A];
+        let mut seen = [zero; A];
+        let mut count = one;
+        for b in 0..n {
+            if b == j {
+                continue;
+            }
+            let (lr, lc) = (ar[b] - or, ac[b] - oc);
+            seen[b] = !lr.lt(zero) & !lr.gt(two_s) & !lc.lt(zero) & !lc.gt(two_s);
+            slot_of[b] = count;
+            count += seen[b] & one;
+        }
+        let base = 3 * nf;
+        for m in 0..n {
+            let (hr, hc, hl) = if m == 0 {
+                (pr - or, pc - oc, al[j])
+            } else {
+                let slot = splat(m as i32);
                 let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
-                for f in 0..nf {
-                    let m = vis[f] & rank[f].eq(slot_v);
-                    hr = m.choose(fr[f] - or, hr);
-                    hc = m.choose(fc[f] - oc, hc);
-                    hl = m.choose(fl[f], hl);
-                }
-                add(&mut d2, hr, j, 3 * slot);
-                add(&mut d2, hc, j, 3 * slot + 1);
-                add(&mut d2, hl, j, 3 * slot + 2);
-            }
-            // Agent slots: self first, then the visible others by index, compacted.
-            let mut slot_of = [zero; A];
-            let mut seen = [zero; A];
-            let mut count = one;
-            for b in 0..n {
-                if b == j {
-                    continue;
-                }
-                let (lr, lc) = (ar[b] - or, ac[b] - oc);
-                seen[b] = !lr.lt(zero) & !lr.gt(two_s) & !lc.lt(zero) & !lc.gt(two_s);
-                slot_of[b] = count;
-                count += seen[b] & one;
-            }
-            let base = 3 * nf;
-            for m in 0..n {
-                let (hr, hc, hl) = if m == 0 {
-                    (pr - or, pc - oc, al[j])
-                } else {
-                    let slot = splat(m as i32);
-                    let (mut hr, mut hc, mut hl) = (minus1, minus1, zero);
-                    for b in 0..n {
-                        if b != j {
-                            let mm = seen[b] & slot_of[b].eq(slot);
-                            hr = mm.choose(ar[b] - or, hr);
-                            hc = mm.choose(ac[b] - oc, hc);
-                            hl = mm.choose(al[b], hl);
-                        }
+                for b in 0..n {
+                    if b != j {
+                        let mm = seen[b] & slot_of[b].eq(slot);
+                        hr = mm.choose(ar[b] - or, hr);
+                        hc = mm.choose(ac[b] - oc, hc);
+                        hl = mm.choose(al[b], hl);
                     }
-                    (hr, hc, hl)
-                };
-                let e = base + width * m;
-                add(&mut d2, hr, j, e);
-                add(&mut d2, hc, j, e + 1);
-                if shape.levels {
-                    add(&mut d2, hl, j, e + 2);
                 }
-            }
-            for (l, d) in logit.iter_mut().zip(d2).take(per_word) {
-                *l += f32x8::ONE / (f32x8::ONE + d).sqrt();
-            }
-        });
-        let end = (start + L::WIDTH).min(particles);
-        let mut values = [0.0f32; 32];
-        if LUT && per_word == 4 {
-            // The table path sums lane g of every word in `logit[g]` (see `add_table`).
-            values = crate::simd::interleave4(logit);
-        } else if LUT {
-            for (g, v) in logit.iter().enumerate().take(per_word) {
-                for (w, x) in v.to_array().into_iter().enumerate() {
-                    values[per_word * w + g] = x;
-                }
-            }
-        } else {
-            for (g, v) in logit.iter().enumerate().take(per_word) {
-                values[8 * g..8 * g + 8].copy_from_slice(&v.to_array());
+                (hr, hc, hl)
+            };
+            let e = base + width * m;
+            add(&mut d2, hr, j, e);
+            add(&mut d2, hc, j, e + 1);
+            if inputs.levels {
+                add(&mut d2, hl, j, e + 2);
             }
         }
-        if end - start == L::WIDTH {
-            // A whole group: a fixed-length copy, so no call to memcpy.
-            out[start..start + L::WIDTH].copy_from_slice(&values[..L::WIDTH]);
-        } else {
-            out[start..end].copy_from_slice(&values[..end - start]);
+        for (l, d) in logit.iter_mut().zip(d2).take(per_word) {
+            *l += f32x8::ONE / (f32x8::ONE + d).sqrt();
         }
+    });
+    let mut values = [0.0f32; 32];
+    if LUT && per_word == 4 {
+        // The table path sums lane g of every word in `logit[g]` (see `add_table`).
+        values = crate::simd::interleave4(logit);
+    } else if LUT {
+        for (g, v) in logit.iter().enumerate().take(per_word) {
+            for (w, x) in v.to_array().into_iter().enumerate() {
+                values[per_word * w + g] = x;
+            }
+        }
+    } else {
+        for (g, v) in logit.iter().enumerate().take(per_word) {
+            values[8 * g..8 * g + 8].copy_from_slice(&v.to_array());
+        }
+    }
+    values
+}
+
+/// Stores a group's logits at `start` (fewer past the last particle).
+#[inline(always)]
+fn store_logits<L: Lanes>(values: &[f32; 32], out: &mut [f32], start: usize, particles: usize) {
+    let end = (start + L::WIDTH).min(particles);
+    if end - start == L::WIDTH {
+        // A whole group: a fixed-length copy, so no call to memcpy.
+        out[start..start + L::WIDTH].copy_from_slice(&values[..L::WIDTH]);
+    } else {
+        out[start..end].copy_from_slice(&values[..end - start]);
     }
 }
 

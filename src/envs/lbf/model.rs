@@ -416,6 +416,17 @@ impl Model for LbfModel {
         kernels::logits(&self.shape, batch, joint_obs, logits);
     }
 
+    /// One pass: each group of lanes moved and observed while in registers.
+    fn motion_logits(
+        &self,
+        batch: &mut LbfColumns,
+        joint_action: &[Action],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    ) {
+        kernels::motion_logits(&self.shape, batch, joint_action, joint_obs, logits);
+    }
+
     /// The compaction works from the mask alone.
     const KEPT_LIST: bool = false;
 
