@@ -57,6 +57,10 @@ fn kernels(c: &mut Criterion) {
             group.bench_with_input(BenchmarkId::new("logits", j), &j, |b, _| {
                 b.iter(|| model.logits(black_box(&batch), &obs, &mut logits))
             });
+            // What an update runs: the two above as one pass.
+            group.bench_with_input(BenchmarkId::new("motion_logits", j), &j, |b, _| {
+                b.iter(|| model.motion_logits(black_box(&mut batch), &actions, &obs, &mut logits))
+            });
             let mut weights = vec![1.0 / j as f32; j];
             group.bench_with_input(BenchmarkId::new("blend_weights", j), &j, |b, _| {
                 b.iter(|| {
