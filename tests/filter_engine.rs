@@ -7,7 +7,7 @@ use pfmarl::envs::lbf::{
     Action, Food, LbfConfig, LbfEnv, LbfModel, LbfState, Pos, lbf_obs_layout, parse_lbf_id,
 };
 use pfmarl::filter::{
-    FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel, ParticleFilter,
+    BankError, FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel, ParticleFilter,
 };
 use pfmarl::rng::stream;
 
@@ -327,4 +327,61 @@ fn the_filter_tracks_a_full_sight_episode() {
         mode_exact * 10 >= total * 8,
         "mode exact in {mode_exact} of {total} steps"
     );
+}
+
+#[test]
+fn a_bank_refuses_non_finite_observations_and_wrong_lengths_unchanged() {
+    let id = "Foraging-2s-8x8-2p-2f-v3";
+    let spec = parse_lbf_id(id).unwrap().validate().unwrap();
+    let model = LbfModel::new(spec).unwrap();
+    let trajs: Vec<Trajectory> = (0..3).map(|b| trajectory(id, b, 0.5, 4)).collect();
+    let config = FilterConfig {
+        particles: 100,
+        ..FilterConfig::default()
+    };
+    let first: Vec<f32> = trajs.iter().flat_map(|t| t.obs[0].clone()).collect();
+    let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[0].clone()).collect();
+    let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[1].clone()).collect();
+    let mut bank = FilterBank::new(model, config, 3, 2, &first).unwrap();
+    let before: Vec<Vec<u32>> = bank
+        .filters()
+        .iter()
+        .map(|f| f.weights().iter().map(|w| w.to_bits()).collect())
+        .collect();
+    for bad in [f32::NAN, f32::INFINITY] {
+        let mut noisy = obs.clone();
+        noisy[7] = bad;
+        let err = bank.update(&actions, &noisy).unwrap_err();
+        assert!(
+            matches!(err, BankError::NonFinite { index: 7, .. }),
+            "{err}"
+        );
+    }
+    let err = bank.update(&actions, &obs[1..]).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            BankError::Length {
+                what: "joint_obs",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let err = bank.update(&actions[1..], &obs).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            BankError::Length {
+                what: "joint_actions",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    for (f, want) in bank.filters().iter().zip(&before) {
+        let got: Vec<u32> = f.weights().iter().map(|w| w.to_bits()).collect();
+        assert_eq!(&got, want, "a refused update changed a filter");
+    }
+    bank.update(&actions, &obs).unwrap();
 }

@@ -30,6 +30,15 @@ pub enum BankError {
         /// rayon's error.
         message: String,
     },
+    /// An observation value that is NaN or infinite: the logits would be NaN, and the
+    /// weights and the selection with them.
+    #[error("joint_obs[{index}] is {value}, but observations must be finite")]
+    NonFinite {
+        /// Where in the buffer.
+        index: usize,
+        /// The value.
+        value: f32,
+    },
     /// A joint action or observation buffer of the wrong length.
     #[error("{what} has {got} values but the bank needs {expected}")]
     Length {
@@ -57,8 +66,9 @@ pub struct FilterBank<M: Model> {
 }
 
 impl<M: Model> FilterBank<M> {
-    /// `filters` filters on a pool of `threads`; `first_obs` holds each filter's
-    /// first joint observation, filter after filter.
+    /// `filters` filters on `threads` threads (the caller and `threads - 1` pool
+    /// workers); `first_obs` holds each filter's first joint observation, filter after
+    /// filter.
     pub fn new(
         model: M,
         config: FilterConfig,
@@ -106,7 +116,8 @@ impl<M: Model> FilterBank<M> {
     }
 
     /// Updates every filter: `joint_actions` holds `n_agents` actions per filter and
-    /// `joint_obs` one joint observation per filter, filter after filter.
+    /// `joint_obs` one joint observation per filter, filter after filter. Refused,
+    /// with no filter changed, if a length is wrong or an observation is not finite.
     pub fn update(
         &mut self,
         joint_actions: &[M::Action],
@@ -119,6 +130,12 @@ impl<M: Model> FilterBank<M> {
         let per = n * first.model().obs_len();
         check_len("joint_actions", self.filters.len() * n, joint_actions.len())?;
         check_len("joint_obs", self.filters.len() * per, joint_obs.len())?;
+        if let Some(index) = joint_obs.iter().position(|x| !x.is_finite()) {
+            return Err(BankError::NonFinite {
+                index,
+                value: joint_obs[index],
+            });
+        }
         for_each_shared(self.helpers.as_ref(), &mut self.filters, |b, f| {
             f.update(
                 &joint_actions[b * n..(b + 1) * n],
