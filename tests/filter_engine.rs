@@ -258,19 +258,27 @@ fn trajectory(id: &str, seed: u64, sigma: f32, steps: usize) -> Trajectory {
     t
 }
 
-#[test]
-fn one_two_and_three_threads_give_identical_banks() {
+/// The 8x8 model and `filters` heuristic trajectories of `steps` steps (sigma 0.5),
+/// with their first joint observations, filter after filter: a bank's inputs.
+fn bank_inputs(filters: usize, steps: usize) -> (LbfModel, Vec<Trajectory>, Vec<f32>) {
     let id = "Foraging-2s-8x8-2p-2f-v3";
     let spec = parse_lbf_id(id).unwrap().validate().unwrap();
-    let model = LbfModel::new(spec).unwrap();
-    let trajs: Vec<Trajectory> = (0..6).map(|b| trajectory(id, b, 0.5, 12)).collect();
+    let trajs: Vec<Trajectory> = (0..filters as u64)
+        .map(|b| trajectory(id, b, 0.5, steps))
+        .collect();
+    let first: Vec<f32> = trajs.iter().flat_map(|t| t.obs[0].clone()).collect();
+    (LbfModel::new(spec).unwrap(), trajs, first)
+}
+
+#[test]
+fn one_two_and_three_threads_give_identical_banks() {
+    let (model, trajs, first) = bank_inputs(6, 12);
     let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
     let config = FilterConfig {
         particles: 300,
         seed: 9,
         ..FilterConfig::default()
     };
-    let first: Vec<f32> = trajs.iter().flat_map(|t| t.obs[0].clone()).collect();
     // Three threads on this 2-core machine: more threads than cores changes nothing.
     let mut banks: Vec<FilterBank<LbfModel>> = [1, 2, 3]
         .iter()
@@ -331,15 +339,11 @@ fn the_filter_tracks_a_full_sight_episode() {
 
 #[test]
 fn a_bank_refuses_non_finite_observations_and_wrong_lengths_unchanged() {
-    let id = "Foraging-2s-8x8-2p-2f-v3";
-    let spec = parse_lbf_id(id).unwrap().validate().unwrap();
-    let model = LbfModel::new(spec).unwrap();
-    let trajs: Vec<Trajectory> = (0..3).map(|b| trajectory(id, b, 0.5, 4)).collect();
+    let (model, trajs, first) = bank_inputs(3, 4);
     let config = FilterConfig {
         particles: 100,
         ..FilterConfig::default()
     };
-    let first: Vec<f32> = trajs.iter().flat_map(|t| t.obs[0].clone()).collect();
     let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[0].clone()).collect();
     let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[1].clone()).collect();
     let mut bank = FilterBank::new(model, config, 3, 2, &first).unwrap();

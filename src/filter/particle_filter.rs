@@ -385,7 +385,7 @@ pub fn blend_weights(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32
     // `vmaxps`/`vminps`: `f32x8::max`'s NaN handling adds a compare and a blend to one
     // serial chain. Neither logits nor weights are NaN, and a max or min is the same in
     // any order.
-    let max = fold_lanes(logits, f32::NEG_INFINITY, f32x8::fast_max, f32::max);
+    let max = max_of(logits);
     let mut sum = f32x8::ZERO;
     for c in logits.chunks_exact_mut(8) {
         let e = exp_nonpositive(load8(c) - f32x8::splat(max));
@@ -420,26 +420,22 @@ pub fn blend_weights(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32
     min_w
 }
 
-/// `values` folded by `pick` (an order-free max or min), 32 at a time in four
-/// accumulators, then the tail; `start` is the identity.
+/// The max of `values` (none NaN), 32 at a time in four accumulators, then the tail.
 #[inline(always)]
-fn fold_lanes(
-    values: &[f32],
-    start: f32,
-    pick: impl Fn(f32x8, f32x8) -> f32x8,
-    pick1: impl Fn(f32, f32) -> f32,
-) -> f32 {
-    let mut acc = [f32x8::splat(start); 4];
+fn max_of(values: &[f32]) -> f32 {
+    let mut acc = [f32x8::splat(f32::NEG_INFINITY); 4];
     let (groups, rest) = values.as_chunks::<32>();
     for g in groups {
         for (k, a) in acc.iter_mut().enumerate() {
-            *a = pick(*a, load8(&g[8 * k..]));
+            *a = a.fast_max(load8(&g[8 * k..]));
         }
     }
-    let lanes = pick(pick(acc[0], acc[1]), pick(acc[2], acc[3]));
-    rest.iter()
-        .copied()
-        .fold(lanes.to_array().into_iter().fold(start, &pick1), pick1)
+    let lanes = acc[0].fast_max(acc[1]).fast_max(acc[2].fast_max(acc[3]));
+    lanes
+        .to_array()
+        .into_iter()
+        .chain(rest.iter().copied())
+        .fold(f32::NEG_INFINITY, f32::max)
 }
 
 /// `exp(x)` for `x <= 0` (what the softmax takes after the max subtraction), within
