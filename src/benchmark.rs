@@ -91,6 +91,44 @@ pub struct BenchReport {
     pub bank_updates_timed: usize,
     /// Per-round rates of the main variant (particle-updates/s), for the spread.
     pub rounds_updates_per_s: Vec<f64>,
+    /// Per-round rates of the one-thread bank, each round timed right after the main
+    /// variant's round of the same index (empty with `--updates`).
+    pub rounds_updates_per_s_1t: Vec<f64>,
+    /// Wall time of one bank update of the main variant over every timed update, in
+    /// microseconds: a shared host slows some updates, and the spread shows how much.
+    pub update_us: Spread,
+    /// The same for the one-thread bank (`None` with `--updates`).
+    pub update_us_1t: Option<Spread>,
+}
+
+/// Nearest-rank quantiles of a sample.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Spread {
+    /// The 10th percentile.
+    pub p10: f64,
+    /// The median.
+    pub p50: f64,
+    /// The 90th percentile.
+    pub p90: f64,
+    /// The largest.
+    pub max: f64,
+}
+
+impl Spread {
+    /// The quantiles of `sample` (all zero when it is empty); sorts it.
+    pub fn of(sample: &mut [f64]) -> Self {
+        sample.sort_by(f64::total_cmp);
+        let rank = |q: f64| match sample.len() {
+            0 => 0.0,
+            n => sample[((q * n as f64).ceil() as usize).clamp(1, n) - 1],
+        };
+        Self {
+            p10: rank(0.1),
+            p50: rank(0.5),
+            p90: rank(0.9),
+            max: rank(1.0),
+        }
+    }
 }
 
 /// Why the bench cannot run.
@@ -224,19 +262,30 @@ fn record_rware(
     Ok(w)
 }
 
-/// Runs `count` bank updates cycling over the workload; returns the seconds taken.
-/// A bank of fewer filters than the workload uses the first ones.
-fn run_updates<M: Model>(bank: &mut FilterBank<M>, w: &Workload<M::Action>, count: usize) -> f64 {
+/// Runs `count` bank updates cycling over the workload; returns the seconds taken and
+/// pushes each update's microseconds onto `times` (reserve room first: the main
+/// variant's allocations are counted). A bank of fewer filters than the workload uses
+/// the first ones.
+fn run_updates<M: Model>(
+    bank: &mut FilterBank<M>,
+    w: &Workload<M::Action>,
+    count: usize,
+    times: &mut Vec<f64>,
+) -> f64 {
     let b = bank.filters().len();
     let model = bank.filters()[0].model();
     let (per_a, per_o) = (model.n_agents(), model.n_agents() * model.obs_len());
     let start = Instant::now();
+    let mut last = start;
     for k in 0..count {
         let step = k % w.steps;
         // Lengths are consistent by construction, so the update cannot fail.
         let _ = bank.update(&w.actions[step][..per_a * b], &w.obs[step + 1][..per_o * b]);
+        let now = Instant::now();
+        times.push((now - last).as_secs_f64() * 1e6);
+        last = now;
     }
-    start.elapsed().as_secs_f64()
+    last.duration_since(start).as_secs_f64()
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -332,12 +381,14 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         .scratch_bytes()
         .div_ceil(filter_cfg.particles);
     // Warm up and size the timed runs to about 0.3 s each.
-    let t1 = run_updates(&mut main, w, 2) / 2.0;
+    let mut unused = Vec::new();
+    let t1 = run_updates(&mut main, w, 2, &mut unused) / 2.0;
     let per_round = ((0.3 / t1.max(1e-6)).ceil() as usize).clamp(3, 10_000);
 
     if let Some(n) = cfg.updates {
+        let mut times = Vec::with_capacity(n);
         let before = allocations();
-        let secs = run_updates(&mut main, w, n);
+        let secs = run_updates(&mut main, w, n, &mut times);
         let allocs = (allocations() - before) as f64 / n.max(1) as f64;
         return Ok(BenchReport {
             env: cfg.env.clone(),
@@ -356,6 +407,9 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             allocations_per_update: allocs,
             bank_updates_timed: n,
             rounds_updates_per_s: vec![work * n as f64 / secs],
+            rounds_updates_per_s_1t: Vec::new(),
+            update_us: Spread::of(&mut times),
+            update_us_1t: None,
         });
     }
 
@@ -372,7 +426,9 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     )
     .map_err(bank_err)?;
     let scalar_work = (scalar_filters * cfg.particles) as f64;
-    let ts = run_updates(&mut scalar, w, 1);
+    // Warm up the one-thread bank as the main one was (the first touches of its scratch).
+    run_updates(&mut single, w, 2, &mut unused);
+    let ts = run_updates(&mut scalar, w, 1, &mut unused);
     let scalar_per_round = ((0.3 / ts.max(1e-6)).ceil() as usize).clamp(1, 1000);
 
     let bar = ProgressBar::new(cfg.rounds as u64);
@@ -382,15 +438,18 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     );
     let (mut rate_main, mut rate_1t, mut rate_scalar) = (Vec::new(), Vec::new(), Vec::new());
     let (mut allocs, mut timed) = (0usize, 0usize);
+    let mut times_main = Vec::with_capacity(cfg.rounds * per_round);
+    let mut times_1t = Vec::with_capacity(cfg.rounds * per_round);
     for _ in 0..cfg.rounds {
         let before = allocations();
-        let s = run_updates(&mut main, w, per_round);
+        let s = run_updates(&mut main, w, per_round, &mut times_main);
         allocs += allocations() - before;
         timed += per_round;
         rate_main.push(work * per_round as f64 / s);
-        let s = run_updates(&mut single, w, per_round);
+        let s = run_updates(&mut single, w, per_round, &mut times_1t);
         rate_1t.push(work * per_round as f64 / s);
-        let s = run_updates(&mut scalar, w, scalar_per_round);
+        unused.clear();
+        let s = run_updates(&mut scalar, w, scalar_per_round, &mut unused);
         rate_scalar.push(scalar_work * scalar_per_round as f64 / s);
         bar.set_message(format!(
             "{:.1} M/s",
@@ -399,7 +458,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let rounds = rate_main.clone();
+    let (rounds, rounds_1t) = (rate_main.clone(), rate_1t.clone());
     let (m, one, sc) = (
         median(&mut rate_main),
         median(&mut rate_1t),
@@ -422,5 +481,78 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         allocations_per_update: allocs as f64 / timed.max(1) as f64,
         bank_updates_timed: timed,
         rounds_updates_per_s: rounds,
+        rounds_updates_per_s_1t: rounds_1t,
+        update_us: Spread::of(&mut times_main),
+        update_us_1t: Some(Spread::of(&mut times_1t)),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spread_takes_nearest_rank_quantiles() {
+        // 1..=20 shuffled: p10 is the 2nd value, p50 the 10th, p90 the 18th.
+        let mut sample: Vec<f64> = (1..=20).map(|i| ((i * 7) % 20 + 1) as f64).collect();
+        let s = Spread::of(&mut sample);
+        assert_eq!((s.p10, s.p50, s.p90, s.max), (2.0, 10.0, 18.0, 20.0));
+        // Seven values: ranks ceil(0.7) = 1, ceil(3.5) = 4, ceil(6.3) = 7.
+        let s = Spread::of(&mut [70.0, 10.0, 40.0, 20.0, 60.0, 30.0, 50.0]);
+        assert_eq!((s.p10, s.p50, s.p90, s.max), (10.0, 40.0, 70.0, 70.0));
+        let one = Spread::of(&mut [3.5]);
+        assert_eq!((one.p10, one.p50, one.p90, one.max), (3.5, 3.5, 3.5, 3.5));
+        let none = Spread::of(&mut []);
+        assert_eq!(none.max, 0.0);
+    }
+
+    fn small() -> BenchConfig {
+        BenchConfig {
+            filters: 2,
+            particles: 64,
+            rounds: 3,
+            ..BenchConfig::default()
+        }
+    }
+
+    #[test]
+    fn one_timed_update_gives_the_same_time_as_rate_and_as_spread() {
+        let cfg = BenchConfig {
+            updates: Some(1),
+            ..small()
+        };
+        let r = run(&cfg, &|| 0).unwrap();
+        let secs_from_rate = (cfg.filters * cfg.particles) as f64 / r.updates_per_s;
+        let us = r.update_us;
+        assert_eq!((us.p10, us.p50, us.p90), (us.max, us.max, us.max));
+        assert!(
+            (us.max / (secs_from_rate * 1e6) - 1.0).abs() < 1e-9,
+            "{us:?} against {secs_from_rate} s"
+        );
+        assert!(r.update_us_1t.is_none() && r.rounds_updates_per_s_1t.is_empty());
+    }
+
+    #[test]
+    fn alternated_rounds_report_both_banks_per_round() {
+        let cfg = small();
+        let r = run(&cfg, &|| 0).unwrap();
+        assert_eq!(r.rounds_updates_per_s.len(), cfg.rounds);
+        assert_eq!(r.rounds_updates_per_s_1t.len(), cfg.rounds);
+        // Three rounds: the reported rates are the rounds' medians.
+        let mut one = r.rounds_updates_per_s_1t.clone();
+        assert_eq!(Some(median(&mut one)), r.updates_per_s_1t);
+        let mut main = r.rounds_updates_per_s.clone();
+        assert_eq!(median(&mut main), r.updates_per_s);
+        for s in [r.update_us, r.update_us_1t.unwrap()] {
+            assert!(0.0 < s.p10 && s.p10 <= s.p50 && s.p50 <= s.p90 && s.p90 <= s.max);
+        }
+        // Every round's mean update time lies within the sample's range.
+        let work = (cfg.filters * cfg.particles) as f64;
+        let slowest_round = r
+            .rounds_updates_per_s
+            .iter()
+            .copied()
+            .fold(f64::MAX, f64::min);
+        assert!(work / slowest_round * 1e6 <= r.update_us.max);
+    }
 }

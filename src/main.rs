@@ -124,7 +124,9 @@ enum Command {
     /// The reference workload: 64 filters x 4096 particles on
     /// Foraging-2s-8x8-2p-2f-v3, sigma 0.5, on heuristic (H1) trajectories recorded
     /// first. The SIMD bank on --threads, the SIMD bank on 1 thread and the scalar
-    /// reference path on 1 thread are alternated round by round; medians are shown.
+    /// reference path on 1 thread are alternated round by round; medians are shown,
+    /// with the spread of single bank-update times (a shared host slows some; the
+    /// JSON also has every round's rate).
     Bench {
         /// An LBF id.
         #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
@@ -938,6 +940,23 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
         "| allocations per bank update | {:.2} |",
         report.allocations_per_update
     );
+    let spread = |s: &benchmark::Spread| {
+        format!(
+            "{:.0} / {:.0} / {:.0} / {:.0} us",
+            s.p10, s.p50, s.p90, s.max
+        )
+    };
+    println!(
+        "| bank update time, {} threads (p10 / p50 / p90 / max) | {} |",
+        report.threads,
+        spread(&report.update_us)
+    );
+    if let Some(one) = &report.update_us_1t {
+        println!(
+            "| bank update time, 1 thread (p10 / p50 / p90 / max) | {} |",
+            spread(one)
+        );
+    }
     ExitCode::SUCCESS
 }
 

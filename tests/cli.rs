@@ -199,6 +199,10 @@ fn bench_json_reports_the_workload_and_refuses_a_bad_beta() {
     assert_eq!(report["filters"], 2);
     assert_eq!(report["beta"], 1.0);
     assert!(report["updates_per_s"].as_f64().unwrap() > 0.0);
+    // Fixed work times the main bank only: its update times, no one-thread figures.
+    assert!(report["update_us"]["p50"].as_f64().unwrap() > 0.0);
+    assert!(report["update_us_1t"].is_null());
+    assert_eq!(report["rounds_updates_per_s_1t"], serde_json::json!([]));
     for bad in ["0", "1.5", "nan"] {
         let (code, _, stderr) = pfmarl(&["bench", "--updates", "1", "--beta", bad]);
         assert_eq!(code, 2, "beta {bad}");
