@@ -79,6 +79,14 @@ pub struct BenchReport {
     pub ratio_simd_vs_scalar: Option<f64>,
     /// `updates_per_s / updates_per_s_1t`.
     pub ratio_2t_vs_1t: Option<f64>,
+    /// What the machine gives `threads` threads with nothing shared: `threads`
+    /// one-thread banks (the filters split between them) run at once, each on a plain
+    /// thread of its own, for a fixed time; their rates summed. A rate below
+    /// `threads` times `updates_per_s_1t` here is the machine's, not the bank's.
+    pub side_by_side_updates_per_s: Option<f64>,
+    /// `updates_per_s / side_by_side_updates_per_s`: near 1 when the bank loses
+    /// nothing to its own threading.
+    pub ratio_bank_vs_side_by_side: Option<f64>,
     /// Particle storage: state columns and weight (times two when the filter keeps a second buffer).
     pub bytes_per_particle: usize,
     /// Per-update scratch per particle, rounded up (logits, selection keys, the kept and
@@ -288,6 +296,57 @@ fn run_updates<M: Model>(
     last.duration_since(start).as_secs_f64()
 }
 
+/// The filters of each side-by-side bank: one bank per thread (at most one per
+/// filter), the filters split as evenly as they go.
+fn split_filters(filters: usize, threads: usize) -> Vec<usize> {
+    (0..threads.min(filters))
+        .map(|i| filters / threads + usize::from(i < filters % threads))
+        .collect()
+}
+
+/// Runs every bank on a thread of its own (the caller's for the first) until `secs`
+/// have passed; returns their particle-updates per second, summed. A fixed time, not
+/// a fixed count, so that every bank runs while the others do.
+fn run_side_by_side<M: Model>(
+    banks: &mut [FilterBank<M>],
+    w: &Workload<M::Action>,
+    secs: f64,
+) -> f64 {
+    let start = Instant::now();
+    let until = |bank: &mut FilterBank<M>| {
+        let b = bank.filters().len();
+        let model = bank.filters()[0].model();
+        let (per_a, per_o) = (model.n_agents(), model.n_agents() * model.obs_len());
+        let mut k = 0;
+        let elapsed = loop {
+            let step = k % w.steps;
+            // Lengths are consistent by construction, so the update cannot fail.
+            let _ = bank.update(&w.actions[step][..per_a * b], &w.obs[step + 1][..per_o * b]);
+            k += 1;
+            let elapsed = start.elapsed().as_secs_f64();
+            if elapsed >= secs {
+                break elapsed;
+            }
+        };
+        (b * bank.filters()[0].config().particles * k) as f64 / elapsed
+    };
+    let Some((first, rest)) = banks.split_first_mut() else {
+        return 0.0;
+    };
+    std::thread::scope(|scope| {
+        let others: Vec<_> = rest
+            .iter_mut()
+            .map(|bank| scope.spawn(|| until(bank)))
+            .collect();
+        let mine = until(first);
+        // A panic in an update is a bug; re-raise it.
+        mine + others
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .sum::<f64>()
+    })
+}
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     let m = v.len() / 2;
@@ -402,6 +461,8 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             scalar_updates_per_s_1t: None,
             ratio_simd_vs_scalar: None,
             ratio_2t_vs_1t: None,
+            side_by_side_updates_per_s: None,
+            ratio_bank_vs_side_by_side: None,
             bytes_per_particle: bytes,
             scratch_bytes_per_particle: scratch,
             allocations_per_update: allocs,
@@ -426,6 +487,16 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     )
     .map_err(bank_err)?;
     let scalar_work = (scalar_filters * cfg.particles) as f64;
+    let per_filter_obs = w.obs[0].len() / cfg.filters;
+    let mut side_by_side = split_filters(cfg.filters, cfg.threads)
+        .into_iter()
+        .map(|filters| {
+            let first_obs = &w.obs[0][..per_filter_obs * filters];
+            FilterBank::new(model.clone(), filter_cfg, filters, 1, first_obs)
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(bank_err)?;
+    let round_secs = per_round as f64 * t1;
     // Warm up the one-thread bank as the main one was (the first touches of its scratch).
     run_updates(&mut single, w, 2, &mut unused);
     let ts = run_updates(&mut scalar, w, 1, &mut unused);
@@ -437,6 +508,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let (mut rate_main, mut rate_1t, mut rate_scalar) = (Vec::new(), Vec::new(), Vec::new());
+    let mut rate_side = Vec::new();
     let (mut allocs, mut timed) = (0usize, 0usize);
     let mut times_main = Vec::with_capacity(cfg.rounds * per_round);
     let mut times_1t = Vec::with_capacity(cfg.rounds * per_round);
@@ -448,6 +520,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         rate_main.push(work * per_round as f64 / s);
         let s = run_updates(&mut single, w, per_round, &mut times_1t);
         rate_1t.push(work * per_round as f64 / s);
+        rate_side.push(run_side_by_side(&mut side_by_side, w, round_secs));
         unused.clear();
         let s = run_updates(&mut scalar, w, scalar_per_round, &mut unused);
         rate_scalar.push(scalar_work * scalar_per_round as f64 / s);
@@ -459,10 +532,11 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     }
     bar.finish_and_clear();
     let (rounds, rounds_1t) = (rate_main.clone(), rate_1t.clone());
-    let (m, one, sc) = (
+    let (m, one, sc, side) = (
         median(&mut rate_main),
         median(&mut rate_1t),
         median(&mut rate_scalar),
+        median(&mut rate_side),
     );
     Ok(BenchReport {
         env: cfg.env.clone(),
@@ -476,6 +550,8 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         scalar_updates_per_s_1t: Some(sc),
         ratio_simd_vs_scalar: Some(one / sc),
         ratio_2t_vs_1t: Some(m / one),
+        side_by_side_updates_per_s: Some(side),
+        ratio_bank_vs_side_by_side: Some(m / side),
         bytes_per_particle: bytes,
         scratch_bytes_per_particle: scratch,
         allocations_per_update: allocs as f64 / timed.max(1) as f64,
@@ -533,6 +609,40 @@ mod tests {
     }
 
     #[test]
+    fn side_by_side_banks_split_the_filters_evenly() {
+        assert_eq!(split_filters(64, 2), [32, 32]);
+        assert_eq!(split_filters(5, 2), [3, 2]);
+        assert_eq!(split_filters(7, 3), [3, 2, 2]);
+        assert_eq!(split_filters(2, 3), [1, 1]);
+        assert_eq!(split_filters(1, 1), [1]);
+    }
+
+    #[test]
+    fn side_by_side_runs_every_bank_until_the_time_is_up() {
+        let cfg = small();
+        let w = record_lbf(&cfg.env, cfg.filters, 4, cfg.sigma, cfg.seed).unwrap();
+        let model = LbfModel::new(parse_lbf_id(&cfg.env).unwrap().validate().unwrap()).unwrap();
+        let filter_cfg = FilterConfig {
+            particles: cfg.particles,
+            ..FilterConfig::default()
+        };
+        let per = w.obs[0].len() / cfg.filters;
+        let mut banks: Vec<_> = (0..3)
+            .map(|_| FilterBank::new(model.clone(), filter_cfg, 1, 1, &w.obs[0][..per]).unwrap())
+            .collect();
+        let secs = 0.05;
+        let start = Instant::now();
+        let rate = run_side_by_side(&mut banks, &w, secs);
+        let elapsed = start.elapsed().as_secs_f64();
+        assert!(elapsed >= secs, "{elapsed} s");
+        let updates: Vec<u64> = banks.iter().map(|b| b.filters()[0].updates()).collect();
+        assert!(updates.iter().all(|&u| u > 0), "{updates:?}");
+        // The summed rate counts every bank's updates, over (at most) the time taken.
+        let counted = updates.iter().sum::<u64>() as f64 * cfg.particles as f64 / elapsed;
+        assert!(rate >= counted, "{rate} against {counted}");
+    }
+
+    #[test]
     fn alternated_rounds_report_both_banks_per_round() {
         let cfg = small();
         let r = run(&cfg, &|| 0).unwrap();
@@ -543,6 +653,9 @@ mod tests {
         assert_eq!(Some(median(&mut one)), r.updates_per_s_1t);
         let mut main = r.rounds_updates_per_s.clone();
         assert_eq!(median(&mut main), r.updates_per_s);
+        let side = r.side_by_side_updates_per_s.unwrap();
+        assert!(side > 0.0);
+        assert_eq!(r.ratio_bank_vs_side_by_side, Some(r.updates_per_s / side));
         for s in [r.update_us, r.update_us_1t.unwrap()] {
             assert!(0.0 < s.p10 && s.p10 <= s.p50 && s.p50 <= s.p90 && s.p90 <= s.max);
         }

@@ -124,9 +124,11 @@ enum Command {
     /// The reference workload: 64 filters x 4096 particles on
     /// Foraging-2s-8x8-2p-2f-v3, sigma 0.5, on heuristic (H1) trajectories recorded
     /// first. The SIMD bank on --threads, the SIMD bank on 1 thread and the scalar
-    /// reference path on 1 thread are alternated round by round; medians are shown,
-    /// with the spread of single bank-update times (a shared host slows some; the
-    /// JSON also has every round's rate).
+    /// reference path on 1 thread are alternated round by round, and with them
+    /// --threads one-thread banks run side by side on plain threads (what the machine
+    /// gives that many threads when they share nothing); medians are shown, with the
+    /// spread of single bank-update times (a shared host slows some; the JSON also has
+    /// every round's rate).
     Bench {
         /// An LBF id.
         #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
@@ -931,6 +933,16 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
         "| {} threads / 1 thread | {} |",
         report.threads,
         opt(report.ratio_2t_vs_1t, 1.0)
+    );
+    println!(
+        "| {} one-thread banks side by side (the machine's {}-thread rate) | {} M particle-updates/s |",
+        report.threads,
+        report.threads,
+        opt(report.side_by_side_updates_per_s, 1e6)
+    );
+    println!(
+        "| bank / side by side | {} |",
+        opt(report.ratio_bank_vs_side_by_side, 1.0)
     );
     println!(
         "| particle storage | {} bytes/particle (+{} scratch) |",
