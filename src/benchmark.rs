@@ -272,28 +272,33 @@ fn record_rware(
 
 /// Runs `count` bank updates cycling over the workload; returns the seconds taken and
 /// pushes each update's microseconds onto `times` (reserve room first: the main
-/// variant's allocations are counted). A bank of fewer filters than the workload uses
-/// the first ones.
+/// variant's allocations are counted).
 fn run_updates<M: Model>(
     bank: &mut FilterBank<M>,
     w: &Workload<M::Action>,
     count: usize,
     times: &mut Vec<f64>,
 ) -> f64 {
-    let b = bank.filters().len();
-    let model = bank.filters()[0].model();
-    let (per_a, per_o) = (model.n_agents(), model.n_agents() * model.obs_len());
     let start = Instant::now();
     let mut last = start;
     for k in 0..count {
-        let step = k % w.steps;
-        // Lengths are consistent by construction, so the update cannot fail.
-        let _ = bank.update(&w.actions[step][..per_a * b], &w.obs[step + 1][..per_o * b]);
+        update_step(bank, w, k);
         let now = Instant::now();
         times.push((now - last).as_secs_f64() * 1e6);
         last = now;
     }
     last.duration_since(start).as_secs_f64()
+}
+
+/// Bank update `k` of the workload (it cycles). A bank of fewer filters than the
+/// workload uses the first ones.
+fn update_step<M: Model>(bank: &mut FilterBank<M>, w: &Workload<M::Action>, k: usize) {
+    let b = bank.filters().len();
+    let model = bank.filters()[0].model();
+    let (per_a, per_o) = (model.n_agents(), model.n_agents() * model.obs_len());
+    let step = k % w.steps;
+    // Lengths are consistent by construction, so the update cannot fail.
+    let _ = bank.update(&w.actions[step][..per_a * b], &w.obs[step + 1][..per_o * b]);
 }
 
 /// The filters of each side-by-side bank: one bank per thread (at most one per
@@ -314,21 +319,17 @@ fn run_side_by_side<M: Model>(
 ) -> f64 {
     let start = Instant::now();
     let until = |bank: &mut FilterBank<M>| {
-        let b = bank.filters().len();
-        let model = bank.filters()[0].model();
-        let (per_a, per_o) = (model.n_agents(), model.n_agents() * model.obs_len());
         let mut k = 0;
         let elapsed = loop {
-            let step = k % w.steps;
-            // Lengths are consistent by construction, so the update cannot fail.
-            let _ = bank.update(&w.actions[step][..per_a * b], &w.obs[step + 1][..per_o * b]);
+            update_step(bank, w, k);
             k += 1;
             let elapsed = start.elapsed().as_secs_f64();
             if elapsed >= secs {
                 break elapsed;
             }
         };
-        (b * bank.filters()[0].config().particles * k) as f64 / elapsed
+        let particles = bank.filters().len() * bank.filters()[0].config().particles;
+        (particles * k) as f64 / elapsed
     };
     let Some((first, rest)) = banks.split_first_mut() else {
         return 0.0;
