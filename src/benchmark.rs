@@ -7,7 +7,7 @@ use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
     Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareScalarModel, parse_rware_id,
 };
-use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
+use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Scratch};
 use crate::rng::stream;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -89,10 +89,14 @@ pub struct BenchReport {
     pub ratio_bank_vs_side_by_side: Option<f64>,
     /// Particle storage: state columns and weight (times two when the filter keeps a second buffer).
     pub bytes_per_particle: usize,
-    /// Per-update scratch per particle, rounded up (logits, selection keys, the kept and
-    /// copy-source indices, the slot numbers and the selection masks; the gather indices
-    /// with a second buffer): [`crate::filter::ParticleFilter::scratch_bytes`] / J.
+    /// The bank's per-update scratch per particle of the bank, rounded up:
+    /// [`crate::filter::FilterBank::scratch_bytes`] / (filters x J). One
+    /// [`crate::filter::Scratch`] per thread (logits, selection keys, the kept and
+    /// copy-source indices, the slot numbers and the selection masks), plus the gather
+    /// indices of each filter's second buffer when it has one.
     pub scratch_bytes_per_particle: usize,
+    /// One thread's [`crate::filter::Scratch`] per particle of a filter, rounded up.
+    pub scratch_bytes_per_thread_per_particle: usize,
     /// Heap allocations per bank update in the timed SIMD runs.
     pub allocations_per_update: f64,
     /// Bank updates timed for `updates_per_s`.
@@ -437,8 +441,11 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         &w.obs[0],
     )
     .map_err(bank_err)?;
-    let scratch = main.filters()[0]
+    let scratch = main
         .scratch_bytes()
+        .div_ceil(cfg.filters * filter_cfg.particles);
+    let thread_scratch = Scratch::new(filter_cfg.particles)
+        .bytes()
         .div_ceil(filter_cfg.particles);
     // Warm up and size the timed runs to about 0.3 s each.
     let mut unused = Vec::new();
@@ -466,6 +473,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             ratio_bank_vs_side_by_side: None,
             bytes_per_particle: bytes,
             scratch_bytes_per_particle: scratch,
+            scratch_bytes_per_thread_per_particle: thread_scratch,
             allocations_per_update: allocs,
             bank_updates_timed: n,
             rounds_updates_per_s: vec![work * n as f64 / secs],
@@ -555,6 +563,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         ratio_bank_vs_side_by_side: Some(m / side),
         bytes_per_particle: bytes,
         scratch_bytes_per_particle: scratch,
+        scratch_bytes_per_thread_per_particle: thread_scratch,
         allocations_per_update: allocs as f64 / timed.max(1) as f64,
         bank_updates_timed: timed,
         rounds_updates_per_s: rounds,

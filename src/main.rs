@@ -945,8 +945,10 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
         opt(report.ratio_bank_vs_side_by_side, 1.0)
     );
     println!(
-        "| particle storage | {} bytes/particle (+{} scratch) |",
-        report.bytes_per_particle, report.scratch_bytes_per_particle
+        "| particle storage | {} bytes/particle (+{} scratch: {} per particle of one filter, per thread) |",
+        report.bytes_per_particle,
+        report.scratch_bytes_per_particle,
+        report.scratch_bytes_per_thread_per_particle
     );
     println!(
         "| allocations per bank update | {:.2} |",

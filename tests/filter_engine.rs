@@ -7,7 +7,8 @@ use pfmarl::envs::lbf::{
     Action, Food, LbfConfig, LbfEnv, LbfModel, LbfState, Pos, lbf_obs_layout, parse_lbf_id,
 };
 use pfmarl::filter::{
-    BankError, FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel, ParticleFilter,
+    BankError, FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel,
+    ParticleFilter, Scratch,
 };
 use pfmarl::rng::stream;
 
@@ -299,6 +300,72 @@ fn one_two_and_three_threads_give_identical_banks() {
             assert_eq!(f1.particles().bytes(), f2.particles().bytes());
             assert_eq!(f1.mode_estimate(), f2.mode_estimate());
         }
+    }
+}
+
+#[test]
+fn filters_sharing_one_scratch_match_filters_with_their_own() {
+    // A bank's filters share their thread's scratch; so does a hand loop here, whose
+    // scratch starts sized for another J. Both must give what filters with scratch of
+    // their own give, on all three selection paths (gather, in place with a prefix,
+    // in place with the best listed).
+    let (model, trajs, first) = bank_inputs(4, 10);
+    let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
+    let per = first.len() / 4;
+    for beta in [0.3, 0.5, 0.7] {
+        let config = FilterConfig {
+            particles: 264,
+            beta,
+            seed: 5,
+            ..FilterConfig::default()
+        };
+        let own = |b: usize| {
+            ParticleFilter::new(
+                model.clone(),
+                config,
+                b as u64,
+                &first[b * per..(b + 1) * per],
+            )
+            .unwrap()
+        };
+        let mut alone: Vec<_> = (0..4).map(own).collect();
+        let mut shared: Vec<_> = (0..4).map(own).collect();
+        let mut scratch = Scratch::new(17);
+        let mut bank = FilterBank::new(model.clone(), config, 4, 2, &first).unwrap();
+        for k in 0..steps {
+            let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
+            let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+            for (b, (f, g)) in alone.iter_mut().zip(&mut shared).enumerate() {
+                f.update(&actions[2 * b..2 * b + 2], &obs[b * per..(b + 1) * per]);
+                g.update_with(
+                    &mut scratch,
+                    &actions[2 * b..2 * b + 2],
+                    &obs[b * per..(b + 1) * per],
+                );
+            }
+            bank.update(&actions, &obs).unwrap();
+        }
+        let bits = |f: &ParticleFilter<LbfModel>| {
+            f.weights().iter().map(|w| w.to_bits()).collect::<Vec<_>>()
+        };
+        for ((f, g), h) in alone.iter().zip(&shared).zip(bank.filters()) {
+            for other in [g, h] {
+                assert_eq!(bits(f), bits(other), "beta {beta}");
+                assert_eq!(
+                    f.particles().bytes(),
+                    other.particles().bytes(),
+                    "beta {beta}"
+                );
+            }
+        }
+        // The bank's filters hold no scratch of their own (beyond a second buffer's
+        // gather indices): one Scratch per thread does.
+        let gather = if beta < 0.5 { 4 * 264 } else { 0 };
+        assert!(bank.filters().iter().all(|f| f.scratch_bytes() == gather));
+        assert_eq!(
+            bank.scratch_bytes(),
+            2 * Scratch::new(264).bytes() + 4 * gather
+        );
     }
 }
 

@@ -1,7 +1,7 @@
 //! A bank of independent filters, one per env of a vectorised rollout, on a rayon pool.
 
 use super::model::Model;
-use super::particle_filter::{FilterConfig, FilterConfigError, ParticleFilter};
+use super::particle_filter::{FilterConfig, FilterConfigError, ParticleFilter, Scratch};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, PoisonError};
 use thiserror::Error;
@@ -61,6 +61,8 @@ pub enum BankError {
 /// ends cost about 0.1 ms per bank update on this VM, 6-9% of a reference update.
 pub struct FilterBank<M: Model> {
     filters: Vec<ParticleFilter<M>>,
+    /// One scratch per thread (the caller's first): the filters hold none.
+    scratch: Vec<Scratch>,
     helpers: Option<rayon::ThreadPool>,
     threads: usize,
 }
@@ -96,20 +98,34 @@ impl<M: Model> FilterBank<M> {
         };
         let mut built: Vec<Option<Result<ParticleFilter<M>, FilterConfigError>>> =
             (0..filters).map(|_| None).collect();
-        for_each_shared(helpers.as_ref(), &mut built, |b, slot| {
-            *slot = Some(ParticleFilter::new(
-                model.clone(),
-                config,
-                b as u64,
-                &first_obs[b * per..(b + 1) * per],
-            ));
-        });
+        for_each_shared(
+            helpers.as_ref(),
+            &mut built,
+            &mut vec![(); threads],
+            |_, b, slot| {
+                *slot = Some(
+                    ParticleFilter::new(
+                        model.clone(),
+                        config,
+                        b as u64,
+                        &first_obs[b * per..(b + 1) * per],
+                    )
+                    .map(|mut f| {
+                        f.release_scratch();
+                        f
+                    }),
+                );
+            },
+        );
         let filters = built
             .into_iter()
             .map(|f| f.expect("for_each_shared visits every filter"))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
             filters,
+            scratch: (0..threads)
+                .map(|_| Scratch::new(config.particles))
+                .collect(),
             helpers,
             threads,
         })
@@ -136,12 +152,18 @@ impl<M: Model> FilterBank<M> {
                 value: joint_obs[index],
             });
         }
-        for_each_shared(self.helpers.as_ref(), &mut self.filters, |b, f| {
-            f.update(
-                &joint_actions[b * n..(b + 1) * n],
-                &joint_obs[b * per..(b + 1) * per],
-            );
-        });
+        for_each_shared(
+            self.helpers.as_ref(),
+            &mut self.filters,
+            &mut self.scratch,
+            |scratch, b, f| {
+                f.update_with(
+                    scratch,
+                    &joint_actions[b * n..(b + 1) * n],
+                    &joint_obs[b * per..(b + 1) * per],
+                );
+            },
+        );
         Ok(())
     }
 
@@ -169,7 +191,9 @@ impl<M: Model> FilterBank<M> {
             first_obs.len(),
         )?;
         let stream_index = (episode << 32) | b as u64;
-        self.filters[b] = ParticleFilter::new(model, config, stream_index, first_obs)?;
+        let mut fresh = ParticleFilter::new(model, config, stream_index, first_obs)?;
+        fresh.release_scratch();
+        self.filters[b] = fresh;
         Ok(())
     }
 
@@ -182,37 +206,60 @@ impl<M: Model> FilterBank<M> {
     pub fn threads(&self) -> usize {
         self.threads
     }
+
+    /// Bytes of per-update scratch the bank holds: one [`Scratch`] per thread, and
+    /// whatever its filters hold themselves (the gather indices of a second buffer).
+    pub fn scratch_bytes(&self) -> usize {
+        self.scratch.iter().map(Scratch::bytes).sum::<usize>()
+            + self
+                .filters
+                .iter()
+                .map(ParticleFilter::scratch_bytes)
+                .sum::<usize>()
+    }
 }
 
-/// Runs `f(i, &mut items[i])` for every item, on the calling thread and on every
-/// worker of `helpers` (if any), each claiming the next unclaimed item as it comes
-/// free. Which thread runs an item changes nothing in what `f` does to it.
+/// Runs `f(state, i, &mut items[i])` for every item, on the calling thread and on
+/// every worker of `helpers` (if any), each claiming the next unclaimed item as it
+/// comes free; `state` is the running thread's entry of `per_thread` (the caller's
+/// first). `f` must do the same to an item whichever thread (and state) runs it.
+///
+/// # Panics
+/// If `per_thread` has fewer entries than threads (1 + the pool's).
 ///
 /// The caller works instead of sleeping until the pool is done, so a bank update
 /// costs no wake-up of the caller; claiming one item at a time balances the threads
 /// to within one item, however late a worker wakes or however slow its vCPU runs.
-fn for_each_shared<T: Send>(
+fn for_each_shared<T: Send, S: Send>(
     helpers: Option<&rayon::ThreadPool>,
     items: &mut [T],
-    f: impl Fn(usize, &mut T) + Sync,
+    per_thread: &mut [S],
+    f: impl Fn(&mut S, usize, &mut T) + Sync,
 ) {
+    let workers = helpers.map_or(0, rayon::ThreadPool::current_num_threads);
+    assert!(
+        per_thread.len() > workers,
+        "{} states for {} threads",
+        per_thread.len(),
+        workers + 1
+    );
+    let (mine, theirs) = per_thread.split_at_mut(1);
     let Some(pool) = helpers else {
         for (i, item) in items.iter_mut().enumerate() {
-            f(i, item);
+            f(&mut mine[0], i, item);
         }
         return;
     };
     let queue = Mutex::new(items.iter_mut().enumerate());
-    let claim_all = || {
+    let claim_all = |state: &mut S| {
         loop {
             // Holding the lock only to take the next item: a poisoned lock (a panic
             // in another thread's `f`) still hands out items; the scope re-raises it.
             let next = queue.lock().unwrap_or_else(PoisonError::into_inner).next();
             let Some((i, item)) = next else { break };
-            f(i, item);
+            f(state, i, item);
         }
     };
-    let workers = pool.current_num_threads();
     // Threads done claiming; each waits (spinning) for all, so that the workers leave
     // with the caller and are still awake, not asleep, when the next call hands out
     // its jobs, and the caller's wait at the scope's end rarely blocks.
@@ -232,13 +279,13 @@ fn for_each_shared<T: Send>(
         }
     };
     pool.in_place_scope(|scope| {
-        for _ in 0..workers {
+        for state in &mut theirs[..workers] {
             scope.spawn(|_| {
-                claim_all();
+                claim_all(state);
                 finish();
             });
         }
-        claim_all();
+        claim_all(&mut mine[0]);
         finish();
     });
 }
@@ -284,13 +331,18 @@ mod tests {
             for len in [0, 1, 7, 100] {
                 // Each item counts its visits and records the index it was given.
                 let mut items: Vec<(usize, usize)> = vec![(0, usize::MAX); len];
-                for_each_shared(pool.as_ref(), &mut items, |i, item| {
+                // Each thread's state counts the items it ran.
+                let threads = 1 + pool.as_ref().map_or(0, |p| p.current_num_threads());
+                let mut ran = vec![0usize; threads];
+                for_each_shared(pool.as_ref(), &mut items, &mut ran, |ran, i, item| {
+                    *ran += 1;
                     item.0 += 1;
                     item.1 = i;
                 });
                 for (i, &(visits, index)) in items.iter().enumerate() {
                     assert_eq!((visits, index), (1, i), "len {len}, item {i}");
                 }
+                assert_eq!(ran.iter().sum::<usize>(), len);
             }
         }
     }
@@ -304,9 +356,15 @@ mod tests {
             .build()
             .unwrap();
         let mut items: Vec<Option<std::thread::ThreadId>> = vec![None; 40];
-        for_each_shared(Some(&pool), &mut items, |_, item| {
+        // Each state records the threads that used it: one each, the caller's first.
+        let mut users: Vec<Vec<std::thread::ThreadId>> = vec![Vec::new(); 2];
+        for_each_shared(Some(&pool), &mut items, &mut users, |users, _, item| {
             std::thread::sleep(std::time::Duration::from_millis(2));
-            *item = Some(std::thread::current().id());
+            let me = std::thread::current().id();
+            *item = Some(me);
+            if !users.contains(&me) {
+                users.push(me);
+            }
         });
         let caller = std::thread::current().id();
         let by_caller = items.iter().filter(|t| **t == Some(caller)).count();
@@ -316,5 +374,8 @@ mod tests {
             "{by_caller} of {} items on the caller",
             items.len()
         );
+        assert_eq!(users[0], [caller]);
+        assert_eq!(users[1].len(), 1);
+        assert_ne!(users[1][0], caller);
     }
 }

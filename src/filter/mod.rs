@@ -14,6 +14,6 @@ pub use bank::{BankError, FilterBank};
 pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
 pub use noise::{EntityGroup, NoiseModel, ObsLayout};
 pub use particle_filter::{
-    FilterConfig, FilterConfigError, InitMode, ParticleFilter, blend_weights, select_top,
+    FilterConfig, FilterConfigError, InitMode, ParticleFilter, Scratch, blend_weights, select_top,
     threshold_key,
 };

@@ -118,6 +118,21 @@ pub struct ParticleFilter<M: Model> {
     /// The second buffer, only for beta < 1/2 (M > K), where the refill cannot be in place.
     back: Option<SecondBuffer<M::Batch>>,
     weights: Vec<f32>,
+    /// The scratch [`ParticleFilter::update`] uses (empty in a bank's filters, which
+    /// use their thread's).
+    scratch: Scratch,
+    updates: u64,
+}
+
+/// The per-update scratch of a filter: logits, selection keys, masks and index lists.
+///
+/// Nothing in it outlives an update, so filters updated one after another on a thread
+/// can share one: a [`crate::filter::FilterBank`] keeps one per thread, which stays
+/// in that core's cache, instead of one per filter, each fetched from memory and
+/// written back once per update (about 3% of a reference update on 2 threads).
+#[derive(Clone, Debug, Default)]
+pub struct Scratch {
+    /// The logits; after the selection, the packed weights (it swaps with the weights).
     logits: Vec<f32>,
     keys: Vec<u64>,
     /// The selection as sets: kept, and (when M < K) the M best; bit i of word i / 64.
@@ -128,7 +143,39 @@ pub struct ParticleFilter<M: Model> {
     sources: Vec<u32>,
     /// 0..J, the sources of copies of a whole prefix (and of in-place mutations).
     slots: Vec<u32>,
-    updates: u64,
+}
+
+impl Scratch {
+    /// Scratch for filters of `particles` particles.
+    pub fn new(particles: usize) -> Self {
+        let mut s = Self::default();
+        s.fit(particles);
+        s
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        4 * (self.logits.len() + self.kept.len() + self.sources.len() + self.slots.len())
+            + 8 * (self.keys.len() + self.kept_mask.len() + self.best_mask.len())
+    }
+
+    /// Sizes every buffer for J = `particles`; allocates only if they are sized for
+    /// another J (so once per thread in a bank, whose filters share J).
+    fn fit(&mut self, particles: usize) {
+        let j = particles;
+        if self.slots.len() == j && self.logits.len() == j {
+            return;
+        }
+        *self = Self {
+            logits: vec![0.0; j],
+            keys: vec![0; j],
+            kept_mask: vec![0; j.div_ceil(64)],
+            best_mask: vec![0; j.div_ceil(64)],
+            kept: vec![0; j],
+            sources: vec![0; j],
+            slots: (0..j as u32).collect(),
+        };
+    }
 }
 
 /// The double buffer of the gather path, with its index scratch.
@@ -182,13 +229,7 @@ impl<M: Model> ParticleFilter<M> {
             config,
             rng: stream(config.seed, stream_index),
             weights: vec![1.0 / j as f32; j],
-            logits: vec![0.0; j],
-            keys: vec![0; j],
-            kept_mask: vec![0; j.div_ceil(64)],
-            best_mask: vec![0; j.div_ceil(64)],
-            kept: vec![0; j],
-            sources: vec![0; j],
-            slots: (0..j as u32).collect(),
+            scratch: Scratch::new(j),
             updates: 0,
         })
     }
@@ -201,10 +242,26 @@ impl<M: Model> ParticleFilter<M> {
     /// (M <= K) this happens in place; otherwise the new set is gathered into the
     /// second buffer (allocated only for such configs) and the buffers swap.
     pub fn update(&mut self, joint_action: &[M::Action], joint_obs: &[f32]) {
+        let mut scratch = std::mem::take(&mut self.scratch);
+        self.update_with(&mut scratch, joint_action, joint_obs);
+        self.scratch = scratch;
+    }
+
+    /// [`ParticleFilter::update`] with the scratch given, e.g. one per thread shared by
+    /// the filters that thread updates. The result is the same whatever `scratch` held
+    /// before. Allocates only if `scratch` was sized for another J.
+    pub fn update_with(
+        &mut self,
+        scratch: &mut Scratch,
+        joint_action: &[M::Action],
+        joint_obs: &[f32],
+    ) {
         let j = self.config.particles;
+        scratch.fit(j);
+        let s = scratch;
         self.model
-            .motion_logits(&mut self.front, joint_action, joint_obs, &mut self.logits);
-        let min_w = blend_weights(&mut self.weights, &mut self.logits, self.config.alpha);
+            .motion_logits(&mut self.front, joint_action, joint_obs, &mut s.logits);
+        let min_w = blend_weights(&mut self.weights, &mut s.logits, self.config.alpha);
         let kept = self.config.kept();
         let refill = j - kept;
         if kept == j {
@@ -213,7 +270,7 @@ impl<M: Model> ParticleFilter<M> {
             return;
         }
         // The kept are the particles whose selection key is at most the K-th's.
-        let kept_key = threshold_key(&self.weights, &mut self.keys, kept);
+        let kept_key = threshold_key(&self.weights, &mut s.keys, kept);
         if refill <= kept {
             // The M best are all kept: compact the kept (and their weights) to the
             // front, then copy the best of them onto slots K..J (a whole prefix when
@@ -221,31 +278,31 @@ impl<M: Model> ParticleFilter<M> {
             // The logits are spent: their buffer takes the packed weights.
             let listed = pack_kept(
                 &self.weights,
-                &mut self.logits,
+                &mut s.logits,
                 kept_key,
-                &mut self.kept_mask,
-                &mut self.kept,
+                &mut s.kept_mask,
+                &mut s.kept,
                 M::KEPT_LIST,
             );
-            std::mem::swap(&mut self.weights, &mut self.logits);
+            std::mem::swap(&mut self.weights, &mut s.logits);
             debug_assert_eq!(listed, kept);
             let sources = if refill == kept || refill == 0 {
-                &self.slots[..refill]
+                &s.slots[..refill]
             } else {
                 // Compaction keeps the index order, so ties between the kept still go
                 // to the lower (original) index.
                 let front = &self.weights[..kept];
-                let best_key = threshold_key(front, &mut self.keys, refill);
-                mark_at_most(front, best_key, &mut self.best_mask);
-                let listed = list_marked(&self.best_mask, kept, &mut self.sources);
+                let best_key = threshold_key(front, &mut s.keys, refill);
+                mark_at_most(front, best_key, &mut s.best_mask);
+                let listed = list_marked(&s.best_mask, kept, &mut s.sources);
                 debug_assert_eq!(listed, refill);
-                &self.sources[..refill]
+                &s.sources[..refill]
             };
             self.weights[kept..].fill(min_w);
             let survivors = Kept {
-                mask: &self.kept_mask,
+                mask: &s.kept_mask,
                 len: kept,
-                indices: &self.kept[..if M::KEPT_LIST { kept } else { 0 }],
+                indices: &s.kept[..if M::KEPT_LIST { kept } else { 0 }],
             };
             self.model.compact(&mut self.front, &survivors);
             self.model.refill(
@@ -258,12 +315,12 @@ impl<M: Model> ParticleFilter<M> {
         } else if let Some(back) = &mut self.back {
             // Some of the M best are dropped ones: build the new set in the second
             // buffer, the kept and then the best, each in index order.
-            mark_at_most(&self.weights, kept_key, &mut self.kept_mask);
-            let listed = list_marked(&self.kept_mask, j, &mut back.gather[..kept]);
+            mark_at_most(&self.weights, kept_key, &mut s.kept_mask);
+            let listed = list_marked(&s.kept_mask, j, &mut back.gather[..kept]);
             debug_assert_eq!(listed, kept);
-            let best_key = threshold_key(&self.weights, &mut self.keys, refill);
-            mark_at_most(&self.weights, best_key, &mut self.best_mask);
-            let listed = list_marked(&self.best_mask, j, &mut back.gather[kept..]);
+            let best_key = threshold_key(&self.weights, &mut s.keys, refill);
+            mark_at_most(&self.weights, best_key, &mut s.best_mask);
+            let listed = list_marked(&s.best_mask, j, &mut back.gather[kept..]);
             debug_assert_eq!(listed, refill);
             self.model
                 .gather(&self.front, &back.gather, &mut back.batch);
@@ -274,7 +331,7 @@ impl<M: Model> ParticleFilter<M> {
             // Mutate the copies where they now are (slots K..J of the second buffer).
             self.model.refill(
                 &mut back.batch,
-                &self.slots[kept..],
+                &s.slots[kept..],
                 kept,
                 &self.config.mutation,
                 &mut self.rng,
@@ -306,16 +363,16 @@ impl<M: Model> ParticleFilter<M> {
     }
 
     /// Bytes of per-update scratch the filter holds beside its particles and weights:
-    /// logits, selection keys, masks and index lists (and the second buffer's gather
-    /// indices). Allocated once, at construction.
+    /// its [`Scratch`] (none in a bank's filters) and the second buffer's gather
+    /// indices.
     pub fn scratch_bytes(&self) -> usize {
-        let words = |v: &Vec<u32>| 4 * v.len();
-        4 * self.logits.len()
-            + 8 * (self.keys.len() + self.kept_mask.len() + self.best_mask.len())
-            + words(&self.kept)
-            + words(&self.sources)
-            + words(&self.slots)
-            + self.back.as_ref().map_or(0, |b| words(&b.gather))
+        self.scratch.bytes() + self.back.as_ref().map_or(0, |b| 4 * b.gather.len())
+    }
+
+    /// Drops the filter's own scratch, for a filter that is only updated with
+    /// [`ParticleFilter::update_with`] (a bank's). A later `update` allocates it again.
+    pub(crate) fn release_scratch(&mut self) {
+        self.scratch = Scratch::default();
     }
 
     /// Updates done since construction.
