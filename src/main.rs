@@ -910,66 +910,72 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
         report.bank_updates_timed
     );
     println!();
-    println!("| figure | value |");
-    println!("|---|---|");
-    println!(
-        "| SIMD bank, {} threads | {:.2} M particle-updates/s |",
-        report.threads,
-        report.updates_per_s / 1e6
-    );
-    println!(
-        "| SIMD bank, 1 thread | {} M particle-updates/s |",
-        opt(report.updates_per_s_1t, 1e6)
-    );
-    println!(
-        "| scalar reference, 1 thread | {} M particle-updates/s |",
-        opt(report.scalar_updates_per_s_1t, 1e6)
-    );
-    println!(
-        "| SIMD / scalar (1 thread) | {} |",
-        opt(report.ratio_simd_vs_scalar, 1.0)
-    );
-    println!(
-        "| {} threads / 1 thread | {} |",
-        report.threads,
-        opt(report.ratio_2t_vs_1t, 1.0)
-    );
-    println!(
-        "| {} one-thread banks side by side (the machine's {}-thread rate) | {} M particle-updates/s |",
-        report.threads,
-        report.threads,
-        opt(report.side_by_side_updates_per_s, 1e6)
-    );
-    println!(
-        "| bank / side by side | {} |",
-        opt(report.ratio_bank_vs_side_by_side, 1.0)
-    );
-    println!(
-        "| particle storage | {} bytes/particle (+{} scratch: {} per particle of one filter, per thread) |",
-        report.bytes_per_particle,
-        report.scratch_bytes_per_particle,
-        report.scratch_bytes_per_thread_per_particle
-    );
-    println!(
-        "| allocations per bank update | {:.2} |",
-        report.allocations_per_update
-    );
+    let rate = |r: Option<f64>| {
+        r.map_or("-".to_string(), |x| {
+            format!("{:.2} M particle-updates/s", x / 1e6)
+        })
+    };
     let spread = |s: &benchmark::Spread| {
         format!(
             "{:.0} / {:.0} / {:.0} / {:.0} us",
             s.p10, s.p50, s.p90, s.max
         )
     };
-    println!(
-        "| bank update time, {} threads (p10 / p50 / p90 / max) | {} |",
-        report.threads,
-        spread(&report.update_us)
-    );
+    let t = report.threads;
+    let mut rows = vec![
+        (
+            format!("SIMD bank, {t} threads"),
+            rate(Some(report.updates_per_s)),
+        ),
+        ("SIMD bank, 1 thread".into(), rate(report.updates_per_s_1t)),
+        (
+            "scalar reference, 1 thread".into(),
+            rate(report.scalar_updates_per_s_1t),
+        ),
+        (
+            "SIMD / scalar (1 thread)".into(),
+            opt(report.ratio_simd_vs_scalar, 1.0),
+        ),
+        (
+            format!("{t} threads / 1 thread"),
+            opt(report.ratio_2t_vs_1t, 1.0),
+        ),
+        (
+            format!("{t} one-thread banks side by side (the machine's {t}-thread rate)"),
+            rate(report.side_by_side_updates_per_s),
+        ),
+        (
+            "bank / side by side".into(),
+            opt(report.ratio_bank_vs_side_by_side, 1.0),
+        ),
+        (
+            "particle storage".into(),
+            format!(
+                "{} bytes/particle (+{} scratch: {} per particle of one filter, per thread)",
+                report.bytes_per_particle,
+                report.scratch_bytes_per_particle,
+                report.scratch_bytes_per_thread_per_particle
+            ),
+        ),
+        (
+            "allocations per bank update".into(),
+            format!("{:.2}", report.allocations_per_update),
+        ),
+        (
+            format!("bank update time, {t} threads (p10 / p50 / p90 / max)"),
+            spread(&report.update_us),
+        ),
+    ];
     if let Some(one) = &report.update_us_1t {
-        println!(
-            "| bank update time, 1 thread (p10 / p50 / p90 / max) | {} |",
-            spread(one)
-        );
+        rows.push((
+            "bank update time, 1 thread (p10 / p50 / p90 / max)".into(),
+            spread(one),
+        ));
+    }
+    println!("| figure | value |");
+    println!("|---|---|");
+    for (figure, value) in rows {
+        println!("| {figure} | {value} |");
     }
     ExitCode::SUCCESS
 }
