@@ -358,6 +358,14 @@ fn filters_sharing_one_scratch_match_filters_with_their_own() {
                 );
             }
         }
+        // A filter cloned out of the bank has no scratch yet; its own update makes one
+        // and goes on exactly as a filter that always had one.
+        let mut clone = bank.filters()[0].clone();
+        let (a0, o0) = (&trajs[0].actions[0], &trajs[0].obs[1]);
+        clone.update(a0, o0);
+        alone[0].update(a0, o0);
+        assert_eq!(bits(&clone), bits(&alone[0]), "beta {beta}");
+        assert_eq!(clone.particles().bytes(), alone[0].particles().bytes());
         // The bank's filters hold no scratch of their own (beyond a second buffer's
         // gather indices): one Scratch per thread does.
         let gather = if beta < 0.5 { 4 * 264 } else { 0 };

@@ -235,7 +235,9 @@ impl<M: Model> ParticleFilter<M> {
     }
 
     /// One update (Algorithm 1): motion, logits (Eq. 2), weights (Eq. 3), top-beta
-    /// selection and refill with mutated copies of the best. Allocates nothing.
+    /// selection and refill with mutated copies of the best. Allocates nothing, except
+    /// once for a filter cloned from a [`crate::filter::FilterBank`], whose filters
+    /// keep no scratch of their own.
     ///
     /// Afterwards slots `0..K` hold the kept particles in index order and slots `K..J`
     /// the copies, so the mutation runs over contiguous lanes. When beta >= 1/2
