@@ -3,9 +3,16 @@
 //! `#[global_allocator] static A: CountingAllocator = CountingAllocator;`.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+thread_local! {
+    // Const-initialised and without a destructor, so the allocator may touch it at
+    // any time, thread start-up and exit included.
+    static ON_THIS_THREAD: Cell<usize> = const { Cell::new(0) };
+}
 
 /// The system allocator, counting every `alloc` and `realloc`.
 pub struct CountingAllocator;
@@ -15,12 +22,26 @@ pub fn allocations() -> usize {
     ALLOCATIONS.load(Ordering::Relaxed)
 }
 
+/// Allocations so far made by the calling thread (0 unless [`CountingAllocator`] is
+/// installed): unlike [`allocations`], blind to other threads, such as the test
+/// harness's own.
+pub fn allocations_on_this_thread() -> usize {
+    ON_THIS_THREAD.with(Cell::get)
+}
+
+fn count() {
+    ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    ON_THIS_THREAD.with(|c| c.set(c.get() + 1));
+}
+
 // SAFETY: every call is forwarded unchanged to the system allocator; the only
-// addition is a relaxed counter increment, which cannot affect memory safety.
+// additions are a relaxed counter increment and a thread-local `Cell` increment
+// (const-initialised, no destructor, so touching it never allocates or re-enters),
+// which cannot affect memory safety.
 // Exercised by tests/alloc_free.rs, which installs it.
 unsafe impl GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count();
         // SAFETY: the caller upholds `alloc`'s contract, passed through as is.
         unsafe { System.alloc(layout) }
     }
@@ -29,7 +50,7 @@ unsafe impl GlobalAlloc for CountingAllocator {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count();
         // SAFETY: as for `alloc` and `dealloc`.
         unsafe { System.realloc(ptr, layout, new_size) }
     }

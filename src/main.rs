@@ -922,9 +922,12 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
         )
     };
     let t = report.threads;
+    let threads = |n: usize| format!("{n} thread{}", if n == 1 { "" } else { "s" });
+    // The side-by-side banks: one per thread, at most one per filter.
+    let banks = t.min(report.filters);
     let mut rows = vec![
         (
-            format!("SIMD bank, {t} threads"),
+            format!("SIMD bank, {}", threads(t)),
             rate(Some(report.updates_per_s)),
         ),
         ("SIMD bank, 1 thread".into(), rate(report.updates_per_s_1t)),
@@ -937,11 +940,14 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
             opt(report.ratio_simd_vs_scalar, 1.0),
         ),
         (
-            format!("{t} threads / 1 thread"),
+            format!("{} / 1 thread", threads(t)),
             opt(report.ratio_2t_vs_1t, 1.0),
         ),
         (
-            format!("{t} one-thread banks side by side (the machine's {t}-thread rate)"),
+            format!(
+                "{banks} one-thread bank{} side by side (the machine's {banks}-thread rate)",
+                if banks == 1 { "" } else { "s" }
+            ),
             rate(report.side_by_side_updates_per_s),
         ),
         (
@@ -962,7 +968,7 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
             format!("{:.2}", report.allocations_per_update),
         ),
         (
-            format!("bank update time, {t} threads (p10 / p50 / p90 / max)"),
+            format!("bank update time, {} (p10 / p50 / p90 / max)", threads(t)),
             spread(&report.update_us),
         ),
     ];

@@ -1,6 +1,6 @@
 //! A steady-state filter update allocates nothing (counted by a global allocator).
 
-use pfmarl::alloc_count::{CountingAllocator, allocations};
+use pfmarl::alloc_count::{CountingAllocator, allocations, allocations_on_this_thread};
 use pfmarl::envs::lbf::{Action, LbfEnv, LbfModel, lbf_obs_layout, parse_lbf_id};
 use pfmarl::envs::rware::heuristic::RwareHeuristic;
 use pfmarl::envs::rware::{
@@ -14,10 +14,13 @@ static GLOBAL: CountingAllocator = CountingAllocator;
 
 #[test]
 fn update_allocates_nothing_in_steady_state() {
-    // The counter sees allocations at all (else a zero below would prove nothing).
-    let before = allocations();
+    // The counters see allocations at all (else a zero below would prove nothing).
+    // Updates on this thread are checked with its own count: the harness's other
+    // threads allocate now and then, most when the machine is loaded (4 in 50 filter
+    // updates, in 3 of 30 runs with both cores busy).
+    let (before, mine) = (allocations(), allocations_on_this_thread());
     let probe = std::hint::black_box(vec![1u8; 10]);
-    assert!(allocations() > before);
+    assert!(allocations() > before && allocations_on_this_thread() > mine);
     drop(probe);
     let spec = parse_lbf_id("Foraging-2s-10x10-3p-3f-v3")
         .unwrap()
@@ -43,36 +46,51 @@ fn update_allocates_nothing_in_steady_state() {
     };
     let mut filter = ParticleFilter::new(model.clone(), config, 0, &obs).unwrap();
     filter.update(&actions, &obs);
-    let before = allocations();
+    let before = allocations_on_this_thread();
     for _ in 0..50 {
         filter.update(&actions, &obs);
     }
-    assert_eq!(allocations() - before, 0, "allocations in 50 updates");
+    assert_eq!(
+        allocations_on_this_thread() - before,
+        0,
+        "allocations in 50 updates"
+    );
 
     // The bank on one thread too (rayon's own bookkeeping may allocate on other threads).
     let joint: Vec<f32> = obs.iter().cycle().take(4 * obs.len()).copied().collect();
     let all_actions: Vec<Action> = actions.iter().cycle().take(12).copied().collect();
     let mut bank = FilterBank::new(model.clone(), config, 4, 1, &joint).unwrap();
     bank.update(&all_actions, &joint).unwrap();
-    let before = allocations();
+    let before = allocations_on_this_thread();
     for _ in 0..20 {
         bank.update(&all_actions, &joint).unwrap();
     }
-    let per_update = (allocations() - before) / 20;
+    let per_update = (allocations_on_this_thread() - before) / 20;
     assert_eq!(per_update, 0, "allocations per bank update");
 
     // On two threads the caller hands its worker one job per update, a small box
     // (rayon's spawn); nothing else may allocate, filters included.
-    let mut bank = FilterBank::new(model, config, 4, 2, &joint).unwrap();
+    // 16 filters, so that the worker, woken some microseconds after the caller
+    // starts, still finds filters to update (with 4 the caller could take them all).
+    let joint: Vec<f32> = obs.iter().cycle().take(16 * obs.len()).copied().collect();
+    let all_actions: Vec<Action> = actions.iter().cycle().take(48).copied().collect();
+    let mut bank = FilterBank::new(model, config, 16, 2, &joint).unwrap();
     bank.update(&all_actions, &joint).unwrap();
-    let before = allocations();
+    // The worker's allocations show only in the process-wide count, beside the
+    // harness's few: a filter update allocating on the worker would add 20 or more.
+    let (before, mine) = (allocations(), allocations_on_this_thread());
     for _ in 0..20 {
         bank.update(&all_actions, &joint).unwrap();
     }
-    let total = allocations() - before;
+    let on_caller = allocations_on_this_thread() - mine;
+    let elsewhere = allocations() - before - on_caller;
     assert!(
-        total <= 25,
-        "{total} allocations in 20 two-thread bank updates"
+        on_caller <= 25,
+        "{on_caller} allocations on the caller in 20 two-thread bank updates"
+    );
+    assert!(
+        elsewhere <= 8,
+        "{elsewhere} allocations on other threads in 20 two-thread bank updates"
     );
 
     // RWARE: noisy observations of a heuristic episode on tiny-2ag. (One test
@@ -118,12 +136,12 @@ fn update_allocates_nothing_in_steady_state() {
     for k in 0..10 {
         filter.update(&acts[k], &obs[k + 1]);
     }
-    let before = allocations();
+    let before = allocations_on_this_thread();
     for k in 10..150 {
         filter.update(&acts[k], &obs[k + 1]);
     }
     assert_eq!(
-        allocations() - before,
+        allocations_on_this_thread() - before,
         0,
         "allocations in 140 RWARE updates"
     );

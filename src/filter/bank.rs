@@ -244,7 +244,11 @@ fn for_each_shared<T: Send, S: Send>(
         workers + 1
     );
     let (mine, theirs) = per_thread.split_at_mut(1);
-    let Some(pool) = helpers else {
+    // A worker beyond the items would only be woken to find nothing, and the caller
+    // would wait for it to arrive (with one filter on two threads, about a third of a
+    // reference filter update).
+    let workers = workers.min(items.len().saturating_sub(1));
+    let (Some(pool), 1..) = (helpers, workers) else {
         for (i, item) in items.iter_mut().enumerate() {
             f(&mut mine[0], i, item);
         }
@@ -343,6 +347,10 @@ mod tests {
                     assert_eq!((visits, index), (1, i), "len {len}, item {i}");
                 }
                 assert_eq!(ran.iter().sum::<usize>(), len);
+                // One item: no worker is woken for it.
+                if len == 1 {
+                    assert_eq!(ran[0], 1);
+                }
             }
         }
     }
