@@ -347,12 +347,42 @@ mod tests {
                     assert_eq!((visits, index), (1, i), "len {len}, item {i}");
                 }
                 assert_eq!(ran.iter().sum::<usize>(), len);
-                // One item: no worker is woken for it.
-                if len == 1 {
-                    assert_eq!(ran[0], 1);
-                }
             }
         }
+    }
+
+    #[test]
+    fn one_item_does_not_wait_for_a_worker() {
+        // The only worker is busy for 300 ms. Handed one item, the caller takes it
+        // and returns at once, not after the worker comes free to find nothing.
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let worker_free = std::sync::Arc::new(AtomicUsize::new(0));
+        let (started, flag) = (
+            std::sync::Arc::new(AtomicUsize::new(0)),
+            worker_free.clone(),
+        );
+        let started_flag = started.clone();
+        pool.spawn(move || {
+            started_flag.store(1, Ordering::SeqCst);
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            flag.store(1, Ordering::SeqCst);
+        });
+        while started.load(Ordering::SeqCst) == 0 {
+            std::thread::yield_now();
+        }
+        let mut items = [0u32; 1];
+        for_each_shared(Some(&pool), &mut items, &mut [(), ()], |_, _, item| {
+            *item += 1
+        });
+        assert_eq!(items, [1]);
+        assert_eq!(
+            worker_free.load(Ordering::SeqCst),
+            0,
+            "waited for the worker"
+        );
     }
 
     #[test]
