@@ -274,21 +274,23 @@ fn record_rware(
     Ok(w)
 }
 
-/// Runs `count` bank updates cycling over the workload; returns the seconds taken and
-/// pushes each update's microseconds onto `times` (reserve room first: the main
-/// variant's allocations are counted).
+/// Runs `count` bank updates cycling over the workload; returns the seconds taken and,
+/// given `times`, pushes each update's microseconds onto it (reserve room first: the
+/// main variant's allocations are counted).
 fn run_updates<M: Model>(
     bank: &mut FilterBank<M>,
     w: &Workload<M::Action>,
     count: usize,
-    times: &mut Vec<f64>,
+    mut times: Option<&mut Vec<f64>>,
 ) -> f64 {
     let start = Instant::now();
     let mut last = start;
     for k in 0..count {
         update_step(bank, w, k);
         let now = Instant::now();
-        times.push((now - last).as_secs_f64() * 1e6);
+        if let Some(times) = times.as_mut() {
+            times.push((now - last).as_secs_f64() * 1e6);
+        }
         last = now;
     }
     last.duration_since(start).as_secs_f64()
@@ -448,14 +450,13 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         .bytes()
         .div_ceil(filter_cfg.particles);
     // Warm up and size the timed runs to about 0.3 s each.
-    let mut unused = Vec::new();
-    let t1 = run_updates(&mut main, w, 2, &mut unused) / 2.0;
+    let t1 = run_updates(&mut main, w, 2, None) / 2.0;
     let per_round = ((0.3 / t1.max(1e-6)).ceil() as usize).clamp(3, 10_000);
 
     if let Some(n) = cfg.updates {
         let mut times = Vec::with_capacity(n);
         let before = allocations();
-        let secs = run_updates(&mut main, w, n, &mut times);
+        let secs = run_updates(&mut main, w, n, Some(&mut times));
         let allocs = (allocations() - before) as f64 / n.max(1) as f64;
         return Ok(BenchReport {
             env: cfg.env.clone(),
@@ -507,8 +508,8 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         .map_err(bank_err)?;
     let round_secs = per_round as f64 * t1;
     // Warm up the one-thread bank as the main one was (the first touches of its scratch).
-    run_updates(&mut single, w, 2, &mut unused);
-    let ts = run_updates(&mut scalar, w, 1, &mut unused);
+    run_updates(&mut single, w, 2, None);
+    let ts = run_updates(&mut scalar, w, 1, None);
     let scalar_per_round = ((0.3 / ts.max(1e-6)).ceil() as usize).clamp(1, 1000);
 
     let bar = ProgressBar::new(cfg.rounds as u64);
@@ -523,15 +524,14 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     let mut times_1t = Vec::with_capacity(cfg.rounds * per_round);
     for _ in 0..cfg.rounds {
         let before = allocations();
-        let s = run_updates(&mut main, w, per_round, &mut times_main);
+        let s = run_updates(&mut main, w, per_round, Some(&mut times_main));
         allocs += allocations() - before;
         timed += per_round;
         rate_main.push(work * per_round as f64 / s);
-        let s = run_updates(&mut single, w, per_round, &mut times_1t);
+        let s = run_updates(&mut single, w, per_round, Some(&mut times_1t));
         rate_1t.push(work * per_round as f64 / s);
         rate_side.push(run_side_by_side(&mut side_by_side, w, round_secs));
-        unused.clear();
-        let s = run_updates(&mut scalar, w, scalar_per_round, &mut unused);
+        let s = run_updates(&mut scalar, w, scalar_per_round, None);
         rate_scalar.push(scalar_work * scalar_per_round as f64 / s);
         bar.set_message(format!(
             "{:.1} M/s",
