@@ -7,7 +7,7 @@ use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
     Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareScalarModel, parse_rware_id,
 };
-use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Scratch};
+use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Scratch, UpdateTiming};
 use crate::rng::stream;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -111,6 +111,31 @@ pub struct BenchReport {
     pub update_us: Spread,
     /// The same for the one-thread bank (`None` with `--updates`).
     pub update_us_1t: Option<Spread>,
+    /// `update_us_1t.p50 / update_us.p50`: the threads' gain on a typical update,
+    /// without the updates a stalled vCPU made slower than usual.
+    pub ratio_2t_vs_1t_median_update: Option<f64>,
+    /// One filter update inside the main bank, in microseconds: the median over bank
+    /// updates of their mean. Near `filter_us_1t` when the threads do not slow each
+    /// other's filter updates (shared caches, memory bandwidth).
+    pub filter_us: Option<f64>,
+    /// The same inside the one-thread bank.
+    pub filter_us_1t: Option<f64>,
+    /// The same inside the side-by-side banks (over all their updates): what running
+    /// at once does to a filter update when the threads share no filters.
+    pub filter_us_side_by_side: Option<f64>,
+    /// The main bank's own cost per update, in microseconds: the median of the update
+    /// time less the time each thread spent in filter updates (on average), so the
+    /// hand-out of work, the claiming and the wait for the last filter.
+    pub overhead_us: Option<f64>,
+    /// The share of the main bank's time spent beyond its median update: what updates
+    /// slower than usual cost. A bank update ends only when its last filter does, so a
+    /// vCPU stalled by the host in one update holds up every thread.
+    pub slow_update_share: Option<f64>,
+    /// The same for the one-thread bank.
+    pub slow_update_share_1t: Option<f64>,
+    /// The part of `slow_update_share` from updates where the caller finished last:
+    /// the update had to wait for the caller's own vCPU.
+    pub slow_update_share_caller_last: Option<f64>,
 }
 
 /// Nearest-rank quantiles of a sample.
@@ -274,26 +299,66 @@ fn record_rware(
     Ok(w)
 }
 
+/// What a timed run keeps of every bank update.
+#[derive(Default)]
+struct Record {
+    /// Each update's wall time, in microseconds.
+    times_us: Vec<f64>,
+    /// Where each update's time went, when the bank times its updates.
+    timings: Vec<UpdateTiming>,
+}
+
+impl Record {
+    /// Room for `updates` updates, reserved now: the main variant's allocations are
+    /// counted.
+    fn with_capacity(updates: usize) -> Self {
+        Self {
+            times_us: Vec::with_capacity(updates),
+            timings: Vec::with_capacity(updates),
+        }
+    }
+}
+
 /// Runs `count` bank updates cycling over the workload; returns the seconds taken and,
-/// given `times`, pushes each update's microseconds onto it (reserve room first: the
-/// main variant's allocations are counted).
+/// given `record`, records each update there.
 fn run_updates<M: Model>(
     bank: &mut FilterBank<M>,
     w: &Workload<M::Action>,
     count: usize,
-    mut times: Option<&mut Vec<f64>>,
+    mut record: Option<&mut Record>,
 ) -> f64 {
     let start = Instant::now();
     let mut last = start;
     for k in 0..count {
         update_step(bank, w, k);
         let now = Instant::now();
-        if let Some(times) = times.as_mut() {
-            times.push((now - last).as_secs_f64() * 1e6);
+        if let Some(record) = record.as_mut() {
+            record.times_us.push((now - last).as_secs_f64() * 1e6);
+            record.timings.extend(bank.last_timing());
         }
         last = now;
     }
     last.duration_since(start).as_secs_f64()
+}
+
+/// The share of the summed update time spent beyond the median update, in the
+/// updates `counts` picks: what updates slower than usual (a stalled vCPU) cost.
+fn slow_share(timings: &[UpdateTiming], counts: impl Fn(&UpdateTiming) -> bool) -> f64 {
+    let mut walls: Vec<f64> = timings.iter().map(|t| t.wall_s).collect();
+    let typical = median(&mut walls);
+    let total: f64 = timings.iter().map(|t| t.wall_s).sum();
+    let beyond: f64 = timings
+        .iter()
+        .filter(|t| counts(t))
+        .map(|t| (t.wall_s - typical).max(0.0))
+        .sum();
+    if total > 0.0 { beyond / total } else { 0.0 }
+}
+
+/// The median of `f` over the timings, in microseconds.
+fn median_us(timings: &[UpdateTiming], f: impl Fn(&UpdateTiming) -> f64) -> f64 {
+    let mut v: Vec<f64> = timings.iter().map(|t| f(t) * 1e6).collect();
+    median(&mut v)
 }
 
 /// Bank update `k` of the workload (it cycles). A bank of fewer filters than the
@@ -319,15 +384,16 @@ fn split_filters(filters: usize, threads: usize) -> Vec<usize> {
 /// have passed; returns their particle-updates per second, summed. A fixed time, not
 /// a fixed count, so that every bank runs while the others do.
 fn run_side_by_side<M: Model>(
-    banks: &mut [FilterBank<M>],
+    banks: &mut [(FilterBank<M>, Record)],
     w: &Workload<M::Action>,
     secs: f64,
 ) -> f64 {
     let start = Instant::now();
-    let until = |bank: &mut FilterBank<M>| {
+    let until = |(bank, record): &mut (FilterBank<M>, Record)| {
         let mut k = 0;
         let elapsed = loop {
             update_step(bank, w, k);
+            record.timings.extend(bank.last_timing());
             k += 1;
             let elapsed = start.elapsed().as_secs_f64();
             if elapsed >= secs {
@@ -454,9 +520,9 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     let per_round = ((0.3 / t1.max(1e-6)).ceil() as usize).clamp(3, 10_000);
 
     if let Some(n) = cfg.updates {
-        let mut times = Vec::with_capacity(n);
+        let mut record = Record::with_capacity(n);
         let before = allocations();
-        let secs = run_updates(&mut main, w, n, Some(&mut times));
+        let secs = run_updates(&mut main, w, n, Some(&mut record));
         let allocs = (allocations() - before) as f64 / n.max(1) as f64;
         return Ok(BenchReport {
             env: cfg.env.clone(),
@@ -479,8 +545,16 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             bank_updates_timed: n,
             rounds_updates_per_s: vec![work * n as f64 / secs],
             rounds_updates_per_s_1t: Vec::new(),
-            update_us: Spread::of(&mut times),
+            update_us: Spread::of(&mut record.times_us),
             update_us_1t: None,
+            ratio_2t_vs_1t_median_update: None,
+            filter_us: None,
+            filter_us_1t: None,
+            filter_us_side_by_side: None,
+            overhead_us: None,
+            slow_update_share: None,
+            slow_update_share_1t: None,
+            slow_update_share_caller_last: None,
         });
     }
 
@@ -502,7 +576,11 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         .into_iter()
         .map(|filters| {
             let first_obs = &w.obs[0][..per_filter_obs * filters];
-            FilterBank::new(model.clone(), filter_cfg, filters, 1, first_obs)
+            let mut bank = FilterBank::new(model.clone(), filter_cfg, filters, 1, first_obs)?;
+            bank.time_updates(true);
+            // A side-by-side bank runs for a round's time: about twice the updates
+            // of a round of the main bank when it has half its filters.
+            Ok((bank, Record::with_capacity(2 * cfg.rounds * per_round)))
         })
         .collect::<Result<Vec<_>, _>>()
         .map_err(bank_err)?;
@@ -520,15 +598,17 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     let (mut rate_main, mut rate_1t, mut rate_scalar) = (Vec::new(), Vec::new(), Vec::new());
     let mut rate_side = Vec::new();
     let (mut allocs, mut timed) = (0usize, 0usize);
-    let mut times_main = Vec::with_capacity(cfg.rounds * per_round);
-    let mut times_1t = Vec::with_capacity(cfg.rounds * per_round);
+    let mut record_main = Record::with_capacity(cfg.rounds * per_round);
+    let mut record_1t = Record::with_capacity(cfg.rounds * per_round);
+    main.time_updates(true);
+    single.time_updates(true);
     for _ in 0..cfg.rounds {
         let before = allocations();
-        let s = run_updates(&mut main, w, per_round, Some(&mut times_main));
+        let s = run_updates(&mut main, w, per_round, Some(&mut record_main));
         allocs += allocations() - before;
         timed += per_round;
         rate_main.push(work * per_round as f64 / s);
-        let s = run_updates(&mut single, w, per_round, Some(&mut times_1t));
+        let s = run_updates(&mut single, w, per_round, Some(&mut record_1t));
         rate_1t.push(work * per_round as f64 / s);
         rate_side.push(run_side_by_side(&mut side_by_side, w, round_secs));
         let s = run_updates(&mut scalar, w, scalar_per_round, None);
@@ -541,6 +621,8 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     }
     bar.finish_and_clear();
     let (rounds, rounds_1t) = (rate_main.clone(), rate_1t.clone());
+    let update_us = Spread::of(&mut record_main.times_us);
+    let update_us_1t = Spread::of(&mut record_1t.times_us);
     let (m, one, sc, side) = (
         median(&mut rate_main),
         median(&mut rate_1t),
@@ -568,8 +650,23 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         bank_updates_timed: timed,
         rounds_updates_per_s: rounds,
         rounds_updates_per_s_1t: rounds_1t,
-        update_us: Spread::of(&mut times_main),
-        update_us_1t: Some(Spread::of(&mut times_1t)),
+        ratio_2t_vs_1t_median_update: Some(update_us_1t.p50 / update_us.p50),
+        update_us,
+        update_us_1t: Some(update_us_1t),
+        filter_us: Some(median_us(&record_main.timings, UpdateTiming::filter_s)),
+        filter_us_1t: Some(median_us(&record_1t.timings, UpdateTiming::filter_s)),
+        filter_us_side_by_side: Some({
+            let all: Vec<UpdateTiming> = side_by_side
+                .iter()
+                .flat_map(|(_, record)| record.timings.iter().copied())
+                .collect();
+            median_us(&all, UpdateTiming::filter_s)
+        }),
+        overhead_us: Some(median_us(&record_main.timings, UpdateTiming::overhead_s)),
+        slow_update_share: Some(slow_share(&record_main.timings, |_| true)),
+        slow_update_share_1t: Some(slow_share(&record_1t.timings, |_| true)),
+        slow_update_share_caller_last: (cfg.threads > 1)
+            .then(|| slow_share(&record_main.timings, UpdateTiming::caller_last)),
     })
 }
 
@@ -638,14 +735,17 @@ mod tests {
         };
         let per = w.obs[0].len() / cfg.filters;
         let mut banks: Vec<_> = (0..3)
-            .map(|_| FilterBank::new(model.clone(), filter_cfg, 1, 1, &w.obs[0][..per]).unwrap())
+            .map(|_| {
+                let bank = FilterBank::new(model.clone(), filter_cfg, 1, 1, &w.obs[0][..per]);
+                (bank.unwrap(), Record::default())
+            })
             .collect();
         let secs = 0.05;
         let start = Instant::now();
         let rate = run_side_by_side(&mut banks, &w, secs);
         let elapsed = start.elapsed().as_secs_f64();
         assert!(elapsed >= secs, "{elapsed} s");
-        let updates: Vec<u64> = banks.iter().map(|b| b.filters()[0].updates()).collect();
+        let updates: Vec<u64> = banks.iter().map(|b| b.0.filters()[0].updates()).collect();
         assert!(updates.iter().all(|&u| u > 0), "{updates:?}");
         // The summed rate counts every bank's updates, over (at most) the time taken.
         let counted = updates.iter().sum::<u64>() as f64 * cfg.particles as f64 / elapsed;

@@ -978,6 +978,44 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
             spread(one),
         ));
     }
+    let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1} us"));
+    let share = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x));
+    if report.filter_us.is_some() {
+        rows.extend([
+            (
+                format!("{} / 1 thread, median updates", threads(t)),
+                opt(report.ratio_2t_vs_1t_median_update, 1.0),
+            ),
+            (
+                format!(
+                    "one filter update: bank, {} / 1 thread / side by side",
+                    threads(t)
+                ),
+                format!(
+                    "{} / {} / {}",
+                    us(report.filter_us),
+                    us(report.filter_us_1t),
+                    us(report.filter_us_side_by_side)
+                ),
+            ),
+            (
+                format!("the bank's own cost per update, {}", threads(t)),
+                us(report.overhead_us),
+            ),
+            (
+                format!(
+                    "time beyond the median update, {} (caller last) / 1 thread",
+                    threads(t)
+                ),
+                format!(
+                    "{} ({}) / {}",
+                    share(report.slow_update_share),
+                    share(report.slow_update_share_caller_last),
+                    share(report.slow_update_share_1t)
+                ),
+            ),
+        ]);
+    }
     println!("| figure | value |");
     println!("|---|---|");
     for (figure, value) in rows {

@@ -4,6 +4,7 @@ use super::model::Model;
 use super::particle_filter::{FilterConfig, FilterConfigError, ParticleFilter, Scratch};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, PoisonError};
+use std::time::Instant;
 use thiserror::Error;
 
 /// Why a bank cannot be built or updated.
@@ -61,10 +62,66 @@ pub enum BankError {
 /// ends cost about 0.1 ms per bank update on this VM, 6-9% of a reference update.
 pub struct FilterBank<M: Model> {
     filters: Vec<ParticleFilter<M>>,
-    /// One scratch per thread (the caller's first): the filters hold none.
-    scratch: Vec<Scratch>,
+    /// One per thread (the caller's first): the filters hold no scratch.
+    per_thread: Vec<PerThread>,
     helpers: Option<rayon::ThreadPool>,
     threads: usize,
+    /// Whether updates are timed, and the last timed one.
+    timing: Option<UpdateTiming>,
+}
+
+/// What one thread of the bank keeps between updates.
+struct PerThread {
+    scratch: Scratch,
+    /// This thread's share of the update being timed.
+    time: ThreadTime,
+}
+
+/// One thread's share of a timed update.
+#[derive(Clone, Copy, Debug, Default)]
+struct ThreadTime {
+    filters: usize,
+    busy_s: f64,
+    done_s: f64,
+}
+
+/// Where the time of one bank update went ([`FilterBank::time_updates`]): to tell
+/// the filter updates themselves from the bank's hand-out and wait, and a thread that
+/// finished late (a stalled vCPU) from the others.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct UpdateTiming {
+    /// Seconds from the update's start (after the input checks) to its end.
+    pub wall_s: f64,
+    /// Seconds inside filter updates, summed over the threads.
+    pub busy_s: f64,
+    /// Filters updated (all of them).
+    pub filters: usize,
+    /// Threads that could take filters: the caller and the workers woken.
+    pub threads: usize,
+    /// Seconds from the start to the end of the caller's last filter update (0 if it
+    /// updated none).
+    pub caller_done_s: f64,
+    /// The same for the worker that finished last (`None` on one thread).
+    pub workers_done_s: Option<f64>,
+}
+
+impl UpdateTiming {
+    /// Seconds of one filter update, on average over this update's.
+    pub fn filter_s(&self) -> f64 {
+        self.busy_s / self.filters.max(1) as f64
+    }
+
+    /// Seconds of the update not spent in filter updates, per thread: the hand-out,
+    /// the claiming and the wait for the last filter (`wall_s - busy_s / threads`).
+    pub fn overhead_s(&self) -> f64 {
+        self.wall_s - self.busy_s / self.threads.max(1) as f64
+    }
+
+    /// Whether the caller finished its last filter after every worker (so the update
+    /// waited on the caller's vCPU, which no hand-out can spare).
+    pub fn caller_last(&self) -> bool {
+        self.workers_done_s.is_some_and(|w| self.caller_done_s > w)
+    }
 }
 
 impl<M: Model> FilterBank<M> {
@@ -123,11 +180,15 @@ impl<M: Model> FilterBank<M> {
             .collect::<Result<Vec<_>, _>>()?;
         Ok(Self {
             filters,
-            scratch: (0..threads)
-                .map(|_| Scratch::new(config.particles))
+            per_thread: (0..threads)
+                .map(|_| PerThread {
+                    scratch: Scratch::new(config.particles),
+                    time: ThreadTime::default(),
+                })
                 .collect(),
             helpers,
             threads,
+            timing: None,
         })
     }
 
@@ -152,19 +213,60 @@ impl<M: Model> FilterBank<M> {
                 value: joint_obs[index],
             });
         }
-        for_each_shared(
+        let timed = self.timing.is_some();
+        for t in &mut self.per_thread {
+            t.time = ThreadTime::default();
+        }
+        let start = Instant::now();
+        let threads = for_each_shared(
             self.helpers.as_ref(),
             &mut self.filters,
-            &mut self.scratch,
-            |scratch, b, f| {
+            &mut self.per_thread,
+            |t, b, f| {
+                let began = timed.then(Instant::now);
                 f.update_with(
-                    scratch,
+                    &mut t.scratch,
                     &joint_actions[b * n..(b + 1) * n],
                     &joint_obs[b * per..(b + 1) * per],
                 );
+                if let Some(began) = began {
+                    let now = Instant::now();
+                    t.time.filters += 1;
+                    t.time.busy_s += (now - began).as_secs_f64();
+                    t.time.done_s = (now - start).as_secs_f64();
+                }
             },
         );
+        if let Some(timing) = &mut self.timing {
+            let wall_s = start.elapsed().as_secs_f64();
+            let (caller, workers) = self.per_thread[..threads]
+                .split_first()
+                .expect("the caller is a thread");
+            *timing = UpdateTiming {
+                wall_s,
+                busy_s: self.per_thread.iter().map(|t| t.time.busy_s).sum(),
+                filters: self.per_thread.iter().map(|t| t.time.filters).sum(),
+                threads,
+                caller_done_s: caller.time.done_s,
+                workers_done_s: workers
+                    .iter()
+                    .map(|t| t.time.done_s)
+                    .reduce(f64::max),
+            };
+        }
         Ok(())
+    }
+
+    /// Times every later update (or stops timing): two clock reads per filter update,
+    /// about 0.2% of a reference one. [`FilterBank::last_timing`] tells the last.
+    pub fn time_updates(&mut self, on: bool) {
+        self.timing = on.then(UpdateTiming::default);
+    }
+
+    /// Where the last update's time went, when updates are timed (all zero before the
+    /// first timed update).
+    pub fn last_timing(&self) -> Option<UpdateTiming> {
+        self.timing
     }
 
     /// Starts filter `b` afresh for a new episode from its first joint observation.
@@ -210,7 +312,10 @@ impl<M: Model> FilterBank<M> {
     /// Bytes of per-update scratch the bank holds: one [`Scratch`] per thread, and
     /// whatever its filters hold themselves (the gather indices of a second buffer).
     pub fn scratch_bytes(&self) -> usize {
-        self.scratch.iter().map(Scratch::bytes).sum::<usize>()
+        self.per_thread
+            .iter()
+            .map(|t| t.scratch.bytes())
+            .sum::<usize>()
             + self
                 .filters
                 .iter()
@@ -227,6 +332,9 @@ impl<M: Model> FilterBank<M> {
 /// # Panics
 /// If `per_thread` has fewer entries than threads (1 + the pool's).
 ///
+/// Returns the threads that took part: the caller and the workers woken (none
+/// beyond `items.len() - 1`).
+///
 /// The caller works instead of sleeping until the pool is done, so a bank update
 /// costs no wake-up of the caller; claiming one item at a time balances the threads
 /// to within one item, however late a worker wakes or however slow its vCPU runs.
@@ -235,7 +343,7 @@ fn for_each_shared<T: Send, S: Send>(
     items: &mut [T],
     per_thread: &mut [S],
     f: impl Fn(&mut S, usize, &mut T) + Sync,
-) {
+) -> usize {
     let workers = helpers.map_or(0, rayon::ThreadPool::current_num_threads);
     assert!(
         per_thread.len() > workers,
@@ -252,7 +360,7 @@ fn for_each_shared<T: Send, S: Send>(
         for (i, item) in items.iter_mut().enumerate() {
             f(&mut mine[0], i, item);
         }
-        return;
+        return 1;
     };
     let queue = Mutex::new(items.iter_mut().enumerate());
     let claim_all = |state: &mut S| {
@@ -292,6 +400,7 @@ fn for_each_shared<T: Send, S: Send>(
         claim_all(&mut mine[0]);
         finish();
     });
+    1 + workers
 }
 
 /// Pauses (tens of ns each) a thread spins at the end for the others: about one

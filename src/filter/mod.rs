@@ -10,7 +10,7 @@ mod model;
 pub mod noise;
 mod particle_filter;
 
-pub use bank::{BankError, FilterBank};
+pub use bank::{BankError, FilterBank, UpdateTiming};
 pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
 pub use noise::{EntityGroup, NoiseModel, ObsLayout};
 pub use particle_filter::{
