@@ -7,7 +7,9 @@ use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
     Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareScalarModel, parse_rware_id,
 };
-use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Scratch, UpdateTiming};
+use crate::filter::{
+    FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Scratch, UpdateTiming,
+};
 use crate::rng::stream;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -420,10 +422,13 @@ fn run_side_by_side<M: Model>(
     })
 }
 
+/// The median (0 for an empty sample, as in [`Spread::of`]); sorts the sample.
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     let m = v.len() / 2;
-    if v.len() % 2 == 1 {
+    if v.is_empty() {
+        0.0
+    } else if v.len() % 2 == 1 {
         v[m]
     } else {
         (v[m - 1] + v[m]) / 2.0
@@ -777,5 +782,58 @@ mod tests {
             .copied()
             .fold(f64::MAX, f64::min);
         assert!(work / slowest_round * 1e6 <= r.update_us.max);
+        // The time split: a filter update takes less than a bank update, and the bank's
+        // own cost is what is left of the median update.
+        let (p50, p50_1t) = (r.update_us.p50, r.update_us_1t.unwrap().p50);
+        assert_eq!(r.ratio_2t_vs_1t_median_update, Some(p50_1t / p50));
+        for f in [r.filter_us, r.filter_us_1t, r.filter_us_side_by_side] {
+            assert!(f.is_some_and(|f| 0.0 < f && f < p50_1t), "{f:?}");
+        }
+        assert!(
+            r.overhead_us.is_some_and(|o| o < p50),
+            "{:?}",
+            r.overhead_us
+        );
+        let (all, caller) = (
+            r.slow_update_share.unwrap(),
+            r.slow_update_share_caller_last,
+        );
+        assert!((0.0..1.0).contains(&all) && caller.is_some_and(|c| (0.0..=all).contains(&c)));
+        assert!(
+            r.slow_update_share_1t
+                .is_some_and(|s| (0.0..1.0).contains(&s))
+        );
+    }
+
+    fn timing(wall_s: f64, caller_last: bool) -> UpdateTiming {
+        UpdateTiming {
+            wall_s,
+            busy_s: wall_s,
+            filters: 2,
+            threads: 2,
+            caller_done_s: if caller_last { wall_s } else { 0.0 },
+            workers_done_s: Some(if caller_last { 0.0 } else { wall_s }),
+        }
+    }
+
+    #[test]
+    fn slow_share_counts_the_time_beyond_the_median_update() {
+        // Updates of 1, 1, 1, 3 and 4 ms: the median is 1 ms, so 2 + 3 of the 10 ms are
+        // beyond it; the 4 ms one had the caller last.
+        let t: Vec<UpdateTiming> = [
+            (1.0, false),
+            (3.0, false),
+            (1.0, true),
+            (4.0, true),
+            (1.0, false),
+        ]
+        .iter()
+        .map(|&(ms, caller)| timing(ms * 1e-3, caller))
+        .collect();
+        assert!((slow_share(&t, |_| true) - 0.5).abs() < 1e-12);
+        assert!((slow_share(&t, UpdateTiming::caller_last) - 0.3).abs() < 1e-12);
+        assert_eq!(slow_share(&[], |_| true), 0.0);
+        let median_wall = median_us(&t, |t| t.wall_s);
+        assert!((median_wall - 1000.0).abs() < 1e-9);
     }
 }

@@ -8,7 +8,7 @@ use pfmarl::envs::lbf::{
 };
 use pfmarl::filter::{
     BankError, FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel,
-    ParticleFilter, Scratch,
+    ParticleFilter, Scratch, UpdateTiming,
 };
 use pfmarl::rng::stream;
 
@@ -463,4 +463,68 @@ fn a_bank_refuses_non_finite_observations_and_wrong_lengths_unchanged() {
         assert_eq!(&got, want, "a refused update changed a filter");
     }
     bank.update(&actions, &obs).unwrap();
+}
+
+#[test]
+fn timed_bank_updates_account_for_every_filter_and_change_nothing() {
+    let (model, trajs, first) = bank_inputs(8, 6);
+    let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
+    let config = FilterConfig {
+        particles: 256,
+        seed: 4,
+        ..FilterConfig::default()
+    };
+    let mut plain = FilterBank::new(model.clone(), config, 8, 2, &first).unwrap();
+    let mut timed = FilterBank::new(model.clone(), config, 8, 2, &first).unwrap();
+    let mut single = FilterBank::new(model, config, 8, 1, &first).unwrap();
+    assert_eq!(plain.last_timing(), None);
+    timed.time_updates(true);
+    single.time_updates(true);
+    for k in 0..steps {
+        let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
+        let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+        plain.update(&actions, &obs).unwrap();
+        timed.update(&actions, &obs).unwrap();
+        single.update(&actions, &obs).unwrap();
+        // Each update's own filters, not a running count.
+        let t = timed.last_timing().unwrap();
+        assert_eq!((t.filters, t.threads), (8, 2), "update {k}");
+        assert!(t.busy_s > 0.0 && t.busy_s <= 2.0 * t.wall_s, "{t:?}");
+        let workers = t.workers_done_s.unwrap();
+        assert!(t.caller_done_s <= t.wall_s && workers <= t.wall_s, "{t:?}");
+        assert_eq!(t.caller_last(), t.caller_done_s > workers);
+        let s = single.last_timing().unwrap();
+        assert_eq!((s.filters, s.threads, s.workers_done_s), (8, 1, None));
+        assert!(!s.caller_last() && s.busy_s <= s.wall_s && s.caller_done_s <= s.wall_s);
+        assert!(s.overhead_s() >= 0.0, "{s:?}");
+    }
+    assert_eq!(plain.last_timing(), None);
+    for (a, b) in plain.filters().iter().zip(timed.filters()) {
+        assert_eq!(a.weights(), b.weights());
+        assert_eq!(a.particles().bytes(), b.particles().bytes());
+    }
+    timed.time_updates(false);
+    assert_eq!(timed.last_timing(), None);
+}
+
+#[test]
+fn an_update_timing_splits_filter_time_from_the_banks_own() {
+    // Two threads, 10 filters in 1.8 ms of filter updates over a 1 ms update: 0.18 ms a
+    // filter, and 1 - 1.8 / 2 = 0.1 ms of the bank's own per thread.
+    let t = UpdateTiming {
+        wall_s: 1.0e-3,
+        busy_s: 1.8e-3,
+        filters: 10,
+        threads: 2,
+        caller_done_s: 0.95e-3,
+        workers_done_s: Some(0.9e-3),
+    };
+    assert!((t.filter_s() - 0.18e-3).abs() < 1e-12);
+    assert!((t.overhead_s() - 0.1e-3).abs() < 1e-12);
+    assert!(t.caller_last());
+    let worker_last = UpdateTiming {
+        workers_done_s: Some(0.97e-3),
+        ..t
+    };
+    assert!(!worker_last.caller_last());
 }

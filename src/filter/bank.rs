@@ -248,10 +248,7 @@ impl<M: Model> FilterBank<M> {
                 filters: self.per_thread.iter().map(|t| t.time.filters).sum(),
                 threads,
                 caller_done_s: caller.time.done_s,
-                workers_done_s: workers
-                    .iter()
-                    .map(|t| t.time.done_s)
-                    .reduce(f64::max),
+                workers_done_s: workers.iter().map(|t| t.time.done_s).reduce(f64::max),
             };
         }
         Ok(())
