@@ -128,7 +128,11 @@ enum Command {
     /// --threads one-thread banks run side by side on plain threads (what the machine
     /// gives that many threads when they share nothing); medians are shown, with the
     /// spread of single bank-update times (a shared host slows some; the JSON also has
-    /// every round's rate).
+    /// every round's rate). The banks time their updates (two clock reads per filter
+    /// update), so the report also splits a bank update's time: one filter update in
+    /// each bank, the bank's own cost (hand-out, claiming, the wait for the last
+    /// filter), and the share of time beyond the median update (updates a stalled vCPU
+    /// held up).
     Bench {
         /// An LBF id.
         #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
