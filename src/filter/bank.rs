@@ -101,7 +101,8 @@ pub struct UpdateTiming {
     /// Seconds from the start to the end of the caller's last filter update (0 if it
     /// updated none).
     pub caller_done_s: f64,
-    /// The same for the worker that finished last (`None` on one thread).
+    /// The same for the worker that finished last (`None` when no worker took part:
+    /// one thread, or one filter).
     pub workers_done_s: Option<f64>,
 }
 
