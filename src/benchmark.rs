@@ -583,9 +583,12 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             let first_obs = &w.obs[0][..per_filter_obs * filters];
             let mut bank = FilterBank::new(model.clone(), filter_cfg, filters, 1, first_obs)?;
             bank.time_updates(true);
-            // A side-by-side bank runs for a round's time: about twice the updates
-            // of a round of the main bank when it has half its filters.
-            Ok((bank, Record::with_capacity(2 * cfg.rounds * per_round)))
+            // A side-by-side bank holds 1/T of the filters for a round's time, so it
+            // makes about T times the main bank's updates; room for them, within
+            // reason (more only allocates, and these banks' allocations are not
+            // counted).
+            let updates = (cfg.threads * cfg.rounds * per_round).min(1 << 16);
+            Ok((bank, Record::with_capacity(updates)))
         })
         .collect::<Result<Vec<_>, _>>()
         .map_err(bank_err)?;
