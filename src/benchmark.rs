@@ -127,7 +127,8 @@ pub struct BenchReport {
     pub filter_us_side_by_side: Option<f64>,
     /// The main bank's own cost per update, in microseconds: the median of the update
     /// time less the time each thread spent in filter updates (on average), so the
-    /// hand-out of work, the claiming and the wait for the last filter.
+    /// hand-out of work, the claiming and the wait for the last filter (with more
+    /// threads than cores, also the time threads wait for a core).
     pub overhead_us: Option<f64>,
     /// The share of the main bank's time spent beyond its median update: what updates
     /// slower than usual cost. A bank update ends only when its last filter does, so a

@@ -114,6 +114,8 @@ impl UpdateTiming {
 
     /// Seconds of the update not spent in filter updates, per thread: the hand-out,
     /// the claiming and the wait for the last filter (`wall_s - busy_s / threads`).
+    /// With more threads than free cores it also holds the time threads wait for a
+    /// core.
     pub fn overhead_s(&self) -> f64 {
         self.wall_s - self.busy_s / self.threads.max(1) as f64
     }
