@@ -305,7 +305,7 @@ fn record_rware(
 /// What a timed run keeps of every bank update.
 #[derive(Default)]
 struct Record {
-    /// Each update's wall time, in microseconds.
+    /// Each update's wall time, in microseconds (not kept for side-by-side banks).
     times_us: Vec<f64>,
     /// Where each update's time went, when the bank times its updates.
     timings: Vec<UpdateTiming>,
@@ -589,7 +589,11 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             // reason (more only allocates, and these banks' allocations are not
             // counted).
             let updates = (cfg.threads * cfg.rounds * per_round).min(1 << 16);
-            Ok((bank, Record::with_capacity(updates)))
+            let record = Record {
+                times_us: Vec::new(),
+                timings: Vec::with_capacity(updates),
+            };
+            Ok((bank, record))
         })
         .collect::<Result<Vec<_>, _>>()
         .map_err(bank_err)?;

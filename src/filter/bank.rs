@@ -216,23 +216,25 @@ impl<M: Model> FilterBank<M> {
                 value: joint_obs[index],
             });
         }
-        let timed = self.timing.is_some();
-        for t in &mut self.per_thread {
-            t.time = ThreadTime::default();
-        }
-        let start = Instant::now();
+        // Untimed, an update reads no clock.
+        let start = self.timing.is_some().then(|| {
+            for t in &mut self.per_thread {
+                t.time = ThreadTime::default();
+            }
+            Instant::now()
+        });
         let threads = for_each_shared(
             self.helpers.as_ref(),
             &mut self.filters,
             &mut self.per_thread,
             |t, b, f| {
-                let began = timed.then(Instant::now);
+                let began = start.is_some().then(Instant::now);
                 f.update_with(
                     &mut t.scratch,
                     &joint_actions[b * n..(b + 1) * n],
                     &joint_obs[b * per..(b + 1) * per],
                 );
-                if let Some(began) = began {
+                if let (Some(start), Some(began)) = (start, began) {
                     let now = Instant::now();
                     t.time.filters += 1;
                     t.time.busy_s += (now - began).as_secs_f64();
@@ -240,7 +242,7 @@ impl<M: Model> FilterBank<M> {
                 }
             },
         );
-        if let Some(timing) = &mut self.timing {
+        if let (Some(timing), Some(start)) = (&mut self.timing, start) {
             let wall_s = start.elapsed().as_secs_f64();
             let (caller, workers) = self.per_thread[..threads]
                 .split_first()
