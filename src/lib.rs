@@ -31,4 +31,6 @@ pub mod reference;
 pub mod rl;
 pub mod rng;
 pub mod rollout;
+pub mod runner;
 pub mod simd;
+pub mod testbed;

@@ -6,73 +6,13 @@ use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layo
 use crate::filter::{FilterBank, FilterConfig, NoiseModel};
 use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
 use crate::rng::stream;
+use crate::testbed::round_and_clip;
+pub use crate::runner::{Condition, EstimateKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
 use std::collections::BTreeMap;
-use std::fmt;
-use std::str::FromStr;
 use thiserror::Error;
-
-/// What the agents act on.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Condition {
-    /// The clean observation.
-    Oracle,
-    /// The noisy observation of the noise model.
-    Noisy,
-    /// `h_j(estimate)`: the exact observation of the filter's estimate.
-    Filtered,
-    /// The noisy observation rounded and clipped to the valid range.
-    Rounded,
-}
-
-impl Condition {
-    /// The three conditions of the paper, then the rounding baseline.
-    pub const ALL: [Condition; 4] = [
-        Condition::Oracle,
-        Condition::Noisy,
-        Condition::Filtered,
-        Condition::Rounded,
-    ];
-
-    /// Its name in tables and `results.json`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Condition::Oracle => "oracle",
-            Condition::Noisy => "noisy",
-            Condition::Filtered => "filtered",
-            Condition::Rounded => "rounded",
-        }
-    }
-}
-
-impl fmt::Display for Condition {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// Which estimate the filtered condition hands to the policy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum EstimateKind {
-    /// The highest-weight particle (the paper's).
-    Map,
-    /// The weighted mode (identical particles pooled).
-    Mode,
-}
-
-impl FromStr for EstimateKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s.to_ascii_lowercase().as_str() {
-            "map" => Ok(EstimateKind::Map),
-            "mode" => Ok(EstimateKind::Mode),
-            _ => Err(format!("unknown estimate '{s}': expected map or mode")),
-        }
-    }
-}
 
 /// One evaluation.
 #[derive(Clone, Debug)]
@@ -396,34 +336,6 @@ fn run_condition(
 fn observe(ep: &mut Episode, noise: &NoiseModel, layout: &crate::filter::ObsLayout, len: usize) {
     ep.env.joint_vector_observation_into(&mut ep.clean);
     noise.apply_joint(layout, len, &ep.clean, &mut ep.noisy, &mut ep.noise_rng);
-}
-
-/// The rounding baseline: nearest integer, clipped to each entry's range
-/// (coordinates -1..=view extent, levels 0..=the largest possible level).
-pub fn round_and_clip(spec: &LbfSpec, noisy: &[f32], out: &mut [f32]) {
-    let extent = (2 * spec.sight()).min(spec.rows().max(spec.cols()) - 1) as f32;
-    let max_pl = spec.max_player_level().iter().copied().max().unwrap_or(1);
-    let mut sorted = spec.max_player_level().to_vec();
-    sorted.sort_unstable();
-    let max_food = spec
-        .max_food_level()
-        .map_or(sorted.iter().take(3).sum(), |m| {
-            m.iter().copied().max().unwrap_or(1)
-        });
-    let nf = spec.max_num_food();
-    let width = spec.agent_entry_len();
-    for (k, (o, &v)) in out.iter_mut().zip(noisy).enumerate() {
-        let (is_level, level_max) = if k < 3 * nf {
-            (k % 3 == 2, max_food as f32)
-        } else {
-            (width == 3 && (k - 3 * nf) % 3 == 2, max_pl as f32)
-        };
-        *o = if is_level {
-            v.round().clamp(0.0, level_max)
-        } else {
-            v.round().clamp(-1.0, extent)
-        };
-    }
 }
 
 /// Accumulates estimation quality.

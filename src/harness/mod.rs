@@ -9,8 +9,9 @@ pub mod stats;
 
 pub use eval::{
     Condition, ConditionResult, EstimateKind, EstimationStats, EvalConfig, EvalError, EvalReport,
-    round_and_clip, run,
+    run,
 };
+pub use crate::testbed::round_and_clip;
 pub use eval_rware::decode as decode_rware_observation;
 
 /// The report as a Markdown table, one row per condition.

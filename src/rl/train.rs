@@ -7,14 +7,11 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
 
 use super::ppo::{PpoAgent, PpoConfig, Rollout, UpdateStats, gae};
-use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, lbf_obs_layout, parse_lbf_id};
-use crate::envs::rware::{
-    Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareSpec, parse_rware_id,
-    rware_obs_layout,
-};
 use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
+use crate::harness::Condition;
 use crate::harness::stats::MeanCi;
-use crate::harness::{Condition, round_and_clip};
+pub use crate::testbed::{Lbf, Rware, TestBed};
+use crate::testbed::{AnyTestBed, resolve};
 use crate::rng::stream;
 
 /// One training run.
@@ -135,181 +132,6 @@ const TRAIN_POLICY: u64 = 0x7EA1_0002;
 /// Held episodes of a run's final evaluation reset from `seed + EVAL_SEED_OFFSET`
 /// (disjoint from the training episodes' seeds).
 pub const EVAL_SEED_OFFSET: u64 = 1 << 40;
-
-/// What the runner needs of a test bed: its env, its filter model and the few
-/// env-specific steps (observe, step, reset, the rounded input, the estimate's input).
-pub trait TestBed: Sized {
-    /// The exact env.
-    type Env: Clone;
-    /// The filter model.
-    type Model: Model<State = Self::State>;
-    /// Full env state (what an estimate is).
-    type State;
-    /// A fresh env reset with `seed`.
-    fn make_env(&self, seed: u64) -> Self::Env;
-    /// Agents per env.
-    fn n_agents(&self) -> usize;
-    /// One agent's observation length.
-    fn obs_len(&self) -> usize;
-    /// Actions per agent.
-    fn n_actions(&self) -> usize;
-    /// Longest episode.
-    fn max_episode_steps(&self) -> usize;
-    /// The noise layout of an observation.
-    fn layout(&self) -> ObsLayout;
-    /// The filter model.
-    fn model(&self) -> Result<Self::Model, String>;
-    /// The joint observation of `env`.
-    fn observe(&self, env: &Self::Env, out: &mut [f32]);
-    /// Steps with action indices; writes per-agent rewards, returns the team reward and `done`.
-    fn step(
-        &self,
-        env: &mut Self::Env,
-        picks: &[usize],
-        rewards: &mut [f32],
-    ) -> Result<(f64, bool), String>;
-    /// `reset(seed)` on an env.
-    fn reset(&self, env: &mut Self::Env, seed: u64);
-    /// The rounded condition's input from one env's noisy joint observation.
-    fn rounded(&self, noisy: &[f32], out: &mut [f32]);
-    /// The joint observation of an estimate (loaded into `scratch`).
-    fn estimate_obs(&self, scratch: &mut Self::Env, estimate: &Self::State, out: &mut [f32]);
-    /// The filter's action for an index.
-    fn command(&self, pick: usize) -> <Self::Model as Model>::Action;
-}
-
-/// Level-Based Foraging as a [`TestBed`].
-pub struct Lbf(LbfSpec);
-
-impl TestBed for Lbf {
-    type Env = LbfEnv;
-    type Model = LbfModel;
-    type State = crate::envs::lbf::LbfState;
-    fn make_env(&self, seed: u64) -> LbfEnv {
-        LbfEnv::new(self.0.clone(), seed)
-    }
-    fn n_agents(&self) -> usize {
-        self.0.players()
-    }
-    fn obs_len(&self) -> usize {
-        self.0.vector_obs_len()
-    }
-    fn n_actions(&self) -> usize {
-        Action::ALL.len()
-    }
-    fn max_episode_steps(&self) -> usize {
-        self.0.config().max_episode_steps.max(1) as usize
-    }
-    fn layout(&self) -> ObsLayout {
-        lbf_obs_layout(&self.0)
-    }
-    fn model(&self) -> Result<LbfModel, String> {
-        LbfModel::new(self.0.clone()).map_err(|e| e.to_string())
-    }
-    fn observe(&self, env: &LbfEnv, out: &mut [f32]) {
-        env.joint_vector_observation_into(out);
-    }
-    fn step(
-        &self,
-        env: &mut LbfEnv,
-        picks: &[usize],
-        rewards: &mut [f32],
-    ) -> Result<(f64, bool), String> {
-        let actions: Vec<Action> = picks.iter().map(|&p| Action::ALL[p]).collect();
-        let out = env.step(&actions).map_err(|x| x.to_string())?;
-        for (r, v) in rewards.iter_mut().zip(env.rewards()) {
-            *r = *v as f32;
-        }
-        Ok((env.rewards().iter().sum(), out.terminated || out.truncated))
-    }
-    fn reset(&self, env: &mut LbfEnv, seed: u64) {
-        env.reset(Some(seed));
-    }
-    fn rounded(&self, noisy: &[f32], out: &mut [f32]) {
-        let len = self.obs_len();
-        for (o, v) in out.chunks_exact_mut(len).zip(noisy.chunks_exact(len)) {
-            round_and_clip(&self.0, v, o);
-        }
-    }
-    fn estimate_obs(&self, scratch: &mut LbfEnv, estimate: &Self::State, out: &mut [f32]) {
-        // An estimate is a particle, so it is a valid state.
-        let _ = scratch.set_state(estimate);
-        scratch.joint_vector_observation_into(out);
-    }
-    fn command(&self, pick: usize) -> Action {
-        Action::ALL[pick]
-    }
-}
-
-/// The warehouse as a [`TestBed`] (FLATTENED inputs; rounded = rounded and clipped).
-pub struct Rware(RwareSpec);
-
-impl TestBed for Rware {
-    type Env = RwareEnv;
-    type Model = RwareModel;
-    type State = crate::envs::rware::RwareState;
-    fn make_env(&self, seed: u64) -> RwareEnv {
-        RwareEnv::new(self.0.clone(), seed)
-    }
-    fn n_agents(&self) -> usize {
-        self.0.n_agents()
-    }
-    fn obs_len(&self) -> usize {
-        self.0.obs_len()
-    }
-    fn n_actions(&self) -> usize {
-        RwareAction::ALL.len()
-    }
-    fn max_episode_steps(&self) -> usize {
-        self.0.config.max_steps.filter(|&m| m > 0).unwrap_or(500) as usize
-    }
-    fn layout(&self) -> ObsLayout {
-        rware_obs_layout(&self.0)
-    }
-    fn model(&self) -> Result<RwareModel, String> {
-        RwareModel::new(self.0.clone()).map_err(|e| e.to_string())
-    }
-    fn observe(&self, env: &RwareEnv, out: &mut [f32]) {
-        env.joint_observation_into(out);
-    }
-    fn step(
-        &self,
-        env: &mut RwareEnv,
-        picks: &[usize],
-        rewards: &mut [f32],
-    ) -> Result<(f64, bool), String> {
-        let actions: Vec<RwareAction> = picks.iter().map(|&a| RwareAction::ALL[a]).collect();
-        let out = env.step(&actions).map_err(|x| x.to_string())?;
-        for (r, v) in rewards.iter_mut().zip(env.rewards()) {
-            *r = *v as f32;
-        }
-        Ok((env.rewards().iter().sum(), out.done))
-    }
-    fn reset(&self, env: &mut RwareEnv, seed: u64) {
-        env.reset(Some(seed));
-    }
-    fn rounded(&self, noisy: &[f32], out: &mut [f32]) {
-        let len = self.obs_len();
-        let (w, h) = (self.0.layout.width as f32, self.0.layout.height as f32);
-        let norm = self.0.config.normalised_coordinates;
-        for (k, (o, v)) in out.iter_mut().zip(noisy).enumerate() {
-            let hi = match (k % len, norm) {
-                (0, false) => w - 1.0,
-                (1, false) => h - 1.0,
-                _ => 1.0,
-            };
-            *o = v.round().clamp(0.0, hi);
-        }
-    }
-    fn estimate_obs(&self, scratch: &mut RwareEnv, estimate: &Self::State, out: &mut [f32]) {
-        // An estimate is a particle, so it is a valid state.
-        let _ = scratch.set_state(estimate);
-        scratch.joint_observation_into(out);
-    }
-    fn command(&self, pick: usize) -> RwareCommand {
-        RwareCommand::from(RwareAction::ALL[pick])
-    }
-}
 
 /// What a runner hands the policy, and how it is made.
 #[derive(Clone, Copy, Debug)]
@@ -472,13 +294,13 @@ impl<B: TestBed> BankRunner<B> {
     ) -> Result<(), String> {
         let n = self.bed.n_agents();
         for (e, env) in self.envs.iter_mut().enumerate() {
-            let (team, done) = self.bed.step(
+            let (team, end) = self.bed.step(
                 env,
                 &picks[e * n..(e + 1) * n],
                 &mut rewards[e * n..(e + 1) * n],
             )?;
             self.running_return[e] += team;
-            dones[e] = done;
+            dones[e] = end.done();
         }
         for e in 0..self.envs.len() {
             self.observe(e);
@@ -498,7 +320,7 @@ impl<B: TestBed> BankRunner<B> {
                 let episode = self.episodes_started;
                 self.episodes_started += 1;
                 self.bed
-                    .reset(&mut self.envs[e], self.seed.wrapping_add(episode));
+                    .reset(&mut self.envs[e], Some(self.seed.wrapping_add(episode)));
                 self.observe(e);
                 if let Some(bank) = &mut self.bank {
                     bank.reset_filter(e, episode, &self.noisy[e * per..(e + 1) * per])
@@ -547,20 +369,16 @@ impl Runner {
             filter,
             filtered_input,
         };
-        if id.starts_with("rware-") {
-            let spec = parse_rware_id(id)
-                .map_err(|e| e.to_string())?
-                .build()
-                .map_err(|e| e.to_string())?;
-            let r = BankRunner::new(Rware(spec), inputs, envs, threads, seed)?;
-            return Ok(Self::Rware(Box::new(r)));
+        match resolve(id).map_err(|e| e.to_string())? {
+            AnyTestBed::Rware(bed) => {
+                let r = BankRunner::new(bed, inputs, envs, threads, seed)?;
+                Ok(Self::Rware(Box::new(r)))
+            }
+            AnyTestBed::Lbf(bed) => {
+                let r = BankRunner::new(bed, inputs, envs, threads, seed)?;
+                Ok(Self::Lbf(Box::new(r)))
+            }
         }
-        let spec = parse_lbf_id(id)
-            .map_err(|e| e.to_string())?
-            .validate()
-            .map_err(|e| e.to_string())?;
-        let r = BankRunner::new(Lbf(spec), inputs, envs, threads, seed)?;
-        Ok(Self::Lbf(Box::new(r)))
     }
 
     /// Agents per env.

@@ -1,0 +1,79 @@
+//! What the agents act on, and which estimate the filtered condition hands them.
+
+use serde::Serialize;
+use std::fmt;
+use std::str::FromStr;
+
+/// What the agents act on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Condition {
+    /// The clean observation.
+    Oracle,
+    /// The noisy observation of the noise model.
+    Noisy,
+    /// `h_j(estimate)`: the exact observation of the filter's estimate.
+    Filtered,
+    /// The noisy observation rounded and clipped to the valid range.
+    Rounded,
+}
+
+impl Condition {
+    /// The three conditions of the paper, then the rounding baseline.
+    pub const ALL: [Condition; 4] = [
+        Condition::Oracle,
+        Condition::Noisy,
+        Condition::Filtered,
+        Condition::Rounded,
+    ];
+
+    /// Its name in tables and `results.json`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Condition::Oracle => "oracle",
+            Condition::Noisy => "noisy",
+            Condition::Filtered => "filtered",
+            Condition::Rounded => "rounded",
+        }
+    }
+}
+
+impl fmt::Display for Condition {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Which estimate the filtered condition hands to the policy.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EstimateKind {
+    /// The highest-weight particle (the paper's).
+    Map,
+    /// The weighted mode (identical particles pooled).
+    Mode,
+}
+
+impl FromStr for EstimateKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "map" => Ok(EstimateKind::Map),
+            "mode" => Ok(EstimateKind::Mode),
+            _ => Err(format!("unknown estimate '{s}': expected map or mode")),
+        }
+    }
+}
+
+
+impl FromStr for Condition {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let lower = s.to_ascii_lowercase();
+        Condition::ALL
+            .into_iter()
+            .find(|c| c.name() == lower)
+            .ok_or_else(|| {
+                format!("unknown condition '{s}': expected oracle, noisy, filtered or rounded")
+            })
+    }
+}
