@@ -281,6 +281,11 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    let missing = pfmarl::cpu::missing_features();
+    if !missing.is_empty() {
+        eprintln!("error: {}", pfmarl::cpu::refusal(&missing));
+        return ExitCode::from(2);
+    }
     let cli = Cli::parse();
     match cli.command {
         Command::Demo { episodes, seed } => {

@@ -1,0 +1,103 @@
+"""Type stubs of pfmarl's native module (the Rust half; see pfmarl/__init__.py)."""
+
+from typing import Optional
+
+import numpy as np
+import numpy.typing as npt
+
+__version__: str
+
+def env_ids() -> list[str]: ...
+def compiled_features() -> list[str]: ...
+def describe(
+    env_id: str, overrides: str = "{}"
+) -> tuple[str, str, int, int, int, list[float], list[float]]: ...
+
+class Env:
+    def __init__(self, env_id: str, overrides: str = "{}", seed: int = 0) -> None: ...
+    def reset(
+        self, seed: Optional[int], obs: npt.NDArray[np.float32], mask: npt.NDArray[np.bool_]
+    ) -> None: ...
+    def step(
+        self,
+        actions: npt.NDArray[np.int64],
+        obs: npt.NDArray[np.float32],
+        rewards: npt.NDArray[np.float32],
+        mask: npt.NDArray[np.bool_],
+    ) -> tuple[bool, bool, bool]: ...
+    def state_json(self) -> str: ...
+
+class VectorEnv:
+    def __init__(
+        self,
+        env_id: str,
+        overrides: str,
+        num_envs: int,
+        condition: str,
+        noise: tuple[float, float, float],
+        filter: tuple[int, float, float, tuple[float, float, float], str],
+        estimate: str,
+        seed: int,
+        threads: Optional[int],
+    ) -> None: ...
+    def reset(
+        self,
+        seed: Optional[int],
+        obs: npt.NDArray[np.float32],
+        clean: npt.NDArray[np.float32],
+        rewards: npt.NDArray[np.float32],
+        terminated: npt.NDArray[np.bool_],
+        truncated: npt.NDArray[np.bool_],
+        mask: npt.NDArray[np.bool_],
+    ) -> None: ...
+    def step(
+        self,
+        actions: npt.NDArray[np.int64],
+        obs: npt.NDArray[np.float32],
+        clean: npt.NDArray[np.float32],
+        rewards: npt.NDArray[np.float32],
+        terminated: npt.NDArray[np.bool_],
+        truncated: npt.NDArray[np.bool_],
+        mask: npt.NDArray[np.bool_],
+    ) -> None: ...
+    def states_json(self) -> str: ...
+
+class FilterBank:
+    def __init__(
+        self,
+        env_id: str,
+        overrides: str,
+        filters: int,
+        particles: int,
+        alpha: float,
+        beta: float,
+        mutation: tuple[float, float, float],
+        init: str,
+        seed: int,
+        threads: Optional[int],
+        estimate: str,
+    ) -> None: ...
+    def reset(self, obs: npt.NDArray[np.float32]) -> None: ...
+    def update(
+        self,
+        actions: npt.NDArray[np.int64],
+        obs: npt.NDArray[np.float32],
+        out: npt.NDArray[np.float32],
+    ) -> None: ...
+    def estimate_obs(self, out: npt.NDArray[np.float32]) -> None: ...
+    def weights(self, out: npt.NDArray[np.float32]) -> None: ...
+    def states_json(self) -> str: ...
+    def marginals(self, food: npt.NDArray[np.float64], agents: npt.NDArray[np.float64]) -> None: ...
+
+class Noise:
+    def __init__(
+        self,
+        env_id: str,
+        overrides: str,
+        sigma: float,
+        miss_prob: float,
+        flip_prob: float,
+        seed: int,
+    ) -> None: ...
+    def restart(self, index: int) -> None: ...
+    def apply(self, clean: npt.NDArray[np.float32], out: npt.NDArray[np.float32]) -> None: ...

@@ -1,0 +1,134 @@
+"""The particle-filter bank on numpy arrays."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+from . import _native
+from ._config import (
+    as_actions,
+    as_observations,
+    check_positive_int,
+    check_seed,
+    mutation_tuple,
+    overrides_json,
+)
+
+
+class FilterBank:
+    """``filters`` independent particle filters of ``env_id`` (the paper's
+    Algorithm 1 over SIMD particle batches), updated in parallel in Rust with the
+    GIL released. Results are bit-identical whatever ``threads`` is.
+
+    ``reset(obs)`` starts every filter from its first joint noisy observation,
+    ``obs`` float32 ``(filters, n_agents, obs_dim)``; ``update(actions, obs)``
+    takes the joint actions that led to ``obs`` (int ``(filters, n_agents)``) and
+    returns the exact observation of each filter's estimate, float32 ``(filters,
+    n_agents, obs_dim)``. That array is the bank's own buffer, overwritten by the
+    next update (``copy=True`` returns copies).
+
+    Parameters: ``particles`` J, ``alpha`` (weight memory), ``beta`` (the fraction
+    kept each update), ``mutation`` (``{"step", "attribute", "redraw"}``
+    probabilities), ``init`` (``"observation"`` or ``"prior"``), ``estimate``
+    (``"map"``, the highest-weight particle, or ``"mode"``, the weighted mode),
+    ``seed``; ``config`` overrides the package's constructor parameters.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        filters: int,
+        *,
+        particles: int = 1024,
+        alpha: float = 0.5,
+        beta: float = 0.5,
+        mutation: dict[str, float] | None = None,
+        init: str = "observation",
+        seed: int = 0,
+        threads: int | None = None,
+        estimate: str = "map",
+        copy: bool = False,
+        **config: Any,
+    ) -> None:
+        filters = check_positive_int(filters, "filters")
+        particles = check_positive_int(particles, "particles")
+        seed = check_seed(seed)
+        if seed is None:
+            raise ValueError("seed must be an int")
+        if threads is not None:
+            threads = check_positive_int(threads, "threads")
+        overrides = overrides_json(config)
+        family, config_json, n, obs_len, n_actions, _, _ = _native.describe(env_id, overrides)
+        self._native = _native.FilterBank(
+            env_id,
+            overrides,
+            filters,
+            particles,
+            float(alpha),
+            float(beta),
+            mutation_tuple(mutation),
+            init,
+            seed,
+            threads,
+            estimate,
+        )
+        self.env_id = env_id
+        self.family: str = family
+        self.config: dict[str, Any] = json.loads(config_json)
+        self.filters = filters
+        self.particles = particles
+        self.n_agents = n
+        self.obs_dim = obs_len
+        self.n_actions = n_actions
+        self.copy = copy
+        self._shape = (filters, n, obs_len)
+        self._out = np.zeros(self._shape, dtype=np.float32)
+        self._ready = False
+
+    def reset(self, obs: Any) -> np.ndarray:
+        """Starts every filter from its first joint observation; returns the
+        estimates' observations."""
+        self._native.reset(as_observations(obs, self._shape))
+        self._ready = True
+        self._native.estimate_obs(self._out)
+        return self._out.copy() if self.copy else self._out
+
+    def update(self, actions: Any, obs: Any) -> np.ndarray:
+        """One filter update from the joint actions and the new joint observations."""
+        self._require()
+        joint = as_actions(actions, (self.filters, self.n_agents), self.n_actions)
+        self._native.update(joint, as_observations(obs, self._shape), self._out)
+        return self._out.copy() if self.copy else self._out
+
+    def map_states(self) -> list[dict]:
+        """Each filter's estimated state: LBF ``positions``, ``levels``, ``food``;
+        RWARE ``agents``, ``shelves``, ``request_queue`` (the reference files' form)."""
+        self._require()
+        return json.loads(self._native.states_json())
+
+    def weights(self) -> np.ndarray:
+        """The particles' weights, float32 ``(filters, particles)`` (a copy)."""
+        self._require()
+        out = np.zeros((self.filters, self.particles), dtype=np.float32)
+        self._native.weights(out)
+        return out
+
+    def marginals(self) -> dict[str, np.ndarray]:
+        """LBF only: per filter, the weighted probability that food stands on each
+        cell, ``"food"`` ``(filters, rows, cols)``, and that each agent does,
+        ``"agents"`` ``(filters, n_agents, rows, cols)``."""
+        self._require()
+        if self.family != "lbf":
+            raise ValueError("marginals() is defined for LBF filters only")
+        rows, cols = self.config["field_size"]
+        food = np.zeros((self.filters, rows, cols), dtype=np.float64)
+        agents = np.zeros((self.filters, self.n_agents, rows, cols), dtype=np.float64)
+        self._native.marginals(food, agents)
+        return {"food": food, "agents": agents}
+
+    def _require(self) -> None:
+        if not self._ready:
+            raise RuntimeError("call reset(obs) before using the bank")

@@ -1,0 +1,770 @@
+//! `pfmarl._native`: the Rust half of the Python module.
+//!
+//! Thin classes over the core crate: [`Env`] (one exact env, for the PettingZoo
+//! class), [`VectorEnv`] (the core's `VecRunner`), [`FilterBank`] (the core's bank on
+//! numpy arrays) and [`Noise`] (the noise model, for the wrapper of the packages'
+//! envs). Every hot call writes into numpy buffers the caller preallocated and runs
+//! with the GIL released; a Rust panic becomes a `RuntimeError`, never an abort.
+//! Argument checks with friendly messages are the Python layer's; the checks here
+//! are the last line (shapes, ranges), so bad input is a `ValueError`, never UB.
+
+use numpy::{PyReadonlyArrayDyn, PyReadwriteArrayDyn, PyUntypedArrayMethods};
+use pfmarl::envs::lbf::LbfModel;
+use pfmarl::filter::{
+    FilterBank as CoreBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel, ObsLayout,
+};
+use pfmarl::rng::stream;
+use pfmarl::runner::{
+    Condition, EstimateKind, StepBuffers, VecConfig, VecRunner, estimate_observations,
+};
+use pfmarl::testbed::{AnyTestBed, Lbf, Rware, TestBed, resolve_with};
+use pyo3::exceptions::{PyImportError, PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use rand_xoshiro::Xoshiro256PlusPlus;
+use std::panic::{AssertUnwindSafe, catch_unwind};
+
+fn value_error(e: impl std::fmt::Display) -> PyErr {
+    PyValueError::new_err(e.to_string())
+}
+
+/// Runs `f` with the GIL released; a panic inside becomes a `RuntimeError`.
+fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> T + Send) -> PyResult<T> {
+    py.detach(|| catch_unwind(AssertUnwindSafe(f)))
+        .map_err(|panic| {
+            let what = panic
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("a panic");
+            PyRuntimeError::new_err(format!("internal error in pfmarl (please report it): {what}"))
+        })
+}
+
+/// The test bed of `env_id` with the JSON object `overrides` laid over its config.
+fn bed_of(env_id: &str, overrides: &str) -> PyResult<AnyTestBed> {
+    let value: serde_json::Value = serde_json::from_str(overrides).map_err(value_error)?;
+    let serde_json::Value::Object(map) = value else {
+        return Err(PyValueError::new_err("config overrides must be a JSON object"));
+    };
+    resolve_with(env_id, &map).map_err(value_error)
+}
+
+/// A C-contiguous buffer of exactly `len` values, as a slice.
+fn out_slice<'a, T: numpy::Element>(
+    a: &'a mut PyReadwriteArrayDyn<'_, T>,
+    name: &str,
+    len: usize,
+) -> PyResult<&'a mut [T]> {
+    let got = a.len();
+    let slice = a
+        .as_slice_mut()
+        .map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))?;
+    if got != len {
+        return Err(PyValueError::new_err(format!(
+            "{name} has {got} values but {len} are needed"
+        )));
+    }
+    Ok(slice)
+}
+
+fn in_slice<'a, T: numpy::Element>(
+    a: &'a PyReadonlyArrayDyn<'_, T>,
+    name: &str,
+    len: usize,
+) -> PyResult<&'a [T]> {
+    let got = a.len();
+    let slice = a
+        .as_slice()
+        .map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))?;
+    if got != len {
+        return Err(PyValueError::new_err(format!(
+            "{name} has {got} values but {len} are needed"
+        )));
+    }
+    Ok(slice)
+}
+
+/// Action indices from int64 values, each in `0..n_actions`.
+fn picks_into(actions: &[i64], n_agents: usize, n_actions: usize, out: &mut Vec<usize>) -> PyResult<()> {
+    out.clear();
+    for (k, &a) in actions.iter().enumerate() {
+        if a < 0 || a as u64 >= n_actions as u64 {
+            let at = if actions.len() > n_agents {
+                format!("[{}][{}]", k / n_agents, k % n_agents)
+            } else {
+                format!("[{k}]")
+            };
+            return Err(PyValueError::new_err(format!(
+                "actions{at} = {a} is not an action: expected 0..{n_actions}"
+            )));
+        }
+        out.push(a as usize);
+    }
+    Ok(())
+}
+
+fn threads_of(threads: Option<usize>, work: usize) -> PyResult<usize> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    match threads {
+        Some(0) => Err(PyValueError::new_err("threads must be at least 1")),
+        Some(t) if t > 4 * cores => Err(PyValueError::new_err(format!(
+            "threads = {t} is more than 4x this machine's {cores} logical cores; lower threads"
+        ))),
+        Some(t) => Ok(t),
+        None => Ok(cores.min(work.max(1))),
+    }
+}
+
+fn filter_config(
+    particles: usize,
+    alpha: f32,
+    beta: f32,
+    mutation: (f32, f32, f32),
+    init: &str,
+    seed: u64,
+) -> PyResult<FilterConfig> {
+    let init = match init {
+        "observation" => InitMode::Observation,
+        "prior" => InitMode::Prior,
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "init = {other:?}: expected 'observation' or 'prior'"
+            )));
+        }
+    };
+    let config = FilterConfig {
+        particles,
+        alpha,
+        beta,
+        mutation: MutationRates {
+            step: mutation.0,
+            attribute: mutation.1,
+            redraw: mutation.2,
+        },
+        init,
+        seed,
+    };
+    config.validate().map_err(value_error)?;
+    Ok(config)
+}
+
+fn estimate_of(estimate: &str) -> PyResult<EstimateKind> {
+    estimate.parse().map_err(PyValueError::new_err)
+}
+
+/// Every registered env id the module accepts.
+#[pyfunction]
+fn env_ids() -> Vec<String> {
+    pfmarl::testbed::env_ids()
+}
+
+/// The x86 features the module was compiled to use.
+#[pyfunction]
+fn compiled_features() -> Vec<&'static str> {
+    pfmarl::cpu::compiled_features()
+}
+
+/// What a test bed is: `(family, config_json, n_agents, obs_len, n_actions, low, high)`.
+#[pyfunction]
+#[pyo3(signature = (env_id, overrides = "{}"))]
+#[allow(clippy::type_complexity)]
+fn describe(
+    env_id: &str,
+    overrides: &str,
+) -> PyResult<(String, String, usize, usize, usize, Vec<f32>, Vec<f32>)> {
+    let bed = bed_of(env_id, overrides)?;
+    let (low, high) = pfmarl::on_testbed!(&bed, b => b.obs_bounds());
+    Ok((
+        bed.family().into(),
+        bed.config_json(),
+        bed.n_agents(),
+        bed.obs_len(),
+        bed.n_actions(),
+        low,
+        high,
+    ))
+}
+
+// ---------------------------------------------------------------- one exact env
+
+struct OneEnv<B: TestBed> {
+    bed: B,
+    env: B::Env,
+    picks: Vec<usize>,
+}
+
+enum AnyEnv {
+    Lbf(OneEnv<Lbf>),
+    Rware(OneEnv<Rware>),
+}
+
+macro_rules! on_env {
+    ($e:expr, $x:ident => $body:expr) => {
+        match $e {
+            AnyEnv::Lbf($x) => $body,
+            AnyEnv::Rware($x) => $body,
+        }
+    };
+}
+
+impl<B: TestBed> OneEnv<B> {
+    fn observe(&self, obs: &mut [f32], mask: &mut [bool]) {
+        self.bed.observe(&self.env, obs);
+        let a = self.bed.n_actions();
+        for (i, m) in mask.chunks_exact_mut(a).enumerate() {
+            self.bed.action_mask(&self.env, i, m);
+        }
+    }
+}
+
+/// One exact env (the engine of `pfmarl.parallel_env`).
+#[pyclass(module = "pfmarl._native")]
+struct Env {
+    inner: AnyEnv,
+}
+
+#[pymethods]
+impl Env {
+    #[new]
+    #[pyo3(signature = (env_id, overrides = "{}", seed = 0))]
+    fn new(env_id: &str, overrides: &str, seed: u64) -> PyResult<Self> {
+        let inner = match bed_of(env_id, overrides)? {
+            AnyTestBed::Lbf(bed) => AnyEnv::Lbf(OneEnv {
+                env: bed.make_env(seed),
+                bed,
+                picks: Vec::new(),
+            }),
+            AnyTestBed::Rware(bed) => AnyEnv::Rware(OneEnv {
+                env: bed.make_env(seed),
+                bed,
+                picks: Vec::new(),
+            }),
+        };
+        Ok(Self { inner })
+    }
+
+    /// `reset(seed)` (None continues the env's generator); writes the observation
+    /// `(agents, obs_len)` and the action mask `(agents, actions)`.
+    #[pyo3(signature = (seed, obs, mask))]
+    fn reset(
+        &mut self,
+        seed: Option<u64>,
+        mut obs: PyReadwriteArrayDyn<'_, f32>,
+        mut mask: PyReadwriteArrayDyn<'_, bool>,
+    ) -> PyResult<()> {
+        on_env!(&mut self.inner, e => {
+            let (n, len, a) = (e.bed.n_agents(), e.bed.obs_len(), e.bed.n_actions());
+            let obs = out_slice(&mut obs, "obs", n * len)?;
+            let mask = out_slice(&mut mask, "mask", n * a)?;
+            e.bed.reset(&mut e.env, seed);
+            e.observe(obs, mask);
+            Ok(())
+        })
+    }
+
+    /// One step with `actions` (int64, one per agent); writes observation, rewards
+    /// and mask, returns `(terminated, truncated, package_done)`.
+    fn step(
+        &mut self,
+        actions: PyReadonlyArrayDyn<'_, i64>,
+        mut obs: PyReadwriteArrayDyn<'_, f32>,
+        mut rewards: PyReadwriteArrayDyn<'_, f32>,
+        mut mask: PyReadwriteArrayDyn<'_, bool>,
+    ) -> PyResult<(bool, bool, bool)> {
+        on_env!(&mut self.inner, e => {
+            let (n, len, a) = (e.bed.n_agents(), e.bed.obs_len(), e.bed.n_actions());
+            let actions = in_slice(&actions, "actions", n)?;
+            picks_into(actions, n, a, &mut e.picks)?;
+            let obs = out_slice(&mut obs, "obs", n * len)?;
+            let rewards = out_slice(&mut rewards, "rewards", n)?;
+            let mask = out_slice(&mut mask, "mask", n * a)?;
+            let (_, end) = e
+                .bed
+                .step(&mut e.env, &e.picks, rewards)
+                .map_err(PyValueError::new_err)?;
+            e.observe(obs, mask);
+            Ok((end.terminated, end.truncated, end.done()))
+        })
+    }
+
+    /// The env's state as JSON (the reference files' state object).
+    fn state_json(&self) -> PyResult<String> {
+        on_env!(&self.inner, e => serde_json::to_string(&e.bed.state(&e.env)).map_err(value_error))
+    }
+}
+
+// ---------------------------------------------------------------- vector env
+
+enum AnyRunner {
+    Lbf(VecRunner<Lbf>),
+    Rware(VecRunner<Rware>),
+}
+
+macro_rules! on_runner {
+    ($e:expr, $x:ident => $body:expr) => {
+        match $e {
+            AnyRunner::Lbf($x) => $body,
+            AnyRunner::Rware($x) => $body,
+        }
+    };
+}
+
+/// B envs in lock step under one condition (the engine of `pfmarl.vector_env`).
+#[pyclass(module = "pfmarl._native")]
+struct VectorEnv {
+    inner: AnyRunner,
+    picks: Vec<usize>,
+}
+
+/// The step buffers of a vector env, checked and borrowed as slices.
+struct Buffers<'py> {
+    obs: PyReadwriteArrayDyn<'py, f32>,
+    clean: PyReadwriteArrayDyn<'py, f32>,
+    rewards: PyReadwriteArrayDyn<'py, f32>,
+    terminated: PyReadwriteArrayDyn<'py, bool>,
+    truncated: PyReadwriteArrayDyn<'py, bool>,
+    mask: PyReadwriteArrayDyn<'py, bool>,
+}
+
+impl Buffers<'_> {
+    fn views(&mut self, b: usize, n: usize, len: usize, a: usize) -> PyResult<StepBuffers<'_>> {
+        Ok(StepBuffers {
+            obs: out_slice(&mut self.obs, "obs", b * n * len)?,
+            clean: out_slice(&mut self.clean, "clean_obs", b * n * len)?,
+            rewards: out_slice(&mut self.rewards, "rewards", b * n)?,
+            terminated: out_slice(&mut self.terminated, "terminations", b)?,
+            truncated: out_slice(&mut self.truncated, "truncations", b)?,
+            action_mask: out_slice(&mut self.mask, "action_mask", b * n * a)?,
+        })
+    }
+}
+
+#[pymethods]
+impl VectorEnv {
+    #[new]
+    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        env_id: &str,
+        overrides: &str,
+        num_envs: usize,
+        condition: &str,
+        noise: (f32, f32, f32),
+        filter: (usize, f32, f32, (f32, f32, f32), String),
+        estimate: &str,
+        seed: u64,
+        threads: Option<usize>,
+    ) -> PyResult<Self> {
+        let condition: Condition = condition.parse().map_err(PyValueError::new_err)?;
+        let noise = NoiseModel {
+            sigma: noise.0,
+            miss_prob: noise.1,
+            flip_prob: noise.2,
+            round: false,
+        };
+        noise.validate().map_err(value_error)?;
+        let cfg = VecConfig {
+            envs: num_envs,
+            condition,
+            noise,
+            filter: filter_config(filter.0, filter.1, filter.2, filter.3, &filter.4, seed)?,
+            estimate: estimate_of(estimate)?,
+            seed,
+            threads: threads_of(threads, num_envs)?,
+        };
+        let inner = match bed_of(env_id, overrides)? {
+            AnyTestBed::Lbf(bed) => {
+                AnyRunner::Lbf(VecRunner::new(bed, cfg).map_err(value_error)?)
+            }
+            AnyTestBed::Rware(bed) => {
+                if noise.miss_prob > 0.0 {
+                    return Err(PyValueError::new_err(
+                        "miss_prob has no entity slots to drop in RWARE observations; use flip_prob",
+                    ));
+                }
+                AnyRunner::Rware(VecRunner::new(bed, cfg).map_err(value_error)?)
+            }
+        };
+        Ok(Self {
+            inner,
+            picks: Vec::new(),
+        })
+    }
+
+    /// Resets every env (see `VecRunner::reset`) into the buffers.
+    #[pyo3(signature = (seed, obs, clean, rewards, terminated, truncated, mask))]
+    #[allow(clippy::too_many_arguments)]
+    fn reset<'py>(
+        &mut self,
+        py: Python<'py>,
+        seed: Option<u64>,
+        obs: PyReadwriteArrayDyn<'py, f32>,
+        clean: PyReadwriteArrayDyn<'py, f32>,
+        rewards: PyReadwriteArrayDyn<'py, f32>,
+        terminated: PyReadwriteArrayDyn<'py, bool>,
+        truncated: PyReadwriteArrayDyn<'py, bool>,
+        mask: PyReadwriteArrayDyn<'py, bool>,
+    ) -> PyResult<()> {
+        let mut bufs = Buffers {
+            obs,
+            clean,
+            rewards,
+            terminated,
+            truncated,
+            mask,
+        };
+        on_runner!(&mut self.inner, r => {
+            let bed = r.bed();
+            let (n, len, a) = (bed.n_agents(), bed.obs_len(), bed.n_actions());
+            let mut views = bufs.views(r.config().envs, n, len, a)?;
+            detached(py, || r.reset(seed, &mut views))?.map_err(value_error)
+        })
+    }
+
+    /// Steps every env with `actions` (int64, `(envs, agents)`) into the buffers.
+    #[allow(clippy::too_many_arguments)]
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        actions: PyReadonlyArrayDyn<'py, i64>,
+        obs: PyReadwriteArrayDyn<'py, f32>,
+        clean: PyReadwriteArrayDyn<'py, f32>,
+        rewards: PyReadwriteArrayDyn<'py, f32>,
+        terminated: PyReadwriteArrayDyn<'py, bool>,
+        truncated: PyReadwriteArrayDyn<'py, bool>,
+        mask: PyReadwriteArrayDyn<'py, bool>,
+    ) -> PyResult<()> {
+        let mut bufs = Buffers {
+            obs,
+            clean,
+            rewards,
+            terminated,
+            truncated,
+            mask,
+        };
+        let picks = &mut self.picks;
+        on_runner!(&mut self.inner, r => {
+            let bed = r.bed();
+            let (b, n, len, a) = (r.config().envs, bed.n_agents(), bed.obs_len(), bed.n_actions());
+            let actions = in_slice(&actions, "actions", b * n)?;
+            picks_into(actions, n, a, picks)?;
+            let mut views = bufs.views(b, n, len, a)?;
+            let picks = &*picks;
+            detached(py, || r.step(picks, &mut views))?.map_err(value_error)
+        })
+    }
+
+    /// The envs' true states as a JSON list.
+    fn states_json(&self) -> PyResult<String> {
+        on_runner!(&self.inner, r => serde_json::to_string(&r.states()).map_err(value_error))
+    }
+}
+
+// ---------------------------------------------------------------- filter bank
+
+struct Bank<B: TestBed> {
+    bed: B,
+    model: B::Model,
+    config: FilterConfig,
+    filters: usize,
+    threads: usize,
+    estimate: EstimateKind,
+    bank: Option<CoreBank<B::Model>>,
+    scratch: B::Env,
+    commands: Vec<<B::Model as Model>::Action>,
+    picks: Vec<usize>,
+}
+
+enum AnyBank {
+    Lbf(Bank<Lbf>),
+    Rware(Bank<Rware>),
+}
+
+macro_rules! on_bank {
+    ($e:expr, $x:ident => $body:expr) => {
+        match $e {
+            AnyBank::Lbf($x) => $body,
+            AnyBank::Rware($x) => $body,
+        }
+    };
+}
+
+impl<B: TestBed> Bank<B> {
+    fn new(
+        bed: B,
+        config: FilterConfig,
+        filters: usize,
+        threads: usize,
+        estimate: EstimateKind,
+    ) -> PyResult<Self> {
+        if filters == 0 {
+            return Err(PyValueError::new_err("filters must be at least 1"));
+        }
+        let model = bed.model().map_err(PyValueError::new_err)?;
+        Ok(Self {
+            scratch: bed.make_env(0),
+            model,
+            bed,
+            config,
+            filters,
+            threads,
+            estimate,
+            bank: None,
+            commands: Vec::new(),
+            picks: Vec::new(),
+        })
+    }
+
+    fn per(&self) -> usize {
+        self.bed.n_agents() * self.bed.obs_len()
+    }
+
+    fn bank(&self) -> PyResult<&CoreBank<B::Model>> {
+        self.bank
+            .as_ref()
+            .ok_or_else(|| PyRuntimeError::new_err("call reset(obs) before using the bank"))
+    }
+}
+
+/// B particle filters of one test bed (the engine of `pfmarl.FilterBank`).
+#[pyclass(module = "pfmarl._native")]
+struct FilterBank {
+    inner: AnyBank,
+}
+
+#[pymethods]
+impl FilterBank {
+    #[new]
+    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        env_id: &str,
+        overrides: &str,
+        filters: usize,
+        particles: usize,
+        alpha: f32,
+        beta: f32,
+        mutation: (f32, f32, f32),
+        init: &str,
+        seed: u64,
+        threads: Option<usize>,
+        estimate: &str,
+    ) -> PyResult<Self> {
+        let config = filter_config(particles, alpha, beta, mutation, init, seed)?;
+        let threads = threads_of(threads, filters)?;
+        let estimate = estimate_of(estimate)?;
+        let inner = match bed_of(env_id, overrides)? {
+            AnyTestBed::Lbf(bed) => AnyBank::Lbf(Bank::new(bed, config, filters, threads, estimate)?),
+            AnyTestBed::Rware(bed) => {
+                AnyBank::Rware(Bank::new(bed, config, filters, threads, estimate)?)
+            }
+        };
+        Ok(Self { inner })
+    }
+
+    /// Starts every filter from its first joint observation (`filters x agents x obs_len`).
+    fn reset(&mut self, py: Python<'_>, obs: PyReadonlyArrayDyn<'_, f32>) -> PyResult<()> {
+        on_bank!(&mut self.inner, s => {
+            let obs = in_slice(&obs, "obs", s.filters * s.per())?;
+            if let Some(k) = obs.iter().position(|v| !v.is_finite()) {
+                return Err(PyValueError::new_err(format!(
+                    "obs holds {} at flat index {k}; observations must be finite", obs[k]
+                )));
+            }
+            let (model, config, filters, threads) = (s.model.clone(), s.config, s.filters, s.threads);
+            let bank = detached(py, || CoreBank::new(model, config, filters, threads, obs))?
+                .map_err(value_error)?;
+            s.bank = Some(bank);
+            Ok(())
+        })
+    }
+
+    /// One update of every filter, then `h_j(estimate)` of each into `out`.
+    fn update(
+        &mut self,
+        py: Python<'_>,
+        actions: PyReadonlyArrayDyn<'_, i64>,
+        obs: PyReadonlyArrayDyn<'_, f32>,
+        mut out: PyReadwriteArrayDyn<'_, f32>,
+    ) -> PyResult<()> {
+        on_bank!(&mut self.inner, s => {
+            let (n, a, per) = (s.bed.n_agents(), s.bed.n_actions(), s.per());
+            let actions = in_slice(&actions, "actions", s.filters * n)?;
+            let obs = in_slice(&obs, "obs", s.filters * per)?;
+            let out = out_slice(&mut out, "out", s.filters * per)?;
+            picks_into(actions, n, a, &mut s.picks)?;
+            let Some(bank) = s.bank.as_mut() else {
+                return Err(PyRuntimeError::new_err("call reset(obs) before update()"));
+            };
+            s.commands.clear();
+            s.commands.extend(s.picks.iter().map(|&p| s.bed.command(p)));
+            let (bed, commands, scratch, estimate) = (&s.bed, &s.commands, &mut s.scratch, s.estimate);
+            detached(py, move || {
+                bank.update(commands, obs)?;
+                estimate_observations(bed, bank, estimate, scratch, out);
+                Ok::<(), pfmarl::filter::BankError>(())
+            })?
+            .map_err(value_error)
+        })
+    }
+
+    /// `h_j(estimate)` of every filter into `out`, without an update.
+    fn estimate_obs(&mut self, py: Python<'_>, mut out: PyReadwriteArrayDyn<'_, f32>) -> PyResult<()> {
+        on_bank!(&mut self.inner, s => {
+            let out = out_slice(&mut out, "out", s.filters * s.per())?;
+            let bank = s.bank.as_ref().ok_or_else(|| PyRuntimeError::new_err("call reset(obs) first"))?;
+            let (bed, scratch, estimate) = (&s.bed, &mut s.scratch, s.estimate);
+            detached(py, move || estimate_observations(bed, bank, estimate, scratch, out))
+        })
+    }
+
+    /// Every filter's weights into `out` (`filters x particles`).
+    fn weights(&self, mut out: PyReadwriteArrayDyn<'_, f32>) -> PyResult<()> {
+        on_bank!(&self.inner, s => {
+            let bank = s.bank()?;
+            let j = s.config.particles;
+            let out = out_slice(&mut out, "out", s.filters * j)?;
+            for (o, f) in out.chunks_exact_mut(j).zip(bank.filters()) {
+                o.copy_from_slice(&f.weights()[..j]);
+            }
+            Ok(())
+        })
+    }
+
+    /// Every filter's estimated state (MAP or mode, as configured), as a JSON list.
+    fn states_json(&self) -> PyResult<String> {
+        on_bank!(&self.inner, s => {
+            let bank = s.bank()?;
+            let states: Vec<_> = bank
+                .filters()
+                .iter()
+                .map(|f| match s.estimate {
+                    EstimateKind::Map => f.map_estimate(),
+                    EstimateKind::Mode => f.mode_estimate().0,
+                })
+                .collect();
+            serde_json::to_string(&states).map_err(value_error)
+        })
+    }
+
+    /// LBF only: per filter, the weighted probability of food and of each agent on
+    /// each cell, into `food` (`filters x rows x cols`) and `agents`
+    /// (`filters x agents x rows x cols`).
+    fn marginals(
+        &self,
+        py: Python<'_>,
+        mut food: PyReadwriteArrayDyn<'_, f64>,
+        mut agents: PyReadwriteArrayDyn<'_, f64>,
+    ) -> PyResult<()> {
+        let AnyBank::Lbf(s) = &self.inner else {
+            return Err(PyValueError::new_err("marginals() is defined for LBF filters only"));
+        };
+        let bank = s.bank()?;
+        let spec = s.bed.spec();
+        let cells = spec.rows() * spec.cols();
+        let n = spec.players();
+        let food = out_slice(&mut food, "food", s.filters * cells)?;
+        let agents = out_slice(&mut agents, "agents", s.filters * n * cells)?;
+        let model: &LbfModel = &s.model;
+        detached(py, move || {
+            for ((f, fo), ao) in bank
+                .filters()
+                .iter()
+                .zip(food.chunks_exact_mut(cells))
+                .zip(agents.chunks_exact_mut(n * cells))
+            {
+                let m = model.marginals(f.particles(), f.weights());
+                fo.copy_from_slice(&m.food);
+                for (dst, src) in ao.chunks_exact_mut(cells).zip(&m.agents) {
+                    dst.copy_from_slice(src);
+                }
+            }
+        })
+    }
+}
+
+// ---------------------------------------------------------------- noise
+
+/// The observation noise model of one env id, on its own seeded streams.
+#[pyclass(module = "pfmarl._native")]
+struct Noise {
+    model: NoiseModel,
+    layout: ObsLayout,
+    obs_len: usize,
+    n_agents: usize,
+    seed: u64,
+    rng: Xoshiro256PlusPlus,
+}
+
+#[pymethods]
+impl Noise {
+    #[new]
+    #[pyo3(signature = (env_id, overrides, sigma, miss_prob, flip_prob, seed))]
+    fn new(
+        env_id: &str,
+        overrides: &str,
+        sigma: f32,
+        miss_prob: f32,
+        flip_prob: f32,
+        seed: u64,
+    ) -> PyResult<Self> {
+        let model = NoiseModel {
+            sigma,
+            miss_prob,
+            flip_prob,
+            round: false,
+        };
+        model.validate().map_err(value_error)?;
+        let bed = bed_of(env_id, overrides)?;
+        if matches!(bed, AnyTestBed::Rware(_)) && miss_prob > 0.0 {
+            return Err(PyValueError::new_err(
+                "miss_prob has no entity slots to drop in RWARE observations; use flip_prob",
+            ));
+        }
+        let layout = pfmarl::on_testbed!(&bed, b => b.layout());
+        Ok(Self {
+            model,
+            layout,
+            obs_len: bed.obs_len(),
+            n_agents: bed.n_agents(),
+            seed,
+            rng: stream(seed, 0),
+        })
+    }
+
+    /// Restarts the stream for episode `index` (stream `(seed, index)`).
+    fn restart(&mut self, index: u64) {
+        self.rng = stream(self.seed, index);
+    }
+
+    /// A noisy joint observation of `clean` (`agents x obs_len`) into `out`.
+    fn apply(
+        &mut self,
+        clean: PyReadonlyArrayDyn<'_, f32>,
+        mut out: PyReadwriteArrayDyn<'_, f32>,
+    ) -> PyResult<()> {
+        let len = self.n_agents * self.obs_len;
+        let clean = in_slice(&clean, "clean", len)?;
+        let out = out_slice(&mut out, "out", len)?;
+        self.model
+            .apply_joint(&self.layout, self.obs_len, clean, out, &mut self.rng);
+        Ok(())
+    }
+}
+
+#[pymodule]
+fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let missing = pfmarl::cpu::missing_features();
+    if !missing.is_empty() {
+        return Err(PyImportError::new_err(pfmarl::cpu::refusal(&missing)));
+    }
+    m.add_function(wrap_pyfunction!(env_ids, m)?)?;
+    m.add_function(wrap_pyfunction!(compiled_features, m)?)?;
+    m.add_function(wrap_pyfunction!(describe, m)?)?;
+    m.add_class::<Env>()?;
+    m.add_class::<VectorEnv>()?;
+    m.add_class::<FilterBank>()?;
+    m.add_class::<Noise>()?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}
