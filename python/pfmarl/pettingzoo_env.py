@@ -43,7 +43,7 @@ class ParallelEnv(_PzParallelEnv):
         high = np.asarray(high, dtype=np.float32)
         self._obs_space = spaces.Box(low=low, high=high, shape=(obs_len,), dtype=np.float32)
         self._act_space = spaces.Discrete(n_actions)
-        self._native = _native.Env(env_id, overrides, 0)
+        self._native = _native.Env(env_id, overrides)
         self._obs = np.zeros((n, obs_len), dtype=np.float32)
         self._rewards = np.zeros(n, dtype=np.float32)
         self._mask = np.zeros((n, n_actions), dtype=bool)

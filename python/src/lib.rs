@@ -189,7 +189,9 @@ fn describe(
 
 struct OneEnv<B: TestBed> {
     bed: B,
-    env: B::Env,
+    /// Made by the first reset: a fresh env's first reset differs from a later one
+    /// (LBF keeps the last episode's player cells out of the spawn).
+    env: Option<B::Env>,
     picks: Vec<usize>,
 }
 
@@ -208,12 +210,20 @@ macro_rules! on_env {
 }
 
 impl<B: TestBed> OneEnv<B> {
-    fn observe(&self, obs: &mut [f32], mask: &mut [bool]) {
-        self.bed.observe(&self.env, obs);
+    fn env(&self) -> PyResult<&B::Env> {
+        self.env
+            .as_ref()
+            .ok_or_else(|| PyRuntimeError::new_err("call reset() before step()"))
+    }
+
+    fn observe(&self, obs: &mut [f32], mask: &mut [bool]) -> PyResult<()> {
+        let env = self.env()?;
+        self.bed.observe(env, obs);
         let a = self.bed.n_actions();
         for (i, m) in mask.chunks_exact_mut(a).enumerate() {
-            self.bed.action_mask(&self.env, i, m);
+            self.bed.action_mask(env, i, m);
         }
+        Ok(())
     }
 }
 
@@ -226,16 +236,16 @@ struct Env {
 #[pymethods]
 impl Env {
     #[new]
-    #[pyo3(signature = (env_id, overrides = "{}", seed = 0))]
-    fn new(env_id: &str, overrides: &str, seed: u64) -> PyResult<Self> {
+    #[pyo3(signature = (env_id, overrides = "{}"))]
+    fn new(env_id: &str, overrides: &str) -> PyResult<Self> {
         let inner = match bed_of(env_id, overrides)? {
             AnyTestBed::Lbf(bed) => AnyEnv::Lbf(OneEnv {
-                env: bed.make_env(seed),
+                env: None,
                 bed,
                 picks: Vec::new(),
             }),
             AnyTestBed::Rware(bed) => AnyEnv::Rware(OneEnv {
-                env: bed.make_env(seed),
+                env: None,
                 bed,
                 picks: Vec::new(),
             }),
@@ -243,8 +253,8 @@ impl Env {
         Ok(Self { inner })
     }
 
-    /// `reset(seed)` (None continues the env's generator); writes the observation
-    /// `(agents, obs_len)` and the action mask `(agents, actions)`.
+    /// `reset(seed)` (None continues the env's generator; the first reset needs a
+    /// seed); writes the observation `(agents, obs_len)` and the mask `(agents, actions)`.
     #[pyo3(signature = (seed, obs, mask))]
     fn reset(
         &mut self,
@@ -256,9 +266,14 @@ impl Env {
             let (n, len, a) = (e.bed.n_agents(), e.bed.obs_len(), e.bed.n_actions());
             let obs = out_slice(&mut obs, "obs", n * len)?;
             let mask = out_slice(&mut mask, "mask", n * a)?;
-            e.bed.reset(&mut e.env, seed);
-            e.observe(obs, mask);
-            Ok(())
+            match (&mut e.env, seed) {
+                (Some(env), seed) => e.bed.reset(env, seed),
+                (None, Some(seed)) => e.env = Some(e.bed.make_env(seed)),
+                (None, None) => {
+                    return Err(PyValueError::new_err("the first reset needs a seed"));
+                }
+            }
+            e.observe(obs, mask)
         })
     }
 
@@ -278,18 +293,19 @@ impl Env {
             let obs = out_slice(&mut obs, "obs", n * len)?;
             let rewards = out_slice(&mut rewards, "rewards", n)?;
             let mask = out_slice(&mut mask, "mask", n * a)?;
-            let (_, end) = e
-                .bed
-                .step(&mut e.env, &e.picks, rewards)
-                .map_err(PyValueError::new_err)?;
-            e.observe(obs, mask);
+            let env = e
+                .env
+                .as_mut()
+                .ok_or_else(|| PyRuntimeError::new_err("call reset() before step()"))?;
+            let (_, end) = e.bed.step(env, &e.picks, rewards).map_err(PyValueError::new_err)?;
+            e.observe(obs, mask)?;
             Ok((end.terminated, end.truncated, end.done()))
         })
     }
 
     /// The env's state as JSON (the reference files' state object).
     fn state_json(&self) -> PyResult<String> {
-        on_env!(&self.inner, e => serde_json::to_string(&e.bed.state(&e.env)).map_err(value_error))
+        on_env!(&self.inner, e => serde_json::to_string(&e.bed.state(e.env()?)).map_err(value_error))
     }
 }
 

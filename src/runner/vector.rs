@@ -104,12 +104,11 @@ impl<B: TestBed> VecRunner<B> {
             bed.model().map_err(input)?;
         }
         let per = bed.n_agents() * bed.obs_len();
-        let envs = (0..cfg.envs)
-            .map(|b| bed.make_env(cfg.seed.wrapping_add(b as u64)))
-            .collect();
         Ok(Self {
             layout: bed.layout(),
-            envs,
+            // Made by the first reset: a fresh env's first reset differs from a later
+            // one (LBF keeps the last episode's player cells out of the spawn).
+            envs: Vec::new(),
             episode: vec![0; cfg.envs],
             pending_reset: vec![false; cfg.envs],
             resetting: vec![false; cfg.envs],
@@ -136,7 +135,7 @@ impl<B: TestBed> VecRunner<B> {
         &self.cfg
     }
 
-    /// The envs' true states, env after env.
+    /// The envs' true states, env after env (none before the first reset).
     pub fn states(&self) -> Vec<B::State> {
         self.envs.iter().map(|e| self.bed.state(e)).collect()
     }
@@ -160,6 +159,24 @@ impl<B: TestBed> VecRunner<B> {
             (None, None) => Some(self.cfg.seed),
             (None, Some(_)) => None,
         };
+        if self.envs.is_empty() {
+            let s = seed.unwrap_or(self.cfg.seed);
+            self.envs = (0..self.cfg.envs)
+                .map(|b| self.bed.make_env(s.wrapping_add(b as u64)))
+                .collect();
+            self.episode.fill(0);
+        } else {
+            self.reset_envs(seed);
+        }
+        self.pending_reset.fill(false);
+        if let Some(s) = seed {
+            self.root = Some(s);
+        }
+        self.restart_all(out)
+    }
+
+    /// Every env's `reset`: seeded (`s + b`) or continuing its generator.
+    fn reset_envs(&mut self, seed: Option<u64>) {
         for b in 0..self.envs.len() {
             match seed {
                 Some(s) => {
@@ -172,11 +189,11 @@ impl<B: TestBed> VecRunner<B> {
                     self.episode[b] += 1;
                 }
             }
-            self.pending_reset[b] = false;
         }
-        if let Some(s) = seed {
-            self.root = Some(s);
-        }
+    }
+
+    /// Fresh noise streams and filters for every env after a reset, and the outputs.
+    fn restart_all(&mut self, out: &mut StepBuffers<'_>) -> Result<(), VecRunnerError> {
         for b in 0..self.envs.len() {
             self.restart_noise(b);
             self.observe(b);
@@ -311,7 +328,7 @@ impl<B: TestBed> VecRunner<B> {
     }
 
     fn check_buffers(&self, out: &StepBuffers<'_>) -> Result<(), VecRunnerError> {
-        let (b, n) = (self.envs.len(), self.bed.n_agents());
+        let (b, n) = (self.cfg.envs, self.bed.n_agents());
         let obs = b * n * self.bed.obs_len();
         for (what, got, want) in [
             ("obs", out.obs.len(), obs),
