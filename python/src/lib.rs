@@ -56,6 +56,11 @@ fn out_slice<'a, T: numpy::Element>(
     len: usize,
 ) -> PyResult<&'a mut [T]> {
     let got = a.len();
+    // rust-numpy hands out Fortran-ordered arrays as slices too; their order would
+    // silently permute the values.
+    if !a.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!("{name} must be a C-contiguous array")));
+    }
     let slice = a
         .as_slice_mut()
         .map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))?;
@@ -73,6 +78,9 @@ fn in_slice<'a, T: numpy::Element>(
     len: usize,
 ) -> PyResult<&'a [T]> {
     let got = a.len();
+    if !a.is_c_contiguous() {
+        return Err(PyValueError::new_err(format!("{name} must be a C-contiguous array")));
+    }
     let slice = a
         .as_slice()
         .map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))?;

@@ -221,6 +221,7 @@ fn merge<C: Serialize + DeserializeOwned>(
         return Err(bad("a config is not a JSON object".into()));
     };
     // Optional fields a config leaves out of its serde form when unset.
+    let base_fields = fields.clone();
     let optional: &[&str] = match family {
         "rware.Warehouse" => &["layout"],
         _ => &[],
@@ -238,7 +239,17 @@ fn merge<C: Serialize + DeserializeOwned>(
         }
         fields.insert(key.clone(), value.clone());
     }
-    serde_json::from_value(serde_json::Value::Object(fields)).map_err(|e| bad(e.to_string()))
+    serde_json::from_value(serde_json::Value::Object(fields)).map_err(|e| {
+        // Name the parameter: the first override that fails on its own.
+        let culprit = overrides.iter().find_map(|(key, value)| {
+            let mut one = base_fields.clone();
+            one.insert(key.clone(), value.clone());
+            serde_json::from_value::<C>(serde_json::Value::Object(one))
+                .err()
+                .map(|e| format!("parameter '{key}' = {value}: {e}"))
+        });
+        bad(culprit.unwrap_or_else(|| e.to_string()))
+    })
 }
 
 #[cfg(test)]
@@ -276,6 +287,8 @@ mod tests {
         assert!(err.to_string().contains("'feild_size'"), "{err}");
         let mut o = serde_json::Map::new();
         o.insert("players".into(), "two".into());
+        let msg = resolve_with("Foraging-8x8-2p-2f-v3", &o).err().map(|e| e.to_string());
+        assert!(msg.as_deref().is_some_and(|m| m.contains("parameter 'players'")), "{msg:?}");
         assert!(matches!(
             resolve_with("Foraging-8x8-2p-2f-v3", &o),
             Err(TestBedError::BadParameter { .. })

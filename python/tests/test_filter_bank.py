@@ -1,0 +1,113 @@
+"""The filter bank on numpy arrays."""
+
+import numpy as np
+import pytest
+
+import pfmarl
+
+LBF = "Foraging-2s-8x8-2p-2f-v3"
+
+
+def noisy_episode(env_id, num, steps, seed, sigma=0.5):
+    """Noisy observations, actions and clean observations from a noisy vector env."""
+    venv = pfmarl.vector_env(env_id, num, condition="noisy", noise_sigma=sigma, seed=seed, copy=True)
+    obs, info = venv.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    frames = [(None, obs, info["clean_obs"])]
+    for _ in range(steps):
+        actions = rng.integers(venv.n_actions, size=(num, venv.n_agents))
+        obs, _, term, trunc, info = venv.step(actions)
+        if (term | trunc).any():
+            break
+        frames.append((actions, obs, info["clean_obs"]))
+    return frames
+
+
+@pytest.mark.parametrize("env_id", [LBF, "rware-tiny-2ag-v2"])
+def test_bank_is_the_vector_envs_filter(env_id):
+    """The bank fed the noisy env's observations gives the filtered env's
+    observations: two paths through the core, one answer."""
+    frames = noisy_episode(env_id, 3, 25, seed=4)
+    filtered = pfmarl.vector_env(env_id, 3, condition="filtered", particles=200, seed=4, copy=True)
+    bank = pfmarl.FilterBank(env_id, 3, particles=200, seed=4)
+    obs, _ = filtered.reset(seed=4)
+    np.testing.assert_array_equal(bank.reset(frames[0][1]), obs)
+    for actions, noisy, _ in frames[1:]:
+        obs, *_ = filtered.step(actions)
+        np.testing.assert_array_equal(bank.update(actions, noisy), obs)
+
+
+def test_estimates_find_the_clean_observation_without_noise():
+    frames = noisy_episode(LBF, 8, 30, seed=1, sigma=0.0)
+    bank = pfmarl.FilterBank(LBF, 8, particles=512, seed=1)
+    est = bank.reset(frames[0][1])
+    exact = total = 0
+    for actions, noisy, clean in frames[1:]:
+        est = bank.update(actions, noisy)
+        exact += int((est == clean).all(axis=2).sum())
+        total += clean.shape[0] * clean.shape[1]
+    assert exact / total > 0.9, exact / total
+
+
+def test_weights_states_and_marginals():
+    frames = noisy_episode(LBF, 2, 5, seed=2)
+    bank = pfmarl.FilterBank(LBF, 2, particles=128, seed=2)
+    bank.reset(frames[0][1])
+    for actions, noisy, _ in frames[1:]:
+        bank.update(actions, noisy)
+    w = bank.weights()
+    assert w.shape == (2, 128) and w.dtype == np.float32 and (w >= 0).all()
+    states = bank.map_states()
+    assert len(states) == 2 and len(states[0]["positions"]) == 2
+    m = bank.marginals()
+    assert m["food"].shape == (2, 8, 8) and m["agents"].shape == (2, 2, 8, 8)
+    np.testing.assert_allclose(m["agents"].sum(axis=(2, 3)), 1.0, rtol=1e-9)
+    # The MAP particle's agent cells carry weight in the marginals.
+    for f, s in enumerate(states):
+        for a, pos in enumerate(s["positions"]):
+            r, c = (pos["row"], pos["col"]) if isinstance(pos, dict) else pos
+            assert m["agents"][f, a, r, c] > 0
+    rw = pfmarl.FilterBank("rware-tiny-2ag-v2", 1, particles=32)
+    rw.reset(np.zeros((1, 2, rw.obs_dim), np.float32))
+    with pytest.raises(ValueError, match="LBF"):
+        rw.marginals()
+
+
+def test_bank_threads_do_not_change_results():
+    frames = noisy_episode(LBF, 6, 20, seed=3)
+    outs = []
+    for threads in (1, 2):
+        bank = pfmarl.FilterBank(LBF, 6, particles=256, seed=3, threads=threads, copy=True)
+        seq = [bank.reset(frames[0][1])]
+        seq += [bank.update(a, o) for a, o, _ in frames[1:]]
+        outs.append((seq, bank.weights()))
+    for x, y in zip(outs[0][0], outs[1][0]):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+
+
+def test_bad_input_raises_value_errors_naming_the_argument():
+    bank = pfmarl.FilterBank(LBF, 2, particles=16)
+    shape = (2, 2, bank.obs_dim)
+    with pytest.raises(RuntimeError, match="reset"):
+        bank.update(np.zeros((2, 2)), np.zeros(shape))
+    with pytest.raises(ValueError, match=r"obs must have shape \(2, 2, 12\)"):
+        bank.reset(np.zeros((2, 12)))
+    bad = np.zeros(shape, np.float32)
+    bad[1, 0, 3] = np.nan
+    with pytest.raises(ValueError, match=r"obs\[1, 0, 3\].*finite|obs.*nan.*finite"):
+        bank.reset(bad)
+    bank.reset(np.zeros(shape, np.float32))
+    bad[1, 0, 3] = np.inf
+    with pytest.raises(ValueError, match="finite"):
+        bank.update(np.zeros((2, 2), np.int64), bad)
+    with pytest.raises(ValueError, match="not an action"):
+        bank.update(np.array([[0, 9], [0, 0]]), np.zeros(shape))
+    with pytest.raises(ValueError, match="actions must have shape"):
+        bank.update(np.zeros(4, np.int64), np.zeros(shape))
+    with pytest.raises(ValueError, match="mutation"):
+        pfmarl.FilterBank(LBF, 2, mutation={"jump": 0.1})
+    with pytest.raises(ValueError, match="init"):
+        pfmarl.FilterBank(LBF, 2, init="truth")
+    with pytest.raises(ValueError, match="filters"):
+        pfmarl.FilterBank(LBF, 0)

@@ -1,0 +1,54 @@
+"""The module itself: ids, the CPU check, stubs, and panics that never abort."""
+
+import pathlib
+
+import pytest
+
+import pfmarl
+from pfmarl import _isa, _native
+
+
+def test_env_ids_cover_both_families_and_all_resolve():
+    ids = pfmarl.env_ids()
+    assert len(ids) == len(set(ids)) == 1920 + 228
+    assert "Foraging-2s-8x8-2p-2f-v3" in ids and "rware-tiny-2ag-v2" in ids
+    for env_id in ids[::97]:
+        pfmarl.parallel_env(env_id)
+
+
+def test_the_cpu_check_knows_every_compiled_feature():
+    compiled = set(_native.compiled_features())
+    assert compiled <= set(_isa.CHECKED), compiled - set(_isa.CHECKED)
+    assert _isa.missing() == []
+
+
+def test_the_cpu_check_refuses_a_cpu_without_avx2(monkeypatch):
+    flags = set(_isa.CHECKED.values()) - {"avx2", "fma"}
+    assert _isa.missing(flags) == ["avx2", "fma"] or _isa.missing(flags) == []
+    monkeypatch.setattr(_isa, "cpu_flags", lambda: flags)
+    monkeypatch.setattr(_isa.platform, "machine", lambda: "x86_64")
+    with pytest.raises(ImportError, match=r"lacks \(avx2, fma\)"):
+        _isa.check()
+    monkeypatch.setenv("PFMARL_SKIP_CPU_CHECK", "1")
+    _isa.check()
+
+
+def test_stubs_name_every_native_class_and_function():
+    stub = (pathlib.Path(pfmarl.__file__).parent / "_native.pyi").read_text()
+    for name in ["Env", "VectorEnv", "FilterBank", "Noise"]:
+        assert f"class {name}:" in stub
+        assert hasattr(_native, name)
+    for name in ["env_ids", "compiled_features", "describe"]:
+        assert f"def {name}(" in stub
+
+
+def test_wrong_buffers_to_the_native_layer_are_value_errors():
+    import numpy as np
+
+    env = _native.Env("Foraging-8x8-2p-2f-v3")
+    with pytest.raises(ValueError, match="obs has 3 values"):
+        env.reset(1, np.zeros(3, np.float32), np.zeros((2, 6), bool))
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(2, np.int64), np.zeros((2, 12), np.float32), np.zeros(2, np.float32), np.zeros((2, 6), bool))
+    with pytest.raises(ValueError, match="C-contiguous"):
+        env.reset(1, np.zeros((12, 2), np.float32).T, np.zeros((2, 6), bool))
