@@ -36,7 +36,9 @@ fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> T + Send) -> PyResult<T
                 .map(String::as_str)
                 .or_else(|| panic.downcast_ref::<&str>().copied())
                 .unwrap_or("a panic");
-            PyRuntimeError::new_err(format!("internal error in pfmarl (please report it): {what}"))
+            PyRuntimeError::new_err(format!(
+                "internal error in pfmarl (please report it): {what}"
+            ))
         })
 }
 
@@ -44,7 +46,9 @@ fn detached<T: Send>(py: Python<'_>, f: impl FnOnce() -> T + Send) -> PyResult<T
 fn bed_of(env_id: &str, overrides: &str) -> PyResult<AnyTestBed> {
     let value: serde_json::Value = serde_json::from_str(overrides).map_err(value_error)?;
     let serde_json::Value::Object(map) = value else {
-        return Err(PyValueError::new_err("config overrides must be a JSON object"));
+        return Err(PyValueError::new_err(
+            "config overrides must be a JSON object",
+        ));
     };
     resolve_with(env_id, &map).map_err(value_error)
 }
@@ -59,7 +63,9 @@ fn out_slice<'a, T: numpy::Element>(
     // rust-numpy hands out Fortran-ordered arrays as slices too; their order would
     // silently permute the values.
     if !a.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!("{name} must be a C-contiguous array")));
+        return Err(PyValueError::new_err(format!(
+            "{name} must be a C-contiguous array"
+        )));
     }
     let slice = a
         .as_slice_mut()
@@ -79,7 +85,9 @@ fn in_slice<'a, T: numpy::Element>(
 ) -> PyResult<&'a [T]> {
     let got = a.len();
     if !a.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!("{name} must be a C-contiguous array")));
+        return Err(PyValueError::new_err(format!(
+            "{name} must be a C-contiguous array"
+        )));
     }
     let slice = a
         .as_slice()
@@ -93,7 +101,12 @@ fn in_slice<'a, T: numpy::Element>(
 }
 
 /// Action indices from int64 values, each in `0..n_actions`.
-fn picks_into(actions: &[i64], n_agents: usize, n_actions: usize, out: &mut Vec<usize>) -> PyResult<()> {
+fn picks_into(
+    actions: &[i64],
+    n_agents: usize,
+    n_actions: usize,
+    out: &mut Vec<usize>,
+) -> PyResult<()> {
     out.clear();
     for (k, &a) in actions.iter().enumerate() {
         if a < 0 || a as u64 >= n_actions as u64 {
@@ -204,8 +217,8 @@ struct OneEnv<B: TestBed> {
 }
 
 enum AnyEnv {
-    Lbf(OneEnv<Lbf>),
-    Rware(OneEnv<Rware>),
+    Lbf(Box<OneEnv<Lbf>>),
+    Rware(Box<OneEnv<Rware>>),
 }
 
 macro_rules! on_env {
@@ -247,16 +260,16 @@ impl Env {
     #[pyo3(signature = (env_id, overrides = "{}"))]
     fn new(env_id: &str, overrides: &str) -> PyResult<Self> {
         let inner = match bed_of(env_id, overrides)? {
-            AnyTestBed::Lbf(bed) => AnyEnv::Lbf(OneEnv {
+            AnyTestBed::Lbf(bed) => AnyEnv::Lbf(Box::new(OneEnv {
                 env: None,
                 bed,
                 picks: Vec::new(),
-            }),
-            AnyTestBed::Rware(bed) => AnyEnv::Rware(OneEnv {
+            })),
+            AnyTestBed::Rware(bed) => AnyEnv::Rware(Box::new(OneEnv {
                 env: None,
                 bed,
                 picks: Vec::new(),
-            }),
+            })),
         };
         Ok(Self { inner })
     }
@@ -320,8 +333,8 @@ impl Env {
 // ---------------------------------------------------------------- vector env
 
 enum AnyRunner {
-    Lbf(VecRunner<Lbf>),
-    Rware(VecRunner<Rware>),
+    Lbf(Box<VecRunner<Lbf>>),
+    Rware(Box<VecRunner<Rware>>),
 }
 
 macro_rules! on_runner {
@@ -398,7 +411,7 @@ impl VectorEnv {
         };
         let inner = match bed_of(env_id, overrides)? {
             AnyTestBed::Lbf(bed) => {
-                AnyRunner::Lbf(VecRunner::new(bed, cfg).map_err(value_error)?)
+                AnyRunner::Lbf(Box::new(VecRunner::new(bed, cfg).map_err(value_error)?))
             }
             AnyTestBed::Rware(bed) => {
                 if noise.miss_prob > 0.0 {
@@ -406,7 +419,7 @@ impl VectorEnv {
                         "miss_prob has no entity slots to drop in RWARE observations; use flip_prob",
                     ));
                 }
-                AnyRunner::Rware(VecRunner::new(bed, cfg).map_err(value_error)?)
+                AnyRunner::Rware(Box::new(VecRunner::new(bed, cfg).map_err(value_error)?))
             }
         };
         Ok(Self {
@@ -500,8 +513,8 @@ struct Bank<B: TestBed> {
 }
 
 enum AnyBank {
-    Lbf(Bank<Lbf>),
-    Rware(Bank<Rware>),
+    Lbf(Box<Bank<Lbf>>),
+    Rware(Box<Bank<Rware>>),
 }
 
 macro_rules! on_bank {
@@ -578,10 +591,12 @@ impl FilterBank {
         let threads = threads_of(threads, filters)?;
         let estimate = estimate_of(estimate)?;
         let inner = match bed_of(env_id, overrides)? {
-            AnyTestBed::Lbf(bed) => AnyBank::Lbf(Bank::new(bed, config, filters, threads, estimate)?),
-            AnyTestBed::Rware(bed) => {
-                AnyBank::Rware(Bank::new(bed, config, filters, threads, estimate)?)
-            }
+            AnyTestBed::Lbf(bed) => AnyBank::Lbf(Box::new(Bank::new(
+                bed, config, filters, threads, estimate,
+            )?)),
+            AnyTestBed::Rware(bed) => AnyBank::Rware(Box::new(Bank::new(
+                bed, config, filters, threads, estimate,
+            )?)),
         };
         Ok(Self { inner })
     }
@@ -633,7 +648,11 @@ impl FilterBank {
     }
 
     /// `h_j(estimate)` of every filter into `out`, without an update.
-    fn estimate_obs(&mut self, py: Python<'_>, mut out: PyReadwriteArrayDyn<'_, f32>) -> PyResult<()> {
+    fn estimate_obs(
+        &mut self,
+        py: Python<'_>,
+        mut out: PyReadwriteArrayDyn<'_, f32>,
+    ) -> PyResult<()> {
         on_bank!(&mut self.inner, s => {
             let out = out_slice(&mut out, "out", s.filters * s.per())?;
             let bank = s.bank.as_ref().ok_or_else(|| PyRuntimeError::new_err("call reset(obs) first"))?;
@@ -681,7 +700,9 @@ impl FilterBank {
         mut agents: PyReadwriteArrayDyn<'_, f64>,
     ) -> PyResult<()> {
         let AnyBank::Lbf(s) = &self.inner else {
-            return Err(PyValueError::new_err("marginals() is defined for LBF filters only"));
+            return Err(PyValueError::new_err(
+                "marginals() is defined for LBF filters only",
+            ));
         };
         let bank = s.bank()?;
         let spec = s.bed.spec();

@@ -6,8 +6,8 @@ use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layo
 use crate::filter::{FilterBank, FilterConfig, NoiseModel};
 use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
 use crate::rng::stream;
-use crate::testbed::round_and_clip;
 pub use crate::runner::{Condition, EstimateKind};
+use crate::testbed::round_and_clip;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;

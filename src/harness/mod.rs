@@ -7,11 +7,11 @@ mod eval_rware;
 pub mod plots;
 pub mod stats;
 
+pub use crate::testbed::round_and_clip;
 pub use eval::{
     Condition, ConditionResult, EstimateKind, EstimationStats, EvalConfig, EvalError, EvalReport,
     run,
 };
-pub use crate::testbed::round_and_clip;
 pub use eval_rware::decode as decode_rware_observation;
 
 /// The report as a Markdown table, one row per condition.

@@ -10,9 +10,9 @@ use super::ppo::{PpoAgent, PpoConfig, Rollout, UpdateStats, gae};
 use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
 use crate::harness::Condition;
 use crate::harness::stats::MeanCi;
-pub use crate::testbed::{Lbf, Rware, TestBed};
-use crate::testbed::{AnyTestBed, resolve};
 use crate::rng::stream;
+use crate::testbed::{AnyTestBed, resolve};
+pub use crate::testbed::{Lbf, Rware, TestBed};
 
 /// One training run.
 #[derive(Clone, Debug)]

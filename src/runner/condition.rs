@@ -64,7 +64,6 @@ impl FromStr for EstimateKind {
     }
 }
 
-
 impl FromStr for Condition {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {

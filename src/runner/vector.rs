@@ -204,11 +204,7 @@ impl<B: TestBed> VecRunner<B> {
                 Some(bank) if self.bank_seed == root => {
                     let per = self.bed.n_agents() * self.bed.obs_len();
                     for b in 0..self.envs.len() {
-                        bank.reset_filter(
-                            b,
-                            self.episode[b],
-                            &self.noisy[b * per..(b + 1) * per],
-                        )?;
+                        bank.reset_filter(b, self.episode[b], &self.noisy[b * per..(b + 1) * per])?;
                     }
                 }
                 _ => {
@@ -336,7 +332,11 @@ impl<B: TestBed> VecRunner<B> {
             ("rewards", out.rewards.len(), b * n),
             ("terminated", out.terminated.len(), b),
             ("truncated", out.truncated.len(), b),
-            ("action_mask", out.action_mask.len(), b * n * self.bed.n_actions()),
+            (
+                "action_mask",
+                out.action_mask.len(),
+                b * n * self.bed.n_actions(),
+            ),
         ] {
             if got != want {
                 return Err(VecRunnerError::Input(format!(
@@ -356,7 +356,8 @@ impl<B: TestBed> VecRunner<B> {
         let len = self.bed.obs_len();
         let per = self.bed.n_agents() * len;
         let range = b * per..(b + 1) * per;
-        self.bed.observe(&self.envs[b], &mut self.clean[range.clone()]);
+        self.bed
+            .observe(&self.envs[b], &mut self.clean[range.clone()]);
         self.cfg.noise.apply_joint(
             &self.layout,
             len,
@@ -382,15 +383,25 @@ impl<B: TestBed> VecRunner<B> {
                 }
             }
             Condition::Filtered => {
-                let bank = self.bank.as_ref().expect("a filtered run has a bank after reset");
-                estimate_observations(&self.bed, bank, self.cfg.estimate, &mut self.scratch, out.obs);
+                let bank = self
+                    .bank
+                    .as_ref()
+                    .expect("a filtered run has a bank after reset");
+                estimate_observations(
+                    &self.bed,
+                    bank,
+                    self.cfg.estimate,
+                    &mut self.scratch,
+                    out.obs,
+                );
             }
         }
         let (n, a) = (self.bed.n_agents(), self.bed.n_actions());
         for (b, env) in self.envs.iter().enumerate() {
             for i in 0..n {
                 let at = (b * n + i) * a;
-                self.bed.action_mask(env, i, &mut out.action_mask[at..at + a]);
+                self.bed
+                    .action_mask(env, i, &mut out.action_mask[at..at + a]);
             }
         }
     }

@@ -1,9 +1,7 @@
 //! Level-Based Foraging as a [`TestBed`]: the vector observation of lbforaging.
 
 use super::{EpisodeEnd, TestBed, TestBedError};
-use crate::envs::lbf::{
-    Action, LbfConfig, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout,
-};
+use crate::envs::lbf::{Action, LbfConfig, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout};
 use crate::filter::ObsLayout;
 
 /// Level-Based Foraging (vector observations) as a [`TestBed`].
@@ -129,11 +127,9 @@ impl TestBed for Lbf {
         let (x_max, y_max) = ((s.cols() - 1) as f32, (s.rows() - 1) as f32);
         let mut sorted = s.max_player_level().to_vec();
         sorted.sort_unstable();
-        let food_max = s
-            .max_food_level()
-            .map_or(sorted.iter().take(3).sum(), |m| {
-                m.iter().copied().max().unwrap_or(0)
-            }) as f32;
+        let food_max = s.max_food_level().map_or(sorted.iter().take(3).sum(), |m| {
+            m.iter().copied().max().unwrap_or(0)
+        }) as f32;
         let player_max = sorted.last().copied().unwrap_or(0) as f32;
         let (mut low, mut high) = (Vec::new(), Vec::new());
         for _ in 0..s.max_num_food() {

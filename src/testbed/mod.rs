@@ -258,16 +258,15 @@ mod tests {
 
     #[test]
     fn ids_resolve_to_their_family_and_unknown_ones_name_both() {
-        assert_eq!(
-            resolve("Foraging-2s-8x8-2p-2f-v3").unwrap().family(),
-            "lbf"
-        );
+        assert_eq!(resolve("Foraging-2s-8x8-2p-2f-v3").unwrap().family(), "lbf");
         assert_eq!(resolve("rware-tiny-2ag-v2").unwrap().family(), "rware");
         let Err(err) = resolve("CartPole-v1") else {
             panic!("CartPole resolved")
         };
         let text = err.to_string();
-        assert!(text.contains("Foraging") && text.contains("rware") && text.contains("pfmarl envs"));
+        assert!(
+            text.contains("Foraging") && text.contains("rware") && text.contains("pfmarl envs")
+        );
     }
 
     #[test]
@@ -287,8 +286,14 @@ mod tests {
         assert!(err.to_string().contains("'feild_size'"), "{err}");
         let mut o = serde_json::Map::new();
         o.insert("players".into(), "two".into());
-        let msg = resolve_with("Foraging-8x8-2p-2f-v3", &o).err().map(|e| e.to_string());
-        assert!(msg.as_deref().is_some_and(|m| m.contains("parameter 'players'")), "{msg:?}");
+        let msg = resolve_with("Foraging-8x8-2p-2f-v3", &o)
+            .err()
+            .map(|e| e.to_string());
+        assert!(
+            msg.as_deref()
+                .is_some_and(|m| m.contains("parameter 'players'")),
+            "{msg:?}"
+        );
         assert!(matches!(
             resolve_with("Foraging-8x8-2p-2f-v3", &o),
             Err(TestBedError::BadParameter { .. })

@@ -114,7 +114,10 @@ impl TestBed for Rware {
     }
     fn rounded(&self, noisy: &[f32], out: &mut [f32]) {
         let len = self.obs_len();
-        let (w, h) = (self.spec.layout.width as f32, self.spec.layout.height as f32);
+        let (w, h) = (
+            self.spec.layout.width as f32,
+            self.spec.layout.height as f32,
+        );
         let norm = self.spec.config.normalised_coordinates;
         for (k, (o, v)) in out.iter_mut().zip(noisy).enumerate() {
             let hi = match (k % len, norm) {
