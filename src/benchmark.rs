@@ -453,6 +453,36 @@ pub fn isa() -> &'static str {
     }
 }
 
+/// Refuses a workload that cannot fit, before it is recorded: the report holds up to
+/// four banks at once (the main one, one thread, the scalar path, the side-by-side
+/// banks) and the recorded observations.
+fn check_fits<M: Model>(cfg: &BenchConfig, model: &M, steps: usize) -> Result<(), BenchError> {
+    let budget = crate::budget::Budget::of_machine();
+    let input = |e: crate::budget::BudgetError| BenchError::Input(e.to_string());
+    budget
+        .check_threads(cfg.threads, "--threads")
+        .map_err(input)?;
+    let filter = FilterConfig {
+        particles: cfg.particles,
+        beta: cfg.beta,
+        ..FilterConfig::default()
+    };
+    let bank = FilterBank::bytes_needed(model, &filter, cfg.filters, cfg.threads);
+    let workload = (cfg.filters as u64)
+        .saturating_mul((steps + 1) as u64)
+        .saturating_mul(4 * (model.n_agents() * (model.obs_len() + 1)) as u64);
+    budget
+        .check_memory(
+            bank.saturating_mul(4).saturating_add(workload),
+            &format!(
+                "{} filters x {} particles (4 banks)",
+                cfg.filters, cfg.particles
+            ),
+            "--particles or --filters",
+        )
+        .map_err(input)
+}
+
 /// Measures the bank. `allocations` reads a process-wide allocation counter (or 0).
 pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchReport, BenchError> {
     if cfg.filters == 0 || cfg.particles == 0 || cfg.threads == 0 || cfg.rounds == 0 {
@@ -463,21 +493,23 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
     let steps = 48;
     let input = |e: String| BenchError::Input(e);
     if cfg.env.starts_with("rware-") {
-        let w = record_rware(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
         let spec = parse_rware_id(&cfg.env)
             .map_err(|e| input(e.to_string()))?
             .build()
             .map_err(|e| input(e.to_string()))?;
         let model = RwareModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
+        check_fits(cfg, &model, steps)?;
+        let w = record_rware(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
         let scalar = RwareScalarModel::new(spec).map_err(|e| input(e.to_string()))?;
         return measure(cfg, model, scalar, &w, allocations);
     }
-    let w = record_lbf(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
     let spec = parse_lbf_id(&cfg.env)
         .map_err(|e| input(e.to_string()))?
         .validate()
         .map_err(|e| input(e.to_string()))?;
     let model = LbfModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
+    check_fits(cfg, &model, steps)?;
+    let w = record_lbf(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
     let scalar = LbfScalarModel::new(spec).map_err(|e| input(e.to_string()))?;
     measure(cfg, model, scalar, &w, allocations)
 }

@@ -23,6 +23,7 @@
 
 pub mod alloc_count;
 pub mod benchmark;
+pub mod budget;
 pub mod cpu;
 pub mod envs;
 pub mod filter;

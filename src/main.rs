@@ -23,6 +23,10 @@ static GLOBAL: CountingAllocator = CountingAllocator;
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// The memory a run may use, e.g. 8G or 512M (default: the machine's available
+    /// memory). Runs that would need more are refused before they allocate.
+    #[arg(long, global = true, value_name = "SIZE")]
+    max_memory: Option<String>,
 }
 
 #[derive(Parser, Clone)]
@@ -163,16 +167,6 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Replay reference trajectories against the Rust env and report every mismatch.
-    ///
-    /// Accepts lbf-ref-jsonl-v1 files (scripts/record_lbf.py), rware-trajectory/1
-    /// files and RWARE case files (scripts/record_rware.py), plain or gzip, and
-    /// folders of them; the first line says which. Checks the map and the reset
-    /// state against reset(seed), then every step from its recorded state_before:
-    /// effective actions, rewards (bit-exact), flags, deliveries, the state
-    /// after (numpy RNG state included) and every observation. The last line is
-    /// `replay: <N> steps, <M> mismatches`. Exit status: 0 when nothing differs,
-    /// 1 on mismatches, 2 when a file cannot be read or is malformed.
     /// Train a shared PPO policy (independent PPO, agent one-hot in the input) on an
     /// LBF or RWARE id under one observation condition, over B envs in lock step with their
     /// filter bank. Writes curve.csv, curve.{png,svg}, policy.json (format pfmarl-ppo/1)
@@ -270,6 +264,16 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Replay reference trajectories against the Rust env and report every mismatch.
+    ///
+    /// Accepts lbf-ref-jsonl-v1 files (scripts/record_lbf.py), rware-trajectory/1
+    /// files and RWARE case files (scripts/record_rware.py), plain or gzip, and
+    /// folders of them; the first line says which. Checks the map and the reset
+    /// state against reset(seed), then every step from its recorded state_before:
+    /// effective actions, rewards (bit-exact), flags, deliveries, the state
+    /// after (numpy RNG state included) and every observation. The last line is
+    /// `replay: <N> steps, <M> mismatches`. Exit status: 0 when nothing differs,
+    /// 1 on mismatches, 2 when a file cannot be read or is malformed.
     Replay {
         /// Files or folders (every *.jsonl and *.jsonl.gz below a folder).
         #[arg(required = true)]
@@ -277,6 +281,15 @@ enum Command {
         /// Print only the summary, not each mismatch.
         #[arg(long)]
         quiet: bool,
+    },
+    /// List every registered env id with its agents, observation length and actions.
+    ///
+    /// These are the ids every command (and the Python module) accepts: lbforaging's
+    /// vector-observation ids, then rware's. --family lbf|rware narrows the list.
+    Envs {
+        /// Only this family: lbf or rware.
+        #[arg(long)]
+        family: Option<String>,
     },
 }
 
@@ -287,6 +300,12 @@ fn main() -> ExitCode {
         return ExitCode::from(2);
     }
     let cli = Cli::parse();
+    if let Some(text) = &cli.max_memory {
+        match pfmarl::budget::parse_size(text) {
+            Ok(bytes) => pfmarl::budget::set_memory_limit(Some(bytes)),
+            Err(e) => return fail(&e.to_string()),
+        }
+    }
     match cli.command {
         Command::Demo { episodes, seed } => {
             let args = EvalArgs::parse_from([
@@ -311,6 +330,7 @@ fn main() -> ExitCode {
             eval,
         } => sweep(&param, &values, &eval),
         Command::Replay { paths, quiet } => replay(&paths, quiet),
+        Command::Envs { family } => list_envs(family.as_deref()),
         Command::Experiment {
             envs,
             conditions,
@@ -1036,4 +1056,41 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
 fn fail(message: &str) -> ExitCode {
     eprintln!("error: {message}");
     ExitCode::from(2)
+}
+
+/// `pfmarl envs`: one line per registered id.
+fn list_envs(family: Option<&str>) -> ExitCode {
+    if let Some(f) = family.filter(|f| !matches!(*f, "lbf" | "rware")) {
+        return fail(&format!("unknown family '{f}': expected lbf or rware"));
+    }
+    use std::io::Write;
+    // A closed pipe (`pfmarl envs | head`) ends the listing quietly.
+    let mut out = std::io::stdout().lock();
+    let header = writeln!(
+        out,
+        "{:<36} {:>6} {:>8} {:>8}",
+        "id", "agents", "obs_len", "actions"
+    );
+    if header.is_err() {
+        return ExitCode::SUCCESS;
+    }
+    for id in pfmarl::testbed::env_ids() {
+        let Ok(bed) = pfmarl::testbed::resolve(&id) else {
+            continue;
+        };
+        if family.is_some_and(|f| f != bed.family()) {
+            continue;
+        }
+        let line = writeln!(
+            out,
+            "{id:<36} {:>6} {:>8} {:>8}",
+            bed.n_agents(),
+            bed.obs_len(),
+            bed.n_actions()
+        );
+        if line.is_err() {
+            break;
+        }
+    }
+    ExitCode::SUCCESS
 }

@@ -209,3 +209,115 @@ fn bench_json_reports_the_workload_and_refuses_a_bad_beta() {
         assert!(stderr.contains("beta"), "{stderr}");
     }
 }
+
+#[test]
+fn envs_lists_every_registered_id_with_its_shape() {
+    let (code, stdout, _) = pfmarl(&["envs"]);
+    assert_eq!(code, 0);
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 1 + 1920 + 224);
+    // Foraging-2s-8x8-2p-2f-v3: 2 agents, 3 x (2 food + 2 agents) entries, 6 actions.
+    let row = lines
+        .iter()
+        .find(|l| l.starts_with("Foraging-2s-8x8-2p-2f-v3 "))
+        .unwrap();
+    assert_eq!(
+        row.split_whitespace().collect::<Vec<_>>()[1..],
+        ["2", "12", "6"]
+    );
+    // rware-tiny-2ag-v2: 7 self entries + 9 cells x (5 agent + 2 shelf) = 71, 5 actions.
+    let (_, stdout, _) = pfmarl(&["envs", "--family", "rware"]);
+    let row = stdout
+        .lines()
+        .find(|l| l.starts_with("rware-tiny-2ag-v2 "))
+        .unwrap();
+    assert_eq!(
+        row.split_whitespace().collect::<Vec<_>>()[1..],
+        ["2", "71", "5"]
+    );
+    assert_eq!(stdout.lines().count(), 1 + 224);
+    let (code, _, stderr) = pfmarl(&["envs", "--family", "mujoco"]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("expected lbf or rware"), "{stderr}");
+}
+
+#[test]
+fn runs_that_cannot_fit_the_machine_are_refused_at_once_with_the_need() {
+    use std::time::{Duration, Instant};
+    for (args, want) in [
+        (
+            &["bench", "--particles", "1000000000"][..],
+            "64 filters x 1000000000 particles (4 banks) need about ",
+        ),
+        (
+            &[
+                "eval",
+                "--env",
+                "Foraging-2s-8x8-2p-2f-v3",
+                "--particles",
+                "100000000",
+                "--episodes",
+                "200",
+            ][..],
+            "200 filters x 100000000 particles need about ",
+        ),
+        (
+            &[
+                "eval",
+                "--env",
+                "Foraging-2s-8x8-2p-2f-v3",
+                "--threads",
+                "100000",
+            ][..],
+            "100000 threads is more than 4x this machine's",
+        ),
+        (
+            &["bench", "--filters", "100000000"][..],
+            "100000000 filters x 4096 particles (4 banks) need about ",
+        ),
+        (
+            &[
+                "train",
+                "--env",
+                "Foraging-2s-8x8-2p-2f-v3",
+                "--threads",
+                "100000",
+                "--out",
+                "/tmp/pfmarl-never",
+            ][..],
+            "100000 threads is more than 4x",
+        ),
+    ] {
+        let t0 = Instant::now();
+        let (code, _, stderr) = pfmarl(args);
+        assert!(
+            t0.elapsed() < Duration::from_secs(1),
+            "{args:?} took {:?}",
+            t0.elapsed()
+        );
+        assert_eq!(code, 2, "{args:?}: {stderr}");
+        assert!(stderr.contains(want), "{args:?}: {stderr}");
+        assert!(stderr.contains("lower --"), "{args:?}: {stderr}");
+    }
+    // --max-memory lowers the limit (and a bad size is refused).
+    let (code, _, stderr) = pfmarl(&[
+        "--max-memory",
+        "1M",
+        "bench",
+        "--filters",
+        "8",
+        "--particles",
+        "4096",
+    ]);
+    assert_eq!(code, 2);
+    assert!(
+        stderr.contains("the memory limit is 1.0 MB (--max-memory)"),
+        "{stderr}"
+    );
+    let (code, _, stderr) = pfmarl(&["--max-memory", "lots", "envs"]);
+    assert_eq!(code, 2);
+    assert!(
+        stderr.contains("cannot read the memory size 'lots'"),
+        "{stderr}"
+    );
+}

@@ -102,3 +102,17 @@ def as_observations(obs: Any, shape: tuple[int, ...], name: str = "obs") -> np.n
         bad = np.argwhere(~np.isfinite(arr))[0]
         raise ValueError(f"{name}{list(bad)} is {arr[tuple(bad)]}; observations must be finite")
     return np.ascontiguousarray(arr)
+
+
+def memory_bytes(max_memory: Any) -> int | None:
+    """``max_memory`` as bytes: None (the machine's available memory), an int of
+    bytes, or a size string such as ``"8G"`` or ``"512M"``."""
+    if max_memory is None:
+        return None
+    if isinstance(max_memory, str):
+        from . import _native
+
+        return int(_native.parse_size(max_memory))
+    if isinstance(max_memory, bool) or not isinstance(max_memory, (int, np.integer)) or max_memory < 1:
+        raise ValueError(f"max_memory must be a positive number of bytes or a size like '8G', got {max_memory!r}")
+    return int(max_memory)

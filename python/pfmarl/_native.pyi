@@ -9,6 +9,7 @@ __version__: str
 
 def env_ids() -> list[str]: ...
 def compiled_features() -> list[str]: ...
+def parse_size(text: str) -> int: ...
 def describe(
     env_id: str, overrides: str = "{}"
 ) -> tuple[str, str, int, int, int, list[float], list[float]]: ...
@@ -39,6 +40,7 @@ class VectorEnv:
         estimate: str,
         seed: int,
         threads: Optional[int],
+        max_memory: Optional[int] = None,
     ) -> None: ...
     def reset(
         self,
@@ -76,6 +78,7 @@ class FilterBank:
         seed: int,
         threads: Optional[int],
         estimate: str,
+        max_memory: Optional[int] = None,
     ) -> None: ...
     def reset(self, obs: npt.NDArray[np.float32]) -> None: ...
     def update(

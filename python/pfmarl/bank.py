@@ -13,6 +13,7 @@ from ._config import (
     as_observations,
     check_positive_int,
     check_seed,
+    memory_bytes,
     mutation_tuple,
     overrides_json,
 )
@@ -35,6 +36,11 @@ class FilterBank:
     probabilities), ``init`` (``"observation"`` or ``"prior"``), ``estimate``
     (``"map"``, the highest-weight particle, or ``"mode"``, the weighted mode),
     ``seed``; ``config`` overrides the package's constructor parameters.
+
+    A bank that cannot fit is refused here, before anything is allocated:
+    ``MemoryError`` when its particles would need more than the machine's available
+    memory (or ``max_memory``: bytes, or a size like ``"8G"``), ``ValueError`` for
+    more than 4 threads per logical core.
     """
 
     def __init__(
@@ -51,6 +57,7 @@ class FilterBank:
         threads: int | None = None,
         estimate: str = "map",
         copy: bool = False,
+        max_memory: int | str | None = None,
         **config: Any,
     ) -> None:
         filters = check_positive_int(filters, "filters")
@@ -74,6 +81,7 @@ class FilterBank:
             seed,
             threads,
             estimate,
+            memory_bytes(max_memory),
         )
         self.env_id = env_id
         self.family: str = family

@@ -16,6 +16,7 @@ from ._config import (
     check_positive_int,
     check_probability,
     check_seed,
+    memory_bytes,
     mutation_tuple,
     overrides_json,
 )
@@ -52,6 +53,11 @@ class VectorEnv(_GymVectorEnv):
     The returned arrays are the env's own buffers, overwritten by the next
     ``step``/``reset`` (no copies in the hot path); ``copy=True`` returns copies.
     Results do not depend on ``threads``.
+
+    A run that cannot fit the machine is refused before anything is allocated:
+    ``MemoryError`` when the filters would need more than the available memory
+    (or ``max_memory``, bytes or a size like ``"8G"``), ``ValueError`` for more than
+    4 threads per logical core.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
@@ -74,6 +80,7 @@ class VectorEnv(_GymVectorEnv):
         seed: int = 0,
         threads: int | None = None,
         copy: bool = False,
+        max_memory: int | str | None = None,
         **config: Any,
     ) -> None:
         num_envs = check_positive_int(num_envs, "num_envs")
@@ -99,6 +106,7 @@ class VectorEnv(_GymVectorEnv):
             estimate,
             seed,
             threads,
+            memory_bytes(max_memory),
         )
         self.env_id = env_id
         self.family: str = family

@@ -9,6 +9,7 @@
 //! are the last line (shapes, ranges), so bad input is a `ValueError`, never UB.
 
 use numpy::{PyReadonlyArrayDyn, PyReadwriteArrayDyn, PyUntypedArrayMethods};
+use pfmarl::budget::{Budget, BudgetError};
 use pfmarl::envs::lbf::LbfModel;
 use pfmarl::filter::{
     FilterBank as CoreBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel, ObsLayout,
@@ -18,13 +19,37 @@ use pfmarl::runner::{
     Condition, EstimateKind, StepBuffers, VecConfig, VecRunner, estimate_observations,
 };
 use pfmarl::testbed::{AnyTestBed, Lbf, Rware, TestBed, resolve_with};
-use pyo3::exceptions::{PyImportError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyImportError, PyMemoryError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
 fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
+}
+
+/// A run that cannot fit: `MemoryError` for memory, `ValueError` for the rest.
+fn budget_error(e: BudgetError) -> PyErr {
+    match e {
+        BudgetError::Memory { .. } => PyMemoryError::new_err(e.to_string()),
+        other => PyValueError::new_err(other.to_string()),
+    }
+}
+
+/// A vector run's error, with a refused budget as `MemoryError`.
+fn runner_error(e: pfmarl::runner::VecRunnerError) -> PyErr {
+    match e {
+        pfmarl::runner::VecRunnerError::Budget(b) => budget_error(b),
+        pfmarl::runner::VecRunnerError::Bank(pfmarl::filter::BankError::Budget(b)) => {
+            budget_error(b)
+        }
+        other => value_error(other),
+    }
+}
+
+/// The budget of a call: `max_memory` bytes, or the machine's available memory.
+fn budget_of(max_memory: Option<u64>) -> Budget {
+    max_memory.map_or_else(Budget::of_machine, Budget::with_memory)
 }
 
 /// Runs `f` with the GIL released; a panic inside becomes a `RuntimeError`.
@@ -124,15 +149,14 @@ fn picks_into(
     Ok(())
 }
 
-fn threads_of(threads: Option<usize>, work: usize) -> PyResult<usize> {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+fn threads_of(threads: Option<usize>, work: usize, budget: &Budget) -> PyResult<usize> {
     match threads {
         Some(0) => Err(PyValueError::new_err("threads must be at least 1")),
-        Some(t) if t > 4 * cores => Err(PyValueError::new_err(format!(
-            "threads = {t} is more than 4x this machine's {cores} logical cores; lower threads"
-        ))),
-        Some(t) => Ok(t),
-        None => Ok(cores.min(work.max(1))),
+        Some(t) => {
+            budget.check_threads(t, "threads").map_err(budget_error)?;
+            Ok(t)
+        }
+        None => Ok(budget.cores.min(work.max(1))),
     }
 }
 
@@ -183,6 +207,12 @@ fn env_ids() -> Vec<String> {
 #[pyfunction]
 fn compiled_features() -> Vec<&'static str> {
     pfmarl::cpu::compiled_features()
+}
+
+/// Bytes of a size such as `8G` or `512M` (powers of 1024).
+#[pyfunction]
+fn parse_size(text: &str) -> PyResult<u64> {
+    pfmarl::budget::parse_size(text).map_err(value_error)
 }
 
 /// What a test bed is: `(family, config_json, n_agents, obs_len, n_actions, low, high)`.
@@ -379,7 +409,7 @@ impl Buffers<'_> {
 #[pymethods]
 impl VectorEnv {
     #[new]
-    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads))]
+    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -391,7 +421,9 @@ impl VectorEnv {
         estimate: &str,
         seed: u64,
         threads: Option<usize>,
+        max_memory: Option<u64>,
     ) -> PyResult<Self> {
+        let budget = budget_of(max_memory);
         let condition: Condition = condition.parse().map_err(PyValueError::new_err)?;
         let noise = NoiseModel {
             sigma: noise.0,
@@ -407,11 +439,12 @@ impl VectorEnv {
             filter: filter_config(filter.0, filter.1, filter.2, filter.3, &filter.4, seed)?,
             estimate: estimate_of(estimate)?,
             seed,
-            threads: threads_of(threads, num_envs)?,
+            threads: threads_of(threads, num_envs, &budget)?,
+            max_memory,
         };
         let inner = match bed_of(env_id, overrides)? {
             AnyTestBed::Lbf(bed) => {
-                AnyRunner::Lbf(Box::new(VecRunner::new(bed, cfg).map_err(value_error)?))
+                AnyRunner::Lbf(Box::new(VecRunner::new(bed, cfg).map_err(runner_error)?))
             }
             AnyTestBed::Rware(bed) => {
                 if noise.miss_prob > 0.0 {
@@ -419,7 +452,7 @@ impl VectorEnv {
                         "miss_prob has no entity slots to drop in RWARE observations; use flip_prob",
                     ));
                 }
-                AnyRunner::Rware(Box::new(VecRunner::new(bed, cfg).map_err(value_error)?))
+                AnyRunner::Rware(Box::new(VecRunner::new(bed, cfg).map_err(runner_error)?))
             }
         };
         Ok(Self {
@@ -454,7 +487,7 @@ impl VectorEnv {
             let bed = r.bed();
             let (n, len, a) = (bed.n_agents(), bed.obs_len(), bed.n_actions());
             let mut views = bufs.views(r.config().envs, n, len, a)?;
-            detached(py, || r.reset(seed, &mut views))?.map_err(value_error)
+            detached(py, || r.reset(seed, &mut views))?.map_err(runner_error)
         })
     }
 
@@ -487,7 +520,7 @@ impl VectorEnv {
             picks_into(actions, n, a, picks)?;
             let mut views = bufs.views(b, n, len, a)?;
             let picks = &*picks;
-            detached(py, || r.step(picks, &mut views))?.map_err(value_error)
+            detached(py, || r.step(picks, &mut views))?.map_err(runner_error)
         })
     }
 
@@ -506,6 +539,7 @@ struct Bank<B: TestBed> {
     filters: usize,
     threads: usize,
     estimate: EstimateKind,
+    budget: Budget,
     bank: Option<CoreBank<B::Model>>,
     scratch: B::Env,
     commands: Vec<<B::Model as Model>::Action>,
@@ -533,12 +567,24 @@ impl<B: TestBed> Bank<B> {
         filters: usize,
         threads: usize,
         estimate: EstimateKind,
+        budget: Budget,
     ) -> PyResult<Self> {
         if filters == 0 {
             return Err(PyValueError::new_err("filters must be at least 1"));
         }
         let model = bed.model().map_err(PyValueError::new_err)?;
+        // Refused here, before reset() allocates the particles.
+        CoreBank::check_fits(
+            &model,
+            &config,
+            filters,
+            threads,
+            &budget,
+            "particles or filters",
+        )
+        .map_err(budget_error)?;
         Ok(Self {
+            budget,
             scratch: bed.make_env(0),
             model,
             bed,
@@ -572,7 +618,7 @@ struct FilterBank {
 #[pymethods]
 impl FilterBank {
     #[new]
-    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate))]
+    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -586,16 +632,18 @@ impl FilterBank {
         seed: u64,
         threads: Option<usize>,
         estimate: &str,
+        max_memory: Option<u64>,
     ) -> PyResult<Self> {
         let config = filter_config(particles, alpha, beta, mutation, init, seed)?;
-        let threads = threads_of(threads, filters)?;
+        let budget = budget_of(max_memory);
+        let threads = threads_of(threads, filters, &budget)?;
         let estimate = estimate_of(estimate)?;
         let inner = match bed_of(env_id, overrides)? {
             AnyTestBed::Lbf(bed) => AnyBank::Lbf(Box::new(Bank::new(
-                bed, config, filters, threads, estimate,
+                bed, config, filters, threads, estimate, budget,
             )?)),
             AnyTestBed::Rware(bed) => AnyBank::Rware(Box::new(Bank::new(
-                bed, config, filters, threads, estimate,
+                bed, config, filters, threads, estimate, budget,
             )?)),
         };
         Ok(Self { inner })
@@ -611,8 +659,12 @@ impl FilterBank {
                 )));
             }
             let (model, config, filters, threads) = (s.model.clone(), s.config, s.filters, s.threads);
-            let bank = detached(py, || CoreBank::new(model, config, filters, threads, obs))?
-                .map_err(value_error)?;
+            let budget = s.budget;
+            let bank = detached(py, || CoreBank::with_budget(model, config, filters, threads, obs, &budget))?
+                .map_err(|e| match e {
+                    pfmarl::filter::BankError::Budget(b) => budget_error(b),
+                    other => value_error(other),
+                })?;
             s.bank = Some(bank);
             Ok(())
         })
@@ -806,6 +858,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(env_ids, m)?)?;
     m.add_function(wrap_pyfunction!(compiled_features, m)?)?;
     m.add_function(wrap_pyfunction!(describe, m)?)?;
+    m.add_function(wrap_pyfunction!(parse_size, m)?)?;
     m.add_class::<Env>()?;
     m.add_class::<VectorEnv>()?;
     m.add_class::<FilterBank>()?;

@@ -10,7 +10,8 @@ from pfmarl import _isa, _native
 
 def test_env_ids_cover_both_families_and_all_resolve():
     ids = pfmarl.env_ids()
-    assert len(ids) == len(set(ids)) == 1920 + 228
+    # rware registers four tiny -easy ids it cannot reset (queue longer than the shelves).
+    assert len(ids) == len(set(ids)) == 1920 + 228 - 4
     assert "Foraging-2s-8x8-2p-2f-v3" in ids and "rware-tiny-2ag-v2" in ids
     for env_id in ids[::97]:
         pfmarl.parallel_env(env_id)

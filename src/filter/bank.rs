@@ -2,6 +2,7 @@
 
 use super::model::Model;
 use super::particle_filter::{FilterConfig, FilterConfigError, ParticleFilter, Scratch};
+use crate::budget::Budget;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Mutex, PoisonError};
 use std::time::Instant;
@@ -40,6 +41,9 @@ pub enum BankError {
         /// The value.
         value: f32,
     },
+    /// The bank would not fit the machine (memory or threads).
+    #[error(transparent)]
+    Budget(#[from] crate::budget::BudgetError),
     /// A joint action or observation buffer of the wrong length.
     #[error("{what} has {got} values but the bank needs {expected}")]
     Length {
@@ -131,6 +135,9 @@ impl<M: Model> FilterBank<M> {
     /// `filters` filters on `threads` threads (the caller and `threads - 1` pool
     /// workers); `first_obs` holds each filter's first joint observation, filter after
     /// filter.
+    ///
+    /// Refused before anything is allocated if it would not fit the machine
+    /// ([`Budget::of_machine`]: its available memory, at most 4 threads per core).
     pub fn new(
         model: M,
         config: FilterConfig,
@@ -138,10 +145,37 @@ impl<M: Model> FilterBank<M> {
         threads: usize,
         first_obs: &[f32],
     ) -> Result<Self, BankError> {
+        Self::with_budget(
+            model,
+            config,
+            filters,
+            threads,
+            first_obs,
+            &Budget::of_machine(),
+        )
+    }
+
+    /// [`FilterBank::new`] under the limits of `budget`.
+    pub fn with_budget(
+        model: M,
+        config: FilterConfig,
+        filters: usize,
+        threads: usize,
+        first_obs: &[f32],
+        budget: &Budget,
+    ) -> Result<Self, BankError> {
         config.validate()?;
         if filters == 0 || threads == 0 {
             return Err(BankError::Empty { filters, threads });
         }
+        Self::check_fits(
+            &model,
+            &config,
+            filters,
+            threads,
+            budget,
+            "--particles or --filters",
+        )?;
         let per = model.n_agents() * model.obs_len();
         check_len("first_obs", filters * per, first_obs.len())?;
         let helpers = if threads == 1 {
@@ -193,6 +227,44 @@ impl<M: Model> FilterBank<M> {
             threads,
             timing: None,
         })
+    }
+
+    /// Whether a bank of `filters` filters of `config` on `threads` threads fits
+    /// `budget`; commands call it up front, before they allocate anything else, and
+    /// name in `lower` the flags that set the filters and particles.
+    pub fn check_fits(
+        model: &M,
+        config: &FilterConfig,
+        filters: usize,
+        threads: usize,
+        budget: &Budget,
+        lower: &str,
+    ) -> Result<(), crate::budget::BudgetError> {
+        budget.check_threads(threads, "--threads")?;
+        budget.check_memory(
+            Self::bytes_needed(model, config, filters, threads),
+            &format!("{filters} filters x {} particles", config.particles),
+            lower,
+        )
+    }
+
+    /// Bytes a bank of `filters` filters of `config` on `threads` threads holds: each
+    /// filter's particles (and second buffer when beta < 1/2) and weights, each
+    /// thread's scratch, and the scratch each thread briefly holds while it makes
+    /// filters: never below what a bank holds once made, and at most a quarter above
+    /// (tests/budget.rs).
+    pub fn bytes_needed(model: &M, config: &FilterConfig, filters: usize, threads: usize) -> u64 {
+        let j = config.particles as u64;
+        let kept = config.kept() as u64;
+        // Batches pad their columns (LBF: to an odd multiple of 64 lanes, and aligned).
+        let lanes = ((config.particles.div_ceil(64) | 1) * 64 + 64) as u64;
+        let batch = model.bytes_per_particle() as u64 * lanes;
+        let second = if j - kept > kept { batch + 8 * j } else { 0 };
+        let per_filter = batch + second + 4 * j + std::mem::size_of::<ParticleFilter<M>>() as u64;
+        let scratch = Scratch::bytes_for(config.particles) as u64;
+        (filters as u64)
+            .saturating_mul(per_filter)
+            .saturating_add((threads as u64).saturating_mul(2 * scratch))
     }
 
     /// Updates every filter: `joint_actions` holds `n_agents` actions per filter and

@@ -153,6 +153,11 @@ impl Scratch {
         s
     }
 
+    /// Bytes a scratch for `particles` particles holds.
+    pub fn bytes_for(particles: usize) -> usize {
+        4 * 4 * particles + 8 * (particles + 2 * particles.div_ceil(64))
+    }
+
     /// Bytes held.
     pub fn bytes(&self) -> usize {
         4 * (self.logits.len() + self.kept.len() + self.sources.len() + self.slots.len())

@@ -62,6 +62,23 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
     if cfg.episodes == 0 || cfg.threads == 0 {
         return Err(input("--episodes and --threads must be at least 1".into()));
     }
+    let budget = crate::budget::Budget::of_machine();
+    budget
+        .check_threads(cfg.threads, "--threads")
+        .map_err(|e| input(e.to_string()))?;
+    if cfg.conditions.contains(&Condition::Filtered) {
+        // One filter per episode: refused here, before any episode runs.
+        let model = RwareModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
+        FilterBank::check_fits(
+            &model,
+            &filter,
+            cfg.episodes,
+            cfg.threads,
+            &budget,
+            "--particles or --episodes",
+        )
+        .map_err(|e| input(e.to_string()))?;
+    }
     let mut conditions = BTreeMap::new();
     for &condition in &cfg.conditions {
         let result = run_condition(cfg, &spec, filter, condition)?;

@@ -424,6 +424,9 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
     if cfg.envs == 0 || cfg.threads == 0 || cfg.steps == 0 || cfg.ppo.rollout == 0 {
         return Err("--envs, --threads, --steps and the rollout length must be at least 1".into());
     }
+    crate::budget::Budget::of_machine()
+        .check_threads(cfg.threads, "--threads")
+        .map_err(|e| e.to_string())?;
     let b = cfg.envs;
     let mut runner = Runner::new(
         &cfg.env,

@@ -1,6 +1,7 @@
 //! A vector of envs in lock step with their noise and (filtered) filter bank.
 
 use super::{Condition, EstimateKind};
+use crate::budget::{Budget, BudgetError};
 use crate::filter::{BankError, FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
 use crate::rng::stream;
 use crate::testbed::TestBed;
@@ -27,6 +28,8 @@ pub struct VecConfig {
     pub seed: u64,
     /// Threads of the filter bank (results do not depend on it).
     pub threads: usize,
+    /// The memory the run may use (None: the machine's available memory).
+    pub max_memory: Option<u64>,
 }
 
 /// Why a vector run cannot be built or stepped; nothing changed when refused.
@@ -38,6 +41,9 @@ pub enum VecRunnerError {
     /// The filter bank refused.
     #[error(transparent)]
     Bank(#[from] BankError),
+    /// The run would not fit the machine.
+    #[error(transparent)]
+    Budget(#[from] BudgetError),
     /// `step` before the first `reset`.
     #[error("call reset() before step()")]
     NotReset,
@@ -100,8 +106,18 @@ impl<B: TestBed> VecRunner<B> {
         }
         cfg.noise.validate().map_err(|e| input(e.to_string()))?;
         cfg.filter.validate().map_err(|e| input(e.to_string()))?;
+        let budget = Self::budget_of(&cfg);
+        budget.check_threads(cfg.threads, "threads")?;
         if cfg.condition == Condition::Filtered {
-            bed.model().map_err(input)?;
+            let model = bed.model().map_err(input)?;
+            FilterBank::check_fits(
+                &model,
+                &cfg.filter,
+                cfg.envs,
+                cfg.threads,
+                &budget,
+                "particles or num_envs",
+            )?;
         }
         let per = bed.n_agents() * bed.obs_len();
         Ok(Self {
@@ -123,6 +139,11 @@ impl<B: TestBed> VecRunner<B> {
             cfg,
             bed,
         })
+    }
+
+    fn budget_of(cfg: &VecConfig) -> Budget {
+        cfg.max_memory
+            .map_or_else(Budget::of_machine, Budget::with_memory)
     }
 
     /// The test bed.
@@ -215,12 +236,13 @@ impl<B: TestBed> VecRunner<B> {
                     };
                     // A bank starts its filters on the (b, 0) streams; an unseeded
                     // reset after seeded ones moves them on below.
-                    let mut bank = FilterBank::new(
+                    let mut bank = FilterBank::with_budget(
                         model,
                         filter,
                         self.envs.len(),
                         self.cfg.threads,
                         &self.noisy,
+                        &Self::budget_of(&self.cfg),
                     )?;
                     let per = self.bed.n_agents() * self.bed.obs_len();
                     for b in 0..self.envs.len() {

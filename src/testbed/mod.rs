@@ -197,10 +197,17 @@ pub fn resolve_with(
     Err(TestBedError::UnknownId(id.to_string()))
 }
 
-/// Every id [`resolve`] accepts: lbforaging's vector-observation ids, then rware's.
+/// Every registered id [`resolve`] accepts: lbforaging's vector-observation ids,
+/// then rware's. rware also registers `rware-tiny-{16..19}ag-easy-v2`, whose request
+/// queue is longer than the 32 shelves; the package fails on their first reset, and
+/// [`resolve`] refuses them, so they are left out.
 pub fn env_ids() -> Vec<String> {
     let mut ids = registered_lbf_ids();
-    ids.extend(registered_rware_ids());
+    ids.extend(
+        registered_rware_ids()
+            .into_iter()
+            .filter(|id| parse_rware_id(id).is_ok_and(|c| c.build().is_ok())),
+    );
     ids
 }
 
@@ -308,7 +315,7 @@ mod tests {
     #[test]
     fn every_listed_id_resolves() {
         let ids = env_ids();
-        assert_eq!(ids.len(), 1920 + 228);
+        assert_eq!(ids.len(), 1920 + 228 - 4);
         for id in ids.iter().step_by(37) {
             resolve(id).unwrap_or_else(|e| panic!("{id}: {e}"));
         }
