@@ -528,3 +528,50 @@ fn an_update_timing_splits_filter_time_from_the_banks_own() {
     };
     assert!(!worker_last.caller_last());
 }
+
+#[test]
+fn update_and_then_is_update_with_every_filter_visited_once_on_its_thread() {
+    let spec = pfmarl::envs::lbf::parse_lbf_id("Foraging-2s-8x8-2p-2f-v3")
+        .unwrap()
+        .validate()
+        .unwrap();
+    let model = LbfModel::new(spec.clone()).unwrap();
+    let (filters, per) = (9, 24);
+    let mut env_obs = vec![0.0f32; filters * per];
+    for b in 0..filters {
+        LbfEnv::new(spec.clone(), b as u64)
+            .joint_vector_observation_into(&mut env_obs[b * per..(b + 1) * per]);
+    }
+    let config = FilterConfig {
+        particles: 300,
+        ..FilterConfig::default()
+    };
+    let mut plain = FilterBank::new(model.clone(), config, filters, 2, &env_obs).unwrap();
+    let mut fused = FilterBank::new(model, config, filters, 2, &env_obs).unwrap();
+    let actions: Vec<Action> = (0..filters * 2).map(|k| Action::ALL[k % 6]).collect();
+    for _ in 0..5 {
+        plain.update(&actions, &env_obs).unwrap();
+        let mut seen: Vec<Vec<(usize, usize)>> = vec![Vec::new(); 2];
+        fused
+            .update_and_then(&actions, &env_obs, &mut seen, |s, b, f| {
+                s.push((b, f.map_index()))
+            })
+            .unwrap();
+        let mut all: Vec<(usize, usize)> = seen.concat();
+        all.sort_unstable();
+        assert_eq!(
+            all.iter().map(|p| p.0).collect::<Vec<_>>(),
+            (0..filters).collect::<Vec<_>>()
+        );
+        for (b, (p, f)) in plain.filters().iter().zip(fused.filters()).enumerate() {
+            assert_eq!(p.weights(), f.weights(), "filter {b}");
+            assert_eq!(all[b].1, p.map_index());
+        }
+    }
+    let mut too_few: Vec<()> = vec![()];
+    assert!(
+        fused
+            .update_and_then(&actions, &env_obs, &mut too_few, |_, _, _| ())
+            .is_err()
+    );
+}

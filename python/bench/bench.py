@@ -5,8 +5,11 @@ as medians (timing on shared VMs moves by 30% between runs; alternation keeps
 both sides in the same conditions):
 
 1. ``FilterBank.update`` from Python on the reference workload (64 filters x 4096
-   particles, Foraging-2s-8x8-2p-2f-v3, sigma 0.5, beta 0.5, 2 threads) against
-   ``pfmarl bench --updates N --json`` (the native rate, same machine, same run);
+   particles, Foraging-2s-8x8-2p-2f-v3, sigma 0.5, beta 0.5, 2 threads; H1
+   episodes, 48 steps cycled, as the native bench records them) against
+   ``pfmarl bench --updates N --json`` (the native rate, same machine, same run).
+   The Python figure includes what ``update`` returns: the exact observation of
+   every filter's MAP estimate, which the native bench does not compute;
 2. ``vector_env(..., condition="oracle")`` env-steps/s against the Python package's
    own envs stepped in a loop (LBF and RWARE);
 3. ``vector_env(..., condition="filtered", particles=1024)`` against the package's
@@ -60,15 +63,32 @@ def record_frames(env_id, filters, steps, seed=0):
     return frames
 
 
-def python_bank_rate(frames, filters, particles, threads):
+def h1_frames(filters, steps=48, sigma=0.5):
+    """The native bench's kind of workload: lbforaging's H1 agents, one episode per
+    filter (reset when done), noisy observations; `steps` steps cycled as the native
+    bench cycles its recording."""
+    from py_baseline_pf import trajectories
+
+    acts, obs = trajectories(filters, steps, sigma, 0)
+    n = acts.shape[2]
+    obs = obs.reshape(filters, steps + 1, n, -1).astype(np.float32)
+    first = np.ascontiguousarray(obs[:, 0])
+    cycle = [
+        (np.ascontiguousarray(acts[:, s]), np.ascontiguousarray(obs[:, s + 1])) for s in range(steps)
+    ]
+    return first, cycle
+
+
+def python_bank_rate(workload, filters, particles, threads, updates):
+    first, cycle = workload
     bank = pfmarl.FilterBank(REF, filters, particles=particles, threads=threads, seed=1)
-    bank.reset(frames[0][1])
-    bank.update(*frames[1])  # warm-up
+    bank.reset(first)
+    bank.update(*cycle[0])  # warm-up
     t0 = time.perf_counter()
-    for actions, obs in frames[2:]:
-        bank.update(actions, obs)
+    for k in range(updates):
+        bank.update(*cycle[(k + 1) % len(cycle)])
     dt = time.perf_counter() - t0
-    return filters * particles * (len(frames) - 2) / dt
+    return filters * particles * updates / dt
 
 
 def native_bank_rate(cli, filters, particles, threads, updates):
@@ -130,13 +150,13 @@ def main() -> None:
     sys.path.insert(0, str(ROOT / "scripts"))
     from py_baseline_pf import BaselineFilter  # noqa: E402
 
-    frames = record_frames(REF, args.filters, args.updates + 2)
+    workload = h1_frames(args.filters)
     py_rates, native_rates = [], []
     oracle = {e: ([], []) for e in (REF, "rware-tiny-2ag-v2")}
     filtered = ([], [])
     for r in range(args.rounds):
         print(f"round {r + 1}/{args.rounds}", file=sys.stderr)
-        py_rates.append(python_bank_rate(frames, args.filters, args.particles, args.threads))
+        py_rates.append(python_bank_rate(workload, args.filters, args.particles, args.threads, args.updates))
         native_rates.append(native_bank_rate(args.cli, args.filters, args.particles, args.threads, args.updates))
         for env_id, (ours, theirs) in oracle.items():
             ours.append(pfmarl_steps_per_s(env_id, 64, 300, "oracle"))

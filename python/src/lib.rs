@@ -532,8 +532,17 @@ impl VectorEnv {
 
 // ---------------------------------------------------------------- filter bank
 
+/// One thread's part of reading the estimates after an update: an env to load
+/// estimates into, and the observations it made (filter indices and values).
+struct EstimateSlot<E> {
+    env: E,
+    filters: Vec<usize>,
+    obs: Vec<f32>,
+}
+
 struct Bank<B: TestBed> {
     bed: B,
+    slots: Vec<EstimateSlot<B::Env>>,
     model: B::Model,
     config: FilterConfig,
     filters: usize,
@@ -583,8 +592,16 @@ impl<B: TestBed> Bank<B> {
             "particles or filters",
         )
         .map_err(budget_error)?;
+        let per = bed.n_agents() * bed.obs_len();
         Ok(Self {
             budget,
+            slots: (0..threads)
+                .map(|_| EstimateSlot {
+                    env: bed.make_env(0),
+                    filters: Vec::with_capacity(filters),
+                    obs: Vec::with_capacity(filters * per),
+                })
+                .collect(),
             scratch: bed.make_env(0),
             model,
             bed,
@@ -689,10 +706,28 @@ impl FilterBank {
             };
             s.commands.clear();
             s.commands.extend(s.picks.iter().map(|&p| s.bed.command(p)));
-            let (bed, commands, scratch, estimate) = (&s.bed, &s.commands, &mut s.scratch, s.estimate);
+            let (bed, commands, slots, estimate) = (&s.bed, &s.commands, &mut s.slots, s.estimate);
             detached(py, move || {
-                bank.update(commands, obs)?;
-                estimate_observations(bed, bank, estimate, scratch, out);
+                for slot in slots.iter_mut() {
+                    slot.filters.clear();
+                    slot.obs.clear();
+                }
+                // Each thread reads the estimates of the filters it just updated.
+                bank.update_and_then(commands, obs, slots, |slot, b, f| {
+                    let state = match estimate {
+                        EstimateKind::Map => f.map_estimate(),
+                        EstimateKind::Mode => f.mode_estimate().0,
+                    };
+                    let at = slot.obs.len();
+                    slot.obs.resize(at + per, 0.0);
+                    bed.estimate_obs(&mut slot.env, &state, &mut slot.obs[at..]);
+                    slot.filters.push(b);
+                })?;
+                for slot in slots.iter() {
+                    for (k, &b) in slot.filters.iter().enumerate() {
+                        out[b * per..(b + 1) * per].copy_from_slice(&slot.obs[k * per..(k + 1) * per]);
+                    }
+                }
                 Ok::<(), pfmarl::filter::BankError>(())
             })?
             .map_err(value_error)

@@ -275,19 +275,9 @@ impl<M: Model> FilterBank<M> {
         joint_actions: &[M::Action],
         joint_obs: &[f32],
     ) -> Result<(), BankError> {
-        let Some(first) = self.filters.first() else {
+        let Some((n, per)) = self.check_inputs(joint_actions, joint_obs)? else {
             return Ok(());
         };
-        let n = first.model().n_agents();
-        let per = n * first.model().obs_len();
-        check_len("joint_actions", self.filters.len() * n, joint_actions.len())?;
-        check_len("joint_obs", self.filters.len() * per, joint_obs.len())?;
-        if let Some(index) = joint_obs.iter().position(|x| !x.is_finite()) {
-            return Err(BankError::NonFinite {
-                index,
-                value: joint_obs[index],
-            });
-        }
         // Untimed, an update reads no clock.
         let start = self.timing.is_some().then(|| {
             for t in &mut self.per_thread {
@@ -329,6 +319,70 @@ impl<M: Model> FilterBank<M> {
             };
         }
         Ok(())
+    }
+
+    /// [`FilterBank::update`], then `after(state, b, &filter_b)` for every filter on the
+    /// thread that just updated it (while its particles are in that core's cache):
+    /// reading estimates this way costs a share of the update on every thread instead
+    /// of a pass over all filters on one. `states` holds one state per thread
+    /// ([`FilterBank::threads`]). Results are those of `update`, bit for bit; updates
+    /// made this way are not timed.
+    pub fn update_and_then<S: Send>(
+        &mut self,
+        joint_actions: &[M::Action],
+        joint_obs: &[f32],
+        states: &mut [S],
+        after: impl Fn(&mut S, usize, &ParticleFilter<M>) + Sync,
+    ) -> Result<(), BankError> {
+        let Some((n, per)) = self.check_inputs(joint_actions, joint_obs)? else {
+            return Ok(());
+        };
+        if states.len() < self.threads {
+            return Err(BankError::Length {
+                what: "per-thread states",
+                expected: self.threads,
+                got: states.len(),
+            });
+        }
+        let mut pairs: Vec<(&mut PerThread, &mut S)> =
+            self.per_thread.iter_mut().zip(states.iter_mut()).collect();
+        for_each_shared(
+            self.helpers.as_ref(),
+            &mut self.filters,
+            &mut pairs,
+            |(t, s), b, f| {
+                f.update_with(
+                    &mut t.scratch,
+                    &joint_actions[b * n..(b + 1) * n],
+                    &joint_obs[b * per..(b + 1) * per],
+                );
+                after(s, b, f);
+            },
+        );
+        Ok(())
+    }
+
+    /// The agents and joint-observation length of an update's inputs, checked (None
+    /// for a bank without filters).
+    fn check_inputs(
+        &self,
+        joint_actions: &[M::Action],
+        joint_obs: &[f32],
+    ) -> Result<Option<(usize, usize)>, BankError> {
+        let Some(first) = self.filters.first() else {
+            return Ok(None);
+        };
+        let n = first.model().n_agents();
+        let per = n * first.model().obs_len();
+        check_len("joint_actions", self.filters.len() * n, joint_actions.len())?;
+        check_len("joint_obs", self.filters.len() * per, joint_obs.len())?;
+        if let Some(index) = joint_obs.iter().position(|x| !x.is_finite()) {
+            return Err(BankError::NonFinite {
+                index,
+                value: joint_obs[index],
+            });
+        }
+        Ok(Some((n, per)))
     }
 
     /// Times every later update (or stops timing): two clock reads per filter update,

@@ -389,13 +389,7 @@ impl<M: Model> ParticleFilter<M> {
 
     /// The index of the highest-weight particle (ties: lower index).
     pub fn map_index(&self) -> usize {
-        let mut best = 0;
-        for (i, &w) in self.weights.iter().enumerate() {
-            if w > self.weights[best] {
-                best = i;
-            }
-        }
-        best
+        first_max_index(&self.weights)
     }
 
     /// The MAP estimate: the highest-weight particle (the paper's).
@@ -437,6 +431,33 @@ impl<M: Model> ParticleFilter<M> {
         let sum: f32 = self.weights.iter().sum();
         (self.model.state(&self.front, best), best_w / sum)
     }
+}
+
+/// The index of the largest value, the first of equals (0 for an empty slice); NaNs
+/// are never the largest. One pass of 8-lane maxima, then the first chunk that holds
+/// the maximum: a few hundred nanoseconds for J = 4096, against microseconds for a
+/// compare-and-branch loop, once per filter whenever an estimate is read.
+pub fn first_max_index(values: &[f32]) -> usize {
+    let (chunks, tail) = values.as_chunks::<8>();
+    let mut lanes = f32x8::splat(f32::NEG_INFINITY);
+    for c in chunks {
+        // `max` keeps the running lane on a NaN input.
+        lanes = lanes.max(f32x8::from(*c));
+    }
+    let max = lanes
+        .to_array()
+        .into_iter()
+        .chain(tail.iter().copied())
+        .fold(f32::NEG_INFINITY, |m, x| if x > m { x } else { m });
+    let target = f32x8::splat(max);
+    let at = chunks
+        .iter()
+        .position(|c| f32x8::from(*c).simd_eq(target).any())
+        .map_or(8 * chunks.len(), |k| 8 * k);
+    values[at..]
+        .iter()
+        .position(|&x| x == max)
+        .map_or(0, |i| at + i)
 }
 
 /// Eq. 3: `w_i <- alpha*w_i + (1-alpha)*softmax(logits)_i`, the max subtracted
@@ -905,6 +926,35 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn first_max_index_is_the_scalar_argmax_with_ties_to_the_lower_index() {
+        // The compare-and-branch loop it replaces: the first index of the largest.
+        fn scalar(w: &[f32]) -> usize {
+            let mut best = 0;
+            for (i, &x) in w.iter().enumerate() {
+                if x > w[best] {
+                    best = i;
+                }
+            }
+            best
+        }
+        let mut rng = crate::rng::stream(7, 7);
+        use rand_xoshiro::rand_core::Rng;
+        for len in [0usize, 1, 7, 8, 9, 31, 64, 100, 4096] {
+            for round in 0..20 {
+                // Few distinct values, so ties (and ties across chunks) are common.
+                let w: Vec<f32> = (0..len)
+                    .map(|_| (rng.next_u32() % (3 + round)) as f32 * 0.25)
+                    .collect();
+                assert_eq!(super::first_max_index(&w), scalar(&w), "{w:?}");
+            }
+        }
+        let mut w = vec![0.5f32; 20];
+        w[3] = f32::NAN;
+        w[11] = 0.75;
+        assert_eq!(super::first_max_index(&w), 11);
+    }
 
     #[test]
     fn exp_nonpositive_is_within_two_ulp_of_exp() {
