@@ -2,7 +2,8 @@
 
 Three comparisons, each alternated round by round with its reference and quoted
 as medians (timing on shared VMs moves by 30% between runs; alternation keeps
-both sides in the same conditions):
+both sides in the same conditions; the bank's ratio is the median of the rounds'
+paired ratios):
 
 1. ``FilterBank.update`` from Python on the reference workload (64 filters x 4096
    particles, Foraging-2s-8x8-2p-2f-v3, sigma 0.5, beta 0.5, 2 threads; H1
@@ -15,7 +16,7 @@ both sides in the same conditions):
 3. ``vector_env(..., condition="filtered", particles=1024)`` against the package's
    envs plus the numpy filter of ``scripts/py_baseline_pf.py`` (LBF 8x8).
 
-    python python/bench/bench.py                 # about two minutes; a table and JSON
+    python python/bench/bench.py                 # about 20 s; the figures, then one JSON line
     python python/bench/bench.py --rounds 3 --json-out bench.json
 
 Needs the module installed (``pip install ./python``), lbforaging and rware, and
@@ -137,7 +138,7 @@ def package_steps_per_s(env_id, steps, baseline=None):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=9)
     ap.add_argument("--filters", type=int, default=64)
     ap.add_argument("--particles", type=int, default=4096)
     ap.add_argument("--threads", type=int, default=2)
@@ -172,7 +173,10 @@ def main() -> None:
             "workload": f"{REF}, {args.filters} x {args.particles}, sigma 0.5, beta 0.5, {args.threads} threads",
             "python_updates_per_s": median(py_rates),
             "native_updates_per_s": median(native_rates),
-            "ratio_python_vs_native": median(py_rates) / median(native_rates),
+            # Paired by round (each Python round beside the native one run after it),
+            # which cancels the host's slow minutes better than a ratio of medians.
+            "ratio_python_vs_native": median([p / n for p, n in zip(py_rates, native_rates)]),
+            "ratio_of_medians": median(py_rates) / median(native_rates),
             "rounds_python": py_rates,
             "rounds_native": native_rates,
         },
