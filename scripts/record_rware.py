@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Record RWARE reference trajectories and one-step case files from rware==2.0.0.
 
-Writes the formats of ../shared/REFERENCE_FORMAT.md (sections 3 and 4):
+Writes the formats `pfmarl replay` reads (src/reference/rware.rs):
 `rware-trajectory/1` episode files and `"type": "case"` files, gzip with mtime 0,
 so recording twice gives identical bytes.
 

@@ -1,4 +1,5 @@
-//! Reference trajectories recorded from the Python packages (`../shared/REFERENCE_FORMAT.md`),
+//! Reference trajectories recorded from the Python packages by `scripts/record_lbf.py` and
+//! `scripts/record_rware.py` (their formats are documented there and in `reference/lbf.rs` / `reference/rware.rs`),
 //! and their replay against the Rust envs.
 //!
 //! [`replay_file`] detects the format from the first line, replays every step

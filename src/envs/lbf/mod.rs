@@ -1,4 +1,4 @@
-//! Level-Based Foraging, an exact port of `lbforaging==2.0.0` (see `../shared/SPEC_LBF.md`).
+//! Level-Based Foraging, an exact port of `lbforaging==2.0.0` (docs/lbf.md: its rules, differences and checks).
 //!
 //! - [`LbfConfig`] / [`LbfSpec`]: the constructor parameters, validated once.
 //! - [`parse_lbf_id`]: the registered gymnasium ids.

@@ -1,4 +1,4 @@
-//! The Multi-Robot Warehouse, an exact port of `rware==2.0.0` (see `../shared/SPEC_RWARE.md`).
+//! The Multi-Robot Warehouse, an exact port of `rware==2.0.0` (docs/rware.md: its rules, differences and checks).
 //!
 //! - [`RwareConfig`] / [`RwareSpec`] / [`Layout`]: the constructor parameters and the map, validated once.
 //! - [`parse_rware_id`]: the 228 registered gymnasium ids.
