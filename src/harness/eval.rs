@@ -149,6 +149,17 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
     budget
         .check_threads(cfg.threads, "--threads")
         .map_err(|e| input(e.to_string()))?;
+    // Every episode of a condition runs at once, in lock step: its env, agents and
+    // observation buffers (a generous bound per episode).
+    let per_episode =
+        (4096 + 8 * spec.rows() * spec.cols() + 16 * spec.players() * spec.vector_obs_len()) as u64;
+    budget
+        .check_memory(
+            (cfg.episodes as u64).saturating_mul(per_episode),
+            &format!("{} episodes in lock step", cfg.episodes),
+            "--episodes",
+        )
+        .map_err(|e| input(e.to_string()))?;
     if cfg.conditions.contains(&Condition::Filtered) {
         // One filter per episode: refused here, before any episode runs.
         let model = LbfModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;

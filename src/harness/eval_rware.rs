@@ -66,6 +66,18 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
     budget
         .check_threads(cfg.threads, "--threads")
         .map_err(|e| input(e.to_string()))?;
+    // Every episode of a condition runs at once, in lock step: its env, agents and
+    // observation buffers (a generous bound per episode).
+    let per_episode = (8192
+        + 8 * spec.layout.width * spec.layout.height
+        + 16 * spec.n_agents() * spec.obs_len()) as u64;
+    budget
+        .check_memory(
+            (cfg.episodes as u64).saturating_mul(per_episode),
+            &format!("{} episodes in lock step", cfg.episodes),
+            "--episodes",
+        )
+        .map_err(|e| input(e.to_string()))?;
     if cfg.conditions.contains(&Condition::Filtered) {
         // One filter per episode: refused here, before any episode runs.
         let model = RwareModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
