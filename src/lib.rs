@@ -7,6 +7,11 @@
 //! - [`envs::lbf`]: Level-Based Foraging, step for step the same as
 //!   `lbforaging==2.0.0` (config and ids, `reset(seed)` bit-exact with numpy,
 //!   `step`, masks, observations, the H1–H4 heuristics, a settable state).
+//! - [`envs::rware`]: the Multi-Robot Warehouse, step for step the same as
+//!   `rware==2.0.0` (collisions with networkx's tie-break, observations, a heuristic).
+//! - [`testbed`]: the test beds behind one trait, and the registry that resolves an
+//!   env id; [`runner`]: a vector of envs in lock step with their filter bank.
+//! - [`budget`] and [`cpu`]: the resource and instruction-set checks run up front.
 //! - [`rng`]: numpy's PCG64 generator emulated bit for bit, and pfmarl's own
 //!   seeded `Xoshiro256PlusPlus` streams.
 //! - [`reference`](mod@crate::reference): reading the reference trajectories recorded from the Python
@@ -16,7 +21,9 @@
 //!   `envs::lbf::LbfModel` is LBF's SoA/SIMD model.
 //! - [`policy`]: the [`policy::Policy`] trait agents act through (heuristics now, learned later).
 //! - [`rollout`]: running episodes with heuristic agents (what `pfmarl demo` prints).
-//! - [`benchmark`]: the `pfmarl bench` report.
+//! - [`benchmark`]: the `pfmarl bench` report; [`harness`] and [`rl`]: evaluation and PPO.
+//!
+//! The Python module (`python/`, PyO3) is a separate crate over these.
 //!
 //! See `docs/architecture.md` for the design decisions.
 #![deny(missing_docs)]

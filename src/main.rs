@@ -17,7 +17,7 @@ use std::process::ExitCode;
 static GLOBAL: CountingAllocator = CountingAllocator;
 
 /// Particle-filter state estimation for multi-agent RL, on exact ports of
-/// Level-Based Foraging (lbforaging 2.0.0).
+/// Level-Based Foraging (lbforaging 2.0.0) and the Multi-Robot Warehouse (rware 2.0.0).
 #[derive(Parser)]
 #[command(name = "pfmarl", version, about, long_about = None)]
 struct Cli {
