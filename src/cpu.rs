@@ -3,46 +3,52 @@
 //! instructions would die of SIGILL in the first kernel. The CLI and the Python
 //! module call [`missing_features`] first and refuse to start, saying why.
 
+/// Every feature the check knows: (its name, compiled in, present on this CPU).
+fn features() -> [(&'static str, bool, bool); 14] {
+    macro_rules! row {
+        ($f:tt) => {
+            ($f, cfg!(target_feature = $f), {
+                #[cfg(any(target_arch = "x86_64", target_arch = "x86"))]
+                let present = std::arch::is_x86_feature_detected!($f);
+                #[cfg(not(any(target_arch = "x86_64", target_arch = "x86")))]
+                let present = true;
+                present
+            })
+        };
+    }
+    [
+        row!("sse3"),
+        row!("ssse3"),
+        row!("sse4.1"),
+        row!("sse4.2"),
+        row!("popcnt"),
+        row!("avx"),
+        row!("avx2"),
+        row!("fma"),
+        row!("bmi1"),
+        row!("bmi2"),
+        row!("lzcnt"),
+        row!("movbe"),
+        row!("f16c"),
+        row!("avx512f"),
+    ]
+}
+
 /// The x86 features this build was compiled to use (those `wide` and the compiler
 /// may emit), in the names `/proc/cpuinfo` and `is_x86_feature_detected!` use.
 pub fn compiled_features() -> Vec<&'static str> {
-    let mut out = Vec::new();
-    macro_rules! each {
-        ($($f:tt),*) => {$(
-            if cfg!(target_feature = $f) {
-                out.push($f);
-            }
-        )*};
-    }
-    each!(
-        "sse3", "ssse3", "sse4.1", "sse4.2", "popcnt", "avx", "avx2", "fma", "bmi1", "bmi2",
-        "lzcnt", "movbe", "f16c", "avx512f"
-    );
-    out
+    features()
+        .into_iter()
+        .filter_map(|(name, compiled, _)| compiled.then_some(name))
+        .collect()
 }
 
 /// The compiled-in features this CPU lacks (empty when the build can run here).
 pub fn missing_features() -> Vec<&'static str> {
-    #[cfg(any(target_arch = "x86_64", target_arch = "x86"))]
-    {
-        let mut missing = Vec::new();
-        macro_rules! each {
-            ($($f:tt),*) => {$(
-                if cfg!(target_feature = $f) && !std::arch::is_x86_feature_detected!($f) {
-                    missing.push($f);
-                }
-            )*};
-        }
-        each!(
-            "sse3", "ssse3", "sse4.1", "sse4.2", "popcnt", "avx", "avx2", "fma", "bmi1", "bmi2",
-            "lzcnt", "movbe", "f16c", "avx512f"
-        );
-        missing
-    }
-    #[cfg(not(any(target_arch = "x86_64", target_arch = "x86")))]
-    {
-        Vec::new()
-    }
+    features()
+        .into_iter()
+        .filter_map(|(name, compiled, present)| (compiled && !present).then_some(name))
+        .collect()
 }
 
 /// The refusal message for a CPU that lacks `missing`.

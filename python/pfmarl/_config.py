@@ -29,6 +29,30 @@ def overrides_json(config: Mapping[str, Any]) -> str:
     return json.dumps({k: _plain(v) for k, v in config.items()})
 
 
+class Described:
+    """What the module's classes share: the env id and what it resolved to."""
+
+    env_id: str
+    #: ``"lbf"`` or ``"rware"``.
+    family: str
+    #: The full constructor config (the package's parameter names).
+    config: dict[str, Any]
+    n_agents: int
+    obs_dim: int
+    n_actions: int
+
+    def _describe(self, env_id: str, config: Mapping[str, Any]) -> tuple[str, list, list]:
+        """Resolves `env_id` with `config` overrides (refused with a ValueError that
+        names what is wrong); returns the overrides' JSON and the observation bounds."""
+        from . import _native
+
+        overrides = overrides_json(config)
+        family, config_json, n, obs_len, n_actions, low, high = _native.describe(env_id, overrides)
+        self.env_id, self.family, self.config = env_id, family, json.loads(config_json)
+        self.n_agents, self.obs_dim, self.n_actions = n, obs_len, n_actions
+        return overrides, low, high
+
+
 def random_seed() -> int:
     """A fresh seed for an env reset without one (as the packages draw from entropy)."""
     return secrets.randbits(63)

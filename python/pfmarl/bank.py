@@ -14,12 +14,12 @@ from ._config import (
     check_positive_int,
     check_seed,
     memory_bytes,
+    Described,
     mutation_tuple,
-    overrides_json,
 )
 
 
-class FilterBank:
+class FilterBank(Described):
     """``filters`` independent particle filters of ``env_id`` (the paper's
     Algorithm 1 over SIMD particle batches), updated in parallel in Rust with the
     GIL released. Results are bit-identical whatever ``threads`` is.
@@ -67,8 +67,8 @@ class FilterBank:
             raise ValueError("seed must be an int")
         if threads is not None:
             threads = check_positive_int(threads, "threads")
-        overrides = overrides_json(config)
-        family, config_json, n, obs_len, n_actions, _, _ = _native.describe(env_id, overrides)
+        overrides, _, _ = self._describe(env_id, config)
+        n, obs_len = self.n_agents, self.obs_dim
         self._native = _native.FilterBank(
             env_id,
             overrides,
@@ -83,14 +83,8 @@ class FilterBank:
             estimate,
             memory_bytes(max_memory),
         )
-        self.env_id = env_id
-        self.family: str = family
-        self.config: dict[str, Any] = json.loads(config_json)
         self.filters = filters
         self.particles = particles
-        self.n_agents = n
-        self.obs_dim = obs_len
-        self.n_actions = n_actions
         self.copy = copy
         self._shape = (filters, n, obs_len)
         self._out = np.zeros(self._shape, dtype=np.float32)

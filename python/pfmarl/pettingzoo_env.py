@@ -11,10 +11,10 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv as _PzParallelEnv
 
 from . import _native
-from ._config import as_actions, check_seed, overrides_json, random_seed
+from ._config import Described, as_actions, check_seed, random_seed
 
 
-class ParallelEnv(_PzParallelEnv):
+class ParallelEnv(Described, _PzParallelEnv):
     """The exact port of ``env_id`` as a PettingZoo ``ParallelEnv``.
 
     ``reset(seed=s)`` gives exactly what the Python package's ``reset(seed=s)``
@@ -29,13 +29,8 @@ class ParallelEnv(_PzParallelEnv):
     metadata = {"name": "pfmarl_parallel_v0", "render_modes": [], "is_parallelizable": True}
 
     def __init__(self, env_id: str, **config: Any) -> None:
-        overrides = overrides_json(config)
-        family, config_json, n, obs_len, n_actions, low, high = _native.describe(env_id, overrides)
-        self.env_id = env_id
-        #: ``"lbf"`` or ``"rware"``.
-        self.family: str = family
-        #: The full constructor config (the package's parameter names).
-        self.config: dict[str, Any] = json.loads(config_json)
+        overrides, low, high = self._describe(env_id, config)
+        n, obs_len, n_actions = self.n_agents, self.obs_dim, self.n_actions
         self.possible_agents = [f"agent_{i}" for i in range(n)]
         self.agents: list[str] = []
         self.render_mode = None

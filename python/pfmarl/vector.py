@@ -17,14 +17,14 @@ from ._config import (
     check_probability,
     check_seed,
     memory_bytes,
+    Described,
     mutation_tuple,
-    overrides_json,
 )
 
 CONDITIONS = ("oracle", "noisy", "filtered", "rounded")
 
 
-class VectorEnv(_GymVectorEnv):
+class VectorEnv(Described, _GymVectorEnv):
     """``num_envs`` exact envs of ``env_id`` stepped in lock step in Rust, with
     what the agents see under ``condition``:
 
@@ -94,8 +94,8 @@ class VectorEnv(_GymVectorEnv):
         noise_sigma = float(noise_sigma)
         if not (np.isfinite(noise_sigma) and noise_sigma >= 0):
             raise ValueError(f"noise_sigma = {noise_sigma} must be a finite number >= 0")
-        overrides = overrides_json(config)
-        family, config_json, n, obs_len, n_actions, low, high = _native.describe(env_id, overrides)
+        overrides, low, high = self._describe(env_id, config)
+        n, obs_len, n_actions = self.n_agents, self.obs_dim, self.n_actions
         self._native = _native.VectorEnv(
             env_id,
             overrides,
@@ -108,14 +108,8 @@ class VectorEnv(_GymVectorEnv):
             threads,
             memory_bytes(max_memory),
         )
-        self.env_id = env_id
-        self.family: str = family
-        self.config: dict[str, Any] = json.loads(config_json)
         self.condition = condition
         self.num_envs = num_envs
-        self.n_agents = n
-        self.obs_dim = obs_len
-        self.n_actions = n_actions
         if condition == "noisy":
             low = np.full(obs_len, -np.inf, dtype=np.float32)
             high = np.full(obs_len, np.inf, dtype=np.float32)
@@ -193,37 +187,10 @@ class VectorEnv(_GymVectorEnv):
         """Nothing to release beyond what Python frees."""
 
 
-def vector_env(
-    env_id: str,
-    num_envs: int,
-    *,
-    condition: str = "filtered",
-    noise_sigma: float = 0.5,
-    miss_prob: float = 0.0,
-    flip_prob: float = 0.0,
-    particles: int = 1024,
-    alpha: float = 0.5,
-    beta: float = 0.5,
-    estimate: str = "map",
-    seed: int = 0,
-    threads: int | None = None,
-    **config: Any,
-) -> VectorEnv:
-    """A vector of ``num_envs`` envs of ``env_id`` under ``condition``; see
-    :class:`VectorEnv`. ``config`` overrides the package's constructor parameters;
-    ``mutation``, ``init`` and ``copy`` are passed through as keywords too."""
-    return VectorEnv(
-        env_id,
-        num_envs,
-        condition=condition,
-        noise_sigma=noise_sigma,
-        miss_prob=miss_prob,
-        flip_prob=flip_prob,
-        particles=particles,
-        alpha=alpha,
-        beta=beta,
-        estimate=estimate,
-        seed=seed,
-        threads=threads,
-        **config,
-    )
+def vector_env(env_id: str, num_envs: int, **kwargs: Any) -> VectorEnv:
+    """A vector of ``num_envs`` envs of ``env_id``; the keywords are
+    :class:`VectorEnv`'s: ``condition="filtered"``, ``noise_sigma=0.5``,
+    ``miss_prob=0.0``, ``flip_prob=0.0``, ``particles=1024``, ``alpha=0.5``,
+    ``beta=0.5``, ``estimate="map"``, ``seed=0``, ``threads=None``, ``mutation``,
+    ``init``, ``copy``, ``max_memory``, and the package's constructor parameters."""
+    return VectorEnv(env_id, num_envs, **kwargs)

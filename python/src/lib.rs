@@ -24,6 +24,22 @@ use pyo3::prelude::*;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
+/// One value per test-bed family, boxed (the variants are large and of unequal size).
+enum Family<L, R> {
+    Lbf(Box<L>),
+    Rware(Box<R>),
+}
+
+/// Runs the same expression on whichever family a [`Family`] holds.
+macro_rules! on_family {
+    ($e:expr, $x:ident => $body:expr) => {
+        match $e {
+            Family::Lbf($x) => $body,
+            Family::Rware($x) => $body,
+        }
+    };
+}
+
 fn value_error(e: impl std::fmt::Display) -> PyErr {
     PyValueError::new_err(e.to_string())
 }
@@ -78,51 +94,43 @@ fn bed_of(env_id: &str, overrides: &str) -> PyResult<AnyTestBed> {
     resolve_with(env_id, &map).map_err(value_error)
 }
 
-/// A C-contiguous buffer of exactly `len` values, as a slice.
+/// Checks that an array of `got` values is C-contiguous and `len` long (rust-numpy
+/// hands out Fortran-ordered arrays as slices too; their order would silently
+/// permute the values).
+fn check_buffer(name: &str, c_contiguous: bool, got: usize, len: usize) -> PyResult<()> {
+    if !c_contiguous {
+        return Err(PyValueError::new_err(format!(
+            "{name} must be a C-contiguous array"
+        )));
+    }
+    if got != len {
+        return Err(PyValueError::new_err(format!(
+            "{name} has {got} values but {len} are needed"
+        )));
+    }
+    Ok(())
+}
+
+/// A C-contiguous buffer of exactly `len` values, as a slice to write.
 fn out_slice<'a, T: numpy::Element>(
     a: &'a mut PyReadwriteArrayDyn<'_, T>,
     name: &str,
     len: usize,
 ) -> PyResult<&'a mut [T]> {
-    let got = a.len();
-    // rust-numpy hands out Fortran-ordered arrays as slices too; their order would
-    // silently permute the values.
-    if !a.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!(
-            "{name} must be a C-contiguous array"
-        )));
-    }
-    let slice = a
-        .as_slice_mut()
-        .map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))?;
-    if got != len {
-        return Err(PyValueError::new_err(format!(
-            "{name} has {got} values but {len} are needed"
-        )));
-    }
-    Ok(slice)
+    check_buffer(name, a.is_c_contiguous(), a.len(), len)?;
+    a.as_slice_mut()
+        .map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))
 }
 
+/// A C-contiguous array of exactly `len` values, as a slice to read.
 fn in_slice<'a, T: numpy::Element>(
     a: &'a PyReadonlyArrayDyn<'_, T>,
     name: &str,
     len: usize,
 ) -> PyResult<&'a [T]> {
-    let got = a.len();
-    if !a.is_c_contiguous() {
-        return Err(PyValueError::new_err(format!(
-            "{name} must be a C-contiguous array"
-        )));
-    }
-    let slice = a
-        .as_slice()
-        .map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))?;
-    if got != len {
-        return Err(PyValueError::new_err(format!(
-            "{name} has {got} values but {len} are needed"
-        )));
-    }
-    Ok(slice)
+    check_buffer(name, a.is_c_contiguous(), a.len(), len)?;
+    a.as_slice()
+        .map_err(|_| PyValueError::new_err(format!("{name} must be a C-contiguous array")))
 }
 
 /// Action indices from int64 values, each in `0..n_actions`.
@@ -246,19 +254,7 @@ struct OneEnv<B: TestBed> {
     picks: Vec<usize>,
 }
 
-enum AnyEnv {
-    Lbf(Box<OneEnv<Lbf>>),
-    Rware(Box<OneEnv<Rware>>),
-}
-
-macro_rules! on_env {
-    ($e:expr, $x:ident => $body:expr) => {
-        match $e {
-            AnyEnv::Lbf($x) => $body,
-            AnyEnv::Rware($x) => $body,
-        }
-    };
-}
+type AnyEnv = Family<OneEnv<Lbf>, OneEnv<Rware>>;
 
 impl<B: TestBed> OneEnv<B> {
     fn env(&self) -> PyResult<&B::Env> {
@@ -290,12 +286,12 @@ impl Env {
     #[pyo3(signature = (env_id, overrides = "{}"))]
     fn new(env_id: &str, overrides: &str) -> PyResult<Self> {
         let inner = match bed_of(env_id, overrides)? {
-            AnyTestBed::Lbf(bed) => AnyEnv::Lbf(Box::new(OneEnv {
+            AnyTestBed::Lbf(bed) => Family::Lbf(Box::new(OneEnv {
                 env: None,
                 bed,
                 picks: Vec::new(),
             })),
-            AnyTestBed::Rware(bed) => AnyEnv::Rware(Box::new(OneEnv {
+            AnyTestBed::Rware(bed) => Family::Rware(Box::new(OneEnv {
                 env: None,
                 bed,
                 picks: Vec::new(),
@@ -313,7 +309,7 @@ impl Env {
         mut obs: PyReadwriteArrayDyn<'_, f32>,
         mut mask: PyReadwriteArrayDyn<'_, bool>,
     ) -> PyResult<()> {
-        on_env!(&mut self.inner, e => {
+        on_family!(&mut self.inner, e => {
             let (n, len, a) = (e.bed.n_agents(), e.bed.obs_len(), e.bed.n_actions());
             let obs = out_slice(&mut obs, "obs", n * len)?;
             let mask = out_slice(&mut mask, "mask", n * a)?;
@@ -337,7 +333,7 @@ impl Env {
         mut rewards: PyReadwriteArrayDyn<'_, f32>,
         mut mask: PyReadwriteArrayDyn<'_, bool>,
     ) -> PyResult<(bool, bool, bool)> {
-        on_env!(&mut self.inner, e => {
+        on_family!(&mut self.inner, e => {
             let (n, len, a) = (e.bed.n_agents(), e.bed.obs_len(), e.bed.n_actions());
             let actions = in_slice(&actions, "actions", n)?;
             picks_into(actions, n, a, &mut e.picks)?;
@@ -356,25 +352,13 @@ impl Env {
 
     /// The env's state as JSON (the reference files' state object).
     fn state_json(&self) -> PyResult<String> {
-        on_env!(&self.inner, e => serde_json::to_string(&e.bed.state(e.env()?)).map_err(value_error))
+        on_family!(&self.inner, e => serde_json::to_string(&e.bed.state(e.env()?)).map_err(value_error))
     }
 }
 
 // ---------------------------------------------------------------- vector env
 
-enum AnyRunner {
-    Lbf(Box<VecRunner<Lbf>>),
-    Rware(Box<VecRunner<Rware>>),
-}
-
-macro_rules! on_runner {
-    ($e:expr, $x:ident => $body:expr) => {
-        match $e {
-            AnyRunner::Lbf($x) => $body,
-            AnyRunner::Rware($x) => $body,
-        }
-    };
-}
+type AnyRunner = Family<VecRunner<Lbf>, VecRunner<Rware>>;
 
 /// B envs in lock step under one condition (the engine of `pfmarl.vector_env`).
 #[pyclass(module = "pfmarl._native")]
@@ -444,7 +428,7 @@ impl VectorEnv {
         };
         let inner = match bed_of(env_id, overrides)? {
             AnyTestBed::Lbf(bed) => {
-                AnyRunner::Lbf(Box::new(VecRunner::new(bed, cfg).map_err(runner_error)?))
+                Family::Lbf(Box::new(VecRunner::new(bed, cfg).map_err(runner_error)?))
             }
             AnyTestBed::Rware(bed) => {
                 if noise.miss_prob > 0.0 {
@@ -452,7 +436,7 @@ impl VectorEnv {
                         "miss_prob has no entity slots to drop in RWARE observations; use flip_prob",
                     ));
                 }
-                AnyRunner::Rware(Box::new(VecRunner::new(bed, cfg).map_err(runner_error)?))
+                Family::Rware(Box::new(VecRunner::new(bed, cfg).map_err(runner_error)?))
             }
         };
         Ok(Self {
@@ -483,7 +467,7 @@ impl VectorEnv {
             truncated,
             mask,
         };
-        on_runner!(&mut self.inner, r => {
+        on_family!(&mut self.inner, r => {
             let bed = r.bed();
             let (n, len, a) = (bed.n_agents(), bed.obs_len(), bed.n_actions());
             let mut views = bufs.views(r.config().envs, n, len, a)?;
@@ -513,7 +497,7 @@ impl VectorEnv {
             mask,
         };
         let picks = &mut self.picks;
-        on_runner!(&mut self.inner, r => {
+        on_family!(&mut self.inner, r => {
             let bed = r.bed();
             let (b, n, len, a) = (r.config().envs, bed.n_agents(), bed.obs_len(), bed.n_actions());
             let actions = in_slice(&actions, "actions", b * n)?;
@@ -526,7 +510,7 @@ impl VectorEnv {
 
     /// The envs' true states as a JSON list.
     fn states_json(&self) -> PyResult<String> {
-        on_runner!(&self.inner, r => serde_json::to_string(&r.states()).map_err(value_error))
+        on_family!(&self.inner, r => serde_json::to_string(&r.states()).map_err(value_error))
     }
 }
 
@@ -555,19 +539,7 @@ struct Bank<B: TestBed> {
     picks: Vec<usize>,
 }
 
-enum AnyBank {
-    Lbf(Box<Bank<Lbf>>),
-    Rware(Box<Bank<Rware>>),
-}
-
-macro_rules! on_bank {
-    ($e:expr, $x:ident => $body:expr) => {
-        match $e {
-            AnyBank::Lbf($x) => $body,
-            AnyBank::Rware($x) => $body,
-        }
-    };
-}
+type AnyBank = Family<Bank<Lbf>, Bank<Rware>>;
 
 impl<B: TestBed> Bank<B> {
     fn new(
@@ -656,10 +628,10 @@ impl FilterBank {
         let threads = threads_of(threads, filters, &budget)?;
         let estimate = estimate_of(estimate)?;
         let inner = match bed_of(env_id, overrides)? {
-            AnyTestBed::Lbf(bed) => AnyBank::Lbf(Box::new(Bank::new(
+            AnyTestBed::Lbf(bed) => Family::Lbf(Box::new(Bank::new(
                 bed, config, filters, threads, estimate, budget,
             )?)),
-            AnyTestBed::Rware(bed) => AnyBank::Rware(Box::new(Bank::new(
+            AnyTestBed::Rware(bed) => Family::Rware(Box::new(Bank::new(
                 bed, config, filters, threads, estimate, budget,
             )?)),
         };
@@ -668,7 +640,7 @@ impl FilterBank {
 
     /// Starts every filter from its first joint observation (`filters x agents x obs_len`).
     fn reset(&mut self, py: Python<'_>, obs: PyReadonlyArrayDyn<'_, f32>) -> PyResult<()> {
-        on_bank!(&mut self.inner, s => {
+        on_family!(&mut self.inner, s => {
             let obs = in_slice(&obs, "obs", s.filters * s.per())?;
             if let Some(k) = obs.iter().position(|v| !v.is_finite()) {
                 return Err(PyValueError::new_err(format!(
@@ -695,7 +667,7 @@ impl FilterBank {
         obs: PyReadonlyArrayDyn<'_, f32>,
         mut out: PyReadwriteArrayDyn<'_, f32>,
     ) -> PyResult<()> {
-        on_bank!(&mut self.inner, s => {
+        on_family!(&mut self.inner, s => {
             let (n, a, per) = (s.bed.n_agents(), s.bed.n_actions(), s.per());
             let actions = in_slice(&actions, "actions", s.filters * n)?;
             let obs = in_slice(&obs, "obs", s.filters * per)?;
@@ -740,7 +712,7 @@ impl FilterBank {
         py: Python<'_>,
         mut out: PyReadwriteArrayDyn<'_, f32>,
     ) -> PyResult<()> {
-        on_bank!(&mut self.inner, s => {
+        on_family!(&mut self.inner, s => {
             let out = out_slice(&mut out, "out", s.filters * s.per())?;
             let bank = s.bank.as_ref().ok_or_else(|| PyRuntimeError::new_err("call reset(obs) first"))?;
             let (bed, scratch, estimate) = (&s.bed, &mut s.scratch, s.estimate);
@@ -750,7 +722,7 @@ impl FilterBank {
 
     /// Every filter's weights into `out` (`filters x particles`).
     fn weights(&self, mut out: PyReadwriteArrayDyn<'_, f32>) -> PyResult<()> {
-        on_bank!(&self.inner, s => {
+        on_family!(&self.inner, s => {
             let bank = s.bank()?;
             let j = s.config.particles;
             let out = out_slice(&mut out, "out", s.filters * j)?;
@@ -763,7 +735,7 @@ impl FilterBank {
 
     /// Every filter's estimated state (MAP or mode, as configured), as a JSON list.
     fn states_json(&self) -> PyResult<String> {
-        on_bank!(&self.inner, s => {
+        on_family!(&self.inner, s => {
             let bank = s.bank()?;
             let states: Vec<_> = bank
                 .filters()
@@ -786,7 +758,7 @@ impl FilterBank {
         mut food: PyReadwriteArrayDyn<'_, f64>,
         mut agents: PyReadwriteArrayDyn<'_, f64>,
     ) -> PyResult<()> {
-        let AnyBank::Lbf(s) = &self.inner else {
+        let Family::Lbf(s) = &self.inner else {
             return Err(PyValueError::new_err(
                 "marginals() is defined for LBF filters only",
             ));

@@ -145,34 +145,12 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
     if cfg.threads == 0 {
         return Err(input("--threads must be at least 1".into()));
     }
-    let budget = crate::budget::Budget::of_machine();
-    budget
-        .check_threads(cfg.threads, "--threads")
-        .map_err(|e| input(e.to_string()))?;
-    // Every episode of a condition runs at once, in lock step: its env, agents and
-    // observation buffers (a generous bound per episode).
-    let per_episode =
-        (4096 + 8 * spec.rows() * spec.cols() + 16 * spec.players() * spec.vector_obs_len()) as u64;
-    budget
-        .check_memory(
-            (cfg.episodes as u64).saturating_mul(per_episode),
-            &format!("{} episodes in lock step", cfg.episodes),
-            "--episodes",
-        )
-        .map_err(|e| input(e.to_string()))?;
-    if cfg.conditions.contains(&Condition::Filtered) {
-        // One filter per episode: refused here, before any episode runs.
-        let model = LbfModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
-        FilterBank::check_fits(
-            &model,
-            &filter,
-            cfg.episodes,
-            cfg.threads,
-            &budget,
-            "--particles or --episodes",
-        )
-        .map_err(|e| input(e.to_string()))?;
-    }
+    check_budget(
+        cfg,
+        &filter,
+        4096 + 8 * spec.rows() * spec.cols() + 16 * spec.players() * spec.vector_obs_len(),
+        || LbfModel::new(spec.clone()).map_err(|e| e.to_string()),
+    )?;
     let mut conditions = BTreeMap::new();
     for &condition in &cfg.conditions {
         let result = run_condition(cfg, &spec, filter, condition)?;
@@ -190,6 +168,42 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         estimate: cfg.estimate,
         conditions,
     })
+}
+
+/// Refuses, before any episode runs, an evaluation that cannot fit the machine: its
+/// threads, every episode of a condition at once in lock step (env, agents and
+/// observation buffers, `per_episode` bytes at most each), and for the filtered
+/// condition one filter per episode.
+pub(super) fn check_budget<M: crate::filter::Model>(
+    cfg: &EvalConfig,
+    filter: &FilterConfig,
+    per_episode: usize,
+    model: impl FnOnce() -> Result<M, String>,
+) -> Result<(), EvalError> {
+    let input = |e: String| EvalError::Input(e);
+    let budget = crate::budget::Budget::of_machine();
+    budget
+        .check_threads(cfg.threads, "--threads")
+        .map_err(|e| input(e.to_string()))?;
+    budget
+        .check_memory(
+            (cfg.episodes as u64).saturating_mul(per_episode as u64),
+            &format!("{} episodes in lock step", cfg.episodes),
+            "--episodes",
+        )
+        .map_err(|e| input(e.to_string()))?;
+    if cfg.conditions.contains(&Condition::Filtered) {
+        FilterBank::check_fits(
+            &model().map_err(input)?,
+            filter,
+            cfg.episodes,
+            cfg.threads,
+            &budget,
+            "--particles or --episodes",
+        )
+        .map_err(|e| input(e.to_string()))?;
+    }
+    Ok(())
 }
 
 /// Stream salts: the noise and the policies' fallback are the same in every condition.

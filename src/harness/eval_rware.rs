@@ -62,35 +62,12 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
     if cfg.episodes == 0 || cfg.threads == 0 {
         return Err(input("--episodes and --threads must be at least 1".into()));
     }
-    let budget = crate::budget::Budget::of_machine();
-    budget
-        .check_threads(cfg.threads, "--threads")
-        .map_err(|e| input(e.to_string()))?;
-    // Every episode of a condition runs at once, in lock step: its env, agents and
-    // observation buffers (a generous bound per episode).
-    let per_episode = (8192
-        + 8 * spec.layout.width * spec.layout.height
-        + 16 * spec.n_agents() * spec.obs_len()) as u64;
-    budget
-        .check_memory(
-            (cfg.episodes as u64).saturating_mul(per_episode),
-            &format!("{} episodes in lock step", cfg.episodes),
-            "--episodes",
-        )
-        .map_err(|e| input(e.to_string()))?;
-    if cfg.conditions.contains(&Condition::Filtered) {
-        // One filter per episode: refused here, before any episode runs.
-        let model = RwareModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
-        FilterBank::check_fits(
-            &model,
-            &filter,
-            cfg.episodes,
-            cfg.threads,
-            &budget,
-            "--particles or --episodes",
-        )
-        .map_err(|e| input(e.to_string()))?;
-    }
+    super::eval::check_budget(
+        cfg,
+        &filter,
+        8192 + 8 * spec.layout.width * spec.layout.height + 16 * spec.n_agents() * spec.obs_len(),
+        || RwareModel::new(spec.clone()).map_err(|e| e.to_string()),
+    )?;
     let mut conditions = BTreeMap::new();
     for &condition in &cfg.conditions {
         let result = run_condition(cfg, &spec, filter, condition)?;
