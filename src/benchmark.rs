@@ -826,9 +826,18 @@ mod tests {
         // own cost is what is left of the median update.
         let (p50, p50_1t) = (r.update_us.p50, r.update_us_1t.unwrap().p50);
         assert_eq!(r.ratio_2t_vs_1t_median_update, Some(p50_1t / p50));
-        for f in [r.filter_us, r.filter_us_1t, r.filter_us_side_by_side] {
-            assert!(f.is_some_and(|f| 0.0 < f && f < p50_1t), "{f:?}");
+        // Each filter update lies inside its bank update, so the typical one is at most
+        // the slowest bank update (comparing across banks would time the host instead).
+        for (f, bank) in [
+            (r.filter_us, r.update_us),
+            (r.filter_us_1t, r.update_us_1t.unwrap()),
+        ] {
+            assert!(
+                f.is_some_and(|f| 0.0 < f && f <= bank.max),
+                "{f:?} {bank:?}"
+            );
         }
+        assert!(r.filter_us_side_by_side.is_some_and(|f| f > 0.0));
         assert!(
             r.overhead_us.is_some_and(|o| o < p50),
             "{:?}",
