@@ -28,6 +28,16 @@ class Env:
     ) -> tuple[bool, bool, bool]: ...
     def state_json(self) -> str: ...
 
+#: (obs, clean, rewards, terminated, truncated, mask) of a vector env.
+Buffers = tuple[
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.float32],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.bool_],
+    npt.NDArray[np.bool_],
+]
+
 class VectorEnv:
     def __init__(
         self,
@@ -42,26 +52,8 @@ class VectorEnv:
         threads: Optional[int],
         max_memory: Optional[int] = None,
     ) -> None: ...
-    def reset(
-        self,
-        seed: Optional[int],
-        obs: npt.NDArray[np.float32],
-        clean: npt.NDArray[np.float32],
-        rewards: npt.NDArray[np.float32],
-        terminated: npt.NDArray[np.bool_],
-        truncated: npt.NDArray[np.bool_],
-        mask: npt.NDArray[np.bool_],
-    ) -> None: ...
-    def step(
-        self,
-        actions: npt.NDArray[np.int64],
-        obs: npt.NDArray[np.float32],
-        clean: npt.NDArray[np.float32],
-        rewards: npt.NDArray[np.float32],
-        terminated: npt.NDArray[np.bool_],
-        truncated: npt.NDArray[np.bool_],
-        mask: npt.NDArray[np.bool_],
-    ) -> None: ...
+    def reset(self, seed: Optional[int], buffers: Buffers) -> None: ...
+    def step(self, actions: npt.NDArray[np.int64], buffers: Buffers) -> None: ...
     def states_json(self) -> str: ...
 
 class FilterBank:

@@ -145,7 +145,7 @@ class VectorEnv(Described, _GymVectorEnv):
         ``s``; with None, the first reset uses the constructor's seed and later
         ones continue each env's generator."""
         seed = check_seed(seed)
-        self._native.reset(seed, *self._buffers())
+        self._native.reset(seed, self._buffers())
         self._was_reset = True
         self._final_mask[:] = False
         return self._out(self._obs), self._infos()
@@ -157,7 +157,7 @@ class VectorEnv(Described, _GymVectorEnv):
         if not self._was_reset:
             raise RuntimeError("call reset() before step()")
         joint = as_actions(actions, (self.num_envs, self.n_agents), self.n_actions)
-        self._native.step(joint, *self._buffers())
+        self._native.step(joint, self._buffers())
         np.logical_or(self._terminated, self._truncated, out=self._final_mask)
         if self._final_mask.any():
             self._final_obs[self._final_mask] = self._obs[self._final_mask]

@@ -368,12 +368,20 @@ struct VectorEnv {
 }
 
 /// The step buffers of a vector env, checked and borrowed as slices.
+/// Passed from Python as one tuple: `(obs, clean, rewards, terminated, truncated, mask)`.
+#[derive(FromPyObject)]
 struct Buffers<'py> {
+    #[pyo3(item(0))]
     obs: PyReadwriteArrayDyn<'py, f32>,
+    #[pyo3(item(1))]
     clean: PyReadwriteArrayDyn<'py, f32>,
+    #[pyo3(item(2))]
     rewards: PyReadwriteArrayDyn<'py, f32>,
+    #[pyo3(item(3))]
     terminated: PyReadwriteArrayDyn<'py, bool>,
+    #[pyo3(item(4))]
     truncated: PyReadwriteArrayDyn<'py, bool>,
+    #[pyo3(item(5))]
     mask: PyReadwriteArrayDyn<'py, bool>,
 }
 
@@ -446,27 +454,7 @@ impl VectorEnv {
     }
 
     /// Resets every env (see `VecRunner::reset`) into the buffers.
-    #[pyo3(signature = (seed, obs, clean, rewards, terminated, truncated, mask))]
-    #[allow(clippy::too_many_arguments)]
-    fn reset<'py>(
-        &mut self,
-        py: Python<'py>,
-        seed: Option<u64>,
-        obs: PyReadwriteArrayDyn<'py, f32>,
-        clean: PyReadwriteArrayDyn<'py, f32>,
-        rewards: PyReadwriteArrayDyn<'py, f32>,
-        terminated: PyReadwriteArrayDyn<'py, bool>,
-        truncated: PyReadwriteArrayDyn<'py, bool>,
-        mask: PyReadwriteArrayDyn<'py, bool>,
-    ) -> PyResult<()> {
-        let mut bufs = Buffers {
-            obs,
-            clean,
-            rewards,
-            terminated,
-            truncated,
-            mask,
-        };
+    fn reset(&mut self, py: Python<'_>, seed: Option<u64>, mut bufs: Buffers<'_>) -> PyResult<()> {
         on_family!(&mut self.inner, r => {
             let bed = r.bed();
             let (n, len, a) = (bed.n_agents(), bed.obs_len(), bed.n_actions());
@@ -476,26 +464,12 @@ impl VectorEnv {
     }
 
     /// Steps every env with `actions` (int64, `(envs, agents)`) into the buffers.
-    #[allow(clippy::too_many_arguments)]
-    fn step<'py>(
+    fn step(
         &mut self,
-        py: Python<'py>,
-        actions: PyReadonlyArrayDyn<'py, i64>,
-        obs: PyReadwriteArrayDyn<'py, f32>,
-        clean: PyReadwriteArrayDyn<'py, f32>,
-        rewards: PyReadwriteArrayDyn<'py, f32>,
-        terminated: PyReadwriteArrayDyn<'py, bool>,
-        truncated: PyReadwriteArrayDyn<'py, bool>,
-        mask: PyReadwriteArrayDyn<'py, bool>,
+        py: Python<'_>,
+        actions: PyReadonlyArrayDyn<'_, i64>,
+        mut bufs: Buffers<'_>,
     ) -> PyResult<()> {
-        let mut bufs = Buffers {
-            obs,
-            clean,
-            rewards,
-            terminated,
-            truncated,
-            mask,
-        };
         let picks = &mut self.picks;
         on_family!(&mut self.inner, r => {
             let bed = r.bed();
