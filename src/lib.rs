@@ -17,7 +17,7 @@
 //! - [`reference`](mod@crate::reference): reading the reference trajectories recorded from the Python
 //!   packages and replaying them against the ports, mismatch by mismatch.
 //! - [`filter`]: the particle filter (Algorithm 1) over a [`filter::Model`]'s batched
-//!   kernels, a [`filter::FilterBank`] of filters on a rayon pool, the noise model.
+//!   kernels, a [`filter::FilterBank`] of filters on the caller and helper threads, the noise model.
 //!   `envs::lbf::LbfModel` is LBF's SoA/SIMD model.
 //! - [`policy`]: the [`policy::Policy`] trait agents act through (heuristics now, learned later).
 //! - [`rollout`]: running episodes with heuristic agents (what `pfmarl demo` prints).

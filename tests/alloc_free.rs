@@ -56,7 +56,7 @@ fn update_allocates_nothing_in_steady_state() {
         "allocations in 50 updates"
     );
 
-    // The bank on one thread too (rayon's own bookkeeping may allocate on other threads).
+    // The bank on one thread.
     let joint: Vec<f32> = obs.iter().cycle().take(4 * obs.len()).copied().collect();
     let all_actions: Vec<Action> = actions.iter().cycle().take(12).copied().collect();
     let mut bank = FilterBank::new(model.clone(), config, 4, 1, &joint).unwrap();
@@ -68,29 +68,46 @@ fn update_allocates_nothing_in_steady_state() {
     let per_update = (allocations_on_this_thread() - before) / 20;
     assert_eq!(per_update, 0, "allocations per bank update");
 
-    // On two threads the caller hands its worker one job per update, a small box
-    // (rayon's spawn); nothing else may allocate, filters included.
-    // 16 filters, so that the worker, woken some microseconds after the caller
-    // starts, still finds filters to update (with 4 the caller could take them all).
+    // On two threads: each thread reads its own count after every filter it updates
+    // (`update_and_then` runs the callback on the thread that updated the filter), so
+    // the worker's allocations are counted apart from the harness's other threads.
+    // 16 filters, so that the worker finds filters to update beside the caller.
     let joint: Vec<f32> = obs.iter().cycle().take(16 * obs.len()).copied().collect();
     let all_actions: Vec<Action> = actions.iter().cycle().take(48).copied().collect();
     let mut bank = FilterBank::new(model, config, 16, 2, &joint).unwrap();
     bank.update(&all_actions, &joint).unwrap();
-    // The worker's allocations show only in the process-wide count, beside the
-    // harness's few: a filter update allocating on the worker would add 20 or more.
-    let (before, mine) = (allocations(), allocations_on_this_thread());
-    for _ in 0..20 {
+    // Per thread: (count at its first callback, count at its latest, callbacks).
+    let mut seen = [(0usize, 0usize, 0usize); 2];
+    let note = |s: &mut (usize, usize, usize), _: usize, _: &ParticleFilter<LbfModel>| {
+        let now = allocations_on_this_thread();
+        if s.2 == 0 {
+            s.0 = now;
+        }
+        s.1 = now;
+        s.2 += 1;
+    };
+    let mine = allocations_on_this_thread();
+    for _ in 0..30 {
+        bank.update_and_then(&all_actions, &joint, &mut seen, note)
+            .unwrap();
         bank.update(&all_actions, &joint).unwrap();
     }
-    let on_caller = allocations_on_this_thread() - mine;
-    let elsewhere = allocations() - before - on_caller;
-    assert!(
-        on_caller <= 25,
-        "{on_caller} allocations on the caller in 20 two-thread bank updates"
+    assert_eq!(
+        allocations_on_this_thread() - mine,
+        0,
+        "allocations on the caller in 60 two-thread bank updates"
     );
+    let (caller, worker) = (seen[0], seen[1]);
+    assert_eq!(caller.2 + worker.2, 30 * 16);
     assert!(
-        elsewhere <= 8,
-        "{elsewhere} allocations on other threads in 20 two-thread bank updates"
+        worker.2 > 30,
+        "the worker updated {} filters in 30 updates",
+        worker.2
+    );
+    assert_eq!(
+        worker.1 - worker.0,
+        0,
+        "allocations on the worker between its first and last filter of 60 bank updates"
     );
 
     // RWARE: noisy observations of a heuristic episode on tiny-2ag. (One test

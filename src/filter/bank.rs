@@ -1,9 +1,11 @@
-//! A bank of independent filters, one per env of a vectorised rollout, on a rayon pool.
+//! A bank of independent filters, one per env of a vectorised rollout, on the caller
+//! and a crew of helper threads.
 
+use super::crew::Crew;
 use super::model::Model;
 use super::particle_filter::{FilterConfig, FilterConfigError, ParticleFilter, Scratch};
 use crate::budget::Budget;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::marker::PhantomData;
 use std::sync::{Mutex, PoisonError};
 use std::time::Instant;
 use thiserror::Error;
@@ -24,12 +26,12 @@ pub enum BankError {
         /// Threads asked for.
         threads: usize,
     },
-    /// The rayon pool could not start.
-    #[error("cannot start a pool of {threads} threads: {message}")]
+    /// The helper threads could not start.
+    #[error("cannot start {threads} threads: {message}")]
     Pool {
         /// Threads asked for.
         threads: usize,
-        /// rayon's error.
+        /// The operating system's error.
         message: String,
     },
     /// An observation value that is NaN or infinite: the logits would be NaN, and the
@@ -61,14 +63,14 @@ pub enum BankError {
 /// Filter b draws from stream `(config.seed, b)`, and filters share nothing, so
 /// every result is bit-identical whatever the thread count.
 ///
-/// The calling thread updates filters itself, beside `threads - 1` pool workers
-/// (none for one thread): handing a whole update to the pool and sleeping until it
-/// ends cost about 0.1 ms per bank update on this VM, 6-9% of a reference update.
+/// The calling thread updates filters itself, beside `threads - 1` helper threads
+/// (none for one thread) that the bank owns and keeps awake across short gaps
+/// between updates (`crew.rs` says why not rayon).
 pub struct FilterBank<M: Model> {
     filters: Vec<ParticleFilter<M>>,
     /// One per thread (the caller's first): the filters hold no scratch.
     per_thread: Vec<PerThread>,
-    helpers: Option<rayon::ThreadPool>,
+    crew: Crew,
     threads: usize,
     /// Whether updates are timed, and the last timed one.
     timing: Option<UpdateTiming>,
@@ -178,25 +180,18 @@ impl<M: Model> FilterBank<M> {
         )?;
         let per = model.n_agents() * model.obs_len();
         check_len("first_obs", filters * per, first_obs.len())?;
-        let helpers = if threads == 1 {
-            None
-        } else {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads - 1)
-                .build()
-                .map_err(|e| BankError::Pool {
-                    threads,
-                    message: e.to_string(),
-                })?;
-            Some(pool)
-        };
+        let mut crew = Crew::new(threads - 1).map_err(|e| BankError::Pool {
+            threads,
+            message: e.to_string(),
+        })?;
         let mut built: Vec<Option<Result<ParticleFilter<M>, FilterConfigError>>> =
             (0..filters).map(|_| None).collect();
         for_each_shared(
-            helpers.as_ref(),
+            &mut crew,
             &mut built,
             &mut vec![(); threads],
-            |_, b, slot| {
+            &mut vec![(); threads],
+            |_, _, b, slot| {
                 *slot = Some(
                     ParticleFilter::new(
                         model.clone(),
@@ -223,7 +218,7 @@ impl<M: Model> FilterBank<M> {
                     time: ThreadTime::default(),
                 })
                 .collect(),
-            helpers,
+            crew,
             threads,
             timing: None,
         })
@@ -286,10 +281,11 @@ impl<M: Model> FilterBank<M> {
             Instant::now()
         });
         let threads = for_each_shared(
-            self.helpers.as_ref(),
+            &mut self.crew,
             &mut self.filters,
             &mut self.per_thread,
-            |t, b, f| {
+            &mut vec![(); self.threads],
+            |t, _, b, f| {
                 let began = start.is_some().then(Instant::now);
                 f.update_with(
                     &mut t.scratch,
@@ -344,13 +340,12 @@ impl<M: Model> FilterBank<M> {
                 got: states.len(),
             });
         }
-        let mut pairs: Vec<(&mut PerThread, &mut S)> =
-            self.per_thread.iter_mut().zip(states.iter_mut()).collect();
         for_each_shared(
-            self.helpers.as_ref(),
+            &mut self.crew,
             &mut self.filters,
-            &mut pairs,
-            |(t, s), b, f| {
+            &mut self.per_thread,
+            states,
+            |t, s, b, f| {
                 f.update_with(
                     &mut t.scratch,
                     &joint_actions[b * n..(b + 1) * n],
@@ -452,92 +447,84 @@ impl<M: Model> FilterBank<M> {
     }
 }
 
-/// Runs `f(state, i, &mut items[i])` for every item, on the calling thread and on
-/// every worker of `helpers` (if any), each claiming the next unclaimed item as it
-/// comes free; `state` is the running thread's entry of `per_thread` (the caller's
-/// first). `f` must do the same to an item whichever thread (and state) runs it.
+/// Runs `f(a, b, i, &mut items[i])` for every item, on the calling thread and on
+/// the crew's workers, each claiming the next unclaimed item as it comes free; `a`
+/// and `b` are the running thread's entries of `per_thread_a` and `per_thread_b`
+/// (the caller's first). `f` must do the same to an item whichever thread (and
+/// states) runs it.
 ///
 /// # Panics
-/// If `per_thread` has fewer entries than threads (1 + the pool's).
+/// If a `per_thread` slice has fewer entries than the threads that take part.
 ///
-/// Returns the threads that took part: the caller and the workers woken (none
-/// beyond `items.len() - 1`).
+/// Returns the threads that took part: the caller and the workers handed the call
+/// (none beyond `items.len() - 1`).
 ///
-/// The caller works instead of sleeping until the pool is done, so a bank update
-/// costs no wake-up of the caller; claiming one item at a time balances the threads
-/// to within one item, however late a worker wakes or however slow its vCPU runs.
-fn for_each_shared<T: Send, S: Send>(
-    helpers: Option<&rayon::ThreadPool>,
+/// Claiming one item at a time balances the threads to within one item, however late
+/// a worker starts or however slow its vCPU runs.
+fn for_each_shared<T: Send, A: Send, B: Send>(
+    crew: &mut Crew,
     items: &mut [T],
-    per_thread: &mut [S],
-    f: impl Fn(&mut S, usize, &mut T) + Sync,
+    per_thread_a: &mut [A],
+    per_thread_b: &mut [B],
+    f: impl Fn(&mut A, &mut B, usize, &mut T) + Sync,
 ) -> usize {
-    let workers = helpers.map_or(0, rayon::ThreadPool::current_num_threads);
-    assert!(
-        per_thread.len() > workers,
-        "{} states for {} threads",
-        per_thread.len(),
-        workers + 1
-    );
-    let (mine, theirs) = per_thread.split_at_mut(1);
-    // A worker beyond the items would only be woken to find nothing, and the caller
-    // would wait for it to arrive (with one filter on two threads, about a third of a
-    // reference filter update).
-    let workers = workers.min(items.len().saturating_sub(1));
-    let (Some(pool), 1..) = (helpers, workers) else {
-        for (i, item) in items.iter_mut().enumerate() {
-            f(&mut mine[0], i, item);
-        }
-        return 1;
-    };
+    // A worker beyond the items would only be handed nothing to do, and the caller
+    // would wait for it to arrive.
+    let threads = 1 + crew.workers().min(items.len().saturating_sub(1));
+    let fewest = per_thread_a.len().min(per_thread_b.len());
+    assert!(fewest >= threads, "{fewest} states for {threads} threads");
     let queue = Mutex::new(items.iter_mut().enumerate());
-    let claim_all = |state: &mut S| {
+    let (a, b) = (
+        PerThreadSlots::new(per_thread_a),
+        PerThreadSlots::new(per_thread_b),
+    );
+    crew.run(threads - 1, &|thread| {
+        // SAFETY: the crew runs each thread index on one thread, once per call.
+        let (a, b) = unsafe { (a.get(thread), b.get(thread)) };
         loop {
             // Holding the lock only to take the next item: a poisoned lock (a panic
-            // in another thread's `f`) still hands out items; the scope re-raises it.
+            // in another thread's `f`) still hands out items; the crew re-raises it.
             let next = queue.lock().unwrap_or_else(PoisonError::into_inner).next();
             let Some((i, item)) = next else { break };
-            f(state, i, item);
+            f(a, b, i, item);
         }
-    };
-    // Threads done claiming; each waits (spinning) for all, so that the workers leave
-    // with the caller and are still awake, not asleep, when the next call hands out
-    // its jobs, and the caller's wait at the scope's end rarely blocks.
-    let done = AtomicUsize::new(0);
-    let finish = || {
-        done.fetch_add(1, Ordering::AcqRel);
-        for round in 0..SPINS + YIELDS {
-            if done.load(Ordering::Acquire) > workers {
-                break;
-            }
-            if round < SPINS {
-                std::hint::spin_loop();
-            } else {
-                // More threads than free cores: let the others run.
-                std::thread::yield_now();
-            }
-        }
-    };
-    pool.in_place_scope(|scope| {
-        for state in &mut theirs[..workers] {
-            scope.spawn(|_| {
-                claim_all(state);
-                finish();
-            });
-        }
-        claim_all(&mut mine[0]);
-        finish();
     });
-    1 + workers
+    threads
 }
 
-/// Pauses (tens of ns each) a thread spins at the end for the others: about one
-/// reference filter update, the usual wait. After them it yields, so that threads
-/// beyond the free cores (`--threads 3` on two) get the core they wait for.
-const SPINS: usize = 1_000;
+/// One entry of a slice per thread, handed out by thread index to threads that
+/// run at the same time.
+struct PerThreadSlots<'a, S> {
+    first: *mut S,
+    len: usize,
+    slice: PhantomData<&'a mut [S]>,
+}
 
-/// Yields a thread waits at the end before it leaves, and the scope blocks instead.
-const YIELDS: usize = 1_000;
+// SAFETY: each entry is reached by one thread at a time (the contract of `get`), so
+// sharing the slots is sending `&mut S` to that thread, which `S: Send` allows.
+unsafe impl<S: Send> Sync for PerThreadSlots<'_, S> {}
+
+impl<'a, S> PerThreadSlots<'a, S> {
+    fn new(slice: &'a mut [S]) -> Self {
+        Self {
+            first: slice.as_mut_ptr(),
+            len: slice.len(),
+            slice: PhantomData,
+        }
+    }
+
+    /// Entry `i`.
+    ///
+    /// # Safety
+    /// No other thread may hold entry `i` while the returned borrow lives.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn get(&self, i: usize) -> &mut S {
+        assert!(i < self.len, "thread {i} of {}", self.len);
+        // SAFETY: in bounds (checked), the slice is borrowed mutably for 'a, and the
+        // caller guarantees this entry is not shared.
+        unsafe { &mut *self.first.add(i) }
+    }
+}
 
 fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), BankError> {
     if expected == got {
@@ -557,90 +544,72 @@ mod tests {
 
     #[test]
     fn for_each_shared_visits_every_item_once_with_its_index() {
-        let pools: Vec<Option<rayon::ThreadPool>> = [0, 1, 3]
-            .iter()
-            .map(|&workers| {
-                (workers > 0).then(|| {
-                    rayon::ThreadPoolBuilder::new()
-                        .num_threads(workers)
-                        .build()
-                        .unwrap()
-                })
-            })
-            .collect();
-        for pool in &pools {
+        for workers in [0, 1, 3] {
+            let mut crew = Crew::new(workers).unwrap();
             for len in [0, 1, 7, 100] {
                 // Each item counts its visits and records the index it was given.
                 let mut items: Vec<(usize, usize)> = vec![(0, usize::MAX); len];
-                // Each thread's state counts the items it ran.
-                let threads = 1 + pool.as_ref().map_or(0, |p| p.current_num_threads());
-                let mut ran = vec![0usize; threads];
-                for_each_shared(pool.as_ref(), &mut items, &mut ran, |ran, i, item| {
-                    *ran += 1;
-                    item.0 += 1;
-                    item.1 = i;
-                });
+                // Each thread's states count the items it ran.
+                let (mut ran, mut ran_too) = (vec![0usize; workers + 1], vec![0u32; workers + 1]);
+                let threads = for_each_shared(
+                    &mut crew,
+                    &mut items,
+                    &mut ran,
+                    &mut ran_too,
+                    |ran, ran_too, i, item| {
+                        *ran += 1;
+                        *ran_too += 1;
+                        item.0 += 1;
+                        item.1 = i;
+                    },
+                );
                 for (i, &(visits, index)) in items.iter().enumerate() {
                     assert_eq!((visits, index), (1, i), "len {len}, item {i}");
                 }
                 assert_eq!(ran.iter().sum::<usize>(), len);
+                assert!(ran.iter().map(|&r| r as u32).eq(ran_too.iter().copied()));
+                assert_eq!(threads, 1 + workers.min(len.saturating_sub(1)));
+                assert!(ran[threads..].iter().all(|&r| r == 0));
             }
         }
     }
 
     #[test]
-    fn one_item_does_not_wait_for_a_worker() {
-        // The only worker is busy for 300 ms. Handed one item, the caller takes it
-        // and returns at once, not after the worker comes free to find nothing.
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .unwrap();
-        let worker_free = std::sync::Arc::new(AtomicUsize::new(0));
-        let (started, flag) = (
-            std::sync::Arc::new(AtomicUsize::new(0)),
-            worker_free.clone(),
+    fn one_item_runs_on_the_caller_alone() {
+        let mut crew = Crew::new(1).unwrap();
+        let mut items = [None; 1];
+        let threads = for_each_shared(
+            &mut crew,
+            &mut items,
+            &mut [()],
+            &mut [()],
+            |_, _, _, item| *item = Some(std::thread::current().id()),
         );
-        let started_flag = started.clone();
-        pool.spawn(move || {
-            started_flag.store(1, Ordering::SeqCst);
-            std::thread::sleep(std::time::Duration::from_millis(300));
-            flag.store(1, Ordering::SeqCst);
-        });
-        while started.load(Ordering::SeqCst) == 0 {
-            std::thread::yield_now();
-        }
-        let mut items = [0u32; 1];
-        for_each_shared(Some(&pool), &mut items, &mut [(), ()], |_, _, item| {
-            *item += 1
-        });
-        assert_eq!(items, [1]);
-        assert_eq!(
-            worker_free.load(Ordering::SeqCst),
-            0,
-            "waited for the worker"
-        );
+        assert_eq!((threads, items), (1, [Some(std::thread::current().id())]));
     }
 
     #[test]
     fn for_each_shared_uses_the_workers() {
         // Items that each take a while: with one worker beside the caller, both
         // threads should take some (the claiming balances them).
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .unwrap();
+        let mut crew = Crew::new(1).unwrap();
         let mut items: Vec<Option<std::thread::ThreadId>> = vec![None; 40];
         // Each state records the threads that used it: one each, the caller's first.
         let mut users: Vec<Vec<std::thread::ThreadId>> = vec![Vec::new(); 2];
-        for_each_shared(Some(&pool), &mut items, &mut users, |users, _, item| {
-            std::thread::sleep(std::time::Duration::from_millis(2));
-            let me = std::thread::current().id();
-            *item = Some(me);
-            if !users.contains(&me) {
-                users.push(me);
-            }
-        });
+        for_each_shared(
+            &mut crew,
+            &mut items,
+            &mut users,
+            &mut [(), ()],
+            |users, _, _, item| {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+                let me = std::thread::current().id();
+                *item = Some(me);
+                if !users.contains(&me) {
+                    users.push(me);
+                }
+            },
+        );
         let caller = std::thread::current().id();
         let by_caller = items.iter().filter(|t| **t == Some(caller)).count();
         assert!(items.iter().all(Option::is_some));

@@ -1,11 +1,12 @@
-//! The particle filter of the paper (Algorithm 1, DESIGN.md §2), env-agnostic.
+//! The particle filter of the paper (its Algorithm 1; docs/filter.md), env-agnostic.
 //!
 //! - [`Model`]: the batched kernels a test bed provides (motion, logits, mutation, gather).
 //! - [`ParticleFilter`]: J particles and weights; [`ParticleFilter::update`] is one step.
-//! - [`FilterBank`]: B filters on a rayon pool, bit-identical for any thread count.
+//! - [`FilterBank`]: B filters on the caller and a crew of helper threads, bit-identical for any thread count.
 //! - [`NoiseModel`]: the observation noise the filter is fed.
 
 mod bank;
+mod crew;
 mod model;
 pub mod noise;
 mod particle_filter;
