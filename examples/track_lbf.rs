@@ -78,7 +78,7 @@ fn main() {
             .collect();
         let done = env.step(&actions).expect("one action per agent").terminated;
         observe(&env, &mut joint, &mut noise_rng);
-        filter.update(&actions, &joint);
+        filter.update(&actions, &joint).unwrap();
         steps += 1;
         let truth = env.state();
         let map = filter.map_estimate();

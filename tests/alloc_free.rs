@@ -45,10 +45,10 @@ fn update_allocates_nothing_in_steady_state() {
         ..FilterConfig::default()
     };
     let mut filter = ParticleFilter::new(model.clone(), config, 0, &obs).unwrap();
-    filter.update(&actions, &obs);
+    filter.update(&actions, &obs).unwrap();
     let before = allocations_on_this_thread();
     for _ in 0..50 {
-        filter.update(&actions, &obs);
+        filter.update(&actions, &obs).unwrap();
     }
     assert_eq!(
         allocations_on_this_thread() - before,
@@ -151,11 +151,11 @@ fn update_allocates_nothing_in_steady_state() {
     // measure on later ones: scratch that grows on a rare first event (a contest for
     // a cell, a tie) would show here.
     for k in 0..10 {
-        filter.update(&acts[k], &obs[k + 1]);
+        filter.update(&acts[k], &obs[k + 1]).unwrap();
     }
     let before = allocations_on_this_thread();
     for k in 10..150 {
-        filter.update(&acts[k], &obs[k + 1]);
+        filter.update(&acts[k], &obs[k + 1]).unwrap();
     }
     assert_eq!(
         allocations_on_this_thread() - before,

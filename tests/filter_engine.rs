@@ -8,7 +8,7 @@ use pfmarl::envs::lbf::{
 };
 use pfmarl::filter::{
     BankError, FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel,
-    ParticleFilter, Scratch, UpdateTiming,
+    ParticleFilter, Scratch, UpdateError, UpdateTiming,
 };
 use pfmarl::rng::stream;
 
@@ -97,7 +97,7 @@ fn a_hand_computed_update_of_four_particles() {
     // One update with NONE actions (the states do not move), alpha 0.5, beta 0.5, no mutation.
     let config = hand_config(0.5);
     let mut filter = ParticleFilter::with_particles(model.clone(), config, 0, batch).unwrap();
-    filter.update(&[Action::None, Action::None], &obs);
+    filter.update(&[Action::None, Action::None], &obs).unwrap();
     // Eq. 3 from uniform weights: 0.5*0.25 + 0.5*softmax (numpy, float64).
     let w_all = [
         0.3525049855750723,
@@ -141,7 +141,9 @@ fn a_hand_computed_update_of_four_particles() {
         batch,
     )
     .unwrap();
-    low_beta.update(&[Action::None, Action::None], &obs);
+    low_beta
+        .update(&[Action::None, Action::None], &obs)
+        .unwrap();
     assert_eq!(model.state(low_beta.particles(), 0), norm(&particles[0]));
     assert!((f64::from(low_beta.weights()[0]) - w_all[0]).abs() < 1e-6);
     let mut copies: Vec<LbfState> = (1..4)
@@ -186,7 +188,7 @@ fn after_an_update_the_kept_lead_in_index_order_and_the_copies_follow() {
         }
         let config = hand_config(beta);
         let mut filter = ParticleFilter::with_particles(model.clone(), config, 0, batch).unwrap();
-        filter.update(&[Action::None, Action::None], &obs);
+        filter.update(&[Action::None, Action::None], &obs).unwrap();
         for (slot, &from) in want.iter().enumerate() {
             assert_eq!(
                 model.state(filter.particles(), slot),
@@ -336,12 +338,14 @@ fn filters_sharing_one_scratch_match_filters_with_their_own() {
             let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
             let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
             for (b, (f, g)) in alone.iter_mut().zip(&mut shared).enumerate() {
-                f.update(&actions[2 * b..2 * b + 2], &obs[b * per..(b + 1) * per]);
+                f.update(&actions[2 * b..2 * b + 2], &obs[b * per..(b + 1) * per])
+                    .unwrap();
                 g.update_with(
                     &mut scratch,
                     &actions[2 * b..2 * b + 2],
                     &obs[b * per..(b + 1) * per],
-                );
+                )
+                .unwrap();
             }
             bank.update(&actions, &obs).unwrap();
         }
@@ -362,8 +366,8 @@ fn filters_sharing_one_scratch_match_filters_with_their_own() {
         // and goes on exactly as a filter that always had one.
         let mut clone = bank.filters()[0].clone();
         let (a0, o0) = (&trajs[0].actions[0], &trajs[0].obs[1]);
-        clone.update(a0, o0);
-        alone[0].update(a0, o0);
+        clone.update(a0, o0).unwrap();
+        alone[0].update(a0, o0).unwrap();
         assert_eq!(bits(&clone), bits(&alone[0]), "beta {beta}");
         assert_eq!(clone.particles().bytes(), alone[0].particles().bytes());
         // The bank's filters hold no scratch of their own (beyond a second buffer's
@@ -393,7 +397,7 @@ fn the_filter_tracks_a_full_sight_episode() {
         };
         let mut filter = ParticleFilter::new(model.clone(), config, 0, &t.obs[0]).unwrap();
         for k in 0..t.actions.len() {
-            filter.update(&t.actions[k], &t.obs[k + 1]);
+            filter.update(&t.actions[k], &t.obs[k + 1]).unwrap();
             let mut truth = t.states[k + 1].clone();
             truth.current_step = 0;
             truth.food_spawned = truth.food.iter().map(|f| f.level).sum();
@@ -463,6 +467,64 @@ fn a_bank_refuses_non_finite_observations_and_wrong_lengths_unchanged() {
         assert_eq!(&got, want, "a refused update changed a filter");
     }
     bank.update(&actions, &obs).unwrap();
+}
+
+#[test]
+fn a_filter_refuses_non_finite_observations_and_wrong_lengths_unchanged() {
+    let (model, trajs, _) = bank_inputs(1, 4);
+    let config = FilterConfig {
+        particles: 100,
+        ..FilterConfig::default()
+    };
+    let (actions, obs) = (&trajs[0].actions[0], &trajs[0].obs[1]);
+    let mut filter = ParticleFilter::new(model, config, 0, &trajs[0].obs[0]).unwrap();
+    filter.update(actions, obs).unwrap();
+    let bits = |f: &ParticleFilter<LbfModel>| -> (Vec<u32>, LbfState) {
+        (
+            f.weights().iter().map(|w| w.to_bits()).collect(),
+            f.map_estimate(),
+        )
+    };
+    let before = bits(&filter);
+    let mut scratch = Scratch::new(config.particles);
+    for (index, bad) in [
+        (0, f32::NAN),
+        (5, f32::INFINITY),
+        (obs.len() - 1, f32::NEG_INFINITY),
+    ] {
+        let mut noisy = obs.clone();
+        noisy[index] = bad;
+        let err = filter.update(actions, &noisy).unwrap_err();
+        assert!(
+            matches!(err, UpdateError::NonFinite { index: i, value } if i == index && value.to_bits() == bad.to_bits()),
+            "{err}"
+        );
+        let err = filter
+            .update_with(&mut scratch, actions, &noisy)
+            .unwrap_err();
+        assert!(matches!(err, UpdateError::NonFinite { .. }), "{err}");
+    }
+    assert_eq!(
+        filter.update(actions, &obs[1..]).unwrap_err(),
+        UpdateError::Length {
+            what: "joint_obs",
+            expected: obs.len(),
+            got: obs.len() - 1
+        }
+    );
+    assert_eq!(
+        filter.update(&actions[1..], obs).unwrap_err(),
+        UpdateError::Length {
+            what: "joint_action",
+            expected: 2,
+            got: 1
+        }
+    );
+    assert!(
+        bits(&filter) == before,
+        "a refused update changed the filter"
+    );
+    filter.update(actions, obs).unwrap();
 }
 
 #[test]

@@ -359,8 +359,8 @@ fn whole_updates_of_the_simd_and_scalar_filters_agree_particle_for_particle() {
             env.step(&actions).unwrap();
             env.joint_vector_observation_into(&mut clean);
             noise.apply_joint(&lbf_obs_layout(&spec), len, &clean, &mut obs, &mut rng);
-            a.update(&actions, &obs);
-            b.update(&actions, &obs);
+            a.update(&actions, &obs).unwrap();
+            b.update(&actions, &obs).unwrap();
             for i in 0..300 {
                 assert_eq!(
                     a.particles().get(i),

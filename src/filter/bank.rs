@@ -287,7 +287,7 @@ impl<M: Model> FilterBank<M> {
             &mut vec![(); self.threads],
             |t, _, b, f| {
                 let began = start.is_some().then(Instant::now);
-                f.update_with(
+                f.step(
                     &mut t.scratch,
                     &joint_actions[b * n..(b + 1) * n],
                     &joint_obs[b * per..(b + 1) * per],
@@ -346,7 +346,7 @@ impl<M: Model> FilterBank<M> {
             &mut self.per_thread,
             states,
             |t, s, b, f| {
-                f.update_with(
+                f.step(
                     &mut t.scratch,
                     &joint_actions[b * n..(b + 1) * n],
                     &joint_obs[b * per..(b + 1) * per],

@@ -74,6 +74,29 @@ pub enum FilterConfigError {
     },
 }
 
+/// Why a filter refused an update; the filter is unchanged.
+#[derive(Debug, Error, PartialEq)]
+pub enum UpdateError {
+    /// A joint action or observation of the wrong length.
+    #[error("{what} has {got} values but the filter needs {expected}")]
+    Length {
+        /// Which input.
+        what: &'static str,
+        /// Values needed.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// An observation value that is NaN or infinite.
+    #[error("joint_obs[{index}] is {value}, but observations must be finite")]
+    NonFinite {
+        /// Where in the joint observation.
+        index: usize,
+        /// The value.
+        value: f32,
+    },
+}
+
 impl FilterConfig {
     /// Checks every field.
     pub fn validate(&self) -> Result<(), FilterConfigError> {
@@ -248,16 +271,64 @@ impl<M: Model> ParticleFilter<M> {
     /// the copies, so the mutation runs over contiguous lanes. When beta >= 1/2
     /// (M <= K) this happens in place; otherwise the new set is gathered into the
     /// second buffer (allocated only for such configs) and the buffers swap.
-    pub fn update(&mut self, joint_action: &[M::Action], joint_obs: &[f32]) {
+    pub fn update(
+        &mut self,
+        joint_action: &[M::Action],
+        joint_obs: &[f32],
+    ) -> Result<(), UpdateError> {
+        self.check_inputs(joint_action, joint_obs)?;
         let mut scratch = std::mem::take(&mut self.scratch);
-        self.update_with(&mut scratch, joint_action, joint_obs);
+        self.step(&mut scratch, joint_action, joint_obs);
         self.scratch = scratch;
+        Ok(())
     }
 
     /// [`ParticleFilter::update`] with the scratch given, e.g. one per thread shared by
     /// the filters that thread updates. The result is the same whatever `scratch` held
     /// before. Allocates only if `scratch` was sized for another J.
     pub fn update_with(
+        &mut self,
+        scratch: &mut Scratch,
+        joint_action: &[M::Action],
+        joint_obs: &[f32],
+    ) -> Result<(), UpdateError> {
+        self.check_inputs(joint_action, joint_obs)?;
+        self.step(scratch, joint_action, joint_obs);
+        Ok(())
+    }
+
+    /// Refuses inputs of the wrong length, and observations that are NaN or infinite:
+    /// their logits would be NaN, and NaN weights would rank above every finite one.
+    fn check_inputs(
+        &self,
+        joint_action: &[M::Action],
+        joint_obs: &[f32],
+    ) -> Result<(), UpdateError> {
+        let n = self.model.n_agents();
+        let lengths = [
+            ("joint_action", n, joint_action.len()),
+            ("joint_obs", n * self.model.obs_len(), joint_obs.len()),
+        ];
+        for (what, expected, got) in lengths {
+            if expected != got {
+                return Err(UpdateError::Length {
+                    what,
+                    expected,
+                    got,
+                });
+            }
+        }
+        match joint_obs.iter().position(|x| !x.is_finite()) {
+            Some(index) => Err(UpdateError::NonFinite {
+                index,
+                value: joint_obs[index],
+            }),
+            None => Ok(()),
+        }
+    }
+
+    /// The update on inputs already checked (the bank checks a whole update's once).
+    pub(super) fn step(
         &mut self,
         scratch: &mut Scratch,
         joint_action: &[M::Action],
