@@ -1,6 +1,8 @@
 //! The `pfmarl bench` report: particle-updates per second of a filter bank on the
-//! reference workload (DESIGN.md §5), with the variants alternated in one run.
+//! reference workload (64 filters x 4096 particles on Foraging-2s-8x8-2p-2f-v3), with
+//! the variants alternated in one run.
 
+use crate::counters::ThreadCounters;
 use crate::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
 use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfScalarModel, lbf_obs_layout, parse_lbf_id};
 use crate::envs::rware::heuristic::RwareHeuristic;
@@ -8,7 +10,8 @@ use crate::envs::rware::{
     Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareScalarModel, parse_rware_id,
 };
 use crate::filter::{
-    FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Scratch, UpdateTiming,
+    FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Phase, PhaseTimes, Scratch,
+    UpdateTiming,
 };
 use crate::rng::stream;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -37,10 +40,13 @@ pub struct BenchConfig {
     pub rounds: usize,
     /// Seed of the trajectories and filters.
     pub seed: u64,
+    /// Also time each phase of the main bank's filter updates, and read the hardware
+    /// counters over the one-thread bank's rounds where the machine gives them.
+    pub profile: bool,
 }
 
 impl Default for BenchConfig {
-    /// The reference workload of DESIGN.md §5.
+    /// The reference workload.
     fn default() -> Self {
         Self {
             env: "Foraging-2s-8x8-2p-2f-v3".into(),
@@ -52,6 +58,7 @@ impl Default for BenchConfig {
             updates: None,
             rounds: 5,
             seed: 0,
+            profile: false,
         }
     }
 }
@@ -139,6 +146,84 @@ pub struct BenchReport {
     /// The part of `slow_update_share` from updates where the caller finished last:
     /// the update had to wait for the caller's own vCPU.
     pub slow_update_share_caller_last: Option<f64>,
+    /// With `--profile`: where a filter update's time goes, phase by phase.
+    pub profile: Option<Profile>,
+}
+
+/// Where the main bank's filter updates spend their time (`--profile`), from the
+/// in-process phase timers (five clock reads per filter update, about 0.5% of a
+/// reference one), and the hardware counters of the one-thread bank when the
+/// machine gives them.
+#[derive(Clone, Debug, Serialize)]
+pub struct Profile {
+    /// Filter updates timed.
+    pub filter_updates: u64,
+    /// The phases, in update order.
+    pub phases: Vec<PhaseShare>,
+    /// Hardware counters over the one-thread bank's timed rounds, per particle-update
+    /// (`None` with `--updates`, which runs no one-thread bank, or when unavailable).
+    pub hardware: Option<HardwarePerParticle>,
+    /// Why there are no hardware counters, when there are none.
+    pub hardware_unavailable: Option<String>,
+}
+
+/// One phase's part of a filter update.
+#[derive(Clone, Debug, Serialize)]
+pub struct PhaseShare {
+    /// The phase.
+    pub phase: Phase,
+    /// Its name in reports.
+    pub name: &'static str,
+    /// Its share of the time in filter updates.
+    pub share: f64,
+    /// Microseconds per filter update.
+    pub us_per_filter_update: f64,
+    /// Nanoseconds per particle-update.
+    pub ns_per_particle: f64,
+}
+
+/// Hardware counts per particle-update.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct HardwarePerParticle {
+    /// Instructions retired.
+    pub instructions: f64,
+    /// CPU cycles.
+    pub cycles: f64,
+    /// Instructions per cycle.
+    pub ipc: f64,
+    /// Last-level cache misses.
+    pub cache_misses: f64,
+}
+
+impl Profile {
+    fn of(
+        times: &PhaseTimes,
+        particles: usize,
+        hardware: Result<HardwarePerParticle, String>,
+    ) -> Self {
+        let total = times.total().max(f64::MIN_POSITIVE);
+        let n = times.updates.max(1) as f64;
+        let phases = Phase::ALL
+            .iter()
+            .map(|&phase| PhaseShare {
+                phase,
+                name: phase.name(),
+                share: times.of(phase) / total,
+                us_per_filter_update: times.of(phase) / n * 1e6,
+                ns_per_particle: times.of(phase) / n / particles as f64 * 1e9,
+            })
+            .collect();
+        let (hardware, hardware_unavailable) = match hardware {
+            Ok(h) => (Some(h), None),
+            Err(why) => (None, Some(why)),
+        };
+        Self {
+            filter_updates: times.updates,
+            phases,
+            hardware,
+            hardware_unavailable,
+        }
+    }
 }
 
 /// Nearest-rank quantiles of a sample.
@@ -559,9 +644,17 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
 
     if let Some(n) = cfg.updates {
         let mut record = Record::with_capacity(n);
+        main.time_phases(cfg.profile);
         let before = allocations();
         let secs = run_updates(&mut main, w, n, Some(&mut record));
         let allocs = (allocations() - before) as f64 / n.max(1) as f64;
+        let profile = cfg.profile.then(|| {
+            Profile::of(
+                &main.phase_times(),
+                cfg.particles,
+                Err("the hardware counters are read over the one-thread bank, which --updates does not run".into()),
+            )
+        });
         return Ok(BenchReport {
             env: cfg.env.clone(),
             particles: cfg.particles,
@@ -593,6 +686,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             slow_update_share: None,
             slow_update_share_1t: None,
             slow_update_share_caller_last: None,
+            profile,
         });
     }
 
@@ -647,13 +741,25 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     let mut record_1t = Record::with_capacity(cfg.rounds * per_round);
     main.time_updates(true);
     single.time_updates(true);
+    main.time_phases(cfg.profile);
+    let mut counters = if cfg.profile {
+        ThreadCounters::open().map(Some)
+    } else {
+        Ok(None)
+    };
     for _ in 0..cfg.rounds {
         let before = allocations();
         let s = run_updates(&mut main, w, per_round, Some(&mut record_main));
         allocs += allocations() - before;
         timed += per_round;
         rate_main.push(work * per_round as f64 / s);
+        if let Ok(Some(c)) = &mut counters {
+            c.enable().map_err(BenchError::Input)?;
+        }
         let s = run_updates(&mut single, w, per_round, Some(&mut record_1t));
+        if let Ok(Some(c)) = &mut counters {
+            c.disable().map_err(BenchError::Input)?;
+        }
         rate_1t.push(work * per_round as f64 / s);
         rate_side.push(run_side_by_side(&mut side_by_side, w, round_secs));
         let s = run_updates(&mut scalar, w, scalar_per_round, None);
@@ -665,6 +771,22 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         bar.inc(1);
     }
     bar.finish_and_clear();
+    let profile = match counters {
+        Ok(None) => None,
+        counters => {
+            let particle_updates = (cfg.rounds * per_round * cfg.filters * cfg.particles) as f64;
+            let hardware = counters.and_then(|c| {
+                let counts = c.expect("profiling").read()?;
+                Ok(HardwarePerParticle {
+                    instructions: counts.instructions as f64 / particle_updates,
+                    cycles: counts.cycles as f64 / particle_updates,
+                    ipc: counts.instructions as f64 / counts.cycles.max(1) as f64,
+                    cache_misses: counts.cache_misses as f64 / particle_updates,
+                })
+            });
+            Some(Profile::of(&main.phase_times(), cfg.particles, hardware))
+        }
+    };
     let (rounds, rounds_1t) = (rate_main.clone(), rate_1t.clone());
     let update_us = Spread::of(&mut record_main.times_us);
     let update_us_1t = Spread::of(&mut record_1t.times_us);
@@ -712,6 +834,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         slow_update_share_1t: Some(slow_share(&record_1t.timings, |_| true)),
         slow_update_share_caller_last: (cfg.threads > 1)
             .then(|| slow_share(&record_main.timings, UpdateTiming::caller_last)),
+        profile,
     })
 }
 
@@ -741,6 +864,41 @@ mod tests {
             rounds: 3,
             ..BenchConfig::default()
         }
+    }
+
+    #[test]
+    fn a_profile_splits_every_timed_filter_update_into_its_phases() {
+        for updates in [None, Some(4)] {
+            let cfg = BenchConfig {
+                updates,
+                profile: true,
+                ..small()
+            };
+            let r = run(&cfg, &|| 0).unwrap();
+            let p = r.profile.expect("--profile gives a profile");
+            // Every filter update of the main bank, and no other bank's.
+            assert_eq!(
+                p.filter_updates as usize,
+                r.bank_updates_timed * cfg.filters
+            );
+            let names: Vec<_> = p.phases.iter().map(|s| s.phase).collect();
+            assert_eq!(names, Phase::ALL);
+            let shares: f64 = p.phases.iter().map(|s| s.share).sum();
+            assert!((shares - 1.0).abs() < 1e-9, "shares sum to {shares}");
+            assert!(
+                p.phases.iter().all(|s| s.us_per_filter_update > 0.0),
+                "{:?}",
+                p.phases
+            );
+            for s in &p.phases {
+                let ns = s.us_per_filter_update * 1e3 / cfg.particles as f64;
+                assert!((s.ns_per_particle / ns - 1.0).abs() < 1e-9);
+            }
+            // Either counts or the reason there are none.
+            assert!(p.hardware.is_some() != p.hardware_unavailable.is_some());
+        }
+        let plain = run(&small(), &|| 0).unwrap();
+        assert!(plain.profile.is_none());
     }
 
     #[test]

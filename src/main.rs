@@ -166,6 +166,12 @@ enum Command {
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
+        /// Also show where a filter update's time goes, phase by phase (motion and
+        /// logits, blend, selection, compaction, refill), from in-process timers, and the
+        /// hardware counters (instructions, cycles, cache misses per particle-update)
+        /// of the one-thread bank where the machine gives them.
+        #[arg(long)]
+        profile: bool,
     },
     /// Train a shared PPO policy (independent PPO, agent one-hot in the input) on an
     /// LBF or RWARE id under one observation condition, over B envs in lock step with their
@@ -451,6 +457,7 @@ fn main() -> ExitCode {
             updates,
             rounds,
             json,
+            profile,
         } => {
             let cfg = BenchConfig {
                 env,
@@ -462,6 +469,7 @@ fn main() -> ExitCode {
                 updates,
                 rounds,
                 seed: 0,
+                profile,
             };
             bench(&cfg, json)
         }
@@ -1050,7 +1058,45 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
     for (figure, value) in rows {
         println!("| {figure} | {value} |");
     }
+    if let Some(profile) = &report.profile {
+        print_profile(profile, report.threads);
+    }
     ExitCode::SUCCESS
+}
+
+/// The `--profile` tables: time by phase, then the hardware counters or why not.
+fn print_profile(profile: &benchmark::Profile, threads: usize) {
+    println!();
+    println!(
+        "Phases of the {threads}-thread bank's filter updates ({} timed):",
+        profile.filter_updates
+    );
+    println!();
+    println!("| phase | share of time | us per filter update | ns per particle |");
+    println!("|---|---|---|---|");
+    for p in &profile.phases {
+        println!(
+            "| {} | {:.1}% | {:.2} | {:.2} |",
+            p.name,
+            100.0 * p.share,
+            p.us_per_filter_update,
+            p.ns_per_particle
+        );
+    }
+    println!();
+    match (&profile.hardware, &profile.hardware_unavailable) {
+        (Some(h), _) => println!(
+            "Hardware counters, one-thread bank, per particle-update: {:.1} instructions, \
+             {:.1} cycles (IPC {:.2}), {:.3} cache misses",
+            h.instructions, h.cycles, h.ipc, h.cache_misses
+        ),
+        (None, Some(why)) => println!("No hardware counters: {why}."),
+        (None, None) => {}
+    }
+    println!(
+        "Instructions per phase: scripts/phase_instructions.py (callgrind; each phase is a \
+         function of its own)."
+    );
 }
 
 fn fail(message: &str) -> ExitCode {

@@ -8,7 +8,7 @@ use pfmarl::envs::lbf::{
 };
 use pfmarl::filter::{
     BankError, FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel,
-    ParticleFilter, Scratch, UpdateError, UpdateTiming,
+    ParticleFilter, Phase, PhaseTimes, Scratch, UpdateError, UpdateTiming,
 };
 use pfmarl::rng::stream;
 
@@ -525,6 +525,47 @@ fn a_filter_refuses_non_finite_observations_and_wrong_lengths_unchanged() {
         "a refused update changed the filter"
     );
     filter.update(actions, obs).unwrap();
+}
+
+#[test]
+fn profiled_updates_time_each_phase_and_change_nothing() {
+    let (model, trajs, first) = bank_inputs(5, 6);
+    for beta in [0.5, 0.25, 0.75, 1.0] {
+        let config = FilterConfig {
+            particles: 200,
+            beta,
+            ..FilterConfig::default()
+        };
+        let mut plain = FilterBank::new(model.clone(), config, 5, 2, &first).unwrap();
+        let mut profiled = FilterBank::new(model.clone(), config, 5, 2, &first).unwrap();
+        profiled.time_phases(true);
+        // Episodes may end before the steps asked for.
+        let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
+        assert!(steps >= 3);
+        for step in 0..steps {
+            let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[step].clone()).collect();
+            let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[step + 1].clone()).collect();
+            plain.update(&actions, &obs).unwrap();
+            profiled.update(&actions, &obs).unwrap();
+        }
+        for (a, b) in plain.filters().iter().zip(profiled.filters()) {
+            let bits = |f: &ParticleFilter<LbfModel>| -> Vec<u32> {
+                f.weights().iter().map(|w| w.to_bits()).collect()
+            };
+            assert_eq!(bits(a), bits(b), "beta {beta}");
+            assert_eq!(a.map_estimate(), b.map_estimate(), "beta {beta}");
+        }
+        let times = profiled.phase_times();
+        assert_eq!(times.updates, 5 * steps as u64, "beta {beta}");
+        for phase in Phase::ALL {
+            // Without a refill (beta = 1) only motion, logits and blend run.
+            let runs = beta < 1.0 || matches!(phase, Phase::MotionLogits | Phase::Blend);
+            assert_eq!(times.of(phase) > 0.0, runs, "beta {beta}, {phase:?}");
+        }
+        assert_eq!(plain.phase_times(), PhaseTimes::default());
+        profiled.time_phases(false);
+        assert_eq!(profiled.phase_times(), PhaseTimes::default());
+    }
 }
 
 #[test]

@@ -4,6 +4,7 @@
 use super::crew::Crew;
 use super::model::Model;
 use super::particle_filter::{FilterConfig, FilterConfigError, ParticleFilter, Scratch};
+use super::phases::PhaseTimes;
 use crate::budget::Budget;
 use std::marker::PhantomData;
 use std::sync::{Mutex, PoisonError};
@@ -74,6 +75,8 @@ pub struct FilterBank<M: Model> {
     threads: usize,
     /// Whether updates are timed, and the last timed one.
     timing: Option<UpdateTiming>,
+    /// Whether [`FilterBank::update`] times each filter update's phases.
+    profile: bool,
 }
 
 /// What one thread of the bank keeps between updates.
@@ -81,6 +84,8 @@ struct PerThread {
     scratch: Scratch,
     /// This thread's share of the update being timed.
     time: ThreadTime,
+    /// The phases of this thread's filter updates, since profiling began.
+    phases: PhaseTimes,
 }
 
 /// One thread's share of a timed update.
@@ -216,11 +221,13 @@ impl<M: Model> FilterBank<M> {
                 .map(|_| PerThread {
                     scratch: Scratch::new(config.particles),
                     time: ThreadTime::default(),
+                    phases: PhaseTimes::default(),
                 })
                 .collect(),
             crew,
             threads,
             timing: None,
+            profile: false,
         })
     }
 
@@ -280,6 +287,7 @@ impl<M: Model> FilterBank<M> {
             }
             Instant::now()
         });
+        let profile = self.profile;
         let threads = for_each_shared(
             &mut self.crew,
             &mut self.filters,
@@ -291,6 +299,7 @@ impl<M: Model> FilterBank<M> {
                     &mut t.scratch,
                     &joint_actions[b * n..(b + 1) * n],
                     &joint_obs[b * per..(b + 1) * per],
+                    profile.then_some(&mut t.phases),
                 );
                 if let (Some(start), Some(began)) = (start, began) {
                     let now = Instant::now();
@@ -350,6 +359,7 @@ impl<M: Model> FilterBank<M> {
                     &mut t.scratch,
                     &joint_actions[b * n..(b + 1) * n],
                     &joint_obs[b * per..(b + 1) * per],
+                    None,
                 );
                 after(s, b, f);
             },
@@ -384,6 +394,26 @@ impl<M: Model> FilterBank<M> {
     /// about 0.2% of a reference one. [`FilterBank::last_timing`] tells the last.
     pub fn time_updates(&mut self, on: bool) {
         self.timing = on.then(UpdateTiming::default);
+    }
+
+    /// Times the phases of every later filter update of [`FilterBank::update`] (or
+    /// stops), from zero: five clock reads per filter update, about 0.5% of a reference
+    /// one. [`FilterBank::phase_times`] sums them.
+    pub fn time_phases(&mut self, on: bool) {
+        self.profile = on;
+        for t in &mut self.per_thread {
+            t.phases = PhaseTimes::default();
+        }
+    }
+
+    /// The phases' time over every filter update since [`FilterBank::time_phases`],
+    /// summed over the threads.
+    pub fn phase_times(&self) -> PhaseTimes {
+        let mut sum = PhaseTimes::default();
+        for t in &self.per_thread {
+            sum.add(&t.phases);
+        }
+        sum
     }
 
     /// Where the last update's time went, when updates are timed (all zero before the

@@ -10,6 +10,7 @@ mod crew;
 mod model;
 pub mod noise;
 mod particle_filter;
+mod phases;
 
 pub use bank::{BankError, FilterBank, UpdateTiming};
 pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
@@ -18,3 +19,4 @@ pub use particle_filter::{
     FilterConfig, FilterConfigError, InitMode, ParticleFilter, Scratch, UpdateError, blend_weights,
     select_top, threshold_key,
 };
+pub use phases::{Phase, PhaseTimes};

@@ -1,6 +1,7 @@
 //! The paper's Algorithm 1, made precise in DESIGN.md §2.
 
 use super::model::{Kept, Model, MutationRates};
+use super::phases::{Lap, Phase, PhaseTimes};
 use crate::rng::stream;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use thiserror::Error;
@@ -278,7 +279,7 @@ impl<M: Model> ParticleFilter<M> {
     ) -> Result<(), UpdateError> {
         self.check_inputs(joint_action, joint_obs)?;
         let mut scratch = std::mem::take(&mut self.scratch);
-        self.step(&mut scratch, joint_action, joint_obs);
+        self.step(&mut scratch, joint_action, joint_obs, None);
         self.scratch = scratch;
         Ok(())
     }
@@ -293,7 +294,7 @@ impl<M: Model> ParticleFilter<M> {
         joint_obs: &[f32],
     ) -> Result<(), UpdateError> {
         self.check_inputs(joint_action, joint_obs)?;
-        self.step(scratch, joint_action, joint_obs);
+        self.step(scratch, joint_action, joint_obs, None);
         Ok(())
     }
 
@@ -327,97 +328,163 @@ impl<M: Model> ParticleFilter<M> {
         }
     }
 
-    /// The update on inputs already checked (the bank checks a whole update's once).
+    /// The update on inputs already checked (the bank checks a whole update's once),
+    /// with its phases timed into `phases` when given. It reads as the paper's
+    /// outline: reweight (motion, logits, blend), select, then compact and refill.
     pub(super) fn step(
         &mut self,
         scratch: &mut Scratch,
         joint_action: &[M::Action],
         joint_obs: &[f32],
+        phases: Option<&mut PhaseTimes>,
     ) {
         let j = self.config.particles;
         scratch.fit(j);
         let s = scratch;
-        self.model
-            .motion_logits(&mut self.front, joint_action, joint_obs, &mut s.logits);
-        let min_w = blend_weights(&mut self.weights, &mut s.logits, self.config.alpha);
+        let mut lap = Lap::start(phases);
+        self.motion_logits(joint_action, joint_obs, &mut s.logits);
+        lap.end(Phase::MotionLogits);
+        let min_w = blend(&mut self.weights, &mut s.logits, self.config.alpha);
+        lap.end(Phase::Blend);
         let kept = self.config.kept();
-        let refill = j - kept;
-        if kept == j {
-            // beta = 1: every particle is kept with its weight, in its slot.
-            self.updates += 1;
-            return;
+        if kept < j {
+            if j - kept <= kept {
+                let from_slots = self.select_in_place(s);
+                lap.end(Phase::Select);
+                self.compact_in_place(s);
+                lap.end(Phase::Compact);
+                self.refill_in_place(s, from_slots, min_w);
+                lap.end(Phase::Refill);
+            } else if self.back.is_some() {
+                self.select_into_back(s);
+                lap.end(Phase::Select);
+                self.gather_into_back();
+                lap.end(Phase::Compact);
+                self.refill_back_and_swap(s, min_w);
+                lap.end(Phase::Refill);
+            }
         }
+        // beta = 1: every particle is kept with its weight, in its slot.
+        self.updates += 1;
+        lap.finish();
+    }
+
+    /// Moves the particles by the joint action and writes each one's logit (Eq. 2).
+    #[inline(never)]
+    fn motion_logits(&mut self, joint_action: &[M::Action], joint_obs: &[f32], logits: &mut [f32]) {
+        self.model
+            .motion_logits(&mut self.front, joint_action, joint_obs, logits);
+    }
+
+    /// The M best are all kept (beta >= 1/2): marks and lists the kept, packs their
+    /// weights to the front, and lists the copies' sources; true when the sources are
+    /// a whole prefix (`Scratch::slots`), false when listed in `Scratch::sources`.
+    #[inline(never)]
+    fn select_in_place(&mut self, s: &mut Scratch) -> bool {
+        let (j, kept) = (self.config.particles, self.config.kept());
+        let refill = j - kept;
         // The kept are the particles whose selection key is at most the K-th's.
         let kept_key = threshold_key(&self.weights, &mut s.keys, kept);
-        if refill <= kept {
-            // The M best are all kept: compact the kept (and their weights) to the
-            // front, then copy the best of them onto slots K..J (a whole prefix when
-            // M = K, beta = 1/2).
-            // The logits are spent: their buffer takes the packed weights.
-            let listed = pack_kept(
-                &self.weights,
-                &mut s.logits,
-                kept_key,
-                &mut s.kept_mask,
-                &mut s.kept,
-                M::KEPT_LIST,
-            );
-            std::mem::swap(&mut self.weights, &mut s.logits);
-            debug_assert_eq!(listed, kept);
-            let sources = if refill == kept || refill == 0 {
-                &s.slots[..refill]
-            } else {
-                // Compaction keeps the index order, so ties between the kept still go
-                // to the lower (original) index.
-                let front = &self.weights[..kept];
-                let best_key = threshold_key(front, &mut s.keys, refill);
-                mark_at_most(front, best_key, &mut s.best_mask);
-                let listed = list_marked(&s.best_mask, kept, &mut s.sources);
-                debug_assert_eq!(listed, refill);
-                &s.sources[..refill]
-            };
-            self.weights[kept..].fill(min_w);
-            let survivors = Kept {
-                mask: &s.kept_mask,
-                len: kept,
-                indices: &s.kept[..if M::KEPT_LIST { kept } else { 0 }],
-            };
-            self.model.compact(&mut self.front, &survivors);
-            self.model.refill(
-                &mut self.front,
-                sources,
-                kept,
-                &self.config.mutation,
-                &mut self.rng,
-            );
-        } else if let Some(back) = &mut self.back {
-            // Some of the M best are dropped ones: build the new set in the second
-            // buffer, the kept and then the best, each in index order.
-            mark_at_most(&self.weights, kept_key, &mut s.kept_mask);
-            let listed = list_marked(&s.kept_mask, j, &mut back.gather[..kept]);
-            debug_assert_eq!(listed, kept);
-            let best_key = threshold_key(&self.weights, &mut s.keys, refill);
-            mark_at_most(&self.weights, best_key, &mut s.best_mask);
-            let listed = list_marked(&s.best_mask, j, &mut back.gather[kept..]);
-            debug_assert_eq!(listed, refill);
-            self.model
-                .gather(&self.front, &back.gather, &mut back.batch);
-            for (w, &i) in back.weights[..kept].iter_mut().zip(&back.gather[..kept]) {
-                *w = self.weights[i as usize];
-            }
-            back.weights[kept..].fill(min_w);
-            // Mutate the copies where they now are (slots K..J of the second buffer).
-            self.model.refill(
-                &mut back.batch,
-                &s.slots[kept..],
-                kept,
-                &self.config.mutation,
-                &mut self.rng,
-            );
-            std::mem::swap(&mut self.front, &mut back.batch);
-            std::mem::swap(&mut self.weights, &mut back.weights);
+        // The logits are spent: their buffer takes the packed weights.
+        let listed = pack_kept(
+            &self.weights,
+            &mut s.logits,
+            kept_key,
+            &mut s.kept_mask,
+            &mut s.kept,
+            M::KEPT_LIST,
+        );
+        std::mem::swap(&mut self.weights, &mut s.logits);
+        debug_assert_eq!(listed, kept);
+        if refill == kept || refill == 0 {
+            return true;
         }
-        self.updates += 1;
+        // Compaction keeps the index order, so ties between the kept still go to the
+        // lower (original) index.
+        let front = &self.weights[..kept];
+        let best_key = threshold_key(front, &mut s.keys, refill);
+        mark_at_most(front, best_key, &mut s.best_mask);
+        let listed = list_marked(&s.best_mask, kept, &mut s.sources);
+        debug_assert_eq!(listed, refill);
+        false
+    }
+
+    /// Left-packs the kept particles' columns (their weights are packed already).
+    #[inline(never)]
+    fn compact_in_place(&mut self, s: &Scratch) {
+        let kept = self.config.kept();
+        let survivors = Kept {
+            mask: &s.kept_mask,
+            len: kept,
+            indices: &s.kept[..if M::KEPT_LIST { kept } else { 0 }],
+        };
+        self.model.compact(&mut self.front, &survivors);
+    }
+
+    /// Copies the best onto slots K..J at the minimum weight and mutates the copies.
+    #[inline(never)]
+    fn refill_in_place(&mut self, s: &Scratch, from_slots: bool, min_w: f32) {
+        let (j, kept) = (self.config.particles, self.config.kept());
+        let refill = j - kept;
+        let sources = if from_slots {
+            &s.slots[..refill]
+        } else {
+            &s.sources[..refill]
+        };
+        self.weights[kept..].fill(min_w);
+        self.model.refill(
+            &mut self.front,
+            sources,
+            kept,
+            &self.config.mutation,
+            &mut self.rng,
+        );
+    }
+
+    /// Some of the M best are dropped ones (beta < 1/2): lists the new set for the
+    /// second buffer, the kept and then the best, each in index order.
+    #[inline(never)]
+    fn select_into_back(&mut self, s: &mut Scratch) {
+        let (j, kept) = (self.config.particles, self.config.kept());
+        let Some(back) = &mut self.back else { return };
+        let kept_key = threshold_key(&self.weights, &mut s.keys, kept);
+        mark_at_most(&self.weights, kept_key, &mut s.kept_mask);
+        let listed = list_marked(&s.kept_mask, j, &mut back.gather[..kept]);
+        debug_assert_eq!(listed, kept);
+        let best_key = threshold_key(&self.weights, &mut s.keys, j - kept);
+        mark_at_most(&self.weights, best_key, &mut s.best_mask);
+        let listed = list_marked(&s.best_mask, j, &mut back.gather[kept..]);
+        debug_assert_eq!(listed, j - kept);
+    }
+
+    /// Gathers the listed particles and the kept weights into the second buffer.
+    #[inline(never)]
+    fn gather_into_back(&mut self) {
+        let kept = self.config.kept();
+        let Some(back) = &mut self.back else { return };
+        self.model
+            .gather(&self.front, &back.gather, &mut back.batch);
+        for (w, &i) in back.weights[..kept].iter_mut().zip(&back.gather[..kept]) {
+            *w = self.weights[i as usize];
+        }
+    }
+
+    /// Mutates the copies where they now are (slots K..J of the second buffer) at the
+    /// minimum weight, and makes the second buffer the front.
+    #[inline(never)]
+    fn refill_back_and_swap(&mut self, s: &Scratch, min_w: f32) {
+        let kept = self.config.kept();
+        let Some(back) = &mut self.back else { return };
+        back.weights[kept..].fill(min_w);
+        self.model.refill(
+            &mut back.batch,
+            &s.slots[kept..],
+            kept,
+            &self.config.mutation,
+            &mut self.rng,
+        );
+        std::mem::swap(&mut self.front, &mut back.batch);
+        std::mem::swap(&mut self.weights, &mut back.weights);
     }
 
     /// The model.
@@ -529,6 +596,12 @@ pub fn first_max_index(values: &[f32]) -> usize {
         .iter()
         .position(|&x| x == max)
         .map_or(0, |i| at + i)
+}
+
+/// [`blend_weights`], kept out of line so that profiles (callgrind) see the phase.
+#[inline(never)]
+fn blend(weights: &mut [f32], logits: &mut [f32], alpha: f32) -> f32 {
+    blend_weights(weights, logits, alpha)
 }
 
 /// Eq. 3: `w_i <- alpha*w_i + (1-alpha)*softmax(logits)_i`, the max subtracted
