@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The pfmarl particle filter in numpy: the Python baseline of docs/benchmarks.md.
 
-The same algorithm as pfmarl (DESIGN.md §2: motion, inverse observation, logits
+The same algorithm as pfmarl (docs/filter.md: motion, inverse observation, logits
 sum_j 1/sqrt(1+d_j^2), weights alpha*w + (1-alpha)*softmax, keep the top beta*J,
 refill with mutated copies of the best at min_w) on the same workload as
 `pfmarl bench` (Foraging-2s-8x8-2p-2f-v3, B filters x J particles, sigma 0.5,

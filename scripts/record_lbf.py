@@ -15,10 +15,10 @@ Usage:
     python3 scripts/record_lbf.py --out /tmp/fuzz --fuzz 2000         # random configs (not committed)
 
 Every episode runs on a freshly constructed `ForagingEnv` (no stale positions,
-SPEC_LBF §5). Actions come from a seeded mix of controllers: `uniform` (0..5, so
+lbforaging's `spawn_players`). Actions come from a seeded mix of controllers: `uniform` (0..5, so
 invalid actions occur), `valid` (uniform over the valid actions) and the package's
 own heuristics H1..H4, each with an epsilon chance of a uniform action. The format
-is described in shared/REFERENCE_FORMAT.md §2.
+is described in docs/reference-format.md.
 """
 
 import argparse
@@ -47,7 +47,7 @@ STATE_DOC = (
 def load_heuristics():
     """Load lbforaging's H1..H4 unmodified.
 
-    `import lbforaging.agents` fails in 2.0.0 (SPEC_LBF §1): heuristic_agent.py
+    `import lbforaging.agents` fails in 2.0.0 (lbforaging's `agents/__init__.py` imports a module it does not ship): heuristic_agent.py
     imports `foraging.environment`, and the package __init__ imports modules that
     need pandas/plotly/networkx. Alias `foraging` to `lbforaging.foraging` (so the
     heuristics' Action is the env's Action) and load the two files by path.
@@ -241,7 +241,7 @@ def random_config(rng):
     food = int(rng.integers(0, 9))
     sight = int(rng.integers(0, max(rows, cols)))
     if rows != cols:
-        sight = min(sight, (min(rows, cols) - 1) // 2)  # the package's bounds assert (SPEC_LBF §7.1)
+        sight = min(sight, (min(rows, cols) - 1) // 2)  # the package's bounds assert (lbforaging's `_make_gym_obs`)
 
     def levels(n, lo, hi):
         if rng.random() < 0.6:

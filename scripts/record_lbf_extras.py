@@ -11,7 +11,7 @@ Writes two gzip JSON Lines files, read by `tests/lbf_extras.rs`:
   `{"config": kwargs, "episodes": [{"seed": int|null, "state": S, "actions": [[a..]..]}]}`.
   `state` is the state right after that reset (`seed: null` continues the
   generator); `actions` are then stepped before the next reset. A second reset
-  excludes the cells where the previous episode left its players (SPEC_LBF §5).
+  excludes the cells where the previous episode left its players (lbforaging's `reset`, `spawn_food`, `spawn_players`).
 * `heuristics.jsonl.gz`: one line per (state, agent):
   `{"config": kwargs, "state": S, "agent": i, "decisions": {"H1": code|"random", ...}}`,
   the package's own H1..H4 on `env._make_obs(player)`, with `random.choice`

@@ -309,7 +309,7 @@ def record_episode(path, name, config, seed, heuristic_prob, cap):
         counts["deliveries"] += len(res["deliveries"])
         line = {"type": "step", "t": t, "state_before": before, "actions": actions}
         line.update(res)
-        # key order of REFERENCE_FORMAT §3.7
+        # key order of docs/reference-format.md
         order = ["type", "t", "state_before", "actions", "effective_actions", "rewards", "obs",
                  "done", "truncated", "deliveries", "state_after"]
         lines.append({k: line[k] for k in order})

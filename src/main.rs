@@ -123,7 +123,7 @@ enum Command {
         #[command(flatten)]
         eval: EvalArgs,
     },
-    /// Measure particle-updates per second of a filter bank (DESIGN.md §5).
+    /// Measure particle-updates per second of a filter bank.
     ///
     /// The reference workload: 64 filters x 4096 particles on
     /// Foraging-2s-8x8-2p-2f-v3, sigma 0.5, on heuristic (H1) trajectories recorded

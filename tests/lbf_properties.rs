@@ -38,7 +38,7 @@ fn config_strategy() -> impl Strategy<Value = LbfConfig> {
         )
 }
 
-/// The masking rules of SPEC_LBF §4, written again from the text.
+/// The masking rules of lbforaging's `_is_valid_action`, written again from scratch.
 fn mask_by_rules(spec: &LbfSpec, env: &LbfEnv, player: usize) -> ActionMask {
     let Pos { row, col } = env.positions()[player];
     let food = |r: usize, c: usize| env.food().any(|f| f.pos == Pos::new(r, c));
@@ -132,7 +132,7 @@ proptest! {
             let eaten: Vec<_> = before.iter().filter(|f| !after.contains(f)).collect();
             let gained: f64 = env.rewards().iter().filter(|&&r| r > 0.0).sum();
             if config.normalize_reward {
-                // A successful group shares exactly food / food_spawned (Eq. of SPEC_LBF §6.5).
+                // A successful group shares exactly food / food_spawned (lbforaging's reward rule).
                 let expected: f64 = eaten.iter().map(|f| f64::from(f.level) / f64::from(spawned)).sum();
                 prop_assert!((gained - expected).abs() < 1e-12, "gained {gained}, expected {expected}");
             } else {

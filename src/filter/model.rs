@@ -3,7 +3,7 @@
 use rand_xoshiro::Xoshiro256PlusPlus;
 use wide::u32x8;
 
-/// Per-copy probabilities of the mutation kinds (DESIGN.md §2.5).
+/// Per-copy probabilities of the mutation kinds (docs/filter.md, Mutation).
 ///
 /// Each refilled copy independently gets each kind with its probability; what a
 /// kind means is the model's (LBF: move an entity one cell, change a level within

@@ -1,4 +1,4 @@
-//! The observation noise model (DESIGN.md §3): misses, Gaussian noise, rounding.
+//! The observation noise model (docs/filter.md): misses, Gaussian noise, rounding.
 
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;

@@ -1,4 +1,4 @@
-//! The paper's Algorithm 1, made precise in DESIGN.md §2.
+//! The paper's Algorithm 1, made precise in docs/filter.md.
 
 use super::model::{Kept, Model, MutationRates};
 use super::phases::{Lap, Phase, PhaseTimes};
@@ -10,7 +10,7 @@ use wide::{f32x8, i32x8, u32x8};
 /// Distinguishes a filter's init stream from its update stream.
 const INIT_STREAM_SALT: u64 = 0x1417_0000_0000_0001;
 
-/// How the particles are first drawn (DESIGN.md §2.6).
+/// How the particles are first drawn (docs/filter.md, Initialisation).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum InitMode {
     /// From the env's reset distribution only.

@@ -1,4 +1,4 @@
-//! Replay of `lbf-ref-jsonl-v1` files (REFERENCE_FORMAT.md §2) against [`LbfEnv`].
+//! Replay of `lbf-ref-jsonl-v1` files (docs/reference-format.md) against [`LbfEnv`].
 
 use super::lines::{JsonLines, parse_as};
 use super::{Mismatch, ReplayError, ReplayReport, StepLabel};
@@ -132,7 +132,7 @@ impl Checker {
         }
     }
 
-    /// Bit-exact float comparison (so 0.0 and -0.0 differ, as REFERENCE_FORMAT §1 asks).
+    /// Bit-exact float comparison (so 0.0 and -0.0 differ, as docs/reference-format.md says).
     fn floats(&mut self, step: &StepLabel, field: &str, expected: &[f64], got: &[f64]) {
         let same = expected.len() == got.len()
             && expected

@@ -16,7 +16,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
-/// Where in a file a mismatch was found (REFERENCE_FORMAT §5.4).
+/// Where in a file a mismatch was found (docs/reference-format.md).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum StepLabel {
     /// The LBF reset check.

@@ -1,4 +1,4 @@
-//! Replay of RWARE files (REFERENCE_FORMAT.md §3–5): `rware-trajectory/1`
+//! Replay of RWARE files (docs/reference-format.md): `rware-trajectory/1`
 //! episodes and one-step case files, against [`RwareEnv`].
 
 use std::collections::HashSet;

@@ -3,7 +3,7 @@
 //!
 //! Only the calls the reference envs make are provided: `integers` (Lemire's
 //! rejection, unit ranges consume nothing), `permutation`, and the raw 32/64-bit
-//! draws with PCG64's half-word buffer (SPEC_LBF §5). Every draw path is checked
+//! draws with PCG64's half-word buffer (lbforaging's `reset`, `spawn_food`, `spawn_players`). Every draw path is checked
 //! against values printed by numpy itself (see the tests below).
 
 /// numpy's `SeedSequence` entropy pool (pool size 4, 32-bit words).
@@ -217,7 +217,7 @@ impl NumpyGenerator {
 
     /// numpy's `random_bounded_uint64(0, max)` (Lemire, unmasked): uniform on `0..=max`.
     ///
-    /// `max = 0` consumes nothing. This is the draw behind `choice` (SPEC_RWARE §6.1).
+    /// `max = 0` consumes nothing. This is the draw behind `choice` (rware's `reset`).
     pub fn bounded(&mut self, max: u64) -> u64 {
         if max == 0 {
             0
@@ -232,7 +232,7 @@ impl NumpyGenerator {
         }
     }
 
-    /// `choice(n, size=k, replace=False)` into `out` (SPEC_RWARE §6.2).
+    /// `choice(n, size=k, replace=False)` into `out` (rware's request queue draw).
     ///
     /// Floyd's algorithm then a shuffle of the k picks when `n <= 10000` or
     /// `k <= n / 50`, otherwise a tail shuffle of `0..n`. `None` when `k > n`

@@ -1,4 +1,4 @@
-//! The `ForagingEnv` constructor parameters (SPEC_LBF §2), and their validation.
+//! The `ForagingEnv` constructor parameters (lbforaging's `ForagingEnv.__init__`), and their validation.
 //!
 //! [`LbfConfig`] is what a user writes (every parameter, with the package's
 //! defaults); [`LbfConfig::validate`] turns it once into an [`LbfSpec`], the
@@ -33,7 +33,7 @@ impl From<Vec<u32>> for LevelSpec {
 
 /// Every constructor parameter of lbforaging's `ForagingEnv`, with its default.
 ///
-/// Field names and meanings are the package's (SPEC_LBF §2). Positions are
+/// Field names and meanings are the package's (lbforaging's `ForagingEnv.__init__`). Positions are
 /// `(row, col)`. `render_mode` has no counterpart: pfmarl does not render.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LbfConfig {

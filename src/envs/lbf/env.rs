@@ -1,4 +1,5 @@
-//! The exact LBF env: `reset` (SPEC_LBF §5), `step` (§6) and valid actions (§4).
+//! The exact LBF env: `reset`, `step` and the valid actions, as lbforaging's `ForagingEnv`
+//! does them (its `reset`, `spawn_food`, `spawn_players`, `step`, `_is_valid_action`).
 
 use super::config::{LbfConfig, LbfConfigError, LbfSpec};
 use super::state::{Action, ActionMask, Food, LbfState, LbfStateError, Pos};
@@ -35,7 +36,7 @@ pub enum LbfStepError {
 /// Construct it with [`LbfEnv::new`], which performs the first `reset(seed)` on a
 /// fresh env. A later [`LbfEnv::reset`] on the same object behaves like the
 /// package's second reset, including the exclusion of the previous episode's
-/// player cells (SPEC_LBF §5 "stale positions").
+/// player cells (lbforaging's `spawn_players`; docs/lbf.md).
 #[derive(Clone, Debug)]
 pub struct LbfEnv {
     spec: LbfSpec,
@@ -218,7 +219,7 @@ impl LbfEnv {
         self.field[pos.row * self.spec.cols() + pos.col]
     }
 
-    /// The valid actions of `player` in the current state (SPEC_LBF §4).
+    /// The valid actions of `player` in the current state (lbforaging's `_is_valid_action`).
     pub fn valid_actions(&self, player: usize) -> ActionMask {
         let (rows, cols) = (self.spec.rows(), self.spec.cols());
         let Pos { row: r, col: c } = self.positions[player];
@@ -257,7 +258,7 @@ impl LbfEnv {
         }
     }
 
-    /// One step of the joint action (SPEC_LBF §6). Rewards are in [`LbfEnv::rewards`] afterwards.
+    /// One step of the joint action (lbforaging's `step`). Rewards are in [`LbfEnv::rewards`] afterwards.
     pub fn step(&mut self, actions: &[Action]) -> Result<StepOutcome, LbfStepError> {
         let n = self.spec.players();
         if actions.len() != n {

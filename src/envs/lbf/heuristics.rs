@@ -1,4 +1,4 @@
-//! lbforaging's heuristic agents H1–H4 (SPEC_LBF §9).
+//! lbforaging's heuristic agents H1–H4 (its `agents/heuristic_agent.py`).
 //!
 //! The decision rule ([`decide`]) is the package's, exactly: it was checked
 //! against the package's own heuristic objects on recorded states (see

@@ -1,4 +1,4 @@
-//! The gymnasium ids lbforaging 2.0.0 registers (SPEC_LBF §3), parsed into configs.
+//! The gymnasium ids lbforaging 2.0.0 registers (lbforaging's `__init__.py`), parsed into configs.
 
 use super::config::LbfConfig;
 use thiserror::Error;

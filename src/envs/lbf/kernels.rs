@@ -112,7 +112,7 @@ macro_rules! unroll {
     }};
 }
 
-/// Motion (SPEC_LBF §6): masking, simultaneous moves with swaps and overlaps,
+/// Motion (lbforaging's `step`): masking, simultaneous moves with swaps and overlaps,
 /// loading groups and food removal, for every particle at once.
 ///
 /// Loading by groups of the adjacent loaders equals the package's set-order loop
@@ -271,7 +271,7 @@ fn store_moved<L: Lanes, const A: usize, const G: usize>(
 
 /// Inverse observation fused with the distance and Eq. 2: for every particle,
 /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`, where `h_j` is agent j's
-/// exact vector observation (SPEC_LBF §7.1) and `o_j` its (noisy) observation.
+/// exact vector observation (lbforaging's `_make_gym_obs`) and `o_j` its (noisy) observation.
 pub fn logits(shape: &KernelShape, batch: &LbfColumns, joint_obs: &[f32], out: &mut [f32]) {
     dispatch!(shape, logits_impl(shape, batch, joint_obs, out))
 }

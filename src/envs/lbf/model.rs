@@ -610,7 +610,7 @@ impl Model for LbfScalarModel {
     }
 }
 
-/// Weighted per-cell marginals of a particle set (DESIGN.md §2.7), row-major `rows*cols`.
+/// Weighted per-cell marginals of a particle set (docs/filter.md, Estimates), row-major `rows*cols`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LbfMarginals {
     /// Probability that a food item stands on each cell.

@@ -1,4 +1,4 @@
-//! The refill's mutation (DESIGN.md §2.5) as a pure function of a particle and 16
+//! The refill's mutation (docs/filter.md, Mutation) as a pure function of a particle and 16
 //! random 16-bit draws, written twice: per particle ([`mutate`]), the definition and
 //! the scalar reference path's; and over a group of copies in the lanes of AVX2
 //! registers ([`mutate_lanes`]: 32 copies in `i8x32`, or 16 in `i16x16` when values

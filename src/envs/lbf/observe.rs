@@ -1,4 +1,4 @@
-//! Observations (SPEC_LBF §7): the vector observation and the grid observation.
+//! Observations (lbforaging's `_make_gym_obs`): the vector observation and the grid observation.
 
 use super::env::LbfEnv;
 use super::state::Pos;

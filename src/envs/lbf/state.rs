@@ -1,4 +1,4 @@
-//! The dynamic LBF state (SPEC_LBF §0), actions and action masks.
+//! The dynamic LBF state (lbforaging's `ForagingEnv` fields), actions and action masks.
 
 use super::config::LbfSpec;
 use serde::{Deserialize, Serialize};
@@ -67,12 +67,12 @@ impl From<Food> for (usize, usize, u32) {
 ///
 /// This is the state the reference files record and the particle filter
 /// estimates (a particle is one of these). Its serde form is the reference
-/// files' state object `S` (REFERENCE_FORMAT.md §2.4).
+/// files' state object `S` (docs/reference-format.md).
 #[derive(Clone, Debug, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
 pub struct LbfState {
     /// Steps taken since reset.
     pub current_step: u64,
-    /// Player positions, by player index. Two players may share a cell (SPEC_LBF §6, overlap).
+    /// Player positions, by player index. Two players may share a cell (lbforaging's `step` lets them).
     pub positions: Vec<Pos>,
     /// Player levels, constant during an episode.
     pub levels: Vec<u32>,
@@ -183,7 +183,7 @@ pub enum LbfStateError {
 }
 
 impl LbfState {
-    /// Checks that this state could occur in an env of `spec` (SPEC_LBF §5, §6).
+    /// Checks that this state could occur in an env of `spec` (lbforaging's `reset` and `step`).
     pub fn validate(&self, spec: &LbfSpec) -> Result<(), LbfStateError> {
         let (n, rows, cols) = (spec.players(), spec.rows(), spec.cols());
         for (what, got) in [
@@ -255,7 +255,7 @@ impl LbfState {
     }
 }
 
-/// An LBF action (SPEC_LBF §4). NORTH decreases the row.
+/// An LBF action (lbforaging's `_is_valid_action`). NORTH decreases the row.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
 #[repr(u8)]
 pub enum Action {

@@ -1,4 +1,5 @@
-//! rware's collision resolution (SPEC_RWARE §8.2) over the move graph, without networkx.
+//! rware's collision resolution (its `step` does it through networkx) over the move graph,
+//! without networkx.
 //!
 //! Every agent adds one edge `own cell → target`, so each weakly connected
 //! component has exactly one terminal: a cycle (self-loops included) or a sink
@@ -312,7 +313,7 @@ impl CollisionResolver {
         }
     }
 
-    /// The node order networkx's subgraph copy iterates (SPEC_RWARE §8.2).
+    /// The node order networkx's subgraph copy iterates (rware's `step`, through networkx).
     fn rank_component(&mut self, use_set: bool) {
         if !use_set {
             for &v in &self.component {

@@ -1,4 +1,4 @@
-//! The `Warehouse` constructor parameters (SPEC_RWARE §2) and the static map
+//! The `Warehouse` constructor parameters (rware's `Warehouse.__init__`) and the static map
 //! they produce (§4), validated once.
 //!
 //! [`RwareConfig`] is what a user writes (every parameter, with the package's
@@ -39,7 +39,7 @@ impl RewardType {
 pub enum ObservationType {
     /// A typed per-agent struct ([`super::DictObservation`]).
     Dict,
-    /// One f32 vector per agent (SPEC_RWARE §9.1), the default.
+    /// One f32 vector per agent (rware's `_make_obs`), the default.
     #[default]
     Flattened,
     /// Image layers cropped around each agent (§9.3).
@@ -84,7 +84,7 @@ fn default_true() -> bool {
 
 /// Every constructor parameter of rware's `Warehouse`, with its default.
 ///
-/// Names and meanings are the package's (SPEC_RWARE §2); `render_mode` has no
+/// Names and meanings are the package's (rware's `Warehouse.__init__`); `render_mode` has no
 /// counterpart (pfmarl does not render). `None` or `Some(0)` turns a limit off,
 /// as the package's truthiness test does.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -322,7 +322,7 @@ pub struct Layout {
 }
 
 impl Layout {
-    /// SPEC_RWARE §4.1: aisles every third column and every `h+1` rows, the
+    /// rware's `_make_layout_from_params`: aisles every third column and every `h+1` rows, the
     /// delivery row, and the queue in front of the goals.
     pub fn from_params(
         shelf_columns: usize,
@@ -358,7 +358,7 @@ impl Layout {
         Ok(Self::with_shelves(height, width, highways, goals))
     }
 
-    /// SPEC_RWARE §4.2: strip, drop spaces, split lines; `x` shelf, `.` highway, `g` goal.
+    /// rware's `_make_layout_from_str`: strip, drop spaces, split lines; `x` shelf, `.` highway, `g` goal.
     pub fn from_str_layout(text: &str) -> Result<Self, RwareConfigError> {
         // Python's str.strip() removes ASCII whitespace (and more); then every space goes.
         let stripped: String = text.trim().chars().filter(|&c| c != ' ').collect();

@@ -1,4 +1,4 @@
-//! The exact warehouse: `reset(seed)` bit-exact with numpy (SPEC_RWARE §6–7)
+//! The exact warehouse: `reset(seed)` bit-exact with numpy (rware's `reset` and `_make_layout_*`)
 //! and `step` (§8), with the occupancy grids kept as a cache.
 
 use serde::{Deserialize, Serialize};
@@ -19,7 +19,7 @@ pub(super) struct Agent {
     pub has_delivered: bool,
 }
 
-/// One delivery of a step, in goal order (REFERENCE_FORMAT §3.7; ids 1-based).
+/// One delivery of a step, in goal order (docs/reference-format.md; ids 1-based).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Delivery {
     /// The goal cell.
@@ -161,7 +161,7 @@ impl RwareEnv {
         &self.rng
     }
 
-    /// `reset(seed)`: a given seed replaces the generator; `None` keeps it (SPEC_RWARE §7).
+    /// `reset(seed)`: a given seed replaces the generator; `None` keeps it (rware's `reset`).
     pub fn reset(&mut self, seed: Option<u64>) {
         if let Some(seed) = seed {
             self.rng = NumpyGenerator::from_seed(seed);

@@ -1,4 +1,4 @@
-//! The 228 registered gymnasium ids `rware-{size}-{N}ag{diff}-v2` (SPEC_RWARE §3).
+//! The 228 registered gymnasium ids `rware-{size}-{N}ag{diff}-v2` (rware's `__init__.py`).
 
 use thiserror::Error;
 

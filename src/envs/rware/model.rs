@@ -257,7 +257,7 @@ impl RwareModel {
         }
     }
 
-    /// Deliveries in goal order (SPEC_RWARE §8.4), replacements from the particle's stream.
+    /// Deliveries in goal order (rware's `step`), replacements from the particle's stream.
     fn deliver<P: ParticleFields>(&self, p: &mut P) {
         let n = self.shape.agents;
         for &goal in &self.goals {
@@ -281,7 +281,7 @@ impl RwareModel {
         }
     }
 
-    /// The exact step of one particle (SPEC_RWARE §8), as the env does it.
+    /// The exact step of one particle (rware's `step`), as the env does it.
     fn step_particle<P: ParticleFields>(
         &self,
         p: &mut P,
@@ -437,7 +437,7 @@ impl RwareModel {
                     ty[a] = ys[a];
                 }
             }
-            // Loaded-agent cancellation (SPEC_RWARE §8.1) on the start-of-step grid: a
+            // Loaded-agent cancellation (rware's `step`) on the start-of-step grid: a
             // loaded mover whose target holds a standing shelf stays. One gather reads
             // every lane's grid word of its target cell.
             for a in 0..n {
@@ -959,7 +959,7 @@ impl RwareModel {
         p
     }
 
-    /// One mutated copy (DESIGN.md §2.5): `fire` = [step, attribute, redraw].
+    /// One mutated copy (docs/filter.md, Mutation): `fire` = [step, attribute, redraw].
     fn mutate_one<P: ParticleFields>(
         &self,
         p: &mut P,

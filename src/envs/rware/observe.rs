@@ -1,4 +1,4 @@
-//! Observations (SPEC_RWARE §9): the FLATTENED vector, the DICT form as a typed
+//! Observations (rware's `_make_obs`): the FLATTENED vector, the DICT form as a typed
 //! struct, and the IMAGE crops of the layers that work in the package.
 
 use super::config::{ImageLayer, RwareSpec};

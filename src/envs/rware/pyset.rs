@@ -1,7 +1,7 @@
 //! Iteration order of a CPython `set` of `(int, int)` tuples (CPython 3.8–3.13, 64-bit).
 //!
-//! rware's collision tie-break leaks this order through networkx (SPEC_RWARE
-//! §8.2), so the exact port needs it: the tuple hash (xxHash-style), open
+//! rware's collision tie-break leaks this order through networkx (its
+//! `step`), so the exact port needs it: the tuple hash (xxHash-style), open
 //! addressing with 9 linear probes then perturbed jumps, and the resize rule.
 //! Checked against real CPython sets recorded by `scripts/record_rware.py --pysets`.
 

@@ -1,4 +1,4 @@
-//! The warehouse's dynamic state (SPEC_RWARE §0) in the reference files' form,
+//! The warehouse's dynamic state (rware's `Warehouse` fields) in the reference files' form,
 //! and the small value types: cells, directions, actions.
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
@@ -178,7 +178,7 @@ impl AgentState {
 
 /// The complete dynamic state: with the config it determines the future, RNG included.
 ///
-/// Serde gives exactly the reference files' state object (REFERENCE_FORMAT §3.6).
+/// Serde gives exactly the reference files' state object (docs/reference-format.md).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RwareState {
     /// Robots, index = id − 1.
@@ -319,7 +319,7 @@ pub enum RwareStateError {
 }
 
 impl RwareState {
-    /// Checks the invariants of play (SPEC_RWARE §5) against a config.
+    /// Checks the invariants of play (what rware's `step` preserves) against a config.
     pub fn validate(&self, spec: &RwareSpec) -> Result<(), RwareStateError> {
         let l = &spec.layout;
         let c = &spec.config;
