@@ -138,7 +138,7 @@ enum Command {
     /// filter), and the share of time beyond the median update (updates a stalled vCPU
     /// held up).
     Bench {
-        /// An LBF id.
+        /// An LBF id (`Foraging-...`) or an RWARE id (`rware-...`); `pfmarl envs` lists them.
         #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
         env: String,
         /// Filters in the bank.
