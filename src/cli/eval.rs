@@ -1,0 +1,444 @@
+//! `pfmarl eval`, `sweep` and `demo`: the four conditions side by side.
+
+use super::fail;
+use clap::{Args, Parser};
+use pfmarl::envs::lbf::heuristics::HeuristicKind;
+use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
+use pfmarl::filter::{FilterConfig, NoiseModel};
+use pfmarl::harness::{self, Condition, EstimateKind, EvalConfig};
+use pfmarl::rollout::{EpisodeStats, run_lbf_episode};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// The options of `pfmarl eval` (and the fixed options of `sweep`).
+#[derive(Parser, Clone)]
+pub(crate) struct EvalArgs {
+    /// A registered lbforaging id (Foraging-...) or rware id (rware-...).
+    #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
+    pub(crate) env: String,
+    /// Heuristics, assigned to agents in turn (e.g. H1 or H1,H4), or the folder of a
+    /// policy trained by `pfmarl train` (its policy.json).
+    #[arg(long, default_value = "H1", value_delimiter = ',')]
+    pub(crate) policy: Vec<String>,
+    /// Gaussian noise sigma on every observation entry.
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
+    pub(crate) noise_sigma: f32,
+    /// Probability that a visible entity is reported as unseen (LBF).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub(crate) miss_prob: f32,
+    /// Probability that a binary observation feature is inverted (RWARE: all but x, y).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub(crate) flip_prob: f32,
+    /// Particles per filter (J).
+    #[arg(long, default_value_t = 1024)]
+    pub(crate) particles: usize,
+    /// Weight memory alpha of Eq. 3, in [0, 1).
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
+    pub(crate) alpha: f32,
+    /// Fraction kept per update beta, in (0, 1].
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
+    pub(crate) beta: f32,
+    /// The estimate the filtered agents act on: map or mode.
+    #[arg(long, default_value = "map")]
+    pub(crate) estimate: String,
+    /// With a trained --policy DIR: what the filtered condition hands it, map or
+    /// mean[:K] (default: what it was trained on).
+    #[arg(long)]
+    pub(crate) filtered_input: Option<String>,
+    /// Episodes per condition.
+    #[arg(long, default_value_t = 200)]
+    pub(crate) episodes: usize,
+    /// Seed (episode k resets with seed + k; noise, policies and filters derive from it).
+    #[arg(long, default_value_t = 0)]
+    pub(crate) seed: u64,
+    /// Threads of the filter bank.
+    #[arg(long, default_value_t = 2)]
+    pub(crate) threads: usize,
+    /// Conditions to run.
+    #[arg(
+        long,
+        default_value = "oracle,noisy,filtered,rounded",
+        value_delimiter = ','
+    )]
+    pub(crate) conditions: Vec<String>,
+    /// Folder for results.json (created if missing).
+    #[arg(long)]
+    pub(crate) out: Option<PathBuf>,
+}
+
+/// `pfmarl sweep`: one parameter over its values, every other option fixed.
+#[derive(Args)]
+pub(crate) struct SweepArgs {
+    /// The parameter to sweep: sigma, particles, alpha, beta, or a mutation rate (step, attribute, redraw).
+    #[arg(long)]
+    param: String,
+    /// Its values, comma separated.
+    #[arg(long, value_delimiter = ',', required = true)]
+    values: Vec<f64>,
+    /// The fixed evaluation options.
+    #[command(flatten)]
+    eval: EvalArgs,
+}
+
+impl SweepArgs {
+    /// Runs the sweep.
+    pub(crate) fn run(&self) -> ExitCode {
+        sweep(&self.param, &self.values, &self.eval)
+    }
+}
+
+/// `pfmarl demo`: `eval` with its defaults on fewer episodes, then the heuristics.
+#[derive(Args)]
+pub(crate) struct DemoArgs {
+    /// Episodes per condition.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed of the first episode (episode k resets with seed + k).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+impl DemoArgs {
+    /// Runs the demo.
+    pub(crate) fn run(&self) -> ExitCode {
+        // `eval`'s defaults, as its flags declare them.
+        let args = EvalArgs {
+            episodes: self.episodes,
+            seed: self.seed,
+            ..EvalArgs::parse_from(["eval"])
+        };
+        let code = eval(&args);
+        if code == ExitCode::SUCCESS {
+            println!();
+            heuristics_table("Foraging-2s-8x8-2p-2f-v3", 20, self.seed)
+        } else {
+            code
+        }
+    }
+}
+
+pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
+    if let [dir] = args.policy.as_slice() {
+        let path = std::path::Path::new(dir).join("policy.json");
+        if path.exists() {
+            return eval_trained(args, &path);
+        }
+    }
+    if args.filtered_input.is_some() {
+        return fail(
+            "--filtered-input applies to a trained policy (--policy DIR with a policy.json); heuristics use --estimate",
+        );
+    }
+    let cfg = match eval_config(args) {
+        Ok(cfg) => cfg,
+        Err(e) => return fail(&e),
+    };
+    if let Err(e) = check_out_dir(args.out.as_deref()) {
+        return fail(&e);
+    }
+    let start = std::time::Instant::now();
+    let report = match harness::run(&cfg) {
+        Ok(r) => r,
+        Err(e) => return fail(&e.to_string()),
+    };
+    println!(
+        "{}: {} episodes per condition, policies {}, noise sigma {}, J = {}, alpha {}, beta {}, estimate {:?}, seed {}",
+        report.env,
+        report.episodes,
+        report.policies.join(","),
+        report.noise_sigma,
+        report.particles,
+        report.alpha,
+        report.beta,
+        report.estimate,
+        report.seed
+    );
+    println!();
+    print!("{}", harness::markdown_table(&report));
+    println!();
+    let meaning = if report.env.starts_with("rware-") {
+        "return = team sum of rewards (INDIVIDUAL: one per delivery); the heuristic plans on a \
+         state decoded from the observation (oracle, noisy, rounded) or on the filter's estimate"
+    } else {
+        "return = team sum of normalised rewards, 1.0 = all food collected"
+    };
+    println!("({:.1} s; {meaning})", start.elapsed().as_secs_f64());
+    if let Some(out) = &args.out {
+        let path = out.join("results.json");
+        if let Err(e) = std::fs::write(
+            &path,
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        ) {
+            return fail(&format!("cannot write {}: {e}", path.display()));
+        }
+        println!("wrote {}", path.display());
+        match harness::plots::plot_eval(&report, out) {
+            Ok(()) => println!(
+                "wrote {}/returns.{{png,svg}} and estimation.{{png,svg}}",
+                out.display()
+            ),
+            Err(e) => eprintln!("warning: plots not written: {e}"),
+        }
+    }
+    ExitCode::SUCCESS
+}
+
+/// Creates `out` and checks it can be written, before any long run.
+pub(crate) fn check_out_dir(out: Option<&std::path::Path>) -> Result<(), String> {
+    let Some(out) = out else { return Ok(()) };
+    let probe = out.join(".pfmarl-write-test");
+    std::fs::create_dir_all(out)
+        .and_then(|_| std::fs::write(&probe, b""))
+        .map_err(|e| format!("cannot write to --out {}: {e}", out.display()))?;
+    let _ = std::fs::remove_file(probe);
+    Ok(())
+}
+
+pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
+    if let Err(e) = check_out_dir(args.out.as_deref()) {
+        return fail(&e);
+    }
+    let base = match eval_config(args) {
+        Ok(cfg) => cfg,
+        Err(e) => return fail(&e),
+    };
+    let mut reports = Vec::new();
+    let mut runs = Vec::new();
+    println!(
+        "{}: sweep of {param}, {} episodes per condition and value",
+        base.env, base.episodes
+    );
+    println!();
+    println!(
+        "| {param} | oracle | noisy | filtered | rounded | filtered state exact | filtered obs exact | rounded obs exact |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    for &v in values {
+        let mut cfg = base.clone();
+        match param {
+            "sigma" => cfg.noise.sigma = v as f32,
+            "particles" => cfg.filter.particles = v as usize,
+            "alpha" => cfg.filter.alpha = v as f32,
+            "beta" => cfg.filter.beta = v as f32,
+            "step" => cfg.filter.mutation.step = v as f32,
+            "attribute" => cfg.filter.mutation.attribute = v as f32,
+            "redraw" => cfg.filter.mutation.redraw = v as f32,
+            other => {
+                return fail(&format!(
+                    "unknown --param '{other}': expected sigma, particles, alpha, beta, step, attribute or redraw"
+                ));
+            }
+        }
+        cfg.progress = false;
+        let report = match harness::run(&cfg) {
+            Ok(r) => r,
+            Err(e) => return fail(&format!("{param} = {v}: {e}")),
+        };
+        let cell = |name: &str| {
+            report.conditions.get(name).map_or("-".to_string(), |r| {
+                format!("{:.3} [{:.3}, {:.3}]", r.mean_return, r.ci95[0], r.ci95[1])
+            })
+        };
+        let est = |name: &str, f: &dyn Fn(&harness::EstimationStats) -> Option<f64>| {
+            report
+                .conditions
+                .get(name)
+                .and_then(|r| r.estimation.as_ref())
+                .and_then(f)
+                .map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x))
+        };
+        println!(
+            "| {v} | {} | {} | {} | {} | {} | {} | {} |",
+            cell("oracle"),
+            cell("noisy"),
+            cell("filtered"),
+            cell("rounded"),
+            est("filtered", &|e| e.state_exact_rate),
+            est("filtered", &|e| Some(e.observation_exact_rate)),
+            est("rounded", &|e| Some(e.observation_exact_rate)),
+        );
+        reports.push(serde_json::json!({ "value": v, "report": &report }));
+        runs.push((v, report));
+    }
+    if let Some(out) = &args.out {
+        let path = out.join("sweep.json");
+        let doc = serde_json::json!({ "param": param, "values": values, "runs": reports });
+        if let Err(e) = std::fs::write(
+            &path,
+            serde_json::to_string_pretty(&doc).unwrap_or_default(),
+        ) {
+            return fail(&format!("cannot write {}: {e}", path.display()));
+        }
+        println!();
+        println!("wrote {}", path.display());
+        match harness::plots::plot_sweep(param, &runs, out) {
+            Ok(()) => println!(
+                "wrote {}/sweep_return.{{png,svg}} and sweep_estimation.{{png,svg}}",
+                out.display()
+            ),
+            Err(e) => eprintln!("warning: plots not written: {e}"),
+        }
+    }
+    ExitCode::SUCCESS
+}
+
+/// The evaluation config an `eval`/`sweep` command line asks for.
+pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, String> {
+    let policies = args
+        .policy
+        .iter()
+        .map(|p| p.parse())
+        .collect::<Result<Vec<HeuristicKind>, String>>()?;
+    let estimate: EstimateKind = args.estimate.parse()?;
+    let mut conditions = Vec::new();
+    for name in &args.conditions {
+        match Condition::ALL
+            .iter()
+            .find(|c| c.name() == name.to_ascii_lowercase())
+        {
+            Some(&c) => conditions.push(c),
+            None => {
+                return Err(format!(
+                    "unknown condition '{name}': expected oracle, noisy, filtered or rounded"
+                ));
+            }
+        }
+    }
+    Ok(EvalConfig {
+        env: args.env.clone(),
+        policies,
+        noise: NoiseModel {
+            sigma: args.noise_sigma,
+            miss_prob: args.miss_prob,
+            round: false,
+            flip_prob: args.flip_prob,
+        },
+        filter: FilterConfig {
+            particles: args.particles,
+            alpha: args.alpha,
+            beta: args.beta,
+            ..FilterConfig::default()
+        },
+        estimate,
+        episodes: args.episodes,
+        seed: args.seed,
+        threads: args.threads,
+        conditions,
+        progress: true,
+    })
+}
+
+pub(crate) fn heuristics_table(id: &str, episodes: u64, seed: u64) -> ExitCode {
+    let spec: LbfSpec = match parse_lbf_id(id).map(|c| c.validate()) {
+        Ok(Ok(spec)) => spec,
+        Ok(Err(e)) => return fail(&e.to_string()),
+        Err(e) => return fail(&e.to_string()),
+    };
+    if episodes == 0 {
+        return fail("--episodes must be at least 1");
+    }
+    println!(
+        "{id}: {episodes} episodes per heuristic, reset seeds {seed}..{}",
+        seed + episodes - 1
+    );
+    println!();
+    println!("| policy | mean return | mean steps | foods collected | all food collected |");
+    println!("|---|---|---|---|---|");
+    for kind in HeuristicKind::ALL {
+        let runs: Vec<EpisodeStats> = (0..episodes)
+            .map(|k| run_lbf_episode(&spec, &[kind], seed + k, seed + k, 10_000))
+            .collect();
+        let mean =
+            |f: &dyn Fn(&EpisodeStats) -> f64| runs.iter().map(f).sum::<f64>() / runs.len() as f64;
+        let collected: usize = runs.iter().map(|r| r.foods_collected).sum();
+        let spawned: usize = runs.iter().map(|r| r.foods_spawned).sum();
+        let cleared = runs
+            .iter()
+            .filter(|r| r.foods_collected == r.foods_spawned)
+            .count();
+        println!(
+            "| {kind} | {:.3} | {:.1} | {collected}/{spawned} | {cleared}/{} |",
+            mean(&|r| r.team_return),
+            mean(&|r| r.steps as f64),
+            runs.len()
+        );
+    }
+    println!();
+    println!("return: team sum of normalised rewards (1.0 = every food collected)");
+    ExitCode::SUCCESS
+}
+
+/// `pfmarl eval --policy DIR`: a trained policy under each asked condition.
+pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) => return fail(&format!("cannot read {}: {e}", path.display())),
+    };
+    let checkpoint: pfmarl::rl::ppo::Checkpoint = match serde_json::from_str(&text) {
+        Ok(c) => c,
+        Err(e) => {
+            return fail(&format!(
+                "{}: not a pfmarl-ppo/1 checkpoint: {e}",
+                path.display()
+            ));
+        }
+    };
+    let mut agent = match pfmarl::rl::ppo::PpoAgent::from_checkpoint(&checkpoint) {
+        Ok(a) => a,
+        Err(e) => return fail(&format!("{}: {e}", path.display())),
+    };
+    let cfg = match eval_config(&EvalArgs {
+        policy: vec!["H1".into()],
+        ..args.clone()
+    }) {
+        Ok(c) => c,
+        Err(e) => return fail(&e),
+    };
+    // The filtered condition hands over what the policy was trained on, unless asked.
+    let filtered_input: pfmarl::rl::train::FilteredInput = match &args.filtered_input {
+        Some(asked) => match asked.parse() {
+            Ok(i) => i,
+            Err(e) => return fail(&e),
+        },
+        None => match checkpoint.filtered_input.parse() {
+            Ok(i) => i,
+            Err(e) => return fail(&format!("{}: {e}", path.display())),
+        },
+    };
+    println!(
+        "{}: policy trained on {} observations ({} env steps), filtered input {}, {} episodes per condition, noise sigma {}, seed {}",
+        cfg.env,
+        checkpoint.condition,
+        checkpoint.env_steps,
+        filtered_input.name(),
+        cfg.episodes,
+        cfg.noise.sigma,
+        cfg.seed
+    );
+    println!();
+    println!("| condition | mean return | 95% CI |");
+    println!("|---|---|---|");
+    for &c in &cfg.conditions {
+        match pfmarl::rl::train::evaluate(
+            &mut agent,
+            &cfg.env,
+            c,
+            cfg.noise,
+            cfg.filter,
+            filtered_input,
+            cfg.episodes,
+            cfg.seed,
+            cfg.threads,
+        ) {
+            Ok(r) => println!(
+                "| {} | {:.3} | [{:.3}, {:.3}] |",
+                c.name(),
+                r.mean,
+                r.ci95[0],
+                r.ci95[1]
+            ),
+            Err(e) => return fail(&e),
+        }
+    }
+    ExitCode::SUCCESS
+}

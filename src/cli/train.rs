@@ -1,0 +1,176 @@
+//! `pfmarl train`: PPO on one test bed under one observation condition.
+
+use super::fail;
+use clap::Args;
+use pfmarl::filter::{FilterConfig, NoiseModel};
+use pfmarl::harness::{self, Condition};
+use pfmarl::rl::train::{FilteredInput, TrainConfig};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// The options of `pfmarl train`.
+#[derive(Args)]
+pub(crate) struct TrainArgs {
+    /// A registered lbforaging or rware id.
+    #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
+    env: String,
+    /// What the agents see: oracle, noisy, filtered or rounded.
+    #[arg(long, default_value = "oracle")]
+    condition: String,
+    /// Gaussian noise sigma on every observation entry.
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
+    noise_sigma: f32,
+    /// Total env steps (summed over the envs).
+    #[arg(long, default_value_t = 200_000)]
+    steps: u64,
+    /// Envs stepped in lock step.
+    #[arg(long, default_value_t = 16)]
+    envs: usize,
+    /// Particles per filter (filtered condition).
+    #[arg(long, default_value_t = 1024)]
+    particles: usize,
+    /// What the filtered condition hands the policy: map (the MAP particle's exact
+    /// observation) or mean[:K] (the weighted mean of the exact observations of the
+    /// K heaviest particles; K = 32 by default).
+    #[arg(long, default_value = "map")]
+    filtered_input: String,
+    /// Steps per env per PPO rollout.
+    #[arg(long, default_value_t = 64)]
+    rollout: usize,
+    /// Adam step size.
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f32,
+    /// Held-out episodes of the final evaluation.
+    #[arg(long, default_value_t = 100)]
+    eval_episodes: usize,
+    /// Seed (envs, noise, policy, filters).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Threads of the filter bank.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+    /// Output folder (created if missing).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl TryFrom<&TrainArgs> for TrainConfig {
+    type Error = String;
+
+    fn try_from(a: &TrainArgs) -> Result<Self, String> {
+        let Some(&condition) = Condition::ALL
+            .iter()
+            .find(|c| c.name() == a.condition.to_ascii_lowercase())
+        else {
+            return Err(format!(
+                "unknown condition '{}': expected oracle, noisy, filtered or rounded",
+                a.condition
+            ));
+        };
+        Ok(TrainConfig {
+            env: a.env.clone(),
+            condition,
+            filtered_input: a.filtered_input.parse::<FilteredInput>()?,
+            noise: NoiseModel::gaussian(a.noise_sigma),
+            steps: a.steps,
+            envs: a.envs,
+            seed: a.seed,
+            threads: a.threads,
+            filter: FilterConfig {
+                particles: a.particles,
+                ..FilterConfig::default()
+            },
+            ppo: pfmarl::rl::ppo::PpoConfig {
+                rollout: a.rollout,
+                lr: a.lr,
+                ..Default::default()
+            },
+            eval_episodes: a.eval_episodes,
+            progress: true,
+        })
+    }
+}
+
+impl TrainArgs {
+    /// Trains and writes the run's files.
+    pub(crate) fn run(&self) -> ExitCode {
+        match TrainConfig::try_from(self) {
+            Ok(cfg) => train(&cfg, &self.out),
+            Err(e) => fail(&e),
+        }
+    }
+}
+
+fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCode {
+    if let Err(e) = std::fs::create_dir_all(out) {
+        return fail(&format!("cannot create {}: {e}", out.display()));
+    }
+    let (agent, report) = match pfmarl::rl::train::train(cfg) {
+        Ok(r) => r,
+        Err(e) => return fail(&e),
+    };
+    let mut csv = String::from(
+        "env_steps,update,episodes,mean_return,policy_loss,value_loss,entropy,clip_fraction\n",
+    );
+    for p in &report.curve {
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{}\n",
+            p.env_steps,
+            p.update,
+            p.episodes,
+            p.mean_return,
+            p.stats.policy_loss,
+            p.stats.value_loss,
+            p.stats.entropy,
+            p.stats.clip_fraction
+        ));
+    }
+    let mut checkpoint = agent.checkpoint(&report.env, &report.condition, report.env_steps);
+    checkpoint.filtered_input = report.filtered_input.clone();
+    let writes = [
+        ("curve.csv", csv),
+        (
+            "policy.json",
+            serde_json::to_string(&checkpoint).unwrap_or_default(),
+        ),
+        (
+            "train.json",
+            serde_json::to_string_pretty(&report).unwrap_or_default(),
+        ),
+    ];
+    for (name, text) in writes {
+        if let Err(e) = std::fs::write(out.join(name), text) {
+            return fail(&format!("cannot write {}: {e}", out.join(name).display()));
+        }
+    }
+    let points: Vec<(f64, f64)> = report
+        .curve
+        .iter()
+        .filter(|p| p.mean_return.is_finite())
+        .map(|p| (p.env_steps as f64, p.mean_return))
+        .collect();
+    if let Err(e) = harness::plots::plot_curves(
+        &out.join("curve"),
+        &format!("{}: PPO on {} observations", report.env, report.condition),
+        &[(cfg.condition, report.condition.clone(), points)],
+    ) {
+        eprintln!("warning: plot not written: {e}");
+    }
+    println!(
+        "{} / {}: {} env steps in {:.1} s ({:.0} env steps/s); final return over {} held episodes {:.3} [{:.3}, {:.3}]",
+        report.env,
+        report.condition,
+        report.env_steps,
+        report.seconds,
+        report.env_steps_per_s,
+        cfg.eval_episodes,
+        report.final_return,
+        report.final_ci95[0],
+        report.final_ci95[1]
+    );
+    println!(
+        "wrote {}/{{curve.csv,curve.png,curve.svg,policy.json,train.json}}",
+        out.display()
+    );
+    ExitCode::SUCCESS
+}
