@@ -108,17 +108,15 @@ fn eval_writes_results_json() {
     }
     assert!(json["conditions"]["filtered"]["estimation"]["state_exact_rate"].is_number());
     assert!(json["conditions"]["oracle"].get("estimation").is_none());
-    // Plots need a font; the machine image ships DejaVu (see harness::plots).
-    if std::path::Path::new("/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf").exists() {
-        for f in [
-            "returns.png",
-            "returns.svg",
-            "estimation.png",
-            "estimation.svg",
-        ] {
-            let len = std::fs::metadata(dir.join(f)).map(|m| m.len()).unwrap_or(0);
-            assert!(len > 1000, "{f}: {len} bytes");
-        }
+    // The plots' font is bundled, so they are drawn on any machine.
+    for f in [
+        "returns.png",
+        "returns.svg",
+        "estimation.png",
+        "estimation.svg",
+    ] {
+        let len = std::fs::metadata(dir.join(f)).map(|m| m.len()).unwrap_or(0);
+        assert!(len > 1000, "{f}: {len} bytes");
     }
     let _ = std::fs::remove_dir_all(dir);
 }

@@ -1,8 +1,9 @@
 //! PNG and SVG figures of evaluations and sweeps, with plotters.
 //!
-//! Text needs a font: plotters' `ab_glyph` backend renders from font bytes, so no
-//! system font library is needed, only a TrueType file: `$PFMARL_FONT`, else DejaVu
-//! Sans where Debian puts it (the machine image ships it).
+//! Text needs a font: plotters' `ab_glyph` backend renders from font bytes, and the
+//! binary carries its own (DejaVu Sans cut to Latin, Greek and a few symbols, 62 KB;
+//! `assets/fonts/`, with its licence), so plots are drawn on any machine. `$PFMARL_FONT`
+//! names another TrueType file to use instead.
 
 use super::{Condition, EvalReport};
 use plotters::coord::Shift;
@@ -10,31 +11,29 @@ use plotters::prelude::*;
 use std::path::Path;
 use std::sync::OnceLock;
 
-const FONT_PATHS: [&str; 2] = [
-    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
-    "/usr/share/fonts/TTF/DejaVuSans.ttf",
-];
+/// The bundled font: DejaVu Sans (Bitstream Vera licence, `assets/fonts/LICENSE-DejaVu`),
+/// subset with fonttools' `pyftsubset` to the characters the labels use.
+static BUNDLED_FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans-subset.ttf");
 
-/// Registers the font once; the error says where a font was looked for.
+/// Registers the font once: `$PFMARL_FONT` when set, else the bundled one; the error
+/// names a `$PFMARL_FONT` that cannot be read or used.
 fn ensure_font() -> Result<(), String> {
     static FONT: OnceLock<Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
-        let candidates: Vec<String> = std::env::var("PFMARL_FONT")
-            .into_iter()
-            .chain(FONT_PATHS.iter().map(|s| s.to_string()))
-            .collect();
-        for path in &candidates {
-            if let Ok(bytes) = std::fs::read(path) {
+        let (bytes, source): (&'static [u8], String) = match std::env::var("PFMARL_FONT") {
+            Ok(path) => {
+                let bytes = std::fs::read(&path)
+                    .map_err(|e| format!("PFMARL_FONT={path} cannot be read: {e}"))?;
                 // plotters keeps fonts for the whole process: leaking the bytes once is the intent.
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                return plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-                    .map_err(|_| format!("{path} is not a usable font"));
+                (
+                    Box::leak(bytes.into_boxed_slice()),
+                    format!("PFMARL_FONT={path}"),
+                )
             }
-        }
-        Err(format!(
-            "no font for the plot labels: set PFMARL_FONT to a .ttf file (looked in {})",
-            candidates.join(", ")
-        ))
+            Err(_) => (BUNDLED_FONT, "the bundled font".into()),
+        };
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{source} is not a usable TrueType font"))
     })
     .clone()
 }
@@ -348,4 +347,26 @@ pub fn plot_curves(stem: &Path, title: &str, curves: &[Curve]) -> Result<(), Str
         &series,
         top * 1.15,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_font_draws_the_labels_text() {
+        ensure_font().unwrap();
+        let (w, h) = (240u32, 40u32);
+        let mut pixels = vec![255u8; (w * h * 3) as usize];
+        {
+            let area = BitMapBackend::with_buffer(&mut pixels, (w, h)).into_drawing_area();
+            let style = ("sans-serif", 22).into_font().color(&BLACK);
+            area.draw_text("sigma 0.5: α β σ ±", &style, (4, 8))
+                .unwrap();
+            area.present().unwrap();
+        }
+        // Glyphs darken pixels; a missing font or missing glyphs would leave few.
+        let dark = pixels.chunks_exact(3).filter(|p| p[0] < 128).count();
+        assert!(dark > 300, "{dark} dark pixels");
+    }
 }
