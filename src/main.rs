@@ -106,7 +106,7 @@ fn main() -> ExitCode {
     if let Some(text) = &cli.max_memory {
         match pfmarl::budget::parse_size(text) {
             Ok(bytes) => pfmarl::budget::set_memory_limit(Some(bytes)),
-            Err(e) => return fail(&e.to_string()),
+            Err(e) => return fail(e),
         }
     }
     match cli.command {

@@ -320,7 +320,7 @@ fn filtered_inputs_parse_and_refuse_bad_ones() {
         Ok(FilteredInput::Mean(5))
     );
     for bad in ["mean:0", "mean:", "mean:x", "mode", ""] {
-        let err = bad.parse::<FilteredInput>().unwrap_err();
+        let err = bad.parse::<FilteredInput>().unwrap_err().to_string();
         assert!(err.contains("expected map, mean or mean:K"), "{bad}: {err}");
     }
     assert_eq!(FilteredInput::Mean(5).name(), "mean:5");

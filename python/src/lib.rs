@@ -344,7 +344,7 @@ impl Env {
                 .env
                 .as_mut()
                 .ok_or_else(|| PyRuntimeError::new_err("call reset() before step()"))?;
-            let (_, end) = e.bed.step(env, &e.picks, rewards).map_err(PyValueError::new_err)?;
+            let (_, end) = e.bed.step(env, &e.picks, rewards).map_err(value_error)?;
             e.observe(obs, mask)?;
             Ok((end.terminated, end.truncated, end.done()))
         })
@@ -527,7 +527,7 @@ impl<B: TestBed> Bank<B> {
         if filters == 0 {
             return Err(PyValueError::new_err("filters must be at least 1"));
         }
-        let model = bed.model().map_err(PyValueError::new_err)?;
+        let model = bed.model().map_err(value_error)?;
         // Refused here, before reset() allocates the particles.
         CoreBank::check_fits(
             &model,

@@ -72,7 +72,7 @@ impl BenchArgs {
 fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
     let report = match benchmark::run(cfg, &allocations) {
         Ok(r) => r,
-        Err(e) => return fail(&e.to_string()),
+        Err(e) => return fail(e),
     };
     if json {
         println!("{}", serde_json::to_string(&report).unwrap_or_default());

@@ -22,7 +22,7 @@ impl EnvsArgs {
 /// `pfmarl envs`: one line per registered id.
 fn list_envs(family: Option<&str>) -> ExitCode {
     if let Some(f) = family.filter(|f| !matches!(*f, "lbf" | "rware")) {
-        return fail(&format!("unknown family '{f}': expected lbf or rware"));
+        return fail(format!("unknown family '{f}': expected lbf or rware"));
     }
     use std::io::Write;
     // A closed pipe (`pfmarl envs | head`) ends the listing quietly.

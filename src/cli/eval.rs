@@ -1,6 +1,6 @@
 //! `pfmarl eval`, `sweep` and `demo`: the four conditions side by side.
 
-use super::fail;
+use super::{CliError, fail};
 use clap::{Args, Parser};
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
@@ -139,7 +139,7 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
     let start = std::time::Instant::now();
     let report = match harness::run(&cfg) {
         Ok(r) => r,
-        Err(e) => return fail(&e.to_string()),
+        Err(e) => return fail(e),
     };
     println!(
         "{}: {} episodes per condition, policies {}, noise sigma {}, J = {}, alpha {}, beta {}, estimate {:?}, seed {}",
@@ -169,7 +169,7 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
             &path,
             serde_json::to_string_pretty(&report).unwrap_or_default(),
         ) {
-            return fail(&format!("cannot write {}: {e}", path.display()));
+            return fail(format!("cannot write {}: {e}", path.display()));
         }
         println!("wrote {}", path.display());
         match harness::plots::plot_eval(&report, out) {
@@ -184,12 +184,15 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
 }
 
 /// Creates `out` and checks it can be written, before any long run.
-pub(crate) fn check_out_dir(out: Option<&std::path::Path>) -> Result<(), String> {
+pub(crate) fn check_out_dir(out: Option<&std::path::Path>) -> Result<(), CliError> {
     let Some(out) = out else { return Ok(()) };
     let probe = out.join(".pfmarl-write-test");
     std::fs::create_dir_all(out)
         .and_then(|_| std::fs::write(&probe, b""))
-        .map_err(|e| format!("cannot write to --out {}: {e}", out.display()))?;
+        .map_err(|source| CliError::OutDir {
+            dir: out.to_path_buf(),
+            source,
+        })?;
     let _ = std::fs::remove_file(probe);
     Ok(())
 }
@@ -224,7 +227,7 @@ pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
             "attribute" => cfg.filter.mutation.attribute = v as f32,
             "redraw" => cfg.filter.mutation.redraw = v as f32,
             other => {
-                return fail(&format!(
+                return fail(format!(
                     "unknown --param '{other}': expected sigma, particles, alpha, beta, step, attribute or redraw"
                 ));
             }
@@ -232,7 +235,7 @@ pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
         cfg.progress = false;
         let report = match harness::run(&cfg) {
             Ok(r) => r,
-            Err(e) => return fail(&format!("{param} = {v}: {e}")),
+            Err(e) => return fail(format!("{param} = {v}: {e}")),
         };
         let cell = |name: &str| {
             report.conditions.get(name).map_or("-".to_string(), |r| {
@@ -267,7 +270,7 @@ pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
             &path,
             serde_json::to_string_pretty(&doc).unwrap_or_default(),
         ) {
-            return fail(&format!("cannot write {}: {e}", path.display()));
+            return fail(format!("cannot write {}: {e}", path.display()));
         }
         println!();
         println!("wrote {}", path.display());
@@ -283,13 +286,14 @@ pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
 }
 
 /// The evaluation config an `eval`/`sweep` command line asks for.
-pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, String> {
+pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
     let policies = args
         .policy
         .iter()
         .map(|p| p.parse())
-        .collect::<Result<Vec<HeuristicKind>, String>>()?;
-    let estimate: EstimateKind = args.estimate.parse()?;
+        .collect::<Result<Vec<HeuristicKind>, String>>()
+        .map_err(CliError::Flag)?;
+    let estimate: EstimateKind = args.estimate.parse().map_err(CliError::Flag)?;
     let mut conditions = Vec::new();
     for name in &args.conditions {
         match Condition::ALL
@@ -298,9 +302,7 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, String> {
         {
             Some(&c) => conditions.push(c),
             None => {
-                return Err(format!(
-                    "unknown condition '{name}': expected oracle, noisy, filtered or rounded"
-                ));
+                return Err(CliError::Condition(name.clone()));
             }
         }
     }
@@ -331,8 +333,8 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, String> {
 pub(crate) fn heuristics_table(id: &str, episodes: u64, seed: u64) -> ExitCode {
     let spec: LbfSpec = match parse_lbf_id(id).map(|c| c.validate()) {
         Ok(Ok(spec)) => spec,
-        Ok(Err(e)) => return fail(&e.to_string()),
-        Err(e) => return fail(&e.to_string()),
+        Ok(Err(e)) => return fail(e),
+        Err(e) => return fail(e),
     };
     if episodes == 0 {
         return fail("--episodes must be at least 1");
@@ -372,12 +374,12 @@ pub(crate) fn heuristics_table(id: &str, episodes: u64, seed: u64) -> ExitCode {
 pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode {
     let text = match std::fs::read_to_string(path) {
         Ok(t) => t,
-        Err(e) => return fail(&format!("cannot read {}: {e}", path.display())),
+        Err(e) => return fail(format!("cannot read {}: {e}", path.display())),
     };
     let checkpoint: pfmarl::rl::ppo::Checkpoint = match serde_json::from_str(&text) {
         Ok(c) => c,
         Err(e) => {
-            return fail(&format!(
+            return fail(format!(
                 "{}: not a pfmarl-ppo/1 checkpoint: {e}",
                 path.display()
             ));
@@ -385,7 +387,7 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
     };
     let mut agent = match pfmarl::rl::ppo::PpoAgent::from_checkpoint(&checkpoint) {
         Ok(a) => a,
-        Err(e) => return fail(&format!("{}: {e}", path.display())),
+        Err(e) => return fail(format!("{}: {e}", path.display())),
     };
     let cfg = match eval_config(&EvalArgs {
         policy: vec!["H1".into()],
@@ -402,7 +404,7 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
         },
         None => match checkpoint.filtered_input.parse() {
             Ok(i) => i,
-            Err(e) => return fail(&format!("{}: {e}", path.display())),
+            Err(e) => return fail(format!("{}: {e}", path.display())),
         },
     };
     println!(

@@ -2,7 +2,7 @@
 
 use super::fail;
 use clap::Args;
-use pfmarl::rl::experiment::{Arm, ExperimentConfig};
+use pfmarl::rl::experiment::{Arm, ExperimentConfig, ExperimentError};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -56,9 +56,9 @@ pub(crate) struct ExperimentArgs {
 }
 
 impl TryFrom<&ExperimentArgs> for ExperimentConfig {
-    type Error = String;
+    type Error = ExperimentError;
 
-    fn try_from(a: &ExperimentArgs) -> Result<Self, String> {
+    fn try_from(a: &ExperimentArgs) -> Result<Self, ExperimentError> {
         let conditions = a
             .conditions
             .iter()

@@ -9,10 +9,30 @@ pub(crate) mod experiment;
 pub(crate) mod replay;
 pub(crate) mod train;
 
+use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// A command line the library's configs cannot be made from.
+#[derive(Debug, thiserror::Error)]
+pub(crate) enum CliError {
+    /// A flag's value its parser refused (the parser's message names the flag's values).
+    #[error("{0}")]
+    Flag(String),
+    /// A condition that is not oracle, noisy, filtered or rounded.
+    #[error("unknown condition '{0}': expected oracle, noisy, filtered or rounded")]
+    Condition(String),
+    /// An output folder that cannot be created or written.
+    #[error("cannot write to --out {}: {source}", dir.display())]
+    OutDir {
+        /// The folder.
+        dir: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+}
+
 /// Prints `error: message` and returns the exit status of a refused run (2).
-pub(crate) fn fail(message: &str) -> ExitCode {
+pub(crate) fn fail(message: impl std::fmt::Display) -> ExitCode {
     eprintln!("error: {message}");
     ExitCode::from(2)
 }

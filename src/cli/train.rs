@@ -4,7 +4,7 @@ use super::fail;
 use clap::Args;
 use pfmarl::filter::{FilterConfig, NoiseModel};
 use pfmarl::harness::{self, Condition};
-use pfmarl::rl::train::{FilteredInput, TrainConfig};
+use pfmarl::rl::train::{FilteredInput, TrainConfig, TrainError};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -55,17 +55,14 @@ pub(crate) struct TrainArgs {
 }
 
 impl TryFrom<&TrainArgs> for TrainConfig {
-    type Error = String;
+    type Error = TrainError;
 
-    fn try_from(a: &TrainArgs) -> Result<Self, String> {
+    fn try_from(a: &TrainArgs) -> Result<Self, TrainError> {
         let Some(&condition) = Condition::ALL
             .iter()
             .find(|c| c.name() == a.condition.to_ascii_lowercase())
         else {
-            return Err(format!(
-                "unknown condition '{}': expected oracle, noisy, filtered or rounded",
-                a.condition
-            ));
+            return Err(TrainError::Condition(a.condition.clone()));
         };
         Ok(TrainConfig {
             env: a.env.clone(),
@@ -103,7 +100,7 @@ impl TrainArgs {
 
 fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCode {
     if let Err(e) = std::fs::create_dir_all(out) {
-        return fail(&format!("cannot create {}: {e}", out.display()));
+        return fail(format!("cannot create {}: {e}", out.display()));
     }
     let (agent, report) = match pfmarl::rl::train::train(cfg) {
         Ok(r) => r,
@@ -140,7 +137,7 @@ fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCod
     ];
     for (name, text) in writes {
         if let Err(e) = std::fs::write(out.join(name), text) {
-            return fail(&format!("cannot write {}: {e}", out.join(name).display()));
+            return fail(format!("cannot write {}: {e}", out.join(name).display()));
         }
     }
     let points: Vec<(f64, f64)> = report

@@ -149,7 +149,7 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         cfg,
         &filter,
         4096 + 8 * spec.rows() * spec.cols() + 16 * spec.players() * spec.vector_obs_len(),
-        || LbfModel::new(spec.clone()).map_err(|e| e.to_string()),
+        || LbfModel::new(spec.clone()),
     )?;
     let mut conditions = BTreeMap::new();
     for &condition in &cfg.conditions {
@@ -174,11 +174,11 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
 /// threads, every episode of a condition at once in lock step (env, agents and
 /// observation buffers, `per_episode` bytes at most each), and for the filtered
 /// condition one filter per episode.
-pub(super) fn check_budget<M: crate::filter::Model>(
+pub(super) fn check_budget<M: crate::filter::Model, E: std::fmt::Display>(
     cfg: &EvalConfig,
     filter: &FilterConfig,
     per_episode: usize,
-    model: impl FnOnce() -> Result<M, String>,
+    model: impl FnOnce() -> Result<M, E>,
 ) -> Result<(), EvalError> {
     let input = |e: String| EvalError::Input(e);
     let budget = crate::budget::Budget::of_machine();
@@ -194,7 +194,7 @@ pub(super) fn check_budget<M: crate::filter::Model>(
         .map_err(|e| input(e.to_string()))?;
     if cfg.conditions.contains(&Condition::Filtered) {
         FilterBank::check_fits(
-            &model().map_err(input)?,
+            &model().map_err(|e| input(e.to_string()))?,
             filter,
             cfg.episodes,
             cfg.threads,

@@ -66,7 +66,7 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         cfg,
         &filter,
         8192 + 8 * spec.layout.width * spec.layout.height + 16 * spec.n_agents() * spec.obs_len(),
-        || RwareModel::new(spec.clone()).map_err(|e| e.to_string()),
+        || RwareModel::new(spec.clone()),
     )?;
     let mut conditions = BTreeMap::new();
     for &condition in &cfg.conditions {

@@ -17,13 +17,14 @@ static BUNDLED_FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans-subse
 
 /// Registers the font once: `$PFMARL_FONT` when set, else the bundled one; the error
 /// names a `$PFMARL_FONT` that cannot be read or used.
-fn ensure_font() -> Result<(), String> {
-    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+fn ensure_font() -> Result<(), PlotError> {
+    static FONT: OnceLock<Result<(), PlotError>> = OnceLock::new();
     FONT.get_or_init(|| {
         let (bytes, source): (&'static [u8], String) = match std::env::var("PFMARL_FONT") {
             Ok(path) => {
-                let bytes = std::fs::read(&path)
-                    .map_err(|e| format!("PFMARL_FONT={path} cannot be read: {e}"))?;
+                let bytes = std::fs::read(&path).map_err(|e| {
+                    PlotError::Font(format!("PFMARL_FONT={path} cannot be read: {e}"))
+                })?;
                 // plotters keeps fonts for the whole process: leaking the bytes once is the intent.
                 (
                     Box::leak(bytes.into_boxed_slice()),
@@ -33,13 +34,24 @@ fn ensure_font() -> Result<(), String> {
             Err(_) => (BUNDLED_FONT, "the bundled font".into()),
         };
         plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
-            .map_err(|_| format!("{source} is not a usable TrueType font"))
+            .map_err(|_| PlotError::Font(format!("{source} is not a usable TrueType font")))
     })
     .clone()
 }
 
-fn err(e: impl std::fmt::Display) -> String {
-    e.to_string()
+/// Why a figure was not written (the results are, whatever happens here).
+#[derive(Clone, Debug, thiserror::Error, PartialEq)]
+pub enum PlotError {
+    /// `$PFMARL_FONT` names a file that cannot be read or is no usable font.
+    #[error("{0}")]
+    Font(String),
+    /// plotters could not draw or write the figure (its message).
+    #[error("cannot draw the figure: {0}")]
+    Draw(String),
+}
+
+fn err(e: impl std::fmt::Display) -> PlotError {
+    PlotError::Draw(e.to_string())
 }
 
 /// One named, coloured line of points.
@@ -60,7 +72,7 @@ fn colour(c: Condition) -> RGBColor {
 
 /// Mean return per condition with its 95% interval (`<dir>/returns.{png,svg}`), and the
 /// filtered state-exact rate by step (`<dir>/estimation.{png,svg}`).
-pub fn plot_eval(report: &EvalReport, dir: &Path) -> Result<(), String> {
+pub fn plot_eval(report: &EvalReport, dir: &Path) -> Result<(), PlotError> {
     let conds: Vec<(Condition, f64, [f64; 2])> = Condition::ALL
         .iter()
         .filter_map(|&c| {
@@ -133,7 +145,7 @@ fn both_returns(
     title: &str,
     conds: &[(Condition, f64, [f64; 2])],
     top: f64,
-) -> Result<(), String> {
+) -> Result<(), PlotError> {
     png_and_svg!(stem, |root| draw_bars(root, title, conds, top))
 }
 
@@ -142,7 +154,7 @@ fn draw_bars<DB: DrawingBackend>(
     title: &str,
     conds: &[(Condition, f64, [f64; 2])],
     top: f64,
-) -> Result<(), String>
+) -> Result<(), PlotError>
 where
     DB::ErrorType: 'static,
 {
@@ -202,7 +214,7 @@ fn both_lines(
     y_desc: &str,
     series: &[Series],
     top: f64,
-) -> Result<(), String> {
+) -> Result<(), PlotError> {
     png_and_svg!(stem, |root| draw_lines(
         root, title, x_desc, y_desc, series, top
     ))
@@ -215,7 +227,7 @@ fn draw_lines<DB: DrawingBackend>(
     y_desc: &str,
     series: &[Series],
     top: f64,
-) -> Result<(), String>
+) -> Result<(), PlotError>
 where
     DB::ErrorType: 'static,
 {
@@ -263,7 +275,7 @@ where
 
 /// Return of every condition against the swept value (`<dir>/sweep_return.{png,svg}`), and
 /// the filtered and rounded observation-exact rates (`<dir>/sweep_estimation.{png,svg}`).
-pub fn plot_sweep(param: &str, runs: &[(f64, EvalReport)], dir: &Path) -> Result<(), String> {
+pub fn plot_sweep(param: &str, runs: &[(f64, EvalReport)], dir: &Path) -> Result<(), PlotError> {
     let Some((_, first)) = runs.first() else {
         return Ok(());
     };
@@ -320,7 +332,7 @@ pub fn plot_sweep(param: &str, runs: &[(f64, EvalReport)], dir: &Path) -> Result
 ///
 /// Each curve is (condition, label, points); a second curve of the same condition (a
 /// variant, such as the filtered `mean` input) gets a darker shade of its colour.
-pub fn plot_curves(stem: &Path, title: &str, curves: &[Curve]) -> Result<(), String> {
+pub fn plot_curves(stem: &Path, title: &str, curves: &[Curve]) -> Result<(), PlotError> {
     let series: Vec<Series> = curves
         .iter()
         .enumerate()

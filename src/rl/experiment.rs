@@ -6,6 +6,7 @@
 use std::path::PathBuf;
 
 use serde::Serialize;
+use thiserror::Error;
 
 use super::ppo::PpoConfig;
 use super::train::{EVAL_SEED_OFFSET, FilteredInput, TrainConfig, TrainReport, evaluate, train};
@@ -39,9 +40,9 @@ impl Arm {
 }
 
 impl std::str::FromStr for Arm {
-    type Err = String;
+    type Err = ExperimentError;
 
-    fn from_str(s: &str) -> Result<Self, String> {
+    fn from_str(s: &str) -> Result<Self, ExperimentError> {
         let lower = s.to_ascii_lowercase();
         if let Some(Ok(input @ FilteredInput::Mean(_))) = lower
             .strip_prefix("filtered-")
@@ -59,12 +60,29 @@ impl std::str::FromStr for Arm {
                 condition,
                 input: FilteredInput::Map,
             })
-            .ok_or_else(|| {
-                format!(
-                    "unknown condition '{s}': expected oracle, noisy, filtered, filtered-mean, filtered-mean:K or rounded"
-                )
-            })
+            .ok_or_else(|| ExperimentError::Condition(s.to_string()))
     }
+}
+
+/// Why an experiment cannot start or finish.
+#[derive(Debug, Error)]
+pub enum ExperimentError {
+    /// A condition that is none of the arms.
+    #[error(
+        "unknown condition '{0}': expected oracle, noisy, filtered, filtered-mean, filtered-mean:K or rounded"
+    )]
+    Condition(String),
+    /// A training run or an evaluation refused.
+    #[error(transparent)]
+    Train(#[from] super::train::TrainError),
+    /// The output folder or a file in it cannot be written.
+    #[error("cannot write to {}: {source}", dir.display())]
+    Write {
+        /// The output folder.
+        dir: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
 }
 
 /// What to run.
@@ -121,9 +139,12 @@ pub struct Cell {
 }
 
 /// Runs everything; returns the Markdown table (also written to `experiment.md`).
-pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, String> {
-    std::fs::create_dir_all(&cfg.out)
-        .map_err(|e| format!("cannot create {}: {e}", cfg.out.display()))?;
+pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, ExperimentError> {
+    let write_error = |source| ExperimentError::Write {
+        dir: cfg.out.clone(),
+        source,
+    };
+    std::fs::create_dir_all(&cfg.out).map_err(write_error)?;
     let mut cells = Vec::new();
     for env in &cfg.envs {
         let mut curves = Vec::new();
@@ -233,11 +254,11 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, St
             c.on_filtered_ci95[1],
         ));
     }
-    std::fs::write(cfg.out.join("experiment.md"), &md).map_err(|e| e.to_string())?;
+    std::fs::write(cfg.out.join("experiment.md"), &md).map_err(write_error)?;
     std::fs::write(
         cfg.out.join("experiment.json"),
         serde_json::to_string_pretty(&cells).unwrap_or_default(),
     )
-    .map_err(|e| e.to_string())?;
+    .map_err(write_error)?;
     Ok(md)
 }

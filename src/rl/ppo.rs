@@ -461,12 +461,9 @@ impl PpoAgent {
     }
 
     /// An agent restored from a checkpoint (fresh optimiser state).
-    pub fn from_checkpoint(c: &Checkpoint) -> Result<Self, String> {
+    pub fn from_checkpoint(c: &Checkpoint) -> Result<Self, CheckpointError> {
         if c.format != CHECKPOINT_FORMAT {
-            return Err(format!(
-                "not a {CHECKPOINT_FORMAT} checkpoint (format {:?})",
-                c.format
-            ));
+            return Err(CheckpointError::Format(c.format.clone()));
         }
         let input = c.obs_len + c.n_agents;
         let ok = |m: &Mlp, out: usize| {
@@ -479,7 +476,7 @@ impl PpoAgent {
             || c.norm.mean.len() != c.obs_len
             || c.norm.var.len() != c.obs_len
         {
-            return Err("checkpoint shapes are inconsistent".into());
+            return Err(CheckpointError::Shapes);
         }
         Ok(Self {
             actor_opt: Adam::new(c.actor.n_params(), c.config.lr),
@@ -495,6 +492,19 @@ impl PpoAgent {
             cache_c: MlpCache::default(),
         })
     }
+}
+
+/// Why a checkpoint cannot be restored.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum CheckpointError {
+    /// Another format (or version) than this build writes.
+    #[error("not a {CHECKPOINT_FORMAT} checkpoint (format {0:?})")]
+    Format(String),
+    /// Layer sizes or normaliser lengths that do not fit the recorded shapes.
+    #[error(
+        "checkpoint shapes are inconsistent: the layer sizes or the normaliser do not match its obs_len, n_agents and n_actions"
+    )]
+    Shapes,
 }
 
 fn expected_params(sizes: &[usize]) -> usize {

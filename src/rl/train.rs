@@ -5,6 +5,7 @@
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
+use thiserror::Error;
 
 use super::ppo::{PpoAgent, PpoConfig, Rollout, UpdateStats, gae};
 use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
@@ -13,6 +14,51 @@ use crate::harness::stats::MeanCi;
 use crate::rng::stream;
 use crate::testbed::{AnyTestBed, resolve};
 pub use crate::testbed::{Lbf, Rware, TestBed};
+
+/// Why a training run (or the evaluation of a trained policy) cannot start or go on.
+#[derive(Debug, Error, PartialEq)]
+pub enum TrainError {
+    /// A count that must be at least 1.
+    #[error("--envs, --threads, --steps and the rollout length must be at least 1")]
+    Empty,
+    /// A condition that is not oracle, noisy, filtered or rounded.
+    #[error("unknown condition '{0}': expected oracle, noisy, filtered or rounded")]
+    Condition(String),
+    /// A filtered input that is not map, mean or mean:K.
+    #[error("unknown filtered input '{0}': expected map, mean or mean:K (K >= 1)")]
+    FilteredInput(String),
+    /// The env id or its filter model.
+    #[error(transparent)]
+    TestBed(#[from] crate::testbed::TestBedError),
+    /// A step the test bed refused.
+    #[error(transparent)]
+    Step(#[from] crate::testbed::StepError),
+    /// A bad noise model.
+    #[error(transparent)]
+    Noise(#[from] crate::filter::noise::NoiseError),
+    /// The filter bank refused.
+    #[error(transparent)]
+    Bank(#[from] crate::filter::BankError),
+    /// The run would not fit the machine.
+    #[error(transparent)]
+    Budget(#[from] crate::budget::BudgetError),
+    /// A policy evaluated on an env of other sizes than it was trained for.
+    #[error(
+        "the policy was trained for {trained_agents} agents with observations of {trained_obs_len}, but {env} has {agents} and {obs_len}"
+    )]
+    PolicyMismatch {
+        /// The env id.
+        env: String,
+        /// Agents the policy was trained for.
+        trained_agents: usize,
+        /// The observation length it was trained for.
+        trained_obs_len: usize,
+        /// The env's agents.
+        agents: usize,
+        /// The env's observation length.
+        obs_len: usize,
+    },
+}
 
 /// One training run.
 #[derive(Clone, Debug)]
@@ -110,11 +156,11 @@ impl FilteredInput {
 }
 
 impl std::str::FromStr for FilteredInput {
-    type Err = String;
+    type Err = TrainError;
 
     /// `map`, `mean` (K = 32) or `mean:K` with K >= 1.
-    fn from_str(s: &str) -> Result<Self, String> {
-        let bad = || format!("unknown filtered input '{s}': expected map, mean or mean:K (K >= 1)");
+    fn from_str(s: &str) -> Result<Self, TrainError> {
+        let bad = || TrainError::FilteredInput(s.to_string());
         match s.to_ascii_lowercase().as_str() {
             "map" => Ok(Self::Map),
             "mean" => Ok(Self::Mean(Self::DEFAULT_MEAN_PARTICLES)),
@@ -166,14 +212,20 @@ pub struct BankRunner<B: TestBed> {
 }
 
 impl<B: TestBed> BankRunner<B> {
-    fn new(bed: B, inputs: Inputs, envs: usize, threads: usize, seed: u64) -> Result<Self, String> {
+    fn new(
+        bed: B,
+        inputs: Inputs,
+        envs: usize,
+        threads: usize,
+        seed: u64,
+    ) -> Result<Self, TrainError> {
         let Inputs {
             condition,
             noise,
             filter,
             filtered_input,
         } = inputs;
-        noise.validate().map_err(|e| e.to_string())?;
+        noise.validate()?;
         let per = bed.n_agents() * bed.obs_len();
         let mut r = Self {
             condition,
@@ -202,10 +254,7 @@ impl<B: TestBed> BankRunner<B> {
         if condition == Condition::Filtered {
             let filter = FilterConfig { seed, ..filter };
             let model = r.bed.model()?;
-            r.bank = Some(
-                FilterBank::new(model, filter, envs, threads, &r.noisy)
-                    .map_err(|e| e.to_string())?,
-            );
+            r.bank = Some(FilterBank::new(model, filter, envs, threads, &r.noisy)?);
         }
         Ok(r)
     }
@@ -291,7 +340,7 @@ impl<B: TestBed> BankRunner<B> {
         rewards: &mut [f32],
         dones: &mut [bool],
         finished: &mut Vec<f64>,
-    ) -> Result<(), String> {
+    ) -> Result<(), TrainError> {
         let n = self.bed.n_agents();
         for (e, env) in self.envs.iter_mut().enumerate() {
             let (team, end) = self.bed.step(
@@ -309,8 +358,7 @@ impl<B: TestBed> BankRunner<B> {
             self.commands.clear();
             self.commands
                 .extend(picks.iter().map(|&p| self.bed.command(p)));
-            bank.update(&self.commands, &self.noisy)
-                .map_err(|x| x.to_string())?;
+            bank.update(&self.commands, &self.noisy)?;
         }
         let per = self.per_env();
         for (e, &done) in dones.iter().enumerate().take(self.envs.len()) {
@@ -323,8 +371,7 @@ impl<B: TestBed> BankRunner<B> {
                     .reset(&mut self.envs[e], Some(self.seed.wrapping_add(episode)));
                 self.observe(e);
                 if let Some(bank) = &mut self.bank {
-                    bank.reset_filter(e, episode, &self.noisy[e * per..(e + 1) * per])
-                        .map_err(|x| x.to_string())?;
+                    bank.reset_filter(e, episode, &self.noisy[e * per..(e + 1) * per])?;
                 }
             }
         }
@@ -362,14 +409,14 @@ impl Runner {
         envs: usize,
         threads: usize,
         seed: u64,
-    ) -> Result<Self, String> {
+    ) -> Result<Self, TrainError> {
         let inputs = Inputs {
             condition,
             noise,
             filter,
             filtered_input,
         };
-        match resolve(id).map_err(|e| e.to_string())? {
+        match resolve(id)? {
             AnyTestBed::Rware(bed) => {
                 let r = BankRunner::new(bed, inputs, envs, threads, seed)?;
                 Ok(Self::Rware(Box::new(r)))
@@ -414,19 +461,17 @@ impl Runner {
         rewards: &mut [f32],
         dones: &mut [bool],
         finished: &mut Vec<f64>,
-    ) -> Result<(), String> {
+    ) -> Result<(), TrainError> {
         on_bank!(self, r => r.step(picks, rewards, dones, finished))
     }
 }
 
 /// Trains a shared PPO policy; returns it with the learning curve and final evaluation.
-pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), String> {
+pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
     if cfg.envs == 0 || cfg.threads == 0 || cfg.steps == 0 || cfg.ppo.rollout == 0 {
-        return Err("--envs, --threads, --steps and the rollout length must be at least 1".into());
+        return Err(TrainError::Empty);
     }
-    crate::budget::Budget::of_machine()
-        .check_threads(cfg.threads, "--threads")
-        .map_err(|e| e.to_string())?;
+    crate::budget::Budget::of_machine().check_threads(cfg.threads, "--threads")?;
     let b = cfg.envs;
     let mut runner = Runner::new(
         &cfg.env,
@@ -588,7 +633,7 @@ pub fn evaluate(
     episodes: usize,
     seed: u64,
     threads: usize,
-) -> Result<MeanCi, String> {
+) -> Result<MeanCi, TrainError> {
     let b = episodes.clamp(1, 64);
     let mut runner = Runner::new(
         env,
@@ -602,10 +647,13 @@ pub fn evaluate(
     )?;
     let (n, len) = (runner.n_agents(), runner.obs_len());
     if agent.obs_len != len || agent.n_agents != n || agent.n_actions != runner.n_actions() {
-        return Err(format!(
-            "the policy was trained for {} agents with observations of {}, but {env} has {n} and {len}",
-            agent.n_agents, agent.obs_len
-        ));
+        return Err(TrainError::PolicyMismatch {
+            env: env.to_string(),
+            trained_agents: agent.n_agents,
+            trained_obs_len: agent.obs_len,
+            agents: n,
+            obs_len: len,
+        });
     }
     let rows = b * n;
     let agents: Vec<usize> = (0..rows).map(|r| r % n).collect();

@@ -41,6 +41,12 @@ pub enum VecRunnerError {
     /// The filter bank refused.
     #[error(transparent)]
     Bank(#[from] BankError),
+    /// The test bed has no filter model for its config.
+    #[error(transparent)]
+    TestBed(#[from] crate::testbed::TestBedError),
+    /// The test bed refused a step.
+    #[error(transparent)]
+    Step(#[from] crate::testbed::StepError),
     /// The run would not fit the machine.
     #[error(transparent)]
     Budget(#[from] BudgetError),
@@ -109,7 +115,7 @@ impl<B: TestBed> VecRunner<B> {
         let budget = Self::budget_of(&cfg);
         budget.check_threads(cfg.threads, "threads")?;
         if cfg.condition == Condition::Filtered {
-            let model = bed.model().map_err(input)?;
+            let model = bed.model()?;
             FilterBank::check_fits(
                 &model,
                 &cfg.filter,
@@ -229,7 +235,7 @@ impl<B: TestBed> VecRunner<B> {
                     }
                 }
                 _ => {
-                    let model = self.bed.model().map_err(VecRunnerError::Input)?;
+                    let model = self.bed.model()?;
                     let filter = FilterConfig {
                         seed: root,
                         ..self.cfg.filter
@@ -307,8 +313,7 @@ impl<B: TestBed> VecRunner<B> {
             }
             let (_, end) = self
                 .bed
-                .step(&mut self.envs[b], &picks[b * n..(b + 1) * n], rewards)
-                .map_err(VecRunnerError::Input)?;
+                .step(&mut self.envs[b], &picks[b * n..(b + 1) * n], rewards)?;
             out.terminated[b] = end.terminated;
             out.truncated[b] = end.truncated;
             self.pending_reset[b] = end.done();

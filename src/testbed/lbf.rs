@@ -1,6 +1,6 @@
 //! Level-Based Foraging as a [`TestBed`]: the vector observation of lbforaging.
 
-use super::{EpisodeEnd, TestBed, TestBedError};
+use super::{EpisodeEnd, StepError, TestBed, TestBedError};
 use crate::envs::lbf::{Action, LbfConfig, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout};
 use crate::filter::ObsLayout;
 
@@ -64,8 +64,8 @@ impl TestBed for Lbf {
     fn layout(&self) -> ObsLayout {
         lbf_obs_layout(&self.spec)
     }
-    fn model(&self) -> Result<LbfModel, String> {
-        LbfModel::new(self.spec.clone()).map_err(|e| e.to_string())
+    fn model(&self) -> Result<LbfModel, TestBedError> {
+        LbfModel::new(self.spec.clone()).map_err(|e| TestBedError::Model(e.to_string()))
     }
     fn observe(&self, env: &LbfEnv, out: &mut [f32]) {
         env.joint_vector_observation_into(out);
@@ -75,17 +75,21 @@ impl TestBed for Lbf {
         env: &mut LbfEnv,
         picks: &[usize],
         rewards: &mut [f32],
-    ) -> Result<(f64, EpisodeEnd), String> {
+    ) -> Result<(f64, EpisodeEnd), StepError> {
         let mut actions = [Action::None; 32];
         let Some(actions) = actions.get_mut(..picks.len()) else {
-            return Err(format!("{} actions, at most 32 agents", picks.len()));
+            return Err(StepError::TooManyAgents(picks.len()));
         };
         for (a, &p) in actions.iter_mut().zip(picks) {
-            *a = *Action::ALL
-                .get(p)
-                .ok_or_else(|| format!("action {p} is not an LBF action (0..6)"))?;
+            *a = *Action::ALL.get(p).ok_or(StepError::BadAction {
+                action: p,
+                family: "LBF",
+                actions: 6,
+            })?;
         }
-        let out = env.step(actions).map_err(|x| x.to_string())?;
+        let out = env
+            .step(actions)
+            .map_err(|x| StepError::Env(x.to_string()))?;
         for (r, v) in rewards.iter_mut().zip(env.rewards()) {
             *r = *v as f32;
         }

@@ -36,6 +36,27 @@ impl EpisodeEnd {
     }
 }
 
+/// Why a test bed refused a step; the env is unchanged.
+#[derive(Debug, Error, PartialEq)]
+pub enum StepError {
+    /// More agents than a step handles.
+    #[error("{0} actions, at most 32 agents")]
+    TooManyAgents(usize),
+    /// An action index outside the family's actions.
+    #[error("action {action} is not an {family} action (0..{actions})")]
+    BadAction {
+        /// The index given.
+        action: usize,
+        /// `LBF` or `RWARE`.
+        family: &'static str,
+        /// How many actions there are.
+        actions: usize,
+    },
+    /// The env refused the joint action (its own error's message).
+    #[error("{0}")]
+    Env(String),
+}
+
 /// Why an env id (with its overrides) cannot be made into a test bed.
 #[derive(Debug, Error, PartialEq)]
 pub enum TestBedError {
@@ -62,6 +83,9 @@ pub enum TestBedError {
         /// What serde or the config's validation said.
         message: String,
     },
+    /// The test bed's config has no filter model (the model's own error's message).
+    #[error("no filter model for this config: {0}")]
+    Model(String),
     /// A config the test bed cannot run (e.g. an observation kind the filter cannot read).
     #[error("{id}: {message}")]
     Unsupported {
@@ -97,7 +121,7 @@ pub trait TestBed: Sized + Send + Sync {
     /// The noise layout of an observation.
     fn layout(&self) -> ObsLayout;
     /// The filter model.
-    fn model(&self) -> Result<Self::Model, String>;
+    fn model(&self) -> Result<Self::Model, TestBedError>;
     /// The joint observation of `env`.
     fn observe(&self, env: &Self::Env, out: &mut [f32]);
     /// Steps with action indices; writes per-agent rewards, returns the team reward and
@@ -107,7 +131,7 @@ pub trait TestBed: Sized + Send + Sync {
         env: &mut Self::Env,
         picks: &[usize],
         rewards: &mut [f32],
-    ) -> Result<(f64, EpisodeEnd), String>;
+    ) -> Result<(f64, EpisodeEnd), StepError>;
     /// `reset(seed)` on an env; `None` continues the env's own generator, as the
     /// package's `reset()` does.
     fn reset(&self, env: &mut Self::Env, seed: Option<u64>);

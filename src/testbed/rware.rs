@@ -1,6 +1,6 @@
 //! The warehouse as a [`TestBed`]: rware's FLATTENED observation.
 
-use super::{EpisodeEnd, TestBed, TestBedError};
+use super::{EpisodeEnd, StepError, TestBed, TestBedError};
 use crate::envs::rware::{
     Action, ObservationType, RwareCommand, RwareConfig, RwareEnv, RwareModel, RwareSpec,
     RwareState, rware_obs_layout,
@@ -76,8 +76,8 @@ impl TestBed for Rware {
     fn layout(&self) -> ObsLayout {
         rware_obs_layout(&self.spec)
     }
-    fn model(&self) -> Result<RwareModel, String> {
-        RwareModel::new(self.spec.clone()).map_err(|e| e.to_string())
+    fn model(&self) -> Result<RwareModel, TestBedError> {
+        RwareModel::new(self.spec.clone()).map_err(|e| TestBedError::Model(e.to_string()))
     }
     fn observe(&self, env: &RwareEnv, out: &mut [f32]) {
         env.joint_observation_into(out);
@@ -87,17 +87,21 @@ impl TestBed for Rware {
         env: &mut RwareEnv,
         picks: &[usize],
         rewards: &mut [f32],
-    ) -> Result<(f64, EpisodeEnd), String> {
+    ) -> Result<(f64, EpisodeEnd), StepError> {
         let mut actions = [Action::Noop; 32];
         let Some(actions) = actions.get_mut(..picks.len()) else {
-            return Err(format!("{} actions, at most 32 agents", picks.len()));
+            return Err(StepError::TooManyAgents(picks.len()));
         };
         for (a, &p) in actions.iter_mut().zip(picks) {
-            *a = *Action::ALL
-                .get(p)
-                .ok_or_else(|| format!("action {p} is not an RWARE action (0..5)"))?;
+            *a = *Action::ALL.get(p).ok_or(StepError::BadAction {
+                action: p,
+                family: "RWARE",
+                actions: 5,
+            })?;
         }
-        let out = env.step(actions).map_err(|x| x.to_string())?;
+        let out = env
+            .step(actions)
+            .map_err(|x| StepError::Env(x.to_string()))?;
         for (r, v) in rewards.iter_mut().zip(env.rewards()) {
             *r = *v as f32;
         }
