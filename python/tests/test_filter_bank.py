@@ -1,5 +1,10 @@
 """The filter bank on numpy arrays."""
 
+import os
+import signal
+import time
+import warnings
+
 import numpy as np
 import pytest
 
@@ -111,3 +116,44 @@ def test_bad_input_raises_value_errors_naming_the_argument():
         pfmarl.FilterBank(LBF, 2, init="truth")
     with pytest.raises(ValueError, match="filters"):
         pfmarl.FilterBank(LBF, 0)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the platform has no fork")
+def test_a_forked_child_updates_its_copy_of_the_bank_without_the_helpers():
+    """A child made by fork has the bank's memory but not its helper threads: it
+    updates on its own thread (it would wait for the helpers forever otherwise),
+    with the parent's results."""
+    frames = noisy_episode(LBF, 4, 6, seed=2)
+    bank = pfmarl.FilterBank(LBF, 4, particles=200, seed=2, threads=2, copy=True)
+    bank.reset(frames[0][1])
+    bank.update(frames[1][0], frames[1][1])
+    read, write = os.pipe()
+    with warnings.catch_warnings():
+        # Python warns that forking a process with threads may deadlock: the point here.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        pid = os.fork()
+    if pid == 0:
+        code = 1
+        try:
+            os.close(read)
+            out = bank.update(frames[2][0], frames[2][1])
+            os.write(write, out.astype(np.float32).tobytes())
+            code = 0
+        finally:
+            os._exit(code)
+    os.close(write)
+    deadline = time.monotonic() + 60
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked child hung in update()")
+        time.sleep(0.02)
+    with os.fdopen(read, "rb") as r:
+        got = np.frombuffer(r.read(), dtype=np.float32)
+    assert os.waitstatus_to_exitcode(status) == 0
+    expected = bank.update(frames[2][0], frames[2][1])
+    np.testing.assert_array_equal(got.reshape(expected.shape), expected)

@@ -61,6 +61,9 @@ pub(crate) struct Crew {
     threads: Vec<JoinHandle<()>>,
     /// Calls made so far (the last ticket handed out).
     calls: u64,
+    /// The process that started the threads: a child made by `fork` has the crew's
+    /// memory but none of its threads, so there the caller runs every call alone.
+    process: u32,
 }
 
 impl Crew {
@@ -80,6 +83,7 @@ impl Crew {
             shared,
             threads: Vec::with_capacity(workers),
             calls: 0,
+            process: std::process::id(),
         };
         for w in 0..workers {
             let shared = Arc::clone(&crew.shared);
@@ -91,9 +95,14 @@ impl Crew {
         Ok(crew)
     }
 
-    /// Worker threads (the caller not counted).
+    /// Worker threads (the caller not counted): none in a child made by `fork`.
     pub(crate) fn workers(&self) -> usize {
-        self.threads.len()
+        if self.forked() { 0 } else { self.threads.len() }
+    }
+
+    /// Whether this is a child process made by `fork` after the threads started.
+    fn forked(&self) -> bool {
+        std::process::id() != self.process
     }
 
     /// Runs `work(0)` on the calling thread and `work(1)`..`work(helpers)` on the
@@ -101,7 +110,7 @@ impl Crew {
     /// returns when all are done. A panic in any of them is re-raised here, after
     /// every worker has finished.
     pub(crate) fn run(&mut self, helpers: usize, work: &(dyn Fn(usize) + Sync)) {
-        let helpers = helpers.min(self.threads.len());
+        let helpers = helpers.min(self.workers());
         if helpers == 0 {
             work(0);
             return;
@@ -143,6 +152,13 @@ impl Crew {
 
 impl Drop for Crew {
     fn drop(&mut self) {
+        if self.forked() {
+            // The threads are the parent's: there is nothing here to stop or join.
+            for handle in self.threads.drain(..) {
+                std::mem::forget(handle);
+            }
+            return;
+        }
         self.shared.stop.store(true, Ordering::Release);
         for handle in &self.threads {
             handle.thread().unpark();
