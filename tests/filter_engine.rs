@@ -8,7 +8,7 @@ use pfmarl::envs::lbf::{
 };
 use pfmarl::filter::{
     BankError, FilterBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel,
-    ParticleFilter, Phase, PhaseTimes, Scratch, UpdateError, UpdateTiming,
+    ParticleFilter, Phase, PhaseTimes, Scratch, UpdateError, UpdateTiming, Variant,
 };
 use pfmarl::rng::stream;
 
@@ -58,6 +58,7 @@ fn hand_config(beta: f32) -> FilterConfig {
         },
         init: InitMode::Prior,
         seed: 1,
+        variant: Variant::Paper,
     }
 }
 

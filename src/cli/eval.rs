@@ -1,6 +1,6 @@
 //! `pfmarl eval`, `sweep` and `demo`: the four conditions side by side.
 
-use super::{CliError, fail};
+use super::{CliError, VariantArg, fail};
 use clap::{Args, Parser};
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
@@ -38,6 +38,10 @@ pub(crate) struct EvalArgs {
     /// Fraction kept per update beta, in (0, 1].
     #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     pub(crate) beta: f32,
+    /// The particle filter: the paper's, or the guided variant (its likelihood scaled to
+    /// --noise-sigma).
+    #[arg(long, value_enum, default_value_t = VariantArg::Paper)]
+    pub(crate) variant: VariantArg,
     /// The estimate the filtered agents act on: map or mode.
     #[arg(long, default_value = "map")]
     pub(crate) estimate: String,
@@ -319,6 +323,7 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
             particles: args.particles,
             alpha: args.alpha,
             beta: args.beta,
+            variant: args.variant.variant(args.noise_sigma),
             ..FilterConfig::default()
         },
         estimate,

@@ -12,6 +12,29 @@ pub(crate) mod train;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// `--variant`: which particle filter runs (docs/filter.md, Variants).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum VariantArg {
+    /// The paper's Algorithm 1, exactly (Eq. 2 logits, Eq. 3 blend, copies at the minimum weight).
+    #[default]
+    Paper,
+    /// Tempered likelihood weights accumulated over updates, copies resampled by weight and
+    /// moved toward the observation (alpha is not used).
+    Guided,
+}
+
+impl VariantArg {
+    /// The filter variant, its likelihood scaled to the observation noise `sigma`.
+    pub(crate) fn variant(self, sigma: f32) -> pfmarl::filter::Variant {
+        match self {
+            VariantArg::Paper => pfmarl::filter::Variant::Paper,
+            VariantArg::Guided => {
+                pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(sigma))
+            }
+        }
+    }
+}
+
 /// A command line the library's configs cannot be made from.
 #[derive(Debug, thiserror::Error)]
 pub(crate) enum CliError {

@@ -3,6 +3,7 @@
 //! - [`Model`]: the batched kernels a test bed provides (motion, logits, mutation, gather).
 //! - [`ParticleFilter`]: J particles and weights; [`ParticleFilter::update`] is one step.
 //! - [`FilterBank`]: B filters on the caller and a crew of helper threads, bit-identical for any thread count.
+//! - [`Variant`]: the paper's filter, or the guided one (likelihood weights, resampling, proposals).
 //! - [`NoiseModel`]: the observation noise the filter is fed.
 
 mod bank;
@@ -11,6 +12,7 @@ mod model;
 pub mod noise;
 mod particle_filter;
 mod phases;
+mod variant;
 
 pub use bank::{BankError, FilterBank, UpdateTiming};
 pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
@@ -20,3 +22,4 @@ pub use particle_filter::{
     select_top, threshold_key,
 };
 pub use phases::{Phase, PhaseTimes};
+pub use variant::{Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, systematic};

@@ -1,6 +1,8 @@
 //! The seam between the filter and a test bed: batched kernels over a particle batch.
 
+use super::variant::LogitKernel;
 use rand_xoshiro::Xoshiro256PlusPlus;
+use std::ops::Range;
 use wide::u32x8;
 
 /// Per-copy probabilities of the mutation kinds (docs/filter.md, Mutation).
@@ -61,9 +63,19 @@ pub trait Model: Clone + Send + Sync {
     fn motion(&self, batch: &mut Self::Batch, joint_action: &[Self::Action]);
     /// Inverse observation fused with the distance and Eq. 2:
     /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`.
-    fn logits(&self, batch: &Self::Batch, joint_obs: &[f32], logits: &mut [f32]);
-    /// [`Model::motion`] then [`Model::logits`], what an update starts with; a model
-    /// may fuse the two into one pass over the batch, with the same results.
+    fn logits(&self, batch: &Self::Batch, joint_obs: &[f32], logits: &mut [f32]) {
+        self.logits_with(LogitKernel::Paper, batch, joint_obs, logits);
+    }
+    /// Inverse observation fused with the distance, through `kernel`: Eq. 2, or the
+    /// negated squared distance `-sum_j ||h_j(x_i) - o_j||^2` of the guided variant.
+    fn logits_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &Self::Batch,
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    );
+    /// [`Model::motion`] then [`Model::logits`], what an update starts with.
     fn motion_logits(
         &self,
         batch: &mut Self::Batch,
@@ -71,8 +83,32 @@ pub trait Model: Clone + Send + Sync {
         joint_obs: &[f32],
         logits: &mut [f32],
     ) {
+        self.motion_logits_with(LogitKernel::Paper, batch, joint_action, joint_obs, logits);
+    }
+    /// [`Model::motion`] then [`Model::logits_with`]; a model may fuse the two into one
+    /// pass over the batch, with the same results.
+    fn motion_logits_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &mut Self::Batch,
+        joint_action: &[Self::Action],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    ) {
         self.motion(batch, joint_action);
-        self.logits(batch, joint_obs, logits);
+        self.logits_with(kernel, batch, joint_obs, logits);
+    }
+    /// The guided variant's proposal: each particle of `slots` (fresh copies), with
+    /// probability `rate`, moved toward the current joint observation, keeping it a
+    /// reachable state. The default moves nothing (a model without a proposal).
+    fn propose(
+        &self,
+        _batch: &mut Self::Batch,
+        _slots: Range<usize>,
+        _joint_obs: &[f32],
+        _rate: f32,
+        _rng: &mut Xoshiro256PlusPlus,
+    ) {
     }
     /// Whether [`Model::compact`] reads `kept.indices` (when false the filter leaves the
     /// list empty and saves writing it; the mask is always there).

@@ -2,6 +2,7 @@
 
 use super::model::{Kept, Model, MutationRates};
 use super::phases::{Lap, Phase, PhaseTimes};
+use super::variant::{Guided, LogitKernel, Variant, accumulate_weights, systematic};
 use crate::rng::stream;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use thiserror::Error;
@@ -34,6 +35,8 @@ pub struct FilterConfig {
     pub init: InitMode,
     /// Root seed of the filter's random stream.
     pub seed: u64,
+    /// The paper's filter or the guided one (docs/filter.md, Variants).
+    pub variant: Variant,
 }
 
 impl Default for FilterConfig {
@@ -46,6 +49,7 @@ impl Default for FilterConfig {
             mutation: MutationRates::default(),
             init: InitMode::Observation,
             seed: 0,
+            variant: Variant::Paper,
         }
     }
 }
@@ -65,6 +69,16 @@ pub enum FilterConfigError {
     /// `beta` outside `(0, 1]`.
     #[error("beta = {0} must be in (0, 1]: the fraction of particles kept each update")]
     Beta(f32),
+    /// A guided-variant parameter out of its range.
+    #[error("guided variant: {name} = {value} must be {range}")]
+    Guided {
+        /// Which parameter.
+        name: &'static str,
+        /// Its value.
+        value: f32,
+        /// The range it must be in.
+        range: &'static str,
+    },
     /// A mutation probability outside `[0, 1]`.
     #[error("mutation rate {name} = {value} must be in [0, 1]")]
     MutationRate {
@@ -121,6 +135,33 @@ impl FilterConfig {
         ] {
             if !(0.0..=1.0).contains(&value) {
                 return Err(FilterConfigError::MutationRate { name, value });
+            }
+        }
+        if let Variant::Guided(g) = self.variant {
+            let checks = [
+                (
+                    "scale",
+                    g.scale,
+                    g.scale.is_finite() && g.scale > 0.0,
+                    "finite and > 0",
+                ),
+                (
+                    "copy_weight",
+                    g.copy_weight,
+                    g.copy_weight > 0.0 && g.copy_weight <= 1.0,
+                    "in (0, 1]",
+                ),
+                (
+                    "propose",
+                    g.propose,
+                    (0.0..=1.0).contains(&g.propose),
+                    "in [0, 1]",
+                ),
+            ];
+            for (name, value, ok, range) in checks {
+                if !ok {
+                    return Err(FilterConfigError::Guided { name, value, range });
+                }
             }
         }
         Ok(())
@@ -342,25 +383,36 @@ impl<M: Model> ParticleFilter<M> {
         scratch.fit(j);
         let s = scratch;
         let mut lap = Lap::start(phases);
-        self.motion_logits(joint_action, joint_obs, &mut s.logits);
+        let variant = self.config.variant;
+        self.motion_logits(variant.kernel(), joint_action, joint_obs, &mut s.logits);
         lap.end(Phase::MotionLogits);
-        let min_w = blend(&mut self.weights, &mut s.logits, self.config.alpha);
+        let min_w = match variant {
+            Variant::Paper => blend(&mut self.weights, &mut s.logits, self.config.alpha),
+            Variant::Guided(g) => accumulate(&mut self.weights, &mut s.logits, g.scale),
+        };
         lap.end(Phase::Blend);
+        let guided = match variant {
+            Variant::Paper => None,
+            Variant::Guided(g) => Some(g),
+        };
         let kept = self.config.kept();
         if kept < j {
             if j - kept <= kept {
-                let from_slots = self.select_in_place(s);
+                let from_slots = self.select_in_place(s, guided.is_none());
                 lap.end(Phase::Select);
                 self.compact_in_place(s);
                 lap.end(Phase::Compact);
-                self.refill_in_place(s, from_slots, min_w);
+                match guided {
+                    None => self.refill_in_place(s, from_slots, min_w),
+                    Some(g) => self.refill_guided_in_place(s, g, joint_obs),
+                }
                 lap.end(Phase::Refill);
             } else if self.back.is_some() {
-                self.select_into_back(s);
+                self.select_into_back(s, guided);
                 lap.end(Phase::Select);
                 self.gather_into_back();
                 lap.end(Phase::Compact);
-                self.refill_back_and_swap(s, min_w);
+                self.refill_back_and_swap(s, min_w, guided, joint_obs);
                 lap.end(Phase::Refill);
             }
         }
@@ -371,16 +423,23 @@ impl<M: Model> ParticleFilter<M> {
 
     /// Moves the particles by the joint action and writes each one's logit (Eq. 2).
     #[inline(never)]
-    fn motion_logits(&mut self, joint_action: &[M::Action], joint_obs: &[f32], logits: &mut [f32]) {
+    fn motion_logits(
+        &mut self,
+        kernel: LogitKernel,
+        joint_action: &[M::Action],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    ) {
         self.model
-            .motion_logits(&mut self.front, joint_action, joint_obs, logits);
+            .motion_logits_with(kernel, &mut self.front, joint_action, joint_obs, logits);
     }
 
     /// The M best are all kept (beta >= 1/2): marks and lists the kept, packs their
     /// weights to the front, and lists the copies' sources; true when the sources are
-    /// a whole prefix (`Scratch::slots`), false when listed in `Scratch::sources`.
+    /// a whole prefix (`Scratch::slots`), false when listed in `Scratch::sources`. The
+    /// guided variant draws its sources itself (`list_best` false).
     #[inline(never)]
-    fn select_in_place(&mut self, s: &mut Scratch) -> bool {
+    fn select_in_place(&mut self, s: &mut Scratch, list_best: bool) -> bool {
         let (j, kept) = (self.config.particles, self.config.kept());
         let refill = j - kept;
         // The kept are the particles whose selection key is at most the K-th's.
@@ -396,7 +455,7 @@ impl<M: Model> ParticleFilter<M> {
         );
         std::mem::swap(&mut self.weights, &mut s.logits);
         debug_assert_eq!(listed, kept);
-        if refill == kept || refill == 0 {
+        if refill == kept || refill == 0 || !list_best {
             return true;
         }
         // Compaction keeps the index order, so ties between the kept still go to the
@@ -441,16 +500,62 @@ impl<M: Model> ParticleFilter<M> {
         );
     }
 
-    /// Some of the M best are dropped ones (beta < 1/2): lists the new set for the
-    /// second buffer, the kept and then the best, each in index order.
+    /// The guided refill in place: the copies' sources drawn from the kept by weight
+    /// (systematic resampling), each copy at `copy_weight` times its source's weight,
+    /// mutated, then moved toward the observation by the model's proposal.
     #[inline(never)]
-    fn select_into_back(&mut self, s: &mut Scratch) {
+    fn refill_guided_in_place(&mut self, s: &mut Scratch, g: Guided, joint_obs: &[f32]) {
+        let (j, kept) = (self.config.particles, self.config.kept());
+        let u = crate::filter::noise::unit(&mut self.rng);
+        let sources = &mut s.sources[..j - kept];
+        systematic(&self.weights[..kept], u, sources);
+        let (front, copies) = self.weights.split_at_mut(kept);
+        for (w, &src) in copies.iter_mut().zip(sources.iter()) {
+            *w = front[src as usize] * g.copy_weight;
+        }
+        self.model.refill(
+            &mut self.front,
+            sources,
+            kept,
+            &self.config.mutation,
+            &mut self.rng,
+        );
+        self.model.propose(
+            &mut self.front,
+            kept..j,
+            joint_obs,
+            g.propose,
+            &mut self.rng,
+        );
+    }
+
+    /// Some of the M best are dropped ones (beta < 1/2): lists the new set for the
+    /// second buffer, the kept and then the best, each in index order. The guided
+    /// variant lists, after the kept, sources drawn from the kept by weight, and
+    /// writes the new set's weights.
+    #[inline(never)]
+    fn select_into_back(&mut self, s: &mut Scratch, guided: Option<Guided>) {
         let (j, kept) = (self.config.particles, self.config.kept());
         let Some(back) = &mut self.back else { return };
         let kept_key = threshold_key(&self.weights, &mut s.keys, kept);
         mark_at_most(&self.weights, kept_key, &mut s.kept_mask);
         let listed = list_marked(&s.kept_mask, j, &mut back.gather[..kept]);
         debug_assert_eq!(listed, kept);
+        if let Some(g) = guided {
+            for (w, &i) in back.weights[..kept].iter_mut().zip(&back.gather[..kept]) {
+                *w = self.weights[i as usize];
+            }
+            let u = crate::filter::noise::unit(&mut self.rng);
+            let sources = &mut s.sources[..j - kept];
+            systematic(&back.weights[..kept], u, sources);
+            let (gather_kept, gather_copies) = back.gather.split_at_mut(kept);
+            let (w_kept, w_copies) = back.weights.split_at_mut(kept);
+            for ((to, w), &src) in gather_copies.iter_mut().zip(w_copies).zip(sources.iter()) {
+                *to = gather_kept[src as usize];
+                *w = w_kept[src as usize] * g.copy_weight;
+            }
+            return;
+        }
         let best_key = threshold_key(&self.weights, &mut s.keys, j - kept);
         mark_at_most(&self.weights, best_key, &mut s.best_mask);
         let listed = list_marked(&s.best_mask, j, &mut back.gather[kept..]);
@@ -470,12 +575,21 @@ impl<M: Model> ParticleFilter<M> {
     }
 
     /// Mutates the copies where they now are (slots K..J of the second buffer) at the
-    /// minimum weight, and makes the second buffer the front.
+    /// minimum weight (the guided variant: at the weights its selection wrote, then
+    /// its proposal), and makes the second buffer the front.
     #[inline(never)]
-    fn refill_back_and_swap(&mut self, s: &Scratch, min_w: f32) {
-        let kept = self.config.kept();
+    fn refill_back_and_swap(
+        &mut self,
+        s: &Scratch,
+        min_w: f32,
+        guided: Option<Guided>,
+        joint_obs: &[f32],
+    ) {
+        let (j, kept) = (self.config.particles, self.config.kept());
         let Some(back) = &mut self.back else { return };
-        back.weights[kept..].fill(min_w);
+        if guided.is_none() {
+            back.weights[kept..].fill(min_w);
+        }
         self.model.refill(
             &mut back.batch,
             &s.slots[kept..],
@@ -483,6 +597,15 @@ impl<M: Model> ParticleFilter<M> {
             &self.config.mutation,
             &mut self.rng,
         );
+        if let Some(g) = guided {
+            self.model.propose(
+                &mut back.batch,
+                kept..j,
+                joint_obs,
+                g.propose,
+                &mut self.rng,
+            );
+        }
         std::mem::swap(&mut self.front, &mut back.batch);
         std::mem::swap(&mut self.weights, &mut back.weights);
     }
@@ -596,6 +719,12 @@ pub fn first_max_index(values: &[f32]) -> usize {
         .iter()
         .position(|&x| x == max)
         .map_or(0, |i| at + i)
+}
+
+/// [`accumulate_weights`], kept out of line so that profiles see the phase.
+#[inline(never)]
+fn accumulate(weights: &mut [f32], logits: &mut [f32], scale: f32) -> f32 {
+    accumulate_weights(weights, logits, scale)
 }
 
 /// [`blend_weights`], kept out of line so that profiles (callgrind) see the phase.

@@ -11,6 +11,7 @@
 use super::lanes::{IntLanes, Lanes};
 use super::particles::{LaneView, LaneWindow, LbfColumns};
 use super::state::Action;
+use crate::filter::LogitKernel;
 use wide::{f32x8, i8x32, i16x16, u32x8};
 
 /// The static numbers a kernel needs.
@@ -271,21 +272,29 @@ fn store_moved<L: Lanes, const A: usize, const G: usize>(
 
 /// Inverse observation fused with the distance and Eq. 2: for every particle,
 /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`, where `h_j` is agent j's
-/// exact vector observation (lbforaging's `_make_gym_obs`) and `o_j` its (noisy) observation.
-pub fn logits(shape: &KernelShape, batch: &LbfColumns, joint_obs: &[f32], out: &mut [f32]) {
-    dispatch!(shape, logits_impl(shape, batch, joint_obs, out))
+/// exact vector observation (lbforaging's `_make_gym_obs`) and `o_j` its (noisy)
+/// observation; with [`LogitKernel::NegSquaredDistance`], `-sum_j ||h_j(x_i) - o_j||^2`.
+pub fn logits(
+    shape: &KernelShape,
+    kernel: LogitKernel,
+    batch: &LbfColumns,
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    dispatch!(shape, logits_impl(shape, kernel, batch, joint_obs, out))
 }
 
 fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     shape: &KernelShape,
+    kernel: LogitKernel,
     batch: &LbfColumns,
     joint_obs: &[f32],
     out: &mut [f32],
 ) {
     if shape.byte_lanes() {
-        logits_lanes::<i8x32, N, F, A, G>(shape, batch, joint_obs, out)
+        logits_lanes::<i8x32, N, F, A, G>(shape, kernel, batch, joint_obs, out)
     } else {
-        logits_lanes::<i16x16, N, F, A, G>(shape, batch, joint_obs, out)
+        logits_lanes::<i16x16, N, F, A, G>(shape, kernel, batch, joint_obs, out)
     }
 }
 
@@ -293,6 +302,7 @@ fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
 #[inline(always)]
 fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const G: usize>(
     shape: &KernelShape,
+    kernel: LogitKernel,
     batch: &LbfColumns,
     joint_obs: &[f32],
     out: &mut [f32],
@@ -301,7 +311,7 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     let layout = (batch.stride(), 3 * (n + nf));
     assert_eq!(layout.1, batch.columns(), "batch and shape differ");
     let (lut, tables) = entry_tables::<N, F>(shape, joint_obs);
-    let inputs = LogitInputs::<L>::new(shape, &tables, joint_obs);
+    let inputs = LogitInputs::<L>::new(shape, kernel, &tables, joint_obs);
     if lut {
         logits_groups::<L, N, F, A, G, true>(shape, batch, layout, &inputs, out);
     } else {
@@ -347,6 +357,7 @@ fn entry_tables<const N: usize, const F: usize>(
 /// square roots and divisions, which hold up one port.
 pub fn motion_logits(
     shape: &KernelShape,
+    kernel: LogitKernel,
     batch: &mut LbfColumns,
     actions: &[Action],
     joint_obs: &[f32],
@@ -354,12 +365,13 @@ pub fn motion_logits(
 ) {
     dispatch!(
         shape,
-        motion_logits_impl(shape, batch, actions, joint_obs, out)
+        motion_logits_impl(shape, kernel, batch, actions, joint_obs, out)
     )
 }
 
 fn motion_logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     shape: &KernelShape,
+    kernel: LogitKernel,
     batch: &mut LbfColumns,
     actions: &[Action],
     joint_obs: &[f32],
@@ -367,17 +379,17 @@ fn motion_logits_impl<const N: usize, const F: usize, const A: usize, const G: u
 ) {
     let (lut, tables) = entry_tables::<N, F>(shape, joint_obs);
     match (shape.byte_lanes(), lut) {
-        (true, true) => {
-            moved_logits::<i8x32, N, F, A, G, true>(shape, batch, actions, &tables, joint_obs, out)
-        }
-        (true, false) => {
-            moved_logits::<i8x32, N, F, A, G, false>(shape, batch, actions, &tables, joint_obs, out)
-        }
-        (false, true) => {
-            moved_logits::<i16x16, N, F, A, G, true>(shape, batch, actions, &tables, joint_obs, out)
-        }
+        (true, true) => moved_logits::<i8x32, N, F, A, G, true>(
+            shape, kernel, batch, actions, &tables, joint_obs, out,
+        ),
+        (true, false) => moved_logits::<i8x32, N, F, A, G, false>(
+            shape, kernel, batch, actions, &tables, joint_obs, out,
+        ),
+        (false, true) => moved_logits::<i16x16, N, F, A, G, true>(
+            shape, kernel, batch, actions, &tables, joint_obs, out,
+        ),
         (false, false) => moved_logits::<i16x16, N, F, A, G, false>(
-            shape, batch, actions, &tables, joint_obs, out,
+            shape, kernel, batch, actions, &tables, joint_obs, out,
         ),
     }
 }
@@ -393,6 +405,7 @@ fn moved_logits<
     const LUT: bool,
 >(
     shape: &KernelShape,
+    kernel: LogitKernel,
     batch: &mut LbfColumns,
     actions: &[Action],
     tables: &[[u32x8; LUT_ENTRIES]; LUT_AGENTS],
@@ -401,7 +414,7 @@ fn moved_logits<
 ) {
     let (n, nf) = counts::<N, F>(shape);
     let moves = Moves::<L, A>::new(shape, actions);
-    let inputs = LogitInputs::<L>::new(shape, tables, joint_obs);
+    let inputs = LogitInputs::<L>::new(shape, kernel, tables, joint_obs);
     let layout = (batch.stride(), 3 * (n + nf));
     assert_eq!(layout.1, batch.columns(), "batch and shape differ");
     let (stride, particles) = (batch.stride(), batch.len());
@@ -453,6 +466,8 @@ struct LogitInputs<'a, L> {
     s: L,
     two_s: L,
     levels: bool,
+    /// Eq. 2 (true) or the negated squared distance.
+    eq2: bool,
     obs_len: usize,
     tables: &'a [[u32x8; LUT_ENTRIES]; LUT_AGENTS],
     joint_obs: &'a [f32],
@@ -462,6 +477,7 @@ impl<'a, L: Lanes> LogitInputs<'a, L> {
     #[inline(always)]
     fn new(
         shape: &KernelShape,
+        kernel: LogitKernel,
         tables: &'a [[u32x8; LUT_ENTRIES]; LUT_AGENTS],
         joint_obs: &'a [f32],
     ) -> Self {
@@ -472,6 +488,7 @@ impl<'a, L: Lanes> LogitInputs<'a, L> {
             s,
             two_s: s.saturating_add(s),
             levels: shape.levels,
+            eq2: kernel == LogitKernel::Paper,
             obs_len: 3 * shape.foods + width * shape.agents,
             tables,
             joint_obs,
@@ -578,8 +595,14 @@ fn logit_group<L: Lanes, const A: usize, const G: usize, const LUT: bool>(
                 add(&mut d2, hl, j, e + 2);
             }
         }
-        for (l, d) in logit.iter_mut().zip(d2).take(per_word) {
-            *l += f32x8::ONE / (f32x8::ONE + d).sqrt();
+        if inputs.eq2 {
+            for (l, d) in logit.iter_mut().zip(d2).take(per_word) {
+                *l += f32x8::ONE / (f32x8::ONE + d).sqrt();
+            }
+        } else {
+            for (l, d) in logit.iter_mut().zip(d2).take(per_word) {
+                *l -= d;
+            }
         }
     });
     let mut values = [0.0f32; 32];

@@ -10,6 +10,7 @@
 
 mod config;
 mod env;
+pub mod guide;
 pub mod heuristics;
 mod ids;
 pub mod kernels;

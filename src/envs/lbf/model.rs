@@ -6,6 +6,7 @@
 
 use super::config::LbfSpec;
 use super::env::LbfEnv;
+use super::guide;
 use super::kernels::{self, KernelShape};
 use super::mutation::{
     self, GROUP, IntLanes, LaneRng, MutationLanes, MutationParams, V, copy_draws,
@@ -13,10 +14,11 @@ use super::mutation::{
 use super::particles::{LaneWindow, LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
 use crate::filter::noise::unit;
-use crate::filter::{EntityGroup, Kept, Model, MutationRates, ObsLayout};
+use crate::filter::{EntityGroup, Kept, LogitKernel, Model, MutationRates, ObsLayout};
 use crate::rng::uniform_index;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
+use std::ops::Range;
 use thiserror::Error;
 use wide::i8x32;
 
@@ -153,6 +155,32 @@ impl LbfModel {
                 let mut p = batch.get(slot);
                 mutation::mutate(&params, &mut p, &copy_draws(&draws, c), counts);
                 batch.set(slot, &p);
+            }
+        }
+    }
+
+    /// The guided proposal ([`guide::propose_one`]) on each particle of `slots` with
+    /// probability `rate`, particle by particle.
+    fn propose_copies(
+        &self,
+        batch: &mut LbfColumns,
+        slots: Range<usize>,
+        joint_obs: &[f32],
+        rate: f32,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        let params = self.mutation_params(&MutationRates::default());
+        let shape = guide::ViewShape {
+            agents: self.shape.agents,
+            foods: self.shape.foods,
+            levels: self.shape.levels,
+        };
+        for i in slots {
+            if (unit(rng) as f32) < rate {
+                let mut p = batch.get(i);
+                if guide::propose_one(&params, shape, &mut p, joint_obs, rng) {
+                    batch.set(i, &p);
+                }
             }
         }
     }
@@ -412,19 +440,37 @@ impl Model for LbfModel {
         kernels::motion(&self.shape, batch, joint_action);
     }
 
-    fn logits(&self, batch: &LbfColumns, joint_obs: &[f32], logits: &mut [f32]) {
-        kernels::logits(&self.shape, batch, joint_obs, logits);
+    fn logits_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &LbfColumns,
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    ) {
+        kernels::logits(&self.shape, kernel, batch, joint_obs, logits);
     }
 
     /// One pass: each group of lanes moved and observed while in registers.
-    fn motion_logits(
+    fn motion_logits_with(
         &self,
+        kernel: LogitKernel,
         batch: &mut LbfColumns,
         joint_action: &[Action],
         joint_obs: &[f32],
         logits: &mut [f32],
     ) {
-        kernels::motion_logits(&self.shape, batch, joint_action, joint_obs, logits);
+        kernels::motion_logits(&self.shape, kernel, batch, joint_action, joint_obs, logits);
+    }
+
+    fn propose(
+        &self,
+        batch: &mut LbfColumns,
+        slots: Range<usize>,
+        joint_obs: &[f32],
+        rate: f32,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        self.propose_copies(batch, slots, joint_obs, rate, rng);
     }
 
     /// The compaction works from the mask alone.
@@ -556,7 +602,13 @@ impl Model for LbfScalarModel {
         }
     }
 
-    fn logits(&self, batch: &LbfColumns, joint_obs: &[f32], logits: &mut [f32]) {
+    fn logits_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &LbfColumns,
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    ) {
         let (n, nf) = (self.inner.shape.agents, self.inner.shape.foods);
         let len = self.inner.obs_len();
         let mut env = LbfEnv::new(self.inner.spec.clone(), 0);
@@ -565,7 +617,8 @@ impl Model for LbfScalarModel {
         for (i, out) in logits.iter_mut().enumerate().take(batch.len()) {
             batch.get(i).write_state(n, nf, 0, &mut state);
             let _ = env.set_state(&state);
-            let mut logit = 0.0f32;
+            // -0.0, as the lanes start (the identity of both sums).
+            let mut logit = -0.0f32;
             for j in 0..n {
                 env.vector_observation_into(j, &mut h);
                 let mut d2 = 0.0f32;
@@ -573,7 +626,10 @@ impl Model for LbfScalarModel {
                     let d = hv - ov;
                     d2 += d * d;
                 }
-                logit += 1.0 / (1.0 + d2).sqrt();
+                match kernel {
+                    LogitKernel::Paper => logit += 1.0 / (1.0 + d2).sqrt(),
+                    LogitKernel::NegSquaredDistance => logit -= d2,
+                }
             }
             *out = logit;
         }
@@ -596,6 +652,18 @@ impl Model for LbfScalarModel {
     ) {
         self.inner.refill_scalar(batch, sources, at, rates, rng)
     }
+    fn propose(
+        &self,
+        batch: &mut LbfColumns,
+        slots: Range<usize>,
+        joint_obs: &[f32],
+        rate: f32,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        self.inner
+            .propose_copies(batch, slots, joint_obs, rate, rng);
+    }
+
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {
         self.inner.gather(src, indices, dst)
     }

@@ -36,7 +36,7 @@ use super::particles::{
     RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
-use crate::filter::{Kept, Model, MutationRates};
+use crate::filter::{Kept, LogitKernel, Model, MutationRates};
 use crate::rng::uniform_index;
 use crate::simd::gather_words;
 
@@ -685,7 +685,13 @@ impl RwareModel {
         }
     }
 
-    fn logits_batched(&self, batch: &RwareColumns, joint_obs: &[f32], out: &mut [f32]) {
+    fn logits_batched(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        joint_obs: &[f32],
+        out: &mut [f32],
+    ) {
         // Common shapes get their own copy of the kernel, with the agent and window
         // loops unrolled; 0 means "read it at run time".
         let shaped = match (self.shape.agents, self.spec.config.sensor_range) {
@@ -698,12 +704,13 @@ impl RwareModel {
             (2, 2) => Self::logits_shaped::<2, 2>,
             _ => Self::logits_shaped::<0, 0>,
         };
-        shaped(self, batch, joint_obs, out);
+        shaped(self, kernel, batch, joint_obs, out);
     }
 
     /// The logits kernel for `N` agents and sensor range `R` (0: the model's own).
     fn logits_shaped<const N: usize, const R: usize>(
         &self,
+        kernel: LogitKernel,
         batch: &RwareColumns,
         joint_obs: &[f32],
         out: &mut [f32],
@@ -833,7 +840,12 @@ impl RwareModel {
                             k += 1;
                         }
                     }
-                    acc += f32x8::splat(1.0) / (f32x8::splat(1.0) + dist).sqrt();
+                    acc = match kernel {
+                        LogitKernel::Paper => {
+                            acc + f32x8::splat(1.0) / (f32x8::splat(1.0) + dist).sqrt()
+                        }
+                        LogitKernel::NegSquaredDistance => acc - dist,
+                    };
                 }
                 out[base..base + lanes].copy_from_slice(&acc.to_array()[..lanes]);
             }
@@ -1132,8 +1144,14 @@ impl Model for RwareModel {
         self.motion_batched(batch, joint_action);
     }
 
-    fn logits(&self, batch: &RwareColumns, joint_obs: &[f32], logits: &mut [f32]) {
-        self.logits_batched(batch, joint_obs, logits);
+    fn logits_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    ) {
+        self.logits_batched(kernel, batch, joint_obs, logits);
     }
 
     fn compact(&self, batch: &mut RwareColumns, kept: &Kept<'_>) {
@@ -1298,7 +1316,13 @@ impl Model for RwareScalarModel {
         }
     }
 
-    fn logits(&self, batch: &RwareColumns, joint_obs: &[f32], logits: &mut [f32]) {
+    fn logits_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        joint_obs: &[f32],
+        logits: &mut [f32],
+    ) {
         let m = &self.inner;
         let mut env = RwareEnv::new(m.spec.clone(), 0);
         let mut obs = vec![0.0f32; m.obs_len];
@@ -1310,7 +1334,11 @@ impl Model for RwareScalarModel {
                 continue;
             }
             self.distances(&env, joint_obs, &mut obs, &mut d);
-            *out = d.iter().map(|&v| 1.0 / (1.0 + v).sqrt()).sum();
+            *out = match kernel {
+                LogitKernel::Paper => d.iter().map(|&v| 1.0 / (1.0 + v).sqrt()).sum(),
+                // 0.0 starts the sum, as the lanes' does.
+                LogitKernel::NegSquaredDistance => d.iter().fold(0.0, |acc, &v| acc - v),
+            };
         }
     }
 

@@ -1,0 +1,277 @@
+//! The guided variant's proposal for LBF (docs/filter.md, Variants): a fresh copy has
+//! one entry of one agent's view moved to what that agent's noisy observation reads,
+//! rounded with dithering.
+//!
+//! Blind mutation picks among every entity, direction and level, so a copy rarely
+//! fixes the one entry that is wrong; the observation says where the visible
+//! entities are. One entry at a time, because a whole view rounded from one noisy
+//! reading is rarely right in every entry, while one entry is right about two times
+//! in three at sigma 0.5, and the weights sort out the rest. A particle's agent stands
+//! at an absolute cell that its own view shows only near the top and left edges
+//! (elsewhere the local coordinate is the sight); moving the agent alone there would
+//! break every relative position the filter already got right, so a proposal on the
+//! agent's own coordinate shifts every entity along that axis together.
+
+// Entities are parallel fixed-size arrays (rows, cols, levels) indexed together.
+#![allow(clippy::needless_range_loop)]
+
+use super::mutation::{MutationParams, agent_cell_ok, food_cell_ok};
+use super::particles::LbfParticle;
+use crate::filter::noise::unit;
+use crate::rng::uniform_index;
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+/// The entity counts and whether observations carry agent levels.
+#[derive(Clone, Copy, Debug)]
+pub struct ViewShape {
+    /// Agents.
+    pub agents: usize,
+    /// Food slots.
+    pub foods: usize,
+    /// Agent entries are (row, col, level) rather than (row, col).
+    pub levels: bool,
+}
+
+impl ViewShape {
+    fn agent_width(&self) -> usize {
+        if self.levels { 3 } else { 2 }
+    }
+
+    /// One agent's observation length.
+    pub fn obs_len(&self) -> usize {
+        3 * self.foods + self.agent_width() * self.agents
+    }
+}
+
+/// A noisy value rounded to the integer below or above with probability by proximity.
+fn dither(v: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
+    (v + unit(rng) as f32 - 0.5).round() as i32
+}
+
+/// Moves one entry of `p` toward `joint_obs` (one agent's view, one entity, one
+/// coordinate or level, drawn uniformly); true when `p` changed. The result is a
+/// reachable state whenever `p` was: a food lands only where the spawn rule allows,
+/// an agent only on a free cell, a level only within its range, and an agent's own
+/// coordinate moves every entity with it, only when every one stays where it may be.
+pub fn propose_one(
+    params: &MutationParams,
+    shape: ViewShape,
+    p: &mut LbfParticle,
+    joint_obs: &[f32],
+    rng: &mut Xoshiro256PlusPlus,
+) -> bool {
+    let (n, nf) = (shape.agents, shape.foods);
+    let len = shape.obs_len();
+    let width = shape.agent_width();
+    let s = params.sight;
+    let a = uniform_index(rng, n);
+    let o = &joint_obs[a * len..(a + 1) * len];
+    let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
+    let origin = (pr - s.min(pr), pc - s.min(pc));
+    let target = uniform_index(rng, nf + n);
+    if target < nf {
+        let coord = uniform_index(rng, 3);
+        propose_food(
+            params,
+            shape,
+            p,
+            &o[3 * target..3 * target + 3],
+            target,
+            a,
+            origin,
+            coord,
+            rng,
+        )
+    } else if target == nf {
+        let coord = uniform_index(rng, width);
+        let e = 3 * nf;
+        match coord {
+            2 => set_agent_level(params, p, a, dither(o[e + 2], rng)),
+            axis => shift_to_own_reading(params, shape, p, a, axis, dither(o[e + axis], rng)),
+        }
+    } else {
+        let coord = uniform_index(rng, width);
+        let slot = target - nf;
+        let e = 3 * nf + width * slot;
+        if o[e] < -0.5 && o[e + 1] < -0.5 {
+            return false; // nothing seen in that slot
+        }
+        // The slot-th visible other agent, by index, as the observation lists them.
+        let Some(b) = (0..n)
+            .filter(|&b| b != a && sees(params, p, b, origin))
+            .nth(slot - 1)
+        else {
+            return false;
+        };
+        match coord {
+            2 => set_agent_level(params, p, b, dither(o[e + 2], rng)),
+            0 => {
+                let r = origin.0 + dither(o[e], rng);
+                move_agent(params, shape, p, b, r, i32::from(p.ac[b]))
+            }
+            _ => {
+                let c = origin.1 + dither(o[e + 1], rng);
+                move_agent(params, shape, p, b, i32::from(p.ar[b]), c)
+            }
+        }
+    }
+}
+
+/// Whether agent `b` is in agent `a`'s view (local coordinates in `0..=2 sight` from
+/// the clipped origin, as the observation tests).
+fn sees(params: &MutationParams, p: &LbfParticle, b: usize, origin: (i32, i32)) -> bool {
+    let (lr, lc) = (i32::from(p.ar[b]) - origin.0, i32::from(p.ac[b]) - origin.1);
+    (0..=2 * params.sight).contains(&lr) && (0..=2 * params.sight).contains(&lc)
+}
+
+/// The food entry `entry` (row, col, level as agent `a` reads slot `slot`): the
+/// particle's food in that slot (its visible food in row-major order) gets the
+/// reading's coordinate or level; when the particle shows fewer food, a live food
+/// that agent does not see is placed there whole.
+#[allow(clippy::too_many_arguments)]
+fn propose_food(
+    params: &MutationParams,
+    shape: ViewShape,
+    p: &mut LbfParticle,
+    entry: &[f32],
+    slot: usize,
+    a: usize,
+    origin: (i32, i32),
+    coord: usize,
+    rng: &mut Xoshiro256PlusPlus,
+) -> bool {
+    let (n, nf) = (shape.agents, shape.foods);
+    let level = dither(entry[2], rng);
+    if level < 1 {
+        return false; // nothing seen in that slot
+    }
+    let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
+    let visible = |p: &LbfParticle, f: usize| {
+        p.fl[f] > 0
+            && (i32::from(p.fr[f]) - pr).abs() <= params.sight
+            && (i32::from(p.fc[f]) - pc).abs() <= params.sight
+    };
+    let rank = |p: &LbfParticle, f: usize| {
+        (0..nf)
+            .filter(|&g| g != f && visible(p, g) && (p.fr[g], p.fc[g]) < (p.fr[f], p.fc[f]))
+            .count()
+    };
+    let level = level.clamp(params.food_levels.0.max(1), params.food_levels.1);
+    let in_slot = (0..nf).find(|&f| visible(p, f) && rank(p, f) == slot);
+    let (f, r, c) = match in_slot {
+        Some(f) => {
+            let (r, c) = (i32::from(p.fr[f]), i32::from(p.fc[f]));
+            match coord {
+                0 => (f, origin.0 + dither(entry[0], rng), c),
+                1 => (f, r, origin.1 + dither(entry[1], rng)),
+                _ => {
+                    let changed = i32::from(p.fl[f]) != level;
+                    p.fl[f] = level as u8;
+                    return changed;
+                }
+            }
+        }
+        None => {
+            let Some(f) = (0..nf).find(|&f| p.fl[f] > 0 && !visible(p, f)) else {
+                return false;
+            };
+            let r = origin.0 + dither(entry[0], rng);
+            let c = origin.1 + dither(entry[1], rng);
+            if !food_cell_ok(params, p, r, c, f, (n, nf)) {
+                return false;
+            }
+            (p.fr[f], p.fc[f], p.fl[f]) = (r as u8, c as u8, level as u8);
+            return true;
+        }
+    };
+    if (r, c) == (i32::from(p.fr[f]), i32::from(p.fc[f]))
+        || !food_cell_ok(params, p, r, c, f, (n, nf))
+    {
+        return false;
+    }
+    (p.fr[f], p.fc[f]) = (r as u8, c as u8);
+    true
+}
+
+fn set_agent_level(params: &MutationParams, p: &mut LbfParticle, b: usize, level: i32) -> bool {
+    let level = level.clamp(params.agent_levels.0, params.agent_levels.1) as u8;
+    let changed = p.al[b] != level;
+    p.al[b] = level;
+    changed
+}
+
+fn move_agent(
+    params: &MutationParams,
+    shape: ViewShape,
+    p: &mut LbfParticle,
+    b: usize,
+    r: i32,
+    c: i32,
+) -> bool {
+    if (r, c) == (i32::from(p.ar[b]), i32::from(p.ac[b]))
+        || !agent_cell_ok(params, p, b, r, c, (shape.agents, shape.foods))
+    {
+        return false;
+    }
+    (p.ar[b], p.ac[b]) = (r as u8, c as u8);
+    true
+}
+
+/// Agent `a`'s own local coordinate on `axis` (0 rows, 1 cols) reads `local`: below
+/// the sight it is the absolute coordinate; at the sight or above, the agent is at least
+/// the sight from the edge. When the particle disagrees, every agent and live food moves
+/// along the axis by the difference (their relative positions, which the views show
+/// everywhere else, stay), if every one stays on the grid and every food inside the border.
+fn shift_to_own_reading(
+    params: &MutationParams,
+    shape: ViewShape,
+    p: &mut LbfParticle,
+    a: usize,
+    axis: usize,
+    local: i32,
+) -> bool {
+    let s = params.sight;
+    let (cur, side) = if axis == 0 {
+        (i32::from(p.ar[a]), params.rows)
+    } else {
+        (i32::from(p.ac[a]), params.cols)
+    };
+    let want = if local < 0 {
+        return false;
+    } else if local < s {
+        local
+    } else if cur < s {
+        s
+    } else {
+        return false;
+    };
+    let d = want - cur;
+    if d == 0 {
+        return false;
+    }
+    let (n, nf) = (shape.agents, shape.foods);
+    let (agents, foods) = if axis == 0 {
+        (&mut p.ar, &mut p.fr)
+    } else {
+        (&mut p.ac, &mut p.fc)
+    };
+    let agents_fit = agents[..n]
+        .iter()
+        .all(|&v| (0..side).contains(&(i32::from(v) + d)));
+    let foods_fit = (0..nf).all(|f| {
+        let v = i32::from(foods[f]) + d;
+        p.fl[f] == 0 || (1..side - 1).contains(&v)
+    });
+    if !(agents_fit && foods_fit) {
+        return false;
+    }
+    for v in &mut agents[..n] {
+        *v = (i32::from(*v) + d) as u8;
+    }
+    for f in 0..nf {
+        if p.fl[f] > 0 {
+            foods[f] = (i32::from(foods[f]) + d) as u8;
+        }
+    }
+    true
+}

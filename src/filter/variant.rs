@@ -1,0 +1,211 @@
+//! Which filter runs: the paper's Algorithm 1, or the guided variant (docs/filter.md,
+//! Variants), and the weight maths and resampling the guided one adds.
+//!
+//! The paper's kernel `sum_j 1/sqrt(1 + d_j^2)` is nearly flat under Gaussian noise (a
+//! one-entry error moves a logit by a few hundredths when the noise alone puts d^2
+//! near 3), its weights remember about two updates, and its copies sit at the minimum
+//! weight, so evidence never accumulates. The guided variant weighs by the noise
+//! model's own (tempered) likelihood, accumulates it over updates, draws the copies'
+//! sources in proportion to the weights, and lets the model move copies toward the
+//! current observation.
+
+use super::particle_filter::exp_nonpositive;
+use wide::f32x8;
+
+/// The filter's variant.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub enum Variant {
+    /// The paper's Algorithm 1, exactly: Eq. 2 logits, the Eq. 3 blend, copies of the
+    /// best at the minimum weight.
+    #[default]
+    Paper,
+    /// Likelihood weights accumulated over updates, sources resampled by weight, and
+    /// copies guided by the observation ([`Guided`]).
+    Guided(Guided),
+}
+
+/// The guided variant's parameters (docs/filter.md, Variants).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Guided {
+    /// The log-likelihood scale: `log w_i += -scale * sum_j ||h_j(x_i) - o_j||^2`. The
+    /// exact Gaussian likelihood has `1 / (2 sigma^2)`; [`Guided::for_sigma`] tempers it.
+    pub scale: f32,
+    /// A copy's weight as a fraction of its source's, in `(0, 1]`: a copy overtakes its
+    /// source once the observations favour it by `ln(1 / copy_weight)`.
+    pub copy_weight: f32,
+    /// Probability that a copy is also moved toward the current observation
+    /// ([`crate::filter::Model::propose`]), in `[0, 1]`.
+    pub propose: f32,
+}
+
+/// The tempering of [`Guided::for_sigma`]: the exact likelihood's scale times this.
+/// Measured on Foraging-2s-8x8-2p-2f-v3 at sigma 0.5 (docs/filter.md, Variants): the
+/// exact scale collapses the particle set onto few hypotheses.
+pub const TEMPERING: f32 = 0.25;
+
+impl Guided {
+    /// The documented defaults for observation noise `sigma` (a floor of 0.05 keeps
+    /// the scale finite for noise-free observations).
+    pub fn for_sigma(sigma: f32) -> Self {
+        let s = sigma.max(0.05);
+        Self {
+            scale: TEMPERING / (2.0 * s * s),
+            copy_weight: 0.3,
+            propose: 1.0,
+        }
+    }
+}
+
+/// What [`crate::filter::Model::logits_with`] computes per particle.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LogitKernel {
+    /// Eq. 2: `sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`.
+    Paper,
+    /// `-sum_j ||h_j(x_i) - o_j||^2`, the Gaussian log-likelihood up to its scale.
+    NegSquaredDistance,
+}
+
+impl Variant {
+    /// The kernel its logits use.
+    pub fn kernel(&self) -> LogitKernel {
+        match self {
+            Variant::Paper => LogitKernel::Paper,
+            Variant::Guided(_) => LogitKernel::NegSquaredDistance,
+        }
+    }
+}
+
+/// The guided weights: `w_i <- exp(L_i - max_k L_k)` with `L_i = ln w_i + scale *
+/// logit_i`, so the largest weight is 1 and the weights are the normalised product of
+/// the likelihoods seen so far. Weights that underflowed (0) stay at the floor of
+/// `f32::MIN_POSITIVE`'s log, which `exp` takes back to about 0. `logits` is overwritten
+/// with `L`. Returns `min_i w_i`.
+pub fn accumulate_weights(weights: &mut [f32], logits: &mut [f32], scale: f32) -> f32 {
+    let j = weights.len();
+    let logits = &mut logits[..j];
+    let floor = f32x8::splat(f32::MIN_POSITIVE);
+    let scale8 = f32x8::splat(scale);
+    let mut max8 = f32x8::splat(f32::NEG_INFINITY);
+    let (wc, wt) = weights.as_chunks::<8>();
+    let (lc, lt) = logits.as_chunks_mut::<8>();
+    for (w, l) in wc.iter().zip(lc.iter_mut()) {
+        let total = f32x8::from(*w).fast_max(floor).ln() + f32x8::from(*l) * scale8;
+        *l = total.to_array();
+        max8 = max8.fast_max(total);
+    }
+    let mut max = max8
+        .to_array()
+        .into_iter()
+        .fold(f32::NEG_INFINITY, f32::max);
+    for (w, l) in wt.iter().zip(lt.iter_mut()) {
+        *l = w.max(f32::MIN_POSITIVE).ln() + *l * scale;
+        max = max.max(*l);
+    }
+    let max8 = f32x8::splat(max);
+    let mut min8 = f32x8::splat(f32::INFINITY);
+    let (wc, wt) = weights.as_chunks_mut::<8>();
+    for (w, l) in wc.iter_mut().zip(lc.iter()) {
+        let e = exp_nonpositive(f32x8::from(*l) - max8);
+        *w = e.to_array();
+        min8 = min8.fast_min(e);
+    }
+    let mut min = min8.to_array().into_iter().fold(f32::INFINITY, f32::min);
+    for (w, l) in wt.iter_mut().zip(lt.iter()) {
+        *w = (*l - max).exp();
+        min = min.min(*w);
+    }
+    min
+}
+
+/// Systematic resampling: `out.len()` indices into `weights`, ascending, index i drawn
+/// about `out.len() * w_i / sum(w)` times (within one), from one uniform `u` in [0, 1).
+/// All-zero weights draw every index in turn.
+pub fn systematic(weights: &[f32], u: f64, out: &mut [u32]) {
+    let m = out.len();
+    if m == 0 || weights.is_empty() {
+        return;
+    }
+    let total: f64 = weights.iter().map(|&w| f64::from(w)).sum();
+    if !(total > 0.0) {
+        for (t, o) in out.iter_mut().enumerate() {
+            *o = (t % weights.len()) as u32;
+        }
+        return;
+    }
+    let step = total / m as f64;
+    let mut target = u * step;
+    let (mut i, mut cum) = (0usize, f64::from(weights[0]));
+    let last = weights.len() - 1;
+    for o in out.iter_mut() {
+        while cum <= target && i < last {
+            i += 1;
+            cum += f64::from(weights[i]);
+        }
+        *o = i as u32;
+        target += step;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn accumulated_weights_are_the_normalised_likelihood_product_by_hand() {
+        // w = (1, 0.5, 0.25, ...), logits l: L = ln w + 2 l, then exp(L - max L).
+        let mut w: Vec<f32> = (0..11).map(|i| 0.5f32.powi(i)).collect();
+        let l0: Vec<f32> = (0..11).map(|i| -(i as f32) * 0.1).collect();
+        let mut l = l0.clone();
+        let min = accumulate_weights(&mut w, &mut l, 2.0);
+        let want: Vec<f64> = (0..11)
+            .map(|i| {
+                let big = (0.5f64.powi(i)).ln() + 2.0 * -(f64::from(i) * 0.1);
+                big.exp() // max is at i = 0 with L = 0
+            })
+            .collect();
+        for (got, want) in w.iter().zip(&want) {
+            assert!(
+                (f64::from(*got) - want).abs() <= 1e-6 * want.max(1e-30),
+                "{got} vs {want}"
+            );
+        }
+        assert_eq!(w[0], 1.0);
+        assert_eq!(min, w[10]);
+    }
+
+    #[test]
+    fn underflowed_weights_stay_near_zero_and_the_max_is_one() {
+        let mut w = vec![0.0f32, 1.0, 0.0, 1e-30, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let mut l = vec![0.0f32, -50.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        accumulate_weights(&mut w, &mut l, 1.0);
+        // ln(1e-30) - 1 = -70.1 beats ln(1) - 50 = -50? No: -50 is larger.
+        assert_eq!(w[1], 1.0);
+        assert!(w[3] < 1e-8 && w[0] < 1e-8, "{w:?}");
+        assert!(w.iter().all(|x| x.is_finite() && *x >= 0.0));
+    }
+
+    #[test]
+    fn systematic_resampling_draws_in_proportion_and_in_order() {
+        let w = [0.0f32, 1.0, 0.0, 3.0];
+        let mut out = [0u32; 8];
+        systematic(&w, 0.5, &mut out);
+        assert_eq!(out, [1, 1, 3, 3, 3, 3, 3, 3]);
+        systematic(&w, 0.0, &mut out);
+        assert_eq!(out, [1, 1, 3, 3, 3, 3, 3, 3]);
+        // Every u: counts within one of m * w / sum, ascending.
+        let w: Vec<f32> = (0..37).map(|i| ((i * 7919) % 13) as f32).collect();
+        let total: f32 = w.iter().sum();
+        let mut out = vec![0u32; 100];
+        for k in 0..20 {
+            systematic(&w, f64::from(k) / 20.0, &mut out);
+            assert!(out.windows(2).all(|p| p[0] <= p[1]));
+            for (i, &wi) in w.iter().enumerate() {
+                let n = out.iter().filter(|&&o| o as usize == i).count() as f32;
+                assert!((n - 100.0 * wi / total).abs() <= 1.0 + 1e-4, "{i}: {n}");
+            }
+        }
+        let mut out = [9u32; 5];
+        systematic(&[0.0, 0.0], 0.3, &mut out);
+        assert_eq!(out, [0, 1, 0, 1, 0]);
+    }
+}
