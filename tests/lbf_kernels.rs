@@ -5,7 +5,10 @@ use pfmarl::envs::lbf::particles::LbfParticle;
 use pfmarl::envs::lbf::{
     Action, LbfConfig, LbfEnv, LbfModel, LbfScalarModel, LbfSpec, LbfState, lbf_obs_layout,
 };
-use pfmarl::filter::{FilterConfig, InitMode, Model, MutationRates, NoiseModel, ParticleFilter};
+use pfmarl::filter::{
+    FilterConfig, Guided, InitMode, LogitKernel, Model, MutationRates, NoiseModel, ParticleFilter,
+    Variant,
+};
 use pfmarl::rng::stream;
 use proptest::prelude::*;
 
@@ -87,6 +90,33 @@ proptest! {
         shape in 0usize..3,
     ) {
         check_refill(&config, seed, j, rates, shape)?;
+    }
+
+    #[test]
+    fn guided_proposals_keep_particles_reachable(
+        config in config_strategy(),
+        seed in any::<u64>(),
+        sigma in prop::sample::select(vec![0.0f32, 0.5, 2.0]),
+    ) {
+        let spec = config.validate().unwrap();
+        let model = LbfModel::new(spec.clone()).unwrap();
+        let j = 48;
+        let mut rng = stream(seed, 3);
+        let mut batch = model.new_batch(j);
+        model.sample_prior(&mut batch, &mut rng);
+        let env = LbfEnv::new(spec.clone(), seed);
+        let len = spec.vector_obs_len();
+        let mut clean = vec![0.0; spec.players() * len];
+        let mut joint = vec![0.0; spec.players() * len];
+        env.joint_vector_observation_into(&mut clean);
+        let layout = lbf_obs_layout(&spec);
+        for _ in 0..30 {
+            NoiseModel::gaussian(sigma).apply_joint(&layout, len, &clean, &mut joint, &mut rng);
+            model.propose(&mut batch, 0..j, &joint, 1.0, &mut rng);
+        }
+        for i in 0..j {
+            prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
+        }
     }
 
     #[test]
@@ -280,6 +310,17 @@ fn check_motion_and_logits(
     prop_assert!(fused.bytes() == a.bytes(), "fused motion differs");
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     prop_assert_eq!(bits(&lf), bits(&la));
+    // The guided variant's kernel, -sum_j d_j^2: lanes, fused pass and scalar path agree.
+    let neg = LogitKernel::NegSquaredDistance;
+    let (mut ga, mut gb, mut gf) = (vec![0.0f32; j], vec![0.0f32; j], vec![0.0f32; j]);
+    simd.logits_with(neg, &a, &joint, &mut ga);
+    scalar.logits_with(neg, &b, &joint, &mut gb);
+    let mut fused2 = fused.clone();
+    simd.motion_logits_with(neg, &mut fused2, &[Action::None; 8][..n], &joint, &mut gf);
+    simd.logits_with(neg, &fused2, &joint, &mut lf);
+    prop_assert_eq!(bits(&ga), bits(&gb));
+    prop_assert_eq!(bits(&gf), bits(&lf));
+    prop_assert!(ga.iter().all(|&x| x <= 0.0));
     Ok(())
 }
 
@@ -327,11 +368,15 @@ fn whole_updates_of_the_simd_and_scalar_filters_agree_particle_for_particle() {
     // the 130-row grid the i16 lanes.
     let small = LbfConfig::new(2, 1, 2, 1, None, (8, 8), 2, 2, 50, false);
     let tall = LbfConfig::new(2, 1, 2, 1, None, (130, 7), 2, 2, 50, false);
-    for (config, beta) in [
-        (small.clone(), 0.5),
-        (small, 0.25),
-        (tall.clone(), 0.75),
-        (tall, 0.5),
+    let guided = Variant::Guided(Guided::for_sigma(0.5));
+    for (config, beta, variant) in [
+        (small.clone(), 0.5, Variant::Paper),
+        (small.clone(), 0.25, Variant::Paper),
+        (tall.clone(), 0.75, Variant::Paper),
+        (tall.clone(), 0.5, Variant::Paper),
+        (small.clone(), 0.5, guided),
+        (small, 0.25, guided),
+        (tall, 0.75, guided),
     ] {
         let spec = config.validate().unwrap();
         let simd = LbfModel::new(spec.clone()).unwrap();
@@ -350,6 +395,7 @@ fn whole_updates_of_the_simd_and_scalar_filters_agree_particle_for_particle() {
             beta,
             init: InitMode::Observation,
             seed: 5,
+            variant,
             ..FilterConfig::default()
         };
         let mut a = ParticleFilter::new(simd.clone(), config, 0, &obs).unwrap();
@@ -375,4 +421,80 @@ fn whole_updates_of_the_simd_and_scalar_filters_agree_particle_for_particle() {
             }
         }
     }
+}
+
+/// With a noise-free observation, a proposal only ever sets an entry to the truth's
+/// reading: copies of the truth with one visible food's level off come back to the
+/// truth, and copies shifted one column from it near the left edge come to states
+/// whose every view is the truth's.
+#[test]
+fn guided_proposals_on_a_clean_observation_lead_back_to_the_truth() {
+    let spec = pfmarl::envs::lbf::parse_lbf_id("Foraging-2s-8x8-2p-2f-v3")
+        .unwrap()
+        .validate()
+        .unwrap();
+    let model = LbfModel::new(spec.clone()).unwrap();
+    let len = spec.vector_obs_len();
+    let same = |a: &LbfState, b: &LbfState| {
+        a.positions == b.positions && a.levels == b.levels && a.food == b.food
+    };
+    let mut tried = 0;
+    for seed in 0..500u64 {
+        let env = LbfEnv::new(spec.clone(), seed);
+        let truth = env.state();
+        let base = LbfParticle::from_state(&truth);
+        let seen = (0..2).find(|&f| {
+            base.fl[f] > 0
+                && (i32::from(base.fr[f]) - i32::from(base.ar[0])).abs() <= 2
+                && (i32::from(base.fc[f]) - i32::from(base.ac[0])).abs() <= 2
+        });
+        let (Some(f), true) = (seen, truth.positions.iter().any(|p| p.col < 2)) else {
+            continue;
+        };
+        let mut level_off = base;
+        level_off.fl[f] = if base.fl[f] > 1 {
+            base.fl[f] - 1
+        } else {
+            base.fl[f] + 1
+        };
+        let mut shifted = base;
+        for k in 0..2 {
+            shifted.ac[k] += 1;
+            shifted.fc[k] += 1;
+        }
+        if !model.is_valid(&level_off) || !model.is_valid(&shifted) {
+            continue;
+        }
+        tried += 1;
+        let mut clean = vec![0.0; 2 * len];
+        env.joint_vector_observation_into(&mut clean);
+        let mut batch = model.new_batch(64);
+        for i in 0..64 {
+            batch.set(i, if i % 2 == 0 { &level_off } else { &shifted });
+        }
+        let mut rng = stream(seed, 9);
+        for _ in 0..300 {
+            model.propose(&mut batch, 0..64, &clean, 1.0, &mut rng);
+        }
+        let mut view = LbfEnv::new(spec.clone(), 0);
+        let mut seen = vec![0.0; 2 * len];
+        for i in 0..64 {
+            let got = model.state(&batch, i);
+            // The level is in view: back to the truth exactly. A shifted copy may stay
+            // shifted where no view pins it, but every view agrees with the truth's.
+            if i % 2 == 0 {
+                assert!(
+                    same(&got, &truth),
+                    "seed {seed} slot {i}: {got:?} vs {truth:?}"
+                );
+            }
+            view.set_state(&got).unwrap();
+            view.joint_vector_observation_into(&mut seen);
+            assert_eq!(seen, clean, "seed {seed} slot {i}: {got:?} vs {truth:?}");
+        }
+        if tried == 5 {
+            return;
+        }
+    }
+    panic!("only {tried} seeds had the case");
 }

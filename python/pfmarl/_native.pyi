@@ -51,6 +51,7 @@ class VectorEnv:
         seed: int,
         threads: Optional[int],
         max_memory: Optional[int] = None,
+        variant: str = "paper",
     ) -> None: ...
     def reset(self, seed: Optional[int], buffers: Buffers) -> None: ...
     def step(self, actions: npt.NDArray[np.int64], buffers: Buffers) -> None: ...
@@ -71,6 +72,8 @@ class FilterBank:
         threads: Optional[int],
         estimate: str,
         max_memory: Optional[int] = None,
+        variant: str = "paper",
+        noise_sigma: float = 0.5,
     ) -> None: ...
     def reset(self, obs: npt.NDArray[np.float32]) -> None: ...
     def update(

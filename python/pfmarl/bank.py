@@ -35,7 +35,11 @@ class FilterBank(Described):
     kept each update), ``mutation`` (``{"step", "attribute", "redraw"}``
     probabilities), ``init`` (``"observation"`` or ``"prior"``), ``estimate``
     (``"map"``, the highest-weight particle, or ``"mode"``, the weighted mode),
-    ``seed``; ``config`` overrides the package's constructor parameters.
+    ``seed``; ``variant`` (``"paper"``, the paper's Algorithm 1, or ``"guided"``:
+    likelihood weights accumulated over updates, copies resampled by weight and moved
+    toward the observation, its likelihood scaled to ``noise_sigma``, the noise of the
+    observations the bank is fed; ``alpha`` is not used); ``config`` overrides the
+    package's constructor parameters.
 
     A bank that cannot fit is refused here, before anything is allocated:
     ``MemoryError`` when its particles would need more than the machine's available
@@ -58,6 +62,8 @@ class FilterBank(Described):
         estimate: str = "map",
         copy: bool = False,
         max_memory: int | str | None = None,
+        variant: str = "paper",
+        noise_sigma: float = 0.5,
         **config: Any,
     ) -> None:
         filters = check_positive_int(filters, "filters")
@@ -82,6 +88,8 @@ class FilterBank(Described):
             threads,
             estimate,
             memory_bytes(max_memory),
+            variant,
+            float(noise_sigma),
         )
         self.filters = filters
         self.particles = particles

@@ -33,7 +33,9 @@ class VectorEnv(Described, _GymVectorEnv):
       on every entry, ``miss_prob`` per visible entity, ``flip_prob`` per binary
       feature);
     - ``"filtered"``: ``h_j(estimate)``, the exact observation of each env's
-      particle-filter estimate, updated from the noisy observations;
+      particle-filter estimate, updated from the noisy observations (``variant``
+      ``"paper"``, the paper's Algorithm 1, or ``"guided"``, pfmarl's variant with
+      likelihood weights scaled to ``noise_sigma``, resampling and guided copies);
     - ``"rounded"``: the noisy observation rounded and clipped to the valid range.
 
     Shapes: ``obs`` and ``infos["clean_obs"]`` are float32 ``(num_envs, n_agents,
@@ -81,6 +83,7 @@ class VectorEnv(Described, _GymVectorEnv):
         threads: int | None = None,
         copy: bool = False,
         max_memory: int | str | None = None,
+        variant: str = "paper",
         **config: Any,
     ) -> None:
         num_envs = check_positive_int(num_envs, "num_envs")
@@ -107,6 +110,7 @@ class VectorEnv(Described, _GymVectorEnv):
             seed,
             threads,
             memory_bytes(max_memory),
+            variant,
         )
         self.condition = condition
         self.num_envs = num_envs

@@ -12,7 +12,8 @@ use numpy::{PyReadonlyArrayDyn, PyReadwriteArrayDyn, PyUntypedArrayMethods};
 use pfmarl::budget::{Budget, BudgetError};
 use pfmarl::envs::lbf::LbfModel;
 use pfmarl::filter::{
-    FilterBank as CoreBank, FilterConfig, InitMode, Model, MutationRates, NoiseModel, ObsLayout,
+    FilterBank as CoreBank, FilterConfig, Guided, InitMode, Model, MutationRates, NoiseModel,
+    ObsLayout, Variant,
 };
 use pfmarl::rng::stream;
 use pfmarl::runner::{
@@ -168,6 +169,7 @@ fn threads_of(threads: Option<usize>, work: usize, budget: &Budget) -> PyResult<
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn filter_config(
     particles: usize,
     alpha: f32,
@@ -175,7 +177,25 @@ fn filter_config(
     mutation: (f32, f32, f32),
     init: &str,
     seed: u64,
+    variant: &str,
+    sigma: f32,
 ) -> PyResult<FilterConfig> {
+    let variant = match variant {
+        "paper" => Variant::Paper,
+        "guided" => {
+            if !(sigma.is_finite() && sigma >= 0.0) {
+                return Err(PyValueError::new_err(format!(
+                    "noise_sigma = {sigma} must be a finite number >= 0"
+                )));
+            }
+            Variant::Guided(Guided::for_sigma(sigma))
+        }
+        other => {
+            return Err(PyValueError::new_err(format!(
+                "variant = {other:?}: expected 'paper' or 'guided'"
+            )));
+        }
+    };
     let init = match init {
         "observation" => InitMode::Observation,
         "prior" => InitMode::Prior,
@@ -196,6 +216,7 @@ fn filter_config(
         },
         init,
         seed,
+        variant,
     };
     config.validate().map_err(value_error)?;
     Ok(config)
@@ -401,7 +422,7 @@ impl Buffers<'_> {
 #[pymethods]
 impl VectorEnv {
     #[new]
-    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None))]
+    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None, variant = "paper"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -414,6 +435,7 @@ impl VectorEnv {
         seed: u64,
         threads: Option<usize>,
         max_memory: Option<u64>,
+        variant: &str,
     ) -> PyResult<Self> {
         let budget = budget_of(max_memory);
         let condition: Condition = condition.parse().map_err(PyValueError::new_err)?;
@@ -428,7 +450,16 @@ impl VectorEnv {
             envs: num_envs,
             condition,
             noise,
-            filter: filter_config(filter.0, filter.1, filter.2, filter.3, &filter.4, seed)?,
+            filter: filter_config(
+                filter.0,
+                filter.1,
+                filter.2,
+                filter.3,
+                &filter.4,
+                seed,
+                variant,
+                noise.sigma,
+            )?,
             estimate: estimate_of(estimate)?,
             seed,
             threads: threads_of(threads, num_envs, &budget)?,
@@ -581,7 +612,7 @@ struct FilterBank {
 #[pymethods]
 impl FilterBank {
     #[new]
-    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None))]
+    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None, variant = "paper", noise_sigma = 0.5))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -596,8 +627,19 @@ impl FilterBank {
         threads: Option<usize>,
         estimate: &str,
         max_memory: Option<u64>,
+        variant: &str,
+        noise_sigma: f32,
     ) -> PyResult<Self> {
-        let config = filter_config(particles, alpha, beta, mutation, init, seed)?;
+        let config = filter_config(
+            particles,
+            alpha,
+            beta,
+            mutation,
+            init,
+            seed,
+            variant,
+            noise_sigma,
+        )?;
         let budget = budget_of(max_memory);
         let threads = threads_of(threads, filters, &budget)?;
         let estimate = estimate_of(estimate)?;

@@ -221,7 +221,8 @@ fn move_agent(
 /// the sight it is the absolute coordinate; at the sight or above, the agent is at least
 /// the sight from the edge. When the particle disagrees, every agent and live food moves
 /// along the axis by the difference (their relative positions, which the views show
-/// everywhere else, stay), if every one stays on the grid and every food inside the border.
+/// everywhere else, stay), if every one stays on the grid and every food inside the
+/// border; otherwise the agent alone moves, if the cell is free.
 fn shift_to_own_reading(
     params: &MutationParams,
     shape: ViewShape,
@@ -263,7 +264,14 @@ fn shift_to_own_reading(
         p.fl[f] == 0 || (1..side - 1).contains(&v)
     });
     if !(agents_fit && foods_fit) {
-        return false;
+        // The others cannot all move (one would leave the grid or reach the border):
+        // the agent alone, if its cell there is free.
+        let (r, c) = if axis == 0 {
+            (want, i32::from(p.ac[a]))
+        } else {
+            (i32::from(p.ar[a]), want)
+        };
+        return move_agent(params, shape, p, a, r, c);
     }
     for v in &mut agents[..n] {
         *v = (i32::from(*v) + d) as u8;
