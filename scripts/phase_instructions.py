@@ -13,6 +13,7 @@ recording of the workload and the filters' start.
 
     python3 scripts/phase_instructions.py                          # LBF 8x8 reference
     python3 scripts/phase_instructions.py --env rware-tiny-2ag-v2 --json
+    python3 scripts/phase_instructions.py --variant guided            # the guided filter
 
 Needs valgrind and the CLI built (`cargo build --release`); about a minute per
 workload at J = 4096.
@@ -35,10 +36,11 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # in place when beta >= 1/2, through the second buffer below).
 PHASES = [
     ("motion + inverse observation + logits", ["ParticleFilter<*>::motion_logits"]),
-    ("weight blend", ["particle_filter::blend"]),
+    ("weight blend", ["particle_filter::blend", "particle_filter::accumulate"]),
     ("selection", ["ParticleFilter<*>::select_in_place", "ParticleFilter<*>::select_into_back"]),
     ("compaction", ["ParticleFilter<*>::compact_in_place", "ParticleFilter<*>::gather_into_back"]),
-    ("refill (copies + mutation)", ["ParticleFilter<*>::refill_in_place", "ParticleFilter<*>::refill_back_and_swap"]),
+    ("refill (copies + mutation)", ["ParticleFilter<*>::refill_in_place", "ParticleFilter<*>::refill_back_and_swap",
+                                    "ParticleFilter<*>::refill_guided_in_place"]),
 ]
 WHOLE = "ParticleFilter<*>::step"
 
@@ -73,12 +75,13 @@ def phase_counts(counts: dict[str, int]) -> dict[str, int]:
     return result
 
 
-def run(cli: str, env: str, filters: int, particles: int, updates: int, tmp: pathlib.Path) -> dict[str, int]:
+def run(cli: str, env: str, filters: int, particles: int, updates: int, variant: str,
+        tmp: pathlib.Path) -> dict[str, int]:
     out = tmp / f"callgrind.{updates}.out"
     subprocess.run(
         ["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", cli, "bench", "--env", env,
          "--threads", "1", "--filters", str(filters), "--particles", str(particles),
-         "--updates", str(updates), "--json"],
+         "--updates", str(updates), "--variant", variant, "--json"],
         check=True, capture_output=True, text=True,
     )
     return phase_counts(inclusive_counts(out))
@@ -90,6 +93,7 @@ def main() -> None:
     ap.add_argument("--filters", type=int, default=8)
     ap.add_argument("--particles", type=int, default=4096)
     ap.add_argument("--cli", default=str(ROOT / "target" / "release" / "pfmarl"))
+    ap.add_argument("--variant", default="paper", choices=["paper", "guided"], help="the filter variant")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = ap.parse_args()
     for tool in ("valgrind", "callgrind_annotate"):
@@ -99,8 +103,8 @@ def main() -> None:
         sys.exit(f"error: {args.cli} not found; run `cargo build --release` first or pass --cli")
     with tempfile.TemporaryDirectory() as d:
         tmp = pathlib.Path(d)
-        i10 = run(args.cli, args.env, args.filters, args.particles, 10, tmp)
-        i30 = run(args.cli, args.env, args.filters, args.particles, 30, tmp)
+        i10 = run(args.cli, args.env, args.filters, args.particles, 10, args.variant, tmp)
+        i30 = run(args.cli, args.env, args.filters, args.particles, 30, args.variant, tmp)
     per = 20 * args.filters * args.particles
     phases = {name: (i30[name] - i10[name]) / per for name, _ in PHASES}
     whole = (i30["update"] - i10["update"]) / per
@@ -108,6 +112,7 @@ def main() -> None:
         sys.exit("error: no filter updates found in the profile (were the phase functions inlined?)")
     result = {
         "env": args.env,
+        "variant": args.variant,
         "filters": args.filters,
         "particles": args.particles,
         "instructions_per_particle_update": whole,

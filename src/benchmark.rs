@@ -11,7 +11,7 @@ use crate::envs::rware::{
 };
 use crate::filter::{
     FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Phase, PhaseTimes, Scratch,
-    UpdateTiming,
+    UpdateTiming, Variant,
 };
 use crate::rng::stream;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -43,6 +43,8 @@ pub struct BenchConfig {
     /// Also time each phase of the main bank's filter updates, and read the hardware
     /// counters over the one-thread bank's rounds where the machine gives them.
     pub profile: bool,
+    /// The filter measured: the paper's or the guided variant.
+    pub filter_variant: Variant,
 }
 
 impl Default for BenchConfig {
@@ -59,7 +61,16 @@ impl Default for BenchConfig {
             rounds: 5,
             seed: 0,
             profile: false,
+            filter_variant: Variant::Paper,
         }
+    }
+}
+
+/// `paper` or `guided`, as reports name a variant.
+pub fn variant_name(v: Variant) -> &'static str {
+    match v {
+        Variant::Paper => "paper",
+        Variant::Guided(_) => "guided",
     }
 }
 
@@ -72,6 +83,8 @@ pub struct BenchReport {
     pub particles: usize,
     /// Fraction kept each update.
     pub beta: f32,
+    /// The filter measured: `paper` or `guided`.
+    pub filter_variant: String,
     /// Filters in the bank.
     pub filters: usize,
     /// Threads of the main variant.
@@ -550,6 +563,7 @@ fn check_fits<M: Model>(cfg: &BenchConfig, model: &M, steps: usize) -> Result<()
     let filter = FilterConfig {
         particles: cfg.particles,
         beta: cfg.beta,
+        variant: cfg.filter_variant,
         ..FilterConfig::default()
     };
     let bank = FilterBank::bytes_needed(model, &filter, cfg.filters, cfg.threads);
@@ -611,6 +625,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         particles: cfg.particles,
         beta: cfg.beta,
         seed: cfg.seed,
+        variant: cfg.filter_variant,
         ..FilterConfig::default()
     };
     let bank_err = |e: crate::filter::BankError| BenchError::Input(e.to_string());
@@ -659,6 +674,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             env: cfg.env.clone(),
             particles: cfg.particles,
             beta: cfg.beta,
+            filter_variant: variant_name(cfg.filter_variant).into(),
             filters: cfg.filters,
             threads: cfg.threads,
             isa: isa().into(),
@@ -800,6 +816,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         env: cfg.env.clone(),
         particles: cfg.particles,
         beta: cfg.beta,
+        filter_variant: variant_name(cfg.filter_variant).into(),
         filters: cfg.filters,
         threads: cfg.threads,
         isa: isa().into(),

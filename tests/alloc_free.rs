@@ -163,3 +163,44 @@ fn update_allocates_nothing_in_steady_state() {
         "allocations in 140 RWARE updates"
     );
 }
+
+#[test]
+fn a_guided_update_allocates_nothing_on_either_refill_path() {
+    let spec = parse_lbf_id("Foraging-2s-8x8-2p-2f-v3")
+        .unwrap()
+        .validate()
+        .unwrap();
+    let model = LbfModel::new(spec.clone()).unwrap();
+    let env = LbfEnv::new(spec.clone(), 2);
+    let len = spec.vector_obs_len();
+    let mut obs = vec![0.0; 2 * len];
+    let mut clean = vec![0.0; 2 * len];
+    env.joint_vector_observation_into(&mut clean);
+    NoiseModel::gaussian(0.5).apply_joint(
+        &lbf_obs_layout(&spec),
+        len,
+        &clean,
+        &mut obs,
+        &mut stream(1, 2),
+    );
+    let actions = [Action::North, Action::West];
+    for beta in [0.5, 0.25] {
+        let config = FilterConfig {
+            particles: 1000,
+            beta,
+            variant: pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(0.5)),
+            ..FilterConfig::default()
+        };
+        let mut filter = ParticleFilter::new(model.clone(), config, 0, &obs).unwrap();
+        filter.update(&actions, &obs).unwrap();
+        let before = allocations_on_this_thread();
+        for _ in 0..50 {
+            filter.update(&actions, &obs).unwrap();
+        }
+        assert_eq!(
+            allocations_on_this_thread() - before,
+            0,
+            "allocations in 50 guided updates, beta {beta}"
+        );
+    }
+}

@@ -679,3 +679,43 @@ fn update_and_then_is_update_with_every_filter_visited_once_on_its_thread() {
             .is_err()
     );
 }
+
+#[test]
+fn the_guided_variant_gives_identical_banks_on_one_and_two_threads() {
+    let (model, trajs, first) = bank_inputs(5, 12);
+    let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
+    // Both refill paths: in place (beta 0.5) and through the second buffer (0.3).
+    for beta in [0.5, 0.3] {
+        let config = FilterConfig {
+            particles: 256,
+            beta,
+            seed: 4,
+            variant: Variant::Guided(pfmarl::filter::Guided::for_sigma(0.5)),
+            ..FilterConfig::default()
+        };
+        let mut banks: Vec<FilterBank<LbfModel>> = [1, 2]
+            .iter()
+            .map(|&threads| FilterBank::new(model.clone(), config, 5, threads, &first).unwrap())
+            .collect();
+        for k in 0..steps {
+            let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
+            let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+            for bank in &mut banks {
+                bank.update(&actions, &obs).unwrap();
+            }
+        }
+        let bits = |f: &ParticleFilter<LbfModel>| {
+            f.weights().iter().map(|w| w.to_bits()).collect::<Vec<_>>()
+        };
+        for (f1, f2) in banks[0].filters().iter().zip(banks[1].filters()) {
+            assert_eq!(bits(f1), bits(f2), "beta {beta}");
+            assert_eq!(
+                f1.particles().bytes(),
+                f2.particles().bytes(),
+                "beta {beta}"
+            );
+            // The guided weights are normalised to a largest weight of 1.
+            assert_eq!(f1.weights()[f1.map_index()], 1.0);
+        }
+    }
+}

@@ -43,6 +43,10 @@ pub(crate) struct BenchArgs {
     /// of the one-thread bank where the machine gives them.
     #[arg(long)]
     profile: bool,
+    /// The filter measured: the paper's, or the guided variant (its likelihood scaled
+    /// to --sigma).
+    #[arg(long, value_enum, default_value_t = super::VariantArg::Paper)]
+    variant: super::VariantArg,
 }
 
 impl From<&BenchArgs> for BenchConfig {
@@ -58,6 +62,7 @@ impl From<&BenchArgs> for BenchConfig {
             rounds: a.rounds,
             seed: 0,
             profile: a.profile,
+            filter_variant: a.variant.variant(a.sigma),
         }
     }
 }

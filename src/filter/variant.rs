@@ -51,7 +51,7 @@ impl Guided {
         Self {
             scale: TEMPERING / (2.0 * s * s),
             copy_weight: 0.3,
-            propose: 1.0,
+            propose: 0.1,
         }
     }
 }
@@ -126,7 +126,7 @@ pub fn systematic(weights: &[f32], u: f64, out: &mut [u32]) {
         return;
     }
     let total: f64 = weights.iter().map(|&w| f64::from(w)).sum();
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         for (t, o) in out.iter_mut().enumerate() {
             *o = (t % weights.len()) as u32;
         }
