@@ -22,6 +22,7 @@ fn update_allocates_nothing_in_steady_state() {
     let probe = std::hint::black_box(vec![1u8; 10]);
     assert!(allocations() > before && allocations_on_this_thread() > mine);
     drop(probe);
+    a_guided_update_allocates_nothing_on_either_refill_path();
     let spec = parse_lbf_id("Foraging-2s-10x10-3p-3f-v3")
         .unwrap()
         .validate()
@@ -164,7 +165,8 @@ fn update_allocates_nothing_in_steady_state() {
     );
 }
 
-#[test]
+/// Called from `update_allocates_nothing_in_steady_state`, not a test of its own: tests run in parallel, and one
+/// busy beside the two-thread bank could keep its helper from ever claiming a filter.
 fn a_guided_update_allocates_nothing_on_either_refill_path() {
     let spec = parse_lbf_id("Foraging-2s-8x8-2p-2f-v3")
         .unwrap()

@@ -1,6 +1,7 @@
 //! The batched SIMD kernels, lane by lane against the scalar reference path
 //! (the exact env's `step` and observation) on random reachable states.
 
+use pfmarl::envs::lbf::guide::{MAX_VIEW, ViewShape, view_into};
 use pfmarl::envs::lbf::particles::LbfParticle;
 use pfmarl::envs::lbf::{
     Action, LbfConfig, LbfEnv, LbfModel, LbfScalarModel, LbfSpec, LbfState, lbf_obs_layout,
@@ -116,6 +117,39 @@ proptest! {
         }
         for i in 0..j {
             prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
+        }
+    }
+
+    #[test]
+    fn a_proposals_view_of_a_particle_is_the_envs_observation(
+        config in config_strategy(),
+        seed in any::<u64>(),
+    ) {
+        let spec = config.validate().unwrap();
+        let shape = ViewShape {
+            agents: spec.players(),
+            foods: spec.max_num_food(),
+            levels: spec.config().observe_agent_levels,
+        };
+        let params = pfmarl::envs::lbf::mutation::MutationParams {
+            rows: spec.rows() as i32,
+            cols: spec.cols() as i32,
+            sight: spec.sight().min(255) as i32,
+            agent_levels: (1, 1),
+            food_levels: (1, 1),
+            thresholds: [0; 3],
+        };
+        let len = spec.vector_obs_len();
+        let mut env = LbfEnv::new(spec.clone(), 0);
+        let (mut want, mut got) = (vec![0.0; len], vec![0.0; MAX_VIEW]);
+        for state in reachable_states(&spec, seed, 12) {
+            env.set_state(&state).unwrap();
+            let p = LbfParticle::from_state(&state);
+            for a in 0..spec.players() {
+                env.vector_observation_into(a, &mut want);
+                view_into(&params, shape, &p, a, &mut got);
+                prop_assert_eq!(&got[..len], &want[..], "agent {} of {:?}", a, state);
+            }
         }
     }
 

@@ -98,9 +98,9 @@ pub trait Model: Clone + Send + Sync {
         self.motion(batch, joint_action);
         self.logits_with(kernel, batch, joint_obs, logits);
     }
-    /// The guided variant's proposal: each particle of `slots` (fresh copies), with
-    /// probability `rate`, moved toward the current joint observation, keeping it a
-    /// reachable state. The default moves nothing (a model without a proposal).
+    /// The guided variant's proposal: a fraction `rate` of the particles of `slots`
+    /// (fresh copies) moved toward the current joint observation, each kept a reachable
+    /// state. The default moves nothing (a model without a proposal).
     fn propose(
         &self,
         _batch: &mut Self::Batch,

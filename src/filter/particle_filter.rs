@@ -274,7 +274,20 @@ impl<M: Model> ParticleFilter<M> {
             InitMode::Prior => model.sample_prior(&mut front, &mut rng),
             InitMode::Observation => model.sample_from_observation(&mut front, first_obs, &mut rng),
         }
-        Self::with_particles(model, config, stream_index, front)
+        let mut filter = Self::with_particles(model, config, stream_index, front)?;
+        if let Variant::Guided(g) = config.variant {
+            // The first observation weighs the first particles too, so that the estimate
+            // at reset is the particle that agrees with it best, not the first drawn.
+            let mut logits = vec![0.0; config.particles];
+            filter.model.logits_with(
+                LogitKernel::NegSquaredDistance,
+                &filter.front,
+                first_obs,
+                &mut logits,
+            );
+            accumulate_weights(&mut filter.weights, &mut logits, g.scale);
+        }
+        Ok(filter)
     }
 
     /// A filter over given particles (uniform weights), e.g. from a custom initialisation.

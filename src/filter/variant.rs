@@ -33,8 +33,8 @@ pub struct Guided {
     /// A copy's weight as a fraction of its source's, in `(0, 1]`: a copy overtakes its
     /// source once the observations favour it by `ln(1 / copy_weight)`.
     pub copy_weight: f32,
-    /// Probability that a copy is also moved toward the current observation
-    /// ([`crate::filter::Model::propose`]), in `[0, 1]`.
+    /// Fraction of the copies also moved toward the current observation
+    /// ([`crate::filter::Model::propose`]), in `[0, 1]` (LBF: every `round(1 / propose)`-th copy).
     pub propose: f32,
 }
 

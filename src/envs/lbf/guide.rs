@@ -43,13 +43,74 @@ impl ViewShape {
     }
 }
 
+/// Which copies a proposal rate reaches: every `round(1 / rate)`-th, so one draw (the
+/// start) per refill instead of one per copy, and, as the copies of a source sit side
+/// by side, proposals spread evenly over the sources. `None` for a rate of 0.
+pub fn proposal_stride(rate: f32) -> Option<usize> {
+    (rate > 0.0).then(|| (1.0 / rate).round().max(1.0) as usize)
+}
+
 /// A noisy value rounded to the integer below or above with probability by proximity.
 fn dither(v: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
     (v + unit(rng) as f32 - 0.5).round() as i32
 }
 
-/// Moves one entry of `p` toward `joint_obs` (one agent's view, one entity, one
-/// coordinate or level, drawn uniformly); true when `p` changed. The result is a
+/// The longest observation [`view_into`] writes (16 food and 16 agent slots of 3).
+pub const MAX_VIEW: usize = 6 * super::particles::MAX_ENTITIES;
+
+/// Agent `a`'s exact vector observation of particle `p` (lbforaging's layout: the
+/// visible food row-major, then self and the visible others by index, padded with
+/// `(-1, -1, 0)`), into `out[..shape.obs_len()]`, straight from the particle's bytes.
+pub fn view_into(
+    params: &MutationParams,
+    shape: ViewShape,
+    p: &LbfParticle,
+    a: usize,
+    out: &mut [f32],
+) {
+    let (n, nf) = (shape.agents, shape.foods);
+    let width = shape.agent_width();
+    let s = params.sight;
+    let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
+    let origin = (pr - s.min(pr), pc - s.min(pc));
+    let out = &mut out[..shape.obs_len()];
+    for slot in out[..3 * nf].chunks_exact_mut(3) {
+        slot.copy_from_slice(&[-1.0, -1.0, 0.0]);
+    }
+    let visible = |f: usize| {
+        p.fl[f] > 0 && (i32::from(p.fr[f]) - pr).abs() <= s && (i32::from(p.fc[f]) - pc).abs() <= s
+    };
+    for f in (0..nf).filter(|&f| visible(f)) {
+        let rank = (0..nf)
+            .filter(|&g| g != f && visible(g) && (p.fr[g], p.fc[g]) < (p.fr[f], p.fc[f]))
+            .count();
+        out[3 * rank] = (i32::from(p.fr[f]) - origin.0) as f32;
+        out[3 * rank + 1] = (i32::from(p.fc[f]) - origin.1) as f32;
+        out[3 * rank + 2] = f32::from(p.fl[f]);
+    }
+    let agents = &mut out[3 * nf..];
+    for slot in agents.chunks_exact_mut(width) {
+        slot[0] = -1.0;
+        slot[1] = -1.0;
+        if width == 3 {
+            slot[2] = 0.0;
+        }
+    }
+    let seen = std::iter::once(a).chain((0..n).filter(|&b| b != a && sees(params, p, b, origin)));
+    for (slot, b) in agents.chunks_exact_mut(width).zip(seen) {
+        slot[0] = (i32::from(p.ar[b]) - origin.0) as f32;
+        slot[1] = (i32::from(p.ac[b]) - origin.1) as f32;
+        if width == 3 {
+            slot[2] = f32::from(p.al[b]);
+        }
+    }
+}
+
+/// Moves one entry of `p` toward `joint_obs`; true when `p` changed. The agent is
+/// drawn uniformly, then the entry of its view in proportion to the squared
+/// difference between the particle's view and the reading (plus 0.05, so that an
+/// entry that agrees can still be drawn): the entries most likely wrong are the ones
+/// worth a proposal. The result is a
 /// reachable state whenever `p` was: a food lands only where the spawn rule allows,
 /// an agent only on a free cell, a level only within its range, and an agent's own
 /// coordinate moves every entity with it, only when every one stays where it may be.
@@ -68,9 +129,22 @@ pub fn propose_one(
     let o = &joint_obs[a * len..(a + 1) * len];
     let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
     let origin = (pr - s.min(pr), pc - s.min(pc));
-    let target = uniform_index(rng, nf + n);
+    let mut h = [0.0f32; MAX_VIEW];
+    view_into(params, shape, p, a, &mut h);
+    let mut total = 0.0f32;
+    for (hv, ov) in h[..len].iter_mut().zip(o) {
+        // The view's buffer becomes the running sum of the entries' draw weights.
+        total += (*hv - ov) * (*hv - ov) + 0.05;
+        *hv = total;
+    }
+    let u = unit(rng) as f32 * total;
+    let entry = h[..len].iter().position(|&c| c > u).unwrap_or(len - 1);
+    let (target, coord) = if entry < 3 * nf {
+        (entry / 3, entry % 3)
+    } else {
+        (nf + (entry - 3 * nf) / width, (entry - 3 * nf) % width)
+    };
     if target < nf {
-        let coord = uniform_index(rng, 3);
         propose_food(
             params,
             shape,
@@ -83,14 +157,12 @@ pub fn propose_one(
             rng,
         )
     } else if target == nf {
-        let coord = uniform_index(rng, width);
         let e = 3 * nf;
         match coord {
             2 => set_agent_level(params, p, a, dither(o[e + 2], rng)),
             axis => shift_to_own_reading(params, shape, p, a, axis, dither(o[e + axis], rng)),
         }
     } else {
-        let coord = uniform_index(rng, width);
         let slot = target - nf;
         let e = 3 * nf + width * slot;
         if o[e] < -0.5 && o[e + 1] < -0.5 {

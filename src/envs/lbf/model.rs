@@ -159,8 +159,8 @@ impl LbfModel {
         }
     }
 
-    /// The guided proposal ([`guide::propose_one`]) on each particle of `slots` with
-    /// probability `rate`, particle by particle.
+    /// The guided proposal ([`guide::propose_one`]) on every `1 / rate`-th particle of
+    /// `slots` (rounded; from a random start), particle by particle.
     fn propose_copies(
         &self,
         batch: &mut LbfColumns,
@@ -175,12 +175,14 @@ impl LbfModel {
             foods: self.shape.foods,
             levels: self.shape.levels,
         };
-        for i in slots {
-            if (unit(rng) as f32) < rate {
-                let mut p = batch.get(i);
-                if guide::propose_one(&params, shape, &mut p, joint_obs, rng) {
-                    batch.set(i, &p);
-                }
+        let Some(stride) = guide::proposal_stride(rate) else {
+            return;
+        };
+        let first = slots.start + uniform_index(rng, stride);
+        for i in (first..slots.end).step_by(stride) {
+            let mut p = batch.get(i);
+            if guide::propose_one(&params, shape, &mut p, joint_obs, rng) {
+                batch.set(i, &p);
             }
         }
     }
