@@ -66,14 +66,6 @@ impl Default for BenchConfig {
     }
 }
 
-/// `paper` or `guided`, as reports name a variant.
-pub fn variant_name(v: Variant) -> &'static str {
-    match v {
-        Variant::Paper => "paper",
-        Variant::Guided(_) => "guided",
-    }
-}
-
 /// The figures `pfmarl bench --json` prints.
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchReport {
@@ -121,6 +113,10 @@ pub struct BenchReport {
     pub scratch_bytes_per_thread_per_particle: usize,
     /// Heap allocations per bank update in the timed SIMD runs.
     pub allocations_per_update: f64,
+    /// Share of the refilled copies identical to their source (a wasted particle each),
+    /// over up to 20 one-thread bank updates run apart from the timed ones (none with
+    /// `--updates`).
+    pub identical_copy_share: Option<f64>,
     /// Bank updates timed for `updates_per_s`.
     pub bank_updates_timed: usize,
     /// Per-round rates of the main variant (particle-updates/s), for the spread.
@@ -674,7 +670,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             env: cfg.env.clone(),
             particles: cfg.particles,
             beta: cfg.beta,
-            filter_variant: variant_name(cfg.filter_variant).into(),
+            filter_variant: cfg.filter_variant.name().into(),
             filters: cfg.filters,
             threads: cfg.threads,
             isa: isa().into(),
@@ -689,6 +685,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             scratch_bytes_per_particle: scratch,
             scratch_bytes_per_thread_per_particle: thread_scratch,
             allocations_per_update: allocs,
+            identical_copy_share: None,
             bank_updates_timed: n,
             rounds_updates_per_s: vec![work * n as f64 / secs],
             rounds_updates_per_s_1t: Vec::new(),
@@ -787,6 +784,10 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         bar.inc(1);
     }
     bar.finish_and_clear();
+    single.count_copies(true);
+    run_updates(&mut single, w, per_round.min(20), None);
+    let identical_copy_share = single.copy_census().map(|c| c.identical_share());
+    single.count_copies(false);
     let profile = match counters {
         Ok(None) => None,
         counters => {
@@ -816,7 +817,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         env: cfg.env.clone(),
         particles: cfg.particles,
         beta: cfg.beta,
-        filter_variant: variant_name(cfg.filter_variant).into(),
+        filter_variant: cfg.filter_variant.name().into(),
         filters: cfg.filters,
         threads: cfg.threads,
         isa: isa().into(),
@@ -831,6 +832,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         scratch_bytes_per_particle: scratch,
         scratch_bytes_per_thread_per_particle: thread_scratch,
         allocations_per_update: allocs as f64 / timed.max(1) as f64,
+        identical_copy_share,
         bank_updates_timed: timed,
         rounds_updates_per_s: rounds,
         rounds_updates_per_s_1t: rounds_1t,

@@ -88,27 +88,32 @@ fn update_allocates_nothing_in_steady_state() {
         s.2 += 1;
     };
     let mine = allocations_on_this_thread();
-    for _ in 0..30 {
+    // At least 30 rounds, and more while the worker has updated few filters: on a
+    // loaded machine the caller can claim every filter before the helper is scheduled.
+    let mut rounds = 0;
+    while rounds < 30 || (seen[1].2 <= 30 && rounds < 3000) {
         bank.update_and_then(&all_actions, &joint, &mut seen, note)
             .unwrap();
         bank.update(&all_actions, &joint).unwrap();
+        rounds += 1;
     }
     assert_eq!(
         allocations_on_this_thread() - mine,
         0,
-        "allocations on the caller in 60 two-thread bank updates"
+        "allocations on the caller in {} two-thread bank updates",
+        2 * rounds
     );
     let (caller, worker) = (seen[0], seen[1]);
-    assert_eq!(caller.2 + worker.2, 30 * 16);
+    assert_eq!(caller.2 + worker.2, rounds * 16);
     assert!(
         worker.2 > 30,
-        "the worker updated {} filters in 30 updates",
+        "the worker updated {} filters in {rounds} updates",
         worker.2
     );
     assert_eq!(
         worker.1 - worker.0,
         0,
-        "allocations on the worker between its first and last filter of 60 bank updates"
+        "allocations on the worker between its first and last filter of the bank updates"
     );
 
     // RWARE: noisy observations of a heuristic episode on tiny-2ag. (One test

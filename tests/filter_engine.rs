@@ -719,3 +719,50 @@ fn the_guided_variant_gives_identical_banks_on_one_and_two_threads() {
         }
     }
 }
+
+#[test]
+fn the_copy_census_counts_copies_identical_to_their_source() {
+    let (model, trajs, first) = bank_inputs(3, 8);
+    let per = first.len() / 3;
+    let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
+    // No mutation: every copy is its source (both refill paths); with the defaults,
+    // some copies change.
+    let still = MutationRates {
+        step: 0.0,
+        attribute: 0.0,
+        redraw: 0.0,
+    };
+    for (beta, mutation, all_identical) in [
+        (0.5, still, true),
+        (0.25, still, true),
+        (0.5, MutationRates::default(), false),
+        (0.25, MutationRates::default(), false),
+    ] {
+        let config = FilterConfig {
+            particles: 200,
+            beta,
+            mutation,
+            seed: 2,
+            ..FilterConfig::default()
+        };
+        let mut f = ParticleFilter::new(model.clone(), config, 0, &first[..per]).unwrap();
+        assert_eq!(f.copy_census(), None);
+        f.count_copies(true);
+        for k in 0..steps {
+            f.update(&trajs[0].actions[k], &trajs[0].obs[k + 1])
+                .unwrap();
+        }
+        let c = f.copy_census().unwrap();
+        let refill = (200 - config.kept()) as u64;
+        assert_eq!(c.copies, refill * steps as u64, "beta {beta}");
+        if all_identical {
+            assert_eq!(c.identical, c.copies, "beta {beta}");
+        } else {
+            // No kind fires on about 28% of copies (0.5 x 0.8 x 0.7), and some tries fail.
+            assert!(
+                c.identical > 0 && c.identical < c.copies,
+                "beta {beta}: {c:?}"
+            );
+        }
+    }
+}

@@ -86,10 +86,11 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
     let opt =
         |v: Option<f64>, scale: f64| v.map_or("-".to_string(), |x| format!("{:.2}", x / scale));
     println!(
-        "{}: {} filters x {} particles, beta {}, {} ({} bank updates timed)",
+        "{}: {} filters x {} particles, {} filter, beta {}, {} ({} bank updates timed)",
         report.env,
         report.filters,
         report.particles,
+        report.filter_variant,
         report.beta,
         report.isa,
         report.bank_updates_timed
@@ -151,6 +152,12 @@ fn bench(cfg: &BenchConfig, json: bool) -> ExitCode {
         (
             "allocations per bank update".into(),
             format!("{:.2}", report.allocations_per_update),
+        ),
+        (
+            "refilled copies identical to their source".into(),
+            report
+                .identical_copy_share
+                .map_or("-".into(), |x| format!("{:.1}%", 100.0 * x)),
         ),
         (
             format!("bank update time, {} (p10 / p50 / p90 / max)", threads(t)),

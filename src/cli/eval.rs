@@ -146,11 +146,12 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
         Err(e) => return fail(e),
     };
     println!(
-        "{}: {} episodes per condition, policies {}, noise sigma {}, J = {}, alpha {}, beta {}, estimate {:?}, seed {}",
+        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter, J = {}, alpha {}, beta {}, estimate {:?}, seed {}",
         report.env,
         report.episodes,
         report.policies.join(","),
         report.noise_sigma,
+        report.variant,
         report.particles,
         report.alpha,
         report.beta,

@@ -44,6 +44,10 @@ pub(crate) struct ExperimentArgs {
     /// Particles per filter.
     #[arg(long, default_value_t = 1024)]
     particles: usize,
+    /// The filter of the filtered condition: the paper's, or the guided variant (its
+    /// likelihood scaled to --noise-sigma).
+    #[arg(long, value_enum, default_value_t = super::VariantArg::Paper)]
+    variant: super::VariantArg,
     /// Held episodes per final evaluation.
     #[arg(long, default_value_t = 200)]
     eval_episodes: usize,
@@ -74,6 +78,7 @@ impl TryFrom<&ExperimentArgs> for ExperimentConfig {
             envs_per_run: a.envs_per_run,
             threads: a.threads,
             particles: a.particles,
+            variant: a.variant.variant(a.noise_sigma),
             eval_episodes: a.eval_episodes,
             out: a.out.clone(),
         })

@@ -29,6 +29,10 @@ pub(crate) struct TrainArgs {
     /// Particles per filter (filtered condition).
     #[arg(long, default_value_t = 1024)]
     particles: usize,
+    /// The filter of the filtered condition: the paper's, or the guided variant (its
+    /// likelihood scaled to --noise-sigma).
+    #[arg(long, value_enum, default_value_t = super::VariantArg::Paper)]
+    variant: super::VariantArg,
     /// What the filtered condition hands the policy: map (the MAP particle's exact
     /// observation) or mean[:K] (the weighted mean of the exact observations of the
     /// K heaviest particles; K = 32 by default).
@@ -75,6 +79,7 @@ impl TryFrom<&TrainArgs> for TrainConfig {
             threads: a.threads,
             filter: FilterConfig {
                 particles: a.particles,
+                variant: a.variant.variant(a.noise_sigma),
                 ..FilterConfig::default()
             },
             ppo: pfmarl::rl::ppo::PpoConfig {

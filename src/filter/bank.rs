@@ -3,7 +3,9 @@
 
 use super::crew::Crew;
 use super::model::Model;
-use super::particle_filter::{FilterConfig, FilterConfigError, ParticleFilter, Scratch};
+use super::particle_filter::{
+    CopyCensus, FilterConfig, FilterConfigError, ParticleFilter, Scratch,
+};
 use super::phases::PhaseTimes;
 use crate::budget::Budget;
 use std::marker::PhantomData;
@@ -450,6 +452,23 @@ impl<M: Model> FilterBank<M> {
         fresh.release_scratch();
         self.filters[b] = fresh;
         Ok(())
+    }
+
+    /// Starts (from zero) or stops counting, in every filter, the refilled copies that
+    /// come out identical to their source ([`ParticleFilter::count_copies`]).
+    pub fn count_copies(&mut self, on: bool) {
+        for f in &mut self.filters {
+            f.count_copies(on);
+        }
+    }
+
+    /// The copies counted over every filter (`None` when not counting).
+    pub fn copy_census(&self) -> Option<CopyCensus> {
+        let mut sum: Option<CopyCensus> = None;
+        for c in self.filters.iter().filter_map(|f| f.copy_census()) {
+            sum.get_or_insert_with(CopyCensus::default).add(c);
+        }
+        sum
     }
 
     /// The filters, in order.

@@ -18,8 +18,8 @@ pub use bank::{BankError, FilterBank, UpdateTiming};
 pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
 pub use noise::{EntityGroup, NoiseModel, ObsLayout};
 pub use particle_filter::{
-    FilterConfig, FilterConfigError, InitMode, ParticleFilter, Scratch, UpdateError, blend_weights,
-    select_top, threshold_key,
+    CopyCensus, FilterConfig, FilterConfigError, InitMode, ParticleFilter, Scratch, UpdateError,
+    blend_weights, select_top, threshold_key,
 };
 pub use phases::{Phase, PhaseTimes};
 pub use variant::{Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, systematic};

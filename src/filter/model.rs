@@ -127,6 +127,11 @@ pub trait Model: Clone + Send + Sync {
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     );
+    /// Whether particle `i` of `a` and particle `j` of `b` are the same state (the
+    /// default compares [`Model::state`]s; a model may compare its columns directly).
+    fn same_particle(&self, a: &Self::Batch, i: usize, b: &Self::Batch, j: usize) -> bool {
+        self.state(a, i) == self.state(b, j)
+    }
     /// `dst[k] = src[indices[k]]` for every k.
     fn gather(&self, src: &Self::Batch, indices: &[u32], dst: &mut Self::Batch);
     /// Particle `i` as a full state.

@@ -187,6 +187,31 @@ pub struct ParticleFilter<M: Model> {
     /// use their thread's).
     scratch: Scratch,
     updates: u64,
+    /// Copies made and copies identical to their source, counted while `count_copies`.
+    copy_census: Option<CopyCensus>,
+}
+
+/// How many refilled copies came out identical to their source (the mutation and the
+/// proposal changed nothing, or changed it back): such a copy is a wasted particle.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct CopyCensus {
+    /// Copies made.
+    pub copies: u64,
+    /// Of them, identical to their source.
+    pub identical: u64,
+}
+
+impl CopyCensus {
+    /// Adds another census.
+    pub fn add(&mut self, other: CopyCensus) {
+        self.copies += other.copies;
+        self.identical += other.identical;
+    }
+
+    /// The identical share (0 with no copies).
+    pub fn identical_share(&self) -> f64 {
+        self.identical as f64 / self.copies.max(1) as f64
+    }
 }
 
 /// The per-update scratch of a filter: logits, selection keys, masks and index lists.
@@ -314,6 +339,7 @@ impl<M: Model> ParticleFilter<M> {
             weights: vec![1.0 / j as f32; j],
             scratch: Scratch::new(j),
             updates: 0,
+            copy_census: None,
         })
     }
 
@@ -420,6 +446,14 @@ impl<M: Model> ParticleFilter<M> {
                     Some(g) => self.refill_guided_in_place(s, g, joint_obs),
                 }
                 lap.end(Phase::Refill);
+                if self.copy_census.is_some() {
+                    let sources = if from_slots && guided.is_none() {
+                        &s.slots[..j - kept]
+                    } else {
+                        &s.sources[..j - kept]
+                    };
+                    self.census(sources, false);
+                }
             } else if self.back.is_some() {
                 self.select_into_back(s, guided);
                 lap.end(Phase::Select);
@@ -427,6 +461,10 @@ impl<M: Model> ParticleFilter<M> {
                 lap.end(Phase::Compact);
                 self.refill_back_and_swap(s, min_w, guided, joint_obs);
                 lap.end(Phase::Refill);
+                if let (Some(_), Some(back)) = (self.copy_census, &self.back) {
+                    let sources = back.gather[kept..].to_vec();
+                    self.census(&sources, true);
+                }
             }
         }
         // beta = 1: every particle is kept with its weight, in its slot.
@@ -621,6 +659,43 @@ impl<M: Model> ParticleFilter<M> {
         }
         std::mem::swap(&mut self.front, &mut back.batch);
         std::mem::swap(&mut self.weights, &mut back.weights);
+    }
+
+    /// Counts the last refill's copies identical to their sources (`sources[t]` is copy
+    /// `K + t`'s, in the front, or with `gathered` in the previous front, now the back).
+    fn census(&mut self, sources: &[u32], gathered: bool) {
+        let kept = self.config.kept();
+        let old = match (&self.back, gathered) {
+            (Some(back), true) => &back.batch,
+            _ => &self.front,
+        };
+        let identical = sources
+            .iter()
+            .enumerate()
+            .filter(|&(t, &src)| {
+                self.model
+                    .same_particle(&self.front, kept + t, old, src as usize)
+            })
+            .count() as u64;
+        if let Some(c) = &mut self.copy_census {
+            c.add(CopyCensus {
+                copies: sources.len() as u64,
+                identical,
+            });
+        }
+    }
+
+    /// Starts (`true`, from zero) or stops counting the refills' copies that come out
+    /// identical to their source ([`ParticleFilter::copy_census`]). A diagnostic: it
+    /// compares every copy with its source after each update, and allocates on the
+    /// gather path (beta < 1/2).
+    pub fn count_copies(&mut self, on: bool) {
+        self.copy_census = on.then(CopyCensus::default);
+    }
+
+    /// The copies counted since [`ParticleFilter::count_copies`] (`None` when off).
+    pub fn copy_census(&self) -> Option<CopyCensus> {
+        self.copy_census
     }
 
     /// The model.

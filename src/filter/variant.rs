@@ -66,6 +66,14 @@ pub enum LogitKernel {
 }
 
 impl Variant {
+    /// `paper` or `guided`, as the CLI and reports name it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Variant::Paper => "paper",
+            Variant::Guided(_) => "guided",
+        }
+    }
+
     /// The kernel its logits use.
     pub fn kernel(&self) -> LogitKernel {
         match self {

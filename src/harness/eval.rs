@@ -97,6 +97,8 @@ pub struct EvalReport {
     pub noise_sigma: f32,
     /// Particles per filter.
     pub particles: usize,
+    /// The filter: `paper` or `guided`.
+    pub variant: String,
     /// Filter alpha.
     pub alpha: f32,
     /// Filter beta.
@@ -163,6 +165,7 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         policies: cfg.policies.iter().map(|k| k.to_string()).collect(),
         noise_sigma: cfg.noise.sigma,
         particles: filter.particles,
+        variant: filter.variant.name().into(),
         alpha: filter.alpha,
         beta: filter.beta,
         estimate: cfg.estimate,

@@ -80,6 +80,7 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         policies: vec!["rware-heuristic".into()],
         noise_sigma: cfg.noise.sigma,
         particles: filter.particles,
+        variant: filter.variant.name().into(),
         alpha: filter.alpha,
         beta: filter.beta,
         estimate: cfg.estimate,

@@ -106,6 +106,8 @@ pub struct ExperimentConfig {
     pub threads: usize,
     /// Particles (filtered).
     pub particles: usize,
+    /// The filter of the filtered condition: the paper's or the guided variant.
+    pub variant: crate::filter::Variant,
     /// Held episodes of each final evaluation.
     pub eval_episodes: usize,
     /// Output folder.
@@ -156,6 +158,7 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, Ex
                 progress(&format!("{env} / {} / seed {seed}", arm.label()));
                 let filter = FilterConfig {
                     particles: cfg.particles,
+                    variant: cfg.variant,
                     ..FilterConfig::default()
                 };
                 let noise = NoiseModel::gaussian(cfg.sigma);

@@ -500,6 +500,10 @@ impl Model for LbfModel {
         dst.gather_from(src, indices);
     }
 
+    fn same_particle(&self, a: &LbfColumns, i: usize, b: &LbfColumns, j: usize) -> bool {
+        a.get(i) == b.get(j)
+    }
+
     fn state(&self, batch: &LbfColumns, i: usize) -> LbfState {
         batch
             .get(i)
