@@ -587,7 +587,8 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
     }
     let steps = 48;
     let input = |e: String| BenchError::Input(e);
-    if cfg.env.starts_with("rware-") {
+    let family = crate::testbed::family_of(&cfg.env).map_err(|e| input(e.to_string()))?;
+    if family == crate::testbed::Family::Rware {
         let spec = parse_rware_id(&cfg.env)
             .map_err(|e| input(e.to_string()))?
             .build()

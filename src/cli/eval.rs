@@ -161,7 +161,7 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
     println!();
     print!("{}", harness::markdown_table(&report));
     println!();
-    let meaning = if report.env.starts_with("rware-") {
+    let meaning = if pfmarl::testbed::family_of(&report.env) == Ok(pfmarl::testbed::Family::Rware) {
         "return = team sum of rewards (INDIVIDUAL: one per delivery); the heuristic plans on a \
          state decoded from the observation (oracle, noisy, rounded) or on the filter's estimate"
     } else {

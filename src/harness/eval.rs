@@ -1,113 +1,17 @@
 //! Episodes under the observation conditions, on the same env seeds, and the metrics.
 
+pub use super::report::{ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport};
+use super::report::{NOISE_SALT, POLICY_SALT, check_budget};
 use super::stats::MeanCi;
-use crate::envs::lbf::heuristics::HeuristicKind;
 use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout, parse_lbf_id};
 use crate::filter::{FilterBank, FilterConfig, NoiseModel};
 use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
 use crate::rng::stream;
 pub use crate::runner::{Condition, EstimateKind};
-use crate::testbed::round_and_clip;
+use crate::testbed::{Family, family_of, round_and_clip};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_xoshiro::Xoshiro256PlusPlus;
-use serde::Serialize;
 use std::collections::BTreeMap;
-use thiserror::Error;
-
-/// One evaluation.
-#[derive(Clone, Debug)]
-pub struct EvalConfig {
-    /// An LBF id, or an RWARE id (`rware-...`).
-    pub env: String,
-    /// LBF heuristics assigned to agents in turn (agent i plays `policies[i % len]`);
-    /// RWARE agents always play pfmarl's warehouse heuristic.
-    pub policies: Vec<HeuristicKind>,
-    /// The observation noise.
-    pub noise: NoiseModel,
-    /// The filter (its `seed` is replaced by the evaluation seed).
-    pub filter: FilterConfig,
-    /// The estimate of the filtered condition.
-    pub estimate: EstimateKind,
-    /// Episodes per condition.
-    pub episodes: usize,
-    /// Seed: episode e resets with `seed + e`; noise, policies and filters derive from it.
-    pub seed: u64,
-    /// Threads of the filter bank.
-    pub threads: usize,
-    /// The conditions to run.
-    pub conditions: Vec<Condition>,
-    /// Show a progress bar on stderr (hidden anyway when stderr is not a terminal).
-    pub progress: bool,
-}
-
-/// An evaluation that cannot run, and what to change.
-#[derive(Debug, Error)]
-pub enum EvalError {
-    /// A bad argument.
-    #[error("{0}")]
-    Input(String),
-}
-
-/// How well an estimate (or a rounded observation) matched the truth, per step.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
-pub struct EstimationStats {
-    /// Fraction of steps whose estimated state equals the true one (positions, levels, food).
-    pub state_exact_rate: Option<f64>,
-    /// Fraction of steps with every agent position right.
-    pub agent_position_exact_rate: Option<f64>,
-    /// Fraction of steps with the food (positions and levels) right; RWARE: the
-    /// request queue (as a set) and every shelf cell right.
-    pub food_exact_rate: Option<f64>,
-    /// Mean Euclidean error of the agent positions, in cells.
-    pub mean_position_error: Option<f64>,
-    /// Fraction of agent observations handed to the policy that equal the clean observation.
-    pub observation_exact_rate: f64,
-    /// `state_exact_rate` by step index (step 0 = the estimate at reset).
-    pub state_exact_by_step: Vec<f64>,
-}
-
-/// The figures of one condition.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct ConditionResult {
-    /// Mean team return (sum over agents).
-    pub mean_return: f64,
-    /// Its 95% interval.
-    pub ci95: [f64; 2],
-    /// Mean episode length.
-    pub mean_length: f64,
-    /// Mean foods collected (LBF) or shelves delivered (RWARE) per episode.
-    pub mean_foods: f64,
-    /// Estimation quality (filtered and rounded only).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub estimation: Option<EstimationStats>,
-}
-
-/// The result of [`run`], as `results.json` holds it.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-pub struct EvalReport {
-    /// The env id.
-    pub env: String,
-    /// Episodes per condition.
-    pub episodes: usize,
-    /// The seed.
-    pub seed: u64,
-    /// The policies, agent by agent in turn.
-    pub policies: Vec<String>,
-    /// Noise sigma.
-    pub noise_sigma: f32,
-    /// Particles per filter.
-    pub particles: usize,
-    /// The filter: `paper` or `guided`.
-    pub variant: String,
-    /// Filter alpha.
-    pub alpha: f32,
-    /// Filter beta.
-    pub beta: f32,
-    /// The filtered condition's estimate.
-    pub estimate: EstimateKind,
-    /// One entry per condition name.
-    pub conditions: BTreeMap<String, ConditionResult>,
-}
 
 /// Per-episode lock-step state of one condition.
 struct Episode {
@@ -124,10 +28,10 @@ struct Episode {
 
 /// Runs every condition of `cfg` and summarises it.
 pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
-    if cfg.env.starts_with("rware-") {
+    let input = |e: String| EvalError::Input(e);
+    if family_of(&cfg.env).map_err(|e| input(e.to_string()))? == Family::Rware {
         return super::eval_rware::run(cfg);
     }
-    let input = |e: String| EvalError::Input(e);
     let spec = parse_lbf_id(&cfg.env)
         .map_err(|e| input(e.to_string()))?
         .validate()
@@ -172,46 +76,6 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         conditions,
     })
 }
-
-/// Refuses, before any episode runs, an evaluation that cannot fit the machine: its
-/// threads, every episode of a condition at once in lock step (env, agents and
-/// observation buffers, `per_episode` bytes at most each), and for the filtered
-/// condition one filter per episode.
-pub(super) fn check_budget<M: crate::filter::Model, E: std::fmt::Display>(
-    cfg: &EvalConfig,
-    filter: &FilterConfig,
-    per_episode: usize,
-    model: impl FnOnce() -> Result<M, E>,
-) -> Result<(), EvalError> {
-    let input = |e: String| EvalError::Input(e);
-    let budget = crate::budget::Budget::of_machine();
-    budget
-        .check_threads(cfg.threads, "--threads")
-        .map_err(|e| input(e.to_string()))?;
-    budget
-        .check_memory(
-            (cfg.episodes as u64).saturating_mul(per_episode as u64),
-            &format!("{} episodes in lock step", cfg.episodes),
-            "--episodes",
-        )
-        .map_err(|e| input(e.to_string()))?;
-    if cfg.conditions.contains(&Condition::Filtered) {
-        FilterBank::check_fits(
-            &model().map_err(|e| input(e.to_string()))?,
-            filter,
-            cfg.episodes,
-            cfg.threads,
-            &budget,
-            "--particles or --episodes",
-        )
-        .map_err(|e| input(e.to_string()))?;
-    }
-    Ok(())
-}
-
-/// Stream salts: the noise and the policies' fallback are the same in every condition.
-pub(super) const NOISE_SALT: u64 = 0x4E01_5E00;
-pub(super) const POLICY_SALT: u64 = 0x9011_C700;
 
 fn run_condition(
     cfg: &EvalConfig,

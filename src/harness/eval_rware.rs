@@ -8,9 +8,9 @@
 //! memory: requests it does not see now are unknown to it (it fills the queue with
 //! random shelves), where the filter's particles remember what was seen.
 
-use super::eval::{
-    Condition, ConditionResult, EstimateKind, EstimationStats, EvalConfig, EvalError, EvalReport,
-    NOISE_SALT, POLICY_SALT,
+use super::report::{
+    ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport, NOISE_SALT, POLICY_SALT,
+    check_budget,
 };
 use super::stats::MeanCi;
 use crate::envs::rware::heuristic::RwareHeuristic;
@@ -20,6 +20,7 @@ use crate::envs::rware::{
 };
 use crate::filter::{FilterBank, FilterConfig, NoiseModel, ObsLayout};
 use crate::rng::{stream, uniform_index};
+use crate::runner::{Condition, EstimateKind};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::collections::BTreeMap;
@@ -62,7 +63,7 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
     if cfg.episodes == 0 || cfg.threads == 0 {
         return Err(input("--episodes and --threads must be at least 1".into()));
     }
-    super::eval::check_budget(
+    check_budget(
         cfg,
         &filter,
         8192 + 8 * spec.layout.width * spec.layout.height + 16 * spec.n_agents() * spec.obs_len(),

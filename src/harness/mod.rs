@@ -5,6 +5,7 @@
 mod eval;
 mod eval_rware;
 pub mod plots;
+mod report;
 pub mod stats;
 
 pub use crate::testbed::round_and_clip;
@@ -17,7 +18,7 @@ pub use eval_rware::decode as decode_rware_observation;
 /// The report as a Markdown table, one row per condition.
 pub fn markdown_table(report: &EvalReport) -> String {
     let mut out = String::new();
-    if report.env.starts_with("rware-") {
+    if crate::testbed::family_of(&report.env) == Ok(crate::testbed::Family::Rware) {
         out.push_str("| condition | mean return | 95% CI | deliveries | length | state exact | agents exact | shelves+queue exact | pos. error | obs exact |\n");
     } else {
         out.push_str("| condition | mean return | 95% CI | foods | length | state exact | agents exact | food exact | pos. error | obs exact |\n");

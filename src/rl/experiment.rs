@@ -167,7 +167,7 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, Ex
                     condition,
                     filtered_input: arm.input,
                     noise,
-                    steps: if env.starts_with("rware-") {
+                    steps: if crate::testbed::family_of(env) == Ok(crate::testbed::Family::Rware) {
                         cfg.rware_steps
                     } else {
                         cfg.steps

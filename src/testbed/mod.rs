@@ -199,6 +199,27 @@ impl AnyTestBed {
     }
 }
 
+/// The env families pfmarl ports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Family {
+    /// Level-Based Foraging (`Foraging-...`).
+    Lbf,
+    /// The multi-robot warehouse (`rware-...`).
+    Rware,
+}
+
+/// The family of a registered id, without building its test bed: the one place an id
+/// string is matched to a family.
+pub fn family_of(id: &str) -> Result<Family, TestBedError> {
+    if parse_lbf_id(id).is_ok() {
+        Ok(Family::Lbf)
+    } else if parse_rware_id(id).is_ok() {
+        Ok(Family::Rware)
+    } else {
+        Err(TestBedError::UnknownId(id.to_string()))
+    }
+}
+
 /// The test bed of a registered id.
 pub fn resolve(id: &str) -> Result<AnyTestBed, TestBedError> {
     resolve_with(id, &serde_json::Map::new())
