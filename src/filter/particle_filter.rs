@@ -461,9 +461,8 @@ impl<M: Model> ParticleFilter<M> {
                 lap.end(Phase::Compact);
                 self.refill_back_and_swap(s, min_w, guided, joint_obs);
                 lap.end(Phase::Refill);
-                if let (Some(_), Some(back)) = (self.copy_census, &self.back) {
-                    let sources = back.gather[kept..].to_vec();
-                    self.census(&sources, true);
+                if self.copy_census.is_some() {
+                    self.census(&[], true);
                 }
             }
         }
@@ -661,13 +660,14 @@ impl<M: Model> ParticleFilter<M> {
         std::mem::swap(&mut self.weights, &mut back.weights);
     }
 
-    /// Counts the last refill's copies identical to their sources (`sources[t]` is copy
-    /// `K + t`'s, in the front, or with `gathered` in the previous front, now the back).
+    /// Counts the last refill's copies identical to their sources: `sources[t]` is copy
+    /// `K + t`'s, in the front; with `gathered`, the sources are the second buffer's
+    /// gather list, in the previous front (now the back), and `sources` is not read.
     fn census(&mut self, sources: &[u32], gathered: bool) {
         let kept = self.config.kept();
-        let old = match (&self.back, gathered) {
-            (Some(back), true) => &back.batch,
-            _ => &self.front,
+        let (old, sources) = match (&self.back, gathered) {
+            (Some(back), true) => (&back.batch, &back.gather[kept..]),
+            _ => (&self.front, sources),
         };
         let identical = sources
             .iter()
@@ -687,8 +687,7 @@ impl<M: Model> ParticleFilter<M> {
 
     /// Starts (`true`, from zero) or stops counting the refills' copies that come out
     /// identical to their source ([`ParticleFilter::copy_census`]). A diagnostic: it
-    /// compares every copy with its source after each update, and allocates on the
-    /// gather path (beta < 1/2).
+    /// compares every copy with its source after each update.
     pub fn count_copies(&mut self, on: bool) {
         self.copy_census = on.then(CopyCensus::default);
     }
