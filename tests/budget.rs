@@ -148,6 +148,7 @@ fn memory_stays_flat_over_many_episodes_with_resets() {
                 ..FilterConfig::default()
             },
             estimate: EstimateKind::Map,
+            mask: pfmarl::runner::MaskSource::Env,
             seed: 3,
             threads: 2,
             max_memory: None,

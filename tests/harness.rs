@@ -3,7 +3,7 @@
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::parse_lbf_id;
 use pfmarl::filter::{FilterConfig, NoiseModel};
-use pfmarl::harness::{Condition, EstimateKind, EvalConfig, round_and_clip, run};
+use pfmarl::harness::{Condition, EstimateKind, EvalConfig, MaskSource, round_and_clip, run};
 
 fn config(sigma: f32, threads: usize) -> EvalConfig {
     EvalConfig {
@@ -19,6 +19,7 @@ fn config(sigma: f32, threads: usize) -> EvalConfig {
         seed: 5,
         threads,
         conditions: Condition::ALL.to_vec(),
+        mask: MaskSource::Env,
         progress: false,
     }
 }
@@ -30,6 +31,29 @@ fn a_seed_gives_the_same_report_on_one_or_two_threads() {
     let c = run(&config(0.5, 2)).unwrap();
     assert_eq!(a, b);
     assert_eq!(b, c);
+}
+
+#[test]
+fn the_observed_mask_changes_only_what_the_view_cannot_show() {
+    // Without noise every condition sees the clean observation. With sight 8 on an
+    // 8x8 grid the view shows every edge, so the observed mask is the env's and the
+    // report is the same bit for bit; with sight 2 an unseen edge reads as open, and
+    // the agents' random fallbacks may pick a move into it (a NONE step).
+    let mut full = config(0.0, 2);
+    full.env = "Foraging-8x8-2p-2f-v3".into();
+    full.conditions = vec![Condition::Oracle, Condition::Rounded];
+    let env_mask = run(&full).unwrap();
+    full.mask = MaskSource::Observed;
+    let observed = run(&full).unwrap();
+    assert_eq!(observed.mask, MaskSource::Observed);
+    assert_eq!(env_mask.conditions, observed.conditions);
+    // Under noise the noisy agents' masks follow their readings: the returns move.
+    let mut noisy = config(1.0, 2);
+    noisy.conditions = vec![Condition::Noisy];
+    let a = run(&noisy).unwrap();
+    noisy.mask = MaskSource::Observed;
+    let b = run(&noisy).unwrap();
+    assert_ne!(a.conditions["noisy"], b.conditions["noisy"]);
 }
 
 #[test]

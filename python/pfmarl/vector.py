@@ -22,6 +22,7 @@ from ._config import (
 )
 
 CONDITIONS = ("oracle", "noisy", "filtered", "rounded")
+MASKS = ("env", "observed")
 
 
 class VectorEnv(Described, _GymVectorEnv):
@@ -42,7 +43,10 @@ class VectorEnv(Described, _GymVectorEnv):
     obs_dim)``, ``actions`` int ``(num_envs, n_agents)``, ``rewards`` float32
     ``(num_envs, n_agents)``, ``terminations`` / ``truncations`` bool
     ``(num_envs,)``, ``infos["action_mask"]`` bool ``(num_envs, n_agents,
-    n_actions)`` (the env's valid actions).
+    n_actions)``: the env's valid actions (``mask="env"``, the MARL convention), or
+    with ``mask="observed"`` the valid actions each agent's observation under
+    ``condition`` shows (LBF: food and grid edges as seen; an edge the agent's view
+    cannot show counts as open; RWARE has no invalid actions).
 
     Ends follow Gymnasium: ``terminations`` marks a terminal state (LBF: all food
     collected), ``truncations`` a limit (the step limit; RWARE's inactivity limit),
@@ -84,11 +88,14 @@ class VectorEnv(Described, _GymVectorEnv):
         copy: bool = False,
         max_memory: int | str | None = None,
         variant: str = "paper",
+        mask: str = "env",
         **config: Any,
     ) -> None:
         num_envs = check_positive_int(num_envs, "num_envs")
         if condition not in CONDITIONS:
             raise ValueError(f"condition = {condition!r}: expected one of {CONDITIONS}")
+        if mask not in MASKS:
+            raise ValueError(f"mask = {mask!r}: expected one of {MASKS}")
         seed = check_seed(seed)
         if seed is None:
             raise ValueError("seed must be an int (the seed of the first reset)")
@@ -111,8 +118,10 @@ class VectorEnv(Described, _GymVectorEnv):
             threads,
             memory_bytes(max_memory),
             variant,
+            mask,
         )
         self.condition = condition
+        self.mask = mask
         self.num_envs = num_envs
         if condition == "noisy":
             low = np.full(obs_len, -np.inf, dtype=np.float32)
@@ -196,5 +205,6 @@ def vector_env(env_id: str, num_envs: int, **kwargs: Any) -> VectorEnv:
     :class:`VectorEnv`'s: ``condition="filtered"``, ``noise_sigma=0.5``,
     ``miss_prob=0.0``, ``flip_prob=0.0``, ``particles=1024``, ``alpha=0.5``,
     ``beta=0.5``, ``estimate="map"``, ``seed=0``, ``threads=None``, ``mutation``,
-    ``init``, ``copy``, ``max_memory``, and the package's constructor parameters."""
+    ``init``, ``copy``, ``max_memory``, ``variant="paper"``, ``mask="env"``, and the
+    package's constructor parameters."""
     return VectorEnv(env_id, num_envs, **kwargs)

@@ -17,7 +17,7 @@ use pfmarl::filter::{
 };
 use pfmarl::rng::stream;
 use pfmarl::runner::{
-    Condition, EstimateKind, StepBuffers, VecConfig, VecRunner, estimate_observations,
+    Condition, EstimateKind, MaskSource, StepBuffers, VecConfig, VecRunner, estimate_observations,
 };
 use pfmarl::testbed::{AnyTestBed, Lbf, Rware, TestBed, resolve_with};
 use pyo3::exceptions::{PyImportError, PyMemoryError, PyRuntimeError, PyValueError};
@@ -422,7 +422,7 @@ impl Buffers<'_> {
 #[pymethods]
 impl VectorEnv {
     #[new]
-    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None, variant = "paper"))]
+    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None, variant = "paper", mask = "env"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -436,8 +436,10 @@ impl VectorEnv {
         threads: Option<usize>,
         max_memory: Option<u64>,
         variant: &str,
+        mask: &str,
     ) -> PyResult<Self> {
         let budget = budget_of(max_memory);
+        let mask: MaskSource = mask.parse().map_err(PyValueError::new_err)?;
         let condition: Condition = condition.parse().map_err(PyValueError::new_err)?;
         let noise = NoiseModel {
             sigma: noise.0,
@@ -461,6 +463,7 @@ impl VectorEnv {
                 noise.sigma,
             )?,
             estimate: estimate_of(estimate)?,
+            mask,
             seed,
             threads: threads_of(threads, num_envs, &budget)?,
             max_memory,

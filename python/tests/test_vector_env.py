@@ -159,3 +159,56 @@ def test_bad_input_is_refused_with_the_argument_named():
         pfmarl.vector_env(LBF, 0)
     with pytest.raises(ValueError, match="miss_prob"):
         pfmarl.vector_env("rware-tiny-2ag-v2", 2, miss_prob=0.1)
+
+
+def _round(x):
+    # Rust's f32::round: halves away from zero.
+    return np.sign(x) * np.floor(np.abs(x) + 0.5)
+
+
+def _view_mask(obs, rows, cols, n_food):
+    """lbforaging's valid-action rule read off one agent's vector observation:
+    moves into food or off a grid edge the view shows are refused, LOAD needs
+    adjacent food (the scalar reference of ``mask="observed"``)."""
+    v = _round(obs)
+    food = {(int(v[3 * k]), int(v[3 * k + 1])) for k in range(n_food) if v[3 * k + 2] >= 1}
+    agents = v[3 * n_food:].reshape(-1, 3)
+    seen = [a for a in agents if a[0] >= 0]
+    r, c = (int(seen[0][0]), int(seen[0][1])) if seen else (0, 0)
+    around = [(r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)]
+    moves = [r > 0, r + 1 < rows, c > 0, c + 1 < cols]
+    return np.array(
+        [True] + [ok and cell not in food for ok, cell in zip(moves, around)]
+        + [any(cell in food for cell in around)]
+    )
+
+
+@pytest.mark.parametrize(
+    "env_id, condition, same",
+    [("Foraging-8x8-2p-2f-v3", "oracle", True), (LBF, "noisy", False), (LBF, "filtered", False)],
+)
+def test_observed_masks_follow_what_the_agents_see(env_id, condition, same):
+    kw = dict(condition=condition, noise_sigma=1.0, particles=128, seed=3)
+    env_mask = pfmarl.vector_env(env_id, 4, **kw)
+    observed = pfmarl.vector_env(env_id, 4, mask="observed", **kw)
+    assert observed.mask == "observed"
+    rng = np.random.default_rng(3)
+    (_, a), (obs, b) = env_mask.reset(seed=3), observed.reset(seed=3)
+    differ = 0
+    for _ in range(60):
+        for e in range(4):
+            for i in range(2):
+                expected = _view_mask(obs[e, i], 8, 8, 2)
+                np.testing.assert_array_equal(b["action_mask"][e, i], expected)
+        differ += int((a["action_mask"] != b["action_mask"]).any(axis=2).sum())
+        actions = rng.integers(6, size=(4, 2))
+        a = env_mask.step(actions)[4]
+        obs, *_, b = observed.step(actions)
+    # A view as large as the grid shows every edge: clean views give the env's
+    # mask; noisy readings and estimates do not always.
+    assert (differ == 0) == same, differ
+
+
+def test_an_unknown_mask_is_refused():
+    with pytest.raises(ValueError, match="mask"):
+        pfmarl.vector_env(LBF, 1, mask="true")

@@ -1,6 +1,6 @@
 //! `pfmarl eval`, `sweep` and `demo`: the four conditions side by side.
 
-use super::{CliError, VariantArg, fail};
+use super::{CliError, MaskArg, VariantArg, fail};
 use clap::{Args, Parser};
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
@@ -42,6 +42,11 @@ pub(crate) struct EvalArgs {
     /// --noise-sigma).
     #[arg(long, value_enum, default_value_t = VariantArg::Paper)]
     pub(crate) variant: VariantArg,
+    /// Where the heuristics' valid-action masks come from: the env's (true state) or
+    /// what each agent observes under its condition (RWARE has no invalid actions;
+    /// a trained policy ignores masks).
+    #[arg(long, value_enum, default_value_t = MaskArg::Env)]
+    pub(crate) mask: MaskArg,
     /// The estimate the filtered agents act on: map or mode.
     #[arg(long, default_value = "map")]
     pub(crate) estimate: String,
@@ -146,7 +151,7 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
         Err(e) => return fail(e),
     };
     println!(
-        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter, J = {}, alpha {}, beta {}, estimate {:?}, seed {}",
+        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter, J = {}, alpha {}, beta {}, estimate {:?}, {} mask, seed {}",
         report.env,
         report.episodes,
         report.policies.join(","),
@@ -156,6 +161,7 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
         report.alpha,
         report.beta,
         report.estimate,
+        report.mask,
         report.seed
     );
     println!();
@@ -332,6 +338,7 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
         seed: args.seed,
         threads: args.threads,
         conditions,
+        mask: args.mask.into(),
         progress: true,
     })
 }

@@ -35,6 +35,26 @@ impl VariantArg {
     }
 }
 
+/// `--mask`: where the heuristics' valid-action masks come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub(crate) enum MaskArg {
+    /// The env's true valid actions, whatever the agents observe (the MARL convention).
+    #[default]
+    Env,
+    /// The valid actions each agent's own observation shows under its condition (food
+    /// and edges as seen; an edge the view cannot show counts as open).
+    Observed,
+}
+
+impl From<MaskArg> for pfmarl::runner::MaskSource {
+    fn from(m: MaskArg) -> Self {
+        match m {
+            MaskArg::Env => pfmarl::runner::MaskSource::Env,
+            MaskArg::Observed => pfmarl::runner::MaskSource::Observed,
+        }
+    }
+}
+
 /// A command line the library's configs cannot be made from.
 #[derive(Debug, thiserror::Error)]
 pub(crate) enum CliError {

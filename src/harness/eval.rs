@@ -3,11 +3,12 @@
 pub use super::report::{ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport};
 use super::report::{NOISE_SALT, POLICY_SALT, check_budget};
 use super::stats::MeanCi;
+use crate::envs::lbf::heuristics::LbfView;
 use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout, parse_lbf_id};
 use crate::filter::{FilterBank, FilterConfig, NoiseModel};
 use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
 use crate::rng::stream;
-pub use crate::runner::{Condition, EstimateKind};
+pub use crate::runner::{Condition, EstimateKind, MaskSource};
 use crate::testbed::{Family, family_of, round_and_clip};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -73,6 +74,7 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         alpha: filter.alpha,
         beta: filter.beta,
         estimate: cfg.estimate,
+        mask: cfg.mask,
         conditions,
     })
 }
@@ -145,6 +147,7 @@ fn run_condition(
     let mut quality = Quality::default();
     let mut scratch = LbfEnv::new(spec.clone(), 0);
     let mut policy_obs = vec![0.0f32; len];
+    let mut view = LbfView::default();
     let mut joint_actions = vec![Action::None; cfg.episodes * n];
     let mut joint_obs = vec![0.0f32; cfg.episodes * n * len];
     let mut step = 0usize;
@@ -188,7 +191,14 @@ fn run_condition(
                 if matches!(condition, Condition::Filtered | Condition::Rounded) {
                     quality.observation(policy_obs == clean);
                 }
-                joint_actions[e * n + i] = ep.agents[i].act(&policy_obs, ep.env.valid_actions(i));
+                let valid = match cfg.mask {
+                    MaskSource::Env => ep.env.valid_actions(i),
+                    MaskSource::Observed => {
+                        view.fill_from_vector_obs(&policy_obs, spec);
+                        view.action_mask(spec)
+                    }
+                };
+                joint_actions[e * n + i] = ep.agents[i].act(&policy_obs, valid);
             }
         }
         for (e, ep) in episodes.iter_mut().enumerate() {

@@ -85,6 +85,8 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         alpha: filter.alpha,
         beta: filter.beta,
         estimate: cfg.estimate,
+        // rware has no invalid actions: either source gives every action.
+        mask: cfg.mask,
         conditions,
     })
 }

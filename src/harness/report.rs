@@ -5,7 +5,7 @@
 use crate::envs::lbf::heuristics::HeuristicKind;
 use crate::filter::NoiseModel;
 use crate::filter::{FilterBank, FilterConfig};
-use crate::runner::{Condition, EstimateKind};
+use crate::runner::{Condition, EstimateKind, MaskSource};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use thiserror::Error;
@@ -32,6 +32,8 @@ pub struct EvalConfig {
     pub threads: usize,
     /// The conditions to run.
     pub conditions: Vec<Condition>,
+    /// Where the heuristics' valid-action masks come from.
+    pub mask: MaskSource,
     /// Show a progress bar on stderr (hidden anyway when stderr is not a terminal).
     pub progress: bool,
 }
@@ -101,6 +103,8 @@ pub struct EvalReport {
     pub beta: f32,
     /// The filtered condition's estimate.
     pub estimate: EstimateKind,
+    /// Where the valid-action masks came from.
+    pub mask: MaskSource,
     /// One entry per condition name.
     pub conditions: BTreeMap<String, ConditionResult>,
 }

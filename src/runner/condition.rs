@@ -53,6 +53,50 @@ pub enum EstimateKind {
     Mode,
 }
 
+/// Where the agents' valid-action masks come from.
+///
+/// MARL frameworks hand agents the env's true mask (`avail_actions`) whatever they
+/// observe, so only the observation carries the noise: that is `Env`, the default.
+/// `Observed` derives each agent's mask from the observation it acts on under its
+/// condition (clean, noisy, rounded, or the estimate's), so a study can charge the
+/// noise to the mask too. RWARE has no invalid actions: both give all-true masks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum MaskSource {
+    /// The env's valid actions, from the true state.
+    #[default]
+    Env,
+    /// The valid actions the agent's own observation shows.
+    Observed,
+}
+
+impl MaskSource {
+    /// Its name on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            MaskSource::Env => "env",
+            MaskSource::Observed => "observed",
+        }
+    }
+}
+
+impl fmt::Display for MaskSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for MaskSource {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "env" => Ok(MaskSource::Env),
+            "observed" => Ok(MaskSource::Observed),
+            _ => Err(format!("unknown mask '{s}': expected env or observed")),
+        }
+    }
+}
+
 impl FromStr for EstimateKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {

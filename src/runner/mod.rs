@@ -1,6 +1,7 @@
 //! Lock-step runs of B envs of one test bed with their noise and filter bank.
 //!
-//! - [`Condition`] / [`EstimateKind`]: what the agents act on.
+//! - [`Condition`] / [`EstimateKind`]: what the agents act on; [`MaskSource`]: where
+//!   their valid-action masks come from.
 //! - [`VecRunner`]: a vector of envs with gymnasium's conventions (terminated and
 //!   truncated apart, next-step autoreset), the engine of the Python `vector_env`.
 //! - [`estimate_observations`]: `h_j(estimate)` for every filter of a bank.
@@ -8,5 +9,5 @@
 mod condition;
 mod vector;
 
-pub use condition::{Condition, EstimateKind};
+pub use condition::{Condition, EstimateKind, MaskSource};
 pub use vector::{StepBuffers, VecConfig, VecRunner, VecRunnerError, estimate_observations};

@@ -1,6 +1,6 @@
 //! A vector of envs in lock step with their noise and (filtered) filter bank.
 
-use super::{Condition, EstimateKind};
+use super::{Condition, EstimateKind, MaskSource};
 use crate::budget::{Budget, BudgetError};
 use crate::filter::{BankError, FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
 use crate::rng::stream;
@@ -24,6 +24,8 @@ pub struct VecConfig {
     pub filter: FilterConfig,
     /// The estimate the filtered condition observes.
     pub estimate: EstimateKind,
+    /// Where [`StepBuffers::action_mask`] comes from.
+    pub mask: MaskSource,
     /// Seed of the first `reset` when it is given none.
     pub seed: u64,
     /// Threads of the filter bank (results do not depend on it).
@@ -67,7 +69,8 @@ pub struct StepBuffers<'a> {
     pub terminated: &'a mut [bool],
     /// Per env: the episode was cut by a limit at this step.
     pub truncated: &'a mut [bool],
-    /// The env's valid actions: `envs x agents x actions`.
+    /// The valid actions (the env's, or what `obs` shows; [`VecConfig::mask`]):
+    /// `envs x agents x actions`.
     pub action_mask: &'a mut [bool],
 }
 
@@ -423,12 +426,22 @@ impl<B: TestBed> VecRunner<B> {
                 );
             }
         }
-        let (n, a) = (self.bed.n_agents(), self.bed.n_actions());
+        let (n, a, len) = (
+            self.bed.n_agents(),
+            self.bed.n_actions(),
+            self.bed.obs_len(),
+        );
         for (b, env) in self.envs.iter().enumerate() {
             for i in 0..n {
                 let at = (b * n + i) * a;
-                self.bed
-                    .action_mask(env, i, &mut out.action_mask[at..at + a]);
+                let mask = &mut out.action_mask[at..at + a];
+                match self.cfg.mask {
+                    MaskSource::Env => self.bed.action_mask(env, i, mask),
+                    MaskSource::Observed => {
+                        let o = (b * n + i) * len;
+                        self.bed.observed_action_mask(&out.obs[o..o + len], mask);
+                    }
+                }
             }
         }
     }

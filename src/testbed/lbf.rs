@@ -1,6 +1,7 @@
 //! Level-Based Foraging as a [`TestBed`]: the vector observation of lbforaging.
 
 use super::{EpisodeEnd, StepError, TestBed, TestBedError};
+use crate::envs::lbf::heuristics::LbfView;
 use crate::envs::lbf::{Action, LbfConfig, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout};
 use crate::filter::ObsLayout;
 
@@ -120,6 +121,12 @@ impl TestBed for Lbf {
     }
     fn action_mask(&self, env: &LbfEnv, agent: usize, out: &mut [bool]) {
         let valid = env.valid_actions(agent);
+        for (o, a) in out.iter_mut().zip(Action::ALL) {
+            *o = valid.contains(a);
+        }
+    }
+    fn observed_action_mask(&self, obs: &[f32], out: &mut [bool]) {
+        let valid = LbfView::from_vector_obs(obs, &self.spec).action_mask(&self.spec);
         for (o, a) in out.iter_mut().zip(Action::ALL) {
             *o = valid.contains(a);
         }

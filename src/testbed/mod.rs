@@ -143,6 +143,9 @@ pub trait TestBed: Sized + Send + Sync {
     fn command(&self, pick: usize) -> <Self::Model as Model>::Action;
     /// Agent `agent`'s valid actions in `env`, one flag per action index.
     fn action_mask(&self, env: &Self::Env, agent: usize, out: &mut [bool]);
+    /// The valid actions one agent's observation `obs` shows, one flag per action
+    /// index (the `observed` mask, [`crate::runner::MaskSource`]).
+    fn observed_action_mask(&self, obs: &[f32], out: &mut [bool]);
     /// The bounds of one agent's observation, entry by entry, as the package's
     /// observation space states them.
     fn obs_bounds(&self) -> (Vec<f32>, Vec<f32>);

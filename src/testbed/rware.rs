@@ -144,6 +144,9 @@ impl TestBed for Rware {
         // rware has no invalid actions: a blocked move or load is a no-op.
         out.fill(true);
     }
+    fn observed_action_mask(&self, _obs: &[f32], out: &mut [bool]) {
+        out.fill(true);
+    }
     fn obs_bounds(&self) -> (Vec<f32>, Vec<f32>) {
         // rware's FLATTENED space is Box(-inf, inf).
         let len = self.obs_len();

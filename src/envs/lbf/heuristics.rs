@@ -105,6 +105,47 @@ impl LbfView {
     }
 }
 
+impl LbfView {
+    /// The valid actions this view shows (the `observed` mask): lbforaging's
+    /// `_is_valid_action` read off the observation instead of the state.
+    ///
+    /// A move is refused when the view shows food on the target cell or the grid's
+    /// edge in the way. The view's coordinates are clipped at the top and left edges
+    /// (the own local row is `min(sight, row)`), so a local row (column) below
+    /// `sight` is the grid row (column) itself and both edges beside it are known;
+    /// at `sight` the agent could be anywhere further down (right), and an edge the
+    /// view cannot show is taken as open. LOAD is valid with food in one of the four
+    /// neighbouring cells, as in the package. From a clean observation this is the
+    /// env's mask except SOUTH (EAST) at a bottom (right) edge the view cannot show.
+    pub fn action_mask(&self, spec: &LbfSpec) -> ActionMask {
+        let (r, c) = self.own_pos;
+        let (rows, cols) = (spec.rows() as i64, spec.cols() as i64);
+        let food_at = |dr: i64, dc: i64| {
+            self.food
+                .iter()
+                .any(|&(fr, fc, _)| fr == r + dr && fc == c + dc)
+        };
+        let mut mask = ActionMask::default();
+        mask.insert(Action::None);
+        if r > 0 && !food_at(-1, 0) {
+            mask.insert(Action::North);
+        }
+        if r + 1 < rows && !food_at(1, 0) {
+            mask.insert(Action::South);
+        }
+        if c > 0 && !food_at(0, -1) {
+            mask.insert(Action::West);
+        }
+        if c + 1 < cols && !food_at(0, 1) {
+            mask.insert(Action::East);
+        }
+        if food_at(-1, 0) || food_at(1, 0) || food_at(0, -1) || food_at(0, 1) {
+            mask.insert(Action::Load);
+        }
+        mask
+    }
+}
+
 /// Which of the package's heuristics.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum HeuristicKind {
@@ -332,6 +373,82 @@ mod tests {
         let v = view((1, 1), 1, &[], &[(2, 6, 1)]);
         // mean (1.5, 3.5) -> rint (2, 4)
         assert_eq!(players_centre(&v), (2.0, 4.0));
+    }
+
+    #[test]
+    fn the_observed_mask_reads_food_and_the_edges_the_view_shows() {
+        let spec = crate::envs::lbf::parse_lbf_id("Foraging-8x8-2p-2f-v3")
+            .unwrap()
+            .validate()
+            .unwrap();
+        let codes = |m: ActionMask| m.iter().map(Action::code).collect::<Vec<_>>();
+        // Top-left corner (local (0, 0) is the grid's), food to the east: no
+        // NORTH/WEST (edges), no EAST (food), LOAD.
+        let v = view((0, 0), 1, &[(0, 1, 2)], &[]);
+        assert_eq!(codes(v.action_mask(&spec)), [0, 2, 5]);
+        // Local (1, 1) with sight 1: the row and column are the grid's own, so
+        // every move is open; food two cells away is not adjacent.
+        let v = view((1, 1), 1, &[(1, 3, 1)], &[]);
+        assert_eq!(codes(v.action_mask(&spec)), [0, 1, 2, 3, 4]);
+        // Food north and south: both blocked, LOAD valid.
+        let v = view((1, 1), 1, &[(0, 1, 1), (2, 1, 3)], &[]);
+        assert_eq!(codes(v.action_mask(&spec)), [0, 3, 4, 5]);
+    }
+
+    #[test]
+    fn the_observed_mask_of_a_clean_observation_is_the_envs_but_unseen_edges() {
+        use crate::envs::lbf::{LbfEnv, parse_lbf_id};
+        for id in ["Foraging-8x8-2p-2f-v3", "Foraging-2s-10x10-3p-3f-v3"] {
+            let spec = parse_lbf_id(id).unwrap().validate().unwrap();
+            let s = spec.sight();
+            let mut rng = stream(7, 0);
+            let mut obs = vec![0.0; spec.vector_obs_len()];
+            let (mut differ, mut checked) = (0, 0);
+            for seed in 0..40 {
+                let mut env = LbfEnv::new(spec.clone(), seed);
+                for _ in 0..30 {
+                    for i in 0..env.n_agents() {
+                        env.vector_observation_into(i, &mut obs);
+                        let seen = LbfView::from_vector_obs(&obs, &spec).action_mask(&spec);
+                        let truth = env.valid_actions(i);
+                        let p = env.positions()[i];
+                        for a in Action::ALL {
+                            checked += 1;
+                            if seen.contains(a) == truth.contains(a) {
+                                continue;
+                            }
+                            differ += 1;
+                            // Only an edge the view cannot show: SOUTH at the last row
+                            // seen from local row `sight` (EAST likewise).
+                            let unseen_south =
+                                a == Action::South && p.row + 1 == spec.rows() && p.row >= s;
+                            let unseen_east =
+                                a == Action::East && p.col + 1 == spec.cols() && p.col >= s;
+                            assert!(
+                                seen.contains(a) && (unseen_south || unseen_east),
+                                "{id} seed {seed}: {a:?} at {p:?}"
+                            );
+                        }
+                    }
+                    let actions: Vec<Action> = (0..env.n_agents())
+                        .map(|_| Action::ALL[uniform_index(&mut rng, 6)])
+                        .collect();
+                    if env.step(&actions).unwrap().terminated {
+                        break;
+                    }
+                }
+            }
+            if s + 1 >= spec.rows() && s + 1 >= spec.cols() {
+                // A view as large as the grid shows every edge: the env's mask.
+                assert_eq!(differ, 0, "{id}");
+            } else {
+                // The unseen edge happens, and is rare.
+                assert!(
+                    differ > 0 && differ * 20 < checked,
+                    "{id}: {differ}/{checked}"
+                );
+            }
+        }
     }
 
     #[test]
