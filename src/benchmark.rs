@@ -647,7 +647,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     let scratch = main
         .scratch_bytes()
         .div_ceil(cfg.filters * filter_cfg.particles);
-    let thread_scratch = Scratch::new(filter_cfg.particles)
+    let thread_scratch = Scratch::for_model(&model, filter_cfg.particles)
         .bytes()
         .div_ceil(filter_cfg.particles);
     // Warm up and size the timed runs to about 0.3 s each.

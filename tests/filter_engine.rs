@@ -377,7 +377,7 @@ fn filters_sharing_one_scratch_match_filters_with_their_own() {
         assert!(bank.filters().iter().all(|f| f.scratch_bytes() == gather));
         assert_eq!(
             bank.scratch_bytes(),
-            2 * Scratch::new(264).bytes() + 4 * gather
+            2 * Scratch::<()>::new(264).bytes() + 4 * gather
         );
     }
 }

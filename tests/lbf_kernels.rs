@@ -347,11 +347,18 @@ fn check_motion_and_logits(
     // The guided variant's kernel, -sum_j d_j^2: lanes, fused pass and scalar path agree.
     let neg = LogitKernel::NegSquaredDistance;
     let (mut ga, mut gb, mut gf) = (vec![0.0f32; j], vec![0.0f32; j], vec![0.0f32; j]);
-    simd.logits_with(neg, &a, &joint, &mut ga);
-    scalar.logits_with(neg, &b, &joint, &mut gb);
+    simd.logits_with(neg, &a, &joint, &mut ga, &mut ());
+    scalar.logits_with(neg, &b, &joint, &mut gb, &mut ());
     let mut fused2 = fused.clone();
-    simd.motion_logits_with(neg, &mut fused2, &[Action::None; 8][..n], &joint, &mut gf);
-    simd.logits_with(neg, &fused2, &joint, &mut lf);
+    simd.motion_logits_with(
+        neg,
+        &mut fused2,
+        &[Action::None; 8][..n],
+        &joint,
+        &mut gf,
+        &mut (),
+    );
+    simd.logits_with(neg, &fused2, &joint, &mut lf, &mut ());
     prop_assert_eq!(bits(&ga), bits(&gb));
     prop_assert_eq!(bits(&gf), bits(&lf));
     prop_assert!(ga.iter().all(|&x| x <= 0.0));

@@ -72,7 +72,7 @@ pub enum BankError {
 pub struct FilterBank<M: Model> {
     filters: Vec<ParticleFilter<M>>,
     /// One per thread (the caller's first): the filters hold no scratch.
-    per_thread: Vec<PerThread>,
+    per_thread: Vec<PerThread<M::Scratch>>,
     crew: Crew,
     threads: usize,
     /// Whether updates are timed, and the last timed one.
@@ -82,8 +82,8 @@ pub struct FilterBank<M: Model> {
 }
 
 /// What one thread of the bank keeps between updates.
-struct PerThread {
-    scratch: Scratch,
+struct PerThread<T> {
+    scratch: Scratch<T>,
     /// This thread's share of the update being timed.
     time: ThreadTime,
     /// The phases of this thread's filter updates, since profiling began.
@@ -221,7 +221,7 @@ impl<M: Model> FilterBank<M> {
             filters,
             per_thread: (0..threads)
                 .map(|_| PerThread {
-                    scratch: Scratch::new(config.particles),
+                    scratch: Scratch::for_model(&model, config.particles),
                     time: ThreadTime::default(),
                     phases: PhaseTimes::default(),
                 })

@@ -43,11 +43,19 @@ pub trait Model: Clone + Send + Sync {
     type Action: Copy + Send + Sync;
     /// A full env state, as estimates report it.
     type State: Clone + PartialEq;
+    /// Working memory the logits rebuild every update (e.g. RWARE's distance tables),
+    /// owned by whoever runs the update (a bank: one per thread, beside the filter's
+    /// own scratch), so that no kernel keeps state of its own between calls.
+    type Scratch: Clone + Default + Send;
 
     /// Number of agents.
     fn n_agents(&self) -> usize;
     /// Length of one agent's observation vector (the joint observation is `n_agents` of them).
     fn obs_len(&self) -> usize;
+    /// A scratch sized for this model, so that the first update allocates nothing either.
+    fn new_scratch(&self) -> Self::Scratch {
+        Self::Scratch::default()
+    }
     /// A batch with room for `particles` particles.
     fn new_batch(&self, particles: usize) -> Self::Batch;
     /// Fills the batch from the env's reset distribution.
@@ -63,17 +71,21 @@ pub trait Model: Clone + Send + Sync {
     fn motion(&self, batch: &mut Self::Batch, joint_action: &[Self::Action]);
     /// Inverse observation fused with the distance and Eq. 2:
     /// `logits[i] = sum_j 1/sqrt(1 + ||h_j(x_i) - o_j||^2)`.
+    /// With a scratch of its own; an update passes its scratch to [`Model::logits_with`].
     fn logits(&self, batch: &Self::Batch, joint_obs: &[f32], logits: &mut [f32]) {
-        self.logits_with(LogitKernel::Paper, batch, joint_obs, logits);
+        let mut scratch = self.new_scratch();
+        self.logits_with(LogitKernel::Paper, batch, joint_obs, logits, &mut scratch);
     }
     /// Inverse observation fused with the distance, through `kernel`: Eq. 2, or the
     /// negated squared distance `-sum_j ||h_j(x_i) - o_j||^2` of the guided variant.
+    /// The result does not depend on what `scratch` held before.
     fn logits_with(
         &self,
         kernel: LogitKernel,
         batch: &Self::Batch,
         joint_obs: &[f32],
         logits: &mut [f32],
+        scratch: &mut Self::Scratch,
     );
     /// [`Model::motion`] then [`Model::logits`], what an update starts with.
     fn motion_logits(
@@ -83,7 +95,15 @@ pub trait Model: Clone + Send + Sync {
         joint_obs: &[f32],
         logits: &mut [f32],
     ) {
-        self.motion_logits_with(LogitKernel::Paper, batch, joint_action, joint_obs, logits);
+        let mut scratch = self.new_scratch();
+        self.motion_logits_with(
+            LogitKernel::Paper,
+            batch,
+            joint_action,
+            joint_obs,
+            logits,
+            &mut scratch,
+        );
     }
     /// [`Model::motion`] then [`Model::logits_with`]; a model may fuse the two into one
     /// pass over the batch, with the same results.
@@ -94,9 +114,10 @@ pub trait Model: Clone + Send + Sync {
         joint_action: &[Self::Action],
         joint_obs: &[f32],
         logits: &mut [f32],
+        scratch: &mut Self::Scratch,
     ) {
         self.motion(batch, joint_action);
-        self.logits_with(kernel, batch, joint_obs, logits);
+        self.logits_with(kernel, batch, joint_obs, logits, scratch);
     }
     /// The guided variant's proposal: a fraction `rate` of the particles of `slots`
     /// (fresh copies) moved toward the current joint observation, each kept a reachable

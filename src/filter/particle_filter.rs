@@ -185,7 +185,7 @@ pub struct ParticleFilter<M: Model> {
     weights: Vec<f32>,
     /// The scratch [`ParticleFilter::update`] uses (empty in a bank's filters, which
     /// use their thread's).
-    scratch: Scratch,
+    scratch: Scratch<M::Scratch>,
     updates: u64,
     /// Copies made and copies identical to their source, counted while `count_copies`.
     copy_census: Option<CopyCensus>,
@@ -220,8 +220,10 @@ impl CopyCensus {
 /// can share one: a [`crate::filter::FilterBank`] keeps one per thread, which stays
 /// in that core's cache, instead of one per filter, each fetched from memory and
 /// written back once per update (about 3% of a reference update on 2 threads).
+///
+/// `T` is the model's own scratch ([`Model::Scratch`]; `()` for LBF).
 #[derive(Clone, Debug, Default)]
-pub struct Scratch {
+pub struct Scratch<T = ()> {
     /// The logits; after the selection, the packed weights (it swaps with the weights).
     logits: Vec<f32>,
     keys: Vec<u64>,
@@ -233,27 +235,54 @@ pub struct Scratch {
     sources: Vec<u32>,
     /// 0..J, the sources of copies of a whole prefix (and of in-place mutations).
     slots: Vec<u32>,
+    /// The model's tables.
+    model: T,
 }
 
-impl Scratch {
-    /// Scratch for filters of `particles` particles.
+impl<T: Default> Scratch<T> {
+    /// Scratch for filters of `particles` particles (the model's part empty until the
+    /// first update; [`Scratch::for_model`] sizes it too).
     pub fn new(particles: usize) -> Self {
         let mut s = Self::default();
         s.fit(particles);
         s
     }
+}
 
+impl<T> Scratch<T> {
+    /// Scratch for filters of `particles` particles of `model`.
+    pub fn for_model<M: Model<Scratch = T>>(model: &M, particles: usize) -> Self {
+        let mut s = Scratch {
+            logits: Vec::new(),
+            keys: Vec::new(),
+            kept_mask: Vec::new(),
+            best_mask: Vec::new(),
+            kept: Vec::new(),
+            sources: Vec::new(),
+            slots: Vec::new(),
+            model: model.new_scratch(),
+        };
+        s.fit(particles);
+        s
+    }
+}
+
+impl Scratch {
     /// Bytes a scratch for `particles` particles holds.
     pub fn bytes_for(particles: usize) -> usize {
         4 * 4 * particles + 8 * (particles + 2 * particles.div_ceil(64))
     }
+}
 
-    /// Bytes held.
+impl<T> Scratch<T> {
+    /// Bytes the filter's part holds.
     pub fn bytes(&self) -> usize {
         4 * (self.logits.len() + self.kept.len() + self.sources.len() + self.slots.len())
             + 8 * (self.keys.len() + self.kept_mask.len() + self.best_mask.len())
     }
+}
 
+impl<T> Scratch<T> {
     /// Sizes every buffer for J = `particles`; allocates only if they are sized for
     /// another J (so once per thread in a bank, whose filters share J).
     fn fit(&mut self, particles: usize) {
@@ -261,15 +290,13 @@ impl Scratch {
         if self.slots.len() == j && self.logits.len() == j {
             return;
         }
-        *self = Self {
-            logits: vec![0.0; j],
-            keys: vec![0; j],
-            kept_mask: vec![0; j.div_ceil(64)],
-            best_mask: vec![0; j.div_ceil(64)],
-            kept: vec![0; j],
-            sources: vec![0; j],
-            slots: (0..j as u32).collect(),
-        };
+        self.logits = vec![0.0; j];
+        self.keys = vec![0; j];
+        self.kept_mask = vec![0; j.div_ceil(64)];
+        self.best_mask = vec![0; j.div_ceil(64)];
+        self.kept = vec![0; j];
+        self.sources = vec![0; j];
+        self.slots = (0..j as u32).collect();
     }
 }
 
@@ -304,11 +331,13 @@ impl<M: Model> ParticleFilter<M> {
             // The first observation weighs the first particles too, so that the estimate
             // at reset is the particle that agrees with it best, not the first drawn.
             let mut logits = vec![0.0; config.particles];
+            let mut scratch = filter.model.new_scratch();
             filter.model.logits_with(
                 LogitKernel::NegSquaredDistance,
                 &filter.front,
                 first_obs,
                 &mut logits,
+                &mut scratch,
             );
             accumulate_weights(&mut filter.weights, &mut logits, g.scale);
         }
@@ -369,7 +398,7 @@ impl<M: Model> ParticleFilter<M> {
     /// before. Allocates only if `scratch` was sized for another J.
     pub fn update_with(
         &mut self,
-        scratch: &mut Scratch,
+        scratch: &mut Scratch<M::Scratch>,
         joint_action: &[M::Action],
         joint_obs: &[f32],
     ) -> Result<(), UpdateError> {
@@ -413,7 +442,7 @@ impl<M: Model> ParticleFilter<M> {
     /// outline: reweight (motion, logits, blend), select, then compact and refill.
     pub(super) fn step(
         &mut self,
-        scratch: &mut Scratch,
+        scratch: &mut Scratch<M::Scratch>,
         joint_action: &[M::Action],
         joint_obs: &[f32],
         phases: Option<&mut PhaseTimes>,
@@ -423,7 +452,13 @@ impl<M: Model> ParticleFilter<M> {
         let s = scratch;
         let mut lap = Lap::start(phases);
         let variant = self.config.variant;
-        self.motion_logits(variant.kernel(), joint_action, joint_obs, &mut s.logits);
+        self.motion_logits(
+            variant.kernel(),
+            joint_action,
+            joint_obs,
+            &mut s.logits,
+            &mut s.model,
+        );
         lap.end(Phase::MotionLogits);
         let min_w = match variant {
             Variant::Paper => blend(&mut self.weights, &mut s.logits, self.config.alpha),
@@ -479,9 +514,16 @@ impl<M: Model> ParticleFilter<M> {
         joint_action: &[M::Action],
         joint_obs: &[f32],
         logits: &mut [f32],
+        model_scratch: &mut M::Scratch,
     ) {
-        self.model
-            .motion_logits_with(kernel, &mut self.front, joint_action, joint_obs, logits);
+        self.model.motion_logits_with(
+            kernel,
+            &mut self.front,
+            joint_action,
+            joint_obs,
+            logits,
+            model_scratch,
+        );
     }
 
     /// The M best are all kept (beta >= 1/2): marks and lists the kept, packs their
@@ -489,7 +531,7 @@ impl<M: Model> ParticleFilter<M> {
     /// a whole prefix (`Scratch::slots`), false when listed in `Scratch::sources`. The
     /// guided variant draws its sources itself (`list_best` false).
     #[inline(never)]
-    fn select_in_place(&mut self, s: &mut Scratch, list_best: bool) -> bool {
+    fn select_in_place(&mut self, s: &mut Scratch<M::Scratch>, list_best: bool) -> bool {
         let (j, kept) = (self.config.particles, self.config.kept());
         let refill = j - kept;
         // The kept are the particles whose selection key is at most the K-th's.
@@ -520,7 +562,7 @@ impl<M: Model> ParticleFilter<M> {
 
     /// Left-packs the kept particles' columns (their weights are packed already).
     #[inline(never)]
-    fn compact_in_place(&mut self, s: &Scratch) {
+    fn compact_in_place(&mut self, s: &Scratch<M::Scratch>) {
         let kept = self.config.kept();
         let survivors = Kept {
             mask: &s.kept_mask,
@@ -532,7 +574,7 @@ impl<M: Model> ParticleFilter<M> {
 
     /// Copies the best onto slots K..J at the minimum weight and mutates the copies.
     #[inline(never)]
-    fn refill_in_place(&mut self, s: &Scratch, from_slots: bool, min_w: f32) {
+    fn refill_in_place(&mut self, s: &Scratch<M::Scratch>, from_slots: bool, min_w: f32) {
         let (j, kept) = (self.config.particles, self.config.kept());
         let refill = j - kept;
         let sources = if from_slots {
@@ -554,7 +596,12 @@ impl<M: Model> ParticleFilter<M> {
     /// (systematic resampling), each copy at `copy_weight` times its source's weight,
     /// mutated, then moved toward the observation by the model's proposal.
     #[inline(never)]
-    fn refill_guided_in_place(&mut self, s: &mut Scratch, g: Guided, joint_obs: &[f32]) {
+    fn refill_guided_in_place(
+        &mut self,
+        s: &mut Scratch<M::Scratch>,
+        g: Guided,
+        joint_obs: &[f32],
+    ) {
         let (j, kept) = (self.config.particles, self.config.kept());
         let u = crate::filter::noise::unit(&mut self.rng);
         let sources = &mut s.sources[..j - kept];
@@ -584,7 +631,7 @@ impl<M: Model> ParticleFilter<M> {
     /// variant lists, after the kept, sources drawn from the kept by weight, and
     /// writes the new set's weights.
     #[inline(never)]
-    fn select_into_back(&mut self, s: &mut Scratch, guided: Option<Guided>) {
+    fn select_into_back(&mut self, s: &mut Scratch<M::Scratch>, guided: Option<Guided>) {
         let (j, kept) = (self.config.particles, self.config.kept());
         let Some(back) = &mut self.back else { return };
         let kept_key = threshold_key(&self.weights, &mut s.keys, kept);
@@ -630,7 +677,7 @@ impl<M: Model> ParticleFilter<M> {
     #[inline(never)]
     fn refill_back_and_swap(
         &mut self,
-        s: &Scratch,
+        s: &Scratch<M::Scratch>,
         min_w: f32,
         guided: Option<Guided>,
         joint_obs: &[f32],

@@ -406,6 +406,7 @@ impl Model for LbfModel {
     type Batch = LbfColumns;
     type Action = Action;
     type State = LbfState;
+    type Scratch = ();
 
     fn n_agents(&self) -> usize {
         self.shape.agents
@@ -448,6 +449,7 @@ impl Model for LbfModel {
         batch: &LbfColumns,
         joint_obs: &[f32],
         logits: &mut [f32],
+        _scratch: &mut (),
     ) {
         kernels::logits(&self.shape, kernel, batch, joint_obs, logits);
     }
@@ -460,6 +462,7 @@ impl Model for LbfModel {
         joint_action: &[Action],
         joint_obs: &[f32],
         logits: &mut [f32],
+        _scratch: &mut (),
     ) {
         kernels::motion_logits(&self.shape, kernel, batch, joint_action, joint_obs, logits);
     }
@@ -553,6 +556,7 @@ impl Model for LbfScalarModel {
     type Batch = LbfColumns;
     type Action = Action;
     type State = LbfState;
+    type Scratch = ();
 
     fn n_agents(&self) -> usize {
         self.inner.n_agents()
@@ -614,6 +618,7 @@ impl Model for LbfScalarModel {
         batch: &LbfColumns,
         joint_obs: &[f32],
         logits: &mut [f32],
+        _scratch: &mut (),
     ) {
         let (n, nf) = (self.inner.shape.agents, self.inner.shape.foods);
         let len = self.inner.obs_len();

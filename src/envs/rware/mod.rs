@@ -10,6 +10,7 @@
 //! - [`RwareModel`]: the particle-filter model (SoA [`particles`], batched kernels),
 //!   and [`RwareScalarModel`], the scalar reference path.
 
+mod cell;
 pub mod collision;
 mod config;
 mod env;

@@ -21,8 +21,6 @@
 // Entities are parallel fixed-size arrays indexed together.
 #![allow(clippy::needless_range_loop)]
 
-use std::cell::RefCell;
-
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
 use thiserror::Error;
@@ -94,10 +92,13 @@ pub struct RwareModel {
     codes: usize,
 }
 
-// Tables rebuilt per update: block distances per (observer, window cell, cell code),
-// and the parts of each observer's self-block distance.
-thread_local! {
-    static TABLE: RefCell<(Vec<f32>, Vec<f32>)> = const { RefCell::new((Vec::new(), Vec::new())) };
+/// The tables the logits rebuild every update from the observation: block distances
+/// per (observer, window cell, cell code), and the parts of each observer's self-block
+/// distance. Whoever runs the update owns it ([`Model::Scratch`]).
+#[derive(Clone, Debug, Default)]
+pub struct RwareScratch {
+    table: Vec<f32>,
+    self_table: Vec<f32>,
 }
 
 #[inline]
@@ -691,6 +692,7 @@ impl RwareModel {
         batch: &RwareColumns,
         joint_obs: &[f32],
         out: &mut [f32],
+        scratch: &mut RwareScratch,
     ) {
         // Common shapes get their own copy of the kernel, with the agent and window
         // loops unrolled; 0 means "read it at run time".
@@ -704,7 +706,7 @@ impl RwareModel {
             (2, 2) => Self::logits_shaped::<2, 2>,
             _ => Self::logits_shaped::<0, 0>,
         };
-        shaped(self, kernel, batch, joint_obs, out);
+        shaped(self, kernel, batch, joint_obs, out, scratch);
     }
 
     /// The logits kernel for `N` agents and sensor range `R` (0: the model's own).
@@ -714,9 +716,10 @@ impl RwareModel {
         batch: &RwareColumns,
         joint_obs: &[f32],
         out: &mut [f32],
+        scratch: &mut RwareScratch,
     ) {
-        TABLE.with(|t| {
-            let (table, self_table) = &mut *t.borrow_mut();
+        {
+            let RwareScratch { table, self_table } = scratch;
             self.fill_table(joint_obs, &batch.messages, table);
             self.fill_self_table(joint_obs, self_table);
             let per_self = self.width + self.height + 8;
@@ -849,7 +852,7 @@ impl RwareModel {
                 }
                 out[base..base + lanes].copy_from_slice(&acc.to_array()[..lanes]);
             }
-        });
+        }
     }
 
     fn prior_particle(&self, rng: &mut Xoshiro256PlusPlus) -> RwareParticle {
@@ -1098,6 +1101,7 @@ impl Model for RwareModel {
     type Batch = RwareColumns;
     type Action = RwareCommand;
     type State = RwareState;
+    type Scratch = RwareScratch;
 
     fn n_agents(&self) -> usize {
         self.shape.agents
@@ -1105,6 +1109,14 @@ impl Model for RwareModel {
 
     fn obs_len(&self) -> usize {
         self.obs_len
+    }
+
+    fn new_scratch(&self) -> RwareScratch {
+        let n = self.shape.agents;
+        RwareScratch {
+            table: vec![0.0; n * self.side * self.side * self.codes],
+            self_table: vec![0.0; n * (self.width + self.height + 8)],
+        }
     }
 
     fn new_batch(&self, particles: usize) -> RwareColumns {
@@ -1150,8 +1162,9 @@ impl Model for RwareModel {
         batch: &RwareColumns,
         joint_obs: &[f32],
         logits: &mut [f32],
+        scratch: &mut RwareScratch,
     ) {
-        self.logits_batched(kernel, batch, joint_obs, logits);
+        self.logits_batched(kernel, batch, joint_obs, logits, scratch);
     }
 
     fn compact(&self, batch: &mut RwareColumns, kept: &Kept<'_>) {
@@ -1273,6 +1286,7 @@ impl Model for RwareScalarModel {
     type Batch = RwareColumns;
     type Action = RwareCommand;
     type State = RwareState;
+    type Scratch = ();
 
     fn n_agents(&self) -> usize {
         self.inner.n_agents()
@@ -1322,6 +1336,7 @@ impl Model for RwareScalarModel {
         batch: &RwareColumns,
         joint_obs: &[f32],
         logits: &mut [f32],
+        _scratch: &mut (),
     ) {
         let m = &self.inner;
         let mut env = RwareEnv::new(m.spec.clone(), 0);

@@ -1,48 +1,13 @@
 //! The warehouse's dynamic state (rware's `Warehouse` fields) in the reference files' form,
-//! and the small value types: cells, directions, actions.
+//! and the small value types: directions, actions (cells: [`super::cell`]).
 
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use thiserror::Error;
 
 use crate::rng::numpy::Pcg64State;
 
+pub use super::cell::Cell;
 use super::config::RwareSpec;
-
-/// A map cell `(x, y)`: x the column (0 = left), y the row (0 = top).
-///
-/// Serialised as `[x, y]`, as the reference files write it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
-#[serde(from = "(usize, usize)", into = "(usize, usize)")]
-pub struct Cell {
-    /// Column.
-    pub x: usize,
-    /// Row.
-    pub y: usize,
-}
-
-impl Cell {
-    /// The cell at column `x`, row `y`.
-    pub const fn new(x: usize, y: usize) -> Self {
-        Self { x, y }
-    }
-
-    /// Manhattan distance.
-    pub fn manhattan(self, other: Cell) -> usize {
-        self.x.abs_diff(other.x) + self.y.abs_diff(other.y)
-    }
-}
-
-impl From<(usize, usize)> for Cell {
-    fn from((x, y): (usize, usize)) -> Self {
-        Self { x, y }
-    }
-}
-
-impl From<Cell> for (usize, usize) {
-    fn from(c: Cell) -> Self {
-        (c.x, c.y)
-    }
-}
 
 /// A robot's heading (the package's `Direction`, same values).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
