@@ -1,0 +1,305 @@
+//! The fused inverse observation + distance + logit over the batch, through the
+//! per-update distance tables ([`RwareScratch`]; see the parent module's docs).
+
+use super::*;
+
+/// The tables the logits rebuild every update from the observation: block distances
+/// per (observer, window cell, cell code), and the parts of each observer's self-block
+/// distance. Whoever runs the update owns it ([`Model::Scratch`]).
+#[derive(Clone, Debug, Default)]
+pub struct RwareScratch {
+    pub(super) table: Vec<f32>,
+    pub(super) self_table: Vec<f32>,
+}
+
+impl RwareModel {
+    /// The distance table for a joint observation: per observer j, window cell k and
+    /// cell code, the squared distance of that block (entries summed in order).
+    pub(super) fn fill_table(&self, joint_obs: &[f32], messages: &[u8], table: &mut Vec<f32>) {
+        let n = self.shape.agents;
+        let cells = self.side * self.side;
+        let m = self.msg_bits;
+        let block = 7 + m;
+        table.clear();
+        table.resize(n * cells * self.codes, 0.0);
+        let mut h = [0.0f32; 7 + 64];
+        for j in 0..n {
+            let obs = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
+            for k in 0..cells {
+                let o = &obs[8 + k * block..8 + (k + 1) * block];
+                for code in 0..self.codes {
+                    let (agent_code, shelf_code) = (code / 3, code % 3);
+                    h[..block].fill(0.0);
+                    if agent_code == 0 {
+                        h[1] = 1.0;
+                    } else {
+                        let (b, d) = ((agent_code - 1) / 4, (agent_code - 1) % 4);
+                        h[0] = 1.0;
+                        h[1 + d] = 1.0;
+                        for bitk in 0..m {
+                            h[5 + bitk] = f32::from(messages[b * m + bitk]);
+                        }
+                    }
+                    if shelf_code > 0 {
+                        h[5 + m] = 1.0;
+                        h[6 + m] = f32::from(u8::from(shelf_code == 2));
+                    }
+                    let mut acc = 0.0f32;
+                    for e in 0..block {
+                        acc += sq(h[e] - o[e]);
+                    }
+                    table[(j * cells + k) * self.codes + code] = acc;
+                }
+            }
+        }
+    }
+
+    /// Parts of observer j's self-block distance, per value: x (W), y (H),
+    /// carrying (2), direction (4, each `((d0 + d1) + d2) + d3`), highway (2).
+    /// The kernel adds them as `(((x + y) + carrying) + dir) + highway`.
+    pub(super) fn fill_self_table(&self, joint_obs: &[f32], out: &mut Vec<f32>) {
+        let per = self.width + self.height + 8;
+        out.clear();
+        out.resize(self.shape.agents * per, 0.0);
+        for j in 0..self.shape.agents {
+            let o = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
+            let t = &mut out[j * per..(j + 1) * per];
+            for x in 0..self.width {
+                t[x] = sq(self.xs[x] - o[0]);
+            }
+            for y in 0..self.height {
+                t[self.width + y] = sq(self.ys[y] - o[1]);
+            }
+            let rest = &mut t[self.width + self.height..];
+            rest[0] = sq(0.0 - o[2]);
+            rest[1] = sq(1.0 - o[2]);
+            for d in 0..4 {
+                let mut dirpart = 0.0f32;
+                for k in 0..4 {
+                    dirpart += sq(f32::from(u8::from(k == d)) - o[3 + k]);
+                }
+                rest[2 + d] = dirpart;
+            }
+            rest[6] = sq(0.0 - o[7]);
+            rest[7] = sq(1.0 - o[7]);
+        }
+    }
+
+    pub(super) fn logits_batched(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        joint_obs: &[f32],
+        out: &mut [f32],
+        scratch: &mut RwareScratch,
+    ) {
+        // Common shapes get their own copy of the kernel, with the agent and window
+        // loops unrolled; 0 means "read it at run time".
+        let shaped = match (self.shape.agents, self.spec.config.sensor_range) {
+            (1, 1) => Self::logits_shaped::<1, 1>,
+            (2, 1) => Self::logits_shaped::<2, 1>,
+            (3, 1) => Self::logits_shaped::<3, 1>,
+            (4, 1) => Self::logits_shaped::<4, 1>,
+            (6, 1) => Self::logits_shaped::<6, 1>,
+            (8, 1) => Self::logits_shaped::<8, 1>,
+            (2, 2) => Self::logits_shaped::<2, 2>,
+            _ => Self::logits_shaped::<0, 0>,
+        };
+        shaped(self, kernel, batch, joint_obs, out, scratch);
+    }
+
+    /// The logits kernel for `N` agents and sensor range `R` (0: the model's own).
+    pub(super) fn logits_shaped<const N: usize, const R: usize>(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        joint_obs: &[f32],
+        out: &mut [f32],
+        scratch: &mut RwareScratch,
+    ) {
+        {
+            let RwareScratch { table, self_table } = scratch;
+            self.fill_table(joint_obs, &batch.messages, table);
+            self.fill_self_table(joint_obs, self_table);
+            let per_self = self.width + self.height + 8;
+            let sh = self.shape;
+            assert!(
+                N == 0 || N == sh.agents,
+                "kernel shape must match the model"
+            );
+            let n = if N > 0 { N } else { sh.agents };
+            let r = if R > 0 {
+                R as i32
+            } else {
+                self.spec.config.sensor_range as i32
+            };
+            let cells = ((2 * r + 1) * (2 * r + 1)) as usize;
+            let codes = self.codes;
+            let (w, h) = (self.width as i32, self.height as i32);
+            let words32 = 2 * sh.words;
+            let zero = i32x8::splat(0);
+            let one = i32x8::splat(1);
+            let ones_u = u32x8::splat(1);
+            let (wv, hv) = (i32x8::splat(w), i32x8::splat(h));
+            // Bit grids as 32-bit words, lane-major (`[word * 8 + lane]`), so one gather
+            // reads every lane's word of a cell: the static highway grid (the same in
+            // every lane) and, per chunk, the standing and requested grids.
+            let mut hw32 = [0u32; 2 * MAX_WORDS * LANES];
+            for m in 0..words32 {
+                hw32[m * LANES..(m + 1) * LANES]
+                    .fill((self.highway[m / 2] >> (32 * (m % 2))) as u32);
+            }
+            let (mut ax, mut ay, mut ad, mut carried) = (
+                [zero; MAX_AGENTS],
+                [zero; MAX_AGENTS],
+                [zero; MAX_AGENTS],
+                [zero; MAX_AGENTS],
+            );
+            let mut sw = [0u32; 2 * MAX_WORDS * LANES];
+            let mut rw = [0u32; 2 * MAX_WORDS * LANES];
+            let queue_base = 5 * n;
+            let gather = gather_lanes;
+            let lane_ids = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
+            // Bit `cell` (lanes) of a lane-major grid of `words32` words.
+            let bit_of = |grid: &[u32], cell: i32x8| {
+                let word = gather_words(
+                    &grid[..words32 * LANES],
+                    (cell >> 5_u32 << 3_u32) + lane_ids,
+                );
+                let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
+                bytemuck::cast::<u32x8, i32x8>((word >> shift) & ones_u)
+            };
+            for base in (0..batch.len()).step_by(LANES) {
+                let lanes = (batch.len() - base).min(LANES);
+                for a in 0..n {
+                    ax[a] = load(batch.col(batch.agent_col(X, a)), base);
+                    ay[a] = load(batch.col(batch.agent_col(Y, a)), base);
+                    ad[a] = load(batch.col(batch.agent_col(DIR, a)), base);
+                    let carry = load(batch.col(batch.agent_col(CARRY, a)), base);
+                    let mut queued = zero;
+                    for k in 0..sh.queue {
+                        queued |= load(batch.col(queue_base + k), base).simd_eq(carry);
+                    }
+                    // Shelf part of the carrier's cell: 0 none, 1 unrequested, 2 requested.
+                    carried[a] = carry.simd_gt(zero).select(one + (queued & one), zero);
+                }
+                for word in 0..sh.words {
+                    let (s8, r8) = (
+                        batch.standing_lanes(word, base),
+                        batch.requested_lanes(word, base),
+                    );
+                    let (lo, hi) = (2 * word * LANES, (2 * word + 1) * LANES);
+                    for l in 0..LANES {
+                        sw[lo + l] = s8[l] as u32;
+                        sw[hi + l] = (s8[l] >> 32) as u32;
+                        rw[lo + l] = r8[l] as u32;
+                        rw[hi + l] = (r8[l] >> 32) as u32;
+                    }
+                }
+                // Per agent: is it loaded, and its cell code without the shelf part.
+                let (mut loaded, mut agent_base) = ([zero; MAX_AGENTS], [zero; MAX_AGENTS]);
+                for b in 0..n {
+                    loaded[b] = carried[b].simd_gt(zero);
+                    agent_base[b] = (i32x8::splat(1 + 4 * b as i32) + ad[b]) * i32x8::splat(3);
+                }
+                let mut acc = f32x8::splat(0.0);
+                for j in 0..n {
+                    let st = &self_table[j * per_self..(j + 1) * per_self];
+                    let rest = &st[self.width + self.height..];
+                    let (x, y) = (ax[j], ay[j]);
+                    // Self block: (((x + y) + carrying) + dir) + highway, as the scalar path.
+                    let mut dist = gather(st, x) + gather(&st[self.width..], y);
+                    dist += carried[j].simd_gt(zero).select_f32(rest[1], rest[0]);
+                    let mut dirpart = f32x8::splat(rest[2]);
+                    for d in 1..4 {
+                        let m = bytemuck::cast::<i32x8, f32x8>(ad[j].simd_eq(i32x8::splat(d)));
+                        dirpart = m.select(f32x8::splat(rest[2 + d as usize]), dirpart);
+                    }
+                    dist += dirpart;
+                    let hw = bit_of(&hw32, y * wv + x);
+                    dist += hw.simd_eq(one).select_f32(rest[7], rest[6]);
+                    let tab = &table[j * cells * codes..(j + 1) * cells * codes];
+                    let mut k = 0usize;
+                    let side = 2 * r + 1;
+                    for dy in 0..side {
+                        let cy = y + i32x8::splat(dy - r);
+                        let row_in = cy.simd_ge(zero) & cy.simd_lt(hv);
+                        let row_start = cy * wv;
+                        for dx in 0..side {
+                            let cx = x + i32x8::splat(dx - r);
+                            let inmap = row_in & cx.simd_ge(zero) & cx.simd_lt(wv);
+                            let cell = (row_start + cx) & inmap;
+                            let standing = bit_of(&sw, cell);
+                            let shelf = standing + (standing & bit_of(&rw, cell));
+                            let mut code = shelf;
+                            for b in 0..n {
+                                let here = ax[b].simd_eq(cx) & ay[b].simd_eq(cy);
+                                let own_shelf = loaded[b].select(carried[b], shelf);
+                                code = here.select(agent_base[b] + own_shelf, code);
+                            }
+                            code &= inmap;
+                            dist += gather(&tab[k * codes..(k + 1) * codes], code);
+                            k += 1;
+                        }
+                    }
+                    acc = match kernel {
+                        LogitKernel::Paper => {
+                            acc + f32x8::splat(1.0) / (f32x8::splat(1.0) + dist).sqrt()
+                        }
+                        LogitKernel::NegSquaredDistance => acc - dist,
+                    };
+                }
+                out[base..base + lanes].copy_from_slice(&acc.to_array()[..lanes]);
+            }
+        }
+    }
+}
+
+/// `tab[idx[l]]` for the 8 lanes. Indices are clamped into `tab` (two vector ops), so
+/// a bad index can never read out of bounds; debug builds panic on one. The kernels'
+/// indices are in range by construction, and the lane-by-lane tests against the
+/// scalar path would see a clamped read as a wrong logit.
+#[inline]
+pub(super) fn gather_lanes(tab: &[f32], idx: i32x8) -> f32x8 {
+    // The same 32-bit gather: an f32 is read as its bits.
+    bytemuck::cast::<u32x8, f32x8>(gather_words(bytemuck::cast_slice(tab), idx))
+}
+
+/// `select` between two splatted floats on an `i32x8` mask.
+pub(super) trait SelectF32 {
+    fn select_f32(self, if_true: f32, if_false: f32) -> f32x8;
+}
+
+impl SelectF32 for i32x8 {
+    #[inline]
+    fn select_f32(self, if_true: f32, if_false: f32) -> f32x8 {
+        bytemuck::cast::<i32x8, f32x8>(self).select(f32x8::splat(if_true), f32x8::splat(if_false))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Whether debug assertions are on (a bad index panics then).
+    const DEBUG: bool = cfg!(debug_assertions);
+
+    #[test]
+    fn gathers_read_the_indexed_entries_and_never_outside_the_table() {
+        let tab: Vec<f32> = (0..20).map(|v| v as f32 * 1.5).collect();
+        let got = gather_lanes(&tab, i32x8::from([0, 19, 3, 3, 7, 11, 2, 18])).to_array();
+        assert_eq!(got, [0.0, 28.5, 4.5, 4.5, 10.5, 16.5, 3.0, 27.0]);
+        // Out-of-range indices panic in debug builds and read the nearest entry otherwise.
+        for (bad, last) in [
+            ([0, 1, 2, 3, 4, 5, 6, 20], 27.0 + 1.5),
+            ([0, 0, 0, 0, 0, 0, 0, -1], 0.0),
+        ] {
+            let r = std::panic::catch_unwind(|| gather_lanes(&tab, i32x8::from(bad)));
+            match (r, DEBUG) {
+                (Err(_), true) => {}
+                (Ok(v), false) => assert_eq!(v.to_array()[7], last, "{bad:?}"),
+                (r, _) => panic!("{bad:?}: {:?} with debug assertions {DEBUG}", r.is_ok()),
+            }
+        }
+    }
+}

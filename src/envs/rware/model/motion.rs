@@ -1,0 +1,282 @@
+//! The batched motion over 8-lane chunks: targets, the loaded-agent cancellation,
+//! the collision resolution and the moves and turns on `i32x8` lanes, with the exact
+//! per-particle step where a lane needs it (see the parent module's docs).
+
+use super::*;
+
+impl RwareModel {
+    /// Batched motion over 8-lane chunks (see the module docs).
+    pub(super) fn motion_batched(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
+        // As for the logits: common agent counts get an unrolled copy.
+        let shaped = match self.shape.agents {
+            1 => Self::motion_shaped::<1>,
+            2 => Self::motion_shaped::<2>,
+            3 => Self::motion_shaped::<3>,
+            4 => Self::motion_shaped::<4>,
+            6 => Self::motion_shaped::<6>,
+            8 => Self::motion_shaped::<8>,
+            _ => Self::motion_shaped::<0>,
+        };
+        shaped(self, batch, actions);
+    }
+
+    /// The motion kernel for `N` agents (0: the model's own count).
+    pub(super) fn motion_shaped<const N: usize>(
+        &self,
+        batch: &mut RwareColumns,
+        actions: &[RwareCommand],
+    ) {
+        assert!(
+            N == 0 || N == self.shape.agents,
+            "kernel shape must match the model"
+        );
+        let n = if N > 0 { N } else { self.shape.agents };
+        self.store_messages(batch, actions);
+        // A toggling agent stays put, so it joins the collision pass as a standing
+        // agent; on a lane without interactions its pick-up or put-down is applied
+        // after the moves (it cannot deliver: shelves never stand on goals, and a
+        // put-down is refused on the highways the goals lie on).
+        let mut togglers = [0usize; MAX_AGENTS];
+        let mut n_toggle = 0;
+        for (a, c) in actions.iter().enumerate() {
+            if c.action == Action::ToggleLoad {
+                togglers[n_toggle] = a;
+                n_toggle += 1;
+            }
+        }
+        let togglers = &togglers[..n_toggle];
+        let stride = batch.stride();
+        let (wmax, hmax) = (
+            i32x8::splat(self.width as i32 - 1),
+            i32x8::splat(self.height as i32 - 1),
+        );
+        let zero = i32x8::splat(0);
+        let mut xs = [zero; MAX_AGENTS];
+        let mut ys = [zero; MAX_AGENTS];
+        let mut dirs = [zero; MAX_AGENTS];
+        let mut carry = [zero; MAX_AGENTS];
+        let mut tx = [zero; MAX_AGENTS];
+        let mut ty = [zero; MAX_AGENTS];
+        let (one, two) = (i32x8::splat(1), i32x8::splat(2));
+        let wv = i32x8::splat(self.width as i32);
+        let stride_v = i32x8::splat(stride as i32);
+        let lane_ids = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
+        // Which half of a u64 comes first in memory.
+        let high_first = i32x8::splat(i32::from(cfg!(target_endian = "big")));
+        for base in (0..stride).step_by(LANES) {
+            let lanes = (batch.len().saturating_sub(base)).min(LANES);
+            if lanes == 0 {
+                break;
+            }
+            let base_v = i32x8::splat(base as i32);
+            // The standing grid as 32-bit halves: u64 word `w` of lane `i` is halves
+            // `2 (w stride + i)` and `+ 1` (low first on little-endian targets). Re-borrowed per chunk, because
+            // the exact lanes below write the batch.
+            let standing = batch.standing_halves();
+            for a in 0..n {
+                xs[a] = load(batch.col(batch.agent_col(0, a)), base);
+                ys[a] = load(batch.col(batch.agent_col(1, a)), base);
+                dirs[a] = load(batch.col(batch.agent_col(2, a)), base);
+                carry[a] = load(batch.col(batch.agent_col(3, a)), base);
+                if actions[a].action == Action::Forward {
+                    let d = dirs[a];
+                    let dy = d.simd_eq(i32x8::splat(1)).select(i32x8::splat(1), zero)
+                        - d.simd_eq(zero).select(i32x8::splat(1), zero);
+                    let dx = d.simd_eq(i32x8::splat(3)).select(i32x8::splat(1), zero)
+                        - d.simd_eq(i32x8::splat(2)).select(i32x8::splat(1), zero);
+                    tx[a] = (xs[a] + dx).max(zero).min(wmax);
+                    ty[a] = (ys[a] + dy).max(zero).min(hmax);
+                } else {
+                    tx[a] = xs[a];
+                    ty[a] = ys[a];
+                }
+            }
+            // Loaded-agent cancellation (rware's `step`) on the start-of-step grid: a
+            // loaded mover whose target holds a standing shelf stays. One gather reads
+            // every lane's grid word of its target cell.
+            for a in 0..n {
+                let loaded_mover =
+                    carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                if !bytemuck::cast::<i32x8, f32x8>(loaded_mover).any() {
+                    continue;
+                }
+                let cell = ty[a] * wv + tx[a];
+                let word = ((cell >> 6_u32) * stride_v + base_v + lane_ids) * two
+                    + (((cell >> 5_u32) & one) ^ high_first);
+                let bits = gather_words(standing, word);
+                let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
+                let on = bytemuck::cast::<u32x8, i32x8>((bits >> shift) & u32x8::splat(1));
+                let blocked = loaded_mover & on.simd_eq(one);
+                tx[a] = blocked.select(xs[a], tx[a]);
+                ty[a] = blocked.select(ys[a], ty[a]);
+            }
+            let mut slow = i32x8::splat(0);
+            if n == 2 {
+                // Two agents: the collision resolution on the lanes, in the closed form of
+                // `resolve_two` (tested against the resolver): a swap freezes both, a mover
+                // onto a standing agent stays, a mover onto an agent that moves on follows
+                // it. Only a contest for one free cell (a tie of two queues) is left to
+                // the exact step.
+                let moving = |a: usize| !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                let (m0, m1) = (moving(0), moving(1));
+                let onto_1 = m0 & tx[0].simd_eq(xs[1]) & ty[0].simd_eq(ys[1]);
+                let onto_0 = m1 & tx[1].simd_eq(xs[0]) & ty[1].simd_eq(ys[0]);
+                let swap = onto_1 & onto_0;
+                slow |= m0 & m1 & tx[0].simd_eq(tx[1]) & ty[0].simd_eq(ty[1]);
+                for (a, frozen) in [(0, swap | (onto_1 & !m1)), (1, swap | (onto_0 & !m0))] {
+                    tx[a] = frozen.select(xs[a], tx[a]);
+                    ty[a] = frozen.select(ys[a], ty[a]);
+                }
+            } else {
+                // Any other count: the functional graph on the lanes. Each agent's
+                // one out-edge goes to the agent standing on its target (itself when it
+                // stands still) or nowhere (a free cell); pointer following from a mover
+                // ends at a free cell (its train moves), at a standing agent (blocked), or
+                // back at the mover after k steps (a cycle: rotates when k >= 3, frozen
+                // when k = 2); a mover that never comes back hangs off a cycle (blocked).
+                // Where two movers share a target the tree branches and the longest queue
+                // (with ties by node order) decides: those lanes take the exact step.
+                let none = i32x8::splat(-1);
+                let mut moving = [zero; MAX_AGENTS];
+                let mut next = [none; MAX_AGENTS];
+                for a in 0..n {
+                    moving[a] = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                }
+                for a in 0..n {
+                    for b in 0..n {
+                        let on = tx[a].simd_eq(xs[b]) & ty[a].simd_eq(ys[b]);
+                        next[a] = on.select(i32x8::splat(b as i32), next[a]);
+                    }
+                    for b in a + 1..n {
+                        slow |= moving[a] & moving[b] & tx[a].simd_eq(tx[b]) & ty[a].simd_eq(ty[b]);
+                    }
+                }
+                // `table[cur]` per lane (cur = -1 gives `missing`).
+                let pick = |table: &[i32x8], cur: i32x8, missing: i32x8| {
+                    let mut v = missing;
+                    for (b, t) in table.iter().enumerate().take(n) {
+                        v = cur.simd_eq(i32x8::splat(b as i32)).select(*t, v);
+                    }
+                    v
+                };
+                let mut commit = [zero; MAX_AGENTS];
+                for a in 0..n {
+                    // A mover onto a free cell commits; only movers onto another agent's
+                    // cell need the walk (and chunks without any skip it).
+                    let onto_agent = moving[a] & !next[a].simd_eq(none);
+                    commit[a] = moving[a] & !onto_agent;
+                    if !bytemuck::cast::<i32x8, f32x8>(onto_agent).any() {
+                        continue;
+                    }
+                    let me = i32x8::splat(a as i32);
+                    let (mut cur, mut done) = (next[a], !onto_agent);
+                    for k in 1..=n {
+                        // (A walk that reaches a standing agent stays on it, its own
+                        // successor, and so never counts as free or home: blocked.)
+                        let free = cur.simd_eq(none) & !done;
+                        let home = cur.simd_eq(me) & !done;
+                        let rotates = if k >= 3 { home } else { zero };
+                        commit[a] |= free | rotates;
+                        done |= free | home;
+                        cur = pick(&next, cur, none);
+                    }
+                }
+                for a in 0..n {
+                    let frozen = moving[a] & !commit[a];
+                    tx[a] = frozen.select(xs[a], tx[a]);
+                    ty[a] = frozen.select(ys[a], ty[a]);
+                }
+            }
+            // A loaded agent that ends the move on a goal may deliver: exact step.
+            for a in 0..n {
+                let loaded = carry[a].simd_gt(zero);
+                for &(gx, gy) in &self.goal_xy {
+                    slow |=
+                        loaded & tx[a].simd_eq(i32x8::splat(gx)) & ty[a].simd_eq(i32x8::splat(gy));
+                }
+            }
+            // Lanes where some loaded agent moves (its shelf's coordinates follow).
+            let mut moved_loaded = i32x8::splat(0);
+            for a in 0..n {
+                moved_loaded |=
+                    carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+            }
+            // Whether any lane of the chunk needs per-lane work after the stores.
+            let lane_work =
+                bytemuck::cast::<i32x8, f32x8>(slow | moved_loaded).any() || !togglers.is_empty();
+            let slow = slow.to_array();
+            let carried_moves = moved_loaded.to_array().map(|v| v != 0);
+            for a in 0..n {
+                let new_dir = match actions[a].action {
+                    Action::Left => turn(dirs[a], &ANTICLOCKWISE),
+                    Action::Right => turn(dirs[a], &CLOCKWISE),
+                    _ => dirs[a],
+                };
+                let keep = i32x8::from(slow);
+                let nx = keep.select(xs[a], tx[a]).to_array();
+                let ny = keep.select(ys[a], ty[a]).to_array();
+                let nd = keep.select(dirs[a], new_dir).to_array();
+                let (cx, cy, cd) = (
+                    batch.agent_col(0, a),
+                    batch.agent_col(1, a),
+                    batch.agent_col(2, a),
+                );
+                for (col, v) in [(cx, nx), (cy, ny), (cd, nd)] {
+                    let bytes = v.map(|x| x as u8);
+                    batch.col_mut(col)[base..base + lanes].copy_from_slice(&bytes[..lanes]);
+                }
+            }
+            if !lane_work {
+                continue;
+            }
+            for l in 0..lanes {
+                if slow[l] != 0 {
+                    let (mut lane, mut scratch) = batch.lane_with_scratch(base + l);
+                    self.step_particle(&mut lane, actions, &mut scratch);
+                    continue;
+                }
+                if !carried_moves[l] && togglers.is_empty() {
+                    continue;
+                }
+                let mut lane = batch.lane(base + l);
+                if carried_moves[l] {
+                    // A carried shelf moves with its carrier.
+                    for a in 0..n {
+                        let s = lane.agent(CARRY, a);
+                        if s != 0 {
+                            let (x, y) = (lane.agent(X, a), lane.agent(Y, a));
+                            lane.set_shelf(s as usize - 1, x, y);
+                        }
+                    }
+                }
+                for &a in togglers {
+                    let cell = lane.agent(Y, a) as usize * self.width + lane.agent(X, a) as usize;
+                    let carry = lane.agent(CARRY, a);
+                    self.toggle_load(&mut lane, a, cell, carry);
+                }
+            }
+        }
+    }
+
+    pub(super) fn store_messages(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
+        let m = self.msg_bits;
+        for (a, c) in actions.iter().enumerate() {
+            for k in 0..m {
+                batch.messages[a * m + k] = (c.message >> k & 1) as u8;
+            }
+        }
+    }
+}
+
+pub(super) const CLOCKWISE: [u8; 4] = [3, 2, 0, 1]; // UP->RIGHT, DOWN->LEFT, LEFT->UP, RIGHT->DOWN
+pub(super) const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOWN, RIGHT->UP
+
+pub(super) fn turn(d: i32x8, table: &[u8; 4]) -> i32x8 {
+    let mut out = i32x8::splat(i32::from(table[0]));
+    for k in 1..4 {
+        out = d
+            .simd_eq(i32x8::splat(k as i32))
+            .select(i32x8::splat(i32::from(table[k])), out);
+    }
+    out
+}
