@@ -37,6 +37,7 @@ pub mod envs;
 pub mod filter;
 pub mod harness;
 pub mod policy;
+pub mod provenance;
 pub mod reference;
 pub mod rl;
 pub mod rng;

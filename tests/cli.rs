@@ -108,6 +108,22 @@ fn eval_writes_results_json() {
     }
     assert!(json["conditions"]["filtered"]["estimation"]["state_exact_rate"].is_number());
     assert!(json["conditions"]["oracle"].get("estimation").is_none());
+    // The file says how it was made: schema, build, and the full config.
+    assert_eq!(json["schema_version"], 1);
+    assert_eq!(json["build"]["pfmarl_version"], env!("CARGO_PKG_VERSION"));
+    assert!(json["build"]["isa"].as_array().unwrap().len() > 0);
+    assert_eq!(json["config"]["noise"]["sigma"], 0.5);
+    assert_eq!(json["config"]["filter"]["particles"], 64);
+    assert_eq!(json["config"]["filter"]["mutation"]["step"], 0.5);
+    assert_eq!(json["config"]["threads"], 2);
+    assert_eq!(json["config"]["mask"], "env");
+    // Per-episode returns, whose mean is the reported one.
+    let returns = json["conditions"]["noisy"]["episode_returns"]
+        .as_array()
+        .unwrap();
+    assert_eq!(returns.len(), 3);
+    let mean = returns.iter().map(|r| r.as_f64().unwrap()).sum::<f64>() / 3.0;
+    assert!((mean - json["conditions"]["noisy"]["mean_return"].as_f64().unwrap()).abs() < 1e-12);
     // The plots' font is bundled, so they are drawn on any machine.
     for f in [
         "returns.png",
@@ -163,11 +179,14 @@ fn experiment_writes_its_table_and_refuses_unknown_conditions() {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("experiment.json")).unwrap())
             .unwrap();
-    assert_eq!(json[1]["on_filtered"].as_array().unwrap().len(), 2);
+    assert_eq!(json["schema_version"], 1);
+    assert_eq!(json["config"]["seeds"], 2);
+    let cells = &json["cells"];
+    assert_eq!(cells[1]["on_filtered"].as_array().unwrap().len(), 2);
     // Each env family trains for its own budget, in whole rollouts of 16 envs x 64 steps.
-    assert_eq!(json[0]["env_steps"], 2048);
-    assert_eq!(json[2]["env"], "rware-tiny-2ag-v2");
-    assert_eq!(json[2]["env_steps"], 1024);
+    assert_eq!(cells[0]["env_steps"], 2048);
+    assert_eq!(cells[2]["env"], "rware-tiny-2ag-v2");
+    assert_eq!(cells[2]["env_steps"], 1024);
     let _ = std::fs::remove_dir_all(&dir);
 
     let (code, _, stderr) = pfmarl(&["experiment", "--conditions", "oracle,psychic", "--out", out]);

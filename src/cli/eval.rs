@@ -6,6 +6,7 @@ use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
 use pfmarl::filter::{FilterConfig, NoiseModel};
 use pfmarl::harness::{self, Condition, EstimateKind, EvalConfig};
+use pfmarl::provenance::ResultFile;
 use pfmarl::rollout::{EpisodeStats, run_lbf_episode};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -176,10 +177,8 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
     println!("({:.1} s; {meaning})", start.elapsed().as_secs_f64());
     if let Some(out) = &args.out {
         let path = out.join("results.json");
-        if let Err(e) = std::fs::write(
-            &path,
-            serde_json::to_string_pretty(&report).unwrap_or_default(),
-        ) {
+        let file = ResultFile::new(&cfg, &report).to_json().unwrap_or_default();
+        if let Err(e) = std::fs::write(&path, file) {
             return fail(format!("cannot write {}: {e}", path.display()));
         }
         println!("wrote {}", path.display());
@@ -271,16 +270,14 @@ pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
             est("filtered", &|e| Some(e.observation_exact_rate)),
             est("rounded", &|e| Some(e.observation_exact_rate)),
         );
-        reports.push(serde_json::json!({ "value": v, "report": &report }));
+        reports.push(serde_json::json!({ "value": v, "config": &cfg, "report": &report }));
         runs.push((v, report));
     }
     if let Some(out) = &args.out {
         let path = out.join("sweep.json");
         let doc = serde_json::json!({ "param": param, "values": values, "runs": reports });
-        if let Err(e) = std::fs::write(
-            &path,
-            serde_json::to_string_pretty(&doc).unwrap_or_default(),
-        ) {
+        let file = ResultFile::new(&base, &doc).to_json().unwrap_or_default();
+        if let Err(e) = std::fs::write(&path, file) {
             return fail(format!("cannot write {}: {e}", path.display()));
         }
         println!();

@@ -137,7 +137,9 @@ fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCod
         ),
         (
             "train.json",
-            serde_json::to_string_pretty(&report).unwrap_or_default(),
+            pfmarl::provenance::ResultFile::new(cfg, &report)
+                .to_json()
+                .unwrap_or_default(),
         ),
     ];
     for (name, text) in writes {

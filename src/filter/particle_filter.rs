@@ -12,7 +12,8 @@ use wide::{f32x8, i32x8, u32x8};
 const INIT_STREAM_SALT: u64 = 0x1417_0000_0000_0001;
 
 /// How the particles are first drawn (docs/filter.md, Initialisation).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum InitMode {
     /// From the env's reset distribution only.
     Prior,
@@ -21,7 +22,7 @@ pub enum InitMode {
 }
 
 /// The filter's hyperparameters, validated by [`FilterConfig::validate`].
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
 pub struct FilterConfig {
     /// Number of particles J.
     pub particles: usize,

@@ -248,6 +248,7 @@ fn run_condition(
         mean_length: mean(&|ep| ep.steps as f64),
         mean_foods: mean(&|ep| (ep.foods_at_reset - ep.env.food().count()) as f64),
         estimation,
+        episode_returns: returns,
     })
 }
 

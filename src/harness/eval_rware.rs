@@ -247,6 +247,7 @@ fn run_condition(
         mean_length: mean(&|ep| ep.steps as f64),
         mean_foods: mean(&|ep| ep.deliveries as f64),
         estimation: Some(quality.finish()),
+        episode_returns: returns,
     })
 }
 

@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use thiserror::Error;
 
 /// One evaluation.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize)]
 pub struct EvalConfig {
     /// An LBF id, or an RWARE id (`rware-...`).
     pub env: String,
@@ -35,6 +35,7 @@ pub struct EvalConfig {
     /// Where the heuristics' valid-action masks come from.
     pub mask: MaskSource,
     /// Show a progress bar on stderr (hidden anyway when stderr is not a terminal).
+    #[serde(skip)]
     pub progress: bool,
 }
 
@@ -78,6 +79,8 @@ pub struct ConditionResult {
     /// Estimation quality (filtered and rounded only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub estimation: Option<EstimationStats>,
+    /// Each episode's team return, episode by episode (episode k reset with seed + k).
+    pub episode_returns: Vec<f64>,
 }
 
 /// The result of [`super::run`], as `results.json` holds it.

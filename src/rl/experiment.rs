@@ -16,7 +16,7 @@ use crate::harness::plots::plot_curves;
 use crate::harness::stats::MeanCi;
 
 /// One row of the comparison: a condition and, for filtered, what it hands the policy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub struct Arm {
     /// The observation condition.
     pub condition: Condition,
@@ -86,7 +86,7 @@ pub enum ExperimentError {
 }
 
 /// What to run.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize)]
 pub struct ExperimentConfig {
     /// Env ids.
     pub envs: Vec<String>,
@@ -260,7 +260,9 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, Ex
     std::fs::write(cfg.out.join("experiment.md"), &md).map_err(write_error)?;
     std::fs::write(
         cfg.out.join("experiment.json"),
-        serde_json::to_string_pretty(&cells).unwrap_or_default(),
+        crate::provenance::ResultFile::new(cfg, &serde_json::json!({ "cells": &cells }))
+            .to_json()
+            .unwrap_or_default(),
     )
     .map_err(write_error)?;
     Ok(md)

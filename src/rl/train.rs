@@ -61,7 +61,7 @@ pub enum TrainError {
 }
 
 /// One training run.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Serialize)]
 pub struct TrainConfig {
     /// An LBF id or an RWARE id.
     pub env: String,
@@ -86,6 +86,7 @@ pub struct TrainConfig {
     /// Held-out episodes of the final evaluation.
     pub eval_episodes: usize,
     /// Show a progress bar.
+    #[serde(skip)]
     pub progress: bool,
 }
 

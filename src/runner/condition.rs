@@ -5,7 +5,8 @@ use std::fmt;
 use std::str::FromStr;
 
 /// What the agents act on.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Condition {
     /// The clean observation.
     Oracle,

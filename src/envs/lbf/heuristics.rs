@@ -147,7 +147,7 @@ impl LbfView {
 }
 
 /// Which of the package's heuristics.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize)]
 pub enum HeuristicKind {
     /// The closest visible food.
     H1,
