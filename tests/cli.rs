@@ -111,7 +111,7 @@ fn eval_writes_results_json() {
     // The file says how it was made: schema, build, and the full config.
     assert_eq!(json["schema_version"], 1);
     assert_eq!(json["build"]["pfmarl_version"], env!("CARGO_PKG_VERSION"));
-    assert!(json["build"]["isa"].as_array().unwrap().len() > 0);
+    assert!(!json["build"]["isa"].as_array().unwrap().is_empty());
     assert_eq!(json["config"]["noise"]["sigma"], 0.5);
     assert_eq!(json["config"]["filter"]["particles"], 64);
     assert_eq!(json["config"]["filter"]["mutation"]["step"], 0.5);
