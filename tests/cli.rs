@@ -338,3 +338,62 @@ fn runs_that_cannot_fit_the_machine_are_refused_at_once_with_the_need() {
         "{stderr}"
     );
 }
+
+#[test]
+fn a_trained_policy_evaluates_into_a_results_file() {
+    let dir = std::env::temp_dir().join(format!("pfmarl-trained-{}", std::process::id()));
+    let (train_dir, eval_dir) = (dir.join("train"), dir.join("eval"));
+    let (code, _, stderr) = pfmarl(&[
+        "train",
+        "--env",
+        "Foraging-8x8-2p-2f-v3",
+        "--condition",
+        "noisy",
+        "--steps",
+        "1024",
+        "--envs",
+        "16",
+        "--out",
+        train_dir.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{stderr}");
+    let train: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(train_dir.join("train.json")).unwrap())
+            .unwrap();
+    assert_eq!(train["schema_version"], 1);
+    assert_eq!(train["config"]["condition"], "noisy");
+    assert_eq!(train["config"]["steps"], 1024);
+    let (code, _, stderr) = pfmarl(&[
+        "eval",
+        "--env",
+        "Foraging-8x8-2p-2f-v3",
+        "--policy",
+        train_dir.to_str().unwrap(),
+        "--episodes",
+        "3",
+        "--particles",
+        "32",
+        "--conditions",
+        "oracle,filtered",
+        "--out",
+        eval_dir.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{stderr}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(eval_dir.join("results.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["trained_on"], "noisy");
+    assert_eq!(json["trained_env_steps"], 1024);
+    assert_eq!(json["config"]["episodes"], 3);
+    for c in ["oracle", "filtered"] {
+        let r = &json["conditions"][c];
+        assert_eq!(r["episodes"], 3, "{c}: {r}");
+        let (lo, mean, hi) = (
+            r["ci95"][0].as_f64().unwrap(),
+            r["mean_return"].as_f64().unwrap(),
+            r["ci95"][1].as_f64().unwrap(),
+        );
+        assert!(lo <= mean && mean <= hi, "{c}: {r}");
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}

@@ -427,9 +427,13 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
         cfg.noise.sigma,
         cfg.seed
     );
+    if let Err(e) = check_out_dir(args.out.as_deref()) {
+        return fail(&e);
+    }
     println!();
     println!("| condition | mean return | 95% CI |");
     println!("|---|---|---|");
+    let mut results = serde_json::Map::new();
     for &c in &cfg.conditions {
         match pfmarl::rl::train::evaluate(
             &mut agent,
@@ -442,15 +446,37 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
             cfg.seed,
             cfg.threads,
         ) {
-            Ok(r) => println!(
-                "| {} | {:.3} | [{:.3}, {:.3}] |",
-                c.name(),
-                r.mean,
-                r.ci95[0],
-                r.ci95[1]
-            ),
+            Ok(r) => {
+                println!(
+                    "| {} | {:.3} | [{:.3}, {:.3}] |",
+                    c.name(),
+                    r.mean,
+                    r.ci95[0],
+                    r.ci95[1]
+                );
+                results.insert(
+                    c.name().into(),
+                    serde_json::json!({ "mean_return": r.mean, "ci95": r.ci95, "episodes": r.n }),
+                );
+            }
             Err(e) => return fail(&e),
         }
+    }
+    if let Some(out) = &args.out {
+        let path = out.join("results.json");
+        let doc = serde_json::json!({
+            "policy": &args.policy[0],
+            "trained_on": checkpoint.condition,
+            "trained_env_steps": checkpoint.env_steps,
+            "filtered_input": filtered_input.name(),
+            "conditions": results,
+        });
+        let file = ResultFile::new(&cfg, &doc).to_json().unwrap_or_default();
+        if let Err(e) = std::fs::write(&path, file) {
+            return fail(format!("cannot write {}: {e}", path.display()));
+        }
+        println!();
+        println!("wrote {}", path.display());
     }
     ExitCode::SUCCESS
 }
