@@ -1,11 +1,10 @@
 //! A bank of independent filters, one per env of a vectorised rollout, on the caller
 //! and a crew of helper threads.
 
+use super::config::{FilterConfig, FilterConfigError};
 use super::crew::Crew;
 use super::model::Model;
-use super::particle_filter::{
-    CopyCensus, FilterConfig, FilterConfigError, ParticleFilter, Scratch,
-};
+use super::particle_filter::{CopyCensus, ParticleFilter, Scratch};
 use super::phases::PhaseTimes;
 use crate::budget::Budget;
 use std::marker::PhantomData;

@@ -1,25 +1,31 @@
 //! The particle filter of the paper (its Algorithm 1; docs/filter.md), env-agnostic.
 //!
 //! - [`Model`]: the batched kernels a test bed provides (motion, logits, mutation, gather).
-//! - [`ParticleFilter`]: J particles and weights; [`ParticleFilter::update`] is one step.
+//! - [`ParticleFilter`]: J particles and weights; [`ParticleFilter::update`] is one step
+//!   (reweight, select, compact, refill), over the pure weight and selection functions
+//!   ([`blend_weights`], [`select_top`]); [`FilterConfig`] its hyperparameters.
 //! - [`FilterBank`]: B filters on the caller and a crew of helper threads, bit-identical for any thread count.
 //! - [`Variant`]: the paper's filter, or the guided one (likelihood weights, resampling, proposals).
 //! - [`NoiseModel`]: the observation noise the filter is fed.
 
 mod bank;
+mod config;
 mod crew;
+mod estimate;
 mod model;
 pub mod noise;
 mod particle_filter;
 mod phases;
+mod select;
 mod variant;
+mod weights;
 
 pub use bank::{BankError, FilterBank, UpdateTiming};
+pub use config::{FilterConfig, FilterConfigError, InitMode};
 pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
 pub use noise::{EntityGroup, NoiseModel, ObsLayout};
-pub use particle_filter::{
-    CopyCensus, FilterConfig, FilterConfigError, InitMode, ParticleFilter, Scratch, UpdateError,
-    blend_weights, select_top, threshold_key,
-};
+pub use particle_filter::{CopyCensus, ParticleFilter, Scratch, UpdateError};
 pub use phases::{Phase, PhaseTimes};
+pub use select::{select_top, threshold_key};
 pub use variant::{Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, systematic};
+pub use weights::{blend_weights, first_max_index};

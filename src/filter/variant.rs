@@ -9,7 +9,7 @@
 //! sources in proportion to the weights, and lets the model move copies toward the
 //! current observation.
 
-use super::particle_filter::exp_nonpositive;
+use super::weights::exp_nonpositive;
 use wide::f32x8;
 
 /// The filter's variant.
