@@ -166,7 +166,7 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
         report.seed
     );
     println!();
-    print!("{}", harness::markdown_table(&report));
+    print!("{report}");
     println!();
     let meaning = if pfmarl::testbed::family_of(&report.env) == Ok(pfmarl::testbed::Family::Rware) {
         "return = team sum of rewards (INDIVIDUAL: one per delivery); the heuristic plans on a \

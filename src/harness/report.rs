@@ -151,3 +151,40 @@ pub(super) fn check_budget<M: crate::filter::Model, E: std::fmt::Display>(
 /// Stream salts: the noise and the policies' fallback are the same in every condition.
 pub(super) const NOISE_SALT: u64 = 0x4E01_5E00;
 pub(super) const POLICY_SALT: u64 = 0x9011_C700;
+
+/// The report as a Markdown table, one row per condition (the tables of docs/results.md).
+impl std::fmt::Display for EvalReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let report = self;
+        let mut out = String::new();
+        if crate::testbed::family_of(&report.env) == Ok(crate::testbed::Family::Rware) {
+            out.push_str("| condition | mean return | 95% CI | deliveries | length | state exact | agents exact | shelves+queue exact | pos. error | obs exact |\n");
+        } else {
+            out.push_str("| condition | mean return | 95% CI | foods | length | state exact | agents exact | food exact | pos. error | obs exact |\n");
+        }
+        out.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
+        for c in Condition::ALL {
+            let Some(r) = report.conditions.get(c.name()) else {
+                continue;
+            };
+            let pct = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x));
+            let est = r.estimation.as_ref();
+            out.push_str(&format!(
+                "| {} | {:.3} | [{:.3}, {:.3}] | {:.2} | {:.1} | {} | {} | {} | {} | {} |\n",
+                c.name(),
+                r.mean_return,
+                r.ci95[0],
+                r.ci95[1],
+                r.mean_foods,
+                r.mean_length,
+                pct(est.and_then(|e| e.state_exact_rate)),
+                pct(est.and_then(|e| e.agent_position_exact_rate)),
+                pct(est.and_then(|e| e.food_exact_rate)),
+                est.and_then(|e| e.mean_position_error)
+                    .map_or("-".to_string(), |x| format!("{x:.2}")),
+                pct(est.map(|e| e.observation_exact_rate)),
+            ));
+        }
+        f.write_str(&out)
+    }
+}
