@@ -397,3 +397,58 @@ fn a_trained_policy_evaluates_into_a_results_file() {
     }
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn sweep_runs_every_point_of_a_grid_and_refuses_a_lopsided_one() {
+    let dir = std::env::temp_dir().join(format!("pfmarl-grid-{}", std::process::id()));
+    let (code, stdout, stderr) = pfmarl(&[
+        "sweep",
+        "--param",
+        "sigma",
+        "--values",
+        "0.5,1",
+        "--param",
+        "particles",
+        "--values",
+        "32,64",
+        "--variant",
+        "guided",
+        "--episodes",
+        "2",
+        "--conditions",
+        "filtered",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{stderr}");
+    assert!(
+        stdout.contains("| sigma | particles | oracle |"),
+        "{stdout}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("sweep.json")).unwrap()).unwrap();
+    assert_eq!(json["params"], serde_json::json!(["sigma", "particles"]));
+    let runs = json["runs"].as_array().unwrap();
+    let points: Vec<(f64, u64)> = runs
+        .iter()
+        .map(|r| {
+            let c = &r["config"];
+            // Each run's config is its point, and sigma rescales the guided likelihood:
+            // scale = 0.25 / (2 sigma^2).
+            let sigma = c["noise"]["sigma"].as_f64().unwrap();
+            let scale = c["filter"]["variant"]["guided"]["scale"].as_f64().unwrap();
+            assert!((scale - 0.125 / (sigma * sigma)).abs() < 1e-6, "{c}");
+            (sigma, c["filter"]["particles"].as_u64().unwrap())
+        })
+        .collect();
+    assert_eq!(points, [(0.5, 32), (0.5, 64), (1.0, 32), (1.0, 64)]);
+    let _ = std::fs::remove_dir_all(dir);
+    let (code, _, stderr) = pfmarl(&[
+        "sweep", "--param", "sigma", "--values", "1", "--param", "beta",
+    ]);
+    assert_eq!(code, 2, "{stderr}");
+    assert!(
+        stderr.contains("give each --param its own --values"),
+        "{stderr}"
+    );
+}

@@ -76,15 +76,18 @@ pub(crate) struct EvalArgs {
     pub(crate) out: Option<PathBuf>,
 }
 
-/// `pfmarl sweep`: one parameter over its values, every other option fixed.
+/// `pfmarl sweep`: one parameter over its values, or a grid of several, every other
+/// option fixed.
 #[derive(Args)]
 pub(crate) struct SweepArgs {
-    /// The parameter to sweep: sigma, particles, alpha, beta, or a mutation rate (step, attribute, redraw).
-    #[arg(long)]
-    param: String,
-    /// Its values, comma separated.
-    #[arg(long, value_delimiter = ',', required = true)]
-    values: Vec<f64>,
+    /// A parameter to sweep: sigma, particles, alpha, beta, or a mutation rate (step,
+    /// attribute, redraw). Repeat it (each with its --values) for a grid of every
+    /// combination.
+    #[arg(long, required = true)]
+    param: Vec<String>,
+    /// The values of the --param at the same position, comma separated.
+    #[arg(long, required = true, allow_negative_numbers = true)]
+    values: Vec<String>,
     /// The fixed evaluation options.
     #[command(flatten)]
     eval: EvalArgs,
@@ -93,8 +96,98 @@ pub(crate) struct SweepArgs {
 impl SweepArgs {
     /// Runs the sweep.
     pub(crate) fn run(&self) -> ExitCode {
-        sweep(&self.param, &self.values, &self.eval)
+        match grid_of(&self.param, &self.values) {
+            Ok(axes) => sweep(&axes, &self.eval),
+            Err(e) => fail(&e),
+        }
     }
+}
+
+/// The names sweep understands.
+const SWEEP_PARAMS: [&str; 7] = [
+    "sigma",
+    "particles",
+    "alpha",
+    "beta",
+    "step",
+    "attribute",
+    "redraw",
+];
+
+/// Pairs each --param with its --values, refusing unknown names, repeats, a count
+/// mismatch and values that are not numbers.
+fn grid_of(params: &[String], values: &[String]) -> Result<Vec<(String, Vec<f64>)>, String> {
+    if params.len() != values.len() {
+        return Err(format!(
+            "{} --param but {} --values: give each --param its own --values",
+            params.len(),
+            values.len()
+        ));
+    }
+    let mut axes: Vec<(String, Vec<f64>)> = Vec::new();
+    for (p, v) in params.iter().zip(values) {
+        if !SWEEP_PARAMS.contains(&p.as_str()) {
+            return Err(format!(
+                "unknown --param '{p}': expected one of {}",
+                SWEEP_PARAMS.join(", ")
+            ));
+        }
+        if axes.iter().any(|(q, _)| q == p) {
+            return Err(format!("--param {p} is given twice"));
+        }
+        let parsed = v
+            .split(',')
+            .map(|x| {
+                x.trim()
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|f| f.is_finite())
+                    .ok_or_else(|| format!("--values for {p}: '{x}' is not a number"))
+            })
+            .collect::<Result<Vec<f64>, String>>()?;
+        axes.push((p.clone(), parsed));
+    }
+    Ok(axes)
+}
+
+/// Every point of the grid, the first axis varying slowest.
+fn grid_points(axes: &[(String, Vec<f64>)]) -> Vec<Vec<f64>> {
+    let mut points = vec![Vec::new()];
+    for (_, values) in axes {
+        points = points
+            .iter()
+            .flat_map(|p| {
+                values.iter().map(move |&v| {
+                    let mut q = p.clone();
+                    q.push(v);
+                    q
+                })
+            })
+            .collect();
+    }
+    points
+}
+
+/// `base` with `param` set to `v`. Sweeping sigma rescales the guided variant's
+/// likelihood with it, as `--noise-sigma` does.
+fn with_param(base: &EvalConfig, param: &str, v: f64) -> EvalConfig {
+    let mut cfg = base.clone();
+    match param {
+        "sigma" => {
+            cfg.noise.sigma = v as f32;
+            if let pfmarl::filter::Variant::Guided(_) = cfg.filter.variant {
+                cfg.filter.variant =
+                    pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(v as f32));
+            }
+        }
+        "particles" => cfg.filter.particles = v as usize,
+        "alpha" => cfg.filter.alpha = v as f32,
+        "beta" => cfg.filter.beta = v as f32,
+        "step" => cfg.filter.mutation.step = v as f32,
+        "attribute" => cfg.filter.mutation.attribute = v as f32,
+        _ => cfg.filter.mutation.redraw = v as f32,
+    }
+    cfg
 }
 
 /// `pfmarl demo`: `eval` with its defaults on fewer episodes, then the heuristics.
@@ -207,7 +300,7 @@ pub(crate) fn check_out_dir(out: Option<&std::path::Path>) -> Result<(), CliErro
     Ok(())
 }
 
-pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
+pub(crate) fn sweep(axes: &[(String, Vec<f64>)], args: &EvalArgs) -> ExitCode {
     if let Err(e) = check_out_dir(args.out.as_deref()) {
         return fail(&e);
     }
@@ -215,37 +308,40 @@ pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
         Ok(cfg) => cfg,
         Err(e) => return fail(&e),
     };
+    let names: Vec<&str> = axes.iter().map(|(p, _)| p.as_str()).collect();
+    let points = grid_points(axes);
     let mut reports = Vec::new();
     let mut runs = Vec::new();
     println!(
-        "{}: sweep of {param}, {} episodes per condition and value",
-        base.env, base.episodes
+        "{}: sweep of {}, {} episodes per condition and point ({} points)",
+        base.env,
+        names.join(" x "),
+        base.episodes,
+        points.len()
     );
     println!();
     println!(
-        "| {param} | oracle | noisy | filtered | rounded | filtered state exact | filtered obs exact | rounded obs exact |"
+        "| {} | oracle | noisy | filtered | rounded | filtered state exact | filtered obs exact | rounded obs exact |",
+        names.join(" | ")
     );
-    println!("|---|---|---|---|---|---|---|---|");
-    for &v in values {
+    println!(
+        "|{}---|---|---|---|---|---|---|",
+        "---|".repeat(names.len())
+    );
+    for point in &points {
         let mut cfg = base.clone();
-        match param {
-            "sigma" => cfg.noise.sigma = v as f32,
-            "particles" => cfg.filter.particles = v as usize,
-            "alpha" => cfg.filter.alpha = v as f32,
-            "beta" => cfg.filter.beta = v as f32,
-            "step" => cfg.filter.mutation.step = v as f32,
-            "attribute" => cfg.filter.mutation.attribute = v as f32,
-            "redraw" => cfg.filter.mutation.redraw = v as f32,
-            other => {
-                return fail(format!(
-                    "unknown --param '{other}': expected sigma, particles, alpha, beta, step, attribute or redraw"
-                ));
-            }
+        for (name, &v) in names.iter().zip(point) {
+            cfg = with_param(&cfg, name, v);
         }
         cfg.progress = false;
+        let at: Vec<String> = names
+            .iter()
+            .zip(point)
+            .map(|(n, v)| format!("{n} = {v}"))
+            .collect();
         let report = match harness::run(&cfg) {
             Ok(r) => r,
-            Err(e) => return fail(format!("{param} = {v}: {e}")),
+            Err(e) => return fail(format!("{}: {e}", at.join(", "))),
         };
         let cell = |name: &str| {
             report.conditions.get(name).map_or("-".to_string(), |r| {
@@ -260,8 +356,10 @@ pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
                 .and_then(f)
                 .map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x))
         };
+        let shown: Vec<String> = point.iter().map(|v| v.to_string()).collect();
         println!(
-            "| {v} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} |",
+            shown.join(" | "),
             cell("oracle"),
             cell("noisy"),
             cell("filtered"),
@@ -270,24 +368,29 @@ pub(crate) fn sweep(param: &str, values: &[f64], args: &EvalArgs) -> ExitCode {
             est("filtered", &|e| Some(e.observation_exact_rate)),
             est("rounded", &|e| Some(e.observation_exact_rate)),
         );
-        reports.push(serde_json::json!({ "value": v, "config": &cfg, "report": &report }));
-        runs.push((v, report));
+        reports.push(serde_json::json!({ "point": point, "config": &cfg, "report": &report }));
+        runs.push((point[0], report));
     }
     if let Some(out) = &args.out {
         let path = out.join("sweep.json");
-        let doc = serde_json::json!({ "param": param, "values": values, "runs": reports });
+        let values: Vec<&Vec<f64>> = axes.iter().map(|(_, v)| v).collect();
+        let doc = serde_json::json!({ "params": names, "values": values, "runs": reports });
         let file = ResultFile::new(&base, &doc).to_json().unwrap_or_default();
         if let Err(e) = std::fs::write(&path, file) {
             return fail(format!("cannot write {}: {e}", path.display()));
         }
         println!();
         println!("wrote {}", path.display());
-        match harness::plots::plot_sweep(param, &runs, out) {
-            Ok(()) => println!(
-                "wrote {}/sweep_return.{{png,svg}} and sweep_estimation.{{png,svg}}",
-                out.display()
-            ),
-            Err(e) => eprintln!("warning: plots not written: {e}"),
+        if let [(param, _)] = axes {
+            match harness::plots::plot_sweep(param, &runs, out) {
+                Ok(()) => println!(
+                    "wrote {}/sweep_return.{{png,svg}} and sweep_estimation.{{png,svg}}",
+                    out.display()
+                ),
+                Err(e) => eprintln!("warning: plots not written: {e}"),
+            }
+        } else {
+            println!("(a grid of several parameters has no plot; sweep.json holds every point)");
         }
     }
     ExitCode::SUCCESS
