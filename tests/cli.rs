@@ -394,6 +394,10 @@ fn a_trained_policy_evaluates_into_a_results_file() {
             r["ci95"][1].as_f64().unwrap(),
         );
         assert!(lo <= mean && mean <= hi, "{c}: {r}");
+        let returns = r["episode_returns"].as_array().unwrap();
+        assert_eq!(returns.len(), 3, "{c}: {r}");
+        let sum: f64 = returns.iter().map(|x| x.as_f64().unwrap()).sum();
+        assert!((sum / 3.0 - mean).abs() < 1e-12, "{c}: {r}");
     }
     let _ = std::fs::remove_dir_all(dir);
 }

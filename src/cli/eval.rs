@@ -538,7 +538,7 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
     println!("|---|---|---|");
     let mut results = serde_json::Map::new();
     for &c in &cfg.conditions {
-        match pfmarl::rl::train::evaluate(
+        match pfmarl::rl::train::evaluate_returns(
             &mut agent,
             &cfg.env,
             c,
@@ -549,7 +549,8 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
             cfg.seed,
             cfg.threads,
         ) {
-            Ok(r) => {
+            Ok(returns) => {
+                let r = pfmarl::harness::stats::MeanCi::of(&returns);
                 println!(
                     "| {} | {:.3} | [{:.3}, {:.3}] |",
                     c.name(),
@@ -559,7 +560,12 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
                 );
                 results.insert(
                     c.name().into(),
-                    serde_json::json!({ "mean_return": r.mean, "ci95": r.ci95, "episodes": r.n }),
+                    serde_json::json!({
+                        "mean_return": r.mean,
+                        "ci95": r.ci95,
+                        "episodes": r.n,
+                        "episode_returns": returns,
+                    }),
                 );
             }
             Err(e) => return fail(&e),

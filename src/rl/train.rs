@@ -635,6 +635,34 @@ pub fn evaluate(
     seed: u64,
     threads: usize,
 ) -> Result<MeanCi, TrainError> {
+    let returns = evaluate_returns(
+        agent,
+        env,
+        condition,
+        noise,
+        filter,
+        filtered_input,
+        episodes,
+        seed,
+        threads,
+    )?;
+    Ok(MeanCi::of(&returns))
+}
+
+/// The team return of each of the episodes [`evaluate`] averages, in the order they
+/// finished (the envs run in lock step, so a short episode finishes first).
+#[allow(clippy::too_many_arguments)]
+pub fn evaluate_returns(
+    agent: &mut PpoAgent,
+    env: &str,
+    condition: Condition,
+    noise: NoiseModel,
+    filter: FilterConfig,
+    filtered_input: FilteredInput,
+    episodes: usize,
+    seed: u64,
+    threads: usize,
+) -> Result<Vec<f64>, TrainError> {
     let b = episodes.clamp(1, 64);
     let mut runner = Runner::new(
         env,
@@ -680,5 +708,5 @@ pub fn evaluate(
         steps += 1;
     }
     finished.truncate(episodes);
-    Ok(MeanCi::of(&finished))
+    Ok(finished)
 }
