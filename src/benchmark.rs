@@ -10,8 +10,8 @@ use crate::envs::rware::{
     Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareScalarModel, parse_rware_id,
 };
 use crate::filter::{
-    FilterBank, FilterConfig, Model, NoiseModel, ObsLayout, Phase, PhaseTimes, Scratch,
-    UpdateTiming, Variant,
+    FilterBank, FilterConfig, Model, MutationRates, NoiseModel, ObsLayout, Phase, PhaseTimes,
+    Scratch, UpdateTiming, Variant,
 };
 use crate::rng::stream;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -45,6 +45,8 @@ pub struct BenchConfig {
     pub profile: bool,
     /// The filter measured: the paper's or the guided variant.
     pub filter_variant: Variant,
+    /// The refill's mutation rates (the filter's defaults unless given).
+    pub mutation: MutationRates,
 }
 
 impl Default for BenchConfig {
@@ -62,6 +64,7 @@ impl Default for BenchConfig {
             seed: 0,
             profile: false,
             filter_variant: Variant::Paper,
+            mutation: FilterConfig::default().mutation,
         }
     }
 }
@@ -560,6 +563,7 @@ fn check_fits<M: Model>(cfg: &BenchConfig, model: &M, steps: usize) -> Result<()
         particles: cfg.particles,
         beta: cfg.beta,
         variant: cfg.filter_variant,
+        mutation: cfg.mutation,
         ..FilterConfig::default()
     };
     let bank = FilterBank::bytes_needed(model, &filter, cfg.filters, cfg.threads);
@@ -623,6 +627,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         beta: cfg.beta,
         seed: cfg.seed,
         variant: cfg.filter_variant,
+        mutation: cfg.mutation,
         ..FilterConfig::default()
     };
     let bank_err = |e: crate::filter::BankError| BenchError::Input(e.to_string());
@@ -919,6 +924,28 @@ mod tests {
         }
         let plain = run(&small(), &|| 0).unwrap();
         assert!(plain.profile.is_none());
+    }
+
+    #[test]
+    fn without_mutation_every_copy_is_its_source_and_with_it_most_are_not() {
+        // The paper's copies are the best particles' copies, mutated: with every rate
+        // at 0 each copy is identical to its source; step 1 moves an entity of each.
+        let share = |mutation: MutationRates| {
+            let cfg = BenchConfig {
+                mutation,
+                ..small()
+            };
+            run(&cfg, &|| 0).unwrap().identical_copy_share.unwrap()
+        };
+        let none = MutationRates {
+            step: 0.0,
+            attribute: 0.0,
+            redraw: 0.0,
+        };
+        assert_eq!(share(none), 1.0);
+        let always_step = MutationRates { step: 1.0, ..none };
+        let default = share(MutationRates::default());
+        assert!(share(always_step) < default && default < 1.0, "{default}");
     }
 
     #[test]

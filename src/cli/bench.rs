@@ -47,6 +47,15 @@ pub(crate) struct BenchArgs {
     /// to --sigma).
     #[arg(long, value_enum, default_value_t = super::VariantArg::Paper)]
     variant: super::VariantArg,
+    /// The refill's chance to move an entity of a copy one cell (mutation: step).
+    #[arg(long, default_value_t = pfmarl::filter::MutationRates::default().step)]
+    step_rate: f32,
+    /// The chance to change an attribute of a copy (mutation: attribute).
+    #[arg(long, default_value_t = pfmarl::filter::MutationRates::default().attribute)]
+    attribute_rate: f32,
+    /// The chance to redraw an unseen entity of a copy (mutation: redraw).
+    #[arg(long, default_value_t = pfmarl::filter::MutationRates::default().redraw)]
+    redraw_rate: f32,
 }
 
 impl From<&BenchArgs> for BenchConfig {
@@ -63,6 +72,11 @@ impl From<&BenchArgs> for BenchConfig {
             seed: 0,
             profile: a.profile,
             filter_variant: a.variant.variant(a.sigma),
+            mutation: pfmarl::filter::MutationRates {
+                step: a.step_rate,
+                attribute: a.attribute_rate,
+                redraw: a.redraw_rate,
+            },
         }
     }
 }
