@@ -204,6 +204,7 @@ fn a_short_training_run_beats_random_play() {
         1 << 41,
         1,
     )
+    .map(|returns| pfmarl::harness::stats::MeanCi::of(&returns))
     .unwrap();
     eprintln!(
         "trained {} {:?}, untrained {} {:?}",

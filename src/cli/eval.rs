@@ -538,7 +538,7 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
     println!("|---|---|---|");
     let mut results = serde_json::Map::new();
     for &c in &cfg.conditions {
-        match pfmarl::rl::train::evaluate_returns(
+        match pfmarl::rl::train::evaluate(
             &mut agent,
             &cfg.env,
             c,

@@ -191,7 +191,8 @@ pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, Ex
                     cfg.eval_episodes,
                     seed + EVAL_SEED_OFFSET,
                     cfg.threads,
-                )?;
+                )
+                .map(|returns| MeanCi::of(&returns))?;
                 on_filtered.push(filtered.mean);
                 reports.push(report);
             }

@@ -604,7 +604,8 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
         cfg.eval_episodes,
         cfg.seed + EVAL_SEED_OFFSET,
         cfg.threads,
-    )?;
+    )
+    .map(|returns| MeanCi::of(&returns))?;
     Ok((
         agent,
         TrainReport {
@@ -621,38 +622,11 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
     ))
 }
 
-/// Mean team return of `episodes` episodes (seeds from `seed`) with the policy acting
-/// (sampled actions) on the condition's inputs.
+/// The team return of each of `episodes` episodes (seeds from `seed`) with the policy
+/// acting (sampled actions) on the condition's inputs, in the order they finished (the
+/// envs run in lock step, so a short episode finishes first); `MeanCi::of` summarises them.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
-    agent: &mut PpoAgent,
-    env: &str,
-    condition: Condition,
-    noise: NoiseModel,
-    filter: FilterConfig,
-    filtered_input: FilteredInput,
-    episodes: usize,
-    seed: u64,
-    threads: usize,
-) -> Result<MeanCi, TrainError> {
-    let returns = evaluate_returns(
-        agent,
-        env,
-        condition,
-        noise,
-        filter,
-        filtered_input,
-        episodes,
-        seed,
-        threads,
-    )?;
-    Ok(MeanCi::of(&returns))
-}
-
-/// The team return of each of the episodes [`evaluate`] averages, in the order they
-/// finished (the envs run in lock step, so a short episode finishes first).
-#[allow(clippy::too_many_arguments)]
-pub fn evaluate_returns(
     agent: &mut PpoAgent,
     env: &str,
     condition: Condition,
