@@ -4,16 +4,18 @@
 
 use crate::counters::ThreadCounters;
 use crate::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
-use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfScalarModel, lbf_obs_layout, parse_lbf_id};
+use crate::envs::lbf::{Action, LbfModel, LbfScalarModel, LbfSpec, parse_lbf_id};
 use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
-    Action as RwareAction, RwareCommand, RwareEnv, RwareModel, RwareScalarModel, parse_rware_id,
+    Action as RwareAction, RwareCommand, RwareModel, RwareScalarModel, RwareSpec, parse_rware_id,
 };
 use crate::filter::{
-    FilterBank, FilterConfig, Model, MutationRates, NoiseModel, ObsLayout, Phase, PhaseTimes,
-    Scratch, UpdateTiming, Variant,
+    FilterBank, FilterConfig, Model, MutationRates, NoiseModel, Phase, PhaseTimes, Scratch,
+    UpdateTiming, Variant,
 };
 use crate::rng::stream;
+use crate::runner::LockStep;
+use crate::testbed::{Lbf, Rware, TestBed};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::time::Instant;
@@ -285,116 +287,117 @@ struct Workload<A> {
     obs: Vec<Vec<f32>>,
 }
 
-/// Heuristic (H1) episodes, one per filter, continued past termination with a new
-/// reset so every filter has `steps` steps.
+/// Heuristic (H1) episodes, one per filter, continued past their ends with a new
+/// seeded reset so every filter has `steps` steps; each agent acts on its clean view.
 fn record_lbf(
-    env_id: &str,
+    spec: &LbfSpec,
     filters: usize,
     steps: usize,
     sigma: f32,
     seed: u64,
 ) -> Result<Workload<Action>, BenchError> {
-    let spec = parse_lbf_id(env_id)
-        .map_err(|e| BenchError::Input(e.to_string()))?
-        .validate()
-        .map_err(|e| BenchError::Input(e.to_string()))?;
     let n = spec.players();
-    let len = spec.vector_obs_len();
-    let noise = NoiseModel::gaussian(sigma);
-    noise
-        .validate()
-        .map_err(|e| BenchError::Input(e.to_string()))?;
-    let layout = lbf_obs_layout(&spec);
-    let mut w = Workload {
-        steps,
-        actions: vec![Vec::new(); steps],
-        obs: vec![Vec::new(); steps + 1],
-    };
-    let mut clean = vec![0.0; n * len];
-    let mut noisy = vec![0.0; n * len];
-    for b in 0..filters {
-        let mut env = LbfEnv::new(spec.clone(), seed + b as u64);
-        let mut rng = stream(seed, 1000 + b as u64);
-        let mut agents: Vec<_> = (0..n)
-            .map(|i| HeuristicAgent::new(HeuristicKind::H1, seed + b as u64, i as u64))
-            .collect();
-        let mut observe = |env: &LbfEnv, out: &mut Vec<f32>, rng: &mut _| {
-            env.joint_vector_observation_into(&mut clean);
-            noise.apply_joint(&layout, len, &clean, &mut noisy, rng);
-            out.extend_from_slice(&noisy);
-        };
-        observe(&env, &mut w.obs[0], &mut rng);
-        let mut view = LbfView::default();
-        let mut resets = 0;
-        for k in 0..steps {
-            let mut own = vec![0.0; len];
-            let actions: Vec<Action> = (0..n)
-                .map(|i| {
-                    env.vector_observation_into(i, &mut own);
-                    view.fill_from_vector_obs(&own, &spec);
-                    agents[i].act(&view, env.valid_actions(i))
-                })
-                .collect();
-            w.actions[k].extend_from_slice(&actions);
-            let done = env
-                .step(&actions)
-                .map_err(|e| BenchError::Input(e.to_string()))?
-                .terminated;
-            if done {
-                resets += 1;
-                env.reset(Some(seed + (resets * filters + b) as u64));
+    let mut agents: Vec<Vec<HeuristicAgent>> = (0..filters)
+        .map(|b| {
+            (0..n)
+                .map(|i| HeuristicAgent::new(HeuristicKind::H1, seed + b as u64, i as u64))
+                .collect()
+        })
+        .collect();
+    let mut view = LbfView::default();
+    let act =
+        |agents: &mut Vec<HeuristicAgent>, lock: &mut LockStep<Lbf>, b, picks: &mut [usize]| {
+            let len = lock.bed().obs_len();
+            for (i, pick) in picks.iter_mut().enumerate() {
+                view.fill_from_vector_obs(&lock.clean(b)[i * len..(i + 1) * len], spec);
+                *pick = agents[i].act(&view, lock.env(b).valid_actions(i)) as usize;
             }
-            observe(&env, &mut w.obs[k + 1], &mut rng);
-        }
-    }
-    Ok(w)
+        };
+    let bed = Lbf::from_spec(spec.clone());
+    record(bed, &mut agents, steps, sigma, seed, act, |_| {})
 }
 
-/// Episodes of pfmarl's RWARE heuristic, one per filter, reset when done.
+/// Episodes of pfmarl's RWARE heuristic, one per filter, reset when done; the
+/// heuristic draws from its env's noise stream.
 fn record_rware(
-    env_id: &str,
+    spec: &RwareSpec,
     filters: usize,
     steps: usize,
     sigma: f32,
     seed: u64,
 ) -> Result<Workload<RwareCommand>, BenchError> {
-    let input = |e: String| BenchError::Input(e);
-    let spec = parse_rware_id(env_id)
-        .map_err(|e| input(e.to_string()))?
-        .build()
-        .map_err(|e| input(e.to_string()))?;
+    let mut agents: Vec<RwareHeuristic> = (0..filters).map(|_| RwareHeuristic::new()).collect();
+    let mut actions = vec![RwareAction::Noop; spec.n_agents()];
+    let act = |agent: &mut RwareHeuristic, lock: &mut LockStep<Rware>, b, picks: &mut [usize]| {
+        let (env, rng) = lock.env_and_stream(b);
+        agent.act_into(env, rng, &mut actions);
+        for (p, &a) in picks.iter_mut().zip(&actions) {
+            *p = a as usize;
+        }
+    };
+    let bed = Rware::from_spec(spec.clone());
+    record(
+        bed,
+        &mut agents,
+        steps,
+        sigma,
+        seed,
+        act,
+        RwareHeuristic::reset,
+    )
+}
+
+/// The workload of `agents.len()` envs of `bed` in lock step under Gaussian noise
+/// `sigma`: env b starts from seed `seed + b` with noise stream `(seed, 1000 + b)`,
+/// and its r-th reset takes seed `seed + r * filters + b` (the stream continues).
+/// `act` picks env b's joint action from its agents' state; `restarted` tells them
+/// of a reset.
+fn record<B: TestBed, P>(
+    bed: B,
+    agents: &mut [P],
+    steps: usize,
+    sigma: f32,
+    seed: u64,
+    mut act: impl FnMut(&mut P, &mut LockStep<B>, usize, &mut [usize]),
+    restarted: impl Fn(&mut P),
+) -> Result<Workload<<B::Model as Model>::Action>, BenchError> {
     let noise = NoiseModel::gaussian(sigma);
-    noise.validate().map_err(|e| input(e.to_string()))?;
-    let (n, len) = (spec.n_agents(), spec.obs_len());
+    noise
+        .validate()
+        .map_err(|e| BenchError::Input(e.to_string()))?;
+    let (filters, n) = (agents.len(), bed.n_agents());
+    let envs = (0..filters)
+        .map(|b| bed.make_env(seed + b as u64))
+        .collect();
+    let rngs = (0..filters)
+        .map(|b| stream(seed, 1000 + b as u64))
+        .collect();
+    let mut lock = LockStep::new(bed, noise, envs, rngs);
     let mut w = Workload {
         steps,
-        actions: vec![Vec::new(); steps],
-        obs: vec![Vec::new(); steps + 1],
+        actions: Vec::with_capacity(steps),
+        obs: Vec::with_capacity(steps + 1),
     };
-    let (mut clean, mut noisy) = (vec![0.0; n * len], vec![0.0; n * len]);
-    let layout = ObsLayout::default();
-    for b in 0..filters {
-        let mut env = RwareEnv::new(spec.clone(), seed + b as u64);
-        let mut rng = stream(seed, 1000 + b as u64);
-        let mut agent = RwareHeuristic::new();
-        let mut observe = |env: &RwareEnv, out: &mut Vec<f32>, rng: &mut _| {
-            env.joint_observation_into(&mut clean);
-            noise.apply_joint(&layout, len, &clean, &mut noisy, rng);
-            out.extend_from_slice(&noisy);
-        };
-        observe(&env, &mut w.obs[0], &mut rng);
-        let mut actions = vec![RwareAction::Noop; n];
-        let mut resets = 0;
-        for k in 0..steps {
-            agent.act_into(&env, &mut rng, &mut actions);
-            w.actions[k].extend(actions.iter().map(|&a| RwareCommand::from(a)));
-            if env.step(&actions).map_err(|e| input(e.to_string()))?.done {
-                resets += 1;
-                env.reset(Some(seed + (resets * filters + b) as u64));
-                agent.reset();
+    w.obs.push(lock.noisy_all().to_vec());
+    let mut resets = vec![0usize; filters];
+    let (mut picks, mut rewards) = (vec![0usize; n], vec![0.0f32; n]);
+    for _ in 0..steps {
+        let mut joint = Vec::with_capacity(filters * n);
+        for b in 0..filters {
+            act(&mut agents[b], &mut lock, b, &mut picks);
+            joint.extend(picks.iter().map(|&p| lock.bed().command(p)));
+            let (_, end) = lock
+                .step_env(b, &picks, &mut rewards)
+                .map_err(|e| BenchError::Input(e.to_string()))?;
+            if end.done() {
+                resets[b] += 1;
+                lock.reset_env(b, Some(seed + (resets[b] * filters + b) as u64));
+                restarted(&mut agents[b]);
             }
-            observe(&env, &mut w.obs[k + 1], &mut rng);
+            lock.observe(b);
         }
+        w.actions.push(joint);
+        w.obs.push(lock.noisy_all().to_vec());
     }
     Ok(w)
 }
@@ -599,7 +602,7 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
             .map_err(|e| input(e.to_string()))?;
         let model = RwareModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
         check_fits(cfg, &model, steps)?;
-        let w = record_rware(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
+        let w = record_rware(&spec, cfg.filters, steps, cfg.sigma, cfg.seed)?;
         let scalar = RwareScalarModel::new(spec).map_err(|e| input(e.to_string()))?;
         return measure(cfg, model, scalar, &w, allocations);
     }
@@ -609,7 +612,7 @@ pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchRe
         .map_err(|e| input(e.to_string()))?;
     let model = LbfModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
     check_fits(cfg, &model, steps)?;
-    let w = record_lbf(&cfg.env, cfg.filters, steps, cfg.sigma, cfg.seed)?;
+    let w = record_lbf(&spec, cfg.filters, steps, cfg.sigma, cfg.seed)?;
     let scalar = LbfScalarModel::new(spec).map_err(|e| input(e.to_string()))?;
     measure(cfg, model, scalar, &w, allocations)
 }
@@ -977,8 +980,9 @@ mod tests {
     #[test]
     fn side_by_side_runs_every_bank_until_the_time_is_up() {
         let cfg = small();
-        let w = record_lbf(&cfg.env, cfg.filters, 4, cfg.sigma, cfg.seed).unwrap();
-        let model = LbfModel::new(parse_lbf_id(&cfg.env).unwrap().validate().unwrap()).unwrap();
+        let spec = parse_lbf_id(&cfg.env).unwrap().validate().unwrap();
+        let w = record_lbf(&spec, cfg.filters, 4, cfg.sigma, cfg.seed).unwrap();
+        let model = LbfModel::new(spec).unwrap();
         let filter_cfg = FilterConfig {
             particles: cfg.particles,
             ..FilterConfig::default()

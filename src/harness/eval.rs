@@ -1,26 +1,21 @@
 //! Episodes under the observation conditions, on the same env seeds, and the metrics.
 
 pub use super::report::{ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport};
-use super::report::{NOISE_SALT, POLICY_SALT, check_budget};
+use super::report::{NOISE_SALT, POLICY_SALT, check_budget, progress_bar};
 use super::stats::MeanCi;
 use crate::envs::lbf::heuristics::LbfView;
-use crate::envs::lbf::{Action, LbfEnv, LbfModel, LbfSpec, LbfState, lbf_obs_layout, parse_lbf_id};
-use crate::filter::{FilterBank, FilterConfig, NoiseModel};
+use crate::envs::lbf::{LbfModel, LbfSpec, LbfState, parse_lbf_id};
+use crate::filter::FilterConfig;
 use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
 use crate::rng::stream;
+use crate::runner::LockStep;
 pub use crate::runner::{Condition, EstimateKind, MaskSource};
-use crate::testbed::{Family, family_of, round_and_clip};
-use indicatif::{ProgressBar, ProgressStyle};
-use rand_xoshiro::Xoshiro256PlusPlus;
+use crate::testbed::{Family, Lbf, TestBed, family_of};
 use std::collections::BTreeMap;
 
-/// Per-episode lock-step state of one condition.
+/// Per-episode state of one condition beside the lock step (one env per episode).
 struct Episode {
-    env: LbfEnv,
     agents: Vec<BoxedLbfPolicy>,
-    noise_rng: Xoshiro256PlusPlus,
-    clean: Vec<f32>,
-    noisy: Vec<f32>,
     done: bool,
     team_return: f64,
     steps: u64,
@@ -87,13 +82,18 @@ fn run_condition(
 ) -> Result<ConditionResult, EvalError> {
     let n = spec.players();
     let len = spec.vector_obs_len();
-    let layout = lbf_obs_layout(spec);
     let step_cap = spec.config().max_episode_steps.min(10_000);
+    let bed = Lbf::from_spec(spec.clone());
+    let envs = (0..cfg.episodes)
+        .map(|e| bed.make_env(cfg.seed + e as u64))
+        .collect();
+    let rngs = (0..cfg.episodes)
+        .map(|e| stream(cfg.seed ^ NOISE_SALT, e as u64))
+        .collect();
+    let mut lock = LockStep::new(bed, cfg.noise, envs, rngs);
     let mut episodes: Vec<Episode> = (0..cfg.episodes)
-        .map(|e| {
-            let env = LbfEnv::new(spec.clone(), cfg.seed + e as u64);
-            let foods_at_reset = env.food().count();
-            let agents = (0..n)
+        .map(|e| Episode {
+            agents: (0..n)
                 .map(|i| {
                     let kind = cfg.policies[i % cfg.policies.len()];
                     let policy = LbfHeuristicPolicy::new(
@@ -104,127 +104,69 @@ fn run_condition(
                     );
                     Box::new(policy) as BoxedLbfPolicy
                 })
-                .collect();
-            Episode {
-                env,
-                agents,
-                noise_rng: stream(cfg.seed ^ NOISE_SALT, e as u64),
-                clean: vec![0.0; n * len],
-                noisy: vec![0.0; n * len],
-                done: false,
-                team_return: 0.0,
-                steps: 0,
-                foods_at_reset,
-            }
+                .collect(),
+            done: false,
+            team_return: 0.0,
+            steps: 0,
+            foods_at_reset: lock.env(e).food().count(),
         })
         .collect();
-    for ep in &mut episodes {
-        observe(ep, &cfg.noise, &layout, len);
-    }
-    let mut bank = if condition == Condition::Filtered {
+    if condition == Condition::Filtered {
         let model = LbfModel::new(spec.clone()).map_err(|e| EvalError::Input(e.to_string()))?;
-        let first: Vec<f32> = episodes
-            .iter()
-            .flat_map(|ep| ep.noisy.iter().copied())
-            .collect();
-        Some(
-            FilterBank::new(model, filter, cfg.episodes, cfg.threads, &first)
-                .map_err(|e| EvalError::Input(e.to_string()))?,
-        )
-    } else {
-        None
-    };
-    let bar = if cfg.progress {
-        ProgressBar::new(step_cap)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{prefix:>8} {bar:30} step {pos}/{len} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_prefix(condition.name());
+        lock.start_filters(model, filter, cfg.threads, None)
+            .map_err(|e| EvalError::Input(e.to_string()))?;
+    }
+    let bar = progress_bar(cfg.progress, step_cap, condition);
     let mut quality = Quality::default();
-    let mut scratch = LbfEnv::new(spec.clone(), 0);
-    let mut policy_obs = vec![0.0f32; len];
+    let mut joint_obs = vec![0.0f32; n * len];
     let mut view = LbfView::default();
-    let mut joint_actions = vec![Action::None; cfg.episodes * n];
-    let mut joint_obs = vec![0.0f32; cfg.episodes * n * len];
+    let mut picks = vec![0usize; cfg.episodes * n];
+    let mut rewards = vec![0.0f32; n];
+    let mut idle = vec![false; cfg.episodes];
     let mut step = 0usize;
     while episodes.iter().any(|ep| !ep.done) {
-        // The estimate each active episode acts on (filtered), and its quality.
-        let estimates: Vec<Option<LbfState>> = match &bank {
-            Some(bank) => episodes
-                .iter()
-                .zip(bank.filters())
-                .map(|(ep, f)| {
-                    (!ep.done).then(|| match cfg.estimate {
-                        EstimateKind::Map => f.map_estimate(),
-                        EstimateKind::Mode => f.mode_estimate().0,
-                    })
-                })
-                .collect(),
-            None => vec![None; episodes.len()],
-        };
         for (e, ep) in episodes.iter_mut().enumerate() {
             if ep.done {
                 continue;
             }
-            let truth = ep.env.state();
-            if let Some(est) = &estimates[e] {
-                quality.state(step, est, &truth);
-                // An estimate is a particle, so it is a valid state.
-                let _ = scratch.set_state(est);
+            let estimate = lock.input(condition, cfg.estimate, e, &mut joint_obs);
+            if let Some(est) = &estimate {
+                quality.state(step, est, &lock.env(e).state());
             }
             for i in 0..n {
-                let clean = &ep.clean[i * len..(i + 1) * len];
-                match condition {
-                    Condition::Oracle => policy_obs.copy_from_slice(clean),
-                    Condition::Noisy => {
-                        policy_obs.copy_from_slice(&ep.noisy[i * len..(i + 1) * len])
-                    }
-                    Condition::Rounded => {
-                        round_and_clip(spec, &ep.noisy[i * len..(i + 1) * len], &mut policy_obs)
-                    }
-                    Condition::Filtered => scratch.vector_observation_into(i, &mut policy_obs),
-                }
+                let policy_obs = &joint_obs[i * len..(i + 1) * len];
                 if matches!(condition, Condition::Filtered | Condition::Rounded) {
-                    quality.observation(policy_obs == clean);
+                    quality.observation(policy_obs == &lock.clean(e)[i * len..(i + 1) * len]);
                 }
                 let valid = match cfg.mask {
-                    MaskSource::Env => ep.env.valid_actions(i),
+                    MaskSource::Env => lock.env(e).valid_actions(i),
                     MaskSource::Observed => {
-                        view.fill_from_vector_obs(&policy_obs, spec);
+                        view.fill_from_vector_obs(policy_obs, spec);
                         view.action_mask(spec)
                     }
                 };
-                joint_actions[e * n + i] = ep.agents[i].act(&policy_obs, valid);
+                picks[e * n + i] = ep.agents[i].act(policy_obs, valid) as usize;
             }
         }
         for (e, ep) in episodes.iter_mut().enumerate() {
             if ep.done {
                 continue;
             }
-            let outcome = ep
-                .env
-                .step(&joint_actions[e * n..(e + 1) * n])
+            let (team, end) = lock
+                .step_env(e, &picks[e * n..(e + 1) * n], &mut rewards)
                 .map_err(|err| EvalError::Input(err.to_string()))?;
-            ep.team_return += ep.env.rewards().iter().sum::<f64>();
+            ep.team_return += team;
             ep.steps += 1;
-            ep.done = outcome.terminated || ep.steps >= step_cap;
-            observe(ep, &cfg.noise, &layout, len);
+            ep.done = end.done() || ep.steps >= step_cap;
+            lock.observe(e);
         }
-        if let Some(bank) = &mut bank {
-            for (e, ep) in episodes.iter().enumerate() {
-                // Finished episodes get a NONE step on their last observation (their filters are no longer read).
-                if ep.done {
-                    joint_actions[e * n..(e + 1) * n].fill(Action::None);
-                }
-                joint_obs[e * n * len..(e + 1) * n * len].copy_from_slice(&ep.noisy);
-            }
-            bank.update(&joint_actions, &joint_obs)
-                .map_err(|err| EvalError::Input(err.to_string()))?;
+        // Finished episodes take a no-op step on their last observation (their
+        // filters are no longer read).
+        for (flag, ep) in idle.iter_mut().zip(&episodes) {
+            *flag = ep.done;
         }
+        lock.update_filters(&picks, &idle)
+            .map_err(|err| EvalError::Input(err.to_string()))?;
         step += 1;
         bar.set_position(step as u64);
         bar.set_message(format!(
@@ -235,8 +177,14 @@ fn run_condition(
     bar.finish_and_clear();
     let returns: Vec<f64> = episodes.iter().map(|ep| ep.team_return).collect();
     let summary = MeanCi::of(&returns);
-    let mean =
-        |f: &dyn Fn(&Episode) -> f64| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64;
+    let mean = |f: &dyn Fn(usize, &Episode) -> f64| {
+        episodes
+            .iter()
+            .enumerate()
+            .map(|(e, ep)| f(e, ep))
+            .sum::<f64>()
+            / episodes.len() as f64
+    };
     let estimation = match condition {
         Condition::Filtered => Some(quality.finish(true)),
         Condition::Rounded => Some(quality.finish(false)),
@@ -245,17 +193,11 @@ fn run_condition(
     Ok(ConditionResult {
         mean_return: summary.mean,
         ci95: summary.ci95,
-        mean_length: mean(&|ep| ep.steps as f64),
-        mean_foods: mean(&|ep| (ep.foods_at_reset - ep.env.food().count()) as f64),
+        mean_length: mean(&|_, ep| ep.steps as f64),
+        mean_foods: mean(&|e, ep| (ep.foods_at_reset - lock.env(e).food().count()) as f64),
         estimation,
         episode_returns: returns,
     })
-}
-
-/// Clean and noisy joint observations of the episode's current state.
-fn observe(ep: &mut Episode, noise: &NoiseModel, layout: &crate::filter::ObsLayout, len: usize) {
-    ep.env.joint_vector_observation_into(&mut ep.clean);
-    noise.apply_joint(layout, len, &ep.clean, &mut ep.noisy, &mut ep.noise_rng);
 }
 
 /// Accumulates estimation quality.

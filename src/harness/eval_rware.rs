@@ -10,32 +10,29 @@
 
 use super::report::{
     ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport, NOISE_SALT, POLICY_SALT,
-    check_budget,
+    check_budget, progress_bar,
 };
 use super::stats::MeanCi;
 use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
-    Action, AgentState, Cell, Direction, RwareCommand, RwareEnv, RwareModel, RwareSpec, RwareState,
-    parse_rware_id, rware_obs_layout,
+    Action, AgentState, Cell, Direction, RwareEnv, RwareModel, RwareSpec, RwareState,
+    parse_rware_id,
 };
-use crate::filter::{FilterBank, FilterConfig, NoiseModel, ObsLayout};
+use crate::filter::FilterConfig;
 use crate::rng::{stream, uniform_index};
-use crate::runner::{Condition, EstimateKind};
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::runner::{Condition, LockStep};
+use crate::testbed::{Rware, TestBed};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::collections::BTreeMap;
 
 /// Salt of the decoder's stream (the random fill of unseen requests).
 const DECODE_SALT: u64 = 0xDEC0_DE00;
 
+/// Per-episode state of one condition beside the lock step (one env per episode).
 struct Episode {
-    env: RwareEnv,
     agent: RwareHeuristic,
     policy_rng: Xoshiro256PlusPlus,
-    noise_rng: Xoshiro256PlusPlus,
     decode_rng: Xoshiro256PlusPlus,
-    clean: Vec<f32>,
-    noisy: Vec<f32>,
     done: bool,
     team_return: f64,
     steps: u64,
@@ -91,11 +88,6 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
     })
 }
 
-fn observe(ep: &mut Episode, noise: &NoiseModel, layout: &ObsLayout, len: usize) {
-    ep.env.joint_observation_into(&mut ep.clean);
-    noise.apply_joint(layout, len, &ep.clean, &mut ep.noisy, &mut ep.noise_rng);
-}
-
 fn run_condition(
     cfg: &EvalConfig,
     spec: &RwareSpec,
@@ -104,86 +96,64 @@ fn run_condition(
 ) -> Result<ConditionResult, EvalError> {
     let n = spec.n_agents();
     let len = spec.obs_len();
-    let layout = rware_obs_layout(spec);
     let step_cap = spec
         .config
         .max_steps
         .filter(|&m| m > 0)
         .unwrap_or(500)
         .min(10_000);
+    let bed = Rware::from_spec(spec.clone());
+    let envs = (0..cfg.episodes)
+        .map(|e| bed.make_env(cfg.seed + e as u64))
+        .collect();
+    let rngs = (0..cfg.episodes)
+        .map(|e| stream(cfg.seed ^ NOISE_SALT, e as u64))
+        .collect();
+    let mut lock = LockStep::new(bed, cfg.noise, envs, rngs);
     let mut episodes: Vec<Episode> = (0..cfg.episodes)
         .map(|e| Episode {
-            env: RwareEnv::new(spec.clone(), cfg.seed + e as u64),
             agent: RwareHeuristic::new(),
             policy_rng: stream(cfg.seed ^ POLICY_SALT, e as u64),
-            noise_rng: stream(cfg.seed ^ NOISE_SALT, e as u64),
             decode_rng: stream(cfg.seed ^ DECODE_SALT, e as u64),
-            clean: vec![0.0; n * len],
-            noisy: vec![0.0; n * len],
             done: false,
             team_return: 0.0,
             steps: 0,
             deliveries: 0,
         })
         .collect();
-    for ep in &mut episodes {
-        observe(ep, &cfg.noise, &layout, len);
-    }
-    let mut bank = if condition == Condition::Filtered {
+    if condition == Condition::Filtered {
         let model = RwareModel::new(spec.clone()).map_err(|e| EvalError::Input(e.to_string()))?;
-        let first: Vec<f32> = episodes
-            .iter()
-            .flat_map(|ep| ep.noisy.iter().copied())
-            .collect();
-        Some(
-            FilterBank::new(model, filter, cfg.episodes, cfg.threads, &first)
-                .map_err(|e| EvalError::Input(e.to_string()))?,
-        )
-    } else {
-        None
-    };
-    let bar = if cfg.progress {
-        ProgressBar::new(step_cap)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{prefix:>8} {bar:30} step {pos}/{len} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_prefix(condition.name());
+        lock.start_filters(model, filter, cfg.threads, None)
+            .map_err(|e| EvalError::Input(e.to_string()))?;
+    }
+    let bar = progress_bar(cfg.progress, step_cap, condition);
     let mut quality = Quality::default();
     let mut belief = RwareEnv::new(spec.clone(), 0);
-    let mut rounded = vec![0.0f32; n * len];
+    let mut cleaned = vec![0.0f32; n * len];
     let mut belief_obs = vec![0.0f32; len];
     let mut actions = vec![Action::Noop; n];
-    let mut commands = vec![RwareCommand::default(); cfg.episodes * n];
-    let mut joint_obs = vec![0.0f32; cfg.episodes * n * len];
+    let mut picks = vec![0usize; cfg.episodes * n];
+    let mut idle = vec![false; cfg.episodes];
     let mut step = 0usize;
     while episodes.iter().any(|ep| !ep.done) {
         for (e, ep) in episodes.iter_mut().enumerate() {
             if ep.done {
                 continue;
             }
-            let truth = ep.env.state();
+            let truth = lock.env(e).state();
             let state = match condition {
-                Condition::Filtered => {
-                    let f = &bank.as_ref().expect("filtered has a bank").filters()[e];
-                    match cfg.estimate {
-                        EstimateKind::Map => f.map_estimate(),
-                        EstimateKind::Mode => f.mode_estimate().0,
+                Condition::Filtered => lock.estimate(e, cfg.estimate),
+                Condition::Oracle => decode(spec, lock.clean(e), &truth, &mut ep.decode_rng),
+                Condition::Noisy | Condition::Rounded => {
+                    let clean_up = if condition == Condition::Noisy {
+                        f32::trunc
+                    } else {
+                        f32::round
+                    };
+                    for (r, v) in cleaned.iter_mut().zip(lock.noisy(e)) {
+                        *r = clean_up(*v);
                     }
-                }
-                Condition::Oracle => decode(spec, &ep.clean, &truth, &mut ep.decode_rng),
-                Condition::Noisy => {
-                    let trunc: Vec<f32> = ep.noisy.iter().map(|v| v.trunc()).collect();
-                    decode(spec, &trunc, &truth, &mut ep.decode_rng)
-                }
-                Condition::Rounded => {
-                    for (r, v) in rounded.iter_mut().zip(&ep.noisy) {
-                        *r = v.round();
-                    }
-                    decode(spec, &rounded, &truth, &mut ep.decode_rng)
+                    decode(spec, &cleaned, &truth, &mut ep.decode_rng)
                 }
             };
             // A belief carries the true counters and RNG (they do not affect planning).
@@ -201,34 +171,30 @@ fn run_condition(
             quality.state(step, &state, &truth);
             for i in 0..n {
                 belief.observe_into(i, &mut belief_obs);
-                quality.observation(belief_obs == ep.clean[i * len..(i + 1) * len]);
+                quality.observation(belief_obs == lock.clean(e)[i * len..(i + 1) * len]);
             }
-            let last = ep.env.effective_actions().to_vec();
+            let last = lock.env(e).effective_actions().to_vec();
             ep.agent
                 .act_on(&belief, &last, &mut ep.policy_rng, &mut actions);
-            let outcome = ep
-                .env
+            // The family's own step: the evaluation counts deliveries.
+            let outcome = lock
+                .env_mut(e)
                 .step(&actions)
                 .map_err(|err| EvalError::Input(err.to_string()))?;
-            ep.team_return += ep.env.rewards().iter().sum::<f64>();
+            ep.team_return += lock.env(e).rewards().iter().sum::<f64>();
             ep.deliveries += outcome.deliveries;
             ep.steps += 1;
             ep.done = outcome.done || ep.steps >= step_cap;
-            for (c, &a) in commands[e * n..(e + 1) * n].iter_mut().zip(&actions) {
-                *c = RwareCommand::from(a);
+            for (p, &a) in picks[e * n..(e + 1) * n].iter_mut().zip(&actions) {
+                *p = a as usize;
             }
-            observe(ep, &cfg.noise, &layout, len);
+            lock.observe(e);
         }
-        if let Some(bank) = &mut bank {
-            for (e, ep) in episodes.iter().enumerate() {
-                if ep.done {
-                    commands[e * n..(e + 1) * n].fill(RwareCommand::default());
-                }
-                joint_obs[e * n * len..(e + 1) * n * len].copy_from_slice(&ep.noisy);
-            }
-            bank.update(&commands, &joint_obs)
-                .map_err(|err| EvalError::Input(err.to_string()))?;
+        for (flag, ep) in idle.iter_mut().zip(&episodes) {
+            *flag = ep.done;
         }
+        lock.update_filters(&picks, &idle)
+            .map_err(|err| EvalError::Input(err.to_string()))?;
         step += 1;
         bar.set_position(step as u64);
         bar.set_message(format!(

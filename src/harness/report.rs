@@ -6,6 +6,7 @@ use crate::envs::lbf::heuristics::HeuristicKind;
 use crate::filter::NoiseModel;
 use crate::filter::{FilterBank, FilterConfig};
 use crate::runner::{Condition, EstimateKind, MaskSource};
+use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use thiserror::Error;
@@ -187,4 +188,19 @@ impl std::fmt::Display for EvalReport {
         }
         f.write_str(&out)
     }
+}
+
+/// The progress bar of one condition's episodes (hidden unless `shown`).
+pub(super) fn progress_bar(shown: bool, steps: u64, condition: Condition) -> ProgressBar {
+    let bar = if shown {
+        ProgressBar::new(steps)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{prefix:>8} {bar:30} step {pos}/{len} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix(condition.name());
+    bar
 }

@@ -3,15 +3,15 @@
 //! each step).
 
 use indicatif::{ProgressBar, ProgressStyle};
-use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::Serialize;
 use thiserror::Error;
 
 use super::ppo::{PpoAgent, PpoConfig, Rollout, UpdateStats, gae};
-use crate::filter::{FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
+use crate::filter::{FilterConfig, NoiseModel};
 use crate::harness::Condition;
 use crate::harness::stats::MeanCi;
 use crate::rng::stream;
+use crate::runner::{EstimateKind, LockStep};
 use crate::testbed::{AnyTestBed, resolve};
 pub use crate::testbed::{Lbf, Rware, TestBed};
 
@@ -189,24 +189,14 @@ struct Inputs {
     filtered_input: FilteredInput,
 }
 
-/// B envs of one test bed, their noise and (filtered) filter bank, and the policy
-/// inputs of the chosen condition.
+/// B envs of one test bed in lock step, and the policy inputs of the chosen condition.
+/// A finished episode's env resets at once with the next seed of the run's sequence.
 pub struct BankRunner<B: TestBed> {
-    bed: B,
+    lock: LockStep<B>,
     condition: Condition,
-    noise: NoiseModel,
-    layout: ObsLayout,
-    envs: Vec<B::Env>,
-    noise_rngs: Vec<Xoshiro256PlusPlus>,
-    clean: Vec<f32>,
-    noisy: Vec<f32>,
-    bank: Option<FilterBank<B::Model>>,
     filtered_input: FilteredInput,
-    scratch: B::Env,
-    /// Particle indices and one joint observation (the `mean` input).
-    order: Vec<u32>,
-    joint: Vec<f32>,
-    commands: Vec<<B::Model as Model>::Action>,
+    /// No env is ever idle: a finished episode resets within its step.
+    idle: Vec<bool>,
     episodes_started: u64,
     seed: u64,
     running_return: Vec<f64>,
@@ -227,109 +217,35 @@ impl<B: TestBed> BankRunner<B> {
             filtered_input,
         } = inputs;
         noise.validate()?;
-        let per = bed.n_agents() * bed.obs_len();
-        let mut r = Self {
+        let model = (condition == Condition::Filtered)
+            .then(|| bed.model())
+            .transpose()?;
+        let made = (0..envs).map(|e| bed.make_env(seed + e as u64)).collect();
+        let rngs = (0..envs)
+            .map(|e| stream(seed ^ TRAIN_NOISE, e as u64))
+            .collect();
+        let mut lock = LockStep::new(bed, noise, made, rngs);
+        if let Some(model) = model {
+            lock.start_filters(model, FilterConfig { seed, ..filter }, threads, None)?;
+        }
+        Ok(Self {
+            lock,
             condition,
-            noise,
-            layout: bed.layout(),
-            envs: (0..envs).map(|e| bed.make_env(seed + e as u64)).collect(),
-            noise_rngs: (0..envs)
-                .map(|e| stream(seed ^ TRAIN_NOISE, e as u64))
-                .collect(),
-            clean: vec![0.0; envs * per],
-            noisy: vec![0.0; envs * per],
-            bank: None,
             filtered_input,
-            scratch: bed.make_env(0),
-            order: Vec::new(),
-            joint: vec![0.0; per],
-            commands: Vec::with_capacity(envs * bed.n_agents()),
+            idle: vec![false; envs],
             episodes_started: envs as u64,
             seed,
             running_return: vec![0.0; envs],
-            bed,
-        };
-        for e in 0..envs {
-            r.observe(e);
-        }
-        if condition == Condition::Filtered {
-            let filter = FilterConfig { seed, ..filter };
-            let model = r.bed.model()?;
-            r.bank = Some(FilterBank::new(model, filter, envs, threads, &r.noisy)?);
-        }
-        Ok(r)
-    }
-
-    fn per_env(&self) -> usize {
-        self.bed.n_agents() * self.bed.obs_len()
-    }
-
-    fn observe(&mut self, e: usize) {
-        let per = self.per_env();
-        self.bed
-            .observe(&self.envs[e], &mut self.clean[e * per..(e + 1) * per]);
-        let (clean, noisy) = (
-            &self.clean[e * per..(e + 1) * per],
-            &mut self.noisy[e * per..(e + 1) * per],
-        );
-        self.noise.apply_joint(
-            &self.layout,
-            self.bed.obs_len(),
-            clean,
-            noisy,
-            &mut self.noise_rngs[e],
-        );
+        })
     }
 
     fn policy_obs(&mut self, out: &mut [f32]) {
-        let per = self.per_env();
-        for e in 0..self.envs.len() {
-            let range = e * per..(e + 1) * per;
-            match self.condition {
-                Condition::Oracle => out[range.clone()].copy_from_slice(&self.clean[range]),
-                Condition::Noisy => out[range.clone()].copy_from_slice(&self.noisy[range]),
-                Condition::Rounded => self
-                    .bed
-                    .rounded(&self.noisy[range.clone()], &mut out[range]),
-                Condition::Filtered => {
-                    let bank = self.bank.as_ref().expect("filtered has a bank");
-                    let f = &bank.filters()[e];
-                    match self.filtered_input {
-                        FilteredInput::Map => {
-                            let est = f.map_estimate();
-                            self.bed
-                                .estimate_obs(&mut self.scratch, &est, &mut out[range]);
-                        }
-                        FilteredInput::Mean(k) => {
-                            let w = f.weights();
-                            let k = k.min(w.len());
-                            self.order.clear();
-                            self.order.extend(0..w.len() as u32);
-                            // The K heaviest, ties to the lower index (like the filter's selection).
-                            let heavier = |a: &u32, b: &u32| {
-                                w[*b as usize].total_cmp(&w[*a as usize]).then(a.cmp(b))
-                            };
-                            if k < w.len() {
-                                self.order.select_nth_unstable_by(k - 1, heavier);
-                            }
-                            let dst = &mut out[range];
-                            dst.fill(0.0);
-                            let mut total = 0.0f32;
-                            for &i in &self.order[..k] {
-                                let state = f.model().state(f.particles(), i as usize);
-                                self.bed
-                                    .estimate_obs(&mut self.scratch, &state, &mut self.joint);
-                                let wi = w[i as usize];
-                                total += wi;
-                                for (d, &x) in dst.iter_mut().zip(&self.joint) {
-                                    *d += wi * x;
-                                }
-                            }
-                            if total > 0.0 {
-                                dst.iter_mut().for_each(|d| *d /= total);
-                            }
-                        }
-                    }
+        let per = self.lock.per_env();
+        for (e, out) in out.chunks_exact_mut(per).enumerate() {
+            match (self.condition, self.filtered_input) {
+                (Condition::Filtered, FilteredInput::Mean(k)) => self.lock.mean_input(e, k, out),
+                (condition, _) => {
+                    self.lock.input(condition, EstimateKind::Map, e, out);
                 }
             }
         }
@@ -342,38 +258,30 @@ impl<B: TestBed> BankRunner<B> {
         dones: &mut [bool],
         finished: &mut Vec<f64>,
     ) -> Result<(), TrainError> {
-        let n = self.bed.n_agents();
-        for (e, env) in self.envs.iter_mut().enumerate() {
-            let (team, end) = self.bed.step(
-                env,
+        let n = self.lock.bed().n_agents();
+        for e in 0..self.lock.len() {
+            let (team, end) = self.lock.step_env(
+                e,
                 &picks[e * n..(e + 1) * n],
                 &mut rewards[e * n..(e + 1) * n],
             )?;
             self.running_return[e] += team;
             dones[e] = end.done();
         }
-        for e in 0..self.envs.len() {
-            self.observe(e);
+        for e in 0..self.lock.len() {
+            self.lock.observe(e);
         }
-        if let Some(bank) = &mut self.bank {
-            self.commands.clear();
-            self.commands
-                .extend(picks.iter().map(|&p| self.bed.command(p)));
-            bank.update(&self.commands, &self.noisy)?;
-        }
-        let per = self.per_env();
-        for (e, &done) in dones.iter().enumerate().take(self.envs.len()) {
+        self.lock.update_filters(picks, &self.idle)?;
+        for (e, &done) in dones.iter().enumerate().take(self.lock.len()) {
             if done {
                 finished.push(self.running_return[e]);
                 self.running_return[e] = 0.0;
                 let episode = self.episodes_started;
                 self.episodes_started += 1;
-                self.bed
-                    .reset(&mut self.envs[e], Some(self.seed.wrapping_add(episode)));
-                self.observe(e);
-                if let Some(bank) = &mut self.bank {
-                    bank.reset_filter(e, episode, &self.noisy[e * per..(e + 1) * per])?;
-                }
+                self.lock
+                    .reset_env(e, Some(self.seed.wrapping_add(episode)));
+                self.lock.observe(e);
+                self.lock.restart_filter(e, episode)?;
             }
         }
         Ok(())
@@ -431,22 +339,22 @@ impl Runner {
 
     /// Agents per env.
     pub fn n_agents(&self) -> usize {
-        on_bank!(self, r => r.bed.n_agents())
+        on_bank!(self, r => r.lock.bed().n_agents())
     }
 
     /// One agent's observation length.
     pub fn obs_len(&self) -> usize {
-        on_bank!(self, r => r.bed.obs_len())
+        on_bank!(self, r => r.lock.bed().obs_len())
     }
 
     /// Actions per agent.
     pub fn n_actions(&self) -> usize {
-        on_bank!(self, r => r.bed.n_actions())
+        on_bank!(self, r => r.lock.bed().n_actions())
     }
 
     /// Longest episode.
     pub fn max_episode_steps(&self) -> usize {
-        on_bank!(self, r => r.bed.max_episode_steps())
+        on_bank!(self, r => r.lock.bed().max_episode_steps())
     }
 
     /// Every agent's policy input (envs x agents x obs_len), as the condition says.

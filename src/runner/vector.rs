@@ -1,11 +1,10 @@
 //! A vector of envs in lock step with their noise and (filtered) filter bank.
 
-use super::{Condition, EstimateKind, MaskSource};
+use super::{Condition, EstimateKind, LockStep, MaskSource};
 use crate::budget::{Budget, BudgetError};
-use crate::filter::{BankError, FilterBank, FilterConfig, Model, NoiseModel, ObsLayout};
+use crate::filter::{BankError, FilterBank, FilterConfig, NoiseModel};
 use crate::rng::stream;
 use crate::testbed::TestBed;
-use rand_xoshiro::Xoshiro256PlusPlus;
 use thiserror::Error;
 
 /// Salt of the observation-noise streams of a vector run.
@@ -83,22 +82,16 @@ pub struct StepBuffers<'a> {
 /// does. The noise of env b's k-th episode draws from stream `(seed, b, k)` and its
 /// filter from the bank's `(b, k)` stream, so results do not depend on the threads.
 pub struct VecRunner<B: TestBed> {
-    bed: B,
     cfg: VecConfig,
-    layout: ObsLayout,
-    envs: Vec<B::Env>,
+    lock: LockStep<B>,
+    /// Whether the first reset has made the envs (before it, `lock` holds placeholders).
+    started: bool,
     episode: Vec<u64>,
     pending_reset: Vec<bool>,
     /// The envs resetting in this step (a copy of `pending_reset` taken at its start).
     resetting: Vec<bool>,
-    noise_rngs: Vec<Xoshiro256PlusPlus>,
-    clean: Vec<f32>,
-    noisy: Vec<f32>,
-    bank: Option<FilterBank<B::Model>>,
     /// The seed the bank's streams are keyed by.
     bank_seed: u64,
-    scratch: B::Env,
-    commands: Vec<<B::Model as Model>::Action>,
     /// The seed of the current streams; `None` before the first reset.
     root: Option<u64>,
 }
@@ -128,25 +121,19 @@ impl<B: TestBed> VecRunner<B> {
                 "particles or num_envs",
             )?;
         }
-        let per = bed.n_agents() * bed.obs_len();
+        // Placeholders until the first reset: a fresh env's first reset differs from
+        // a later one (LBF keeps the last episode's player cells out of the spawn).
+        let envs = (0..cfg.envs).map(|_| bed.make_env(0)).collect();
+        let rngs = (0..cfg.envs).map(|b| stream(cfg.seed, b as u64)).collect();
         Ok(Self {
-            layout: bed.layout(),
-            // Made by the first reset: a fresh env's first reset differs from a later
-            // one (LBF keeps the last episode's player cells out of the spawn).
-            envs: Vec::new(),
+            lock: LockStep::new(bed, cfg.noise, envs, rngs),
+            started: false,
             episode: vec![0; cfg.envs],
             pending_reset: vec![false; cfg.envs],
             resetting: vec![false; cfg.envs],
-            noise_rngs: (0..cfg.envs).map(|b| stream(cfg.seed, b as u64)).collect(),
-            clean: vec![0.0; cfg.envs * per],
-            noisy: vec![0.0; cfg.envs * per],
-            bank: None,
             bank_seed: cfg.seed,
-            scratch: bed.make_env(0),
-            commands: Vec::with_capacity(cfg.envs * bed.n_agents()),
             root: None,
             cfg,
-            bed,
         })
     }
 
@@ -157,7 +144,7 @@ impl<B: TestBed> VecRunner<B> {
 
     /// The test bed.
     pub fn bed(&self) -> &B {
-        &self.bed
+        self.lock.bed()
     }
 
     /// The config.
@@ -167,12 +154,19 @@ impl<B: TestBed> VecRunner<B> {
 
     /// The envs' true states, env after env (none before the first reset).
     pub fn states(&self) -> Vec<B::State> {
-        self.envs.iter().map(|e| self.bed.state(e)).collect()
+        if !self.started {
+            return Vec::new();
+        }
+        self.lock
+            .envs()
+            .iter()
+            .map(|e| self.bed().state(e))
+            .collect()
     }
 
     /// The filter bank (filtered condition only, after the first reset).
     pub fn bank(&self) -> Option<&FilterBank<B::Model>> {
-        self.bank.as_ref()
+        self.lock.bank()
     }
 
     /// Starts every env afresh: with `Some(s)`, env b resets with seed `s + b` and
@@ -189,12 +183,14 @@ impl<B: TestBed> VecRunner<B> {
             (None, None) => Some(self.cfg.seed),
             (None, Some(_)) => None,
         };
-        if self.envs.is_empty() {
+        if !self.started {
             let s = seed.unwrap_or(self.cfg.seed);
-            self.envs = (0..self.cfg.envs)
-                .map(|b| self.bed.make_env(s.wrapping_add(b as u64)))
-                .collect();
+            for b in 0..self.cfg.envs {
+                let env = self.bed().make_env(s.wrapping_add(b as u64));
+                *self.lock.env_mut(b) = env;
+            }
             self.episode.fill(0);
+            self.started = true;
         } else {
             self.reset_envs(seed);
         }
@@ -207,15 +203,14 @@ impl<B: TestBed> VecRunner<B> {
 
     /// Every env's `reset`: seeded (`s + b`) or continuing its generator.
     fn reset_envs(&mut self, seed: Option<u64>) {
-        for b in 0..self.envs.len() {
+        for b in 0..self.cfg.envs {
             match seed {
                 Some(s) => {
-                    self.bed
-                        .reset(&mut self.envs[b], Some(s.wrapping_add(b as u64)));
+                    self.lock.reset_env(b, Some(s.wrapping_add(b as u64)));
                     self.episode[b] = 0;
                 }
                 None => {
-                    self.bed.reset(&mut self.envs[b], None);
+                    self.lock.reset_env(b, None);
                     self.episode[b] += 1;
                 }
             }
@@ -224,48 +219,33 @@ impl<B: TestBed> VecRunner<B> {
 
     /// Fresh noise streams and filters for every env after a reset, and the outputs.
     fn restart_all(&mut self, out: &mut StepBuffers<'_>) -> Result<(), VecRunnerError> {
-        for b in 0..self.envs.len() {
+        for b in 0..self.cfg.envs {
             self.restart_noise(b);
-            self.observe(b);
+            self.lock.observe(b);
         }
         if self.cfg.condition == Condition::Filtered {
             let root = self.root.unwrap_or(self.cfg.seed);
-            match &mut self.bank {
-                Some(bank) if self.bank_seed == root => {
-                    let per = self.bed.n_agents() * self.bed.obs_len();
-                    for b in 0..self.envs.len() {
-                        bank.reset_filter(b, self.episode[b], &self.noisy[b * per..(b + 1) * per])?;
+            if self.lock.bank().is_some() && self.bank_seed == root {
+                for b in 0..self.cfg.envs {
+                    self.lock.restart_filter(b, self.episode[b])?;
+                }
+            } else {
+                let model = self.bed().model()?;
+                let filter = FilterConfig {
+                    seed: root,
+                    ..self.cfg.filter
+                };
+                // A bank starts its filters on the (b, 0) streams; an unseeded reset
+                // after seeded ones moves them on below.
+                let budget = Self::budget_of(&self.cfg);
+                self.lock
+                    .start_filters(model, filter, self.cfg.threads, Some(&budget))?;
+                for b in 0..self.cfg.envs {
+                    if self.episode[b] > 0 {
+                        self.lock.restart_filter(b, self.episode[b])?;
                     }
                 }
-                _ => {
-                    let model = self.bed.model()?;
-                    let filter = FilterConfig {
-                        seed: root,
-                        ..self.cfg.filter
-                    };
-                    // A bank starts its filters on the (b, 0) streams; an unseeded
-                    // reset after seeded ones moves them on below.
-                    let mut bank = FilterBank::with_budget(
-                        model,
-                        filter,
-                        self.envs.len(),
-                        self.cfg.threads,
-                        &self.noisy,
-                        &Self::budget_of(&self.cfg),
-                    )?;
-                    let per = self.bed.n_agents() * self.bed.obs_len();
-                    for b in 0..self.envs.len() {
-                        if self.episode[b] > 0 {
-                            bank.reset_filter(
-                                b,
-                                self.episode[b],
-                                &self.noisy[b * per..(b + 1) * per],
-                            )?;
-                        }
-                    }
-                    self.bank = Some(bank);
-                    self.bank_seed = root;
-                }
+                self.bank_seed = root;
             }
         }
         out.rewards.fill(0.0);
@@ -286,14 +266,15 @@ impl<B: TestBed> VecRunner<B> {
         if self.root.is_none() {
             return Err(VecRunnerError::NotReset);
         }
-        let n = self.bed.n_agents();
-        let actions = self.bed.n_actions();
-        if picks.len() != self.envs.len() * n {
+        let n = self.bed().n_agents();
+        let actions = self.bed().n_actions();
+        let envs = self.cfg.envs;
+        if picks.len() != envs * n {
             return Err(VecRunnerError::Input(format!(
                 "actions has {} entries but the run needs {} ({} envs x {} agents)",
                 picks.len(),
-                self.envs.len() * n,
-                self.envs.len(),
+                envs * n,
+                envs,
                 n
             )));
         }
@@ -306,7 +287,7 @@ impl<B: TestBed> VecRunner<B> {
             )));
         }
         self.resetting.copy_from_slice(&self.pending_reset);
-        for b in 0..self.envs.len() {
+        for b in 0..envs {
             let rewards = &mut out.rewards[b * n..(b + 1) * n];
             if self.resetting[b] {
                 rewards.fill(0.0);
@@ -314,48 +295,32 @@ impl<B: TestBed> VecRunner<B> {
                 out.truncated[b] = false;
                 continue;
             }
-            let (_, end) = self
-                .bed
-                .step(&mut self.envs[b], &picks[b * n..(b + 1) * n], rewards)?;
+            let (_, end) = self.lock.step_env(b, &picks[b * n..(b + 1) * n], rewards)?;
             out.terminated[b] = end.terminated;
             out.truncated[b] = end.truncated;
             self.pending_reset[b] = end.done();
-            self.observe(b);
+            self.lock.observe(b);
         }
-        if let Some(bank) = &mut self.bank {
-            self.commands.clear();
-            for (b, picks) in picks.chunks_exact(n).enumerate() {
-                // A filter about to restart takes a no-op step; it is replaced below.
-                let rest = self.resetting[b];
-                self.commands.extend(
-                    picks
-                        .iter()
-                        .map(|&p| self.bed.command(if rest { 0 } else { p })),
-                );
-            }
-            bank.update(&self.commands, &self.noisy)?;
-        }
-        let per = n * self.bed.obs_len();
-        for b in 0..self.envs.len() {
+        // A filter about to restart takes a no-op step; it is replaced below.
+        self.lock.update_filters(picks, &self.resetting)?;
+        for b in 0..envs {
             if !self.resetting[b] {
                 continue;
             }
-            self.bed.reset(&mut self.envs[b], None);
+            self.lock.reset_env(b, None);
             self.episode[b] += 1;
             self.pending_reset[b] = false;
             self.restart_noise(b);
-            self.observe(b);
-            if let Some(bank) = &mut self.bank {
-                bank.reset_filter(b, self.episode[b], &self.noisy[b * per..(b + 1) * per])?;
-            }
+            self.lock.observe(b);
+            self.lock.restart_filter(b, self.episode[b])?;
         }
         self.write_observations(out);
         Ok(())
     }
 
     fn check_buffers(&self, out: &StepBuffers<'_>) -> Result<(), VecRunnerError> {
-        let (b, n) = (self.cfg.envs, self.bed.n_agents());
-        let obs = b * n * self.bed.obs_len();
+        let (b, n) = (self.cfg.envs, self.bed().n_agents());
+        let obs = b * n * self.bed().obs_len();
         for (what, got, want) in [
             ("obs", out.obs.len(), obs),
             ("clean", out.clean.len(), obs),
@@ -365,7 +330,7 @@ impl<B: TestBed> VecRunner<B> {
             (
                 "action_mask",
                 out.action_mask.len(),
-                b * n * self.bed.n_actions(),
+                b * n * self.bed().n_actions(),
             ),
         ] {
             if got != want {
@@ -379,69 +344,35 @@ impl<B: TestBed> VecRunner<B> {
 
     fn restart_noise(&mut self, b: usize) {
         let root = self.root.unwrap_or(self.cfg.seed);
-        self.noise_rngs[b] = stream(root ^ NOISE_SALT, (self.episode[b] << 32) | b as u64);
-    }
-
-    fn observe(&mut self, b: usize) {
-        let len = self.bed.obs_len();
-        let per = self.bed.n_agents() * len;
-        let range = b * per..(b + 1) * per;
-        self.bed
-            .observe(&self.envs[b], &mut self.clean[range.clone()]);
-        self.cfg.noise.apply_joint(
-            &self.layout,
-            len,
-            &self.clean[range.clone()],
-            &mut self.noisy[range],
-            &mut self.noise_rngs[b],
+        self.lock.set_noise_stream(
+            b,
+            stream(root ^ NOISE_SALT, (self.episode[b] << 32) | b as u64),
         );
     }
 
     fn write_observations(&mut self, out: &mut StepBuffers<'_>) {
-        out.clean.copy_from_slice(&self.clean);
-        match self.cfg.condition {
-            Condition::Oracle => out.obs.copy_from_slice(&self.clean),
-            Condition::Noisy => out.obs.copy_from_slice(&self.noisy),
-            Condition::Rounded => {
-                let per = self.bed.n_agents() * self.bed.obs_len();
-                for (o, v) in out
-                    .obs
-                    .chunks_exact_mut(per)
-                    .zip(self.noisy.chunks_exact(per))
-                {
-                    self.bed.rounded(v, o);
-                }
-            }
-            Condition::Filtered => {
-                let bank = self
-                    .bank
-                    .as_ref()
-                    .expect("a filtered run has a bank after reset");
-                estimate_observations(
-                    &self.bed,
-                    bank,
-                    self.cfg.estimate,
-                    &mut self.scratch,
-                    out.obs,
-                );
-            }
+        out.clean.copy_from_slice(self.lock.clean_all());
+        let per = self.lock.per_env();
+        for (b, obs) in out.obs.chunks_exact_mut(per).enumerate() {
+            self.lock
+                .input(self.cfg.condition, self.cfg.estimate, b, obs);
         }
         let (n, a, len) = (
-            self.bed.n_agents(),
-            self.bed.n_actions(),
-            self.bed.obs_len(),
+            self.bed().n_agents(),
+            self.bed().n_actions(),
+            self.bed().obs_len(),
         );
-        for (b, env) in self.envs.iter().enumerate() {
+        for b in 0..self.cfg.envs {
             for i in 0..n {
                 let at = (b * n + i) * a;
-                let mask = &mut out.action_mask[at..at + a];
-                match self.cfg.mask {
-                    MaskSource::Env => self.bed.action_mask(env, i, mask),
-                    MaskSource::Observed => {
-                        let o = (b * n + i) * len;
-                        self.bed.observed_action_mask(&out.obs[o..o + len], mask);
-                    }
-                }
+                let o = (b * n + i) * len;
+                self.lock.action_mask(
+                    self.cfg.mask,
+                    b,
+                    i,
+                    &out.obs[o..o + len],
+                    &mut out.action_mask[at..at + a],
+                );
             }
         }
     }
