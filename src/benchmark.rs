@@ -2,20 +2,18 @@
 //! reference workload (64 filters x 4096 particles on Foraging-2s-8x8-2p-2f-v3), with
 //! the variants alternated in one run.
 
-use crate::counters::ThreadCounters;
+use crate::counters::{CounterError, ThreadCounters};
 use crate::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
-use crate::envs::lbf::{Action, LbfModel, LbfScalarModel, LbfSpec, parse_lbf_id};
+use crate::envs::lbf::{Action, LbfScalarModel, LbfSpec};
 use crate::envs::rware::heuristic::RwareHeuristic;
-use crate::envs::rware::{
-    Action as RwareAction, RwareCommand, RwareModel, RwareScalarModel, RwareSpec, parse_rware_id,
-};
+use crate::envs::rware::{Action as RwareAction, RwareCommand, RwareScalarModel, RwareSpec};
 use crate::filter::{
     FilterBank, FilterConfig, Model, MutationRates, NoiseModel, Phase, PhaseTimes, Scratch,
     UpdateTiming, Variant,
 };
 use crate::rng::stream;
 use crate::runner::LockStep;
-use crate::testbed::{Lbf, Rware, TestBed};
+use crate::testbed::{AnyTestBed, Lbf, Rware, TestBed, TestBedError, resolve};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::time::Instant;
@@ -213,7 +211,7 @@ impl Profile {
     fn of(
         times: &PhaseTimes,
         particles: usize,
-        hardware: Result<HardwarePerParticle, String>,
+        hardware: Result<HardwarePerParticle, CounterError>,
     ) -> Self {
         let total = times.total().max(f64::MIN_POSITIVE);
         let n = times.updates.max(1) as f64;
@@ -229,7 +227,7 @@ impl Profile {
             .collect();
         let (hardware, hardware_unavailable) = match hardware {
             Ok(h) => (Some(h), None),
-            Err(why) => (None, Some(why)),
+            Err(why) => (None, Some(why.to_string())),
         };
         Self {
             filter_updates: times.updates,
@@ -273,9 +271,27 @@ impl Spread {
 /// Why the bench cannot run.
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
-    /// A bad id, config or sizes.
-    #[error("{0}")]
-    Input(String),
+    /// A count that must be at least 1.
+    #[error("--filters, --particles, --threads and --rounds must be at least 1")]
+    Empty,
+    /// The env id, or its filter model.
+    #[error(transparent)]
+    TestBed(#[from] crate::testbed::TestBedError),
+    /// A bad noise sigma.
+    #[error(transparent)]
+    Noise(#[from] crate::filter::noise::NoiseError),
+    /// The filter bank refused its config.
+    #[error(transparent)]
+    Bank(#[from] crate::filter::BankError),
+    /// The run would not fit the machine.
+    #[error(transparent)]
+    Budget(#[from] crate::budget::BudgetError),
+    /// The env refused a recorded step.
+    #[error(transparent)]
+    Step(#[from] crate::testbed::StepError),
+    /// The hardware counters failed after they opened.
+    #[error(transparent)]
+    Counters(#[from] CounterError),
 }
 
 /// Pre-recorded joint actions and noisy joint observations for every filter.
@@ -362,9 +378,7 @@ fn record<B: TestBed, P>(
     restarted: impl Fn(&mut P),
 ) -> Result<Workload<<B::Model as Model>::Action>, BenchError> {
     let noise = NoiseModel::gaussian(sigma);
-    noise
-        .validate()
-        .map_err(|e| BenchError::Input(e.to_string()))?;
+    noise.validate()?;
     let (filters, n) = (agents.len(), bed.n_agents());
     let envs = (0..filters)
         .map(|b| bed.make_env(seed + b as u64))
@@ -386,9 +400,7 @@ fn record<B: TestBed, P>(
         for b in 0..filters {
             act(&mut agents[b], &mut lock, b, &mut picks);
             joint.extend(picks.iter().map(|&p| lock.bed().command(p)));
-            let (_, end) = lock
-                .step_env(b, &picks, &mut rewards)
-                .map_err(|e| BenchError::Input(e.to_string()))?;
+            let (_, end) = lock.step_env(b, &picks, &mut rewards)?;
             if end.done() {
                 resets[b] += 1;
                 lock.reset_env(b, Some(seed + (resets[b] * filters + b) as u64));
@@ -558,10 +570,7 @@ pub fn isa() -> &'static str {
 /// banks) and the recorded observations.
 fn check_fits<M: Model>(cfg: &BenchConfig, model: &M, steps: usize) -> Result<(), BenchError> {
     let budget = crate::budget::Budget::of_machine();
-    let input = |e: crate::budget::BudgetError| BenchError::Input(e.to_string());
-    budget
-        .check_threads(cfg.threads, "--threads")
-        .map_err(input)?;
+    budget.check_threads(cfg.threads, "--threads")?;
     let filter = FilterConfig {
         particles: cfg.particles,
         beta: cfg.beta,
@@ -582,39 +591,34 @@ fn check_fits<M: Model>(cfg: &BenchConfig, model: &M, steps: usize) -> Result<()
             ),
             "--particles or --filters",
         )
-        .map_err(input)
+        .map_err(BenchError::from)
 }
 
 /// Measures the bank. `allocations` reads a process-wide allocation counter (or 0).
 pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchReport, BenchError> {
     if cfg.filters == 0 || cfg.particles == 0 || cfg.threads == 0 || cfg.rounds == 0 {
-        return Err(BenchError::Input(
-            "--filters, --particles, --threads and --rounds must be at least 1".into(),
-        ));
+        return Err(BenchError::Empty);
     }
     let steps = 48;
-    let input = |e: String| BenchError::Input(e);
-    let family = crate::testbed::family_of(&cfg.env).map_err(|e| input(e.to_string()))?;
-    if family == crate::testbed::Family::Rware {
-        let spec = parse_rware_id(&cfg.env)
-            .map_err(|e| input(e.to_string()))?
-            .build()
-            .map_err(|e| input(e.to_string()))?;
-        let model = RwareModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
-        check_fits(cfg, &model, steps)?;
-        let w = record_rware(&spec, cfg.filters, steps, cfg.sigma, cfg.seed)?;
-        let scalar = RwareScalarModel::new(spec).map_err(|e| input(e.to_string()))?;
-        return measure(cfg, model, scalar, &w, allocations);
+    let no_model = |e: String| TestBedError::Model(e);
+    match resolve(&cfg.env)? {
+        AnyTestBed::Rware(bed) => {
+            let model = bed.model()?;
+            check_fits(cfg, &model, steps)?;
+            let w = record_rware(bed.spec(), cfg.filters, steps, cfg.sigma, cfg.seed)?;
+            let scalar =
+                RwareScalarModel::new(bed.spec().clone()).map_err(|e| no_model(e.to_string()))?;
+            measure(cfg, model, scalar, &w, allocations)
+        }
+        AnyTestBed::Lbf(bed) => {
+            let model = bed.model()?;
+            check_fits(cfg, &model, steps)?;
+            let w = record_lbf(bed.spec(), cfg.filters, steps, cfg.sigma, cfg.seed)?;
+            let scalar =
+                LbfScalarModel::new(bed.spec().clone()).map_err(|e| no_model(e.to_string()))?;
+            measure(cfg, model, scalar, &w, allocations)
+        }
     }
-    let spec = parse_lbf_id(&cfg.env)
-        .map_err(|e| input(e.to_string()))?
-        .validate()
-        .map_err(|e| input(e.to_string()))?;
-    let model = LbfModel::new(spec.clone()).map_err(|e| input(e.to_string()))?;
-    check_fits(cfg, &model, steps)?;
-    let w = record_lbf(&spec, cfg.filters, steps, cfg.sigma, cfg.seed)?;
-    let scalar = LbfScalarModel::new(spec).map_err(|e| input(e.to_string()))?;
-    measure(cfg, model, scalar, &w, allocations)
 }
 
 /// The timed comparison for one model and its scalar reference path.
@@ -633,7 +637,6 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         mutation: cfg.mutation,
         ..FilterConfig::default()
     };
-    let bank_err = |e: crate::filter::BankError| BenchError::Input(e.to_string());
     let work = (cfg.filters * cfg.particles) as f64;
     // The second buffer exists only when beta < 1/2 (see ParticleFilter::update).
     let kept = filter_cfg.kept();
@@ -650,8 +653,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         cfg.filters,
         cfg.threads,
         &w.obs[0],
-    )
-    .map_err(bank_err)?;
+    )?;
     let scratch = main
         .scratch_bytes()
         .div_ceil(cfg.filters * filter_cfg.particles);
@@ -672,7 +674,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
             Profile::of(
                 &main.phase_times(),
                 cfg.particles,
-                Err("the hardware counters are read over the one-thread bank, which --updates does not run".into()),
+                Err(CounterError::NotRun("the hardware counters are read over the one-thread bank, which --updates does not run")),
             )
         });
         return Ok(BenchReport {
@@ -712,8 +714,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         });
     }
 
-    let mut single =
-        FilterBank::new(model.clone(), filter_cfg, cfg.filters, 1, &w.obs[0]).map_err(bank_err)?;
+    let mut single = FilterBank::new(model.clone(), filter_cfg, cfg.filters, 1, &w.obs[0])?;
     // The scalar path is far slower: a few filters suffice, the rate is per particle.
     let scalar_filters = cfg.filters.min(4);
     let mut scalar = FilterBank::new(
@@ -722,8 +723,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         scalar_filters,
         1,
         &w.obs[0][..w.obs[0].len() / cfg.filters * scalar_filters],
-    )
-    .map_err(bank_err)?;
+    )?;
     let scalar_work = (scalar_filters * cfg.particles) as f64;
     let per_filter_obs = w.obs[0].len() / cfg.filters;
     let mut side_by_side = split_filters(cfg.filters, cfg.threads)
@@ -741,10 +741,9 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
                 times_us: Vec::new(),
                 timings: Vec::with_capacity(updates),
             };
-            Ok((bank, record))
+            Ok::<_, BenchError>((bank, record))
         })
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(bank_err)?;
+        .collect::<Result<Vec<_>, _>>()?;
     let round_secs = per_round as f64 * t1;
     // Warm up the one-thread bank as the main one was (the first touches of its scratch).
     run_updates(&mut single, w, 2, None);
@@ -776,11 +775,11 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
         timed += per_round;
         rate_main.push(work * per_round as f64 / s);
         if let Ok(Some(c)) = &mut counters {
-            c.enable().map_err(BenchError::Input)?;
+            c.enable()?;
         }
         let s = run_updates(&mut single, w, per_round, Some(&mut record_1t));
         if let Ok(Some(c)) = &mut counters {
-            c.disable().map_err(BenchError::Input)?;
+            c.disable()?;
         }
         rate_1t.push(work * per_round as f64 / s);
         rate_side.push(run_side_by_side(&mut side_by_side, w, round_secs));
@@ -869,6 +868,7 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::envs::lbf::{LbfModel, parse_lbf_id};
 
     #[test]
     fn spread_takes_nearest_rank_quantiles() {

@@ -4,6 +4,27 @@
 //! reports the in-process phase timers alone.
 
 use serde::Serialize;
+use thiserror::Error;
+
+/// Why the hardware counters give no counts.
+#[derive(Debug, Error)]
+pub enum CounterError {
+    /// The machine does not expose them (a VM without a virtual PMU,
+    /// `perf_event_paranoid` too high, no permission).
+    #[error("hardware counters are not available on this machine (perf_event_open: {0})")]
+    Unavailable(std::io::Error),
+    /// Opened, but an operation on them failed.
+    #[error("the hardware counters could not {action}: {source}")]
+    Failed {
+        /// What was asked of them (enable, disable, read).
+        action: &'static str,
+        /// The system's error.
+        source: std::io::Error,
+    },
+    /// The stretch they would have counted did not run.
+    #[error("{0}")]
+    NotRun(&'static str),
+}
 
 /// Counts over one measured stretch of the calling thread.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -28,12 +49,10 @@ pub struct ThreadCounters {
 impl ThreadCounters {
     /// Opens the counters, or says why the machine does not give them (a VM without
     /// a virtual PMU, `perf_event_paranoid` too high, no permission).
-    pub fn open() -> Result<Self, String> {
+    pub fn open() -> Result<Self, CounterError> {
         use perf_event::events::Hardware;
         use perf_event::{Builder, Group};
-        let why = |e: std::io::Error| {
-            format!("hardware counters are not available on this machine (perf_event_open: {e})")
-        };
+        let why = CounterError::Unavailable;
         let mut group = Group::new().map_err(why)?;
         let instructions = group
             .add(&Builder::new(Hardware::INSTRUCTIONS))
@@ -53,18 +72,27 @@ impl ThreadCounters {
     }
 
     /// Starts counting (counts add up over every enabled stretch).
-    pub fn enable(&mut self) -> Result<(), String> {
-        self.group.enable().map_err(|e| e.to_string())
+    pub fn enable(&mut self) -> Result<(), CounterError> {
+        self.group.enable().map_err(|source| CounterError::Failed {
+            action: "be enabled",
+            source,
+        })
     }
 
     /// Stops counting.
-    pub fn disable(&mut self) -> Result<(), String> {
-        self.group.disable().map_err(|e| e.to_string())
+    pub fn disable(&mut self) -> Result<(), CounterError> {
+        self.group.disable().map_err(|source| CounterError::Failed {
+            action: "be disabled",
+            source,
+        })
     }
 
     /// The counts so far.
-    pub fn read(&mut self) -> Result<Counts, String> {
-        let c = self.group.read().map_err(|e| e.to_string())?;
+    pub fn read(&mut self) -> Result<Counts, CounterError> {
+        let c = self.group.read().map_err(|source| CounterError::Failed {
+            action: "be read",
+            source,
+        })?;
         Ok(Counts {
             instructions: c[&self.instructions],
             cycles: c[&self.cycles],
@@ -90,7 +118,10 @@ mod tests {
                 assert!(counts.instructions >= 100_000, "{counts:?}");
                 assert!(counts.cycles > 0, "{counts:?}");
             }
-            Err(why) => assert!(why.contains("perf_event_open"), "{why}"),
+            Err(why) => {
+                assert!(matches!(why, CounterError::Unavailable(_)), "{why}");
+                assert!(why.to_string().contains("perf_event_open"), "{why}");
+            }
         }
     }
 }
