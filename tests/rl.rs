@@ -326,3 +326,103 @@ fn filtered_inputs_parse_and_refuse_bad_ones() {
     }
     assert_eq!(FilteredInput::Mean(5).name(), "mean:5");
 }
+
+/// A truncated episode's final input is the observation of the env's final state,
+/// kept before the env resets: checked against the same env stepped on its own.
+#[test]
+fn a_truncated_episode_keeps_its_final_input() {
+    use pfmarl::testbed::{AnyTestBed, TestBed, resolve};
+    let id = "rware-tiny-2ag-v2";
+    let Ok(AnyTestBed::Rware(bed)) = resolve(id) else {
+        panic!("{id} resolves to the warehouse")
+    };
+    let noise = NoiseModel::gaussian(0.0);
+    let mut runner = Runner::new(
+        id,
+        Condition::Oracle,
+        noise,
+        FilterConfig::default(),
+        FilteredInput::Map,
+        2,
+        1,
+        7,
+    )
+    .unwrap();
+    runner.keep_final_inputs(true);
+    let (n, len) = (runner.n_agents(), runner.obs_len());
+    let mut alone: Vec<_> = (0..2).map(|e| bed.make_env(7 + e)).collect();
+    let (mut rewards, mut dones, mut finished) = (vec![0.0; 2 * n], vec![false; 2], Vec::new());
+    let mut own = vec![0.0; n];
+    let mut obs = vec![0.0f32; 2 * n * len];
+    let limit = bed.max_episode_steps();
+    for t in 0..limit {
+        let picks: Vec<usize> = (0..2 * n).map(|r| (t * 3 + r) % 5).collect();
+        runner
+            .step(&picks, &mut rewards, &mut dones, &mut finished)
+            .unwrap();
+        for (e, env) in alone.iter_mut().enumerate() {
+            let (_, end) = bed.step(env, &picks[e * n..(e + 1) * n], &mut own).unwrap();
+            assert_eq!(runner.last_ends()[e], end, "step {t}");
+        }
+    }
+    let mut want = vec![0.0f32; n * len];
+    runner.policy_obs(&mut obs);
+    for (e, env) in alone.iter().enumerate() {
+        let end = runner.last_ends()[e];
+        assert!(
+            end.truncated && !end.terminated,
+            "the warehouse's limit is a cut"
+        );
+        bed.observe(env, &mut want);
+        let per = n * len;
+        assert_eq!(runner.final_inputs()[e * per..(e + 1) * per], want[..]);
+        // The runner has moved on to the next episode.
+        assert_ne!(obs[e * per..(e + 1) * per], want[..]);
+    }
+}
+
+/// The time-limit rule: LBF's default is terminal (bit for bit the explicit rule),
+/// RWARE's is bootstrap, and the other rule trains differently on each.
+#[test]
+fn the_time_limit_rule_defaults_by_family_and_changes_training() {
+    use pfmarl::rl::ppo::TimeLimit;
+    let curve = |r: &pfmarl::rl::train::TrainReport| {
+        r.curve
+            .iter()
+            .map(|p| (p.stats.policy_loss.to_bits(), p.stats.value_loss.to_bits()))
+            .collect::<Vec<_>>()
+    };
+    for (id, steps, default) in [
+        ("Foraging-8x8-2p-2f-v3", 4_096, TimeLimit::Terminal),
+        ("rware-tiny-2ag-v2", 4_096, TimeLimit::Bootstrap),
+    ] {
+        let cfg = |time_limit| TrainConfig {
+            env: id.into(),
+            condition: Condition::Oracle,
+            noise: NoiseModel::gaussian(0.0),
+            steps,
+            envs: 4,
+            seed: 2,
+            threads: 1,
+            filter: FilterConfig::default(),
+            filtered_input: FilteredInput::Map,
+            ppo: PpoConfig {
+                rollout: 32,
+                time_limit,
+                ..PpoConfig::default()
+            },
+            eval_episodes: 2,
+            progress: false,
+        };
+        let (_, by_default) = train(&cfg(None)).unwrap();
+        let (_, same) = train(&cfg(Some(default))).unwrap();
+        let other = match default {
+            TimeLimit::Terminal => TimeLimit::Bootstrap,
+            TimeLimit::Bootstrap => TimeLimit::Terminal,
+        };
+        let (_, changed) = train(&cfg(Some(other))).unwrap();
+        assert_eq!(by_default.time_limit, default, "{id}");
+        assert_eq!(curve(&by_default), curve(&same), "{id}");
+        assert_ne!(curve(&by_default), curve(&changed), "{id}");
+    }
+}

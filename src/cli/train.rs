@@ -4,6 +4,7 @@ use super::fail;
 use clap::Args;
 use pfmarl::filter::{FilterConfig, NoiseModel};
 use pfmarl::harness::{self, Condition};
+use pfmarl::rl::ppo::TimeLimit;
 use pfmarl::rl::train::{FilteredInput, TrainConfig, TrainError};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -38,6 +39,12 @@ pub(crate) struct TrainArgs {
     /// K heaviest particles; K = 32 by default).
     #[arg(long, default_value = "map")]
     filtered_input: String,
+    /// What GAE makes of an episode cut by the time limit: bootstrap from the final
+    /// state's value, or end the return there (terminal). Default: terminal on LBF
+    /// (lbforaging ends its step limit with done), bootstrap on RWARE (the warehouse
+    /// has no terminal state).
+    #[arg(long, value_enum)]
+    time_limit: Option<TimeLimitArg>,
     /// Steps per env per PPO rollout.
     #[arg(long, default_value_t = 64)]
     rollout: usize,
@@ -56,6 +63,24 @@ pub(crate) struct TrainArgs {
     /// Output folder (created if missing).
     #[arg(long)]
     out: PathBuf,
+}
+
+/// `--time-limit`.
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub(crate) enum TimeLimitArg {
+    /// Bootstrap from the final state's value (the cut is not part of the task).
+    Bootstrap,
+    /// End the return at the cut.
+    Terminal,
+}
+
+impl From<TimeLimitArg> for TimeLimit {
+    fn from(a: TimeLimitArg) -> Self {
+        match a {
+            TimeLimitArg::Bootstrap => TimeLimit::Bootstrap,
+            TimeLimitArg::Terminal => TimeLimit::Terminal,
+        }
+    }
 }
 
 impl TryFrom<&TrainArgs> for TrainConfig {
@@ -85,6 +110,7 @@ impl TryFrom<&TrainArgs> for TrainConfig {
             ppo: pfmarl::rl::ppo::PpoConfig {
                 rollout: a.rollout,
                 lr: a.lr,
+                time_limit: a.time_limit.map(TimeLimit::from),
                 ..Default::default()
             },
             eval_episodes: a.eval_episodes,

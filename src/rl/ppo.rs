@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 use super::adam::{Adam, clip_grad_norm};
 use super::mlp::{Mlp, MlpCache};
 use crate::filter::noise::unit;
+use crate::testbed::Family;
 
 /// PPO hyper-parameters (defaults as common MARL baselines use on LBF).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -34,6 +35,43 @@ pub struct PpoConfig {
     pub max_grad_norm: f32,
     /// Steps per env per rollout.
     pub rollout: usize,
+    /// What GAE makes of an episode cut by a time limit; `None`: the family's rule
+    /// ([`TimeLimit::default_for`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_limit: Option<TimeLimit>,
+}
+
+/// What a learner makes of an episode cut by a time limit (a truncation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TimeLimit {
+    /// The cut is not part of the task: the last transition's reward gains
+    /// `gamma * V(final state)`, as if the episode went on (gymnasium's truncation).
+    Bootstrap,
+    /// The cut ends the return: no value after it (the package's `done`).
+    Terminal,
+}
+
+impl TimeLimit {
+    /// LBF: terminal. lbforaging ends an episode at its step limit with `done`, and
+    /// the paper's learners take that as the end. RWARE: bootstrap. The warehouse has
+    /// no terminal state: every episode ends at the limit, which the observation does
+    /// not show, so a terminal there would teach the critic that value collapses near
+    /// step 500 for no reason it can see.
+    pub fn default_for(family: Family) -> Self {
+        match family {
+            Family::Lbf => TimeLimit::Terminal,
+            Family::Rware => TimeLimit::Bootstrap,
+        }
+    }
+
+    /// Its name on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            TimeLimit::Bootstrap => "bootstrap",
+            TimeLimit::Terminal => "terminal",
+        }
+    }
 }
 
 impl Default for PpoConfig {
@@ -50,6 +88,7 @@ impl Default for PpoConfig {
             minibatches: 4,
             max_grad_norm: 0.5,
             rollout: 64,
+            time_limit: None,
         }
     }
 }

@@ -6,13 +6,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use thiserror::Error;
 
-use super::ppo::{PpoAgent, PpoConfig, Rollout, UpdateStats, gae};
+use super::ppo::{PpoAgent, PpoConfig, Rollout, TimeLimit, UpdateStats, gae};
 use crate::filter::{FilterConfig, NoiseModel};
 use crate::harness::Condition;
 use crate::harness::stats::MeanCi;
 use crate::rng::stream;
 use crate::runner::{EstimateKind, LockStep};
-use crate::testbed::{AnyTestBed, resolve};
+use crate::testbed::{AnyTestBed, EpisodeEnd, Family, resolve};
 pub use crate::testbed::{Lbf, Rware, TestBed};
 
 /// Why a training run (or the evaluation of a trained policy) cannot start or go on.
@@ -122,6 +122,8 @@ pub struct TrainReport {
     pub env_steps_per_s: f64,
     /// The learning curve.
     pub curve: Vec<CurvePoint>,
+    /// What GAE made of episodes cut by the time limit.
+    pub time_limit: TimeLimit,
     /// Final evaluation: mean team return over held episodes, same condition.
     pub final_return: f64,
     /// Its 95% interval.
@@ -200,6 +202,13 @@ pub struct BankRunner<B: TestBed> {
     episodes_started: u64,
     seed: u64,
     running_return: Vec<f64>,
+    /// How each env's episode stood after the last step (before any reset).
+    ends: Vec<EpisodeEnd>,
+    /// Whether a truncated episode's final input is kept.
+    keep_final: bool,
+    /// Per env: the policy input of the final state of an episode truncated at the
+    /// last step (what a learner bootstraps from), written before the env resets.
+    final_inputs: Vec<f32>,
 }
 
 impl<B: TestBed> BankRunner<B> {
@@ -236,18 +245,26 @@ impl<B: TestBed> BankRunner<B> {
             episodes_started: envs as u64,
             seed,
             running_return: vec![0.0; envs],
+            ends: vec![EpisodeEnd::default(); envs],
+            keep_final: false,
+            final_inputs: Vec::new(),
         })
+    }
+
+    /// Env `e`'s policy input, as the condition says.
+    fn input_of(&mut self, e: usize, out: &mut [f32]) {
+        match (self.condition, self.filtered_input) {
+            (Condition::Filtered, FilteredInput::Mean(k)) => self.lock.mean_input(e, k, out),
+            (condition, _) => {
+                self.lock.input(condition, EstimateKind::Map, e, out);
+            }
+        }
     }
 
     fn policy_obs(&mut self, out: &mut [f32]) {
         let per = self.lock.per_env();
         for (e, out) in out.chunks_exact_mut(per).enumerate() {
-            match (self.condition, self.filtered_input) {
-                (Condition::Filtered, FilteredInput::Mean(k)) => self.lock.mean_input(e, k, out),
-                (condition, _) => {
-                    self.lock.input(condition, EstimateKind::Map, e, out);
-                }
-            }
+            self.input_of(e, out);
         }
     }
 
@@ -267,11 +284,23 @@ impl<B: TestBed> BankRunner<B> {
             )?;
             self.running_return[e] += team;
             dones[e] = end.done();
+            self.ends[e] = end;
         }
         for e in 0..self.lock.len() {
             self.lock.observe(e);
         }
         self.lock.update_filters(picks, &self.idle)?;
+        let per = self.lock.per_env();
+        if self.keep_final {
+            self.final_inputs.resize(self.lock.len() * per, 0.0);
+            let mut finals = std::mem::take(&mut self.final_inputs);
+            for (e, out) in finals.chunks_exact_mut(per).enumerate() {
+                if self.ends[e].truncated && !self.ends[e].terminated {
+                    self.input_of(e, out);
+                }
+            }
+            self.final_inputs = finals;
+        }
         for (e, &done) in dones.iter().enumerate().take(self.lock.len()) {
             if done {
                 finished.push(self.running_return[e]);
@@ -362,6 +391,32 @@ impl Runner {
         on_bank!(self, r => r.policy_obs(out))
     }
 
+    /// Keep, from the next step on, the final policy input of every truncated episode
+    /// ([`Runner::final_inputs`]).
+    pub fn keep_final_inputs(&mut self, on: bool) {
+        on_bank!(self, r => r.keep_final = on)
+    }
+
+    /// How each env's episode stood after the last step (before its reset).
+    pub fn last_ends(&self) -> &[EpisodeEnd] {
+        on_bank!(self, r => &r.ends)
+    }
+
+    /// Per env (envs x agents x obs_len): the policy input of the final state of an
+    /// episode truncated at the last step; other envs' entries are stale. Empty unless
+    /// [`Runner::keep_final_inputs`] is on.
+    pub fn final_inputs(&self) -> &[f32] {
+        on_bank!(self, r => &r.final_inputs)
+    }
+
+    /// The family's env ends at its time limit: see [`TimeLimit::default_for`].
+    pub fn family(&self) -> Family {
+        match self {
+            Runner::Lbf(_) => Family::Lbf,
+            Runner::Rware(_) => Family::Rware,
+        }
+    }
+
     /// Steps every env with action indices; finished episodes are reset (fresh
     /// seeds) and their team returns pushed to `finished`.
     pub fn step(
@@ -394,6 +449,12 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
     )?;
     let (n, len) = (runner.n_agents(), runner.obs_len());
     let rows = b * n;
+    let time_limit = cfg
+        .ppo
+        .time_limit
+        .unwrap_or_else(|| TimeLimit::default_for(runner.family()));
+    runner.keep_final_inputs(time_limit == TimeLimit::Bootstrap);
+    let mut cut = Bootstrap::default();
     let mut rng = stream(cfg.seed ^ TRAIN_POLICY, 0);
     let mut agent = PpoAgent::new(cfg.ppo.clone(), len, n, runner.n_actions(), &mut rng);
     let t_len = cfg.ppo.rollout;
@@ -438,6 +499,14 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
             values[t * rows..(t + 1) * rows].copy_from_slice(&v);
             runner.step(&actions, &mut rewards, &mut dones_env, &mut finished)?;
             rew[t * rows..(t + 1) * rows].copy_from_slice(&rewards);
+            if time_limit == TimeLimit::Bootstrap {
+                cut.add_final_values(
+                    &mut agent,
+                    &runner,
+                    cfg.ppo.gamma,
+                    &mut rew[t * rows..(t + 1) * rows],
+                );
+            }
             for r in 0..rows {
                 done[t * rows + r] = dones_env[r / n];
             }
@@ -524,10 +593,54 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
             seconds,
             env_steps_per_s: env_steps as f64 / seconds.max(1e-9),
             curve,
+            time_limit,
             final_return: eval.mean,
             final_ci95: eval.ci95,
         },
     ))
+}
+
+/// Bootstraps the episodes a step truncated: each of their agents' rewards gains
+/// `gamma * V(final input)`, so GAE's terminal there ends nothing the task ends.
+#[derive(Default)]
+struct Bootstrap {
+    obs: Vec<f32>,
+    agents: Vec<usize>,
+    inputs: Vec<f32>,
+}
+
+impl Bootstrap {
+    fn add_final_values(
+        &mut self,
+        agent: &mut PpoAgent,
+        runner: &Runner,
+        gamma: f32,
+        rewards: &mut [f32],
+    ) {
+        let n = runner.n_agents();
+        let per = n * runner.obs_len();
+        let cut: Vec<usize> = (runner.last_ends().iter().enumerate())
+            .filter(|(_, end)| end.truncated && !end.terminated)
+            .map(|(e, _)| e)
+            .collect();
+        if cut.is_empty() {
+            return;
+        }
+        self.obs.clear();
+        self.agents.clear();
+        for &e in &cut {
+            self.obs
+                .extend_from_slice(&runner.final_inputs()[e * per..(e + 1) * per]);
+            self.agents.extend(0..n);
+        }
+        agent.inputs(&self.obs, &self.agents, &mut self.inputs);
+        let values = agent.values(&self.inputs, cut.len() * n);
+        for (k, &e) in cut.iter().enumerate() {
+            for i in 0..n {
+                rewards[e * n + i] += gamma * values[k * n + i];
+            }
+        }
+    }
 }
 
 /// The team return of each of `episodes` episodes (seeds from `seed`) with the policy
