@@ -1,16 +1,14 @@
 //! Episodes under the observation conditions, on the same env seeds, and the metrics.
 
 pub use super::report::{ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport};
-use super::report::{NOISE_SALT, POLICY_SALT, check_budget, progress_bar};
+use super::report::{POLICY_SALT, check_budget, episode_lock, progress_bar};
 use super::stats::MeanCi;
 use crate::envs::lbf::heuristics::LbfView;
 use crate::envs::lbf::{LbfModel, LbfSpec, LbfState, parse_lbf_id};
 use crate::filter::FilterConfig;
 use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
-use crate::rng::stream;
-use crate::runner::LockStep;
 pub use crate::runner::{Condition, EstimateKind, MaskSource};
-use crate::testbed::{Family, Lbf, TestBed, family_of};
+use crate::testbed::{Family, Lbf, family_of};
 use std::collections::BTreeMap;
 
 /// Per-episode state of one condition beside the lock step (one env per episode).
@@ -83,14 +81,7 @@ fn run_condition(
     let n = spec.players();
     let len = spec.vector_obs_len();
     let step_cap = spec.config().max_episode_steps.min(10_000);
-    let bed = Lbf::from_spec(spec.clone());
-    let envs = (0..cfg.episodes)
-        .map(|e| bed.make_env(cfg.seed + e as u64))
-        .collect();
-    let rngs = (0..cfg.episodes)
-        .map(|e| stream(cfg.seed ^ NOISE_SALT, e as u64))
-        .collect();
-    let mut lock = LockStep::new(bed, cfg.noise, envs, rngs);
+    let mut lock = episode_lock(Lbf::from_spec(spec.clone()), cfg);
     let mut episodes: Vec<Episode> = (0..cfg.episodes)
         .map(|e| Episode {
             agents: (0..n)

@@ -9,8 +9,8 @@
 //! random shelves), where the filter's particles remember what was seen.
 
 use super::report::{
-    ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport, NOISE_SALT, POLICY_SALT,
-    check_budget, progress_bar,
+    ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport, POLICY_SALT, check_budget,
+    episode_lock, progress_bar,
 };
 use super::stats::MeanCi;
 use crate::envs::rware::heuristic::RwareHeuristic;
@@ -20,8 +20,8 @@ use crate::envs::rware::{
 };
 use crate::filter::FilterConfig;
 use crate::rng::{stream, uniform_index};
-use crate::runner::{Condition, LockStep};
-use crate::testbed::{Rware, TestBed};
+use crate::runner::Condition;
+use crate::testbed::Rware;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::collections::BTreeMap;
 
@@ -102,14 +102,7 @@ fn run_condition(
         .filter(|&m| m > 0)
         .unwrap_or(500)
         .min(10_000);
-    let bed = Rware::from_spec(spec.clone());
-    let envs = (0..cfg.episodes)
-        .map(|e| bed.make_env(cfg.seed + e as u64))
-        .collect();
-    let rngs = (0..cfg.episodes)
-        .map(|e| stream(cfg.seed ^ NOISE_SALT, e as u64))
-        .collect();
-    let mut lock = LockStep::new(bed, cfg.noise, envs, rngs);
+    let mut lock = episode_lock(Rware::from_spec(spec.clone()), cfg);
     let mut episodes: Vec<Episode> = (0..cfg.episodes)
         .map(|e| Episode {
             agent: RwareHeuristic::new(),

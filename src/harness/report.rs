@@ -5,7 +5,9 @@
 use crate::envs::lbf::heuristics::HeuristicKind;
 use crate::filter::NoiseModel;
 use crate::filter::{FilterBank, FilterConfig};
-use crate::runner::{Condition, EstimateKind, MaskSource};
+use crate::rng::stream;
+use crate::runner::{Condition, EstimateKind, LockStep, MaskSource};
+use crate::testbed::TestBed;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -203,4 +205,17 @@ pub(super) fn progress_bar(shown: bool, steps: u64, condition: Condition) -> Pro
     );
     bar.set_prefix(condition.name());
     bar
+}
+
+/// The lock step of one condition's episodes: env e starts from seed `seed + e` with
+/// noise stream `(seed ^ NOISE_SALT, e)`, the same for every condition, so the
+/// conditions see the same episodes and the same noise.
+pub(super) fn episode_lock<B: TestBed>(bed: B, cfg: &EvalConfig) -> LockStep<B> {
+    let envs = (0..cfg.episodes)
+        .map(|e| bed.make_env(cfg.seed + e as u64))
+        .collect();
+    let rngs = (0..cfg.episodes)
+        .map(|e| stream(cfg.seed ^ NOISE_SALT, e as u64))
+        .collect();
+    LockStep::new(bed, cfg.noise, envs, rngs)
 }
