@@ -11,9 +11,9 @@ use thiserror::Error;
 use super::ppo::PpoConfig;
 use super::train::{EVAL_SEED_OFFSET, FilteredInput, TrainConfig, TrainReport, evaluate, train};
 use crate::filter::{FilterConfig, NoiseModel};
-use crate::harness::Condition;
 use crate::harness::plots::plot_curves;
 use crate::harness::stats::MeanCi;
+use crate::runner::Condition;
 
 /// One row of the comparison: a condition and, for filtered, what it hands the policy.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]

@@ -8,9 +8,9 @@ use thiserror::Error;
 
 use super::ppo::{PpoAgent, PpoConfig, Rollout, TimeLimit, UpdateStats, gae};
 use crate::filter::{FilterConfig, NoiseModel};
-use crate::harness::Condition;
 use crate::harness::stats::MeanCi;
 use crate::rng::stream;
+use crate::runner::Condition;
 use crate::runner::{EstimateKind, LockStep};
 use crate::testbed::{AnyTestBed, EpisodeEnd, Family, resolve};
 pub use crate::testbed::{Lbf, Rware, TestBed};

@@ -144,7 +144,7 @@ pub trait TestBed: Sized + Send + Sync {
     /// Agent `agent`'s valid actions in `env`, one flag per action index.
     fn action_mask(&self, env: &Self::Env, agent: usize, out: &mut [bool]);
     /// The valid actions one agent's observation `obs` shows, one flag per action
-    /// index (the `observed` mask, [`crate::runner::MaskSource`]).
+    /// index (what the runner's `observed` mask source hands an agent).
     fn observed_action_mask(&self, obs: &[f32], out: &mut [bool]);
     /// The bounds of one agent's observation, entry by entry, as the package's
     /// observation space states them.
