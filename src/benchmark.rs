@@ -2,6 +2,8 @@
 //! reference workload (64 filters x 4096 particles on Foraging-2s-8x8-2p-2f-v3), with
 //! the variants alternated in one run.
 
+mod display;
+
 use crate::counters::{CounterError, ThreadCounters};
 use crate::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
 use crate::envs::lbf::{Action, LbfScalarModel, LbfSpec};

@@ -186,18 +186,7 @@ fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCod
     ) {
         eprintln!("warning: plot not written: {e}");
     }
-    println!(
-        "{} / {}: {} env steps in {:.1} s ({:.0} env steps/s); final return over {} held episodes {:.3} [{:.3}, {:.3}]",
-        report.env,
-        report.condition,
-        report.env_steps,
-        report.seconds,
-        report.env_steps_per_s,
-        cfg.eval_episodes,
-        report.final_return,
-        report.final_ci95[0],
-        report.final_ci95[1]
-    );
+    println!("{report}");
     println!(
         "wrote {}/{{curve.csv,curve.png,curve.svg,policy.json,train.json}}",
         out.display()

@@ -128,6 +128,27 @@ pub struct TrainReport {
     pub final_return: f64,
     /// Its 95% interval.
     pub final_ci95: [f64; 2],
+    /// Held episodes of the final evaluation.
+    pub eval_episodes: usize,
+}
+
+impl std::fmt::Display for TrainReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} / {}: {} env steps in {:.1} s ({:.0} env steps/s, time limit: {}); final return over {} held episodes {:.3} [{:.3}, {:.3}]",
+            self.env,
+            self.condition,
+            self.env_steps,
+            self.seconds,
+            self.env_steps_per_s,
+            self.time_limit.name(),
+            self.eval_episodes,
+            self.final_return,
+            self.final_ci95[0],
+            self.final_ci95[1]
+        )
+    }
 }
 
 /// What the filtered condition hands the policy: the exact observation of the MAP
@@ -596,6 +617,7 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
             time_limit,
             final_return: eval.mean,
             final_ci95: eval.ci95,
+            eval_episodes: cfg.eval_episodes,
         },
     ))
 }
