@@ -3,8 +3,9 @@
 
 mod cli;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use cli::bench::BenchArgs;
+use cli::config::layered;
 use cli::envs::EnvsArgs;
 use cli::eval::{DemoArgs, EvalArgs, SweepArgs};
 use cli::experiment::ExperimentArgs;
@@ -103,20 +104,37 @@ fn main() -> ExitCode {
         eprintln!("error: {}", pfmarl::cpu::refusal(&missing));
         return ExitCode::from(2);
     }
-    let cli = Cli::parse();
+    let matches = Cli::command().get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
+    let sub = matches.subcommand().map(|(_, m)| m);
     if let Some(text) = &cli.max_memory {
         match pfmarl::budget::parse_size(text) {
             Ok(bytes) => pfmarl::budget::set_memory_limit(Some(bytes)),
             Err(e) => return fail(e),
         }
     }
+    // `--config FILE.toml` fills what the command line left out.
+    macro_rules! configured {
+        ($args:expr, $file:expr, $name:literal) => {
+            match ($file.clone(), sub) {
+                (Some(path), Some(m)) => match layered(&$args, m, &path, $name) {
+                    Ok(args) => args,
+                    Err(e) => return fail(e),
+                },
+                _ => $args,
+            }
+        };
+    }
     match cli.command {
         Command::Demo(args) => args.run(),
-        Command::Eval(args) => cli::eval::eval(&args),
-        Command::Sweep(args) => args.run(),
+        Command::Eval(args) => cli::eval::eval(&configured!(args, args.config, "eval")),
+        Command::Sweep(args) => configured!(args, args.eval.config, "sweep").run(),
         Command::Bench(args) => args.run(),
-        Command::Train(args) => args.run(),
-        Command::Experiment(args) => args.run(),
+        Command::Train(args) => configured!(args, args.config, "train").run(),
+        Command::Experiment(args) => configured!(args, args.config, "experiment").run(),
         Command::Replay(args) => args.run(),
         Command::Envs(args) => args.run(),
     }

@@ -456,3 +456,62 @@ fn sweep_runs_every_point_of_a_grid_and_refuses_a_lopsided_one() {
         "{stderr}"
     );
 }
+
+#[test]
+fn a_config_file_sets_options_and_flags_override_it() {
+    let dir = std::env::temp_dir().join(format!("pfmarl-cli-config-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("eval");
+    let file = dir.join("eval.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "episodes = 7\nnoise-sigma = 1.25\nconditions = [\"oracle\", \"filtered\"]\nparticles = 128\nout = {:?}\n",
+            out.display().to_string()
+        ),
+    )
+    .unwrap();
+    let (code, stdout, stderr) = pfmarl(&[
+        "eval",
+        "--config",
+        file.to_str().unwrap(),
+        "--episodes",
+        "3",
+    ]);
+    assert_eq!(code, 0, "{stderr}");
+    assert!(stdout.contains("3 episodes per condition"), "{stdout}");
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(doc["config"]["episodes"], 3, "the flag wins");
+    assert_eq!(
+        doc["config"]["noise"]["sigma"], 1.25,
+        "the file fills the rest"
+    );
+    assert_eq!(doc["config"]["filter"]["particles"], 128);
+    let mut conditions: Vec<&str> = doc["conditions"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .map(String::as_str)
+        .collect();
+    conditions.sort_unstable();
+    assert_eq!(conditions, ["filtered", "oracle"]);
+    // A misspelt key and a value of the wrong type name the file and the key.
+    std::fs::write(&file, "epsiodes = 3\n").unwrap();
+    let (code, _, stderr) = pfmarl(&["eval", "--config", file.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(
+        stderr.contains("eval.toml: 'epsiodes' is not an option of `pfmarl eval`"),
+        "{stderr}"
+    );
+    std::fs::write(&file, "steps = \"many\"\n").unwrap();
+    let (code, _, stderr) = pfmarl(&["train", "--config", file.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("bad value for 'steps'"), "{stderr}");
+    // A required option may come from the file.
+    let (code, _, stderr) = pfmarl(&["train", "--steps", "10"]);
+    assert_eq!(code, 2);
+    assert!(stderr.contains("--out is required"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

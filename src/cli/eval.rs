@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// The options of `pfmarl eval` (and the fixed options of `sweep`).
-#[derive(Parser, Clone)]
+#[derive(Parser, Clone, serde::Serialize, serde::Deserialize)]
 pub(crate) struct EvalArgs {
     /// A registered lbforaging id (Foraging-...) or rware id (rware-...).
     #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
@@ -74,28 +74,39 @@ pub(crate) struct EvalArgs {
     /// Folder for results.json (created if missing).
     #[arg(long)]
     pub(crate) out: Option<PathBuf>,
+    /// Options from a TOML file (keys are the long option names, e.g.
+    /// `noise-sigma = 1.0`); flags given here override it.
+    #[arg(long, value_name = "FILE.toml")]
+    #[serde(skip)]
+    pub(crate) config: Option<PathBuf>,
 }
 
 /// `pfmarl sweep`: one parameter over its values, or a grid of several, every other
 /// option fixed.
-#[derive(Args)]
+#[derive(Args, serde::Serialize, serde::Deserialize)]
 pub(crate) struct SweepArgs {
     /// A parameter to sweep: sigma, particles, alpha, beta, or a mutation rate (step,
     /// attribute, redraw). Repeat it (each with its --values) for a grid of every
     /// combination.
-    #[arg(long, required = true)]
+    #[arg(long)]
     param: Vec<String>,
     /// The values of the --param at the same position, comma separated.
-    #[arg(long, required = true, allow_negative_numbers = true)]
+    #[arg(long, allow_negative_numbers = true)]
     values: Vec<String>,
     /// The fixed evaluation options.
     #[command(flatten)]
-    eval: EvalArgs,
+    #[serde(flatten)]
+    pub(crate) eval: EvalArgs,
 }
 
 impl SweepArgs {
     /// Runs the sweep.
     pub(crate) fn run(&self) -> ExitCode {
+        if self.param.is_empty() {
+            return fail(
+                "--param and --values are required (or `param` and `values` in the --config file)",
+            );
+        }
         match grid_of(&self.param, &self.values) {
             Ok(axes) => sweep(&axes, &self.eval),
             Err(e) => fail(&e),

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// The options of `pfmarl experiment`.
-#[derive(Args)]
+#[derive(Args, serde::Serialize, serde::Deserialize)]
 pub(crate) struct ExperimentArgs {
     /// Env ids, LBF or RWARE (the paper's three by default).
     #[arg(
@@ -54,9 +54,14 @@ pub(crate) struct ExperimentArgs {
     /// Threads of the filter bank.
     #[arg(long, default_value_t = 2)]
     threads: usize,
-    /// Output folder.
+    /// Output folder (required: here or as `out` in --config).
     #[arg(long)]
-    out: PathBuf,
+    out: Option<PathBuf>,
+    /// Options from a TOML file (keys are the long option names, e.g.
+    /// `noise-sigma = 1.0`, `out = "runs/a"`); flags given here override it.
+    #[arg(long, value_name = "FILE.toml")]
+    #[serde(skip)]
+    pub(crate) config: Option<PathBuf>,
 }
 
 impl TryFrom<&ExperimentArgs> for ExperimentConfig {
@@ -80,7 +85,7 @@ impl TryFrom<&ExperimentArgs> for ExperimentConfig {
             particles: a.particles,
             variant: a.variant.variant(a.noise_sigma),
             eval_episodes: a.eval_episodes,
-            out: a.out.clone(),
+            out: a.out.clone().unwrap_or_default(),
         })
     }
 }
@@ -88,6 +93,9 @@ impl TryFrom<&ExperimentArgs> for ExperimentConfig {
 impl ExperimentArgs {
     /// Runs every training run and evaluation, with a progress bar, and writes the files.
     pub(crate) fn run(&self) -> ExitCode {
+        if self.out.is_none() {
+            return fail("--out is required (or `out` in the --config file)");
+        }
         let cfg = match ExperimentConfig::try_from(self) {
             Ok(cfg) => cfg,
             Err(e) => return fail(&e),

@@ -3,6 +3,7 @@
 //! the report. The library does the work.
 
 pub(crate) mod bench;
+pub(crate) mod config;
 pub(crate) mod envs;
 pub(crate) mod eval;
 pub(crate) mod experiment;
@@ -13,7 +14,18 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// `--variant`: which particle filter runs (docs/filter.md, Variants).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
 pub(crate) enum VariantArg {
     /// The paper's Algorithm 1, exactly (Eq. 2 logits, Eq. 3 blend, copies at the minimum weight).
     #[default]
@@ -36,7 +48,18 @@ impl VariantArg {
 }
 
 /// `--mask`: where the heuristics' valid-action masks come from.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
 pub(crate) enum MaskArg {
     /// The env's true valid actions, whatever the agents observe (the MARL convention).
     #[default]

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// The options of `pfmarl train`.
-#[derive(Args)]
+#[derive(Args, serde::Serialize, serde::Deserialize)]
 pub(crate) struct TrainArgs {
     /// A registered lbforaging or rware id.
     #[arg(long, default_value = "Foraging-2s-8x8-2p-2f-v3")]
@@ -60,13 +60,19 @@ pub(crate) struct TrainArgs {
     /// Threads of the filter bank.
     #[arg(long, default_value_t = 2)]
     threads: usize,
-    /// Output folder (created if missing).
+    /// Output folder, created if missing (required: here or as `out` in --config).
     #[arg(long)]
-    out: PathBuf,
+    out: Option<PathBuf>,
+    /// Options from a TOML file (keys are the long option names, e.g.
+    /// `noise-sigma = 1.0`, `out = "runs/a"`); flags given here override it.
+    #[arg(long, value_name = "FILE.toml")]
+    #[serde(skip)]
+    pub(crate) config: Option<PathBuf>,
 }
 
 /// `--time-limit`.
-#[derive(Clone, Copy, clap::ValueEnum)]
+#[derive(Clone, Copy, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub(crate) enum TimeLimitArg {
     /// Bootstrap from the final state's value (the cut is not part of the task).
     Bootstrap,
@@ -122,8 +128,11 @@ impl TryFrom<&TrainArgs> for TrainConfig {
 impl TrainArgs {
     /// Trains and writes the run's files.
     pub(crate) fn run(&self) -> ExitCode {
+        let Some(out) = &self.out else {
+            return fail("--out is required (or `out` in the --config file)");
+        };
         match TrainConfig::try_from(self) {
-            Ok(cfg) => train(&cfg, &self.out),
+            Ok(cfg) => train(&cfg, out),
             Err(e) => fail(&e),
         }
     }
