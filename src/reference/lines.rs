@@ -22,12 +22,25 @@ impl JsonLines {
             file: path.to_path_buf(),
             source,
         };
-        let mut file = BufReader::new(File::open(path).map_err(io_err)?);
-        let gzip = file.fill_buf().map_err(io_err)?.starts_with(&[0x1f, 0x8b]);
+        let file = BufReader::new(File::open(path).map_err(io_err)?);
+        Self::from_reader(path, Box::new(file))
+    }
+
+    /// Reads `bytes` as the file `name` (plain or gzip, as [`JsonLines::open`]).
+    pub fn from_bytes(name: &Path, bytes: Vec<u8>) -> Result<Self, ReplayError> {
+        Self::from_reader(name, Box::new(std::io::Cursor::new(bytes)))
+    }
+
+    fn from_reader(path: &Path, mut input: Box<dyn BufRead>) -> Result<Self, ReplayError> {
+        let io_err = |source| ReplayError::Io {
+            file: path.to_path_buf(),
+            source,
+        };
+        let gzip = input.fill_buf().map_err(io_err)?.starts_with(&[0x1f, 0x8b]);
         let reader: Box<dyn BufRead> = if gzip {
-            Box::new(BufReader::new(MultiGzDecoder::new(file)))
+            Box::new(BufReader::new(MultiGzDecoder::new(input)))
         } else {
-            Box::new(file)
+            input
         };
         Ok(Self {
             file: path.to_path_buf(),

@@ -113,7 +113,15 @@ impl fmt::Display for Mismatch {
 
 /// Replays one reference file (plain or gzip) against the Rust env its first line names.
 pub fn replay_file(path: &Path) -> Result<ReplayReport, ReplayError> {
-    let mut lines = JsonLines::open(path)?;
+    replay_lines(JsonLines::open(path)?)
+}
+
+/// [`replay_file`] of a file's contents; `name` names it in errors.
+pub fn replay_bytes(name: &Path, bytes: Vec<u8>) -> Result<ReplayReport, ReplayError> {
+    replay_lines(JsonLines::from_bytes(name, bytes)?)
+}
+
+fn replay_lines(mut lines: JsonLines) -> Result<ReplayReport, ReplayError> {
     let Some((line_no, first)) = lines.next_value()? else {
         return Err(lines.malformed(0, "the file is empty".into()));
     };
