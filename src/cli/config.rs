@@ -148,7 +148,10 @@ mod tests {
         let opts = Opts::from_arg_matches(&matches).unwrap();
         let dir = std::env::temp_dir().join(format!("pfmarl-config-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join(format!("{}.toml", file.len()));
+        // One file per call: the tests run in parallel.
+        static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let k = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let path = dir.join(format!("{k}.toml"));
         std::fs::write(&path, file).unwrap();
         layered(&opts, &matches, &path, "test")
     }
