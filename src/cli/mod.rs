@@ -10,21 +10,13 @@ pub(crate) mod experiment;
 pub(crate) mod replay;
 pub(crate) mod train;
 
+use clap::ValueEnum;
+use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 /// `--variant`: which particle filter runs (docs/filter.md, Variants).
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    clap::ValueEnum,
-    serde::Serialize,
-    serde::Deserialize,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub(crate) enum VariantArg {
     /// The paper's Algorithm 1, exactly (Eq. 2 logits, Eq. 3 blend, copies at the minimum weight).
@@ -48,17 +40,7 @@ impl VariantArg {
 }
 
 /// `--mask`: where the heuristics' valid-action masks come from.
-#[derive(
-    Clone,
-    Copy,
-    Debug,
-    Default,
-    PartialEq,
-    Eq,
-    clap::ValueEnum,
-    serde::Serialize,
-    serde::Deserialize,
-)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub(crate) enum MaskArg {
     /// The env's true valid actions, whatever the agents observe (the MARL convention).
