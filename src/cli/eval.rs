@@ -127,24 +127,25 @@ const SWEEP_PARAMS: [&str; 7] = [
 
 /// Pairs each --param with its --values, refusing unknown names, repeats, a count
 /// mismatch and values that are not numbers.
-fn grid_of(params: &[String], values: &[String]) -> Result<Vec<(String, Vec<f64>)>, String> {
+fn grid_of(params: &[String], values: &[String]) -> Result<Vec<(String, Vec<f64>)>, CliError> {
+    let flag = CliError::Flag;
     if params.len() != values.len() {
-        return Err(format!(
+        return Err(flag(format!(
             "{} --param but {} --values: give each --param its own --values",
             params.len(),
             values.len()
-        ));
+        )));
     }
     let mut axes: Vec<(String, Vec<f64>)> = Vec::new();
     for (p, v) in params.iter().zip(values) {
         if !SWEEP_PARAMS.contains(&p.as_str()) {
-            return Err(format!(
+            return Err(flag(format!(
                 "unknown --param '{p}': expected one of {}",
                 SWEEP_PARAMS.join(", ")
-            ));
+            )));
         }
         if axes.iter().any(|(q, _)| q == p) {
-            return Err(format!("--param {p} is given twice"));
+            return Err(flag(format!("--param {p} is given twice")));
         }
         let parsed = v
             .split(',')
@@ -153,9 +154,9 @@ fn grid_of(params: &[String], values: &[String]) -> Result<Vec<(String, Vec<f64>
                     .parse::<f64>()
                     .ok()
                     .filter(|f| f.is_finite())
-                    .ok_or_else(|| format!("--values for {p}: '{x}' is not a number"))
+                    .ok_or_else(|| flag(format!("--values for {p}: '{x}' is not a number")))
             })
-            .collect::<Result<Vec<f64>, String>>()?;
+            .collect::<Result<Vec<f64>, CliError>>()?;
         axes.push((p.clone(), parsed));
     }
     Ok(axes)
@@ -412,9 +413,8 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
     let policies = args
         .policy
         .iter()
-        .map(|p| p.parse())
-        .collect::<Result<Vec<HeuristicKind>, String>>()
-        .map_err(CliError::Flag)?;
+        .map(|p| p.parse::<HeuristicKind>().map_err(CliError::Flag))
+        .collect::<Result<Vec<_>, CliError>>()?;
     let estimate: EstimateKind = args.estimate.parse().map_err(CliError::Flag)?;
     let mut conditions = Vec::new();
     for name in &args.conditions {
