@@ -8,7 +8,7 @@ use cli::bench::BenchArgs;
 use cli::config::layered;
 use cli::envs::EnvsArgs;
 use cli::eval::{DemoArgs, EvalArgs, SweepArgs};
-use cli::experiment::ExperimentArgs;
+use cli::experiment::{AggregateArgs, ExperimentArgs};
 use cli::fail;
 use cli::replay::ReplayArgs;
 use cli::train::TrainArgs;
@@ -75,11 +75,20 @@ enum Command {
     /// filter bank. Writes curve.csv, curve.{png,svg}, policy.json (format pfmarl-ppo/1)
     /// and train.json (the curve, throughput and a final evaluation over held episodes).
     Train(TrainArgs),
-    /// The paper's comparison in one command: train PPO under each condition with
-    /// several seeds on each env, then write experiment.md (mean final return with a
-    /// 95% interval over seeds, and the same policies acting on the filter's MAP input),
-    /// experiment.json and curves_<env>.{png,svg} to --out.
+    /// The paper's comparison: train PPO under each condition with several seeds on
+    /// each env (and each point of a sweep), then write experiment.md (mean final
+    /// return with a 95% interval over seeds, and the same policies acting on the
+    /// filter's MAP input), experiment.json, cells.csv, episodes.csv and
+    /// curves_<env>.{png,svg} to --out.
+    ///
+    /// The experiment is a plan (--out/plan.json) of independent cells, one training
+    /// run each, written to --out/cells/<id>/ as each finishes. Run again on the same
+    /// folder to resume (finished cells are kept); --shard I/N runs one part (SLURM
+    /// arrays, several machines), `pfmarl aggregate` merges the parts.
     Experiment(ExperimentArgs),
+    /// Merge the finished cells of one or several experiment folders (one plan) into
+    /// experiment.md, experiment.json, cells.csv, episodes.csv and the curve plots.
+    Aggregate(AggregateArgs),
     /// Replay reference trajectories against the Rust env and report every mismatch.
     ///
     /// Accepts lbf-ref-jsonl-v1 files (scripts/record_lbf.py), rware-trajectory/1
@@ -135,6 +144,7 @@ fn main() -> ExitCode {
         Command::Bench(args) => args.run(),
         Command::Train(args) => configured!(args, args.config, "train").run(),
         Command::Experiment(args) => configured!(args, args.config, "experiment").run(),
+        Command::Aggregate(args) => args.run(),
         Command::Replay(args) => args.run(),
         Command::Envs(args) => args.run(),
     }

@@ -67,6 +67,12 @@ impl<'a, C: Serialize, R: Serialize> ResultFile<'a, C, R> {
     }
 }
 
+/// Reads a float that a result file may hold as `null`: JSON has no NaN, and
+/// serde_json writes NaN (a curve point without finished episodes) as `null`.
+pub fn null_as_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -181,7 +181,7 @@ fn experiment_writes_its_table_and_refuses_unknown_conditions() {
             .unwrap();
     assert_eq!(json["schema_version"], 1);
     assert_eq!(json["config"]["seeds"], 2);
-    let cells = &json["cells"];
+    let cells = &json["rows"];
     assert_eq!(cells[1]["on_filtered"].as_array().unwrap().len(), 2);
     // Each env family trains for its own budget, in whole rollouts of 16 envs x 64 steps.
     assert_eq!(cells[0]["env_steps"], 2048);

@@ -4,7 +4,7 @@ use super::{CliError, MaskArg, VariantArg, fail};
 use clap::{Args, Parser};
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
-use pfmarl::filter::{FilterConfig, NoiseModel};
+use pfmarl::filter::{FilterConfig, NoiseModel, Param};
 use pfmarl::harness::{self, Condition, EstimateKind, EvalConfig};
 use pfmarl::provenance::ResultFile;
 use pfmarl::rollout::{EpisodeStats, run_lbf_episode};
@@ -58,7 +58,10 @@ pub(crate) struct EvalArgs {
     /// Episodes per condition.
     #[arg(long, default_value_t = 200)]
     pub(crate) episodes: usize,
-    /// Seed (episode k resets with seed + k; noise, policies and filters derive from it).
+    /// Seed: with heuristics episode k resets with seed + k; with a trained policy
+    /// (--policy) episode k resets with the k-th seed keyed by it, as in `train` (whose
+    /// final evaluation of seed s is keyed 2^40 + s). Noise, policies and filters
+    /// derive from it.
     #[arg(long, default_value_t = 0)]
     pub(crate) seed: u64,
     /// Threads of the filter bank.
@@ -85,8 +88,8 @@ pub(crate) struct EvalArgs {
 /// option fixed.
 #[derive(Args, serde::Serialize, serde::Deserialize)]
 pub(crate) struct SweepArgs {
-    /// A parameter to sweep: sigma, particles, alpha, beta, or a mutation rate (step,
-    /// attribute, redraw). Repeat it (each with its --values) for a grid of every
+    /// A parameter to sweep: sigma, miss, flip (the noise's probabilities), particles,
+    /// alpha, beta, or a mutation rate (step, attribute, redraw). Repeat it (each with its --values) for a grid of every
     /// combination.
     #[arg(long)]
     param: Vec<String>,
@@ -114,20 +117,12 @@ impl SweepArgs {
     }
 }
 
-/// The names sweep understands.
-const SWEEP_PARAMS: [&str; 7] = [
-    "sigma",
-    "particles",
-    "alpha",
-    "beta",
-    "step",
-    "attribute",
-    "redraw",
-];
-
 /// Pairs each --param with its --values, refusing unknown names, repeats, a count
 /// mismatch and values that are not numbers.
-fn grid_of(params: &[String], values: &[String]) -> Result<Vec<(String, Vec<f64>)>, CliError> {
+pub(crate) fn grid_of(
+    params: &[String],
+    values: &[String],
+) -> Result<Vec<(Param, Vec<f64>)>, CliError> {
     let flag = CliError::Flag;
     if params.len() != values.len() {
         return Err(flag(format!(
@@ -136,15 +131,12 @@ fn grid_of(params: &[String], values: &[String]) -> Result<Vec<(String, Vec<f64>
             values.len()
         )));
     }
-    let mut axes: Vec<(String, Vec<f64>)> = Vec::new();
+    let mut axes: Vec<(Param, Vec<f64>)> = Vec::new();
     for (p, v) in params.iter().zip(values) {
-        if !SWEEP_PARAMS.contains(&p.as_str()) {
-            return Err(flag(format!(
-                "unknown --param '{p}': expected one of {}",
-                SWEEP_PARAMS.join(", ")
-            )));
-        }
-        if axes.iter().any(|(q, _)| q == p) {
+        let param = p
+            .parse::<Param>()
+            .map_err(|e| flag(format!("--param: {e}")))?;
+        if axes.iter().any(|(q, _)| *q == param) {
             return Err(flag(format!("--param {p} is given twice")));
         }
         let parsed = v
@@ -157,13 +149,13 @@ fn grid_of(params: &[String], values: &[String]) -> Result<Vec<(String, Vec<f64>
                     .ok_or_else(|| flag(format!("--values for {p}: '{x}' is not a number")))
             })
             .collect::<Result<Vec<f64>, CliError>>()?;
-        axes.push((p.clone(), parsed));
+        axes.push((param, parsed));
     }
     Ok(axes)
 }
 
 /// Every point of the grid, the first axis varying slowest.
-fn grid_points(axes: &[(String, Vec<f64>)]) -> Vec<Vec<f64>> {
+fn grid_points(axes: &[(Param, Vec<f64>)]) -> Vec<Vec<f64>> {
     let mut points = vec![Vec::new()];
     for (_, values) in axes {
         points = points
@@ -178,28 +170,6 @@ fn grid_points(axes: &[(String, Vec<f64>)]) -> Vec<Vec<f64>> {
             .collect();
     }
     points
-}
-
-/// `base` with `param` set to `v`. Sweeping sigma rescales the guided variant's
-/// likelihood with it, as `--noise-sigma` does.
-fn with_param(base: &EvalConfig, param: &str, v: f64) -> EvalConfig {
-    let mut cfg = base.clone();
-    match param {
-        "sigma" => {
-            cfg.noise.sigma = v as f32;
-            if let pfmarl::filter::Variant::Guided(_) = cfg.filter.variant {
-                cfg.filter.variant =
-                    pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(v as f32));
-            }
-        }
-        "particles" => cfg.filter.particles = v as usize,
-        "alpha" => cfg.filter.alpha = v as f32,
-        "beta" => cfg.filter.beta = v as f32,
-        "step" => cfg.filter.mutation.step = v as f32,
-        "attribute" => cfg.filter.mutation.attribute = v as f32,
-        _ => cfg.filter.mutation.redraw = v as f32,
-    }
-    cfg
 }
 
 /// `pfmarl demo`: `eval` with its defaults on fewer episodes, then the heuristics.
@@ -312,7 +282,7 @@ pub(crate) fn check_out_dir(out: Option<&std::path::Path>) -> Result<(), CliErro
     Ok(())
 }
 
-pub(crate) fn sweep(axes: &[(String, Vec<f64>)], args: &EvalArgs) -> ExitCode {
+pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
     if let Err(e) = check_out_dir(args.out.as_deref()) {
         return fail(&e);
     }
@@ -320,7 +290,7 @@ pub(crate) fn sweep(axes: &[(String, Vec<f64>)], args: &EvalArgs) -> ExitCode {
         Ok(cfg) => cfg,
         Err(e) => return fail(&e),
     };
-    let names: Vec<&str> = axes.iter().map(|(p, _)| p.as_str()).collect();
+    let names: Vec<&str> = axes.iter().map(|(p, _)| p.name()).collect();
     let points = grid_points(axes);
     let mut reports = Vec::new();
     let mut runs = Vec::new();
@@ -342,8 +312,10 @@ pub(crate) fn sweep(axes: &[(String, Vec<f64>)], args: &EvalArgs) -> ExitCode {
     );
     for point in &points {
         let mut cfg = base.clone();
-        for (name, &v) in names.iter().zip(point) {
-            cfg = with_param(&cfg, name, v);
+        for ((param, _), &v) in axes.iter().zip(point) {
+            if let Err(e) = param.apply(v, &mut cfg.noise, &mut cfg.filter) {
+                return fail(format!("--values: {e}"));
+            }
         }
         cfg.progress = false;
         let at: Vec<String> = names
@@ -394,7 +366,7 @@ pub(crate) fn sweep(axes: &[(String, Vec<f64>)], args: &EvalArgs) -> ExitCode {
         println!();
         println!("wrote {}", path.display());
         if let [(param, _)] = axes {
-            match harness::plots::plot_sweep(param, &runs, out) {
+            match harness::plots::plot_sweep(param.name(), &runs, out) {
                 Ok(()) => println!(
                     "wrote {}/sweep_return.{{png,svg}} and sweep_estimation.{{png,svg}}",
                     out.display()

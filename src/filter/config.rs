@@ -5,7 +5,7 @@ use super::variant::Variant;
 use thiserror::Error;
 
 /// How the particles are first drawn (docs/filter.md, Initialisation).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum InitMode {
     /// From the env's reset distribution only.
@@ -15,7 +15,7 @@ pub enum InitMode {
 }
 
 /// The filter's hyperparameters, validated by [`FilterConfig::validate`].
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FilterConfig {
     /// Number of particles J.
     pub particles: usize,

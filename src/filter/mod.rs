@@ -7,6 +7,7 @@
 //! - [`FilterBank`]: B filters on the caller and a crew of helper threads, bit-identical for any thread count.
 //! - [`Variant`]: the paper's filter, or the guided one (likelihood weights, resampling, proposals).
 //! - [`NoiseModel`]: the observation noise the filter is fed.
+//! - [`Param`]: the noise and filter parameters sweeps and plans vary, by name.
 
 mod bank;
 mod config;
@@ -14,6 +15,7 @@ mod crew;
 mod estimate;
 mod model;
 pub mod noise;
+mod param;
 mod particle_filter;
 mod phases;
 mod select;
@@ -24,6 +26,7 @@ pub use bank::{BankError, FilterBank, UpdateTiming};
 pub use config::{FilterConfig, FilterConfigError, InitMode};
 pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
 pub use noise::{EntityGroup, NoiseModel, ObsLayout};
+pub use param::{Param, ParamError};
 pub use particle_filter::{CopyCensus, ParticleFilter, Scratch, UpdateError};
 pub use phases::{Phase, PhaseTimes};
 pub use select::{select_top, threshold_key};

@@ -10,7 +10,7 @@ use wide::u32x8;
 /// Each refilled copy independently gets each kind with its probability; what a
 /// kind means is the model's (LBF: move an entity one cell, change a level within
 /// its range, re-draw an unseen food).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MutationRates {
     /// Move one entity (an agent, a food, a shelf...) one cell.
     pub step: f32,

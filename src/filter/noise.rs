@@ -27,7 +27,7 @@ pub struct ObsLayout {
 }
 
 /// Noise applied to each agent's clean observation, per step, from a seeded stream.
-#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct NoiseModel {
     /// Standard deviation of the additive Gaussian on every entry.
     pub sigma: f32,

@@ -13,7 +13,7 @@ use super::weights::exp_nonpositive;
 use wide::f32x8;
 
 /// The filter's variant.
-#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Variant {
     /// The paper's Algorithm 1, exactly: Eq. 2 logits, the Eq. 3 blend, copies of the
@@ -26,7 +26,7 @@ pub enum Variant {
 }
 
 /// The guided variant's parameters (docs/filter.md, Variants).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Guided {
     /// The log-likelihood scale: `log w_i += -scale * sum_j ||h_j(x_i) - o_j||^2`. The
     /// exact Gaussian likelihood has `1 / (2 sigma^2)`; [`Guided::for_sigma`] tempers it.

@@ -1,22 +1,29 @@
-//! `pfmarl experiment`: the paper's comparison in one command. For every env,
-//! train under each observation condition with several seeds, then write one
-//! table (mean final return over seeds, 95% interval) and one plot of learning
-//! curves per env.
+//! `pfmarl experiment`: the paper's comparison (PPO trained under each observation
+//! condition, several seeds) as a [`Plan`] of independent cells. [`run`] runs the cells
+//! of one shard into an experiment folder, skipping those already finished (so a
+//! killed run resumes where it stopped); [`super::aggregate`] merges the folders into
+//! the tables, files and plots.
+//!
+//! An experiment folder holds `plan.json` and `cells/<id>/` per finished cell
+//! (docs/experiments.md).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::ppo::PpoConfig;
-use super::train::{EVAL_SEED_OFFSET, FilteredInput, TrainConfig, TrainReport, evaluate, train};
-use crate::filter::{FilterConfig, NoiseModel};
-use crate::harness::plots::plot_curves;
-use crate::harness::stats::MeanCi;
+use super::cell::{CELLS, clear_attempts, finished_ids, run_cell, write_file};
+use super::plan::{Cell, Plan, PlanError};
+use super::train::FilteredInput;
 use crate::runner::Condition;
 
+/// The plan's file in an experiment folder.
+pub const PLAN_FILE: &str = "plan.json";
+
 /// One row of the comparison: a condition and, for filtered, what it hands the policy.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+/// Plans write it as its label (`filtered-mean:8`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(into = "String", try_from = "String")]
 pub struct Arm {
     /// The observation condition.
     pub condition: Condition,
@@ -64,6 +71,20 @@ impl std::str::FromStr for Arm {
     }
 }
 
+impl From<Arm> for String {
+    fn from(arm: Arm) -> String {
+        arm.label()
+    }
+}
+
+impl TryFrom<String> for Arm {
+    type Error = ExperimentError;
+
+    fn try_from(s: String) -> Result<Self, ExperimentError> {
+        s.parse()
+    }
+}
+
 /// Why an experiment cannot start or finish.
 #[derive(Debug, Error)]
 pub enum ExperimentError {
@@ -75,6 +96,9 @@ pub enum ExperimentError {
     /// A training run or an evaluation refused.
     #[error(transparent)]
     Train(#[from] super::train::TrainError),
+    /// A plan that cannot run.
+    #[error(transparent)]
+    Plan(#[from] PlanError),
     /// The output folder or a file in it cannot be written.
     #[error("cannot write to {}: {source}", dir.display())]
     Write {
@@ -83,188 +107,230 @@ pub enum ExperimentError {
         /// The operating system's error.
         source: std::io::Error,
     },
+    /// A plan or cell record that cannot be read.
+    #[error("{}: {reason}", path.display())]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// The folder holds another plan's experiment.
+    #[error(
+        "{} holds another experiment: its plan has {field} = {there}, this one {here}; use another folder, or --plan {} to go on with that one",
+        dir.display(),
+        dir.join(PLAN_FILE).display()
+    )]
+    OtherPlan {
+        /// The folder.
+        dir: PathBuf,
+        /// The first field that differs.
+        field: String,
+        /// Its value in the folder's plan.
+        there: String,
+        /// Its value in this plan.
+        here: String,
+    },
+    /// A shard that is not `I/N` with `1 <= I <= N`.
+    #[error("--shard '{0}': expected I/N with 1 <= I <= N (e.g. 2/4)")]
+    Shard(String),
+    /// Folders to aggregate that lack some of the plan's cells.
+    #[error(
+        "{missing} of the plan's {total} cells are not finished in these folders (first: {first}); run them, or pass the folders that hold them"
+    )]
+    Missing {
+        /// How many.
+        missing: usize,
+        /// Of how many.
+        total: usize,
+        /// The first missing id.
+        first: String,
+    },
+    /// Two folders hold the same cell with different results.
+    #[error("cell {id} differs between {} and {}: the folders were not made by the same code and plan", a.display(), b.display())]
+    Conflict {
+        /// The cell.
+        id: String,
+        /// One record.
+        a: PathBuf,
+        /// The other.
+        b: PathBuf,
+    },
 }
 
-/// What to run.
-#[derive(Clone, Debug, Serialize)]
-pub struct ExperimentConfig {
-    /// Env ids.
-    pub envs: Vec<String>,
-    /// Conditions (rows of the table).
-    pub conditions: Vec<Arm>,
-    /// Seeds per (env, condition): 0..seeds.
-    pub seeds: u64,
-    /// Env steps per run on LBF ids.
-    pub steps: u64,
-    /// Env steps per run on RWARE ids.
-    pub rware_steps: u64,
-    /// Observation noise sigma.
-    pub sigma: f32,
-    /// Envs per run.
-    pub envs_per_run: usize,
-    /// Filter-bank threads.
-    pub threads: usize,
-    /// Particles (filtered).
-    pub particles: usize,
-    /// The filter of the filtered condition: the paper's or the guided variant.
-    pub variant: crate::filter::Variant,
-    /// Held episodes of each final evaluation.
-    pub eval_episodes: usize,
-    /// Output folder.
-    pub out: PathBuf,
+/// The part of a plan's cells one process runs: those with `index % count == index - 1`
+/// (`--shard I/N`, as SLURM array jobs number their tasks).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    /// I, from 1.
+    pub index: usize,
+    /// N.
+    pub count: usize,
 }
 
-/// One (env, condition) cell of the table.
-#[derive(Clone, Debug, Serialize)]
-pub struct Cell {
-    /// Env id.
-    pub env: String,
-    /// Condition name.
-    pub condition: String,
-    /// Final returns, one per seed.
-    pub final_returns: Vec<f64>,
-    /// Their mean.
-    pub mean: f64,
-    /// 95% interval over seeds.
-    pub ci95: [f64; 2],
-    /// Env steps trained per run.
-    pub env_steps: u64,
-    /// Mean training throughput.
-    pub env_steps_per_s: f64,
-    /// The same policies acting on the filter's MAP input (same held episodes), one
-    /// per seed: what the filter is worth to a policy trained on this condition.
-    pub on_filtered: Vec<f64>,
-    /// Their mean and 95% interval over seeds.
-    pub on_filtered_mean: f64,
-    /// The interval.
-    pub on_filtered_ci95: [f64; 2],
+impl Shard {
+    /// Every cell.
+    pub const ALL: Shard = Shard { index: 1, count: 1 };
+
+    /// Whether `cell` is this shard's.
+    pub fn has(&self, cell: &Cell) -> bool {
+        cell.index % self.count == self.index - 1
+    }
 }
 
-/// Runs everything; returns the Markdown table (also written to `experiment.md`).
-pub fn run(cfg: &ExperimentConfig, progress: &dyn Fn(&str)) -> Result<String, ExperimentError> {
-    let write_error = |source| ExperimentError::Write {
-        dir: cfg.out.clone(),
+impl std::str::FromStr for Shard {
+    type Err = ExperimentError;
+
+    fn from_str(s: &str) -> Result<Self, ExperimentError> {
+        let bad = || ExperimentError::Shard(s.to_string());
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (
+            i.trim().parse::<usize>().map_err(|_| bad())?,
+            n.trim().parse::<usize>().map_err(|_| bad())?,
+        );
+        if index == 0 || index > count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+/// Makes `dir` the folder of `plan`'s experiment: creates it with `plan.json`, or,
+/// when it already holds one, checks that it is the same plan (so that its finished
+/// cells can be reused).
+pub fn prepare(plan: &Plan, dir: &Path) -> Result<(), ExperimentError> {
+    plan.validate()?;
+    let write = |source| ExperimentError::Write {
+        dir: dir.to_path_buf(),
         source,
     };
-    std::fs::create_dir_all(&cfg.out).map_err(write_error)?;
-    let mut cells = Vec::new();
-    for env in &cfg.envs {
-        let mut curves = Vec::new();
-        for &arm in &cfg.conditions {
-            let condition = arm.condition;
-            let mut reports: Vec<TrainReport> = Vec::new();
-            let mut on_filtered = Vec::new();
-            for seed in 0..cfg.seeds {
-                progress(&format!("{env} / {} / seed {seed}", arm.label()));
-                let filter = FilterConfig {
-                    particles: cfg.particles,
-                    variant: cfg.variant,
-                    ..FilterConfig::default()
-                };
-                let noise = NoiseModel::gaussian(cfg.sigma);
-                let (mut agent, report) = train(&TrainConfig {
-                    env: env.clone(),
-                    condition,
-                    filtered_input: arm.input,
-                    noise,
-                    steps: if crate::testbed::family_of(env) == Ok(crate::testbed::Family::Rware) {
-                        cfg.rware_steps
-                    } else {
-                        cfg.steps
-                    },
-                    envs: cfg.envs_per_run,
-                    seed,
-                    threads: cfg.threads,
-                    filter,
-                    ppo: PpoConfig::default(),
-                    eval_episodes: cfg.eval_episodes,
-                    progress: false,
-                })?;
-                // The trained policy on the filter's input, on its final evaluation's episodes.
-                let filtered = evaluate(
-                    &mut agent,
-                    env,
-                    Condition::Filtered,
-                    noise,
-                    filter,
-                    FilteredInput::Map,
-                    cfg.eval_episodes,
-                    seed + EVAL_SEED_OFFSET,
-                    cfg.threads,
-                )
-                .map(|returns| MeanCi::of(&returns))?;
-                on_filtered.push(filtered.mean);
-                reports.push(report);
-            }
-            let finals: Vec<f64> = reports.iter().map(|r| r.final_return).collect();
-            let summary = MeanCi::of(&finals);
-            // The mean curve over seeds (every seed has the same x values).
-            let points: Vec<(f64, f64)> = (0..reports[0].curve.len())
-                .filter_map(|k| {
-                    let ys: Vec<f64> = reports
-                        .iter()
-                        .map(|r| r.curve[k].mean_return)
-                        .filter(|v| v.is_finite())
-                        .collect();
-                    (!ys.is_empty()).then(|| {
-                        (
-                            reports[0].curve[k].env_steps as f64,
-                            ys.iter().sum::<f64>() / ys.len() as f64,
-                        )
-                    })
-                })
-                .collect();
-            curves.push((condition, arm.label(), points));
-            let on = MeanCi::of(&on_filtered);
-            cells.push(Cell {
-                on_filtered,
-                on_filtered_mean: on.mean,
-                on_filtered_ci95: on.ci95,
-                env_steps: reports[0].env_steps,
-                env: env.clone(),
-                condition: arm.label(),
-                final_returns: finals,
-                mean: summary.mean,
-                ci95: summary.ci95,
-                env_steps_per_s: reports.iter().map(|r| r.env_steps_per_s).sum::<f64>()
-                    / reports.len() as f64,
-            });
+    std::fs::create_dir_all(dir.join(CELLS)).map_err(write)?;
+    let path = dir.join(PLAN_FILE);
+    if path.exists() {
+        let there = read_plan(&path)?;
+        return match first_difference(&there, plan) {
+            None => Ok(()),
+            Some((field, there, here)) => Err(ExperimentError::OtherPlan {
+                dir: dir.to_path_buf(),
+                field,
+                there,
+                here,
+            }),
+        };
+    }
+    let text = serde_json::to_string_pretty(plan).unwrap_or_default();
+    write_file(&path, &text).map_err(write)
+}
+
+/// Reads and validates a plan file.
+pub fn read_plan(path: &Path) -> Result<Plan, ExperimentError> {
+    let bad = |reason: String| ExperimentError::Read {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let plan: Plan = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    plan.validate().map_err(|e| bad(e.to_string()))?;
+    Ok(plan)
+}
+
+/// The first top-level field where two plans differ, with both values.
+fn first_difference(a: &Plan, b: &Plan) -> Option<(String, String, String)> {
+    let (va, vb) = (serde_json::to_value(a).ok()?, serde_json::to_value(b).ok()?);
+    let (oa, ob) = (va.as_object()?, vb.as_object()?);
+    oa.keys()
+        .chain(ob.keys())
+        .find(|k| oa.get(*k) != ob.get(*k))
+        .map(|k| {
+            let show = |v: Option<&serde_json::Value>| {
+                v.map_or_else(|| "(absent)".to_string(), |v| v.to_string())
+            };
+            (k.clone(), show(oa.get(k)), show(ob.get(k)))
+        })
+}
+
+/// What [`run`] did.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RunSummary {
+    /// The cells this call ran.
+    pub ran: Vec<String>,
+    /// This shard's cells found finished and skipped.
+    pub skipped: usize,
+    /// The plan's cells finished in the folder now (all shards).
+    pub finished: usize,
+    /// The plan's cells.
+    pub total: usize,
+}
+
+/// Runs the unfinished cells of `shard` into `dir` (after [`prepare`]), each on a
+/// filter bank of `threads` threads; `on_start` hears of each cell before it runs.
+pub fn run(
+    plan: &Plan,
+    dir: &Path,
+    shard: Shard,
+    threads: usize,
+    on_start: &dyn Fn(&Cell),
+) -> Result<RunSummary, ExperimentError> {
+    prepare(plan, dir)?;
+    let done = finished_ids(dir);
+    let mine: Vec<Cell> = plan.cells().into_iter().filter(|c| shard.has(c)).collect();
+    let (finished, todo): (Vec<Cell>, Vec<Cell>) =
+        mine.into_iter().partition(|c| done.contains(&c.id));
+    let mut ran = Vec::new();
+    for cell in &todo {
+        on_start(cell);
+        clear_attempts(&dir.join(CELLS), &cell.id).map_err(|source| ExperimentError::Write {
+            dir: dir.join(CELLS),
+            source,
+        })?;
+        run_cell(plan, cell, threads, dir)?;
+        ran.push(cell.id.clone());
+    }
+    let now = finished_ids(dir);
+    let cells = plan.cells();
+    Ok(RunSummary {
+        ran,
+        skipped: finished.len(),
+        finished: cells.iter().filter(|c| now.contains(&c.id)).count(),
+        total: cells.len(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shards_split_the_cells_into_disjoint_parts_that_cover_them() {
+        let shards: Vec<Shard> = ["1/3", "2/3", "3/3"]
+            .iter()
+            .map(|s| s.parse().unwrap())
+            .collect();
+        for index in 0..10 {
+            let cell = Cell {
+                index,
+                id: String::new(),
+                env: String::new(),
+                condition: "oracle".parse().unwrap(),
+                seed: 0,
+                point: Vec::new(),
+            };
+            assert_eq!(shards.iter().filter(|s| s.has(&cell)).count(), 1);
+            assert!(Shard::ALL.has(&cell));
         }
-        let stem = cfg.out.join(format!("curves_{env}"));
-        if let Err(e) = plot_curves(
-            &stem,
-            &format!("{env}: PPO learning curves, sigma {}", cfg.sigma),
-            &curves,
-        ) {
-            eprintln!("warning: plot not written: {e}");
+        for bad in ["0/2", "3/2", "1", "a/b", "1/0"] {
+            assert!(bad.parse::<Shard>().is_err(), "{bad}");
         }
     }
-    let mut md = String::from(
-        "| env | condition | mean final return | 95% CI (seeds) | per seed | train env steps/s | acting on filtered (MAP) | 95% CI |\n|---|---|---|---|---|---|---|---|\n",
-    );
-    for c in &cells {
-        let per: Vec<String> = c.final_returns.iter().map(|v| format!("{v:.3}")).collect();
-        md.push_str(&format!(
-            "| {} | {} | {:.3} | [{:.3}, {:.3}] | {} | {:.0} | {:.3} | [{:.3}, {:.3}] |\n",
-            c.env,
-            c.condition,
-            c.mean,
-            c.ci95[0],
-            c.ci95[1],
-            per.join(", "),
-            c.env_steps_per_s,
-            c.on_filtered_mean,
-            c.on_filtered_ci95[0],
-            c.on_filtered_ci95[1],
-        ));
+
+    #[test]
+    fn arms_are_written_as_their_labels() {
+        let arm: Arm = "filtered-mean:8".parse().unwrap();
+        assert_eq!(serde_json::to_string(&arm).unwrap(), "\"filtered-mean:8\"");
+        assert_eq!(
+            serde_json::from_str::<Arm>("\"filtered-mean:8\"").unwrap(),
+            arm
+        );
+        assert!(serde_json::from_str::<Arm>("\"hazy\"").is_err());
     }
-    std::fs::write(cfg.out.join("experiment.md"), &md).map_err(write_error)?;
-    std::fs::write(
-        cfg.out.join("experiment.json"),
-        crate::provenance::ResultFile::new(cfg, &serde_json::json!({ "cells": &cells }))
-            .to_json()
-            .unwrap_or_default(),
-    )
-    .map_err(write_error)?;
-    Ok(md)
 }

@@ -261,7 +261,7 @@ pub struct Rollout {
 }
 
 /// What one PPO update did.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct UpdateStats {
     /// Mean policy loss over the minibatches.
     pub policy_loss: f32,

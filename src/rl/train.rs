@@ -3,13 +3,13 @@
 //! each step).
 
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::ppo::{PpoAgent, PpoConfig, Rollout, TimeLimit, UpdateStats, gae};
 use crate::filter::{FilterConfig, NoiseModel};
 use crate::harness::stats::MeanCi;
-use crate::rng::stream;
+use crate::rng::{episode_seed, stream};
 use crate::runner::Condition;
 use crate::runner::{EstimateKind, LockStep};
 use crate::testbed::{AnyTestBed, EpisodeEnd, Family, resolve};
@@ -61,7 +61,7 @@ pub enum TrainError {
 }
 
 /// One training run.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
     /// An LBF id or an RWARE id.
     pub env: String,
@@ -91,7 +91,7 @@ pub struct TrainConfig {
 }
 
 /// One point of the learning curve.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CurvePoint {
     /// Env steps so far (all envs).
     pub env_steps: u64,
@@ -99,7 +99,9 @@ pub struct CurvePoint {
     pub update: usize,
     /// Episodes finished so far.
     pub episodes: usize,
-    /// Mean team return of the episodes finished since the previous point (NaN if none).
+    /// Mean team return of the episodes finished since the previous point (NaN if
+    /// none; JSON has no NaN, so files hold `null` there).
+    #[serde(deserialize_with = "crate::provenance::null_as_nan")]
     pub mean_return: f64,
     /// The update's statistics.
     pub stats: UpdateStats,
@@ -128,6 +130,8 @@ pub struct TrainReport {
     pub final_return: f64,
     /// Its 95% interval.
     pub final_ci95: [f64; 2],
+    /// Each held episode's team return, in the order they finished.
+    pub eval_returns: Vec<f64>,
     /// Held episodes of the final evaluation.
     pub eval_episodes: usize,
 }
@@ -158,7 +162,7 @@ impl std::fmt::Display for TrainReport {
 /// where the particles disagree, the mean says so (values between cells), where the
 /// MAP states one guess with full confidence. `K` bounds the cost (K observations per
 /// env per step, against J for the full posterior mean).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub enum FilteredInput {
     /// `h_j(MAP particle)`.
     Map,
@@ -199,8 +203,9 @@ impl std::str::FromStr for FilteredInput {
 /// Salts of the streams of a run.
 const TRAIN_NOISE: u64 = 0x7EA1_0001;
 const TRAIN_POLICY: u64 = 0x7EA1_0002;
-/// Held episodes of a run's final evaluation reset from `seed + EVAL_SEED_OFFSET`
-/// (disjoint from the training episodes' seeds).
+/// The key of a run's final evaluation: `seed + EVAL_SEED_OFFSET`. Its held episodes
+/// reset from [`episode_seed`] under that key, a sequence apart from the training
+/// episodes' (keyed by `seed`) and from every other seed's.
 pub const EVAL_SEED_OFFSET: u64 = 1 << 40;
 
 /// What a runner hands the policy, and how it is made.
@@ -213,7 +218,8 @@ struct Inputs {
 }
 
 /// B envs of one test bed in lock step, and the policy inputs of the chosen condition.
-/// A finished episode's env resets at once with the next seed of the run's sequence.
+/// A finished episode's env resets at once with the next seed of the run's sequence
+/// (episode `k` resets with `episode_seed(seed, k)`; env `e` starts with episode `e`).
 pub struct BankRunner<B: TestBed> {
     lock: LockStep<B>,
     condition: Condition,
@@ -250,7 +256,9 @@ impl<B: TestBed> BankRunner<B> {
         let model = (condition == Condition::Filtered)
             .then(|| bed.model())
             .transpose()?;
-        let made = (0..envs).map(|e| bed.make_env(seed + e as u64)).collect();
+        let made = (0..envs)
+            .map(|e| bed.make_env(episode_seed(seed, e as u64)))
+            .collect();
         let rngs = (0..envs)
             .map(|e| stream(seed ^ TRAIN_NOISE, e as u64))
             .collect();
@@ -329,7 +337,7 @@ impl<B: TestBed> BankRunner<B> {
                 let episode = self.episodes_started;
                 self.episodes_started += 1;
                 self.lock
-                    .reset_env(e, Some(self.seed.wrapping_add(episode)));
+                    .reset_env(e, Some(episode_seed(self.seed, episode)));
                 self.lock.observe(e);
                 self.lock.restart_filter(e, episode)?;
             }
@@ -357,7 +365,7 @@ macro_rules! on_bank {
 }
 
 impl Runner {
-    /// B envs of `id` reset with seeds `seed + e`.
+    /// B envs of `id`, env `e` reset with `episode_seed(seed, e)`.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         id: &str,
@@ -602,8 +610,8 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
         cfg.eval_episodes,
         cfg.seed + EVAL_SEED_OFFSET,
         cfg.threads,
-    )
-    .map(|returns| MeanCi::of(&returns))?;
+    )?;
+    let summary = MeanCi::of(&eval);
     Ok((
         agent,
         TrainReport {
@@ -615,8 +623,9 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
             env_steps_per_s: env_steps as f64 / seconds.max(1e-9),
             curve,
             time_limit,
-            final_return: eval.mean,
-            final_ci95: eval.ci95,
+            final_return: summary.mean,
+            final_ci95: summary.ci95,
+            eval_returns: eval,
             eval_episodes: cfg.eval_episodes,
         },
     ))
@@ -665,7 +674,7 @@ impl Bootstrap {
     }
 }
 
-/// The team return of each of `episodes` episodes (seeds from `seed`) with the policy
+/// The team return of each of `episodes` episodes (the sequence keyed by `seed`) with the policy
 /// acting (sampled actions) on the condition's inputs, in the order they finished (the
 /// envs run in lock step, so a short episode finishes first); `MeanCi::of` summarises them.
 #[allow(clippy::too_many_arguments)]

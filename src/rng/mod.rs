@@ -18,6 +18,18 @@ pub fn stream(root_seed: u64, index: u64) -> Xoshiro256PlusPlus {
     Xoshiro256PlusPlus::seed_from_u64(z ^ (z >> 31))
 }
 
+/// The env reset seed of episode `k` of the episode sequence keyed by `key`.
+///
+/// A keyed draw rather than `key + k`: the sequences of two keys share no seed (but
+/// for a 2^-64 chance per pair), so runs with different seeds train and evaluate on
+/// different episodes, and their spread over seeds is not understated.
+pub fn episode_seed(key: u64, k: u64) -> u64 {
+    stream(key ^ EPISODE_SEEDS, k).next_u64()
+}
+
+/// The salt of [`episode_seed`]'s streams (apart from every other stream of a key).
+const EPISODE_SEEDS: u64 = 0xE915_0DE5_5EED_0001;
+
 /// A uniform index in `0..len` (`len > 0`) by Lemire's multiply-shift on 64 bits.
 ///
 /// The bias is below `len / 2^64`, far under anything a policy could notice.

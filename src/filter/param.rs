@@ -1,0 +1,189 @@
+//! The noise and filter parameters that sweeps and experiment plans vary, by name.
+
+use super::config::FilterConfig;
+use super::noise::NoiseModel;
+use super::variant::{Guided, Variant};
+use thiserror::Error;
+
+/// A parameter a sweep or a plan sets to each of its values.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Param {
+    /// The noise's Gaussian sigma (the guided variant's likelihood follows it).
+    Sigma,
+    /// The probability that an entity drops out of an observation.
+    Miss,
+    /// The probability that a binary entry flips.
+    Flip,
+    /// Particles per filter (a whole number).
+    Particles,
+    /// The weight memory alpha.
+    Alpha,
+    /// The kept fraction beta.
+    Beta,
+    /// The mutation rate of a position step.
+    Step,
+    /// The mutation rate of an attribute.
+    Attribute,
+    /// The mutation rate of a redraw from the prior.
+    Redraw,
+}
+
+/// A name that is no parameter, or a value a parameter cannot take.
+#[derive(Debug, Error, PartialEq)]
+pub enum ParamError {
+    /// Not one of [`Param::ALL`].
+    #[error(
+        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw"
+    )]
+    Unknown(String),
+    /// `particles` takes whole numbers of at least 1.
+    #[error("particles = {0}: expected a whole number of at least 1")]
+    Particles(f64),
+    /// Every value must be finite.
+    #[error("{param} = {value}: expected a finite number")]
+    NotFinite {
+        /// The parameter.
+        param: &'static str,
+        /// Its value.
+        value: f64,
+    },
+}
+
+impl Param {
+    /// Every parameter, in the order of the docs.
+    pub const ALL: [Param; 9] = [
+        Param::Sigma,
+        Param::Miss,
+        Param::Flip,
+        Param::Particles,
+        Param::Alpha,
+        Param::Beta,
+        Param::Step,
+        Param::Attribute,
+        Param::Redraw,
+    ];
+
+    /// Its name on the command line, in plans and in result files.
+    pub fn name(self) -> &'static str {
+        match self {
+            Param::Sigma => "sigma",
+            Param::Miss => "miss",
+            Param::Flip => "flip",
+            Param::Particles => "particles",
+            Param::Alpha => "alpha",
+            Param::Beta => "beta",
+            Param::Step => "step",
+            Param::Attribute => "attribute",
+            Param::Redraw => "redraw",
+        }
+    }
+
+    /// Sets the parameter to `v` in `noise` or `filter`. Range checks are left to
+    /// [`NoiseModel::validate`] and [`FilterConfig::validate`], which every run calls.
+    pub fn apply(
+        self,
+        v: f64,
+        noise: &mut NoiseModel,
+        filter: &mut FilterConfig,
+    ) -> Result<(), ParamError> {
+        if !v.is_finite() {
+            return Err(ParamError::NotFinite {
+                param: self.name(),
+                value: v,
+            });
+        }
+        let x = v as f32;
+        match self {
+            Param::Sigma => {
+                noise.sigma = x;
+                if let Variant::Guided(_) = filter.variant {
+                    filter.variant = Variant::Guided(Guided::for_sigma(x));
+                }
+            }
+            Param::Miss => noise.miss_prob = x,
+            Param::Flip => noise.flip_prob = x,
+            Param::Particles => {
+                if v < 1.0 || v.fract() != 0.0 || v > usize::MAX as f64 {
+                    return Err(ParamError::Particles(v));
+                }
+                filter.particles = v as usize;
+            }
+            Param::Alpha => filter.alpha = x,
+            Param::Beta => filter.beta = x,
+            Param::Step => filter.mutation.step = x,
+            Param::Attribute => filter.mutation.attribute = x,
+            Param::Redraw => filter.mutation.redraw = x,
+        }
+        Ok(())
+    }
+}
+
+impl std::str::FromStr for Param {
+    type Err = ParamError;
+
+    fn from_str(s: &str) -> Result<Self, ParamError> {
+        Param::ALL
+            .into_iter()
+            .find(|p| p.name() == s.trim().to_ascii_lowercase())
+            .ok_or_else(|| ParamError::Unknown(s.to_string()))
+    }
+}
+
+impl std::fmt::Display for Param {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_parameter_sets_its_own_field_and_names_round_trip() {
+        for p in Param::ALL {
+            assert_eq!(p.name().parse::<Param>(), Ok(p));
+            let (mut noise, mut filter) = (NoiseModel::gaussian(0.5), FilterConfig::default());
+            p.apply(3.0, &mut noise, &mut filter).unwrap();
+            let set = [
+                noise.sigma,
+                noise.miss_prob,
+                noise.flip_prob,
+                filter.particles as f32,
+                filter.alpha,
+                filter.beta,
+                filter.mutation.step,
+                filter.mutation.attribute,
+                filter.mutation.redraw,
+            ];
+            // Exactly the parameter's own field became 3.
+            let threes: Vec<usize> = (0..set.len()).filter(|&k| set[k] == 3.0).collect();
+            assert_eq!(
+                threes,
+                vec![Param::ALL.iter().position(|&q| q == p).unwrap()]
+            );
+        }
+    }
+
+    #[test]
+    fn sigma_rescales_the_guided_likelihood_and_bad_values_are_refused() {
+        let mut noise = NoiseModel::gaussian(0.5);
+        let mut filter = FilterConfig {
+            variant: Variant::Guided(Guided::for_sigma(0.5)),
+            ..FilterConfig::default()
+        };
+        Param::Sigma.apply(1.0, &mut noise, &mut filter).unwrap();
+        assert_eq!(filter.variant, Variant::Guided(Guided::for_sigma(1.0)));
+        assert_eq!(
+            Param::Particles.apply(2.5, &mut noise, &mut filter),
+            Err(ParamError::Particles(2.5))
+        );
+        assert!(
+            Param::Alpha
+                .apply(f64::NAN, &mut noise, &mut filter)
+                .is_err()
+        );
+        assert!("temperature".parse::<Param>().is_err());
+    }
+}
