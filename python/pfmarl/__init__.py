@@ -10,6 +10,8 @@ Filter Guided State Estimation for MARL" as a SIMD filter bank, from Python:
   clean, noisy, filtered or rounded ones.
 - :class:`FilterBank`: the filter bank on numpy arrays.
 - :class:`wrappers.FilteredObservations`: a filter on the real packages' envs.
+- :func:`run_cell` and :mod:`experiment`: an experiment plan's cells, one at a
+  time, for any scheduler (:mod:`ray_experiment` runs them on Ray).
 
 See docs/python.md in the repository for the conventions.
 """
@@ -25,6 +27,8 @@ from .bank import FilterBank  # noqa: E402
 from .pettingzoo_env import ParallelEnv, parallel_env  # noqa: E402
 from .vector import VectorEnv, vector_env  # noqa: E402
 from . import wrappers  # noqa: E402
+from . import experiment  # noqa: E402
+from .experiment import run_cell  # noqa: E402
 
 __version__: str = _native.__version__
 
@@ -33,7 +37,9 @@ __all__ = [
     "ParallelEnv",
     "VectorEnv",
     "env_ids",
+    "experiment",
     "parallel_env",
+    "run_cell",
     "vector_env",
     "wrappers",
 ]

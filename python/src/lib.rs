@@ -3,7 +3,8 @@
 //! Thin classes over the core crate: [`Env`] (one exact env, for the PettingZoo
 //! class), [`VectorEnv`] (the core's `VecRunner`), [`FilterBank`] (the core's bank on
 //! numpy arrays) and [`Noise`] (the noise model, for the wrapper of the packages'
-//! envs). Every hot call writes into numpy buffers the caller preallocated and runs
+//! envs), and the experiment functions (a plan's cells, one cell's run, the
+//! aggregate) that `pfmarl.experiment` and its Ray driver call. Every hot call writes into numpy buffers the caller preallocated and runs
 //! with the GIL released; a Rust panic becomes a `RuntimeError`, never an abort.
 //! Argument checks with friendly messages are the Python layer's; the checks here
 //! are the last line (shapes, ranges), so bad input is a `ValueError`, never UB.
@@ -20,7 +21,7 @@ use pfmarl::runner::{
     Condition, EstimateKind, MaskSource, StepBuffers, VecConfig, VecRunner, estimate_observations,
 };
 use pfmarl::testbed::{AnyTestBed, Lbf, Rware, TestBed, resolve_with};
-use pyo3::exceptions::{PyImportError, PyMemoryError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyImportError, PyMemoryError, PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -875,6 +876,87 @@ impl Noise {
     }
 }
 
+/// An experiment error as a Python exception: a bad plan or folder is a
+/// `ValueError`, a file that cannot be written an `OSError`.
+fn experiment_error(e: pfmarl::rl::experiment::ExperimentError) -> PyErr {
+    match e {
+        pfmarl::rl::experiment::ExperimentError::Write { .. } => PyOSError::new_err(e.to_string()),
+        other => value_error(other),
+    }
+}
+
+/// The plan in the JSON text `plan` (`origin` names it in errors).
+fn plan_of(plan: &str, origin: &str) -> PyResult<pfmarl::rl::plan::Plan> {
+    pfmarl::rl::experiment::parse_plan(plan, std::path::Path::new(origin)).map_err(experiment_error)
+}
+
+/// Makes `out_dir` the folder of the plan (writes plan.json, or checks the one
+/// there) and returns the ids of its unfinished cells, in the plan's order.
+#[pyfunction]
+fn experiment_prepare(plan: &str, origin: &str, out_dir: &str) -> PyResult<Vec<String>> {
+    let plan = plan_of(plan, origin)?;
+    let dir = std::path::Path::new(out_dir);
+    pfmarl::rl::experiment::prepare(&plan, dir).map_err(experiment_error)?;
+    Ok(pfmarl::rl::experiment::unfinished(&plan, dir)
+        .into_iter()
+        .map(|c| c.id)
+        .collect())
+}
+
+/// The default plan's JSON (`pfmarl experiment`'s defaults).
+#[pyfunction]
+fn experiment_default_plan() -> String {
+    serde_json::to_string(&pfmarl::rl::plan::Plan::default()).unwrap_or_default()
+}
+
+/// Every cell id of the plan, in its order.
+#[pyfunction]
+fn experiment_cells(plan: &str, origin: &str) -> PyResult<Vec<String>> {
+    Ok(plan_of(plan, origin)?.cells().into_iter().map(|c| c.id).collect())
+}
+
+/// Runs one cell into `out_dir` with the GIL released; returns its record's path.
+#[pyfunction]
+fn experiment_run_cell(
+    py: Python<'_>,
+    plan: &str,
+    origin: &str,
+    cell_id: &str,
+    out_dir: &str,
+    threads: usize,
+) -> PyResult<String> {
+    let plan = plan_of(plan, origin)?;
+    let cell = plan.cell(cell_id).map_err(value_error)?;
+    let dir = std::path::PathBuf::from(out_dir);
+    pfmarl::budget::Budget::of_machine()
+        .check_threads(threads, "threads")
+        .map_err(budget_error)?;
+    detached(py, || {
+        pfmarl::rl::experiment::prepare(&plan, &dir)?;
+        pfmarl::rl::cell::clear_attempts(&dir.join(pfmarl::rl::cell::CELLS), &cell.id).map_err(
+            |source| pfmarl::rl::experiment::ExperimentError::Write {
+                dir: dir.clone(),
+                source,
+            },
+        )?;
+        pfmarl::rl::cell::run_cell(&plan, &cell, threads, &dir)
+    })?
+    .map_err(experiment_error)?;
+    Ok(pfmarl::rl::cell::record_path(&dir, &cell.id)
+        .to_string_lossy()
+        .into_owned())
+}
+
+/// Merges the cells of `dirs` into `out_dir`; returns the Markdown table.
+#[pyfunction]
+fn experiment_aggregate(py: Python<'_>, dirs: Vec<String>, out_dir: &str) -> PyResult<String> {
+    let dirs: Vec<std::path::PathBuf> = dirs.into_iter().map(Into::into).collect();
+    let out = std::path::PathBuf::from(out_dir);
+    detached(py, || pfmarl::rl::aggregate::aggregate(&dirs, &out))?
+        .map(|(_, md)| md)
+        .map_err(experiment_error)
+}
+
 #[pymodule]
 fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     let missing = pfmarl::cpu::missing_features();
@@ -885,6 +967,11 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(compiled_features, m)?)?;
     m.add_function(wrap_pyfunction!(describe, m)?)?;
     m.add_function(wrap_pyfunction!(parse_size, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_prepare, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_cells, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_default_plan, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_run_cell, m)?)?;
+    m.add_function(wrap_pyfunction!(experiment_aggregate, m)?)?;
     m.add_class::<Env>()?;
     m.add_class::<VectorEnv>()?;
     m.add_class::<FilterBank>()?;

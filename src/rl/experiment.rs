@@ -224,14 +224,32 @@ pub fn prepare(plan: &Plan, dir: &Path) -> Result<(), ExperimentError> {
 
 /// Reads and validates a plan file.
 pub fn read_plan(path: &Path) -> Result<Plan, ExperimentError> {
-    let bad = |reason: String| ExperimentError::Read {
+    let text = std::fs::read_to_string(path).map_err(|e| ExperimentError::Read {
         path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    parse_plan(&text, path)
+}
+
+/// Parses and validates a plan's JSON text; errors name `origin` (its file, or what
+/// handed the text over) and the place.
+pub fn parse_plan(text: &str, origin: &Path) -> Result<Plan, ExperimentError> {
+    let bad = |reason: String| ExperimentError::Read {
+        path: origin.to_path_buf(),
         reason,
     };
-    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-    let plan: Plan = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    let plan: Plan = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
     plan.validate().map_err(|e| bad(e.to_string()))?;
     Ok(plan)
+}
+
+/// The plan's cells that `dir` does not hold finished, in the plan's order.
+pub fn unfinished(plan: &Plan, dir: &Path) -> Vec<Cell> {
+    let done = finished_ids(dir);
+    plan.cells()
+        .into_iter()
+        .filter(|c| !done.contains(&c.id))
+        .collect()
 }
 
 /// The first top-level field where two plans differ, with both values.

@@ -57,6 +57,32 @@ pub struct Plan {
     pub sweep: Vec<Axis>,
 }
 
+impl Default for Plan {
+    /// The paper's comparison as `pfmarl experiment` runs it by default: the two LBF
+    /// envs and rware-tiny-2ag-v2, four conditions, 3 seeds, 300k env steps (3M on
+    /// RWARE), sigma 0.5, 16 envs per run, J = 1024, 200 held episodes.
+    fn default() -> Self {
+        Plan {
+            format: PLAN_FORMAT.into(),
+            envs: ["Foraging-2s-8x8-2p-2f-v3", "Foraging-2s-10x10-3p-3f-v3", "rware-tiny-2ag-v2"]
+                .map(String::from)
+                .to_vec(),
+            conditions: ["oracle", "noisy", "filtered", "rounded"]
+                .map(|c| c.parse().expect("a built-in condition"))
+                .to_vec(),
+            seeds: 3,
+            steps: 300_000,
+            rware_steps: 3_000_000,
+            noise: NoiseModel::gaussian(0.5),
+            filter: FilterConfig::default(),
+            envs_per_run: 16,
+            eval_episodes: 200,
+            ppo: PpoConfig::default(),
+            sweep: Vec::new(),
+        }
+    }
+}
+
 /// One cell of a plan: a training run and its evaluations.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Cell {
@@ -312,6 +338,13 @@ mod tests {
         assert_eq!((cfg.noise.sigma, cfg.seed, cfg.filter.seed), (1.0, 1, 1));
         assert_eq!((cfg.steps, cfg.threads, cfg.envs), (2000, 2, 4));
         assert_eq!(cfg.filtered_input.name(), "mean:8");
+    }
+
+    #[test]
+    fn the_default_plan_is_valid_and_has_36_cells() {
+        let plan = Plan::default();
+        plan.validate().unwrap();
+        assert_eq!(plan.cells().len(), 3 * 4 * 3);
     }
 
     #[test]
