@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Every test of the project, Rust and Python, on a fresh machine: makes a venv
 # (.venv, or $PFMARL_VENV), installs the Python module from ./python with its test
-# dependencies (pytest, lbforaging==2.0.0, rware==2.0.0), runs pytest, then
+# dependencies (pytest, lbforaging==2.0.0, rware==2.0.0, ray), runs pytest, then
 # `cargo test --release`. Needs cargo, python3 >= 3.9 and the package registries.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -519,9 +519,13 @@ fn a_config_file_sets_options_and_flags_override_it() {
 #[test]
 fn experiment_flags_default_to_the_default_plan() {
     let dir = std::env::temp_dir().join(format!("pfmarl-plan-{}", std::process::id()));
-    let (code, stdout, stderr) = pfmarl(&["experiment", "--dry-run", "--out", dir.to_str().unwrap()]);
+    let (code, stdout, stderr) =
+        pfmarl(&["experiment", "--dry-run", "--out", dir.to_str().unwrap()]);
     assert_eq!(code, 0, "{stderr}");
-    assert!(stdout.contains("| 35 | rware-tiny-2ag-v2.rounded.s2 | yes | no |"), "{stdout}");
+    assert!(
+        stdout.contains("| 35 | rware-tiny-2ag-v2.rounded.s2 | yes | no |"),
+        "{stdout}"
+    );
     let text = std::fs::read_to_string(dir.join("plan.json")).unwrap();
     let plan: pfmarl::rl::plan::Plan = serde_json::from_str(&text).unwrap();
     assert_eq!(plan, pfmarl::rl::plan::Plan::default());

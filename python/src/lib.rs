@@ -912,7 +912,11 @@ fn experiment_default_plan() -> String {
 /// Every cell id of the plan, in its order.
 #[pyfunction]
 fn experiment_cells(plan: &str, origin: &str) -> PyResult<Vec<String>> {
-    Ok(plan_of(plan, origin)?.cells().into_iter().map(|c| c.id).collect())
+    Ok(plan_of(plan, origin)?
+        .cells()
+        .into_iter()
+        .map(|c| c.id)
+        .collect())
 }
 
 /// Runs one cell into `out_dir` with the GIL released; returns its record's path.

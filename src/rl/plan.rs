@@ -64,9 +64,13 @@ impl Default for Plan {
     fn default() -> Self {
         Plan {
             format: PLAN_FORMAT.into(),
-            envs: ["Foraging-2s-8x8-2p-2f-v3", "Foraging-2s-10x10-3p-3f-v3", "rware-tiny-2ag-v2"]
-                .map(String::from)
-                .to_vec(),
+            envs: [
+                "Foraging-2s-8x8-2p-2f-v3",
+                "Foraging-2s-10x10-3p-3f-v3",
+                "rware-tiny-2ag-v2",
+            ]
+            .map(String::from)
+            .to_vec(),
             conditions: ["oracle", "noisy", "filtered", "rounded"]
                 .map(|c| c.parse().expect("a built-in condition"))
                 .to_vec(),
