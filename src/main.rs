@@ -107,7 +107,20 @@ enum Command {
     Envs(EnvsArgs),
 }
 
+/// Restores the default action of SIGPIPE, which the Rust runtime ignores: output piped
+/// into a reader that stops early (`pfmarl envs | head -1`) then ends the process quietly,
+/// as it does any Unix tool, instead of a panic in `println!`.
+fn restore_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: `signal` with SIG_DFL installs no handler (no code runs in signal
+    // context), and it runs first in `main`, before any other thread exists.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
+    restore_sigpipe();
     let missing = pfmarl::cpu::missing_features();
     if !missing.is_empty() {
         eprintln!("error: {}", pfmarl::cpu::refusal(&missing));

@@ -531,3 +531,33 @@ fn experiment_flags_default_to_the_default_plan() {
     assert_eq!(plan, pfmarl::rl::plan::Plan::default());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn output_into_a_reader_that_stops_early_ends_quietly() {
+    use std::io::Read;
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_pfmarl"))
+        .args(["experiment", "--dry-run", "--seeds", "2000", "--out"])
+        .arg(std::env::temp_dir().join(format!("pfmarl-pipe-{}", std::process::id())))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Read one chunk of the 24,000-line listing, then close the pipe.
+    let mut first = [0u8; 64];
+    let n = child.stdout.as_mut().unwrap().read(&mut first).unwrap();
+    assert!(n > 0);
+    drop(child.stdout.take());
+    let mut stderr = String::new();
+    child
+        .stderr
+        .take()
+        .unwrap()
+        .read_to_string(&mut stderr)
+        .unwrap();
+    child.wait().unwrap();
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let _ = std::fs::remove_dir_all(
+        std::env::temp_dir().join(format!("pfmarl-pipe-{}", std::process::id())),
+    );
+}

@@ -208,12 +208,21 @@ pub fn finished_ids(dir: &Path) -> Vec<String> {
 
 /// Reads a cell record, refusing another layout version.
 pub fn read_record(path: &Path) -> Result<CellRecord, ExperimentError> {
+    let text = fs::read_to_string(path).map_err(|e| ExperimentError::Read {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    parse_record(&text, path)
+}
+
+/// Parses a cell record's text (errors name `path` and the place), refusing another
+/// layout version and a result that is not its cell's.
+pub fn parse_record(text: &str, path: &Path) -> Result<CellRecord, ExperimentError> {
     let bad = |reason: String| ExperimentError::Read {
         path: path.to_path_buf(),
         reason,
     };
-    let text = fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
-    let record: CellRecord = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+    let record: CellRecord = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
     if record.schema_version != SCHEMA_VERSION {
         return Err(bad(format!(
             "schema version {}, this build reads {SCHEMA_VERSION}",

@@ -15,6 +15,10 @@ use crate::testbed::{Family, family_of};
 /// The `format` of a plan file.
 pub const PLAN_FORMAT: &str = "pfmarl-plan/1";
 
+/// The most cells a plan may have: far beyond any experiment a cluster runs, and
+/// small enough that listing the cells takes a moment.
+pub const MAX_CELLS: u64 = 1_000_000;
+
 /// One swept parameter and its values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -128,13 +132,17 @@ pub enum PlanError {
         /// Why.
         reason: String,
     },
+    /// More cells than [`MAX_CELLS`].
+    #[error("the plan has more than {MAX_CELLS} cells (envs x points x conditions x seeds)")]
+    TooLarge,
     /// An id the plan does not have.
     #[error("the plan has no cell '{0}'")]
     NoCell(String),
 }
 
 impl Plan {
-    /// The plan's cells in order: env, then point, then condition, then seed.
+    /// The plan's cells in order: env, then point, then condition, then seed (call
+    /// [`Plan::validate`] first: it bounds their number).
     pub fn cells(&self) -> Vec<Cell> {
         let mut cells = Vec::new();
         for env in &self.envs {
@@ -210,6 +218,17 @@ impl Plan {
             if axis.values.is_empty() || self.sweep[..k].iter().any(|a| a.param == axis.param) {
                 return Err(PlanError::Axis(axis.param));
             }
+        }
+        let sizes = [
+            self.envs.len() as u64,
+            self.conditions.len() as u64,
+            self.seeds,
+        ];
+        let count = (self.sweep.iter().map(|a| a.values.len() as u64))
+            .chain(sizes)
+            .try_fold(1u64, u64::checked_mul);
+        if count.is_none_or(|n| n > MAX_CELLS) {
+            return Err(PlanError::TooLarge);
         }
         for env in &self.envs {
             for point in self.points() {
@@ -365,9 +384,12 @@ mod tests {
         let mut bad = plan.clone();
         bad.sweep.push(bad.sweep[0].clone());
         assert_eq!(bad.validate(), Err(PlanError::Axis(Param::Sigma)));
-        let mut bad = plan;
+        let mut bad = plan.clone();
         bad.seeds = 0;
         assert_eq!(bad.validate(), Err(PlanError::Empty("seeds")));
+        let mut bad = plan;
+        bad.seeds = u64::MAX;
+        assert_eq!(bad.validate(), Err(PlanError::TooLarge));
         assert!(serde_json::from_str::<Plan>(&json.replace("\"seeds\"", "\"seedz\"")).is_err());
     }
 }
