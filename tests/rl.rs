@@ -350,7 +350,9 @@ fn a_truncated_episode_keeps_its_final_input() {
     .unwrap();
     runner.keep_final_inputs(true);
     let (n, len) = (runner.n_agents(), runner.obs_len());
-    let mut alone: Vec<_> = (0..2).map(|e| bed.make_env(7 + e)).collect();
+    let mut alone: Vec<_> = (0..2)
+        .map(|e| bed.make_env(pfmarl::rng::episode_seed(7, e)))
+        .collect();
     let (mut rewards, mut dones, mut finished) = (vec![0.0; 2 * n], vec![false; 2], Vec::new());
     let mut own = vec![0.0; n];
     let mut obs = vec![0.0f32; 2 * n * len];
