@@ -287,12 +287,22 @@ impl<B: TestBed> LockStep<B> {
             self.order.select_nth_unstable_by(k - 1, heavier);
         }
         out.fill(0.0);
+        // Weights relative to the heaviest: it counts exactly 1, so K = 1 hands over
+        // its observation bit for bit (`w * x / w` may miss `x` by an ulp).
+        let heaviest = self.order[..k]
+            .iter()
+            .map(|&i| w[i as usize])
+            .fold(0.0f32, f32::max);
         let mut total = 0.0f32;
         for &i in &self.order[..k] {
             let state = f.model().state(f.particles(), i as usize);
             self.bed
                 .estimate_obs(&mut self.scratch, &state, &mut self.joint);
-            let wi = w[i as usize];
+            let wi = if heaviest > 0.0 {
+                w[i as usize] / heaviest
+            } else {
+                1.0
+            };
             total += wi;
             for (d, &x) in out.iter_mut().zip(&self.joint) {
                 *d += wi * x;
