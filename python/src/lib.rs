@@ -937,12 +937,6 @@ fn experiment_run_cell(
         .map_err(budget_error)?;
     detached(py, || {
         pfmarl::rl::experiment::prepare(&plan, &dir)?;
-        pfmarl::rl::cell::clear_attempts(&dir.join(pfmarl::rl::cell::CELLS), &cell.id).map_err(
-            |source| pfmarl::rl::experiment::ExperimentError::Write {
-                dir: dir.clone(),
-                source,
-            },
-        )?;
         pfmarl::rl::cell::run_cell(&plan, &cell, threads, &dir)
     })?
     .map_err(experiment_error)?;

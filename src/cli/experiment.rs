@@ -166,11 +166,8 @@ impl ExperimentArgs {
             return dry_run(&plan, out, shard);
         }
         let mine = plan.cells().into_iter().filter(|c| shard.has(c)).count();
-        let done = pfmarl::rl::cell::finished_ids(out);
-        let todo = plan
-            .cells()
-            .into_iter()
-            .filter(|c| shard.has(c) && !done.contains(&c.id))
+        let todo = (pfmarl::rl::experiment::unfinished(&plan, out).iter())
+            .filter(|c| shard.has(c))
             .count();
         let bar = indicatif::ProgressBar::new(todo as u64);
         bar.set_style(

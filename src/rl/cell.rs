@@ -90,6 +90,10 @@ pub fn run_cell(
     dir: &Path,
 ) -> Result<CellResult, ExperimentError> {
     let cfg = plan.train_config(cell, threads)?;
+    clear_attempts(&dir.join(CELLS), &cell.id).map_err(|source| ExperimentError::Write {
+        dir: dir.join(CELLS),
+        source,
+    })?;
     let (mut agent, report) = train(&cfg)?;
     let on_filtered_returns = evaluate(
         &mut agent,

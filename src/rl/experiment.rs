@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::cell::{CELLS, clear_attempts, finished_ids, run_cell, write_file};
+use super::cell::{CELLS, finished_ids, run_cell, write_file};
 use super::plan::{Cell, Plan, PlanError};
 use super::train::FilteredInput;
 use crate::runner::Condition;
@@ -290,27 +290,22 @@ pub fn run(
     on_start: &dyn Fn(&Cell),
 ) -> Result<RunSummary, ExperimentError> {
     prepare(plan, dir)?;
-    let done = finished_ids(dir);
-    let mine: Vec<Cell> = plan.cells().into_iter().filter(|c| shard.has(c)).collect();
-    let (finished, todo): (Vec<Cell>, Vec<Cell>) =
-        mine.into_iter().partition(|c| done.contains(&c.id));
+    let total = plan.cells().len();
+    let todo: Vec<Cell> = (unfinished(plan, dir).into_iter())
+        .filter(|c| shard.has(c))
+        .collect();
+    let mine = plan.cells().iter().filter(|c| shard.has(c)).count();
     let mut ran = Vec::new();
     for cell in &todo {
         on_start(cell);
-        clear_attempts(&dir.join(CELLS), &cell.id).map_err(|source| ExperimentError::Write {
-            dir: dir.join(CELLS),
-            source,
-        })?;
         run_cell(plan, cell, threads, dir)?;
         ran.push(cell.id.clone());
     }
-    let now = finished_ids(dir);
-    let cells = plan.cells();
     Ok(RunSummary {
         ran,
-        skipped: finished.len(),
-        finished: cells.iter().filter(|c| now.contains(&c.id)).count(),
-        total: cells.len(),
+        skipped: mine - todo.len(),
+        finished: total - unfinished(plan, dir).len(),
+        total,
     })
 }
 
