@@ -34,6 +34,7 @@ pub mod budget;
 pub mod counters;
 pub mod cpu;
 pub mod envs;
+pub mod files;
 pub mod filter;
 pub mod harness;
 pub mod policy;

@@ -73,6 +73,23 @@ pub fn null_as_nan<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Err
     Ok(<Option<f64> as serde::Deserialize>::deserialize(d)?.unwrap_or(f64::NAN))
 }
 
+/// The first top-level field in which two configs' serde forms differ: its name and
+/// both values as JSON (`(absent)` where one lacks it). How a refusal names what
+/// differs between a saved run or plan and the one asked for.
+pub fn first_difference<T: Serialize>(a: &T, b: &T) -> Option<(String, String, String)> {
+    let (va, vb) = (serde_json::to_value(a).ok()?, serde_json::to_value(b).ok()?);
+    let (oa, ob) = (va.as_object()?, vb.as_object()?);
+    oa.keys()
+        .chain(ob.keys())
+        .find(|k| oa.get(*k) != ob.get(*k))
+        .map(|k| {
+            let show = |v: Option<&serde_json::Value>| {
+                v.map_or_else(|| "(absent)".to_string(), |v| v.to_string())
+            };
+            (k.clone(), show(oa.get(k)), show(ob.get(k)))
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

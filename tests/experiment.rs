@@ -68,6 +68,16 @@ fn finished(dir: &Path) -> usize {
     })
 }
 
+/// Whether an unfinished cell has saved its training state (`cells/.train-<id>/`).
+fn training_saved(dir: &Path) -> bool {
+    std::fs::read_dir(dir.join("cells")).is_ok_and(|entries| {
+        entries.flatten().any(|e| {
+            e.file_name().to_string_lossy().starts_with(".train-")
+                && e.path().join("state.json").is_file()
+        })
+    })
+}
+
 fn temp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("pfmarl-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -125,7 +135,12 @@ fn one_process_two_shards_and_a_killed_resumed_run_agree_bit_for_bit() {
         .spawn()
         .unwrap();
     let start = Instant::now();
-    while finished(&killed) < 3 && start.elapsed() < Duration::from_secs(600) {
+    // Killed once 3 cells are finished and a fourth has saved its training state, so
+    // the resumed run goes on from inside a cell as well as from between cells.
+    while (finished(&killed) < 3 || !training_saved(&killed))
+        && start.elapsed() < Duration::from_secs(600)
+        && child.try_wait().unwrap().is_none()
+    {
         std::thread::sleep(Duration::from_millis(5));
     }
     child.kill().unwrap();

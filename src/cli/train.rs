@@ -5,8 +5,9 @@ use clap::Args;
 use pfmarl::filter::{FilterConfig, NoiseModel};
 use pfmarl::harness::{self, Condition};
 use pfmarl::rl::ppo::TimeLimit;
+use pfmarl::rl::resume::Saving;
 use pfmarl::rl::train::{FilteredInput, TrainConfig, TrainError};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 /// The options of `pfmarl train`.
@@ -60,9 +61,30 @@ pub(crate) struct TrainArgs {
     /// Threads of the filter bank.
     #[arg(long, default_value_t = 2)]
     threads: usize,
-    /// Output folder, created if missing (required: here or as `out` in --config).
+    /// Output folder, created if missing (required: here or as `out` in --config). A
+    /// run saves its state to OUT/resume/ as it goes; run the same command again
+    /// after a kill and it goes on from the last save (or use --resume OUT).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Save the run's state to OUT/resume/ after every this many PPO updates (and
+    /// after the last, before the final evaluation); 0: only then. A resumed run ends
+    /// with the same policy and curve, bit for bit, as one never interrupted.
+    #[arg(long, default_value_t = 10)]
+    save_every: usize,
+    /// Go on with the run saved in DIR/resume/ (killed, or stopped), with its config;
+    /// only --threads, --save-every and --max-memory may be given beside it (results do
+    /// not depend on the thread count). Writes the run's files to DIR.
+    #[arg(
+        long,
+        value_name = "DIR",
+        conflicts_with_all = [
+            "env", "condition", "noise_sigma", "steps", "envs", "particles", "variant",
+            "filtered_input", "time_limit", "rollout", "lr", "eval_episodes", "seed",
+            "out", "config",
+        ]
+    )]
+    #[serde(skip)]
+    resume: Option<PathBuf>,
     /// Options from a TOML file (keys are the long option names, e.g.
     /// `noise-sigma = 1.0`, `out = "runs/a"`); flags given here override it.
     #[arg(long, value_name = "FILE.toml")]
@@ -128,21 +150,54 @@ impl TryFrom<&TrainArgs> for TrainConfig {
 impl TrainArgs {
     /// Trains and writes the run's files.
     pub(crate) fn run(&self) -> ExitCode {
+        if let Some(dir) = &self.resume {
+            return resume(dir, self.threads, self.save_every);
+        }
         let Some(out) = &self.out else {
             return fail("--out is required (or `out` in the --config file)");
         };
         match TrainConfig::try_from(self) {
-            Ok(cfg) => train(&cfg, out),
+            Ok(cfg) => train(&cfg, out, self.save_every),
             Err(e) => fail(&e),
         }
     }
 }
 
-fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCode {
+/// The save folder of a run writing to `out`.
+fn save_dir(out: &Path) -> PathBuf {
+    out.join("resume")
+}
+
+/// `--resume DIR`: the saved run's config, on `threads`.
+fn resume(dir: &Path, threads: usize, save_every: usize) -> ExitCode {
+    let saved = match pfmarl::rl::resume::load(&save_dir(dir)) {
+        Ok(Some(saved)) => saved,
+        Ok(None) => {
+            return fail(format!(
+                "{} holds no saved run (no {}): nothing to resume",
+                dir.display(),
+                save_dir(dir).join(pfmarl::rl::resume::STATE_FILE).display()
+            ));
+        }
+        Err(e) => return fail(&e),
+    };
+    let cfg = TrainConfig {
+        threads,
+        progress: true,
+        ..saved.state.config
+    };
+    train(&cfg, dir, save_every)
+}
+
+fn train(cfg: &TrainConfig, out: &Path, save_every: usize) -> ExitCode {
     if let Err(e) = std::fs::create_dir_all(out) {
         return fail(format!("cannot create {}: {e}", out.display()));
     }
-    let (agent, report) = match pfmarl::rl::train::train(cfg) {
+    let saving = Saving {
+        dir: save_dir(out),
+        every: save_every,
+    };
+    let (agent, report) = match pfmarl::rl::train::train_saving(cfg, Some(&saving)) {
         Ok(r) => r,
         Err(e) => return fail(&e),
     };
@@ -178,9 +233,13 @@ fn train(cfg: &pfmarl::rl::train::TrainConfig, out: &std::path::Path) -> ExitCod
         ),
     ];
     for (name, text) in writes {
-        if let Err(e) = std::fs::write(out.join(name), text) {
+        if let Err(e) = pfmarl::files::write_file(&out.join(name), &text) {
             return fail(format!("cannot write {}: {e}", out.join(name).display()));
         }
+    }
+    // The run's files are in place: its saved state has done its job.
+    if let Err(e) = pfmarl::rl::resume::clear(&saving.dir) {
+        eprintln!("warning: {e}");
     }
     let points: Vec<(f64, f64)> = report
         .curve

@@ -33,6 +33,11 @@ impl Adam {
         }
     }
 
+    /// Whether the state is one of `n` parameters (a restored state must be).
+    pub fn fits(&self, n: usize) -> bool {
+        self.m.len() == n && self.v.len() == n && self.t >= 0
+    }
+
     /// One step: `params -= lr * m_hat / (sqrt(v_hat) + eps)`.
     pub fn step(&mut self, params: &mut [f32], grad: &[f32]) {
         self.t += 1;

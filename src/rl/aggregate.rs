@@ -12,11 +12,10 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use super::cell::{
-    CellRecord, Timing, finished_ids, point_label, read_record, record_path, write_file,
-};
+use super::cell::{CellRecord, Timing, finished_ids, point_label, read_record, record_path};
 use super::experiment::{ExperimentError, PLAN_FILE, read_plan};
 use super::plan::Plan;
+use crate::files::write_file;
 use crate::filter::Param;
 use crate::harness::plots::plot_curves;
 use crate::harness::stats::MeanCi;

@@ -3,7 +3,6 @@
 //! trained policy), written whole or not at all.
 
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -11,7 +10,11 @@ use serde::{Deserialize, Serialize};
 use super::experiment::ExperimentError;
 use super::plan::{Cell, Plan};
 use super::ppo::TimeLimit;
-use super::train::{CurvePoint, EVAL_SEED_OFFSET, FilteredInput, TrainConfig, evaluate, train};
+use super::resume::{self, Saving};
+use super::train::{
+    CurvePoint, EVAL_SEED_OFFSET, FilteredInput, TrainConfig, evaluate, train_saving,
+};
+use crate::files::write_folder;
 use crate::filter::Param;
 use crate::provenance::{ResultFile, SCHEMA_VERSION};
 use crate::runner::Condition;
@@ -81,8 +84,19 @@ impl CellRecord {
     }
 }
 
+/// PPO updates between two saves of a cell's training state.
+pub const CELL_SAVE_EVERY: usize = 10;
+
+/// The save folder of cell `id`'s training run under `dir` (a dot folder: no finished
+/// cell).
+pub fn save_dir(dir: &Path, id: &str) -> PathBuf {
+    dir.join(CELLS).join(format!(".train-{id}"))
+}
+
 /// Trains `cell` of `plan` with its filter bank on `threads` threads, evaluates it,
-/// and writes its folder under `dir/cells/` (replacing an unfinished attempt).
+/// and writes its folder under `dir/cells/` (replacing an unfinished attempt). The
+/// training run saves its state every [`CELL_SAVE_EVERY`] updates, so a cell killed
+/// midway goes on from its last save, to the same results bit for bit.
 pub fn run_cell(
     plan: &Plan,
     cell: &Cell,
@@ -94,7 +108,11 @@ pub fn run_cell(
         dir: dir.join(CELLS),
         source,
     })?;
-    let (mut agent, report) = train(&cfg)?;
+    let saving = Saving {
+        dir: save_dir(dir, &cell.id),
+        every: CELL_SAVE_EVERY,
+    };
+    let (mut agent, report) = train_saving(&cfg, Some(&saving))?;
     let on_filtered_returns = evaluate(
         &mut agent,
         &cfg.env,
@@ -137,48 +155,8 @@ pub fn run_cell(
         dir: dir.join(CELLS).join(&cell.id),
         source,
     })?;
+    resume::clear(&saving.dir)?;
     Ok(result)
-}
-
-/// Writes `files` into `parent/name/` atomically: into a temporary folder first, each
-/// file synced, then renamed into place and the parent synced, so a reader (or a
-/// resumed run after a kill) sees the whole folder or none of it. A folder already
-/// in place (the same cell finished by another process) is kept.
-pub fn write_folder(parent: &Path, name: &str, files: &[(&str, String)]) -> std::io::Result<()> {
-    fs::create_dir_all(parent)?;
-    let tmp = parent.join(format!(".tmp-{name}-{}", std::process::id()));
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp)?;
-    }
-    fs::create_dir(&tmp)?;
-    for (file, text) in files {
-        let mut f = fs::File::create(tmp.join(file))?;
-        f.write_all(text.as_bytes())?;
-        f.sync_all()?;
-    }
-    let target = parent.join(name);
-    match fs::rename(&tmp, &target) {
-        Ok(()) => {}
-        Err(_) if target.is_dir() => {
-            fs::remove_dir_all(&tmp)?;
-        }
-        Err(e) => return Err(e),
-    }
-    fs::File::open(parent)?.sync_all()
-}
-
-/// Writes `text` to `path` atomically: a synced temporary file renamed into place.
-pub fn write_file(path: &Path, text: &str) -> std::io::Result<()> {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
-    let tmp = path.with_file_name(format!(
-        ".tmp-{}-{}",
-        name.unwrap_or_default(),
-        std::process::id()
-    ));
-    let mut f = fs::File::create(&tmp)?;
-    f.write_all(text.as_bytes())?;
-    f.sync_all()?;
-    fs::rename(&tmp, path)
 }
 
 /// Removes the temporary folders an interrupted attempt at `id` left in `cells`.
@@ -262,28 +240,15 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_folder_is_written_whole_and_an_existing_one_is_kept() {
-        let parent = std::env::temp_dir().join(format!("pfmarl-cell-{}", std::process::id()));
-        let _ = fs::remove_dir_all(&parent);
-        write_folder(
-            &parent,
-            "a",
-            &[("x.txt", "one".into()), ("y.txt", "two".into())],
-        )
-        .unwrap();
-        assert_eq!(fs::read_to_string(parent.join("a/y.txt")).unwrap(), "two");
-        // A second writer of the same cell leaves the first folder and no temporary.
-        write_folder(&parent, "a", &[("x.txt", "other".into())]).unwrap();
-        assert_eq!(fs::read_to_string(parent.join("a/x.txt")).unwrap(), "one");
-        let names: Vec<String> = fs::read_dir(&parent)
-            .unwrap()
-            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-            .collect();
-        assert_eq!(names, vec!["a".to_string()]);
-        // An interrupted attempt's temporary folder is cleared, and is no finished cell.
-        fs::create_dir(parent.join(".tmp-b-77")).unwrap();
-        clear_attempts(&parent, "b").unwrap();
-        assert!(!parent.join(".tmp-b-77").exists());
-        fs::remove_dir_all(&parent).unwrap();
+    fn an_interrupted_attempt_is_cleared_and_is_no_finished_cell() {
+        let dir = std::env::temp_dir().join(format!("pfmarl-cell-{}", std::process::id()));
+        let _ = fs::remove_dir_all(&dir);
+        let cells = dir.join(CELLS);
+        fs::create_dir_all(cells.join(".tmp-b-77")).unwrap();
+        fs::write(cells.join(".tmp-b-77").join(CELL_FILE), "{}").unwrap();
+        assert!(finished_ids(&dir).is_empty());
+        clear_attempts(&cells, "b").unwrap();
+        assert!(!cells.join(".tmp-b-77").exists());
+        fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -12,9 +12,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use super::cell::{CELLS, finished_ids, run_cell, write_file};
+use super::cell::{CELLS, finished_ids, run_cell};
 use super::plan::{Cell, Plan, PlanError};
 use super::train::FilteredInput;
+use crate::files::write_file;
 use crate::runner::Condition;
 
 /// The plan's file in an experiment folder.
@@ -208,7 +209,7 @@ pub fn prepare(plan: &Plan, dir: &Path) -> Result<(), ExperimentError> {
     let path = dir.join(PLAN_FILE);
     if path.exists() {
         let there = read_plan(&path)?;
-        return match first_difference(&there, plan) {
+        return match crate::provenance::first_difference(&there, plan) {
             None => Ok(()),
             Some((field, there, here)) => Err(ExperimentError::OtherPlan {
                 dir: dir.to_path_buf(),
@@ -250,21 +251,6 @@ pub fn unfinished(plan: &Plan, dir: &Path) -> Vec<Cell> {
         .into_iter()
         .filter(|c| !done.contains(&c.id))
         .collect()
-}
-
-/// The first top-level field where two plans differ, with both values.
-fn first_difference(a: &Plan, b: &Plan) -> Option<(String, String, String)> {
-    let (va, vb) = (serde_json::to_value(a).ok()?, serde_json::to_value(b).ok()?);
-    let (oa, ob) = (va.as_object()?, vb.as_object()?);
-    oa.keys()
-        .chain(ob.keys())
-        .find(|k| oa.get(*k) != ob.get(*k))
-        .map(|k| {
-            let show = |v: Option<&serde_json::Value>| {
-                v.map_or_else(|| "(absent)".to_string(), |v| v.to_string())
-            };
-            (k.clone(), show(oa.get(k)), show(ob.get(k)))
-        })
 }
 
 /// What [`run`] did.

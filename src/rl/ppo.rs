@@ -533,6 +533,42 @@ impl PpoAgent {
     }
 }
 
+/// A learner's whole state: its policy checkpoint and both optimisers' moments and
+/// step counts, what a resumed training run needs to go on bit for bit (a
+/// [`Checkpoint`] alone restarts Adam from zero).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentState {
+    /// Networks, normaliser and shapes.
+    pub policy: Checkpoint,
+    /// The actor's optimiser.
+    pub actor_opt: Adam,
+    /// The critic's optimiser.
+    pub critic_opt: Adam,
+}
+
+impl PpoAgent {
+    /// The learner's whole state (the checkpoint's env, condition and steps as given).
+    pub fn state(&self, env: &str, condition: &str, env_steps: u64) -> AgentState {
+        AgentState {
+            policy: self.checkpoint(env, condition, env_steps),
+            actor_opt: self.actor_opt.clone(),
+            critic_opt: self.critic_opt.clone(),
+        }
+    }
+
+    /// The learner restored from its state, optimisers included.
+    pub fn from_state(s: &AgentState) -> Result<Self, CheckpointError> {
+        let mut agent = Self::from_checkpoint(&s.policy)?;
+        if !s.actor_opt.fits(agent.actor.n_params()) || !s.critic_opt.fits(agent.critic.n_params())
+        {
+            return Err(CheckpointError::Optimiser);
+        }
+        agent.actor_opt = s.actor_opt.clone();
+        agent.critic_opt = s.critic_opt.clone();
+        Ok(agent)
+    }
+}
+
 /// Why a checkpoint cannot be restored.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum CheckpointError {
@@ -544,6 +580,9 @@ pub enum CheckpointError {
         "checkpoint shapes are inconsistent: the layer sizes or the normaliser do not match its obs_len, n_agents and n_actions"
     )]
     Shapes,
+    /// Optimiser moments of another length than the networks' parameters.
+    #[error("the optimiser state does not fit the networks' parameter counts")]
+    Optimiser,
 }
 
 fn expected_params(sizes: &[usize]) -> usize {

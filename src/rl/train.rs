@@ -2,11 +2,14 @@
 //! lock step with their filter bank (the filtered condition updates every filter
 //! each step).
 
+use std::path::{Path, PathBuf};
+
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use super::ppo::{PpoAgent, PpoConfig, Rollout, TimeLimit, UpdateStats, gae};
+use super::resume::{self, ActionLog, STATE_FORMAT, SavedRun, Saving, TrainState};
 use crate::filter::{FilterConfig, NoiseModel};
 use crate::harness::stats::MeanCi;
 use crate::rng::{episode_seed, stream};
@@ -57,6 +60,29 @@ pub enum TrainError {
         agents: usize,
         /// The env's observation length.
         obs_len: usize,
+    },
+    /// A saved run's file that cannot be read or written, or does not fit the run.
+    #[error("saved run {}: {reason}", path.display())]
+    Saved {
+        /// The file or folder.
+        path: PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
+    /// A save folder holding a run of another config than the one asked for.
+    #[error(
+        "{} holds a saved run of another config (its {field} is {there}, this run's {here}): resume it with its own config, or save elsewhere",
+        dir.display()
+    )]
+    OtherRun {
+        /// The save folder.
+        dir: PathBuf,
+        /// The first field that differs.
+        field: String,
+        /// Its value in the saved run.
+        there: String,
+        /// Its value in this run.
+        here: String,
     },
 }
 
@@ -461,10 +487,30 @@ impl Runner {
 
 /// Trains a shared PPO policy; returns it with the learning curve and final evaluation.
 pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
+    train_saving(cfg, None)
+}
+
+/// [`train`], saving the run's state into `saving.dir` as it goes and resuming the
+/// state already there (a run of the same config; the thread count may differ, as the
+/// results do not depend on it): a run killed at any point and resumed ends with the
+/// same policy, curve and evaluation, bit for bit, as one never interrupted. The
+/// folder stays until the caller, its results written, removes it
+/// ([`resume::clear`]).
+pub fn train_saving(
+    cfg: &TrainConfig,
+    saving: Option<&Saving>,
+) -> Result<(PpoAgent, TrainReport), TrainError> {
     if cfg.envs == 0 || cfg.threads == 0 || cfg.steps == 0 || cfg.ppo.rollout == 0 {
         return Err(TrainError::Empty);
     }
     crate::budget::Budget::of_machine().check_threads(cfg.threads, "--threads")?;
+    let saved = match saving {
+        Some(s) => resume::load(&s.dir)?,
+        None => None,
+    };
+    if let (Some(s), Some(saved)) = (saving, &saved) {
+        same_run(&saved.state.config, cfg, &s.dir)?;
+    }
     let b = cfg.envs;
     let mut runner = Runner::new(
         &cfg.env,
@@ -484,17 +530,29 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
         .unwrap_or_else(|| TimeLimit::default_for(runner.family()));
     runner.keep_final_inputs(time_limit == TimeLimit::Bootstrap);
     let mut cut = Bootstrap::default();
-    let mut rng = stream(cfg.seed ^ TRAIN_POLICY, 0);
-    let mut agent = PpoAgent::new(cfg.ppo.clone(), len, n, runner.n_actions(), &mut rng);
     let t_len = cfg.ppo.rollout;
     let updates = (cfg.steps as usize).div_ceil(t_len * b);
+    let mut run = match saved {
+        Some(saved) => {
+            let dir = saving.map(|s| s.dir.as_path()).unwrap_or(Path::new("."));
+            Progress::resumed(saved, &mut runner, t_len, updates, dir)?
+        }
+        None => {
+            let mut rng = stream(cfg.seed ^ TRAIN_POLICY, 0);
+            let agent = PpoAgent::new(cfg.ppo.clone(), len, n, runner.n_actions(), &mut rng);
+            Progress::fresh(agent, rng)
+        }
+    };
+    let mut log = saving
+        .map(|s| ActionLog::open(&s.dir, (run.updates * t_len * rows) as u64))
+        .transpose()?;
+    let (mut agent, mut rng) = (run.agent, run.rng);
+    let (mut curve, mut episodes, mut env_steps) = (run.curve, run.episodes, run.env_steps);
     let agents: Vec<usize> = (0..rows).map(|r| r % n).collect();
     let (mut obs, mut inputs) = (vec![0.0f32; rows * len], Vec::new());
     let (mut rewards, mut dones_env) = (vec![0.0f32; rows], vec![false; b]);
     let mut actions = vec![0usize; rows];
     let mut finished = Vec::new();
-    let mut curve = Vec::new();
-    let mut episodes = 0usize;
     let bar = if cfg.progress {
         ProgressBar::new(updates as u64)
     } else {
@@ -504,9 +562,10 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
         ProgressStyle::with_template("train {bar:30} update {pos}/{len} {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
+    bar.set_position(run.updates as u64);
     let start = std::time::Instant::now();
-    let mut env_steps = 0u64;
-    for update in 0..updates {
+    let steps_before = env_steps;
+    for update in run.updates..updates {
         // Buffers indexed [t][row].
         let mut roll = Rollout::default();
         let mut values = vec![0.0f32; t_len * rows];
@@ -526,6 +585,9 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
                 roll.logp.push(lp);
             }
             values[t * rows..(t + 1) * rows].copy_from_slice(&v);
+            if let Some(log) = &mut log {
+                log.push(&actions);
+            }
             runner.step(&actions, &mut rewards, &mut dones_env, &mut finished)?;
             rew[t * rows..(t + 1) * rows].copy_from_slice(&rewards);
             if time_limit == TimeLimit::Bootstrap {
@@ -591,15 +653,34 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
             mean_return,
             stats,
         });
+        if let (Some(s), Some(log)) = (saving, &mut log) {
+            let done = update + 1;
+            if done == updates || (s.every > 0 && done % s.every == 0) {
+                let state = TrainState {
+                    format: STATE_FORMAT.into(),
+                    config: cfg.clone(),
+                    updates: done,
+                    env_steps,
+                    episodes,
+                    seconds: run.seconds + start.elapsed().as_secs_f64(),
+                    curve: curve.clone(),
+                    agent: agent.state(&cfg.env, cfg.condition.name(), env_steps),
+                    rng: rng.clone(),
+                    actions: 0,
+                };
+                log.save(&s.dir, state)?;
+            }
+        }
         bar.inc(1);
         bar.set_message(format!(
             "{:.0} steps/s, return {:.3}",
-            env_steps as f64 / start.elapsed().as_secs_f64(),
+            (env_steps - steps_before) as f64 / start.elapsed().as_secs_f64(),
             mean_return
         ));
     }
     bar.finish_and_clear();
-    let seconds = start.elapsed().as_secs_f64();
+    run.seconds += start.elapsed().as_secs_f64();
+    let seconds = run.seconds;
     let eval = evaluate(
         &mut agent,
         &cfg.env,
@@ -629,6 +710,138 @@ pub fn train(cfg: &TrainConfig) -> Result<(PpoAgent, TrainReport), TrainError> {
             eval_episodes: cfg.eval_episodes,
         },
     ))
+}
+
+/// Where a run stands at an update boundary: fresh, or as a saved state left it.
+struct Progress {
+    agent: PpoAgent,
+    rng: rand_xoshiro::Xoshiro256PlusPlus,
+    updates: usize,
+    env_steps: u64,
+    episodes: usize,
+    seconds: f64,
+    curve: Vec<CurvePoint>,
+}
+
+impl Progress {
+    fn fresh(agent: PpoAgent, rng: rand_xoshiro::Xoshiro256PlusPlus) -> Self {
+        Self {
+            agent,
+            rng,
+            updates: 0,
+            env_steps: 0,
+            episodes: 0,
+            seconds: 0.0,
+            curve: Vec::new(),
+        }
+    }
+
+    /// The saved state, with `runner` (fresh) stepped through the saved actions to
+    /// where the run stood.
+    fn resumed(
+        saved: SavedRun,
+        runner: &mut Runner,
+        t_len: usize,
+        updates: usize,
+        dir: &Path,
+    ) -> Result<Self, TrainError> {
+        let SavedRun { state, actions } = saved;
+        let bad = |path: &Path, reason: String| TrainError::Saved {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let state_path = dir.join(resume::STATE_FILE);
+        let agent =
+            PpoAgent::from_state(&state.agent).map_err(|e| bad(&state_path, e.to_string()))?;
+        if agent.obs_len != runner.obs_len()
+            || agent.n_agents != runner.n_agents()
+            || agent.n_actions != runner.n_actions()
+        {
+            return Err(bad(&state_path, "its policy does not fit the env".into()));
+        }
+        let rows = runner.n_agents() * runner_envs(runner);
+        let per_update = t_len * rows;
+        if state.updates > updates || actions.len() != state.updates * per_update {
+            return Err(bad(
+                &dir.join(resume::ACTIONS_FILE),
+                format!(
+                    "{} actions for {} updates of {per_update}",
+                    actions.len(),
+                    state.updates
+                ),
+            ));
+        }
+        if let Some(a) = actions
+            .iter()
+            .find(|&&a| usize::from(a) >= runner.n_actions())
+        {
+            return Err(bad(
+                &dir.join(resume::ACTIONS_FILE),
+                format!("action {a}, but the env has {}", runner.n_actions()),
+            ));
+        }
+        replay(runner, &actions, t_len, rows)?;
+        Ok(Self {
+            agent,
+            rng: state.rng,
+            updates: state.updates,
+            env_steps: state.env_steps,
+            episodes: state.episodes,
+            seconds: state.seconds,
+            curve: state.curve,
+        })
+    }
+}
+
+/// The runner's env count.
+fn runner_envs(runner: &Runner) -> usize {
+    on_bank!(runner, r => r.lock.len())
+}
+
+/// Steps `runner` through recorded actions, update by update, making the same calls
+/// as training made (inputs read before each step and after each rollout), so envs,
+/// noise streams and filters end where training left them.
+fn replay(
+    runner: &mut Runner,
+    actions: &[u8],
+    t_len: usize,
+    rows: usize,
+) -> Result<(), TrainError> {
+    let b = runner_envs(runner);
+    let mut obs = vec![0.0f32; rows * runner.obs_len()];
+    let (mut rewards, mut dones) = (vec![0.0f32; rows], vec![false; b]);
+    let mut picks = vec![0usize; rows];
+    let mut finished = Vec::new();
+    for rollout in actions.chunks_exact(t_len * rows) {
+        for step in rollout.chunks_exact(rows) {
+            runner.policy_obs(&mut obs);
+            for (p, &a) in picks.iter_mut().zip(step) {
+                *p = usize::from(a);
+            }
+            runner.step(&picks, &mut rewards, &mut dones, &mut finished)?;
+        }
+        runner.policy_obs(&mut obs);
+        finished.clear();
+    }
+    Ok(())
+}
+
+/// Refuses a saved run of another config than `cfg` (the thread count aside).
+fn same_run(saved: &TrainConfig, cfg: &TrainConfig, dir: &Path) -> Result<(), TrainError> {
+    let saved = TrainConfig {
+        threads: cfg.threads,
+        progress: cfg.progress,
+        ..saved.clone()
+    };
+    match crate::provenance::first_difference(&saved, cfg) {
+        None => Ok(()),
+        Some((field, there, here)) => Err(TrainError::OtherRun {
+            dir: dir.to_path_buf(),
+            field,
+            there,
+            here,
+        }),
+    }
 }
 
 /// Bootstraps the episodes a step truncated: each of their agents' rewards gains
