@@ -70,6 +70,17 @@ pub(crate) fn layered<A: Serialize + DeserializeOwned>(
         path: path.to_path_buf(),
         source,
     })?;
+    layered_text(args, matches, &text, path, command)
+}
+
+/// [`layered`] over the TOML `text` of the file at `path` (named in errors).
+pub(crate) fn layered_text<A: Serialize + DeserializeOwned>(
+    args: &A,
+    matches: &ArgMatches,
+    text: &str,
+    path: &Path,
+    command: &'static str,
+) -> Result<A, ConfigError> {
     let table: toml::Table = text
         .parse()
         .map_err(|e: toml::de::Error| ConfigError::Parse {

@@ -535,7 +535,7 @@ pub fn train_saving(
     let mut run = match saved {
         Some(saved) => {
             let dir = saving.map(|s| s.dir.as_path()).unwrap_or(Path::new("."));
-            Progress::resumed(saved, &mut runner, t_len, updates, dir)?
+            Progress::resumed(saved, &mut runner, t_len, updates, dir, cfg.progress)?
         }
         None => {
             let mut rng = stream(cfg.seed ^ TRAIN_POLICY, 0);
@@ -744,6 +744,7 @@ impl Progress {
         t_len: usize,
         updates: usize,
         dir: &Path,
+        progress: bool,
     ) -> Result<Self, TrainError> {
         let SavedRun { state, actions } = saved;
         let bad = |path: &Path, reason: String| TrainError::Saved {
@@ -780,7 +781,17 @@ impl Progress {
                 format!("action {a}, but the env has {}", runner.n_actions()),
             ));
         }
-        replay(runner, &actions, t_len, rows)?;
+        let bar = if progress {
+            ProgressBar::new(state.updates as u64)
+        } else {
+            ProgressBar::hidden()
+        };
+        bar.set_style(
+            ProgressStyle::with_template("resume: replaying {bar:30} update {pos}/{len}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        replay(runner, &actions, t_len, rows, &bar)?;
+        bar.finish_and_clear();
         Ok(Self {
             agent,
             rng: state.rng,
@@ -806,6 +817,7 @@ fn replay(
     actions: &[u8],
     t_len: usize,
     rows: usize,
+    bar: &ProgressBar,
 ) -> Result<(), TrainError> {
     let b = runner_envs(runner);
     let mut obs = vec![0.0f32; rows * runner.obs_len()];
@@ -822,6 +834,7 @@ fn replay(
         }
         runner.policy_obs(&mut obs);
         finished.clear();
+        bar.inc(1);
     }
     Ok(())
 }
