@@ -74,6 +74,8 @@ enum Command {
     /// LBF or RWARE id under one observation condition, over B envs in lock step with their
     /// filter bank. Writes curve.csv, curve.{png,svg}, policy.json (format pfmarl-ppo/1)
     /// and train.json (the curve, throughput and a final evaluation over held episodes).
+    /// The run saves its state to OUT/resume/ as it goes: killed at any point, it goes on
+    /// with `--resume OUT` (or the same command again) to the same files, bit for bit.
     Train(TrainArgs),
     /// The paper's comparison: train PPO under each condition with several seeds on
     /// each env (and each point of a sweep), then write experiment.md (mean final
