@@ -6,7 +6,7 @@ Instruction counts are stable on shared VMs where wall time is not. This runs
     valgrind --tool=callgrind target/release/pfmarl bench --env ID --threads 1 \\
         --filters F --updates N
 
-for N = 10 and N = 30 and reads each phase's inclusive count (every phase of a
+for N = 10 and N = 30 (`--from S`: S and S + 20) and reads each phase's inclusive count (every phase of a
 filter update is a function of its own, kept out of line), so that
 instructions per particle-update = (I30 - I10) / (20 x F x J) cancels the
 recording of the workload and the filters' start.
@@ -95,7 +95,12 @@ def main() -> None:
     ap.add_argument("--cli", default=str(ROOT / "target" / "release" / "pfmarl"))
     ap.add_argument("--variant", default="paper", choices=["paper", "guided"], help="the filter variant")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    ap.add_argument("--from", dest="start", type=int, default=10,
+                    help="count updates START+1..START+20 (default 10; the guided variant proposes on "
+                         "every copy in each filter's first 16 updates, so --from 20 gives its steady state)")
     args = ap.parse_args()
+    if args.start < 1:
+        sys.exit("error: --from must be at least 1")
     for tool in ("valgrind", "callgrind_annotate"):
         if shutil.which(tool) is None:
             sys.exit(f"error: {tool} not found (apt install valgrind)")
@@ -103,8 +108,8 @@ def main() -> None:
         sys.exit(f"error: {args.cli} not found; run `cargo build --release` first or pass --cli")
     with tempfile.TemporaryDirectory() as d:
         tmp = pathlib.Path(d)
-        i10 = run(args.cli, args.env, args.filters, args.particles, 10, args.variant, tmp)
-        i30 = run(args.cli, args.env, args.filters, args.particles, 30, args.variant, tmp)
+        i10 = run(args.cli, args.env, args.filters, args.particles, args.start, args.variant, tmp)
+        i30 = run(args.cli, args.env, args.filters, args.particles, args.start + 20, args.variant, tmp)
     per = 20 * args.filters * args.particles
     phases = {name: (i30[name] - i10[name]) / per for name, _ in PHASES}
     whole = (i30["update"] - i10["update"]) / per
@@ -115,6 +120,7 @@ def main() -> None:
         "variant": args.variant,
         "filters": args.filters,
         "particles": args.particles,
+        "updates_counted": [args.start + 1, args.start + 20],
         "instructions_per_particle_update": whole,
         "phases": phases,
         "unattributed": whole - sum(phases.values()),
@@ -122,7 +128,8 @@ def main() -> None:
     if args.json:
         print(json.dumps(result))
         return
-    print(f"{args.env}: {args.filters} filters x {args.particles} particles, 1 thread, callgrind\n")
+    print(f"{args.env}: {args.filters} filters x {args.particles} particles, 1 thread, callgrind, "
+          f"updates {args.start + 1}-{args.start + 20}\n")
     print("| phase | instructions per particle-update | share |")
     print("|---|---|---|")
     for name, v in phases.items():

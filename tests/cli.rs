@@ -455,6 +455,37 @@ fn sweep_runs_every_point_of_a_grid_and_refuses_a_lopsided_one() {
         stderr.contains("give each --param its own --values"),
         "{stderr}"
     );
+    // A guided parameter without the guided variant, or a bad value at any point, is
+    // refused before the first run prints anything.
+    for (args, want) in [
+        (
+            &["--param", "tempering", "--values", "0.5"][..],
+            "tempering is a parameter of the guided variant",
+        ),
+        (
+            &[
+                "--variant",
+                "guided",
+                "--param",
+                "sigma",
+                "--values",
+                "0.5,1",
+                "--param",
+                "propose-early",
+                "--values",
+                "4,1.5",
+            ][..],
+            "propose-early = 1.5: expected a whole number",
+        ),
+    ] {
+        let (code, stdout, stderr) = pfmarl(&[&["sweep", "--episodes", "2"][..], args].concat());
+        assert_ne!(code, 0, "{args:?}");
+        assert!(stderr.contains(want), "{args:?}: {stderr}");
+        assert!(
+            !stdout.contains("| 0.5 |"),
+            "{args:?} ran a point: {stdout}"
+        );
+    }
 }
 
 #[test]

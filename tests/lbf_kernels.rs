@@ -470,11 +470,7 @@ fn whole_updates_of_the_simd_and_scalar_filters_agree_particle_for_particle() {
 /// whose every view is the truth's.
 #[test]
 fn guided_proposals_on_a_clean_observation_lead_back_to_the_truth() {
-    let spec = pfmarl::envs::lbf::parse_lbf_id("Foraging-2s-8x8-2p-2f-v3")
-        .unwrap()
-        .validate()
-        .unwrap();
-    let model = LbfModel::new(spec.clone()).unwrap();
+    let (spec, model) = reference_model();
     let len = spec.vector_obs_len();
     let same = |a: &LbfState, b: &LbfState| {
         a.positions == b.positions && a.levels == b.levels && a.food == b.food
@@ -538,4 +534,68 @@ fn guided_proposals_on_a_clean_observation_lead_back_to_the_truth() {
         }
     }
     panic!("only {tried} seeds had the case");
+}
+
+/// The guided start places an agent that another agent sees where that agent sees it;
+/// the paper's start draws each agent's unpinned coordinates on their own. On clean
+/// observations in which agent 0 sees agent 1, the share of particles with agent 1 at
+/// its true offset from agent 0: every in-grid placement is exact (the view's reading
+/// is an integer, so its stochastic rounding keeps it), so the guided share is the
+/// share of placements inside the grid, far above the paper start's chance agreement.
+#[test]
+fn guided_start_places_a_seen_agent_where_the_other_sees_it() {
+    let (spec, model) = reference_model();
+    let len = spec.vector_obs_len();
+    let mut joint = vec![0.0; 2 * len];
+    let (mut starts, mut guided, mut paper, mut total) = (0, 0usize, 0usize, 0usize);
+    let j = 512;
+    for seed in 0..200 {
+        let env = LbfEnv::new(spec.clone(), seed);
+        let truth = env.state();
+        let (a, b) = (truth.positions[0], truth.positions[1]);
+        if a.row.abs_diff(b.row) > 2 || a.col.abs_diff(b.col) > 2 {
+            continue; // agent 0 does not see agent 1
+        }
+        starts += 1;
+        env.joint_vector_observation_into(&mut joint);
+        let offset = |p: &LbfParticle| {
+            (
+                i32::from(p.ar[1]) - i32::from(p.ar[0]),
+                i32::from(p.ac[1]) - i32::from(p.ac[0]),
+            )
+        };
+        let want = (b.row as i32 - a.row as i32, b.col as i32 - a.col as i32);
+        for (guide, count) in [(true, &mut guided), (false, &mut paper)] {
+            let mut batch = model.new_batch(j);
+            let mut rng = stream(seed, 7);
+            if guide {
+                model.sample_guided(&mut batch, &joint, &mut rng);
+            } else {
+                model.sample_from_observation(&mut batch, &joint, &mut rng);
+            }
+            *count += (0..j).filter(|&i| offset(&batch.get(i)) == want).count();
+        }
+        total += j;
+    }
+    assert!(
+        starts >= 20,
+        "only {starts} seeds where agent 0 sees agent 1"
+    );
+    let (guided, paper) = (guided as f64 / total as f64, paper as f64 / total as f64);
+    assert!(
+        guided >= 0.5,
+        "guided start: {guided:.3} at the true offset"
+    );
+    assert!(paper <= 0.25, "paper start: {paper:.3} at the true offset");
+    eprintln!("{starts} starts: guided {guided:.3}, paper {paper:.3}");
+}
+
+/// The reference workload's spec and its model.
+fn reference_model() -> (LbfSpec, LbfModel) {
+    let spec = pfmarl::envs::lbf::parse_lbf_id("Foraging-2s-8x8-2p-2f-v3")
+        .unwrap()
+        .validate()
+        .unwrap();
+    let model = LbfModel::new(spec.clone()).unwrap();
+    (spec, model)
 }

@@ -89,8 +89,9 @@ pub(crate) struct EvalArgs {
 #[derive(Args, serde::Serialize, serde::Deserialize)]
 pub(crate) struct SweepArgs {
     /// A parameter to sweep: sigma, miss, flip (the noise's probabilities), particles,
-    /// alpha, beta, or a mutation rate (step, attribute, redraw). Repeat it (each with its --values) for a grid of every
-    /// combination.
+    /// alpha, beta, a mutation rate (step, attribute, redraw), or, with --variant
+    /// guided, tempering, copy-weight or propose. Repeat it (each with its --values) for
+    /// a grid of every combination.
     #[arg(long)]
     param: Vec<String>,
     /// The values of the --param at the same position, comma separated.
@@ -292,6 +293,15 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
     };
     let names: Vec<&str> = axes.iter().map(|(p, _)| p.name()).collect();
     let points = grid_points(axes);
+    // Every point's values are checked before the first run starts.
+    for point in &points {
+        let mut cfg = base.clone();
+        for ((param, _), &v) in axes.iter().zip(point) {
+            if let Err(e) = param.apply(v, &mut cfg.noise, &mut cfg.filter) {
+                return fail(format!("--values: {e}"));
+            }
+        }
+    }
     let mut reports = Vec::new();
     let mut runs = Vec::new();
     println!(

@@ -67,6 +67,18 @@ pub trait Model: Clone + Send + Sync {
         joint_obs: &[f32],
         rng: &mut Xoshiro256PlusPlus,
     );
+    /// The guided variant's start from a first joint observation: by default
+    /// [`Model::sample_from_observation`]. A model may place together what several
+    /// views show of one entity (LBF: an agent where an earlier agent sees it), which
+    /// the paper variant's start, kept as it is, does not.
+    fn sample_guided(
+        &self,
+        batch: &mut Self::Batch,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        self.sample_from_observation(batch, joint_obs, rng);
+    }
     /// Motion model: every particle takes the joint action.
     fn motion(&self, batch: &mut Self::Batch, joint_action: &[Self::Action]);
     /// Inverse observation fused with the distance and Eq. 2:

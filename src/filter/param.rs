@@ -27,6 +27,16 @@ pub enum Param {
     Attribute,
     /// The mutation rate of a redraw from the prior.
     Redraw,
+    /// The guided variant's tempering: its likelihood scale is `tempering / (2 sigma^2)`.
+    Tempering,
+    /// The guided variant's copy weight, a fraction of the source's.
+    #[serde(rename = "copy-weight")]
+    CopyWeight,
+    /// The guided variant's share of copies moved toward the observation.
+    Propose,
+    /// The guided variant's count of first updates that move every copy (whole).
+    #[serde(rename = "propose-early")]
+    ProposeEarly,
 }
 
 /// A name that is no parameter, or a value a parameter cannot take.
@@ -34,12 +44,18 @@ pub enum Param {
 pub enum ParamError {
     /// Not one of [`Param::ALL`].
     #[error(
-        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw"
+        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early"
     )]
     Unknown(String),
+    /// `tempering`, `copy-weight` and `propose` set the guided variant's parameters.
+    #[error("{0} is a parameter of the guided variant: add --variant guided")]
+    NotGuided(&'static str),
     /// `particles` takes whole numbers of at least 1.
     #[error("particles = {0}: expected a whole number of at least 1")]
     Particles(f64),
+    /// `propose-early` takes whole numbers of at least 0.
+    #[error("propose-early = {0}: expected a whole number of at least 0")]
+    ProposeEarly(f64),
     /// Every value must be finite.
     #[error("{param} = {value}: expected a finite number")]
     NotFinite {
@@ -52,7 +68,7 @@ pub enum ParamError {
 
 impl Param {
     /// Every parameter, in the order of the docs.
-    pub const ALL: [Param; 9] = [
+    pub const ALL: [Param; 13] = [
         Param::Sigma,
         Param::Miss,
         Param::Flip,
@@ -62,6 +78,10 @@ impl Param {
         Param::Step,
         Param::Attribute,
         Param::Redraw,
+        Param::Tempering,
+        Param::CopyWeight,
+        Param::Propose,
+        Param::ProposeEarly,
     ];
 
     /// Its name on the command line, in plans and in result files.
@@ -76,6 +96,10 @@ impl Param {
             Param::Step => "step",
             Param::Attribute => "attribute",
             Param::Redraw => "redraw",
+            Param::Tempering => "tempering",
+            Param::CopyWeight => "copy-weight",
+            Param::Propose => "propose",
+            Param::ProposeEarly => "propose-early",
         }
     }
 
@@ -96,10 +120,12 @@ impl Param {
         let x = v as f32;
         match self {
             Param::Sigma => {
-                noise.sigma = x;
-                if let Variant::Guided(_) = filter.variant {
-                    filter.variant = Variant::Guided(Guided::for_sigma(x));
+                if let Variant::Guided(g) = &mut filter.variant {
+                    // The likelihood follows sigma at the tempering it has.
+                    g.scale = Guided::for_sigma(x).scale
+                        * (g.scale / Guided::for_sigma(noise.sigma).scale);
                 }
+                noise.sigma = x;
             }
             Param::Miss => noise.miss_prob = x,
             Param::Flip => noise.flip_prob = x,
@@ -114,6 +140,22 @@ impl Param {
             Param::Step => filter.mutation.step = x,
             Param::Attribute => filter.mutation.attribute = x,
             Param::Redraw => filter.mutation.redraw = x,
+            Param::Tempering | Param::CopyWeight | Param::Propose | Param::ProposeEarly => {
+                let Variant::Guided(g) = &mut filter.variant else {
+                    return Err(ParamError::NotGuided(self.name()));
+                };
+                match self {
+                    Param::Tempering => g.scale = Guided::with_tempering(x, noise.sigma).scale,
+                    Param::CopyWeight => g.copy_weight = x,
+                    Param::Propose => g.propose = x,
+                    _ => {
+                        if v < 0.0 || v.fract() != 0.0 || v > f64::from(u32::MAX) {
+                            return Err(ParamError::ProposeEarly(v));
+                        }
+                        g.propose_early = v as u32;
+                    }
+                }
+            }
         }
         Ok(())
     }
@@ -144,8 +186,17 @@ mod tests {
     fn each_parameter_sets_its_own_field_and_names_round_trip() {
         for p in Param::ALL {
             assert_eq!(p.name().parse::<Param>(), Ok(p));
-            let (mut noise, mut filter) = (NoiseModel::gaussian(0.5), FilterConfig::default());
+            let (mut noise, mut filter) = (
+                NoiseModel::gaussian(0.5),
+                FilterConfig {
+                    variant: Variant::Guided(Guided::for_sigma(0.5)),
+                    ..FilterConfig::default()
+                },
+            );
             p.apply(3.0, &mut noise, &mut filter).unwrap();
+            let Variant::Guided(g) = filter.variant else {
+                panic!("{p}: the variant changed")
+            };
             let set = [
                 noise.sigma,
                 noise.miss_prob,
@@ -156,12 +207,17 @@ mod tests {
                 filter.mutation.step,
                 filter.mutation.attribute,
                 filter.mutation.redraw,
+                g.scale * 2.0 * noise.sigma * noise.sigma,
+                g.copy_weight,
+                g.propose,
+                g.propose_early as f32,
             ];
             // Exactly the parameter's own field became 3.
             let threes: Vec<usize> = (0..set.len()).filter(|&k| set[k] == 3.0).collect();
             assert_eq!(
                 threes,
-                vec![Param::ALL.iter().position(|&q| q == p).unwrap()]
+                vec![Param::ALL.iter().position(|&q| q == p).unwrap()],
+                "{p}"
             );
         }
     }
@@ -175,6 +231,39 @@ mod tests {
         };
         Param::Sigma.apply(1.0, &mut noise, &mut filter).unwrap();
         assert_eq!(filter.variant, Variant::Guided(Guided::for_sigma(1.0)));
+        // A tempering set before sigma is kept: 0.5 / (2 * 2^2) after sigma 2.
+        Param::Tempering
+            .apply(0.5, &mut noise, &mut filter)
+            .unwrap();
+        Param::CopyWeight
+            .apply(0.1, &mut noise, &mut filter)
+            .unwrap();
+        Param::Sigma.apply(2.0, &mut noise, &mut filter).unwrap();
+        let Variant::Guided(g) = filter.variant else {
+            panic!("not guided")
+        };
+        assert!((g.scale - 0.0625).abs() < 1e-7, "{}", g.scale);
+        assert_eq!(g.copy_weight, 0.1);
+        Param::ProposeEarly
+            .apply(4.0, &mut noise, &mut filter)
+            .unwrap();
+        assert_eq!(
+            Param::ProposeEarly.apply(1.5, &mut noise, &mut filter),
+            Err(ParamError::ProposeEarly(1.5))
+        );
+        let Variant::Guided(g) = filter.variant else {
+            panic!("not guided")
+        };
+        assert_eq!(
+            (g.propose_early, g.propose_share(3), g.propose_share(4)),
+            (4, 1.0, g.propose)
+        );
+        // The paper's filter has no guided parameters.
+        let mut paper = FilterConfig::default();
+        assert_eq!(
+            Param::Propose.apply(0.5, &mut noise, &mut paper),
+            Err(ParamError::NotGuided("propose"))
+        );
         assert_eq!(
             Param::Particles.apply(2.5, &mut noise, &mut filter),
             Err(ParamError::Particles(2.5))

@@ -187,7 +187,10 @@ impl<M: Model> ParticleFilter<M> {
         let mut rng = stream(config.seed ^ INIT_STREAM_SALT, stream_index);
         match config.init {
             InitMode::Prior => model.sample_prior(&mut front, &mut rng),
-            InitMode::Observation => model.sample_from_observation(&mut front, first_obs, &mut rng),
+            InitMode::Observation => match config.variant {
+                Variant::Paper => model.sample_from_observation(&mut front, first_obs, &mut rng),
+                Variant::Guided(_) => model.sample_guided(&mut front, first_obs, &mut rng),
+            },
         }
         let mut filter = Self::with_particles(model, config, stream_index, front)?;
         if let Variant::Guided(g) = config.variant {
@@ -484,7 +487,7 @@ impl<M: Model> ParticleFilter<M> {
             &mut self.front,
             kept..j,
             joint_obs,
-            g.propose,
+            g.propose_share(self.updates),
             &mut self.rng,
         );
     }
@@ -562,7 +565,7 @@ impl<M: Model> ParticleFilter<M> {
                 &mut back.batch,
                 kept..j,
                 joint_obs,
-                g.propose,
+                g.propose_share(self.updates),
                 &mut self.rng,
             );
         }

@@ -37,6 +37,18 @@ pub struct Guided {
     /// Fraction of the copies also moved toward the current observation
     /// ([`crate::filter::Model::propose`]), in `[0, 1]` (LBF: every `round(1 / propose)`-th copy).
     pub propose: f32,
+    /// The first `propose_early` updates after a start move every copy toward the
+    /// observation: the particles drawn from one noisy reading rarely hold the whole
+    /// truth, and blind mutation finds it slowly.
+    #[serde(default = "default_propose_early")]
+    pub propose_early: u32,
+}
+
+/// [`Guided::propose_early`]'s default (docs/filter.md, Variants).
+pub const PROPOSE_EARLY: u32 = 16;
+
+fn default_propose_early() -> u32 {
+    PROPOSE_EARLY
 }
 
 /// The tempering of [`Guided::for_sigma`]: the exact likelihood's scale times this.
@@ -48,11 +60,27 @@ impl Guided {
     /// The documented defaults for observation noise `sigma` (a floor of 0.05 keeps
     /// the scale finite for noise-free observations).
     pub fn for_sigma(sigma: f32) -> Self {
+        Self::with_tempering(TEMPERING, sigma)
+    }
+
+    /// The defaults for `sigma` with the likelihood's scale tempered by `tempering`
+    /// instead of [`TEMPERING`] (1 is the exact Gaussian likelihood).
+    pub fn with_tempering(tempering: f32, sigma: f32) -> Self {
         let s = sigma.max(0.05);
         Self {
-            scale: TEMPERING / (2.0 * s * s),
+            scale: tempering / (2.0 * s * s),
             copy_weight: 0.3,
             propose: 0.1,
+            propose_early: PROPOSE_EARLY,
+        }
+    }
+
+    /// The share of copies proposed at an update after `updates` earlier ones.
+    pub fn propose_share(&self, updates: u64) -> f32 {
+        if updates < u64::from(self.propose_early) {
+            1.0
+        } else {
+            self.propose
         }
     }
 }

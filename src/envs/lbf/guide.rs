@@ -191,7 +191,7 @@ pub fn propose_one(
 
 /// Whether agent `b` is in agent `a`'s view (local coordinates in `0..=2 sight` from
 /// the clipped origin, as the observation tests).
-fn sees(params: &MutationParams, p: &LbfParticle, b: usize, origin: (i32, i32)) -> bool {
+pub(super) fn sees(params: &MutationParams, p: &LbfParticle, b: usize, origin: (i32, i32)) -> bool {
     let (lr, lc) = (i32::from(p.ar[b]) - origin.0, i32::from(p.ac[b]) - origin.1);
     (0..=2 * params.sight).contains(&lr) && (0..=2 * params.sight).contains(&lc)
 }

@@ -192,11 +192,54 @@ impl LbfModel {
         LbfParticle::from_state(&LbfEnv::new(self.spec.clone(), rng.next_u64()).state())
     }
 
+    /// Where an earlier agent's view places agent `b` (row, column, stochastically
+    /// rounded), when one of agents `0..b` (already placed in `p`) shows it: its
+    /// slot among that agent's others follows the index order of the ones it sees.
+    fn seen_at(
+        &self,
+        params: &MutationParams,
+        joint_obs: &[f32],
+        p: &LbfParticle,
+        b: usize,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Option<(u8, u8)> {
+        let (nf, s) = (self.shape.foods, self.shape.sight as i32);
+        let (rows, cols) = (self.shape.rows as i32, self.shape.cols as i32);
+        let len = self.spec.vector_obs_len();
+        let width = self.spec.agent_entry_len();
+        for a in 0..b {
+            let o = &joint_obs[a * len..(a + 1) * len];
+            let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
+            let origin = (pr - s.min(pr), pc - s.min(pc));
+            let seen = (0..b).filter(|&c| c != a && guide::sees(params, p, c, origin));
+            let slot = 1 + seen.count();
+            let at = 3 * nf + slot * width;
+            if at + 1 >= o.len() || o[at] < -0.5 || o[at + 1] < -0.5 {
+                continue;
+            }
+            let dither =
+                |v: f32, rng: &mut Xoshiro256PlusPlus| (v + unit(rng) as f32 - 0.5).round() as i32;
+            let r = origin.0 + dither(o[at], rng);
+            let c = origin.1 + dither(o[at + 1], rng);
+            if (0..rows).contains(&r) && (0..cols).contains(&c) {
+                return Some((r as u8, c as u8));
+            }
+        }
+        None
+    }
+
     /// A prior particle moved to agree with the first joint observation: each agent's
     /// own level and its position where the view pins it down (near the top/left
     /// edges the local coordinate is the absolute one), then the food each agent
     /// sees placed relative to it; prior food that an agent would see is dropped.
-    fn observed_particle(&self, joint_obs: &[f32], rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
+    /// `placed_together`: an agent an earlier agent sees goes where that one sees it
+    /// (the guided variant's start).
+    fn observed_particle(
+        &self,
+        joint_obs: &[f32],
+        placed_together: bool,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> LbfParticle {
         let (n, nf, s) = (self.shape.agents, self.shape.foods, self.shape.sight);
         let (rows, cols) = (self.shape.rows, self.shape.cols);
         let len = self.spec.vector_obs_len();
@@ -223,6 +266,11 @@ impl LbfModel {
             p.ar[a] = pin(local, rows, rng) as u8;
             let local = round(o[self_slot + 1], cols - 1, rng);
             p.ac[a] = pin(local, cols, rng) as u8;
+            if placed_together
+                && let Some((r, c)) = self.seen_at(&cell_rules, joint_obs, &p, a, rng)
+            {
+                (p.ar[a], p.ac[a]) = (r, c);
+            }
             if width == 3 {
                 let (lo, hi) = self.agent_levels;
                 p.al[a] =
@@ -434,7 +482,21 @@ impl Model for LbfModel {
         rng: &mut Xoshiro256PlusPlus,
     ) {
         for i in 0..batch.len() {
-            let p = self.observed_particle(joint_obs, rng);
+            let p = self.observed_particle(joint_obs, false, rng);
+            batch.set(i, &p);
+        }
+    }
+
+    /// As [`Model::sample_from_observation`], and an agent an earlier agent sees is
+    /// placed where that agent sees it ([`LbfModel::seen_at`]).
+    fn sample_guided(
+        &self,
+        batch: &mut LbfColumns,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        for i in 0..batch.len() {
+            let p = self.observed_particle(joint_obs, true, rng);
             batch.set(i, &p);
         }
     }
@@ -577,6 +639,15 @@ impl Model for LbfScalarModel {
         rng: &mut Xoshiro256PlusPlus,
     ) {
         self.inner.sample_from_observation(batch, joint_obs, rng)
+    }
+
+    fn sample_guided(
+        &self,
+        batch: &mut LbfColumns,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        self.inner.sample_guided(batch, joint_obs, rng)
     }
 
     fn motion(&self, batch: &mut LbfColumns, joint_action: &[Action]) {
