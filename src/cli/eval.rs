@@ -90,7 +90,7 @@ pub(crate) struct EvalArgs {
 pub(crate) struct SweepArgs {
     /// A parameter to sweep: sigma, miss, flip (the noise's probabilities), particles,
     /// alpha, beta, a mutation rate (step, attribute, redraw), or, with --variant
-    /// guided, tempering, copy-weight or propose. Repeat it (each with its --values) for
+    /// guided, tempering, copy-weight, propose or propose-early. Repeat it (each with its --values) for
     /// a grid of every combination.
     #[arg(long)]
     param: Vec<String>,
@@ -293,7 +293,8 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
     };
     let names: Vec<&str> = axes.iter().map(|(p, _)| p.name()).collect();
     let points = grid_points(axes);
-    // Every point's values are checked before the first run starts.
+    // Every point's config is made (and its values checked) before the first run.
+    let mut configs = Vec::with_capacity(points.len());
     for point in &points {
         let mut cfg = base.clone();
         for ((param, _), &v) in axes.iter().zip(point) {
@@ -301,6 +302,8 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
                 return fail(format!("--values: {e}"));
             }
         }
+        cfg.progress = false;
+        configs.push(cfg);
     }
     let mut reports = Vec::new();
     let mut runs = Vec::new();
@@ -320,20 +323,13 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
         "|{}---|---|---|---|---|---|---|",
         "---|".repeat(names.len())
     );
-    for point in &points {
-        let mut cfg = base.clone();
-        for ((param, _), &v) in axes.iter().zip(point) {
-            if let Err(e) = param.apply(v, &mut cfg.noise, &mut cfg.filter) {
-                return fail(format!("--values: {e}"));
-            }
-        }
-        cfg.progress = false;
+    for (point, cfg) in points.iter().zip(&configs) {
         let at: Vec<String> = names
             .iter()
             .zip(point)
             .map(|(n, v)| format!("{n} = {v}"))
             .collect();
-        let report = match harness::run(&cfg) {
+        let report = match harness::run(cfg) {
             Ok(r) => r,
             Err(e) => return fail(format!("{}: {e}", at.join(", "))),
         };
@@ -362,7 +358,7 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
             est("filtered", &|e| Some(e.observation_exact_rate)),
             est("rounded", &|e| Some(e.observation_exact_rate)),
         );
-        reports.push(serde_json::json!({ "point": point, "config": &cfg, "report": &report }));
+        reports.push(serde_json::json!({ "point": point, "config": cfg, "report": &report }));
         runs.push((point[0], report));
     }
     if let Some(out) = &args.out {

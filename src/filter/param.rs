@@ -47,7 +47,8 @@ pub enum ParamError {
         "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early"
     )]
     Unknown(String),
-    /// `tempering`, `copy-weight` and `propose` set the guided variant's parameters.
+    /// `tempering`, `copy-weight`, `propose` and `propose-early` set the guided
+    /// variant's parameters.
     #[error("{0} is a parameter of the guided variant: add --variant guided")]
     NotGuided(&'static str),
     /// `particles` takes whole numbers of at least 1.

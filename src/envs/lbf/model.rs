@@ -228,6 +228,20 @@ impl LbfModel {
         None
     }
 
+    /// Every particle of `batch` from [`LbfModel::observed_particle`].
+    fn fill_observed(
+        &self,
+        batch: &mut LbfColumns,
+        joint_obs: &[f32],
+        placed_together: bool,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        for i in 0..batch.len() {
+            let p = self.observed_particle(joint_obs, placed_together, rng);
+            batch.set(i, &p);
+        }
+    }
+
     /// A prior particle moved to agree with the first joint observation: each agent's
     /// own level and its position where the view pins it down (near the top/left
     /// edges the local coordinate is the absolute one), then the food each agent
@@ -481,10 +495,7 @@ impl Model for LbfModel {
         joint_obs: &[f32],
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        for i in 0..batch.len() {
-            let p = self.observed_particle(joint_obs, false, rng);
-            batch.set(i, &p);
-        }
+        self.fill_observed(batch, joint_obs, false, rng);
     }
 
     /// As [`Model::sample_from_observation`], and an agent an earlier agent sees is
@@ -495,10 +506,7 @@ impl Model for LbfModel {
         joint_obs: &[f32],
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        for i in 0..batch.len() {
-            let p = self.observed_particle(joint_obs, true, rng);
-            batch.set(i, &p);
-        }
+        self.fill_observed(batch, joint_obs, true, rng);
     }
 
     fn motion(&self, batch: &mut LbfColumns, joint_action: &[Action]) {
