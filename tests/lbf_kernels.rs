@@ -362,6 +362,12 @@ fn check_motion_and_logits(
     prop_assert_eq!(bits(&ga), bits(&gb));
     prop_assert_eq!(bits(&gf), bits(&lf));
     prop_assert!(ga.iter().all(|&x| x <= 0.0));
+    // The copies' logits (slots `from..`) are the whole batch's there.
+    for from in [0, j / 3, j - 1] {
+        let mut part = vec![f32::NAN; j];
+        simd.logits_from_with(neg, &a, from, &joint, &mut part, &mut ());
+        prop_assert_eq!(bits(&part[from..]), bits(&ga[from..]), "from {}", from);
+    }
     Ok(())
 }
 
@@ -598,4 +604,91 @@ fn reference_model() -> (LbfSpec, LbfModel) {
         .unwrap();
     let model = LbfModel::new(spec.clone()).unwrap();
     (spec, model)
+}
+
+/// A food a view shows on the grid's border, where none spawns, says the particle's
+/// frame is off (views away from the top and left edges show relative positions only).
+/// The truth has agent 0 at (3, 4) seeing food at (1, 3) and (5, 6); the particle is
+/// the truth one row up, with the first food out of every view, so its views differ
+/// only there, and placing that food where agent 0 reads it, row 0, breaks the spawn
+/// rule. Clean proposals bring copies to the truth exactly: the whole frame moves down
+/// a row with the food, which no agent's own view sees.
+#[test]
+fn a_food_read_on_the_border_moves_the_particles_frame() {
+    let (spec, model) = reference_model();
+    let len = spec.vector_obs_len();
+    let mut truth = LbfParticle::default();
+    (truth.ar[0], truth.ac[0], truth.al[0]) = (3, 4, 2);
+    (truth.ar[1], truth.ac[1], truth.al[1]) = (6, 1, 1);
+    (truth.fr[0], truth.fc[0], truth.fl[0]) = (1, 3, 1);
+    (truth.fr[1], truth.fc[1], truth.fl[1]) = (5, 6, 2);
+    let mut off = truth;
+    for k in 0..2 {
+        off.ar[k] -= 1;
+    }
+    off.fr[1] -= 1;
+    (off.fr[0], off.fc[0]) = (6, 5);
+    assert!(model.is_valid(&truth) && model.is_valid(&off));
+    let j = 64;
+    let mut batch = model.new_batch(j);
+    batch.set(0, &truth);
+    let truth_state = model.state(&batch, 0);
+    let mut view = LbfEnv::new(spec.clone(), 0);
+    view.set_state(&truth_state).unwrap();
+    let mut clean = vec![0.0; 2 * len];
+    view.joint_vector_observation_into(&mut clean);
+    for i in 0..j {
+        batch.set(i, &off);
+    }
+    let mut rng = stream(11, 9);
+    for _ in 0..300 {
+        model.propose(&mut batch, 0..j, &clean, 1.0, &mut rng);
+    }
+    let exact = (0..j)
+        .filter(|&i| {
+            let got = model.state(&batch, i);
+            (&got.positions, &got.levels, &got.food)
+                == (
+                    &truth_state.positions,
+                    &truth_state.levels,
+                    &truth_state.food,
+                )
+        })
+        .count();
+    assert!(exact >= j / 2, "{exact} of {j} copies reached the truth");
+}
+
+/// The guided start keeps every food the episode spawned: a prior food that lands in
+/// an agent's view is drawn again out of every view instead of dropped, so each
+/// particle holds as many live foods as the truth (the paper's start, kept as it is,
+/// drops them). Clean first observations on the reference workload.
+#[test]
+fn guided_start_keeps_every_food_the_episode_spawned() {
+    let (spec, model) = reference_model();
+    let len = spec.vector_obs_len();
+    let mut joint = vec![0.0; 2 * len];
+    let j = 256;
+    let (mut guided, mut paper, mut total) = (0usize, 0usize, 0usize);
+    for seed in 0..100 {
+        let env = LbfEnv::new(spec.clone(), seed);
+        let foods = env.state().food.len();
+        env.joint_vector_observation_into(&mut joint);
+        for (guide, count) in [(true, &mut guided), (false, &mut paper)] {
+            let mut batch = model.new_batch(j);
+            let mut rng = stream(seed, 7);
+            if guide {
+                model.sample_guided(&mut batch, &joint, &mut rng);
+            } else {
+                model.sample_from_observation(&mut batch, &joint, &mut rng);
+            }
+            *count += (0..j)
+                .filter(|&i| model.state(&batch, i).food.len() == foods)
+                .count();
+        }
+        total += j;
+    }
+    let (guided, paper) = (guided as f64 / total as f64, paper as f64 / total as f64);
+    eprintln!("particles with every food: guided {guided:.4}, paper {paper:.4}");
+    assert!(guided >= 0.99, "guided start: {guided:.4} keep every food");
+    assert!(paper < guided, "paper start: {paper:.4}");
 }

@@ -8,7 +8,8 @@ use pfmarl::envs::rware::{
     RwareSpec, RwareState,
 };
 use pfmarl::filter::{
-    FilterBank, FilterConfig, Model, MutationRates, NoiseModel, ObsLayout, ParticleFilter,
+    FilterBank, FilterConfig, LogitKernel, Model, MutationRates, NoiseModel, ObsLayout,
+    ParticleFilter,
 };
 use pfmarl::rng::{stream, uniform_index};
 use proptest::prelude::*;
@@ -164,6 +165,17 @@ proptest! {
             scalar.logits(&slow, &obs, &mut ls);
             for i in 0..lanes {
                 prop_assert_eq!(lf[i].to_bits(), ls[i].to_bits(), "lane {}: {} vs {}", i, lf[i], ls[i]);
+            }
+            // The guided copies' logits, slots `from..` only, are the whole batch's there.
+            let neg = LogitKernel::NegSquaredDistance;
+            let mut whole = vec![0.0f32; lanes];
+            let mut scratch = model.new_scratch();
+            model.logits_with(neg, &fast, &obs, &mut whole, &mut scratch);
+            let from = uniform_index(&mut rng, lanes);
+            let mut part = vec![f32::NAN; lanes];
+            model.logits_from_with(neg, &fast, from, &obs, &mut part, &mut scratch);
+            for i in from..lanes {
+                prop_assert_eq!(part[i].to_bits(), whole[i].to_bits(), "from {} lane {}", from, i);
             }
         }
     }

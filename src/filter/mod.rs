@@ -30,5 +30,7 @@ pub use param::{Param, ParamError};
 pub use particle_filter::{CopyCensus, ParticleFilter, Scratch, UpdateError};
 pub use phases::{Phase, PhaseTimes};
 pub use select::{select_top, threshold_key};
-pub use variant::{Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, systematic};
+pub use variant::{
+    Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, reweigh_copies, systematic,
+};
 pub use weights::{blend_weights, first_max_index};

@@ -99,6 +99,21 @@ pub trait Model: Clone + Send + Sync {
         logits: &mut [f32],
         scratch: &mut Self::Scratch,
     );
+    /// [`Model::logits_with`] for particles `from..` only, e.g. the guided variant's
+    /// fresh copies: `logits[from..]` as `logits_with` writes them, while
+    /// `logits[..from]` may be overwritten with anything. The default computes them all.
+    fn logits_from_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &Self::Batch,
+        from: usize,
+        joint_obs: &[f32],
+        logits: &mut [f32],
+        scratch: &mut Self::Scratch,
+    ) {
+        let _ = from;
+        self.logits_with(kernel, batch, joint_obs, logits, scratch);
+    }
     /// [`Model::motion`] then [`Model::logits`], what an update starts with.
     fn motion_logits(
         &self,

@@ -3,8 +3,10 @@
 use super::config::{FilterConfig, FilterConfigError, InitMode};
 use super::model::{Kept, Model};
 use super::phases::{Lap, Phase, PhaseTimes};
-use super::select::{list_marked, mark_at_most, pack_kept, threshold_key};
-use super::variant::{Guided, LogitKernel, Variant, accumulate_weights, systematic};
+use super::select::{list_marked, mark_at_most, pack_kept, pack_marked, threshold_key};
+use super::variant::{
+    Guided, LogitKernel, Variant, accumulate_weights, reweigh_copies, systematic,
+};
 use super::weights::blend_weights;
 use crate::rng::stream;
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -98,6 +100,9 @@ pub struct Scratch<T = ()> {
     sources: Vec<u32>,
     /// 0..J, the sources of copies of a whole prefix (and of in-place mutations).
     slots: Vec<u32>,
+    /// The guided variant's logits at this update's observation, kept past the weights
+    /// (which overwrite `logits`), so that a copy is weighed against its source.
+    raw: Vec<f32>,
     /// The model's tables.
     model: T,
 }
@@ -123,6 +128,7 @@ impl<T> Scratch<T> {
             kept: Vec::new(),
             sources: Vec::new(),
             slots: Vec::new(),
+            raw: Vec::new(),
             model: model.new_scratch(),
         };
         s.fit(particles);
@@ -133,14 +139,18 @@ impl<T> Scratch<T> {
 impl Scratch {
     /// Bytes a scratch for `particles` particles holds.
     pub fn bytes_for(particles: usize) -> usize {
-        4 * 4 * particles + 8 * (particles + 2 * particles.div_ceil(64))
+        4 * 5 * particles + 8 * (particles + 2 * particles.div_ceil(64))
     }
 }
 
 impl<T> Scratch<T> {
     /// Bytes the filter's part holds.
     pub fn bytes(&self) -> usize {
-        4 * (self.logits.len() + self.kept.len() + self.sources.len() + self.slots.len())
+        4 * (self.logits.len()
+            + self.kept.len()
+            + self.sources.len()
+            + self.slots.len()
+            + self.raw.len())
             + 8 * (self.keys.len() + self.kept_mask.len() + self.best_mask.len())
     }
 }
@@ -160,6 +170,7 @@ impl<T> Scratch<T> {
         self.kept = vec![0; j];
         self.sources = vec![0; j];
         self.slots = (0..j as u32).collect();
+        self.raw = vec![0.0; j];
     }
 }
 
@@ -328,7 +339,10 @@ impl<M: Model> ParticleFilter<M> {
         lap.end(Phase::MotionLogits);
         let min_w = match variant {
             Variant::Paper => blend(&mut self.weights, &mut s.logits, self.config.alpha),
-            Variant::Guided(g) => accumulate(&mut self.weights, &mut s.logits, g.scale),
+            Variant::Guided(g) => {
+                s.raw.copy_from_slice(&s.logits[..j]);
+                accumulate(&mut self.weights, &mut s.logits, g.scale)
+            }
         };
         lap.end(Phase::Blend);
         let guided = match variant {
@@ -490,6 +504,20 @@ impl<M: Model> ParticleFilter<M> {
             g.propose_share(self.updates),
             &mut self.rng,
         );
+        // The kept's logits, packed as their weights were (slot t: the t-th kept).
+        pack_marked(&mut s.raw, &s.kept_mask);
+        self.model.logits_from_with(
+            LogitKernel::NegSquaredDistance,
+            &self.front,
+            kept,
+            joint_obs,
+            &mut s.logits,
+            &mut s.model,
+        );
+        for (d, &src) in s.logits[kept..j].iter_mut().zip(s.sources.iter()) {
+            *d -= s.raw[src as usize];
+        }
+        reweigh_copies(&mut self.weights, kept, &mut s.logits[kept..j], g.scale);
     }
 
     /// Some of the M best are dropped ones (beta < 1/2): lists the new set for the
@@ -543,7 +571,7 @@ impl<M: Model> ParticleFilter<M> {
     #[inline(never)]
     fn refill_back_and_swap(
         &mut self,
-        s: &Scratch<M::Scratch>,
+        s: &mut Scratch<M::Scratch>,
         min_w: f32,
         guided: Option<Guided>,
         joint_obs: &[f32],
@@ -568,6 +596,20 @@ impl<M: Model> ParticleFilter<M> {
                 g.propose_share(self.updates),
                 &mut self.rng,
             );
+            self.model.logits_from_with(
+                LogitKernel::NegSquaredDistance,
+                &back.batch,
+                kept,
+                joint_obs,
+                &mut s.logits,
+                &mut s.model,
+            );
+            // The copies' sources, as slots of the previous front, which `raw` follows.
+            let sources = &back.gather[kept..];
+            for (d, &src) in s.logits[kept..j].iter_mut().zip(sources) {
+                *d -= s.raw[src as usize];
+            }
+            reweigh_copies(&mut back.weights, kept, &mut s.logits[kept..j], g.scale);
         }
         std::mem::swap(&mut self.front, &mut back.batch);
         std::mem::swap(&mut self.weights, &mut back.weights);

@@ -106,6 +106,22 @@ pub(super) fn pack_kept(
     count
 }
 
+/// Left-packs, in place, the values whose bit is set in `mask`: the t-th marked value
+/// (in index order) goes to `values[t]`; returns how many. In place is safe because the
+/// t-th marked index is at least t.
+pub(super) fn pack_marked(values: &mut [f32], mask: &[u64]) -> usize {
+    let mut count = 0;
+    for (w, &word) in mask.iter().enumerate() {
+        let mut bits = word;
+        while bits != 0 {
+            values[count] = values[64 * w + bits.trailing_zeros() as usize];
+            count += 1;
+            bits &= bits - 1;
+        }
+    }
+    count
+}
+
 /// The set bits of `mask` below `j`, ascending, into `out`; returns how many. Eight
 /// bits at a time by left-packing, wherever `out` has room for a full 8-lane store.
 pub(super) fn list_marked(mask: &[u64], j: usize, out: &mut [u32]) -> usize {
@@ -359,6 +375,19 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn packing_by_mask_keeps_the_marked_in_index_order() {
+        let mut values: Vec<f32> = (0..130).map(|i| i as f32).collect();
+        let marked = [1usize, 2, 63, 64, 100, 129];
+        let mut mask = vec![0u64; 3];
+        for &i in &marked {
+            mask[i / 64] |= 1 << (i % 64);
+        }
+        assert_eq!(pack_marked(&mut values, &mask), marked.len());
+        let want: Vec<f32> = marked.iter().map(|&i| i as f32).collect();
+        assert_eq!(&values[..marked.len()], &want[..]);
+    }
 
     #[test]
     fn selection_is_partial_and_ties_go_to_the_lower_index() {

@@ -118,6 +118,29 @@ impl Variant {
 /// `f32::MIN_POSITIVE`'s log, which `exp` takes back to about 0. `logits` is overwritten
 /// with `L`. Returns `min_i w_i`.
 pub fn accumulate_weights(weights: &mut [f32], logits: &mut [f32], scale: f32) -> f32 {
+    let max = log_weights(weights, logits, scale);
+    exp_shifted(weights, logits, max)
+}
+
+/// The guided copies weighed by the current observation as well: copy t's weight (its
+/// source's times the copy weight, in `weights[kept + t]`) times `exp(scale * delta[t])`,
+/// where `delta[t]` is the copy's logit minus its source's. A copy then heavier than 1
+/// makes itself the new 1: every weight is divided by it, so the largest weight is 1, as
+/// after [`accumulate_weights`]. `delta` is overwritten.
+pub fn reweigh_copies(weights: &mut [f32], kept: usize, delta: &mut [f32], scale: f32) {
+    let (front, copies) = weights.split_at_mut(kept);
+    let max = log_weights(copies, delta, scale).max(0.0);
+    exp_shifted(copies, delta, max);
+    if max > 0.0 {
+        let shrink = (-max).exp();
+        for w in front {
+            *w *= shrink;
+        }
+    }
+}
+
+/// `logits[i] <- ln(max(w_i, f32::MIN_POSITIVE)) + scale * logits[i]`; returns the largest.
+fn log_weights(weights: &[f32], logits: &mut [f32], scale: f32) -> f32 {
     let j = weights.len();
     let logits = &mut logits[..j];
     let floor = f32x8::splat(f32::MIN_POSITIVE);
@@ -138,6 +161,13 @@ pub fn accumulate_weights(weights: &mut [f32], logits: &mut [f32], scale: f32) -
         *l = w.max(f32::MIN_POSITIVE).ln() + *l * scale;
         max = max.max(*l);
     }
+    max
+}
+
+/// `w_i <- exp(logits[i] - max)` for `max >= logits[i]`; returns the smallest.
+fn exp_shifted(weights: &mut [f32], logits: &[f32], max: f32) -> f32 {
+    let logits = &logits[..weights.len()];
+    let (lc, lt) = logits.as_chunks::<8>();
     let max8 = f32x8::splat(max);
     let mut min8 = f32x8::splat(f32::INFINITY);
     let (wc, wt) = weights.as_chunks_mut::<8>();
@@ -219,6 +249,40 @@ mod tests {
         assert_eq!(w[1], 1.0);
         assert!(w[3] < 1e-8 && w[0] < 1e-8, "{w:?}");
         assert!(w.iter().all(|x| x.is_finite() && *x >= 0.0));
+    }
+
+    #[test]
+    fn reweighed_copies_carry_their_likelihood_ratio_by_hand() {
+        // Two kept (weights 1 and 0.5), eleven copies (8 in lanes, 3 in the tail) at
+        // 0.3 of their source with logit differences -1, -0.9, ..., 0: each copy weighs
+        // 0.3 w_src exp(0.5 delta) <= 1, so the kept keep theirs.
+        let mut w = vec![1.0f32, 0.5];
+        let mut delta = Vec::new();
+        for t in 0..11 {
+            w.push(0.3 * if t % 2 == 0 { 1.0 } else { 0.5 });
+            delta.push(-1.0 + 0.1 * t as f32);
+        }
+        let want: Vec<f64> = (0..11)
+            .map(|t| {
+                let src = if t % 2 == 0 { 1.0 } else { 0.5 };
+                0.3 * src * (0.5 * f64::from(delta[t])).exp()
+            })
+            .collect();
+        reweigh_copies(&mut w, 2, &mut delta, 0.5);
+        assert_eq!(&w[..2], &[1.0, 0.5]);
+        for (got, want) in w[2..].iter().zip(&want) {
+            assert!((f64::from(*got) - want).abs() <= 1e-6, "{got} vs {want}");
+        }
+        // A copy that agrees far better than its source (delta 10, scale 0.5: 0.3 e^5
+        // = 44.5) becomes the largest weight, 1, and every weight is divided by 44.5.
+        let mut w = vec![1.0f32, 0.5, 0.3, 0.15];
+        let mut delta = vec![10.0f32, 0.0];
+        reweigh_copies(&mut w, 2, &mut delta, 0.5);
+        let top = 0.3f64 * 5f64.exp();
+        let want = [1.0 / top, 0.5 / top, 1.0, 0.15 / top];
+        for (got, want) in w.iter().zip(want) {
+            assert!((f64::from(*got) - want).abs() <= 1e-6 * want, "{w:?}");
+        }
     }
 
     #[test]

@@ -212,7 +212,7 @@ fn propose_food(
     coord: usize,
     rng: &mut Xoshiro256PlusPlus,
 ) -> bool {
-    let (n, nf) = (shape.agents, shape.foods);
+    let nf = shape.foods;
     let level = dither(entry[2], rng);
     if level < 1 {
         return false; // nothing seen in that slot
@@ -249,19 +249,88 @@ fn propose_food(
             };
             let r = origin.0 + dither(entry[0], rng);
             let c = origin.1 + dither(entry[1], rng);
-            if !food_cell_ok(params, p, r, c, f, (n, nf)) {
-                return false;
-            }
-            (p.fr[f], p.fc[f], p.fl[f]) = (r as u8, c as u8, level as u8);
-            return true;
+            return place_food(params, shape, p, f, (r, c), level as u8);
         }
     };
-    if (r, c) == (i32::from(p.fr[f]), i32::from(p.fc[f]))
-        || !food_cell_ok(params, p, r, c, f, (n, nf))
-    {
+    if (r, c) == (i32::from(p.fr[f]), i32::from(p.fc[f])) {
         return false;
     }
-    (p.fr[f], p.fc[f]) = (r as u8, c as u8);
+    place_food(params, shape, p, f, (r, c), p.fl[f])
+}
+
+/// Food slot `f` onto `cell` at `level`, if the spawn rule allows it there. A cell on
+/// or past the border, where no food spawns, says the particle's frame is off: the
+/// views show relative positions only, away from the top and left edges. Then every
+/// other entity moves with the food into the nearest frame that fits, when each
+/// agent's own view stays as it was ([`shift_frame`]); the shift is undone if the food
+/// still does not fit.
+fn place_food(
+    params: &MutationParams,
+    shape: ViewShape,
+    p: &mut LbfParticle,
+    f: usize,
+    (r, c): (i32, i32),
+    level: u8,
+) -> bool {
+    let (n, nf) = (shape.agents, shape.foods);
+    let into = |v: i32, side: i32| (1 - v).max(0) + (side - 2 - v).min(0);
+    let (dr, dc) = (into(r, params.rows), into(c, params.cols));
+    let mut shifted = [0, 0];
+    for (axis, d) in [(0, dr), (1, dc)] {
+        if d != 0 && shift_frame(params, shape, p, axis, d, Some(f), true) {
+            shifted[axis] = d;
+        }
+    }
+    let (r, c) = (r + shifted[0], c + shifted[1]);
+    if food_cell_ok(params, p, r, c, f, (n, nf)) {
+        (p.fr[f], p.fc[f], p.fl[f]) = (r as u8, c as u8, level);
+        return true;
+    }
+    for (axis, d) in shifted.into_iter().enumerate() {
+        if d != 0 {
+            shift_frame(params, shape, p, axis, -d, Some(f), false);
+        }
+    }
+    false
+}
+
+/// Moves every agent and live food but slot `skip` by `d` along `axis` (0 rows, 1
+/// cols), when each stays where it may be (agents on the grid, food inside the
+/// border) and, with `keep_views`, no agent's own coordinate changes (an agent within
+/// the sight of the top or left edge reads its absolute coordinate); true when moved.
+fn shift_frame(
+    params: &MutationParams,
+    shape: ViewShape,
+    p: &mut LbfParticle,
+    axis: usize,
+    d: i32,
+    skip: Option<usize>,
+    keep_views: bool,
+) -> bool {
+    let (n, nf) = (shape.agents, shape.foods);
+    let s = params.sight;
+    let side = if axis == 0 { params.rows } else { params.cols };
+    let (agents, foods) = if axis == 0 {
+        (&mut p.ar, &mut p.fr)
+    } else {
+        (&mut p.ac, &mut p.fc)
+    };
+    let moves = |f: usize| p.fl[f] > 0 && Some(f) != skip;
+    let agents_fit = agents[..n].iter().all(|&v| {
+        let (v, to) = (i32::from(v), i32::from(v) + d);
+        (0..side).contains(&to) && (!keep_views || v.min(s) == to.min(s))
+    });
+    let foods_fit =
+        (0..nf).all(|f| !moves(f) || (1..side - 1).contains(&(i32::from(foods[f]) + d)));
+    if !(agents_fit && foods_fit) {
+        return false;
+    }
+    for v in &mut agents[..n] {
+        *v = (i32::from(*v) + d) as u8;
+    }
+    for f in (0..nf).filter(|&f| moves(f)) {
+        foods[f] = (i32::from(foods[f]) + d) as u8;
+    }
     true
 }
 
@@ -304,11 +373,7 @@ fn shift_to_own_reading(
     local: i32,
 ) -> bool {
     let s = params.sight;
-    let (cur, side) = if axis == 0 {
-        (i32::from(p.ar[a]), params.rows)
-    } else {
-        (i32::from(p.ac[a]), params.cols)
-    };
+    let cur = i32::from(if axis == 0 { p.ar[a] } else { p.ac[a] });
     let want = if local < 0 {
         return false;
     } else if local < s {
@@ -322,36 +387,15 @@ fn shift_to_own_reading(
     if d == 0 {
         return false;
     }
-    let (n, nf) = (shape.agents, shape.foods);
-    let (agents, foods) = if axis == 0 {
-        (&mut p.ar, &mut p.fr)
+    if shift_frame(params, shape, p, axis, d, None, false) {
+        return true;
+    }
+    // The others cannot all move (one would leave the grid or reach the border): the
+    // agent alone, if its cell there is free.
+    let (r, c) = if axis == 0 {
+        (want, i32::from(p.ac[a]))
     } else {
-        (&mut p.ac, &mut p.fc)
+        (i32::from(p.ar[a]), want)
     };
-    let agents_fit = agents[..n]
-        .iter()
-        .all(|&v| (0..side).contains(&(i32::from(v) + d)));
-    let foods_fit = (0..nf).all(|f| {
-        let v = i32::from(foods[f]) + d;
-        p.fl[f] == 0 || (1..side - 1).contains(&v)
-    });
-    if !(agents_fit && foods_fit) {
-        // The others cannot all move (one would leave the grid or reach the border):
-        // the agent alone, if its cell there is free.
-        let (r, c) = if axis == 0 {
-            (want, i32::from(p.ac[a]))
-        } else {
-            (i32::from(p.ar[a]), want)
-        };
-        return move_agent(params, shape, p, a, r, c);
-    }
-    for v in &mut agents[..n] {
-        *v = (i32::from(*v) + d) as u8;
-    }
-    for f in 0..nf {
-        if p.fl[f] > 0 {
-            foods[f] = (i32::from(foods[f]) + d) as u8;
-        }
-    }
-    true
+    move_agent(params, shape, p, a, r, c)
 }

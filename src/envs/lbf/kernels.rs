@@ -281,20 +281,37 @@ pub fn logits(
     joint_obs: &[f32],
     out: &mut [f32],
 ) {
-    dispatch!(shape, logits_impl(shape, kernel, batch, joint_obs, out))
+    logits_from(shape, kernel, batch, 0, joint_obs, out)
+}
+
+/// [`logits`] for particles `from..`: the group holding `from` starts at a lane
+/// boundary, so `out[..from]` may be written too (with those particles' logits).
+pub fn logits_from(
+    shape: &KernelShape,
+    kernel: LogitKernel,
+    batch: &LbfColumns,
+    from: usize,
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    dispatch!(
+        shape,
+        logits_impl(shape, kernel, batch, from, joint_obs, out)
+    )
 }
 
 fn logits_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     shape: &KernelShape,
     kernel: LogitKernel,
     batch: &LbfColumns,
+    from: usize,
     joint_obs: &[f32],
     out: &mut [f32],
 ) {
     if shape.byte_lanes() {
-        logits_lanes::<i8x32, N, F, A, G>(shape, kernel, batch, joint_obs, out)
+        logits_lanes::<i8x32, N, F, A, G>(shape, kernel, batch, from, joint_obs, out)
     } else {
-        logits_lanes::<i16x16, N, F, A, G>(shape, kernel, batch, joint_obs, out)
+        logits_lanes::<i16x16, N, F, A, G>(shape, kernel, batch, from, joint_obs, out)
     }
 }
 
@@ -304,6 +321,7 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     shape: &KernelShape,
     kernel: LogitKernel,
     batch: &LbfColumns,
+    from: usize,
     joint_obs: &[f32],
     out: &mut [f32],
 ) {
@@ -312,10 +330,11 @@ fn logits_lanes<L: Lanes, const N: usize, const F: usize, const A: usize, const 
     assert_eq!(layout.1, batch.columns(), "batch and shape differ");
     let (lut, tables) = entry_tables::<N, F>(shape, joint_obs);
     let inputs = LogitInputs::<L>::new(shape, kernel, &tables, joint_obs);
+    let first = from - from % L::WIDTH;
     if lut {
-        logits_groups::<L, N, F, A, G, true>(shape, batch, layout, &inputs, out);
+        logits_groups::<L, N, F, A, G, true>(shape, batch, layout, first, &inputs, out);
     } else {
-        logits_groups::<L, N, F, A, G, false>(shape, batch, layout, &inputs, out);
+        logits_groups::<L, N, F, A, G, false>(shape, batch, layout, first, &inputs, out);
     }
 }
 
@@ -446,12 +465,13 @@ fn logits_groups<
     shape: &KernelShape,
     batch: &LbfColumns,
     layout: (usize, usize),
+    first: usize,
     inputs: &LogitInputs<'_, L>,
     out: &mut [f32],
 ) {
     let (particles, bytes) = (batch.len(), batch.bytes());
     let (n, nf) = counts::<N, F>(shape);
-    for start in (0..particles).step_by(L::WIDTH) {
+    for start in (first..particles).step_by(L::WIDTH) {
         // Lanes past the particles are read (the stride is a multiple of 64), not used.
         let window = LaneView::new(bytes, layout, start, L::WIDTH);
         let p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));

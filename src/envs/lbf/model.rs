@@ -228,6 +228,29 @@ impl LbfModel {
         None
     }
 
+    /// A cell where the spawn rule allows a food and no agent of `p` sees it, drawn
+    /// uniformly inside the border (up to 64 tries: `None` when the views cover it all).
+    fn unseen_food_cell(
+        &self,
+        rules: &MutationParams,
+        p: &LbfParticle,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Option<(u8, u8)> {
+        let (n, nf) = (self.shape.agents, self.shape.foods);
+        let (rows, cols) = (self.shape.rows, self.shape.cols);
+        if rows < 3 || cols < 3 {
+            return None;
+        }
+        (0..64).find_map(|_| {
+            let r = 1 + uniform_index(rng, rows - 2);
+            let c = 1 + uniform_index(rng, cols - 2);
+            let (ri, ci) = (r as i32, c as i32);
+            (!mutation::seen_by_any(rules, p, ri, ci, n)
+                && mutation::food_cell_ok(rules, p, ri, ci, usize::MAX, (n, nf)))
+            .then_some((r as u8, c as u8))
+        })
+    }
+
     /// Every particle of `batch` from [`LbfModel::observed_particle`].
     fn fill_observed(
         &self,
@@ -326,6 +349,7 @@ impl LbfModel {
                 }
             }
         }
+        let mut dropped = 0u32;
         for f in 0..nf {
             let (r, c) = (prior.fr[f], prior.fc[f]);
             if next < nf
@@ -335,6 +359,23 @@ impl LbfModel {
             {
                 (p.fr[next], p.fc[next], p.fl[next]) = (r, c, prior.fl[f]);
                 next += 1;
+            } else if prior.fl[f] > 0 {
+                dropped |= 1 << f;
+            }
+        }
+        if placed_together {
+            // A dropped prior food still counts: the episode spawned it somewhere no
+            // agent sees, and a particle without it could never show it later. Its level
+            // is a draw of the spawn rule (which does not depend on the cell); its cell
+            // is drawn again, out of every view.
+            for f in (0..nf).filter(|&f| dropped >> f & 1 == 1) {
+                if next >= nf {
+                    break;
+                }
+                if let Some((r, c)) = self.unseen_food_cell(&cell_rules, &p, rng) {
+                    (p.fr[next], p.fc[next], p.fl[next]) = (r, c, prior.fl[f]);
+                    next += 1;
+                }
             }
         }
         // Agents placed on food by their own views give way to the food.
@@ -522,6 +563,18 @@ impl Model for LbfModel {
         _scratch: &mut (),
     ) {
         kernels::logits(&self.shape, kernel, batch, joint_obs, logits);
+    }
+
+    fn logits_from_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &LbfColumns,
+        from: usize,
+        joint_obs: &[f32],
+        logits: &mut [f32],
+        _scratch: &mut (),
+    ) {
+        kernels::logits_from(&self.shape, kernel, batch, from, joint_obs, logits);
     }
 
     /// One pass: each group of lanes moved and observed while in registers.

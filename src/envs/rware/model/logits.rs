@@ -89,6 +89,7 @@ impl RwareModel {
         &self,
         kernel: LogitKernel,
         batch: &RwareColumns,
+        from: usize,
         joint_obs: &[f32],
         out: &mut [f32],
         scratch: &mut RwareScratch,
@@ -105,14 +106,16 @@ impl RwareModel {
             (2, 2) => Self::logits_shaped::<2, 2>,
             _ => Self::logits_shaped::<0, 0>,
         };
-        shaped(self, kernel, batch, joint_obs, out, scratch);
+        shaped(self, kernel, batch, from, joint_obs, out, scratch);
     }
 
-    /// The logits kernel for `N` agents and sensor range `R` (0: the model's own).
+    /// The logits kernel for `N` agents and sensor range `R` (0: the model's own), for
+    /// particles `from..` (from the chunk that holds `from`).
     pub(super) fn logits_shaped<const N: usize, const R: usize>(
         &self,
         kernel: LogitKernel,
         batch: &RwareColumns,
+        from: usize,
         joint_obs: &[f32],
         out: &mut [f32],
         scratch: &mut RwareScratch,
@@ -169,7 +172,7 @@ impl RwareModel {
                 let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
                 bytemuck::cast::<u32x8, i32x8>((word >> shift) & ones_u)
             };
-            for base in (0..batch.len()).step_by(LANES) {
+            for base in (from - from % LANES..batch.len()).step_by(LANES) {
                 let lanes = (batch.len() - base).min(LANES);
                 for a in 0..n {
                     ax[a] = load(batch.col(batch.agent_col(X, a)), base);

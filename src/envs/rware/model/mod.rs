@@ -272,7 +272,19 @@ impl Model for RwareModel {
         logits: &mut [f32],
         scratch: &mut RwareScratch,
     ) {
-        self.logits_batched(kernel, batch, joint_obs, logits, scratch);
+        self.logits_batched(kernel, batch, 0, joint_obs, logits, scratch);
+    }
+
+    fn logits_from_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        from: usize,
+        joint_obs: &[f32],
+        logits: &mut [f32],
+        scratch: &mut RwareScratch,
+    ) {
+        self.logits_batched(kernel, batch, from, joint_obs, logits, scratch);
     }
 
     fn compact(&self, batch: &mut RwareColumns, kept: &Kept<'_>) {

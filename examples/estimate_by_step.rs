@@ -1,0 +1,133 @@
+//! How often the guided filter's estimate gives each agent its clean observation, step by
+//! step into an episode, and which observation entries it gets wrong: where estimation
+//! quality is lost (early steps, food coming into view, a lost frame).
+//!
+//!     cargo run --release --example estimate_by_step -- [ENV_ID SIGMA EPISODES
+//!         TEMPERING PROPOSE COPY_WEIGHT]
+//!
+//! Defaults: Foraging-2s-8x8-2p-2f-v3, sigma 0.5, 200 episodes, the guided defaults
+//! (`Guided::for_sigma`), J = 1024. The H1 agents act on their clean observation, so
+//! every episode follows the same path whatever the filter does. With `VERBOSE` set in
+//! the environment, each wrong agent-step is printed with the truth and the estimate.
+
+use pfmarl::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
+use pfmarl::envs::lbf::{Action, LbfEnv, LbfModel, lbf_obs_layout, parse_lbf_id};
+use pfmarl::filter::{FilterConfig, Guided, NoiseModel, ParticleFilter, Variant};
+use pfmarl::rng::stream;
+
+/// Steps past this one are counted together.
+const LAST_STEP: usize = 40;
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let arg = |i: usize, default: f32| args.get(i).and_then(|s| s.parse().ok()).unwrap_or(default);
+    let id = args
+        .get(1)
+        .map_or("Foraging-2s-8x8-2p-2f-v3", String::as_str);
+    let sigma = arg(2, 0.5);
+    let episodes = arg(3, 200.0) as u64;
+    let defaults = Guided::for_sigma(sigma);
+    let guided = Guided {
+        copy_weight: arg(6, defaults.copy_weight),
+        propose: arg(5, defaults.propose),
+        ..Guided::with_tempering(arg(4, pfmarl::filter::TEMPERING), sigma)
+    };
+    let verbose = std::env::var_os("VERBOSE").is_some();
+    let spec = match parse_lbf_id(id).map(|c| c.validate()) {
+        Ok(Ok(spec)) => spec,
+        Ok(Err(e)) => return eprintln!("error: {e}"),
+        Err(e) => return eprintln!("error: {e}"),
+    };
+    let len = spec.vector_obs_len();
+    let noise = NoiseModel::gaussian(sigma);
+    let layout = lbf_obs_layout(&spec);
+    // (exact, total) agent-steps at each step of an episode, and wrong counts per entry.
+    let mut by_step = vec![(0usize, 0usize); LAST_STEP + 1];
+    let mut by_entry = vec![0usize; len];
+    for seed in 0..episodes {
+        let mut env = LbfEnv::new(spec.clone(), seed);
+        let n = env.n_agents();
+        let mut noise_rng = stream(seed, 1);
+        let (mut clean, mut joint, mut seen) =
+            (vec![0.0; n * len], vec![0.0; n * len], vec![0.0; n * len]);
+        env.joint_vector_observation_into(&mut clean);
+        noise.apply_joint(&layout, len, &clean, &mut joint, &mut noise_rng);
+        let model = LbfModel::new(spec.clone()).expect("registered ids fit the kernels");
+        let config = FilterConfig {
+            seed,
+            variant: Variant::Guided(guided),
+            ..FilterConfig::default()
+        };
+        let mut filter = match ParticleFilter::new(model, config, 0, &joint) {
+            Ok(f) => f,
+            Err(e) => return eprintln!("error: {e}"),
+        };
+        let mut agents: Vec<_> = (0..n)
+            .map(|i| HeuristicAgent::new(HeuristicKind::H1, seed, i as u64))
+            .collect();
+        let mut view = LbfView::default();
+        let mut estimate_env = LbfEnv::new(spec.clone(), 0);
+        for step in 1.. {
+            let actions: Vec<Action> = (0..n)
+                .map(|i| {
+                    view.fill_from_vector_obs(&clean[i * len..(i + 1) * len], &spec);
+                    agents[i].act(&view, env.valid_actions(i))
+                })
+                .collect();
+            let done = env.step(&actions).expect("one action per agent").terminated;
+            env.joint_vector_observation_into(&mut clean);
+            noise.apply_joint(&layout, len, &clean, &mut joint, &mut noise_rng);
+            filter
+                .update(&actions, &joint)
+                .expect("the env's observations are finite");
+            let map = filter.map_estimate();
+            estimate_env
+                .set_state(&map)
+                .expect("particles are reachable states");
+            estimate_env.joint_vector_observation_into(&mut seen);
+            for a in 0..n {
+                let (c, e) = (
+                    &clean[a * len..(a + 1) * len],
+                    &seen[a * len..(a + 1) * len],
+                );
+                let tally = &mut by_step[step.min(LAST_STEP)];
+                tally.0 += usize::from(c == e);
+                tally.1 += 1;
+                for (k, wrong) in by_entry.iter_mut().enumerate() {
+                    *wrong += usize::from(c[k] != e[k]);
+                }
+                if verbose && c != e {
+                    println!("episode {seed}, step {step}, agent {a}");
+                    println!("  clean    {c:?}\n  estimate {e:?}");
+                    println!("  truth    {:?}\n  MAP      {map:?}", env.state());
+                }
+            }
+            if done {
+                break;
+            }
+        }
+    }
+    let (exact, total) = by_step
+        .iter()
+        .fold((0, 0), |acc, t| (acc.0 + t.0, acc.1 + t.1));
+    println!(
+        "{id}, sigma {sigma}, {episodes} episodes, J = {}: observation exact at {:.1}% of agent-steps",
+        FilterConfig::default().particles,
+        100.0 * exact as f64 / total.max(1) as f64
+    );
+    println!("| step | exact | agent-steps |\n|---|---|---|");
+    for (step, &(exact, total)) in by_step.iter().enumerate().skip(1) {
+        if total > 0 {
+            let label = if step == LAST_STEP {
+                format!("{LAST_STEP}+")
+            } else {
+                step.to_string()
+            };
+            println!(
+                "| {label} | {:.1}% | {total} |",
+                100.0 * exact as f64 / total as f64
+            );
+        }
+    }
+    println!("wrong agent-steps per observation entry: {by_entry:?}");
+}
