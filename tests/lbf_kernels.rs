@@ -2,7 +2,7 @@
 //! (the exact env's `step` and observation) on random reachable states.
 
 use pfmarl::envs::lbf::guide::{MAX_VIEW, ViewShape, view_into};
-use pfmarl::envs::lbf::particles::LbfParticle;
+use pfmarl::envs::lbf::particles::{LbfColumns, LbfParticle};
 use pfmarl::envs::lbf::{
     Action, LbfConfig, LbfEnv, LbfModel, LbfScalarModel, LbfSpec, LbfState, lbf_obs_layout,
 };
@@ -571,14 +571,10 @@ fn guided_start_places_a_seen_agent_where_the_other_sees_it() {
             )
         };
         let want = (b.row as i32 - a.row as i32, b.col as i32 - a.col as i32);
-        for (guide, count) in [(true, &mut guided), (false, &mut paper)] {
-            let mut batch = model.new_batch(j);
-            let mut rng = stream(seed, 7);
-            if guide {
-                model.sample_guided(&mut batch, &joint, &mut rng);
-            } else {
-                model.sample_from_observation(&mut batch, &joint, &mut rng);
-            }
+        for (batch, count) in both_starts(&model, &joint, seed, j)
+            .iter()
+            .zip([&mut guided, &mut paper])
+        {
             *count += (0..j).filter(|&i| offset(&batch.get(i)) == want).count();
         }
         total += j;
@@ -594,6 +590,20 @@ fn guided_start_places_a_seen_agent_where_the_other_sees_it() {
     );
     assert!(paper <= 0.25, "paper start: {paper:.3} at the true offset");
     eprintln!("{starts} starts: guided {guided:.3}, paper {paper:.3}");
+}
+
+/// `j` particles from the guided start and from the paper's, on one stream.
+fn both_starts(model: &LbfModel, joint: &[f32], seed: u64, j: usize) -> [LbfColumns; 2] {
+    [true, false].map(|guide| {
+        let mut batch = model.new_batch(j);
+        let mut rng = stream(seed, 7);
+        if guide {
+            model.sample_guided(&mut batch, joint, &mut rng);
+        } else {
+            model.sample_from_observation(&mut batch, joint, &mut rng);
+        }
+        batch
+    })
 }
 
 /// The reference workload's spec and its model.
@@ -673,16 +683,12 @@ fn guided_start_keeps_every_food_the_episode_spawned() {
         let env = LbfEnv::new(spec.clone(), seed);
         let foods = env.state().food.len();
         env.joint_vector_observation_into(&mut joint);
-        for (guide, count) in [(true, &mut guided), (false, &mut paper)] {
-            let mut batch = model.new_batch(j);
-            let mut rng = stream(seed, 7);
-            if guide {
-                model.sample_guided(&mut batch, &joint, &mut rng);
-            } else {
-                model.sample_from_observation(&mut batch, &joint, &mut rng);
-            }
+        for (batch, count) in both_starts(&model, &joint, seed, j)
+            .iter()
+            .zip([&mut guided, &mut paper])
+        {
             *count += (0..j)
-                .filter(|&i| model.state(&batch, i).food.len() == foods)
+                .filter(|&i| model.state(batch, i).food.len() == foods)
                 .count();
         }
         total += j;
