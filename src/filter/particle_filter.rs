@@ -506,18 +506,15 @@ impl<M: Model> ParticleFilter<M> {
         );
         // The kept's logits, packed as their weights were (slot t: the t-th kept).
         pack_marked(&mut s.raw, &s.kept_mask);
-        self.model.logits_from_with(
-            LogitKernel::NegSquaredDistance,
+        weigh_copies(
+            &self.model,
             &self.front,
-            kept,
+            &mut self.weights,
+            &s.sources[..j - kept],
+            (&mut s.logits, &s.raw, &mut s.model),
             joint_obs,
-            &mut s.logits,
-            &mut s.model,
+            g.scale,
         );
-        for (d, &src) in s.logits[kept..j].iter_mut().zip(s.sources.iter()) {
-            *d -= s.raw[src as usize];
-        }
-        reweigh_copies(&mut self.weights, kept, &mut s.logits[kept..j], g.scale);
     }
 
     /// Some of the M best are dropped ones (beta < 1/2): lists the new set for the
@@ -596,20 +593,16 @@ impl<M: Model> ParticleFilter<M> {
                 g.propose_share(self.updates),
                 &mut self.rng,
             );
-            self.model.logits_from_with(
-                LogitKernel::NegSquaredDistance,
+            // The copies' sources are slots of the previous front, which `raw` follows.
+            weigh_copies(
+                &self.model,
                 &back.batch,
-                kept,
+                &mut back.weights,
+                &back.gather[kept..],
+                (&mut s.logits, &s.raw, &mut s.model),
                 joint_obs,
-                &mut s.logits,
-                &mut s.model,
+                g.scale,
             );
-            // The copies' sources, as slots of the previous front, which `raw` follows.
-            let sources = &back.gather[kept..];
-            for (d, &src) in s.logits[kept..j].iter_mut().zip(sources) {
-                *d -= s.raw[src as usize];
-            }
-            reweigh_copies(&mut back.weights, kept, &mut s.logits[kept..j], g.scale);
         }
         std::mem::swap(&mut self.front, &mut back.batch);
         std::mem::swap(&mut self.weights, &mut back.weights);
@@ -689,6 +682,28 @@ impl<M: Model> ParticleFilter<M> {
     pub fn updates(&self) -> u64 {
         self.updates
     }
+}
+
+/// The guided copies (the last `sources.len()` slots of `batch`, copy t of source
+/// `sources[t]`, whose logit at this observation is `raw[sources[t]]`) weighed against
+/// the observation that selected their sources ([`reweigh_copies`]). `logits` is
+/// scratch; `model_scratch` the model's.
+fn weigh_copies<M: Model>(
+    model: &M,
+    batch: &M::Batch,
+    weights: &mut [f32],
+    sources: &[u32],
+    (logits, raw, model_scratch): (&mut [f32], &[f32], &mut M::Scratch),
+    joint_obs: &[f32],
+    scale: f32,
+) {
+    let (j, kept) = (weights.len(), weights.len() - sources.len());
+    let kernel = LogitKernel::NegSquaredDistance;
+    model.logits_from_with(kernel, batch, kept, joint_obs, logits, model_scratch);
+    for (d, &src) in logits[kept..j].iter_mut().zip(sources) {
+        *d -= raw[src as usize];
+    }
+    reweigh_copies(weights, kept, &mut logits[kept..j], scale);
 }
 
 /// [`accumulate_weights`], kept out of line so that profiles see the phase.
