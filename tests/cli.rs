@@ -399,6 +399,78 @@ fn a_trained_policy_evaluates_into_a_results_file() {
         let sum: f64 = returns.iter().map(|x| x.as_f64().unwrap()).sum();
         assert!((sum / 3.0 - mean).abs() < 1e-12, "{c}: {r}");
     }
+    // A policy trained without a filter is evaluated with the default one.
+    assert!(
+        json["config"]["filter"]["variant"]["guided"].is_object(),
+        "{}",
+        json["config"]["filter"]
+    );
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn a_policy_trained_on_a_filter_is_evaluated_on_that_filter_unless_asked() {
+    let dir = std::env::temp_dir().join(format!("pfmarl-trained-on-{}", std::process::id()));
+    let train_dir = dir.join("train");
+    let (code, _, stderr) = pfmarl(&[
+        "train",
+        "--env",
+        "Foraging-8x8-2p-2f-v3",
+        "--condition",
+        "filtered",
+        "--variant",
+        "paper",
+        "--particles",
+        "32",
+        "--steps",
+        "512",
+        "--envs",
+        "8",
+        "--eval-episodes",
+        "2",
+        "--out",
+        train_dir.to_str().unwrap(),
+    ]);
+    assert_eq!(code, 0, "{stderr}");
+    let policy: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(train_dir.join("policy.json")).unwrap())
+            .unwrap();
+    assert_eq!(policy["filter_variant"], "paper");
+    for (asked, want) in [(None, "paper"), (Some("guided"), "guided")] {
+        let out = dir.join(format!("eval-{want}"));
+        let mut args = vec![
+            "eval",
+            "--env",
+            "Foraging-8x8-2p-2f-v3",
+            "--policy",
+            train_dir.to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--particles",
+            "32",
+            "--conditions",
+            "filtered",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        if let Some(v) = asked {
+            args.extend(["--variant", v]);
+        }
+        let (code, stdout, stderr) = pfmarl(&args);
+        assert_eq!(code, 0, "{stderr}");
+        assert!(stdout.contains(&format!("{want} filter")), "{stdout}");
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap())
+                .unwrap();
+        let variant = &json["config"]["filter"]["variant"];
+        let name = variant.as_str().or_else(|| {
+            variant
+                .as_object()
+                .and_then(|o| o.keys().next())
+                .map(|k| k.as_str())
+        });
+        assert_eq!(name, Some(want), "{variant}");
+    }
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -455,12 +527,24 @@ fn sweep_runs_every_point_of_a_grid_and_refuses_a_lopsided_one() {
         stderr.contains("give each --param its own --values"),
         "{stderr}"
     );
-    // A guided parameter without the guided variant, or a bad value at any point, is
-    // refused before the first run prints anything.
+    // A guided parameter with the paper variant, alpha with the guided one (the
+    // default), or a bad value at any point, is refused before the first run prints
+    // anything.
     for (args, want) in [
         (
-            &["--param", "tempering", "--values", "0.5"][..],
+            &[
+                "--variant",
+                "paper",
+                "--param",
+                "tempering",
+                "--values",
+                "0.5",
+            ][..],
             "tempering is a parameter of the guided variant",
+        ),
+        (
+            &["--param", "alpha", "--values", "0.5"][..],
+            "alpha is a parameter of the paper variant",
         ),
         (
             &[

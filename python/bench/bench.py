@@ -13,8 +13,9 @@ paired ratios):
    every filter's MAP estimate, which the native bench does not compute;
 2. ``vector_env(..., condition="oracle")`` env-steps/s against the Python package's
    own envs stepped in a loop (LBF and RWARE);
-3. ``vector_env(..., condition="filtered", particles=1024)`` against the package's
-   envs plus the numpy filter of ``scripts/py_baseline_pf.py`` (LBF 8x8).
+3. ``vector_env(..., condition="filtered", particles=1024, variant="paper")``
+   against the package's envs plus the numpy filter of ``scripts/py_baseline_pf.py``
+   (LBF 8x8), the same algorithm.
 
     python python/bench/bench.py                 # about 20 s; the figures, then one JSON line
     python python/bench/bench.py --rounds 3 --json-out bench.json
@@ -82,7 +83,9 @@ def h1_frames(filters, steps=48, sigma=0.5):
 
 def python_bank_rate(workload, filters, particles, threads, updates):
     first, cycle = workload
-    bank = pfmarl.FilterBank(REF, filters, particles=particles, threads=threads, seed=1)
+    # The paper variant, the filter `pfmarl bench` measures.
+    bank = pfmarl.FilterBank(REF, filters, particles=particles, threads=threads, seed=1,
+                             variant="paper")
     bank.reset(first)
     bank.update(*cycle[0])  # warm-up
     t0 = time.perf_counter()
@@ -162,7 +165,7 @@ def main() -> None:
         for env_id, (ours, theirs) in oracle.items():
             ours.append(pfmarl_steps_per_s(env_id, 64, 300, "oracle"))
             theirs.append(package_steps_per_s(env_id, 1500))
-        filtered[0].append(pfmarl_steps_per_s(REF, 64, 60, "filtered", particles=1024))
+        filtered[0].append(pfmarl_steps_per_s(REF, 64, 60, "filtered", particles=1024, variant="paper"))
         filtered[1].append(package_steps_per_s(REF, 40, baseline=(BaselineFilter, 1024)))
     result = {
         "machine": platform.machine(),

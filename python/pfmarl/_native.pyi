@@ -58,7 +58,7 @@ class VectorEnv:
         seed: int,
         threads: Optional[int],
         max_memory: Optional[int] = None,
-        variant: str = "paper",
+        variant: str = "guided",
         mask: str = "env",
     ) -> None: ...
     def reset(self, seed: Optional[int], buffers: Buffers) -> None: ...
@@ -80,7 +80,7 @@ class FilterBank:
         threads: Optional[int],
         estimate: str,
         max_memory: Optional[int] = None,
-        variant: str = "paper",
+        variant: str = "guided",
         noise_sigma: float = 0.5,
     ) -> None: ...
     def reset(self, obs: npt.NDArray[np.float32]) -> None: ...

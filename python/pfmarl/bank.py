@@ -35,11 +35,11 @@ class FilterBank(Described):
     kept each update), ``mutation`` (``{"step", "attribute", "redraw"}``
     probabilities), ``init`` (``"observation"`` or ``"prior"``), ``estimate``
     (``"map"``, the highest-weight particle, or ``"mode"``, the weighted mode),
-    ``seed``; ``variant`` (``"paper"``, the paper's Algorithm 1, or ``"guided"``:
-    likelihood weights accumulated over updates, copies resampled by weight and moved
-    toward the observation, its likelihood scaled to ``noise_sigma``, the noise of the
-    observations the bank is fed; ``alpha`` is not used); ``config`` overrides the
-    package's constructor parameters.
+    ``seed``; ``variant`` (``"guided"``, the default: pfmarl's filter, likelihood
+    weights accumulated over updates, copies resampled by weight and moved toward the
+    observation, its likelihood scaled to ``noise_sigma``, the noise of the
+    observations the bank is fed, ``alpha`` not used; or ``"paper"``, the paper's
+    Algorithm 1 exactly); ``config`` overrides the package's constructor parameters.
 
     A bank that cannot fit is refused here, before anything is allocated:
     ``MemoryError`` when its particles would need more than the machine's available
@@ -62,7 +62,7 @@ class FilterBank(Described):
         estimate: str = "map",
         copy: bool = False,
         max_memory: int | str | None = None,
-        variant: str = "paper",
+        variant: str = "guided",
         noise_sigma: float = 0.5,
         **config: Any,
     ) -> None:

@@ -35,8 +35,9 @@ class VectorEnv(Described, _GymVectorEnv):
       feature);
     - ``"filtered"``: ``h_j(estimate)``, the exact observation of each env's
       particle-filter estimate, updated from the noisy observations (``variant``
-      ``"paper"``, the paper's Algorithm 1, or ``"guided"``, pfmarl's variant with
-      likelihood weights scaled to ``noise_sigma``, resampling and guided copies);
+      ``"guided"``, the default, pfmarl's filter with likelihood weights scaled to
+      ``noise_sigma``, resampling and guided copies, or ``"paper"``, the paper's
+      Algorithm 1 exactly);
     - ``"rounded"``: the noisy observation rounded and clipped to the valid range.
 
     Shapes: ``obs`` and ``infos["clean_obs"]`` are float32 ``(num_envs, n_agents,
@@ -87,7 +88,7 @@ class VectorEnv(Described, _GymVectorEnv):
         threads: int | None = None,
         copy: bool = False,
         max_memory: int | str | None = None,
-        variant: str = "paper",
+        variant: str = "guided",
         mask: str = "env",
         **config: Any,
     ) -> None:
@@ -205,6 +206,6 @@ def vector_env(env_id: str, num_envs: int, **kwargs: Any) -> VectorEnv:
     :class:`VectorEnv`'s: ``condition="filtered"``, ``noise_sigma=0.5``,
     ``miss_prob=0.0``, ``flip_prob=0.0``, ``particles=1024``, ``alpha=0.5``,
     ``beta=0.5``, ``estimate="map"``, ``seed=0``, ``threads=None``, ``mutation``,
-    ``init``, ``copy``, ``max_memory``, ``variant="paper"``, ``mask="env"``, and the
+    ``init``, ``copy``, ``max_memory``, ``variant="guided"``, ``mask="env"``, and the
     package's constructor parameters."""
     return VectorEnv(env_id, num_envs, **kwargs)

@@ -140,7 +140,9 @@ class FilteredObservations(gym.Wrapper):
         # describe() refuses what pfmarl cannot mirror, with the reason.
         _, _, n, obs_len, _, _, _ = _native.describe(base, overrides)
         self._noise = _native.Noise(base, overrides, float(noise_sigma), float(miss_prob), float(flip_prob), int(seed))
-        self._bank = FilterBank(base, 1, particles=particles, seed=seed, **filter_config, **config)
+        # The guided filter's likelihood assumes the noise this wrapper adds.
+        self._bank = FilterBank(base, 1, particles=particles, seed=seed, noise_sigma=float(noise_sigma),
+                                **filter_config, **config)
         self._shape = (n, obs_len)
         self._clean = np.zeros(self._shape, dtype=np.float32)
         self._noisy = np.zeros(self._shape, dtype=np.float32)

@@ -423,7 +423,7 @@ impl Buffers<'_> {
 #[pymethods]
 impl VectorEnv {
     #[new]
-    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None, variant = "paper", mask = "env"))]
+    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None, variant = "guided", mask = "env"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -616,7 +616,7 @@ struct FilterBank {
 #[pymethods]
 impl FilterBank {
     #[new]
-    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None, variant = "paper", noise_sigma = 0.5))]
+    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None, variant = "guided", noise_sigma = 0.5))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,

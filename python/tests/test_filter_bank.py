@@ -57,22 +57,25 @@ def test_estimates_find_the_clean_observation_without_noise():
 @pytest.mark.parametrize("env_id", [LBF, "rware-tiny-2ag-v2"])
 def test_the_guided_variant_is_the_vector_envs_too_and_beats_the_papers(env_id):
     """variant="guided" reaches the core on both paths (bank and vector env agree),
-    and its estimates are exact more often than the paper's on the same frames."""
+    it is both paths' default, and its estimates are exact more often than the
+    paper's on the same frames."""
     frames = noisy_episode(env_id, 4, 25, seed=6)
+    # The vector env's default filter: it must be the guided bank's.
     filtered = pfmarl.vector_env(env_id, 4, condition="filtered", particles=256, seed=6,
-                                 copy=True, variant="guided")
+                                 copy=True)
     obs, _ = filtered.reset(seed=6)
     banks = {v: pfmarl.FilterBank(env_id, 4, particles=256, seed=6, variant=v) for v in ("paper", "guided")}
+    banks["default"] = pfmarl.FilterBank(env_id, 4, particles=256, seed=6, copy=True)
     exact = dict.fromkeys(banks, 0)
     for v, bank in banks.items():
         est = bank.reset(frames[0][1])
-        if v == "guided":
+        if v != "paper":
             np.testing.assert_array_equal(est, obs)
     for actions, noisy, clean in frames[1:]:
         obs, *_ = filtered.step(actions)
         for v, bank in banks.items():
             est = bank.update(actions, noisy)
-            if v == "guided":
+            if v != "paper":
                 np.testing.assert_array_equal(est, obs)
             exact[v] += int((est == clean).all(axis=2).sum())
     assert exact["guided"] > exact["paper"], exact

@@ -39,12 +39,15 @@ def test_wrapper_keeps_the_package_format_and_reports_both_observations(env_id):
     assert exact / total > 0.5, exact / total
 
 
-def test_the_filter_sees_what_a_pfmarl_filter_bank_sees():
-    env = FilteredObservations(gym.make("Foraging-2s-8x8-2p-2f-v3"), noise_sigma=0.5, particles=128, seed=3)
+@pytest.mark.parametrize("sigma", [0.5, 1.5])
+def test_the_filter_sees_what_a_pfmarl_filter_bank_sees(sigma):
+    """The wrapper's filter is the default (guided) bank, its likelihood at the
+    wrapper's own noise."""
+    env = FilteredObservations(gym.make("Foraging-2s-8x8-2p-2f-v3"), noise_sigma=sigma, particles=128, seed=3)
     obs, info = env.reset(seed=2)
-    bank = pfmarl.FilterBank("Foraging-2s-8x8-2p-2f-v3", 1, particles=128, seed=3)
+    bank = pfmarl.FilterBank("Foraging-2s-8x8-2p-2f-v3", 1, particles=128, seed=3, noise_sigma=sigma)
     np.testing.assert_array_equal(np.stack(obs), bank.reset(info["noisy_obs"][None])[0])
-    for actions in [(1, 2), (0, 3), (5, 4), (2, 2)]:
+    for actions in [(1, 2), (0, 3), (5, 4), (2, 2), (1, 1), (3, 4), (4, 3), (2, 1)]:
         obs, _, _, _, info = env.step(actions)
         est = bank.update(np.array([actions]), info["noisy_obs"][None])
         np.testing.assert_array_equal(np.stack(obs), est[0])

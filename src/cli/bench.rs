@@ -43,8 +43,8 @@ pub(crate) struct BenchArgs {
     /// of the one-thread bank where the machine gives them.
     #[arg(long)]
     profile: bool,
-    /// The filter measured: the paper's, or the guided variant (its likelihood scaled
-    /// to --sigma).
+    /// The filter measured: the paper's (the reference workload's), or the guided
+    /// variant (its likelihood scaled to --sigma).
     #[arg(long, value_enum, default_value_t = super::VariantArg::Paper)]
     variant: super::VariantArg,
     /// The refill's chance to move an entity of a copy one cell (mutation: step).

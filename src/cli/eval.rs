@@ -1,7 +1,7 @@
 //! `pfmarl eval`, `sweep` and `demo`: the four conditions side by side.
 
 use super::{CliError, MaskArg, VariantArg, fail};
-use clap::{Args, Parser};
+use clap::{Args, Parser, ValueEnum};
 use pfmarl::envs::lbf::heuristics::HeuristicKind;
 use pfmarl::envs::lbf::{LbfSpec, parse_lbf_id};
 use pfmarl::filter::{FilterConfig, NoiseModel, Param};
@@ -33,16 +33,17 @@ pub(crate) struct EvalArgs {
     /// Particles per filter (J).
     #[arg(long, default_value_t = 1024)]
     pub(crate) particles: usize,
-    /// Weight memory alpha of Eq. 3, in [0, 1).
+    /// Weight memory alpha of Eq. 3, in [0, 1) (the paper variant's; the guided one has none).
     #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     pub(crate) alpha: f32,
     /// Fraction kept per update beta, in (0, 1].
     #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     pub(crate) beta: f32,
-    /// The particle filter: the paper's, or the guided variant (its likelihood scaled to
-    /// --noise-sigma).
-    #[arg(long, value_enum, default_value_t = VariantArg::Paper)]
-    pub(crate) variant: VariantArg,
+    /// The particle filter: guided (pfmarl's, its likelihood scaled to --noise-sigma) or
+    /// paper (the paper's Algorithm 1, exactly) [default: guided; with a trained --policy,
+    /// the variant it was trained on].
+    #[arg(long, value_enum)]
+    pub(crate) variant: Option<VariantArg>,
     /// Where the heuristics' valid-action masks come from: the env's (true state) or
     /// what each agent observes under its condition (RWARE has no invalid actions;
     /// a trained policy ignores masks).
@@ -89,9 +90,9 @@ pub(crate) struct EvalArgs {
 #[derive(Args, serde::Serialize, serde::Deserialize)]
 pub(crate) struct SweepArgs {
     /// A parameter to sweep: sigma, miss, flip (the noise's probabilities), particles,
-    /// alpha, beta, a mutation rate (step, attribute, redraw), or, with --variant
-    /// guided, tempering, copy-weight, propose or propose-early. Repeat it (each with its --values) for
-    /// a grid of every combination.
+    /// beta, a mutation rate (step, attribute, redraw), the guided filter's tempering,
+    /// copy-weight, propose or propose-early, or with --variant paper alpha. Repeat it
+    /// (each with its --values) for a grid of every combination.
     #[arg(long)]
     param: Vec<String>,
     /// The values of the --param at the same position, comma separated.
@@ -419,7 +420,7 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
             particles: args.particles,
             alpha: args.alpha,
             beta: args.beta,
-            variant: args.variant.variant(args.noise_sigma),
+            variant: args.variant.unwrap_or_default().variant(args.noise_sigma),
             ..FilterConfig::default()
         },
         estimate,
@@ -491,8 +492,23 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
         Ok(a) => a,
         Err(e) => return fail(format!("{}: {e}", path.display())),
     };
+    // The filtered condition runs the filter the policy learned from, unless asked.
+    let variant = match (args.variant, checkpoint.filter_variant.as_deref()) {
+        (Some(asked), _) => asked,
+        (None, None) => VariantArg::default(),
+        (None, Some(name)) => match VariantArg::from_str(name, true) {
+            Ok(v) => v,
+            Err(_) => {
+                return fail(format!(
+                    "{}: filter_variant = {name:?}: expected \"paper\" or \"guided\"",
+                    path.display()
+                ));
+            }
+        },
+    };
     let cfg = match eval_config(&EvalArgs {
         policy: vec!["H1".into()],
+        variant: Some(variant),
         ..args.clone()
     }) {
         Ok(c) => c,
@@ -510,11 +526,12 @@ pub(crate) fn eval_trained(args: &EvalArgs, path: &std::path::Path) -> ExitCode 
         },
     };
     println!(
-        "{}: policy trained on {} observations ({} env steps), filtered input {}, {} episodes per condition, noise sigma {}, seed {}",
+        "{}: policy trained on {} observations ({} env steps), filtered input {}, {} filter, {} episodes per condition, noise sigma {}, seed {}",
         cfg.env,
         checkpoint.condition,
         checkpoint.env_steps,
         filtered_input.name(),
+        cfg.filter.variant.name(),
         cfg.episodes,
         cfg.noise.sigma,
         cfg.seed

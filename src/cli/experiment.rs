@@ -48,10 +48,10 @@ pub(crate) struct ExperimentArgs {
     /// Probability that a binary entry flips.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     flip_prob: f32,
-    /// A parameter to sweep (sigma, miss, flip, particles, alpha, beta, step,
-    /// attribute, redraw; with --variant guided also tempering, copy-weight, propose,
-    /// propose-early),
-    /// with its --values; repeat both for a grid. Every point is
+    /// A parameter to sweep (sigma, miss, flip, particles, beta, step, attribute,
+    /// redraw, the guided filter's tempering, copy-weight, propose, propose-early; with
+    /// --variant paper alpha instead of those four), with its --values; repeat both for
+    /// a grid. Every point is
     /// crossed with every env, condition and seed.
     #[arg(long)]
     param: Vec<String>,
@@ -64,9 +64,9 @@ pub(crate) struct ExperimentArgs {
     /// Particles per filter.
     #[arg(long, default_value_t = 1024)]
     particles: usize,
-    /// The filter of the filtered condition: the paper's, or the guided variant (its
-    /// likelihood scaled to --noise-sigma).
-    #[arg(long, value_enum, default_value_t = super::VariantArg::Paper)]
+    /// The filter of the filtered condition: guided (pfmarl's, its likelihood scaled to
+    /// --noise-sigma) or paper (the paper's Algorithm 1, exactly).
+    #[arg(long, value_enum, default_value_t = super::VariantArg::Guided)]
     variant: super::VariantArg,
     /// Held episodes per final evaluation.
     #[arg(long, default_value_t = 200)]

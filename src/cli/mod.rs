@@ -20,10 +20,11 @@ use std::process::ExitCode;
 #[serde(rename_all = "lowercase")]
 pub(crate) enum VariantArg {
     /// The paper's Algorithm 1, exactly (Eq. 2 logits, Eq. 3 blend, copies at the minimum weight).
-    #[default]
     Paper,
     /// Tempered likelihood weights accumulated over updates, copies resampled by weight and
-    /// moved toward the observation (alpha is not used).
+    /// moved toward the observation (alpha is not used). The default of every command
+    /// but `bench`: its estimates are exact far more often (docs/filter.md, Variants).
+    #[default]
     Guided,
 }
 

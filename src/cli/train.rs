@@ -31,9 +31,9 @@ pub(crate) struct TrainArgs {
     /// Particles per filter (filtered condition).
     #[arg(long, default_value_t = 1024)]
     particles: usize,
-    /// The filter of the filtered condition: the paper's, or the guided variant (its
-    /// likelihood scaled to --noise-sigma).
-    #[arg(long, value_enum, default_value_t = super::VariantArg::Paper)]
+    /// The filter of the filtered condition: guided (pfmarl's, its likelihood scaled to
+    /// --noise-sigma) or paper (the paper's Algorithm 1, exactly).
+    #[arg(long, value_enum, default_value_t = super::VariantArg::Guided)]
     variant: super::VariantArg,
     /// What the filtered condition hands the policy: map (the MAP particle's exact
     /// observation) or mean[:K] (the weighted mean of the exact observations of the
@@ -219,6 +219,7 @@ fn train(cfg: &TrainConfig, out: &Path, save_every: usize) -> ExitCode {
     }
     let mut checkpoint = agent.checkpoint(&report.env, &report.condition, report.env_steps);
     checkpoint.filtered_input = report.filtered_input.clone();
+    checkpoint.filter_variant = cfg.trained_variant();
     let writes = [
         ("curve.csv", csv),
         (

@@ -51,6 +51,11 @@ pub enum ParamError {
     /// variant's parameters.
     #[error("{0} is a parameter of the guided variant: add --variant guided")]
     NotGuided(&'static str),
+    /// `alpha` is the paper variant's weight memory; the guided variant has none.
+    #[error(
+        "alpha is a parameter of the paper variant (the guided one does not use it): add --variant paper"
+    )]
+    NotPaper,
     /// `particles` takes whole numbers of at least 1.
     #[error("particles = {0}: expected a whole number of at least 1")]
     Particles(f64),
@@ -136,7 +141,12 @@ impl Param {
                 }
                 filter.particles = v as usize;
             }
-            Param::Alpha => filter.alpha = x,
+            Param::Alpha => {
+                if filter.variant != Variant::Paper {
+                    return Err(ParamError::NotPaper);
+                }
+                filter.alpha = x;
+            }
             Param::Beta => filter.beta = x,
             Param::Step => filter.mutation.step = x,
             Param::Attribute => filter.mutation.attribute = x,
@@ -187,16 +197,25 @@ mod tests {
     fn each_parameter_sets_its_own_field_and_names_round_trip() {
         for p in Param::ALL {
             assert_eq!(p.name().parse::<Param>(), Ok(p));
+            // alpha belongs to the paper variant, every other filter parameter to both
+            // or to the guided one.
+            let variant = if p == Param::Alpha {
+                Variant::Paper
+            } else {
+                Variant::Guided(Guided::for_sigma(0.5))
+            };
             let (mut noise, mut filter) = (
                 NoiseModel::gaussian(0.5),
                 FilterConfig {
-                    variant: Variant::Guided(Guided::for_sigma(0.5)),
+                    variant,
                     ..FilterConfig::default()
                 },
             );
             p.apply(3.0, &mut noise, &mut filter).unwrap();
-            let Variant::Guided(g) = filter.variant else {
-                panic!("{p}: the variant changed")
+            let g = match filter.variant {
+                Variant::Guided(g) if variant != Variant::Paper => g,
+                Variant::Paper if variant == Variant::Paper => Guided::for_sigma(0.5),
+                _ => panic!("{p}: the variant changed"),
             };
             let set = [
                 noise.sigma,
@@ -259,11 +278,15 @@ mod tests {
             (g.propose_early, g.propose_share(3), g.propose_share(4)),
             (4, 1.0, g.propose)
         );
-        // The paper's filter has no guided parameters.
+        // The paper's filter has no guided parameters, the guided one no alpha.
         let mut paper = FilterConfig::default();
         assert_eq!(
             Param::Propose.apply(0.5, &mut noise, &mut paper),
             Err(ParamError::NotGuided("propose"))
+        );
+        assert_eq!(
+            Param::Alpha.apply(0.5, &mut noise, &mut filter),
+            Err(ParamError::NotPaper)
         );
         assert_eq!(
             Param::Particles.apply(2.5, &mut noise, &mut filter),

@@ -139,6 +139,7 @@ pub fn run_cell(
     };
     let mut checkpoint = agent.checkpoint(&report.env, &report.condition, report.env_steps);
     checkpoint.filtered_input = report.filtered_input;
+    checkpoint.filter_variant = cfg.trained_variant();
     let config = CellConfig {
         cell: cell.clone(),
         train: cfg,

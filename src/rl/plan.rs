@@ -9,7 +9,7 @@ use thiserror::Error;
 use super::experiment::Arm;
 use super::ppo::PpoConfig;
 use super::train::TrainConfig;
-use crate::filter::{FilterConfig, NoiseModel, Param, ParamError};
+use crate::filter::{FilterConfig, Guided, NoiseModel, Param, ParamError, Variant};
 use crate::testbed::{Family, family_of};
 
 /// The `format` of a plan file.
@@ -64,7 +64,8 @@ pub struct Plan {
 impl Default for Plan {
     /// The paper's comparison as `pfmarl experiment` runs it by default: the two LBF
     /// envs and rware-tiny-2ag-v2, four conditions, 3 seeds, 300k env steps (3M on
-    /// RWARE), sigma 0.5, 16 envs per run, J = 1024, 200 held episodes.
+    /// RWARE), sigma 0.5, the guided filter with J = 1024, 16 envs per run, 200 held
+    /// episodes.
     fn default() -> Self {
         Plan {
             format: PLAN_FORMAT.into(),
@@ -82,7 +83,10 @@ impl Default for Plan {
             steps: 300_000,
             rware_steps: 3_000_000,
             noise: NoiseModel::gaussian(0.5),
-            filter: FilterConfig::default(),
+            filter: FilterConfig {
+                variant: Variant::Guided(Guided::for_sigma(0.5)),
+                ..FilterConfig::default()
+            },
             envs_per_run: 16,
             eval_episodes: 200,
             ppo: PpoConfig::default(),

@@ -455,6 +455,10 @@ pub struct Checkpoint {
     /// absent (checkpoints written before the field existed).
     #[serde(default = "map_input")]
     pub filtered_input: String,
+    /// The filter variant of that condition (`paper` or `guided`), which `pfmarl eval
+    /// --policy` runs unless asked for another; absent in checkpoints that do not say.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub filter_variant: Option<String>,
     /// Env steps trained.
     pub env_steps: u64,
     /// Hyper-parameters.
@@ -488,6 +492,7 @@ impl PpoAgent {
             env: env.into(),
             condition: condition.into(),
             filtered_input: map_input(),
+            filter_variant: None,
             env_steps,
             config: self.config.clone(),
             obs_len: self.obs_len,

@@ -116,6 +116,14 @@ pub struct TrainConfig {
     pub progress: bool,
 }
 
+impl TrainConfig {
+    /// The filter variant the policy learned from (its checkpoint's
+    /// `filter_variant`): the filter's, when it trains on the filtered condition.
+    pub fn trained_variant(&self) -> Option<String> {
+        (self.condition == Condition::Filtered).then(|| self.filter.variant.name().to_string())
+    }
+}
+
 /// One point of the learning curve.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CurvePoint {
