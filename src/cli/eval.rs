@@ -228,15 +228,20 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
         Ok(r) => r,
         Err(e) => return fail(e),
     };
+    // alpha is the paper variant's alone.
+    let alpha = if report.variant == pfmarl::filter::Variant::Paper.name() {
+        format!(", alpha {}", report.alpha)
+    } else {
+        String::new()
+    };
     println!(
-        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter, J = {}, alpha {}, beta {}, estimate {:?}, {} mask, seed {}",
+        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter, J = {}{alpha}, beta {}, estimate {:?}, {} mask, seed {}",
         report.env,
         report.episodes,
         report.policies.join(","),
         report.noise_sigma,
         report.variant,
         report.particles,
-        report.alpha,
         report.beta,
         report.estimate,
         report.mask,
