@@ -59,7 +59,7 @@ fn demo_prints_the_condition_table() {
 
 #[test]
 fn eval_refuses_bad_input_with_a_clear_message() {
-    let cases: [(&[&str], &str); 6] = [
+    let cases: [(&[&str], &str); 7] = [
         (
             &["--env", "Foraging-20x20-2p-2f-v3"],
             "Foraging[-2s]-{s}x{s}-{p}p-{f}f[-coop]-v3",
@@ -68,7 +68,12 @@ fn eval_refuses_bad_input_with_a_clear_message() {
         (&["--particles", "0"], "particles (J) must be at least 1"),
         (&["--policy", "H9"], "unknown heuristic 'H9'"),
         (&["--out", "Cargo.toml/x"], "cannot write to --out"),
-        (&["--alpha", "1"], "alpha"),
+        (
+            &["--variant", "paper", "--alpha", "1"],
+            "alpha = 1 must be in [0, 1)",
+        ),
+        // The guided filter (the default) has no alpha to set: not silently ignored.
+        (&["--alpha", "0.3"], "add --variant paper"),
     ];
     for (args, message) in cases {
         let mut all = vec!["eval", "--episodes", "2"];

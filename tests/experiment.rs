@@ -163,7 +163,7 @@ fn one_process_two_shards_and_a_killed_resumed_run_agree_bit_for_bit() {
     // A different plan in the same folder is refused, with the field that differs.
     let mut args: Vec<&str> = vec!["experiment", "--out", killed.to_str().unwrap()];
     args.extend(PLAN);
-    args.extend(["--noise-sigma", "1.0"]);
+    args.extend(["--flip-prob", "0.05"]);
     let out = pfmarl().args(&args).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let stderr = String::from_utf8_lossy(&out.stderr);

@@ -83,6 +83,11 @@ def check_positive_int(value: Any, name: str) -> int:
     return int(value)
 
 
+def optional_float(value: float | None) -> float | None:
+    """``None`` (the core's default) or the value as a float."""
+    return None if value is None else float(value)
+
+
 def mutation_tuple(mutation: Mapping[str, float] | None) -> tuple[float, float, float]:
     """The mutation rates as (step, attribute, redraw); None keeps the defaults."""
     rates = {"step": 0.5, "attribute": 0.2, "redraw": 0.3}

@@ -16,6 +16,7 @@ from ._config import (
     memory_bytes,
     Described,
     mutation_tuple,
+    optional_float,
 )
 
 
@@ -31,7 +32,8 @@ class FilterBank(Described):
     n_agents, obs_dim)``. That array is the bank's own buffer, overwritten by the
     next update (``copy=True`` returns copies).
 
-    Parameters: ``particles`` J, ``alpha`` (weight memory), ``beta`` (the fraction
+    Parameters: ``particles`` J, ``alpha`` (the paper variant's weight memory, 0.5 by
+    default; the guided filter has none and refuses one), ``beta`` (the fraction
     kept each update), ``mutation`` (``{"step", "attribute", "redraw"}``
     probabilities), ``init`` (``"observation"`` or ``"prior"``), ``estimate``
     (``"map"``, the highest-weight particle, or ``"mode"``, the weighted mode),
@@ -53,7 +55,7 @@ class FilterBank(Described):
         filters: int,
         *,
         particles: int = 1024,
-        alpha: float = 0.5,
+        alpha: float | None = None,
         beta: float = 0.5,
         mutation: dict[str, float] | None = None,
         init: str = "observation",
@@ -80,7 +82,7 @@ class FilterBank(Described):
             overrides,
             filters,
             particles,
-            float(alpha),
+            optional_float(alpha),
             float(beta),
             mutation_tuple(mutation),
             init,

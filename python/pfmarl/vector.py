@@ -19,6 +19,7 @@ from ._config import (
     memory_bytes,
     Described,
     mutation_tuple,
+    optional_float,
 )
 
 CONDITIONS = ("oracle", "noisy", "filtered", "rounded")
@@ -79,7 +80,7 @@ class VectorEnv(Described, _GymVectorEnv):
         miss_prob: float = 0.0,
         flip_prob: float = 0.0,
         particles: int = 1024,
-        alpha: float = 0.5,
+        alpha: float | None = None,
         beta: float = 0.5,
         estimate: str = "map",
         mutation: dict[str, float] | None = None,
@@ -113,7 +114,7 @@ class VectorEnv(Described, _GymVectorEnv):
             num_envs,
             condition,
             (noise_sigma, check_probability(miss_prob, "miss_prob"), check_probability(flip_prob, "flip_prob")),
-            (check_positive_int(particles, "particles"), float(alpha), float(beta), mutation_tuple(mutation), init),
+            (check_positive_int(particles, "particles"), optional_float(alpha), float(beta), mutation_tuple(mutation), init),
             estimate,
             seed,
             threads,
@@ -204,7 +205,7 @@ class VectorEnv(Described, _GymVectorEnv):
 def vector_env(env_id: str, num_envs: int, **kwargs: Any) -> VectorEnv:
     """A vector of ``num_envs`` envs of ``env_id``; the keywords are
     :class:`VectorEnv`'s: ``condition="filtered"``, ``noise_sigma=0.5``,
-    ``miss_prob=0.0``, ``flip_prob=0.0``, ``particles=1024``, ``alpha=0.5``,
+    ``miss_prob=0.0``, ``flip_prob=0.0``, ``particles=1024``, ``alpha`` (``variant="paper"`` only; 0.5),
     ``beta=0.5``, ``estimate="map"``, ``seed=0``, ``threads=None``, ``mutation``,
     ``init``, ``copy``, ``max_memory``, ``variant="guided"``, ``mask="env"``, and the
     package's constructor parameters."""

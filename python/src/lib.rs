@@ -173,7 +173,7 @@ fn threads_of(threads: Option<usize>, work: usize, budget: &Budget) -> PyResult<
 #[allow(clippy::too_many_arguments)]
 fn filter_config(
     particles: usize,
-    alpha: f32,
+    alpha: Option<f32>,
     beta: f32,
     mutation: (f32, f32, f32),
     init: &str,
@@ -183,6 +183,11 @@ fn filter_config(
 ) -> PyResult<FilterConfig> {
     let variant = match variant {
         "paper" => Variant::Paper,
+        "guided" if alpha.is_some() => {
+            return Err(PyValueError::new_err(
+                "alpha is the paper filter's weight memory; the guided filter (the default) has none: pass variant=\"paper\"",
+            ));
+        }
         "guided" => {
             if !(sigma.is_finite() && sigma >= 0.0) {
                 return Err(PyValueError::new_err(format!(
@@ -208,7 +213,7 @@ fn filter_config(
     };
     let config = FilterConfig {
         particles,
-        alpha,
+        alpha: alpha.unwrap_or(FilterConfig::default().alpha),
         beta,
         mutation: MutationRates {
             step: mutation.0,
@@ -431,7 +436,7 @@ impl VectorEnv {
         num_envs: usize,
         condition: &str,
         noise: (f32, f32, f32),
-        filter: (usize, f32, f32, (f32, f32, f32), String),
+        filter: (usize, Option<f32>, f32, (f32, f32, f32), String),
         estimate: &str,
         seed: u64,
         threads: Option<usize>,
@@ -623,7 +628,7 @@ impl FilterBank {
         overrides: &str,
         filters: usize,
         particles: usize,
-        alpha: f32,
+        alpha: Option<f32>,
         beta: f32,
         mutation: (f32, f32, f32),
         init: &str,

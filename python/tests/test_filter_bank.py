@@ -81,6 +81,10 @@ def test_the_guided_variant_is_the_vector_envs_too_and_beats_the_papers(env_id):
     assert exact["guided"] > exact["paper"], exact
     with pytest.raises(ValueError, match="variant"):
         pfmarl.FilterBank(env_id, 1, variant="best")
+    # alpha is the paper filter's: with the guided one it is refused, not ignored.
+    with pytest.raises(ValueError, match='pass variant="paper"'):
+        pfmarl.FilterBank(env_id, 1, alpha=0.5)
+    pfmarl.FilterBank(env_id, 1, alpha=0.5, variant="paper")
 
 
 def test_weights_states_and_marginals():

@@ -144,7 +144,9 @@ def test_bad_input_is_refused_with_the_argument_named():
         ({"noise_sigma": -1.0}, "noise_sigma"),
         ({"miss_prob": 2.0}, "miss_prob"),
         ({"particles": 0}, "particles"),
-        ({"alpha": 1.0}, "alpha"),
+        ({"alpha": 1.0, "variant": "paper"}, "alpha = 1 must be in"),
+        # The guided filter (the default) has no alpha: refused, not ignored.
+        ({"alpha": 0.5}, "pass variant=\"paper\""),
         ({"beta": 0.0}, "beta"),
         ({"estimate": "mean"}, "estimate"),
         ({"threads": 100000}, "threads"),

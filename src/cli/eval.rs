@@ -33,9 +33,10 @@ pub(crate) struct EvalArgs {
     /// Particles per filter (J).
     #[arg(long, default_value_t = 1024)]
     pub(crate) particles: usize,
-    /// Weight memory alpha of Eq. 3, in [0, 1) (the paper variant's; the guided one has none).
-    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
-    pub(crate) alpha: f32,
+    /// Weight memory alpha of Eq. 3, in [0, 1), with --variant paper (the guided filter
+    /// has none) [default: 0.5].
+    #[arg(long, allow_negative_numbers = true)]
+    pub(crate) alpha: Option<f32>,
     /// Fraction kept per update beta, in (0, 1].
     #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     pub(crate) beta: f32,
@@ -400,6 +401,10 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
         .map(|p| p.parse::<HeuristicKind>().map_err(CliError::Flag))
         .collect::<Result<Vec<_>, CliError>>()?;
     let estimate: EstimateKind = args.estimate.parse().map_err(CliError::Flag)?;
+    let variant = args.variant.unwrap_or_default();
+    if variant != VariantArg::Paper && args.alpha.is_some() {
+        return Err(CliError::AlphaWithGuided);
+    }
     let mut conditions = Vec::new();
     for name in &args.conditions {
         match Condition::ALL
@@ -423,9 +428,9 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
         },
         filter: FilterConfig {
             particles: args.particles,
-            alpha: args.alpha,
+            alpha: args.alpha.unwrap_or(FilterConfig::default().alpha),
             beta: args.beta,
-            variant: args.variant.unwrap_or_default().variant(args.noise_sigma),
+            variant: variant.variant(args.noise_sigma),
             ..FilterConfig::default()
         },
         estimate,

@@ -70,6 +70,11 @@ pub(crate) enum CliError {
     /// A condition that is not oracle, noisy, filtered or rounded.
     #[error("unknown condition '{0}': expected oracle, noisy, filtered or rounded")]
     Condition(String),
+    /// `--alpha` with the guided filter, which has no weight memory to set.
+    #[error(
+        "--alpha is the paper filter's weight memory; the guided filter (the default) has none: add --variant paper"
+    )]
+    AlphaWithGuided,
     /// An output folder that cannot be created or written.
     #[error("cannot write to --out {}: {source}", dir.display())]
     OutDir {
