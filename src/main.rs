@@ -51,9 +51,10 @@ enum Command {
     /// Runs `eval` for each value of one parameter, or each point of a grid, and prints one table.
     ///
     /// --param sigma|miss|flip|particles|beta|step|attribute|redraw (step, attribute and
-    /// redraw are the mutation rates), tempering|copy-weight|propose|propose-early (the
-    /// guided filter's likelihood tempering, copies' weight, proposal share and early
-    /// proposals), or with --variant paper alpha, with --values
+    /// redraw are the mutation rates), tempering|copy-weight|propose|propose-early|propose-burst
+    /// (the guided filter's likelihood tempering, copies' weight, proposal share, early
+    /// proposals and proposals per copy at a start), or with --variant paper alpha, with
+    /// --values
     /// (comma list); repeat both for a grid of every
     /// combination (--param sigma --values 0.5,1 --param particles --values 256,1024).
     /// Every other option is an `eval` option and stays fixed. Writes sweep.json with --out.

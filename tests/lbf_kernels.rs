@@ -113,7 +113,8 @@ proptest! {
         let layout = lbf_obs_layout(&spec);
         for _ in 0..30 {
             NoiseModel::gaussian(sigma).apply_joint(&layout, len, &clean, &mut joint, &mut rng);
-            model.propose(&mut batch, 0..j, &joint, 1.0, &mut rng);
+            // Several proposals in turn, as a start makes them, keep it reachable too.
+            model.propose(&mut batch, 0..j, &joint, 1.0, 3, &mut rng);
         }
         for i in 0..j {
             prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
@@ -517,7 +518,7 @@ fn guided_proposals_on_a_clean_observation_lead_back_to_the_truth() {
         }
         let mut rng = stream(seed, 9);
         for _ in 0..300 {
-            model.propose(&mut batch, 0..64, &clean, 1.0, &mut rng);
+            model.propose(&mut batch, 0..64, &clean, 1.0, 1, &mut rng);
         }
         let mut view = LbfEnv::new(spec.clone(), 0);
         let mut seen = vec![0.0; 2 * len];
@@ -652,7 +653,7 @@ fn a_food_read_on_the_border_moves_the_particles_frame() {
     }
     let mut rng = stream(11, 9);
     for _ in 0..300 {
-        model.propose(&mut batch, 0..j, &clean, 1.0, &mut rng);
+        model.propose(&mut batch, 0..j, &clean, 1.0, 1, &mut rng);
     }
     let exact = (0..j)
         .filter(|&i| {

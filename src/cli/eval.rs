@@ -92,7 +92,7 @@ pub(crate) struct EvalArgs {
 pub(crate) struct SweepArgs {
     /// A parameter to sweep: sigma, miss, flip (the noise's probabilities), particles,
     /// beta, a mutation rate (step, attribute, redraw), the guided filter's tempering,
-    /// copy-weight, propose or propose-early, or with --variant paper alpha. Repeat it
+    /// copy-weight, propose, propose-early or propose-burst, or with --variant paper alpha. Repeat it
     /// (each with its --values) for a grid of every combination.
     #[arg(long)]
     param: Vec<String>,

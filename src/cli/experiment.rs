@@ -49,7 +49,8 @@ pub(crate) struct ExperimentArgs {
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     flip_prob: f32,
     /// A parameter to sweep (sigma, miss, flip, particles, beta, step, attribute,
-    /// redraw, the guided filter's tempering, copy-weight, propose, propose-early; with
+    /// redraw, the guided filter's tempering, copy-weight, propose, propose-early,
+    /// propose-burst; with
     /// --variant paper alpha instead of those four), with its --values; repeat both for
     /// a grid. Every point is
     /// crossed with every env, condition and seed.

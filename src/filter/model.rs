@@ -147,14 +147,16 @@ pub trait Model: Clone + Send + Sync {
         self.logits_with(kernel, batch, joint_obs, logits, scratch);
     }
     /// The guided variant's proposal: a fraction `rate` of the particles of `slots`
-    /// (fresh copies) moved toward the current joint observation, each kept a reachable
-    /// state. The default moves nothing (a model without a proposal).
+    /// (fresh copies) moved toward the current joint observation, `per_copy` times each,
+    /// each kept a reachable state. The default moves nothing (a model without a
+    /// proposal).
     fn propose(
         &self,
         _batch: &mut Self::Batch,
         _slots: Range<usize>,
         _joint_obs: &[f32],
         _rate: f32,
+        _per_copy: u32,
         _rng: &mut Xoshiro256PlusPlus,
     ) {
     }

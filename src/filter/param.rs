@@ -37,6 +37,9 @@ pub enum Param {
     /// The guided variant's count of first updates that move every copy (whole).
     #[serde(rename = "propose-early")]
     ProposeEarly,
+    /// The guided variant's proposals per copy at a start (whole, at least 1).
+    #[serde(rename = "propose-burst")]
+    ProposeBurst,
 }
 
 /// A name that is no parameter, or a value a parameter cannot take.
@@ -44,7 +47,7 @@ pub enum Param {
 pub enum ParamError {
     /// Not one of [`Param::ALL`].
     #[error(
-        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early"
+        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early, propose-burst"
     )]
     Unknown(String),
     /// `tempering`, `copy-weight`, `propose` and `propose-early` set the guided
@@ -62,6 +65,9 @@ pub enum ParamError {
     /// `propose-early` takes whole numbers of at least 0.
     #[error("propose-early = {0}: expected a whole number of at least 0")]
     ProposeEarly(f64),
+    /// `propose-burst` takes whole numbers of at least 1.
+    #[error("propose-burst = {0}: expected a whole number of at least 1")]
+    ProposeBurst(f64),
     /// Every value must be finite.
     #[error("{param} = {value}: expected a finite number")]
     NotFinite {
@@ -74,7 +80,7 @@ pub enum ParamError {
 
 impl Param {
     /// Every parameter, in the order of the docs.
-    pub const ALL: [Param; 13] = [
+    pub const ALL: [Param; 14] = [
         Param::Sigma,
         Param::Miss,
         Param::Flip,
@@ -88,6 +94,7 @@ impl Param {
         Param::CopyWeight,
         Param::Propose,
         Param::ProposeEarly,
+        Param::ProposeBurst,
     ];
 
     /// Its name on the command line, in plans and in result files.
@@ -106,6 +113,7 @@ impl Param {
             Param::CopyWeight => "copy-weight",
             Param::Propose => "propose",
             Param::ProposeEarly => "propose-early",
+            Param::ProposeBurst => "propose-burst",
         }
     }
 
@@ -151,7 +159,11 @@ impl Param {
             Param::Step => filter.mutation.step = x,
             Param::Attribute => filter.mutation.attribute = x,
             Param::Redraw => filter.mutation.redraw = x,
-            Param::Tempering | Param::CopyWeight | Param::Propose | Param::ProposeEarly => {
+            Param::Tempering
+            | Param::CopyWeight
+            | Param::Propose
+            | Param::ProposeEarly
+            | Param::ProposeBurst => {
                 let Variant::Guided(g) = &mut filter.variant else {
                     return Err(ParamError::NotGuided(self.name()));
                 };
@@ -159,6 +171,12 @@ impl Param {
                     Param::Tempering => g.scale = Guided::with_tempering(x, noise.sigma).scale,
                     Param::CopyWeight => g.copy_weight = x,
                     Param::Propose => g.propose = x,
+                    Param::ProposeBurst => {
+                        if v < 1.0 || v.fract() != 0.0 || v > f64::from(u32::MAX) {
+                            return Err(ParamError::ProposeBurst(v));
+                        }
+                        g.propose_burst = v as u32;
+                    }
                     _ => {
                         if v < 0.0 || v.fract() != 0.0 || v > f64::from(u32::MAX) {
                             return Err(ParamError::ProposeEarly(v));
@@ -231,6 +249,7 @@ mod tests {
                 g.copy_weight,
                 g.propose,
                 g.propose_early as f32,
+                g.propose_burst as f32,
             ];
             // Exactly the parameter's own field became 3.
             let threes: Vec<usize> = (0..set.len()).filter(|&k| set[k] == 3.0).collect();

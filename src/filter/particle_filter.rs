@@ -502,6 +502,7 @@ impl<M: Model> ParticleFilter<M> {
             kept..j,
             joint_obs,
             g.propose_share(self.updates),
+            g.proposals_per_copy(self.updates),
             &mut self.rng,
         );
         // The kept's logits, packed as their weights were (slot t: the t-th kept).
@@ -591,6 +592,7 @@ impl<M: Model> ParticleFilter<M> {
                 kept..j,
                 joint_obs,
                 g.propose_share(self.updates),
+                g.proposals_per_copy(self.updates),
                 &mut self.rng,
             );
             // The copies' sources are slots of the previous front, which `raw` follows.

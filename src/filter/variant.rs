@@ -42,6 +42,12 @@ pub struct Guided {
     /// truth, and blind mutation finds it slowly.
     #[serde(default = "default_propose_early")]
     pub propose_early: u32,
+    /// Proposals per copy at a filter's first update; the `u`-th update after a start
+    /// makes `max(1, round(propose_burst / (1 + u)))` while `u < propose_early`, then 1.
+    /// One proposal fixes one entry, and the first particles, drawn from one noisy
+    /// reading, are wrong in several. Absent in files written before it existed: 1.
+    #[serde(default = "one")]
+    pub propose_burst: u32,
 }
 
 /// [`Guided::propose_early`]'s default (docs/filter.md, Variants).
@@ -50,6 +56,14 @@ pub const PROPOSE_EARLY: u32 = 16;
 fn default_propose_early() -> u32 {
     PROPOSE_EARLY
 }
+
+fn one() -> u32 {
+    1
+}
+
+/// [`Guided::propose_burst`]'s default (docs/filter.md, Variants): on the reference
+/// workloads 16 gains a little more at about four times the early updates' proposals.
+pub const PROPOSE_BURST: u32 = 8;
 
 /// The tempering of [`Guided::for_sigma`]: the exact likelihood's scale times this.
 /// Measured on Foraging-2s-8x8-2p-2f-v3 at sigma 0.5 (docs/filter.md, Variants): the
@@ -72,6 +86,7 @@ impl Guided {
             copy_weight: 0.3,
             propose: 0.1,
             propose_early: PROPOSE_EARLY,
+            propose_burst: PROPOSE_BURST,
         }
     }
 
@@ -81,6 +96,16 @@ impl Guided {
             1.0
         } else {
             self.propose
+        }
+    }
+
+    /// Proposals made on each proposed copy at an update after `updates` earlier ones.
+    pub fn proposals_per_copy(&self, updates: u64) -> u32 {
+        if updates < u64::from(self.propose_early) {
+            let per = (f64::from(self.propose_burst) / (1 + updates) as f64).round();
+            (per as u32).max(1)
+        } else {
+            1
         }
     }
 }
@@ -283,6 +308,30 @@ mod tests {
         for (got, want) in w.iter().zip(want) {
             assert!((f64::from(*got) - want).abs() <= 1e-6 * want, "{w:?}");
         }
+    }
+
+    #[test]
+    fn a_start_makes_a_burst_of_proposals_per_copy_that_decays_by_hand() {
+        let g = Guided::for_sigma(0.5);
+        // 8 / (1 + u), rounded, at least 1, within the first 16 updates; 1 after.
+        let per: Vec<u32> = (0..18).map(|u| g.proposals_per_copy(u)).collect();
+        assert_eq!(per, [8, 4, 3, 2, 2, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1]);
+        let late = Guided {
+            propose_burst: 16,
+            propose_early: 2,
+            ..g
+        };
+        assert_eq!(
+            (0..4)
+                .map(|u| late.proposals_per_copy(u))
+                .collect::<Vec<_>>(),
+            [16, 8, 1, 1]
+        );
+        // A file written without the field reads as one proposal per copy.
+        let text = r#"{"scale":0.5,"copy_weight":0.3,"propose":0.1,"propose_early":16}"#;
+        let old: Guided = serde_json::from_str(text).unwrap();
+        assert_eq!(old.propose_burst, 1);
+        assert_eq!(old.proposals_per_copy(0), 1);
     }
 
     #[test]

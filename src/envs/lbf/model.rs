@@ -159,14 +159,16 @@ impl LbfModel {
         }
     }
 
-    /// The guided proposal ([`guide::propose_one`]) on every `1 / rate`-th particle of
-    /// `slots` (rounded; from a random start), particle by particle.
+    /// The guided proposal ([`guide::propose_one`]), `per_copy` times in turn, on every
+    /// `1 / rate`-th particle of `slots` (rounded; from a random start), particle by
+    /// particle.
     fn propose_copies(
         &self,
         batch: &mut LbfColumns,
         slots: Range<usize>,
         joint_obs: &[f32],
         rate: f32,
+        per_copy: u32,
         rng: &mut Xoshiro256PlusPlus,
     ) {
         let params = self.mutation_params(&MutationRates::default());
@@ -181,7 +183,11 @@ impl LbfModel {
         let first = slots.start + uniform_index(rng, stride);
         for i in (first..slots.end).step_by(stride) {
             let mut p = batch.get(i);
-            if guide::propose_one(&params, shape, &mut p, joint_obs, rng) {
+            let mut changed = false;
+            for _ in 0..per_copy {
+                changed |= guide::propose_one(&params, shape, &mut p, joint_obs, rng);
+            }
+            if changed {
                 batch.set(i, &p);
             }
         }
@@ -596,9 +602,10 @@ impl Model for LbfModel {
         slots: Range<usize>,
         joint_obs: &[f32],
         rate: f32,
+        per_copy: u32,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.propose_copies(batch, slots, joint_obs, rate, rng);
+        self.propose_copies(batch, slots, joint_obs, rate, per_copy, rng);
     }
 
     /// The compaction works from the mask alone.
@@ -801,10 +808,11 @@ impl Model for LbfScalarModel {
         slots: Range<usize>,
         joint_obs: &[f32],
         rate: f32,
+        per_copy: u32,
         rng: &mut Xoshiro256PlusPlus,
     ) {
         self.inner
-            .propose_copies(batch, slots, joint_obs, rate, rng);
+            .propose_copies(batch, slots, joint_obs, rate, per_copy, rng);
     }
 
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {
