@@ -62,7 +62,8 @@ fn one() -> u32 {
 }
 
 /// [`Guided::propose_burst`]'s default (docs/filter.md, Variants): on the reference
-/// workloads 16 gains a little more at about four times the early updates' proposals.
+/// workloads 16 gains a little more, at 53 proposals per copy over the first 16 updates
+/// against 8's 30 (and 1's 16).
 pub const PROPOSE_BURST: u32 = 8;
 
 /// The tempering of [`Guided::for_sigma`]: the exact likelihood's scale times this.
