@@ -1,6 +1,6 @@
 //! SIMD primitives `wide` does not provide: an AVX2 gather, with the indices clamped
-//! so that no lane can ever read outside its table, a two-register narrowing, and a
-//! four-register interleave.
+//! so that no lane can ever read outside its table, byte and 64-bit gathers, a two-register
+//! narrowing, and a four-register interleave.
 
 use wide::{f32x8, i8x32, i16x16, i32x8, u32x8};
 
@@ -49,6 +49,83 @@ unsafe fn gather32<const SCALE: i32, T: bytemuck::Pod>(table: &[T], idx: i32x8) 
             let at = k as usize * SCALE as usize;
             i32::from_le_bytes([bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]])
         }))
+    }
+}
+
+/// The bytes at `table[idx[l]]` for the 8 lanes, in lane order: one 32-bit gather and
+/// one byte shuffle, where a lane loop loads each byte on its own.
+///
+/// # Safety
+/// Every lane must satisfy `0 <= idx[l]` and `idx[l] + 4 <= table.len()`: the gather
+/// reads the four bytes from each index on.
+#[inline(always)]
+pub unsafe fn gather_bytes(table: &[u8], idx: i32x8) -> [u8; 8] {
+    debug_assert!(
+        idx.to_array()
+            .iter()
+            .all(|&k| k >= 0 && k as usize + 4 <= table.len()),
+        "byte gather index out of range"
+    );
+    // SAFETY: the caller guarantees that each 4-byte read at byte idx[l] is in `table`.
+    let words = unsafe { gather32::<1, _>(table, idx) };
+    low_bytes(words)
+}
+
+/// `table[idx[l]]` for 4 lanes of 64-bit words: one AVX2 gather, where a lane loop
+/// loads each word on its own.
+///
+/// # Safety
+/// Every lane must satisfy `0 <= idx[l] < table.len()`.
+#[inline(always)]
+pub unsafe fn gather_u64x4(table: &[u64], idx: [i32; 4]) -> [u64; 4] {
+    debug_assert!(
+        idx.iter().all(|&k| k >= 0 && (k as usize) < table.len()),
+        "word gather index out of range"
+    );
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    {
+        use std::arch::x86_64::{__m128i, __m256i, _mm256_i32gather_epi64};
+        let idx: __m128i = bytemuck::cast(idx);
+        // SAFETY: AVX2 is enabled at compile time (the cfg above); the caller guarantees
+        // that each 8-byte read at word idx[l] is inside `table`.
+        let v: __m256i =
+            unsafe { _mm256_i32gather_epi64::<8>(table.as_ptr().cast::<i64>(), idx) };
+        bytemuck::cast(v)
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    {
+        idx.map(|k| table[k as usize])
+    }
+}
+
+/// The low byte of each 32-bit lane, in lane order.
+#[inline(always)]
+pub fn low_bytes(v: i32x8) -> [u8; 8] {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    {
+        use std::arch::x86_64::{
+            __m256i, _mm256_castsi256_si128, _mm256_permutevar8x32_epi32, _mm256_set_epi8,
+            _mm256_setr_epi32, _mm256_shuffle_epi8, _mm_cvtsi128_si64,
+        };
+        let v: __m256i = bytemuck::cast(v);
+        // SAFETY: AVX2 is enabled at compile time (the cfg above), and the intrinsics
+        // only compute on registers. The shuffle packs each 128-bit half's four low
+        // bytes into that half's first 32 bits (the rest zeroed), the permute puts the
+        // two 32-bit groups side by side, and the low 64 bits are the eight bytes.
+        let packed = unsafe {
+            let pick = _mm256_set_epi8(
+                -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 12, 8, 4, 0, //
+                -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 12, 8, 4, 0,
+            );
+            let halves = _mm256_shuffle_epi8(v, pick);
+            let joined = _mm256_permutevar8x32_epi32(halves, _mm256_setr_epi32(0, 4, 0, 0, 0, 0, 0, 0));
+            _mm_cvtsi128_si64(_mm256_castsi256_si128(joined))
+        };
+        packed.to_le_bytes()
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    {
+        v.to_array().map(|w| w as u8)
     }
 }
 
@@ -155,6 +232,21 @@ mod tests {
         let extremes = narrow_pair(i16x16::splat(-1000), i16x16::splat(-1)).to_array();
         assert_eq!(&extremes[..16], &[-128; 16]);
         assert_eq!(&extremes[16..], &[-1; 16]);
+    }
+
+    #[test]
+    fn byte_gathers_read_each_indexed_byte_up_to_the_tables_end() {
+        let table: Vec<u8> = (0..40).map(|v| 200 - 3 * v as u8).collect();
+        let idx = [0, 36, 5, 5, 17, 1, 30, 9];
+        // SAFETY: every index is at most 36 = 40 - 4.
+        let got = unsafe { gather_bytes(&table, i32x8::from(idx)) };
+        assert_eq!(got, idx.map(|k| table[k as usize]));
+        let v = i32x8::from([0x1ff, -1, 0x7f, 0x100, 0x12345678, 3, 0x80, 0xfe]);
+        assert_eq!(low_bytes(v), [0xff, 0xff, 0x7f, 0, 0x78, 3, 0x80, 0xfe]);
+        let words: Vec<u64> = (0..9).map(|v| u64::MAX / 7 * v).collect();
+        // SAFETY: every index is below 9.
+        let got = unsafe { gather_u64x4(&words, [8, 0, 3, 3]) };
+        assert_eq!(got, [words[8], words[0], words[3], words[3]]);
     }
 
     #[test]

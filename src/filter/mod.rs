@@ -24,7 +24,10 @@ mod weights;
 
 pub use bank::{BankError, FilterBank, UpdateTiming};
 pub use config::{FilterConfig, FilterConfigError, InitMode};
-pub use model::{Kept, Model, MutationRates, assert_lane_indices, copy_lanes, is_run};
+pub use model::{
+    Kept, Model, MutationRates, assert_lane_indices, copy_byte_lanes, copy_lanes, copy_word_lanes,
+    is_run,
+};
 pub use noise::{EntityGroup, NoiseModel, ObsLayout};
 pub use param::{Param, ParamError};
 pub use particle_filter::{CopyCensus, ParticleFilter, Scratch, UpdateError};

@@ -219,6 +219,11 @@ impl Kept<'_> {
 /// # Panics
 /// If an index is not below `stride`.
 pub fn assert_lane_indices(sources: &[u32], at: usize, stride: usize) {
+    largest_lane_index(sources, at, stride);
+}
+
+/// [`assert_lane_indices`], returning the largest source (0 when there is none).
+fn largest_lane_index(sources: &[u32], at: usize, stride: usize) -> usize {
     // The largest source by a fold that vectorises, instead of a per-index test.
     let largest = sources.iter().copied().fold(0, u32::max);
     assert!(
@@ -228,6 +233,7 @@ pub fn assert_lane_indices(sources: &[u32], at: usize, stride: usize) {
                 .is_some_and(|end| end <= stride),
         "particle index out of range"
     );
+    largest as usize
 }
 
 /// Whether `sources` is `start, start + 1, ...`: 8 indices per compare, no early exit
@@ -291,9 +297,85 @@ pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], at
     }
 }
 
+/// [`copy_lanes`] for byte columns, eight lanes at a time: one gather per column reads
+/// the eight sources' bytes and one 8-byte store writes the eight (side by side)
+/// targets, where the lane loop spends a load and a store on every byte. The same
+/// pairs, the same order, the same bytes.
+///
+/// # Panics
+/// As [`copy_lanes`].
+pub fn copy_byte_lanes(columns: &mut [u8], stride: usize, sources: &[u32], at: usize) {
+    assert!(
+        stride > 0 && columns.len().is_multiple_of(stride),
+        "columns must be whole columns of the stride"
+    );
+    let largest = largest_lane_index(sources, at, stride);
+    // A gather reads four bytes from each source on, so every source needs three
+    // bytes of its column after it (true of any refill of at least four copies, whose
+    // sources lie below its targets); the lane loop takes the rest.
+    if largest + 4 > stride || stride > i32::MAX as usize {
+        copy_lanes(columns, stride, sources, at);
+        return;
+    }
+    let (groups, tail) = sources.as_chunks::<8>();
+    let tail_at = at + 8 * groups.len();
+    for column in columns.chunks_exact_mut(stride) {
+        let targets = column.as_mut_ptr().wrapping_add(at);
+        for (g, group) in groups.iter().enumerate() {
+            // In range as i32: every index is at most `largest < stride <= i32::MAX`.
+            let idx = bytemuck::cast::<[u32; 8], wide::i32x8>(*group);
+            // SAFETY: 0 <= idx[l] and idx[l] + 4 <= largest + 4 <= stride = column.len().
+            let bytes = unsafe { crate::simd::gather_bytes(column, idx) };
+            // SAFETY: targets at + 8g..at + 8g + 8 lie below at + sources.len() <= stride
+            // (checked above), inside `column`; the pairs do not chain, so no later
+            // group reads a byte written here.
+            unsafe { targets.add(8 * g).cast::<[u8; 8]>().write_unaligned(bytes) };
+        }
+        for (to, &from) in (tail_at..).zip(tail) {
+            column[to] = column[from as usize];
+        }
+    }
+}
+
+/// [`copy_lanes`] for 64-bit columns, four lanes at a time: one gather per column reads
+/// four sources' words and one 32-byte store writes the four (side by side) targets.
+/// The same pairs, the same order, the same words.
+///
+/// # Panics
+/// As [`copy_lanes`].
+pub fn copy_word_lanes(columns: &mut [u64], stride: usize, sources: &[u32], at: usize) {
+    assert!(
+        stride > 0 && columns.len().is_multiple_of(stride),
+        "columns must be whole columns of the stride"
+    );
+    largest_lane_index(sources, at, stride);
+    if stride > i32::MAX as usize {
+        copy_lanes(columns, stride, sources, at);
+        return;
+    }
+    let (groups, tail) = sources.as_chunks::<4>();
+    let tail_at = at + 4 * groups.len();
+    for column in columns.chunks_exact_mut(stride) {
+        let targets = column.as_mut_ptr().wrapping_add(at);
+        for (g, group) in groups.iter().enumerate() {
+            // In range as i32: every index is below `stride <= i32::MAX`.
+            let idx = bytemuck::cast::<[u32; 4], [i32; 4]>(*group);
+            // SAFETY: 0 <= idx[l] < stride = column.len() (checked above).
+            let words = unsafe { crate::simd::gather_u64x4(column, idx) };
+            // SAFETY: targets at + 4g..at + 4g + 4 lie below at + sources.len() <= stride
+            // (checked above), inside `column`; the pairs do not chain, so no later
+            // group reads a word written here.
+            unsafe { targets.add(4 * g).cast::<[u64; 4]>().write_unaligned(words) };
+        }
+        for (to, &from) in (tail_at..).zip(tail) {
+            column[to] = column[from as usize];
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::copy_lanes;
+    use super::{copy_byte_lanes, copy_lanes, copy_word_lanes};
 
     #[test]
     fn runs_are_told_from_near_runs() {
@@ -309,6 +391,44 @@ mod tests {
         // No wrap past u32::MAX counts as a run.
         assert!(!is_run(&[u32::MAX, 0], u32::MAX as usize));
         assert!(!is_run(&[0], usize::MAX));
+    }
+
+    #[test]
+    fn byte_and_word_lanes_are_copied_as_the_lane_loop_copies_them() {
+        // Three columns of 64 lanes, lane i of column c holding 64 c + i (mod 256).
+        let stride = 64;
+        let fresh: Vec<u8> = (0..3 * stride).map(|k| k as u8).collect();
+        let cases: [(Vec<u32>, usize); 5] = [
+            ((0..21).map(|t| (t * 7 % 30) as u32).collect(), 40), // scattered, a tail of 5
+            (vec![3, 3, 3, 9, 9, 12, 30, 31], 32),                 // one group, repeats
+            (vec![60, 61, 62, 63], 0),                             // sources at the end
+            ((0..16).map(|t| 40 + t).collect(), 40),               // in place
+            (vec![], 64),                                          // nothing
+        ];
+        for (sources, at) in cases {
+            let (mut by_gather, mut by_lane) = (fresh.clone(), fresh.clone());
+            copy_byte_lanes(&mut by_gather, stride, &sources, at);
+            copy_lanes(&mut by_lane, stride, &sources, at);
+            assert_eq!(by_gather, by_lane, "{sources:?} at {at}");
+            let words: Vec<u64> = fresh.iter().map(|&b| u64::from(b) << 40 | 7).collect();
+            let (mut w_gather, mut w_lane) = (words.clone(), words.clone());
+            copy_word_lanes(&mut w_gather, stride, &sources, at);
+            copy_lanes(&mut w_lane, stride, &sources, at);
+            assert_eq!(w_gather, w_lane, "{sources:?} at {at}");
+            for (t, &from) in sources.iter().enumerate() {
+                for c in 0..3 {
+                    assert_eq!(by_gather[c * stride + at + t], fresh[c * stride + from as usize]);
+                }
+            }
+        }
+        for bad in [(&[64u32][..], 0), (&[0][..], 64), (&[0, 1][..], 63)] {
+            let mut c = fresh.clone();
+            let r = std::panic::catch_unwind(move || copy_byte_lanes(&mut c, stride, bad.0, bad.1));
+            assert!(r.is_err(), "{bad:?}");
+            let mut w = vec![0u64; 3 * stride];
+            let r = std::panic::catch_unwind(move || copy_word_lanes(&mut w, stride, bad.0, bad.1));
+            assert!(r.is_err(), "{bad:?}");
+        }
     }
 
     #[test]

@@ -479,7 +479,7 @@ impl LbfColumns {
                 column.copy_within(from..from + m, at);
             }
         } else {
-            crate::filter::copy_lanes(data, stride, sources, at);
+            crate::filter::copy_byte_lanes(data, stride, sources, at);
         }
     }
 

@@ -584,15 +584,99 @@ impl RwareColumns {
     /// refill or a compaction), column by column and record by record.
     pub fn copy_within(&mut self, sources: &[u32], at: usize) {
         let s = self.stride;
-        crate::filter::copy_lanes(&mut self.bytes, s, sources, at);
-        crate::filter::copy_lanes(&mut self.words, s, sources, at);
-        let rec = self.shape.shelf_record();
-        for (to, &from) in (at..).zip(sources) {
-            let from = from as usize;
-            if from != to {
-                self.shelf_xy
-                    .copy_within(from * rec..(from + 1) * rec, to * rec);
-            }
+        crate::filter::copy_byte_lanes(&mut self.bytes, s, sources, at);
+        crate::filter::copy_word_lanes(&mut self.words, s, sources, at);
+        copy_records(&mut self.shelf_xy, self.shape.shelf_record(), sources, at);
+    }
+}
+
+/// Record `sources[t]` copied onto record `at + t` of a buffer of `rec`-byte records
+/// (the pairs of [`crate::filter::copy_lanes`]), 32 bytes per move: a shelf record is a
+/// few dozen bytes, where a `memcpy` call's overhead would be most of its cost.
+///
+/// # Panics
+/// If a record is not inside `buf`.
+fn copy_records(buf: &mut [u8], rec: usize, sources: &[u32], at: usize) {
+    let records = buf.len().checked_div(rec).unwrap_or(0);
+    crate::filter::assert_lane_indices(sources, at, records);
+    let base = buf.as_mut_ptr();
+    for (to, &from) in (at..).zip(sources) {
+        let from = from as usize;
+        if from == to {
+            continue;
+        }
+        // SAFETY: `from` and `to` are distinct records below `records` (checked above),
+        // so both ranges of `rec` bytes lie in `buf` and do not overlap.
+        unsafe { copy_blocks(base.add(from * rec).cast_const(), base.add(to * rec), rec) };
+    }
+}
+
+/// `len` bytes from `src` to `dst` in `B`-byte moves for `B` = 32, or 8 below 32 bytes,
+/// the last move ending at `len` (overlapping the one before it) instead of a byte
+/// loop for the rest.
+///
+/// # Safety
+/// `src..src + len` must be readable, `dst..dst + len` writable, and the two disjoint.
+#[inline(always)]
+unsafe fn copy_blocks(src: *const u8, dst: *mut u8, len: usize) {
+    /// Moves of `B` bytes at `0, B, 2B, ...` and at `len - B`; needs `len >= B`.
+    ///
+    /// # Safety
+    /// As [`copy_blocks`].
+    #[inline(always)]
+    unsafe fn by<const B: usize>(src: *const u8, dst: *mut u8, len: usize) {
+        let last = len - B;
+        let mut k = 0;
+        // SAFETY (both moves): k + B <= len, so each block lies inside both ranges.
+        while k < last {
+            unsafe { dst.add(k).cast::<[u8; B]>().write_unaligned(src.add(k).cast::<[u8; B]>().read_unaligned()) };
+            k += B;
+        }
+        unsafe { dst.add(last).cast::<[u8; B]>().write_unaligned(src.add(last).cast::<[u8; B]>().read_unaligned()) };
+    }
+    // SAFETY: the caller's ranges; each branch meets `by`'s `len >= B`.
+    unsafe {
+        if len >= 32 {
+            by::<32>(src, dst, len);
+        } else if len >= 8 {
+            by::<8>(src, dst, len);
+        } else {
+            std::ptr::copy_nonoverlapping(src, dst, len);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::copy_records;
+
+    #[test]
+    fn records_are_copied_whole_either_way_and_in_place_is_nothing() {
+        // Four records of 70 bytes (two 32-byte moves and a tail of 6): byte k holds k.
+        let rec = 70;
+        let fresh: Vec<u8> = (0..4 * rec).map(|k| k as u8).collect();
+        let mut buf = fresh.clone();
+        // A refill's pairs (record 0 onto 2, 1 onto 3) and a compaction's (3 onto 1,
+        // 2 in place).
+        copy_records(&mut buf, rec, &[0, 1], 2);
+        let mut want = fresh.clone();
+        want.copy_within(0..2 * rec, 2 * rec);
+        assert_eq!(buf, want);
+        let mut buf = fresh.clone();
+        copy_records(&mut buf, rec, &[0, 3, 2], 0);
+        let mut want = fresh.clone();
+        want.copy_within(3 * rec..4 * rec, rec);
+        assert_eq!(buf, want);
+        let r = std::panic::catch_unwind(move || copy_records(&mut buf, rec, &[4], 0));
+        assert!(r.is_err());
+        // Every length through two 32-byte moves and a part.
+        for rec in 1..80usize {
+            let fresh: Vec<u8> = (0..3 * rec).map(|k| (k * 7) as u8).collect();
+            let mut buf = fresh.clone();
+            copy_records(&mut buf, rec, &[2], 0);
+            let mut want = fresh.clone();
+            want.copy_within(2 * rec..3 * rec, 0);
+            assert_eq!(buf, want, "records of {rec}");
         }
     }
 }

@@ -252,7 +252,12 @@ impl RwareModel {
                         LogitKernel::NegSquaredDistance => acc - dist,
                     };
                 }
-                out[base..base + lanes].copy_from_slice(&acc.to_array()[..lanes]);
+                let to = &mut out[base..base + lanes];
+                // A whole chunk as one vector store (a variable length is a call).
+                match <&mut [f32; LANES]>::try_from(&mut *to) {
+                    Ok(whole) => *whole = acc.to_array(),
+                    Err(_) => to.copy_from_slice(&acc.to_array()[..lanes]),
+                }
             }
         }
     }

@@ -223,7 +223,12 @@ impl RwareModel {
                 );
                 for (col, v) in [(cx, nx), (cy, ny), (cd, nd)] {
                     let bytes = v.map(|x| x as u8);
-                    batch.col_mut(col)[base..base + lanes].copy_from_slice(&bytes[..lanes]);
+                    let to = &mut batch.col_mut(col)[base..base + lanes];
+                    // A whole chunk as one 8-byte store (a variable length is a call).
+                    match <&mut [u8; LANES]>::try_from(&mut *to) {
+                        Ok(whole) => *whole = bytes,
+                        Err(_) => to.copy_from_slice(&bytes[..lanes]),
+                    }
                 }
             }
             if !lane_work {
