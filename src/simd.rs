@@ -88,8 +88,7 @@ pub unsafe fn gather_u64x4(table: &[u64], idx: [i32; 4]) -> [u64; 4] {
         let idx: __m128i = bytemuck::cast(idx);
         // SAFETY: AVX2 is enabled at compile time (the cfg above); the caller guarantees
         // that each 8-byte read at word idx[l] is inside `table`.
-        let v: __m256i =
-            unsafe { _mm256_i32gather_epi64::<8>(table.as_ptr().cast::<i64>(), idx) };
+        let v: __m256i = unsafe { _mm256_i32gather_epi64::<8>(table.as_ptr().cast::<i64>(), idx) };
         bytemuck::cast(v)
     }
     #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
@@ -104,8 +103,8 @@ pub fn low_bytes(v: i32x8) -> [u8; 8] {
     #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
     {
         use std::arch::x86_64::{
-            __m256i, _mm256_castsi256_si128, _mm256_permutevar8x32_epi32, _mm256_set_epi8,
-            _mm256_setr_epi32, _mm256_shuffle_epi8, _mm_cvtsi128_si64,
+            __m256i, _mm_cvtsi128_si64, _mm256_castsi256_si128, _mm256_permutevar8x32_epi32,
+            _mm256_set_epi8, _mm256_setr_epi32, _mm256_shuffle_epi8,
         };
         let v: __m256i = bytemuck::cast(v);
         // SAFETY: AVX2 is enabled at compile time (the cfg above), and the intrinsics
@@ -118,7 +117,8 @@ pub fn low_bytes(v: i32x8) -> [u8; 8] {
                 -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, -1, 12, 8, 4, 0,
             );
             let halves = _mm256_shuffle_epi8(v, pick);
-            let joined = _mm256_permutevar8x32_epi32(halves, _mm256_setr_epi32(0, 4, 0, 0, 0, 0, 0, 0));
+            let joined =
+                _mm256_permutevar8x32_epi32(halves, _mm256_setr_epi32(0, 4, 0, 0, 0, 0, 0, 0));
             _mm_cvtsi128_si64(_mm256_castsi256_si128(joined))
         };
         packed.to_le_bytes()

@@ -34,6 +34,7 @@ pub use particle_filter::{CopyCensus, ParticleFilter, Scratch, UpdateError};
 pub use phases::{Phase, PhaseTimes};
 pub use select::{select_top, threshold_key};
 pub use variant::{
-    Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, reweigh_copies, systematic,
+    Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, accumulate_weights_keeping,
+    reweigh_copies, subtract_sources, systematic, weights_of_sources,
 };
 pub use weights::{blend_weights, first_max_index};

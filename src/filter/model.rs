@@ -400,10 +400,10 @@ mod tests {
         let fresh: Vec<u8> = (0..3 * stride).map(|k| k as u8).collect();
         let cases: [(Vec<u32>, usize); 5] = [
             ((0..21).map(|t| (t * 7 % 30) as u32).collect(), 40), // scattered, a tail of 5
-            (vec![3, 3, 3, 9, 9, 12, 30, 31], 32),                 // one group, repeats
-            (vec![60, 61, 62, 63], 0),                             // sources at the end
-            ((0..16).map(|t| 40 + t).collect(), 40),               // in place
-            (vec![], 64),                                          // nothing
+            (vec![3, 3, 3, 9, 9, 12, 30, 31], 32),                // one group, repeats
+            (vec![60, 61, 62, 63], 0),                            // sources at the end
+            ((0..16).map(|t| 40 + t).collect(), 40),              // in place
+            (vec![], 64),                                         // nothing
         ];
         for (sources, at) in cases {
             let (mut by_gather, mut by_lane) = (fresh.clone(), fresh.clone());
@@ -417,7 +417,10 @@ mod tests {
             assert_eq!(w_gather, w_lane, "{sources:?} at {at}");
             for (t, &from) in sources.iter().enumerate() {
                 for c in 0..3 {
-                    assert_eq!(by_gather[c * stride + at + t], fresh[c * stride + from as usize]);
+                    assert_eq!(
+                        by_gather[c * stride + at + t],
+                        fresh[c * stride + from as usize]
+                    );
                 }
             }
         }

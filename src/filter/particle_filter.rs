@@ -5,7 +5,8 @@ use super::model::{Kept, Model};
 use super::phases::{Lap, Phase, PhaseTimes};
 use super::select::{list_marked, mark_at_most, pack_kept, pack_marked, threshold_key};
 use super::variant::{
-    Guided, LogitKernel, Variant, accumulate_weights, reweigh_copies, systematic,
+    Guided, LogitKernel, Variant, accumulate_weights, accumulate_weights_keeping, reweigh_copies,
+    subtract_sources, systematic, weights_of_sources,
 };
 use super::weights::blend_weights;
 use crate::rng::stream;
@@ -340,8 +341,10 @@ impl<M: Model> ParticleFilter<M> {
         let min_w = match variant {
             Variant::Paper => blend(&mut self.weights, &mut s.logits, self.config.alpha),
             Variant::Guided(g) => {
-                s.raw.copy_from_slice(&s.logits[..j]);
-                accumulate(&mut self.weights, &mut s.logits, g.scale)
+                // The raw logits stay in `raw` (the copies are weighed against them);
+                // `logits` takes the log-weights.
+                std::mem::swap(&mut s.raw, &mut s.logits);
+                accumulate(&mut self.weights, &s.raw, &mut s.logits, g.scale)
             }
         };
         lap.end(Phase::Blend);
@@ -487,9 +490,7 @@ impl<M: Model> ParticleFilter<M> {
         let sources = &mut s.sources[..j - kept];
         systematic(&self.weights[..kept], u, sources);
         let (front, copies) = self.weights.split_at_mut(kept);
-        for (w, &src) in copies.iter_mut().zip(sources.iter()) {
-            *w = front[src as usize] * g.copy_weight;
-        }
+        weights_of_sources(front, sources, g.copy_weight, copies);
         self.model.refill(
             &mut self.front,
             sources,
@@ -702,16 +703,14 @@ fn weigh_copies<M: Model>(
     let (j, kept) = (weights.len(), weights.len() - sources.len());
     let kernel = LogitKernel::NegSquaredDistance;
     model.logits_from_with(kernel, batch, kept, joint_obs, logits, model_scratch);
-    for (d, &src) in logits[kept..j].iter_mut().zip(sources) {
-        *d -= raw[src as usize];
-    }
+    subtract_sources(&mut logits[kept..j], raw, sources);
     reweigh_copies(weights, kept, &mut logits[kept..j], scale);
 }
 
-/// [`accumulate_weights`], kept out of line so that profiles see the phase.
+/// [`accumulate_weights_keeping`], kept out of line so that profiles see the phase.
 #[inline(never)]
-fn accumulate(weights: &mut [f32], logits: &mut [f32], scale: f32) -> f32 {
-    accumulate_weights(weights, logits, scale)
+fn accumulate(weights: &mut [f32], logits: &[f32], scratch: &mut [f32], scale: f32) -> f32 {
+    accumulate_weights_keeping(weights, logits, scratch, scale)
 }
 
 /// [`blend_weights`], kept out of line so that profiles (callgrind) see the phase.

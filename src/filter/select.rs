@@ -107,16 +107,31 @@ pub(super) fn pack_kept(
 }
 
 /// Left-packs, in place, the values whose bit is set in `mask`: the t-th marked value
-/// (in index order) goes to `values[t]`; returns how many. In place is safe because the
-/// t-th marked index is at least t.
+/// (in index order) goes to `values[t]`; returns how many. Eight values at a time, one
+/// lane shuffle each (as [`pack_kept`]); values past the count are left unspecified. In
+/// place is safe because the t-th marked index is at least t: a chunk's store ends by
+/// the chunk's own end, and later chunks are read after it.
+///
+/// # Panics
+/// If `mask` does not cover `values`.
 pub(super) fn pack_marked(values: &mut [f32], mask: &[u64]) -> usize {
+    let j = values.len();
+    assert!(mask.len() * 64 >= j, "the mask must cover the values");
     let mut count = 0;
-    for (w, &word) in mask.iter().enumerate() {
-        let mut bits = word;
-        while bits != 0 {
-            values[count] = values[64 * w + bits.trailing_zeros() as usize];
+    for chunk in 0..j / 8 {
+        let bits = (mask[chunk / 8] >> (8 * (chunk % 8))) as u32 & 0xFF;
+        let at = 8 * chunk;
+        let lanes: [f32; 8] = values[at..at + 8].try_into().expect("8 values");
+        let packed =
+            bytemuck::cast::<[f32; 8], u32x8>(lanes).shuffle(u32x8::from(LEFT_PACK[bits as usize]));
+        // count <= at, so the store ends by at + 8 <= j.
+        values[count..count + 8].copy_from_slice(&bytemuck::cast::<u32x8, [f32; 8]>(packed));
+        count += bits.count_ones() as usize;
+    }
+    for i in 8 * (j / 8)..j {
+        if bit(mask, i) {
+            values[count] = values[i];
             count += 1;
-            bits &= bits - 1;
         }
     }
     count
@@ -387,6 +402,23 @@ mod tests {
         assert_eq!(pack_marked(&mut values, &mask), marked.len());
         let want: Vec<f32> = marked.iter().map(|&i| i as f32).collect();
         assert_eq!(&values[..marked.len()], &want[..]);
+        // Every third, and runs of whole chunks, against a filter of the indices.
+        for keep in [
+            |i: usize| i % 3 == 0,
+            |i: usize| (i / 8) % 2 == 0 || i == 129,
+        ] {
+            let mut values: Vec<f32> = (0..130).map(|i| i as f32 * 0.5).collect();
+            let mut mask = vec![0u64; 3];
+            let want: Vec<f32> = (0..130)
+                .filter(|&i| keep(i))
+                .map(|i| i as f32 * 0.5)
+                .collect();
+            for i in (0..130).filter(|&i| keep(i)) {
+                mask[i / 64] |= 1 << (i % 64);
+            }
+            assert_eq!(pack_marked(&mut values, &mask), want.len());
+            assert_eq!(&values[..want.len()], &want[..]);
+        }
     }
 
     #[test]

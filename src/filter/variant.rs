@@ -148,6 +148,18 @@ pub fn accumulate_weights(weights: &mut [f32], logits: &mut [f32], scale: f32) -
     exp_shifted(weights, logits, max)
 }
 
+/// [`accumulate_weights`] with the logits left as they are: `L` goes to `scratch`
+/// instead (at least as long as `weights`). The same weights, bit for bit.
+pub fn accumulate_weights_keeping(
+    weights: &mut [f32],
+    logits: &[f32],
+    scratch: &mut [f32],
+    scale: f32,
+) -> f32 {
+    let max = log_weights_into(weights, logits, scratch, scale);
+    exp_shifted(weights, scratch, max)
+}
+
 /// The guided copies weighed by the current observation as well: copy t's weight (its
 /// source's times the copy weight, in `weights[kept + t]`) times `exp(scale * delta[t])`,
 /// where `delta[t]` is the copy's logit minus its source's. A copy then heavier than 1
@@ -169,25 +181,60 @@ pub fn reweigh_copies(weights: &mut [f32], kept: usize, delta: &mut [f32], scale
 fn log_weights(weights: &[f32], logits: &mut [f32], scale: f32) -> f32 {
     let j = weights.len();
     let logits = &mut logits[..j];
-    let floor = f32x8::splat(f32::MIN_POSITIVE);
-    let scale8 = f32x8::splat(scale);
     let mut max8 = f32x8::splat(f32::NEG_INFINITY);
     let (wc, wt) = weights.as_chunks::<8>();
     let (lc, lt) = logits.as_chunks_mut::<8>();
     for (w, l) in wc.iter().zip(lc.iter_mut()) {
-        let total = f32x8::from(*w).fast_max(floor).ln() + f32x8::from(*l) * scale8;
+        let total = log_lanes(*w, *l, scale);
         *l = total.to_array();
         max8 = max8.fast_max(total);
     }
-    let mut max = max8
-        .to_array()
-        .into_iter()
-        .fold(f32::NEG_INFINITY, f32::max);
+    let mut max = lanes_max(max8);
     for (w, l) in wt.iter().zip(lt.iter_mut()) {
-        *l = w.max(f32::MIN_POSITIVE).ln() + *l * scale;
+        *l = log_one(*w, *l, scale);
         max = max.max(*l);
     }
     max
+}
+
+/// [`log_weights`] with the logits read from `logits` and the sums written to `out`,
+/// so that the caller keeps its logits without a copy.
+fn log_weights_into(weights: &[f32], logits: &[f32], out: &mut [f32], scale: f32) -> f32 {
+    let j = weights.len();
+    let (logits, out) = (&logits[..j], &mut out[..j]);
+    let mut max8 = f32x8::splat(f32::NEG_INFINITY);
+    let (wc, wt) = weights.as_chunks::<8>();
+    let (lc, lt) = logits.as_chunks::<8>();
+    let (oc, ot) = out.as_chunks_mut::<8>();
+    for ((w, l), o) in wc.iter().zip(lc).zip(oc.iter_mut()) {
+        let total = log_lanes(*w, *l, scale);
+        *o = total.to_array();
+        max8 = max8.fast_max(total);
+    }
+    let mut max = lanes_max(max8);
+    for ((w, l), o) in wt.iter().zip(lt).zip(ot.iter_mut()) {
+        *o = log_one(*w, *l, scale);
+        max = max.max(*o);
+    }
+    max
+}
+
+/// `ln(max(w, f32::MIN_POSITIVE)) + scale * l`, 8 lanes.
+#[inline(always)]
+fn log_lanes(w: [f32; 8], l: [f32; 8], scale: f32) -> f32x8 {
+    let floor = f32x8::splat(f32::MIN_POSITIVE);
+    f32x8::from(w).fast_max(floor).ln() + f32x8::from(l) * f32x8::splat(scale)
+}
+
+/// [`log_lanes`] for one value (the tail past the last whole 8).
+#[inline(always)]
+fn log_one(w: f32, l: f32, scale: f32) -> f32 {
+    w.max(f32::MIN_POSITIVE).ln() + l * scale
+}
+
+/// The largest of 8 lanes.
+fn lanes_max(v: f32x8) -> f32 {
+    v.to_array().into_iter().fold(f32::NEG_INFINITY, f32::max)
 }
 
 /// `w_i <- exp(logits[i] - max)` for `max >= logits[i]`; returns the smallest.
@@ -208,6 +255,54 @@ fn exp_shifted(weights: &mut [f32], logits: &[f32], max: f32) -> f32 {
         min = min.min(*w);
     }
     min
+}
+
+/// `out[t] = from[sources[t]] * factor`: the copies' weights from their sources', eight
+/// by one gather.
+///
+/// # Panics
+/// If a source is not below `from.len()`, or `out` is shorter than `sources`.
+pub fn weights_of_sources(from: &[f32], sources: &[u32], factor: f32, out: &mut [f32]) {
+    let factor8 = f32x8::splat(factor);
+    by_sources(from, sources, out, |_, w| w * factor8, |_, w| w * factor);
+}
+
+/// `delta[t] -= from[sources[t]]`: the copies' logits made relative to their sources'.
+///
+/// # Panics
+/// If a source is not below `from.len()`, or `delta` is shorter than `sources`.
+pub fn subtract_sources(delta: &mut [f32], from: &[f32], sources: &[u32]) {
+    by_sources(from, sources, delta, |d, w| d - w, |d, w| d - w);
+}
+
+/// `out[t] = f(out[t], from[sources[t]])` (8 lanes by `lanes`, the tail by `one`), the
+/// sources' values read eight by one gather.
+fn by_sources(
+    from: &[f32],
+    sources: &[u32],
+    out: &mut [f32],
+    lanes: impl Fn(f32x8, f32x8) -> f32x8,
+    one: impl Fn(f32, f32) -> f32,
+) {
+    assert!(out.len() >= sources.len(), "one value per source");
+    assert!(
+        sources.is_empty() || sources.iter().copied().fold(0, u32::max) < from.len() as u32,
+        "source out of range"
+    );
+    let (groups, tail) = sources.as_chunks::<8>();
+    let (out8, out_tail) = out[..sources.len()].as_chunks_mut::<8>();
+    for (o, group) in out8.iter_mut().zip(groups) {
+        // In range (checked above), so the gather's clamp never moves an index.
+        let idx = bytemuck::cast::<[u32; 8], wide::i32x8>(*group);
+        let w = bytemuck::cast::<wide::u32x8, f32x8>(crate::simd::gather_words(
+            bytemuck::cast_slice(from),
+            idx,
+        ));
+        *o = lanes(f32x8::from(*o), w).to_array();
+    }
+    for (o, &src) in out_tail.iter_mut().zip(tail) {
+        *o = one(*o, from[src as usize]);
+    }
 }
 
 /// Systematic resampling: `out.len()` indices into `weights`, ascending, index i drawn
@@ -264,6 +359,18 @@ mod tests {
         }
         assert_eq!(w[0], 1.0);
         assert_eq!(min, w[10]);
+    }
+
+    #[test]
+    fn accumulating_into_scratch_gives_the_same_weights_and_keeps_the_logits() {
+        let w0: Vec<f32> = (0..21).map(|i| 1.0 / (1.0 + i as f32)).collect();
+        let l: Vec<f32> = (0..21).map(|i| -0.37 * i as f32).collect();
+        let (mut w_in_place, mut l_in_place) = (w0.clone(), l.clone());
+        let min_in_place = accumulate_weights(&mut w_in_place, &mut l_in_place, 1.7);
+        let (mut w_kept, mut scratch) = (w0.clone(), vec![0.0; 21]);
+        let min_kept = accumulate_weights_keeping(&mut w_kept, &l, &mut scratch, 1.7);
+        assert_eq!((w_kept, min_kept), (w_in_place, min_in_place));
+        assert_eq!(scratch, l_in_place);
     }
 
     #[test]
@@ -333,6 +440,24 @@ mod tests {
         let old: Guided = serde_json::from_str(text).unwrap();
         assert_eq!(old.propose_burst, 1);
         assert_eq!(old.proposals_per_copy(0), 1);
+    }
+
+    #[test]
+    fn copies_weigh_their_sources_times_the_factor_and_subtract_their_logits() {
+        let from: Vec<f32> = (0..20).map(|i| 1.0 / (1.0 + i as f32)).collect();
+        let sources: Vec<u32> = (0..19).map(|t| (t * 7 % 20) as u32).collect(); // 2 groups + 3
+        let mut out = vec![0.0; 19];
+        weights_of_sources(&from, &sources, 0.1, &mut out);
+        for (t, &src) in sources.iter().enumerate() {
+            assert_eq!(out[t], from[src as usize] * 0.1, "copy {t}");
+        }
+        let r = std::panic::catch_unwind(|| weights_of_sources(&from, &[20], 0.1, &mut [0.0]));
+        assert!(r.is_err());
+        let mut delta: Vec<f32> = (0..19).map(|t| t as f32).collect();
+        subtract_sources(&mut delta, &from, &sources);
+        for (t, &src) in sources.iter().enumerate() {
+            assert_eq!(delta[t], t as f32 - from[src as usize], "copy {t}");
+        }
     }
 
     #[test]

@@ -629,10 +629,18 @@ unsafe fn copy_blocks(src: *const u8, dst: *mut u8, len: usize) {
         let mut k = 0;
         // SAFETY (both moves): k + B <= len, so each block lies inside both ranges.
         while k < last {
-            unsafe { dst.add(k).cast::<[u8; B]>().write_unaligned(src.add(k).cast::<[u8; B]>().read_unaligned()) };
+            unsafe {
+                dst.add(k)
+                    .cast::<[u8; B]>()
+                    .write_unaligned(src.add(k).cast::<[u8; B]>().read_unaligned())
+            };
             k += B;
         }
-        unsafe { dst.add(last).cast::<[u8; B]>().write_unaligned(src.add(last).cast::<[u8; B]>().read_unaligned()) };
+        unsafe {
+            dst.add(last)
+                .cast::<[u8; B]>()
+                .write_unaligned(src.add(last).cast::<[u8; B]>().read_unaligned())
+        };
     }
     // SAFETY: the caller's ranges; each branch meets `by`'s `len >= B`.
     unsafe {
