@@ -404,8 +404,8 @@ mod tests {
         assert_eq!(&values[..marked.len()], &want[..]);
         // Every third, and runs of whole chunks, against a filter of the indices.
         for keep in [
-            |i: usize| i % 3 == 0,
-            |i: usize| (i / 8) % 2 == 0 || i == 129,
+            |i: usize| i.is_multiple_of(3),
+            |i: usize| (i / 8).is_multiple_of(2) || i == 129,
         ] {
             let mut values: Vec<f32> = (0..130).map(|i| i as f32 * 0.5).collect();
             let mut mask = vec![0u64; 3];
