@@ -199,11 +199,16 @@ impl RwareModel {
                         rw[hi + l] = (r8[l] >> 32) as u32;
                     }
                 }
-                // Per agent: is it loaded, and its cell code without the shelf part.
-                let (mut loaded, mut agent_base) = ([zero; MAX_AGENTS], [zero; MAX_AGENTS]);
+                // Per agent: its cell, and its cell's code but for the shelf part of an
+                // unloaded agent (that of the cell it stands on, `shelf & unloaded`): the
+                // code of agent b's cell is `agent_code[b] + (shelf & unloaded[b])`.
+                let (mut pos, mut agent_code, mut unloaded) =
+                    ([zero; MAX_AGENTS], [zero; MAX_AGENTS], [zero; MAX_AGENTS]);
                 for b in 0..n {
-                    loaded[b] = carried[b].simd_gt(zero);
-                    agent_base[b] = (i32x8::splat(1 + 4 * b as i32) + ad[b]) * i32x8::splat(3);
+                    pos[b] = ay[b] * wv + ax[b];
+                    unloaded[b] = carried[b].simd_eq(zero);
+                    agent_code[b] =
+                        (i32x8::splat(1 + 4 * b as i32) + ad[b]) * i32x8::splat(3) + carried[b];
                 }
                 let mut acc = f32x8::splat(0.0);
                 for j in 0..n {
@@ -231,17 +236,21 @@ impl RwareModel {
                         for dx in 0..side {
                             let cx = x + i32x8::splat(dx - r);
                             let inmap = row_in & cx.simd_ge(zero) & cx.simd_lt(wv);
-                            let cell = (row_start + cx) & inmap;
+                            let unclipped = row_start + cx;
+                            let cell = unclipped & inmap;
                             let standing = bit_of(&sw, cell);
                             let shelf = standing + (standing & bit_of(&rw, cell));
                             let mut code = shelf;
                             for b in 0..n {
-                                let here = ax[b].simd_eq(cx) & ay[b].simd_eq(cy);
-                                let own_shelf = loaded[b].select(carried[b], shelf);
-                                code = here.select(agent_base[b] + own_shelf, code);
+                                // Agents stand in the map, so on a cell in the map the
+                                // cell index says it; off the map the code is masked.
+                                let here = pos[b].simd_eq(unclipped);
+                                code = here.select(agent_code[b] + (shelf & unloaded[b]), code);
                             }
                             code &= inmap;
-                            dist += gather(&tab[k * codes..(k + 1) * codes], code);
+                            // The whole observer's table, offset to cell k's codes: one
+                            // clamp against the table instead of a slice per cell.
+                            dist += gather(tab, code + i32x8::splat((k * codes) as i32));
                             k += 1;
                         }
                     }
