@@ -1,5 +1,6 @@
 //! SIMD primitives `wide` does not provide: an AVX2 gather, with the indices clamped
-//! so that no lane can ever read outside its table, byte and 64-bit gathers, a two-register
+//! so that no lane can ever read outside its table, byte and 64-bit gathers, a split of
+//! 64-bit words into halves, a two-register
 //! narrowing, and a four-register interleave.
 
 use wide::{f32x8, i8x32, i16x16, i32x8, u32x8};
@@ -94,6 +95,37 @@ pub unsafe fn gather_u64x4(table: &[u64], idx: [i32; 4]) -> [u64; 4] {
     #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
     {
         idx.map(|k| table[k as usize])
+    }
+}
+
+/// Eight 64-bit words split into their low and high 32-bit halves, each in lane order:
+/// two shuffles and two lane permutes, where a lane loop spends a shift and two
+/// stores on every word.
+#[inline(always)]
+pub fn split_halves(words: [u64; 8]) -> ([u32; 8], [u32; 8]) {
+    #[cfg(all(target_arch = "x86_64", target_feature = "avx2"))]
+    {
+        use std::arch::x86_64::{
+            __m256, _mm256_castpd_ps, _mm256_castps_pd, _mm256_permute4x64_pd, _mm256_shuffle_ps,
+        };
+        let [a, b]: [__m256; 2] = bytemuck::cast(words);
+        // SAFETY: AVX2 is enabled at compile time (the cfg above), and the intrinsics
+        // only compute on registers. Within each 128-bit half the shuffles take the
+        // even (low) or odd (high) 32-bit parts of a's two words then b's two; the
+        // permutes put the 64-bit pairs in order (a0 a1 b0 b1 | a2 a3 b2 b3 ->
+        // a0 a1 a2 a3 b0 b1 b2 b3). `__m256` is 32 bytes, as `[u32; 8]`.
+        unsafe {
+            let lo = _mm256_shuffle_ps::<0b10_00_10_00>(a, b);
+            let hi = _mm256_shuffle_ps::<0b11_01_11_01>(a, b);
+            let order = |v: __m256| {
+                _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(v)))
+            };
+            (bytemuck::cast(order(lo)), bytemuck::cast(order(hi)))
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_feature = "avx2")))]
+    {
+        (words.map(|w| w as u32), words.map(|w| (w >> 32) as u32))
     }
 }
 
@@ -232,6 +264,15 @@ mod tests {
         let extremes = narrow_pair(i16x16::splat(-1000), i16x16::splat(-1)).to_array();
         assert_eq!(&extremes[..16], &[-128; 16]);
         assert_eq!(&extremes[16..], &[-1; 16]);
+    }
+
+    #[test]
+    fn words_split_into_their_halves_in_lane_order() {
+        let words: [u64; 8] =
+            std::array::from_fn(|k| (0x1000 + k as u64) << 32 | (0x20 + k as u64));
+        let (lo, hi) = split_halves(words);
+        assert_eq!(lo, std::array::from_fn(|k| 0x20 + k as u32));
+        assert_eq!(hi, std::array::from_fn(|k| 0x1000 + k as u32));
     }
 
     #[test]

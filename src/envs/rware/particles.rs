@@ -446,6 +446,10 @@ pub(super) trait ParticleFields {
     fn grid(&self, requested: bool, cell: usize) -> bool;
     fn set_grid(&mut self, requested: bool, cell: usize, on: bool);
     fn stream(&mut self) -> &mut u64;
+    /// The first shelf from `from` (of `shelves`) whose coordinates are `(x, y)`.
+    fn first_shelf_at(&self, x: u8, y: u8, from: usize, shelves: usize) -> Option<usize> {
+        (from..shelves).find(|&s| self.shelf(s) == (x, y))
+    }
 }
 
 impl ParticleFields for RwareParticle {
@@ -554,6 +558,13 @@ impl ParticleFields for Lane<'_> {
         let at = self.i * self.shape.shelf_record() + 2 * s;
         (self.shelf_xy[at], self.shelf_xy[at + 1])
     }
+    /// 16 shelves per compare: the record's `(x, y)` byte pairs read as `u16` lanes.
+    fn first_shelf_at(&self, x: u8, y: u8, from: usize, shelves: usize) -> Option<usize> {
+        let shelves = shelves.min(self.shape.shelves);
+        let rec = self.shape.shelf_record();
+        let record = &self.shelf_xy[self.i * rec..(self.i + 1) * rec];
+        first_pair_at(&record[..2 * shelves], [x, y], from)
+    }
     fn set_shelf(&mut self, s: usize, x: u8, y: u8) {
         let at = self.i * self.shape.shelf_record() + 2 * s;
         (self.shelf_xy[at], self.shelf_xy[at + 1]) = (x, y);
@@ -588,6 +599,29 @@ impl RwareColumns {
         crate::filter::copy_word_lanes(&mut self.words, s, sources, at);
         copy_records(&mut self.shelf_xy, self.shape.shelf_record(), sources, at);
     }
+}
+
+/// The first index from `from` of the byte pair `pair` in `pairs` (pairs back to back),
+/// 16 pairs per vector compare.
+fn first_pair_at(pairs: &[u8], pair: [u8; 2], from: usize) -> Option<usize> {
+    let want = wide::u16x16::splat(u16::from_le_bytes(pair));
+    let (blocks, tail) = pairs.as_chunks::<32>();
+    for (k, block) in blocks.iter().enumerate().skip(from / 16) {
+        let lanes =
+            wide::u16x16::from(bytemuck::cast::<[u8; 32], [u16; 16]>(*block).map(u16::from_le));
+        // Lanes below `from` (in its own block) do not count.
+        let below = (1u32 << (from.saturating_sub(16 * k)).min(16)) - 1;
+        let hits = lanes.simd_eq(want).to_bitmask() & !below;
+        if hits != 0 {
+            return Some(16 * k + hits.trailing_zeros() as usize);
+        }
+    }
+    let start = 16 * blocks.len();
+    tail.chunks_exact(2)
+        .enumerate()
+        .map(|(t, p)| (start + t, p))
+        .find(|&(s, p)| s >= from && p == pair)
+        .map(|(s, _)| s)
 }
 
 /// Record `sources[t]` copied onto record `at + t` of a buffer of `rec`-byte records
@@ -656,7 +690,22 @@ unsafe fn copy_blocks(src: *const u8, dst: *mut u8, len: usize) {
 
 #[cfg(test)]
 mod tests {
-    use super::copy_records;
+    use super::{copy_records, first_pair_at};
+
+    #[test]
+    fn pairs_are_found_from_the_given_index_on_as_a_scan_finds_them() {
+        // 40 pairs (two blocks of 16 and a tail of 8), with (3, 7) at 2, 17, 20 and 38.
+        let mut pairs: Vec<[u8; 2]> = (0..40).map(|k| [k as u8, 100]).collect();
+        for k in [2, 17, 20, 38] {
+            pairs[k] = [3, 7];
+        }
+        let bytes: Vec<u8> = pairs.concat();
+        for from in 0..42 {
+            let scan = (from..40).find(|&s| pairs[s] == [3, 7]);
+            assert_eq!(first_pair_at(&bytes, [3, 7], from), scan, "from {from}");
+        }
+        assert_eq!(first_pair_at(&bytes, [7, 3], 0), None);
+    }
 
     #[test]
     fn records_are_copied_whole_either_way_and_in_place_is_nothing() {

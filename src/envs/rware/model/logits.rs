@@ -191,12 +191,15 @@ impl RwareModel {
                         batch.standing_lanes(word, base),
                         batch.requested_lanes(word, base),
                     );
-                    let (lo, hi) = (2 * word * LANES, (2 * word + 1) * LANES);
-                    for l in 0..LANES {
-                        sw[lo + l] = s8[l] as u32;
-                        sw[hi + l] = (s8[l] >> 32) as u32;
-                        rw[lo + l] = r8[l] as u32;
-                        rw[hi + l] = (r8[l] >> 32) as u32;
+                    let (lo, hi, end) = (
+                        2 * word * LANES,
+                        (2 * word + 1) * LANES,
+                        (2 * word + 2) * LANES,
+                    );
+                    for (grid, lanes) in [(&mut sw, s8), (&mut rw, r8)] {
+                        let (low, high) = crate::simd::split_halves(lanes);
+                        grid[lo..hi].copy_from_slice(&low);
+                        grid[hi..end].copy_from_slice(&high);
                     }
                 }
                 // Per agent: its cell, and its cell's code but for the shelf part of an

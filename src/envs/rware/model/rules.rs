@@ -18,10 +18,15 @@ impl RwareModel {
         if !p.grid(false, cell) {
             return None;
         }
-        let at = ((cell % self.width) as u8, (cell / self.width) as u8);
-        (0..self.shape.shelves)
-            .find(|&s| p.shelf(s) == at && !self.is_carried(p, s as u8 + 1))
-            .map(|s| s as u8 + 1)
+        let (x, y) = ((cell % self.width) as u8, (cell / self.width) as u8);
+        let mut from = 0;
+        while let Some(s) = p.first_shelf_at(x, y, from, self.shape.shelves) {
+            if !self.is_carried(p, s as u8 + 1) {
+                return Some(s as u8 + 1);
+            }
+            from = s + 1;
+        }
+        None
     }
 
     /// A new request after a delivery: the k-th shelf not in the queue, k from the particle's stream.
