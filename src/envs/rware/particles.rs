@@ -289,6 +289,13 @@ impl RwareColumns {
         &mut self.bytes[c * self.stride..(c + 1) * self.stride]
     }
 
+    /// Sets shelf `s`'s coordinates in particle `i`'s record.
+    #[inline]
+    pub(super) fn set_shelf_xy(&mut self, i: usize, s: usize, x: u8, y: u8) {
+        let at = i * self.shape.shelf_record() + 2 * s;
+        self.shelf_xy[at..at + 2].copy_from_slice(&[x, y]);
+    }
+
     /// Column index of agent field `f` (0 x, 1 y, 2 dir, 3 carry, 4 delivered) of agent `a`.
     #[inline]
     pub fn agent_col(&self, f: usize, a: usize) -> usize {

@@ -201,28 +201,24 @@ impl RwareModel {
                 moved_loaded |=
                     carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
             }
-            // Whether any lane of the chunk needs per-lane work after the stores.
-            let lane_work =
-                bytemuck::cast::<i32x8, f32x8>(slow | moved_loaded).any() || !togglers.is_empty();
+            let slow_any = bytemuck::cast::<i32x8, f32x8>(slow).any();
+            let keep = slow;
             let slow = slow.to_array();
-            let carried_moves = moved_loaded.to_array().map(|v| v != 0);
             for a in 0..n {
                 let new_dir = match actions[a].action {
                     Action::Left => turn(dirs[a], &ANTICLOCKWISE),
                     Action::Right => turn(dirs[a], &CLOCKWISE),
                     _ => dirs[a],
                 };
-                let keep = i32x8::from(slow);
-                let nx = keep.select(xs[a], tx[a]).to_array();
-                let ny = keep.select(ys[a], ty[a]).to_array();
-                let nd = keep.select(dirs[a], new_dir).to_array();
+                let nx = crate::simd::low_bytes(keep.select(xs[a], tx[a]));
+                let ny = crate::simd::low_bytes(keep.select(ys[a], ty[a]));
+                let nd = crate::simd::low_bytes(keep.select(dirs[a], new_dir));
                 let (cx, cy, cd) = (
                     batch.agent_col(0, a),
                     batch.agent_col(1, a),
                     batch.agent_col(2, a),
                 );
-                for (col, v) in [(cx, nx), (cy, ny), (cd, nd)] {
-                    let bytes = v.map(|x| x as u8);
+                for (col, bytes) in [(cx, nx), (cy, ny), (cd, nd)] {
                     let to = &mut batch.col_mut(col)[base..base + lanes];
                     // A whole chunk as one 8-byte store (a variable length is a call).
                     match <&mut [u8; LANES]>::try_from(&mut *to) {
@@ -231,7 +227,19 @@ impl RwareModel {
                     }
                 }
             }
-            if !lane_work {
+            // A carried shelf moves with its carrier: on the lanes (but the exact ones)
+            // where some loaded agent moved, every loaded agent's shelf takes its cell.
+            let carried_lanes = moved_loaded & !keep;
+            if bytemuck::cast::<i32x8, f32x8>(carried_lanes).any() {
+                for a in 0..n {
+                    let on = (carried_lanes & carry[a].simd_gt(zero)).to_array();
+                    let (s, x, y) = (carry[a].to_array(), tx[a].to_array(), ty[a].to_array());
+                    for l in (0..lanes).filter(|&l| on[l] != 0) {
+                        batch.set_shelf_xy(base + l, s[l] as usize - 1, x[l] as u8, y[l] as u8);
+                    }
+                }
+            }
+            if !slow_any && togglers.is_empty() {
                 continue;
             }
             for l in 0..lanes {
@@ -240,20 +248,10 @@ impl RwareModel {
                     self.step_particle(&mut lane, actions, &mut scratch);
                     continue;
                 }
-                if !carried_moves[l] && togglers.is_empty() {
+                if togglers.is_empty() {
                     continue;
                 }
                 let mut lane = batch.lane(base + l);
-                if carried_moves[l] {
-                    // A carried shelf moves with its carrier.
-                    for a in 0..n {
-                        let s = lane.agent(CARRY, a);
-                        if s != 0 {
-                            let (x, y) = (lane.agent(X, a), lane.agent(Y, a));
-                            lane.set_shelf(s as usize - 1, x, y);
-                        }
-                    }
-                }
                 for &a in togglers {
                     let cell = lane.agent(Y, a) as usize * self.width + lane.agent(X, a) as usize;
                     let carry = lane.agent(CARRY, a);
