@@ -16,7 +16,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::mutation::{MutationParams, agent_cell_ok, food_cell_ok};
-use super::particles::LbfParticle;
+use super::particles::{LbfParticle, MAX_ENTITIES};
 use crate::filter::noise::unit;
 use crate::rng::uniform_index;
 use rand_xoshiro::Xoshiro256PlusPlus;
@@ -56,7 +56,7 @@ fn dither(v: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
 }
 
 /// The longest observation [`view_into`] writes (16 food and 16 agent slots of 3).
-pub const MAX_VIEW: usize = 6 * super::particles::MAX_ENTITIES;
+pub const MAX_VIEW: usize = 6 * MAX_ENTITIES;
 
 /// Agent `a`'s exact vector observation of particle `p` (lbforaging's layout: the
 /// visible food row-major, then self and the visible others by index, padded with
@@ -73,35 +73,58 @@ pub fn view_into(
     let s = params.sight;
     let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
     let origin = (pr - s.min(pr), pc - s.min(pc));
-    let out = &mut out[..shape.obs_len()];
-    for slot in out[..3 * nf].chunks_exact_mut(3) {
+    let (foods, agents) = out[..shape.obs_len()].split_at_mut(3 * nf);
+    // The visible food as bits, and every food's cell as one row-major key to rank by:
+    // a proposal reads one view per call, so this runs once per proposal.
+    let mut visible = 0u32;
+    let mut cell = [0u16; MAX_ENTITIES];
+    for f in 0..nf {
+        let (r, c) = (p.fr[f], p.fc[f]);
+        cell[f] = u16::from(r) << 8 | u16::from(c);
+        let seen = p.fl[f] > 0 && (i32::from(r) - pr).abs() <= s && (i32::from(c) - pc).abs() <= s;
+        visible |= u32::from(seen) << f;
+    }
+    for slot in foods.chunks_exact_mut(3) {
         slot.copy_from_slice(&[-1.0, -1.0, 0.0]);
     }
-    let visible = |f: usize| {
-        p.fl[f] > 0 && (i32::from(p.fr[f]) - pr).abs() <= s && (i32::from(p.fc[f]) - pc).abs() <= s
-    };
-    for f in (0..nf).filter(|&f| visible(f)) {
-        let rank = (0..nf)
-            .filter(|&g| g != f && visible(g) && (p.fr[g], p.fc[g]) < (p.fr[f], p.fc[f]))
-            .count();
-        out[3 * rank] = (i32::from(p.fr[f]) - origin.0) as f32;
-        out[3 * rank + 1] = (i32::from(p.fc[f]) - origin.1) as f32;
-        out[3 * rank + 2] = f32::from(p.fl[f]);
-    }
-    let agents = &mut out[3 * nf..];
-    for slot in agents.chunks_exact_mut(width) {
-        slot[0] = -1.0;
-        slot[1] = -1.0;
-        if width == 3 {
-            slot[2] = 0.0;
+    let mut rest = visible;
+    while rest != 0 {
+        let f = rest.trailing_zeros() as usize;
+        rest &= rest - 1;
+        // Its slot: the other visible food before it, row-major.
+        let (mut rank, mut others) = (0, visible & !(1 << f));
+        while others != 0 {
+            rank += usize::from(cell[others.trailing_zeros() as usize] < cell[f]);
+            others &= others - 1;
         }
+        foods[3 * rank..3 * rank + 3].copy_from_slice(&[
+            (i32::from(p.fr[f]) - origin.0) as f32,
+            (i32::from(p.fc[f]) - origin.1) as f32,
+            f32::from(p.fl[f]),
+        ]);
     }
-    let seen = std::iter::once(a).chain((0..n).filter(|&b| b != a && sees(params, p, b, origin)));
-    for (slot, b) in agents.chunks_exact_mut(width).zip(seen) {
+    let put = |slot: &mut [f32], b: usize| {
         slot[0] = (i32::from(p.ar[b]) - origin.0) as f32;
         slot[1] = (i32::from(p.ac[b]) - origin.1) as f32;
         if width == 3 {
             slot[2] = f32::from(p.al[b]);
+        }
+    };
+    // Self first, then the others it sees by index (at most n - 1: every one fits).
+    let mut slots = agents.chunks_exact_mut(width);
+    if let Some(slot) = slots.next() {
+        put(slot, a);
+    }
+    for b in (0..n).filter(|&b| b != a && sees(params, p, b, origin)) {
+        if let Some(slot) = slots.next() {
+            put(slot, b);
+        }
+    }
+    for slot in slots {
+        slot[0] = -1.0;
+        slot[1] = -1.0;
+        if width == 3 {
+            slot[2] = 0.0;
         }
     }
 }

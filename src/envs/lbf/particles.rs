@@ -301,16 +301,28 @@ impl LbfColumns {
 
     /// Writes particle `i`.
     pub fn set(&mut self, i: usize, p: &LbfParticle) {
-        let src: &[u8; 6 * MAX_ENTITIES] = bytemuck::cast_ref(p);
-        let (stride, cols) = (self.stride, self.columns());
+        let (n, nf, stride) = (self.agents, self.foods, self.stride);
         assert!(i < stride, "particle {i} out of range");
-        let offsets = self.particle_offset;
-        let bytes = self.bytes_mut();
-        debug_assert_eq!(bytes.len(), cols * stride);
-        for (c, &off) in offsets[..cols].iter().enumerate() {
-            // SAFETY: c < columns and i < stride (asserted above), and the columns are
-            // `columns * stride` bytes, so `c * stride + i` is in bounds.
-            unsafe { *bytes.get_unchecked_mut(c * stride + i) = src[usize::from(off)] };
+        // Written field by field: the columns are the fields' entities in order.
+        let lane = &mut self.bytes_mut()[i..];
+        let mut put = |c: usize, v: u8| {
+            // SAFETY: every c below is < 3n + 3nf = columns and i < stride (asserted
+            // above); the columns are `columns * stride` bytes, so `c * stride` is in
+            // bounds of `lane`, which starts at byte i.
+            unsafe { *lane.get_unchecked_mut(c * stride) = v }
+        };
+        let (ar, ac, al) = (&p.ar[..n], &p.ac[..n], &p.al[..n]);
+        for e in 0..n {
+            put(e, ar[e]);
+            put(n + e, ac[e]);
+            put(2 * n + e, al[e]);
+        }
+        let (fr, fc, fl) = (&p.fr[..nf], &p.fc[..nf], &p.fl[..nf]);
+        let food = 3 * n;
+        for f in 0..nf {
+            put(food + f, fr[f]);
+            put(food + nf + f, fc[f]);
+            put(food + 2 * nf + f, fl[f]);
         }
     }
 
