@@ -9,11 +9,18 @@
 //! (`Guided::for_sigma`), J = 1024. The H1 agents act on their clean observation, so
 //! every episode follows the same path whatever the filter does. With `VERBOSE` set in
 //! the environment, each wrong agent-step is printed with the truth and the estimate.
+//!
+//! With `CEILING` set, every particle's view is read as well (J views per agent-step,
+//! slow), to say what a better choice among the particles could reach: how often a wrong
+//! estimate had a particle with the clean view, and how close its weight came to the
+//! largest; and how often the per-agent view of largest pooled weight is exact, the
+//! weights raised to `1 / TEMPERING` (the likelihood at its exact scale) and as they are.
 
 use pfmarl::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
 use pfmarl::envs::lbf::{Action, LbfEnv, LbfModel, lbf_obs_layout, parse_lbf_id};
-use pfmarl::filter::{FilterConfig, Guided, NoiseModel, ParticleFilter, Variant};
+use pfmarl::filter::{FilterConfig, Guided, Model, NoiseModel, ParticleFilter, Variant};
 use pfmarl::rng::stream;
+use std::collections::HashMap;
 
 /// Steps past this one are counted together.
 const LAST_STEP: usize = 40;
@@ -33,6 +40,7 @@ fn main() {
         ..Guided::with_tempering(arg(4, pfmarl::filter::TEMPERING), sigma)
     };
     let verbose = std::env::var_os("VERBOSE").is_some();
+    let mut ceiling = std::env::var_os("CEILING").map(|_| Ceiling::default());
     let spec = match parse_lbf_id(id).map(|c| c.validate()) {
         Ok(Ok(spec)) => spec,
         Ok(Err(e)) => return eprintln!("error: {e}"),
@@ -81,6 +89,9 @@ fn main() {
                 .update(&actions, &joint)
                 .expect("the env's observations are finite");
             let map = filter.map_estimate();
+            if let Some(c) = &mut ceiling {
+                c.tally(&filter, &mut estimate_env, &clean, n, len);
+            }
             estimate_env
                 .set_state(&map)
                 .expect("particles are reachable states");
@@ -130,4 +141,103 @@ fn main() {
         }
     }
     println!("wrong agent-steps per observation entry: {by_entry:?}");
+    if let Some(c) = ceiling {
+        c.print(total);
+    }
+}
+
+/// What the particles held at each agent-step (`CEILING`).
+#[derive(Default)]
+struct Ceiling {
+    /// Agent-steps whose MAP view was wrong.
+    wrong: usize,
+    /// Of them, with a particle whose view is the clean one.
+    present: usize,
+    /// Of those, with such a particle at more than half the largest weight.
+    near: usize,
+    /// Agent-steps where the view of largest pooled weight is exact: weights at the
+    /// exact likelihood scale, and as the filter holds them.
+    pooled_exact_scale: usize,
+    pooled_as_held: usize,
+}
+
+impl Ceiling {
+    fn tally(
+        &mut self,
+        filter: &ParticleFilter<LbfModel>,
+        env: &mut LbfEnv,
+        clean: &[f32],
+        n: usize,
+        len: usize,
+    ) {
+        let w = filter.weights();
+        let top = w.iter().copied().fold(0.0f32, f32::max);
+        let exact_power = 1.0 / pfmarl::filter::TEMPERING;
+        let map = filter.map_index();
+        let mut views = vec![0.0; n * len];
+        // Per agent: view (as bits) -> pooled weight at the exact scale, as held.
+        let mut pooled: Vec<HashMap<Vec<u32>, (f64, f64)>> = vec![HashMap::new(); n];
+        let (mut truth_weight, mut map_exact) = (vec![None::<f32>; n], vec![false; n]);
+        for (i, &wi) in w.iter().enumerate() {
+            let state = filter.model().state(filter.particles(), i);
+            env.set_state(&state)
+                .expect("particles are reachable states");
+            env.joint_vector_observation_into(&mut views);
+            for a in 0..n {
+                let (view, truth) = (
+                    &views[a * len..(a + 1) * len],
+                    &clean[a * len..(a + 1) * len],
+                );
+                let share = f64::from(wi / top);
+                let entry = pooled[a]
+                    .entry(view.iter().map(|v| v.to_bits()).collect())
+                    .or_default();
+                entry.0 += share.powf(f64::from(exact_power));
+                entry.1 += share;
+                if view == truth {
+                    let best = truth_weight[a].get_or_insert(0.0);
+                    *best = best.max(wi / top);
+                    map_exact[a] |= i == map;
+                }
+            }
+        }
+        for a in 0..n {
+            let truth: Vec<u32> = clean[a * len..(a + 1) * len]
+                .iter()
+                .map(|v| v.to_bits())
+                .collect();
+            let best_by = |pick: fn(&(f64, f64)) -> f64| {
+                pooled[a]
+                    .iter()
+                    .max_by(|x, y| pick(x.1).total_cmp(&pick(y.1)))
+                    .is_some_and(|(view, _)| *view == truth)
+            };
+            self.pooled_exact_scale += usize::from(best_by(|t| t.0));
+            self.pooled_as_held += usize::from(best_by(|t| t.1));
+            if !map_exact[a] {
+                self.wrong += 1;
+                if let Some(tw) = truth_weight[a] {
+                    self.present += 1;
+                    self.near += usize::from(tw > 0.5);
+                }
+            }
+        }
+    }
+
+    fn print(&self, total: usize) {
+        let pct = |k: usize, of: usize| 100.0 * k as f64 / of.max(1) as f64;
+        println!(
+            "wrong MAP views: {}; a particle had the clean view at {:.1}% of them, at more than \
+             half the largest weight at {:.1}%",
+            self.wrong,
+            pct(self.present, self.wrong),
+            pct(self.near, self.wrong)
+        );
+        println!(
+            "the per-agent view of largest pooled weight is exact at {:.1}% of agent-steps \
+             (weights at the exact scale), {:.1}% (as held)",
+            pct(self.pooled_exact_scale, total),
+            pct(self.pooled_as_held, total)
+        );
+    }
 }
