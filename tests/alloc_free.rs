@@ -148,26 +148,33 @@ fn update_allocates_nothing_in_steady_state() {
         obs.push(noisy.clone());
     }
     let model = RwareModel::new(spec).unwrap();
-    let config = FilterConfig {
-        particles: 2048,
-        ..config
-    };
-    let mut filter = ParticleFilter::new(model, config, 0, &obs[0]).unwrap();
-    // Warm up on the first steps only (the observation tables reach their size), then
-    // measure on later ones: scratch that grows on a rare first event (a contest for
-    // a cell, a tie) would show here.
-    for k in 0..10 {
-        filter.update(&acts[k], &obs[k + 1]).unwrap();
+    // The paper's update and the guided one (its proposals on every copy in the first
+    // updates, on a tenth after).
+    let guided = pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(0.5));
+    for variant in [config.variant, guided] {
+        let config = FilterConfig {
+            particles: 2048,
+            variant,
+            ..config
+        };
+        let mut filter = ParticleFilter::new(model.clone(), config, 0, &obs[0]).unwrap();
+        // Warm up on the first steps only (the observation tables reach their size), then
+        // measure on later ones: scratch that grows on a rare first event (a contest for
+        // a cell, a tie) would show here.
+        for k in 0..10 {
+            filter.update(&acts[k], &obs[k + 1]).unwrap();
+        }
+        let before = allocations_on_this_thread();
+        for k in 10..150 {
+            filter.update(&acts[k], &obs[k + 1]).unwrap();
+        }
+        assert_eq!(
+            allocations_on_this_thread() - before,
+            0,
+            "allocations in 140 RWARE updates, {} variant",
+            variant.name()
+        );
     }
-    let before = allocations_on_this_thread();
-    for k in 10..150 {
-        filter.update(&acts[k], &obs[k + 1]).unwrap();
-    }
-    assert_eq!(
-        allocations_on_this_thread() - before,
-        0,
-        "allocations in 140 RWARE updates"
-    );
 }
 
 /// Called from `update_allocates_nothing_in_steady_state`, not a test of its own: tests run in parallel, and one

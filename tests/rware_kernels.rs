@@ -207,6 +207,147 @@ proptest! {
             }
         }
     }
+
+    /// The guided proposal keeps every particle valid, and on a clean reading (poses
+    /// right) never takes any particle's views further from it.
+    #[test]
+    fn proposals_keep_particles_valid_and_never_move_away_from_a_clean_reading(config in config_strategy(), seed in 0u64..1_000_000) {
+        let spec = config.build().unwrap();
+        let model = RwareModel::new(spec.clone()).unwrap();
+        let truth = dense_states(&spec, seed, 1).remove(0);
+        let mut env = RwareEnv::new(spec.clone(), seed);
+        env.set_state(&truth).unwrap();
+        let mut obs = vec![0.0f32; spec.config.n_agents * spec.obs_len()];
+        env.joint_observation_into(&mut obs);
+        let mut batch = model.new_batch(16);
+        for (i, p) in shelves_scrambled(&model, &truth, 16, seed).iter().enumerate() {
+            batch.set(i, p);
+        }
+        let mut rng = stream(seed, 14);
+        let mut before = distance_logits(&model, &batch, &obs);
+        for _ in 0..5 {
+            model.propose(&mut batch, 0..16, &obs, 1.0, 4, &mut rng);
+            let after = distance_logits(&model, &batch, &obs);
+            for i in 0..16 {
+                prop_assert!(model.is_valid(&batch.get(i)), "particle {} invalid: {:?}", i, model.state(&batch, i));
+                prop_assert!(after[i] >= before[i], "particle {}: {} -> {}", i, before[i], after[i]);
+            }
+            before = after;
+        }
+        // A noisy reading moves particles too, and they stay valid.
+        let mut noisy = vec![0.0f32; obs.len()];
+        NoiseModel::gaussian(1.0).apply_joint(&ObsLayout::default(), spec.obs_len(), &obs, &mut noisy, &mut rng);
+        model.propose(&mut batch, 0..16, &noisy, 1.0, 8, &mut rng);
+        for i in 0..16 {
+            prop_assert!(model.is_valid(&batch.get(i)), "particle {} invalid after a noisy reading", i);
+        }
+    }
+}
+
+/// Particles with the truth's poses and loads but some standing shelves moved and
+/// their queue redrawn at random (each change kept only if the particle stays valid):
+/// what the guided proposal is there to repair.
+fn shelves_scrambled(
+    model: &RwareModel,
+    truth: &RwareState,
+    count: usize,
+    seed: u64,
+) -> Vec<RwareParticle> {
+    let spec = model.spec();
+    let (sh, w) = (model.shape(), spec.layout.width);
+    let mut rng = stream(seed, 12);
+    (0..count)
+        .map(|_| {
+            let mut p = RwareParticle::from_state(truth, &sh, w, rand_u64(&mut rng));
+            for _ in 0..uniform_index(&mut rng, 4) {
+                let s = uniform_index(&mut rng, sh.shelves);
+                if p.carry[..sh.agents].contains(&(s as u8 + 1)) {
+                    continue; // a carried shelf's record follows its carrier
+                }
+                let cell = uniform_index(&mut rng, w * spec.layout.height);
+                let mut moved = p;
+                (moved.sx[s], moved.sy[s]) = ((cell % w) as u8, (cell / w) as u8);
+                moved.rebuild_grids(&sh, w);
+                if model.is_valid(&moved) {
+                    p = moved;
+                }
+            }
+            let mut queued = p;
+            let mut k = 0;
+            while k < sh.queue {
+                let id = 1 + uniform_index(&mut rng, sh.shelves) as u8;
+                if !queued.queue[..k].contains(&id) {
+                    queued.queue[k] = id;
+                    k += 1;
+                }
+            }
+            queued.rebuild_grids(&sh, w);
+            if model.is_valid(&queued) { queued } else { p }
+        })
+        .collect()
+}
+
+/// The Gaussian logits (minus the squared distance of every agent's view) of `batch`.
+fn distance_logits(
+    model: &RwareModel,
+    batch: &pfmarl::envs::rware::particles::RwareColumns,
+    obs: &[f32],
+) -> Vec<f32> {
+    let mut logits = vec![0.0f32; batch.len()];
+    let mut scratch = model.new_scratch();
+    model.logits_with(
+        LogitKernel::NegSquaredDistance,
+        batch,
+        obs,
+        &mut logits,
+        &mut scratch,
+    );
+    logits
+}
+
+/// On rware-tiny-2ag-v2, proposals on the clean reading repair scrambled shelves and
+/// queues: over 64 particles of 8 states, many views that were wrong become exact.
+#[test]
+fn proposals_repair_what_the_windows_show() {
+    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let model = RwareModel::new(spec.clone()).unwrap();
+    let (mut wrong, mut repaired) = (0, 0);
+    for (seed, truth) in dense_states(&spec, 7, 8).iter().enumerate() {
+        let mut env = RwareEnv::new(spec.clone(), 0);
+        env.set_state(truth).unwrap();
+        let mut obs = vec![0.0f32; 2 * spec.obs_len()];
+        env.joint_observation_into(&mut obs);
+        let particles = shelves_scrambled(&model, truth, 8, seed as u64);
+        let mut batch = model.new_batch(8);
+        for (i, p) in particles.iter().enumerate() {
+            batch.set(i, p);
+        }
+        let before = distance_logits(&model, &batch, &obs);
+        model.propose(
+            &mut batch,
+            0..8,
+            &obs,
+            1.0,
+            40,
+            &mut stream(seed as u64, 13),
+        );
+        let after = distance_logits(&model, &batch, &obs);
+        for (b, a) in before.iter().zip(&after) {
+            wrong += usize::from(*b < 0.0);
+            repaired += usize::from(*b < 0.0 && *a == 0.0);
+        }
+    }
+    assert!(
+        wrong >= 16,
+        "the scrambling showed in only {wrong} particles"
+    );
+    assert!(
+        4 * repaired >= 3 * wrong,
+        "{repaired} of {wrong} wrong particles repaired"
+    );
 }
 
 #[test]

@@ -35,6 +35,6 @@ pub use phases::{Phase, PhaseTimes};
 pub use select::{select_top, threshold_key};
 pub use variant::{
     Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, accumulate_weights_keeping,
-    reweigh_copies, subtract_sources, systematic, weights_of_sources,
+    proposal_stride, reweigh_copies, subtract_sources, systematic, weights_of_sources,
 };
 pub use weights::{blend_weights, first_max_index};

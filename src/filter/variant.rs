@@ -111,6 +111,13 @@ impl Guided {
     }
 }
 
+/// Which copies a proposal rate reaches: every `round(1 / rate)`-th, so one draw (the
+/// start) per refill instead of one per copy, and, as the copies of a source sit side
+/// by side, proposals spread evenly over the sources. `None` for a rate of 0.
+pub fn proposal_stride(rate: f32) -> Option<usize> {
+    (rate > 0.0).then(|| (1.0 / rate).round().max(1.0) as usize)
+}
+
 /// What [`crate::filter::Model::logits_with`] computes per particle.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LogitKernel {

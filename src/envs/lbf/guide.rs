@@ -43,13 +43,6 @@ impl ViewShape {
     }
 }
 
-/// Which copies a proposal rate reaches: every `round(1 / rate)`-th, so one draw (the
-/// start) per refill instead of one per copy, and, as the copies of a source sit side
-/// by side, proposals spread evenly over the sources. `None` for a rate of 0.
-pub fn proposal_stride(rate: f32) -> Option<usize> {
-    (rate > 0.0).then(|| (1.0 / rate).round().max(1.0) as usize)
-}
-
 /// A noisy value rounded to the integer below or above with probability by proximity.
 fn dither(v: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
     (v + unit(rng) as f32 - 0.5).round() as i32

@@ -177,7 +177,7 @@ impl LbfModel {
             foods: self.shape.foods,
             levels: self.shape.levels,
         };
-        let Some(stride) = guide::proposal_stride(rate) else {
+        let Some(stride) = crate::filter::proposal_stride(rate) else {
             return;
         };
         let first = slots.start + uniform_index(rng, stride);

@@ -452,6 +452,8 @@ pub(super) trait ParticleFields {
     /// Bit `cell` of the standing grid (`requested == false`) or the requested one.
     fn grid(&self, requested: bool, cell: usize) -> bool;
     fn set_grid(&mut self, requested: bool, cell: usize, on: bool);
+    /// Word `w` of the standing grid or the requested one (bit i: cell 64 w + i).
+    fn grid_word(&self, requested: bool, w: usize) -> u64;
     fn stream(&mut self) -> &mut u64;
     /// The first shelf from `from` (of `shelves`) whose coordinates are `(x, y)`.
     fn first_shelf_at(&self, x: u8, y: u8, from: usize, shelves: usize) -> Option<usize> {
@@ -505,6 +507,13 @@ impl ParticleFields for RwareParticle {
             cell,
             on,
         )
+    }
+    fn grid_word(&self, requested: bool, w: usize) -> u64 {
+        if requested {
+            self.requested[w]
+        } else {
+            self.standing[w]
+        }
     }
     fn stream(&mut self) -> &mut u64 {
         &mut self.rng
@@ -591,6 +600,9 @@ impl ParticleFields for Lane<'_> {
         let w = &mut self.words[c * self.stride + self.i];
         let mask = 1u64 << (cell & 63);
         *w = if on { *w | mask } else { *w & !mask };
+    }
+    fn grid_word(&self, requested: bool, w: usize) -> u64 {
+        self.words[(usize::from(requested) * self.shape.words + w) * self.stride + self.i]
     }
     fn stream(&mut self) -> &mut u64 {
         &mut self.words[2 * self.shape.words * self.stride + self.i]

@@ -29,12 +29,13 @@ use wide::{f32x8, i32x8, u32x8};
 use super::collision::resolve_two;
 use super::config::{RewardType, RwareSpec};
 use super::env::RwareEnv;
+use super::observe::{CELL_FEATURES, SELF_FEATURES};
 use super::particles::{
     CARRY, DELIVERED, DIR, LANES, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS, ParticleFields,
     RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
-use crate::filter::{Kept, LogitKernel, Model, MutationRates};
+use crate::filter::{Kept, LogitKernel, Model, MutationRates, proposal_stride};
 use crate::rng::uniform_index;
 use crate::simd::gather_words;
 
@@ -101,6 +102,7 @@ mod init;
 mod logits;
 mod motion;
 mod mutation;
+mod propose;
 mod rules;
 mod scalar;
 
@@ -315,6 +317,27 @@ impl Model for RwareModel {
                 ((bits >> 32) & 0xFFFF) < t[2],
             ];
             self.mutate_one(&mut batch.lane(to), fire, rng);
+        }
+    }
+
+    fn propose(
+        &self,
+        batch: &mut RwareColumns,
+        slots: std::ops::Range<usize>,
+        joint_obs: &[f32],
+        rate: f32,
+        per_copy: u32,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        let Some(stride) = proposal_stride(rate) else {
+            return;
+        };
+        let first = slots.start + uniform_index(rng, stride);
+        for i in (first..slots.end).step_by(stride) {
+            let mut lane = batch.lane(i);
+            for _ in 0..per_copy {
+                self.propose_one(&mut lane, joint_obs, rng);
+            }
         }
     }
 

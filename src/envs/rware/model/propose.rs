@@ -1,0 +1,269 @@
+//! The guided proposal on RWARE (docs/filter.md, Variants): one cell of one agent's
+//! window, drawn by how far the particle's shelf and request entries there are from the
+//! reading, is made to agree with it. The poses need no such help (the weights alone
+//! keep them right nearly always); what the particles lose is where shelves were put
+//! down and which ones are requested, and a blind mutation rarely finds those again.
+
+use super::*;
+use crate::filter::noise::unit;
+
+/// The draw weight every window cell gets on top of its squared distance, so that a
+/// particle that already agrees everywhere still moves now and then.
+const FLOOR: f32 = 0.05;
+
+/// A noisy 0/1 feature read as 1 with probability `clamp(v, 0, 1)` (dithered rounding).
+fn dither_bit(v: f32, rng: &mut Xoshiro256PlusPlus) -> bool {
+    (v + unit(rng) as f32 - 0.5).round() >= 1.0
+}
+
+impl RwareModel {
+    /// One proposal on particle `p` from the joint observation; whether it changed `p`.
+    /// Every change keeps the particle a state rware can reach: standing shelves stay
+    /// off highways, off each other and off loaded robots, and the queue stays distinct.
+    /// Nothing changes outside the drawn cell that any agent sees, so on a clean reading
+    /// a proposal never takes a window further from it.
+    pub(super) fn propose_one<P: ParticleFields>(
+        &self,
+        p: &mut P,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> bool {
+        let a = uniform_index(rng, self.shape.agents);
+        let o = &joint_obs[a * self.obs_len..(a + 1) * self.obs_len];
+        let view = WindowView::read(self, p, a);
+        // The draw weights kept for windows up to 9 x 9 (sensor range 4); larger ones
+        // (ranges go up to 64) take a second pass instead of a buffer of their size.
+        let cells = self.side * self.side;
+        let mut kept = [0.0f32; 81];
+        let mut total = 0.0f32;
+        for k in 0..cells {
+            let d = view.distance(self, o, k);
+            if let Some(slot) = kept.get_mut(k) {
+                *slot = d;
+            }
+            total += d;
+        }
+        let u = unit(rng) as f32 * total;
+        let mut sum = 0.0f32;
+        let Some(k) = (0..cells).find(|&k| {
+            sum += kept
+                .get(k)
+                .copied()
+                .unwrap_or_else(|| view.distance(self, o, k));
+            sum > u
+        }) else {
+            return false;
+        };
+        let Some((x, y)) = view.cell(self, k) else {
+            return false;
+        };
+        let entry = &o[SELF_FEATURES + k * self.block()..][..self.block()];
+        let has_shelf = dither_bit(entry[5 + self.msg_bits], rng);
+        let requested = dither_bit(entry[6 + self.msg_bits], rng);
+        let cell = y * self.width + x;
+        let standing = self.standing_shelf_at(p, cell);
+        let carried = self.loaded_agent_at(p, x, y).map(|b| p.agent(CARRY, b));
+        match (has_shelf, standing.or(carried)) {
+            (true, Some(s)) => self.set_requested(p, s, requested, rng),
+            (true, None) => {
+                // A shelf was put down here: one no agent sees comes over, as read.
+                if self.is_highway(cell) {
+                    return false;
+                }
+                let Some(s) = self.unseen_standing_shelf(p, rng) else {
+                    return false;
+                };
+                self.move_standing(p, s, x as u8, y as u8);
+                self.set_requested(p, s, requested, rng);
+                true
+            }
+            (false, Some(s)) if standing.is_some() => {
+                // The shelf is not here: it goes to a free cell no agent sees.
+                match self.unseen_free_cell(p, rng) {
+                    Some((tx, ty)) => {
+                        self.move_standing(p, s, tx, ty);
+                        true
+                    }
+                    None => false,
+                }
+            }
+            _ => false,
+        }
+    }
+
+    /// Values of one window cell's block.
+    fn block(&self) -> usize {
+        CELL_FEATURES + self.msg_bits
+    }
+
+    /// The loaded agent standing at `(x, y)`, if any.
+    fn loaded_agent_at<P: ParticleFields>(&self, p: &P, x: usize, y: usize) -> Option<usize> {
+        (0..self.shape.agents).find(|&b| {
+            usize::from(p.agent(X, b)) == x
+                && usize::from(p.agent(Y, b)) == y
+                && p.agent(CARRY, b) != 0
+        })
+    }
+
+    /// Whether some agent's window holds `(x, y)`.
+    fn seen<P: ParticleFields>(&self, p: &P, x: u8, y: u8) -> bool {
+        let r = self.spec.config.sensor_range as i32;
+        (0..self.shape.agents).any(|b| {
+            (i32::from(p.agent(X, b)) - i32::from(x)).abs() <= r
+                && (i32::from(p.agent(Y, b)) - i32::from(y)).abs() <= r
+        })
+    }
+
+    /// Shelf `s` requested or not, as read: a queue entry whose shelf no agent sees makes
+    /// room for it, or its own entry goes to an unqueued shelf no agent sees (so that no
+    /// window but this one changes). Whether anything changed.
+    fn set_requested<P: ParticleFields>(
+        &self,
+        p: &mut P,
+        s: u8,
+        requested: bool,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> bool {
+        let (shelves, q) = (self.shape.shelves, self.shape.queue);
+        let slot = (0..q).find(|&k| p.queue(k) == s);
+        match (requested, slot) {
+            (true, None) if q > 0 => {
+                let unseen = (0..4).map(|_| uniform_index(rng, q)).find(|&k| {
+                    let (x, y) = p.shelf(p.queue(k) as usize - 1);
+                    !self.seen(p, x, y)
+                });
+                unseen.is_some_and(|k| {
+                    self.set_queue_entry(p, k, s);
+                    true
+                })
+            }
+            (false, Some(k)) if shelves > q => {
+                let unseen = (0..4)
+                    .map(|_| rules::kth_unqueued(p, q, uniform_index(rng, shelves - q) as u64))
+                    .find(|&new| {
+                        let (x, y) = p.shelf(new as usize - 1);
+                        !self.seen(p, x, y)
+                    });
+                unseen.is_some_and(|new| {
+                    self.set_queue_entry(p, k, new);
+                    true
+                })
+            }
+            _ => false,
+        }
+    }
+
+    /// A standing shelf that no agent sees (up to 8 tries).
+    fn unseen_standing_shelf<P: ParticleFields>(
+        &self,
+        p: &P,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Option<u8> {
+        (0..8).find_map(|_| {
+            let s = uniform_index(rng, self.shape.shelves) as u8 + 1;
+            let (x, y) = p.shelf(s as usize - 1);
+            (!self.is_carried(p, s) && !self.seen(p, x, y)).then_some(s)
+        })
+    }
+
+    /// A cell where a shelf may be put down (off the highways, no standing shelf, no
+    /// loaded agent) that no agent sees (up to 16 tries).
+    fn unseen_free_cell<P: ParticleFields>(
+        &self,
+        p: &P,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Option<(u8, u8)> {
+        (0..16).find_map(|_| {
+            let cell = uniform_index(rng, self.width * self.height);
+            let (x, y) = (cell % self.width, cell / self.width);
+            let free = !self.is_highway(cell)
+                && !p.grid(false, cell)
+                && self.loaded_agent_at(p, x, y).is_none()
+                && !self.seen(p, x as u8, y as u8);
+            free.then_some((x as u8, y as u8))
+        })
+    }
+
+    /// Standing shelf `s` moved to `(x, y)`, its grid bits with it.
+    fn move_standing<P: ParticleFields>(&self, p: &mut P, s: u8, x: u8, y: u8) {
+        let (fx, fy) = p.shelf(s as usize - 1);
+        let from = usize::from(fy) * self.width + usize::from(fx);
+        let to = usize::from(y) * self.width + usize::from(x);
+        let requested = p.grid(true, from);
+        p.set_grid(false, from, false);
+        p.set_grid(true, from, false);
+        p.set_shelf(s as usize - 1, x, y);
+        p.set_grid(false, to, true);
+        p.set_grid(true, to, requested);
+    }
+}
+
+/// What one proposal reads of a particle, read once: agent `a`'s cell, every agent's
+/// cell and load, and the shelf grids (the lane's accessors cost a stride each).
+struct WindowView {
+    /// Agent `a`'s window's top-left corner (may lie off the map).
+    corner: (isize, isize),
+    agents: usize,
+    x: [u8; MAX_AGENTS],
+    y: [u8; MAX_AGENTS],
+    carry: [u8; MAX_AGENTS],
+    /// Whether each loaded agent's shelf is queued.
+    carry_queued: [bool; MAX_AGENTS],
+    standing: [u64; MAX_WORDS],
+    requested: [u64; MAX_WORDS],
+}
+
+impl WindowView {
+    fn read<P: ParticleFields>(model: &RwareModel, p: &P, a: usize) -> Self {
+        let (n, words) = (model.shape.agents, model.shape.words);
+        let mut v = WindowView {
+            corner: (0, 0),
+            agents: n,
+            x: [0; MAX_AGENTS],
+            y: [0; MAX_AGENTS],
+            carry: [0; MAX_AGENTS],
+            carry_queued: [false; MAX_AGENTS],
+            standing: [0; MAX_WORDS],
+            requested: [0; MAX_WORDS],
+        };
+        for b in 0..n {
+            (v.x[b], v.y[b], v.carry[b]) = (p.agent(X, b), p.agent(Y, b), p.agent(CARRY, b));
+            v.carry_queued[b] = v.carry[b] != 0 && model.is_queued(p, v.carry[b]);
+        }
+        for w in 0..words {
+            (v.standing[w], v.requested[w]) = (p.grid_word(false, w), p.grid_word(true, w));
+        }
+        let r = model.spec.config.sensor_range as isize;
+        v.corner = (isize::from(v.x[a]) - r, isize::from(v.y[a]) - r);
+        v
+    }
+
+    /// Window cell `k` (row-major from the top left), `None` off the map.
+    fn cell(&self, model: &RwareModel, k: usize) -> Option<(usize, usize)> {
+        let x = self.corner.0 + (k % model.side) as isize;
+        let y = self.corner.1 + (k / model.side) as isize;
+        ((0..model.width as isize).contains(&x) && (0..model.height as isize).contains(&y))
+            .then_some((x as usize, y as usize))
+    }
+
+    /// The squared distance of window cell `k`'s shelf and request entries in the
+    /// reading `o` from the particle's, plus [`FLOOR`]; 0 off the map.
+    fn distance(&self, model: &RwareModel, o: &[f32], k: usize) -> f32 {
+        let Some((x, y)) = self.cell(model, k) else {
+            return 0.0;
+        };
+        let cell = y * model.width + x;
+        let (shelf, requested) = if bit(&self.standing, cell) {
+            (true, bit(&self.requested, cell))
+        } else {
+            (0..self.agents)
+                .find(|&b| {
+                    usize::from(self.x[b]) == x && usize::from(self.y[b]) == y && self.carry[b] != 0
+                })
+                .map_or((false, false), |b| (true, self.carry_queued[b]))
+        };
+        let entry = &o[SELF_FEATURES + k * model.block()..][..model.block()];
+        let d = |v: f32, on: bool| sq(v - f32::from(u8::from(on)));
+        d(entry[5 + model.msg_bits], shelf) + d(entry[6 + model.msg_bits], requested) + FLOOR
+    }
+}
