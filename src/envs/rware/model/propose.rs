@@ -159,6 +159,9 @@ impl RwareModel {
         p: &P,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<u8> {
+        if self.shape.shelves == 0 {
+            return None; // a custom map may have none
+        }
         (0..8).find_map(|_| {
             let s = uniform_index(rng, self.shape.shelves) as u8 + 1;
             let (x, y) = p.shelf(s as usize - 1);
@@ -265,5 +268,47 @@ impl WindowView {
         let entry = &o[SELF_FEATURES + k * model.block()..][..model.block()];
         let d = |v: f32, on: bool| sq(v - f32::from(u8::from(on)));
         d(entry[5 + model.msg_bits], shelf) + d(entry[6 + model.msg_bits], requested) + FLOOR
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::envs::rware::config::{RewardType, RwareConfig};
+    use crate::envs::rware::env::RwareEnv;
+    use crate::filter::NoiseModel;
+    use crate::filter::ObsLayout;
+
+    /// Custom maps, a shelf-less one included, under readings far off 0 and 1: no panic,
+    /// and every particle stays valid.
+    #[test]
+    fn proposals_on_custom_maps_and_wild_readings_keep_particles_valid() {
+        for layout in ["g...\n....\n....", "x.x.\n.g..\nx..x", "xx.g\nxx..\n..xx"] {
+            let mut config =
+                RwareConfig::new(1, 1, 1, 2, 0, 1, 0, None, Some(500), RewardType::Global);
+            config.layout = Some(layout.into());
+            let spec = config.build().unwrap();
+            let model = RwareModel::new(spec.clone()).unwrap();
+            let env = RwareEnv::new(spec.clone(), 3);
+            let mut clean = vec![0.0f32; 2 * spec.obs_len()];
+            env.joint_observation_into(&mut clean);
+            let mut rng = crate::rng::stream(5, 5);
+            let mut batch = model.new_batch(16);
+            model.sample_prior(&mut batch, &mut rng);
+            let mut noisy = vec![0.0f32; clean.len()];
+            for _ in 0..20 {
+                NoiseModel::gaussian(3.0).apply_joint(
+                    &ObsLayout::default(),
+                    spec.obs_len(),
+                    &clean,
+                    &mut noisy,
+                    &mut rng,
+                );
+                model.propose(&mut batch, 0..16, &noisy, 1.0, 4, &mut rng);
+                for i in 0..16 {
+                    assert!(model.is_valid(&batch.get(i)), "{layout:?}, particle {i}");
+                }
+            }
+        }
     }
 }
