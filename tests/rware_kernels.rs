@@ -350,6 +350,58 @@ fn proposals_repair_what_the_windows_show() {
     );
 }
 
+/// On rware-tiny-2ag-v2, proposals on the clean reading put a robot that a particle
+/// holds on the wrong cell and heading back where its own block says it is.
+#[test]
+fn proposals_repair_a_robots_own_cell_and_heading() {
+    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let model = RwareModel::new(spec.clone()).unwrap();
+    let (sh, w) = (model.shape(), spec.layout.width);
+    let (mut moved, mut repaired) = (0, 0);
+    for (seed, truth) in dense_states(&spec, 9, 8).iter().enumerate() {
+        let mut env = RwareEnv::new(spec.clone(), 0);
+        env.set_state(truth).unwrap();
+        let mut obs = vec![0.0f32; 2 * spec.obs_len()];
+        env.joint_observation_into(&mut obs);
+        let mut rng = stream(seed as u64, 15);
+        let mut batch = model.new_batch(8);
+        for i in 0..8 {
+            let mut p = RwareParticle::from_state(truth, &sh, w, rand_u64(&mut rng));
+            let mut off = p;
+            off.x[0] = (off.x[0] + 1 + uniform_index(&mut rng, 2) as u8).min(w as u8 - 1);
+            off.dir[0] = (off.dir[0] + 1) % 4;
+            if off.carry[0] != 0 {
+                (
+                    off.sx[off.carry[0] as usize - 1],
+                    off.sy[off.carry[0] as usize - 1],
+                ) = (off.x[0], off.y[0]);
+            }
+            off.rebuild_grids(&sh, w);
+            if model.is_valid(&off) && off.x[0] != p.x[0] {
+                p = off;
+                moved += 1;
+            }
+            batch.set(i, &p);
+        }
+        model.propose(&mut batch, 0..8, &obs, 1.0, 40, &mut rng);
+        for i in 0..8 {
+            let p = batch.get(i);
+            let t = &truth.agents[0];
+            repaired += usize::from(
+                (p.x[0] as usize, p.y[0] as usize, p.dir[0]) == (t.x, t.y, t.dir as u8),
+            );
+        }
+    }
+    assert!(moved >= 16, "only {moved} particles displaced");
+    assert!(
+        repaired >= 56,
+        "{repaired} of 64 particles hold robot 0 where it is ({moved} were displaced)"
+    );
+}
+
 #[test]
 fn observation_init_reads_the_agents_off_a_clean_observation() {
     let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-4ag-v2")

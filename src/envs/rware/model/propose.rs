@@ -18,10 +18,11 @@ fn dither_bit(v: f32, rng: &mut Xoshiro256PlusPlus) -> bool {
 
 impl RwareModel {
     /// One proposal on particle `p` from the joint observation; whether it changed `p`.
-    /// Every change keeps the particle a state rware can reach: standing shelves stay
-    /// off highways, off each other and off loaded robots, and the queue stays distinct.
-    /// Nothing changes outside the drawn cell that any agent sees, so on a clean reading
-    /// a proposal never takes a window further from it.
+    /// The agent's own block (cell, heading, load) is drawn alongside its window cells.
+    /// Every change keeps the particle a state rware can reach: agents on distinct cells,
+    /// standing shelves off highways, off each other and off loaded robots, and the queue
+    /// distinct. A window cell's proposal changes nothing that any agent sees but that
+    /// cell, so on a clean reading a proposal never takes a view further from it.
     pub(super) fn propose_one<P: ParticleFields>(
         &self,
         p: &mut P,
@@ -43,7 +44,12 @@ impl RwareModel {
             }
             total += d;
         }
-        let u = unit(rng) as f32 * total;
+        // The agent's own block last: its cell, heading and load.
+        let own = view.own_distances(self, o, a);
+        let u = unit(rng) as f32 * (total + own.iter().sum::<f32>() + FLOOR);
+        if u >= total {
+            return self.propose_own(p, &view, o, a, own, u - total, rng);
+        }
         let mut sum = 0.0f32;
         let Some(k) = (0..cells).find(|&k| {
             sum += kept
@@ -88,6 +94,73 @@ impl RwareModel {
                 }
             }
             _ => false,
+        }
+    }
+
+    /// Agent `a`'s own cell, heading or load set to its reading, drawn by the parts'
+    /// squared distances `own` (`u` in `0..sum(own) + FLOOR`; the floor's share changes
+    /// nothing). A move keeps the cell free of other agents and, for a loaded agent, of
+    /// standing shelves (its shelf moves with it); a load toggles where the env allows.
+    #[allow(clippy::too_many_arguments)]
+    fn propose_own<P: ParticleFields>(
+        &self,
+        p: &mut P,
+        view: &WindowView,
+        o: &[f32],
+        a: usize,
+        own: [f32; 3],
+        u: f32,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> bool {
+        let (x, y, carry) = (view.x[a], view.y[a], view.carry[a]);
+        if u < own[0] {
+            let mut read = |v: f32, extent: usize| {
+                let cells = self.decode_coordinate(v, extent) + unit(rng) as f32 - 0.5;
+                cells.round().clamp(0.0, (extent - 1) as f32) as u8
+            };
+            let (nx, ny) = (read(o[0], self.width), read(o[1], self.height));
+            let cell = usize::from(ny) * self.width + usize::from(nx);
+            let taken = (0..self.shape.agents).any(|b| view.x[b] == nx && view.y[b] == ny);
+            if taken || (carry != 0 && p.grid(false, cell)) {
+                return false;
+            }
+            p.set_agent(X, a, nx);
+            p.set_agent(Y, a, ny);
+            if carry != 0 {
+                p.set_shelf(carry as usize - 1, nx, ny);
+            }
+            true
+        } else if u < own[0] + own[1] {
+            let dir = (0..4)
+                .max_by(|&i, &j| o[3 + i].total_cmp(&o[3 + j]))
+                .unwrap_or(0) as u8;
+            let changed = dir != p.agent(DIR, a);
+            p.set_agent(DIR, a, dir);
+            changed
+        } else if u < own[0] + own[1] + own[2] {
+            let cell = usize::from(y) * self.width + usize::from(x);
+            let loaded = dither_bit(o[2], rng);
+            if loaded && carry == 0 && p.grid(false, cell) {
+                self.pick_up(p, a, cell);
+                true
+            } else if !loaded && carry != 0 && !self.is_highway(cell) {
+                self.put_down(p, a, cell);
+                true
+            } else {
+                false
+            }
+        } else {
+            false
+        }
+    }
+
+    /// A self coordinate as a cell index along its axis (unrounded): the reading
+    /// itself, or times `extent - 1` with normalised coordinates.
+    fn decode_coordinate(&self, v: f32, extent: usize) -> f32 {
+        if self.spec.config.normalised_coordinates {
+            v * (extent - 1) as f32
+        } else {
+            v
         }
     }
 
@@ -202,13 +275,14 @@ impl RwareModel {
 }
 
 /// What one proposal reads of a particle, read once: agent `a`'s cell, every agent's
-/// cell and load, and the shelf grids (the lane's accessors cost a stride each).
+/// cell, heading and load, and the shelf grids (the lane's accessors cost a stride each).
 struct WindowView {
     /// Agent `a`'s window's top-left corner (may lie off the map).
     corner: (isize, isize),
     agents: usize,
     x: [u8; MAX_AGENTS],
     y: [u8; MAX_AGENTS],
+    dir: [u8; MAX_AGENTS],
     carry: [u8; MAX_AGENTS],
     /// Whether each loaded agent's shelf is queued.
     carry_queued: [bool; MAX_AGENTS],
@@ -224,6 +298,7 @@ impl WindowView {
             agents: n,
             x: [0; MAX_AGENTS],
             y: [0; MAX_AGENTS],
+            dir: [0; MAX_AGENTS],
             carry: [0; MAX_AGENTS],
             carry_queued: [false; MAX_AGENTS],
             standing: [0; MAX_WORDS],
@@ -231,6 +306,7 @@ impl WindowView {
         };
         for b in 0..n {
             (v.x[b], v.y[b], v.carry[b]) = (p.agent(X, b), p.agent(Y, b), p.agent(CARRY, b));
+            v.dir[b] = p.agent(DIR, b);
             v.carry_queued[b] = v.carry[b] != 0 && model.is_queued(p, v.carry[b]);
         }
         for w in 0..words {
@@ -247,6 +323,18 @@ impl WindowView {
         let y = self.corner.1 + (k / model.side) as isize;
         ((0..model.width as isize).contains(&x) && (0..model.height as isize).contains(&y))
             .then_some((x as usize, y as usize))
+    }
+
+    /// The squared distances of agent `a`'s own cell (in cells), heading (one-hot) and
+    /// load in the reading `o` from the particle's.
+    fn own_distances(&self, model: &RwareModel, o: &[f32], a: usize) -> [f32; 3] {
+        let cell = sq(model.decode_coordinate(o[0], model.width) - f32::from(self.x[a]))
+            + sq(model.decode_coordinate(o[1], model.height) - f32::from(self.y[a]));
+        let heading: f32 = (0..4)
+            .map(|i| sq(o[3 + i] - f32::from(u8::from(usize::from(self.dir[a]) == i))))
+            .sum();
+        let load = sq(o[2] - f32::from(u8::from(self.carry[a] != 0)));
+        [cell, heading, load]
     }
 
     /// The squared distance of window cell `k`'s shelf and request entries in the
