@@ -305,36 +305,44 @@ fn distance_logits(
     logits
 }
 
-/// On rware-tiny-2ag-v2, proposals on the clean reading repair scrambled shelves and
-/// queues: over 64 particles of 8 states, many views that were wrong become exact.
-#[test]
-fn proposals_repair_what_the_windows_show() {
+/// rware-tiny-2ag-v2's model and `count` dense states with their clean joint readings.
+fn tiny_states_and_readings(
+    seed: u64,
+    count: usize,
+) -> (RwareSpec, RwareModel, Vec<(RwareState, Vec<f32>)>) {
     let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
         .unwrap()
         .build()
         .unwrap();
     let model = RwareModel::new(spec.clone()).unwrap();
+    let cases = dense_states(&spec, seed, count)
+        .into_iter()
+        .map(|truth| {
+            let mut env = RwareEnv::new(spec.clone(), 0);
+            env.set_state(&truth).unwrap();
+            let mut obs = vec![0.0f32; 2 * spec.obs_len()];
+            env.joint_observation_into(&mut obs);
+            (truth, obs)
+        })
+        .collect();
+    (spec, model, cases)
+}
+
+/// On rware-tiny-2ag-v2, proposals on the clean reading repair scrambled shelves and
+/// queues: over 64 particles of 8 states, many views that were wrong become exact.
+#[test]
+fn proposals_repair_what_the_windows_show() {
+    let (_, model, cases) = tiny_states_and_readings(7, 8);
     let (mut wrong, mut repaired) = (0, 0);
-    for (seed, truth) in dense_states(&spec, 7, 8).iter().enumerate() {
-        let mut env = RwareEnv::new(spec.clone(), 0);
-        env.set_state(truth).unwrap();
-        let mut obs = vec![0.0f32; 2 * spec.obs_len()];
-        env.joint_observation_into(&mut obs);
+    for (seed, (truth, obs)) in cases.iter().enumerate() {
         let particles = shelves_scrambled(&model, truth, 8, seed as u64);
         let mut batch = model.new_batch(8);
         for (i, p) in particles.iter().enumerate() {
             batch.set(i, p);
         }
-        let before = distance_logits(&model, &batch, &obs);
-        model.propose(
-            &mut batch,
-            0..8,
-            &obs,
-            1.0,
-            40,
-            &mut stream(seed as u64, 13),
-        );
-        let after = distance_logits(&model, &batch, &obs);
+        let before = distance_logits(&model, &batch, obs);
+        model.propose(&mut batch, 0..8, obs, 1.0, 40, &mut stream(seed as u64, 13));
+        let after = distance_logits(&model, &batch, obs);
         for (b, a) in before.iter().zip(&after) {
             wrong += usize::from(*b < 0.0);
             repaired += usize::from(*b < 0.0 && *a == 0.0);
@@ -354,18 +362,10 @@ fn proposals_repair_what_the_windows_show() {
 /// holds on the wrong cell and heading back where its own block says it is.
 #[test]
 fn proposals_repair_a_robots_own_cell_and_heading() {
-    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
-        .unwrap()
-        .build()
-        .unwrap();
-    let model = RwareModel::new(spec.clone()).unwrap();
+    let (spec, model, cases) = tiny_states_and_readings(9, 8);
     let (sh, w) = (model.shape(), spec.layout.width);
     let (mut moved, mut repaired) = (0, 0);
-    for (seed, truth) in dense_states(&spec, 9, 8).iter().enumerate() {
-        let mut env = RwareEnv::new(spec.clone(), 0);
-        env.set_state(truth).unwrap();
-        let mut obs = vec![0.0f32; 2 * spec.obs_len()];
-        env.joint_observation_into(&mut obs);
+    for (seed, (truth, obs)) in cases.iter().enumerate() {
         let mut rng = stream(seed as u64, 15);
         let mut batch = model.new_batch(8);
         for i in 0..8 {
@@ -386,7 +386,7 @@ fn proposals_repair_a_robots_own_cell_and_heading() {
             }
             batch.set(i, &p);
         }
-        model.propose(&mut batch, 0..8, &obs, 1.0, 40, &mut rng);
+        model.propose(&mut batch, 0..8, obs, 1.0, 40, &mut rng);
         for i in 0..8 {
             let p = batch.get(i);
             let t = &truth.agents[0];
