@@ -1,14 +1,14 @@
 //! The guided proposal on RWARE (docs/filter.md, Variants): one cell of one agent's
-//! window, drawn by how far the particle's shelf and request entries there are from the
-//! reading, is made to agree with it. The poses need no such help (the weights alone
-//! keep them right nearly always); what the particles lose is where shelves were put
-//! down and which ones are requested, and a blind mutation rarely finds those again.
+//! window, or the agent's own block, drawn by how far the particle is from the reading
+//! there, is made to agree with it. What the particles lose is mostly where shelves were
+//! put down and which ones are requested, and at high noise the robots' poses; a blind
+//! mutation rarely finds those again.
 
 use super::*;
 use crate::filter::noise::unit;
 
-/// The draw weight every window cell gets on top of its squared distance, so that a
-/// particle that already agrees everywhere still moves now and then.
+/// The draw weight every window cell (and the own block) gets on top of its squared
+/// distance, so that a particle that already agrees everywhere still moves now and then.
 const FLOOR: f32 = 0.05;
 
 /// A noisy 0/1 feature read as 1 with probability `clamp(v, 0, 1)` (dithered rounding).
