@@ -54,11 +54,7 @@ impl RwareModel {
         let r = self.spec.config.sensor_range as isize;
         let block = 7 + self.msg_bits;
         let decode = |v: f32, extent: usize| {
-            let raw = if self.spec.config.normalised_coordinates {
-                v * (extent - 1) as f32
-            } else {
-                v
-            };
+            let raw = self.decode_coordinate(v, extent);
             raw.round().clamp(0.0, (extent - 1) as f32) as u8
         };
         let mut seen_requests = [0u8; MAX_QUEUE];

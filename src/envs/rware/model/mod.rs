@@ -180,6 +180,16 @@ impl RwareModel {
         bit(&self.highway, cell)
     }
 
+    /// A self coordinate as a cell index along its axis (unrounded): the reading
+    /// itself, or times `extent - 1` with normalised coordinates.
+    fn decode_coordinate(&self, v: f32, extent: usize) -> f32 {
+        if self.spec.config.normalised_coordinates {
+            v * (extent - 1) as f32
+        } else {
+            v
+        }
+    }
+
     /// Whether a particle keeps the invariants of play (agents and shelves on
     /// distinct cells, standing shelves off highways, grids in step, queue distinct).
     pub fn is_valid(&self, p: &RwareParticle) -> bool {

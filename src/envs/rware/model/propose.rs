@@ -68,24 +68,24 @@ impl RwareModel {
         let requested = dither_bit(entry[6 + self.msg_bits], rng);
         let cell = y * self.width + x;
         let standing = self.standing_shelf_at(p, cell);
-        let carried = self.loaded_agent_at(p, x, y).map(|b| p.agent(CARRY, b));
+        let carried = view.loaded_agent_at(x, y).map(|b| view.carry[b]);
         match (has_shelf, standing.or(carried)) {
-            (true, Some(s)) => self.set_requested(p, s, requested, rng),
+            (true, Some(s)) => self.set_requested(p, &view, s, requested, rng),
             (true, None) => {
                 // A shelf was put down here: one no agent sees comes over, as read.
                 if self.is_highway(cell) {
                     return false;
                 }
-                let Some(s) = self.unseen_standing_shelf(p, rng) else {
+                let Some(s) = self.unseen_standing_shelf(p, &view, rng) else {
                     return false;
                 };
                 self.move_standing(p, s, x as u8, y as u8);
-                self.set_requested(p, s, requested, rng);
+                self.set_requested(p, &view, s, requested, rng);
                 true
             }
             (false, Some(s)) if standing.is_some() => {
                 // The shelf is not here: it goes to a free cell no agent sees.
-                match self.unseen_free_cell(p, rng) {
+                match self.unseen_free_cell(p, &view, rng) {
                     Some((tx, ty)) => {
                         self.move_standing(p, s, tx, ty);
                         true
@@ -154,45 +154,19 @@ impl RwareModel {
         }
     }
 
-    /// A self coordinate as a cell index along its axis (unrounded): the reading
-    /// itself, or times `extent - 1` with normalised coordinates.
-    fn decode_coordinate(&self, v: f32, extent: usize) -> f32 {
-        if self.spec.config.normalised_coordinates {
-            v * (extent - 1) as f32
-        } else {
-            v
-        }
-    }
-
     /// Values of one window cell's block.
     fn block(&self) -> usize {
         CELL_FEATURES + self.msg_bits
     }
 
-    /// The loaded agent standing at `(x, y)`, if any.
-    fn loaded_agent_at<P: ParticleFields>(&self, p: &P, x: usize, y: usize) -> Option<usize> {
-        (0..self.shape.agents).find(|&b| {
-            usize::from(p.agent(X, b)) == x
-                && usize::from(p.agent(Y, b)) == y
-                && p.agent(CARRY, b) != 0
-        })
-    }
-
-    /// Whether some agent's window holds `(x, y)`.
-    fn seen<P: ParticleFields>(&self, p: &P, x: u8, y: u8) -> bool {
-        let r = self.spec.config.sensor_range as i32;
-        (0..self.shape.agents).any(|b| {
-            (i32::from(p.agent(X, b)) - i32::from(x)).abs() <= r
-                && (i32::from(p.agent(Y, b)) - i32::from(y)).abs() <= r
-        })
-    }
-
     /// Shelf `s` requested or not, as read: a queue entry whose shelf no agent sees makes
     /// room for it, or its own entry goes to an unqueued shelf no agent sees (so that no
-    /// window but this one changes). Whether anything changed.
+    /// window but this one changes). Whether anything changed. `view` holds the agents,
+    /// which a window cell's proposal does not move.
     fn set_requested<P: ParticleFields>(
         &self,
         p: &mut P,
+        view: &WindowView,
         s: u8,
         requested: bool,
         rng: &mut Xoshiro256PlusPlus,
@@ -203,7 +177,7 @@ impl RwareModel {
             (true, None) if q > 0 => {
                 let unseen = (0..4).map(|_| uniform_index(rng, q)).find(|&k| {
                     let (x, y) = p.shelf(p.queue(k) as usize - 1);
-                    !self.seen(p, x, y)
+                    !view.seen(self, x, y)
                 });
                 unseen.is_some_and(|k| {
                     self.set_queue_entry(p, k, s);
@@ -215,7 +189,7 @@ impl RwareModel {
                     .map(|_| rules::kth_unqueued(p, q, uniform_index(rng, shelves - q) as u64))
                     .find(|&new| {
                         let (x, y) = p.shelf(new as usize - 1);
-                        !self.seen(p, x, y)
+                        !view.seen(self, x, y)
                     });
                 unseen.is_some_and(|new| {
                     self.set_queue_entry(p, k, new);
@@ -230,6 +204,7 @@ impl RwareModel {
     fn unseen_standing_shelf<P: ParticleFields>(
         &self,
         p: &P,
+        view: &WindowView,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<u8> {
         if self.shape.shelves == 0 {
@@ -238,7 +213,7 @@ impl RwareModel {
         (0..8).find_map(|_| {
             let s = uniform_index(rng, self.shape.shelves) as u8 + 1;
             let (x, y) = p.shelf(s as usize - 1);
-            (!self.is_carried(p, s) && !self.seen(p, x, y)).then_some(s)
+            (!self.is_carried(p, s) && !view.seen(self, x, y)).then_some(s)
         })
     }
 
@@ -247,6 +222,7 @@ impl RwareModel {
     fn unseen_free_cell<P: ParticleFields>(
         &self,
         p: &P,
+        view: &WindowView,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<(u8, u8)> {
         (0..16).find_map(|_| {
@@ -254,8 +230,8 @@ impl RwareModel {
             let (x, y) = (cell % self.width, cell / self.width);
             let free = !self.is_highway(cell)
                 && !p.grid(false, cell)
-                && self.loaded_agent_at(p, x, y).is_none()
-                && !self.seen(p, x as u8, y as u8);
+                && view.loaded_agent_at(x, y).is_none()
+                && !view.seen(self, x as u8, y as u8);
             free.then_some((x as u8, y as u8))
         })
     }
@@ -317,6 +293,22 @@ impl WindowView {
         v
     }
 
+    /// The loaded agent standing at `(x, y)`, if any.
+    fn loaded_agent_at(&self, x: usize, y: usize) -> Option<usize> {
+        (0..self.agents).find(|&b| {
+            usize::from(self.x[b]) == x && usize::from(self.y[b]) == y && self.carry[b] != 0
+        })
+    }
+
+    /// Whether some agent's window holds `(x, y)`.
+    fn seen(&self, model: &RwareModel, x: u8, y: u8) -> bool {
+        let r = model.spec.config.sensor_range as i32;
+        (0..self.agents).any(|b| {
+            (i32::from(self.x[b]) - i32::from(x)).abs() <= r
+                && (i32::from(self.y[b]) - i32::from(y)).abs() <= r
+        })
+    }
+
     /// Window cell `k` (row-major from the top left), `None` off the map.
     fn cell(&self, model: &RwareModel, k: usize) -> Option<(usize, usize)> {
         let x = self.corner.0 + (k % model.side) as isize;
@@ -347,10 +339,7 @@ impl WindowView {
         let (shelf, requested) = if bit(&self.standing, cell) {
             (true, bit(&self.requested, cell))
         } else {
-            (0..self.agents)
-                .find(|&b| {
-                    usize::from(self.x[b]) == x && usize::from(self.y[b]) == y && self.carry[b] != 0
-                })
+            self.loaded_agent_at(x, y)
                 .map_or((false, false), |b| (true, self.carry_queued[b]))
         };
         let entry = &o[SELF_FEATURES + k * model.block()..][..model.block()];
