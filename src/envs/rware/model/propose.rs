@@ -68,24 +68,24 @@ impl RwareModel {
         let requested = dither_bit(entry[6 + self.msg_bits], rng);
         let cell = y * self.width + x;
         let standing = self.standing_shelf_at(p, cell);
-        let carried = view.loaded_agent_at(x, y).map(|b| view.carry[b]);
+        let carried = self.loaded_agent_at(p, x, y).map(|b| p.agent(CARRY, b));
         match (has_shelf, standing.or(carried)) {
-            (true, Some(s)) => self.set_requested(p, &view, s, requested, rng),
+            (true, Some(s)) => self.set_requested(p, s, requested, rng),
             (true, None) => {
                 // A shelf was put down here: one no agent sees comes over, as read.
                 if self.is_highway(cell) {
                     return false;
                 }
-                let Some(s) = self.unseen_standing_shelf(p, &view, rng) else {
+                let Some(s) = self.unseen_standing_shelf(p, rng) else {
                     return false;
                 };
                 self.move_standing(p, s, x as u8, y as u8);
-                self.set_requested(p, &view, s, requested, rng);
+                self.set_requested(p, s, requested, rng);
                 true
             }
             (false, Some(s)) if standing.is_some() => {
                 // The shelf is not here: it goes to a free cell no agent sees.
-                match self.unseen_free_cell(p, &view, rng) {
+                match self.unseen_free_cell(p, rng) {
                     Some((tx, ty)) => {
                         self.move_standing(p, s, tx, ty);
                         true
@@ -159,14 +159,30 @@ impl RwareModel {
         CELL_FEATURES + self.msg_bits
     }
 
+    /// The loaded agent standing at `(x, y)`, if any.
+    fn loaded_agent_at<P: ParticleFields>(&self, p: &P, x: usize, y: usize) -> Option<usize> {
+        (0..self.shape.agents).find(|&b| {
+            usize::from(p.agent(X, b)) == x
+                && usize::from(p.agent(Y, b)) == y
+                && p.agent(CARRY, b) != 0
+        })
+    }
+
+    /// Whether some agent's window holds `(x, y)`.
+    fn seen<P: ParticleFields>(&self, p: &P, x: u8, y: u8) -> bool {
+        let r = self.spec.config.sensor_range as i32;
+        (0..self.shape.agents).any(|b| {
+            (i32::from(p.agent(X, b)) - i32::from(x)).abs() <= r
+                && (i32::from(p.agent(Y, b)) - i32::from(y)).abs() <= r
+        })
+    }
+
     /// Shelf `s` requested or not, as read: a queue entry whose shelf no agent sees makes
     /// room for it, or its own entry goes to an unqueued shelf no agent sees (so that no
-    /// window but this one changes). Whether anything changed. `view` holds the agents,
-    /// which a window cell's proposal does not move.
+    /// window but this one changes). Whether anything changed.
     fn set_requested<P: ParticleFields>(
         &self,
         p: &mut P,
-        view: &WindowView,
         s: u8,
         requested: bool,
         rng: &mut Xoshiro256PlusPlus,
@@ -177,7 +193,7 @@ impl RwareModel {
             (true, None) if q > 0 => {
                 let unseen = (0..4).map(|_| uniform_index(rng, q)).find(|&k| {
                     let (x, y) = p.shelf(p.queue(k) as usize - 1);
-                    !view.seen(self, x, y)
+                    !self.seen(p, x, y)
                 });
                 unseen.is_some_and(|k| {
                     self.set_queue_entry(p, k, s);
@@ -189,7 +205,7 @@ impl RwareModel {
                     .map(|_| rules::kth_unqueued(p, q, uniform_index(rng, shelves - q) as u64))
                     .find(|&new| {
                         let (x, y) = p.shelf(new as usize - 1);
-                        !view.seen(self, x, y)
+                        !self.seen(p, x, y)
                     });
                 unseen.is_some_and(|new| {
                     self.set_queue_entry(p, k, new);
@@ -204,7 +220,6 @@ impl RwareModel {
     fn unseen_standing_shelf<P: ParticleFields>(
         &self,
         p: &P,
-        view: &WindowView,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<u8> {
         if self.shape.shelves == 0 {
@@ -213,7 +228,7 @@ impl RwareModel {
         (0..8).find_map(|_| {
             let s = uniform_index(rng, self.shape.shelves) as u8 + 1;
             let (x, y) = p.shelf(s as usize - 1);
-            (!self.is_carried(p, s) && !view.seen(self, x, y)).then_some(s)
+            (!self.is_carried(p, s) && !self.seen(p, x, y)).then_some(s)
         })
     }
 
@@ -222,7 +237,6 @@ impl RwareModel {
     fn unseen_free_cell<P: ParticleFields>(
         &self,
         p: &P,
-        view: &WindowView,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<(u8, u8)> {
         (0..16).find_map(|_| {
@@ -230,8 +244,8 @@ impl RwareModel {
             let (x, y) = (cell % self.width, cell / self.width);
             let free = !self.is_highway(cell)
                 && !p.grid(false, cell)
-                && view.loaded_agent_at(x, y).is_none()
-                && !view.seen(self, x as u8, y as u8);
+                && self.loaded_agent_at(p, x, y).is_none()
+                && !self.seen(p, x as u8, y as u8);
             free.then_some((x as u8, y as u8))
         })
     }
@@ -293,22 +307,6 @@ impl WindowView {
         v
     }
 
-    /// The loaded agent standing at `(x, y)`, if any.
-    fn loaded_agent_at(&self, x: usize, y: usize) -> Option<usize> {
-        (0..self.agents).find(|&b| {
-            usize::from(self.x[b]) == x && usize::from(self.y[b]) == y && self.carry[b] != 0
-        })
-    }
-
-    /// Whether some agent's window holds `(x, y)`.
-    fn seen(&self, model: &RwareModel, x: u8, y: u8) -> bool {
-        let r = model.spec.config.sensor_range as i32;
-        (0..self.agents).any(|b| {
-            (i32::from(self.x[b]) - i32::from(x)).abs() <= r
-                && (i32::from(self.y[b]) - i32::from(y)).abs() <= r
-        })
-    }
-
     /// Window cell `k` (row-major from the top left), `None` off the map.
     fn cell(&self, model: &RwareModel, k: usize) -> Option<(usize, usize)> {
         let x = self.corner.0 + (k % model.side) as isize;
@@ -339,7 +337,10 @@ impl WindowView {
         let (shelf, requested) = if bit(&self.standing, cell) {
             (true, bit(&self.requested, cell))
         } else {
-            self.loaded_agent_at(x, y)
+            (0..self.agents)
+                .find(|&b| {
+                    usize::from(self.x[b]) == x && usize::from(self.y[b]) == y && self.carry[b] != 0
+                })
                 .map_or((false, false), |b| (true, self.carry_queued[b]))
         };
         let entry = &o[SELF_FEATURES + k * model.block()..][..model.block()];
