@@ -51,9 +51,11 @@ enum Command {
     /// Runs `eval` for each value of one parameter, or each point of a grid, and prints one table.
     ///
     /// --param sigma|miss|flip|particles|beta|step|attribute|redraw (step, attribute and
-    /// redraw are the mutation rates), tempering|copy-weight|propose|propose-early|propose-burst
-    /// (the guided filter's likelihood tempering, copies' weight, proposal share, early
-    /// proposals and proposals per copy at a start), or with --variant paper alpha, with
+    /// redraw are the mutation rates),
+    /// tempering|copy-weight|propose|propose-early|propose-burst|rebuild (the guided
+    /// filter's likelihood tempering, copies' weight, proposal share, early proposals,
+    /// proposals per copy at a start, and share of proposals that rebuild the whole
+    /// particle), or with --variant paper alpha, with
     /// --values
     /// (comma list); repeat both for a grid of every
     /// combination (--param sigma --values 0.5,1 --param particles --values 256,1024).

@@ -8,7 +8,7 @@ use pfmarl::envs::lbf::{
 };
 use pfmarl::filter::{
     FilterConfig, Guided, InitMode, LogitKernel, Model, MutationRates, NoiseModel, ParticleFilter,
-    Variant,
+    Proposal, Variant,
 };
 use pfmarl::rng::stream;
 use proptest::prelude::*;
@@ -98,6 +98,7 @@ proptest! {
         config in config_strategy(),
         seed in any::<u64>(),
         sigma in prop::sample::select(vec![0.0f32, 0.5, 2.0]),
+        rebuild in prop::sample::select(vec![0.0f32, 0.5, 1.0]),
     ) {
         let spec = config.validate().unwrap();
         let model = LbfModel::new(spec.clone()).unwrap();
@@ -113,8 +114,10 @@ proptest! {
         let layout = lbf_obs_layout(&spec);
         for _ in 0..30 {
             NoiseModel::gaussian(sigma).apply_joint(&layout, len, &clean, &mut joint, &mut rng);
-            // Several proposals in turn, as a start makes them, keep it reachable too.
-            model.propose(&mut batch, 0..j, &joint, 1.0, 3, &mut rng);
+            // Several proposals in turn, as a start makes them, and rebuilds of the
+            // whole particle keep it reachable too.
+            let plan = Proposal { rebuild, ..Proposal::every_copy(3) };
+            model.propose(&mut batch, 0..j, &joint, plan, &mut rng);
         }
         for i in 0..j {
             prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
@@ -518,7 +521,7 @@ fn guided_proposals_on_a_clean_observation_lead_back_to_the_truth() {
         }
         let mut rng = stream(seed, 9);
         for _ in 0..300 {
-            model.propose(&mut batch, 0..64, &clean, 1.0, 1, &mut rng);
+            model.propose(&mut batch, 0..64, &clean, Proposal::every_copy(1), &mut rng);
         }
         let mut view = LbfEnv::new(spec.clone(), 0);
         let mut seen = vec![0.0; 2 * len];
@@ -653,7 +656,7 @@ fn a_food_read_on_the_border_moves_the_particles_frame() {
     }
     let mut rng = stream(11, 9);
     for _ in 0..300 {
-        model.propose(&mut batch, 0..j, &clean, 1.0, 1, &mut rng);
+        model.propose(&mut batch, 0..j, &clean, Proposal::every_copy(1), &mut rng);
     }
     let exact = (0..j)
         .filter(|&i| {
@@ -667,6 +670,64 @@ fn a_food_read_on_the_border_moves_the_particles_frame() {
         })
         .count();
     assert!(exact >= j / 2, "{exact} of {j} copies reached the truth");
+}
+
+/// A rebuild moves every entity a view ties together at once. The truth has agent 0
+/// at (1, 1) seeing agent 1 at (2, 3) and food at (1, 3) and (3, 1); the particle has
+/// the whole cluster one row down and agent 1's and a food's levels off, five entries
+/// wrong in agent 0's view alone. One rebuild on a clean observation gives the truth
+/// in every copy; one single-entry proposal, which fixes one entry, in none.
+#[test]
+fn one_rebuild_repairs_a_displaced_cluster_that_one_proposal_cannot() {
+    let (spec, model) = reference_model();
+    let len = spec.vector_obs_len();
+    let mut truth = LbfParticle::default();
+    (truth.ar[0], truth.ac[0], truth.al[0]) = (1, 1, 2);
+    (truth.ar[1], truth.ac[1], truth.al[1]) = (2, 3, 1);
+    (truth.fr[0], truth.fc[0], truth.fl[0]) = (1, 3, 1);
+    (truth.fr[1], truth.fc[1], truth.fl[1]) = (3, 1, 2);
+    let mut off = truth;
+    for k in 0..2 {
+        off.ar[k] += 1;
+        off.fr[k] += 1;
+    }
+    off.al[1] = 2;
+    off.fl[0] = 2;
+    assert!(model.is_valid(&truth) && model.is_valid(&off));
+    let j = 64;
+    let mut batch = model.new_batch(j);
+    batch.set(0, &truth);
+    let truth_state = model.state(&batch, 0);
+    let mut view = LbfEnv::new(spec.clone(), 0);
+    view.set_state(&truth_state).unwrap();
+    let mut clean = vec![0.0; 2 * len];
+    view.joint_vector_observation_into(&mut clean);
+    let exact_after = |plan: Proposal, seed: u64| {
+        let mut batch = model.new_batch(j);
+        for i in 0..j {
+            batch.set(i, &off);
+        }
+        model.propose(&mut batch, 0..j, &clean, plan, &mut stream(seed, 9));
+        (0..j)
+            .filter(|&i| {
+                let got = model.state(&batch, i);
+                (&got.positions, &got.levels, &got.food)
+                    == (
+                        &truth_state.positions,
+                        &truth_state.levels,
+                        &truth_state.food,
+                    )
+            })
+            .count()
+    };
+    let rebuild = Proposal {
+        rebuild: 1.0,
+        ..Proposal::every_copy(1)
+    };
+    for seed in 0..4 {
+        assert_eq!(exact_after(rebuild, seed), j, "seed {seed}");
+        assert_eq!(exact_after(Proposal::every_copy(1), seed), 0, "seed {seed}");
+    }
 }
 
 /// The guided start keeps every food the episode spawned: a prior food that lands in

@@ -92,8 +92,8 @@ pub(crate) struct EvalArgs {
 pub(crate) struct SweepArgs {
     /// A parameter to sweep: sigma, miss, flip (the noise's probabilities), particles,
     /// beta, a mutation rate (step, attribute, redraw), the guided filter's tempering,
-    /// copy-weight, propose, propose-early or propose-burst, or with --variant paper alpha. Repeat it
-    /// (each with its --values) for a grid of every combination.
+    /// copy-weight, propose, propose-early, propose-burst or rebuild, or with --variant
+    /// paper alpha. Repeat it (each with its --values) for a grid of every combination.
     #[arg(long)]
     param: Vec<String>,
     /// The values of the --param at the same position, comma separated.

@@ -50,10 +50,9 @@ pub(crate) struct ExperimentArgs {
     flip_prob: f32,
     /// A parameter to sweep (sigma, miss, flip, particles, beta, step, attribute,
     /// redraw, the guided filter's tempering, copy-weight, propose, propose-early,
-    /// propose-burst; with
-    /// --variant paper alpha instead of those four), with its --values; repeat both for
-    /// a grid. Every point is
-    /// crossed with every env, condition and seed.
+    /// propose-burst, rebuild; with --variant paper alpha instead of those), with its
+    /// --values; repeat both for a grid. Every point is crossed with every env,
+    /// condition and seed.
     #[arg(long)]
     param: Vec<String>,
     /// The values of the --param at the same position, comma separated.

@@ -128,6 +128,12 @@ impl FilterConfig {
                     (0.0..=1.0).contains(&g.propose),
                     "in [0, 1]",
                 ),
+                (
+                    "rebuild",
+                    g.rebuild,
+                    (0.0..=1.0).contains(&g.rebuild),
+                    "in [0, 1]",
+                ),
             ];
             for (name, value, ok, range) in checks {
                 if !ok {

@@ -34,7 +34,8 @@ pub use particle_filter::{CopyCensus, ParticleFilter, Scratch, UpdateError};
 pub use phases::{Phase, PhaseTimes};
 pub use select::{select_top, threshold_key};
 pub use variant::{
-    Guided, LogitKernel, TEMPERING, Variant, accumulate_weights, accumulate_weights_keeping,
-    proposal_stride, reweigh_copies, subtract_sources, systematic, weights_of_sources,
+    Guided, LogitKernel, Proposal, REBUILD, TEMPERING, Variant, accumulate_weights,
+    accumulate_weights_keeping, proposal_stride, reweigh_copies, subtract_sources, systematic,
+    weights_of_sources,
 };
 pub use weights::{blend_weights, first_max_index};

@@ -1,6 +1,6 @@
 //! The seam between the filter and a test bed: batched kernels over a particle batch.
 
-use super::variant::LogitKernel;
+use super::variant::{LogitKernel, Proposal};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::ops::Range;
 use wide::u32x8;
@@ -146,17 +146,16 @@ pub trait Model: Clone + Send + Sync {
         self.motion(batch, joint_action);
         self.logits_with(kernel, batch, joint_obs, logits, scratch);
     }
-    /// The guided variant's proposal: a fraction `rate` of the particles of `slots`
-    /// (fresh copies) moved toward the current joint observation, `per_copy` times each,
-    /// each kept a reachable state. The default moves nothing (a model without a
-    /// proposal).
+    /// The guided variant's proposal: a fraction `plan.share` of the particles of
+    /// `slots` (fresh copies) moved toward the current joint observation as `plan`
+    /// says, each kept a reachable state. The default moves nothing (a model without
+    /// a proposal).
     fn propose(
         &self,
         _batch: &mut Self::Batch,
         _slots: Range<usize>,
         _joint_obs: &[f32],
-        _rate: f32,
-        _per_copy: u32,
+        _plan: Proposal,
         _rng: &mut Xoshiro256PlusPlus,
     ) {
     }

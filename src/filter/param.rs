@@ -40,6 +40,9 @@ pub enum Param {
     /// The guided variant's proposals per copy at a start (whole, at least 1).
     #[serde(rename = "propose-burst")]
     ProposeBurst,
+    /// The guided variant's share of proposed copies laid out again from the whole
+    /// observation.
+    Rebuild,
 }
 
 /// A name that is no parameter, or a value a parameter cannot take.
@@ -47,11 +50,11 @@ pub enum Param {
 pub enum ParamError {
     /// Not one of [`Param::ALL`].
     #[error(
-        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early, propose-burst"
+        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early, propose-burst, rebuild"
     )]
     Unknown(String),
-    /// `tempering`, `copy-weight`, `propose` and `propose-early` set the guided
-    /// variant's parameters.
+    /// `tempering`, `copy-weight`, `propose`, `propose-early`, `propose-burst` and
+    /// `rebuild` set the guided variant's parameters.
     #[error("{0} is a parameter of the guided variant: add --variant guided")]
     NotGuided(&'static str),
     /// `alpha` is the paper variant's weight memory; the guided variant has none.
@@ -80,7 +83,7 @@ pub enum ParamError {
 
 impl Param {
     /// Every parameter, in the order of the docs.
-    pub const ALL: [Param; 14] = [
+    pub const ALL: [Param; 15] = [
         Param::Sigma,
         Param::Miss,
         Param::Flip,
@@ -95,6 +98,7 @@ impl Param {
         Param::Propose,
         Param::ProposeEarly,
         Param::ProposeBurst,
+        Param::Rebuild,
     ];
 
     /// Its name on the command line, in plans and in result files.
@@ -114,6 +118,7 @@ impl Param {
             Param::Propose => "propose",
             Param::ProposeEarly => "propose-early",
             Param::ProposeBurst => "propose-burst",
+            Param::Rebuild => "rebuild",
         }
     }
 
@@ -163,7 +168,8 @@ impl Param {
             | Param::CopyWeight
             | Param::Propose
             | Param::ProposeEarly
-            | Param::ProposeBurst => {
+            | Param::ProposeBurst
+            | Param::Rebuild => {
                 let Variant::Guided(g) = &mut filter.variant else {
                     return Err(ParamError::NotGuided(self.name()));
                 };
@@ -171,6 +177,7 @@ impl Param {
                     Param::Tempering => g.scale = Guided::with_tempering(x, noise.sigma).scale,
                     Param::CopyWeight => g.copy_weight = x,
                     Param::Propose => g.propose = x,
+                    Param::Rebuild => g.rebuild = x,
                     Param::ProposeBurst => {
                         if v < 1.0 || v.fract() != 0.0 || v > f64::from(u32::MAX) {
                             return Err(ParamError::ProposeBurst(v));
@@ -250,6 +257,7 @@ mod tests {
                 g.propose,
                 g.propose_early as f32,
                 g.propose_burst as f32,
+                g.rebuild,
             ];
             // Exactly the parameter's own field became 3.
             let threes: Vec<usize> = (0..set.len()).filter(|&k| set[k] == 3.0).collect();

@@ -502,8 +502,7 @@ impl<M: Model> ParticleFilter<M> {
             &mut self.front,
             kept..j,
             joint_obs,
-            g.propose_share(self.updates),
-            g.proposals_per_copy(self.updates),
+            g.proposal(self.updates),
             &mut self.rng,
         );
         // The kept's logits, packed as their weights were (slot t: the t-th kept).
@@ -592,8 +591,7 @@ impl<M: Model> ParticleFilter<M> {
                 &mut back.batch,
                 kept..j,
                 joint_obs,
-                g.propose_share(self.updates),
-                g.proposals_per_copy(self.updates),
+                g.proposal(self.updates),
                 &mut self.rng,
             );
             // The copies' sources are slots of the previous front, which `raw` follows.

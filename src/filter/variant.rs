@@ -48,6 +48,11 @@ pub struct Guided {
     /// reading, are wrong in several. Absent in files written before it existed: 1.
     #[serde(default = "one")]
     pub propose_burst: u32,
+    /// Fraction of the proposed copies laid out again from the whole joint observation
+    /// instead ([`Proposal::rebuild`]), in `[0, 1]`. Absent in files written before it
+    /// existed: 0.
+    #[serde(default)]
+    pub rebuild: f32,
 }
 
 /// [`Guided::propose_early`]'s default (docs/filter.md, Variants).
@@ -65,6 +70,11 @@ fn one() -> u32 {
 /// workloads 16 gains a little more, at 53 proposals per copy over the first 16 updates
 /// against 8's 30 (and 1's 16).
 pub const PROPOSE_BURST: u32 = 8;
+
+/// [`Guided::rebuild`]'s default (docs/filter.md, Variants): on Foraging-2s-10x10-3p-3f-v3
+/// at sigma 0.5, 0.1 to 0.2 find the state most often; more loses what single-entry
+/// proposals keep at sigma 1.0.
+pub const REBUILD: f32 = 0.1;
 
 /// The tempering of [`Guided::for_sigma`]: the exact likelihood's scale times this.
 /// Measured on Foraging-2s-8x8-2p-2f-v3 at sigma 0.5 (docs/filter.md, Variants): the
@@ -88,6 +98,16 @@ impl Guided {
             propose: 0.1,
             propose_early: PROPOSE_EARLY,
             propose_burst: PROPOSE_BURST,
+            rebuild: REBUILD,
+        }
+    }
+
+    /// The proposal at an update after `updates` earlier ones.
+    pub fn proposal(&self, updates: u64) -> Proposal {
+        Proposal {
+            share: self.propose_share(updates),
+            per_copy: self.proposals_per_copy(updates),
+            rebuild: self.rebuild,
         }
     }
 
@@ -107,6 +127,32 @@ impl Guided {
             (per as u32).max(1)
         } else {
             1
+        }
+    }
+}
+
+/// What [`crate::filter::Model::propose`] does to the fresh copies at one update.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Proposal {
+    /// Fraction of the copies moved toward the observation, in `[0, 1]`.
+    pub share: f32,
+    /// Single-entry proposals made on each moved copy, one after the other.
+    pub per_copy: u32,
+    /// Fraction of the moved copies that are instead laid out again from the whole
+    /// joint observation, every entity a view ties together moved at once (a model
+    /// without such a move makes single-entry proposals only). A single-entry
+    /// proposal that moves an agent breaks the food and agents its view places, so a
+    /// set whose particles are wrong in a cluster of entries does not repair it.
+    pub rebuild: f32,
+}
+
+impl Proposal {
+    /// Every copy gets `per_copy` single-entry proposals, and none is rebuilt.
+    pub fn every_copy(per_copy: u32) -> Self {
+        Self {
+            share: 1.0,
+            per_copy,
+            rebuild: 0.0,
         }
     }
 }
@@ -447,6 +493,9 @@ mod tests {
         let old: Guided = serde_json::from_str(text).unwrap();
         assert_eq!(old.propose_burst, 1);
         assert_eq!(old.proposals_per_copy(0), 1);
+        // ... and rebuilds nothing.
+        assert_eq!(old.rebuild, 0.0);
+        assert_eq!(old.proposal(0).rebuild, 0.0);
     }
 
     #[test]

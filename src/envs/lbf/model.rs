@@ -14,13 +14,15 @@ use super::mutation::{
 use super::particles::{LaneWindow, LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
 use crate::filter::noise::unit;
-use crate::filter::{EntityGroup, Kept, LogitKernel, Model, MutationRates, ObsLayout};
+use crate::filter::{EntityGroup, Kept, LogitKernel, Model, MutationRates, ObsLayout, Proposal};
 use crate::rng::uniform_index;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
 use std::ops::Range;
 use thiserror::Error;
 use wide::i8x32;
+
+mod rebuild;
 
 /// A spec the batched kernels cannot hold.
 #[derive(Debug, Error, PartialEq, Eq)]
@@ -167,8 +169,7 @@ impl LbfModel {
         batch: &mut LbfColumns,
         slots: Range<usize>,
         joint_obs: &[f32],
-        rate: f32,
-        per_copy: u32,
+        plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
         let params = self.mutation_params(&MutationRates::default());
@@ -177,14 +178,21 @@ impl LbfModel {
             foods: self.shape.foods,
             levels: self.shape.levels,
         };
-        let Some(stride) = crate::filter::proposal_stride(rate) else {
+        let Some(stride) = crate::filter::proposal_stride(plan.share) else {
             return;
         };
         let first = slots.start + uniform_index(rng, stride);
         for i in (first..slots.end).step_by(stride) {
             let mut p = batch.get(i);
+            // No draw at a share of 0, so a plan without rebuilds draws as before.
+            if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
+                if let Some(q) = self.rebuilt_particle(&p, joint_obs, rng) {
+                    batch.set(i, &q);
+                }
+                continue;
+            }
             let mut changed = false;
-            for _ in 0..per_copy {
+            for _ in 0..plan.per_copy {
                 changed |= guide::propose_one(&params, shape, &mut p, joint_obs, rng);
             }
             if changed {
@@ -601,11 +609,10 @@ impl Model for LbfModel {
         batch: &mut LbfColumns,
         slots: Range<usize>,
         joint_obs: &[f32],
-        rate: f32,
-        per_copy: u32,
+        plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.propose_copies(batch, slots, joint_obs, rate, per_copy, rng);
+        self.propose_copies(batch, slots, joint_obs, plan, rng);
     }
 
     /// The compaction works from the mask alone.
@@ -807,12 +814,11 @@ impl Model for LbfScalarModel {
         batch: &mut LbfColumns,
         slots: Range<usize>,
         joint_obs: &[f32],
-        rate: f32,
-        per_copy: u32,
+        plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
         self.inner
-            .propose_copies(batch, slots, joint_obs, rate, per_copy, rng);
+            .propose_copies(batch, slots, joint_obs, plan, rng);
     }
 
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {

@@ -35,7 +35,7 @@ use super::particles::{
     RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
-use crate::filter::{Kept, LogitKernel, Model, MutationRates, proposal_stride};
+use crate::filter::{Kept, LogitKernel, Model, MutationRates, Proposal, proposal_stride};
 use crate::rng::uniform_index;
 use crate::simd::gather_words;
 
@@ -335,17 +335,17 @@ impl Model for RwareModel {
         batch: &mut RwareColumns,
         slots: std::ops::Range<usize>,
         joint_obs: &[f32],
-        rate: f32,
-        per_copy: u32,
+        plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        let Some(stride) = proposal_stride(rate) else {
+        // Single-entry proposals only: `plan.rebuild` has no RWARE move.
+        let Some(stride) = proposal_stride(plan.share) else {
             return;
         };
         let first = slots.start + uniform_index(rng, stride);
         for i in (first..slots.end).step_by(stride) {
             let mut lane = batch.lane(i);
-            for _ in 0..per_copy {
+            for _ in 0..plan.per_copy {
                 self.propose_one(&mut lane, joint_obs, rng);
             }
         }

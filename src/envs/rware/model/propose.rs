@@ -382,7 +382,13 @@ mod tests {
                     &mut noisy,
                     &mut rng,
                 );
-                model.propose(&mut batch, 0..16, &noisy, 1.0, 4, &mut rng);
+                model.propose(
+                    &mut batch,
+                    0..16,
+                    &noisy,
+                    crate::filter::Proposal::every_copy(4),
+                    &mut rng,
+                );
                 for i in 0..16 {
                     assert!(model.is_valid(&batch.get(i)), "{layout:?}, particle {i}");
                 }

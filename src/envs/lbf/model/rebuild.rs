@@ -1,0 +1,171 @@
+//! The rebuild move of the guided proposal: a particle laid out again from the whole
+//! joint observation, everything a view ties together moved at once.
+
+// Entities are parallel fixed-size arrays (rows, cols, levels) indexed together.
+#![allow(clippy::needless_range_loop)]
+
+use super::super::guide;
+use super::super::mutation;
+use super::super::particles::LbfParticle;
+use super::LbfModel;
+use crate::filter::MutationRates;
+use crate::filter::noise::unit;
+use rand_xoshiro::Xoshiro256PlusPlus;
+
+impl LbfModel {
+    /// `base` laid out again from the current joint observation, as the start lays a
+    /// prior particle out: each agent where its own reading or an earlier agent's view
+    /// puts it, the food each agent sees placed relative to it, `base`'s food that no
+    /// agent then sees kept, and as many of its seen ones drawn again out of every view
+    /// as keep its live count. Every value read is `base`'s own where the reading is
+    /// within 1 of it (`base`'s relative positions, so an agent's food moves with it),
+    /// dithered otherwise. One proposal fixes one entry, and moving one entity breaks
+    /// whatever else sees it; this moves everything a view ties together at once.
+    /// `None` when the result is not a reachable state.
+    pub(super) fn rebuilt_particle(
+        &self,
+        base: &LbfParticle,
+        joint_obs: &[f32],
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> Option<LbfParticle> {
+        let (n, nf, s) = (self.shape.agents, self.shape.foods, self.shape.sight as i32);
+        let (rows, cols) = (self.shape.rows as i32, self.shape.cols as i32);
+        let len = self.spec.vector_obs_len();
+        let width = self.spec.agent_entry_len();
+        let rules = self.mutation_params(&MutationRates::default());
+        // The base's value when the reading is within 1 of it, else the reading dithered.
+        let stick = |v: f32, base: i32, rng: &mut Xoshiro256PlusPlus| {
+            if (v - base as f32).abs() < 1.0 {
+                base
+            } else {
+                (v + unit(rng) as f32 - 0.5).round() as i32
+            }
+        };
+        let origin = |p: &LbfParticle, a: usize| {
+            let (r, c) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
+            (r - s.min(r), c - s.min(c))
+        };
+        let mut p = *base;
+        for a in 0..n {
+            let o = &joint_obs[a * len..(a + 1) * len];
+            let e = 3 * nf;
+            // An earlier agent that sees it places it; else its own reading does.
+            let mut placed = false;
+            for b in 0..a {
+                let ob = &joint_obs[b * len..(b + 1) * len];
+                let (pb, bb) = (origin(&p, b), origin(base, b));
+                let seen = (0..a).filter(|&c| c != b && guide::sees(&rules, &p, c, pb));
+                let at = 3 * nf + (1 + seen.count()) * width;
+                if at + 1 >= len || ob[at] < -0.5 || ob[at + 1] < -0.5 {
+                    continue;
+                }
+                let r = pb.0 + stick(ob[at], i32::from(base.ar[a]) - bb.0, rng);
+                let c = pb.1 + stick(ob[at + 1], i32::from(base.ac[a]) - bb.1, rng);
+                if (0..rows).contains(&r) && (0..cols).contains(&c) {
+                    (p.ar[a], p.ac[a]) = (r as u8, c as u8);
+                    placed = true;
+                    break;
+                }
+            }
+            if !placed {
+                for (axis, side) in [(0, rows), (1, cols)] {
+                    let cur = i32::from(if axis == 0 { base.ar[a] } else { base.ac[a] });
+                    let local = stick(o[e + axis], cur.min(s), rng).clamp(0, side - 1);
+                    let v = if local < s.min(side - 1) {
+                        local
+                    } else if cur >= s.min(side - 1) {
+                        cur
+                    } else {
+                        s.min(side - 1)
+                    };
+                    if axis == 0 {
+                        p.ar[a] = v as u8;
+                    } else {
+                        p.ac[a] = v as u8;
+                    }
+                }
+            }
+            if width == 3 {
+                let (lo, hi) = self.agent_levels;
+                p.al[a] = stick(o[e + 2], i32::from(base.al[a]), rng)
+                    .clamp(i32::from(lo), i32::from(hi)) as u8;
+            }
+        }
+        // The food: what the views show, then the base's that none shows.
+        p.fl[..nf].fill(0);
+        let mut next = 0;
+        let mut base_view = [0.0f32; guide::MAX_VIEW];
+        let view_shape = guide::ViewShape {
+            agents: n,
+            foods: nf,
+            levels: self.shape.levels,
+        };
+        for a in 0..n {
+            let o = &joint_obs[a * len..(a + 1) * len];
+            guide::view_into(&rules, view_shape, base, a, &mut base_view);
+            let (pa, (lo, hi)) = (origin(&p, a), self.food_levels);
+            for k in 0..nf {
+                let hb = &base_view[3 * k..3 * k + 3];
+                let live = hb[2] > 0.5;
+                let pick = |i: usize, rng: &mut Xoshiro256PlusPlus| {
+                    if live {
+                        stick(o[3 * k + i], hb[i] as i32, rng)
+                    } else {
+                        (o[3 * k + i] + unit(rng) as f32 - 0.5).round() as i32
+                    }
+                };
+                let level = pick(2, rng);
+                if level < 1 || next >= nf {
+                    continue;
+                }
+                let (r, c) = (pa.0 + pick(0, rng), pa.1 + pick(1, rng));
+                let level = level.clamp(i32::from(lo.max(1)), i32::from(hi)) as u8;
+                let duplicate =
+                    (0..next).any(|g| (i32::from(p.fr[g]), i32::from(p.fc[g])) == (r, c));
+                if !duplicate && mutation::food_cell_ok(&rules, &p, r, c, usize::MAX, (n, nf)) {
+                    (p.fr[next], p.fc[next], p.fl[next]) = (r as u8, c as u8, level);
+                    next += 1;
+                }
+            }
+        }
+        let live = (0..nf).filter(|&f| base.fl[f] > 0).count();
+        let mut dropped = 0u32;
+        for f in 0..nf {
+            let (r, c) = (i32::from(base.fr[f]), i32::from(base.fc[f]));
+            if base.fl[f] == 0 {
+                continue;
+            }
+            if next < nf
+                && !mutation::seen_by_any(&rules, &p, r, c, n)
+                && mutation::food_cell_ok(&rules, &p, r, c, usize::MAX, (n, nf))
+            {
+                (p.fr[next], p.fc[next], p.fl[next]) = (base.fr[f], base.fc[f], base.fl[f]);
+                next += 1;
+            } else {
+                dropped |= 1 << f;
+            }
+        }
+        for f in (0..nf).filter(|&f| dropped >> f & 1 == 1) {
+            if next >= live.min(nf) {
+                break;
+            }
+            if let Some((r, c)) = self.unseen_food_cell(&rules, &p, rng) {
+                (p.fr[next], p.fc[next], p.fl[next]) = (r, c, base.fl[f]);
+                next += 1;
+            }
+        }
+        // Agents placed on food give way to it.
+        for a in 0..n {
+            let ok = |p: &LbfParticle| {
+                mutation::agent_cell_ok(&rules, p, a, p.ar[a].into(), p.ac[a].into(), (n, nf))
+            };
+            if !ok(&p) {
+                (p.ar[a], p.ac[a]) = (base.ar[a], base.ac[a]);
+                if !ok(&p) {
+                    return None;
+                }
+            }
+        }
+        self.is_valid(&p).then_some(p)
+    }
+}
