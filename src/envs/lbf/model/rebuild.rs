@@ -21,7 +21,7 @@ impl LbfModel {
     /// within 1 of it (`base`'s relative positions, so an agent's food moves with it),
     /// dithered otherwise. One proposal fixes one entry, and moving one entity breaks
     /// whatever else sees it; this moves everything a view ties together at once.
-    /// `None` when the result is not a reachable state.
+    /// `None` when an agent has no free cell, neither the one read nor `base`'s.
     pub(super) fn rebuilt_particle(
         &self,
         base: &LbfParticle,
@@ -166,6 +166,9 @@ impl LbfModel {
                 }
             }
         }
-        self.is_valid(&p).then_some(p)
+        // Every placement above kept the cell rules, so this holds by construction
+        // (`is_valid` builds a state, and the update allocates nothing).
+        debug_assert!(self.is_valid(&p), "{p:?}");
+        Some(p)
     }
 }
