@@ -112,12 +112,16 @@ proptest! {
         let mut joint = vec![0.0; spec.players() * len];
         env.joint_vector_observation_into(&mut clean);
         let layout = lbf_obs_layout(&spec);
-        for _ in 0..30 {
+        let mut sum = vec![0.0; joint.len()];
+        for k in 0..30 {
             NoiseModel::gaussian(sigma).apply_joint(&layout, len, &clean, &mut joint, &mut rng);
-            // Several proposals in turn, as a start makes them, and rebuilds of the
-            // whole particle keep it reachable too.
-            let plan = Proposal { rebuild, ..Proposal::every_copy(3) };
-            model.propose(&mut batch, 0..j, &joint, plan, &mut rng);
+            for (s, o) in sum.iter_mut().zip(&joint) {
+                *s += o;
+            }
+            // Several proposals in turn, as a start makes them, rebuilds of the whole
+            // particle and levels from the readings' mean keep it reachable too.
+            let plan = Proposal { rebuild, readings: k + 1, ..Proposal::every_copy(3) };
+            model.propose(&mut batch, 0..j, &joint, &sum, plan, &mut rng);
         }
         for i in 0..j {
             prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
@@ -521,7 +525,14 @@ fn guided_proposals_on_a_clean_observation_lead_back_to_the_truth() {
         }
         let mut rng = stream(seed, 9);
         for _ in 0..300 {
-            model.propose(&mut batch, 0..64, &clean, Proposal::every_copy(1), &mut rng);
+            model.propose(
+                &mut batch,
+                0..64,
+                &clean,
+                &clean,
+                Proposal::every_copy(1),
+                &mut rng,
+            );
         }
         let mut view = LbfEnv::new(spec.clone(), 0);
         let mut seen = vec![0.0; 2 * len];
@@ -656,7 +667,14 @@ fn a_food_read_on_the_border_moves_the_particles_frame() {
     }
     let mut rng = stream(11, 9);
     for _ in 0..300 {
-        model.propose(&mut batch, 0..j, &clean, Proposal::every_copy(1), &mut rng);
+        model.propose(
+            &mut batch,
+            0..j,
+            &clean,
+            &clean,
+            Proposal::every_copy(1),
+            &mut rng,
+        );
     }
     let exact = (0..j)
         .filter(|&i| {
@@ -707,7 +725,7 @@ fn one_rebuild_repairs_a_displaced_cluster_that_one_proposal_cannot() {
         for i in 0..j {
             batch.set(i, &off);
         }
-        model.propose(&mut batch, 0..j, &clean, plan, &mut stream(seed, 9));
+        model.propose(&mut batch, 0..j, &clean, &clean, plan, &mut stream(seed, 9));
         (0..j)
             .filter(|&i| {
                 let got = model.state(&batch, i);
@@ -727,6 +745,38 @@ fn one_rebuild_repairs_a_displaced_cluster_that_one_proposal_cannot() {
     for seed in 0..4 {
         assert_eq!(exact_after(rebuild, seed), j, "seed {seed}");
         assert_eq!(exact_after(Proposal::every_copy(1), seed), 0, "seed {seed}");
+    }
+}
+
+/// A proposed copy takes each agent's level as its own readings' mean, rounded into
+/// the config's range (levels 1 to 2 on the reference workload): three readings of
+/// agent 0's level summing to 6.6 (mean 2.2) and of agent 1's to 0.3 (mean 0.1) give
+/// levels 2 and 1 in every copy, whatever the copy held and the last reading says.
+#[test]
+fn proposed_copies_take_the_levels_their_readings_average_to() {
+    let (spec, model) = reference_model();
+    let len = spec.vector_obs_len();
+    let env = LbfEnv::new(spec.clone(), 3);
+    let mut clean = vec![0.0; 2 * len];
+    env.joint_vector_observation_into(&mut clean);
+    let level = |a: usize| a * len + 3 * 2 + 2;
+    let mut sum: Vec<f32> = clean.iter().map(|o| 3.0 * o).collect();
+    (sum[level(0)], sum[level(1)]) = (6.6, 0.3);
+    // The last reading says otherwise.
+    (clean[level(0)], clean[level(1)]) = (1.0, 2.0);
+    let j = 32;
+    let mut batch = model.new_batch(j);
+    model.sample_prior(&mut batch, &mut stream(5, 1));
+    let plan = Proposal {
+        readings: 3,
+        rebuild: 0.5,
+        ..Proposal::every_copy(2)
+    };
+    model.propose(&mut batch, 0..j, &clean, &sum, plan, &mut stream(5, 2));
+    for i in 0..j {
+        let got = model.state(&batch, i);
+        assert_eq!(got.levels, [2, 1], "copy {i}");
+        assert!(model.is_valid(&batch.get(i)));
     }
 }
 

@@ -226,7 +226,7 @@ proptest! {
         let mut rng = stream(seed, 14);
         let mut before = distance_logits(&model, &batch, &obs);
         for _ in 0..5 {
-            model.propose(&mut batch, 0..16, &obs, Proposal::every_copy(4), &mut rng);
+            model.propose(&mut batch, 0..16, &obs, &obs, Proposal::every_copy(4), &mut rng);
             let after = distance_logits(&model, &batch, &obs);
             for i in 0..16 {
                 prop_assert!(model.is_valid(&batch.get(i)), "particle {} invalid: {:?}", i, model.state(&batch, i));
@@ -237,7 +237,7 @@ proptest! {
         // A noisy reading moves particles too, and they stay valid.
         let mut noisy = vec![0.0f32; obs.len()];
         NoiseModel::gaussian(1.0).apply_joint(&ObsLayout::default(), spec.obs_len(), &obs, &mut noisy, &mut rng);
-        model.propose(&mut batch, 0..16, &noisy, Proposal::every_copy(8), &mut rng);
+        model.propose(&mut batch, 0..16, &noisy, &noisy, Proposal::every_copy(8), &mut rng);
         for i in 0..16 {
             prop_assert!(model.is_valid(&batch.get(i)), "particle {} invalid after a noisy reading", i);
         }
@@ -345,6 +345,7 @@ fn proposals_repair_what_the_windows_show() {
             &mut batch,
             0..8,
             obs,
+            obs,
             Proposal::every_copy(40),
             &mut stream(seed as u64, 13),
         );
@@ -392,7 +393,14 @@ fn proposals_repair_a_robots_own_cell_and_heading() {
             }
             batch.set(i, &p);
         }
-        model.propose(&mut batch, 0..8, obs, Proposal::every_copy(40), &mut rng);
+        model.propose(
+            &mut batch,
+            0..8,
+            obs,
+            obs,
+            Proposal::every_copy(40),
+            &mut rng,
+        );
         for i in 0..8 {
             let p = batch.get(i);
             let t = &truth.agents[0];

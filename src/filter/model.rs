@@ -148,13 +148,15 @@ pub trait Model: Clone + Send + Sync {
     }
     /// The guided variant's proposal: a fraction `plan.share` of the particles of
     /// `slots` (fresh copies) moved toward the current joint observation as `plan`
-    /// says, each kept a reachable state. The default moves nothing (a model without
+    /// says, each kept a reachable state. `reading_sum` is the sum of the joint
+    /// observations since the start, `plan.readings` of them. The default moves nothing (a model without
     /// a proposal).
     fn propose(
         &self,
         _batch: &mut Self::Batch,
         _slots: Range<usize>,
         _joint_obs: &[f32],
+        _reading_sum: &[f32],
         _plan: Proposal,
         _rng: &mut Xoshiro256PlusPlus,
     ) {

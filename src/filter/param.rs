@@ -143,6 +143,7 @@ impl Param {
                     // The likelihood follows sigma at the tempering it has.
                     g.scale = Guided::for_sigma(x).scale
                         * (g.scale / Guided::for_sigma(noise.sigma).scale);
+                    g.keep_within = super::variant::keep_within(x);
                 }
                 noise.sigma = x;
             }

@@ -53,6 +53,10 @@ pub struct ParticleFilter<M: Model> {
     /// use their thread's).
     scratch: Scratch<M::Scratch>,
     updates: u64,
+    /// The joint observations summed since the start (the guided proposal's), and how
+    /// many.
+    reading_sum: Vec<f32>,
+    readings: u32,
     /// Copies made and copies identical to their source, counted while `count_copies`.
     copy_census: Option<CopyCensus>,
 }
@@ -218,6 +222,8 @@ impl<M: Model> ParticleFilter<M> {
                 &mut scratch,
             );
             accumulate_weights(&mut filter.weights, &mut logits, g.scale);
+            filter.reading_sum.copy_from_slice(first_obs);
+            filter.readings = 1;
         }
         Ok(filter)
     }
@@ -237,6 +243,7 @@ impl<M: Model> ParticleFilter<M> {
             weights: vec![0.0; j],
             gather: vec![0; j],
         });
+        let reading_sum = vec![0.0; model.n_agents() * model.obs_len()];
         Ok(Self {
             back,
             front: particles,
@@ -246,6 +253,8 @@ impl<M: Model> ParticleFilter<M> {
             weights: vec![1.0 / j as f32; j],
             scratch: Scratch::new(j),
             updates: 0,
+            reading_sum,
+            readings: 0,
             copy_census: None,
         })
     }
@@ -344,6 +353,10 @@ impl<M: Model> ParticleFilter<M> {
                 // The raw logits stay in `raw` (the copies are weighed against them);
                 // `logits` takes the log-weights.
                 std::mem::swap(&mut s.raw, &mut s.logits);
+                for (sum, o) in self.reading_sum.iter_mut().zip(joint_obs) {
+                    *sum += o;
+                }
+                self.readings = self.readings.saturating_add(1);
                 accumulate(&mut self.weights, &s.raw, &mut s.logits, g.scale)
             }
         };
@@ -502,7 +515,8 @@ impl<M: Model> ParticleFilter<M> {
             &mut self.front,
             kept..j,
             joint_obs,
-            g.proposal(self.updates),
+            &self.reading_sum,
+            g.proposal(self.updates, self.readings),
             &mut self.rng,
         );
         // The kept's logits, packed as their weights were (slot t: the t-th kept).
@@ -591,7 +605,8 @@ impl<M: Model> ParticleFilter<M> {
                 &mut back.batch,
                 kept..j,
                 joint_obs,
-                g.proposal(self.updates),
+                &self.reading_sum,
+                g.proposal(self.updates, self.readings),
                 &mut self.rng,
             );
             // The copies' sources are slots of the previous front, which `raw` follows.

@@ -53,6 +53,11 @@ pub struct Guided {
     /// existed: 0.
     #[serde(default)]
     pub rebuild: f32,
+    /// A rebuild keeps a copy's value where the reading is within this of it
+    /// ([`Proposal::keep_within`]); [`Guided::for_sigma`] sets `max(1, 2 sigma)`, and
+    /// a sigma set by a sweep moves it. Absent in files written before it existed: 1.
+    #[serde(default = "one_f32")]
+    pub keep_within: f32,
 }
 
 /// [`Guided::propose_early`]'s default (docs/filter.md, Variants).
@@ -66,6 +71,10 @@ fn one() -> u32 {
     1
 }
 
+fn one_f32() -> f32 {
+    1.0
+}
+
 /// [`Guided::propose_burst`]'s default (docs/filter.md, Variants): on the reference
 /// workloads 16 gains a little more, at 53 proposals per copy over the first 16 updates
 /// against 8's 30 (and 1's 16).
@@ -75,6 +84,12 @@ pub const PROPOSE_BURST: u32 = 8;
 /// at sigma 0.5, 0.1 to 0.2 find the state most often; more loses what single-entry
 /// proposals keep at sigma 1.0.
 pub const REBUILD: f32 = 0.1;
+
+/// [`Guided::keep_within`] for noise `sigma`: two sigmas, at least 1 (a clean reading
+/// one off is evidence).
+pub fn keep_within(sigma: f32) -> f32 {
+    (2.0 * sigma).max(1.0)
+}
 
 /// The tempering of [`Guided::for_sigma`]: the exact likelihood's scale times this.
 /// Measured on Foraging-2s-8x8-2p-2f-v3 at sigma 0.5 (docs/filter.md, Variants): the
@@ -99,15 +114,18 @@ impl Guided {
             propose_early: PROPOSE_EARLY,
             propose_burst: PROPOSE_BURST,
             rebuild: REBUILD,
+            keep_within: keep_within(sigma),
         }
     }
 
     /// The proposal at an update after `updates` earlier ones.
-    pub fn proposal(&self, updates: u64) -> Proposal {
+    pub fn proposal(&self, updates: u64, readings: u32) -> Proposal {
         Proposal {
             share: self.propose_share(updates),
             per_copy: self.proposals_per_copy(updates),
             rebuild: self.rebuild,
+            keep_within: self.keep_within,
+            readings,
         }
     }
 
@@ -144,6 +162,13 @@ pub struct Proposal {
     /// proposal that moves an agent breaks the food and agents its view places, so a
     /// set whose particles are wrong in a cluster of entries does not repair it.
     pub rebuild: f32,
+    /// A rebuild keeps a copy's value where the reading is within this of it: within
+    /// about two noise sigmas a reading is no evidence against the value.
+    pub keep_within: f32,
+    /// Joint observations summed in the reading sum [`crate::filter::Model::propose`]
+    /// gets (the first one's included): static entries, read again at every update,
+    /// are better known from their mean than from one reading.
+    pub readings: u32,
 }
 
 impl Proposal {
@@ -153,6 +178,8 @@ impl Proposal {
             share: 1.0,
             per_copy,
             rebuild: 0.0,
+            keep_within: 1.0,
+            readings: 0,
         }
     }
 }
@@ -495,7 +522,8 @@ mod tests {
         assert_eq!(old.proposals_per_copy(0), 1);
         // ... and rebuilds nothing.
         assert_eq!(old.rebuild, 0.0);
-        assert_eq!(old.proposal(0).rebuild, 0.0);
+        assert_eq!(old.proposal(0, 1).rebuild, 0.0);
+        assert_eq!(old.keep_within, 1.0);
     }
 
     #[test]

@@ -161,14 +161,17 @@ impl LbfModel {
         }
     }
 
-    /// The guided proposal ([`guide::propose_one`]), `per_copy` times in turn, on every
-    /// `1 / rate`-th particle of `slots` (rounded; from a random start), particle by
-    /// particle.
+    /// The guided proposal on every `1 / plan.share`-th particle of `slots` (rounded;
+    /// from a random start), particle by particle: a rebuild
+    /// ([`LbfModel::rebuilt_particle`]) at a share `plan.rebuild` of them, else
+    /// [`guide::propose_one`] `plan.per_copy` times in turn; then each agent's level
+    /// from the mean of its readings ([`LbfModel::levels_read`]).
     fn propose_copies(
         &self,
         batch: &mut LbfColumns,
         slots: Range<usize>,
         joint_obs: &[f32],
+        reading_sum: &[f32],
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
@@ -181,24 +184,48 @@ impl LbfModel {
         let Some(stride) = crate::filter::proposal_stride(plan.share) else {
             return;
         };
+        let levels = self.levels_read(reading_sum, plan.readings);
         let first = slots.start + uniform_index(rng, stride);
         for i in (first..slots.end).step_by(stride) {
             let mut p = batch.get(i);
             // No draw at a share of 0, so a plan without rebuilds draws as before.
             if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
-                if let Some(q) = self.rebuilt_particle(&p, joint_obs, rng) {
-                    batch.set(i, &q);
+                if let Some(q) = self.rebuilt_particle(&p, joint_obs, plan.keep_within, rng) {
+                    p = q;
                 }
-                continue;
+            } else {
+                for _ in 0..plan.per_copy {
+                    guide::propose_one(&params, shape, &mut p, joint_obs, rng);
+                }
             }
-            let mut changed = false;
-            for _ in 0..plan.per_copy {
-                changed |= guide::propose_one(&params, shape, &mut p, joint_obs, rng);
+            if let Some(levels) = &levels {
+                p.al[..self.shape.agents].copy_from_slice(&levels[..self.shape.agents]);
             }
-            if changed {
-                batch.set(i, &p);
-            }
+            batch.set(i, &p);
         }
+    }
+
+    /// Each agent's level as the mean of its own level readings in `reading_sum`
+    /// (`readings` joint observations summed), rounded into the config's range; `None`
+    /// without readings or when the observation holds no levels. A level is fixed
+    /// within an episode and every agent reads its own at every step, so the mean of
+    /// k readings is off by sigma / sqrt(k), where one reading, which a proposal takes,
+    /// is off by sigma.
+    fn levels_read(&self, reading_sum: &[f32], readings: u32) -> Option<[u8; MAX_ENTITIES]> {
+        let (nf, len) = (self.shape.foods, self.spec.vector_obs_len());
+        if readings == 0 || self.spec.agent_entry_len() != 3 {
+            return None;
+        }
+        let (lo, hi) = (
+            f32::from(self.agent_levels.0),
+            f32::from(self.agent_levels.1),
+        );
+        let mut levels = [0u8; MAX_ENTITIES];
+        for (a, level) in levels.iter_mut().enumerate().take(self.shape.agents) {
+            let mean = reading_sum[a * len + 3 * nf + 2] / readings as f32;
+            *level = mean.round().clamp(lo, hi) as u8;
+        }
+        Some(levels)
     }
 
     /// A particle from the reset distribution: the exact spawn procedure on a fresh seed.
@@ -609,10 +636,11 @@ impl Model for LbfModel {
         batch: &mut LbfColumns,
         slots: Range<usize>,
         joint_obs: &[f32],
+        reading_sum: &[f32],
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.propose_copies(batch, slots, joint_obs, plan, rng);
+        self.propose_copies(batch, slots, joint_obs, reading_sum, plan, rng);
     }
 
     /// The compaction works from the mask alone.
@@ -814,11 +842,12 @@ impl Model for LbfScalarModel {
         batch: &mut LbfColumns,
         slots: Range<usize>,
         joint_obs: &[f32],
+        reading_sum: &[f32],
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
         self.inner
-            .propose_copies(batch, slots, joint_obs, plan, rng);
+            .propose_copies(batch, slots, joint_obs, reading_sum, plan, rng);
     }
 
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {

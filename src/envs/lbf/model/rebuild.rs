@@ -18,14 +18,15 @@ impl LbfModel {
     /// puts it, the food each agent sees placed relative to it, `base`'s food that no
     /// agent then sees kept, and as many of its seen ones drawn again out of every view
     /// as keep its live count. Every value read is `base`'s own where the reading is
-    /// within 1 of it (`base`'s relative positions, so an agent's food moves with it),
-    /// dithered otherwise. One proposal fixes one entry, and moving one entity breaks
+    /// within `keep_within` of it (`base`'s relative positions, so an agent's food
+    /// moves with it), the reading dithered otherwise. One proposal fixes one entry, and moving one entity breaks
     /// whatever else sees it; this moves everything a view ties together at once.
     /// `None` when an agent has no free cell, neither the one read nor `base`'s.
     pub(super) fn rebuilt_particle(
         &self,
         base: &LbfParticle,
         joint_obs: &[f32],
+        keep_within: f32,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<LbfParticle> {
         let (n, nf, s) = (self.shape.agents, self.shape.foods, self.shape.sight as i32);
@@ -33,9 +34,10 @@ impl LbfModel {
         let len = self.spec.vector_obs_len();
         let width = self.spec.agent_entry_len();
         let rules = self.mutation_params(&MutationRates::default());
-        // The base's value when the reading is within 1 of it, else the reading dithered.
+        // The base's value when the reading is within `keep_within` of it, else the
+        // reading dithered.
         let stick = |v: f32, base: i32, rng: &mut Xoshiro256PlusPlus| {
-            if (v - base as f32).abs() < 1.0 {
+            if (v - base as f32).abs() < keep_within {
                 base
             } else {
                 (v + unit(rng) as f32 - 0.5).round() as i32

@@ -335,6 +335,7 @@ impl Model for RwareModel {
         batch: &mut RwareColumns,
         slots: std::ops::Range<usize>,
         joint_obs: &[f32],
+        _reading_sum: &[f32],
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {

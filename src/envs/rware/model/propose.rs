@@ -386,6 +386,7 @@ mod tests {
                     &mut batch,
                     0..16,
                     &noisy,
+                    &noisy,
                     crate::filter::Proposal::every_copy(4),
                     &mut rng,
                 );
