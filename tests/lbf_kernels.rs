@@ -631,6 +631,30 @@ fn reference_model() -> (LbfSpec, LbfModel) {
     (spec, model)
 }
 
+/// The clean joint observation of particle `truth`.
+fn clean_joint_observation(spec: &LbfSpec, model: &LbfModel, truth: &LbfParticle) -> Vec<f32> {
+    let mut one = model.new_batch(1);
+    one.set(0, truth);
+    let mut view = LbfEnv::new(spec.clone(), 0);
+    view.set_state(&model.state(&one, 0)).unwrap();
+    let mut clean = vec![0.0; spec.players() * spec.vector_obs_len()];
+    view.joint_vector_observation_into(&mut clean);
+    clean
+}
+
+/// How many particles of `batch` are `truth` (cells, levels and food).
+fn copies_at(model: &LbfModel, batch: &LbfColumns, truth: &LbfParticle) -> usize {
+    let mut one = model.new_batch(1);
+    one.set(0, truth);
+    let want = model.state(&one, 0);
+    (0..batch.len())
+        .filter(|&i| {
+            let got = model.state(batch, i);
+            (&got.positions, &got.levels, &got.food) == (&want.positions, &want.levels, &want.food)
+        })
+        .count()
+}
+
 /// A food a view shows on the grid's border, where none spawns, says the particle's
 /// frame is off (views away from the top and left edges show relative positions only).
 /// The truth has agent 0 at (3, 4) seeing food at (1, 3) and (5, 6); the particle is
@@ -641,7 +665,6 @@ fn reference_model() -> (LbfSpec, LbfModel) {
 #[test]
 fn a_food_read_on_the_border_moves_the_particles_frame() {
     let (spec, model) = reference_model();
-    let len = spec.vector_obs_len();
     let mut truth = LbfParticle::default();
     (truth.ar[0], truth.ac[0], truth.al[0]) = (3, 4, 2);
     (truth.ar[1], truth.ac[1], truth.al[1]) = (6, 1, 1);
@@ -655,13 +678,8 @@ fn a_food_read_on_the_border_moves_the_particles_frame() {
     (off.fr[0], off.fc[0]) = (6, 5);
     assert!(model.is_valid(&truth) && model.is_valid(&off));
     let j = 64;
+    let clean = clean_joint_observation(&spec, &model, &truth);
     let mut batch = model.new_batch(j);
-    batch.set(0, &truth);
-    let truth_state = model.state(&batch, 0);
-    let mut view = LbfEnv::new(spec.clone(), 0);
-    view.set_state(&truth_state).unwrap();
-    let mut clean = vec![0.0; 2 * len];
-    view.joint_vector_observation_into(&mut clean);
     for i in 0..j {
         batch.set(i, &off);
     }
@@ -676,17 +694,7 @@ fn a_food_read_on_the_border_moves_the_particles_frame() {
             &mut rng,
         );
     }
-    let exact = (0..j)
-        .filter(|&i| {
-            let got = model.state(&batch, i);
-            (&got.positions, &got.levels, &got.food)
-                == (
-                    &truth_state.positions,
-                    &truth_state.levels,
-                    &truth_state.food,
-                )
-        })
-        .count();
+    let exact = copies_at(&model, &batch, &truth);
     assert!(exact >= j / 2, "{exact} of {j} copies reached the truth");
 }
 
@@ -698,7 +706,6 @@ fn a_food_read_on_the_border_moves_the_particles_frame() {
 #[test]
 fn one_rebuild_repairs_a_displaced_cluster_that_one_proposal_cannot() {
     let (spec, model) = reference_model();
-    let len = spec.vector_obs_len();
     let mut truth = LbfParticle::default();
     (truth.ar[0], truth.ac[0], truth.al[0]) = (1, 1, 2);
     (truth.ar[1], truth.ac[1], truth.al[1]) = (2, 3, 1);
@@ -713,30 +720,14 @@ fn one_rebuild_repairs_a_displaced_cluster_that_one_proposal_cannot() {
     off.fl[0] = 2;
     assert!(model.is_valid(&truth) && model.is_valid(&off));
     let j = 64;
-    let mut batch = model.new_batch(j);
-    batch.set(0, &truth);
-    let truth_state = model.state(&batch, 0);
-    let mut view = LbfEnv::new(spec.clone(), 0);
-    view.set_state(&truth_state).unwrap();
-    let mut clean = vec![0.0; 2 * len];
-    view.joint_vector_observation_into(&mut clean);
+    let clean = clean_joint_observation(&spec, &model, &truth);
     let exact_after = |plan: Proposal, seed: u64| {
         let mut batch = model.new_batch(j);
         for i in 0..j {
             batch.set(i, &off);
         }
         model.propose(&mut batch, 0..j, &clean, &clean, plan, &mut stream(seed, 9));
-        (0..j)
-            .filter(|&i| {
-                let got = model.state(&batch, i);
-                (&got.positions, &got.levels, &got.food)
-                    == (
-                        &truth_state.positions,
-                        &truth_state.levels,
-                        &truth_state.food,
-                    )
-            })
-            .count()
+        copies_at(&model, &batch, &truth)
     };
     let rebuild = Proposal {
         rebuild: 1.0,
