@@ -36,7 +36,9 @@ class FilterBank(Described):
     default; the guided filter has none and refuses one), ``beta`` (the fraction
     kept each update), ``mutation`` (``{"step", "attribute", "redraw"}``
     probabilities), ``init`` (``"observation"`` or ``"prior"``), ``estimate``
-    (``"map"``, the highest-weight particle, or ``"mode"``, the weighted mode),
+    (``"map"``, the highest-weight particle; ``"mode"``, the weighted mode; or
+    ``"views"``, each agent the view of largest pooled weight among the 64 heaviest
+    particles, more often right than the MAP's at 64 observations per filter and step),
     ``seed``; ``variant`` (``"guided"``, the default: pfmarl's filter, likelihood
     weights accumulated over updates, copies resampled by weight and moved toward the
     observation, its likelihood scaled to ``noise_sigma``, the noise of the

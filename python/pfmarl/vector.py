@@ -38,7 +38,9 @@ class VectorEnv(Described, _GymVectorEnv):
       particle-filter estimate, updated from the noisy observations (``variant``
       ``"guided"``, the default, pfmarl's filter with likelihood weights scaled to
       ``noise_sigma``, resampling and guided copies, or ``"paper"``, the paper's
-      Algorithm 1 exactly);
+      Algorithm 1 exactly); ``estimate`` picks the estimate (``"map"``, ``"mode"``,
+      or ``"views"``: each agent the view of largest pooled weight among the 64
+      heaviest particles);
     - ``"rounded"``: the noisy observation rounded and clipped to the valid range.
 
     Shapes: ``obs`` and ``infos["clean_obs"]`` are float32 ``(num_envs, n_agents,

@@ -18,7 +18,8 @@ use pfmarl::filter::{
 };
 use pfmarl::rng::stream;
 use pfmarl::runner::{
-    Condition, EstimateKind, MaskSource, StepBuffers, VecConfig, VecRunner, estimate_observations,
+    Condition, EstimateKind, MaskSource, PooledViews, StepBuffers, VecConfig, VecRunner,
+    estimate_observation, estimate_observations,
 };
 use pfmarl::testbed::{AnyTestBed, Lbf, Rware, TestBed, resolve_with};
 use pyo3::exceptions::{PyImportError, PyMemoryError, PyOSError, PyRuntimeError, PyValueError};
@@ -536,6 +537,7 @@ struct EstimateSlot<E> {
     env: E,
     filters: Vec<usize>,
     obs: Vec<f32>,
+    pooled: PooledViews,
 }
 
 struct Bank<B: TestBed> {
@@ -586,6 +588,7 @@ impl<B: TestBed> Bank<B> {
                     env: bed.make_env(0),
                     filters: Vec::with_capacity(filters),
                     obs: Vec::with_capacity(filters * per),
+                    pooled: PooledViews::default(),
                 })
                 .collect(),
             scratch: bed.make_env(0),
@@ -711,13 +714,16 @@ impl FilterBank {
                 }
                 // Each thread reads the estimates of the filters it just updated.
                 bank.update_and_then(commands, obs, slots, |slot, b, f| {
-                    let state = match estimate {
-                        EstimateKind::Map => f.map_estimate(),
-                        EstimateKind::Mode => f.mode_estimate().0,
-                    };
                     let at = slot.obs.len();
                     slot.obs.resize(at + per, 0.0);
-                    bed.estimate_obs(&mut slot.env, &state, &mut slot.obs[at..]);
+                    estimate_observation(
+                        bed,
+                        f,
+                        estimate,
+                        &mut slot.env,
+                        &mut slot.pooled,
+                        &mut slot.obs[at..],
+                    );
                     slot.filters.push(b);
                 })?;
                 for slot in slots.iter() {
@@ -766,7 +772,7 @@ impl FilterBank {
                 .filters()
                 .iter()
                 .map(|f| match s.estimate {
-                    EstimateKind::Map => f.map_estimate(),
+                    EstimateKind::Map | EstimateKind::Views => f.map_estimate(),
                     EstimateKind::Mode => f.mode_estimate().0,
                 })
                 .collect();

@@ -42,6 +42,30 @@ def test_bank_is_the_vector_envs_filter(env_id):
         np.testing.assert_array_equal(bank.update(actions, noisy), obs)
 
 
+@pytest.mark.parametrize("env_id", [LBF, "rware-tiny-2ag-v2"])
+def test_pooled_views_are_the_same_on_both_paths_and_the_map_with_one_particle(env_id):
+    """estimate="views" reaches the core on both paths (bank and vector env agree,
+    step for step, threads apart), and with one particle it is the MAP's observation."""
+    frames = noisy_episode(env_id, 3, 20, seed=6)
+    filtered = pfmarl.vector_env(
+        env_id, 3, condition="filtered", particles=200, seed=6, estimate="views", copy=True
+    )
+    bank = pfmarl.FilterBank(env_id, 3, particles=200, seed=6, estimate="views", threads=2)
+    single = pfmarl.FilterBank(env_id, 3, particles=1, seed=6, estimate="views")
+    single_map = pfmarl.FilterBank(env_id, 3, particles=1, seed=6)
+    obs, _ = filtered.reset(seed=6)
+    np.testing.assert_array_equal(bank.reset(frames[0][1]), obs)
+    np.testing.assert_array_equal(single.reset(frames[0][1]), single_map.reset(frames[0][1]))
+    for actions, noisy, _ in frames[1:]:
+        obs, *_ = filtered.step(actions)
+        np.testing.assert_array_equal(bank.update(actions, noisy), obs)
+        np.testing.assert_array_equal(
+            single.update(actions, noisy), single_map.update(actions, noisy)
+        )
+    with pytest.raises(ValueError, match="views"):
+        pfmarl.FilterBank(env_id, 3, estimate="view")
+
+
 def test_estimates_find_the_clean_observation_without_noise():
     frames = noisy_episode(LBF, 8, 30, seed=1, sigma=0.0)
     bank = pfmarl.FilterBank(LBF, 8, particles=512, seed=1)

@@ -50,7 +50,10 @@ pub(crate) struct EvalArgs {
     /// a trained policy ignores masks).
     #[arg(long, value_enum, default_value_t = MaskArg::Env)]
     pub(crate) mask: MaskArg,
-    /// The estimate the filtered agents act on: map or mode.
+    /// The estimate the filtered agents act on: map (the highest-weight particle), mode
+    /// (the weighted mode) or views (each agent the view of largest pooled weight among
+    /// the 64 heaviest particles: exact more often than the MAP's, at 64 observations
+    /// per filter and step; docs/filter.md, Estimates).
     #[arg(long, default_value = "map")]
     pub(crate) estimate: String,
     /// With a trained --policy DIR: what the filtered condition hands it, map or

@@ -52,6 +52,9 @@ pub enum EstimateKind {
     Map,
     /// The weighted mode (identical particles pooled).
     Mode,
+    /// Each agent's view of largest pooled weight among the heaviest particles
+    /// ([`crate::runner::pooled_views`]); the state it reports is the MAP's.
+    Views,
 }
 
 /// Where the agents' valid-action masks come from.
@@ -104,7 +107,10 @@ impl FromStr for EstimateKind {
         match s.to_ascii_lowercase().as_str() {
             "map" => Ok(EstimateKind::Map),
             "mode" => Ok(EstimateKind::Mode),
-            _ => Err(format!("unknown estimate '{s}': expected map or mode")),
+            "views" => Ok(EstimateKind::Views),
+            _ => Err(format!(
+                "unknown estimate '{s}': expected map, mode or views"
+            )),
         }
     }
 }

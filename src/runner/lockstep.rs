@@ -31,6 +31,8 @@ pub struct LockStep<B: TestBed> {
     /// Particle indices and one joint observation (the weighted-mean input).
     order: Vec<u32>,
     joint: Vec<f32>,
+    /// The pooled-views estimate's buffers.
+    pooled: super::PooledViews,
 }
 
 impl<B: TestBed> LockStep<B> {
@@ -56,6 +58,7 @@ impl<B: TestBed> LockStep<B> {
             commands: Vec::with_capacity(envs.len() * bed.n_agents()),
             order: Vec::new(),
             joint: vec![0.0; per],
+            pooled: super::PooledViews::default(),
             envs,
             noise_rngs,
             bed,
@@ -233,7 +236,7 @@ impl<B: TestBed> LockStep<B> {
             .expect("a filtered run has a bank")
             .filters()[b];
         match kind {
-            EstimateKind::Map => f.map_estimate(),
+            EstimateKind::Map | EstimateKind::Views => f.map_estimate(),
             EstimateKind::Mode => f.mode_estimate().0,
         }
     }
@@ -259,9 +262,19 @@ impl<B: TestBed> LockStep<B> {
             Condition::Noisy => out.copy_from_slice(&self.noisy[range]),
             Condition::Rounded => self.bed.rounded(&self.noisy[range], out),
             Condition::Filtered => {
-                let estimate = self.estimate(b, kind);
-                self.observe_state(&estimate, out);
-                return Some(estimate);
+                let f = &self
+                    .bank
+                    .as_ref()
+                    .expect("a filtered run has a bank")
+                    .filters()[b];
+                return Some(super::estimate_observation(
+                    &self.bed,
+                    f,
+                    kind,
+                    &mut self.scratch,
+                    &mut self.pooled,
+                    out,
+                ));
             }
         }
         None

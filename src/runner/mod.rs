@@ -11,7 +11,9 @@
 mod condition;
 mod lockstep;
 mod vector;
+mod views;
 
 pub use condition::{Condition, EstimateKind, MaskSource};
 pub use lockstep::LockStep;
 pub use vector::{StepBuffers, VecConfig, VecRunner, VecRunnerError, estimate_observations};
+pub use views::{POOLED_PARTICLES, PooledViews, estimate_observation, pooled_views};

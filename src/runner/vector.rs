@@ -378,8 +378,9 @@ impl<B: TestBed> VecRunner<B> {
     }
 }
 
-/// `h_j(estimate)` of every filter of `bank`, filter after filter, into `out`
-/// (`filters x agents x obs_len`); `scratch` is an env the estimates are loaded into.
+/// Every filter of `bank`'s observed estimate ([`super::estimate_observation`]),
+/// filter after filter, into `out` (`filters x agents x obs_len`); `scratch` is an env
+/// the estimates are loaded into.
 pub fn estimate_observations<B: TestBed>(
     bed: &B,
     bank: &FilterBank<B::Model>,
@@ -388,11 +389,8 @@ pub fn estimate_observations<B: TestBed>(
     out: &mut [f32],
 ) {
     let per = bed.n_agents() * bed.obs_len();
+    let mut pooled = super::PooledViews::default();
     for (f, o) in bank.filters().iter().zip(out.chunks_exact_mut(per)) {
-        let estimate = match kind {
-            EstimateKind::Map => f.map_estimate(),
-            EstimateKind::Mode => f.mode_estimate().0,
-        };
-        bed.estimate_obs(scratch, &estimate, o);
+        super::estimate_observation(bed, f, kind, scratch, &mut pooled, o);
     }
 }
