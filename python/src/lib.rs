@@ -19,7 +19,7 @@ use pfmarl::filter::{
 use pfmarl::rng::stream;
 use pfmarl::runner::{
     Condition, EstimateKind, MaskSource, PooledViews, StepBuffers, VecConfig, VecRunner,
-    estimate_observation, estimate_observations,
+    estimate_observation, estimate_observations, estimate_state,
 };
 use pfmarl::testbed::{AnyTestBed, Lbf, Rware, TestBed, resolve_with};
 use pyo3::exceptions::{PyImportError, PyMemoryError, PyOSError, PyRuntimeError, PyValueError};
@@ -771,10 +771,7 @@ impl FilterBank {
             let states: Vec<_> = bank
                 .filters()
                 .iter()
-                .map(|f| match s.estimate {
-                    EstimateKind::Map | EstimateKind::Views => f.map_estimate(),
-                    EstimateKind::Mode => f.mode_estimate().0,
-                })
+                .map(|f| estimate_state(f, s.estimate))
                 .collect();
             serde_json::to_string(&states).map_err(value_error)
         })

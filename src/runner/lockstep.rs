@@ -235,10 +235,7 @@ impl<B: TestBed> LockStep<B> {
             .as_ref()
             .expect("a filtered run has a bank")
             .filters()[b];
-        match kind {
-            EstimateKind::Map | EstimateKind::Views => f.map_estimate(),
-            EstimateKind::Mode => f.mode_estimate().0,
-        }
+        super::estimate_state(f, kind)
     }
 
     /// The joint observation of a state (`h(state)`).

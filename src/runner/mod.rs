@@ -16,4 +16,6 @@ mod views;
 pub use condition::{Condition, EstimateKind, MaskSource};
 pub use lockstep::LockStep;
 pub use vector::{StepBuffers, VecConfig, VecRunner, VecRunnerError, estimate_observations};
-pub use views::{POOLED_PARTICLES, PooledViews, estimate_observation, pooled_views};
+pub use views::{
+    POOLED_PARTICLES, PooledViews, estimate_observation, estimate_state, pooled_views,
+};

@@ -12,6 +12,15 @@ use super::EstimateKind;
 use crate::filter::{Model, ParticleFilter};
 use crate::testbed::TestBed;
 
+/// `f`'s `kind` state estimate: the MAP particle's (also for views, which pool
+/// observations, not states) or the weighted mode's.
+pub fn estimate_state<M: Model>(f: &ParticleFilter<M>, kind: EstimateKind) -> M::State {
+    match kind {
+        EstimateKind::Map | EstimateKind::Views => f.map_estimate(),
+        EstimateKind::Mode => f.mode_estimate().0,
+    }
+}
+
 /// `f`'s `kind` estimate observed (`h(estimate)`, or for [`EstimateKind::Views`] each
 /// agent's pooled view) into `out`; returns the state estimate (the MAP's for views).
 /// `scratch` is an env the estimates are loaded into.
@@ -23,10 +32,7 @@ pub fn estimate_observation<B: TestBed>(
     pooled: &mut PooledViews,
     out: &mut [f32],
 ) -> <B::Model as Model>::State {
-    let state = match kind {
-        EstimateKind::Map | EstimateKind::Views => f.map_estimate(),
-        EstimateKind::Mode => f.mode_estimate().0,
-    };
+    let state = estimate_state(f, kind);
     if kind == EstimateKind::Views {
         pooled_views(bed, f, POOLED_PARTICLES, scratch, pooled, out);
     } else {
