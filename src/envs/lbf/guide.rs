@@ -44,7 +44,7 @@ impl ViewShape {
 }
 
 /// A noisy value rounded to the integer below or above with probability by proximity.
-fn dither(v: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
+pub(super) fn dither(v: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
     (v + unit(rng) as f32 - 0.5).round() as i32
 }
 

@@ -244,6 +244,20 @@ impl LbfModel {
         b: usize,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<(u8, u8)> {
+        self.seen_at_with(params, joint_obs, p, b, |_, _, v| guide::dither(v, rng))
+    }
+
+    /// [`LbfModel::seen_at`] with the reading turned into a relative coordinate by
+    /// `read(viewer, axis, reading)` (axis 0: row, 1: column), first the row, then the
+    /// column of each viewer tried.
+    fn seen_at_with(
+        &self,
+        params: &MutationParams,
+        joint_obs: &[f32],
+        p: &LbfParticle,
+        b: usize,
+        mut read: impl FnMut(usize, usize, f32) -> i32,
+    ) -> Option<(u8, u8)> {
         let (nf, s) = (self.shape.foods, self.shape.sight as i32);
         let (rows, cols) = (self.shape.rows as i32, self.shape.cols as i32);
         let len = self.spec.vector_obs_len();
@@ -258,10 +272,8 @@ impl LbfModel {
             if at + 1 >= o.len() || o[at] < -0.5 || o[at + 1] < -0.5 {
                 continue;
             }
-            let dither =
-                |v: f32, rng: &mut Xoshiro256PlusPlus| (v + unit(rng) as f32 - 0.5).round() as i32;
-            let r = origin.0 + dither(o[at], rng);
-            let c = origin.1 + dither(o[at + 1], rng);
+            let r = origin.0 + read(a, 0, o[at]);
+            let c = origin.1 + read(a, 1, o[at + 1]);
             if (0..rows).contains(&r) && (0..cols).contains(&c) {
                 return Some((r as u8, c as u8));
             }

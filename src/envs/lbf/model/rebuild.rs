@@ -9,7 +9,6 @@ use super::super::mutation;
 use super::super::particles::LbfParticle;
 use super::LbfModel;
 use crate::filter::MutationRates;
-use crate::filter::noise::unit;
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 impl LbfModel {
@@ -40,7 +39,7 @@ impl LbfModel {
             if (v - base as f32).abs() < keep_within {
                 base
             } else {
-                (v + unit(rng) as f32 - 0.5).round() as i32
+                guide::dither(v, rng)
             }
         };
         let origin = |p: &LbfParticle, a: usize| {
@@ -51,23 +50,19 @@ impl LbfModel {
         for a in 0..n {
             let o = &joint_obs[a * len..(a + 1) * len];
             let e = 3 * nf;
-            // An earlier agent that sees it places it; else its own reading does.
-            let mut placed = false;
-            for b in 0..a {
-                let ob = &joint_obs[b * len..(b + 1) * len];
-                let (pb, bb) = (origin(&p, b), origin(base, b));
-                let seen = (0..a).filter(|&c| c != b && guide::sees(&rules, &p, c, pb));
-                let at = 3 * nf + (1 + seen.count()) * width;
-                if at + 1 >= len || ob[at] < -0.5 || ob[at + 1] < -0.5 {
-                    continue;
-                }
-                let r = pb.0 + stick(ob[at], i32::from(base.ar[a]) - bb.0, rng);
-                let c = pb.1 + stick(ob[at + 1], i32::from(base.ac[a]) - bb.1, rng);
-                if (0..rows).contains(&r) && (0..cols).contains(&c) {
-                    (p.ar[a], p.ac[a]) = (r as u8, c as u8);
-                    placed = true;
-                    break;
-                }
+            // An earlier agent that sees it places it (relative to that agent's view,
+            // sticky to `base`'s relative position); else its own reading does.
+            let seen = self.seen_at_with(&rules, joint_obs, &p, a, |b, axis, v| {
+                let (cell, origin) = if axis == 0 {
+                    (base.ar[a], origin(base, b).0)
+                } else {
+                    (base.ac[a], origin(base, b).1)
+                };
+                stick(v, i32::from(cell) - origin, rng)
+            });
+            let placed = seen.is_some();
+            if let Some((r, c)) = seen {
+                (p.ar[a], p.ac[a]) = (r, c);
             }
             if !placed {
                 for (axis, side) in [(0, rows), (1, cols)] {
@@ -113,7 +108,7 @@ impl LbfModel {
                     if live {
                         stick(o[3 * k + i], hb[i] as i32, rng)
                     } else {
-                        (o[3 * k + i] + unit(rng) as f32 - 0.5).round() as i32
+                        guide::dither(o[3 * k + i], rng)
                     }
                 };
                 let level = pick(2, rng);
