@@ -14,7 +14,7 @@
 //! slow), to say what a better choice among the particles could reach: how often a wrong
 //! estimate had a particle with the clean view, and how close its weight came to the
 //! largest; and how often the per-agent view of largest pooled weight is exact, the
-//! weights raised to `1 / TEMPERING` (the likelihood at its exact scale) and as they are.
+//! weights raised to `1 / tempering` (the likelihood at its exact scale) and as they are.
 
 use pfmarl::envs::lbf::heuristics::{HeuristicAgent, HeuristicKind, LbfView};
 use pfmarl::envs::lbf::{Action, LbfEnv, LbfModel, lbf_obs_layout, parse_lbf_id};
@@ -34,13 +34,17 @@ fn main() {
     let sigma = arg(2, 0.5);
     let episodes = arg(3, 200.0) as u64;
     let defaults = Guided::for_sigma(sigma);
+    let tempering = arg(4, pfmarl::filter::tempering(sigma));
     let guided = Guided {
         copy_weight: arg(6, defaults.copy_weight),
         propose: arg(5, defaults.propose),
-        ..Guided::with_tempering(arg(4, pfmarl::filter::TEMPERING), sigma)
+        ..Guided::with_tempering(tempering, sigma)
     };
     let verbose = std::env::var_os("VERBOSE").is_some();
-    let mut ceiling = std::env::var_os("CEILING").map(|_| Ceiling::default());
+    let mut ceiling = std::env::var_os("CEILING").map(|_| Ceiling {
+        exact_power: 1.0 / tempering,
+        ..Ceiling::default()
+    });
     let spec = match parse_lbf_id(id).map(|c| c.validate()) {
         Ok(Ok(spec)) => spec,
         Ok(Err(e)) => return eprintln!("error: {e}"),
@@ -159,6 +163,8 @@ struct Ceiling {
     /// exact likelihood scale, and as the filter holds them.
     pooled_exact_scale: usize,
     pooled_as_held: usize,
+    /// The power that takes the held weights to the exact likelihood scale.
+    exact_power: f32,
 }
 
 impl Ceiling {
@@ -172,7 +178,7 @@ impl Ceiling {
     ) {
         let w = filter.weights();
         let top = w.iter().copied().fold(0.0f32, f32::max);
-        let exact_power = 1.0 / pfmarl::filter::TEMPERING;
+        let exact_power = self.exact_power;
         let map = filter.map_index();
         let mut views = vec![0.0; n * len];
         // Per agent: view (as bits) -> pooled weight at the exact scale, as held.

@@ -36,6 +36,6 @@ pub use select::{select_top, threshold_key};
 pub use variant::{
     Guided, LogitKernel, Proposal, REBUILD, TEMPERING, Variant, accumulate_weights,
     accumulate_weights_keeping, proposal_stride, reweigh_copies, subtract_sources, systematic,
-    weights_of_sources,
+    tempering, weights_of_sources,
 };
 pub use weights::{blend_weights, first_max_index};

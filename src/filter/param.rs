@@ -140,7 +140,8 @@ impl Param {
         match self {
             Param::Sigma => {
                 if let Variant::Guided(g) = &mut filter.variant {
-                    // The likelihood follows sigma at the tempering it has.
+                    // The likelihood follows sigma at the tempering's ratio to the
+                    // default it has.
                     g.scale = Guided::for_sigma(x).scale
                         * (g.scale / Guided::for_sigma(noise.sigma).scale);
                     g.keep_within = super::variant::keep_within(x);
@@ -279,7 +280,8 @@ mod tests {
         };
         Param::Sigma.apply(1.0, &mut noise, &mut filter).unwrap();
         assert_eq!(filter.variant, Variant::Guided(Guided::for_sigma(1.0)));
-        // A tempering set before sigma is kept: 0.5 / (2 * 2^2) after sigma 2.
+        // A tempering set before sigma keeps its ratio to the default: 0.5 at sigma 1 is
+        // twice the default 0.25, so after sigma 2 twice its 0.5: 1 / (2 * 2^2).
         Param::Tempering
             .apply(0.5, &mut noise, &mut filter)
             .unwrap();
@@ -290,7 +292,7 @@ mod tests {
         let Variant::Guided(g) = filter.variant else {
             panic!("not guided")
         };
-        assert!((g.scale - 0.0625).abs() < 1e-7, "{}", g.scale);
+        assert!((g.scale - 0.125).abs() < 1e-7, "{}", g.scale);
         assert_eq!(g.copy_weight, 0.1);
         Param::ProposeEarly
             .apply(4.0, &mut noise, &mut filter)

@@ -91,20 +91,28 @@ pub fn keep_within(sigma: f32) -> f32 {
     (2.0 * sigma).max(1.0)
 }
 
-/// The tempering of [`Guided::for_sigma`]: the exact likelihood's scale times this.
-/// Measured on Foraging-2s-8x8-2p-2f-v3 at sigma 0.5 (docs/filter.md, Variants): the
-/// exact scale collapses the particle set onto few hypotheses.
+/// The tempering of [`Guided::for_sigma`] up to sigma 1: the exact likelihood's scale
+/// times this. Measured on Foraging-2s-8x8-2p-2f-v3 at sigma 0.5 (docs/filter.md,
+/// Variants): the exact scale collapses the particle set onto few hypotheses.
 pub const TEMPERING: f32 = 0.25;
+
+/// The tempering [`Guided::for_sigma`] gives noise `sigma`: [`TEMPERING`] up to sigma 1,
+/// then `TEMPERING * sigma`. Past one cell of noise a reading barely tells neighbouring
+/// cells apart, so the set needs less protection from collapse and more of each
+/// reading's evidence (docs/filter.md, Variants: measured at sigma 0.5 to 2).
+pub fn tempering(sigma: f32) -> f32 {
+    TEMPERING * sigma.max(1.0)
+}
 
 impl Guided {
     /// The documented defaults for observation noise `sigma` (a floor of 0.05 keeps
     /// the scale finite for noise-free observations).
     pub fn for_sigma(sigma: f32) -> Self {
-        Self::with_tempering(TEMPERING, sigma)
+        Self::with_tempering(tempering(sigma), sigma)
     }
 
     /// The defaults for `sigma` with the likelihood's scale tempered by `tempering`
-    /// instead of [`TEMPERING`] (1 is the exact Gaussian likelihood).
+    /// instead of [`tempering`]`(sigma)` (1 is the exact Gaussian likelihood).
     pub fn with_tempering(tempering: f32, sigma: f32) -> Self {
         let s = sigma.max(0.05);
         Self {
@@ -496,6 +504,17 @@ mod tests {
         for (got, want) in w.iter().zip(want) {
             assert!((f64::from(*got) - want).abs() <= 1e-6 * want, "{w:?}");
         }
+    }
+
+    #[test]
+    fn the_default_tempering_grows_with_sigma_past_one_by_hand() {
+        // scale = tempering / (2 sigma^2): 0.25 up to sigma 1, then 0.25 sigma.
+        for (sigma, scale) in [(0.5, 0.5), (1.0, 0.125), (1.5, 0.375 / 4.5), (2.0, 0.0625)] {
+            let g = Guided::for_sigma(sigma);
+            assert!((g.scale - scale).abs() < 1e-7, "sigma {sigma}: {}", g.scale);
+        }
+        assert_eq!(tempering(0.05), TEMPERING);
+        assert_eq!(tempering(4.0), 1.0);
     }
 
     #[test]
