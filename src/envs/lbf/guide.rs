@@ -48,6 +48,28 @@ pub(super) fn dither(v: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
     (v + unit(rng) as f32 - 0.5).round() as i32
 }
 
+/// Draws of [`dither_own`] at most: enough that a value below the sight survives about
+/// as often as its prior says (`(1 - 1/(side - sight))^16` is 0.06 on a side of 8).
+const OWN_TRIES: usize = 16;
+
+/// A dithered reading `v` of an agent's own local coordinate on a side of `side` cells
+/// (the observation clips it: `min(sight, absolute)`), weighed by its prior too. Each
+/// value below the sight is one absolute cell and the sight stands for the other `side -
+/// sight`, so a draw below the sight is kept with probability `1 / (side - sight)` and
+/// drawn again otherwise. The plain [`dither`] puts an agent at the edge as often as the
+/// reading's rounding does, where the edge is rarely where the agent is.
+pub(super) fn dither_own(v: f32, side: i32, sight: i32, rng: &mut Xoshiro256PlusPlus) -> i32 {
+    let pinned = sight.min(side - 1);
+    let mut local = dither(v, rng);
+    for _ in 0..OWN_TRIES {
+        if local >= pinned || uniform_index(rng, (side - pinned) as usize) == 0 {
+            break;
+        }
+        local = dither(v, rng);
+    }
+    local
+}
+
 /// The longest observation [`view_into`] writes (16 food and 16 agent slots of 3).
 pub const MAX_VIEW: usize = 6 * MAX_ENTITIES;
 
@@ -414,4 +436,29 @@ fn shift_to_own_reading(
         (i32::from(p.ar[a]), want)
     };
     move_agent(params, shape, p, a, r, c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::stream;
+
+    #[test]
+    fn own_coordinates_are_drawn_by_prior_and_reading_by_hand() {
+        let mut rng = stream(7, 0);
+        // 1.4 on a side of 8 at sight 2: the dither gives 1 (0.6) or 2 (0.4); a 1 is
+        // kept 1 time in 6 (one cell against the six the sight stands for), so it ends
+        // at 0.6 / 6 / (0.6 / 6 + 0.4) = 0.2.
+        let draws = 200_000;
+        let ones = (0..draws)
+            .filter(|_| dither_own(1.4, 8, 2, &mut rng) == 1)
+            .count();
+        let share = ones as f64 / f64::from(draws);
+        assert!((share - 0.2).abs() < 0.005, "{share}");
+        // At or past the sight every draw is kept: the plain dither, draw for draw.
+        let (mut a, mut b) = (rng.clone(), rng.clone());
+        for _ in 0..1000 {
+            assert_eq!(dither_own(3.3, 8, 2, &mut a), dither(3.3, &mut b));
+        }
+    }
 }

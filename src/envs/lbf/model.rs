@@ -322,8 +322,9 @@ impl LbfModel {
     /// own level and its position where the view pins it down (near the top/left
     /// edges the local coordinate is the absolute one), then the food each agent
     /// sees placed relative to it; prior food that an agent would see is dropped.
-    /// `placed_together`: an agent an earlier agent sees goes where that one sees it
-    /// (the guided variant's start).
+    /// `placed_together`: an agent an earlier agent sees goes where that one sees it,
+    /// and an agent's own coordinates are drawn by their prior as well as the reading
+    /// ([`guide::dither_own`]; the guided variant's start).
     fn observed_particle(
         &self,
         joint_obs: &[f32],
@@ -352,9 +353,18 @@ impl LbfModel {
                     s.min(side - 1) + uniform_index(rng, side - s.min(side - 1))
                 }
             };
-            let local = round(o[self_slot], rows - 1, rng);
+            // The guided start weighs the reading by the coordinate's prior as well.
+            let own = |v: f32, side: usize, rng: &mut Xoshiro256PlusPlus| {
+                if placed_together {
+                    let local = guide::dither_own(v, side as i32, s as i32, rng);
+                    local.clamp(0, side as i32 - 1) as usize
+                } else {
+                    round(v, side - 1, rng)
+                }
+            };
+            let local = own(o[self_slot], rows, rng);
             p.ar[a] = pin(local, rows, rng) as u8;
-            let local = round(o[self_slot + 1], cols - 1, rng);
+            let local = own(o[self_slot + 1], cols, rng);
             p.ac[a] = pin(local, cols, rng) as u8;
             if placed_together
                 && let Some((r, c)) = self.seen_at(&cell_rules, joint_obs, &p, a, rng)
