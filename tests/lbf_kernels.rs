@@ -124,7 +124,23 @@ proptest! {
             model.propose(&mut batch, 0..j, &joint, &sum, plan, &mut rng);
         }
         for i in 0..j {
-            prop_assert!(model.is_valid(&batch.get(i)), "{:?}", model.state(&batch, i));
+            prop_assert!(model.is_reachable(&batch.get(i)), "{:?}", model.state(&batch, i));
+        }
+        // The lane mutation keeps the config's food range alone; the guided step after
+        // it, even with no copy proposed, ties the food levels to the agents' again.
+        let rates = MutationRates { step: 1.0, attribute: 1.0, redraw: 1.0 };
+        let all: Vec<u32> = (0..j as u32).collect();
+        let none = Proposal { share: 0.0, ..Proposal::every_copy(1) };
+        for _ in 0..10 {
+            model.refill(&mut batch, &all, 0, &rates, &mut rng);
+            model.propose(&mut batch, 0..j, &joint, &sum, none, &mut rng);
+        }
+        for i in 0..j {
+            prop_assert!(model.is_reachable(&batch.get(i)), "{:?}", model.state(&batch, i));
+        }
+        model.sample_guided(&mut batch, &joint, &mut rng);
+        for i in 0..j {
+            prop_assert!(model.is_reachable(&batch.get(i)), "{:?}", model.state(&batch, i));
         }
     }
 
@@ -145,6 +161,7 @@ proptest! {
             sight: spec.sight().min(255) as i32,
             agent_levels: (1, 1),
             food_levels: (1, 1),
+            food_rule: pfmarl::envs::lbf::mutation::FoodRule::Range,
             thresholds: [0; 3],
         };
         let len = spec.vector_obs_len();

@@ -266,7 +266,8 @@ fn propose_food(
             .filter(|&g| g != f && visible(p, g) && (p.fr[g], p.fc[g]) < (p.fr[f], p.fc[f]))
             .count()
     };
-    let level = level.clamp(params.food_levels.0.max(1), params.food_levels.1);
+    let (lo, hi) = super::mutation::food_level_bounds(params, p, shape.agents);
+    let level = level.clamp(lo, hi);
     let in_slot = (0..nf).find(|&f| visible(p, f) && rank(p, f) == slot);
     let (f, r, c) = match in_slot {
         Some(f) => {

@@ -9,7 +9,7 @@ use super::env::LbfEnv;
 use super::guide;
 use super::kernels::{self, KernelShape};
 use super::mutation::{
-    self, GROUP, IntLanes, LaneRng, MutationLanes, MutationParams, V, copy_draws,
+    self, FoodRule, GROUP, IntLanes, LaneRng, MutationLanes, MutationParams, V, copy_draws,
 };
 use super::particles::{LaneWindow, LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
@@ -104,6 +104,19 @@ impl LbfModel {
         lbf_obs_layout(&self.spec)
     }
 
+    /// Whether particle `p` is valid ([`LbfModel::is_valid`]) and its food levels keep
+    /// the spawn rule's tie to the agent levels too (`mutation::food_level_bounds`),
+    /// as the guided filter's particles do. The paper's mutation keeps the config's
+    /// range only.
+    pub fn is_reachable(&self, p: &LbfParticle) -> bool {
+        let params = self.mutation_params(&MutationRates::default());
+        let (lo, hi) = mutation::food_level_bounds(&params, p, self.shape.agents);
+        self.is_valid(p)
+            && p.fl[..self.shape.foods]
+                .iter()
+                .all(|&l| l == 0 || (lo..=hi).contains(&i32::from(l)))
+    }
+
     /// Whether particle `p` keeps the invariants of reachable states.
     pub fn is_valid(&self, p: &LbfParticle) -> bool {
         p.to_state(self.shape.agents, self.shape.foods, 0)
@@ -128,6 +141,14 @@ impl LbfModel {
                 i32::from(self.agent_levels.1),
             ),
             food_levels: (i32::from(self.food_levels.0), i32::from(self.food_levels.1)),
+            food_rule: match (
+                self.spec.max_food_level().is_some(),
+                self.spec.config().force_coop,
+            ) {
+                (true, _) => FoodRule::Range,
+                (false, false) => FoodRule::UpToAgents,
+                (false, true) => FoodRule::AtAgents,
+            },
             thresholds: [t(rates.step), t(rates.attribute), t(rates.redraw)],
         }
     }
@@ -181,6 +202,8 @@ impl LbfModel {
             foods: self.shape.foods,
             levels: self.shape.levels,
         };
+        // Every copy, mutated or not, within the spawn rule's food levels.
+        mutation::fit_food_levels_columns(&params, batch, slots.clone());
         let Some(stride) = crate::filter::proposal_stride(plan.share) else {
             return;
         };
@@ -188,6 +211,10 @@ impl LbfModel {
         let first = slots.start + uniform_index(rng, stride);
         for i in (first..slots.end).step_by(stride) {
             let mut p = batch.get(i);
+            if let Some(levels) = &levels {
+                // The food levels' bounds follow the agent levels the copy ends with.
+                p.al[..self.shape.agents].copy_from_slice(&levels[..self.shape.agents]);
+            }
             // No draw at a share of 0, so a plan without rebuilds draws as before.
             if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
                 if let Some(q) = self.rebuilt_particle(&p, joint_obs, plan.keep_within, rng) {
@@ -201,6 +228,7 @@ impl LbfModel {
             if let Some(levels) = &levels {
                 p.al[..self.shape.agents].copy_from_slice(&levels[..self.shape.agents]);
             }
+            mutation::fit_food_levels(&params, &mut p, (self.shape.agents, self.shape.foods));
             batch.set(i, &p);
         }
     }
@@ -461,6 +489,9 @@ impl LbfModel {
                     }
                 }
             }
+        }
+        if placed_together {
+            mutation::fit_food_levels(&cell_rules, &mut p, (n, nf));
         }
         if self.is_valid(&p) { p } else { prior }
     }

@@ -22,7 +22,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub use super::lanes::{IntLanes, Lanes};
-use super::particles::{LbfParticle, MAX_ENTITIES};
+use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
 use wide::{i8x16, i8x32, i16x16, u32x8};
 
 /// Random 16-bit draws one copy's mutation consumes.
@@ -50,9 +50,112 @@ pub struct MutationParams {
     pub agent_levels: (i32, i32),
     /// Food level range (lowest, highest; a level never goes below 1).
     pub food_levels: (i32, i32),
+    /// How the spawn rule ties a food's level to the agents' ([`food_level_bounds`]).
+    pub food_rule: FoodRule,
     /// Fire thresholds of the step, attribute and redraw kinds: a kind fires when its
     /// 15-bit draw is below `rate * 32768` (so rate 1 always fires, 0 never).
     pub thresholds: [i32; 3],
+}
+
+/// How lbforaging's spawn rule bounds a food's level beyond the config's range.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FoodRule {
+    /// A fixed `max_food_level`: the config's range alone.
+    Range,
+    /// No fixed maximum: at most the sum of the (up to) three lowest agent levels.
+    UpToAgents,
+    /// No fixed maximum and `force_coop`: exactly that sum.
+    AtAgents,
+}
+
+/// The food levels (lowest, highest) the spawn rule allows beside the agent levels of
+/// `p` (its first `agents`), within the config's range ([`FoodRule`]). A particle with
+/// a food outside them is one the episode cannot reach.
+pub fn food_level_bounds(params: &MutationParams, p: &LbfParticle, agents: usize) -> (i32, i32) {
+    let (lo, hi) = (params.food_levels.0.max(1), params.food_levels.1);
+    if params.food_rule == FoodRule::Range {
+        return (lo, hi);
+    }
+    let top = lowest_three_sum(&p.al[..agents]).clamp(lo, hi);
+    match params.food_rule {
+        FoodRule::AtAgents => (top, top),
+        _ => (lo, top),
+    }
+}
+
+/// The sum of the (up to) three lowest of `levels`.
+fn lowest_three_sum(levels: &[u8]) -> i32 {
+    let mut low = [u8::MAX; 3];
+    for &l in levels {
+        if l < low[2] {
+            low[2] = l;
+            low.sort_unstable();
+        }
+    }
+    low[..levels.len().min(3)]
+        .iter()
+        .map(|&l| i32::from(l))
+        .sum()
+}
+
+/// Every live food level of `p` moved into [`food_level_bounds`].
+pub fn fit_food_levels(params: &MutationParams, p: &mut LbfParticle, (n, nf): (usize, usize)) {
+    if params.food_rule == FoodRule::Range {
+        return;
+    }
+    let (lo, hi) = food_level_bounds(params, p, n);
+    for l in p.fl[..nf].iter_mut().filter(|l| **l > 0) {
+        *l = i32::from(*l).clamp(lo, hi) as u8;
+    }
+}
+
+/// [`fit_food_levels`] on the particles `slots` of `batch`, column by column (the
+/// refill's lane mutation keeps the config's range only, and it runs on every copy).
+pub fn fit_food_levels_columns(
+    params: &MutationParams,
+    batch: &mut LbfColumns,
+    slots: std::ops::Range<usize>,
+) {
+    const CHUNK: usize = 64;
+    if params.food_rule == FoodRule::Range {
+        return;
+    }
+    let (n, nf) = (batch.agents(), batch.foods());
+    let (lo, hi) = (params.food_levels.0.max(1), params.food_levels.1);
+    // Where each level column starts in the bytes.
+    let agent_cols: [usize; MAX_ENTITIES] = std::array::from_fn(|a| batch.agent_level(a));
+    let food_cols: [usize; MAX_ENTITIES] = std::array::from_fn(|f| batch.food_level(f));
+    let bytes = batch.bytes_mut();
+    for start in slots.clone().step_by(CHUNK) {
+        let w = CHUNK.min(slots.end - start);
+        // The three lowest agent levels of each lane, in order.
+        let mut low = [[u8::MAX; CHUNK]; 3];
+        for &c in &agent_cols[..n] {
+            let col = &bytes[c + start..][..w];
+            for (i, &l) in col.iter().enumerate() {
+                let (l0, l1, l2) = (low[0][i], low[1][i], low[2][i]);
+                low[2][i] = l2.min(l).max(l1);
+                low[1][i] = l1.min(l).max(l0);
+                low[0][i] = l0.min(l);
+            }
+        }
+        let mut top = [0u8; CHUNK];
+        for (i, t) in top[..w].iter_mut().enumerate() {
+            let sum: i32 = low[..n.min(3)].iter().map(|row| i32::from(row[i])).sum();
+            *t = sum.clamp(lo, hi) as u8;
+        }
+        for &c in &food_cols[..nf] {
+            let col = &mut bytes[c + start..][..w];
+            for (l, &t) in col.iter_mut().zip(&top) {
+                if *l > 0 {
+                    *l = match params.food_rule {
+                        FoodRule::AtAgents => t,
+                        _ => (*l).clamp(lo as u8, t),
+                    };
+                }
+            }
+        }
+    }
 }
 
 impl MutationParams {
@@ -585,6 +688,81 @@ const _: () = assert!(4 * MAX_ENTITIES <= i16::MAX as usize);
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn params_with(food_rule: FoodRule) -> MutationParams {
+        MutationParams {
+            rows: 8,
+            cols: 8,
+            sight: 2,
+            agent_levels: (1, 3),
+            food_levels: (1, 9),
+            food_rule,
+            thresholds: [0; 3],
+        }
+    }
+
+    #[test]
+    fn food_level_bounds_follow_the_three_lowest_agent_levels_by_hand() {
+        let mut p = LbfParticle::default();
+        p.al[..4].copy_from_slice(&[3, 1, 2, 2]);
+        // The three lowest of 3, 1, 2, 2: 1 + 2 + 2 = 5; of the first two: 4.
+        assert_eq!(
+            food_level_bounds(&params_with(FoodRule::UpToAgents), &p, 4),
+            (1, 5)
+        );
+        assert_eq!(
+            food_level_bounds(&params_with(FoodRule::UpToAgents), &p, 2),
+            (1, 4)
+        );
+        assert_eq!(
+            food_level_bounds(&params_with(FoodRule::AtAgents), &p, 4),
+            (5, 5)
+        );
+        assert_eq!(
+            food_level_bounds(&params_with(FoodRule::Range), &p, 4),
+            (1, 9)
+        );
+        // Within the config's range: 3 + 3 + 3 = 9 against a top of 7.
+        let mut capped = params_with(FoodRule::UpToAgents);
+        capped.food_levels = (2, 7);
+        p.al[..3].copy_from_slice(&[3, 3, 3]);
+        assert_eq!(food_level_bounds(&capped, &p, 3), (2, 7));
+        // A food above the bound moves down to it, an absent one (0) stays absent.
+        p.fl[..3].copy_from_slice(&[8, 0, 1]);
+        fit_food_levels(&capped, &mut p, (3, 3));
+        assert_eq!(p.fl[..3], [7, 0, 2]);
+    }
+
+    #[test]
+    fn the_column_fit_is_the_particle_fit_on_every_lane() {
+        let mut rng = crate::rng::stream(11, 0);
+        for rule in [FoodRule::UpToAgents, FoodRule::AtAgents] {
+            for (n, nf) in [(1, 1), (2, 2), (3, 3), (5, 2)] {
+                let params = params_with(rule);
+                let j = 150;
+                let mut batch = LbfColumns::new(j, n, nf);
+                let mut want = Vec::new();
+                for i in 0..j {
+                    let mut p = LbfParticle::default();
+                    for a in 0..n {
+                        p.al[a] = 1 + crate::rng::uniform_index(&mut rng, 3) as u8;
+                    }
+                    for f in 0..nf {
+                        p.fl[f] = crate::rng::uniform_index(&mut rng, 10) as u8;
+                    }
+                    batch.set(i, &p);
+                    if (7..140).contains(&i) {
+                        fit_food_levels(&params, &mut p, (n, nf));
+                    }
+                    want.push(p);
+                }
+                fit_food_levels_columns(&params, &mut batch, 7..140);
+                for (i, p) in want.iter().enumerate() {
+                    assert_eq!(batch.get(i), *p, "{rule:?}, {n} agents, particle {i}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn lane_rng_matches_scalar_xoshiro128plusplus() {

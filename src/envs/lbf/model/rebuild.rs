@@ -100,7 +100,7 @@ impl LbfModel {
         for a in 0..n {
             let o = &joint_obs[a * len..(a + 1) * len];
             guide::view_into(&rules, view_shape, base, a, &mut base_view);
-            let (pa, (lo, hi)) = (origin(&p, a), self.food_levels);
+            let pa = origin(&p, a);
             for k in 0..nf {
                 let hb = &base_view[3 * k..3 * k + 3];
                 let live = hb[2] > 0.5;
@@ -116,7 +116,8 @@ impl LbfModel {
                     continue;
                 }
                 let (r, c) = (pa.0 + pick(0, rng), pa.1 + pick(1, rng));
-                let level = level.clamp(i32::from(lo.max(1)), i32::from(hi)) as u8;
+                let (lo, hi) = mutation::food_level_bounds(&rules, &p, n);
+                let level = level.clamp(lo, hi) as u8;
                 let duplicate =
                     (0..next).any(|g| (i32::from(p.fr[g]), i32::from(p.fc[g])) == (r, c));
                 if !duplicate && mutation::food_cell_ok(&rules, &p, r, c, usize::MAX, (n, nf)) {
@@ -164,8 +165,8 @@ impl LbfModel {
             }
         }
         // Every placement above kept the cell rules, so this holds by construction
-        // (`is_valid` builds a state, and the update allocates nothing).
-        debug_assert!(self.is_valid(&p), "{p:?}");
+        // (`is_reachable` builds a state, and the update allocates nothing).
+        debug_assert!(self.is_reachable(&p), "{p:?}");
         Some(p)
     }
 }
