@@ -23,7 +23,7 @@
 
 pub use super::lanes::{IntLanes, Lanes};
 use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
-use wide::{i8x16, i8x32, i16x16, u32x8};
+use wide::{i8x16, i8x32, i16x16, u8x32, u32x8};
 
 /// Random 16-bit draws one copy's mutation consumes.
 pub const DRAWS: usize = 16;
@@ -83,14 +83,14 @@ pub fn food_level_bounds(params: &MutationParams, p: &LbfParticle, agents: usize
     }
 }
 
-/// The sum of the (up to) three lowest of `levels`.
+/// The sum of the (up to) three lowest of `levels`: each level inserted into the three
+/// lowest so far by a min/max network, as [`fit_food_levels_columns`] does on lanes.
 fn lowest_three_sum(levels: &[u8]) -> i32 {
     let mut low = [u8::MAX; 3];
     for &l in levels {
-        if l < low[2] {
-            low[2] = l;
-            low.sort_unstable();
-        }
+        low[2] = low[2].min(l).max(low[1]);
+        low[1] = low[1].min(l).max(low[0]);
+        low[0] = low[0].min(l);
     }
     low[..levels.len().min(3)]
         .iter()
@@ -109,50 +109,68 @@ pub fn fit_food_levels(params: &MutationParams, p: &mut LbfParticle, (n, nf): (u
     }
 }
 
-/// [`fit_food_levels`] on the particles `slots` of `batch`, column by column (the
-/// refill's lane mutation keeps the config's range only, and it runs on every copy).
+/// [`fit_food_levels`] on the particles `slots` of `batch`, 32 lanes of the level
+/// columns at a time (the refill's lane mutation keeps the config's range only, and
+/// this runs on every copy of every guided update).
 pub fn fit_food_levels_columns(
     params: &MutationParams,
     batch: &mut LbfColumns,
     slots: std::ops::Range<usize>,
 ) {
-    const CHUNK: usize = 64;
+    const W: usize = 32;
     if params.food_rule == FoodRule::Range {
         return;
     }
     let (n, nf) = (batch.agents(), batch.foods());
-    let (lo, hi) = (params.food_levels.0.max(1), params.food_levels.1);
+    // Levels fit a byte (`LbfModel::new` refuses larger ranges).
+    let (lo, hi) = (
+        params.food_levels.0.max(1) as u8,
+        params.food_levels.1 as u8,
+    );
+    let exact = params.food_rule == FoodRule::AtAgents;
     // Where each level column starts in the bytes.
     let agent_cols: [usize; MAX_ENTITIES] = std::array::from_fn(|a| batch.agent_level(a));
     let food_cols: [usize; MAX_ENTITIES] = std::array::from_fn(|f| batch.food_level(f));
     let bytes = batch.bytes_mut();
-    for start in slots.clone().step_by(CHUNK) {
-        let w = CHUNK.min(slots.end - start);
-        // The three lowest agent levels of each lane, in order.
-        let mut low = [[u8::MAX; CHUNK]; 3];
+    let mut i = slots.start;
+    while i + W <= slots.end {
+        let load = |bytes: &[u8], c: usize| {
+            let lanes: [u8; W] = bytes[c + i..c + i + W].try_into().expect("32 lanes");
+            u8x32::new(lanes)
+        };
+        // The three lowest agent levels of each lane, in order, then their sum.
+        let mut low = [u8x32::splat(u8::MAX); 3];
         for &c in &agent_cols[..n] {
-            let col = &bytes[c + start..][..w];
-            for (i, &l) in col.iter().enumerate() {
-                let (l0, l1, l2) = (low[0][i], low[1][i], low[2][i]);
-                low[2][i] = l2.min(l).max(l1);
-                low[1][i] = l1.min(l).max(l0);
-                low[0][i] = l0.min(l);
-            }
+            let l = load(bytes, c);
+            low[2] = low[2].min(l).max(low[1]);
+            low[1] = low[1].min(l).max(low[0]);
+            low[0] = low[0].min(l);
         }
-        let mut top = [0u8; CHUNK];
-        for (i, t) in top[..w].iter_mut().enumerate() {
-            let sum: i32 = low[..n.min(3)].iter().map(|row| i32::from(row[i])).sum();
-            *t = sum.clamp(lo, hi) as u8;
-        }
+        let sum = low[..n.min(3)]
+            .iter()
+            .fold(u8x32::splat(0), |s, &l| s.saturating_add(l));
+        let top = sum.max(u8x32::splat(lo)).min(u8x32::splat(hi));
         for &c in &food_cols[..nf] {
-            let col = &mut bytes[c + start..][..w];
-            for (l, &t) in col.iter_mut().zip(&top) {
-                if *l > 0 {
-                    *l = match params.food_rule {
-                        FoodRule::AtAgents => t,
-                        _ => (*l).clamp(lo as u8, t),
-                    };
-                }
+            let l = load(bytes, c);
+            // Live levels are within the range already, so `min` keeps them at least
+            // `lo`, and an absent food (0) stays absent either way.
+            let fit = if exact {
+                top & !l.simd_eq(u8x32::splat(0))
+            } else {
+                l.min(top)
+            };
+            bytes[c + i..c + i + W].copy_from_slice(&fit.to_array());
+        }
+        i += W;
+    }
+    for k in i..slots.end {
+        let levels: [u8; MAX_ENTITIES] =
+            std::array::from_fn(|a| if a < n { bytes[agent_cols[a] + k] } else { 0 });
+        let top = lowest_three_sum(&levels[..n]).clamp(i32::from(lo), i32::from(hi)) as u8;
+        for &c in &food_cols[..nf] {
+            let l = &mut bytes[c + k];
+            if *l > 0 {
+                *l = if exact { top } else { (*l).min(top) };
             }
         }
     }
