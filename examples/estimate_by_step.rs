@@ -7,7 +7,9 @@
 //!
 //! Defaults: Foraging-2s-8x8-2p-2f-v3, sigma 0.5, 200 episodes, the guided defaults
 //! (`Guided::for_sigma`), J = 1024. The H1 agents act on their clean observation, so
-//! every episode follows the same path whatever the filter does. With `VERBOSE` set in
+//! every episode follows the same path whatever the filter does; with `ON_ESTIMATE` set
+//! they act on the estimate's observation instead, as `pfmarl eval`'s filtered agents
+//! do (with the env's masks). With `VERBOSE` set in
 //! the environment, each wrong agent-step is printed with the truth and the estimate.
 //!
 //! With `CEILING` set, every particle's view is read as well (J views per agent-step,
@@ -41,6 +43,11 @@ fn main() {
         ..Guided::with_tempering(tempering, sigma)
     };
     let verbose = std::env::var_os("VERBOSE").is_some();
+    let on_estimate = std::env::var_os("ON_ESTIMATE").is_some();
+    let particles = std::env::var("PARTICLES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(FilterConfig::default().particles);
     let mut ceiling = std::env::var_os("CEILING").map(|_| Ceiling {
         exact_power: 1.0 / tempering,
         ..Ceiling::default()
@@ -67,6 +74,7 @@ fn main() {
         let model = LbfModel::new(spec.clone()).expect("registered ids fit the kernels");
         let config = FilterConfig {
             seed,
+            particles,
             variant: Variant::Guided(guided),
             ..FilterConfig::default()
         };
@@ -79,10 +87,20 @@ fn main() {
             .collect();
         let mut view = LbfView::default();
         let mut estimate_env = LbfEnv::new(spec.clone(), 0);
+        estimate_env
+            .set_state(&filter.map_estimate())
+            .expect("particles are reachable states");
+        estimate_env.joint_vector_observation_into(&mut seen);
+        for a in 0..n {
+            let same = clean[a * len..(a + 1) * len] == seen[a * len..(a + 1) * len];
+            by_step[0].0 += usize::from(same);
+            by_step[0].1 += 1;
+        }
         for step in 1.. {
+            let acted_on = if on_estimate { &seen } else { &clean };
             let actions: Vec<Action> = (0..n)
                 .map(|i| {
-                    view.fill_from_vector_obs(&clean[i * len..(i + 1) * len], &spec);
+                    view.fill_from_vector_obs(&acted_on[i * len..(i + 1) * len], &spec);
                     agents[i].act(&view, env.valid_actions(i))
                 })
                 .collect();
@@ -127,11 +145,11 @@ fn main() {
         .fold((0, 0), |acc, t| (acc.0 + t.0, acc.1 + t.1));
     println!(
         "{id}, sigma {sigma}, {episodes} episodes, J = {}: observation exact at {:.1}% of agent-steps",
-        FilterConfig::default().particles,
+        particles,
         100.0 * exact as f64 / total.max(1) as f64
     );
     println!("| step | exact | agent-steps |\n|---|---|---|");
-    for (step, &(exact, total)) in by_step.iter().enumerate().skip(1) {
+    for (step, &(exact, total)) in by_step.iter().enumerate() {
         if total > 0 {
             let label = if step == LAST_STEP {
                 format!("{LAST_STEP}+")

@@ -83,6 +83,32 @@ pub fn view_into(
     a: usize,
     out: &mut [f32],
 ) {
+    view_slots_into(params, shape, p, a, out);
+}
+
+/// Which entity fills each slot of a view ([`view_into`]'s order), so that a proposal
+/// on a slot finds its entity without ranking the view again.
+#[derive(Clone, Copy, Debug, Default)]
+struct ViewSlots {
+    /// Food slot `k`'s food, for `k < foods`.
+    food: [u8; MAX_ENTITIES],
+    foods: usize,
+    /// Agent slot `k`'s agent (slot 0: the observer), for `k < agents`.
+    agent: [u8; MAX_ENTITIES],
+    agents: usize,
+    /// The visible food as bits.
+    visible: u32,
+}
+
+/// [`view_into`], returning which entity fills each slot.
+fn view_slots_into(
+    params: &MutationParams,
+    shape: ViewShape,
+    p: &LbfParticle,
+    a: usize,
+    out: &mut [f32],
+) -> ViewSlots {
+    let mut slots = ViewSlots::default();
     let (n, nf) = (shape.agents, shape.foods);
     let width = shape.agent_width();
     let s = params.sight;
@@ -117,7 +143,10 @@ pub fn view_into(
             (i32::from(p.fc[f]) - origin.1) as f32,
             f32::from(p.fl[f]),
         ]);
+        slots.food[rank] = f as u8;
     }
+    slots.foods = visible.count_ones() as usize;
+    slots.visible = visible;
     let put = |slot: &mut [f32], b: usize| {
         slot[0] = (i32::from(p.ar[b]) - origin.0) as f32;
         slot[1] = (i32::from(p.ac[b]) - origin.1) as f32;
@@ -126,22 +155,27 @@ pub fn view_into(
         }
     };
     // Self first, then the others it sees by index (at most n - 1: every one fits).
-    let mut slots = agents.chunks_exact_mut(width);
-    if let Some(slot) = slots.next() {
+    let mut entries = agents.chunks_exact_mut(width);
+    if let Some(slot) = entries.next() {
         put(slot, a);
+        slots.agent[0] = a as u8;
+        slots.agents = 1;
     }
     for b in (0..n).filter(|&b| b != a && sees(params, p, b, origin)) {
-        if let Some(slot) = slots.next() {
+        if let Some(slot) = entries.next() {
             put(slot, b);
+            slots.agent[slots.agents] = b as u8;
+            slots.agents += 1;
         }
     }
-    for slot in slots {
+    for slot in entries {
         slot[0] = -1.0;
         slot[1] = -1.0;
         if width == 3 {
             slot[2] = 0.0;
         }
     }
+    slots
 }
 
 /// Moves one entry of `p` toward `joint_obs`; true when `p` changed. The agent is
@@ -168,7 +202,7 @@ pub fn propose_one(
     let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
     let origin = (pr - s.min(pr), pc - s.min(pc));
     let mut h = [0.0f32; MAX_VIEW];
-    view_into(params, shape, p, a, &mut h);
+    let slots = view_slots_into(params, shape, p, a, &mut h);
     let mut total = 0.0f32;
     for (hv, ov) in h[..len].iter_mut().zip(o) {
         // The view's buffer becomes the running sum of the entries' draw weights.
@@ -188,8 +222,8 @@ pub fn propose_one(
             shape,
             p,
             &o[3 * target..3 * target + 3],
+            &slots,
             target,
-            a,
             origin,
             coord,
             rng,
@@ -207,12 +241,10 @@ pub fn propose_one(
             return false; // nothing seen in that slot
         }
         // The slot-th visible other agent, by index, as the observation lists them.
-        let Some(b) = (0..n)
-            .filter(|&b| b != a && sees(params, p, b, origin))
-            .nth(slot - 1)
-        else {
+        if slot >= slots.agents {
             return false;
-        };
+        }
+        let b = usize::from(slots.agent[slot]);
         match coord {
             2 => set_agent_level(params, p, b, dither(o[e + 2], rng)),
             0 => {
@@ -234,18 +266,18 @@ pub(super) fn sees(params: &MutationParams, p: &LbfParticle, b: usize, origin: (
     (0..=2 * params.sight).contains(&lr) && (0..=2 * params.sight).contains(&lc)
 }
 
-/// The food entry `entry` (row, col, level as agent `a` reads slot `slot`): the
-/// particle's food in that slot (its visible food in row-major order) gets the
-/// reading's coordinate or level; when the particle shows fewer food, a live food
-/// that agent does not see is placed there whole.
+/// The food entry `entry` (row, col, level as the observer reads slot `slot` of the view
+/// `slots` describes): the particle's food in that slot (its visible food in row-major
+/// order) gets the reading's coordinate or level; when the particle shows fewer food,
+/// a live food that agent does not see is placed there whole.
 #[allow(clippy::too_many_arguments)]
 fn propose_food(
     params: &MutationParams,
     shape: ViewShape,
     p: &mut LbfParticle,
     entry: &[f32],
+    slots: &ViewSlots,
     slot: usize,
-    a: usize,
     origin: (i32, i32),
     coord: usize,
     rng: &mut Xoshiro256PlusPlus,
@@ -255,41 +287,27 @@ fn propose_food(
     if level < 1 {
         return false; // nothing seen in that slot
     }
-    let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
-    let visible = |p: &LbfParticle, f: usize| {
-        p.fl[f] > 0
-            && (i32::from(p.fr[f]) - pr).abs() <= params.sight
-            && (i32::from(p.fc[f]) - pc).abs() <= params.sight
-    };
-    let rank = |p: &LbfParticle, f: usize| {
-        (0..nf)
-            .filter(|&g| g != f && visible(p, g) && (p.fr[g], p.fc[g]) < (p.fr[f], p.fc[f]))
-            .count()
-    };
     let (lo, hi) = super::mutation::food_level_bounds(params, p, shape.agents);
     let level = level.clamp(lo, hi);
-    let in_slot = (0..nf).find(|&f| visible(p, f) && rank(p, f) == slot);
-    let (f, r, c) = match in_slot {
-        Some(f) => {
-            let (r, c) = (i32::from(p.fr[f]), i32::from(p.fc[f]));
-            match coord {
-                0 => (f, origin.0 + dither(entry[0], rng), c),
-                1 => (f, r, origin.1 + dither(entry[1], rng)),
-                _ => {
-                    let changed = i32::from(p.fl[f]) != level;
-                    p.fl[f] = level as u8;
-                    return changed;
-                }
+    let (f, r, c) = if slot < slots.foods {
+        let f = usize::from(slots.food[slot]);
+        let (r, c) = (i32::from(p.fr[f]), i32::from(p.fc[f]));
+        match coord {
+            0 => (f, origin.0 + dither(entry[0], rng), c),
+            1 => (f, r, origin.1 + dither(entry[1], rng)),
+            _ => {
+                let changed = i32::from(p.fl[f]) != level;
+                p.fl[f] = level as u8;
+                return changed;
             }
         }
-        None => {
-            let Some(f) = (0..nf).find(|&f| p.fl[f] > 0 && !visible(p, f)) else {
-                return false;
-            };
-            let r = origin.0 + dither(entry[0], rng);
-            let c = origin.1 + dither(entry[1], rng);
-            return place_food(params, shape, p, f, (r, c), level as u8);
-        }
+    } else {
+        let Some(f) = (0..nf).find(|&f| p.fl[f] > 0 && slots.visible >> f & 1 == 0) else {
+            return false;
+        };
+        let r = origin.0 + dither(entry[0], rng);
+        let c = origin.1 + dither(entry[1], rng);
+        return place_food(params, shape, p, f, (r, c), level as u8);
     };
     if (r, c) == (i32::from(p.fr[f]), i32::from(p.fc[f])) {
         return false;

@@ -210,10 +210,14 @@ impl LbfModel {
         let levels = self.levels_read(reading_sum, plan.readings);
         let first = slots.start + uniform_index(rng, stride);
         for i in (first..slots.end).step_by(stride) {
-            let mut p = batch.get(i);
+            let drawn = batch.get(i);
+            let mut p = drawn;
             if let Some(levels) = &levels {
                 // The food levels' bounds follow the agent levels the copy ends with.
-                p.al[..self.shape.agents].copy_from_slice(&levels[..self.shape.agents]);
+                // (A loop, not `copy_from_slice`: a few bytes, no call.)
+                for (l, &v) in p.al.iter_mut().zip(levels).take(self.shape.agents) {
+                    *l = v;
+                }
             }
             // No draw at a share of 0, so a plan without rebuilds draws as before.
             if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
@@ -226,10 +230,15 @@ impl LbfModel {
                 }
             }
             if let Some(levels) = &levels {
-                p.al[..self.shape.agents].copy_from_slice(&levels[..self.shape.agents]);
+                for (l, &v) in p.al.iter_mut().zip(levels).take(self.shape.agents) {
+                    *l = v;
+                }
             }
             mutation::fit_food_levels(&params, &mut p, (self.shape.agents, self.shape.foods));
-            batch.set(i, &p);
+            // Many proposals leave the copy as it was (the reading rounds to its value).
+            if p != drawn {
+                batch.set(i, &p);
+            }
         }
     }
 

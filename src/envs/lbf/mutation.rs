@@ -71,12 +71,20 @@ pub enum FoodRule {
 /// The food levels (lowest, highest) the spawn rule allows beside the agent levels of
 /// `p` (its first `agents`), within the config's range ([`FoodRule`]). A particle with
 /// a food outside them is one the episode cannot reach.
+#[inline]
 pub fn food_level_bounds(params: &MutationParams, p: &LbfParticle, agents: usize) -> (i32, i32) {
     let (lo, hi) = (params.food_levels.0.max(1), params.food_levels.1);
     if params.food_rule == FoodRule::Range {
         return (lo, hi);
     }
-    let top = lowest_three_sum(&p.al[..agents]).clamp(lo, hi);
+    let levels = &p.al[..agents];
+    // Three agents or fewer: the sum of them all.
+    let top = if agents <= 3 {
+        levels.iter().map(|&l| i32::from(l)).sum()
+    } else {
+        lowest_three_sum(levels)
+    }
+    .clamp(lo, hi);
     match params.food_rule {
         FoodRule::AtAgents => (top, top),
         _ => (lo, top),

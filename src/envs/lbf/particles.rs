@@ -160,8 +160,6 @@ pub struct LbfColumns {
     agents: usize,
     foods: usize,
     data: Vec<Block>,
-    /// For column c, where its value sits in an [`LbfParticle`] viewed as bytes.
-    particle_offset: [u8; 6 * MAX_ENTITIES],
 }
 
 /// One particle read out of the columns (fixed capacity, no allocation).
@@ -203,7 +201,6 @@ impl LbfColumns {
             // One block of tail padding, so that 16-lane loads of a short last group
             // of the last column stay inside the buffer.
             data: vec![Block([0; LANE_BLOCK]); columns * stride / LANE_BLOCK + 1],
-            particle_offset: particle_offsets(agents, foods),
         }
     }
 
@@ -286,15 +283,28 @@ impl LbfColumns {
 
     /// Particle `i`.
     pub fn get(&self, i: usize) -> LbfParticle {
-        assert!(i < self.stride, "particle {i} out of range");
+        let (n, nf, stride) = (self.agents, self.foods, self.stride);
+        assert!(i < stride, "particle {i} out of range");
         let mut p = LbfParticle::default();
-        let out: &mut [u8; 6 * MAX_ENTITIES] = bytemuck::cast_mut(&mut p);
-        let bytes = self.bytes();
-        debug_assert_eq!(bytes.len(), self.columns() * self.stride);
-        for (c, &off) in self.particle_offset[..self.columns()].iter().enumerate() {
-            // SAFETY: c < columns and i < stride (asserted above), and the columns are
-            // `columns * stride` bytes, so `c * stride + i` is in bounds.
-            out[usize::from(off)] = unsafe { *bytes.get_unchecked(c * self.stride + i) };
+        // Read field by field, as `set` writes: the columns are the fields' entities in
+        // order, so every byte is one load at a stride from the last.
+        let lane = &self.bytes()[i..];
+        let at = |c: usize| {
+            // SAFETY: every c below is < 3n + 3nf = columns and i < stride (asserted
+            // above); the columns are `columns * stride` bytes, so `c * stride` is in
+            // bounds of `lane`, which starts at byte i.
+            unsafe { *lane.get_unchecked(c * stride) }
+        };
+        for e in 0..n {
+            p.ar[e] = at(e);
+            p.ac[e] = at(n + e);
+            p.al[e] = at(2 * n + e);
+        }
+        let food = 3 * n;
+        for f in 0..nf {
+            p.fr[f] = at(food + f);
+            p.fc[f] = at(food + nf + f);
+            p.fl[f] = at(food + 2 * nf + f);
         }
         p
     }
@@ -573,27 +583,6 @@ const fn close_up_table() -> [[u8; 16]; 9] {
         p += 1;
     }
     table
-}
-
-/// Column c's byte offset inside an [`LbfParticle`] (fields of `MAX_ENTITIES` bytes, in
-/// the columns' order: agent rows, cols, levels, food rows, cols, levels).
-fn particle_offsets(agents: usize, foods: usize) -> [u8; 6 * MAX_ENTITIES] {
-    let mut off = [0u8; 6 * MAX_ENTITIES];
-    let mut c = 0;
-    for (field, count) in [
-        (0, agents),
-        (1, agents),
-        (2, agents),
-        (3, foods),
-        (4, foods),
-        (5, foods),
-    ] {
-        for e in 0..count {
-            off[c] = (field * MAX_ENTITIES + e) as u8;
-            c += 1;
-        }
-    }
-    off
 }
 
 impl LbfParticle {
