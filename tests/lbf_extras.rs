@@ -71,6 +71,48 @@ fn repeated_resets_of_one_env_match_the_package() {
     );
 }
 
+/// `respawn(seed)` on an env that has played episodes is a fresh env for `seed`, where
+/// `reset(Some(seed))` is not (the stale positions): checked at every seeded reset of
+/// the recorded sequences, in the state each one leaves the env in.
+#[test]
+fn a_respawned_env_is_a_fresh_one_whatever_it_played() {
+    let sequences: Vec<ResetSequence> = read_all("tests/fixtures/lbf_extras/resets.jsonl.gz");
+    let (mut checked, mut reset_differs) = (0, 0);
+    for seq in &sequences {
+        let spec = seq.config.validate().unwrap();
+        let first = seq.episodes[0].seed.expect("the first reset is seeded");
+        let mut env = LbfEnv::new(spec.clone(), first);
+        for (k, ep) in seq.episodes.iter().enumerate() {
+            if k > 0 {
+                if let Some(seed) = ep.seed {
+                    let mut fresh = LbfEnv::new(spec.clone(), seed);
+                    let mut respawned = env.clone();
+                    respawned.respawn(seed);
+                    assert_eq!(respawned.state(), fresh.state(), "{} reset {k}", seq.name);
+                    reset_differs += usize::from(fresh.state() != ep.state);
+                    // The generators agree too: the same actions step both the same way.
+                    let none = vec![Action::None; spec.players()];
+                    respawned.step(&none).unwrap();
+                    fresh.step(&none).unwrap();
+                    assert_eq!(respawned.state(), fresh.state(), "{} reset {k}", seq.name);
+                    checked += 1;
+                }
+                env.reset(ep.seed);
+            }
+            for a in &ep.actions {
+                let actions: Vec<Action> =
+                    a.iter().map(|&c| Action::from_code(c).unwrap()).collect();
+                env.step(&actions).unwrap();
+            }
+        }
+    }
+    assert!(checked >= 60, "{checked}");
+    assert!(
+        reset_differs >= 5,
+        "only {reset_differs} resets differ from a fresh env"
+    );
+}
+
 #[derive(Deserialize)]
 #[serde(untagged)]
 enum Recorded {

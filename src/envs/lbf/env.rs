@@ -77,6 +77,18 @@ impl LbfEnv {
         env
     }
 
+    /// The env as [`LbfEnv::new`] builds it for `seed` on this env's spec, in this env's
+    /// buffers: no earlier episode's positions block cells (as they do on [`LbfEnv::reset`]).
+    /// A filter's start draws a thousand prior states this way without allocating an env
+    /// for each.
+    pub fn respawn(&mut self, seed: u64) {
+        self.positions.clear();
+        self.targets.fill(Pos::new(0, 0));
+        self.loading.fill(false);
+        self.rng = NumpyGenerator::from_seed(seed);
+        self.spawn();
+    }
+
     /// Validates `config` and builds a fresh env reset with `seed`.
     pub fn from_config(config: &LbfConfig, seed: u64) -> Result<Self, LbfConfigError> {
         Ok(Self::new(config.validate()?, seed))

@@ -119,9 +119,14 @@ impl LbfModel {
 
     /// Whether particle `p` keeps the invariants of reachable states.
     pub fn is_valid(&self, p: &LbfParticle) -> bool {
-        p.to_state(self.shape.agents, self.shape.foods, 0)
-            .validate(&self.spec)
-            .is_ok()
+        self.is_valid_in(p, &mut LbfState::default())
+    }
+
+    /// [`LbfModel::is_valid`] with the state it checks written into `scratch` (the
+    /// start checks a thousand particles, and a fresh state allocates).
+    fn is_valid_in(&self, p: &LbfParticle, scratch: &mut LbfState) -> bool {
+        p.write_state(self.shape.agents, self.shape.foods, 0, scratch);
+        scratch.validate(&self.spec).is_ok()
             && (0..self.shape.foods).all(|f| {
                 p.fl[f] == 0
                     || (0..f).all(|g| p.fl[g] == 0 || (p.fr[g], p.fc[g]) != (p.fr[f], p.fc[f]))
@@ -265,9 +270,20 @@ impl LbfModel {
         Some(levels)
     }
 
-    /// A particle from the reset distribution: the exact spawn procedure on a fresh seed.
-    fn prior_particle(&self, rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
-        LbfParticle::from_state(&LbfEnv::new(self.spec.clone(), rng.next_u64()).state())
+    /// A particle from the reset distribution: the exact spawn procedure on a fresh seed,
+    /// in `spawner`'s env.
+    fn prior_particle(&self, spawner: &mut Spawner, rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
+        spawner.env.respawn(rng.next_u64());
+        spawner.env.state_into(&mut spawner.state);
+        LbfParticle::from_state(&spawner.state)
+    }
+
+    /// An env and a state to draw prior particles in, one per batch drawn.
+    fn spawner(&self) -> Spawner {
+        Spawner {
+            env: LbfEnv::new(self.spec.clone(), 0),
+            state: LbfState::default(),
+        }
     }
 
     /// Where an earlier agent's view places agent `b` (row, column, stochastically
@@ -349,8 +365,9 @@ impl LbfModel {
         placed_together: bool,
         rng: &mut Xoshiro256PlusPlus,
     ) {
+        let mut spawner = self.spawner();
         for i in 0..batch.len() {
-            let p = self.observed_particle(joint_obs, placed_together, rng);
+            let p = self.observed_particle(&mut spawner, joint_obs, placed_together, rng);
             batch.set(i, &p);
         }
     }
@@ -364,6 +381,7 @@ impl LbfModel {
     /// ([`guide::dither_own`]; the guided variant's start).
     fn observed_particle(
         &self,
+        spawner: &mut Spawner,
         joint_obs: &[f32],
         placed_together: bool,
         rng: &mut Xoshiro256PlusPlus,
@@ -378,7 +396,7 @@ impl LbfModel {
             (v + unit(rng) as f32 - 0.5).round().clamp(0.0, hi as f32) as usize
         };
         let cell_rules = self.mutation_params(&MutationRates::default());
-        let prior = self.prior_particle(rng);
+        let prior = self.prior_particle(spawner, rng);
         let mut p = prior;
         for a in 0..n {
             let o = &joint_obs[a * len..(a + 1) * len];
@@ -502,7 +520,11 @@ impl LbfModel {
         if placed_together {
             mutation::fit_food_levels(&cell_rules, &mut p, (n, nf));
         }
-        if self.is_valid(&p) { p } else { prior }
+        if self.is_valid_in(&p, &mut spawner.state) {
+            p
+        } else {
+            prior
+        }
     }
 }
 
@@ -581,6 +603,12 @@ fn mutate_copies<
     }
 }
 
+/// The env a batch's prior particles are spawned in ([`LbfModel::prior_particle`]).
+struct Spawner {
+    env: LbfEnv,
+    state: LbfState,
+}
+
 /// The entity layout of an LBF vector observation (see [`LbfModel::obs_layout`]).
 pub fn lbf_obs_layout(spec: &LbfSpec) -> ObsLayout {
     let nf = spec.max_num_food();
@@ -627,8 +655,9 @@ impl Model for LbfModel {
     }
 
     fn sample_prior(&self, batch: &mut LbfColumns, rng: &mut Xoshiro256PlusPlus) {
+        let mut spawner = self.spawner();
         for i in 0..batch.len() {
-            let p = self.prior_particle(rng);
+            let p = self.prior_particle(&mut spawner, rng);
             batch.set(i, &p);
         }
     }

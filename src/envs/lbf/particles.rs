@@ -650,6 +650,29 @@ mod tests {
     use super::*;
 
     #[test]
+    fn get_reads_each_field_from_its_column_by_hand() {
+        // 2 agents, 3 food slots: 15 columns; byte = 16 * column + particle.
+        let mut cols = LbfColumns::new(5, 2, 3);
+        let stride = cols.bytes().len() / 15;
+        for (k, b) in cols.bytes_mut().iter_mut().enumerate() {
+            *b = (16 * (k / stride) + k % stride) as u8;
+        }
+        let p = cols.get(3);
+        // Columns in order: agent rows 0-1, cols 2-3, levels 4-5, food rows 6-8, cols
+        // 9-11, levels 12-14; every unused entry stays 0.
+        assert_eq!(&p.ar[..3], &[3, 19, 0]);
+        assert_eq!(&p.ac[..3], &[35, 51, 0]);
+        assert_eq!(&p.al[..3], &[67, 83, 0]);
+        assert_eq!(&p.fr[..4], &[99, 115, 131, 0]);
+        assert_eq!(&p.fc[..4], &[147, 163, 179, 0]);
+        assert_eq!(&p.fl[..4], &[195, 211, 227, 0]);
+        // And `set` writes back exactly those bytes.
+        let before = cols.bytes().to_vec();
+        cols.set(3, &p);
+        assert_eq!(cols.bytes(), &before[..]);
+    }
+
+    #[test]
     fn lane_windows_read_and_write_each_columns_own_bytes() {
         // Three columns of stride 8 in a 24-byte buffer, byte = 10 * column + lane.
         let mut data: Vec<u8> = (0..24u8).map(|i| 10 * (i / 8) + i % 8).collect();
