@@ -304,10 +304,11 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     } else {
         -1
     };
-    // `keys` as 2j words: the inside's indices listed in the upper j words, then widened
-    // to u64 keys in the lower j (room for j / 2 keys; a larger inside, which a bracket
-    // of 20 in 128 makes rare, takes the full selection). Before chunk c at most 8c are
-    // listed, so every 8-lane store fits.
+    // `keys` as 2j words: the inside's indices listed in the upper j words and their
+    // weights' bits in the lower j, then the bits moved up after the indices and the
+    // chosen bucket widened to u64 keys in the lower j (room for j / 2 keys; a larger
+    // inside, which a bracket of 20 in 128 makes rare, takes the full selection).
+    // Before chunk c at most 8c are listed, so every 8-lane store fits.
     let words: &mut [u32] = bytemuck::cast_slice_mut(&mut keys[..j]);
     let (front, listed) = words.split_at_mut(j);
     let mut inside = 0usize;
@@ -320,6 +321,11 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
         let up = w.simd_gt(hi_v);
         let in_mask = bytemuck::cast::<i32x8, u32x8>(!(up | w.simd_lt(lo_v))).to_bitmask();
         above_lanes -= up;
+        left_pack(
+            &mut front[inside..],
+            bytemuck::cast::<i32x8, u32x8>(w),
+            in_mask,
+        );
         inside += left_pack(
             &mut listed[inside..],
             iota + u32x8::splat(8 * c as u32),
@@ -333,38 +339,38 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
             above += 1;
         } else if b >= lo {
             listed[inside] = i as u32;
+            front[inside] = b as u32;
             inside += 1;
         }
     }
     if above >= k || above + inside < k || 2 * inside > j {
         return None;
     }
+    // The bits read from here on sequentially, beside the indices (2 inside <= j).
+    let (listed, after) = listed.split_at_mut(inside);
+    let inside_bits = &mut after[..inside];
+    inside_bits.copy_from_slice(&front[..inside]);
     // The inside's key of rank k - above - 1 (keys ascend as weights descend). One
     // counting pass buckets the inside by weight bits, 256 buckets over lo..=hi with
     // the highest weights first (so buckets order like keys); only the bucket holding
     // that rank is widened to keys for `select_nth_unstable`.
-    let listed = &listed[..inside];
     // Inside weights' bits b are in max(lo, 0)..=hi (weights are non-negative), so
     // hi - b fits a u32, and the span's top 8 significant bits index the buckets.
     let top = hi as u32;
     let span = top - lo.max(0) as u32;
     let shift = (u32::BITS - span.leading_zeros()).saturating_sub(8);
-    #[inline(always)]
-    fn bucket(weights: &[f32], i: u32, top: u32, shift: u32) -> usize {
-        ((top - weights[i as usize].to_bits()) >> shift) as usize
-    }
-    let bucket = |i: u32| bucket(weights, i, top, shift);
+    let bucket = |b: u32| ((top - b) >> shift) as usize;
     // Four histograms, the listed taken in turn: nearby weights share buckets, and
     // increments of one counter in a row wait on each other's store.
     let mut counts = [[0u32; 256]; 4];
-    let (quads, rest) = listed.as_chunks::<4>();
+    let (quads, rest) = inside_bits.as_chunks::<4>();
     for quad in quads {
-        for (h, &i) in counts.iter_mut().zip(quad) {
-            h[bucket(i) & 255] += 1;
+        for (h, &b) in counts.iter_mut().zip(quad) {
+            h[bucket(b) & 255] += 1;
         }
     }
-    for &i in rest {
-        counts[0][bucket(i) & 255] += 1;
+    for &b in rest {
+        counts[0][bucket(b) & 255] += 1;
     }
     let count = |b: usize| counts.iter().map(|h| h[b] as usize).sum::<usize>();
     let mut rank = k - above - 1;
@@ -378,11 +384,17 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     // most `inside` <= j / 2 keys.
     let bucket_keys: &mut [u64] = bytemuck::cast_slice_mut(&mut front[..2 * chosen_count]);
     let mut n = 0;
-    for &i in listed {
-        if bucket(i) == chosen {
-            bucket_keys[n] = selection_key(weights[i as usize], i as usize);
+    for (&i, &b) in listed.iter().zip(inside_bits.iter()) {
+        if bucket(b) == chosen {
+            bucket_keys[n] = selection_key(f32::from_bits(b), i as usize);
             n += 1;
         }
+    }
+    let bucket_keys = &mut bucket_keys[..n];
+    // Keys of one weight come out in index order, so a bucket of ties (the guided
+    // filter's copies share their source's weight) is sorted already.
+    if bucket_keys.is_sorted() {
+        return Some(bucket_keys[rank]);
     }
     Some(*bucket_keys.select_nth_unstable(rank).1)
 }
