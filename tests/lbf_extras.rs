@@ -32,31 +32,24 @@ struct ResetSequence {
     episodes: Vec<ResetEpisode>,
 }
 
-#[test]
-fn repeated_resets_of_one_env_match_the_package() {
-    let sequences: Vec<ResetSequence> = read_all("tests/fixtures/lbf_extras/resets.jsonl.gz");
-    assert!(sequences.len() >= 60);
-    let mut differs_from_fresh = 0;
-    for seq in &sequences {
+/// Plays every recorded sequence on one env as the package did: `before_reset` sees the
+/// env as the previous episode left it, just before reset `k` (k >= 1, with that reset's
+/// record), and `after_reset` sees it after every reset, before the episode's actions.
+fn play_resets(
+    sequences: &[ResetSequence],
+    mut before_reset: impl FnMut(&LbfEnv, &ResetSequence, usize, &ResetEpisode),
+    mut after_reset: impl FnMut(&LbfEnv, &ResetSequence, usize, &ResetEpisode),
+) {
+    for seq in sequences {
         let spec = seq.config.validate().unwrap();
         let first = seq.episodes[0].seed.expect("the first reset is seeded");
-        let mut env = LbfEnv::new(spec.clone(), first);
+        let mut env = LbfEnv::new(spec, first);
         for (k, ep) in seq.episodes.iter().enumerate() {
             if k > 0 {
+                before_reset(&env, seq, k, ep);
                 env.reset(ep.seed);
-                if let Some(seed) = ep.seed
-                    && LbfEnv::new(spec.clone(), seed).state() != ep.state
-                {
-                    differs_from_fresh += 1;
-                }
             }
-            assert_eq!(
-                env.state(),
-                ep.state,
-                "{} reset {k} (seed {:?})",
-                seq.name,
-                ep.seed
-            );
+            after_reset(&env, seq, k, ep);
             for a in &ep.actions {
                 let actions: Vec<Action> =
                     a.iter().map(|&c| Action::from_code(c).unwrap()).collect();
@@ -64,6 +57,31 @@ fn repeated_resets_of_one_env_match_the_package() {
             }
         }
     }
+}
+
+#[test]
+fn repeated_resets_of_one_env_match_the_package() {
+    let sequences: Vec<ResetSequence> = read_all("tests/fixtures/lbf_extras/resets.jsonl.gz");
+    assert!(sequences.len() >= 60);
+    let mut differs_from_fresh = 0;
+    play_resets(
+        &sequences,
+        |_, seq, _, ep| {
+            if let Some(seed) = ep.seed {
+                let spec = seq.config.validate().unwrap();
+                differs_from_fresh += usize::from(LbfEnv::new(spec, seed).state() != ep.state);
+            }
+        },
+        |env, seq, k, ep| {
+            assert_eq!(
+                env.state(),
+                ep.state,
+                "{} reset {k} (seed {:?})",
+                seq.name,
+                ep.seed
+            );
+        },
+    );
     // The recordings must exercise the stale-position rule, or this test proves little.
     assert!(
         differs_from_fresh >= 5,
@@ -78,34 +96,25 @@ fn repeated_resets_of_one_env_match_the_package() {
 fn a_respawned_env_is_a_fresh_one_whatever_it_played() {
     let sequences: Vec<ResetSequence> = read_all("tests/fixtures/lbf_extras/resets.jsonl.gz");
     let (mut checked, mut reset_differs) = (0, 0);
-    for seq in &sequences {
-        let spec = seq.config.validate().unwrap();
-        let first = seq.episodes[0].seed.expect("the first reset is seeded");
-        let mut env = LbfEnv::new(spec.clone(), first);
-        for (k, ep) in seq.episodes.iter().enumerate() {
-            if k > 0 {
-                if let Some(seed) = ep.seed {
-                    let mut fresh = LbfEnv::new(spec.clone(), seed);
-                    let mut respawned = env.clone();
-                    respawned.respawn(seed);
-                    assert_eq!(respawned.state(), fresh.state(), "{} reset {k}", seq.name);
-                    reset_differs += usize::from(fresh.state() != ep.state);
-                    // The generators agree too: the same actions step both the same way.
-                    let none = vec![Action::None; spec.players()];
-                    respawned.step(&none).unwrap();
-                    fresh.step(&none).unwrap();
-                    assert_eq!(respawned.state(), fresh.state(), "{} reset {k}", seq.name);
-                    checked += 1;
-                }
-                env.reset(ep.seed);
-            }
-            for a in &ep.actions {
-                let actions: Vec<Action> =
-                    a.iter().map(|&c| Action::from_code(c).unwrap()).collect();
-                env.step(&actions).unwrap();
-            }
-        }
-    }
+    play_resets(
+        &sequences,
+        |env, seq, k, ep| {
+            let Some(seed) = ep.seed else { return };
+            let spec = seq.config.validate().unwrap();
+            let mut fresh = LbfEnv::new(spec.clone(), seed);
+            let mut respawned = env.clone();
+            respawned.respawn(seed);
+            assert_eq!(respawned.state(), fresh.state(), "{} reset {k}", seq.name);
+            reset_differs += usize::from(fresh.state() != ep.state);
+            // The generators agree too: the same actions step both the same way.
+            let none = vec![Action::None; spec.players()];
+            respawned.step(&none).unwrap();
+            fresh.step(&none).unwrap();
+            assert_eq!(respawned.state(), fresh.state(), "{} reset {k}", seq.name);
+            checked += 1;
+        },
+        |_, _, _, _| {},
+    );
     assert!(checked >= 60, "{checked}");
     assert!(
         reset_differs >= 5,
