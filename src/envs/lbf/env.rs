@@ -158,11 +158,7 @@ impl LbfEnv {
         }
         // Food: levels from the episode's players unless fixed, one shared attempt budget.
         let f = self.spec.max_num_food();
-        let derived_max = {
-            let mut sorted = self.levels.clone();
-            sorted.sort_unstable();
-            sorted.iter().take(3).sum::<u32>()
-        };
+        let derived_max = lowest_three_sum(&self.levels);
         self.rng.permutation_into(&mut self.perm, f);
         let (mut placed, mut attempts) = (0, 0);
         while placed < f && attempts < SPAWN_ATTEMPTS {
@@ -448,5 +444,34 @@ impl LbfEnv {
         self.game_over = state.game_over;
         self.rewards.fill(0.0);
         Ok(())
+    }
+}
+
+/// The sum of the (up to) three lowest of `levels`: the package's
+/// `sum(sorted(levels)[:3])`, without sorting a copy.
+fn lowest_three_sum(levels: &[u32]) -> u32 {
+    let mut low = [u32::MAX; 3];
+    for &l in levels {
+        low[2] = low[2].min(l).max(low[1]);
+        low[1] = low[1].min(l).max(low[0]);
+        low[0] = low[0].min(l);
+    }
+    low[..levels.len().min(3)].iter().sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::lowest_three_sum;
+
+    #[test]
+    fn the_three_lowest_levels_sum_as_the_package_sorts_them_by_hand() {
+        // sum(sorted(levels)[:3]) by hand, with ties and fewer than three.
+        assert_eq!(lowest_three_sum(&[]), 0);
+        assert_eq!(lowest_three_sum(&[2]), 2);
+        assert_eq!(lowest_three_sum(&[3, 1]), 4);
+        assert_eq!(lowest_three_sum(&[3, 1, 2]), 6);
+        assert_eq!(lowest_three_sum(&[5, 1, 4, 1, 3]), 5);
+        assert_eq!(lowest_three_sum(&[2, 2, 2, 2]), 6);
+        assert_eq!(lowest_three_sum(&[9, 8, 7, 1]), 16);
     }
 }

@@ -273,9 +273,9 @@ impl LbfModel {
     /// A particle from the reset distribution: the exact spawn procedure on a fresh seed,
     /// in `spawner`'s env.
     fn prior_particle(&self, spawner: &mut Spawner, rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
-        spawner.env.respawn(rng.next_u64());
-        spawner.env.state_into(&mut spawner.state);
-        LbfParticle::from_state(&spawner.state)
+        let env = &mut spawner.env;
+        env.respawn(rng.next_u64());
+        LbfParticle::from_parts(env.positions(), env.levels(), env.food())
     }
 
     /// An env and a state to draw prior particles in, one per batch drawn.
@@ -603,7 +603,8 @@ fn mutate_copies<
     }
 }
 
-/// The env a batch's prior particles are spawned in ([`LbfModel::prior_particle`]).
+/// The env a batch's prior particles are spawned in ([`LbfModel::prior_particle`]), and
+/// a state to check them in.
 struct Spawner {
     env: LbfEnv,
     state: LbfState,

@@ -624,19 +624,18 @@ impl LbfParticle {
     /// A particle holding `state` (food in list order, the remaining slots empty).
     /// Values must fit in `u8` (checked by `LbfModel::new` for the grid and levels).
     pub fn from_state(state: &LbfState) -> Self {
+        Self::from_parts(&state.positions, &state.levels, state.food.iter().copied())
+    }
+
+    /// [`LbfParticle::from_state`] from the state's parts (an env's, read in place).
+    pub fn from_parts(positions: &[Pos], levels: &[u32], food: impl Iterator<Item = Food>) -> Self {
         let mut p = LbfParticle::default();
-        for (a, (pos, &level)) in state
-            .positions
-            .iter()
-            .zip(&state.levels)
-            .enumerate()
-            .take(MAX_ENTITIES)
-        {
+        for (a, (pos, &level)) in positions.iter().zip(levels).enumerate().take(MAX_ENTITIES) {
             p.ar[a] = pos.row as u8;
             p.ac[a] = pos.col as u8;
             p.al[a] = level.min(255) as u8;
         }
-        for (f, food) in state.food.iter().enumerate().take(MAX_ENTITIES) {
+        for (f, food) in food.enumerate().take(MAX_ENTITIES) {
             p.fr[f] = food.pos.row as u8;
             p.fc[f] = food.pos.col as u8;
             p.fl[f] = food.level.min(255) as u8;
