@@ -448,15 +448,23 @@ impl LbfEnv {
 }
 
 /// The sum of the (up to) three lowest of `levels`: the package's
-/// `sum(sorted(levels)[:3])`, without sorting a copy.
-fn lowest_three_sum(levels: &[u32]) -> u32 {
+/// `sum(sorted(levels)[:3])`, without sorting a copy: three levels or fewer are simply
+/// summed (every LBF config here), more are inserted into the three lowest so far by a
+/// min/max network. The filter's particles, whose food levels follow the same rule, use
+/// it too (`mutation::fit_food_levels_columns` runs the same network on lanes).
+#[inline]
+pub(crate) fn lowest_three_sum<T: Copy + Into<u32>>(levels: &[T]) -> u32 {
+    if levels.len() <= 3 {
+        return levels.iter().map(|&l| l.into()).sum();
+    }
     let mut low = [u32::MAX; 3];
     for &l in levels {
+        let l = l.into();
         low[2] = low[2].min(l).max(low[1]);
         low[1] = low[1].min(l).max(low[0]);
         low[0] = low[0].min(l);
     }
-    low[..levels.len().min(3)].iter().sum()
+    low.iter().sum()
 }
 
 #[cfg(test)]
@@ -466,12 +474,12 @@ mod tests {
     #[test]
     fn the_three_lowest_levels_sum_as_the_package_sorts_them_by_hand() {
         // sum(sorted(levels)[:3]) by hand, with ties and fewer than three.
-        assert_eq!(lowest_three_sum(&[]), 0);
-        assert_eq!(lowest_three_sum(&[2]), 2);
-        assert_eq!(lowest_three_sum(&[3, 1]), 4);
-        assert_eq!(lowest_three_sum(&[3, 1, 2]), 6);
-        assert_eq!(lowest_three_sum(&[5, 1, 4, 1, 3]), 5);
-        assert_eq!(lowest_three_sum(&[2, 2, 2, 2]), 6);
-        assert_eq!(lowest_three_sum(&[9, 8, 7, 1]), 16);
+        assert_eq!(lowest_three_sum::<u32>(&[]), 0);
+        assert_eq!(lowest_three_sum::<u32>(&[2]), 2);
+        assert_eq!(lowest_three_sum::<u32>(&[3, 1]), 4);
+        assert_eq!(lowest_three_sum::<u32>(&[3, 1, 2]), 6);
+        assert_eq!(lowest_three_sum::<u32>(&[5, 1, 4, 1, 3]), 5);
+        assert_eq!(lowest_three_sum::<u32>(&[2, 2, 2, 2]), 6);
+        assert_eq!(lowest_three_sum::<u32>(&[9, 8, 7, 1]), 16);
     }
 }

@@ -214,16 +214,19 @@ impl LbfModel {
         };
         let levels = self.levels_read(reading_sum, plan.readings);
         let first = slots.start + uniform_index(rng, stride);
-        for i in (first..slots.end).step_by(stride) {
-            let drawn = batch.get(i);
-            let mut p = drawn;
+        // The agent levels as read (a loop, not `copy_from_slice`: a few bytes, no call).
+        let read_levels = |p: &mut LbfParticle| {
             if let Some(levels) = &levels {
-                // The food levels' bounds follow the agent levels the copy ends with.
-                // (A loop, not `copy_from_slice`: a few bytes, no call.)
                 for (l, &v) in p.al.iter_mut().zip(levels).take(self.shape.agents) {
                     *l = v;
                 }
             }
+        };
+        for i in (first..slots.end).step_by(stride) {
+            let drawn = batch.get(i);
+            let mut p = drawn;
+            // The food levels' bounds follow the agent levels the copy ends with.
+            read_levels(&mut p);
             // No draw at a share of 0, so a plan without rebuilds draws as before.
             if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
                 if let Some(q) = self.rebuilt_particle(&p, joint_obs, plan.keep_within, rng) {
@@ -234,11 +237,7 @@ impl LbfModel {
                     guide::propose_one(&params, shape, &mut p, joint_obs, rng);
                 }
             }
-            if let Some(levels) = &levels {
-                for (l, &v) in p.al.iter_mut().zip(levels).take(self.shape.agents) {
-                    *l = v;
-                }
-            }
+            read_levels(&mut p);
             mutation::fit_food_levels(&params, &mut p, (self.shape.agents, self.shape.foods));
             // Many proposals leave the copy as it was (the reading rounds to its value).
             if p != drawn {

@@ -21,6 +21,7 @@
 // Entities are parallel fixed-size arrays (rows, cols, levels) indexed together.
 #![allow(clippy::needless_range_loop)]
 
+use super::env::lowest_three_sum;
 pub use super::lanes::{IntLanes, Lanes};
 use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
 use wide::{i8x16, i8x32, i16x16, u8x32, u32x8};
@@ -77,33 +78,12 @@ pub fn food_level_bounds(params: &MutationParams, p: &LbfParticle, agents: usize
     if params.food_rule == FoodRule::Range {
         return (lo, hi);
     }
-    let levels = &p.al[..agents];
-    // Three agents or fewer: the sum of them all.
-    let top = if agents <= 3 {
-        levels.iter().map(|&l| i32::from(l)).sum()
-    } else {
-        lowest_three_sum(levels)
-    }
-    .clamp(lo, hi);
+    let top = lowest_three_sum(&p.al[..agents]) as i32;
+    let top = top.clamp(lo, hi);
     match params.food_rule {
         FoodRule::AtAgents => (top, top),
         _ => (lo, top),
     }
-}
-
-/// The sum of the (up to) three lowest of `levels`: each level inserted into the three
-/// lowest so far by a min/max network, as [`fit_food_levels_columns`] does on lanes.
-fn lowest_three_sum(levels: &[u8]) -> i32 {
-    let mut low = [u8::MAX; 3];
-    for &l in levels {
-        low[2] = low[2].min(l).max(low[1]);
-        low[1] = low[1].min(l).max(low[0]);
-        low[0] = low[0].min(l);
-    }
-    low[..levels.len().min(3)]
-        .iter()
-        .map(|&l| i32::from(l))
-        .sum()
 }
 
 /// Every live food level of `p` moved into [`food_level_bounds`].
@@ -174,7 +154,8 @@ pub fn fit_food_levels_columns(
     for k in i..slots.end {
         let levels: [u8; MAX_ENTITIES] =
             std::array::from_fn(|a| if a < n { bytes[agent_cols[a] + k] } else { 0 });
-        let top = lowest_three_sum(&levels[..n]).clamp(i32::from(lo), i32::from(hi)) as u8;
+        let top = lowest_three_sum(&levels[..n]) as i32;
+        let top = top.clamp(i32::from(lo), i32::from(hi)) as u8;
         for &c in &food_cols[..nf] {
             let l = &mut bytes[c + k];
             if *l > 0 {
