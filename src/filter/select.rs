@@ -271,15 +271,15 @@ fn left_pack(out: &mut [u32], idx: u32x8, mask: u32) -> usize {
     mask.count_ones() as usize
 }
 
-/// [`threshold_key`] in one vectorised pass, nearly always: two weights from a sorted
-/// sample of 128 bracket the k-th; 8 weights at a time, those above the bracket are
+/// [`threshold_key`] in one vectorised pass, nearly always: two ranks of a sample of
+/// 128 weights bracket the k-th; 8 weights at a time, those above the bracket are
 /// counted and the indices of those inside it left-packed to the front of `keys`
 /// (viewed as `u32`), where they are widened to keys and `select_nth_unstable` picks
 /// the k-th. Returns None, with nothing decided, when the bracket missed or J is small.
 fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u64> {
-    // 128 +- 10 (rather than 256 +- 16) halves the sort for a quarter more weights
-    // inside: 77.0 -> 75.0 instructions per particle-update on the bench workload,
-    // where the bracket missed in 0.2-0.6% of selections (sigma 0.2-1, beta 0.25-0.75).
+    // 128 +- 10 rather than 256 +- 16: half the sample for a quarter more weights
+    // inside; the bracket misses in 0.2-0.6% of selections on the bench workload
+    // (sigma 0.2-1, beta 0.25-0.75).
     const SAMPLE: usize = 128;
     const MARGIN: usize = 10;
     let j = weights.len();
@@ -288,21 +288,26 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     }
     // Weights are non-negative: their bits order like their values, as i32 too.
     let bits = |i: usize| weights[i].to_bits() as i32;
-    // The sample in descending order (one sort).
+    // The sample negated, so that ascending ranks are descending weights. Only its two
+    // ranks around q are needed, so two partial selections stand in for a sort (the
+    // second within the first's lower part).
     let mut sample: [i32; SAMPLE] =
         std::array::from_fn(|s| -bits(s * j / SAMPLE + j / (2 * SAMPLE)));
-    sample.sort_unstable();
     let q = (k - 1) * SAMPLE / j;
-    // Surely among the k: above `hi`; surely not: below `lo` (the bounds are inside).
-    let hi = if q >= MARGIN {
-        -sample[q - MARGIN]
-    } else {
-        i32::MAX
-    };
+    let mut below = &mut sample[..];
+    // Surely not among the k: below `lo`; surely among them: above `hi` (the bounds
+    // are inside).
     let lo = if q + MARGIN < SAMPLE {
-        -sample[q + MARGIN]
+        let (lower, &mut at, _) = below.select_nth_unstable(q + MARGIN);
+        below = lower;
+        -at
     } else {
         -1
+    };
+    let hi = if q >= MARGIN {
+        -*below.select_nth_unstable(q - MARGIN).1
+    } else {
+        i32::MAX
     };
     // `keys` as 2j words: the inside's indices listed in the upper j words and their
     // weights' bits in the lower j, then the bits moved up after the indices and the
@@ -343,7 +348,7 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
             inside += 1;
         }
     }
-    if above >= k || above + inside < k || 2 * inside > j {
+    if above >= k || above + inside < k || 2 * inside > j || inside / 4 + 3 > u16::MAX.into() {
         return None;
     }
     // The bits read from here on sequentially, beside the indices (2 inside <= j).
@@ -361,8 +366,9 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     let shift = (u32::BITS - span.leading_zeros()).saturating_sub(8);
     let bucket = |b: u32| ((top - b) >> shift) as usize;
     // Four histograms, the listed taken in turn: nearby weights share buckets, and
-    // increments of one counter in a row wait on each other's store.
-    let mut counts = [[0u32; 256]; 4];
+    // increments of one counter in a row wait on each other's store. Each counts at
+    // most a quarter of the inside and three more, which a u16 holds (checked above).
+    let mut counts = [[0u16; 256]; 4];
     let (quads, rest) = inside_bits.as_chunks::<4>();
     for quad in quads {
         for (h, &b) in counts.iter_mut().zip(quad) {
