@@ -352,20 +352,22 @@ fn entry_tables<const N: usize, const F: usize>(
     let width = if shape.levels { 3 } else { 2 };
     let obs_len = 3 * nf + width * n;
     let lut = N != DYN && shape.sight <= 3 && shape.max_level <= 6;
-    let mut tables = [[u32x8::splat(0); LUT_ENTRIES]; LUT_AGENTS];
-    if lut {
-        for (j, agent) in tables.iter_mut().enumerate().take(n) {
-            for (e, table) in agent.iter_mut().enumerate().take(obs_len) {
-                let o = joint_obs[j * obs_len + e];
-                // Entry value h sits at index h & 7 (-1 at 7): see `add_table`.
-                *table = u32x8::from(std::array::from_fn(|v| {
-                    let h = if v == 7 { -1.0 } else { v as f32 };
-                    let d = h - o;
-                    (d * d).to_bits()
-                }));
+    // Each table written once (the unused ones as zeros), not zeroed first and then
+    // filled: the tables are 3 KB, a kernel call's largest write outside the columns.
+    let tables = std::array::from_fn(|j| {
+        std::array::from_fn(|e| {
+            if !(lut && j < n && e < obs_len) {
+                return u32x8::splat(0);
             }
-        }
-    }
+            let o = joint_obs[j * obs_len + e];
+            // Entry value h sits at index h & 7 (-1 at 7): see `add_table`.
+            u32x8::from(std::array::from_fn(|v| {
+                let h = if v == 7 { -1.0 } else { v as f32 };
+                let d = h - o;
+                (d * d).to_bits()
+            }))
+        })
+    });
     (lut && n <= LUT_AGENTS && obs_len <= LUT_ENTRIES, tables)
 }
 
