@@ -537,6 +537,14 @@ pub(super) struct Scratch<'a> {
     pub targets: &'a mut Vec<Cell>,
 }
 
+impl Lane<'_> {
+    /// Points the accessor at lane `i` of the same batch: a loop over lanes builds one
+    /// accessor, not one per lane.
+    pub(super) fn move_to(&mut self, i: usize) {
+        self.i = i;
+    }
+}
+
 impl RwareColumns {
     /// Lane `i`, for in-place access.
     pub(super) fn lane(&mut self, i: usize) -> Lane<'_> {
@@ -610,6 +618,55 @@ impl ParticleFields for Lane<'_> {
 }
 
 impl RwareColumns {
+    /// Lanes `from..from + m` copied onto lanes `at..at + m` (runs that do not
+    /// overlap, as the paper refill's `0..K` onto `K..2K`), as one block per column
+    /// and one of records, in 32-byte moves rather than `memcpy`, whose `rep movsb` on
+    /// blocks this long is one instruction per byte to callgrind.
+    ///
+    /// # Panics
+    /// If a run is not below the stride or the two overlap.
+    pub fn copy_run(&mut self, from: usize, at: usize, m: usize) {
+        let s = self.stride;
+        let in_range = |start: usize| start.checked_add(m).is_some_and(|end| end <= s);
+        assert!(
+            in_range(from) && in_range(at),
+            "particle index out of range"
+        );
+        assert!(from + m <= at || at + m <= from, "the runs overlap");
+        let rec = self.shape.shelf_record();
+        let words: &mut [u8] = bytemuck::cast_slice_mut(&mut self.words);
+        let columns = self.bytes.chunks_exact_mut(s).map(|c| (c, 1));
+        let word_columns = words.chunks_exact_mut(8 * s).map(|c| (c, 8));
+        let records = std::iter::once((&mut self.shelf_xy[..], rec));
+        for (column, size) in columns.chain(word_columns).chain(records) {
+            assert!(size * (from.max(at) + m) <= column.len());
+            let base = column.as_mut_ptr();
+            // SAFETY: both runs of `m` lanes of `size` bytes lie in the column
+            // (asserted above) and are disjoint (asserted above).
+            unsafe {
+                copy_blocks(
+                    base.add(size * from).cast_const(),
+                    base.add(size * at),
+                    size * m,
+                );
+            }
+        }
+    }
+
+    /// A refill's copies, lane `sources[t]` onto lane `at + t`: by [`Self::copy_run`]
+    /// when the sources run on from one lane and do not overlap the targets (the paper
+    /// refill's), else by [`Self::copy_within`].
+    pub fn copy_copies(&mut self, sources: &[u32], at: usize) {
+        let m = sources.len();
+        if let Some(&from) = sources.first() {
+            let from = from as usize;
+            if (from + m <= at || at + m <= from) && crate::filter::is_run(sources, from) {
+                return self.copy_run(from, at, m);
+            }
+        }
+        self.copy_within(sources, at);
+    }
+
     /// Lane `sources[t]` copied onto lane `at + t` (pairs that do not chain, as in a
     /// refill or a compaction), column by column and record by record.
     pub fn copy_within(&mut self, sources: &[u32], at: usize) {
@@ -709,7 +766,87 @@ unsafe fn copy_blocks(src: *const u8, dst: *mut u8, len: usize) {
 
 #[cfg(test)]
 mod tests {
-    use super::{copy_records, first_pair_at};
+    use super::{RwareColumns, RwareShape, copy_records, first_pair_at};
+
+    /// A batch of `particles` lanes whose every byte, word and record byte differs.
+    fn numbered_batch(particles: usize) -> RwareColumns {
+        let shape = RwareShape {
+            agents: 2,
+            shelves: 5,
+            queue: 2,
+            words: 2,
+        };
+        let mut batch = RwareColumns::new(particles, shape, 0, 10, 11);
+        for (k, b) in batch.bytes.iter_mut().enumerate() {
+            *b = (k * 7 + 1) as u8;
+        }
+        for (k, w) in batch.words.iter_mut().enumerate() {
+            *w = (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        }
+        for (k, b) in batch.shelf_xy.iter_mut().enumerate() {
+            *b = (k * 13 + 5) as u8;
+        }
+        batch
+    }
+
+    /// Lane `sources[t]` onto lane `at + t`, pair by pair in order, element by element.
+    fn copied_pair_by_pair(batch: &RwareColumns, sources: &[u32], at: usize) -> RwareColumns {
+        let mut out = batch.clone();
+        let (s, rec) = (batch.stride, batch.shape.shelf_record());
+        for (to, &from) in (at..).zip(sources) {
+            let from = from as usize;
+            for c in 0..out.bytes.len() / s {
+                out.bytes[c * s + to] = out.bytes[c * s + from];
+            }
+            for c in 0..out.words.len() / s {
+                out.words[c * s + to] = out.words[c * s + from];
+            }
+            for b in 0..rec {
+                out.shelf_xy[to * rec + b] = out.shelf_xy[from * rec + b];
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn lanes_copied_as_a_run_or_by_gathers_equal_the_pairs_copied_one_by_one() {
+        let run = |a: u32, b: u32| (a..b).collect::<Vec<u32>>();
+        let cases: Vec<(Vec<u32>, usize)> = vec![
+            (run(0, 20), 20),                        // a paper refill: 0..K onto K..2K
+            (run(0, 20), 0),                         // a compaction that keeps the first K
+            (run(3, 23), 1),                         // a run moved down onto itself in part
+            (run(5, 9), 30),                         // a short run
+            (vec![0, 0, 3, 7, 7, 7, 9, 12, 12], 24), // resampled sources
+            (vec![1, 2, 4, 5, 6, 8, 9, 11, 13], 0),  // a compaction's kept
+            (Vec::new(), 7),
+        ];
+        for (sources, at) in cases {
+            let batch = numbered_batch(40);
+            let want = copied_pair_by_pair(&batch, &sources, at);
+            let mut gathered = batch.clone();
+            gathered.copy_within(&sources, at);
+            let mut refilled = batch.clone();
+            refilled.copy_copies(&sources, at);
+            for (path, got) in [("copy_within", &gathered), ("copy_copies", &refilled)] {
+                let case = format!("{path}: {sources:?} onto {at}");
+                assert_eq!(got.bytes, want.bytes, "bytes, {case}");
+                assert_eq!(got.words, want.words, "words, {case}");
+                assert_eq!(got.shelf_xy, want.shelf_xy, "records, {case}");
+            }
+        }
+        // A run past the stride is refused, not copied short, and so are runs that
+        // overlap (a block move would not be the pairs' copy).
+        let mut batch = numbered_batch(40);
+        let stride = batch.stride as u32;
+        let r =
+            std::panic::catch_unwind(move || batch.copy_within(&run(stride - 4, stride + 2), 0));
+        assert!(r.is_err());
+        let mut batch = numbered_batch(40);
+        let stride = batch.stride;
+        assert!(std::panic::catch_unwind(move || batch.copy_run(stride - 4, 0, 6)).is_err());
+        let mut batch = numbered_batch(40);
+        assert!(std::panic::catch_unwind(move || batch.copy_run(3, 1, 20)).is_err());
+    }
 
     #[test]
     fn pairs_are_found_from_the_given_index_on_as_a_scan_finds_them() {

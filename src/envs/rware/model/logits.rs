@@ -22,14 +22,21 @@ impl RwareModel {
         let block = 7 + m;
         table.clear();
         table.resize(n * cells * self.codes, 0.0);
-        let mut h = [0.0f32; 7 + 64];
+        let mut h = [0.0f32; 5 + 64];
+        let codes = self.codes;
         for j in 0..n {
             let obs = &joint_obs[j * self.obs_len..(j + 1) * self.obs_len];
-            for k in 0..cells {
+            let rows = &mut table[j * cells * codes..(j + 1) * cells * codes];
+            for (k, row) in rows.chunks_exact_mut(codes).enumerate() {
                 let o = &obs[8 + k * block..8 + (k + 1) * block];
-                for code in 0..self.codes {
-                    let (agent_code, shelf_code) = (code / 3, code % 3);
-                    h[..block].fill(0.0);
+                // The block's entries summed in order: the agent part (entries
+                // 0..5 + m) depends on the agent code alone, so it is summed once for
+                // the three shelf codes (none, unrequested, requested) that follow it.
+                let (shelf, requested) = (o[5 + m], o[6 + m]);
+                let (no_shelf, a_shelf) = (sq(0.0 - shelf), sq(1.0 - shelf));
+                let (unrequested, requested) = (sq(0.0 - requested), sq(1.0 - requested));
+                for (agent_code, three) in row.chunks_exact_mut(3).enumerate() {
+                    h[..5 + m].fill(0.0);
                     if agent_code == 0 {
                         h[1] = 1.0;
                     } else {
@@ -40,15 +47,13 @@ impl RwareModel {
                             h[5 + bitk] = f32::from(messages[b * m + bitk]);
                         }
                     }
-                    if shelf_code > 0 {
-                        h[5 + m] = 1.0;
-                        h[6 + m] = f32::from(u8::from(shelf_code == 2));
+                    let mut agent_part = 0.0f32;
+                    for (&he, &oe) in h[..5 + m].iter().zip(o) {
+                        agent_part += sq(he - oe);
                     }
-                    let mut acc = 0.0f32;
-                    for e in 0..block {
-                        acc += sq(h[e] - o[e]);
-                    }
-                    table[(j * cells + k) * self.codes + code] = acc;
+                    three[0] = agent_part + no_shelf + unrequested;
+                    three[1] = agent_part + a_shelf + unrequested;
+                    three[2] = agent_part + a_shelf + requested;
                 }
             }
         }

@@ -311,7 +311,7 @@ impl Model for RwareModel {
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        batch.copy_within(sources, at);
+        batch.copy_copies(sources, at);
         // One draw decides the kinds: three 16-bit uniforms against the rates.
         let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
         let t = [
@@ -319,6 +319,7 @@ impl Model for RwareModel {
             threshold(rates.attribute),
             threshold(rates.redraw),
         ];
+        let mut lane = batch.lane(at);
         for to in at..at + sources.len() {
             let bits = rng.next_u64();
             let fire = [
@@ -326,7 +327,8 @@ impl Model for RwareModel {
                 ((bits >> 16) & 0xFFFF) < t[1],
                 ((bits >> 32) & 0xFFFF) < t[2],
             ];
-            self.mutate_one(&mut batch.lane(to), fire, rng);
+            lane.move_to(to);
+            self.mutate_one(&mut lane, fire, rng);
         }
     }
 
@@ -344,8 +346,9 @@ impl Model for RwareModel {
             return;
         };
         let first = slots.start + uniform_index(rng, stride);
+        let mut lane = batch.lane(first);
         for i in (first..slots.end).step_by(stride) {
-            let mut lane = batch.lane(i);
+            lane.move_to(i);
             for _ in 0..plan.per_copy {
                 self.propose_one(&mut lane, joint_obs, rng);
             }

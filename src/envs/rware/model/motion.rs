@@ -242,16 +242,16 @@ impl RwareModel {
             if !slow_any && togglers.is_empty() {
                 continue;
             }
+            let (mut lane, mut scratch) = batch.lane_with_scratch(base);
             for l in 0..lanes {
+                lane.move_to(base + l);
                 if slow[l] != 0 {
-                    let (mut lane, mut scratch) = batch.lane_with_scratch(base + l);
                     self.step_particle(&mut lane, actions, &mut scratch);
                     continue;
                 }
                 if togglers.is_empty() {
                     continue;
                 }
-                let mut lane = batch.lane(base + l);
                 for &a in togglers {
                     let cell = lane.agent(Y, a) as usize * self.width + lane.agent(X, a) as usize;
                     let carry = lane.agent(CARRY, a);
