@@ -100,7 +100,9 @@ struct ViewSlots {
     visible: u32,
 }
 
-/// [`view_into`], returning which entity fills each slot.
+/// [`view_into`], returning which entity fills each slot. Inlined, so that a caller
+/// specialised to a shape runs its loops on constants.
+#[inline(always)]
 fn view_slots_into(
     params: &MutationParams,
     shape: ViewShape,
@@ -186,6 +188,8 @@ fn view_slots_into(
 /// reachable state whenever `p` was: a food lands only where the spawn rule allows,
 /// an agent only on a free cell, a level only within its range, and an agent's own
 /// coordinate moves every entity with it, only when every one stays where it may be.
+/// Inlined, so that a caller specialised to a shape runs its loops on constants.
+#[inline(always)]
 pub fn propose_one(
     params: &MutationParams,
     shape: ViewShape,

@@ -201,10 +201,30 @@ impl LbfModel {
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
+        kernels::dispatch!(
+            self.shape,
+            propose_copies_shaped(self, batch, slots, joint_obs, reading_sum, plan, rng)
+        )
+    }
+
+    /// [`LbfModel::propose_copies`] with the entity counts `(n, nf)` given: inlined into
+    /// each shape's instantiation, the proposal's loops over a view run on constants.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn propose_copies_counted(
+        &self,
+        (n, nf): (usize, usize),
+        batch: &mut LbfColumns,
+        slots: Range<usize>,
+        joint_obs: &[f32],
+        reading_sum: &[f32],
+        plan: Proposal,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
         let params = self.mutation_params(&MutationRates::default());
         let shape = guide::ViewShape {
-            agents: self.shape.agents,
-            foods: self.shape.foods,
+            agents: n,
+            foods: nf,
             levels: self.shape.levels,
         };
         // Every copy, mutated or not, within the spawn rule's food levels.
@@ -217,13 +237,13 @@ impl LbfModel {
         // The agent levels as read (a loop, not `copy_from_slice`: a few bytes, no call).
         let read_levels = |p: &mut LbfParticle| {
             if let Some(levels) = &levels {
-                for (l, &v) in p.al.iter_mut().zip(levels).take(self.shape.agents) {
+                for (l, &v) in p.al.iter_mut().zip(levels).take(n) {
                     *l = v;
                 }
             }
         };
         for i in (first..slots.end).step_by(stride) {
-            let drawn = batch.get(i);
+            let drawn = batch.get_counted(i, (n, nf));
             let mut p = drawn;
             // The food levels' bounds follow the agent levels the copy ends with.
             read_levels(&mut p);
@@ -238,10 +258,10 @@ impl LbfModel {
                 }
             }
             read_levels(&mut p);
-            mutation::fit_food_levels(&params, &mut p, (self.shape.agents, self.shape.foods));
+            mutation::fit_food_levels(&params, &mut p, (n, nf));
             // Many proposals leave the copy as it was (the reading rounds to its value).
             if p != drawn {
-                batch.set(i, &p);
+                batch.set_counted(i, &p, (n, nf));
             }
         }
     }
@@ -544,6 +564,21 @@ fn compact_shaped<const N: usize, const F: usize, const A: usize, const G: usize
 /// in lanes, 32 at a time in `i8` lanes when every value fits them (grids and levels up
 /// to 127), else 16 at a time in `i16` lanes. Both take the same draws (see
 /// [`MutationLanes::decide`]), so they give the same particles.
+/// [`LbfModel::propose_copies`] for one shape (`kernels::dispatch!`); `A` and `G` are
+/// unused here.
+fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
+    model: &LbfModel,
+    batch: &mut LbfColumns,
+    slots: Range<usize>,
+    joint_obs: &[f32],
+    reading_sum: &[f32],
+    plan: Proposal,
+    rng: &mut Xoshiro256PlusPlus,
+) {
+    let counts = kernels::counts::<N, F>(&model.shape);
+    model.propose_copies_counted(counts, batch, slots, joint_obs, reading_sum, plan, rng);
+}
+
 fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
     model: &LbfModel,
     batch: &mut LbfColumns,

@@ -87,6 +87,7 @@ pub fn food_level_bounds(params: &MutationParams, p: &LbfParticle, agents: usize
 }
 
 /// Every live food level of `p` moved into [`food_level_bounds`].
+#[inline(always)]
 pub fn fit_food_levels(params: &MutationParams, p: &mut LbfParticle, (n, nf): (usize, usize)) {
     if params.food_rule == FoodRule::Range {
         return;

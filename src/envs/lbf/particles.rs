@@ -283,16 +283,28 @@ impl LbfColumns {
 
     /// Particle `i`.
     pub fn get(&self, i: usize) -> LbfParticle {
-        let (n, nf, stride) = (self.agents, self.foods, self.stride);
+        self.get_counted(i, (self.agents, self.foods))
+    }
+
+    /// [`LbfColumns::get`] with the entity counts given, so that a caller specialised
+    /// to a shape reads them as constants (its loops unroll).
+    ///
+    /// # Panics
+    /// If the counts are not the columns' or `i` is out of range.
+    #[inline(always)]
+    pub(crate) fn get_counted(&self, i: usize, (n, nf): (usize, usize)) -> LbfParticle {
+        assert!(n == self.agents && nf == self.foods, "entity counts differ");
+        let stride = self.stride;
         assert!(i < stride, "particle {i} out of range");
         let mut p = LbfParticle::default();
         // Read field by field, as `set` writes: the columns are the fields' entities in
         // order, so every byte is one load at a stride from the last.
         let lane = &self.bytes()[i..];
         let at = |c: usize| {
-            // SAFETY: every c below is < 3n + 3nf = columns and i < stride (asserted
-            // above); the columns are `columns * stride` bytes, so `c * stride` is in
-            // bounds of `lane`, which starts at byte i.
+            // SAFETY: every c below is < 3n + 3nf = columns (the counts are the
+            // columns', asserted above) and i < stride (asserted above); the columns
+            // are `columns * stride` bytes, so `c * stride` is in bounds of `lane`,
+            // which starts at byte i.
             unsafe { *lane.get_unchecked(c * stride) }
         };
         for e in 0..n {
@@ -311,14 +323,25 @@ impl LbfColumns {
 
     /// Writes particle `i`.
     pub fn set(&mut self, i: usize, p: &LbfParticle) {
-        let (n, nf, stride) = (self.agents, self.foods, self.stride);
+        self.set_counted(i, p, (self.agents, self.foods));
+    }
+
+    /// [`LbfColumns::set`] with the entity counts given ([`LbfColumns::get_counted`]).
+    ///
+    /// # Panics
+    /// If the counts are not the columns' or `i` is out of range.
+    #[inline(always)]
+    pub(crate) fn set_counted(&mut self, i: usize, p: &LbfParticle, (n, nf): (usize, usize)) {
+        assert!(n == self.agents && nf == self.foods, "entity counts differ");
+        let stride = self.stride;
         assert!(i < stride, "particle {i} out of range");
         // Written field by field: the columns are the fields' entities in order.
         let lane = &mut self.bytes_mut()[i..];
         let mut put = |c: usize, v: u8| {
-            // SAFETY: every c below is < 3n + 3nf = columns and i < stride (asserted
-            // above); the columns are `columns * stride` bytes, so `c * stride` is in
-            // bounds of `lane`, which starts at byte i.
+            // SAFETY: every c below is < 3n + 3nf = columns (the counts are the
+            // columns', asserted above) and i < stride (asserted above); the columns
+            // are `columns * stride` bytes, so `c * stride` is in bounds of `lane`,
+            // which starts at byte i.
             unsafe { *lane.get_unchecked_mut(c * stride) = v }
         };
         let (ar, ac, al) = (&p.ar[..n], &p.ac[..n], &p.al[..n]);
