@@ -76,6 +76,7 @@ pub const MAX_VIEW: usize = 6 * MAX_ENTITIES;
 /// Agent `a`'s exact vector observation of particle `p` (lbforaging's layout: the
 /// visible food row-major, then self and the visible others by index, padded with
 /// `(-1, -1, 0)`), into `out[..shape.obs_len()]`, straight from the particle's bytes.
+#[inline(always)]
 pub fn view_into(
     params: &MutationParams,
     shape: ViewShape,
@@ -275,6 +276,7 @@ pub(super) fn sees(params: &MutationParams, p: &LbfParticle, b: usize, origin: (
 /// order) gets the reading's coordinate or level; when the particle shows fewer food,
 /// a live food that agent does not see is placed there whole.
 #[allow(clippy::too_many_arguments)]
+#[inline(always)]
 fn propose_food(
     params: &MutationParams,
     shape: ViewShape,
@@ -325,6 +327,7 @@ fn propose_food(
 /// other entity moves with the food into the nearest frame that fits, when each
 /// agent's own view stays as it was ([`shift_frame`]); the shift is undone if the food
 /// still does not fit.
+#[inline(always)]
 fn place_food(
     params: &MutationParams,
     shape: ViewShape,
@@ -359,6 +362,7 @@ fn place_food(
 /// cols), when each stays where it may be (agents on the grid, food inside the
 /// border) and, with `keep_views`, no agent's own coordinate changes (an agent within
 /// the sight of the top or left edge reads its absolute coordinate); true when moved.
+#[inline(always)]
 fn shift_frame(
     params: &MutationParams,
     shape: ViewShape,
@@ -395,6 +399,7 @@ fn shift_frame(
     true
 }
 
+#[inline(always)]
 fn set_agent_level(params: &MutationParams, p: &mut LbfParticle, b: usize, level: i32) -> bool {
     let level = level.clamp(params.agent_levels.0, params.agent_levels.1) as u8;
     let changed = p.al[b] != level;
@@ -402,6 +407,7 @@ fn set_agent_level(params: &MutationParams, p: &mut LbfParticle, b: usize, level
     changed
 }
 
+#[inline(always)]
 fn move_agent(
     params: &MutationParams,
     shape: ViewShape,
@@ -425,6 +431,7 @@ fn move_agent(
 /// along the axis by the difference (their relative positions, which the views show
 /// everywhere else, stay), if every one stays on the grid and every food inside the
 /// border; otherwise the agent alone moves, if the cell is free.
+#[inline(always)]
 fn shift_to_own_reading(
     params: &MutationParams,
     shape: ViewShape,

@@ -249,7 +249,9 @@ impl LbfModel {
             read_levels(&mut p);
             // No draw at a share of 0, so a plan without rebuilds draws as before.
             if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
-                if let Some(q) = self.rebuilt_particle(&p, joint_obs, plan.keep_within, rng) {
+                if let Some(q) =
+                    self.rebuilt_particle((n, nf), &p, joint_obs, plan.keep_within, rng)
+                {
                     p = q;
                 }
             } else {

@@ -268,6 +268,7 @@ pub(super) fn seen_by_any(
 }
 
 /// An agent `a` may stand on `(r, c)`: on the grid, off the live foods and the other agents.
+#[inline(always)]
 pub(super) fn agent_cell_ok(
     params: &MutationParams,
     p: &LbfParticle,
@@ -284,6 +285,7 @@ pub(super) fn agent_cell_ok(
 
 /// The spawn rule for a food on `(r, c)`: inside the border, off the agents, and not
 /// next to (nor two cells in line from) another live food than slot `skip`.
+#[inline(always)]
 pub(super) fn food_cell_ok(
     params: &MutationParams,
     p: &LbfParticle,

@@ -21,14 +21,19 @@ impl LbfModel {
     /// moves with it), the reading dithered otherwise. One proposal fixes one entry, and moving one entity breaks
     /// whatever else sees it; this moves everything a view ties together at once.
     /// `None` when an agent has no free cell, neither the one read nor `base`'s.
+    /// `(n, nf)` are the shape's entity counts, given so that a caller specialised to a
+    /// shape runs the loops on constants (inlined).
+    #[inline(always)]
     pub(super) fn rebuilt_particle(
         &self,
+        (n, nf): (usize, usize),
         base: &LbfParticle,
         joint_obs: &[f32],
         keep_within: f32,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<LbfParticle> {
-        let (n, nf, s) = (self.shape.agents, self.shape.foods, self.shape.sight as i32);
+        debug_assert_eq!((n, nf), (self.shape.agents, self.shape.foods));
+        let s = self.shape.sight as i32;
         let (rows, cols) = (self.shape.rows as i32, self.shape.cols as i32);
         let len = self.spec.vector_obs_len();
         let width = self.spec.agent_entry_len();
