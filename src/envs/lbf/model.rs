@@ -386,11 +386,10 @@ impl LbfModel {
         placed_together: bool,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        let mut spawner = self.spawner();
-        for i in 0..batch.len() {
-            let p = self.observed_particle(&mut spawner, joint_obs, placed_together, rng);
-            batch.set(i, &p);
-        }
+        kernels::dispatch!(
+            self.shape,
+            fill_observed_shaped(self, batch, joint_obs, placed_together, rng)
+        )
     }
 
     /// A prior particle moved to agree with the first joint observation: each agent's
@@ -400,14 +399,20 @@ impl LbfModel {
     /// `placed_together`: an agent an earlier agent sees goes where that one sees it,
     /// and an agent's own coordinates are drawn by their prior as well as the reading
     /// ([`guide::dither_own`]; the guided variant's start).
+    ///
+    /// `(n, nf)` are the shape's entity counts, given so that a caller specialised to a
+    /// shape runs the loops on constants (inlined).
+    #[inline(always)]
     fn observed_particle(
         &self,
+        (n, nf): (usize, usize),
         spawner: &mut Spawner,
         joint_obs: &[f32],
         placed_together: bool,
         rng: &mut Xoshiro256PlusPlus,
     ) -> LbfParticle {
-        let (n, nf, s) = (self.shape.agents, self.shape.foods, self.shape.sight);
+        debug_assert_eq!((n, nf), (self.shape.agents, self.shape.foods));
+        let s = self.shape.sight;
         let (rows, cols) = (self.shape.rows, self.shape.cols);
         let len = self.spec.vector_obs_len();
         let width = self.spec.agent_entry_len();
@@ -566,6 +571,23 @@ fn compact_shaped<const N: usize, const F: usize, const A: usize, const G: usize
 /// in lanes, 32 at a time in `i8` lanes when every value fits them (grids and levels up
 /// to 127), else 16 at a time in `i16` lanes. Both take the same draws (see
 /// [`MutationLanes::decide`]), so they give the same particles.
+/// [`LbfModel::fill_observed`] for one shape (`kernels::dispatch!`); `A` and `G` are
+/// unused here.
+fn fill_observed_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
+    model: &LbfModel,
+    batch: &mut LbfColumns,
+    joint_obs: &[f32],
+    placed_together: bool,
+    rng: &mut Xoshiro256PlusPlus,
+) {
+    let counts = kernels::counts::<N, F>(&model.shape);
+    let mut spawner = model.spawner();
+    for i in 0..batch.len() {
+        let p = model.observed_particle(counts, &mut spawner, joint_obs, placed_together, rng);
+        batch.set_counted(i, &p, counts);
+    }
+}
+
 /// [`LbfModel::propose_copies`] for one shape (`kernels::dispatch!`); `A` and `G` are
 /// unused here.
 fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
