@@ -8,7 +8,7 @@ use super::particle_filter::{CopyCensus, ParticleFilter, Scratch};
 use super::phases::PhaseTimes;
 use crate::budget::Budget;
 use std::marker::PhantomData;
-use std::sync::{Mutex, PoisonError};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 use thiserror::Error;
 
@@ -508,7 +508,10 @@ impl<M: Model> FilterBank<M> {
 /// (none beyond `items.len() - 1`).
 ///
 /// Claiming one item at a time balances the threads to within one item, however late
-/// a worker starts or however slow its vCPU runs.
+/// a worker starts or however slow its vCPU runs. Each thread claims from its own
+/// part of the items first ([`Claims`]), so from one call to the next a thread mostly
+/// runs the same items, and neighbouring items (whose ends may share a cache line)
+/// mostly run on one thread.
 fn for_each_shared<T: Send, A: Send, B: Send>(
     crew: &mut Crew,
     items: &mut [T],
@@ -521,28 +524,74 @@ fn for_each_shared<T: Send, A: Send, B: Send>(
     let threads = 1 + crew.workers().min(items.len().saturating_sub(1));
     let fewest = per_thread_a.len().min(per_thread_b.len());
     assert!(fewest >= threads, "{fewest} states for {threads} threads");
-    let queue = Mutex::new(items.iter_mut().enumerate());
+    let claims = Claims::new(items.len(), threads);
+    let items = SharedSlots::new(items);
     let (a, b) = (
-        PerThreadSlots::new(per_thread_a),
-        PerThreadSlots::new(per_thread_b),
+        SharedSlots::new(per_thread_a),
+        SharedSlots::new(per_thread_b),
     );
     crew.run(threads - 1, &|thread| {
         // SAFETY: the crew runs each thread index on one thread, once per call.
         let (a, b) = unsafe { (a.get(thread), b.get(thread)) };
-        loop {
-            // Holding the lock only to take the next item: a poisoned lock (a panic
-            // in another thread's `f`) still hands out items; the crew re-raises it.
-            let next = queue.lock().unwrap_or_else(PoisonError::into_inner).next();
-            let Some((i, item)) = next else { break };
+        while let Some(i) = claims.next(thread) {
+            // SAFETY: `Claims::next` hands each index out once, to one thread.
+            let item = unsafe { items.get(i) };
             f(a, b, i, item);
         }
     });
     threads
 }
 
-/// One entry of a slice per thread, handed out by thread index to threads that
-/// run at the same time.
-struct PerThreadSlots<'a, S> {
+/// The most parts [`Claims`] splits the items into; more threads share parts.
+const PARTS: usize = 16;
+
+/// A part's cursor on a cache line of its own, so that threads claiming from their
+/// own parts do not contend for one line.
+#[repr(align(64))]
+struct Cursor(AtomicUsize);
+
+/// The items `0..len` in contiguous parts, one per thread (up to [`PARTS`]): a thread
+/// claims the next item of its own part and, once that has run out, of the others in
+/// turn. Each index is handed out once.
+struct Claims {
+    cursors: [Cursor; PARTS],
+    ends: [usize; PARTS],
+    parts: usize,
+}
+
+impl Claims {
+    fn new(len: usize, threads: usize) -> Self {
+        let parts = threads.clamp(1, PARTS);
+        Self {
+            cursors: std::array::from_fn(|p| Cursor(AtomicUsize::new(p.min(parts) * len / parts))),
+            ends: std::array::from_fn(|p| (p + 1).min(parts) * len / parts),
+            parts,
+        }
+    }
+
+    /// The next unclaimed index for `thread`, None once every one is claimed. An
+    /// index is claimed by one atomic add on its part's cursor, which only grows, so
+    /// no index is handed out twice; ordering is not needed for that (one location's
+    /// read-modify-writes are totally ordered), and the items' data is published by
+    /// the crew's call and its return.
+    fn next(&self, thread: usize) -> Option<usize> {
+        let home = thread % self.parts;
+        (0..self.parts).find_map(|k| {
+            let p = (home + k) % self.parts;
+            let cursor = &self.cursors[p].0;
+            // A part that has run out stays so: a read spares its line a write.
+            if cursor.load(Ordering::Relaxed) >= self.ends[p] {
+                return None;
+            }
+            let i = cursor.fetch_add(1, Ordering::Relaxed);
+            (i < self.ends[p]).then_some(i)
+        })
+    }
+}
+
+/// Entries of a slice handed out to threads that run at the same time, each entry
+/// to one thread at a time (a thread's own state, or an item it claimed).
+struct SharedSlots<'a, S> {
     first: *mut S,
     len: usize,
     slice: PhantomData<&'a mut [S]>,
@@ -550,9 +599,9 @@ struct PerThreadSlots<'a, S> {
 
 // SAFETY: each entry is reached by one thread at a time (the contract of `get`), so
 // sharing the slots is sending `&mut S` to that thread, which `S: Send` allows.
-unsafe impl<S: Send> Sync for PerThreadSlots<'_, S> {}
+unsafe impl<S: Send> Sync for SharedSlots<'_, S> {}
 
-impl<'a, S> PerThreadSlots<'a, S> {
+impl<'a, S> SharedSlots<'a, S> {
     fn new(slice: &'a mut [S]) -> Self {
         Self {
             first: slice.as_mut_ptr(),
@@ -567,7 +616,7 @@ impl<'a, S> PerThreadSlots<'a, S> {
     /// No other thread may hold entry `i` while the returned borrow lives.
     #[allow(clippy::mut_from_ref)]
     unsafe fn get(&self, i: usize) -> &mut S {
-        assert!(i < self.len, "thread {i} of {}", self.len);
+        assert!(i < self.len, "entry {i} of {}", self.len);
         // SAFETY: in bounds (checked), the slice is borrowed mutably for 'a, and the
         // caller guarantees this entry is not shared.
         unsafe { &mut *self.first.add(i) }
@@ -589,6 +638,42 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), Bank
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn claims_hand_out_every_index_once_own_part_first() {
+        for threads in [1, 2, 3, 16, 20] {
+            for len in [0, 1, 5, 64, 100] {
+                let claims = Claims::new(len, threads);
+                let parts = threads.min(PARTS);
+                // Each thread's first claim is the start of its own part (while the part
+                // has items).
+                for t in 0..parts {
+                    let (start, end) = (t * len / parts, (t + 1) * len / parts);
+                    if start < end {
+                        assert_eq!(claims.next(t), Some(start), "{threads} threads, {len}");
+                    }
+                }
+                // Then the threads in a scrambled order until none is left.
+                let mut seen = vec![0u32; len];
+                for t in 0..parts {
+                    let start = t * len / parts;
+                    if start < (t + 1) * len / parts {
+                        seen[start] += 1;
+                    }
+                }
+                let mut k = 0usize;
+                while let Some(i) = claims.next(k * 7 % threads) {
+                    seen[i] += 1;
+                    k += 1;
+                }
+                assert!(
+                    seen.iter().all(|&c| c == 1),
+                    "{threads} threads, {len}: {seen:?}"
+                );
+                assert!((0..threads).all(|t| claims.next(t).is_none()));
+            }
+        }
+    }
 
     #[test]
     fn for_each_shared_visits_every_item_once_with_its_index() {
