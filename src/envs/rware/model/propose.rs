@@ -36,14 +36,11 @@ impl RwareModel {
         // (ranges go up to 64) take a second pass instead of a buffer of their size.
         let cells = self.side * self.side;
         let mut kept = [0.0f32; 81];
-        let mut total = 0.0f32;
-        for k in 0..cells {
-            let d = view.distance(self, o, k);
-            if let Some(slot) = kept.get_mut(k) {
-                *slot = d;
-            }
-            total += d;
-        }
+        let total = if cells <= kept.len() {
+            view.distances_into(self, o, &mut kept)
+        } else {
+            (0..cells).fold(0.0f32, |sum, k| sum + view.distance(self, o, k))
+        };
         // The agent's own block last: its cell, heading and load.
         let own = view.own_distances(self, o, a);
         let u = unit(rng) as f32 * (total + own.iter().sum::<f32>() + FLOOR);
@@ -269,7 +266,6 @@ impl RwareModel {
 struct WindowView {
     /// Agent `a`'s window's top-left corner (may lie off the map).
     corner: (isize, isize),
-    agents: usize,
     x: [u8; MAX_AGENTS],
     y: [u8; MAX_AGENTS],
     dir: [u8; MAX_AGENTS],
@@ -278,6 +274,11 @@ struct WindowView {
     carry_queued: [bool; MAX_AGENTS],
     standing: [u64; MAX_WORDS],
     requested: [u64; MAX_WORDS],
+    /// The cells where a loaded agent stands (the lowest-indexed one, were two on one
+    /// cell), and of those the ones whose shelf is queued: a window cell's shelf is
+    /// two bit tests instead of a search over the agents.
+    carried: [u64; MAX_WORDS],
+    carried_queued: [u64; MAX_WORDS],
 }
 
 impl WindowView {
@@ -285,7 +286,6 @@ impl WindowView {
         let (n, words) = (model.shape.agents, model.shape.words);
         let mut v = WindowView {
             corner: (0, 0),
-            agents: n,
             x: [0; MAX_AGENTS],
             y: [0; MAX_AGENTS],
             dir: [0; MAX_AGENTS],
@@ -293,11 +293,18 @@ impl WindowView {
             carry_queued: [false; MAX_AGENTS],
             standing: [0; MAX_WORDS],
             requested: [0; MAX_WORDS],
+            carried: [0; MAX_WORDS],
+            carried_queued: [0; MAX_WORDS],
         };
         for b in 0..n {
             (v.x[b], v.y[b], v.carry[b]) = (p.agent(X, b), p.agent(Y, b), p.agent(CARRY, b));
             v.dir[b] = p.agent(DIR, b);
             v.carry_queued[b] = v.carry[b] != 0 && model.is_queued(p, v.carry[b]);
+            let cell = usize::from(v.y[b]) * model.width + usize::from(v.x[b]);
+            if v.carry[b] != 0 && !bit(&v.carried, cell) {
+                set_bit(&mut v.carried, cell, true);
+                set_bit(&mut v.carried_queued, cell, v.carry_queued[b]);
+            }
         }
         for w in 0..words {
             (v.standing[w], v.requested[w]) = (p.grid_word(false, w), p.grid_word(true, w));
@@ -330,22 +337,50 @@ impl WindowView {
     /// The squared distance of window cell `k`'s shelf and request entries in the
     /// reading `o` from the particle's, plus [`FLOOR`]; 0 off the map.
     fn distance(&self, model: &RwareModel, o: &[f32], k: usize) -> f32 {
-        let Some((x, y)) = self.cell(model, k) else {
-            return 0.0;
-        };
-        let cell = y * model.width + x;
+        match self.cell(model, k) {
+            Some((x, y)) => self.distance_on_map(model, o, k, y * model.width + x),
+            None => 0.0,
+        }
+    }
+
+    /// [`WindowView::distance`] of window cell `k`, which is map cell `cell`.
+    #[inline(always)]
+    fn distance_on_map(&self, model: &RwareModel, o: &[f32], k: usize, cell: usize) -> f32 {
         let (shelf, requested) = if bit(&self.standing, cell) {
             (true, bit(&self.requested, cell))
+        } else if bit(&self.carried, cell) {
+            (true, bit(&self.carried_queued, cell))
         } else {
-            (0..self.agents)
-                .find(|&b| {
-                    usize::from(self.x[b]) == x && usize::from(self.y[b]) == y && self.carry[b] != 0
-                })
-                .map_or((false, false), |b| (true, self.carry_queued[b]))
+            (false, false)
         };
         let entry = &o[SELF_FEATURES + k * model.block()..][..model.block()];
         let d = |v: f32, on: bool| sq(v - f32::from(u8::from(on)));
         d(entry[5 + model.msg_bits], shelf) + d(entry[6 + model.msg_bits], requested) + FLOOR
+    }
+
+    /// Every window cell's [`WindowView::distance`] into `out[..side * side]`, row by
+    /// row (no division per cell), and their sum in the cells' order.
+    ///
+    /// # Panics
+    /// If `out` is shorter than the window.
+    fn distances_into(&self, model: &RwareModel, o: &[f32], out: &mut [f32]) -> f32 {
+        let side = model.side;
+        let mut total = 0.0f32;
+        for (dy, row) in out[..side * side].chunks_exact_mut(side).enumerate() {
+            let y = self.corner.1 + dy as isize;
+            let on_rows = (0..model.height as isize).contains(&y);
+            for (dx, slot) in row.iter_mut().enumerate() {
+                let x = self.corner.0 + dx as isize;
+                *slot = if on_rows && (0..model.width as isize).contains(&x) {
+                    let cell = y as usize * model.width + x as usize;
+                    self.distance_on_map(model, o, dy * side + dx, cell)
+                } else {
+                    0.0
+                };
+                total += *slot;
+            }
+        }
+        total
     }
 }
 
@@ -356,6 +391,94 @@ mod tests {
     use crate::envs::rware::env::RwareEnv;
     use crate::filter::NoiseModel;
     use crate::filter::ObsLayout;
+
+    /// The window cells' draw weights against the env's own observation of each
+    /// particle: `(reading - clean)^2` over the shelf and request entries plus the
+    /// floor on the map, 0 off it; particles moved by proposals (shelves put down,
+    /// loads picked up) and windows crossing every edge (sensor range 1 and 2).
+    #[test]
+    fn window_distances_are_the_squared_gaps_to_the_particles_own_observation() {
+        for range in [1, 2] {
+            let config =
+                RwareConfig::new(3, 8, 1, 3, 1, range, 3, None, Some(500), RewardType::Global);
+            let spec = config.build().unwrap();
+            let model = RwareModel::new(spec.clone()).unwrap();
+            let mut env = RwareEnv::new(spec.clone(), 7);
+            let len = spec.obs_len();
+            let mut reading = vec![0.0f32; 3 * len];
+            env.joint_observation_into(&mut reading);
+            let mut rng = crate::rng::stream(9, range as u64);
+            let mut batch = model.new_batch(32);
+            model.sample_prior(&mut batch, &mut rng);
+            let mut clean = vec![0.0f32; 3 * len];
+            let (mut checked, mut carried_seen) = (0, 0);
+            for round in 0..6 {
+                NoiseModel::gaussian(0.6).apply_joint(
+                    &ObsLayout::default(),
+                    len,
+                    &reading.clone(),
+                    &mut reading,
+                    &mut rng,
+                );
+                for i in 0..32 {
+                    let p = batch.get(i);
+                    env.set_state(&model.state(&batch, i)).unwrap();
+                    env.joint_observation_into(&mut clean);
+                    for a in 0..3 {
+                        let view = WindowView::read(&model, &p, a);
+                        let o = &reading[a * len..(a + 1) * len];
+                        let h = &clean[a * len..(a + 1) * len];
+                        let mut got = [0.0f32; 81];
+                        let total = view.distances_into(&model, o, &mut got);
+                        let mut sum = 0.0f32;
+                        for (k, &d) in got[..model.side * model.side].iter().enumerate() {
+                            let want = match view.cell(&model, k) {
+                                Some(_) => {
+                                    let e = SELF_FEATURES + k * model.block() + model.msg_bits;
+                                    sq(o[e + 5] - h[e + 5]) + sq(o[e + 6] - h[e + 6]) + FLOOR
+                                }
+                                None => 0.0,
+                            };
+                            assert_eq!(d, want, "range {range}, round {round}, {i}, {a}, {k}");
+                            assert_eq!(view.distance(&model, o, k), want);
+                            sum += want;
+                        }
+                        assert_eq!(total, sum);
+                        checked += 1;
+                        carried_seen += (0..3)
+                            .filter(|&b| {
+                                let (x, y) = (usize::from(view.x[b]), usize::from(view.y[b]));
+                                view.carry[b] != 0
+                                    && !bit(&view.standing, y * model.width + x)
+                                    && (0..model.side * model.side)
+                                        .any(|k| view.cell(&model, k) == Some((x, y)))
+                            })
+                            .count();
+                    }
+                }
+                model.propose(
+                    &mut batch,
+                    0..32,
+                    &reading,
+                    &reading,
+                    crate::filter::Proposal::every_copy(4),
+                    &mut rng,
+                );
+                // Random steps, loads toggled often, so that agents carry shelves.
+                for _ in 0..4 {
+                    let cmds: Vec<RwareCommand> = (0..3)
+                        .map(|_| RwareCommand::from(Action::ALL[uniform_index(&mut rng, 5)]))
+                        .collect();
+                    model.motion(&mut batch, &cmds);
+                }
+            }
+            assert_eq!(checked, 6 * 32 * 3);
+            assert!(
+                carried_seen > 0,
+                "range {range}: no window showed a carried shelf"
+            );
+        }
+    }
 
     /// Custom maps, a shelf-less one included, under readings far off 0 and 1: no panic,
     /// and every particle stays valid.
