@@ -566,11 +566,6 @@ fn compact_shaped<const N: usize, const F: usize, const A: usize, const G: usize
     debug_assert_eq!(count, kept.len);
 }
 
-/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
-/// the sources are copied onto slots `at..`, then the side-by-side copies are mutated
-/// in lanes, 32 at a time in `i8` lanes when every value fits them (grids and levels up
-/// to 127), else 16 at a time in `i16` lanes. Both take the same draws (see
-/// [`MutationLanes::decide`]), so they give the same particles.
 /// [`LbfModel::fill_observed`] for one shape (`kernels::dispatch!`); `A` and `G` are
 /// unused here.
 fn fill_observed_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
@@ -603,6 +598,11 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
     model.propose_copies_counted(counts, batch, slots, joint_obs, reading_sum, plan, rng);
 }
 
+/// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
+/// the sources are copied onto slots `at..`, then the side-by-side copies are mutated
+/// in lanes, 32 at a time in `i8` lanes when every value fits them (grids and levels up
+/// to 127), else 16 at a time in `i16` lanes. Both take the same draws (see
+/// [`MutationLanes::decide`]), so they give the same particles.
 fn refill_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
     model: &LbfModel,
     batch: &mut LbfColumns,
