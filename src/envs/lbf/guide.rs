@@ -208,10 +208,14 @@ pub fn propose_one(
     let origin = (pr - s.min(pr), pc - s.min(pc));
     let mut h = [0.0f32; MAX_VIEW];
     let slots = view_slots_into(params, shape, p, a, &mut h);
-    let mut total = 0.0f32;
+    // The view's buffer becomes the running sum of the entries' draw weights: each
+    // entry's weight first (a pass the compiler vectorises), then their sum in order.
     for (hv, ov) in h[..len].iter_mut().zip(o) {
-        // The view's buffer becomes the running sum of the entries' draw weights.
-        total += (*hv - ov) * (*hv - ov) + 0.05;
+        *hv = (*hv - ov) * (*hv - ov) + 0.05;
+    }
+    let mut total = 0.0f32;
+    for hv in &mut h[..len] {
+        total += *hv;
         *hv = total;
     }
     let u = unit(rng) as f32 * total;

@@ -164,7 +164,7 @@ pub struct LbfColumns {
 
 /// One particle read out of the columns (fixed capacity, no allocation).
 #[repr(C)]
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Pod, Zeroable)]
+#[derive(Clone, Copy, Debug, Eq, Default, Pod, Zeroable)]
 pub struct LbfParticle {
     /// Agent rows.
     pub ar: [u8; MAX_ENTITIES],
@@ -178,6 +178,15 @@ pub struct LbfParticle {
     pub fc: [u8; MAX_ENTITIES],
     /// Food levels (0 = no food in this slot).
     pub fl: [u8; MAX_ENTITIES],
+}
+
+impl PartialEq for LbfParticle {
+    /// Every byte alike, the fields' too: one branch-free pass over the 96 bytes (the
+    /// guided proposals compare each copy they touch with the particle they read).
+    fn eq(&self, other: &Self) -> bool {
+        let (a, b) = (bytemuck::bytes_of(self), bytemuck::bytes_of(other));
+        a.iter().zip(b).fold(0u8, |diff, (x, y)| diff | (x ^ y)) == 0
+    }
 }
 
 impl LbfColumns {
@@ -670,6 +679,27 @@ impl LbfParticle {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn particles_are_equal_exactly_when_every_field_is() {
+        let mut rng = crate::rng::stream(3, 3);
+        let mut p = LbfParticle::default();
+        for b in bytemuck::bytes_of_mut(&mut p) {
+            *b = crate::rng::uniform_index(&mut rng, 256) as u8;
+        }
+        let same = p;
+        assert_eq!(p, same);
+        let fields = |q: &LbfParticle| [q.ar, q.ac, q.al, q.fr, q.fc, q.fl];
+        // Each byte of each field changed alone (by every bit) makes them differ.
+        for k in 0..std::mem::size_of::<LbfParticle>() {
+            for bit in 0..8 {
+                let mut q = p;
+                bytemuck::bytes_of_mut(&mut q)[k] ^= 1 << bit;
+                assert_ne!(p, q, "byte {k}, bit {bit}");
+                assert_ne!(fields(&p), fields(&q));
+            }
+        }
+    }
 
     #[test]
     fn get_reads_each_field_from_its_column_by_hand() {
