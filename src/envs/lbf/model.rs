@@ -207,67 +207,6 @@ impl LbfModel {
         )
     }
 
-    /// [`LbfModel::propose_copies`] with the entity counts `(n, nf)` given: inlined into
-    /// each shape's instantiation, the proposal's loops over a view run on constants.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn propose_copies_counted(
-        &self,
-        (n, nf): (usize, usize),
-        batch: &mut LbfColumns,
-        slots: Range<usize>,
-        joint_obs: &[f32],
-        reading_sum: &[f32],
-        plan: Proposal,
-        rng: &mut Xoshiro256PlusPlus,
-    ) {
-        let params = self.mutation_params(&MutationRates::default());
-        let shape = guide::ViewShape {
-            agents: n,
-            foods: nf,
-            levels: self.shape.levels,
-        };
-        // Every copy, mutated or not, within the spawn rule's food levels.
-        mutation::fit_food_levels_columns(&params, batch, slots.clone());
-        let Some(stride) = crate::filter::proposal_stride(plan.share) else {
-            return;
-        };
-        let levels = self.levels_read(reading_sum, plan.readings);
-        let first = slots.start + uniform_index(rng, stride);
-        // The agent levels as read (a loop, not `copy_from_slice`: a few bytes, no call).
-        let read_levels = |p: &mut LbfParticle| {
-            if let Some(levels) = &levels {
-                for (l, &v) in p.al.iter_mut().zip(levels).take(n) {
-                    *l = v;
-                }
-            }
-        };
-        for i in (first..slots.end).step_by(stride) {
-            let drawn = batch.get_counted(i, (n, nf));
-            let mut p = drawn;
-            // The food levels' bounds follow the agent levels the copy ends with.
-            read_levels(&mut p);
-            // No draw at a share of 0, so a plan without rebuilds draws as before.
-            if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
-                if let Some(q) =
-                    self.rebuilt_particle((n, nf), &p, joint_obs, plan.keep_within, rng)
-                {
-                    p = q;
-                }
-            } else {
-                for _ in 0..plan.per_copy {
-                    guide::propose_one(&params, shape, &mut p, joint_obs, rng);
-                }
-            }
-            read_levels(&mut p);
-            mutation::fit_food_levels(&params, &mut p, (n, nf));
-            // Many proposals leave the copy as it was (the reading rounds to its value).
-            if p != drawn {
-                batch.set_counted(i, &p, (n, nf));
-            }
-        }
-    }
-
     /// Each agent's level as the mean of its own level readings in `reading_sum`
     /// (`readings` joint observations summed), rounded into the config's range; `None`
     /// without readings or when the observation holds no levels. A level is fixed
@@ -583,8 +522,9 @@ fn fill_observed_shaped<const N: usize, const F: usize, const A: usize, const G:
     }
 }
 
-/// [`LbfModel::propose_copies`] for one shape (`kernels::dispatch!`); `A` and `G` are
-/// unused here.
+/// [`LbfModel::propose_copies`] for one shape (`kernels::dispatch!`; `A` and `G` are
+/// unused here): the entity counts are constants in the inlined view, proposal and
+/// rebuild, so their loops over a view unroll.
 fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G: usize>(
     model: &LbfModel,
     batch: &mut LbfColumns,
@@ -594,8 +534,50 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
     plan: Proposal,
     rng: &mut Xoshiro256PlusPlus,
 ) {
-    let counts = kernels::counts::<N, F>(&model.shape);
-    model.propose_copies_counted(counts, batch, slots, joint_obs, reading_sum, plan, rng);
+    let (n, nf) = kernels::counts::<N, F>(&model.shape);
+    let params = model.mutation_params(&MutationRates::default());
+    let shape = guide::ViewShape {
+        agents: n,
+        foods: nf,
+        levels: model.shape.levels,
+    };
+    // Every copy, mutated or not, within the spawn rule's food levels.
+    mutation::fit_food_levels_columns(&params, batch, slots.clone());
+    let Some(stride) = crate::filter::proposal_stride(plan.share) else {
+        return;
+    };
+    let levels = model.levels_read(reading_sum, plan.readings);
+    let first = slots.start + uniform_index(rng, stride);
+    // The agent levels as read (a loop, not `copy_from_slice`: a few bytes, no call).
+    let read_levels = |p: &mut LbfParticle| {
+        if let Some(levels) = &levels {
+            for (l, &v) in p.al.iter_mut().zip(levels).take(n) {
+                *l = v;
+            }
+        }
+    };
+    for i in (first..slots.end).step_by(stride) {
+        let drawn = batch.get_counted(i, (n, nf));
+        let mut p = drawn;
+        // The food levels' bounds follow the agent levels the copy ends with.
+        read_levels(&mut p);
+        // No draw at a share of 0, so a plan without rebuilds draws as before.
+        if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
+            if let Some(q) = model.rebuilt_particle((n, nf), &p, joint_obs, plan.keep_within, rng) {
+                p = q;
+            }
+        } else {
+            for _ in 0..plan.per_copy {
+                guide::propose_one(&params, shape, &mut p, joint_obs, rng);
+            }
+        }
+        read_levels(&mut p);
+        mutation::fit_food_levels(&params, &mut p, (n, nf));
+        // Many proposals leave the copy as it was (the reading rounds to its value).
+        if p != drawn {
+            batch.set_counted(i, &p, (n, nf));
+        }
+    }
 }
 
 /// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
