@@ -31,6 +31,7 @@
 pub mod alloc_count;
 pub mod benchmark;
 pub mod budget;
+pub(crate) mod columns;
 pub mod counters;
 pub mod cpu;
 pub mod envs;

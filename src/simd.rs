@@ -27,6 +27,28 @@ pub fn gather_words(tab: &[u32], idx: i32x8) -> u32x8 {
     bytemuck::cast::<i32x8, u32x8>(v)
 }
 
+/// [`gather_words`] for a table whose length is a power of two: the indices are masked
+/// into it (one vector op, where the clamp takes two), so a bad index can never read
+/// out of bounds; debug builds panic on one. For indices in range, the same reads.
+///
+/// # Panics
+/// If `tab`'s length is not a power of two that fits an `i32`.
+#[inline]
+pub fn gather_words_pow2(tab: &[u32], idx: i32x8) -> u32x8 {
+    debug_assert!(
+        idx.to_array()
+            .iter()
+            .all(|&k| k >= 0 && (k as usize) < tab.len()),
+        "table index out of range"
+    );
+    assert!(tab.len().is_power_of_two() && tab.len() <= i32::MAX as usize);
+    let idx = idx & i32x8::splat(tab.len() as i32 - 1);
+    // SAFETY: every lane's index is in 0..tab.len() (masked above by len - 1, len a
+    // power of two), so each 4-byte read at byte 4 * idx[l] of `tab` is inside `tab`.
+    let v = unsafe { gather32::<4, _>(tab, idx) };
+    bytemuck::cast::<i32x8, u32x8>(v)
+}
+
 /// Eight 32-bit reads at byte `SCALE * idx[l]` of `table` (unaligned is fine).
 ///
 /// # Safety
@@ -288,6 +310,28 @@ mod tests {
         // SAFETY: every index is below 9.
         let got = unsafe { gather_u64x4(&words, [8, 0, 3, 3]) };
         assert_eq!(got, [words[8], words[0], words[3], words[3]]);
+    }
+
+    #[test]
+    fn masked_word_gathers_read_the_indexed_entries_and_wrap_inside_the_table() {
+        let words: Vec<u32> = (0..16).map(|v| 0xFFFF_FFF0 - v * 3).collect();
+        let idx = [0, 15, 3, 3, 7, 11, 2, 14];
+        let got = gather_words_pow2(&words, i32x8::from(idx)).to_array();
+        assert_eq!(got, idx.map(|k: i32| words[k as usize]));
+        // Out of range: a panic in debug builds, else the index modulo the length.
+        for (bad, wrapped) in [(16, 0), (-1, 15), (37, 5)] {
+            let mut lanes = idx;
+            lanes[7] = bad;
+            let r = std::panic::catch_unwind(|| gather_words_pow2(&words, i32x8::from(lanes)));
+            match (r, DEBUG) {
+                (Err(_), true) => {}
+                (Ok(v), false) => assert_eq!(v.to_array()[7], words[wrapped], "{bad}"),
+                (r, _) => panic!("{bad}: {:?} with debug assertions {DEBUG}", r.is_ok()),
+            }
+        }
+        // A length that is not a power of two is refused.
+        let r = std::panic::catch_unwind(|| gather_words_pow2(&words[..12], i32x8::splat(0)));
+        assert!(r.is_err());
     }
 
     #[test]

@@ -180,6 +180,60 @@ proptest! {
         }
     }
 
+    /// Loaded robots stepping onto (or standing on) a goal: the batched motion equals
+    /// the exact step lane by lane, deliveries of requested shelves (their queue slots
+    /// redrawn from the particle's stream) and carried unrequested ones alike.
+    #[test]
+    fn deliveries_in_the_batched_motion_equal_the_scalar_step(config in config_strategy(), seed in 0u64..1_000_000) {
+        let spec = config.build().unwrap();
+        let model = RwareModel::new(spec.clone()).unwrap();
+        let scalar = RwareScalarModel::new(spec.clone()).unwrap();
+        let goals = spec.layout.goals.clone();
+        let mut rng = stream(seed, 21);
+        let mut states = Vec::new();
+        for (k, mut state) in dense_states(&spec, seed, 24).into_iter().enumerate() {
+            // Robot 0 on a goal or the cell above it, heading down onto it.
+            let goal = goals[uniform_index(&mut rng, goals.len())];
+            let cell = if k % 3 == 0 || goal.y == 0 { goal } else { pfmarl::envs::rware::Cell { x: goal.x, y: goal.y - 1 } };
+            if state.agents[1..].iter().any(|a| (a.x, a.y) == (cell.x, cell.y) || (a.x, a.y) == (goal.x, goal.y)) {
+                continue;
+            }
+            // Carrying a requested shelf on every other lane, else an unrequested one.
+            let want_requested = k % 2 == 0;
+            let shelves = state.shelves.len();
+            let Some(s) = (1..=shelves)
+                .map(|t| 1 + (t + k) % shelves)
+                .find(|s| state.request_queue.contains(s) == want_requested
+                    && !state.shelves.iter().any(|c| (c.x, c.y) == (cell.x, cell.y)))
+            else {
+                continue;
+            };
+            for a in &mut state.agents[1..] {
+                if a.carrying == Some(s) {
+                    a.carrying = None;
+                }
+            }
+            let a0 = &mut state.agents[0];
+            (a0.x, a0.y, a0.dir, a0.carrying) = (cell.x, cell.y, pfmarl::envs::rware::Direction::Down, Some(s));
+            state.shelves[s - 1] = cell;
+            if RwareEnv::new(spec.clone(), 0).set_state(&state).is_ok() {
+                states.push(state);
+            }
+        }
+        prop_assume!(!states.is_empty());
+        let lanes = states.len();
+        let mut fast = batch_of(&model, &states, seed);
+        let mut slow = batch_of(&model, &states, seed);
+        let mut cmds = commands(&spec, &mut rng);
+        cmds[0].action = Action::Forward;
+        model.motion(&mut fast, &cmds);
+        scalar.motion(&mut slow, &cmds);
+        for i in 0..lanes {
+            prop_assert_eq!(fast.get(i), slow.get(i), "lane {}", i);
+            prop_assert!(model.is_valid(&fast.get(i)), "lane {} invalid", i);
+        }
+    }
+
     /// Mutation and both initialisations keep every particle a valid state.
     #[test]
     fn mutation_and_init_keep_particles_valid(config in config_strategy(), seed in 0u64..1_000_000) {

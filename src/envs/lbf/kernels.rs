@@ -9,8 +9,9 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::lanes::{IntLanes, Lanes};
-use super::particles::{LaneView, LaneWindow, LbfColumns};
+use super::particles::LbfColumns;
 use super::state::Action;
+use crate::columns::{LaneView, LaneWindow};
 use crate::filter::LogitKernel;
 use wide::{f32x8, i8x32, i16x16, u32x8};
 

@@ -11,8 +11,9 @@ use super::kernels::{self, KernelShape};
 use super::mutation::{
     self, FoodRule, GROUP, IntLanes, LaneRng, MutationLanes, MutationParams, V, copy_draws,
 };
-use super::particles::{LaneWindow, LbfColumns, LbfParticle, MAX_ENTITIES};
+use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
 use super::state::{Action, LbfState};
+use crate::columns::LaneWindow;
 use crate::filter::noise::unit;
 use crate::filter::{EntityGroup, Kept, LogitKernel, Model, MutationRates, ObsLayout, Proposal};
 use crate::rng::uniform_index;

@@ -15,6 +15,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::state::{AgentState, Cell, Direction, RwareState};
+use crate::columns::{LaneView, LaneWindow};
 use crate::rng::numpy::Pcg64State;
 
 /// Most agents a particle holds.
@@ -289,6 +290,21 @@ impl RwareColumns {
         &mut self.bytes[c * self.stride..(c + 1) * self.stride]
     }
 
+    /// Lanes `base..base + 8` of every `u8` column, checked once (`base` a multiple of
+    /// 8: the stride is one, so the group's lanes lie in every column).
+    #[inline(always)]
+    pub(crate) fn lane_view(&self, base: usize) -> LaneView<'_> {
+        let layout = (self.stride, self.shape.u8_columns());
+        LaneView::new(&self.bytes, layout, base, LANES)
+    }
+
+    /// [`RwareColumns::lane_view`], mutable.
+    #[inline(always)]
+    pub(crate) fn lane_window(&mut self, base: usize) -> LaneWindow<'_> {
+        let layout = (self.stride, self.shape.u8_columns());
+        LaneWindow::new(&mut self.bytes, layout, base, LANES)
+    }
+
     /// Sets shelf `s`'s coordinates in particle `i`'s record.
     #[inline]
     pub(super) fn set_shelf_xy(&mut self, i: usize, s: usize, x: u8, y: u8) {
@@ -300,6 +316,12 @@ impl RwareColumns {
     #[inline]
     pub fn agent_col(&self, f: usize, a: usize) -> usize {
         f * self.shape.agents + a
+    }
+
+    /// Column index of request-queue slot `k` (after the agents' five fields).
+    #[inline]
+    pub fn queue_col(&self, k: usize) -> usize {
+        5 * self.shape.agents + k
     }
 
     /// Word `w` of particle `i`'s standing grid.

@@ -21,7 +21,8 @@ impl RwareModel {
         let m = self.msg_bits;
         let block = 7 + m;
         table.clear();
-        table.resize(n * cells * self.codes, 0.0);
+        // Padded to a power of two, so that the kernel's gathers mask their index into it.
+        table.resize((n * cells * self.codes).next_power_of_two(), 0.0);
         let mut h = [0.0f32; 5 + 64];
         let codes = self.codes;
         for j in 0..n {
@@ -152,7 +153,7 @@ impl RwareModel {
             // Bit grids as 32-bit words, lane-major (`[word * 8 + lane]`), so one gather
             // reads every lane's word of a cell: the static highway grid (the same in
             // every lane) and, per chunk, the standing and requested grids.
-            let mut hw32 = [0u32; 2 * MAX_WORDS * LANES];
+            let mut hw32 = [0u32; GRID_WORDS];
             for m in 0..words32 {
                 hw32[m * LANES..(m + 1) * LANES]
                     .fill((self.highway[m / 2] >> (32 * (m % 2))) as u32);
@@ -163,17 +164,21 @@ impl RwareModel {
                 [zero; MAX_AGENTS],
                 [zero; MAX_AGENTS],
             );
-            let mut sw = [0u32; 2 * MAX_WORDS * LANES];
-            let mut rw = [0u32; 2 * MAX_WORDS * LANES];
-            let queue_base = 5 * n;
+            let mut sw = [0u32; GRID_WORDS];
+            let mut rw = [0u32; GRID_WORDS];
             let gather = gather_lanes;
             let lane_ids = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
-            // Bit `cell` (lanes) of a lane-major grid of `words32` words.
-            let bit_of = |grid: &[u32], cell: i32x8| {
-                let word = gather_words(
-                    &grid[..words32 * LANES],
-                    (cell >> 5_u32 << 3_u32) + lane_ids,
+            // Bit `cell` (lanes) of a lane-major grid of `words32` words (the whole
+            // array, a power of two long, for the masked gather).
+            let bit_of = |grid: &[u32; GRID_WORDS], cell: i32x8| {
+                let index = (cell >> 5_u32 << 3_u32) + lane_ids;
+                debug_assert!(
+                    index
+                        .to_array()
+                        .iter()
+                        .all(|&k| (k as usize) < words32 * LANES)
                 );
+                let word = gather_words_pow2(grid, index);
                 let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
                 bytemuck::cast::<u32x8, i32x8>((word >> shift) & ones_u)
             };
@@ -186,7 +191,7 @@ impl RwareModel {
                     let carry = load(batch.col(batch.agent_col(CARRY, a)), base);
                     let mut queued = zero;
                     for k in 0..sh.queue {
-                        queued |= load(batch.col(queue_base + k), base).simd_eq(carry);
+                        queued |= load(batch.col(batch.queue_col(k)), base).simd_eq(carry);
                     }
                     // Shelf part of the carrier's cell: 0 none, 1 unrequested, 2 requested.
                     carried[a] = carry.simd_gt(zero).select(one + (queued & one), zero);
@@ -234,7 +239,9 @@ impl RwareModel {
                     dist += dirpart;
                     let hw = bit_of(&hw32, y * wv + x);
                     dist += hw.simd_eq(one).select_f32(rest[7], rest[6]);
-                    let tab = &table[j * cells * codes..(j + 1) * cells * codes];
+                    // Observer j's part of the whole table (masked gathers need its
+                    // power-of-two length), cell k's codes from `(j cells + k) codes`.
+                    let tab_base = j * cells * codes;
                     let mut k = 0usize;
                     let side = 2 * r + 1;
                     for dy in 0..side {
@@ -258,7 +265,11 @@ impl RwareModel {
                             code &= inmap;
                             // The whole observer's table, offset to cell k's codes: one
                             // clamp against the table instead of a slice per cell.
-                            dist += gather(tab, code + i32x8::splat((k * codes) as i32));
+                            let at = i32x8::splat((tab_base + k * codes) as i32);
+                            dist += bytemuck::cast::<u32x8, f32x8>(gather_words_pow2(
+                                bytemuck::cast_slice(table),
+                                code + at,
+                            ));
                             k += 1;
                         }
                     }
@@ -279,6 +290,11 @@ impl RwareModel {
         }
     }
 }
+
+/// 32-bit words in a lane-major bit grid of up to `MAX_WORDS` 64-bit words per lane: a
+/// power of two, for [`gather_words_pow2`].
+const GRID_WORDS: usize = 2 * MAX_WORDS * LANES;
+const _: () = assert!(GRID_WORDS.is_power_of_two());
 
 /// `tab[idx[l]]` for the 8 lanes. Indices are clamped into `tab` (two vector ops), so
 /// a bad index can never read out of bounds; debug builds panic on one. The kernels'

@@ -37,7 +37,7 @@ use super::particles::{
 use super::state::{Action, Cell, RwareState};
 use crate::filter::{Kept, LogitKernel, Model, MutationRates, Proposal, proposal_stride};
 use crate::rng::uniform_index;
-use crate::simd::gather_words;
+use crate::simd::{gather_words, gather_words_pow2};
 
 /// One agent's part of a joint action: the action and its message bits (bit k = bit k+1).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -320,16 +320,21 @@ impl Model for RwareModel {
             threshold(rates.redraw),
         ];
         let mut lane = batch.lane(at);
+        // The stream as a local, so that its state stays out of memory between draws
+        // (through `&mut` it is written back after each, since the lane's writes might
+        // alias it); the same draws in the same order.
+        let mut local = rng.clone();
         for to in at..at + sources.len() {
-            let bits = rng.next_u64();
+            let bits = local.next_u64();
             let fire = [
                 (bits & 0xFFFF) < t[0],
                 ((bits >> 16) & 0xFFFF) < t[1],
                 ((bits >> 32) & 0xFFFF) < t[2],
             ];
             lane.move_to(to);
-            self.mutate_one(&mut lane, fire, rng);
+            self.mutate_one(&mut lane, fire, &mut local);
         }
+        *rng = local;
     }
 
     fn propose(

@@ -73,11 +73,12 @@ impl RwareModel {
             // `2 (w stride + i)` and `+ 1` (low first on little-endian targets). Re-borrowed per chunk, because
             // the exact lanes below write the batch.
             let standing = batch.standing_halves();
+            let view = batch.lane_view(base);
             for a in 0..n {
-                xs[a] = load(batch.col(batch.agent_col(0, a)), base);
-                ys[a] = load(batch.col(batch.agent_col(1, a)), base);
-                dirs[a] = load(batch.col(batch.agent_col(2, a)), base);
-                carry[a] = load(batch.col(batch.agent_col(3, a)), base);
+                xs[a] = load(view.get(batch.agent_col(0, a)), 0);
+                ys[a] = load(view.get(batch.agent_col(1, a)), 0);
+                dirs[a] = load(view.get(batch.agent_col(2, a)), 0);
+                carry[a] = load(view.get(batch.agent_col(3, a)), 0);
                 if actions[a].action == Action::Forward {
                     let d = dirs[a];
                     let dy = d.simd_eq(i32x8::splat(1)).select(i32x8::splat(1), zero)
@@ -187,14 +188,23 @@ impl RwareModel {
                     ty[a] = frozen.select(ys[a], ty[a]);
                 }
             }
-            // A loaded agent that ends the move on a goal may deliver: exact step.
+            // An agent that ends the move on a goal with a requested shelf delivers (after
+            // the moves and toggles, as rware's `step`): those lanes take the moves here and
+            // [`RwareModel::deliver`] after them. A shelf that is not requested stays
+            // carried, and nothing happens.
+            let mut delivers = zero;
             for a in 0..n {
-                let loaded = carry[a].simd_gt(zero);
+                let mut requested = zero;
+                for k in 0..self.shape.queue {
+                    requested |= load(view.get(batch.queue_col(k)), 0).simd_eq(carry[a]);
+                }
+                let loaded = carry[a].simd_gt(zero) & requested;
                 for &(gx, gy) in &self.goal_xy {
-                    slow |=
+                    delivers |=
                         loaded & tx[a].simd_eq(i32x8::splat(gx)) & ty[a].simd_eq(i32x8::splat(gy));
                 }
             }
+            let delivers = delivers & !slow;
             // Lanes where some loaded agent moves (its shelf's coordinates follow).
             let mut moved_loaded = i32x8::splat(0);
             for a in 0..n {
@@ -204,6 +214,13 @@ impl RwareModel {
             let slow_any = bytemuck::cast::<i32x8, f32x8>(slow).any();
             let keep = slow;
             let slow = slow.to_array();
+            let columns = |f: usize, a: usize| batch.agent_col(f, a);
+            let (cx, cy, cd) = (
+                std::array::from_fn::<_, MAX_AGENTS, _>(|a| columns(0, a)),
+                std::array::from_fn::<_, MAX_AGENTS, _>(|a| columns(1, a)),
+                std::array::from_fn::<_, MAX_AGENTS, _>(|a| columns(2, a)),
+            );
+            let mut window = batch.lane_window(base);
             for a in 0..n {
                 let new_dir = match actions[a].action {
                     Action::Left => turn(dirs[a], &ANTICLOCKWISE),
@@ -213,17 +230,12 @@ impl RwareModel {
                 let nx = crate::simd::low_bytes(keep.select(xs[a], tx[a]));
                 let ny = crate::simd::low_bytes(keep.select(ys[a], ty[a]));
                 let nd = crate::simd::low_bytes(keep.select(dirs[a], new_dir));
-                let (cx, cy, cd) = (
-                    batch.agent_col(0, a),
-                    batch.agent_col(1, a),
-                    batch.agent_col(2, a),
-                );
-                for (col, bytes) in [(cx, nx), (cy, ny), (cd, nd)] {
-                    let to = &mut batch.col_mut(col)[base..base + lanes];
+                for (col, bytes) in [(cx[a], nx), (cy[a], ny), (cd[a], nd)] {
+                    let to = window.get_mut(col);
                     // A whole chunk as one 8-byte store (a variable length is a call).
                     match <&mut [u8; LANES]>::try_from(&mut *to) {
-                        Ok(whole) => *whole = bytes,
-                        Err(_) => to.copy_from_slice(&bytes[..lanes]),
+                        Ok(whole) if lanes == LANES => *whole = bytes,
+                        _ => to[..lanes].copy_from_slice(&bytes[..lanes]),
                     }
                 }
             }
@@ -239,9 +251,11 @@ impl RwareModel {
                     }
                 }
             }
-            if !slow_any && togglers.is_empty() {
+            let delivers_any = bytemuck::cast::<i32x8, f32x8>(delivers).any();
+            if !slow_any && !delivers_any && togglers.is_empty() {
                 continue;
             }
+            let delivers = delivers.to_array();
             let (mut lane, mut scratch) = batch.lane_with_scratch(base);
             for l in 0..lanes {
                 lane.move_to(base + l);
@@ -249,13 +263,13 @@ impl RwareModel {
                     self.step_particle(&mut lane, actions, &mut scratch);
                     continue;
                 }
-                if togglers.is_empty() {
-                    continue;
-                }
                 for &a in togglers {
                     let cell = lane.agent(Y, a) as usize * self.width + lane.agent(X, a) as usize;
                     let carry = lane.agent(CARRY, a);
                     self.toggle_load(&mut lane, a, cell, carry);
+                }
+                if delivers[l] != 0 {
+                    self.deliver(&mut lane);
                 }
             }
         }
