@@ -164,8 +164,9 @@ impl RwareModel {
                 [zero; MAX_AGENTS],
                 [zero; MAX_AGENTS],
             );
-            let mut sw = [0u32; GRID_WORDS];
-            let mut rw = [0u32; GRID_WORDS];
+            // The standing and requested grids, after one padding word per lane.
+            let mut sw = [0u32; ROW_GRID_WORDS];
+            let mut rw = [0u32; ROW_GRID_WORDS];
             let gather = gather_lanes;
             let lane_ids = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
             // Bit `cell` (lanes) of a lane-major grid of `words32` words (the whole
@@ -202,9 +203,9 @@ impl RwareModel {
                         batch.requested_lanes(word, base),
                     );
                     let (lo, hi, end) = (
-                        2 * word * LANES,
                         (2 * word + 1) * LANES,
                         (2 * word + 2) * LANES,
+                        (2 * word + 3) * LANES,
                     );
                     for (grid, lanes) in [(&mut sw, s8), (&mut rw, r8)] {
                         let (low, high) = crate::simd::split_halves(lanes);
@@ -248,13 +249,37 @@ impl RwareModel {
                         let cy = y + i32x8::splat(dy - r);
                         let row_in = cy.simd_ge(zero) & cy.simd_lt(hv);
                         let row_start = cy * wv;
+                        // The row's window cells as the low bits of one word per grid
+                        // (bit dx: cell x + dx - r), read from the padded grids; a row
+                        // off the map reads the padding, and is masked below.
+                        let first = (row_start + x + i32x8::splat(32 - r)) & row_in;
+                        let (standing_row, queued_row) = {
+                            let word = (first >> 5_u32 << 3_u32) + lane_ids;
+                            let shift = bytemuck::cast::<i32x8, u32x8>(first & i32x8::splat(31));
+                            let back = u32x8::splat(31) - shift;
+                            let row_bits = |grid: &[u32; ROW_GRID_WORDS]| {
+                                debug_assert!(
+                                    word.to_array()
+                                        .iter()
+                                        .all(|&w| { (w as usize) < (words32 + 1) * LANES })
+                                );
+                                let low = gather_words_pow2(grid, word);
+                                let high =
+                                    gather_words_pow2(grid, word + i32x8::splat(LANES as i32));
+                                // `high << (32 - shift)` in two shifts, each below 32.
+                                (low >> shift) | ((high << 1) << back)
+                            };
+                            let standing = row_bits(&sw);
+                            (standing, standing & row_bits(&rw))
+                        };
                         for dx in 0..side {
                             let cx = x + i32x8::splat(dx - r);
                             let inmap = row_in & cx.simd_ge(zero) & cx.simd_lt(wv);
                             let unclipped = row_start + cx;
-                            let cell = unclipped & inmap;
-                            let standing = bit_of(&sw, cell);
-                            let shelf = standing + (standing & bit_of(&rw, cell));
+                            let bit = |row: u32x8| {
+                                bytemuck::cast::<u32x8, i32x8>((row >> dx as u32) & ones_u)
+                            };
+                            let shelf = bit(standing_row) + bit(queued_row);
                             let mut code = shelf;
                             for b in 0..n {
                                 // Agents stand in the map, so on a cell in the map the
@@ -295,6 +320,10 @@ impl RwareModel {
 /// power of two, for [`gather_words_pow2`].
 const GRID_WORDS: usize = 2 * MAX_WORDS * LANES;
 const _: () = assert!(GRID_WORDS.is_power_of_two());
+
+/// [`GRID_WORDS`] with room for one padding word before each lane's grid and one read
+/// past its last word (a window row's two words), rounded up to a power of two.
+const ROW_GRID_WORDS: usize = (2 * MAX_WORDS + 2).next_power_of_two() * LANES;
 
 /// `tab[idx[l]]` for the 8 lanes. Indices are clamped into `tab` (two vector ops), so
 /// a bad index can never read out of bounds; debug builds panic on one. The kernels'
