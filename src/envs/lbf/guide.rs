@@ -181,7 +181,9 @@ fn view_slots_into(
     slots
 }
 
-/// Moves one entry of `p` toward `joint_obs`; true when `p` changed. The agent is
+/// Moves one entry of `p` toward `joint_obs`; true when `p` changed. `view` is where
+/// the drawn agent's view is written (its first `shape.obs_len()` entries, every one
+/// before it is read): the caller keeps one for all its proposals. The agent is
 /// drawn uniformly, then the entry of its view in proportion to the squared
 /// difference between the particle's view and the reading (plus 0.05, so that an
 /// entry that agrees can still be drawn): the entries most likely wrong are the ones
@@ -196,6 +198,7 @@ pub fn propose_one(
     shape: ViewShape,
     p: &mut LbfParticle,
     joint_obs: &[f32],
+    view: &mut [f32; MAX_VIEW],
     rng: &mut Xoshiro256PlusPlus,
 ) -> bool {
     let (n, nf) = (shape.agents, shape.foods);
@@ -206,8 +209,8 @@ pub fn propose_one(
     let o = &joint_obs[a * len..(a + 1) * len];
     let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
     let origin = (pr - s.min(pr), pc - s.min(pc));
-    let mut h = [0.0f32; MAX_VIEW];
-    let slots = view_slots_into(params, shape, p, a, &mut h);
+    let h = view;
+    let slots = view_slots_into(params, shape, p, a, h);
     // The view's buffer becomes the running sum of the entries' draw weights: each
     // entry's weight first (a pass the compiler vectorises), then their sum in order.
     for (hv, ov) in h[..len].iter_mut().zip(o) {

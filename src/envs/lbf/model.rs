@@ -548,6 +548,12 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
         return;
     };
     let levels = model.levels_read(reading_sum, plan.readings);
+    // The stream as a local, so that its state stays out of memory between draws
+    // (through `&mut` it is written back after each); the same draws in the same order.
+    let mut stream = rng.clone();
+    let caller = rng;
+    let rng = &mut stream;
+    let mut view = [0.0f32; guide::MAX_VIEW];
     let first = slots.start + uniform_index(rng, stride);
     // The agent levels as read (a loop, not `copy_from_slice`: a few bytes, no call).
     let read_levels = |p: &mut LbfParticle| {
@@ -569,7 +575,7 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
             }
         } else {
             for _ in 0..plan.per_copy {
-                guide::propose_one(&params, shape, &mut p, joint_obs, rng);
+                guide::propose_one(&params, shape, &mut p, joint_obs, &mut view, rng);
             }
         }
         read_levels(&mut p);
@@ -579,6 +585,7 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
             batch.set_counted(i, &p, (n, nf));
         }
     }
+    *caller = stream;
 }
 
 /// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
