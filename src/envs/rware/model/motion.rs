@@ -194,15 +194,20 @@ impl RwareModel {
             // carried, and nothing happens.
             let mut delivers = zero;
             for a in 0..n {
+                let mut on_goal = zero;
+                for &(gx, gy) in &self.goal_xy {
+                    on_goal |= tx[a].simd_eq(i32x8::splat(gx)) & ty[a].simd_eq(i32x8::splat(gy));
+                }
+                let loaded_on_goal = carry[a].simd_gt(zero) & on_goal;
+                // Rare: the queue is read only where some lane has one.
+                if !bytemuck::cast::<i32x8, f32x8>(loaded_on_goal).any() {
+                    continue;
+                }
                 let mut requested = zero;
                 for k in 0..self.shape.queue {
                     requested |= load(view.get(batch.queue_col(k)), 0).simd_eq(carry[a]);
                 }
-                let loaded = carry[a].simd_gt(zero) & requested;
-                for &(gx, gy) in &self.goal_xy {
-                    delivers |=
-                        loaded & tx[a].simd_eq(i32x8::splat(gx)) & ty[a].simd_eq(i32x8::splat(gy));
-                }
+                delivers |= loaded_on_goal & requested;
             }
             let delivers = delivers & !slow;
             // Lanes where some loaded agent moves (its shelf's coordinates follow).
