@@ -213,16 +213,27 @@ impl RwareModel {
                         grid[hi..end].copy_from_slice(&high);
                     }
                 }
-                // Per agent: its cell, and its cell's code but for the shelf part of an
-                // unloaded agent (that of the cell it stands on, `shelf & unloaded`): the
-                // code of agent b's cell is `agent_code[b] + (shelf & unloaded[b])`.
-                let (mut pos, mut agent_code, mut unloaded) =
-                    ([zero; MAX_AGENTS], [zero; MAX_AGENTS], [zero; MAX_AGENTS]);
+                // Per agent: its cell, and that cell's code, read once here rather than
+                // at every window cell: the agent part, and the shelf part that of the
+                // carried shelf or, for an unloaded agent, of the cell it stands on.
+                let (mut pos, mut cell_code) = ([zero; MAX_AGENTS], [zero; MAX_AGENTS]);
                 for b in 0..n {
                     pos[b] = ay[b] * wv + ax[b];
-                    unloaded[b] = carried[b].simd_eq(zero);
-                    agent_code[b] =
+                    let unloaded = carried[b].simd_eq(zero);
+                    let agent_code =
                         (i32x8::splat(1 + 4 * b as i32) + ad[b]) * i32x8::splat(3) + carried[b];
+                    // The padded grids' bit of the agent's cell (one padding word first).
+                    let at = pos[b] + i32x8::splat(32);
+                    let word = (at >> 5_u32 << 3_u32) + lane_ids;
+                    let shift = bytemuck::cast::<i32x8, u32x8>(at & i32x8::splat(31));
+                    let bit = |grid: &[u32; ROW_GRID_WORDS]| {
+                        bytemuck::cast::<u32x8, i32x8>(
+                            (gather_words_pow2(grid, word) >> shift) & ones_u,
+                        )
+                    };
+                    let standing = bit(&sw);
+                    let shelf = standing + (standing & bit(&rw));
+                    cell_code[b] = agent_code + (shelf & unloaded);
                 }
                 let mut acc = f32x8::splat(0.0);
                 for j in 0..n {
@@ -285,7 +296,7 @@ impl RwareModel {
                                 // Agents stand in the map, so on a cell in the map the
                                 // cell index says it; off the map the code is masked.
                                 let here = pos[b].simd_eq(unclipped);
-                                code = here.select(agent_code[b] + (shelf & unloaded[b]), code);
+                                code = here.select(cell_code[b], code);
                             }
                             code &= inmap;
                             // The whole observer's table, offset to cell k's codes: one
