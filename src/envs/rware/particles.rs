@@ -689,6 +689,27 @@ impl RwareColumns {
         self.copy_within(sources, at);
     }
 
+    /// Keeps the particles of `kept` (its mask and its ascending list), moved to the
+    /// front in index order: the byte columns by the mask, 32 lanes per byte shuffle
+    /// ([`crate::columns::compact_byte_columns`]), the word columns and records by the
+    /// list. Lanes past the kept count are left unspecified.
+    ///
+    /// # Panics
+    /// If the mask and the list disagree on the count, or either runs past the batch.
+    pub fn compact(&mut self, kept: &crate::filter::Kept<'_>) {
+        let (s, j) = (self.stride, self.particles);
+        let layout = (s, self.shape.u8_columns());
+        let count = crate::columns::compact_byte_columns(&mut self.bytes, layout, j, kept.mask);
+        assert_eq!(count, kept.indices.len(), "the mask and the list differ");
+        crate::filter::copy_word_lanes(&mut self.words, s, kept.indices, 0);
+        copy_records(
+            &mut self.shelf_xy,
+            self.shape.shelf_record(),
+            kept.indices,
+            0,
+        );
+    }
+
     /// Lane `sources[t]` copied onto lane `at + t` (pairs that do not chain, as in a
     /// refill or a compaction), column by column and record by record.
     pub fn copy_within(&mut self, sources: &[u32], at: usize) {
@@ -854,6 +875,39 @@ mod tests {
                 assert_eq!(got.bytes, want.bytes, "bytes, {case}");
                 assert_eq!(got.words, want.words, "words, {case}");
                 assert_eq!(got.shelf_xy, want.shelf_xy, "records, {case}");
+            }
+        }
+        // The compaction by mask keeps the same lanes in front as the copy by list.
+        let mut rng = crate::rng::stream(7, 7);
+        for density in [0u64, 1, 2, 3] {
+            let batch = numbered_batch(77);
+            // density 0: none kept; 3: most kept (and the 13 lanes of the last word).
+            let mut mask: Vec<u64> = (0..2)
+                .map(|_| {
+                    let mut word = || rand_xoshiro::rand_core::Rng::next_u64(&mut rng);
+                    match density {
+                        0 => 0,
+                        1 => word() & word(),
+                        2 => word(),
+                        _ => word() | word(),
+                    }
+                })
+                .collect();
+            mask[1] &= (1u64 << (77 - 64)) - 1;
+            let indices: Vec<u32> = (0..77u32)
+                .filter(|&i| mask[i as usize / 64] >> (i % 64) & 1 == 1)
+                .collect();
+            let kept = crate::filter::Kept {
+                mask: &mask,
+                len: indices.len(),
+                indices: &indices,
+            };
+            let mut want = batch.clone();
+            want.copy_within(&indices, 0);
+            let mut got = batch.clone();
+            got.compact(&kept);
+            for i in 0..indices.len() {
+                assert_eq!(got.get(i), want.get(i), "density {density}, particle {i}");
             }
         }
         // A run past the stride is refused, not copied short, and so are runs that

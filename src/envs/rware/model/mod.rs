@@ -300,7 +300,7 @@ impl Model for RwareModel {
     }
 
     fn compact(&self, batch: &mut RwareColumns, kept: &Kept<'_>) {
-        batch.copy_within(kept.indices, 0);
+        batch.compact(kept);
     }
 
     fn refill(
