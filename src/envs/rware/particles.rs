@@ -753,14 +753,46 @@ fn copy_records(buf: &mut [u8], rec: usize, sources: &[u32], at: usize) {
     let records = buf.len().checked_div(rec).unwrap_or(0);
     crate::filter::assert_lane_indices(sources, at, records);
     let base = buf.as_mut_ptr();
+    /// The 32 bytes at `k` of a record moved.
+    ///
+    /// # Safety
+    /// `src + k..src + k + 32` readable, `dst + k..dst + k + 32` writable, disjoint.
+    #[inline(always)]
+    unsafe fn move32(src: *const u8, dst: *mut u8, k: usize) {
+        // SAFETY: the caller's contract.
+        unsafe {
+            dst.add(k)
+                .cast::<[u8; 32]>()
+                .write_unaligned(src.add(k).cast::<[u8; 32]>().read_unaligned())
+        }
+    }
+    // Records of 33 to 96 bytes (the common warehouses'), as two or three 32-byte
+    // moves with the count fixed for the loop (the last move ends at the record's end);
+    // others by `copy_blocks`.
+    let moves = rec.div_ceil(32);
     for (to, &from) in (at..).zip(sources) {
         let from = from as usize;
         if from == to {
             continue;
         }
         // SAFETY: `from` and `to` are distinct records below `records` (checked above),
-        // so both ranges of `rec` bytes lie in `buf` and do not overlap.
-        unsafe { copy_blocks(base.add(from * rec).cast_const(), base.add(to * rec), rec) };
+        // so both ranges of `rec` bytes lie in `buf` and do not overlap; every move lies
+        // inside `0..rec` (32 <= rec - 32 when there are three).
+        unsafe {
+            let (src, dst) = (base.add(from * rec).cast_const(), base.add(to * rec));
+            match moves {
+                2 => {
+                    move32(src, dst, 0);
+                    move32(src, dst, rec - 32);
+                }
+                3 => {
+                    move32(src, dst, 0);
+                    move32(src, dst, 32);
+                    move32(src, dst, rec - 32);
+                }
+                _ => copy_blocks(src, dst, rec),
+            }
+        }
     }
 }
 
@@ -958,8 +990,8 @@ mod tests {
         assert_eq!(buf, want);
         let r = std::panic::catch_unwind(move || copy_records(&mut buf, rec, &[4], 0));
         assert!(r.is_err());
-        // Every length through two 32-byte moves and a part.
-        for rec in 1..80usize {
+        // Every length: below one move, the two- and three-move records, and longer.
+        for rec in 1..130usize {
             let fresh: Vec<u8> = (0..3 * rec).map(|k| (k * 7) as u8).collect();
             let mut buf = fresh.clone();
             copy_records(&mut buf, rec, &[2], 0);
