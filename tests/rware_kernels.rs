@@ -16,12 +16,19 @@ use proptest::prelude::*;
 
 fn config_strategy() -> impl Strategy<Value = RwareConfig> {
     (
-        prop_oneof![Just((3usize, 1usize)), Just((3, 2)), Just((1, 2))],
+        prop_oneof![
+            Just((3usize, 1usize)),
+            Just((3, 2)),
+            Just((1, 2)),
+            Just((7, 1))
+        ],
         3usize..9,
         1usize..9,
         1usize..5,
         0usize..3,
-        1usize..3,
+        // Sensor ranges 1 and 2 (the kernels compiled for them) and ranges whose window
+        // rows are wider than a 32-bit word (the kernel for any range).
+        prop_oneof![4 => 1usize..3, 1 => 15usize..19],
         0usize..3,
         any::<bool>(),
     )

@@ -2,6 +2,7 @@
 //! per-update distance tables ([`RwareScratch`]; see the parent module's docs).
 
 use super::*;
+use crate::envs::rware::config::MAX_SENSOR_RANGE;
 
 /// The tables the logits rebuild every update from the observation: block distances
 /// per (observer, window cell, cell code), and the parts of each observer's self-block
@@ -260,35 +261,36 @@ impl RwareModel {
                         let cy = y + i32x8::splat(dy - r);
                         let row_in = cy.simd_ge(zero) & cy.simd_lt(hv);
                         let row_start = cy * wv;
-                        // The row's window cells as the low bits of one word per grid
-                        // (bit dx: cell x + dx - r), read from the padded grids; a row
-                        // off the map reads the padding, and is masked below.
+                        // The row's window cells, 32 at a time, as the bits of one word
+                        // per grid (bit dx % 32: cell x + dx - r), read from the padded
+                        // grids; a row off the map reads the padding, and is masked below.
                         let first = (row_start + x + i32x8::splat(32 - r)) & row_in;
-                        let (standing_row, queued_row) = {
-                            let word = (first >> 5_u32 << 3_u32) + lane_ids;
-                            let shift = bytemuck::cast::<i32x8, u32x8>(first & i32x8::splat(31));
+                        let row_bits_from = |start: i32x8| {
+                            let word = (start >> 5_u32 << 3_u32) + lane_ids;
+                            let shift = bytemuck::cast::<i32x8, u32x8>(start & i32x8::splat(31));
                             let back = u32x8::splat(31) - shift;
-                            let row_bits = |grid: &[u32; ROW_GRID_WORDS]| {
-                                debug_assert!(
-                                    word.to_array()
-                                        .iter()
-                                        .all(|&w| { (w as usize) < (words32 + 1) * LANES })
-                                );
+                            let bits = |grid: &[u32; ROW_GRID_WORDS]| {
                                 let low = gather_words_pow2(grid, word);
                                 let high =
                                     gather_words_pow2(grid, word + i32x8::splat(LANES as i32));
                                 // `high << (32 - shift)` in two shifts, each below 32.
                                 (low >> shift) | ((high << 1) << back)
                             };
-                            let standing = row_bits(&sw);
-                            (standing, standing & row_bits(&rw))
+                            let standing = bits(&sw);
+                            (standing, standing & bits(&rw))
                         };
+                        let (mut standing_row, mut queued_row) = row_bits_from(first);
                         for dx in 0..side {
+                            // The next segment (windows wider than 32 cells only).
+                            if dx > 0 && dx % 32 == 0 {
+                                (standing_row, queued_row) =
+                                    row_bits_from(first + i32x8::splat(dx));
+                            }
                             let cx = x + i32x8::splat(dx - r);
                             let inmap = row_in & cx.simd_ge(zero) & cx.simd_lt(wv);
                             let unclipped = row_start + cx;
                             let bit = |row: u32x8| {
-                                bytemuck::cast::<u32x8, i32x8>((row >> dx as u32) & ones_u)
+                                bytemuck::cast::<u32x8, i32x8>((row >> (dx % 32) as u32) & ones_u)
                             };
                             let shelf = bit(standing_row) + bit(queued_row);
                             let mut code = shelf;
@@ -332,9 +334,11 @@ impl RwareModel {
 const GRID_WORDS: usize = 2 * MAX_WORDS * LANES;
 const _: () = assert!(GRID_WORDS.is_power_of_two());
 
-/// [`GRID_WORDS`] with room for one padding word before each lane's grid and one read
-/// past its last word (a window row's two words), rounded up to a power of two.
-const ROW_GRID_WORDS: usize = (2 * MAX_WORDS + 2).next_power_of_two() * LANES;
+/// [`GRID_WORDS`] with room for one padding word before each lane's grid and the reads
+/// past its last word (a window row's 32-cell segments, each two words, up to the widest
+/// window), rounded up to a power of two.
+const ROW_GRID_WORDS: usize =
+    (2 * MAX_WORDS + 2 + (2 * MAX_SENSOR_RANGE + 1) / 32).next_power_of_two() * LANES;
 
 /// `tab[idx[l]]` for the 8 lanes. Indices are clamped into `tab` (two vector ops), so
 /// a bad index can never read out of bounds; debug builds panic on one. The kernels'
