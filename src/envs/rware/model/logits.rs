@@ -301,8 +301,8 @@ impl RwareModel {
                                 code = here.select(cell_code[b], code);
                             }
                             code &= inmap;
-                            // The whole observer's table, offset to cell k's codes: one
-                            // clamp against the table instead of a slice per cell.
+                            // Cell k's codes in the whole table: one masked gather
+                            // instead of a slice per cell.
                             let at = i32x8::splat((tab_base + k * codes) as i32);
                             dist += bytemuck::cast::<u32x8, f32x8>(gather_words_pow2(
                                 bytemuck::cast_slice(table),
