@@ -7,7 +7,15 @@ use std::path::Path;
 
 /// The layers, lowest first; a module may use its own layer and those below.
 const LAYERS: &[&[&str]] = &[
-    &["rng", "simd", "columns", "cpu", "budget", "alloc_count", "provenance"],
+    &[
+        "rng",
+        "simd",
+        "columns",
+        "cpu",
+        "budget",
+        "alloc_count",
+        "provenance",
+    ],
     &["filter"],
     &["envs"],
     &["policy", "reference", "rollout"],
