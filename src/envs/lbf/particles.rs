@@ -285,12 +285,13 @@ impl LbfColumns {
         }
     }
 
-    /// `dst[k] = src[indices[k]]`, column by column.
+    /// `dst[k] = src[indices[k]]`, column by column; `src` may hold more or fewer
+    /// particles than `self` (each batch's columns are read at its own stride).
     pub fn gather_from(&mut self, src: &LbfColumns, indices: &[u32]) {
-        let stride = self.stride;
+        let (stride, src_stride) = (self.stride, src.stride);
         let (s, d) = (src.bytes(), self.bytes_mut());
         for c in 0..src.columns() {
-            let from = &s[c * stride..(c + 1) * stride];
+            let from = &s[c * src_stride..(c + 1) * src_stride];
             let to = &mut d[c * stride..(c + 1) * stride];
             for (t, &i) in to.iter_mut().zip(indices) {
                 *t = from[i as usize];
@@ -499,6 +500,33 @@ mod tests {
             (4100, 4160),
         ] {
             assert_eq!(LbfColumns::new(j, 2, 2).stride(), stride, "J = {j}");
+        }
+    }
+
+    #[test]
+    fn gather_reads_a_batch_of_another_size_particle_by_particle() {
+        // Sources with a longer and a shorter column stride than the destination's.
+        let particle = |i: usize| {
+            let mut p = LbfParticle::default();
+            for a in 0..2 {
+                (p.ar[a], p.ac[a], p.al[a]) = (i as u8, (i / 7) as u8 + a as u8, 1 + a as u8);
+            }
+            for f in 0..3 {
+                (p.fr[f], p.fc[f], p.fl[f]) = (f as u8, (i * 3 % 251) as u8, (i % 5) as u8);
+            }
+            p
+        };
+        for (from, to) in [(300, 70), (70, 300), (64, 64)] {
+            let mut src = LbfColumns::new(from, 2, 3);
+            for i in 0..from {
+                src.set(i, &particle(i));
+            }
+            let indices: Vec<u32> = (0..to).map(|k| ((k * 37 + 5) % from) as u32).collect();
+            let mut dst = LbfColumns::new(to, 2, 3);
+            dst.gather_from(&src, &indices);
+            for (k, &i) in indices.iter().enumerate() {
+                assert_eq!(dst.get(k), particle(i as usize), "{from} -> {to}, slot {k}");
+            }
         }
     }
 }
