@@ -26,8 +26,11 @@ pub const MAX_SHELVES: usize = 255;
 pub const MAX_QUEUE: usize = 64;
 /// Most 64-bit words per bit grid (maps up to 1024 cells).
 pub const MAX_WORDS: usize = 16;
-/// Lane padding unit.
+/// Lanes per 32-bit vector (the logits' chunk).
 pub const LANES: usize = 8;
+/// Lanes per byte vector (the motion's chunk), and the column stride's unit, so that a
+/// motion chunk's lanes lie in every column.
+pub const BYTE_LANES: usize = 32;
 
 /// The shape of a batch: entity counts and grid words.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -243,7 +246,7 @@ impl RwareColumns {
         width: usize,
         height: usize,
     ) -> Self {
-        let stride = particles.div_ceil(LANES).max(1) * LANES;
+        let stride = particles.div_ceil(BYTE_LANES).max(1) * BYTE_LANES;
         Self {
             particles,
             stride,
@@ -290,19 +293,19 @@ impl RwareColumns {
         &mut self.bytes[c * self.stride..(c + 1) * self.stride]
     }
 
-    /// Lanes `base..base + 8` of every `u8` column, checked once (`base` a multiple of
-    /// 8: the stride is one, so the group's lanes lie in every column).
+    /// Lanes `base..base + 32` of every `u8` column, checked once (`base` a multiple of
+    /// 32: the stride is one, so the group's lanes lie in every column).
     #[inline(always)]
     pub(crate) fn lane_view(&self, base: usize) -> LaneView<'_> {
         let layout = (self.stride, self.shape.u8_columns());
-        LaneView::new(&self.bytes, layout, base, LANES)
+        LaneView::new(&self.bytes, layout, base, BYTE_LANES)
     }
 
     /// [`RwareColumns::lane_view`], mutable.
     #[inline(always)]
     pub(crate) fn lane_window(&mut self, base: usize) -> LaneWindow<'_> {
         let layout = (self.stride, self.shape.u8_columns());
-        LaneWindow::new(&mut self.bytes, layout, base, LANES)
+        LaneWindow::new(&mut self.bytes, layout, base, BYTE_LANES)
     }
 
     /// Sets shelf `s`'s coordinates in particle `i`'s record.

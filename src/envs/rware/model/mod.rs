@@ -24,15 +24,15 @@
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
 use thiserror::Error;
-use wide::{f32x8, i32x8, u32x8};
+use wide::{f32x8, i32x8, u8x32, u32x8};
 
 use super::collision::resolve_two;
 use super::config::{RewardType, RwareSpec};
 use super::env::RwareEnv;
 use super::observe::{CELL_FEATURES, SELF_FEATURES};
 use super::particles::{
-    CARRY, DELIVERED, DIR, LANES, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS, ParticleFields,
-    RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
+    BYTE_LANES, CARRY, DELIVERED, DIR, LANES, MAX_AGENTS, MAX_QUEUE, MAX_SHELVES, MAX_WORDS,
+    ParticleFields, RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
 use crate::filter::{Kept, LogitKernel, Model, MutationRates, Proposal, proposal_stride};

@@ -1,11 +1,11 @@
-//! The batched motion over 8-lane chunks: targets, the loaded-agent cancellation,
-//! the collision resolution and the moves and turns on `i32x8` lanes, with the exact
+//! The batched motion over 32-lane chunks: targets, the loaded-agent cancellation,
+//! the collision resolution and the moves and turns on `u8x32` lanes, with the exact
 //! per-particle step where a lane needs it (see the parent module's docs).
 
 use super::*;
 
 impl RwareModel {
-    /// Batched motion over 8-lane chunks (see the module docs).
+    /// Batched motion over 32-lane chunks (see the module docs).
     pub(super) fn motion_batched(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
         // As for the logits: common agent counts get an unrolled copy.
         let shaped = match self.shape.agents {
@@ -20,7 +20,8 @@ impl RwareModel {
         shaped(self, batch, actions);
     }
 
-    /// The motion kernel for `N` agents (0: the model's own count).
+    /// The motion kernel for `N` agents (0: the model's own count), 32 particles per
+    /// chunk in byte lanes (coordinates, headings, loads and shelf ids are bytes).
     pub(super) fn motion_shaped<const N: usize>(
         &self,
         batch: &mut RwareColumns,
@@ -47,46 +48,55 @@ impl RwareModel {
         let togglers = &togglers[..n_toggle];
         let stride = batch.stride();
         let (wmax, hmax) = (
-            i32x8::splat(self.width as i32 - 1),
-            i32x8::splat(self.height as i32 - 1),
+            u8x32::splat(self.width as u8 - 1),
+            u8x32::splat(self.height as u8 - 1),
         );
-        let zero = i32x8::splat(0);
+        let zero = u8x32::splat(0);
+        let one = u8x32::splat(1);
         let mut xs = [zero; MAX_AGENTS];
         let mut ys = [zero; MAX_AGENTS];
         let mut dirs = [zero; MAX_AGENTS];
         let mut carry = [zero; MAX_AGENTS];
         let mut tx = [zero; MAX_AGENTS];
         let mut ty = [zero; MAX_AGENTS];
-        let (one, two) = (i32x8::splat(1), i32x8::splat(2));
         let wv = i32x8::splat(self.width as i32);
         let stride_v = i32x8::splat(stride as i32);
         let lane_ids = i32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
+        let (one32, two32) = (i32x8::splat(1), i32x8::splat(2));
         // Which half of a u64 comes first in memory.
         let high_first = i32x8::splat(i32::from(cfg!(target_endian = "big")));
-        for base in (0..stride).step_by(LANES) {
-            let lanes = (batch.len().saturating_sub(base)).min(LANES);
+        let load = |col: &[u8]| u8x32::from(*<&[u8; BYTE_LANES]>::try_from(col).unwrap());
+        let still = |a: usize, tx: &[u8x32], ty: &[u8x32], xs: &[u8x32], ys: &[u8x32]| {
+            tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a])
+        };
+        for base in (0..stride).step_by(BYTE_LANES) {
+            let lanes = (batch.len().saturating_sub(base)).min(BYTE_LANES);
             if lanes == 0 {
                 break;
             }
-            let base_v = i32x8::splat(base as i32);
             // The standing grid as 32-bit halves: u64 word `w` of lane `i` is halves
             // `2 (w stride + i)` and `+ 1` (low first on little-endian targets). Re-borrowed per chunk, because
             // the exact lanes below write the batch.
             let standing = batch.standing_halves();
             let view = batch.lane_view(base);
             for a in 0..n {
-                xs[a] = load(view.get(batch.agent_col(0, a)), 0);
-                ys[a] = load(view.get(batch.agent_col(1, a)), 0);
-                dirs[a] = load(view.get(batch.agent_col(2, a)), 0);
-                carry[a] = load(view.get(batch.agent_col(3, a)), 0);
+                xs[a] = load(view.get(batch.agent_col(0, a)));
+                ys[a] = load(view.get(batch.agent_col(1, a)));
+                dirs[a] = load(view.get(batch.agent_col(2, a)));
+                carry[a] = load(view.get(batch.agent_col(3, a)));
                 if actions[a].action == Action::Forward {
+                    // Up 0, down 1, left 2, right 3; a step off the map stays at the edge.
                     let d = dirs[a];
-                    let dy = d.simd_eq(i32x8::splat(1)).select(i32x8::splat(1), zero)
-                        - d.simd_eq(zero).select(i32x8::splat(1), zero);
-                    let dx = d.simd_eq(i32x8::splat(3)).select(i32x8::splat(1), zero)
-                        - d.simd_eq(i32x8::splat(2)).select(i32x8::splat(1), zero);
-                    tx[a] = (xs[a] + dx).max(zero).min(wmax);
-                    ty[a] = (ys[a] + dy).max(zero).min(hmax);
+                    let down = ys[a].saturating_add(one).min(hmax);
+                    let up = ys[a].saturating_sub(one);
+                    let right = xs[a].saturating_add(one).min(wmax);
+                    let left = xs[a].saturating_sub(one);
+                    ty[a] = d
+                        .simd_eq(one)
+                        .select(down, d.simd_eq(zero).select(up, ys[a]));
+                    tx[a] = d
+                        .simd_eq(u8x32::splat(3))
+                        .select(right, d.simd_eq(u8x32::splat(2)).select(left, xs[a]));
                 } else {
                     tx[a] = xs[a];
                     ty[a] = ys[a];
@@ -94,32 +104,47 @@ impl RwareModel {
             }
             // Loaded-agent cancellation (rware's `step`) on the start-of-step grid: a
             // loaded mover whose target holds a standing shelf stays. One gather reads
-            // every lane's grid word of its target cell.
+            // eight lanes' grid words of their target cells.
             for a in 0..n {
-                let loaded_mover =
-                    carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
-                if !bytemuck::cast::<i32x8, f32x8>(loaded_mover).any() {
+                let loaded_mover = !carry[a].simd_eq(zero) & !still(a, &tx, &ty, &xs, &ys);
+                if !loaded_mover.any() {
                     continue;
                 }
-                let cell = ty[a] * wv + tx[a];
-                let word = ((cell >> 6_u32) * stride_v + base_v + lane_ids) * two
-                    + (((cell >> 5_u32) & one) ^ high_first);
-                let bits = gather_words(standing, word);
-                let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
-                let on = bytemuck::cast::<u32x8, i32x8>((bits >> shift) & u32x8::splat(1));
-                let blocked = loaded_mover & on.simd_eq(one);
+                let (cx, cy, lm) = (tx[a].to_array(), ty[a].to_array(), loaded_mover.to_array());
+                let mut blocked = [0u8; BYTE_LANES];
+                for g in 0..BYTE_LANES / LANES {
+                    let part = g * LANES..(g + 1) * LANES;
+                    if lm[part.clone()].iter().all(|&m| m == 0) {
+                        continue;
+                    }
+                    let widen = |v: &[u8; BYTE_LANES]| {
+                        i32x8::from(std::array::from_fn::<i32, LANES, _>(|l| {
+                            i32::from(v[g * LANES + l])
+                        }))
+                    };
+                    let cell = widen(&cy) * wv + widen(&cx);
+                    let first = i32x8::splat((base + g * LANES) as i32);
+                    let word = ((cell >> 6_u32) * stride_v + first + lane_ids) * two32
+                        + (((cell >> 5_u32) & one32) ^ high_first);
+                    let bits = gather_words(standing, word);
+                    let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
+                    let on = ((bits >> shift) & u32x8::splat(1)).to_array();
+                    for l in 0..LANES {
+                        blocked[g * LANES + l] = lm[g * LANES + l] & (on[l] as u8).wrapping_neg();
+                    }
+                }
+                let blocked = u8x32::from(blocked);
                 tx[a] = blocked.select(xs[a], tx[a]);
                 ty[a] = blocked.select(ys[a], ty[a]);
             }
-            let mut slow = i32x8::splat(0);
+            let mut slow = zero;
             if n == 2 {
                 // Two agents: the collision resolution on the lanes, in the closed form of
                 // `resolve_two` (tested against the resolver): a swap freezes both, a mover
                 // onto a standing agent stays, a mover onto an agent that moves on follows
                 // it. Only a contest for one free cell (a tie of two queues) is left to
                 // the exact step.
-                let moving = |a: usize| !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
-                let (m0, m1) = (moving(0), moving(1));
+                let (m0, m1) = (!still(0, &tx, &ty, &xs, &ys), !still(1, &tx, &ty, &xs, &ys));
                 let onto_1 = m0 & tx[0].simd_eq(xs[1]) & ty[0].simd_eq(ys[1]);
                 let onto_0 = m1 & tx[1].simd_eq(xs[0]) & ty[1].simd_eq(ys[0]);
                 let swap = onto_1 & onto_0;
@@ -137,26 +162,26 @@ impl RwareModel {
                 // when k = 2); a mover that never comes back hangs off a cycle (blocked).
                 // Where two movers share a target the tree branches and the longest queue
                 // (with ties by node order) decides: those lanes take the exact step.
-                let none = i32x8::splat(-1);
+                let none = u8x32::splat(u8::MAX);
                 let mut moving = [zero; MAX_AGENTS];
                 let mut next = [none; MAX_AGENTS];
                 for a in 0..n {
-                    moving[a] = !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                    moving[a] = !still(a, &tx, &ty, &xs, &ys);
                 }
                 for a in 0..n {
                     for b in 0..n {
                         let on = tx[a].simd_eq(xs[b]) & ty[a].simd_eq(ys[b]);
-                        next[a] = on.select(i32x8::splat(b as i32), next[a]);
+                        next[a] = on.select(u8x32::splat(b as u8), next[a]);
                     }
                     for b in a + 1..n {
                         slow |= moving[a] & moving[b] & tx[a].simd_eq(tx[b]) & ty[a].simd_eq(ty[b]);
                     }
                 }
-                // `table[cur]` per lane (cur = -1 gives `missing`).
-                let pick = |table: &[i32x8], cur: i32x8, missing: i32x8| {
+                // `table[cur]` per lane (cur = none gives `missing`).
+                let pick = |table: &[u8x32], cur: u8x32, missing: u8x32| {
                     let mut v = missing;
                     for (b, t) in table.iter().enumerate().take(n) {
-                        v = cur.simd_eq(i32x8::splat(b as i32)).select(*t, v);
+                        v = cur.simd_eq(u8x32::splat(b as u8)).select(*t, v);
                     }
                     v
                 };
@@ -166,10 +191,10 @@ impl RwareModel {
                     // cell need the walk (and chunks without any skip it).
                     let onto_agent = moving[a] & !next[a].simd_eq(none);
                     commit[a] = moving[a] & !onto_agent;
-                    if !bytemuck::cast::<i32x8, f32x8>(onto_agent).any() {
+                    if !onto_agent.any() {
                         continue;
                     }
-                    let me = i32x8::splat(a as i32);
+                    let me = u8x32::splat(a as u8);
                     let (mut cur, mut done) = (next[a], !onto_agent);
                     for k in 1..=n {
                         // (A walk that reaches a standing agent stays on it, its own
@@ -196,27 +221,27 @@ impl RwareModel {
             for a in 0..n {
                 let mut on_goal = zero;
                 for &(gx, gy) in &self.goal_xy {
-                    on_goal |= tx[a].simd_eq(i32x8::splat(gx)) & ty[a].simd_eq(i32x8::splat(gy));
+                    on_goal |= tx[a].simd_eq(u8x32::splat(gx as u8))
+                        & ty[a].simd_eq(u8x32::splat(gy as u8));
                 }
-                let loaded_on_goal = carry[a].simd_gt(zero) & on_goal;
+                let loaded_on_goal = !carry[a].simd_eq(zero) & on_goal;
                 // Rare: the queue is read only where some lane has one.
-                if !bytemuck::cast::<i32x8, f32x8>(loaded_on_goal).any() {
+                if !loaded_on_goal.any() {
                     continue;
                 }
                 let mut requested = zero;
                 for k in 0..self.shape.queue {
-                    requested |= load(view.get(batch.queue_col(k)), 0).simd_eq(carry[a]);
+                    requested |= load(view.get(batch.queue_col(k))).simd_eq(carry[a]);
                 }
                 delivers |= loaded_on_goal & requested;
             }
             let delivers = delivers & !slow;
             // Lanes where some loaded agent moves (its shelf's coordinates follow).
-            let mut moved_loaded = i32x8::splat(0);
+            let mut moved_loaded = zero;
             for a in 0..n {
-                moved_loaded |=
-                    carry[a].simd_gt(zero) & !(tx[a].simd_eq(xs[a]) & ty[a].simd_eq(ys[a]));
+                moved_loaded |= !carry[a].simd_eq(zero) & !still(a, &tx, &ty, &xs, &ys);
             }
-            let slow_any = bytemuck::cast::<i32x8, f32x8>(slow).any();
+            let slow_any = slow.any();
             let keep = slow;
             let slow = slow.to_array();
             let columns = |f: usize, a: usize| batch.agent_col(f, a);
@@ -232,14 +257,14 @@ impl RwareModel {
                     Action::Right => turn(dirs[a], &CLOCKWISE),
                     _ => dirs[a],
                 };
-                let nx = crate::simd::low_bytes(keep.select(xs[a], tx[a]));
-                let ny = crate::simd::low_bytes(keep.select(ys[a], ty[a]));
-                let nd = crate::simd::low_bytes(keep.select(dirs[a], new_dir));
+                let nx = keep.select(xs[a], tx[a]).to_array();
+                let ny = keep.select(ys[a], ty[a]).to_array();
+                let nd = keep.select(dirs[a], new_dir).to_array();
                 for (col, bytes) in [(cx[a], nx), (cy[a], ny), (cd[a], nd)] {
                     let to = window.get_mut(col);
-                    // A whole chunk as one 8-byte store (a variable length is a call).
-                    match <&mut [u8; LANES]>::try_from(&mut *to) {
-                        Ok(whole) if lanes == LANES => *whole = bytes,
+                    // A whole chunk as one 32-byte store (a variable length is a call).
+                    match <&mut [u8; BYTE_LANES]>::try_from(&mut *to) {
+                        Ok(whole) if lanes == BYTE_LANES => *whole = bytes,
                         _ => to[..lanes].copy_from_slice(&bytes[..lanes]),
                     }
                 }
@@ -247,16 +272,16 @@ impl RwareModel {
             // A carried shelf moves with its carrier: on the lanes (but the exact ones)
             // where some loaded agent moved, every loaded agent's shelf takes its cell.
             let carried_lanes = moved_loaded & !keep;
-            if bytemuck::cast::<i32x8, f32x8>(carried_lanes).any() {
+            if carried_lanes.any() {
                 for a in 0..n {
-                    let on = (carried_lanes & carry[a].simd_gt(zero)).to_array();
+                    let on = (carried_lanes & !carry[a].simd_eq(zero)).to_array();
                     let (s, x, y) = (carry[a].to_array(), tx[a].to_array(), ty[a].to_array());
                     for l in (0..lanes).filter(|&l| on[l] != 0) {
-                        batch.set_shelf_xy(base + l, s[l] as usize - 1, x[l] as u8, y[l] as u8);
+                        batch.set_shelf_xy(base + l, s[l] as usize - 1, x[l], y[l]);
                     }
                 }
             }
-            let delivers_any = bytemuck::cast::<i32x8, f32x8>(delivers).any();
+            let delivers_any = delivers.any();
             if !slow_any && !delivers_any && togglers.is_empty() {
                 continue;
             }
@@ -293,12 +318,12 @@ impl RwareModel {
 pub(super) const CLOCKWISE: [u8; 4] = [3, 2, 0, 1]; // UP->RIGHT, DOWN->LEFT, LEFT->UP, RIGHT->DOWN
 pub(super) const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOWN, RIGHT->UP
 
-pub(super) fn turn(d: i32x8, table: &[u8; 4]) -> i32x8 {
-    let mut out = i32x8::splat(i32::from(table[0]));
+pub(super) fn turn(d: u8x32, table: &[u8; 4]) -> u8x32 {
+    let mut out = u8x32::splat(table[0]);
     for k in 1..4 {
         out = d
-            .simd_eq(i32x8::splat(k as i32))
-            .select(i32x8::splat(i32::from(table[k])), out);
+            .simd_eq(u8x32::splat(k as u8))
+            .select(u8x32::splat(table[k]), out);
     }
     out
 }
