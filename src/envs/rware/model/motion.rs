@@ -272,11 +272,13 @@ impl RwareModel {
             // A carried shelf moves with its carrier: on the lanes (but the exact ones)
             // where some loaded agent moved, every loaded agent's shelf takes its cell.
             let carried_lanes = moved_loaded & !keep;
+            // The chunk's lanes that hold particles, as bits.
+            let real = u32::MAX >> (BYTE_LANES - lanes);
             if carried_lanes.any() {
                 for a in 0..n {
-                    let on = (carried_lanes & !carry[a].simd_eq(zero)).to_array();
+                    let on = (carried_lanes & !carry[a].simd_eq(zero)).to_bitmask() & real;
                     let (s, x, y) = (carry[a].to_array(), tx[a].to_array(), ty[a].to_array());
-                    for l in (0..lanes).filter(|&l| on[l] != 0) {
+                    for l in set_bits(on) {
                         batch.set_shelf_xy(base + l, s[l] as usize - 1, x[l], y[l]);
                     }
                 }
@@ -285,9 +287,15 @@ impl RwareModel {
             if !slow_any && !delivers_any && togglers.is_empty() {
                 continue;
             }
+            // Every lane when some agent toggles, else only the exact and delivering ones.
+            let visit = if togglers.is_empty() {
+                (keep | delivers).to_bitmask() & real
+            } else {
+                real
+            };
             let delivers = delivers.to_array();
             let (mut lane, mut scratch) = batch.lane_with_scratch(base);
-            for l in 0..lanes {
+            for l in set_bits(visit) {
                 lane.move_to(base + l);
                 if slow[l] != 0 {
                     self.step_particle(&mut lane, actions, &mut scratch);
@@ -318,6 +326,17 @@ impl RwareModel {
 pub(super) const CLOCKWISE: [u8; 4] = [3, 2, 0, 1]; // UP->RIGHT, DOWN->LEFT, LEFT->UP, RIGHT->DOWN
 pub(super) const ANTICLOCKWISE: [u8; 4] = [2, 3, 1, 0]; // UP->LEFT, DOWN->RIGHT, LEFT->DOWN, RIGHT->UP
 
+/// The indices of the set bits of `mask`, lowest first.
+fn set_bits(mut mask: u32) -> impl Iterator<Item = usize> {
+    std::iter::from_fn(move || {
+        (mask != 0).then(|| {
+            let l = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            l
+        })
+    })
+}
+
 pub(super) fn turn(d: u8x32, table: &[u8; 4]) -> u8x32 {
     let mut out = u8x32::splat(table[0]);
     for k in 1..4 {
@@ -326,4 +345,18 @@ pub(super) fn turn(d: u8x32, table: &[u8; 4]) -> u8x32 {
             .select(u8x32::splat(table[k]), out);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn set_bits_lists_the_set_bits_lowest_first() {
+        let list = |m: u32| set_bits(m).collect::<Vec<_>>();
+        assert_eq!(list(0), Vec::<usize>::new());
+        assert_eq!(list(0b1011), vec![0, 1, 3]);
+        assert_eq!(list(1 << 31), vec![31]);
+        assert_eq!(list(u32::MAX), (0..32).collect::<Vec<_>>());
+    }
 }
