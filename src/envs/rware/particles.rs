@@ -799,9 +799,9 @@ fn copy_records(buf: &mut [u8], rec: usize, sources: &[u32], at: usize) {
     }
 }
 
-/// `len` bytes from `src` to `dst` in `B`-byte moves for `B` = 32, or 8 below 32 bytes,
-/// the last move ending at `len` (overlapping the one before it) instead of a byte
-/// loop for the rest.
+/// `len` bytes from `src` to `dst` in `B`-byte moves for `B` = 128 (four 32-byte
+/// moves per loop step), 32 below 128 bytes or 8 below 32, the last move ending at
+/// `len` (overlapping the one before it) instead of a byte loop for the rest.
 ///
 /// # Safety
 /// `src..src + len` must be readable, `dst..dst + len` writable, and the two disjoint.
@@ -832,7 +832,9 @@ unsafe fn copy_blocks(src: *const u8, dst: *mut u8, len: usize) {
     }
     // SAFETY: the caller's ranges; each branch meets `by`'s `len >= B`.
     unsafe {
-        if len >= 32 {
+        if len >= 128 {
+            by::<128>(src, dst, len);
+        } else if len >= 32 {
             by::<32>(src, dst, len);
         } else if len >= 8 {
             by::<8>(src, dst, len);
@@ -957,6 +959,21 @@ mod tests {
         assert!(std::panic::catch_unwind(move || batch.copy_run(stride - 4, 0, 6)).is_err());
         let mut batch = numbered_batch(40);
         assert!(std::panic::catch_unwind(move || batch.copy_run(3, 1, 20)).is_err());
+    }
+
+    #[test]
+    fn block_copies_move_every_length_whole() {
+        let src: Vec<u8> = (0..700u32).map(|v| (v * 7 + 3) as u8).collect();
+        for len in 0..=640 {
+            let mut dst = vec![0xEEu8; 700];
+            // SAFETY: both buffers hold at least `len` bytes and are distinct.
+            unsafe { super::copy_blocks(src.as_ptr(), dst.as_mut_ptr(), len) };
+            assert_eq!(&dst[..len], &src[..len], "len {len}");
+            assert!(
+                dst[len..].iter().all(|&b| b == 0xEE),
+                "len {len}: wrote past the end"
+            );
+        }
     }
 
     #[test]
