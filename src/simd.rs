@@ -94,6 +94,25 @@ pub unsafe fn gather_bytes(table: &[u8], idx: i32x8) -> [u8; 8] {
     low_bytes(words)
 }
 
+/// The bytes `table[idx[l]]` for the 8 lanes, widened to 32 bits: one AVX2 gather of the
+/// four bytes from each index, masked to the first.
+///
+/// # Safety
+/// As [`gather_bytes`]: every lane must satisfy `0 <= idx[l]` and `idx[l] + 4 <=
+/// table.len()`.
+#[inline(always)]
+pub unsafe fn gather_byte_lanes(table: &[u8], idx: i32x8) -> i32x8 {
+    debug_assert!(
+        idx.to_array()
+            .iter()
+            .all(|&k| k >= 0 && k as usize + 4 <= table.len()),
+        "byte gather index out of range"
+    );
+    // SAFETY: the caller guarantees that each 4-byte read at byte idx[l] is in `table`.
+    let words = unsafe { gather32::<1, _>(table, idx) };
+    words & i32x8::splat(0xFF)
+}
+
 /// `table[idx[l]]` for 4 lanes of 64-bit words: one AVX2 gather, where a lane loop
 /// loads each word on its own.
 ///
@@ -307,6 +326,10 @@ mod tests {
         let v = i32x8::from([0x1ff, -1, 0x7f, 0x100, 0x12345678, 3, 0x80, 0xfe]);
         assert_eq!(low_bytes(v), [0xff, 0xff, 0x7f, 0, 0x78, 3, 0x80, 0xfe]);
         let words: Vec<u64> = (0..9).map(|v| u64::MAX / 7 * v).collect();
+        // SAFETY: every index is at most 36 = 40 - 4.
+        let widened = unsafe { gather_byte_lanes(&table, i32x8::from(idx)) };
+        let expect: Vec<i32> = idx.iter().map(|&k| i32::from(table[k as usize])).collect();
+        assert_eq!(widened.to_array().to_vec(), expect);
         // SAFETY: every index is below 9.
         let got = unsafe { gather_u64x4(&words, [8, 0, 3, 3]) };
         assert_eq!(got, [words[8], words[0], words[3], words[3]]);

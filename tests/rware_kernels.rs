@@ -241,6 +241,83 @@ proptest! {
         }
     }
 
+    /// The refill says a copy is unchanged exactly when it equals its source (its own
+    /// stream apart), the ground on which the filter copies logits between twins.
+    #[test]
+    fn the_refill_marks_exactly_the_copies_equal_to_their_source(config in config_strategy(), seed in 0u64..1_000_000) {
+        let spec = config.build().unwrap();
+        let model = RwareModel::new(spec.clone()).unwrap();
+        let states = dense_states(&spec, seed, 24);
+        let mut rng = stream(seed, 9);
+        let mut batch = model.new_batch(72);
+        for (i, s) in states.iter().enumerate() {
+            let p = RwareParticle::from_state(s, &model.shape(), spec.layout.width, rand_u64(&mut rng));
+            batch.set(i, &p);
+        }
+        // High rates, so that every kind fires and often finds nothing to change.
+        let rates = MutationRates { step: 0.7, attribute: 0.6, redraw: 0.6 };
+        let sources: Vec<u32> = (0..48).map(|_| uniform_index(&mut rng, 24) as u32).collect();
+        let before = batch.clone();
+        let mut unchanged = vec![false; 48];
+        model.refill_marking(&mut batch, &sources, 24, &rates, &mut rng, &mut unchanged);
+        for (t, &src) in sources.iter().enumerate() {
+            let same = model.same_particle(&batch, 24 + t, &before, src as usize);
+            prop_assert_eq!(unchanged[t], same, "copy {} of {}", t, src);
+        }
+    }
+
+    /// Logits computed once per twin class, after a motion that keeps the twins, equal
+    /// every particle's own; a twin whose step drew from its stream is its own first.
+    #[test]
+    fn logits_over_twin_classes_equal_every_particles_own(config in config_strategy(), seed in 0u64..1_000_000, lanes in 1usize..41) {
+        let spec = config.build().unwrap();
+        let model = RwareModel::new(spec.clone()).unwrap();
+        let states = dense_states(&spec, seed, lanes);
+        let mut twins = batch_of(&model, &states, seed);
+        let mut rng = stream(seed, 13);
+        // About half the slots made equal to an earlier one, with a stream of their own.
+        let mut first: Vec<u32> = (0..lanes as u32).collect();
+        for i in 1..lanes {
+            if uniform_index(&mut rng, 2) == 0 {
+                let src = uniform_index(&mut rng, i);
+                let mut p = twins.get(src);
+                p.rng = rand_u64(&mut rng);
+                twins.set(i, &p);
+                first[i] = first[src];
+            }
+        }
+        let mut plain = twins.clone();
+        let n = spec.config.n_agents;
+        let len = spec.obs_len();
+        let noise = NoiseModel::gaussian(0.4);
+        let mut scratch = model.new_scratch();
+        for _ in 0..6 {
+            let cmds = commands(&spec, &mut rng);
+            let mut env = RwareEnv::new(spec.clone(), 0);
+            env.set_state(&model.state(&twins, uniform_index(&mut rng, lanes))).unwrap();
+            let mut clean = vec![0.0f32; n * len];
+            env.joint_observation_into(&mut clean);
+            let mut obs = vec![0.0f32; n * len];
+            noise.apply_joint(&ObsLayout::default(), len, &clean, &mut obs, &mut rng);
+            for kernel in [LogitKernel::Paper, LogitKernel::NegSquaredDistance] {
+                let (mut a, mut b) = (twins.clone(), plain.clone());
+                let (mut la, mut lb) = (vec![f32::NAN; lanes], vec![0.0f32; lanes]);
+                let mut f = first.clone();
+                model.motion_logits_twins(kernel, &mut a, &cmds, &obs, &mut la, &mut scratch, &mut f);
+                model.motion_logits_with(kernel, &mut b, &cmds, &obs, &mut lb, &mut scratch);
+                for i in 0..lanes {
+                    prop_assert_eq!(a.get(i), b.get(i), "lane {}", i);
+                    prop_assert_eq!(la[i].to_bits(), lb[i].to_bits(), "lane {}: {} vs {}", i, la[i], lb[i]);
+                    let fi = f[i] as usize;
+                    prop_assert!(fi <= i && f[fi] as usize == fi, "lane {}: first {}", i, fi);
+                    prop_assert!(model.same_particle(&a, i, &a, fi), "lane {} and its first {}", i, fi);
+                }
+            }
+            model.motion_logits_twins(LogitKernel::Paper, &mut twins, &cmds, &obs, &mut vec![0.0; lanes], &mut scratch, &mut first);
+            model.motion(&mut plain, &cmds);
+        }
+    }
+
     /// Mutation and both initialisations keep every particle a valid state.
     #[test]
     fn mutation_and_init_keep_particles_valid(config in config_strategy(), seed in 0u64..1_000_000) {
@@ -574,6 +651,48 @@ fn one_and_two_threads_give_identical_banks() {
             assert_eq!(f1.particles().get(i), f2.particles().get(i));
         }
         assert_eq!(f1.mode_estimate(), f2.mode_estimate());
+    }
+}
+
+/// Whole paper-variant filters on the batched model, which computes the logits once per
+/// twin class, equal those on the scalar reference model, which computes every one:
+/// weights bit for bit and particles, with the copies' sources a prefix (beta 1/2) and
+/// a list of the best (beta 0.7), over trajectories with deliveries.
+#[test]
+fn paper_filters_over_twin_classes_equal_the_scalar_models() {
+    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let model = RwareModel::new(spec.clone()).unwrap();
+    let scalar = RwareScalarModel::new(spec).unwrap();
+    for (seed, beta, particles) in [(0u64, 0.5f32, 203usize), (1, 0.7, 256), (2, 0.5, 64)] {
+        let (acts, obs) = tiny_trajectory(seed, 60);
+        let config = FilterConfig {
+            particles,
+            beta,
+            seed,
+            ..FilterConfig::default()
+        };
+        let mut fast = ParticleFilter::new(model.clone(), config, 0, &obs[0]).unwrap();
+        let mut slow = ParticleFilter::new(scalar.clone(), config, 0, &obs[0]).unwrap();
+        for k in 0..acts.len() {
+            fast.update(&acts[k], &obs[k + 1]).unwrap();
+            slow.update(&acts[k], &obs[k + 1]).unwrap();
+            let bits = |w: &[f32]| w.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(fast.weights()),
+                bits(slow.weights()),
+                "seed {seed}, update {k}"
+            );
+            for i in 0..particles {
+                assert_eq!(
+                    fast.particles().get(i),
+                    slow.particles().get(i),
+                    "update {k}, particle {i}"
+                );
+            }
+        }
     }
 }
 

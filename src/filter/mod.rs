@@ -6,6 +6,7 @@
 //!   ([`blend_weights`], [`select_top`]); [`FilterConfig`] its hyperparameters.
 //! - [`FilterBank`]: B filters on the caller and a crew of helper threads, bit-identical for any thread count.
 //! - [`Variant`]: the paper's filter, or the guided one (likelihood weights, resampling, proposals).
+//! - [`Twins`]: which particles equal an earlier one, so their logits are computed once.
 //! - [`NoiseModel`]: the observation noise the filter is fed.
 //! - [`Param`]: the noise and filter parameters sweeps and plans vary, by name.
 
@@ -19,6 +20,7 @@ mod param;
 mod particle_filter;
 mod phases;
 mod select;
+mod twins;
 mod variant;
 mod weights;
 
@@ -33,6 +35,7 @@ pub use param::{Param, ParamError};
 pub use particle_filter::{CopyCensus, ParticleFilter, Scratch, UpdateError};
 pub use phases::{Phase, PhaseTimes};
 pub use select::{select_top, threshold_key};
+pub use twins::{Twins, list_firsts};
 pub use variant::{
     Guided, LogitKernel, Proposal, REBUILD, TEMPERING, Variant, accumulate_weights,
     accumulate_weights_keeping, proposal_stride, reweigh_copies, subtract_sources, systematic,

@@ -178,6 +178,50 @@ pub trait Model: Clone + Send + Sync {
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     );
+    /// Whether the model reports which copies a refill left unchanged
+    /// ([`Model::refill_marking`]) and copies logits between equal particles
+    /// ([`Model::motion_logits_twins`]). When false the filter never calls either; the
+    /// filter follows the twins through a compaction by the kept list, so it needs
+    /// [`Model::KEPT_LIST`] as well.
+    const TWINS: bool = false;
+    /// [`Model::refill`], also setting `unchanged[t]` (for each t of `sources`) when
+    /// copy `at + t` came out equal to its source in everything the motion and the
+    /// logits read, apart from the particle's own stream. `true` must be exact; `false`
+    /// may be said of an unchanged copy (it costs the copy's logits, never a result).
+    /// The default says `false` of every copy.
+    fn refill_marking(
+        &self,
+        batch: &mut Self::Batch,
+        sources: &[u32],
+        at: usize,
+        rates: &MutationRates,
+        rng: &mut Xoshiro256PlusPlus,
+        unchanged: &mut [bool],
+    ) {
+        self.refill(batch, sources, at, rates, rng);
+        unchanged.fill(false);
+    }
+    /// [`Model::motion_logits_with`] where particle `i` is known to equal particle
+    /// `first[i]` ([`crate::filter::Twins`]): the same logits, each distinct state's
+    /// computed once. The motion keeps equal particles equal except where a step draws
+    /// from a particle's own stream; there it sets `first[i] = i`. The default computes
+    /// every logit and forgets every twin.
+    #[allow(clippy::too_many_arguments)]
+    fn motion_logits_twins(
+        &self,
+        kernel: LogitKernel,
+        batch: &mut Self::Batch,
+        joint_action: &[Self::Action],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+        scratch: &mut Self::Scratch,
+        first: &mut [u32],
+    ) {
+        self.motion_logits_with(kernel, batch, joint_action, joint_obs, logits, scratch);
+        for (i, f) in first.iter_mut().enumerate() {
+            *f = i as u32;
+        }
+    }
     /// Whether particle `i` of `a` and particle `j` of `b` are the same state (the
     /// default compares [`Model::state`]s; a model may compare its columns directly).
     fn same_particle(&self, a: &Self::Batch, i: usize, b: &Self::Batch, j: usize) -> bool {

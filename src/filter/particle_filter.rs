@@ -4,6 +4,7 @@ use super::config::{FilterConfig, FilterConfigError, InitMode};
 use super::model::{Kept, Model};
 use super::phases::{Lap, Phase, PhaseTimes};
 use super::select::{list_marked, mark_at_most, pack_kept, pack_marked, threshold_key};
+use super::twins::{ClassSlots, Twins};
 use super::variant::{
     Guided, LogitKernel, Variant, accumulate_weights, accumulate_weights_keeping, reweigh_copies,
     subtract_sources, systematic, weights_of_sources,
@@ -59,6 +60,9 @@ pub struct ParticleFilter<M: Model> {
     readings: u32,
     /// Copies made and copies identical to their source, counted while `count_copies`.
     copy_census: Option<CopyCensus>,
+    /// The slots known to equal an earlier slot (models with [`Model::TWINS`]; empty
+    /// for others), so that the paper variant's update computes their logits once.
+    twins: Twins,
 }
 
 /// How many refilled copies came out identical to their source (the mutation and the
@@ -108,6 +112,10 @@ pub struct Scratch<T = ()> {
     /// The guided variant's logits at this update's observation, kept past the weights
     /// (which overwrite `logits`), so that a copy is weighed against its source.
     raw: Vec<f32>,
+    /// Per twin class, the new slot of its first kept member ([`Twins::compact`]).
+    classes: ClassSlots,
+    /// Per copy, whether the refill left it equal to its source.
+    unchanged: Vec<bool>,
     /// The model's tables.
     model: T,
 }
@@ -134,6 +142,8 @@ impl<T> Scratch<T> {
             sources: Vec::new(),
             slots: Vec::new(),
             raw: Vec::new(),
+            classes: ClassSlots::default(),
+            unchanged: Vec::new(),
             model: model.new_scratch(),
         };
         s.fit(particles);
@@ -144,7 +154,7 @@ impl<T> Scratch<T> {
 impl Scratch {
     /// Bytes a scratch for `particles` particles holds.
     pub fn bytes_for(particles: usize) -> usize {
-        4 * 5 * particles + 8 * (particles + 2 * particles.div_ceil(64))
+        4 * 5 * particles + particles + 8 * (particles + 2 * particles.div_ceil(64))
     }
 }
 
@@ -156,6 +166,7 @@ impl<T> Scratch<T> {
             + self.sources.len()
             + self.slots.len()
             + self.raw.len())
+            + self.unchanged.len()
             + 8 * (self.keys.len() + self.kept_mask.len() + self.best_mask.len())
     }
 }
@@ -176,6 +187,7 @@ impl<T> Scratch<T> {
         self.sources = vec![0; j];
         self.slots = (0..j as u32).collect();
         self.raw = vec![0.0; j];
+        self.unchanged = vec![false; j];
     }
 }
 
@@ -256,6 +268,7 @@ impl<M: Model> ParticleFilter<M> {
             reading_sum,
             readings: 0,
             copy_census: None,
+            twins: Twins::new(if M::TWINS { j } else { 0 }),
         })
     }
 
@@ -340,7 +353,7 @@ impl<M: Model> ParticleFilter<M> {
         let mut lap = Lap::start(phases);
         let variant = self.config.variant;
         self.motion_logits(
-            variant.kernel(),
+            variant,
             joint_action,
             joint_obs,
             &mut s.logits,
@@ -374,7 +387,10 @@ impl<M: Model> ParticleFilter<M> {
                 lap.end(Phase::Compact);
                 match guided {
                     None => self.refill_in_place(s, from_slots, min_w),
-                    Some(g) => self.refill_guided_in_place(s, g, joint_obs),
+                    Some(g) => {
+                        self.refill_guided_in_place(s, g, joint_obs);
+                        self.twins.forget();
+                    }
                 }
                 lap.end(Phase::Refill);
                 if self.copy_census.is_some() {
@@ -391,6 +407,7 @@ impl<M: Model> ParticleFilter<M> {
                 self.gather_into_back();
                 lap.end(Phase::Compact);
                 self.refill_back_and_swap(s, min_w, guided, joint_obs);
+                self.twins.forget();
                 lap.end(Phase::Refill);
                 if self.copy_census.is_some() {
                     self.census(&[], true);
@@ -402,24 +419,37 @@ impl<M: Model> ParticleFilter<M> {
         lap.finish();
     }
 
-    /// Moves the particles by the joint action and writes each one's logit (Eq. 2).
+    /// Moves the particles by the joint action and writes each one's logit (Eq. 2),
+    /// once per known twin class when the last refill said which copies are unchanged.
     #[inline(never)]
     fn motion_logits(
         &mut self,
-        kernel: LogitKernel,
+        variant: Variant,
         joint_action: &[M::Action],
         joint_obs: &[f32],
         logits: &mut [f32],
         model_scratch: &mut M::Scratch,
     ) {
-        self.model.motion_logits_with(
-            kernel,
-            &mut self.front,
-            joint_action,
-            joint_obs,
-            logits,
-            model_scratch,
-        );
+        let kernel = variant.kernel();
+        match self.twins.known() {
+            Some(first) if M::TWINS => self.model.motion_logits_twins(
+                kernel,
+                &mut self.front,
+                joint_action,
+                joint_obs,
+                logits,
+                model_scratch,
+                first,
+            ),
+            _ => self.model.motion_logits_with(
+                kernel,
+                &mut self.front,
+                joint_action,
+                joint_obs,
+                logits,
+                model_scratch,
+            ),
+        }
     }
 
     /// The M best are all kept (beta >= 1/2): marks and lists the kept, packs their
@@ -458,7 +488,7 @@ impl<M: Model> ParticleFilter<M> {
 
     /// Left-packs the kept particles' columns (their weights are packed already).
     #[inline(never)]
-    fn compact_in_place(&mut self, s: &Scratch<M::Scratch>) {
+    fn compact_in_place(&mut self, s: &mut Scratch<M::Scratch>) {
         let kept = self.config.kept();
         let survivors = Kept {
             mask: &s.kept_mask,
@@ -466,11 +496,16 @@ impl<M: Model> ParticleFilter<M> {
             indices: &s.kept[..if M::KEPT_LIST { kept } else { 0 }],
         };
         self.model.compact(&mut self.front, &survivors);
+        if M::TWINS && M::KEPT_LIST {
+            self.twins.compact(&s.kept[..kept], &mut s.classes);
+        } else {
+            self.twins.forget();
+        }
     }
 
     /// Copies the best onto slots K..J at the minimum weight and mutates the copies.
     #[inline(never)]
-    fn refill_in_place(&mut self, s: &Scratch<M::Scratch>, from_slots: bool, min_w: f32) {
+    fn refill_in_place(&mut self, s: &mut Scratch<M::Scratch>, from_slots: bool, min_w: f32) {
         let (j, kept) = (self.config.particles, self.config.kept());
         let refill = j - kept;
         let sources = if from_slots {
@@ -479,13 +514,26 @@ impl<M: Model> ParticleFilter<M> {
             &s.sources[..refill]
         };
         self.weights[kept..].fill(min_w);
-        self.model.refill(
+        if !M::TWINS {
+            self.model.refill(
+                &mut self.front,
+                sources,
+                kept,
+                &self.config.mutation,
+                &mut self.rng,
+            );
+            return;
+        }
+        let unchanged = &mut s.unchanged[..refill];
+        self.model.refill_marking(
             &mut self.front,
             sources,
             kept,
             &self.config.mutation,
             &mut self.rng,
+            unchanged,
         );
+        self.twins.refill(sources, kept, unchanged);
     }
 
     /// The guided refill in place: the copies' sources drawn from the kept by weight

@@ -264,7 +264,7 @@ const fn left_pack_table() -> [[u32; 8]; 256] {
 /// `idx` lanes selected by the low 8 bits of `mask`, packed to the front of `out[..8]`;
 /// returns how many.
 #[inline(always)]
-fn left_pack(out: &mut [u32], idx: u32x8, mask: u32) -> usize {
+pub(super) fn left_pack(out: &mut [u32], idx: u32x8, mask: u32) -> usize {
     let mask = mask & 0xFF;
     let packed = idx.shuffle(u32x8::from(LEFT_PACK[mask as usize]));
     out[..8].copy_from_slice(&packed.to_array());

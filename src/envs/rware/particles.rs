@@ -58,6 +58,26 @@ impl RwareShape {
     }
 }
 
+/// Bytes after the last `u8` column: a 4-byte gather at its last lane stays in the buffer.
+const BYTE_GATHER_TAIL: usize = 3;
+
+/// Up to 8 particle indices, each below the stride of the batch that made them (clamped
+/// when made), so that [`RwareColumns::byte_lanes_at`] can gather at them without a
+/// check per lane.
+#[derive(Clone, Copy, Debug)]
+pub struct LaneIndices {
+    idx: wide::i32x8,
+    stride: usize,
+}
+
+impl LaneIndices {
+    /// The indices, one per lane.
+    #[inline]
+    pub fn get(&self) -> wide::i32x8 {
+        self.idx
+    }
+}
+
 /// A batch of RWARE particles.
 #[derive(Clone, Debug)]
 pub struct RwareColumns {
@@ -251,7 +271,8 @@ impl RwareColumns {
             particles,
             stride,
             shape,
-            bytes: vec![0; shape.u8_columns() * stride],
+            // Three bytes past the last column, for the listed lanes' 4-byte gathers.
+            bytes: vec![0; shape.u8_columns() * stride + BYTE_GATHER_TAIL],
             shelf_xy: vec![0; shape.shelf_record() * stride],
             words: vec![0; shape.u64_columns() * stride],
             messages: vec![0; shape.agents * msg_bits],
@@ -363,6 +384,63 @@ impl RwareColumns {
         self.words[at..at + LANES]
             .try_into()
             .expect("stride is a multiple of 8")
+    }
+
+    /// Particles `list` (1 to 8, the last repeated into the lanes past it) as gather
+    /// indices, each clamped below the stride.
+    ///
+    /// # Panics
+    /// If `list` is empty or longer than 8.
+    #[inline]
+    pub fn lane_indices(&self, list: &[u32]) -> LaneIndices {
+        let last = *list.last().expect("at least one particle");
+        assert!(list.len() <= LANES, "at most 8 particles");
+        let idx: [u32; LANES] = std::array::from_fn(|l| list.get(l).copied().unwrap_or(last));
+        let top = wide::u32x8::splat(self.stride as u32 - 1);
+        LaneIndices {
+            idx: bytemuck::cast(wide::u32x8::from(idx).min(top)),
+            stride: self.stride,
+        }
+    }
+
+    /// `u8` column `c` of the particles `at`, widened: one gather.
+    ///
+    /// # Panics
+    /// If `c` is not a `u8` column, or `at` was made by a batch of another stride.
+    #[inline(always)]
+    pub fn byte_lanes_at(&self, c: usize, at: LaneIndices) -> wide::i32x8 {
+        assert!(c < self.shape.u8_columns(), "no such column");
+        assert_eq!(at.stride, self.stride, "indices of another batch");
+        let offset = wide::i32x8::splat((c * self.stride) as i32);
+        // SAFETY: every lane of `at` is in 0..stride (`lane_indices` clamps it to the
+        // stride of the batch that made it, which is this one's, asserted), so each
+        // read, 4 bytes from c * stride + at[l], ends at most at u8_columns * stride +
+        // 2, inside `bytes` (BYTE_GATHER_TAIL = 3 bytes follow the last column). The
+        // offsets fit an i32: the buffer was allocated, so its length is below isize::MAX,
+        // and strides past i32::MAX are refused below.
+        assert!(
+            self.bytes.len() <= i32::MAX as usize,
+            "batch too large for gathers"
+        );
+        unsafe { crate::simd::gather_byte_lanes(&self.bytes, offset + at.get()) }
+    }
+
+    /// Word `w` of `u64` column group `grid` (0: standing, 1: requested) of the particles
+    /// `at`, as its low and high 32-bit halves.
+    #[inline(always)]
+    pub fn word_halves_at(
+        &self,
+        grid: usize,
+        w: usize,
+        at: LaneIndices,
+    ) -> (wide::u32x8, wide::u32x8) {
+        let halves: &[u32] = bytemuck::cast_slice(&self.words);
+        let column = grid * self.shape.words + w;
+        let low = wide::i32x8::splat((2 * column * self.stride) as i32) + (at.get() << 1_u32);
+        (
+            crate::simd::gather_words(halves, low),
+            crate::simd::gather_words(halves, low + wide::i32x8::splat(1)),
+        )
     }
 
     /// Particle `i`.
@@ -717,7 +795,8 @@ impl RwareColumns {
     /// refill or a compaction), column by column and record by record.
     pub fn copy_within(&mut self, sources: &[u32], at: usize) {
         let s = self.stride;
-        crate::filter::copy_byte_lanes(&mut self.bytes, s, sources, at);
+        let columns = self.shape.u8_columns() * s;
+        crate::filter::copy_byte_lanes(&mut self.bytes[..columns], s, sources, at);
         crate::filter::copy_word_lanes(&mut self.words, s, sources, at);
         copy_records(&mut self.shelf_xy, self.shape.shelf_record(), sources, at);
     }

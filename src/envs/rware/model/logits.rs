@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::envs::rware::config::MAX_SENSOR_RANGE;
+use crate::envs::rware::particles::LaneIndices;
 
 /// The tables the logits rebuild every update from the observation: block distances
 /// per (observer, window cell, cell code), and the parts of each observer's self-block
@@ -11,6 +12,136 @@ use crate::envs::rware::config::MAX_SENSOR_RANGE;
 pub struct RwareScratch {
     pub(super) table: Vec<f32>,
     pub(super) self_table: Vec<f32>,
+    /// The slots whose logits a pass over twin classes computes (each class's first).
+    pub(super) firsts: Vec<u32>,
+}
+
+/// The particles one chunk of the logits kernel reads, up to 8.
+pub(super) trait ChunkLanes: Copy {
+    /// `u8` column `c` of the chunk's particles, widened.
+    fn bytes(&self, batch: &RwareColumns, c: usize) -> i32x8;
+    /// Word `w` of grid `grid` (0 standing, 1 requested) of the chunk's particles, as
+    /// low and high 32-bit halves.
+    fn grid_halves(&self, batch: &RwareColumns, grid: usize, w: usize) -> ([u32; 8], [u32; 8]);
+    /// Writes the chunk's particles' logits from `v`.
+    fn store(&self, out: &mut [f32], v: f32x8);
+}
+
+/// Slots `base..base + lanes` (`base` a multiple of 8), read by vector loads.
+#[derive(Clone, Copy)]
+pub(super) struct Run {
+    base: usize,
+    lanes: usize,
+}
+
+impl ChunkLanes for Run {
+    #[inline(always)]
+    fn bytes(&self, batch: &RwareColumns, c: usize) -> i32x8 {
+        load(batch.col(c), self.base)
+    }
+    #[inline(always)]
+    fn grid_halves(&self, batch: &RwareColumns, grid: usize, w: usize) -> ([u32; 8], [u32; 8]) {
+        crate::simd::split_halves(if grid == 0 {
+            batch.standing_lanes(w, self.base)
+        } else {
+            batch.requested_lanes(w, self.base)
+        })
+    }
+    #[inline(always)]
+    fn store(&self, out: &mut [f32], v: f32x8) {
+        let to = &mut out[self.base..self.base + self.lanes];
+        // A whole chunk as one vector store (a variable length is a call).
+        match <&mut [f32; LANES]>::try_from(&mut *to) {
+            Ok(whole) => *whole = v.to_array(),
+            Err(_) => to.copy_from_slice(&v.to_array()[..self.lanes]),
+        }
+    }
+}
+
+/// Up to 8 listed slots, read by gathers.
+#[derive(Clone, Copy)]
+pub(super) struct Listed<'a> {
+    list: &'a [u32],
+    at: LaneIndices,
+}
+
+impl ChunkLanes for Listed<'_> {
+    #[inline(always)]
+    fn bytes(&self, batch: &RwareColumns, c: usize) -> i32x8 {
+        batch.byte_lanes_at(c, self.at)
+    }
+    #[inline(always)]
+    fn grid_halves(&self, batch: &RwareColumns, grid: usize, w: usize) -> ([u32; 8], [u32; 8]) {
+        let (low, high) = batch.word_halves_at(grid, w, self.at);
+        (low.to_array(), high.to_array())
+    }
+    #[inline(always)]
+    fn store(&self, out: &mut [f32], v: f32x8) {
+        for (&i, x) in self.list.iter().zip(v.to_array()) {
+            out[i as usize] = x;
+        }
+    }
+}
+
+/// The chunks of one logits pass.
+pub(super) trait Chunks {
+    /// One chunk.
+    type Chunk: ChunkLanes;
+    /// Chunks in the pass.
+    fn count(&self) -> usize;
+    /// Chunk `k`.
+    fn chunk(&self, k: usize) -> Self::Chunk;
+}
+
+/// Slots `first..len` by runs of 8, from the run that holds `first`.
+pub(super) struct Runs {
+    start: usize,
+    len: usize,
+}
+
+impl Runs {
+    pub(super) fn from(first: usize, len: usize) -> Self {
+        Self {
+            start: first - first % LANES,
+            len,
+        }
+    }
+}
+
+impl Chunks for Runs {
+    type Chunk = Run;
+    fn count(&self) -> usize {
+        (self.len.saturating_sub(self.start)).div_ceil(LANES)
+    }
+    #[inline(always)]
+    fn chunk(&self, k: usize) -> Run {
+        let base = self.start + k * LANES;
+        Run {
+            base,
+            lanes: (self.len - base).min(LANES),
+        }
+    }
+}
+
+/// Listed slots (each below the batch's length), 8 per chunk.
+pub(super) struct Lists<'a> {
+    batch: &'a RwareColumns,
+    list: &'a [u32],
+}
+
+impl<'a> Chunks for Lists<'a> {
+    type Chunk = Listed<'a>;
+    fn count(&self) -> usize {
+        self.list.len().div_ceil(LANES)
+    }
+    #[inline(always)]
+    fn chunk(&self, k: usize) -> Listed<'a> {
+        let list = &self.list[k * LANES..((k + 1) * LANES).min(self.list.len())];
+        Listed {
+            list,
+            at: self.batch.lane_indices(list),
+        }
+    }
 }
 
 impl RwareModel {
@@ -101,34 +232,93 @@ impl RwareModel {
         out: &mut [f32],
         scratch: &mut RwareScratch,
     ) {
-        // Common shapes get their own copy of the kernel, with the agent and window
-        // loops unrolled; 0 means "read it at run time".
-        let shaped = match (self.shape.agents, self.spec.config.sensor_range) {
-            (1, 1) => Self::logits_shaped::<1, 1>,
-            (2, 1) => Self::logits_shaped::<2, 1>,
-            (3, 1) => Self::logits_shaped::<3, 1>,
-            (4, 1) => Self::logits_shaped::<4, 1>,
-            (6, 1) => Self::logits_shaped::<6, 1>,
-            (8, 1) => Self::logits_shaped::<8, 1>,
-            (2, 2) => Self::logits_shaped::<2, 2>,
-            _ => Self::logits_shaped::<0, 0>,
-        };
-        shaped(self, kernel, batch, from, joint_obs, out, scratch);
+        let chunks = Runs::from(from, batch.len());
+        self.logits_over(kernel, batch, chunks, joint_obs, out, scratch);
     }
 
-    /// The logits kernel for `N` agents and sensor range `R` (0: the model's own), for
-    /// particles `from..` (from the chunk that holds `from`).
-    pub(super) fn logits_shaped<const N: usize, const R: usize>(
+    /// The logits of the particles `first` (the filter's twins) says are distinct, the
+    /// first of each class by gathers, then copied to the rest of the class.
+    pub(super) fn logits_of_classes(
         &self,
         kernel: LogitKernel,
         batch: &RwareColumns,
-        from: usize,
+        joint_obs: &[f32],
+        out: &mut [f32],
+        scratch: &mut RwareScratch,
+        first: &[u32],
+    ) {
+        let j = batch.len();
+        assert_eq!(first.len(), j, "one first slot per particle");
+        let mut firsts = std::mem::take(&mut scratch.firsts);
+        firsts.resize(j, 0);
+        debug_assert!(
+            first
+                .iter()
+                .enumerate()
+                .all(|(i, &f)| f as usize <= i && first[f as usize] == f),
+            "every slot's first comes before it and is its own"
+        );
+        let n = crate::filter::list_firsts(first, &mut firsts);
+        let chunks = Lists {
+            batch,
+            list: &firsts[..n],
+        };
+        self.logits_over(kernel, batch, chunks, joint_obs, out, scratch);
+        scratch.firsts = firsts;
+        // Every slot takes its class first's logit (a first's own is unchanged), 8 per
+        // gather: only firsts are read, and nothing here writes a first's a new value.
+        let out = &mut out[..j];
+        let (groups, tail) = first.as_chunks::<LANES>();
+        for (g, group) in groups.iter().enumerate() {
+            let idx = bytemuck::cast::<[u32; LANES], i32x8>(*group);
+            let v = gather_words(bytemuck::cast_slice(out), idx);
+            out[g * LANES..(g + 1) * LANES].copy_from_slice(bytemuck::cast_slice(&v.to_array()));
+        }
+        let done = groups.len() * LANES;
+        for (i, &f) in tail.iter().enumerate() {
+            out[done + i] = out[f as usize];
+        }
+    }
+
+    fn logits_over<C: Chunks>(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        chunks: C,
+        joint_obs: &[f32],
+        out: &mut [f32],
+        scratch: &mut RwareScratch,
+    ) {
+        // Common shapes get their own copy of the kernel, with the agent and window
+        // loops unrolled; 0 means "read it at run time".
+        let shaped = match (self.shape.agents, self.spec.config.sensor_range) {
+            (1, 1) => Self::logits_shaped::<1, 1, C>,
+            (2, 1) => Self::logits_shaped::<2, 1, C>,
+            (3, 1) => Self::logits_shaped::<3, 1, C>,
+            (4, 1) => Self::logits_shaped::<4, 1, C>,
+            (6, 1) => Self::logits_shaped::<6, 1, C>,
+            (8, 1) => Self::logits_shaped::<8, 1, C>,
+            (2, 2) => Self::logits_shaped::<2, 2, C>,
+            _ => Self::logits_shaped::<0, 0, C>,
+        };
+        shaped(self, kernel, batch, chunks, joint_obs, out, scratch);
+    }
+
+    /// The logits kernel for `N` agents and sensor range `R` (0: the model's own), for
+    /// the particles of `chunks`.
+    pub(super) fn logits_shaped<const N: usize, const R: usize, C: Chunks>(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        chunks: C,
         joint_obs: &[f32],
         out: &mut [f32],
         scratch: &mut RwareScratch,
     ) {
         {
-            let RwareScratch { table, self_table } = scratch;
+            let RwareScratch {
+                table, self_table, ..
+            } = scratch;
             self.fill_table(joint_obs, &batch.messages, table);
             self.fill_self_table(joint_obs, self_table);
             let per_self = self.width + self.height + 8;
@@ -184,32 +374,28 @@ impl RwareModel {
                 let shift = bytemuck::cast::<i32x8, u32x8>(cell & i32x8::splat(31));
                 bytemuck::cast::<u32x8, i32x8>((word >> shift) & ones_u)
             };
-            for base in (from - from % LANES..batch.len()).step_by(LANES) {
-                let lanes = (batch.len() - base).min(LANES);
+            for k in 0..chunks.count() {
+                let chunk = chunks.chunk(k);
                 for a in 0..n {
-                    ax[a] = load(batch.col(batch.agent_col(X, a)), base);
-                    ay[a] = load(batch.col(batch.agent_col(Y, a)), base);
-                    ad[a] = load(batch.col(batch.agent_col(DIR, a)), base);
-                    let carry = load(batch.col(batch.agent_col(CARRY, a)), base);
+                    ax[a] = chunk.bytes(batch, batch.agent_col(X, a));
+                    ay[a] = chunk.bytes(batch, batch.agent_col(Y, a));
+                    ad[a] = chunk.bytes(batch, batch.agent_col(DIR, a));
+                    let carry = chunk.bytes(batch, batch.agent_col(CARRY, a));
                     let mut queued = zero;
                     for k in 0..sh.queue {
-                        queued |= load(batch.col(batch.queue_col(k)), base).simd_eq(carry);
+                        queued |= chunk.bytes(batch, batch.queue_col(k)).simd_eq(carry);
                     }
                     // Shelf part of the carrier's cell: 0 none, 1 unrequested, 2 requested.
                     carried[a] = carry.simd_gt(zero).select(one + (queued & one), zero);
                 }
                 for word in 0..sh.words {
-                    let (s8, r8) = (
-                        batch.standing_lanes(word, base),
-                        batch.requested_lanes(word, base),
-                    );
                     let (lo, hi, end) = (
                         (2 * word + 1) * LANES,
                         (2 * word + 2) * LANES,
                         (2 * word + 3) * LANES,
                     );
-                    for (grid, lanes) in [(&mut sw, s8), (&mut rw, r8)] {
-                        let (low, high) = crate::simd::split_halves(lanes);
+                    for (g, grid) in [&mut sw, &mut rw].into_iter().enumerate() {
+                        let (low, high) = chunk.grid_halves(batch, g, word);
                         grid[lo..hi].copy_from_slice(&low);
                         grid[hi..end].copy_from_slice(&high);
                     }
@@ -318,12 +504,7 @@ impl RwareModel {
                         LogitKernel::NegSquaredDistance => acc - dist,
                     };
                 }
-                let to = &mut out[base..base + lanes];
-                // A whole chunk as one vector store (a variable length is a call).
-                match <&mut [f32; LANES]>::try_from(&mut *to) {
-                    Ok(whole) => *whole = acc.to_array(),
-                    Err(_) => to.copy_from_slice(&acc.to_array()[..lanes]),
-                }
+                chunk.store(out, acc);
             }
         }
     }

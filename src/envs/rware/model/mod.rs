@@ -206,6 +206,48 @@ impl RwareModel {
     }
 }
 
+impl RwareModel {
+    /// The refill: copies, then each copy's mutation, setting `unchanged[t]` (when given,
+    /// `sources.len()` long) when copy `at + t` changed nothing but its stream.
+    fn refill_reporting(
+        &self,
+        batch: &mut RwareColumns,
+        sources: &[u32],
+        at: usize,
+        rates: &MutationRates,
+        rng: &mut Xoshiro256PlusPlus,
+        mut unchanged: Option<&mut [bool]>,
+    ) {
+        batch.copy_copies(sources, at);
+        // One draw decides the kinds: three 16-bit uniforms against the rates.
+        let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
+        let t = [
+            threshold(rates.step),
+            threshold(rates.attribute),
+            threshold(rates.redraw),
+        ];
+        let mut lane = batch.lane(at);
+        // The stream as a local, so that its state stays out of memory between draws
+        // (through `&mut` it is written back after each, since the lane's writes might
+        // alias it); the same draws in the same order.
+        let mut local = rng.clone();
+        for (k, to) in (at..at + sources.len()).enumerate() {
+            let bits = local.next_u64();
+            let fire = [
+                (bits & 0xFFFF) < t[0],
+                ((bits >> 16) & 0xFFFF) < t[1],
+                ((bits >> 32) & 0xFFFF) < t[2],
+            ];
+            lane.move_to(to);
+            let changed = self.mutate_one(&mut lane, fire, &mut local);
+            if let Some(unchanged) = unchanged.as_deref_mut() {
+                unchanged[k] = !changed;
+            }
+        }
+        *rng = local;
+    }
+}
+
 #[inline]
 pub(super) fn load(col: &[u8], base: usize) -> i32x8 {
     let mut v = [0i32; LANES];
@@ -236,6 +278,7 @@ impl Model for RwareModel {
         RwareScratch {
             table: vec![0.0; n * self.side * self.side * self.codes],
             self_table: vec![0.0; n * (self.width + self.height + 8)],
+            firsts: Vec::new(),
         }
     }
 
@@ -273,7 +316,7 @@ impl Model for RwareModel {
     }
 
     fn motion(&self, batch: &mut RwareColumns, joint_action: &[RwareCommand]) {
-        self.motion_batched(batch, joint_action);
+        self.motion_marking(batch, joint_action, None);
     }
 
     fn logits_with(
@@ -311,30 +354,36 @@ impl Model for RwareModel {
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        batch.copy_copies(sources, at);
-        // One draw decides the kinds: three 16-bit uniforms against the rates.
-        let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
-        let t = [
-            threshold(rates.step),
-            threshold(rates.attribute),
-            threshold(rates.redraw),
-        ];
-        let mut lane = batch.lane(at);
-        // The stream as a local, so that its state stays out of memory between draws
-        // (through `&mut` it is written back after each, since the lane's writes might
-        // alias it); the same draws in the same order.
-        let mut local = rng.clone();
-        for to in at..at + sources.len() {
-            let bits = local.next_u64();
-            let fire = [
-                (bits & 0xFFFF) < t[0],
-                ((bits >> 16) & 0xFFFF) < t[1],
-                ((bits >> 32) & 0xFFFF) < t[2],
-            ];
-            lane.move_to(to);
-            self.mutate_one(&mut lane, fire, &mut local);
-        }
-        *rng = local;
+        self.refill_reporting(batch, sources, at, rates, rng, None);
+    }
+
+    const TWINS: bool = true;
+
+    fn refill_marking(
+        &self,
+        batch: &mut RwareColumns,
+        sources: &[u32],
+        at: usize,
+        rates: &MutationRates,
+        rng: &mut Xoshiro256PlusPlus,
+        unchanged: &mut [bool],
+    ) {
+        let unchanged = &mut unchanged[..sources.len()];
+        self.refill_reporting(batch, sources, at, rates, rng, Some(unchanged));
+    }
+
+    fn motion_logits_twins(
+        &self,
+        kernel: LogitKernel,
+        batch: &mut RwareColumns,
+        joint_action: &[RwareCommand],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+        scratch: &mut RwareScratch,
+        first: &mut [u32],
+    ) {
+        self.motion_marking(batch, joint_action, Some(first));
+        self.logits_of_classes(kernel, batch, joint_obs, logits, scratch, first);
     }
 
     fn propose(

@@ -5,8 +5,16 @@
 use super::*;
 
 impl RwareModel {
-    /// Batched motion over 32-lane chunks (see the module docs).
-    pub(super) fn motion_batched(&self, batch: &mut RwareColumns, actions: &[RwareCommand]) {
+    /// Batched motion over 32-lane chunks (see the module docs). With `first` (the
+    /// filter's twins), a particle whose step draws from its own stream (a delivery,
+    /// or the exact step, which may deliver) becomes its own first: equal particles
+    /// with other streams may come out different.
+    pub(super) fn motion_marking(
+        &self,
+        batch: &mut RwareColumns,
+        actions: &[RwareCommand],
+        first: Option<&mut [u32]>,
+    ) {
         // As for the logits: common agent counts get an unrolled copy.
         let shaped = match self.shape.agents {
             1 => Self::motion_shaped::<1>,
@@ -17,7 +25,7 @@ impl RwareModel {
             8 => Self::motion_shaped::<8>,
             _ => Self::motion_shaped::<0>,
         };
-        shaped(self, batch, actions);
+        shaped(self, batch, actions, first);
     }
 
     /// The motion kernel for `N` agents (0: the model's own count), 32 particles per
@@ -26,6 +34,7 @@ impl RwareModel {
         &self,
         batch: &mut RwareColumns,
         actions: &[RwareCommand],
+        mut first: Option<&mut [u32]>,
     ) {
         assert!(
             N == 0 || N == self.shape.agents,
@@ -293,6 +302,11 @@ impl RwareModel {
             } else {
                 real
             };
+            if let Some(first) = first.as_deref_mut() {
+                for l in set_bits((keep | delivers).to_bitmask() & real) {
+                    first[base + l] = (base + l) as u32;
+                }
+            }
             let delivers = delivers.to_array();
             let (mut lane, mut scratch) = batch.lane_with_scratch(base);
             for l in set_bits(visit) {

@@ -5,15 +5,18 @@ use super::*;
 
 impl RwareModel {
     /// One mutated copy (docs/filter.md, Mutation): `fire` = [step, attribute, redraw].
+    /// Returns whether anything but the particle's stream changed (`false` is exact:
+    /// the refill's twins rely on it).
     pub(super) fn mutate_one<P: ParticleFields>(
         &self,
         p: &mut P,
         fire: [bool; 3],
         rng: &mut Xoshiro256PlusPlus,
-    ) {
+    ) -> bool {
         let sh = self.shape;
         let w = self.width;
         *p.stream() = rng.next_u64(); // a copy gets its own future redraws
+        let mut changed = false;
         if fire[0] {
             // Move an agent one cell, onto a free cell it may enter.
             let a = uniform_index(rng, sh.agents);
@@ -25,6 +28,8 @@ impl RwareModel {
             let carry = p.agent(CARRY, a);
             let blocked = carry != 0 && p.grid(false, t.y * w + t.x);
             if !occupied && !blocked {
+                // The target is another cell: the agent's own is occupied.
+                changed = true;
                 p.set_agent(X, a, tx);
                 p.set_agent(Y, a, ty);
                 if carry != 0 {
@@ -35,10 +40,14 @@ impl RwareModel {
         if fire[1] {
             if rng.next_u64() & 1 == 0 || sh.queue == 0 || sh.shelves <= sh.queue {
                 let a = uniform_index(rng, sh.agents);
-                p.set_agent(DIR, a, uniform_index(rng, 4) as u8);
+                let dir = uniform_index(rng, 4) as u8;
+                changed |= p.agent(DIR, a) != dir;
+                p.set_agent(DIR, a, dir);
             } else {
                 let slot = uniform_index(rng, sh.queue);
                 let new = self.redraw(p);
+                // The grids follow the queue, so an equal entry leaves them as they were.
+                changed |= p.queue(slot) != new;
                 self.set_queue_entry(p, slot, new);
             }
         }
@@ -53,6 +62,9 @@ impl RwareModel {
             } else if !self.is_highway(cell) && !p.grid(false, cell) {
                 self.put_down(p, a, cell);
             }
+            // A pick-up and a put-down each change the load; nothing else does either.
+            changed |= p.agent(CARRY, a) != carry;
         }
+        changed
     }
 }
