@@ -77,12 +77,23 @@ impl Twins {
         }
         let (kept, copies) = self.first.split_at_mut(at);
         let m = sources.len().min(unchanged.len());
-        for (t, ((f, &src), &same)) in copies.iter_mut().zip(sources).zip(unchanged).enumerate() {
-            // A source at or past `at` is a slot mutated in place: equal to nothing known.
-            *f = match kept.get(src as usize) {
-                Some(&class) if same => class,
-                _ => (at + t) as u32,
-            };
+        if m <= kept.len() && super::model::is_run(&sources[..m], 0) {
+            // The paper's copies of a prefix, copy t of slot t: one select per slot.
+            let pairs = copies
+                .iter_mut()
+                .zip(unchanged[..m].iter().zip(kept.iter()));
+            for (t, (f, (&same, &class))) in pairs.enumerate() {
+                *f = if same { class } else { (at + t) as u32 };
+            }
+        } else {
+            let copied = copies.iter_mut().zip(sources).zip(unchanged);
+            for (t, ((f, &src), &same)) in copied.enumerate() {
+                // A source at or past `at` is a slot mutated in place: equal to nothing known.
+                *f = match kept.get(src as usize) {
+                    Some(&class) if same => class,
+                    _ => (at + t) as u32,
+                };
+            }
         }
         for (t, f) in copies.iter_mut().enumerate().skip(m) {
             *f = (at + t) as u32;

@@ -207,17 +207,22 @@ impl RwareModel {
 }
 
 impl RwareModel {
-    /// The refill: copies, then each copy's mutation, setting `unchanged[t]` (when given,
-    /// `sources.len()` long) when copy `at + t` changed nothing but its stream.
-    fn refill_reporting(
+    /// The refill: copies, then each copy's mutation; with `MARK`, setting `unchanged[t]`
+    /// when copy `at + t` changed nothing but its stream (a copy of the loop each way,
+    /// so the plain refill pays nothing for the marks).
+    ///
+    /// # Panics
+    /// With `MARK`, if `unchanged` is shorter than `sources`.
+    fn refill_reporting<const MARK: bool>(
         &self,
         batch: &mut RwareColumns,
         sources: &[u32],
         at: usize,
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
-        mut unchanged: Option<&mut [bool]>,
+        unchanged: &mut [bool],
     ) {
+        assert!(!MARK || unchanged.len() >= sources.len(), "a mark per copy");
         batch.copy_copies(sources, at);
         // One draw decides the kinds: three 16-bit uniforms against the rates.
         let threshold = |rate: f32| (f64::from(rate) * 65536.0) as u64;
@@ -240,7 +245,7 @@ impl RwareModel {
             ];
             lane.move_to(to);
             let changed = self.mutate_one(&mut lane, fire, &mut local);
-            if let Some(unchanged) = unchanged.as_deref_mut() {
+            if MARK {
                 unchanged[k] = !changed;
             }
         }
@@ -354,7 +359,7 @@ impl Model for RwareModel {
         rates: &MutationRates,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.refill_reporting(batch, sources, at, rates, rng, None);
+        self.refill_reporting::<false>(batch, sources, at, rates, rng, &mut []);
     }
 
     const TWINS: bool = true;
@@ -368,8 +373,7 @@ impl Model for RwareModel {
         rng: &mut Xoshiro256PlusPlus,
         unchanged: &mut [bool],
     ) {
-        let unchanged = &mut unchanged[..sources.len()];
-        self.refill_reporting(batch, sources, at, rates, rng, Some(unchanged));
+        self.refill_reporting::<true>(batch, sources, at, rates, rng, unchanged);
     }
 
     fn motion_logits_twins(

@@ -6,7 +6,9 @@ use super::*;
 impl RwareModel {
     /// One mutated copy (docs/filter.md, Mutation): `fire` = [step, attribute, redraw].
     /// Returns whether anything but the particle's stream changed (`false` is exact:
-    /// the refill's twins rely on it).
+    /// the refill's twins rely on it). Inlined into each refill loop, whose lane
+    /// accessor it reads through: a call would keep the lane in memory.
+    #[inline(always)]
     pub(super) fn mutate_one<P: ParticleFields>(
         &self,
         p: &mut P,
@@ -46,8 +48,8 @@ impl RwareModel {
             } else {
                 let slot = uniform_index(rng, sh.queue);
                 let new = self.redraw(p);
-                // The grids follow the queue, so an equal entry leaves them as they were.
-                changed |= p.queue(slot) != new;
+                // The new entry is a shelf the queue did not hold: a change.
+                changed = true;
                 self.set_queue_entry(p, slot, new);
             }
         }
@@ -57,13 +59,13 @@ impl RwareModel {
             let (x, y) = (p.agent(X, a), p.agent(Y, a));
             let cell = y as usize * w + x as usize;
             let carry = p.agent(CARRY, a);
+            // A pick-up and a put-down each change the load.
             if carry == 0 {
-                self.pick_up(p, a, cell);
+                changed |= self.pick_up(p, a, cell);
             } else if !self.is_highway(cell) && !p.grid(false, cell) {
                 self.put_down(p, a, cell);
+                changed = true;
             }
-            // A pick-up and a put-down each change the load; nothing else does either.
-            changed |= p.agent(CARRY, a) != carry;
         }
         changed
     }

@@ -47,13 +47,16 @@ impl RwareModel {
         }
     }
 
-    /// Agent `a` picks up the standing shelf at its cell, if there is one.
-    pub(super) fn pick_up<P: ParticleFields>(&self, p: &mut P, a: usize, cell: usize) {
-        if let Some(s) = self.standing_shelf_at(p, cell) {
-            p.set_agent(CARRY, a, s);
-            p.set_grid(false, cell, false);
-            p.set_grid(true, cell, false);
-        }
+    /// Agent `a` picks up the standing shelf at its cell, if there is one; returns
+    /// whether it did.
+    pub(super) fn pick_up<P: ParticleFields>(&self, p: &mut P, a: usize, cell: usize) -> bool {
+        let Some(s) = self.standing_shelf_at(p, cell) else {
+            return false;
+        };
+        p.set_agent(CARRY, a, s);
+        p.set_grid(false, cell, false);
+        p.set_grid(true, cell, false);
+        true
     }
 
     /// Agent `a` puts its shelf down at its cell (the caller checked the highway rule).
