@@ -106,7 +106,9 @@ pub struct BenchReport {
     /// `updates_per_s / side_by_side_updates_per_s`: near 1 when the bank loses
     /// nothing to its own threading.
     pub ratio_bank_vs_side_by_side: Option<f64>,
-    /// Particle storage: state columns and weight (times two when the filter keeps a second buffer).
+    /// Particle storage: state columns and weight (times two when the filter keeps a
+    /// second buffer), and for a model with twins ([`crate::filter::Model::TWINS`]) the
+    /// slot's first equal slot.
     pub bytes_per_particle: usize,
     /// The bank's per-update scratch per particle of the bank, rounded up:
     /// [`crate::filter::FilterBank::scratch_bytes`] / (filters x J). One
@@ -647,7 +649,9 @@ fn measure<M: Model, S: Model<Action = M::Action>>(
     } else {
         1
     };
-    let bytes = buffers * (model.bytes_per_particle() + 4);
+    // A model with twins keeps each slot's first equal slot too (4 bytes).
+    let twins = if M::TWINS { 4 } else { 0 };
+    let bytes = buffers * (model.bytes_per_particle() + 4) + twins;
 
     let mut main = FilterBank::new(
         model.clone(),

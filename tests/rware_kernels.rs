@@ -264,6 +264,19 @@ proptest! {
             let same = model.same_particle(&batch, 24 + t, &before, src as usize);
             prop_assert_eq!(unchanged[t], same, "copy {} of {}", t, src);
         }
+        // The proposals keep the marks of the copies they leave as they were (a copy
+        // changed back to its source may lose its mark: that is only a missed twin).
+        let mut env = RwareEnv::new(spec.clone(), seed);
+        env.set_state(&states[0]).unwrap();
+        let mut obs = vec![0.0f32; spec.config.n_agents * spec.obs_len()];
+        env.joint_observation_into(&mut obs);
+        let plan = Proposal::every_copy(2);
+        model.propose_marking(&mut batch, 24..72, &obs, &obs, plan, &mut rng, &mut unchanged);
+        for (t, &src) in sources.iter().enumerate() {
+            if unchanged[t] {
+                prop_assert!(model.same_particle(&batch, 24 + t, &before, src as usize), "copy {}", t);
+            }
+        }
     }
 
     /// Logits computed once per twin class, after a motion that keeps the twins, equal
@@ -672,6 +685,48 @@ fn paper_filters_over_twin_classes_equal_the_scalar_models() {
             particles,
             beta,
             seed,
+            ..FilterConfig::default()
+        };
+        let mut fast = ParticleFilter::new(model.clone(), config, 0, &obs[0]).unwrap();
+        let mut slow = ParticleFilter::new(scalar.clone(), config, 0, &obs[0]).unwrap();
+        for k in 0..acts.len() {
+            fast.update(&acts[k], &obs[k + 1]).unwrap();
+            slow.update(&acts[k], &obs[k + 1]).unwrap();
+            let bits = |w: &[f32]| w.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(fast.weights()),
+                bits(slow.weights()),
+                "seed {seed}, update {k}"
+            );
+            for i in 0..particles {
+                assert_eq!(
+                    fast.particles().get(i),
+                    slow.particles().get(i),
+                    "update {k}, particle {i}"
+                );
+            }
+        }
+    }
+}
+
+/// Whole guided filters on the batched model, whose refill weighs only the copies its
+/// mutation and proposals changed and whose logits run once per twin class, equal those
+/// on the scalar reference model, which computes every logit: weights bit for bit and
+/// particles, through the early updates' bursts of proposals and the later ones.
+#[test]
+fn guided_filters_over_twin_classes_equal_the_scalar_models() {
+    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
+        .unwrap()
+        .build()
+        .unwrap();
+    let model = RwareModel::new(spec.clone()).unwrap();
+    let scalar = RwareScalarModel::new(spec).unwrap();
+    for (seed, particles) in [(3u64, 203usize), (4, 256)] {
+        let (acts, obs) = tiny_trajectory(seed, 40);
+        let config = FilterConfig {
+            particles,
+            seed,
+            variant: pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(0.5)),
             ..FilterConfig::default()
         };
         let mut fast = ParticleFilter::new(model.clone(), config, 0, &obs[0]).unwrap();

@@ -201,6 +201,39 @@ pub trait Model: Clone + Send + Sync {
         self.refill(batch, sources, at, rates, rng);
         unchanged.fill(false);
     }
+    /// [`Model::propose`], also clearing `unchanged[i - slots.start]` for each slot the
+    /// proposals changed (a slot they leave as it was keeps its mark). The default
+    /// clears every mark.
+    #[allow(clippy::too_many_arguments)]
+    fn propose_marking(
+        &self,
+        batch: &mut Self::Batch,
+        slots: Range<usize>,
+        joint_obs: &[f32],
+        reading_sum: &[f32],
+        plan: Proposal,
+        rng: &mut Xoshiro256PlusPlus,
+        unchanged: &mut [bool],
+    ) {
+        let n = slots.len();
+        self.propose(batch, slots, joint_obs, reading_sum, plan, rng);
+        unchanged[..n].fill(false);
+    }
+    /// [`Model::logits_with`] for the particles of `list` only: `logits[i]` for each
+    /// listed `i` as `logits_with` writes it, while the others may be overwritten with
+    /// anything. The default computes them all.
+    fn logits_listed_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &Self::Batch,
+        list: &[u32],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+        scratch: &mut Self::Scratch,
+    ) {
+        let _ = list;
+        self.logits_with(kernel, batch, joint_obs, logits, scratch);
+    }
     /// [`Model::motion_logits_with`] where particle `i` is known to equal particle
     /// `first[i]` ([`crate::filter::Twins`]): the same logits, each distinct state's
     /// computed once. The motion keeps equal particles equal except where a step draws

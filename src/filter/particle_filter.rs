@@ -116,6 +116,8 @@ pub struct Scratch<T = ()> {
     classes: ClassSlots,
     /// Per copy, whether the refill left it equal to its source.
     unchanged: Vec<bool>,
+    /// The guided refill's changed copies, whose logits it computes.
+    listed: Vec<u32>,
     /// The model's tables.
     model: T,
 }
@@ -144,6 +146,7 @@ impl<T> Scratch<T> {
             raw: Vec::new(),
             classes: ClassSlots::default(),
             unchanged: Vec::new(),
+            listed: Vec::new(),
             model: model.new_scratch(),
         };
         s.fit(particles);
@@ -154,7 +157,7 @@ impl<T> Scratch<T> {
 impl Scratch {
     /// Bytes a scratch for `particles` particles holds.
     pub fn bytes_for(particles: usize) -> usize {
-        4 * 5 * particles + particles + 8 * (particles + 2 * particles.div_ceil(64))
+        4 * 6 * particles + particles + 8 * (particles + 2 * particles.div_ceil(64))
     }
 }
 
@@ -165,8 +168,10 @@ impl<T> Scratch<T> {
             + self.kept.len()
             + self.sources.len()
             + self.slots.len()
-            + self.raw.len())
+            + self.raw.len()
+            + self.listed.capacity())
             + self.unchanged.len()
+            + self.classes.bytes()
             + 8 * (self.keys.len() + self.kept_mask.len() + self.best_mask.len())
     }
 }
@@ -188,6 +193,7 @@ impl<T> Scratch<T> {
         self.slots = (0..j as u32).collect();
         self.raw = vec![0.0; j];
         self.unchanged = vec![false; j];
+        self.listed = Vec::with_capacity(j);
     }
 }
 
@@ -387,10 +393,7 @@ impl<M: Model> ParticleFilter<M> {
                 lap.end(Phase::Compact);
                 match guided {
                     None => self.refill_in_place(s, from_slots, min_w),
-                    Some(g) => {
-                        self.refill_guided_in_place(s, g, joint_obs);
-                        self.twins.forget();
-                    }
+                    Some(g) => self.refill_guided_in_place(s, g, joint_obs),
                 }
                 lap.end(Phase::Refill);
                 if self.copy_census.is_some() {
@@ -552,32 +555,85 @@ impl<M: Model> ParticleFilter<M> {
         systematic(&self.weights[..kept], u, sources);
         let (front, copies) = self.weights.split_at_mut(kept);
         weights_of_sources(front, sources, g.copy_weight, copies);
-        self.model.refill(
+        let plan = g.proposal(self.updates, self.readings);
+        if !(M::TWINS && M::KEPT_LIST) {
+            self.model.refill(
+                &mut self.front,
+                sources,
+                kept,
+                &self.config.mutation,
+                &mut self.rng,
+            );
+            self.model.propose(
+                &mut self.front,
+                kept..j,
+                joint_obs,
+                &self.reading_sum,
+                plan,
+                &mut self.rng,
+            );
+            // The kept's logits, packed as their weights were (slot t: the t-th kept).
+            pack_marked(&mut s.raw, &s.kept_mask);
+            weigh_copies(
+                &self.model,
+                &self.front,
+                &mut self.weights,
+                &s.sources[..j - kept],
+                (&mut s.logits, &s.raw, &mut s.model),
+                joint_obs,
+                g.scale,
+            );
+            return;
+        }
+        let unchanged = &mut s.unchanged[..j - kept];
+        self.model.refill_marking(
             &mut self.front,
             sources,
             kept,
             &self.config.mutation,
             &mut self.rng,
+            unchanged,
         );
-        self.model.propose(
+        self.model.propose_marking(
             &mut self.front,
             kept..j,
             joint_obs,
             &self.reading_sum,
-            g.proposal(self.updates, self.readings),
+            plan,
             &mut self.rng,
+            unchanged,
         );
-        // The kept's logits, packed as their weights were (slot t: the t-th kept).
         pack_marked(&mut s.raw, &s.kept_mask);
-        weigh_copies(
-            &self.model,
-            &self.front,
-            &mut self.weights,
-            &s.sources[..j - kept],
-            (&mut s.logits, &s.raw, &mut s.model),
-            joint_obs,
-            g.scale,
+        // A copy equal to its source has its source's logit: only the changed are computed.
+        let listed = &mut s.listed;
+        listed.clear();
+        listed.extend(
+            (kept..j)
+                .zip(unchanged.iter())
+                .filter(|&(_, &same)| !same)
+                .map(|(i, _)| i as u32),
         );
+        let kernel = LogitKernel::NegSquaredDistance;
+        self.model.logits_listed_with(
+            kernel,
+            &self.front,
+            listed,
+            joint_obs,
+            &mut s.logits,
+            &mut s.model,
+        );
+        for ((logit, &same), &src) in s.logits[kept..j]
+            .iter_mut()
+            .zip(unchanged.iter())
+            .zip(sources.iter())
+        {
+            if same {
+                *logit = s.raw[src as usize];
+            }
+        }
+        subtract_sources(&mut s.logits[kept..j], &s.raw, sources);
+        reweigh_copies(&mut self.weights, kept, &mut s.logits[kept..j], g.scale);
+        self.twins.refill(sources, kept, unchanged);
     }
 
     /// Some of the M best are dropped ones (beta < 1/2): lists the new set for the

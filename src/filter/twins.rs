@@ -135,6 +135,11 @@ pub struct ClassSlots {
 }
 
 impl ClassSlots {
+    /// Bytes the table holds.
+    pub fn bytes(&self) -> usize {
+        8 * self.table.len()
+    }
+
     /// The table for `j` slots and a stamp none of its entries has.
     fn fresh(&mut self, j: usize) -> (&mut [u64], u32) {
         if self.table.len() < j || self.stamp == u32::MAX {

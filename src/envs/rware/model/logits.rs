@@ -280,6 +280,20 @@ impl RwareModel {
         }
     }
 
+    /// The logits of the particles of `list` (each below the batch's length).
+    pub(super) fn logits_of_list(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        list: &[u32],
+        joint_obs: &[f32],
+        out: &mut [f32],
+        scratch: &mut RwareScratch,
+    ) {
+        let chunks = Lists { batch, list };
+        self.logits_over(kernel, batch, chunks, joint_obs, out, scratch);
+    }
+
     fn logits_over<C: Chunks>(
         &self,
         kernel: LogitKernel,

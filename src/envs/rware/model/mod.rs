@@ -413,6 +413,43 @@ impl Model for RwareModel {
         }
     }
 
+    fn propose_marking(
+        &self,
+        batch: &mut RwareColumns,
+        slots: std::ops::Range<usize>,
+        joint_obs: &[f32],
+        _reading_sum: &[f32],
+        plan: Proposal,
+        rng: &mut Xoshiro256PlusPlus,
+        unchanged: &mut [bool],
+    ) {
+        let Some(stride) = proposal_stride(plan.share) else {
+            return;
+        };
+        let first = slots.start + uniform_index(rng, stride);
+        let mut lane = batch.lane(first);
+        for i in (first..slots.end).step_by(stride) {
+            lane.move_to(i);
+            for _ in 0..plan.per_copy {
+                if self.propose_one(&mut lane, joint_obs, rng) {
+                    unchanged[i - slots.start] = false;
+                }
+            }
+        }
+    }
+
+    fn logits_listed_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &RwareColumns,
+        list: &[u32],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+        scratch: &mut RwareScratch,
+    ) {
+        self.logits_of_list(kernel, batch, list, joint_obs, logits, scratch);
+    }
+
     fn gather(&self, src: &RwareColumns, indices: &[u32], dst: &mut RwareColumns) {
         dst.gather_from(src, indices);
     }

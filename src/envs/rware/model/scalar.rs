@@ -140,6 +140,19 @@ impl Model for RwareScalarModel {
     ) {
         self.inner.refill(batch, sources, at, rates, rng)
     }
+    fn propose(
+        &self,
+        batch: &mut RwareColumns,
+        slots: std::ops::Range<usize>,
+        joint_obs: &[f32],
+        reading_sum: &[f32],
+        plan: crate::filter::Proposal,
+        rng: &mut Xoshiro256PlusPlus,
+    ) {
+        // The proposal is per particle already: the batched model's own.
+        self.inner
+            .propose(batch, slots, joint_obs, reading_sum, plan, rng)
+    }
     fn gather(&self, src: &RwareColumns, indices: &[u32], dst: &mut RwareColumns) {
         self.inner.gather(src, indices, dst)
     }
