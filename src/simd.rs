@@ -83,6 +83,16 @@ unsafe fn gather32<const SCALE: i32, T: bytemuck::Pod>(table: &[T], idx: i32x8) 
 /// reads the four bytes from each index on.
 #[inline(always)]
 pub unsafe fn gather_bytes(table: &[u8], idx: i32x8) -> [u8; 8] {
+    // SAFETY: the caller's guarantee, passed on.
+    low_bytes(unsafe { gather_four_bytes(table, idx) })
+}
+
+/// The four bytes from each `table[idx[l]]` on, as the 8 lanes' words.
+///
+/// # Safety
+/// As [`gather_bytes`].
+#[inline(always)]
+unsafe fn gather_four_bytes(table: &[u8], idx: i32x8) -> i32x8 {
     debug_assert!(
         idx.to_array()
             .iter()
@@ -90,8 +100,7 @@ pub unsafe fn gather_bytes(table: &[u8], idx: i32x8) -> [u8; 8] {
         "byte gather index out of range"
     );
     // SAFETY: the caller guarantees that each 4-byte read at byte idx[l] is in `table`.
-    let words = unsafe { gather32::<1, _>(table, idx) };
-    low_bytes(words)
+    unsafe { gather32::<1, _>(table, idx) }
 }
 
 /// The bytes `table[idx[l]]` for the 8 lanes, widened to 32 bits: one AVX2 gather of the
@@ -102,15 +111,8 @@ pub unsafe fn gather_bytes(table: &[u8], idx: i32x8) -> [u8; 8] {
 /// table.len()`.
 #[inline(always)]
 pub unsafe fn gather_byte_lanes(table: &[u8], idx: i32x8) -> i32x8 {
-    debug_assert!(
-        idx.to_array()
-            .iter()
-            .all(|&k| k >= 0 && k as usize + 4 <= table.len()),
-        "byte gather index out of range"
-    );
-    // SAFETY: the caller guarantees that each 4-byte read at byte idx[l] is in `table`.
-    let words = unsafe { gather32::<1, _>(table, idx) };
-    words & i32x8::splat(0xFF)
+    // SAFETY: the caller's guarantee, passed on.
+    unsafe { gather_four_bytes(table, idx) & i32x8::splat(0xFF) }
 }
 
 /// `table[idx[l]]` for 4 lanes of 64-bit words: one AVX2 gather, where a lane loop

@@ -667,87 +667,65 @@ fn one_and_two_threads_give_identical_banks() {
     }
 }
 
-/// Whole paper-variant filters on the batched model, which computes the logits once per
-/// twin class, equal those on the scalar reference model, which computes every one:
-/// weights bit for bit and particles, with the copies' sources a prefix (beta 1/2) and
-/// a list of the best (beta 0.7), over trajectories with deliveries.
-#[test]
-fn paper_filters_over_twin_classes_equal_the_scalar_models() {
+/// Filters of `config` on the batched model and on the scalar reference model, run
+/// along one tiny trajectory: weights bit for bit and particles after every update.
+fn assert_filters_agree(config: FilterConfig, seed: u64, steps: usize) {
     let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
         .unwrap()
         .build()
         .unwrap();
     let model = RwareModel::new(spec.clone()).unwrap();
     let scalar = RwareScalarModel::new(spec).unwrap();
+    let (acts, obs) = tiny_trajectory(seed, steps);
+    let mut fast = ParticleFilter::new(model, config, 0, &obs[0]).unwrap();
+    let mut slow = ParticleFilter::new(scalar, config, 0, &obs[0]).unwrap();
+    let bits = |w: &[f32]| w.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for k in 0..acts.len() {
+        fast.update(&acts[k], &obs[k + 1]).unwrap();
+        slow.update(&acts[k], &obs[k + 1]).unwrap();
+        assert_eq!(
+            bits(fast.weights()),
+            bits(slow.weights()),
+            "seed {seed}, update {k}"
+        );
+        for i in 0..config.particles {
+            let (f, s) = (fast.particles().get(i), slow.particles().get(i));
+            assert_eq!(f, s, "seed {seed}, update {k}, particle {i}");
+        }
+    }
+}
+
+/// Whole paper-variant filters on the batched model, which computes the logits once per
+/// twin class, equal those on the scalar reference model, which computes every one,
+/// with the copies' sources a prefix (beta 1/2) and a list of the best (beta 0.7), over
+/// trajectories with deliveries.
+#[test]
+fn paper_filters_over_twin_classes_equal_the_scalar_models() {
     for (seed, beta, particles) in [(0u64, 0.5f32, 203usize), (1, 0.7, 256), (2, 0.5, 64)] {
-        let (acts, obs) = tiny_trajectory(seed, 60);
         let config = FilterConfig {
             particles,
             beta,
             seed,
             ..FilterConfig::default()
         };
-        let mut fast = ParticleFilter::new(model.clone(), config, 0, &obs[0]).unwrap();
-        let mut slow = ParticleFilter::new(scalar.clone(), config, 0, &obs[0]).unwrap();
-        for k in 0..acts.len() {
-            fast.update(&acts[k], &obs[k + 1]).unwrap();
-            slow.update(&acts[k], &obs[k + 1]).unwrap();
-            let bits = |w: &[f32]| w.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(
-                bits(fast.weights()),
-                bits(slow.weights()),
-                "seed {seed}, update {k}"
-            );
-            for i in 0..particles {
-                assert_eq!(
-                    fast.particles().get(i),
-                    slow.particles().get(i),
-                    "update {k}, particle {i}"
-                );
-            }
-        }
+        assert_filters_agree(config, seed, 60);
     }
 }
 
 /// Whole guided filters on the batched model, whose refill weighs only the copies its
 /// mutation and proposals changed and whose logits run once per twin class, equal those
-/// on the scalar reference model, which computes every logit: weights bit for bit and
-/// particles, through the early updates' bursts of proposals and the later ones.
+/// on the scalar reference model, through the early updates' bursts of proposals and
+/// the later ones.
 #[test]
 fn guided_filters_over_twin_classes_equal_the_scalar_models() {
-    let spec = pfmarl::envs::rware::parse_rware_id("rware-tiny-2ag-v2")
-        .unwrap()
-        .build()
-        .unwrap();
-    let model = RwareModel::new(spec.clone()).unwrap();
-    let scalar = RwareScalarModel::new(spec).unwrap();
     for (seed, particles) in [(3u64, 203usize), (4, 256)] {
-        let (acts, obs) = tiny_trajectory(seed, 40);
         let config = FilterConfig {
             particles,
             seed,
             variant: pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(0.5)),
             ..FilterConfig::default()
         };
-        let mut fast = ParticleFilter::new(model.clone(), config, 0, &obs[0]).unwrap();
-        let mut slow = ParticleFilter::new(scalar.clone(), config, 0, &obs[0]).unwrap();
-        for k in 0..acts.len() {
-            fast.update(&acts[k], &obs[k + 1]).unwrap();
-            slow.update(&acts[k], &obs[k + 1]).unwrap();
-            let bits = |w: &[f32]| w.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(
-                bits(fast.weights()),
-                bits(slow.weights()),
-                "seed {seed}, update {k}"
-            );
-            for i in 0..particles {
-                assert_eq!(
-                    fast.particles().get(i),
-                    slow.particles().get(i),
-                    "update {k}, particle {i}"
-                );
-            }
-        }
+        assert_filters_agree(config, seed, 40);
     }
 }
 

@@ -251,6 +251,34 @@ impl RwareModel {
         }
         *rng = local;
     }
+
+    /// The proposals on every `stride`-th copy of `slots` from a random start (single-entry
+    /// only: `plan.rebuild` has no RWARE move); a changed copy's mark in `unchanged`
+    /// (indexed from `slots.start`), when given, is cleared.
+    fn propose_copies(
+        &self,
+        batch: &mut RwareColumns,
+        slots: std::ops::Range<usize>,
+        joint_obs: &[f32],
+        plan: Proposal,
+        rng: &mut Xoshiro256PlusPlus,
+        mut unchanged: Option<&mut [bool]>,
+    ) {
+        let Some(stride) = proposal_stride(plan.share) else {
+            return;
+        };
+        let first = slots.start + uniform_index(rng, stride);
+        let mut lane = batch.lane(first);
+        for i in (first..slots.end).step_by(stride) {
+            lane.move_to(i);
+            for _ in 0..plan.per_copy {
+                let changed = self.propose_one(&mut lane, joint_obs, rng);
+                if let (true, Some(marks)) = (changed, unchanged.as_deref_mut()) {
+                    marks[i - slots.start] = false;
+                }
+            }
+        }
+    }
 }
 
 #[inline]
@@ -399,18 +427,7 @@ impl Model for RwareModel {
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        // Single-entry proposals only: `plan.rebuild` has no RWARE move.
-        let Some(stride) = proposal_stride(plan.share) else {
-            return;
-        };
-        let first = slots.start + uniform_index(rng, stride);
-        let mut lane = batch.lane(first);
-        for i in (first..slots.end).step_by(stride) {
-            lane.move_to(i);
-            for _ in 0..plan.per_copy {
-                self.propose_one(&mut lane, joint_obs, rng);
-            }
-        }
+        self.propose_copies(batch, slots, joint_obs, plan, rng, None);
     }
 
     fn propose_marking(
@@ -423,19 +440,7 @@ impl Model for RwareModel {
         rng: &mut Xoshiro256PlusPlus,
         unchanged: &mut [bool],
     ) {
-        let Some(stride) = proposal_stride(plan.share) else {
-            return;
-        };
-        let first = slots.start + uniform_index(rng, stride);
-        let mut lane = batch.lane(first);
-        for i in (first..slots.end).step_by(stride) {
-            lane.move_to(i);
-            for _ in 0..plan.per_copy {
-                if self.propose_one(&mut lane, joint_obs, rng) {
-                    unchanged[i - slots.start] = false;
-                }
-            }
-        }
+        self.propose_copies(batch, slots, joint_obs, plan, rng, Some(unchanged));
     }
 
     fn logits_listed_with(
