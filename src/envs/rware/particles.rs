@@ -393,9 +393,15 @@ impl RwareColumns {
     /// If `list` is empty or longer than 8.
     #[inline]
     pub fn lane_indices(&self, list: &[u32]) -> LaneIndices {
-        let last = *list.last().expect("at least one particle");
-        assert!(list.len() <= LANES, "at most 8 particles");
-        let idx: [u32; LANES] = std::array::from_fn(|l| list.get(l).copied().unwrap_or(last));
+        let idx: [u32; LANES] = match <[u32; LANES]>::try_from(list) {
+            // A whole chunk, as one load.
+            Ok(whole) => whole,
+            Err(_) => {
+                let last = *list.last().expect("at least one particle");
+                assert!(list.len() <= LANES, "at most 8 particles");
+                std::array::from_fn(|l| list.get(l).copied().unwrap_or(last))
+            }
+        };
         let top = wide::u32x8::splat(self.stride as u32 - 1);
         LaneIndices {
             idx: bytemuck::cast(wide::u32x8::from(idx).min(top)),
