@@ -9,7 +9,7 @@ use pfmarl::envs::rware::{
 };
 use pfmarl::filter::{
     FilterBank, FilterConfig, LogitKernel, Model, MutationRates, NoiseModel, ObsLayout,
-    ParticleFilter, Proposal,
+    ParticleFilter, Proposal, copy_from_firsts, list_firsts,
 };
 use pfmarl::rng::{stream, uniform_index};
 use proptest::prelude::*;
@@ -316,7 +316,11 @@ proptest! {
                 let (mut a, mut b) = (twins.clone(), plain.clone());
                 let (mut la, mut lb) = (vec![f32::NAN; lanes], vec![0.0f32; lanes]);
                 let mut f = first.clone();
-                model.motion_logits_twins(kernel, &mut a, &cmds, &obs, &mut la, &mut scratch, &mut f);
+                model.motion_keeping_twins(&mut a, &cmds, &mut f);
+                let mut firsts = vec![0u32; lanes];
+                let n = list_firsts(&f, &mut firsts);
+                model.logits_listed_with(kernel, &a, &firsts[..n], &obs, &mut la, &mut scratch);
+                copy_from_firsts(&f, &mut la);
                 model.motion_logits_with(kernel, &mut b, &cmds, &obs, &mut lb, &mut scratch);
                 for i in 0..lanes {
                     prop_assert_eq!(a.get(i), b.get(i), "lane {}", i);
@@ -326,7 +330,7 @@ proptest! {
                     prop_assert!(model.same_particle(&a, i, &a, fi), "lane {} and its first {}", i, fi);
                 }
             }
-            model.motion_logits_twins(LogitKernel::Paper, &mut twins, &cmds, &obs, &mut vec![0.0; lanes], &mut scratch, &mut first);
+            model.motion_keeping_twins(&mut twins, &cmds, &mut first);
             model.motion(&mut plain, &cmds);
         }
     }

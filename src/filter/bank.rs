@@ -263,8 +263,15 @@ impl<M: Model> FilterBank<M> {
         let lanes = ((config.particles.div_ceil(64) | 1) * 64 + 64) as u64;
         let batch = model.bytes_per_particle() as u64 * lanes;
         let second = if j - kept > kept { batch + 8 * j } else { 0 };
-        let per_filter = batch + second + 4 * j + std::mem::size_of::<ParticleFilter<M>>() as u64;
-        let scratch = Scratch::bytes_for(config.particles) as u64;
+        // A model with twins keeps each slot's first equal slot, and more scratch.
+        let (twins, twin_scratch) = if M::TWINS {
+            (4 * j, Scratch::twin_bytes_for(config.particles) as u64)
+        } else {
+            (0, 0)
+        };
+        let per_filter =
+            batch + second + 4 * j + twins + std::mem::size_of::<ParticleFilter<M>>() as u64;
+        let scratch = Scratch::bytes_for(config.particles) as u64 + twin_scratch;
         (filters as u64)
             .saturating_mul(per_filter)
             .saturating_add((threads as u64).saturating_mul(2 * scratch))

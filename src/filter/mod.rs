@@ -35,7 +35,7 @@ pub use param::{Param, ParamError};
 pub use particle_filter::{CopyCensus, ParticleFilter, Scratch, UpdateError};
 pub use phases::{Phase, PhaseTimes};
 pub use select::{select_top, threshold_key};
-pub use twins::{Twins, list_firsts};
+pub use twins::{Twins, copy_from_firsts, list_firsts};
 pub use variant::{
     Guided, LogitKernel, Proposal, REBUILD, TEMPERING, Variant, accumulate_weights,
     accumulate_weights_keeping, proposal_stride, reweigh_copies, subtract_sources, systematic,

@@ -180,7 +180,7 @@ pub trait Model: Clone + Send + Sync {
     );
     /// Whether the model reports which copies a refill left unchanged
     /// ([`Model::refill_marking`]) and copies logits between equal particles
-    /// ([`Model::motion_logits_twins`]). When false the filter never calls either; the
+    /// ([`Model::motion_keeping_twins`]). When false the filter never calls either; the
     /// filter follows the twins through a compaction by the kept list, so it needs
     /// [`Model::KEPT_LIST`] as well.
     const TWINS: bool = false;
@@ -234,23 +234,18 @@ pub trait Model: Clone + Send + Sync {
         let _ = list;
         self.logits_with(kernel, batch, joint_obs, logits, scratch);
     }
-    /// [`Model::motion_logits_with`] where particle `i` is known to equal particle
-    /// `first[i]` ([`crate::filter::Twins`]): the same logits, each distinct state's
-    /// computed once. The motion keeps equal particles equal except where a step draws
-    /// from a particle's own stream; there it sets `first[i] = i`. The default computes
-    /// every logit and forgets every twin.
-    #[allow(clippy::too_many_arguments)]
-    fn motion_logits_twins(
+    /// [`Model::motion`] where particle `i` is known to equal particle `first[i]`
+    /// ([`crate::filter::Twins`]): equal particles stay equal, except where a step draws
+    /// from a particle's own stream; there it sets `first[i] = i`. The filter then
+    /// computes one logit per class ([`Model::logits_listed_with`] on the classes'
+    /// firsts). The default moves every particle and forgets every twin.
+    fn motion_keeping_twins(
         &self,
-        kernel: LogitKernel,
         batch: &mut Self::Batch,
         joint_action: &[Self::Action],
-        joint_obs: &[f32],
-        logits: &mut [f32],
-        scratch: &mut Self::Scratch,
         first: &mut [u32],
     ) {
-        self.motion_logits_with(kernel, batch, joint_action, joint_obs, logits, scratch);
+        self.motion(batch, joint_action);
         for (i, f) in first.iter_mut().enumerate() {
             *f = i as u32;
         }

@@ -4,7 +4,7 @@ use super::config::{FilterConfig, FilterConfigError, InitMode};
 use super::model::{Kept, Model};
 use super::phases::{Lap, Phase, PhaseTimes};
 use super::select::{list_marked, mark_at_most, pack_kept, pack_marked, threshold_key};
-use super::twins::{ClassSlots, Twins};
+use super::twins::{ClassSlots, Twins, copy_from_firsts, list_firsts};
 use super::variant::{
     Guided, LogitKernel, Variant, accumulate_weights, accumulate_weights_keeping, reweigh_copies,
     subtract_sources, systematic, weights_of_sources,
@@ -116,7 +116,8 @@ pub struct Scratch<T = ()> {
     classes: ClassSlots,
     /// Per copy, whether the refill left it equal to its source.
     unchanged: Vec<bool>,
-    /// The guided refill's changed copies, whose logits it computes.
+    /// The slots whose logits an update computes when it knows twins: the classes'
+    /// firsts, and in the guided refill the changed copies.
     listed: Vec<u32>,
     /// The model's tables.
     model: T,
@@ -127,7 +128,7 @@ impl<T: Default> Scratch<T> {
     /// first update; [`Scratch::for_model`] sizes it too).
     pub fn new(particles: usize) -> Self {
         let mut s = Self::default();
-        s.fit(particles);
+        s.fit(particles, false);
         s
     }
 }
@@ -149,15 +150,21 @@ impl<T> Scratch<T> {
             listed: Vec::new(),
             model: model.new_scratch(),
         };
-        s.fit(particles);
+        s.fit(particles, M::TWINS);
         s
     }
 }
 
 impl Scratch {
-    /// Bytes a scratch for `particles` particles holds.
+    /// Bytes a scratch for `particles` particles holds (for a model without twins).
     pub fn bytes_for(particles: usize) -> usize {
-        4 * 6 * particles + particles + 8 * (particles + 2 * particles.div_ceil(64))
+        4 * 5 * particles + 8 * (particles + 2 * particles.div_ceil(64))
+    }
+
+    /// Bytes a scratch for a model with twins ([`Model::TWINS`]) holds on top: a mark
+    /// and a listed slot per particle, and the class table.
+    pub fn twin_bytes_for(particles: usize) -> usize {
+        (1 + 4 + 8) * particles
     }
 }
 
@@ -169,7 +176,7 @@ impl<T> Scratch<T> {
             + self.sources.len()
             + self.slots.len()
             + self.raw.len()
-            + self.listed.capacity())
+            + self.listed.len())
             + self.unchanged.len()
             + self.classes.bytes()
             + 8 * (self.keys.len() + self.kept_mask.len() + self.best_mask.len())
@@ -177,10 +184,16 @@ impl<T> Scratch<T> {
 }
 
 impl<T> Scratch<T> {
-    /// Sizes every buffer for J = `particles`; allocates only if they are sized for
-    /// another J (so once per thread in a bank, whose filters share J).
-    fn fit(&mut self, particles: usize) {
+    /// Sizes every buffer for J = `particles`, and with `twins` the twin classes' too;
+    /// allocates only if they are sized for another J (so once per thread in a bank,
+    /// whose filters share J).
+    fn fit(&mut self, particles: usize, twins: bool) {
         let j = particles;
+        if twins && self.unchanged.len() != j {
+            self.unchanged = vec![false; j];
+            self.listed = vec![0; j];
+            self.classes.fit(j);
+        }
         if self.slots.len() == j && self.logits.len() == j {
             return;
         }
@@ -192,8 +205,6 @@ impl<T> Scratch<T> {
         self.sources = vec![0; j];
         self.slots = (0..j as u32).collect();
         self.raw = vec![0.0; j];
-        self.unchanged = vec![false; j];
-        self.listed = Vec::with_capacity(j);
     }
 }
 
@@ -262,6 +273,7 @@ impl<M: Model> ParticleFilter<M> {
             gather: vec![0; j],
         });
         let reading_sum = vec![0.0; model.n_agents() * model.obs_len()];
+        let scratch = Scratch::for_model(&model, j);
         Ok(Self {
             back,
             front: particles,
@@ -269,7 +281,7 @@ impl<M: Model> ParticleFilter<M> {
             config,
             rng: stream(config.seed, stream_index),
             weights: vec![1.0 / j as f32; j],
-            scratch: Scratch::new(j),
+            scratch,
             updates: 0,
             reading_sum,
             readings: 0,
@@ -354,7 +366,7 @@ impl<M: Model> ParticleFilter<M> {
         phases: Option<&mut PhaseTimes>,
     ) {
         let j = self.config.particles;
-        scratch.fit(j);
+        scratch.fit(j, M::TWINS);
         let s = scratch;
         let mut lap = Lap::start(phases);
         let variant = self.config.variant;
@@ -362,8 +374,7 @@ impl<M: Model> ParticleFilter<M> {
             variant,
             joint_action,
             joint_obs,
-            &mut s.logits,
-            &mut s.model,
+            (&mut s.logits, &mut s.listed, &mut s.model),
         );
         lap.end(Phase::MotionLogits);
         let min_w = match variant {
@@ -423,30 +434,35 @@ impl<M: Model> ParticleFilter<M> {
     }
 
     /// Moves the particles by the joint action and writes each one's logit (Eq. 2),
-    /// once per known twin class when the last refill said which copies are unchanged.
+    /// once per known twin class when the last refill said which copies are unchanged:
+    /// on the classes' first slots (listed into `firsts`), copied to the rest.
     #[inline(never)]
     fn motion_logits(
         &mut self,
         variant: Variant,
         joint_action: &[M::Action],
         joint_obs: &[f32],
-        logits: &mut [f32],
-        model_scratch: &mut M::Scratch,
+        (logits, firsts, model_scratch): (&mut [f32], &mut [u32], &mut M::Scratch),
     ) {
         let kernel = variant.kernel();
+        let (front, model) = (&mut self.front, &self.model);
         match self.twins.known() {
-            Some(first) if M::TWINS => self.model.motion_logits_twins(
+            Some(first) if M::TWINS => {
+                model.motion_keeping_twins(front, joint_action, first);
+                let n = list_firsts(first, firsts);
+                model.logits_listed_with(
+                    kernel,
+                    front,
+                    &firsts[..n],
+                    joint_obs,
+                    logits,
+                    model_scratch,
+                );
+                copy_from_firsts(first, logits);
+            }
+            _ => model.motion_logits_with(
                 kernel,
-                &mut self.front,
-                joint_action,
-                joint_obs,
-                logits,
-                model_scratch,
-                first,
-            ),
-            _ => self.model.motion_logits_with(
-                kernel,
-                &mut self.front,
+                front,
                 joint_action,
                 joint_obs,
                 logits,
@@ -605,14 +621,12 @@ impl<M: Model> ParticleFilter<M> {
         );
         pack_marked(&mut s.raw, &s.kept_mask);
         // A copy equal to its source has its source's logit: only the changed are computed.
-        let listed = &mut s.listed;
-        listed.clear();
-        listed.extend(
-            (kept..j)
-                .zip(unchanged.iter())
-                .filter(|&(_, &same)| !same)
-                .map(|(i, _)| i as u32),
-        );
+        let mut n = 0;
+        for (i, &same) in (kept..j).zip(unchanged.iter()) {
+            s.listed[n] = i as u32;
+            n += usize::from(!same);
+        }
+        let listed = &s.listed[..n];
         let kernel = LogitKernel::NegSquaredDistance;
         self.model.logits_listed_with(
             kernel,

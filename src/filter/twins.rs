@@ -8,7 +8,7 @@
 //! particle's own stream), so they have equal logits, and on RWARE at steady state a
 //! set of 4096 holds about 1200 distinct states. [`Twins`] keeps, for every slot, the
 //! first slot known to hold the same state: the relation the refill, the compaction
-//! and the motion preserve, and what [`crate::filter::Model::motion_logits_twins`]
+//! and the motion preserve, and what [`crate::filter::Model::motion_keeping_twins`]
 //! reads. It is a subset of equality (a slot may be its own first although an earlier
 //! one is equal): a missed twin costs time, never a result.
 
@@ -109,6 +109,13 @@ impl Twins {
 /// If `out` is shorter than `first`.
 pub fn list_firsts(first: &[u32], out: &mut [u32]) -> usize {
     assert!(out.len() >= first.len(), "room for every slot");
+    debug_assert!(
+        first
+            .iter()
+            .enumerate()
+            .all(|(i, &f)| f as usize <= i && first[f as usize] == f),
+        "every slot's first comes before it and is its own"
+    );
     let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
     let (groups, tail) = first.as_chunks::<8>();
     let mut count = 0;
@@ -126,6 +133,26 @@ pub fn list_firsts(first: &[u32], out: &mut [u32]) -> usize {
     count
 }
 
+/// `values[i] = values[first[i]]` for every slot: each takes its class first's value
+/// (a first's own is unchanged), 8 slots per gather. Only firsts are read, and no first
+/// takes a new value, so the order of the groups does not matter.
+///
+/// # Panics
+/// If `values` is shorter than `first`.
+pub fn copy_from_firsts(first: &[u32], values: &mut [f32]) {
+    let values = &mut values[..first.len()];
+    let (groups, tail) = first.as_chunks::<8>();
+    for (g, group) in groups.iter().enumerate() {
+        let idx = bytemuck::cast::<[u32; 8], wide::i32x8>(*group);
+        let v = crate::simd::gather_words(bytemuck::cast_slice(values), idx);
+        values[8 * g..8 * g + 8].copy_from_slice(bytemuck::cast_slice(&v.to_array()));
+    }
+    let done = 8 * groups.len();
+    for (i, &f) in tail.iter().enumerate() {
+        values[done + i] = values[f as usize];
+    }
+}
+
 /// Per class first, its new slot in the compaction under way: scratch, stamped per use
 /// so that it is never cleared (a stale entry has an older stamp).
 #[derive(Clone, Debug, Default)]
@@ -138,6 +165,14 @@ impl ClassSlots {
     /// Bytes the table holds.
     pub fn bytes(&self) -> usize {
         8 * self.table.len()
+    }
+
+    /// Sizes the table for `j` slots (allocates only for another J).
+    pub fn fit(&mut self, j: usize) {
+        if self.table.len() != j {
+            self.table = vec![0; j];
+            self.stamp = 0;
+        }
     }
 
     /// The table for `j` slots and a stamp none of its entries has.
@@ -216,6 +251,17 @@ mod tests {
             let n = list_firsts(&first, &mut out);
             let expect: Vec<u32> = (0..j as u32).filter(|&i| first[i as usize] == i).collect();
             assert_eq!(&out[..n], &expect[..], "j = {j}");
+        }
+    }
+
+    #[test]
+    fn every_slot_takes_its_class_firsts_value() {
+        for j in [1usize, 7, 8, 9, 30, 67] {
+            let first: Vec<u32> = (0..j as u32).map(|i| i - i % 3).collect();
+            let mut values: Vec<f32> = (0..j).map(|i| i as f32 * 1.5).collect();
+            copy_from_firsts(&first, &mut values);
+            let expect: Vec<f32> = first.iter().map(|&f| f as f32 * 1.5).collect();
+            assert_eq!(values, expect, "j = {j}");
         }
     }
 

@@ -12,8 +12,6 @@ use crate::envs::rware::particles::LaneIndices;
 pub struct RwareScratch {
     pub(super) table: Vec<f32>,
     pub(super) self_table: Vec<f32>,
-    /// The slots whose logits a pass over twin classes computes (each class's first).
-    pub(super) firsts: Vec<u32>,
 }
 
 /// The particles one chunk of the logits kernel reads, up to 8.
@@ -234,50 +232,6 @@ impl RwareModel {
     ) {
         let chunks = Runs::from(from, batch.len());
         self.logits_over(kernel, batch, chunks, joint_obs, out, scratch);
-    }
-
-    /// The logits of the particles `first` (the filter's twins) says are distinct, the
-    /// first of each class by gathers, then copied to the rest of the class.
-    pub(super) fn logits_of_classes(
-        &self,
-        kernel: LogitKernel,
-        batch: &RwareColumns,
-        joint_obs: &[f32],
-        out: &mut [f32],
-        scratch: &mut RwareScratch,
-        first: &[u32],
-    ) {
-        let j = batch.len();
-        assert_eq!(first.len(), j, "one first slot per particle");
-        let mut firsts = std::mem::take(&mut scratch.firsts);
-        firsts.resize(j, 0);
-        debug_assert!(
-            first
-                .iter()
-                .enumerate()
-                .all(|(i, &f)| f as usize <= i && first[f as usize] == f),
-            "every slot's first comes before it and is its own"
-        );
-        let n = crate::filter::list_firsts(first, &mut firsts);
-        let chunks = Lists {
-            batch,
-            list: &firsts[..n],
-        };
-        self.logits_over(kernel, batch, chunks, joint_obs, out, scratch);
-        scratch.firsts = firsts;
-        // Every slot takes its class first's logit (a first's own is unchanged), 8 per
-        // gather: only firsts are read, and nothing here writes a first's a new value.
-        let out = &mut out[..j];
-        let (groups, tail) = first.as_chunks::<LANES>();
-        for (g, group) in groups.iter().enumerate() {
-            let idx = bytemuck::cast::<[u32; LANES], i32x8>(*group);
-            let v = gather_words(bytemuck::cast_slice(out), idx);
-            out[g * LANES..(g + 1) * LANES].copy_from_slice(bytemuck::cast_slice(&v.to_array()));
-        }
-        let done = groups.len() * LANES;
-        for (i, &f) in tail.iter().enumerate() {
-            out[done + i] = out[f as usize];
-        }
     }
 
     /// The logits of the particles of `list` (each below the batch's length).

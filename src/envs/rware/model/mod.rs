@@ -311,7 +311,6 @@ impl Model for RwareModel {
         RwareScratch {
             table: vec![0.0; n * self.side * self.side * self.codes],
             self_table: vec![0.0; n * (self.width + self.height + 8)],
-            firsts: Vec::new(),
         }
     }
 
@@ -404,18 +403,13 @@ impl Model for RwareModel {
         self.refill_reporting::<true>(batch, sources, at, rates, rng, unchanged);
     }
 
-    fn motion_logits_twins(
+    fn motion_keeping_twins(
         &self,
-        kernel: LogitKernel,
         batch: &mut RwareColumns,
         joint_action: &[RwareCommand],
-        joint_obs: &[f32],
-        logits: &mut [f32],
-        scratch: &mut RwareScratch,
         first: &mut [u32],
     ) {
         self.motion_marking(batch, joint_action, Some(first));
-        self.logits_of_classes(kernel, batch, joint_obs, logits, scratch, first);
     }
 
     fn propose(
