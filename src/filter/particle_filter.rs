@@ -3,7 +3,7 @@
 use super::config::{FilterConfig, FilterConfigError, InitMode};
 use super::model::{Kept, Model};
 use super::phases::{Lap, Phase, PhaseTimes};
-use super::select::{list_marked, mark_at_most, pack_kept, pack_marked, threshold_key};
+use super::select::{list_marked, mark_at_most, pack_kept, threshold_key};
 use super::twins::{ClassSlots, Twins, copy_from_firsts, list_firsts};
 use super::variant::{
     Guided, LogitKernel, Variant, accumulate_weights, accumulate_weights_keeping, reweigh_copies,
@@ -398,7 +398,7 @@ impl<M: Model> ParticleFilter<M> {
         let kept = self.config.kept();
         if kept < j {
             if j - kept <= kept {
-                let from_slots = self.select_in_place(s, guided.is_none());
+                let from_slots = self.select_in_place(s, guided.is_some());
                 lap.end(Phase::Select);
                 self.compact_in_place(s);
                 lap.end(Phase::Compact);
@@ -474,25 +474,40 @@ impl<M: Model> ParticleFilter<M> {
     /// The M best are all kept (beta >= 1/2): marks and lists the kept, packs their
     /// weights to the front, and lists the copies' sources; true when the sources are
     /// a whole prefix (`Scratch::slots`), false when listed in `Scratch::sources`. The
-    /// guided variant draws its sources itself (`list_best` false).
+    /// guided variant draws its sources itself, and packs the kept's raw logits too.
     #[inline(never)]
-    fn select_in_place(&mut self, s: &mut Scratch<M::Scratch>, list_best: bool) -> bool {
+    fn select_in_place(&mut self, s: &mut Scratch<M::Scratch>, guided: bool) -> bool {
         let (j, kept) = (self.config.particles, self.config.kept());
         let refill = j - kept;
         // The kept are the particles whose selection key is at most the K-th's.
         let kept_key = threshold_key(&self.weights, &mut s.keys, kept);
-        // The logits are spent: their buffer takes the packed weights.
-        let listed = pack_kept(
-            &self.weights,
-            &mut s.logits,
-            kept_key,
-            &mut s.kept_mask,
-            &mut s.kept,
-            M::KEPT_LIST,
-        );
+        // The logits are spent: their buffer takes the packed weights. The guided
+        // refill weighs the copies against the kept's raw logits, packed in the same
+        // pass as the weights (slot t: the t-th kept).
+        let listing = (&mut s.kept[..], M::KEPT_LIST);
+        let listed = if !guided {
+            pack_kept::<false>(
+                &self.weights,
+                &mut s.logits,
+                kept_key,
+                &mut s.kept_mask,
+                listing,
+                &mut [],
+            )
+        } else {
+            let raw = &mut s.raw[..];
+            pack_kept::<true>(
+                &self.weights,
+                &mut s.logits,
+                kept_key,
+                &mut s.kept_mask,
+                listing,
+                raw,
+            )
+        };
         std::mem::swap(&mut self.weights, &mut s.logits);
         debug_assert_eq!(listed, kept);
-        if refill == kept || refill == 0 || !list_best {
+        if refill == kept || refill == 0 || guided {
             return true;
         }
         // Compaction keeps the index order, so ties between the kept still go to the
@@ -588,8 +603,6 @@ impl<M: Model> ParticleFilter<M> {
                 plan,
                 &mut self.rng,
             );
-            // The kept's logits, packed as their weights were (slot t: the t-th kept).
-            pack_marked(&mut s.raw, &s.kept_mask);
             weigh_copies(
                 &self.model,
                 &self.front,
@@ -619,7 +632,6 @@ impl<M: Model> ParticleFilter<M> {
             &mut self.rng,
             unchanged,
         );
-        pack_marked(&mut s.raw, &s.kept_mask);
         // A copy equal to its source has its source's logit: only the changed are computed.
         let mut n = 0;
         for (i, &same) in (kept..j).zip(unchanged.iter()) {

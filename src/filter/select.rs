@@ -46,27 +46,32 @@ pub(super) fn mark_at_most(weights: &[f32], threshold: u64, mask: &mut [u64]) {
 
 /// The kept particles (selection key at most `threshold`) in one pass, 8 weights at a
 /// time: their bits set in `mask`, their indices ascending into `out` (if `list`), and their
-/// weights packed, in index order, to the front of `packed`; returns how many.
+/// weights packed, in index order, to the front of `packed`; returns how many. With
+/// `ALSO`, the values of `also` at the kept indices are left-packed in place the same
+/// way, in the same pass (the guided refill's raw logits of the kept). In place is safe
+/// because the t-th kept index is at least t.
 ///
 /// # Panics
-/// If `packed` (or `out`, if `list`) is shorter than `weights`, or `mask` does not
-/// cover it.
+/// If `packed` (or `out`, if `list`; `also`, with `ALSO`) is shorter than `weights`, or
+/// `mask` does not cover it.
 #[inline(always)]
-pub(super) fn pack_kept(
+pub(super) fn pack_kept<const ALSO: bool>(
     weights: &[f32],
     packed: &mut [f32],
     threshold: u64,
     mask: &mut [u64],
-    out: &mut [u32],
-    list: bool,
+    (out, list): (&mut [u32], bool),
+    also: &mut [f32],
 ) -> usize {
     let j = weights.len();
     assert!(packed.len() >= j && (!list || out.len() >= j) && mask.len() * 64 >= j);
+    assert!(!ALSO || also.len() >= j, "one companion value per weight");
     mask.fill(0);
     let iota = u32x8::from([0, 1, 2, 3, 4, 5, 6, 7]);
     let mut count = 0;
-    // Chunk i's kept weights (and indices) packed on at `count`; count <= i, so both
-    // 8-lane stores end by i + 8 <= j.
+    // Chunk i's kept weights (and indices) packed on at `count`; count <= i, so every
+    // 8-lane store ends by i + 8 <= j, and the in-place store into `also` never reaches
+    // a chunk not yet read.
     let mut pack = |chunk: [f32; 8], i: usize, count: &mut usize| -> u32 {
         let bits = at_most_chunk(chunk, i, threshold);
         let perm = u32x8::from(LEFT_PACK[bits as usize]);
@@ -76,6 +81,11 @@ pub(super) fn pack_kept(
         }
         let w = bytemuck::cast::<[f32; 8], u32x8>(chunk).shuffle(perm);
         packed[*count..*count + 8].copy_from_slice(&bytemuck::cast::<u32x8, [f32; 8]>(w));
+        if ALSO {
+            let lanes: [f32; 8] = also[i..i + 8].try_into().expect("8 values");
+            let v = bytemuck::cast::<[f32; 8], u32x8>(lanes).shuffle(perm);
+            also[*count..*count + 8].copy_from_slice(&bytemuck::cast::<u32x8, [f32; 8]>(v));
+        }
         *count += bits.count_ones() as usize;
         bits
     };
@@ -99,38 +109,10 @@ pub(super) fn pack_kept(
             if list {
                 out[count] = i as u32;
             }
+            if ALSO {
+                also[count] = also[i];
+            }
             packed[count] = w;
-            count += 1;
-        }
-    }
-    count
-}
-
-/// Left-packs, in place, the values whose bit is set in `mask`: the t-th marked value
-/// (in index order) goes to `values[t]`; returns how many. Eight values at a time, one
-/// lane shuffle each (as [`pack_kept`]); values past the count are left unspecified. In
-/// place is safe because the t-th marked index is at least t: a chunk's store ends by
-/// the chunk's own end, and later chunks are read after it.
-///
-/// # Panics
-/// If `mask` does not cover `values`.
-pub(super) fn pack_marked(values: &mut [f32], mask: &[u64]) -> usize {
-    let j = values.len();
-    assert!(mask.len() * 64 >= j, "the mask must cover the values");
-    let mut count = 0;
-    for chunk in 0..j / 8 {
-        let bits = (mask[chunk / 8] >> (8 * (chunk % 8))) as u32 & 0xFF;
-        let at = 8 * chunk;
-        let lanes: [f32; 8] = values[at..at + 8].try_into().expect("8 values");
-        let packed =
-            bytemuck::cast::<[f32; 8], u32x8>(lanes).shuffle(u32x8::from(LEFT_PACK[bits as usize]));
-        // count <= at, so the store ends by at + 8 <= j.
-        values[count..count + 8].copy_from_slice(&bytemuck::cast::<u32x8, [f32; 8]>(packed));
-        count += bits.count_ones() as usize;
-    }
-    for i in 8 * (j / 8)..j {
-        if bit(mask, i) {
-            values[count] = values[i];
             count += 1;
         }
     }
@@ -309,6 +291,11 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     } else {
         i32::MAX
     };
+    if lo == hi {
+        // The whole bracket is one weight: most likely the k-th is one of many ties (the
+        // guided filter's weights that underflowed, or copies of one source).
+        return threshold_in_tie(weights, k, hi);
+    }
     // `keys` as 2j words: the inside's indices listed in the upper j words and their
     // weights' bits in the lower j, then the bits moved up after the indices and the
     // chosen bucket widened to u64 keys in the lower j (room for j / 2 keys; a larger
@@ -405,39 +392,55 @@ fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u6
     Some(*bucket_keys.select_nth_unstable(rank).1)
 }
 
+/// The key of the k-th highest weight when it is the weight of bits `tie`: one pass
+/// counts the weights above it and the ties, a second finds the tie of the right rank
+/// (ties rank by index). None, with nothing decided, when the k-th is not a tie.
+fn threshold_in_tie(weights: &[f32], k: usize, tie: i32) -> Option<u64> {
+    let (chunks, tail) = weights.as_chunks::<8>();
+    let tie_v = i32x8::splat(tie);
+    let lanes = |chunk: &[f32; 8]| bytemuck::cast::<[f32; 8], i32x8>(*chunk);
+    // Per-lane counts (a true compare lane is -1).
+    let (mut above8, mut equal8) = (i32x8::splat(0), i32x8::splat(0));
+    for chunk in chunks {
+        let w = lanes(chunk);
+        above8 -= w.simd_gt(tie_v);
+        equal8 -= w.simd_eq(tie_v);
+    }
+    let sum = |v: i32x8| v.to_array().iter().map(|&c| c as usize).sum::<usize>();
+    let bits = |w: f32| w.to_bits() as i32;
+    let above = sum(above8) + tail.iter().filter(|&&w| bits(w) > tie).count();
+    let equal = sum(equal8) + tail.iter().filter(|&&w| bits(w) == tie).count();
+    if above >= k || above + equal < k {
+        return None;
+    }
+    // The tie of rank k - above (from 1), in index order.
+    let mut rest = k - above;
+    for (c, chunk) in chunks.iter().enumerate() {
+        let mut eq = bytemuck::cast::<i32x8, u32x8>(lanes(chunk).simd_eq(tie_v)).to_bitmask();
+        let here = eq.count_ones() as usize;
+        if rest > here {
+            rest -= here;
+            continue;
+        }
+        for _ in 1..rest {
+            eq &= eq - 1;
+        }
+        let i = 8 * c + eq.trailing_zeros() as usize;
+        return Some(selection_key(weights[i], i));
+    }
+    let start = 8 * chunks.len();
+    let t = tail
+        .iter()
+        .enumerate()
+        .filter(|&(_, &w)| bits(w) == tie)
+        .nth(rest - 1)?
+        .0;
+    Some(selection_key(tail[t], start + t))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn packing_by_mask_keeps_the_marked_in_index_order() {
-        let mut values: Vec<f32> = (0..130).map(|i| i as f32).collect();
-        let marked = [1usize, 2, 63, 64, 100, 129];
-        let mut mask = vec![0u64; 3];
-        for &i in &marked {
-            mask[i / 64] |= 1 << (i % 64);
-        }
-        assert_eq!(pack_marked(&mut values, &mask), marked.len());
-        let want: Vec<f32> = marked.iter().map(|&i| i as f32).collect();
-        assert_eq!(&values[..marked.len()], &want[..]);
-        // Every third, and runs of whole chunks, against a filter of the indices.
-        for keep in [
-            |i: usize| i.is_multiple_of(3),
-            |i: usize| (i / 8).is_multiple_of(2) || i == 129,
-        ] {
-            let mut values: Vec<f32> = (0..130).map(|i| i as f32 * 0.5).collect();
-            let mut mask = vec![0u64; 3];
-            let want: Vec<f32> = (0..130)
-                .filter(|&i| keep(i))
-                .map(|i| i as f32 * 0.5)
-                .collect();
-            for i in (0..130).filter(|&i| keep(i)) {
-                mask[i / 64] |= 1 << (i % 64);
-            }
-            assert_eq!(pack_marked(&mut values, &mask), want.len());
-            assert_eq!(&values[..want.len()], &want[..]);
-        }
-    }
 
     #[test]
     fn selection_is_partial_and_ties_go_to_the_lower_index() {
@@ -538,6 +541,54 @@ mod tests {
     }
 
     #[test]
+    fn thresholds_inside_a_run_of_ties_equal_a_sort() {
+        use rand_xoshiro::rand_core::Rng;
+        let mut rng = crate::rng::stream(7, 2);
+        // Most weights one value (as the guided filter's underflowed ones), the rest
+        // spread above and below it; whole chunks and a scalar tail.
+        for (j, tied) in [(4096, 0.6), (4096 + 5, 0.9), (1000, 0.97)] {
+            let tie = 1.0e-30f32;
+            let w: Vec<f32> = (0..j)
+                .map(|_| {
+                    let u = (rng.next_u32() >> 8) as f32 / (1 << 24) as f32;
+                    if u < tied {
+                        tie
+                    } else if u < (1.0 + tied) / 2.0 {
+                        u
+                    } else {
+                        u * 1.0e-35
+                    }
+                })
+                .collect();
+            let mut sorted: Vec<u64> = (0..j).map(|i| selection_key(w[i], i)).collect();
+            sorted.sort_unstable();
+            let above = w.iter().filter(|&&x| x > tie).count();
+            let equal = w.iter().filter(|&&x| x == tie).count();
+            let mut keys = vec![0u64; j];
+            for k in [
+                1,
+                above,
+                above + 1,
+                above + 2,
+                above + equal / 2,
+                above + equal,
+                above + equal + 1,
+                j,
+            ] {
+                let k = k.clamp(1, j);
+                let want = sorted[k - 1];
+                assert_eq!(threshold_key(&w, &mut keys, k), want, "J = {j}, k = {k}");
+                let inside = (above + 1..=above + equal).contains(&k);
+                assert_eq!(
+                    threshold_in_tie(&w, k, tie.to_bits() as i32),
+                    inside.then_some(want),
+                    "J = {j}, k = {k}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn pack_kept_packs_the_kept_particles_in_index_order() {
         use rand_xoshiro::rand_core::Rng;
         let mut rng = crate::rng::stream(11, 3);
@@ -554,7 +605,34 @@ mod tests {
                 let mut packed = vec![-1.0f32; j];
                 let mut mask = vec![0u64; j.div_ceil(64)];
                 let mut list = vec![0u32; j];
-                let count = pack_kept(&weights, &mut packed, threshold, &mut mask, &mut list, true);
+                let count = pack_kept::<false>(
+                    &weights,
+                    &mut packed,
+                    threshold,
+                    &mut mask,
+                    (&mut list, true),
+                    &mut [],
+                );
+                // The companion values, packed in place in the same pass, as the list.
+                let mut also: Vec<f32> = (0..j).map(|i| i as f32).collect();
+                let (mut packed_too, mut mask_too) = (vec![-1.0f32; j], vec![0u64; mask.len()]);
+                let count_too = pack_kept::<true>(
+                    &weights,
+                    &mut packed_too,
+                    threshold,
+                    &mut mask_too,
+                    (&mut [], false),
+                    &mut also,
+                );
+                assert_eq!(
+                    (count_too, &packed_too[..count], &mask_too),
+                    (count, &packed[..count], &mask)
+                );
+                let want_also: Vec<f32> = (0..j)
+                    .filter(|&i| selection_key(weights[i], i) <= threshold)
+                    .map(|i| i as f32)
+                    .collect();
+                assert_eq!(&also[..count], &want_also[..], "J = {j}, k = {k}");
                 assert_eq!(count, k, "J = {j}");
                 assert_eq!(count, want.len());
                 let want_w: Vec<f32> = want.iter().map(|&i| weights[i]).collect();

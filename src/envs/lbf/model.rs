@@ -570,7 +570,9 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
         read_levels(&mut p);
         // No draw at a share of 0, so a plan without rebuilds draws as before.
         if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
-            if let Some(q) = model.rebuilt_particle((n, nf), &p, joint_obs, plan.keep_within, rng) {
+            if let Some(q) =
+                model.rebuilt_particle(&params, (n, nf), &p, joint_obs, plan.keep_within, rng)
+            {
                 p = q;
             }
         } else {

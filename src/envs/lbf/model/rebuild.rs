@@ -8,7 +8,6 @@ use super::super::guide;
 use super::super::mutation;
 use super::super::particles::LbfParticle;
 use super::LbfModel;
-use crate::filter::MutationRates;
 use rand_xoshiro::Xoshiro256PlusPlus;
 
 impl LbfModel {
@@ -22,10 +21,13 @@ impl LbfModel {
     /// whatever else sees it; this moves everything a view ties together at once.
     /// `None` when an agent has no free cell, neither the one read nor `base`'s.
     /// `(n, nf)` are the shape's entity counts, given so that a caller specialised to a
-    /// shape runs the loops on constants (inlined).
+    /// shape runs the loops on constants (inlined); `rules` are the model's mutation
+    /// parameters (at any rates: only the cell and level rules are read), made once
+    /// per refill by the caller.
     #[inline(always)]
     pub(super) fn rebuilt_particle(
         &self,
+        rules: &mutation::MutationParams,
         (n, nf): (usize, usize),
         base: &LbfParticle,
         joint_obs: &[f32],
@@ -37,7 +39,6 @@ impl LbfModel {
         let (rows, cols) = (self.shape.rows as i32, self.shape.cols as i32);
         let len = self.spec.vector_obs_len();
         let width = self.spec.agent_entry_len();
-        let rules = self.mutation_params(&MutationRates::default());
         // The base's value when the reading is within `keep_within` of it, else the
         // reading dithered.
         let stick = |v: f32, base: i32, rng: &mut Xoshiro256PlusPlus| {
@@ -57,7 +58,7 @@ impl LbfModel {
             let e = 3 * nf;
             // An earlier agent that sees it places it (relative to that agent's view,
             // sticky to `base`'s relative position); else its own reading does.
-            let seen = self.seen_at_with(&rules, joint_obs, &p, a, |b, axis, v| {
+            let seen = self.seen_at_with(rules, joint_obs, &p, a, |b, axis, v| {
                 let (cell, origin) = if axis == 0 {
                     (base.ar[a], origin(base, b).0)
                 } else {
@@ -104,7 +105,7 @@ impl LbfModel {
         };
         for a in 0..n {
             let o = &joint_obs[a * len..(a + 1) * len];
-            guide::view_into(&rules, view_shape, base, a, &mut base_view);
+            guide::view_into(rules, view_shape, base, a, &mut base_view);
             let pa = origin(&p, a);
             for k in 0..nf {
                 let hb = &base_view[3 * k..3 * k + 3];
@@ -121,11 +122,11 @@ impl LbfModel {
                     continue;
                 }
                 let (r, c) = (pa.0 + pick(0, rng), pa.1 + pick(1, rng));
-                let (lo, hi) = mutation::food_level_bounds(&rules, &p, n);
+                let (lo, hi) = mutation::food_level_bounds(rules, &p, n);
                 let level = level.clamp(lo, hi) as u8;
                 let duplicate =
                     (0..next).any(|g| (i32::from(p.fr[g]), i32::from(p.fc[g])) == (r, c));
-                if !duplicate && mutation::food_cell_ok(&rules, &p, r, c, usize::MAX, (n, nf)) {
+                if !duplicate && mutation::food_cell_ok(rules, &p, r, c, usize::MAX, (n, nf)) {
                     (p.fr[next], p.fc[next], p.fl[next]) = (r as u8, c as u8, level);
                     next += 1;
                 }
@@ -139,8 +140,8 @@ impl LbfModel {
                 continue;
             }
             if next < nf
-                && !mutation::seen_by_any(&rules, &p, r, c, n)
-                && mutation::food_cell_ok(&rules, &p, r, c, usize::MAX, (n, nf))
+                && !mutation::seen_by_any(rules, &p, r, c, n)
+                && mutation::food_cell_ok(rules, &p, r, c, usize::MAX, (n, nf))
             {
                 (p.fr[next], p.fc[next], p.fl[next]) = (base.fr[f], base.fc[f], base.fl[f]);
                 next += 1;
@@ -152,7 +153,7 @@ impl LbfModel {
             if next >= live.min(nf) {
                 break;
             }
-            if let Some((r, c)) = self.unseen_food_cell(&rules, &p, rng) {
+            if let Some((r, c)) = self.unseen_food_cell(rules, &p, rng) {
                 (p.fr[next], p.fc[next], p.fl[next]) = (r, c, base.fl[f]);
                 next += 1;
             }
@@ -160,7 +161,7 @@ impl LbfModel {
         // Agents placed on food give way to it.
         for a in 0..n {
             let ok = |p: &LbfParticle| {
-                mutation::agent_cell_ok(&rules, p, a, p.ar[a].into(), p.ac[a].into(), (n, nf))
+                mutation::agent_cell_ok(rules, p, a, p.ar[a].into(), p.ac[a].into(), (n, nf))
             };
             if !ok(&p) {
                 (p.ar[a], p.ac[a]) = (base.ar[a], base.ac[a]);
