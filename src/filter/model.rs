@@ -370,10 +370,12 @@ pub fn copy_lanes<T: Copy>(columns: &mut [T], stride: usize, sources: &[u32], at
     }
 }
 
-/// [`copy_lanes`] for byte columns, eight lanes at a time: one gather per column reads
-/// the eight sources' bytes and one 8-byte store writes the eight (side by side)
-/// targets, where the lane loop spends a load and a store on every byte. The same
-/// pairs, the same order, the same bytes.
+/// [`copy_lanes`] for byte columns. Where 32 side-by-side targets take their bytes
+/// from within 32 lanes (the guided refill's sources ascend, a few copies per source),
+/// one 32-byte load of that window and one byte shuffle per column make the 32 copies;
+/// elsewhere one gather per column reads eight sources' bytes and one 8-byte store
+/// writes the eight targets, where the lane loop spends a load and a store on every
+/// byte. The same pairs, the same order, the same bytes.
 ///
 /// # Panics
 /// As [`copy_lanes`].
@@ -390,23 +392,82 @@ pub fn copy_byte_lanes(columns: &mut [u8], stride: usize, sources: &[u32], at: u
         copy_lanes(columns, stride, sources, at);
         return;
     }
+    let (blocks, rest) = sources.as_chunks::<WINDOW>();
+    for (b, block) in blocks.iter().enumerate() {
+        let to = at + WINDOW * b;
+        match window_of(block, stride) {
+            Some((from, lanes)) => {
+                for column in columns.chunks_exact_mut(stride) {
+                    let window: [u8; WINDOW] =
+                        column[from..from + WINDOW].try_into().expect("a window");
+                    let copies = wide::u8x32::new(window).shuffle(lanes).to_array();
+                    column[to..to + WINDOW].copy_from_slice(&copies);
+                }
+            }
+            None => {
+                for column in columns.chunks_exact_mut(stride) {
+                    // SAFETY: every source of the block is at most `largest`, and
+                    // `largest + 4 <= stride <= i32::MAX` (checked above).
+                    unsafe { gather_byte_copies(column, block, to) };
+                }
+            }
+        }
+    }
+    let rest_at = at + WINDOW * blocks.len();
+    for column in columns.chunks_exact_mut(stride) {
+        // SAFETY: as above.
+        unsafe { gather_byte_copies(column, rest, rest_at) };
+    }
+}
+
+/// Copies a window of [`copy_byte_lanes`] makes at once.
+const WINDOW: usize = 32;
+
+/// The window of 32 lanes from which `block` reads, when it has one inside a column of
+/// `stride` lanes: its first lane and each source's offset into it.
+#[inline(always)]
+fn window_of(block: &[u32; WINDOW], stride: usize) -> Option<(usize, wide::u8x32)> {
+    let quarters: [wide::u32x8; 4] = bytemuck::cast(*block);
+    let low = quarters[0]
+        .min(quarters[1])
+        .min(quarters[2].min(quarters[3]));
+    let high = quarters[0]
+        .max(quarters[1])
+        .max(quarters[2].max(quarters[3]));
+    let from = low.to_array().into_iter().min().unwrap_or(0);
+    let to = high.to_array().into_iter().max().unwrap_or(0);
+    if to - from >= WINDOW as u32 || from as usize + WINDOW > stride {
+        return None;
+    }
+    // Each offset is below 32: its low byte is the whole of it.
+    let offsets: [u8; 4 * WINDOW] = bytemuck::cast(quarters.map(|q| q - wide::u32x8::splat(from)));
+    let lanes = std::array::from_fn(|t| offsets[4 * t]);
+    Some((from as usize, wide::u8x32::new(lanes)))
+}
+
+/// `column[at + t] = column[sources[t]]`, eight by one gather and an 8-byte store, the
+/// last `len % 8` one by one.
+///
+/// # Safety
+/// Every source must satisfy `source + 4 <= column.len() <= i32::MAX`, and every target
+/// `at + t` must be inside `column`; the pairs must not chain (no source is an earlier
+/// target).
+#[inline(always)]
+unsafe fn gather_byte_copies(column: &mut [u8], sources: &[u32], at: usize) {
     let (groups, tail) = sources.as_chunks::<8>();
     let tail_at = at + 8 * groups.len();
-    for column in columns.chunks_exact_mut(stride) {
-        let targets = column.as_mut_ptr().wrapping_add(at);
-        for (g, group) in groups.iter().enumerate() {
-            // In range as i32: every index is at most `largest < stride <= i32::MAX`.
-            let idx = bytemuck::cast::<[u32; 8], wide::i32x8>(*group);
-            // SAFETY: 0 <= idx[l] and idx[l] + 4 <= largest + 4 <= stride = column.len().
-            let bytes = unsafe { crate::simd::gather_bytes(column, idx) };
-            // SAFETY: targets at + 8g..at + 8g + 8 lie below at + sources.len() <= stride
-            // (checked above), inside `column`; the pairs do not chain, so no later
-            // group reads a byte written here.
-            unsafe { targets.add(8 * g).cast::<[u8; 8]>().write_unaligned(bytes) };
-        }
-        for (to, &from) in (tail_at..).zip(tail) {
-            column[to] = column[from as usize];
-        }
+    let targets = column.as_mut_ptr().wrapping_add(at);
+    for (g, group) in groups.iter().enumerate() {
+        // In range as i32: every index is below `column.len() <= i32::MAX`.
+        let idx = bytemuck::cast::<[u32; 8], wide::i32x8>(*group);
+        // SAFETY: 0 <= idx[l] and idx[l] + 4 <= column.len() (the caller's guarantee).
+        let bytes = unsafe { crate::simd::gather_bytes(column, idx) };
+        // SAFETY: targets at + 8g..at + 8g + 8 are inside `column` (the caller's
+        // guarantee); the pairs do not chain, so no later group reads a byte written here.
+        unsafe { targets.add(8 * g).cast::<[u8; 8]>().write_unaligned(bytes) };
+    }
+    for (to, &from) in (tail_at..).zip(tail) {
+        column[to] = column[from as usize];
     }
 }
 
@@ -497,6 +558,33 @@ mod tests {
                 }
             }
         }
+        // Blocks of 32 copies within one window of 32 lanes (the shuffle), one lane
+        // wider (the gathers), and a window that would pass the column's end.
+        let stride = 160;
+        let fresh: Vec<u8> = (0..2 * stride).map(|k| (k * 7) as u8).collect();
+        let cases: [(Vec<u32>, usize); 4] = [
+            ((0..64).map(|t| t / 2).collect(), 96),
+            (
+                (0..32).chain((0..32).map(|t| 40 + t + t / 31)).collect(),
+                80,
+            ),
+            ((0..40).map(|t| 130 + t / 4).collect(), 0),
+            ((0..45).map(|t| 150 + t * 9 / 45).collect(), 0),
+        ];
+        for (sources, at) in cases {
+            let (mut by_window, mut by_lane) = (fresh.clone(), fresh.clone());
+            copy_byte_lanes(&mut by_window, stride, &sources, at);
+            copy_lanes(&mut by_lane, stride, &sources, at);
+            assert_eq!(by_window, by_lane, "{sources:?} at {at}");
+            for (t, &from) in sources.iter().enumerate() {
+                for c in 0..2 {
+                    let want = fresh[c * stride + from as usize];
+                    assert_eq!(by_window[c * stride + at + t], want, "copy {t}");
+                }
+            }
+        }
+        let stride = 64;
+        let fresh: Vec<u8> = (0..3 * stride).map(|k| k as u8).collect();
         for bad in [(&[64u32][..], 0), (&[0][..], 64), (&[0, 1][..], 63)] {
             let mut c = fresh.clone();
             let r = std::panic::catch_unwind(move || copy_byte_lanes(&mut c, stride, bad.0, bad.1));
