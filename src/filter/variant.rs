@@ -394,8 +394,10 @@ fn by_sources(
 }
 
 /// Systematic resampling: `out.len()` indices into `weights`, ascending, index i drawn
-/// about `out.len() * w_i / sum(w)` times (within one), from one uniform `u` in [0, 1).
-/// All-zero weights draw every index in turn.
+/// about `out.len() * w_i / sum(w)` times (within one), from one uniform `u` in [0, 1):
+/// target t is `(u + t) * sum(w) / out.len()` (summed step by step), and it draws the
+/// first index whose running sum of weights passes it. The weights are not negative;
+/// all-zero weights draw every index in turn.
 pub fn systematic(weights: &[f32], u: f64, out: &mut [u32]) {
     let m = out.len();
     if m == 0 || weights.is_empty() {
@@ -586,5 +588,54 @@ mod tests {
         let mut out = [9u32; 5];
         systematic(&[0.0, 0.0], 0.3, &mut out);
         assert_eq!(out, [0, 1, 0, 1, 0]);
+    }
+
+    #[test]
+    fn systematic_resampling_draws_the_first_index_past_each_target() {
+        // Against a search per target, with the same sums in the same order: weights
+        // with zeros, runs of ties and a heavy few, more and fewer targets than weights.
+        let mut rng = crate::rng::stream(11, 3);
+        for case in 0..200 {
+            let n = 1 + crate::rng::uniform_index(&mut rng, 60);
+            let m = 1 + crate::rng::uniform_index(&mut rng, 90);
+            // Every other case dyadic, so that targets fall on running sums exactly.
+            let dyadic = case % 2 == 0;
+            let w: Vec<f32> = (0..n)
+                .map(|i| match ((case + i) % 4, dyadic) {
+                    (0, _) => 0.0,
+                    (1, _) => 0.25,
+                    (_, true) => 0.5,
+                    (_, false) => crate::filter::noise::unit(&mut rng) as f32 * 3.0,
+                })
+                .collect();
+            let u = match case % 3 {
+                0 => 0.0,
+                1 => 0.5,
+                _ => crate::filter::noise::unit(&mut rng),
+            };
+            let mut out = vec![u32::MAX; m];
+            systematic(&w, u, &mut out);
+            let total: f64 = w.iter().map(|&x| f64::from(x)).sum();
+            if total <= 0.0 {
+                continue;
+            }
+            let sums: Vec<f64> = w
+                .iter()
+                .scan(0.0f64, |c, &x| {
+                    *c += f64::from(x);
+                    Some(*c)
+                })
+                .collect();
+            let step = total / m as f64;
+            let mut target = u * step;
+            for (t, &got) in out.iter().enumerate() {
+                let want = sums[..n - 1]
+                    .iter()
+                    .position(|&c| c > target)
+                    .unwrap_or(n - 1);
+                assert_eq!(got as usize, want, "case {case}, target {t}");
+                target += step;
+            }
+        }
     }
 }
