@@ -89,9 +89,11 @@ fn update_allocates_nothing_in_steady_state() {
     };
     let mine = allocations_on_this_thread();
     // At least 30 rounds, and more while the worker has updated few filters: on a
-    // loaded machine the caller can claim every filter before the helper is scheduled.
+    // loaded machine the caller can claim every filter before the helper is scheduled,
+    // for as long as the host keeps the other vCPU busy, so the bound is a time.
+    let started = std::time::Instant::now();
     let mut rounds = 0;
-    while rounds < 30 || (seen[1].2 <= 30 && rounds < 3000) {
+    while rounds < 30 || (seen[1].2 <= 30 && started.elapsed().as_secs() < 60) {
         bank.update_and_then(&all_actions, &joint, &mut seen, note)
             .unwrap();
         bank.update(&all_actions, &joint).unwrap();

@@ -5,6 +5,7 @@ use super::config::{LbfConfig, LbfConfigError, LbfSpec};
 use super::state::{Action, ActionMask, Food, LbfState, LbfStateError, Pos};
 use crate::rng::numpy::NumpyGenerator;
 use thiserror::Error;
+use wide::u32x8;
 
 /// lbforaging's spawn budget: attempts per player, and attempts shared by all food.
 const SPAWN_ATTEMPTS: usize = 1000;
@@ -209,17 +210,16 @@ impl LbfEnv {
     }
 
     /// The food spacing rule: food in the clipped 3x3 box, or in line within distance 2.
+    /// Cell by cell, a cell off the grid (an index below 0 wraps past it) holding none:
+    /// a start's prior particle runs this for every food it tries to place.
     fn food_near(&self, cell: Pos) -> bool {
         let (rows, cols) = (self.spec.rows(), self.spec.cols());
-        let at = |r: usize, c: usize| self.field[r * cols + c] > 0;
-        let (r0, r1) = (cell.row.saturating_sub(1), (cell.row + 1).min(rows - 1));
-        let (c0, c1) = (cell.col.saturating_sub(1), (cell.col + 1).min(cols - 1));
-        if (r0..=r1).any(|r| (c0..=c1).any(|c| at(r, c))) {
-            return true;
-        }
-        let (r0, r1) = (cell.row.saturating_sub(2), (cell.row + 2).min(rows - 1));
-        let (c0, c1) = (cell.col.saturating_sub(2), (cell.col + 2).min(cols - 1));
-        (r0..=r1).any(|r| at(r, cell.col)) || (c0..=c1).any(|c| at(cell.row, c))
+        let at = |r: usize, c: usize| r < rows && c < cols && self.field[r * cols + c] > 0;
+        let (r, c) = (cell.row, cell.col);
+        let in_box = [r.wrapping_sub(1), r, r + 1]
+            .into_iter()
+            .any(|r| at(r, c.wrapping_sub(1)) | at(r, c) | at(r, c + 1));
+        in_box || at(r.wrapping_sub(2), c) | at(r + 2, c) | at(r, c.wrapping_sub(2)) | at(r, c + 2)
     }
 
     /// Food level at a cell (0 for none).
@@ -397,15 +397,12 @@ impl LbfEnv {
 
     /// Food still on the field, row-major.
     pub fn food(&self) -> impl Iterator<Item = Food> + '_ {
-        let cols = self.spec.cols();
-        self.field
-            .iter()
-            .enumerate()
-            .filter(|(_, l)| **l > 0)
-            .map(move |(k, &level)| Food {
-                pos: Pos::new(k / cols, k % cols),
-                level,
-            })
+        FoodCells {
+            field: &self.field,
+            cols: self.spec.cols(),
+            chunk: 0,
+            occupied: 0,
+        }
     }
 
     /// A copy of the dynamic state.
@@ -467,9 +464,126 @@ pub(crate) fn lowest_three_sum<T: Copy + Into<u32>>(levels: &[T]) -> u32 {
     low.iter().sum()
 }
 
+/// [`LbfEnv::food`]: the field read 8 cells at a time, each chunk's occupied cells as a
+/// bit mask. A field holds a few food among many empty cells (a start of the guided or
+/// the paper's filter reads one per particle), so most chunks cost one comparison.
+struct FoodCells<'a> {
+    field: &'a [u32],
+    cols: usize,
+    /// The chunk after the one `occupied` describes.
+    chunk: usize,
+    /// The occupied cells of chunk `chunk - 1` not yet returned, bit `i` for cell `i`.
+    occupied: u32,
+}
+
+/// Cells per chunk of [`FoodCells`].
+const CHUNK: usize = 8;
+
+impl Iterator for FoodCells<'_> {
+    type Item = Food;
+
+    #[inline]
+    fn next(&mut self) -> Option<Food> {
+        while self.occupied == 0 {
+            let start = self.chunk * CHUNK;
+            if start >= self.field.len() {
+                return None;
+            }
+            self.occupied = match self.field.get(start..start + CHUNK) {
+                // A whole chunk: one vector comparison and its lanes' mask.
+                Some(cells) => {
+                    let cells: [u32; CHUNK] = cells.try_into().expect("a chunk");
+                    !u32x8::from(cells).simd_eq(u32x8::ZERO).to_bitmask() & 0xFF
+                }
+                None => self.field[start..]
+                    .iter()
+                    .enumerate()
+                    .fold(0, |mask, (i, &level)| mask | u32::from(level > 0) << i),
+            };
+            self.chunk += 1;
+        }
+        let i = self.occupied.trailing_zeros() as usize;
+        self.occupied &= self.occupied - 1;
+        let k = (self.chunk - 1) * CHUNK + i;
+        Some(Food {
+            pos: Pos::new(k / self.cols, k % self.cols),
+            level: self.field[k],
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::lowest_three_sum;
+    use super::*;
+
+    #[test]
+    fn food_is_near_within_the_box_or_two_in_line_by_definition() {
+        // Against the rule written cell by cell: some food one step away on both axes
+        // at most, or two in line; on sparse and dense fields, every cell.
+        let mut rng = crate::rng::stream(5, 2);
+        let spec = crate::envs::lbf::parse_lbf_id("Foraging-8x8-2p-2f-v3")
+            .unwrap()
+            .validate()
+            .unwrap();
+        let mut env = LbfEnv::new(spec, 0);
+        let (rows, cols) = (env.spec.rows(), env.spec.cols());
+        for case in 0..400 {
+            let odds = [20, 6, 2][case % 3];
+            for cell in env.field.iter_mut() {
+                *cell = u32::from(crate::rng::uniform_index(&mut rng, odds) == 0);
+            }
+            for (r, c) in (0..rows).flat_map(|r| (0..cols).map(move |c| (r, c))) {
+                let want = (0..rows * cols).any(|k| {
+                    let (dr, dc) = ((k / cols).abs_diff(r), (k % cols).abs_diff(c));
+                    env.field[k] > 0
+                        && ((dr <= 1 && dc <= 1) || (dr.min(dc) == 0 && dr.max(dc) <= 2))
+                });
+                assert_eq!(
+                    env.food_near(Pos::new(r, c)),
+                    want,
+                    "case {case}, ({r}, {c})"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn food_lists_every_occupied_cell_row_major_by_chunks() {
+        // Against the cells filtered one by one, on fields whose length is and is not a
+        // multiple of the chunk, food in the first and last cells and in runs.
+        let mut rng = crate::rng::stream(5, 1);
+        for id in [
+            "Foraging-8x8-2p-2f-v3",
+            "Foraging-5x5-2p-1f-v3",
+            "Foraging-11x11-3p-4f-v3",
+        ] {
+            let spec = crate::envs::lbf::parse_lbf_id(id)
+                .unwrap()
+                .validate()
+                .unwrap();
+            let mut env = LbfEnv::new(spec, 0);
+            let len = env.field.len();
+            for case in 0..300 {
+                for (k, cell) in env.field.iter_mut().enumerate() {
+                    let full = match case % 3 {
+                        0 => crate::rng::uniform_index(&mut rng, 10) == 0,
+                        1 => crate::rng::uniform_index(&mut rng, 2) == 0,
+                        _ => k == 0 || k + 1 == len || (9..12).contains(&k),
+                    };
+                    *cell = if full { 1 + k as u32 % 5 } else { 0 };
+                }
+                let cols = env.spec.cols();
+                let want: Vec<Food> = (0..len)
+                    .filter(|&k| env.field[k] > 0)
+                    .map(|k| Food {
+                        pos: Pos::new(k / cols, k % cols),
+                        level: env.field[k],
+                    })
+                    .collect();
+                assert_eq!(env.food().collect::<Vec<_>>(), want, "{id}, case {case}");
+            }
+        }
+    }
 
     #[test]
     fn the_three_lowest_levels_sum_as_the_package_sorts_them_by_hand() {

@@ -118,20 +118,38 @@ impl LbfModel {
                 .all(|&l| l == 0 || (lo..=hi).contains(&i32::from(l)))
     }
 
-    /// Whether particle `p` keeps the invariants of reachable states.
+    /// Whether particle `p` keeps the invariants of reachable states: its state passes
+    /// [`LbfState::validate`], with no two food on one cell.
     pub fn is_valid(&self, p: &LbfParticle) -> bool {
-        self.is_valid_in(p, &mut LbfState::default())
-    }
-
-    /// [`LbfModel::is_valid`] with the state it checks written into `scratch` (the
-    /// start checks a thousand particles, and a fresh state allocates).
-    fn is_valid_in(&self, p: &LbfParticle, scratch: &mut LbfState) -> bool {
-        p.write_state(self.shape.agents, self.shape.foods, 0, scratch);
-        scratch.validate(&self.spec).is_ok()
+        let mut state = LbfState::default();
+        p.write_state(self.shape.agents, self.shape.foods, 0, &mut state);
+        state.validate(&self.spec).is_ok()
             && (0..self.shape.foods).all(|f| {
                 p.fl[f] == 0
                     || (0..f).all(|g| p.fl[g] == 0 || (p.fr[g], p.fc[g]) != (p.fr[f], p.fc[f]))
             })
+    }
+
+    /// [`LbfModel::is_valid`] read from the particle's bytes, with no state built (a
+    /// start checks every particle it draws): each agent on the grid with a level, each
+    /// food inside the border with no agent on it, and no two food on one cell or two
+    /// steps apart (the spawn rule's spacing, as [`LbfState::validate`] checks it).
+    fn holds_invariants(&self, p: &LbfParticle) -> bool {
+        let (n, nf) = (self.shape.agents, self.shape.foods);
+        let (rows, cols) = (self.shape.rows, self.shape.cols);
+        let agents_ok = (0..n)
+            .all(|a| usize::from(p.ar[a]) < rows && usize::from(p.ac[a]) < cols && p.al[a] > 0);
+        let food_ok = (0..nf).filter(|&f| p.fl[f] > 0).all(|f| {
+            let (r, c) = (usize::from(p.fr[f]), usize::from(p.fc[f]));
+            let inside = r >= 1 && c >= 1 && r + 1 < rows && c + 1 < cols;
+            let free = (0..n).all(|a| (p.ar[a], p.ac[a]) != (p.fr[f], p.fc[f]));
+            let apart = (0..f).filter(|&g| p.fl[g] > 0).all(|g| {
+                let d = p.fr[g].abs_diff(p.fr[f]) as u32 + p.fc[g].abs_diff(p.fc[f]) as u32;
+                d != 0 && d != 2
+            });
+            inside && free && apart
+        });
+        agents_ok && food_ok
     }
 
     /// The mutation's view of the env (with no kind firing: the init uses its cell rules).
@@ -243,7 +261,6 @@ impl LbfModel {
     fn spawner(&self) -> Spawner {
         Spawner {
             env: LbfEnv::new(self.spec.clone(), 0),
-            state: LbfState::default(),
         }
     }
 
@@ -486,11 +503,7 @@ impl LbfModel {
         if placed_together {
             mutation::fit_food_levels(&cell_rules, &mut p, (n, nf));
         }
-        if self.is_valid_in(&p, &mut spawner.state) {
-            p
-        } else {
-            prior
-        }
+        if self.holds_invariants(&p) { p } else { prior }
     }
 }
 
@@ -653,11 +666,9 @@ fn mutate_copies<
     }
 }
 
-/// The env a batch's prior particles are spawned in ([`LbfModel::prior_particle`]), and
-/// a state to check them in.
+/// The env a batch's prior particles are spawned in ([`LbfModel::prior_particle`]).
 struct Spawner {
     env: LbfEnv,
-    state: LbfState,
 }
 
 /// The entity layout of an LBF vector observation (see [`LbfModel::obs_layout`]).
@@ -1106,5 +1117,66 @@ mod marginal_tests {
         assert!((at(&m.agents[0], 0, 1) - 0.25).abs() < 1e-6);
         assert!((at(&m.agents[1], 4, 4) - 1.0).abs() < 1e-6);
         assert!((m.agents[0].iter().sum::<f64>() - 1.0).abs() < 1e-6);
+    }
+}
+
+#[cfg(test)]
+mod invariant_tests {
+    use super::*;
+    use crate::rng::uniform_index;
+
+    #[test]
+    fn the_bytewise_check_agrees_with_the_state_check() {
+        // Random particles around the border, with levels of 0, food on agents, food on
+        // food and food one and two steps apart: `holds_invariants` against `is_valid`
+        // (the state built and validated), case by case.
+        let mut rng = crate::rng::stream(21, 4);
+        let (mut valid, mut invalid) = (0, 0);
+        for id in [
+            "Foraging-8x8-2p-2f-v3",
+            "Foraging-2s-10x10-3p-3f-v3",
+            "Foraging-5x5-2p-1f-v3",
+        ] {
+            let spec = crate::envs::lbf::parse_lbf_id(id)
+                .unwrap()
+                .validate()
+                .unwrap();
+            let model = LbfModel::new(spec).unwrap();
+            let (n, nf) = (model.shape.agents, model.shape.foods);
+            let (rows, cols) = (model.shape.rows, model.shape.cols);
+            for case in 0..20_000 {
+                let mut p = LbfParticle::default();
+                // Cells in a corner of the grid half the time, so that entities meet.
+                let span = |side: usize, rng: &mut _| {
+                    if case % 2 == 0 {
+                        uniform_index(rng, side + 1)
+                    } else {
+                        uniform_index(rng, 4)
+                    }
+                };
+                for a in 0..n {
+                    p.ar[a] = span(rows, &mut rng) as u8;
+                    p.ac[a] = span(cols, &mut rng) as u8;
+                    p.al[a] = uniform_index(&mut rng, 3) as u8 + u8::from(case % 5 != 0);
+                }
+                for f in 0..nf {
+                    p.fr[f] = span(rows, &mut rng) as u8;
+                    p.fc[f] = span(cols, &mut rng) as u8;
+                    p.fl[f] = uniform_index(&mut rng, 3) as u8;
+                }
+                let want = model.is_valid(&p);
+                assert_eq!(model.holds_invariants(&p), want, "{id}, case {case}: {p:?}");
+                if want {
+                    valid += 1;
+                } else {
+                    invalid += 1;
+                }
+            }
+        }
+        // Both answers come up often enough to mean something.
+        assert!(
+            valid > 5_000 && invalid > 5_000,
+            "{valid} valid, {invalid} invalid"
+        );
     }
 }
