@@ -216,9 +216,19 @@ impl LbfEnv {
         let (rows, cols) = (self.spec.rows(), self.spec.cols());
         let at = |r: usize, c: usize| r < rows && c < cols && self.field[r * cols + c] > 0;
         let (r, c) = (cell.row, cell.col);
-        let in_box = [r.wrapping_sub(1), r, r + 1]
-            .into_iter()
-            .any(|r| at(r, c.wrapping_sub(1)) | at(r, c) | at(r, c + 1));
+        let in_box = if (1..rows - 1).contains(&r) && (1..cols - 1).contains(&c) {
+            // Inside the border (where food spawns) the box is whole: its three rows'
+            // levels or-ed together.
+            let row = |r: usize| {
+                let k = r * cols + c - 1;
+                self.field[k] | self.field[k + 1] | self.field[k + 2]
+            };
+            row(r - 1) | row(r) | row(r + 1) > 0
+        } else {
+            [r.wrapping_sub(1), r, r + 1]
+                .into_iter()
+                .any(|r| at(r, c.wrapping_sub(1)) | at(r, c) | at(r, c + 1))
+        };
         in_box || at(r.wrapping_sub(2), c) | at(r + 2, c) | at(r, c.wrapping_sub(2)) | at(r, c + 2)
     }
 
@@ -479,6 +489,16 @@ struct FoodCells<'a> {
 /// Cells per chunk of [`FoodCells`].
 const CHUNK: usize = 8;
 
+/// The occupied cells of a field's last, partial chunk as a bit mask: out of line, so
+/// that [`FoodCells::next`] stays small enough to inline.
+#[inline(never)]
+fn occupied_tail(cells: &[u32]) -> u32 {
+    cells
+        .iter()
+        .enumerate()
+        .fold(0, |mask, (i, &level)| mask | u32::from(level > 0) << i)
+}
+
 impl Iterator for FoodCells<'_> {
     type Item = Food;
 
@@ -495,10 +515,7 @@ impl Iterator for FoodCells<'_> {
                     let cells: [u32; CHUNK] = cells.try_into().expect("a chunk");
                     !u32x8::from(cells).simd_eq(u32x8::ZERO).to_bitmask() & 0xFF
                 }
-                None => self.field[start..]
-                    .iter()
-                    .enumerate()
-                    .fold(0, |mask, (i, &level)| mask | u32::from(level > 0) << i),
+                None => occupied_tail(&self.field[start..]),
             };
             self.chunk += 1;
         }
