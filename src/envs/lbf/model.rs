@@ -134,8 +134,9 @@ impl LbfModel {
     /// start checks every particle it draws): each agent on the grid with a level, each
     /// food inside the border with no agent on it, and no two food on one cell or two
     /// steps apart (the spawn rule's spacing, as [`LbfState::validate`] checks it).
-    fn holds_invariants(&self, p: &LbfParticle) -> bool {
-        let (n, nf) = (self.shape.agents, self.shape.foods);
+    #[inline(always)]
+    fn holds_invariants(&self, p: &LbfParticle, (n, nf): (usize, usize)) -> bool {
+        debug_assert_eq!((n, nf), (self.shape.agents, self.shape.foods));
         let (rows, cols) = (self.shape.rows, self.shape.cols);
         let agents_ok = (0..n)
             .all(|a| usize::from(p.ar[a]) < rows && usize::from(p.ac[a]) < cols && p.al[a] > 0);
@@ -503,7 +504,11 @@ impl LbfModel {
         if placed_together {
             mutation::fit_food_levels(&cell_rules, &mut p, (n, nf));
         }
-        if self.holds_invariants(&p) { p } else { prior }
+        if self.holds_invariants(&p, (n, nf)) {
+            p
+        } else {
+            prior
+        }
     }
 }
 
@@ -530,10 +535,20 @@ fn fill_observed_shaped<const N: usize, const F: usize, const A: usize, const G:
 ) {
     let counts = kernels::counts::<N, F>(&model.shape);
     let mut spawner = model.spawner();
+    // The stream as a local, so that its state can stay out of memory between draws;
+    // the same draws in the same order.
+    let mut stream = rng.clone();
     for i in 0..batch.len() {
-        let p = model.observed_particle(counts, &mut spawner, joint_obs, placed_together, rng);
+        let p = model.observed_particle(
+            counts,
+            &mut spawner,
+            joint_obs,
+            placed_together,
+            &mut stream,
+        );
         batch.set_counted(i, &p, counts);
     }
+    *rng = stream;
 }
 
 /// [`LbfModel::propose_copies`] for one shape (`kernels::dispatch!`; `A` and `G` are
@@ -1165,7 +1180,11 @@ mod invariant_tests {
                     p.fl[f] = uniform_index(&mut rng, 3) as u8;
                 }
                 let want = model.is_valid(&p);
-                assert_eq!(model.holds_invariants(&p), want, "{id}, case {case}: {p:?}");
+                assert_eq!(
+                    model.holds_invariants(&p, (n, nf)),
+                    want,
+                    "{id}, case {case}: {p:?}"
+                );
                 if want {
                     valid += 1;
                 } else {
