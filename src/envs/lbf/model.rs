@@ -251,18 +251,15 @@ impl LbfModel {
     }
 
     /// A particle from the reset distribution: the exact spawn procedure on a fresh seed,
-    /// in `spawner`'s env.
-    fn prior_particle(&self, spawner: &mut Spawner, rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
-        let env = &mut spawner.env;
-        env.respawn(rng.next_u64());
-        LbfParticle::from_parts(env.positions(), env.levels(), env.food())
+    /// in `spawner` ([`LbfModel::spawner`]).
+    fn prior_particle(&self, spawner: &mut LbfEnv, rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
+        spawner.respawn(rng.next_u64());
+        LbfParticle::from_parts(spawner.positions(), spawner.levels(), spawner.food())
     }
 
-    /// An env and a state to draw prior particles in, one per batch drawn.
-    fn spawner(&self) -> Spawner {
-        Spawner {
-            env: LbfEnv::new(self.spec.clone(), 0),
-        }
+    /// An env to draw prior particles in, one per batch drawn.
+    fn spawner(&self) -> LbfEnv {
+        LbfEnv::new(self.spec.clone(), 0)
     }
 
     /// Where an earlier agent's view places agent `b` (row, column, stochastically
@@ -364,7 +361,7 @@ impl LbfModel {
     fn observed_particle(
         &self,
         (n, nf): (usize, usize),
-        spawner: &mut Spawner,
+        spawner: &mut LbfEnv,
         joint_obs: &[f32],
         placed_together: bool,
         rng: &mut Xoshiro256PlusPlus,
@@ -679,11 +676,6 @@ fn mutate_copies<
         mutation::mutate_lanes(params, &mut p, &mut lanes, (n, nf));
         p.store(|c, v| v.store(&mut window.get_mut(c)[..len]), (n, nf));
     }
-}
-
-/// The env a batch's prior particles are spawned in ([`LbfModel::prior_particle`]).
-struct Spawner {
-    env: LbfEnv,
 }
 
 /// The entity layout of an LBF vector observation (see [`LbfModel::obs_layout`]).
