@@ -33,7 +33,8 @@ pub struct ViewShape {
 }
 
 impl ViewShape {
-    fn agent_width(&self) -> usize {
+    /// Values per agent entry: 3 with levels, else 2.
+    pub fn agent_width(&self) -> usize {
         if self.levels { 3 } else { 2 }
     }
 

@@ -273,24 +273,38 @@ impl LbfModel {
         b: usize,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<(u8, u8)> {
-        self.seen_at_with(params, joint_obs, p, b, |_, _, v| guide::dither(v, rng))
+        let shape = self.view_shape();
+        self.seen_at_with(params, shape, joint_obs, p, b, |_, _, v| {
+            guide::dither(v, rng)
+        })
+    }
+
+    /// The entity counts and agent entries of this model's views.
+    fn view_shape(&self) -> guide::ViewShape {
+        guide::ViewShape {
+            agents: self.shape.agents,
+            foods: self.shape.foods,
+            levels: self.shape.levels,
+        }
     }
 
     /// [`LbfModel::seen_at`] with the reading turned into a relative coordinate by
     /// `read(viewer, axis, reading)` (axis 0: row, 1: column), first the row, then the
-    /// column of each viewer tried.
+    /// column of each viewer tried. `shape` is [`LbfModel::view_shape`], given so that a
+    /// caller specialised to a shape runs the loops on constants (inlined).
+    #[inline(always)]
     fn seen_at_with(
         &self,
         params: &MutationParams,
+        shape: guide::ViewShape,
         joint_obs: &[f32],
         p: &LbfParticle,
         b: usize,
         mut read: impl FnMut(usize, usize, f32) -> i32,
     ) -> Option<(u8, u8)> {
-        let (nf, s) = (self.shape.foods, self.shape.sight as i32);
+        let (nf, s) = (shape.foods, self.shape.sight as i32);
         let (rows, cols) = (self.shape.rows as i32, self.shape.cols as i32);
-        let len = self.spec.vector_obs_len();
-        let width = self.spec.agent_entry_len();
+        let (len, width) = (shape.obs_len(), shape.agent_width());
         for a in 0..b {
             let o = &joint_obs[a * len..(a + 1) * len];
             let (pr, pc) = (i32::from(p.ar[a]), i32::from(p.ac[a]));
@@ -560,12 +574,40 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
     plan: Proposal,
     rng: &mut Xoshiro256PlusPlus,
 ) {
+    // Whether views carry agent levels sets a view's length: as a constant, the loops
+    // over a view unroll.
+    if model.shape.levels {
+        propose_copies_viewed::<N, F, true>(model, batch, slots, joint_obs, reading_sum, plan, rng);
+    } else {
+        propose_copies_viewed::<N, F, false>(
+            model,
+            batch,
+            slots,
+            joint_obs,
+            reading_sum,
+            plan,
+            rng,
+        );
+    }
+}
+
+/// [`propose_copies_shaped`] for views with (`LEVELS`) or without agent levels.
+#[inline(always)]
+fn propose_copies_viewed<const N: usize, const F: usize, const LEVELS: bool>(
+    model: &LbfModel,
+    batch: &mut LbfColumns,
+    slots: Range<usize>,
+    joint_obs: &[f32],
+    reading_sum: &[f32],
+    plan: Proposal,
+    rng: &mut Xoshiro256PlusPlus,
+) {
     let (n, nf) = kernels::counts::<N, F>(&model.shape);
     let params = model.mutation_params(&MutationRates::default());
     let shape = guide::ViewShape {
         agents: n,
         foods: nf,
-        levels: model.shape.levels,
+        levels: LEVELS,
     };
     // Every copy, mutated or not, within the spawn rule's food levels.
     mutation::fit_food_levels_columns(&params, batch, slots.clone());
@@ -596,7 +638,7 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
         // No draw at a share of 0, so a plan without rebuilds draws as before.
         if plan.rebuild > 0.0 && (unit(rng) as f32) < plan.rebuild {
             if let Some(q) =
-                model.rebuilt_particle(&params, (n, nf), &p, joint_obs, plan.keep_within, rng)
+                model.rebuilt_particle(&params, shape, &p, joint_obs, plan.keep_within, rng)
             {
                 p = q;
             }

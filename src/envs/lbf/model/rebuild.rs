@@ -20,7 +20,7 @@ impl LbfModel {
     /// moves with it), the reading dithered otherwise. One proposal fixes one entry, and moving one entity breaks
     /// whatever else sees it; this moves everything a view ties together at once.
     /// `None` when an agent has no free cell, neither the one read nor `base`'s.
-    /// `(n, nf)` are the shape's entity counts, given so that a caller specialised to a
+    /// `shape` is the model's view shape, given so that a caller specialised to a
     /// shape runs the loops on constants (inlined); `rules` are the model's mutation
     /// parameters (at any rates: only the cell and level rules are read), made once
     /// per refill by the caller.
@@ -28,17 +28,17 @@ impl LbfModel {
     pub(super) fn rebuilt_particle(
         &self,
         rules: &mutation::MutationParams,
-        (n, nf): (usize, usize),
+        shape: guide::ViewShape,
         base: &LbfParticle,
         joint_obs: &[f32],
         keep_within: f32,
         rng: &mut Xoshiro256PlusPlus,
     ) -> Option<LbfParticle> {
+        let (n, nf) = (shape.agents, shape.foods);
         debug_assert_eq!((n, nf), (self.shape.agents, self.shape.foods));
         let s = self.shape.sight as i32;
         let (rows, cols) = (self.shape.rows as i32, self.shape.cols as i32);
-        let len = self.spec.vector_obs_len();
-        let width = self.spec.agent_entry_len();
+        let (len, width) = (shape.obs_len(), shape.agent_width());
         // The base's value when the reading is within `keep_within` of it, else the
         // reading dithered.
         let stick = |v: f32, base: i32, rng: &mut Xoshiro256PlusPlus| {
@@ -58,7 +58,7 @@ impl LbfModel {
             let e = 3 * nf;
             // An earlier agent that sees it places it (relative to that agent's view,
             // sticky to `base`'s relative position); else its own reading does.
-            let seen = self.seen_at_with(rules, joint_obs, &p, a, |b, axis, v| {
+            let seen = self.seen_at_with(rules, shape, joint_obs, &p, a, |b, axis, v| {
                 let (cell, origin) = if axis == 0 {
                     (base.ar[a], origin(base, b).0)
                 } else {
@@ -98,14 +98,9 @@ impl LbfModel {
         p.fl[..nf].fill(0);
         let mut next = 0;
         let mut base_view = [0.0f32; guide::MAX_VIEW];
-        let view_shape = guide::ViewShape {
-            agents: n,
-            foods: nf,
-            levels: self.shape.levels,
-        };
         for a in 0..n {
             let o = &joint_obs[a * len..(a + 1) * len];
-            guide::view_into(rules, view_shape, base, a, &mut base_view);
+            guide::view_into(rules, shape, base, a, &mut base_view);
             let pa = origin(&p, a);
             for k in 0..nf {
                 let hb = &base_view[3 * k..3 * k + 3];
