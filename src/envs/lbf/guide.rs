@@ -20,6 +20,7 @@ use super::particles::{LbfParticle, MAX_ENTITIES};
 use crate::filter::noise::unit;
 use crate::rng::uniform_index;
 use rand_xoshiro::Xoshiro256PlusPlus;
+use wide::f32x8;
 
 /// The entity counts and whether observations carry agent levels.
 #[derive(Clone, Copy, Debug)]
@@ -212,18 +213,9 @@ pub fn propose_one(
     let origin = (pr - s.min(pr), pc - s.min(pc));
     let h = view;
     let slots = view_slots_into(params, shape, p, a, h);
-    // The view's buffer becomes the running sum of the entries' draw weights: each
-    // entry's weight first (a pass the compiler vectorises), then their sum in order.
-    for (hv, ov) in h[..len].iter_mut().zip(o) {
-        *hv = (*hv - ov) * (*hv - ov) + 0.05;
-    }
-    let mut total = 0.0f32;
-    for hv in &mut h[..len] {
-        total += *hv;
-        *hv = total;
-    }
-    let u = unit(rng) as f32 * total;
-    let entry = h[..len].iter().position(|&c| c > u).unwrap_or(len - 1);
+    // The view's buffer becomes the entries' draw weights.
+    into_draw_weights(&mut h[..len], o);
+    let entry = entry_by_weight(&h[..len], unit(rng) as f32);
     let (target, coord) = if entry < 3 * nf {
         (entry / 3, entry % 3)
     } else {
@@ -270,6 +262,42 @@ pub fn propose_one(
             }
         }
     }
+}
+
+/// `view[i] <- (view[i] - reading[i])^2 + 0.05`: how likely entry i is wrong, and
+/// never 0, so that an entry that agrees can still be drawn. Eight entries per vector
+/// (elementwise, so the same values as one by one).
+#[inline(always)]
+pub fn into_draw_weights(view: &mut [f32], reading: &[f32]) {
+    let reading = &reading[..view.len()];
+    let whole = view.len() / 8 * 8;
+    let (chunks, _) = view[..whole].as_chunks_mut::<8>();
+    for (h, o) in chunks.iter_mut().zip(reading.as_chunks::<8>().0) {
+        let d = f32x8::from(*h) - f32x8::from(*o);
+        *h = (d * d + f32x8::splat(0.05)).to_array();
+    }
+    for (h, o) in view[whole..].iter_mut().zip(&reading[whole..]) {
+        *h = (*h - o) * (*h - o) + 0.05;
+    }
+}
+
+/// The entry drawn by `weights` (not negative) from a uniform `unit` in [0, 1]: the
+/// first whose running sum passes `unit` times the total, the last if none does
+/// (`unit` rounded up to 1). The sums are taken twice in the same order, for the total
+/// and then up to the entry, so that no sum is stored: each is the one the total went
+/// through.
+#[inline(always)]
+pub fn entry_by_weight(weights: &[f32], unit: f32) -> usize {
+    let total = weights.iter().fold(0.0f32, |sum, &w| sum + w);
+    let u = unit * total;
+    let mut sum = 0.0f32;
+    weights
+        .iter()
+        .position(|&w| {
+            sum += w;
+            sum > u
+        })
+        .unwrap_or(weights.len() - 1)
 }
 
 /// Whether agent `b` is in agent `a`'s view (local coordinates in `0..=2 sight` from
@@ -480,6 +508,64 @@ fn shift_to_own_reading(
 mod tests {
     use super::*;
     use crate::rng::stream;
+
+    #[test]
+    fn draw_weights_are_the_squared_residuals_one_by_one() {
+        let mut rng = stream(3, 1);
+        for len in 1..=41 {
+            let reading: Vec<f32> = (0..len)
+                .map(|_| 4.0 * unit(&mut rng) as f32 - 1.0)
+                .collect();
+            let view: Vec<f32> = (0..len).map(|i| (i % 5) as f32 - 1.0).collect();
+            let mut got = view.clone();
+            into_draw_weights(&mut got, &reading);
+            for i in 0..len {
+                let want = (view[i] - reading[i]) * (view[i] - reading[i]) + 0.05;
+                assert_eq!(got[i].to_bits(), want.to_bits(), "len {len}, entry {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_entry_drawn_is_the_first_stored_running_sum_past_the_draw() {
+        // The reference: every running sum stored, then the first above `unit * total`.
+        let by_stored_sums = |w: &[f32], unit: f32| {
+            let mut sums = w.to_vec();
+            let mut total = 0.0f32;
+            for s in &mut sums {
+                total += *s;
+                *s = total;
+            }
+            let u = unit * total;
+            sums.iter().position(|&c| c > u).unwrap_or(w.len() - 1)
+        };
+        let mut rng = stream(4, 2);
+        for len in 1..=30 {
+            for _ in 0..400 {
+                // Weights as proposals make them, some far larger than the rest.
+                let w: Vec<f32> = (0..len)
+                    .map(|_| {
+                        let d = 3.0 * unit(&mut rng) as f32;
+                        d * d * d * d + 0.05
+                    })
+                    .collect();
+                for unit in [unit(&mut rng) as f32, 0.0, 0.999_999_94, 1.0] {
+                    assert_eq!(
+                        entry_by_weight(&w, unit),
+                        by_stored_sums(&w, unit),
+                        "{w:?} {unit}"
+                    );
+                }
+            }
+        }
+        // By hand: weights 1, 2, 1 (sums 1, 3, 4) and draws 0.2, 0.25, 0.5, 0.75 and 1.
+        let w = [1.0, 2.0, 1.0];
+        let drawn: Vec<usize> = [0.2, 0.25, 0.5, 0.75, 1.0]
+            .iter()
+            .map(|&u| entry_by_weight(&w, u))
+            .collect();
+        assert_eq!(drawn, [0, 1, 1, 2, 2]);
+    }
 
     #[test]
     fn own_coordinates_are_drawn_by_prior_and_reading_by_hand() {
