@@ -576,19 +576,12 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
 ) {
     // Whether views carry agent levels sets a view's length: as a constant, the loops
     // over a view unroll.
-    if model.shape.levels {
-        propose_copies_viewed::<N, F, true>(model, batch, slots, joint_obs, reading_sum, plan, rng);
+    let propose = if model.shape.levels {
+        propose_copies_viewed::<N, F, true>
     } else {
-        propose_copies_viewed::<N, F, false>(
-            model,
-            batch,
-            slots,
-            joint_obs,
-            reading_sum,
-            plan,
-            rng,
-        );
-    }
+        propose_copies_viewed::<N, F, false>
+    };
+    propose(model, batch, slots, joint_obs, reading_sum, plan, rng);
 }
 
 /// [`propose_copies_shaped`] for views with (`LEVELS`) or without agent levels.
