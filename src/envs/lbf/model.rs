@@ -585,7 +585,6 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
 }
 
 /// [`propose_copies_shaped`] for views with (`LEVELS`) or without agent levels.
-#[inline(always)]
 fn propose_copies_viewed<const N: usize, const F: usize, const LEVELS: bool>(
     model: &LbfModel,
     batch: &mut LbfColumns,
