@@ -2,13 +2,11 @@
 //! does them (its `reset`, `spawn_food`, `spawn_players`, `step`, `_is_valid_action`).
 
 use super::config::{LbfConfig, LbfConfigError, LbfSpec};
+use super::spawn;
 use super::state::{Action, ActionMask, Food, LbfState, LbfStateError, Pos};
 use crate::rng::numpy::NumpyGenerator;
 use thiserror::Error;
 use wide::u32x8;
-
-/// lbforaging's spawn budget: attempts per player, and attempts shared by all food.
-const SPAWN_ATTEMPTS: usize = 1000;
 
 /// What a `step` reports besides the rewards ([`LbfEnv::rewards`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -54,6 +52,8 @@ pub struct LbfEnv {
     targets: Vec<Pos>,
     loading: Vec<bool>,
     perm: Vec<usize>,
+    /// The food of the last spawn, in placement order.
+    spawned: Vec<Food>,
 }
 
 impl LbfEnv {
@@ -72,6 +72,7 @@ impl LbfEnv {
             targets: vec![Pos::new(0, 0); n],
             loading: vec![false; n],
             perm: Vec::with_capacity(n.max(spec.max_num_food())),
+            spawned: Vec::with_capacity(spec.max_num_food()),
             spec,
         };
         env.spawn();
@@ -79,9 +80,8 @@ impl LbfEnv {
     }
 
     /// The env as [`LbfEnv::new`] builds it for `seed` on this env's spec, in this env's
-    /// buffers: no earlier episode's positions block cells (as they do on [`LbfEnv::reset`]).
-    /// A filter's start draws a thousand prior states this way without allocating an env
-    /// for each.
+    /// buffers: no earlier episode's positions block cells (as they do on [`LbfEnv::reset`]),
+    /// so that many fresh episodes can be drawn without allocating an env for each.
     pub fn respawn(&mut self, seed: u64) {
         self.positions.clear();
         self.targets.fill(Pos::new(0, 0));
@@ -121,115 +121,25 @@ impl LbfEnv {
         &self.rng
     }
 
-    /// The spawn procedure of `reset`, in the package's RNG call order.
+    /// The spawn procedure of `reset`, in the package's RNG call order
+    /// ([`spawn::spawn`]), then the food written onto the field.
     fn spawn(&mut self) {
-        let (n, rows, cols) = (self.spec.players(), self.spec.rows(), self.spec.cols());
+        let entities = spawn::Entities {
+            positions: &mut self.positions,
+            levels: &mut self.levels,
+            food: &mut self.spawned,
+            perm: &mut self.perm,
+        };
+        spawn::spawn(&self.spec, &mut self.rng, entities);
+        let cols = self.spec.cols();
         self.field.fill(0);
-        // Players: a permutation of the level ranges, then cells by rejection.
-        // Stale positions of players not yet placed (from the previous episode) block cells too.
-        // A fresh env has no positions yet; on a second reset they hold the last episode's cells.
-        self.rng.permutation_into(&mut self.perm, n);
-        for i in 0..n {
-            let pi = self.perm[i];
-            let (lo, hi) = (
-                self.spec.min_player_level()[pi],
-                self.spec.max_player_level()[pi],
-            );
-            let mut placed = false;
-            for _ in 0..SPAWN_ATTEMPTS {
-                let cell = self.draw_cell(0, rows, 0, cols);
-                if !self.positions.contains(&cell) {
-                    self.place_player(i, cell);
-                    self.levels[i] = self.draw(lo as usize, hi as usize + 1) as u32;
-                    placed = true;
-                    break;
-                }
-            }
-            if !placed && self.positions.len() <= i {
-                // The package leaves the player as it was. A fresh player has no cell then
-                // (Python would crash later); a validated config leaves a free cell, so the
-                // chance of 1000 misses in a row is below 1e-40. Take the first free cell.
-                let free = (0..rows * cols)
-                    .map(|k| Pos::new(k / cols, k % cols))
-                    .find(|c| !self.positions.contains(c))
-                    .unwrap_or(Pos::new(0, 0));
-                self.place_player(i, free);
-                self.levels[i] = lo;
-            }
+        for food in &self.spawned {
+            self.field[food.pos.row * cols + food.pos.col] = food.level;
         }
-        // Food: levels from the episode's players unless fixed, one shared attempt budget.
-        let f = self.spec.max_num_food();
-        let derived_max = lowest_three_sum(&self.levels);
-        self.rng.permutation_into(&mut self.perm, f);
-        let (mut placed, mut attempts) = (0, 0);
-        while placed < f && attempts < SPAWN_ATTEMPTS {
-            attempts += 1;
-            let cell = self.draw_cell(1, rows - 1, 1, cols - 1);
-            if self.food_near(cell) || self.positions.contains(&cell) {
-                continue;
-            }
-            let slot = self.perm[placed];
-            let max = self.spec.max_food_level().map_or(derived_max, |m| m[slot]);
-            let min = if self.spec.config().force_coop {
-                max
-            } else {
-                self.spec.min_food_level()[slot]
-            };
-            let level = if min == max {
-                min
-            } else {
-                self.draw(min as usize, max as usize + 1) as u32
-            };
-            self.field[cell.row * cols + cell.col] = level;
-            placed += 1;
-        }
-        self.food_spawned = self.field.iter().sum();
+        self.food_spawned = self.spawned.iter().map(|f| f.level).sum();
         self.current_step = 0;
         self.game_over = false;
         self.rewards.fill(0.0);
-    }
-
-    fn place_player(&mut self, i: usize, cell: Pos) {
-        if i < self.positions.len() {
-            self.positions[i] = cell;
-        } else {
-            self.positions.push(cell);
-        }
-    }
-
-    /// `integers(lo, hi)`; the ranges here are never empty (checked by `LbfConfig::validate`).
-    fn draw(&mut self, lo: usize, hi: usize) -> usize {
-        self.rng.integers_usize(lo, hi).unwrap_or(lo)
-    }
-
-    /// `[integers(r0, r1), integers(c0, c1)]`, row first.
-    fn draw_cell(&mut self, r0: usize, r1: usize, c0: usize, c1: usize) -> Pos {
-        let row = self.draw(r0, r1);
-        let col = self.draw(c0, c1);
-        Pos::new(row, col)
-    }
-
-    /// The food spacing rule: food in the clipped 3x3 box, or in line within distance 2.
-    /// Cell by cell, a cell off the grid (an index below 0 wraps past it) holding none:
-    /// a start's prior particle runs this for every food it tries to place.
-    fn food_near(&self, cell: Pos) -> bool {
-        let (rows, cols) = (self.spec.rows(), self.spec.cols());
-        let at = |r: usize, c: usize| r < rows && c < cols && self.field[r * cols + c] > 0;
-        let (r, c) = (cell.row, cell.col);
-        let in_box = if (1..rows - 1).contains(&r) && (1..cols - 1).contains(&c) {
-            // Inside the border (where food spawns) the box is whole: its three rows'
-            // levels or-ed together.
-            let row = |r: usize| {
-                let k = r * cols + c - 1;
-                self.field[k] | self.field[k + 1] | self.field[k + 2]
-            };
-            row(r - 1) | row(r) | row(r + 1) > 0
-        } else {
-            [r.wrapping_sub(1), r, r + 1]
-                .into_iter()
-                .any(|r| at(r, c.wrapping_sub(1)) | at(r, c) | at(r, c + 1))
-        };
-        in_box || at(r.wrapping_sub(2), c) | at(r + 2, c) | at(r, c.wrapping_sub(2)) | at(r, c + 2)
     }
 
     /// Food level at a cell (0 for none).
@@ -532,37 +442,6 @@ impl Iterator for FoodCells<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn food_is_near_within_the_box_or_two_in_line_by_definition() {
-        // Against the rule written cell by cell: some food one step away on both axes
-        // at most, or two in line; on sparse and dense fields, every cell.
-        let mut rng = crate::rng::stream(5, 2);
-        let spec = crate::envs::lbf::parse_lbf_id("Foraging-8x8-2p-2f-v3")
-            .unwrap()
-            .validate()
-            .unwrap();
-        let mut env = LbfEnv::new(spec, 0);
-        let (rows, cols) = (env.spec.rows(), env.spec.cols());
-        for case in 0..400 {
-            let odds = [20, 6, 2][case % 3];
-            for cell in env.field.iter_mut() {
-                *cell = u32::from(crate::rng::uniform_index(&mut rng, odds) == 0);
-            }
-            for (r, c) in (0..rows).flat_map(|r| (0..cols).map(move |c| (r, c))) {
-                let want = (0..rows * cols).any(|k| {
-                    let (dr, dc) = ((k / cols).abs_diff(r), (k % cols).abs_diff(c));
-                    env.field[k] > 0
-                        && ((dr <= 1 && dc <= 1) || (dr.min(dc) == 0 && dr.max(dc) <= 2))
-                });
-                assert_eq!(
-                    env.food_near(Pos::new(r, c)),
-                    want,
-                    "case {case}, ({r}, {c})"
-                );
-            }
-        }
-    }
 
     #[test]
     fn food_lists_every_occupied_cell_row_major_by_chunks() {

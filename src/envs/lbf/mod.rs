@@ -19,6 +19,7 @@ mod model;
 pub mod mutation;
 mod observe;
 pub mod particles;
+mod spawn;
 mod state;
 
 pub use config::{LbfConfig, LbfConfigError, LbfSpec, LevelSpec};

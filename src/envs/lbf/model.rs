@@ -12,6 +12,7 @@ use super::mutation::{
     self, FoodRule, GROUP, IntLanes, LaneRng, MutationLanes, MutationParams, V, copy_draws,
 };
 use super::particles::{LbfColumns, LbfParticle, MAX_ENTITIES};
+use super::spawn::PriorDraws;
 use super::state::{Action, LbfState};
 use crate::columns::LaneWindow;
 use crate::filter::noise::unit;
@@ -252,14 +253,17 @@ impl LbfModel {
 
     /// A particle from the reset distribution: the exact spawn procedure on a fresh seed,
     /// in `spawner` ([`LbfModel::spawner`]).
-    fn prior_particle(&self, spawner: &mut LbfEnv, rng: &mut Xoshiro256PlusPlus) -> LbfParticle {
-        spawner.respawn(rng.next_u64());
-        LbfParticle::from_parts(spawner.positions(), spawner.levels(), spawner.food())
+    fn prior_particle(
+        &self,
+        spawner: &mut PriorDraws<'_>,
+        rng: &mut Xoshiro256PlusPlus,
+    ) -> LbfParticle {
+        spawner.particle(rng.next_u64())
     }
 
-    /// An env to draw prior particles in, one per batch drawn.
-    fn spawner(&self) -> LbfEnv {
-        LbfEnv::new(self.spec.clone(), 0)
+    /// The buffers to draw prior particles in, one set per batch drawn.
+    fn spawner(&self) -> PriorDraws<'_> {
+        PriorDraws::new(&self.spec)
     }
 
     /// Where an earlier agent's view places agent `b` (row, column, stochastically
@@ -375,7 +379,7 @@ impl LbfModel {
     fn observed_particle(
         &self,
         (n, nf): (usize, usize),
-        spawner: &mut LbfEnv,
+        spawner: &mut PriorDraws<'_>,
         joint_obs: &[f32],
         placed_together: bool,
         rng: &mut Xoshiro256PlusPlus,
