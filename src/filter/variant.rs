@@ -9,7 +9,7 @@
 //! sources in proportion to the weights, and lets the model move copies toward the
 //! current observation.
 
-use super::weights::exp_nonpositive;
+use super::weights::{exp_nonpositive, ln_normal};
 use wide::f32x8;
 
 /// The filter's variant.
@@ -311,7 +311,7 @@ fn log_weights_into(weights: &[f32], logits: &[f32], out: &mut [f32], scale: f32
 #[inline(always)]
 fn log_lanes(w: [f32; 8], l: [f32; 8], scale: f32) -> f32x8 {
     let floor = f32x8::splat(f32::MIN_POSITIVE);
-    f32x8::from(w).fast_max(floor).ln() + f32x8::from(l) * f32x8::splat(scale)
+    ln_normal(f32x8::from(w).fast_max(floor)) + f32x8::from(l) * f32x8::splat(scale)
 }
 
 /// [`log_lanes`] for one value (the tail past the last whole 8).

@@ -1,7 +1,7 @@
 //! The weight maths of an update, as pure functions over slices: the paper's Eq. 3
 //! blend (SIMD softmax with a fast `exp`), and the index of the largest weight.
 
-use wide::{f32x8, i32x8};
+use wide::{f32x8, i32x8, u32x8};
 
 /// The index of the largest value, the first of equals (0 for an empty slice); NaNs
 /// are never the largest. One pass of 8-lane maxima, then the first chunk that holds
@@ -125,6 +125,53 @@ pub fn exp_nonpositive(x: f32x8) -> f32x8 {
     p * scale
 }
 
+/// `wide`'s `f32x8::ln` for finite normal `x > 0` (the guided weights, floored at
+/// `f32::MIN_POSITIVE`), bit for bit: the same reduction and polynomial in the same
+/// order, without the test for zero, subnormal, negative or infinite lanes that the
+/// weights never hold (a compare, a mask and a branch per eight lanes, a tenth of the
+/// accumulation).
+#[inline(always)]
+pub fn ln_normal(x: f32x8) -> f32x8 {
+    let c = |v: f32| f32x8::splat(v);
+    let bits = bytemuck::cast::<f32x8, u32x8>(x);
+    // The mantissa in [0.5, 1) and the unbiased exponent, as `wide` takes them.
+    let m = bytemuck::cast::<u32x8, f32x8>(
+        (bits & u32x8::splat(0x007F_FFFF)) | u32x8::splat(0x3F00_0000),
+    );
+    let e = bytemuck::cast::<u32x8, f32x8>((bits >> 23) | u32x8::splat(0x4B00_0000))
+        - c(8_388_608.0 + 127.0);
+    let above = m.simd_gt(c(std::f32::consts::SQRT_2 * 0.5));
+    let m = (!above).select(m + m, m);
+    let fe = above.select(e + c(1.0), e);
+    let x = m - c(1.0);
+    // `wide`'s coefficients (P0..P8) and ln 2 in two parts, by their bits, so that the
+    // constants are the same floats whatever a decimal literal would round to.
+    let p = [
+        0x3eaa_aaaa,
+        0xbe7f_fffc,
+        0x3e4c_ceac,
+        0xbe2a_ae50,
+        0x3e11_e9bf,
+        0xbdfe_5d4f,
+        0x3def_251a,
+        0xbdeb_d1b8,
+        0x3d90_21bb,
+    ]
+    .map(f32::from_bits);
+    let (ln2_hi, ln2_lo) = (f32::from_bits(0x3f31_8000), f32::from_bits(0xb95e_8083));
+    let x2 = x * x;
+    let (x4, xp) = (x2 * x2, |hi: f32, lo: f32| x.mul_add(c(hi), c(lo)));
+    let x8 = x4 * x4;
+    let poly = x4.mul_add(
+        x2.mul_add(c(p[7]).mul_add(x, c(p[6])), xp(p[5], p[4])),
+        x8.mul_add(c(p[8]), x2.mul_add(xp(p[3], p[2]), xp(p[1], p[0]))),
+    );
+    let res = x2 * x * poly;
+    let res = fe.mul_add(c(ln2_lo), res);
+    let res = res + x2.mul_neg_add(c(0.5), x);
+    fe.mul_add(c(ln2_hi), res)
+}
+
 /// `-y.round()` (half away from zero, as `f32::round`) for `-2^23 < y <= 0`, in five
 /// operations where `f32x8::round`'s general case (any sign, any size) takes eleven:
 /// `trunc(|y| + 0.5)`, except that 0.5's predecessor, which the addition rounds up
@@ -172,6 +219,41 @@ mod tests {
         w[3] = f32::NAN;
         w[11] = 0.75;
         assert_eq!(super::first_max_index(&w), 11);
+    }
+
+    #[test]
+    fn ln_normal_is_wides_ln_bit_for_bit_on_normal_numbers() {
+        // Against `f32x8::ln` itself: every exponent from the smallest normal up, with
+        // mantissas at and around the reduction's split (sqrt(2)/2) and at random, and
+        // the guided weights' range (MIN_POSITIVE to 1) densely.
+        let mut rng = crate::rng::stream(7, 7);
+        let mut xs = vec![
+            f32::MIN_POSITIVE,
+            1.0,
+            0.5,
+            f32::MAX,
+            std::f32::consts::FRAC_1_SQRT_2,
+        ];
+        for e in 1u32..255 {
+            for m in [0u32, 1, 0x3504F3, 0x3504F4, 0x3504F2, 0x7F_FFFF] {
+                xs.push(f32::from_bits(e << 23 | m));
+            }
+            for _ in 0..64 {
+                let m = crate::rng::uniform_index(&mut rng, 1 << 23) as u32;
+                xs.push(f32::from_bits(e << 23 | m));
+            }
+        }
+        for k in 0..200_000u32 {
+            xs.push(f32::from_bits(f32::MIN_POSITIVE.to_bits() + k * 5323));
+        }
+        xs.retain(|x| x.is_normal() && *x > 0.0);
+        for chunk in xs.chunks_exact(8) {
+            let x = f32x8::from(<[f32; 8]>::try_from(chunk).unwrap());
+            let (got, want) = (ln_normal(x).to_array(), x.ln().to_array());
+            for i in 0..8 {
+                assert_eq!(got[i].to_bits(), want[i].to_bits(), "ln({:e})", chunk[i]);
+            }
+        }
     }
 
     #[test]
