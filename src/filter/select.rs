@@ -259,11 +259,15 @@ pub(super) fn left_pack(out: &mut [u32], idx: u32x8, mask: u32) -> usize {
 /// (viewed as `u32`), where they are widened to keys and `select_nth_unstable` picks
 /// the k-th. Returns None, with nothing decided, when the bracket missed or J is small.
 fn threshold_by_sample(weights: &[f32], keys: &mut [u64], k: usize) -> Option<u64> {
-    // 128 +- 10 rather than 256 +- 16: half the sample for a quarter more weights
-    // inside; the bracket misses in 0.2-0.6% of selections on the bench workload
-    // (sigma 0.2-1, beta 0.25-0.75).
+    // 128 +- 7: half the sample of 256 +- 16 for a quarter more weights inside, and a
+    // narrower bracket than +- 10, whose rarer misses do not pay for it. On the bench
+    // workloads +- 7 falls back in 1.8-4.6% of the paper filter's selections (sigma
+    // 0.2-1; 4.8-5.8% at beta 0.25 and 0.75; 9% in the guided filter, whose copies tie)
+    // against 1.3-4.7% at +- 10, mostly where ties fill more than half the room, and
+    // the selection costs 0.02-0.85 fewer instructions per particle-update (1.1-1.6 in
+    // the guided filter).
     const SAMPLE: usize = 128;
-    const MARGIN: usize = 10;
+    const MARGIN: usize = 7;
     let j = weights.len();
     if j < 4 * SAMPLE || k == 0 || k > j || keys.len() < j {
         return None;
