@@ -1,15 +1,17 @@
 //! Episodes under the observation conditions, on the same env seeds, and the metrics.
 
+use super::quality::{Quality, StateMatch};
 pub use super::report::{ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport};
-use super::report::{POLICY_SALT, check_budget, episode_lock, progress_bar};
-use super::stats::MeanCi;
+use super::report::{
+    POLICY_SALT, check_budget, checked_filter, condition_result, end_step, episode_lock,
+    progress_bar, run_conditions,
+};
 use crate::envs::lbf::heuristics::LbfView;
 use crate::envs::lbf::{LbfModel, LbfSpec, LbfState, parse_lbf_id};
 use crate::filter::FilterConfig;
 use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
 pub use crate::runner::{Condition, EstimateKind, MaskSource};
 use crate::testbed::{Family, Lbf, family_of};
-use std::collections::BTreeMap;
 
 /// Per-episode state of one condition beside the lock step (one env per episode).
 struct Episode {
@@ -30,20 +32,9 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         .map_err(|e| input(e.to_string()))?
         .validate()
         .map_err(|e| input(e.to_string()))?;
-    cfg.noise.validate().map_err(|e| input(e.to_string()))?;
-    let filter = FilterConfig {
-        seed: cfg.seed,
-        ..cfg.filter
-    };
-    filter.validate().map_err(|e| input(e.to_string()))?;
-    if cfg.episodes == 0 {
-        return Err(input("--episodes must be at least 1".into()));
-    }
+    let filter = checked_filter(cfg)?;
     if cfg.policies.is_empty() {
         return Err(input("give at least one policy (H1, H2, H3 or H4)".into()));
-    }
-    if cfg.threads == 0 {
-        return Err(input("--threads must be at least 1".into()));
     }
     check_budget(
         cfg,
@@ -51,24 +42,9 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         4096 + 8 * spec.rows() * spec.cols() + 16 * spec.players() * spec.vector_obs_len(),
         || LbfModel::new(spec.clone()),
     )?;
-    let mut conditions = BTreeMap::new();
-    for &condition in &cfg.conditions {
-        let result = run_condition(cfg, &spec, filter, condition)?;
-        conditions.insert(condition.name().to_string(), result);
-    }
-    Ok(EvalReport {
-        env: cfg.env.clone(),
-        episodes: cfg.episodes,
-        seed: cfg.seed,
-        policies: cfg.policies.iter().map(|k| k.to_string()).collect(),
-        noise_sigma: cfg.noise.sigma,
-        particles: filter.particles,
-        variant: filter.variant.name().into(),
-        alpha: filter.alpha,
-        beta: filter.beta,
-        estimate: cfg.estimate,
-        mask: cfg.mask,
-        conditions,
+    let policies = cfg.policies.iter().map(|k| k.to_string()).collect();
+    run_conditions(cfg, &filter, policies, |condition| {
+        run_condition(cfg, &spec, filter, condition)
     })
 }
 
@@ -122,7 +98,8 @@ fn run_condition(
             }
             let estimate = lock.input(condition, cfg.estimate, e, &mut joint_obs);
             if let Some(est) = &estimate {
-                quality.state(step, est, &lock.env(e).state());
+                let truth = lock.env(e).state();
+                quality.state(step, state_match(est, &truth), position_errors(est, &truth));
             }
             for i in 0..n {
                 let policy_obs = &joint_obs[i * len..(i + 1) * len];
@@ -151,100 +128,45 @@ fn run_condition(
             ep.done = end.done() || ep.steps >= step_cap;
             lock.observe(e);
         }
-        // Finished episodes take a no-op step on their last observation (their
-        // filters are no longer read).
-        for (flag, ep) in idle.iter_mut().zip(&episodes) {
-            *flag = ep.done;
-        }
-        lock.update_filters(&picks, &idle)
-            .map_err(|err| EvalError::Input(err.to_string()))?;
         step += 1;
-        bar.set_position(step as u64);
-        bar.set_message(format!(
-            "{} running",
-            episodes.iter().filter(|ep| !ep.done).count()
-        ));
+        let done = episodes.iter().map(|ep| ep.done);
+        end_step(&mut lock, done, (&picks, &mut idle), step, &bar)?;
     }
     bar.finish_and_clear();
-    let returns: Vec<f64> = episodes.iter().map(|ep| ep.team_return).collect();
-    let summary = MeanCi::of(&returns);
-    let mean = |f: &dyn Fn(usize, &Episode) -> f64| {
-        episodes
-            .iter()
-            .enumerate()
-            .map(|(e, ep)| f(e, ep))
-            .sum::<f64>()
-            / episodes.len() as f64
-    };
     let estimation = match condition {
         Condition::Filtered => Some(quality.finish(true)),
         Condition::Rounded => Some(quality.finish(false)),
         _ => None,
     };
-    Ok(ConditionResult {
-        mean_return: summary.mean,
-        ci95: summary.ci95,
-        mean_length: mean(&|_, ep| ep.steps as f64),
-        mean_foods: mean(&|e, ep| (ep.foods_at_reset - lock.env(e).food().count()) as f64),
-        estimation,
-        episode_returns: returns,
-    })
+    let outcomes: Vec<(f64, f64, f64)> = episodes
+        .iter()
+        .enumerate()
+        .map(|(e, ep)| {
+            let foods = ep.foods_at_reset - lock.env(e).food().count();
+            (ep.team_return, ep.steps as f64, foods as f64)
+        })
+        .collect();
+    Ok(condition_result(&outcomes, estimation))
 }
 
-/// Accumulates estimation quality.
-#[derive(Default)]
-struct Quality {
-    steps: usize,
-    state_exact: usize,
-    agents_exact: usize,
-    food_exact: usize,
-    position_error: f64,
-    position_count: usize,
-    obs_total: usize,
-    obs_exact: usize,
-    by_step: Vec<(usize, usize)>,
+/// What an LBF estimate got right (agents: cells; objects: food cells and levels).
+fn state_match(est: &LbfState, truth: &LbfState) -> StateMatch {
+    let agents = est.positions == truth.positions;
+    let objects = est.food == truth.food;
+    StateMatch {
+        agents,
+        objects,
+        whole: agents && objects && est.levels == truth.levels,
+    }
 }
 
-impl Quality {
-    fn state(&mut self, step: usize, est: &LbfState, truth: &LbfState) {
-        let agents = est.positions == truth.positions;
-        let food = est.food == truth.food;
-        let exact = agents && food && est.levels == truth.levels;
-        self.steps += 1;
-        self.state_exact += usize::from(exact);
-        self.agents_exact += usize::from(agents);
-        self.food_exact += usize::from(food);
-        for (a, b) in est.positions.iter().zip(&truth.positions) {
-            let (dr, dc) = (a.row as f64 - b.row as f64, a.col as f64 - b.col as f64);
-            self.position_error += (dr * dr + dc * dc).sqrt();
-            self.position_count += 1;
-        }
-        if self.by_step.len() <= step {
-            self.by_step.resize(step + 1, (0, 0));
-        }
-        self.by_step[step].0 += usize::from(exact);
-        self.by_step[step].1 += 1;
-    }
-
-    fn observation(&mut self, exact: bool) {
-        self.obs_total += 1;
-        self.obs_exact += usize::from(exact);
-    }
-
-    fn finish(&self, has_state: bool) -> EstimationStats {
-        let rate = |k: usize| (has_state && self.steps > 0).then(|| k as f64 / self.steps as f64);
-        EstimationStats {
-            state_exact_rate: rate(self.state_exact),
-            agent_position_exact_rate: rate(self.agents_exact),
-            food_exact_rate: rate(self.food_exact),
-            mean_position_error: (has_state && self.position_count > 0)
-                .then(|| self.position_error / self.position_count as f64),
-            observation_exact_rate: self.obs_exact as f64 / self.obs_total.max(1) as f64,
-            state_exact_by_step: self
-                .by_step
-                .iter()
-                .map(|&(x, t)| x as f64 / t.max(1) as f64)
-                .collect(),
-        }
-    }
+/// Each agent's (row, column) error in cells.
+fn position_errors<'a>(
+    est: &'a LbfState,
+    truth: &'a LbfState,
+) -> impl Iterator<Item = (f64, f64)> + 'a {
+    est.positions
+        .iter()
+        .zip(&truth.positions)
+        .map(|(a, b)| (a.row as f64 - b.row as f64, a.col as f64 - b.col as f64))
 }

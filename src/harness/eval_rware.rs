@@ -8,11 +8,11 @@
 //! memory: requests it does not see now are unknown to it (it fills the queue with
 //! random shelves), where the filter's particles remember what was seen.
 
+use super::quality::{Quality, StateMatch};
 use super::report::{
-    ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport, POLICY_SALT, check_budget,
-    episode_lock, progress_bar,
+    ConditionResult, EvalConfig, EvalError, EvalReport, POLICY_SALT, check_budget, checked_filter,
+    condition_result, end_step, episode_lock, progress_bar, run_conditions,
 };
-use super::stats::MeanCi;
 use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
     Action, AgentState, Cell, Direction, RwareEnv, RwareModel, RwareSpec, RwareState,
@@ -23,7 +23,6 @@ use crate::rng::{stream, uniform_index};
 use crate::runner::Condition;
 use crate::testbed::Rware;
 use rand_xoshiro::Xoshiro256PlusPlus;
-use std::collections::BTreeMap;
 
 /// Salt of the decoder's stream (the random fill of unseen requests).
 const DECODE_SALT: u64 = 0xDEC0_DE00;
@@ -46,19 +45,11 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         .map_err(|e| input(e.to_string()))?
         .build()
         .map_err(|e| input(e.to_string()))?;
-    cfg.noise.validate().map_err(|e| input(e.to_string()))?;
+    let filter = checked_filter(cfg)?;
     if cfg.noise.miss_prob > 0.0 {
         return Err(input(
             "--miss-prob has no entity slots to drop in RWARE observations; use --flip-prob".into(),
         ));
-    }
-    let filter = FilterConfig {
-        seed: cfg.seed,
-        ..cfg.filter
-    };
-    filter.validate().map_err(|e| input(e.to_string()))?;
-    if cfg.episodes == 0 || cfg.threads == 0 {
-        return Err(input("--episodes and --threads must be at least 1".into()));
     }
     check_budget(
         cfg,
@@ -66,25 +57,11 @@ pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         8192 + 8 * spec.layout.width * spec.layout.height + 16 * spec.n_agents() * spec.obs_len(),
         || RwareModel::new(spec.clone()),
     )?;
-    let mut conditions = BTreeMap::new();
-    for &condition in &cfg.conditions {
-        let result = run_condition(cfg, &spec, filter, condition)?;
-        conditions.insert(condition.name().to_string(), result);
-    }
-    Ok(EvalReport {
-        env: cfg.env.clone(),
-        episodes: cfg.episodes,
-        seed: cfg.seed,
-        policies: vec!["rware-heuristic".into()],
-        noise_sigma: cfg.noise.sigma,
-        particles: filter.particles,
-        variant: filter.variant.name().into(),
-        alpha: filter.alpha,
-        beta: filter.beta,
-        estimate: cfg.estimate,
-        // rware has no invalid actions: either source gives every action.
-        mask: cfg.mask,
-        conditions,
+    // The report names `cfg.mask`, though rware has no invalid actions: either source
+    // gives every action.
+    let policies = vec!["rware-heuristic".into()];
+    run_conditions(cfg, &filter, policies, |condition| {
+        run_condition(cfg, &spec, filter, condition)
     })
 }
 
@@ -161,7 +138,11 @@ fn run_condition(
                     "internal: a belief state broke the invariants of play".into(),
                 ));
             }
-            quality.state(step, &state, &truth);
+            quality.state(
+                step,
+                state_match(&state, &truth),
+                position_errors(&state, &truth),
+            );
             for i in 0..n {
                 belief.observe_into(i, &mut belief_obs);
                 quality.observation(belief_obs == lock.clean(e)[i * len..(i + 1) * len]);
@@ -183,31 +164,49 @@ fn run_condition(
             }
             lock.observe(e);
         }
-        for (flag, ep) in idle.iter_mut().zip(&episodes) {
-            *flag = ep.done;
-        }
-        lock.update_filters(&picks, &idle)
-            .map_err(|err| EvalError::Input(err.to_string()))?;
         step += 1;
-        bar.set_position(step as u64);
-        bar.set_message(format!(
-            "{} running",
-            episodes.iter().filter(|ep| !ep.done).count()
-        ));
+        let done = episodes.iter().map(|ep| ep.done);
+        end_step(&mut lock, done, (&picks, &mut idle), step, &bar)?;
     }
     bar.finish_and_clear();
-    let returns: Vec<f64> = episodes.iter().map(|ep| ep.team_return).collect();
-    let summary = MeanCi::of(&returns);
-    let mean =
-        |f: &dyn Fn(&Episode) -> f64| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64;
-    Ok(ConditionResult {
-        mean_return: summary.mean,
-        ci95: summary.ci95,
-        mean_length: mean(&|ep| ep.steps as f64),
-        mean_foods: mean(&|ep| ep.deliveries as f64),
-        estimation: Some(quality.finish()),
-        episode_returns: returns,
-    })
+    let outcomes: Vec<(f64, f64, f64)> = episodes
+        .iter()
+        .map(|ep| (ep.team_return, ep.steps as f64, ep.deliveries as f64))
+        .collect();
+    Ok(condition_result(&outcomes, Some(quality.finish(true))))
+}
+
+/// What an RWARE estimate got right (agents: cells, headings and loads; objects: the
+/// shelf cells and the request queue as a set).
+fn state_match(est: &RwareState, truth: &RwareState) -> StateMatch {
+    let pose = |s: &RwareState| {
+        s.agents
+            .iter()
+            .map(|a| (a.x, a.y, a.dir, a.carrying))
+            .collect::<Vec<_>>()
+    };
+    let agents = pose(est) == pose(truth);
+    let mut q1 = est.request_queue.clone();
+    let mut q2 = truth.request_queue.clone();
+    q1.sort_unstable();
+    q2.sort_unstable();
+    let objects = q1 == q2 && est.shelves == truth.shelves;
+    StateMatch {
+        agents,
+        objects,
+        whole: agents && objects,
+    }
+}
+
+/// Each robot's (x, y) error in cells.
+fn position_errors<'a>(
+    est: &'a RwareState,
+    truth: &'a RwareState,
+) -> impl Iterator<Item = (f64, f64)> + 'a {
+    est.agents
+        .iter()
+        .zip(&truth.agents)
+        .map(|(a, b)| (a.x as f64 - b.x as f64, a.y as f64 - b.y as f64))
 }
 
 /// A valid state read off a joint FLATTENED observation (values already cleaned
@@ -330,70 +329,4 @@ fn nearest_free(width: usize, height: usize, from: Cell, agents: &[AgentState]) 
         .filter(|&c| !agents.iter().any(|b| b.cell() == c))
         .min_by_key(|&c| (c.manhattan(from), c.y, c.x))
         .unwrap_or(from)
-}
-
-#[derive(Default)]
-struct Quality {
-    steps: usize,
-    state_exact: usize,
-    agents_exact: usize,
-    shelves_exact: usize,
-    position_error: f64,
-    position_count: usize,
-    obs_total: usize,
-    obs_exact: usize,
-    by_step: Vec<(usize, usize)>,
-}
-
-impl Quality {
-    fn state(&mut self, step: usize, est: &RwareState, truth: &RwareState) {
-        let pose = |s: &RwareState| {
-            s.agents
-                .iter()
-                .map(|a| (a.x, a.y, a.dir, a.carrying))
-                .collect::<Vec<_>>()
-        };
-        let agents = pose(est) == pose(truth);
-        let mut q1 = est.request_queue.clone();
-        let mut q2 = truth.request_queue.clone();
-        q1.sort_unstable();
-        q2.sort_unstable();
-        let shelves = q1 == q2 && est.shelves == truth.shelves;
-        self.steps += 1;
-        self.state_exact += usize::from(agents && shelves);
-        self.agents_exact += usize::from(agents);
-        self.shelves_exact += usize::from(shelves);
-        for (a, b) in est.agents.iter().zip(&truth.agents) {
-            let (dx, dy) = (a.x as f64 - b.x as f64, a.y as f64 - b.y as f64);
-            self.position_error += (dx * dx + dy * dy).sqrt();
-            self.position_count += 1;
-        }
-        if self.by_step.len() <= step {
-            self.by_step.resize(step + 1, (0, 0));
-        }
-        self.by_step[step].0 += usize::from(agents && shelves);
-        self.by_step[step].1 += 1;
-    }
-
-    fn observation(&mut self, exact: bool) {
-        self.obs_total += 1;
-        self.obs_exact += usize::from(exact);
-    }
-
-    fn finish(&self) -> EstimationStats {
-        let rate = |k: usize| (self.steps > 0).then(|| k as f64 / self.steps as f64);
-        EstimationStats {
-            state_exact_rate: rate(self.state_exact),
-            agent_position_exact_rate: rate(self.agents_exact),
-            food_exact_rate: rate(self.shelves_exact),
-            mean_position_error: (self.position_count > 0)
-                .then(|| self.position_error / self.position_count as f64),
-            observation_exact_rate: self.obs_exact as f64 / self.obs_total.max(1) as f64,
-            state_exact_by_step: self
-                .by_step
-                .iter()
-                .map(|&(x, t)| x as f64 / t.max(1) as f64)
-                .collect(),
-        }
-    }
 }

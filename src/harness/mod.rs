@@ -5,6 +5,7 @@
 mod eval;
 mod eval_rware;
 pub mod plots;
+mod quality;
 mod report;
 pub mod stats;
 

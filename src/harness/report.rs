@@ -2,6 +2,7 @@
 //! LBF and RWARE evaluations share: the budget check before any episode runs and the
 //! streams' salts.
 
+use super::stats::MeanCi;
 use crate::envs::lbf::heuristics::HeuristicKind;
 use crate::filter::NoiseModel;
 use crate::filter::{FilterBank, FilterConfig};
@@ -149,6 +150,95 @@ pub(super) fn check_budget<M: crate::filter::Model, E: std::fmt::Display>(
         .map_err(|e| input(e.to_string()))?;
     }
     Ok(())
+}
+
+/// The checks every evaluation makes before its family's own (the noise, the filter,
+/// the counts); returns the filter to run, its seed the evaluation's.
+pub(super) fn checked_filter(cfg: &EvalConfig) -> Result<FilterConfig, EvalError> {
+    let input = |e: String| EvalError::Input(e);
+    cfg.noise.validate().map_err(|e| input(e.to_string()))?;
+    let filter = FilterConfig {
+        seed: cfg.seed,
+        ..cfg.filter
+    };
+    filter.validate().map_err(|e| input(e.to_string()))?;
+    if cfg.episodes == 0 {
+        return Err(input("--episodes must be at least 1".into()));
+    }
+    if cfg.threads == 0 {
+        return Err(input("--threads must be at least 1".into()));
+    }
+    Ok(filter)
+}
+
+/// Runs every condition of `cfg` in turn with `run_condition` and reports them.
+pub(super) fn run_conditions(
+    cfg: &EvalConfig,
+    filter: &FilterConfig,
+    policies: Vec<String>,
+    mut run_condition: impl FnMut(Condition) -> Result<ConditionResult, EvalError>,
+) -> Result<EvalReport, EvalError> {
+    let mut conditions = BTreeMap::new();
+    for &condition in &cfg.conditions {
+        conditions.insert(condition.name().to_string(), run_condition(condition)?);
+    }
+    Ok(EvalReport {
+        env: cfg.env.clone(),
+        episodes: cfg.episodes,
+        seed: cfg.seed,
+        policies,
+        noise_sigma: cfg.noise.sigma,
+        particles: filter.particles,
+        variant: filter.variant.name().into(),
+        alpha: filter.alpha,
+        beta: filter.beta,
+        estimate: cfg.estimate,
+        mask: cfg.mask,
+        conditions,
+    })
+}
+
+/// The end of one lock step, once every running episode has stepped: the finished
+/// episodes take a no-op step on their last observation (their filters are no longer
+/// read), the filters update, and the bar moves to `step` (the steps taken).
+pub(super) fn end_step<B: TestBed>(
+    lock: &mut LockStep<B>,
+    done: impl Iterator<Item = bool>,
+    (picks, idle): (&[usize], &mut [bool]),
+    step: usize,
+    bar: &ProgressBar,
+) -> Result<(), EvalError> {
+    let mut running = 0;
+    for (flag, done) in idle.iter_mut().zip(done) {
+        *flag = done;
+        running += usize::from(!done);
+    }
+    lock.update_filters(picks, idle)
+        .map_err(|err| EvalError::Input(err.to_string()))?;
+    bar.set_position(step as u64);
+    bar.set_message(format!("{running} running"));
+    Ok(())
+}
+
+/// One condition's figures from its episodes' (team return, steps, foods collected
+/// or shelves delivered), in episode order.
+pub(super) fn condition_result(
+    episodes: &[(f64, f64, f64)],
+    estimation: Option<EstimationStats>,
+) -> ConditionResult {
+    let returns: Vec<f64> = episodes.iter().map(|e| e.0).collect();
+    let summary = MeanCi::of(&returns);
+    let mean = |f: fn(&(f64, f64, f64)) -> f64| {
+        episodes.iter().map(f).sum::<f64>() / episodes.len() as f64
+    };
+    ConditionResult {
+        mean_return: summary.mean,
+        ci95: summary.ci95,
+        mean_length: mean(|e| e.1),
+        mean_foods: mean(|e| e.2),
+        estimation,
+        episode_returns: returns,
+    }
 }
 
 /// Stream salts: the noise and the policies' fallback are the same in every condition.
