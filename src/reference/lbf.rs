@@ -197,17 +197,7 @@ pub(super) fn replay(
     let mut steps = 0u64;
     let mut actions = vec![Action::None; n];
     loop {
-        let Some((line_no, value)) = lines.next_value()? else {
-            return Err(lines.malformed(
-                reset_no + steps as usize,
-                "the file ends without an end line (truncated?)".into(),
-            ));
-        };
-        let kind = value
-            .get("type")
-            .and_then(|v| v.as_str())
-            .unwrap_or("")
-            .to_string();
+        let (line_no, kind, value) = lines.next_record(reset_no + steps as usize)?;
         match kind.as_str() {
             "step" => {
                 let s: StepLine = parse_as(&file, line_no, value, "step")?;

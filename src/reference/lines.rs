@@ -76,6 +76,27 @@ impl JsonLines {
         }
     }
 
+    /// The next line of a trajectory's body with its number and its `type` field ("" when
+    /// it has none); the end of the file is an error there, reported at line `last` (the
+    /// last line read), since a whole trajectory closes with an end line.
+    pub fn next_record(
+        &mut self,
+        last: usize,
+    ) -> Result<(usize, String, serde_json::Value), ReplayError> {
+        let Some((line, value)) = self.next_value()? else {
+            return Err(self.malformed(
+                last,
+                "the file ends without an end line (truncated?)".into(),
+            ));
+        };
+        let kind = value
+            .get("type")
+            .and_then(|v| v.as_str())
+            .unwrap_or("")
+            .to_string();
+        Ok((line, kind, value))
+    }
+
     /// The next line parsed as `T`, or `None` at the end of the file.
     pub fn next_as<T: DeserializeOwned>(
         &mut self,

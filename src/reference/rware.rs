@@ -404,17 +404,7 @@ pub(super) fn replay_trajectory(
     let mut totals = vec![0.0f64; n];
     let (mut deliveries, mut pickups, mut drops, mut blocked) = (0usize, 0usize, 0usize, 0usize);
     loop {
-        let Some((line_no, value)) = lines.next_value()? else {
-            return Err(lines.malformed(
-                header_line + steps as usize,
-                "the file ends without an end line (truncated?)".into(),
-            ));
-        };
-        let kind = value
-            .get("type")
-            .and_then(|v| v.as_str())
-            .unwrap_or("")
-            .to_string();
+        let (line_no, kind, value) = lines.next_record(header_line + steps as usize)?;
         match kind.as_str() {
             "step" => {
                 let s: StepLine = parse_as(&file, line_no, value, "step")?;
