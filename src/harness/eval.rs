@@ -3,7 +3,7 @@
 use super::quality::{Quality, StateMatch};
 pub use super::report::{ConditionResult, EstimationStats, EvalConfig, EvalError, EvalReport};
 use super::report::{
-    POLICY_SALT, check_budget, checked_filter, condition_result, end_step, episode_lock,
+    Outcome, POLICY_SALT, check_budget, checked_filter, condition_result, end_step, episode_lock,
     progress_bar, run_conditions,
 };
 use crate::envs::lbf::heuristics::LbfView;
@@ -138,12 +138,13 @@ fn run_condition(
         Condition::Rounded => Some(quality.finish(false)),
         _ => None,
     };
-    let outcomes: Vec<(f64, f64, f64)> = episodes
+    let outcomes: Vec<Outcome> = episodes
         .iter()
         .enumerate()
-        .map(|(e, ep)| {
-            let foods = ep.foods_at_reset - lock.env(e).food().count();
-            (ep.team_return, ep.steps as f64, foods as f64)
+        .map(|(e, ep)| Outcome {
+            team_return: ep.team_return,
+            steps: ep.steps,
+            collected: ep.foods_at_reset - lock.env(e).food().count(),
         })
         .collect();
     Ok(condition_result(&outcomes, estimation))

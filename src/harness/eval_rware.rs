@@ -10,8 +10,8 @@
 
 use super::quality::{Quality, StateMatch};
 use super::report::{
-    ConditionResult, EvalConfig, EvalError, EvalReport, POLICY_SALT, check_budget, checked_filter,
-    condition_result, end_step, episode_lock, progress_bar, run_conditions,
+    ConditionResult, EvalConfig, EvalError, EvalReport, Outcome, POLICY_SALT, check_budget,
+    checked_filter, condition_result, end_step, episode_lock, progress_bar, run_conditions,
 };
 use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
@@ -169,9 +169,13 @@ fn run_condition(
         end_step(&mut lock, done, (&picks, &mut idle), step, &bar)?;
     }
     bar.finish_and_clear();
-    let outcomes: Vec<(f64, f64, f64)> = episodes
+    let outcomes: Vec<Outcome> = episodes
         .iter()
-        .map(|ep| (ep.team_return, ep.steps as f64, ep.deliveries as f64))
+        .map(|ep| Outcome {
+            team_return: ep.team_return,
+            steps: ep.steps,
+            collected: ep.deliveries,
+        })
         .collect();
     Ok(condition_result(&outcomes, Some(quality.finish(true))))
 }

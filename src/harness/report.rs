@@ -220,22 +220,29 @@ pub(super) fn end_step<B: TestBed>(
     Ok(())
 }
 
-/// One condition's figures from its episodes' (team return, steps, foods collected
-/// or shelves delivered), in episode order.
+/// What one episode of a condition ended with.
+pub(super) struct Outcome {
+    /// The team return (sum over agents).
+    pub team_return: f64,
+    /// Steps taken.
+    pub steps: u64,
+    /// Foods collected (LBF) or shelves delivered (RWARE).
+    pub collected: usize,
+}
+
+/// One condition's figures from its episodes' outcomes, in episode order.
 pub(super) fn condition_result(
-    episodes: &[(f64, f64, f64)],
+    episodes: &[Outcome],
     estimation: Option<EstimationStats>,
 ) -> ConditionResult {
-    let returns: Vec<f64> = episodes.iter().map(|e| e.0).collect();
+    let returns: Vec<f64> = episodes.iter().map(|e| e.team_return).collect();
     let summary = MeanCi::of(&returns);
-    let mean = |f: fn(&(f64, f64, f64)) -> f64| {
-        episodes.iter().map(f).sum::<f64>() / episodes.len() as f64
-    };
+    let mean = |f: fn(&Outcome) -> f64| episodes.iter().map(f).sum::<f64>() / episodes.len() as f64;
     ConditionResult {
         mean_return: summary.mean,
         ci95: summary.ci95,
-        mean_length: mean(|e| e.1),
-        mean_foods: mean(|e| e.2),
+        mean_length: mean(|e| e.steps as f64),
+        mean_foods: mean(|e| e.collected as f64),
         estimation,
         episode_returns: returns,
     }
