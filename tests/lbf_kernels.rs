@@ -393,6 +393,22 @@ fn check_motion_and_logits(
         simd.logits_from_with(neg, &a, from, &joint, &mut part, &mut ());
         prop_assert_eq!(bits(&part[from..]), bits(&ga[from..]), "from {}", from);
     }
+    // The listed particles' logits (a proposal's every k-th copy, a short last group, a
+    // particle listed in lanes of its own) are the whole batch's there.
+    for (start, step) in [(0, 1), (1, 3), (j / 2, 7), (j - 1, 1)] {
+        let list: Vec<u32> = (start..j).step_by(step).map(|i| i as u32).collect();
+        let mut part = vec![f32::NAN; j];
+        simd.logits_listed_with(neg, &a, &list, &joint, &mut part, &mut ());
+        for &i in &list {
+            let i = i as usize;
+            prop_assert_eq!(part[i].to_bits(), ga[i].to_bits(), "listed {}", i);
+        }
+        let unlisted = (0..j).filter(|i| !list.contains(&(*i as u32)));
+        prop_assert!(
+            unlisted.into_iter().all(|i| part[i].is_nan()),
+            "an unlisted logit written"
+        );
+    }
     Ok(())
 }
 
@@ -472,7 +488,9 @@ fn whole_updates_of_the_simd_and_scalar_filters_agree_particle_for_particle() {
         };
         let mut a = ParticleFilter::new(simd.clone(), config, 0, &obs).unwrap();
         let mut b = ParticleFilter::new(scalar, config, 0, &obs).unwrap();
-        for step in 0..6 {
+        // Past the guided filter's first 16 updates, its proposals reach only some
+        // copies, and only those are weighed at once (the listed logits).
+        for step in 0..20 {
             let actions: Vec<Action> = (0..n).map(|k| Action::ALL[(step + 2 * k) % 6]).collect();
             env.step(&actions).unwrap();
             env.joint_vector_observation_into(&mut clean);

@@ -1,6 +1,6 @@
 //! The seam between the filter and a test bed: batched kernels over a particle batch.
 
-use super::variant::{LogitKernel, Proposal};
+use super::variant::{LogitKernel, Proposal, Proposed};
 use rand_xoshiro::Xoshiro256PlusPlus;
 use std::ops::Range;
 use wide::u32x8;
@@ -149,8 +149,9 @@ pub trait Model: Clone + Send + Sync {
     /// The guided variant's proposal: a fraction `plan.share` of the particles of
     /// `slots` (fresh copies) moved toward the current joint observation as `plan`
     /// says, each kept a reachable state. `reading_sum` is the sum of the joint
-    /// observations since the start, `plan.readings` of them. The default moves nothing (a model without
-    /// a proposal).
+    /// observations since the start, `plan.readings` of them. Returns the slots the plan
+    /// reached (moved or not), which the filter then weighs against the observation.
+    /// The default moves nothing and reaches none (a model without a proposal).
     fn propose(
         &self,
         _batch: &mut Self::Batch,
@@ -159,7 +160,8 @@ pub trait Model: Clone + Send + Sync {
         _reading_sum: &[f32],
         _plan: Proposal,
         _rng: &mut Xoshiro256PlusPlus,
-    ) {
+    ) -> Proposed {
+        Proposed::NONE
     }
     /// Whether [`Model::compact`] reads `kept.indices` (when false the filter leaves the
     /// list empty and saves writing it; the mask is always there).
@@ -214,10 +216,11 @@ pub trait Model: Clone + Send + Sync {
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
         unchanged: &mut [bool],
-    ) {
+    ) -> Proposed {
         let n = slots.len();
-        self.propose(batch, slots, joint_obs, reading_sum, plan, rng);
+        let reached = self.propose(batch, slots, joint_obs, reading_sum, plan, rng);
         unchanged[..n].fill(false);
+        reached
     }
     /// [`Model::logits_with`] for the particles of `list` only: `logits[i]` for each
     /// listed `i` as `logits_with` writes it, while the others may be overwritten with

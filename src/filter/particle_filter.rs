@@ -6,8 +6,8 @@ use super::phases::{Lap, Phase, PhaseTimes};
 use super::select::{list_marked, mark_at_most, pack_kept, threshold_key};
 use super::twins::{ClassSlots, Twins, copy_from_firsts, list_firsts};
 use super::variant::{
-    Guided, LogitKernel, Variant, accumulate_weights, accumulate_weights_keeping, reweigh_copies,
-    subtract_sources, systematic, weights_of_sources,
+    Guided, LogitKernel, Variant, accumulate_weights, accumulate_weights_by_ratio, reweigh_copies,
+    reweigh_listed, subtract_sources, systematic, weights_of_sources,
 };
 use super::weights::blend_weights;
 use crate::rng::stream;
@@ -116,8 +116,8 @@ pub struct Scratch<T = ()> {
     classes: ClassSlots,
     /// Per copy, whether the refill left it equal to its source.
     unchanged: Vec<bool>,
-    /// The slots whose logits an update computes when it knows twins: the classes'
-    /// firsts, and in the guided refill the changed copies.
+    /// The slots whose logits an update computes when it knows twins (the classes'
+    /// firsts), and in the guided refill the copies weighed at once.
     listed: Vec<u32>,
     /// The model's tables.
     model: T,
@@ -191,7 +191,6 @@ impl<T> Scratch<T> {
         let j = particles;
         if twins && self.unchanged.len() != j {
             self.unchanged = vec![false; j];
-            self.listed = vec![0; j];
             self.classes.fit(j);
         }
         if self.slots.len() == j && self.logits.len() == j {
@@ -205,6 +204,7 @@ impl<T> Scratch<T> {
         self.sources = vec![0; j];
         self.slots = (0..j as u32).collect();
         self.raw = vec![0.0; j];
+        self.listed = vec![0; j];
     }
 }
 
@@ -595,7 +595,7 @@ impl<M: Model> ParticleFilter<M> {
                 &self.config.mutation,
                 &mut self.rng,
             );
-            self.model.propose(
+            let reached = self.model.propose(
                 &mut self.front,
                 kept..j,
                 joint_obs,
@@ -603,15 +603,32 @@ impl<M: Model> ParticleFilter<M> {
                 plan,
                 &mut self.rng,
             );
-            weigh_copies(
-                &self.model,
-                &self.front,
-                &mut self.weights,
-                &s.sources[..j - kept],
-                (&mut s.logits, &s.raw, &mut s.model),
-                joint_obs,
-                g.scale,
-            );
+            if reached.covers(kept..j) {
+                weigh_copies(
+                    &self.model,
+                    &self.front,
+                    &mut self.weights,
+                    &s.sources[..j - kept],
+                    (&mut s.logits, &s.raw, &mut s.model),
+                    joint_obs,
+                    g.scale,
+                );
+            } else {
+                let mut n = 0;
+                for i in reached.slots() {
+                    s.listed[n] = i as u32;
+                    n += 1;
+                }
+                weigh_listed(
+                    &self.model,
+                    &self.front,
+                    &mut self.weights,
+                    (&s.listed[..n], &s.sources[..j - kept]),
+                    (&mut s.logits, &s.raw, &mut s.model),
+                    joint_obs,
+                    g.scale,
+                );
+            }
             return;
         }
         let unchanged = &mut s.unchanged[..j - kept];
@@ -623,7 +640,7 @@ impl<M: Model> ParticleFilter<M> {
             &mut self.rng,
             unchanged,
         );
-        self.model.propose_marking(
+        let reached = self.model.propose_marking(
             &mut self.front,
             kept..j,
             joint_obs,
@@ -632,6 +649,27 @@ impl<M: Model> ParticleFilter<M> {
             &mut self.rng,
             unchanged,
         );
+        if !reached.covers(kept..j) {
+            // Only the reached copies are weighed, and of those, a copy equal to its
+            // source would take its weight as it is: the changed reached ones.
+            let mut n = 0;
+            for i in reached.slots() {
+                s.listed[n] = i as u32;
+                n += usize::from(!unchanged[i - kept]);
+            }
+            weigh_listed(
+                &self.model,
+                &self.front,
+                &mut self.weights,
+                (&s.listed[..n], &s.sources[..j - kept]),
+                (&mut s.logits, &s.raw, &mut s.model),
+                joint_obs,
+                g.scale,
+            );
+            self.twins
+                .refill(&s.sources[..j - kept], kept, &s.unchanged[..j - kept]);
+            return;
+        }
         // A copy equal to its source has its source's logit: only the changed are computed.
         let mut n = 0;
         for (i, &same) in (kept..j).zip(unchanged.iter()) {
@@ -731,7 +769,7 @@ impl<M: Model> ParticleFilter<M> {
             &mut self.rng,
         );
         if let Some(g) = guided {
-            self.model.propose(
+            let reached = self.model.propose(
                 &mut back.batch,
                 kept..j,
                 joint_obs,
@@ -740,15 +778,32 @@ impl<M: Model> ParticleFilter<M> {
                 &mut self.rng,
             );
             // The copies' sources are slots of the previous front, which `raw` follows.
-            weigh_copies(
-                &self.model,
-                &back.batch,
-                &mut back.weights,
-                &back.gather[kept..],
-                (&mut s.logits, &s.raw, &mut s.model),
-                joint_obs,
-                g.scale,
-            );
+            if reached.covers(kept..j) {
+                weigh_copies(
+                    &self.model,
+                    &back.batch,
+                    &mut back.weights,
+                    &back.gather[kept..],
+                    (&mut s.logits, &s.raw, &mut s.model),
+                    joint_obs,
+                    g.scale,
+                );
+            } else {
+                let mut n = 0;
+                for i in reached.slots() {
+                    s.listed[n] = i as u32;
+                    n += 1;
+                }
+                weigh_listed(
+                    &self.model,
+                    &back.batch,
+                    &mut back.weights,
+                    (&s.listed[..n], &back.gather[kept..]),
+                    (&mut s.logits, &s.raw, &mut s.model),
+                    joint_obs,
+                    g.scale,
+                );
+            }
         }
         std::mem::swap(&mut self.front, &mut back.batch);
         std::mem::swap(&mut self.weights, &mut back.weights);
@@ -850,10 +905,33 @@ fn weigh_copies<M: Model>(
     reweigh_copies(weights, kept, &mut logits[kept..j], scale);
 }
 
-/// [`accumulate_weights_keeping`], kept out of line so that profiles see the phase.
+/// [`weigh_copies`] for the listed copies only (slots `K..J`, ascending; `sources`
+/// holds every copy's source), when the proposals reached only some: each listed
+/// copy is weighed by its likelihood ratio to its source ([`reweigh_listed`]), and
+/// the others keep their source's weight times the copy weight.
+fn weigh_listed<M: Model>(
+    model: &M,
+    batch: &M::Batch,
+    weights: &mut [f32],
+    (listed, sources): (&[u32], &[u32]),
+    (logits, raw, model_scratch): (&mut [f32], &[f32], &mut M::Scratch),
+    joint_obs: &[f32],
+    scale: f32,
+) {
+    let kept = weights.len() - sources.len();
+    let kernel = LogitKernel::NegSquaredDistance;
+    model.logits_listed_with(kernel, batch, listed, joint_obs, logits, model_scratch);
+    for &i in listed {
+        let i = i as usize;
+        logits[i] -= raw[sources[i - kept] as usize];
+    }
+    reweigh_listed(weights, listed, logits, scale);
+}
+
+/// [`accumulate_weights_by_ratio`], kept out of line so that profiles see the phase.
 #[inline(never)]
 fn accumulate(weights: &mut [f32], logits: &[f32], scratch: &mut [f32], scale: f32) -> f32 {
-    accumulate_weights_keeping(weights, logits, scratch, scale)
+    accumulate_weights_by_ratio(weights, logits, scratch, scale)
 }
 
 /// [`blend_weights`], kept out of line so that profiles (callgrind) see the phase.

@@ -10,6 +10,8 @@
 //! current observation.
 
 use super::weights::{exp_nonpositive, ln_normal};
+use std::iter::StepBy;
+use std::ops::Range;
 use wide::f32x8;
 
 /// The filter's variant.
@@ -118,7 +120,7 @@ impl Guided {
         Self {
             scale: tempering / (2.0 * s * s),
             copy_weight: 0.3,
-            propose: 0.1,
+            propose: 0.05,
             propose_early: PROPOSE_EARLY,
             propose_burst: PROPOSE_BURST,
             rebuild: REBUILD,
@@ -199,6 +201,48 @@ pub fn proposal_stride(rate: f32) -> Option<usize> {
     (rate > 0.0).then(|| (1.0 / rate).round().max(1.0) as usize)
 }
 
+/// The copies a proposal reached ([`crate::filter::Model::propose`]): every
+/// `stride`-th slot from `first`, below `end`. Only these are weighed against the
+/// reading that selected their sources; a copy that only the blind mutation moved
+/// keeps its source's weight times the copy weight until the next reading weighs it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Proposed {
+    /// The first slot reached.
+    pub first: usize,
+    /// The distance between the slots reached (at least 1).
+    pub stride: usize,
+    /// The end of the slots (exclusive).
+    pub end: usize,
+}
+
+impl Proposed {
+    /// No slot.
+    pub const NONE: Proposed = Proposed {
+        first: 0,
+        stride: 1,
+        end: 0,
+    };
+
+    /// Every slot of `slots`.
+    pub fn all(slots: Range<usize>) -> Self {
+        Self {
+            first: slots.start,
+            stride: 1,
+            end: slots.end,
+        }
+    }
+
+    /// The slots reached, ascending.
+    pub fn slots(self) -> StepBy<Range<usize>> {
+        (self.first..self.end.max(self.first)).step_by(self.stride.max(1))
+    }
+
+    /// Whether every slot of `slots` was reached.
+    pub fn covers(self, slots: Range<usize>) -> bool {
+        slots.is_empty() || (self.stride == 1 && self.first <= slots.start && self.end >= slots.end)
+    }
+}
+
 /// What [`crate::filter::Model::logits_with`] computes per particle.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LogitKernel {
@@ -248,6 +292,67 @@ pub fn accumulate_weights_keeping(
     exp_shifted(weights, scratch, max)
 }
 
+/// [`accumulate_weights_keeping`] by ratios, one `exp` per particle and no `ln`:
+/// `w_i <- w_i exp(scale logit_i - m) / c`, with `m = max_k scale logit_k` and `c`
+/// the largest product, so the largest weight is again 1 (the same weights up to
+/// rounding), each held at the floor `exp` gives at -87, as on the log path. Where the
+/// reading disfavours every heavy particle (the largest product below 2^-40), the
+/// products would lose the light particles to f32's range, and the log path
+/// ([`accumulate_weights_keeping`]) runs instead. `scratch` (at least as long as
+/// `weights`) is overwritten; `logits` is not. Returns `min_i w_i`.
+pub fn accumulate_weights_by_ratio(
+    weights: &mut [f32],
+    logits: &[f32],
+    scratch: &mut [f32],
+    scale: f32,
+) -> f32 {
+    let j = weights.len();
+    let (logits, products) = (&logits[..j], &mut scratch[..j]);
+    let scale8 = f32x8::splat(scale);
+    let (lc, lt) = logits.as_chunks::<8>();
+    let mut top8 = f32x8::splat(f32::NEG_INFINITY);
+    for l in lc {
+        top8 = top8.fast_max(f32x8::from(*l) * scale8);
+    }
+    let top = lt.iter().fold(lanes_max(top8), |m, &l| m.max(l * scale));
+    let top8 = f32x8::splat(top);
+    let (wc, wt) = weights.as_chunks::<8>();
+    let (pc, pt) = products.as_chunks_mut::<8>();
+    let mut largest8 = f32x8::splat(0.0);
+    for ((w, l), p) in wc.iter().zip(lc).zip(pc.iter_mut()) {
+        let v = f32x8::from(*w) * exp_nonpositive(f32x8::from(*l) * scale8 - top8);
+        *p = v.to_array();
+        largest8 = largest8.fast_max(v);
+    }
+    let mut largest = lanes_max(largest8);
+    for ((w, l), p) in wt.iter().zip(lt).zip(pt.iter_mut()) {
+        *p = w * (l * scale - top).exp();
+        largest = largest.max(*p);
+    }
+    if largest.is_nan() || largest < LARGEST_PRODUCT {
+        return accumulate_weights_keeping(weights, logits, scratch, scale);
+    }
+    let floor8 = exp_nonpositive(f32x8::splat(-87.0));
+    let inv8 = f32x8::splat(1.0 / largest);
+    let mut min8 = f32x8::splat(f32::INFINITY);
+    let (wc, wt) = weights.as_chunks_mut::<8>();
+    for (w, p) in wc.iter_mut().zip(pc.iter()) {
+        let v = (f32x8::from(*p) * inv8).fast_max(floor8);
+        *w = v.to_array();
+        min8 = min8.fast_min(v);
+    }
+    let floor = floor8.to_array()[0];
+    let mut min = min8.to_array().into_iter().fold(f32::INFINITY, f32::min);
+    for (w, p) in wt.iter_mut().zip(pt.iter()) {
+        *w = (p / largest).max(floor);
+        min = min.min(*w);
+    }
+    min
+}
+
+/// Below this largest product, [`accumulate_weights_by_ratio`] takes the log path.
+const LARGEST_PRODUCT: f32 = 1.0 / (1u64 << 40) as f32;
+
 /// The guided copies weighed by the current observation as well: copy t's weight (its
 /// source's times the copy weight, in `weights[kept + t]`) times `exp(scale * delta[t])`,
 /// where `delta[t]` is the copy's logit minus its source's. A copy then heavier than 1
@@ -262,6 +367,32 @@ pub fn reweigh_copies(weights: &mut [f32], kept: usize, delta: &mut [f32], scale
         for w in front {
             *w *= shrink;
         }
+    }
+}
+
+/// [`reweigh_copies`] for the listed copies only: copy slot `i` of `listed` (each at
+/// least `kept`) takes `delta[i]`, its logit minus its source's, and every other weight
+/// is as it was, unless a listed copy then weighs more than 1: it becomes the new 1 and
+/// every weight is divided by it. Scalar, one `exp` per listed copy: the list is a few
+/// copies in ten or twenty. The ratio is taken in f64 and a weight held to `f32::MAX`
+/// before the division (a copy more than e^88 times the heaviest weight, which would
+/// leave every other weight below f32's normal range anyway). `delta` is overwritten.
+pub fn reweigh_listed(weights: &mut [f32], listed: &[u32], delta: &mut [f32], scale: f32) {
+    let mut max = 1.0f32;
+    for &i in listed {
+        let i = i as usize;
+        let w = f64::from(weights[i]) * (f64::from(scale) * f64::from(delta[i])).exp();
+        delta[i] = w.min(f64::from(f32::MAX)) as f32;
+        max = max.max(delta[i]);
+    }
+    if max > 1.0 {
+        for w in weights.iter_mut() {
+            *w /= max;
+        }
+    }
+    for &i in listed {
+        let i = i as usize;
+        weights[i] = delta[i] / max;
     }
 }
 
@@ -506,6 +637,74 @@ mod tests {
         for (got, want) in w.iter().zip(want) {
             assert!((f64::from(*got) - want).abs() <= 1e-6 * want, "{w:?}");
         }
+    }
+
+    #[test]
+    fn accumulating_by_ratio_gives_the_log_paths_weights_and_falls_back_to_it() {
+        // 21 particles (two 8-lane chunks and a tail), weights and logits of either
+        // sign's spread: the ratio path's weights are the log path's to rounding, the
+        // largest is 1, and the logits are left as they were.
+        let w0: Vec<f32> = (0..21).map(|i| 1.0 / (1.0 + (i * 7 % 5) as f32)).collect();
+        let l: Vec<f32> = (0..21).map(|i| -0.37 * ((i * 3) % 11) as f32).collect();
+        let (mut by_log, mut scratch) = (w0.clone(), vec![0.0; 21]);
+        let min_log = accumulate_weights_keeping(&mut by_log, &l, &mut scratch, 1.7);
+        let mut by_ratio = w0.clone();
+        let min_ratio = accumulate_weights_by_ratio(&mut by_ratio, &l, &mut scratch, 1.7);
+        for (a, b) in by_ratio.iter().zip(&by_log) {
+            assert!((a - b).abs() <= 4e-7 * b.max(1e-30), "{a} vs {b}");
+        }
+        assert!((min_ratio - min_log).abs() <= 4e-7 * min_log);
+        assert_eq!(by_ratio.iter().copied().fold(0.0, f32::max), 1.0);
+        // The reading far against every heavy particle: the only good logit is on a
+        // weight of 1e-20 and the others are e^-60 behind it, so the largest product is
+        // below 2^-40, the log path's weights come out bit for bit, and the light
+        // particle (ln 1e-20 = -46 against -60) is the new 1.
+        let mut w = vec![1.0f32; 16];
+        w[5] = 1e-20;
+        let mut l = vec![-60.0f32; 16];
+        l[5] = 0.0;
+        let (mut by_log, mut by_ratio) = (w.clone(), w.clone());
+        accumulate_weights_keeping(&mut by_log, &l, &mut scratch, 1.0);
+        accumulate_weights_by_ratio(&mut by_ratio, &l, &mut scratch, 1.0);
+        assert_eq!(by_ratio, by_log);
+        assert_eq!(by_ratio[5], 1.0);
+    }
+
+    #[test]
+    fn listed_copies_alone_carry_their_likelihood_ratio_by_hand() {
+        // Kept 1 and 0.5; copies 0.3 and 0.15 at slots 2 and 3; only slot 3 listed,
+        // with delta ln(2) / 0.5: it doubles to 0.3, and the rest stay as they were.
+        let mut w = vec![1.0f32, 0.5, 0.3, 0.15];
+        let mut delta = vec![0.0, 0.0, 7.0, 2f32.ln() / 0.5];
+        reweigh_listed(&mut w, &[3], &mut delta, 0.5);
+        assert_eq!(&w[..3], &[1.0, 0.5, 0.3]);
+        assert!((w[3] - 0.3).abs() <= 1e-7, "{w:?}");
+        // A listed copy at 0.3 e^5 = 44.5 becomes the largest weight, 1, and every
+        // other weight, listed or not, is divided by 44.5.
+        let mut w = vec![1.0f32, 0.5, 0.3, 0.15];
+        let mut delta = vec![0.0, 0.0, 10.0, 0.0];
+        reweigh_listed(&mut w, &[2, 3], &mut delta, 0.5);
+        let top = 0.3f64 * 5f64.exp();
+        let want = [1.0 / top, 0.5 / top, 1.0, 0.15 / top];
+        for (got, want) in w.iter().zip(want) {
+            assert!((f64::from(*got) - want).abs() <= 1e-6 * want, "{w:?}");
+        }
+    }
+
+    #[test]
+    fn proposed_slots_are_every_stride_th_from_the_first() {
+        let every_third = Proposed {
+            first: 11,
+            stride: 3,
+            end: 20,
+        };
+        assert_eq!(every_third.slots().collect::<Vec<_>>(), [11, 14, 17]);
+        assert!(!every_third.covers(10..20));
+        assert!(Proposed::all(10..20).covers(10..20));
+        assert_eq!(Proposed::all(10..20).slots().count(), 10);
+        assert_eq!(Proposed::NONE.slots().count(), 0);
+        assert!(!Proposed::NONE.covers(10..20));
+        assert!(Proposed::NONE.covers(5..5));
     }
 
     #[test]

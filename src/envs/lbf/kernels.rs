@@ -9,7 +9,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::lanes::{IntLanes, Lanes};
-use super::particles::LbfColumns;
+use super::particles::{LbfColumns, MAX_ENTITIES};
 use super::state::Action;
 use crate::columns::{LaneView, LaneWindow};
 use crate::filter::LogitKernel;
@@ -480,6 +480,102 @@ fn logits_groups<
         let p = IntLanes::<L, A, G>::load(|c| L::load(window.get(c)), (n, nf));
         let values = logit_group::<L, A, G, LUT>(&p, inputs, (n, nf));
         store_logits::<L>(&values, out, start, particles);
+    }
+}
+
+/// [`logits`] for the particles of `list` only: `out[i]` for each listed `i`, the bits
+/// [`logits`] gives it; the rest of `out` is not written. The listed particles' bytes
+/// are gathered into lanes, `L::WIDTH` at a time (a short last group repeats its first
+/// particle), and observed by the same group kernel: for a list of a few particles in
+/// ten or twenty, far less work than every group of the batch.
+///
+/// # Panics
+/// If a listed index is not below the batch's length, or `out` is shorter than it.
+pub fn logits_listed(
+    shape: &KernelShape,
+    kernel: LogitKernel,
+    batch: &LbfColumns,
+    list: &[u32],
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    assert!(
+        list.iter()
+            .all(|&i| (i as usize) < batch.len() && (i as usize) < out.len()),
+        "listed particle out of range"
+    );
+    dispatch!(
+        shape,
+        listed_impl(shape, kernel, batch, list, joint_obs, out)
+    )
+}
+
+fn listed_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
+    shape: &KernelShape,
+    kernel: LogitKernel,
+    batch: &LbfColumns,
+    list: &[u32],
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    let (lut, tables) = entry_tables::<N, F>(shape, joint_obs);
+    match (shape.byte_lanes(), lut) {
+        (true, true) => listed_groups::<i8x32, N, F, A, G, true>(
+            shape, kernel, batch, list, &tables, joint_obs, out,
+        ),
+        (true, false) => listed_groups::<i8x32, N, F, A, G, false>(
+            shape, kernel, batch, list, &tables, joint_obs, out,
+        ),
+        (false, true) => listed_groups::<i16x16, N, F, A, G, true>(
+            shape, kernel, batch, list, &tables, joint_obs, out,
+        ),
+        (false, false) => listed_groups::<i16x16, N, F, A, G, false>(
+            shape, kernel, batch, list, &tables, joint_obs, out,
+        ),
+    }
+}
+
+/// The loop of [`logits_listed`] over groups of `L::WIDTH` listed particles.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn listed_groups<
+    L: Lanes,
+    const N: usize,
+    const F: usize,
+    const A: usize,
+    const G: usize,
+    const LUT: bool,
+>(
+    shape: &KernelShape,
+    kernel: LogitKernel,
+    batch: &LbfColumns,
+    list: &[u32],
+    tables: &[[u32x8; LUT_ENTRIES]; LUT_AGENTS],
+    joint_obs: &[f32],
+    out: &mut [f32],
+) {
+    let (n, nf) = counts::<N, F>(shape);
+    assert_eq!(3 * (n + nf), batch.columns(), "batch and shape differ");
+    let inputs = LogitInputs::<L>::new(shape, kernel, tables, joint_obs);
+    let (stride, bytes) = (batch.stride(), batch.bytes());
+    // One lane vector's bytes per column (at most MAX_ENTITIES agents and food slots).
+    let mut gathered = [[0u8; 32]; 3 * 2 * MAX_ENTITIES];
+    for group in list.chunks(L::WIDTH) {
+        let mut at = [group[0] as usize; 32];
+        for (a, &i) in at.iter_mut().zip(group) {
+            *a = i as usize;
+        }
+        for (c, lanes) in gathered.iter_mut().enumerate().take(3 * (n + nf)) {
+            let col = &bytes[c * stride..(c + 1) * stride];
+            for (b, &i) in lanes.iter_mut().zip(&at).take(L::WIDTH) {
+                *b = col[i];
+            }
+        }
+        let p = IntLanes::<L, A, G>::load(|c| L::load(&gathered[c]), (n, nf));
+        let values = logit_group::<L, A, G, LUT>(&p, &inputs, (n, nf));
+        for (&i, &v) in group.iter().zip(&values) {
+            out[i as usize] = v;
+        }
     }
 }
 

@@ -16,7 +16,9 @@ use super::spawn::PriorDraws;
 use super::state::{Action, LbfState};
 use crate::columns::LaneWindow;
 use crate::filter::noise::unit;
-use crate::filter::{EntityGroup, Kept, LogitKernel, Model, MutationRates, ObsLayout, Proposal};
+use crate::filter::{
+    EntityGroup, Kept, LogitKernel, Model, MutationRates, ObsLayout, Proposal, Proposed,
+};
 use crate::rng::uniform_index;
 use rand_xoshiro::Xoshiro256PlusPlus;
 use rand_xoshiro::rand_core::Rng;
@@ -221,7 +223,7 @@ impl LbfModel {
         reading_sum: &[f32],
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
-    ) {
+    ) -> Proposed {
         kernels::dispatch!(
             self.shape,
             propose_copies_shaped(self, batch, slots, joint_obs, reading_sum, plan, rng)
@@ -577,7 +579,7 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
     reading_sum: &[f32],
     plan: Proposal,
     rng: &mut Xoshiro256PlusPlus,
-) {
+) -> Proposed {
     // Whether views carry agent levels sets a view's length: as a constant, the loops
     // over a view unroll.
     let propose = if model.shape.levels {
@@ -585,7 +587,7 @@ fn propose_copies_shaped<const N: usize, const F: usize, const A: usize, const G
     } else {
         propose_copies_viewed::<N, F, false>
     };
-    propose(model, batch, slots, joint_obs, reading_sum, plan, rng);
+    propose(model, batch, slots, joint_obs, reading_sum, plan, rng)
 }
 
 /// [`propose_copies_shaped`] for views with (`LEVELS`) or without agent levels.
@@ -597,7 +599,7 @@ fn propose_copies_viewed<const N: usize, const F: usize, const LEVELS: bool>(
     reading_sum: &[f32],
     plan: Proposal,
     rng: &mut Xoshiro256PlusPlus,
-) {
+) -> Proposed {
     let (n, nf) = kernels::counts::<N, F>(&model.shape);
     let params = model.mutation_params(&MutationRates::default());
     let shape = guide::ViewShape {
@@ -608,7 +610,7 @@ fn propose_copies_viewed<const N: usize, const F: usize, const LEVELS: bool>(
     // Every copy, mutated or not, within the spawn rule's food levels.
     mutation::fit_food_levels_columns(&params, batch, slots.clone());
     let Some(stride) = crate::filter::proposal_stride(plan.share) else {
-        return;
+        return Proposed::NONE;
     };
     let levels = model.levels_read(reading_sum, plan.readings);
     // The stream as a local, so that its state stays out of memory between draws
@@ -651,6 +653,11 @@ fn propose_copies_viewed<const N: usize, const F: usize, const LEVELS: bool>(
         }
     }
     *caller = stream;
+    Proposed {
+        first,
+        stride,
+        end: slots.end,
+    }
 }
 
 /// [`Model::refill`] for `N` agents and `F` food slots (`DYN`: the shape's counts):
@@ -816,6 +823,19 @@ impl Model for LbfModel {
         kernels::logits_from(&self.shape, kernel, batch, from, joint_obs, logits);
     }
 
+    /// The listed particles' bytes gathered into lanes ([`kernels::logits_listed`]).
+    fn logits_listed_with(
+        &self,
+        kernel: LogitKernel,
+        batch: &LbfColumns,
+        list: &[u32],
+        joint_obs: &[f32],
+        logits: &mut [f32],
+        _scratch: &mut (),
+    ) {
+        kernels::logits_listed(&self.shape, kernel, batch, list, joint_obs, logits);
+    }
+
     /// One pass: each group of lanes moved and observed while in registers.
     fn motion_logits_with(
         &self,
@@ -837,8 +857,8 @@ impl Model for LbfModel {
         reading_sum: &[f32],
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
-    ) {
-        self.propose_copies(batch, slots, joint_obs, reading_sum, plan, rng);
+    ) -> Proposed {
+        self.propose_copies(batch, slots, joint_obs, reading_sum, plan, rng)
     }
 
     /// The compaction works from the mask alone.
@@ -1043,9 +1063,9 @@ impl Model for LbfScalarModel {
         reading_sum: &[f32],
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
-    ) {
+    ) -> Proposed {
         self.inner
-            .propose_copies(batch, slots, joint_obs, reading_sum, plan, rng);
+            .propose_copies(batch, slots, joint_obs, reading_sum, plan, rng)
     }
 
     fn gather(&self, src: &LbfColumns, indices: &[u32], dst: &mut LbfColumns) {

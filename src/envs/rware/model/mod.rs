@@ -35,7 +35,7 @@ use super::particles::{
     ParticleFields, RwareColumns, RwareParticle, RwareShape, X, Y, bit, set_bit, splitmix,
 };
 use super::state::{Action, Cell, RwareState};
-use crate::filter::{Kept, LogitKernel, Model, MutationRates, Proposal, proposal_stride};
+use crate::filter::{Kept, LogitKernel, Model, MutationRates, Proposal, Proposed, proposal_stride};
 use crate::rng::uniform_index;
 use crate::simd::{gather_words, gather_words_pow2};
 
@@ -263,9 +263,9 @@ impl RwareModel {
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
         mut unchanged: Option<&mut [bool]>,
-    ) {
+    ) -> Proposed {
         let Some(stride) = proposal_stride(plan.share) else {
-            return;
+            return Proposed::NONE;
         };
         let first = slots.start + uniform_index(rng, stride);
         let mut lane = batch.lane(first);
@@ -277,6 +277,11 @@ impl RwareModel {
                     marks[i - slots.start] = false;
                 }
             }
+        }
+        Proposed {
+            first,
+            stride,
+            end: slots.end,
         }
     }
 }
@@ -420,8 +425,8 @@ impl Model for RwareModel {
         _reading_sum: &[f32],
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
-    ) {
-        self.propose_copies(batch, slots, joint_obs, plan, rng, None);
+    ) -> Proposed {
+        self.propose_copies(batch, slots, joint_obs, plan, rng, None)
     }
 
     fn propose_marking(
@@ -433,8 +438,8 @@ impl Model for RwareModel {
         plan: Proposal,
         rng: &mut Xoshiro256PlusPlus,
         unchanged: &mut [bool],
-    ) {
-        self.propose_copies(batch, slots, joint_obs, plan, rng, Some(unchanged));
+    ) -> Proposed {
+        self.propose_copies(batch, slots, joint_obs, plan, rng, Some(unchanged))
     }
 
     fn logits_listed_with(

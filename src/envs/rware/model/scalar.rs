@@ -148,7 +148,7 @@ impl Model for RwareScalarModel {
         reading_sum: &[f32],
         plan: crate::filter::Proposal,
         rng: &mut Xoshiro256PlusPlus,
-    ) {
+    ) -> Proposed {
         // The proposal is per particle already: the batched model's own.
         self.inner
             .propose(batch, slots, joint_obs, reading_sum, plan, rng)
