@@ -6,8 +6,8 @@ use super::phases::{Lap, Phase, PhaseTimes};
 use super::select::{list_marked, mark_at_most, pack_kept, threshold_key};
 use super::twins::{ClassSlots, Twins, copy_from_firsts, list_firsts};
 use super::variant::{
-    Guided, LogitKernel, Variant, accumulate_weights, accumulate_weights_by_ratio, reweigh_copies,
-    reweigh_listed, subtract_sources, systematic, weights_of_sources,
+    Guided, LogitKernel, Proposed, Variant, accumulate_weights, accumulate_weights_by_ratio,
+    reweigh_copies, reweigh_listed, subtract_sources, systematic, weights_of_sources,
 };
 use super::weights::blend_weights;
 use crate::rng::stream;
@@ -603,32 +603,15 @@ impl<M: Model> ParticleFilter<M> {
                 plan,
                 &mut self.rng,
             );
-            if reached.covers(kept..j) {
-                weigh_copies(
-                    &self.model,
-                    &self.front,
-                    &mut self.weights,
-                    &s.sources[..j - kept],
-                    (&mut s.logits, &s.raw, &mut s.model),
-                    joint_obs,
-                    g.scale,
-                );
-            } else {
-                let mut n = 0;
-                for i in reached.slots() {
-                    s.listed[n] = i as u32;
-                    n += 1;
-                }
-                weigh_listed(
-                    &self.model,
-                    &self.front,
-                    &mut self.weights,
-                    (&s.listed[..n], &s.sources[..j - kept]),
-                    (&mut s.logits, &s.raw, &mut s.model),
-                    joint_obs,
-                    g.scale,
-                );
-            }
+            weigh_reached(
+                &self.model,
+                &self.front,
+                &mut self.weights,
+                (reached, &s.sources[..j - kept]),
+                (&mut s.logits, &s.raw, &mut s.model, &mut s.listed),
+                joint_obs,
+                g.scale,
+            );
             return;
         }
         let unchanged = &mut s.unchanged[..j - kept];
@@ -778,32 +761,15 @@ impl<M: Model> ParticleFilter<M> {
                 &mut self.rng,
             );
             // The copies' sources are slots of the previous front, which `raw` follows.
-            if reached.covers(kept..j) {
-                weigh_copies(
-                    &self.model,
-                    &back.batch,
-                    &mut back.weights,
-                    &back.gather[kept..],
-                    (&mut s.logits, &s.raw, &mut s.model),
-                    joint_obs,
-                    g.scale,
-                );
-            } else {
-                let mut n = 0;
-                for i in reached.slots() {
-                    s.listed[n] = i as u32;
-                    n += 1;
-                }
-                weigh_listed(
-                    &self.model,
-                    &back.batch,
-                    &mut back.weights,
-                    (&s.listed[..n], &back.gather[kept..]),
-                    (&mut s.logits, &s.raw, &mut s.model),
-                    joint_obs,
-                    g.scale,
-                );
-            }
+            weigh_reached(
+                &self.model,
+                &back.batch,
+                &mut back.weights,
+                (reached, &back.gather[kept..]),
+                (&mut s.logits, &s.raw, &mut s.model, &mut s.listed),
+                joint_obs,
+                g.scale,
+            );
         }
         std::mem::swap(&mut self.front, &mut back.batch);
         std::mem::swap(&mut self.weights, &mut back.weights);
@@ -903,6 +869,42 @@ fn weigh_copies<M: Model>(
     model.logits_from_with(kernel, batch, kept, joint_obs, logits, model_scratch);
     subtract_sources(&mut logits[kept..j], raw, sources);
     reweigh_copies(weights, kept, &mut logits[kept..j], scale);
+}
+
+/// The copies (slots `K..J`, `sources` their sources) weighed against the reading that
+/// selected their sources, as far as the proposals `reached` them: all of them by
+/// [`weigh_copies`] when it reached every copy, else the reached ones listed in
+/// `listed` and [`weigh_listed`].
+fn weigh_reached<M: Model>(
+    model: &M,
+    batch: &M::Batch,
+    weights: &mut [f32],
+    (reached, sources): (Proposed, &[u32]),
+    (logits, raw, model_scratch, listed): (&mut [f32], &[f32], &mut M::Scratch, &mut [u32]),
+    joint_obs: &[f32],
+    scale: f32,
+) {
+    let kept = weights.len() - sources.len();
+    if reached.covers(kept..weights.len()) {
+        let parts = (logits, raw, model_scratch);
+        weigh_copies(model, batch, weights, sources, parts, joint_obs, scale);
+        return;
+    }
+    let mut n = 0;
+    for i in reached.slots() {
+        listed[n] = i as u32;
+        n += 1;
+    }
+    let parts = (logits, raw, model_scratch);
+    weigh_listed(
+        model,
+        batch,
+        weights,
+        (&listed[..n], sources),
+        parts,
+        joint_obs,
+        scale,
+    );
 }
 
 /// [`weigh_copies`] for the listed copies only (slots `K..J`, ascending; `sources`
