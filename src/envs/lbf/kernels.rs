@@ -92,6 +92,19 @@ macro_rules! dispatch {
 
 pub(crate) use dispatch;
 
+/// Calls `$loop::<L, N, F, A, G, LUT>` for the shape's lane type (`i8x32` when every
+/// value fits a byte lane, else `i16x16`) and whether the logits' table path applies.
+macro_rules! by_lanes_and_table {
+    ($byte_lanes:expr, $lut:expr, $loop:ident::<$n:ident, $f:ident, $a:ident, $g:ident>($($arg:expr),*)) => {
+        match ($byte_lanes, $lut) {
+            (true, true) => $loop::<i8x32, $n, $f, $a, $g, true>($($arg),*),
+            (true, false) => $loop::<i8x32, $n, $f, $a, $g, false>($($arg),*),
+            (false, true) => $loop::<i16x16, $n, $f, $a, $g, true>($($arg),*),
+            (false, false) => $loop::<i16x16, $n, $f, $a, $g, false>($($arg),*),
+        }
+    };
+}
+
 /// `for $j in 0..$n $body`, written out for n = 1..=4 so that `$j` is a constant in
 /// each copy (the observer's index then folds away in the agent-slot selects).
 macro_rules! unroll {
@@ -400,20 +413,11 @@ fn motion_logits_impl<const N: usize, const F: usize, const A: usize, const G: u
     out: &mut [f32],
 ) {
     let (lut, tables) = entry_tables::<N, F>(shape, joint_obs);
-    match (shape.byte_lanes(), lut) {
-        (true, true) => moved_logits::<i8x32, N, F, A, G, true>(
-            shape, kernel, batch, actions, &tables, joint_obs, out,
-        ),
-        (true, false) => moved_logits::<i8x32, N, F, A, G, false>(
-            shape, kernel, batch, actions, &tables, joint_obs, out,
-        ),
-        (false, true) => moved_logits::<i16x16, N, F, A, G, true>(
-            shape, kernel, batch, actions, &tables, joint_obs, out,
-        ),
-        (false, false) => moved_logits::<i16x16, N, F, A, G, false>(
-            shape, kernel, batch, actions, &tables, joint_obs, out,
-        ),
-    }
+    by_lanes_and_table!(
+        shape.byte_lanes(),
+        lut,
+        moved_logits::<N, F, A, G>(shape, kernel, batch, actions, &tables, joint_obs, out)
+    )
 }
 
 /// The loop of [`motion_logits`] on `L::WIDTH` particles at a time.
@@ -519,20 +523,11 @@ fn listed_impl<const N: usize, const F: usize, const A: usize, const G: usize>(
     out: &mut [f32],
 ) {
     let (lut, tables) = entry_tables::<N, F>(shape, joint_obs);
-    match (shape.byte_lanes(), lut) {
-        (true, true) => listed_groups::<i8x32, N, F, A, G, true>(
-            shape, kernel, batch, list, &tables, joint_obs, out,
-        ),
-        (true, false) => listed_groups::<i8x32, N, F, A, G, false>(
-            shape, kernel, batch, list, &tables, joint_obs, out,
-        ),
-        (false, true) => listed_groups::<i16x16, N, F, A, G, true>(
-            shape, kernel, batch, list, &tables, joint_obs, out,
-        ),
-        (false, false) => listed_groups::<i16x16, N, F, A, G, false>(
-            shape, kernel, batch, list, &tables, joint_obs, out,
-        ),
-    }
+    by_lanes_and_table!(
+        shape.byte_lanes(),
+        lut,
+        listed_groups::<N, F, A, G>(shape, kernel, batch, list, &tables, joint_obs, out)
+    )
 }
 
 /// The loop of [`logits_listed`] over groups of `L::WIDTH` listed particles.
