@@ -766,3 +766,65 @@ fn the_copy_census_counts_copies_identical_to_their_source() {
         }
     }
 }
+
+/// Past the early updates the guided filter proposes only at an update whose best
+/// particle misses the reading by more than `misfit` standard deviations: a threshold
+/// above any reading's misfit proposes at no late update (as a share of 0 does), one
+/// below every reading's at each (as no threshold does), and the default at some.
+#[test]
+fn late_updates_propose_only_where_the_best_particle_misses_the_reading() {
+    use pfmarl::filter::Guided;
+    let (model, trajs, first) = bank_inputs(1, 25);
+    let t = &trajs[0];
+    // Every update but the first is late, and one that proposes reaches every copy.
+    let base = Guided {
+        propose_early: 1,
+        propose: 1.0,
+        ..Guided::for_sigma(0.5)
+    };
+    let run = |g: Guided| {
+        let config = FilterConfig {
+            particles: 256,
+            seed: 9,
+            variant: Variant::Guided(g),
+            ..FilterConfig::default()
+        };
+        let mut f = ParticleFilter::new(model.clone(), config, 0, &first).unwrap();
+        for (k, actions) in t.actions.iter().enumerate() {
+            f.update(actions, &t.obs[k + 1]).unwrap();
+        }
+        let bits: Vec<u32> = f.weights().iter().map(|w| w.to_bits()).collect();
+        (bits, f.particles().bytes().to_vec())
+    };
+    let never = run(Guided {
+        misfit: Some(1e6),
+        ..base
+    });
+    let no_share = run(Guided {
+        misfit: None,
+        propose: 0.0,
+        ..base
+    });
+    assert!(
+        never == no_share,
+        "a misfit no reading reaches proposes late"
+    );
+    let always = run(Guided {
+        misfit: None,
+        ..base
+    });
+    let below = run(Guided {
+        misfit: Some(-1e6),
+        ..base
+    });
+    assert!(
+        always == below,
+        "a misfit every reading passes skips a proposal"
+    );
+    assert!(always != never);
+    let default = run(base);
+    assert!(
+        default != always && default != never,
+        "the default proposes at some updates"
+    );
+}

@@ -457,14 +457,21 @@ fn whole_updates_of_the_simd_and_scalar_filters_agree_particle_for_particle() {
     let small = LbfConfig::new(2, 1, 2, 1, None, (8, 8), 2, 2, 50, false);
     let tall = LbfConfig::new(2, 1, 2, 1, None, (130, 7), 2, 2, 50, false);
     let guided = Variant::Guided(Guided::for_sigma(0.5));
+    // Proposing at every late update, whatever the misfit: the listed path every time.
+    let always = Variant::Guided(Guided {
+        misfit: None,
+        ..Guided::for_sigma(0.5)
+    });
     for (config, beta, variant) in [
         (small.clone(), 0.5, Variant::Paper),
         (small.clone(), 0.25, Variant::Paper),
         (tall.clone(), 0.75, Variant::Paper),
         (tall.clone(), 0.5, Variant::Paper),
         (small.clone(), 0.5, guided),
-        (small, 0.25, guided),
-        (tall, 0.75, guided),
+        (small.clone(), 0.5, always),
+        (small, 0.25, always),
+        (tall.clone(), 0.75, guided),
+        (tall, 0.75, always),
     ] {
         let spec = config.validate().unwrap();
         let simd = LbfModel::new(spec.clone()).unwrap();

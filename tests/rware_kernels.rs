@@ -722,11 +722,17 @@ fn paper_filters_over_twin_classes_equal_the_scalar_models() {
 /// the later ones.
 #[test]
 fn guided_filters_over_twin_classes_equal_the_scalar_models() {
-    for (seed, particles) in [(3u64, 203usize), (4, 256)] {
+    // With the default misfit, and proposing at every late update whatever the misfit.
+    let guided = pfmarl::filter::Guided::for_sigma(0.5);
+    let always = pfmarl::filter::Guided {
+        misfit: None,
+        ..guided
+    };
+    for (seed, particles, g) in [(3u64, 203usize, guided), (4, 256, guided), (4, 256, always)] {
         let config = FilterConfig {
             particles,
             seed,
-            variant: pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(0.5)),
+            variant: pfmarl::filter::Variant::Guided(g),
             ..FilterConfig::default()
         };
         assert_filters_agree(config, seed, 40);

@@ -95,12 +95,13 @@ pub(crate) struct EvalArgs {
 pub(crate) struct SweepArgs {
     /// A parameter to sweep: sigma, miss, flip (the noise's probabilities), particles,
     /// beta, a mutation rate (step, attribute, redraw), the guided filter's tempering,
-    /// copy-weight, propose, propose-early, propose-burst or rebuild, or with --variant
+    /// copy-weight, propose, propose-early, propose-burst, rebuild or misfit, or with --variant
     /// paper alpha. Repeat it (each with its --values) for a grid of every combination.
     #[arg(long)]
     param: Vec<String>,
     /// The values of the --param at the same position, comma separated.
-    #[arg(long, allow_negative_numbers = true)]
+    /// (a list that starts with a negative value, such as -1,0.5, is read as values).
+    #[arg(long, allow_hyphen_values = true)]
     values: Vec<String>,
     /// The fixed evaluation options.
     #[command(flatten)]

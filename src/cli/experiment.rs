@@ -50,13 +50,14 @@ pub(crate) struct ExperimentArgs {
     flip_prob: f32,
     /// A parameter to sweep (sigma, miss, flip, particles, beta, step, attribute,
     /// redraw, the guided filter's tempering, copy-weight, propose, propose-early,
-    /// propose-burst, rebuild; with --variant paper alpha instead of those), with its
+    /// propose-burst, rebuild, misfit; with --variant paper alpha instead of those), with its
     /// --values; repeat both for a grid. Every point is crossed with every env,
     /// condition and seed.
     #[arg(long)]
     param: Vec<String>,
     /// The values of the --param at the same position, comma separated.
-    #[arg(long, allow_negative_numbers = true)]
+    /// (a list that starts with a negative value, such as -1,0.5, is read as values).
+    #[arg(long, allow_hyphen_values = true)]
     values: Vec<String>,
     /// Envs per run.
     #[arg(long, default_value_t = 16)]

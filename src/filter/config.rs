@@ -134,6 +134,18 @@ impl FilterConfig {
                     (0.0..=1.0).contains(&g.rebuild),
                     "in [0, 1]",
                 ),
+                (
+                    "misfit",
+                    g.misfit.unwrap_or(0.0),
+                    g.misfit.is_none_or(f32::is_finite),
+                    "finite",
+                ),
+                (
+                    "sigma",
+                    g.sigma,
+                    g.sigma.is_finite() && g.sigma >= 0.0,
+                    "finite and >= 0",
+                ),
             ];
             for (name, value, ok, range) in checks {
                 if !ok {
@@ -153,6 +165,7 @@ impl FilterConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::Guided;
 
     #[test]
     fn configs_are_validated() {
@@ -204,5 +217,25 @@ mod tests {
             .kept(),
             1
         );
+        // The guided variant's misfit and sigma must be finite.
+        let guided = |g: Guided| FilterConfig {
+            variant: Variant::Guided(g),
+            ..ok
+        };
+        let g = Guided::for_sigma(0.5);
+        assert!(guided(g).validate().is_ok());
+        assert!(guided(Guided { misfit: None, ..g }).validate().is_ok());
+        for misfit in [f32::NAN, f32::INFINITY] {
+            assert_eq!(
+                guided(Guided {
+                    misfit: Some(misfit),
+                    ..g
+                })
+                .validate()
+                .map_err(|e| e.to_string().contains("misfit")),
+                Err(true)
+            );
+        }
+        assert!(guided(Guided { sigma: -1.0, ..g }).validate().is_err());
     }
 }

@@ -43,6 +43,9 @@ pub enum Param {
     /// The guided variant's share of proposed copies laid out again from the whole
     /// observation.
     Rebuild,
+    /// The guided variant's misfit past which a late update proposes (standard
+    /// deviations; a large negative value proposes at every update).
+    Misfit,
 }
 
 /// A name that is no parameter, or a value a parameter cannot take.
@@ -50,11 +53,11 @@ pub enum Param {
 pub enum ParamError {
     /// Not one of [`Param::ALL`].
     #[error(
-        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early, propose-burst, rebuild"
+        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early, propose-burst, rebuild, misfit"
     )]
     Unknown(String),
-    /// `tempering`, `copy-weight`, `propose`, `propose-early`, `propose-burst` and
-    /// `rebuild` set the guided variant's parameters.
+    /// `tempering`, `copy-weight`, `propose`, `propose-early`, `propose-burst`,
+    /// `rebuild` and `misfit` set the guided variant's parameters.
     #[error("{0} is a parameter of the guided variant: add --variant guided")]
     NotGuided(&'static str),
     /// `alpha` is the paper variant's weight memory; the guided variant has none.
@@ -83,7 +86,7 @@ pub enum ParamError {
 
 impl Param {
     /// Every parameter, in the order of the docs.
-    pub const ALL: [Param; 15] = [
+    pub const ALL: [Param; 16] = [
         Param::Sigma,
         Param::Miss,
         Param::Flip,
@@ -99,6 +102,7 @@ impl Param {
         Param::ProposeEarly,
         Param::ProposeBurst,
         Param::Rebuild,
+        Param::Misfit,
     ];
 
     /// Its name on the command line, in plans and in result files.
@@ -119,6 +123,7 @@ impl Param {
             Param::ProposeEarly => "propose-early",
             Param::ProposeBurst => "propose-burst",
             Param::Rebuild => "rebuild",
+            Param::Misfit => "misfit",
         }
     }
 
@@ -145,6 +150,7 @@ impl Param {
                     g.scale = Guided::for_sigma(x).scale
                         * (g.scale / Guided::for_sigma(noise.sigma).scale);
                     g.keep_within = super::variant::keep_within(x);
+                    g.sigma = x;
                 }
                 noise.sigma = x;
             }
@@ -171,7 +177,8 @@ impl Param {
             | Param::Propose
             | Param::ProposeEarly
             | Param::ProposeBurst
-            | Param::Rebuild => {
+            | Param::Rebuild
+            | Param::Misfit => {
                 let Variant::Guided(g) = &mut filter.variant else {
                     return Err(ParamError::NotGuided(self.name()));
                 };
@@ -180,6 +187,7 @@ impl Param {
                     Param::CopyWeight => g.copy_weight = x,
                     Param::Propose => g.propose = x,
                     Param::Rebuild => g.rebuild = x,
+                    Param::Misfit => g.misfit = Some(x),
                     Param::ProposeBurst => {
                         if v < 1.0 || v.fract() != 0.0 || v > f64::from(u32::MAX) {
                             return Err(ParamError::ProposeBurst(v));
@@ -260,6 +268,7 @@ mod tests {
                 g.propose_early as f32,
                 g.propose_burst as f32,
                 g.rebuild,
+                g.misfit.unwrap_or(0.0),
             ];
             // Exactly the parameter's own field became 3.
             let threes: Vec<usize> = (0..set.len()).filter(|&k| set[k] == 3.0).collect();

@@ -7,7 +7,7 @@ use super::select::{list_marked, mark_at_most, pack_kept, threshold_key};
 use super::twins::{ClassSlots, Twins, copy_from_firsts, list_firsts};
 use super::variant::{
     Guided, LogitKernel, Proposed, Variant, accumulate_weights, accumulate_weights_by_ratio,
-    reweigh_copies, reweigh_listed, subtract_sources, systematic, weights_of_sources,
+    misfit, reweigh_copies, reweigh_listed, subtract_sources, systematic, weights_of_sources,
 };
 use super::weights::blend_weights;
 use crate::rng::stream;
@@ -390,6 +390,14 @@ impl<M: Model> ParticleFilter<M> {
                 accumulate(&mut self.weights, &s.raw, &mut s.logits, g.scale)
             }
         };
+        // How well the best particle explains the reading, where the refill's proposals
+        // depend on it (read before the selection, over every particle).
+        let fit = match variant {
+            Variant::Guided(g) if g.weighs_misfit(self.updates) => {
+                misfit(&s.raw[..j], joint_obs.len(), g.sigma)
+            }
+            _ => f32::NAN,
+        };
         lap.end(Phase::Blend);
         let guided = match variant {
             Variant::Paper => None,
@@ -404,7 +412,7 @@ impl<M: Model> ParticleFilter<M> {
                 lap.end(Phase::Compact);
                 match guided {
                     None => self.refill_in_place(s, from_slots, min_w),
-                    Some(g) => self.refill_guided_in_place(s, g, joint_obs),
+                    Some(g) => self.refill_guided_in_place(s, g, (joint_obs, fit)),
                 }
                 lap.end(Phase::Refill);
                 if self.copy_census.is_some() {
@@ -420,7 +428,7 @@ impl<M: Model> ParticleFilter<M> {
                 lap.end(Phase::Select);
                 self.gather_into_back();
                 lap.end(Phase::Compact);
-                self.refill_back_and_swap(s, min_w, guided, joint_obs);
+                self.refill_back_and_swap(s, min_w, guided, (joint_obs, fit));
                 self.twins.forget();
                 lap.end(Phase::Refill);
                 if self.copy_census.is_some() {
@@ -578,7 +586,7 @@ impl<M: Model> ParticleFilter<M> {
         &mut self,
         s: &mut Scratch<M::Scratch>,
         g: Guided,
-        joint_obs: &[f32],
+        (joint_obs, fit): (&[f32], f32),
     ) {
         let (j, kept) = (self.config.particles, self.config.kept());
         let u = crate::filter::noise::unit(&mut self.rng);
@@ -586,7 +594,7 @@ impl<M: Model> ParticleFilter<M> {
         systematic(&self.weights[..kept], u, sources);
         let (front, copies) = self.weights.split_at_mut(kept);
         weights_of_sources(front, sources, g.copy_weight, copies);
-        let plan = g.proposal(self.updates, self.readings);
+        let plan = g.proposal(self.updates, self.readings, fit);
         if !(M::TWINS && M::KEPT_LIST) {
             self.model.refill(
                 &mut self.front,
@@ -737,7 +745,7 @@ impl<M: Model> ParticleFilter<M> {
         s: &mut Scratch<M::Scratch>,
         min_w: f32,
         guided: Option<Guided>,
-        joint_obs: &[f32],
+        (joint_obs, fit): (&[f32], f32),
     ) {
         let (j, kept) = (self.config.particles, self.config.kept());
         let Some(back) = &mut self.back else { return };
@@ -757,7 +765,7 @@ impl<M: Model> ParticleFilter<M> {
                 kept..j,
                 joint_obs,
                 &self.reading_sum,
-                g.proposal(self.updates, self.readings),
+                g.proposal(self.updates, self.readings, fit),
                 &mut self.rng,
             );
             // The copies' sources are slots of the previous front, which `raw` follows.

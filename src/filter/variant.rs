@@ -37,7 +37,9 @@ pub struct Guided {
     /// source once the observations favour it by `ln(1 / copy_weight)`.
     pub copy_weight: f32,
     /// Fraction of the copies also moved toward the current observation
-    /// ([`crate::filter::Model::propose`]), in `[0, 1]` (LBF: every `round(1 / propose)`-th copy).
+    /// ([`crate::filter::Model::propose`]) past the early updates, at an update the
+    /// particles do not explain ([`Guided::misfit`]), in `[0, 1]` (every `round(1 /
+    /// propose)`-th copy).
     pub propose: f32,
     /// The first `propose_early` updates after a start move every copy toward the
     /// observation: the particles drawn from one noisy reading rarely hold the whole
@@ -60,6 +62,17 @@ pub struct Guided {
     /// a sigma set by a sweep moves it. Absent in files written before it existed: 1.
     #[serde(default = "one_f32")]
     pub keep_within: f32,
+    /// Past the early updates, copies are proposed only at an update whose reading no
+    /// particle explains: where the best particle's [`misfit`] is above this many
+    /// standard deviations. Where some particle fits the reading within the noise, a
+    /// proposal seldom finds what the set lacks. `None`: at every update, as in files
+    /// written before it existed.
+    #[serde(default)]
+    pub misfit: Option<f32>,
+    /// The readings' noise sigma the filter was set for ([`Guided::for_sigma`]), the
+    /// unit of [`misfit`]. Absent in files written before it existed: 0.5.
+    #[serde(default = "half")]
+    pub sigma: f32,
 }
 
 /// [`Guided::propose_early`]'s default (docs/filter.md, Variants).
@@ -77,6 +90,10 @@ fn one_f32() -> f32 {
     1.0
 }
 
+fn half() -> f32 {
+    0.5
+}
+
 /// [`Guided::propose_burst`]'s default (docs/filter.md, Variants): on the reference
 /// workloads 16 gains a little more, at 53 proposals per copy over the first 16 updates
 /// against 8's 30 (and 1's 16).
@@ -86,6 +103,14 @@ pub const PROPOSE_BURST: u32 = 8;
 /// at sigma 0.5, 0.1 to 0.2 find the state most often; more loses what single-entry
 /// proposals keep at sigma 1.0.
 pub const REBUILD: f32 = 0.1;
+
+/// [`Guided::misfit`]'s default (docs/filter.md, Variants): past the early updates,
+/// about one update in eight on the reference workloads proposes, at twice the share.
+pub const MISFIT: f32 = 1.0;
+
+/// [`Guided::propose`]'s default: the share of the copies proposed at an update past
+/// the early ones that no particle explains ([`Guided::misfit`]).
+pub const PROPOSE: f32 = 0.1;
 
 /// [`Guided::keep_within`] for noise `sigma`: two sigmas, at least 1 (a clean reading
 /// one off is evidence).
@@ -120,18 +145,32 @@ impl Guided {
         Self {
             scale: tempering / (2.0 * s * s),
             copy_weight: 0.3,
-            propose: 0.05,
+            propose: PROPOSE,
             propose_early: PROPOSE_EARLY,
             propose_burst: PROPOSE_BURST,
             rebuild: REBUILD,
             keep_within: keep_within(sigma),
+            misfit: Some(MISFIT),
+            sigma,
         }
     }
 
-    /// The proposal at an update after `updates` earlier ones.
-    pub fn proposal(&self, updates: u64, readings: u32) -> Proposal {
+    /// Whether the proposal at an update after `updates` earlier ones depends on how
+    /// well the particles explain the update's reading ([`misfit`]).
+    pub fn weighs_misfit(&self, updates: u64) -> bool {
+        self.misfit.is_some() && updates >= u64::from(self.propose_early)
+    }
+
+    /// The proposal at an update after `updates` earlier ones, whose reading the best
+    /// particle misses by `misfit` ([`misfit`]; read only where [`Guided::weighs_misfit`]).
+    pub fn proposal(&self, updates: u64, readings: u32, misfit: f32) -> Proposal {
+        let fits = self.weighs_misfit(updates) && self.misfit.is_some_and(|t| misfit <= t);
         Proposal {
-            share: self.propose_share(updates),
+            share: if fits {
+                0.0
+            } else {
+                self.propose_share(updates)
+            },
             per_copy: self.proposals_per_copy(updates),
             rebuild: self.rebuild,
             keep_within: self.keep_within,
@@ -192,6 +231,23 @@ impl Proposal {
             readings: 0,
         }
     }
+}
+
+/// How far the best of the particles is from the joint reading of `entries` entries,
+/// in standard deviations of the truth's own distance: `(min_i d_i / sigma^2 -
+/// entries) / sqrt(2 entries)`, with `d_i = -logits[i]` particle i's squared distance
+/// ([`LogitKernel::NegSquaredDistance`]). Under Gaussian noise the truth's `d /
+/// sigma^2` is chi-squared with `entries` degrees of freedom (mean `entries`, variance
+/// `2 entries`), so a set that holds the truth rarely misses by more than one or two.
+/// `sigma` is floored at 0.05, as [`Guided::for_sigma`]'s scale is.
+pub fn misfit(logits: &[f32], entries: usize, sigma: f32) -> f32 {
+    let (chunks, tail) = logits.as_chunks::<8>();
+    let best8 = chunks.iter().fold(f32x8::splat(f32::NEG_INFINITY), |m, l| {
+        m.fast_max(f32x8::from(*l))
+    });
+    let best = tail.iter().fold(lanes_max(best8), |m, &l| m.max(l));
+    let (e, s) = (entries.max(1) as f32, sigma.max(0.05));
+    (-best / (s * s) - e) / (2.0 * e).sqrt()
 }
 
 /// Which copies a proposal rate reaches: every `round(1 / rate)`-th, so one draw (the
@@ -742,8 +798,66 @@ mod tests {
         assert_eq!(old.proposals_per_copy(0), 1);
         // ... and rebuilds nothing.
         assert_eq!(old.rebuild, 0.0);
-        assert_eq!(old.proposal(0, 1).rebuild, 0.0);
+        assert_eq!(old.proposal(0, 1, f32::NAN).rebuild, 0.0);
         assert_eq!(old.keep_within, 1.0);
+        // ... and proposes at every update, whatever the misfit.
+        assert_eq!((old.misfit, old.sigma), (None, 0.5));
+        assert!(!old.weighs_misfit(100));
+        assert_eq!(old.proposal(100, 1, -10.0).share, 0.1);
+    }
+
+    #[test]
+    fn misfit_is_the_best_particles_distance_in_standard_deviations_by_hand() {
+        // Best logit -3: d / sigma^2 = 3 / 0.25 = 12 against the truth's mean of 24
+        // entries and standard deviation sqrt(48).
+        let logits = [-6.0, -10.0, -3.0, -7.5, -4.0, -9.0, -8.0, -5.0, -3.5];
+        let m = misfit(&logits, 24, 0.5);
+        assert!((m - (12.0 - 24.0) / 48f32.sqrt()).abs() < 1e-6, "{m}");
+        // The best in the tail of eight-lane groups counts as well.
+        let mut tail = logits;
+        tail[8] = -1.0;
+        assert!((misfit(&tail, 24, 0.5) - (4.0 - 24.0) / 48f32.sqrt()).abs() < 1e-6);
+        // Sigma is floored as the scale is.
+        assert_eq!(misfit(&logits, 24, 0.0), misfit(&logits, 24, 0.05));
+    }
+
+    #[test]
+    fn the_truths_misfit_has_mean_zero_and_unit_variance_under_gaussian_noise() {
+        // The truth's squared distance to readings with Gaussian noise of sigma 0.7 on
+        // 24 entries, over many readings: its misfit should be a standardised score.
+        let mut rng = crate::rng::stream(7, 0);
+        let (entries, sigma, n) = (24, 0.7f32, 20_000);
+        let scores: Vec<f64> = (0..n)
+            .map(|_| {
+                let d: f64 = (0..entries / 2)
+                    .map(|_| {
+                        let (a, b) = crate::filter::noise::standard_normal_pair(&mut rng);
+                        f64::from(sigma).powi(2) * (a * a + b * b)
+                    })
+                    .sum();
+                f64::from(misfit(&[-d as f32], entries, sigma))
+            })
+            .collect();
+        let mean = scores.iter().sum::<f64>() / n as f64;
+        let var = scores.iter().map(|z| (z - mean).powi(2)).sum::<f64>() / n as f64;
+        assert!(mean.abs() < 0.03, "mean {mean}");
+        assert!((var - 1.0).abs() < 0.05, "variance {var}");
+    }
+
+    #[test]
+    fn late_updates_propose_only_past_the_misfit_and_early_ones_always() {
+        let g = Guided::for_sigma(0.5);
+        let t = g.misfit.unwrap();
+        // The first 16 updates propose on every copy, whatever the fit.
+        assert!(!g.weighs_misfit(15));
+        assert_eq!(g.proposal(15, 1, t - 5.0).share, 1.0);
+        // Later ones on `propose` of the copies past the misfit, none within it.
+        assert!(g.weighs_misfit(16));
+        assert_eq!(g.proposal(16, 1, t + 0.01).share, g.propose);
+        assert_eq!(g.proposal(16, 1, t).share, 0.0);
+        assert_eq!(proposal_stride(g.proposal(40, 1, t - 1.0).share), None);
+        // An unknown fit proposes.
+        assert_eq!(g.proposal(16, 1, f32::NAN).share, g.propose);
     }
 
     #[test]
