@@ -105,7 +105,7 @@ pub const PROPOSE_BURST: u32 = 8;
 pub const REBUILD: f32 = 0.1;
 
 /// [`Guided::misfit`]'s default (docs/filter.md, Variants): past the early updates,
-/// about one update in eight on the reference workloads proposes, at twice the share.
+/// about one update in seven on the LBF reference workload proposes, at twice the share.
 pub const MISFIT: f32 = 1.0;
 
 /// [`Guided::propose`]'s default: the share of the copies proposed at an update past
