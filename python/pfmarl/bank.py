@@ -12,6 +12,7 @@ from ._config import (
     as_actions,
     as_observations,
     check_positive_int,
+    check_probability,
     check_seed,
     memory_bytes,
     Described,
@@ -43,7 +44,10 @@ class FilterBank(Described):
     weights accumulated over updates, copies resampled by weight and moved toward the
     observation, its likelihood scaled to ``noise_sigma``, the noise of the
     observations the bank is fed, ``alpha`` not used; or ``"paper"``, the paper's
-    Algorithm 1 exactly); ``config`` overrides the package's constructor parameters.
+    Algorithm 1 exactly); ``miss_prob``, the probability that those observations
+    report a visible entity as unseen (with misses the guided filter moves copies
+    toward the observation at every update, not only where no particle explains
+    it); ``config`` overrides the package's constructor parameters.
 
     A bank that cannot fit is refused here, before anything is allocated:
     ``MemoryError`` when its particles would need more than the machine's available
@@ -68,6 +72,7 @@ class FilterBank(Described):
         max_memory: int | str | None = None,
         variant: str = "guided",
         noise_sigma: float = 0.5,
+        miss_prob: float = 0.0,
         **config: Any,
     ) -> None:
         filters = check_positive_int(filters, "filters")
@@ -94,6 +99,7 @@ class FilterBank(Described):
             memory_bytes(max_memory),
             variant,
             float(noise_sigma),
+            check_probability(miss_prob, "miss_prob"),
         )
         self.filters = filters
         self.particles = particles

@@ -142,7 +142,7 @@ class FilteredObservations(gym.Wrapper):
         self._noise = _native.Noise(base, overrides, float(noise_sigma), float(miss_prob), float(flip_prob), int(seed))
         # The guided filter's likelihood assumes the noise this wrapper adds.
         self._bank = FilterBank(base, 1, particles=particles, seed=seed, noise_sigma=float(noise_sigma),
-                                **filter_config, **config)
+                                miss_prob=float(miss_prob), **filter_config, **config)
         self._shape = (n, obs_len)
         self._clean = np.zeros(self._shape, dtype=np.float32)
         self._noisy = np.zeros(self._shape, dtype=np.float32)

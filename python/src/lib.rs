@@ -180,7 +180,7 @@ fn filter_config(
     init: &str,
     seed: u64,
     variant: &str,
-    sigma: f32,
+    noise: &NoiseModel,
 ) -> PyResult<FilterConfig> {
     let variant = match variant {
         "paper" => Variant::Paper,
@@ -190,12 +190,13 @@ fn filter_config(
             ));
         }
         "guided" => {
+            let sigma = noise.sigma;
             if !(sigma.is_finite() && sigma >= 0.0) {
                 return Err(PyValueError::new_err(format!(
                     "noise_sigma = {sigma} must be a finite number >= 0"
                 )));
             }
-            Variant::Guided(Guided::for_sigma(sigma))
+            Variant::Guided(Guided::for_noise(noise))
         }
         other => {
             return Err(PyValueError::new_err(format!(
@@ -460,14 +461,7 @@ impl VectorEnv {
             condition,
             noise,
             filter: filter_config(
-                filter.0,
-                filter.1,
-                filter.2,
-                filter.3,
-                &filter.4,
-                seed,
-                variant,
-                noise.sigma,
+                filter.0, filter.1, filter.2, filter.3, &filter.4, seed, variant, &noise,
             )?,
             estimate: estimate_of(estimate)?,
             mask,
@@ -624,7 +618,7 @@ struct FilterBank {
 #[pymethods]
 impl FilterBank {
     #[new]
-    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None, variant = "guided", noise_sigma = 0.5))]
+    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None, variant = "guided", noise_sigma = 0.5, miss_prob = 0.0))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -641,16 +635,19 @@ impl FilterBank {
         max_memory: Option<u64>,
         variant: &str,
         noise_sigma: f32,
+        miss_prob: f32,
     ) -> PyResult<Self> {
+        let noise = NoiseModel {
+            miss_prob,
+            ..NoiseModel::gaussian(noise_sigma)
+        };
+        if !(0.0..=1.0).contains(&miss_prob) {
+            return Err(PyValueError::new_err(format!(
+                "miss_prob = {miss_prob} must be in [0, 1]"
+            )));
+        }
         let config = filter_config(
-            particles,
-            alpha,
-            beta,
-            mutation,
-            init,
-            seed,
-            variant,
-            noise_sigma,
+            particles, alpha, beta, mutation, init, seed, variant, &noise,
         )?;
         let budget = budget_of(max_memory);
         let threads = threads_of(threads, filters, &budget)?;

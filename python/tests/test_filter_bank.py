@@ -214,3 +214,33 @@ def test_a_forked_child_updates_its_copy_of_the_bank_without_the_helpers():
     assert os.waitstatus_to_exitcode(status) == 0
     expected = bank.update(frames[2][0], frames[2][1])
     np.testing.assert_array_equal(got.reshape(expected.shape), expected)
+
+
+def test_a_bank_told_of_misses_is_the_vector_envs_filter_with_them():
+    """The guided filter proposes at every late update where the observations miss
+    entities: the bank given ``miss_prob`` is the filtered env's filter, which knows its
+    noise, and the bank not given it differs once the early updates are over."""
+    num, seed = 2, 5
+    noisy = pfmarl.vector_env(LBF, num, condition="noisy", miss_prob=0.2, seed=seed, copy=True)
+    filtered = pfmarl.vector_env(
+        LBF, num, condition="filtered", miss_prob=0.2, particles=200, seed=seed, copy=True
+    )
+    told = pfmarl.FilterBank(LBF, num, particles=200, seed=seed, miss_prob=0.2)
+    blind = pfmarl.FilterBank(LBF, num, particles=200, seed=seed)
+    obs, _ = noisy.reset(seed=seed)
+    want, _ = filtered.reset(seed=seed)
+    np.testing.assert_array_equal(told.reset(obs), want)
+    blind.reset(obs)
+    rng = np.random.default_rng(seed)
+    differs = False
+    for _ in range(40):
+        actions = rng.integers(noisy.n_actions, size=(num, noisy.n_agents))
+        obs, _, term, trunc, _ = noisy.step(actions)
+        want, *_ = filtered.step(actions)
+        if (term | trunc).any():
+            break
+        np.testing.assert_array_equal(told.update(actions, obs), want)
+        differs |= not np.array_equal(blind.update(actions, obs), want)
+    assert differs
+    with pytest.raises(ValueError, match="miss_prob"):
+        pfmarl.FilterBank(LBF, 1, miss_prob=1.5)

@@ -71,7 +71,9 @@ impl From<&BenchArgs> for BenchConfig {
             rounds: a.rounds,
             seed: 0,
             profile: a.profile,
-            filter_variant: a.variant.variant(a.sigma),
+            filter_variant: a
+                .variant
+                .variant(&pfmarl::filter::NoiseModel::gaussian(a.sigma)),
             mutation: pfmarl::filter::MutationRates {
                 step: a.step_rate,
                 attribute: a.attribute_rate,

@@ -421,20 +421,21 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
             }
         }
     }
+    let noise = NoiseModel {
+        sigma: args.noise_sigma,
+        miss_prob: args.miss_prob,
+        round: false,
+        flip_prob: args.flip_prob,
+    };
     Ok(EvalConfig {
         env: args.env.clone(),
         policies,
-        noise: NoiseModel {
-            sigma: args.noise_sigma,
-            miss_prob: args.miss_prob,
-            round: false,
-            flip_prob: args.flip_prob,
-        },
+        noise,
         filter: FilterConfig {
             particles: args.particles,
             alpha: args.alpha.unwrap_or(FilterConfig::default().alpha),
             beta: args.beta,
-            variant: variant.variant(args.noise_sigma),
+            variant: variant.variant(&noise),
             ..FilterConfig::default()
         },
         estimate,

@@ -120,6 +120,11 @@ impl ExperimentArgs {
             .into_iter()
             .map(|(param, values)| Axis { param, values })
             .collect();
+        let noise = NoiseModel {
+            miss_prob: self.miss_prob,
+            flip_prob: self.flip_prob,
+            ..NoiseModel::gaussian(self.noise_sigma)
+        };
         let plan = Plan {
             format: PLAN_FORMAT.into(),
             envs: self.envs.clone(),
@@ -127,14 +132,10 @@ impl ExperimentArgs {
             seeds: self.seeds,
             steps: self.steps,
             rware_steps: self.rware_steps,
-            noise: NoiseModel {
-                miss_prob: self.miss_prob,
-                flip_prob: self.flip_prob,
-                ..NoiseModel::gaussian(self.noise_sigma)
-            },
+            noise,
             filter: FilterConfig {
                 particles: self.particles,
-                variant: self.variant.variant(self.noise_sigma),
+                variant: self.variant.variant(&noise),
                 ..FilterConfig::default()
             },
             envs_per_run: self.envs_per_run,

@@ -29,12 +29,13 @@ pub(crate) enum VariantArg {
 }
 
 impl VariantArg {
-    /// The filter variant, its likelihood scaled to the observation noise `sigma`.
-    pub(crate) fn variant(self, sigma: f32) -> pfmarl::filter::Variant {
+    /// The filter variant, set for readings with `noise` (the guided likelihood scaled
+    /// to its sigma).
+    pub(crate) fn variant(self, noise: &pfmarl::filter::NoiseModel) -> pfmarl::filter::Variant {
         match self {
             VariantArg::Paper => pfmarl::filter::Variant::Paper,
             VariantArg::Guided => {
-                pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_sigma(sigma))
+                pfmarl::filter::Variant::Guided(pfmarl::filter::Guided::for_noise(noise))
             }
         }
     }

@@ -132,7 +132,7 @@ impl TryFrom<&TrainArgs> for TrainConfig {
             threads: a.threads,
             filter: FilterConfig {
                 particles: a.particles,
-                variant: a.variant.variant(a.noise_sigma),
+                variant: a.variant.variant(&NoiseModel::gaussian(a.noise_sigma)),
                 ..FilterConfig::default()
             },
             ppo: pfmarl::rl::ppo::PpoConfig {

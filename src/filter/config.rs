@@ -146,6 +146,12 @@ impl FilterConfig {
                     g.sigma.is_finite() && g.sigma >= 0.0,
                     "finite and >= 0",
                 ),
+                (
+                    "miss_prob",
+                    g.miss_prob,
+                    (0.0..=1.0).contains(&g.miss_prob),
+                    "in [0, 1]",
+                ),
             ];
             for (name, value, ok, range) in checks {
                 if !ok {
@@ -237,5 +243,13 @@ mod tests {
             );
         }
         assert!(guided(Guided { sigma: -1.0, ..g }).validate().is_err());
+        assert!(
+            guided(Guided {
+                miss_prob: f32::NAN,
+                ..g
+            })
+            .validate()
+            .is_err()
+        );
     }
 }

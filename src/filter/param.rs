@@ -154,7 +154,12 @@ impl Param {
                 }
                 noise.sigma = x;
             }
-            Param::Miss => noise.miss_prob = x,
+            Param::Miss => {
+                if let Variant::Guided(g) = &mut filter.variant {
+                    g.miss_prob = x;
+                }
+                noise.miss_prob = x;
+            }
             Param::Flip => noise.flip_prob = x,
             Param::Particles => {
                 if v < 1.0 || v.fract() != 0.0 || v > usize::MAX as f64 {

@@ -73,6 +73,13 @@ pub struct Guided {
     /// unit of [`misfit`]. Absent in files written before it existed: 0.5.
     #[serde(default = "half")]
     pub sigma: f32,
+    /// The probability that a visible entity is read as unseen in the readings the filter
+    /// was set for ([`Guided::for_noise`]). A missed entity drops its slot and shifts the
+    /// rest, so the truth's distance to such a reading is not the Gaussian one
+    /// [`misfit`] measures against, and where misses are read every late update
+    /// proposes. Absent in files written before it existed: 0.
+    #[serde(default)]
+    pub miss_prob: f32,
 }
 
 /// [`Guided::propose_early`]'s default (docs/filter.md, Variants).
@@ -138,6 +145,15 @@ impl Guided {
         Self::with_tempering(tempering(sigma), sigma)
     }
 
+    /// The defaults for readings with `noise` ([`Guided::for_sigma`] of its sigma, with
+    /// its miss probability).
+    pub fn for_noise(noise: &crate::filter::NoiseModel) -> Self {
+        Self {
+            miss_prob: noise.miss_prob,
+            ..Self::for_sigma(noise.sigma)
+        }
+    }
+
     /// The defaults for `sigma` with the likelihood's scale tempered by `tempering`
     /// instead of [`tempering`]`(sigma)` (1 is the exact Gaussian likelihood).
     pub fn with_tempering(tempering: f32, sigma: f32) -> Self {
@@ -152,13 +168,15 @@ impl Guided {
             keep_within: keep_within(sigma),
             misfit: Some(MISFIT),
             sigma,
+            miss_prob: 0.0,
         }
     }
 
     /// Whether the proposal at an update after `updates` earlier ones depends on how
-    /// well the particles explain the update's reading ([`misfit`]).
+    /// well the particles explain the update's reading ([`misfit`]): past the early
+    /// updates, with a threshold, where no misses are read.
     pub fn weighs_misfit(&self, updates: u64) -> bool {
-        self.misfit.is_some() && updates >= u64::from(self.propose_early)
+        self.misfit.is_some() && self.miss_prob == 0.0 && updates >= u64::from(self.propose_early)
     }
 
     /// The proposal at an update after `updates` earlier ones, whose reading the best
@@ -801,7 +819,7 @@ mod tests {
         assert_eq!(old.proposal(0, 1, f32::NAN).rebuild, 0.0);
         assert_eq!(old.keep_within, 1.0);
         // ... and proposes at every update, whatever the misfit.
-        assert_eq!((old.misfit, old.sigma), (None, 0.5));
+        assert_eq!((old.misfit, old.sigma, old.miss_prob), (None, 0.5, 0.0));
         assert!(!old.weighs_misfit(100));
         assert_eq!(old.proposal(100, 1, -10.0).share, 0.1);
     }
@@ -858,6 +876,18 @@ mod tests {
         assert_eq!(proposal_stride(g.proposal(40, 1, t - 1.0).share), None);
         // An unknown fit proposes.
         assert_eq!(g.proposal(16, 1, f32::NAN).share, g.propose);
+        // Where misses are read, every late update proposes.
+        let missing = Guided::for_noise(&crate::filter::NoiseModel {
+            miss_prob: 0.1,
+            ..crate::filter::NoiseModel::gaussian(0.5)
+        });
+        assert_eq!((missing.miss_prob, missing.scale), (0.1, g.scale));
+        assert!(!missing.weighs_misfit(16));
+        assert_eq!(missing.proposal(16, 1, t - 1.0).share, g.propose);
+        assert_eq!(
+            Guided::for_noise(&crate::filter::NoiseModel::gaussian(0.5)),
+            g
+        );
     }
 
     #[test]
