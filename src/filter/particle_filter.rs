@@ -928,6 +928,11 @@ fn weigh_listed<M: Model>(
     joint_obs: &[f32],
     scale: f32,
 ) {
+    // Most late updates propose nothing (the misfit rule): then no copy changes weight,
+    // and the kernel's tables for the reading need not be built.
+    if listed.is_empty() {
+        return;
+    }
     let kept = weights.len() - sources.len();
     let kernel = LogitKernel::NegSquaredDistance;
     model.logits_listed_with(kernel, batch, listed, joint_obs, logits, model_scratch);
