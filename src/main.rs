@@ -52,10 +52,11 @@ enum Command {
     ///
     /// --param sigma|miss|flip|particles|beta|step|attribute|redraw (step, attribute and
     /// redraw are the mutation rates),
-    /// tempering|copy-weight|propose|propose-early|propose-burst|rebuild|misfit (the
+    /// tempering|copy-weight|propose|propose-early|propose-burst|rebuild|misfit|dither (the
     /// guided filter's likelihood tempering, copies' weight, proposal share, early
     /// proposals, proposals per copy at a start, share of proposals that rebuild the
-    /// whole particle, and the misfit past which a late update proposes), or with --variant paper alpha, with
+    /// whole particle, the misfit past which a late update proposes, and the width of
+    /// its dithered readings), or with --variant paper alpha, with
     /// --values
     /// (comma list); repeat both for a grid of every
     /// combination (--param sigma --values 0.5,1 --param particles --values 256,1024).

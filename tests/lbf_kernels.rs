@@ -138,7 +138,7 @@ proptest! {
         for i in 0..j {
             prop_assert!(model.is_reachable(&batch.get(i)), "{:?}", model.state(&batch, i));
         }
-        model.sample_guided(&mut batch, &joint, &mut rng);
+        model.sample_guided(&mut batch, &joint, 1.0, &mut rng);
         for i in 0..j {
             prop_assert!(model.is_reachable(&batch.get(i)), "{:?}", model.state(&batch, i));
         }
@@ -163,6 +163,7 @@ proptest! {
             food_levels: (1, 1),
             food_rule: pfmarl::envs::lbf::mutation::FoodRule::Range,
             thresholds: [0; 3],
+            dither: 1.0,
         };
         let len = spec.vector_obs_len();
         let mut env = LbfEnv::new(spec.clone(), 0);
@@ -655,7 +656,7 @@ fn both_starts(model: &LbfModel, joint: &[f32], seed: u64, j: usize) -> [LbfColu
         let mut batch = model.new_batch(j);
         let mut rng = stream(seed, 7);
         if guide {
-            model.sample_guided(&mut batch, joint, &mut rng);
+            model.sample_guided(&mut batch, joint, 1.0, &mut rng);
         } else {
             model.sample_from_observation(&mut batch, joint, &mut rng);
         }

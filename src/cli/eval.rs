@@ -95,7 +95,7 @@ pub(crate) struct EvalArgs {
 pub(crate) struct SweepArgs {
     /// A parameter to sweep: sigma, miss, flip (the noise's probabilities), particles,
     /// beta, a mutation rate (step, attribute, redraw), the guided filter's tempering,
-    /// copy-weight, propose, propose-early, propose-burst, rebuild or misfit, or with --variant
+    /// copy-weight, propose, propose-early, propose-burst, rebuild, misfit or dither, or with --variant
     /// paper alpha. Repeat it (each with its --values) for a grid of every combination.
     #[arg(long)]
     param: Vec<String>,

@@ -152,6 +152,12 @@ impl FilterConfig {
                     (0.0..=1.0).contains(&g.miss_prob),
                     "in [0, 1]",
                 ),
+                (
+                    "dither",
+                    g.dither,
+                    g.dither.is_finite() && g.dither >= 0.0,
+                    "finite and >= 0",
+                ),
             ];
             for (name, value, ok, range) in checks {
                 if !ok {
@@ -251,5 +257,15 @@ mod tests {
             .validate()
             .is_err()
         );
+        // The dither's width must be finite and not negative; 0 (plain rounding) is a width.
+        for dither in [f32::NAN, f32::INFINITY, -0.5] {
+            assert_eq!(
+                guided(Guided { dither, ..g })
+                    .validate()
+                    .map_err(|e| e.to_string().contains("dither")),
+                Err(true)
+            );
+        }
+        assert!(guided(Guided { dither: 0.0, ..g }).validate().is_ok());
     }
 }

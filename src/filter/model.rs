@@ -71,12 +71,15 @@ pub trait Model: Clone + Send + Sync {
     /// [`Model::sample_from_observation`]. A model may place together what several
     /// views show of one entity (LBF: an agent where an earlier agent sees it), which
     /// the paper variant's start, kept as it is, does not.
+    /// `dither` is the width of the start's dithered readings ([`crate::filter::Guided::dither`]).
     fn sample_guided(
         &self,
         batch: &mut Self::Batch,
         joint_obs: &[f32],
+        dither: f32,
         rng: &mut Xoshiro256PlusPlus,
     ) {
+        let _ = dither;
         self.sample_from_observation(batch, joint_obs, rng);
     }
     /// Motion model: every particle takes the joint action.

@@ -46,6 +46,8 @@ pub enum Param {
     /// The guided variant's misfit past which a late update proposes (standard
     /// deviations; a large negative value proposes at every update).
     Misfit,
+    /// The guided variant's width of a dithered reading (1 rounds by proximity).
+    Dither,
 }
 
 /// A name that is no parameter, or a value a parameter cannot take.
@@ -53,11 +55,11 @@ pub enum Param {
 pub enum ParamError {
     /// Not one of [`Param::ALL`].
     #[error(
-        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early, propose-burst, rebuild, misfit"
+        "unknown parameter '{0}': expected one of sigma, miss, flip, particles, alpha, beta, step, attribute, redraw, tempering, copy-weight, propose, propose-early, propose-burst, rebuild, misfit, dither"
     )]
     Unknown(String),
     /// `tempering`, `copy-weight`, `propose`, `propose-early`, `propose-burst`,
-    /// `rebuild` and `misfit` set the guided variant's parameters.
+    /// `rebuild`, `misfit` and `dither` set the guided variant's parameters.
     #[error("{0} is a parameter of the guided variant: add --variant guided")]
     NotGuided(&'static str),
     /// `alpha` is the paper variant's weight memory; the guided variant has none.
@@ -86,7 +88,7 @@ pub enum ParamError {
 
 impl Param {
     /// Every parameter, in the order of the docs.
-    pub const ALL: [Param; 16] = [
+    pub const ALL: [Param; 17] = [
         Param::Sigma,
         Param::Miss,
         Param::Flip,
@@ -103,6 +105,7 @@ impl Param {
         Param::ProposeBurst,
         Param::Rebuild,
         Param::Misfit,
+        Param::Dither,
     ];
 
     /// Its name on the command line, in plans and in result files.
@@ -124,6 +127,7 @@ impl Param {
             Param::ProposeBurst => "propose-burst",
             Param::Rebuild => "rebuild",
             Param::Misfit => "misfit",
+            Param::Dither => "dither",
         }
     }
 
@@ -183,7 +187,8 @@ impl Param {
             | Param::ProposeEarly
             | Param::ProposeBurst
             | Param::Rebuild
-            | Param::Misfit => {
+            | Param::Misfit
+            | Param::Dither => {
                 let Variant::Guided(g) = &mut filter.variant else {
                     return Err(ParamError::NotGuided(self.name()));
                 };
@@ -193,6 +198,7 @@ impl Param {
                     Param::Propose => g.propose = x,
                     Param::Rebuild => g.rebuild = x,
                     Param::Misfit => g.misfit = Some(x),
+                    Param::Dither => g.dither = x,
                     Param::ProposeBurst => {
                         if v < 1.0 || v.fract() != 0.0 || v > f64::from(u32::MAX) {
                             return Err(ParamError::ProposeBurst(v));
@@ -274,6 +280,7 @@ mod tests {
                 g.propose_burst as f32,
                 g.rebuild,
                 g.misfit.unwrap_or(0.0),
+                g.dither,
             ];
             // Exactly the parameter's own field became 3.
             let threes: Vec<usize> = (0..set.len()).filter(|&k| set[k] == 3.0).collect();

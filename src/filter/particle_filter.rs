@@ -234,7 +234,9 @@ impl<M: Model> ParticleFilter<M> {
             InitMode::Prior => model.sample_prior(&mut front, &mut rng),
             InitMode::Observation => match config.variant {
                 Variant::Paper => model.sample_from_observation(&mut front, first_obs, &mut rng),
-                Variant::Guided(_) => model.sample_guided(&mut front, first_obs, &mut rng),
+                Variant::Guided(g) => {
+                    model.sample_guided(&mut front, first_obs, g.dither, &mut rng)
+                }
             },
         }
         let mut filter = Self::with_particles(model, config, stream_index, front)?;

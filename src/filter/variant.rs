@@ -80,6 +80,13 @@ pub struct Guided {
     /// proposes. Absent in files written before it existed: 0.
     #[serde(default)]
     pub miss_prob: f32,
+    /// The width of a dithered reading (LBF: the proposals', the rebuilds' and the
+    /// start's, [`Proposal::dither`]): a reading `v` becomes `round(v + dither (u -
+    /// 1/2))` for a uniform `u`, so 1 rounds down or up by proximity and a wider dither
+    /// spreads the particles over more of the cells a noisy reading leaves likely. Absent
+    /// in files written before it existed: 1.
+    #[serde(default = "one_f32")]
+    pub dither: f32,
 }
 
 /// [`Guided::propose_early`]'s default (docs/filter.md, Variants).
@@ -169,6 +176,7 @@ impl Guided {
             misfit: Some(MISFIT),
             sigma,
             miss_prob: 0.0,
+            dither: 1.0,
         }
     }
 
@@ -192,6 +200,7 @@ impl Guided {
             per_copy: self.proposals_per_copy(updates),
             rebuild: self.rebuild,
             keep_within: self.keep_within,
+            dither: self.dither,
             readings,
         }
     }
@@ -232,6 +241,8 @@ pub struct Proposal {
     /// A rebuild keeps a copy's value where the reading is within this of it: within
     /// about two noise sigmas a reading is no evidence against the value.
     pub keep_within: f32,
+    /// The width of the proposals' and rebuilds' dithered readings ([`Guided::dither`]).
+    pub dither: f32,
     /// Joint observations summed in the reading sum [`crate::filter::Model::propose`]
     /// gets (the first one's included): static entries, read again at every update,
     /// are better known from their mean than from one reading.
@@ -246,6 +257,7 @@ impl Proposal {
             per_copy,
             rebuild: 0.0,
             keep_within: 1.0,
+            dither: 1.0,
             readings: 0,
         }
     }
@@ -814,8 +826,12 @@ mod tests {
         let old: Guided = serde_json::from_str(text).unwrap();
         assert_eq!(old.propose_burst, 1);
         assert_eq!(old.proposals_per_copy(0), 1);
-        // ... and rebuilds nothing.
+        // ... and rebuilds nothing, and dithers by proximity.
         assert_eq!(old.rebuild, 0.0);
+        assert_eq!(old.dither, 1.0);
+        assert_eq!(old.proposal(0, 1, f32::NAN).dither, 1.0);
+        let wide = Guided { dither: 3.0, ..g };
+        assert_eq!(wide.proposal(0, 1, f32::NAN).dither, 3.0);
         assert_eq!(old.proposal(0, 1, f32::NAN).rebuild, 0.0);
         assert_eq!(old.keep_within, 1.0);
         // ... and proposes at every update, whatever the misfit.

@@ -45,9 +45,12 @@ impl ViewShape {
     }
 }
 
-/// A noisy value rounded to the integer below or above with probability by proximity.
-pub(super) fn dither(v: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
-    (v + unit(rng) as f32 - 0.5).round() as i32
+/// A noisy value rounded after a uniform spread of `width` around it: `round(v + width
+/// (u - 1/2))`. At width 1 it rounds to the integer below or above with probability by
+/// proximity; a wider one reaches the further cells a noisier reading leaves likely.
+/// Written `v + width u - width / 2`, so that width 1 is `(v + u) - 0.5` exactly.
+pub(super) fn dither(v: f32, width: f32, rng: &mut Xoshiro256PlusPlus) -> i32 {
+    (v + width * unit(rng) as f32 - 0.5 * width).round() as i32
 }
 
 /// Draws of [`dither_own`] at most: enough that a value below the sight survives about
@@ -60,14 +63,20 @@ const OWN_TRIES: usize = 16;
 /// sight`, so a draw below the sight is kept with probability `1 / (side - sight)` and
 /// drawn again otherwise. The plain [`dither`] puts an agent at the edge as often as the
 /// reading's rounding does, where the edge is rarely where the agent is.
-pub(super) fn dither_own(v: f32, side: i32, sight: i32, rng: &mut Xoshiro256PlusPlus) -> i32 {
+pub(super) fn dither_own(
+    v: f32,
+    side: i32,
+    sight: i32,
+    width: f32,
+    rng: &mut Xoshiro256PlusPlus,
+) -> i32 {
     let pinned = sight.min(side - 1);
-    let mut local = dither(v, rng);
+    let mut local = dither(v, width, rng);
     for _ in 0..OWN_TRIES {
         if local >= pinned || uniform_index(rng, (side - pinned) as usize) == 0 {
             break;
         }
-        local = dither(v, rng);
+        local = dither(v, width, rng);
     }
     local
 }
@@ -236,8 +245,15 @@ pub fn propose_one(
     } else if target == nf {
         let e = 3 * nf;
         match coord {
-            2 => set_agent_level(params, p, a, dither(o[e + 2], rng)),
-            axis => shift_to_own_reading(params, shape, p, a, axis, dither(o[e + axis], rng)),
+            2 => set_agent_level(params, p, a, dither(o[e + 2], params.dither, rng)),
+            axis => shift_to_own_reading(
+                params,
+                shape,
+                p,
+                a,
+                axis,
+                dither(o[e + axis], params.dither, rng),
+            ),
         }
     } else {
         let slot = target - nf;
@@ -251,13 +267,13 @@ pub fn propose_one(
         }
         let b = usize::from(slots.agent[slot]);
         match coord {
-            2 => set_agent_level(params, p, b, dither(o[e + 2], rng)),
+            2 => set_agent_level(params, p, b, dither(o[e + 2], params.dither, rng)),
             0 => {
-                let r = origin.0 + dither(o[e], rng);
+                let r = origin.0 + dither(o[e], params.dither, rng);
                 move_agent(params, shape, p, b, r, i32::from(p.ac[b]))
             }
             _ => {
-                let c = origin.1 + dither(o[e + 1], rng);
+                let c = origin.1 + dither(o[e + 1], params.dither, rng);
                 move_agent(params, shape, p, b, i32::from(p.ar[b]), c)
             }
         }
@@ -325,7 +341,7 @@ fn propose_food(
     rng: &mut Xoshiro256PlusPlus,
 ) -> bool {
     let nf = shape.foods;
-    let level = dither(entry[2], rng);
+    let level = dither(entry[2], params.dither, rng);
     if level < 1 {
         return false; // nothing seen in that slot
     }
@@ -335,8 +351,8 @@ fn propose_food(
         let f = usize::from(slots.food[slot]);
         let (r, c) = (i32::from(p.fr[f]), i32::from(p.fc[f]));
         match coord {
-            0 => (f, origin.0 + dither(entry[0], rng), c),
-            1 => (f, r, origin.1 + dither(entry[1], rng)),
+            0 => (f, origin.0 + dither(entry[0], params.dither, rng), c),
+            1 => (f, r, origin.1 + dither(entry[1], params.dither, rng)),
             _ => {
                 let changed = i32::from(p.fl[f]) != level;
                 p.fl[f] = level as u8;
@@ -347,8 +363,8 @@ fn propose_food(
         let Some(f) = (0..nf).find(|&f| p.fl[f] > 0 && slots.visible >> f & 1 == 0) else {
             return false;
         };
-        let r = origin.0 + dither(entry[0], rng);
-        let c = origin.1 + dither(entry[1], rng);
+        let r = origin.0 + dither(entry[0], params.dither, rng);
+        let c = origin.1 + dither(entry[1], params.dither, rng);
         return place_food(params, shape, p, f, (r, c), level as u8);
     };
     if (r, c) == (i32::from(p.fr[f]), i32::from(p.fc[f])) {
@@ -568,6 +584,35 @@ mod tests {
     }
 
     #[test]
+    fn dither_width_one_rounds_by_proximity_and_a_wider_one_spreads_by_hand() {
+        use rand_xoshiro::rand_core::SeedableRng;
+        let (mut a, mut b) = (
+            Xoshiro256PlusPlus::seed_from_u64(7),
+            Xoshiro256PlusPlus::seed_from_u64(7),
+        );
+        // Width 1 is the rounding by proximity, `(v + u) - 0.5`, bit for bit.
+        for k in 0..2000 {
+            let v = -1.3 + 0.0037 * k as f32;
+            let u = unit(&mut b) as f32;
+            assert_eq!(dither(v, 1.0, &mut a), (v + u - 0.5).round() as i32, "{v}");
+        }
+        // Width 0 is plain rounding.
+        assert!((0..100).all(|_| dither(2.3, 0.0, &mut a) == 2));
+        // Width 3 around 2.3 spreads uniformly over [0.8, 3.8]: 1, 2, 3 and 4 with
+        // probabilities 0.7 / 3, 1 / 3, 1 / 3 and 0.3 / 3.
+        let draws = 60_000;
+        let mut counts = [0usize; 6];
+        for _ in 0..draws {
+            counts[dither(2.3, 3.0, &mut a) as usize] += 1;
+        }
+        let share = |n: usize| counts[n] as f64 / draws as f64;
+        assert_eq!(counts[0] + counts[5], 0);
+        for (n, p) in [(1, 0.7 / 3.0), (2, 1.0 / 3.0), (3, 1.0 / 3.0), (4, 0.1)] {
+            assert!((share(n) - p).abs() < 0.01, "{n}: {} against {p}", share(n));
+        }
+    }
+
+    #[test]
     fn own_coordinates_are_drawn_by_prior_and_reading_by_hand() {
         let mut rng = stream(7, 0);
         // 1.4 on a side of 8 at sight 2: the dither gives 1 (0.6) or 2 (0.4); a 1 is
@@ -575,14 +620,14 @@ mod tests {
         // at 0.6 / 6 / (0.6 / 6 + 0.4) = 0.2.
         let draws = 200_000;
         let ones = (0..draws)
-            .filter(|_| dither_own(1.4, 8, 2, &mut rng) == 1)
+            .filter(|_| dither_own(1.4, 8, 2, 1.0, &mut rng) == 1)
             .count();
         let share = ones as f64 / f64::from(draws);
         assert!((share - 0.2).abs() < 0.005, "{share}");
         // At or past the sight every draw is kept: the plain dither, draw for draw.
         let (mut a, mut b) = (rng.clone(), rng.clone());
         for _ in 0..1000 {
-            assert_eq!(dither_own(3.3, 8, 2, &mut a), dither(3.3, &mut b));
+            assert_eq!(dither_own(3.3, 8, 2, 1.0, &mut a), dither(3.3, 1.0, &mut b));
         }
     }
 }

@@ -178,6 +178,7 @@ impl LbfModel {
                 (false, true) => FoodRule::AtAgents,
             },
             thresholds: [t(rates.step), t(rates.attribute), t(rates.redraw)],
+            dither: 1.0,
         }
     }
 
@@ -281,7 +282,7 @@ impl LbfModel {
     ) -> Option<(u8, u8)> {
         let shape = self.view_shape();
         self.seen_at_with(params, shape, joint_obs, p, b, |_, _, v| {
-            guide::dither(v, rng)
+            guide::dither(v, params.dither, rng)
         })
     }
 
@@ -358,12 +359,12 @@ impl LbfModel {
         &self,
         batch: &mut LbfColumns,
         joint_obs: &[f32],
-        placed_together: bool,
+        start: (bool, f32),
         rng: &mut Xoshiro256PlusPlus,
     ) {
         kernels::dispatch!(
             self.shape,
-            fill_observed_shaped(self, batch, joint_obs, placed_together, rng)
+            fill_observed_shaped(self, batch, joint_obs, start, rng)
         )
     }
 
@@ -373,7 +374,8 @@ impl LbfModel {
     /// sees placed relative to it; prior food that an agent would see is dropped.
     /// `placed_together`: an agent an earlier agent sees goes where that one sees it,
     /// and an agent's own coordinates are drawn by their prior as well as the reading
-    /// ([`guide::dither_own`]; the guided variant's start).
+    /// ([`guide::dither_own`]; the guided variant's start), both dithered at width
+    /// `dither` ([`crate::filter::Guided::dither`]).
     ///
     /// `(n, nf)` are the shape's entity counts, given so that a caller specialised to a
     /// shape runs the loops on constants (inlined).
@@ -383,7 +385,7 @@ impl LbfModel {
         (n, nf): (usize, usize),
         spawner: &mut PriorDraws<'_>,
         joint_obs: &[f32],
-        placed_together: bool,
+        (placed_together, dither): (bool, f32),
         rng: &mut Xoshiro256PlusPlus,
     ) -> LbfParticle {
         debug_assert_eq!((n, nf), (self.shape.agents, self.shape.foods));
@@ -396,7 +398,10 @@ impl LbfModel {
         let round = |v: f32, hi: usize, rng: &mut Xoshiro256PlusPlus| {
             (v + unit(rng) as f32 - 0.5).round().clamp(0.0, hi as f32) as usize
         };
-        let cell_rules = self.mutation_params(&MutationRates::default());
+        let cell_rules = MutationParams {
+            dither,
+            ..self.mutation_params(&MutationRates::default())
+        };
         let prior = self.prior_particle(spawner, rng);
         let mut p = prior;
         for a in 0..n {
@@ -412,7 +417,7 @@ impl LbfModel {
             // The guided start weighs the reading by the coordinate's prior as well.
             let own = |v: f32, side: usize, rng: &mut Xoshiro256PlusPlus| {
                 if placed_together {
-                    let local = guide::dither_own(v, side as i32, s as i32, rng);
+                    let local = guide::dither_own(v, side as i32, s as i32, cell_rules.dither, rng);
                     local.clamp(0, side as i32 - 1) as usize
                 } else {
                     round(v, side - 1, rng)
@@ -547,7 +552,7 @@ fn fill_observed_shaped<const N: usize, const F: usize, const A: usize, const G:
     model: &LbfModel,
     batch: &mut LbfColumns,
     joint_obs: &[f32],
-    placed_together: bool,
+    start: (bool, f32),
     rng: &mut Xoshiro256PlusPlus,
 ) {
     let counts = kernels::counts::<N, F>(&model.shape);
@@ -556,13 +561,7 @@ fn fill_observed_shaped<const N: usize, const F: usize, const A: usize, const G:
     // the same draws in the same order.
     let mut stream = rng.clone();
     for i in 0..batch.len() {
-        let p = model.observed_particle(
-            counts,
-            &mut spawner,
-            joint_obs,
-            placed_together,
-            &mut stream,
-        );
+        let p = model.observed_particle(counts, &mut spawner, joint_obs, start, &mut stream);
         batch.set_counted(i, &p, counts);
     }
     *rng = stream;
@@ -601,7 +600,10 @@ fn propose_copies_viewed<const N: usize, const F: usize, const LEVELS: bool>(
     rng: &mut Xoshiro256PlusPlus,
 ) -> Proposed {
     let (n, nf) = kernels::counts::<N, F>(&model.shape);
-    let params = model.mutation_params(&MutationRates::default());
+    let params = MutationParams {
+        dither: plan.dither,
+        ..model.mutation_params(&MutationRates::default())
+    };
     let shape = guide::ViewShape {
         agents: n,
         foods: nf,
@@ -782,7 +784,7 @@ impl Model for LbfModel {
         joint_obs: &[f32],
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.fill_observed(batch, joint_obs, false, rng);
+        self.fill_observed(batch, joint_obs, (false, 1.0), rng);
     }
 
     /// As [`Model::sample_from_observation`], and an agent an earlier agent sees is
@@ -791,9 +793,10 @@ impl Model for LbfModel {
         &self,
         batch: &mut LbfColumns,
         joint_obs: &[f32],
+        dither: f32,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.fill_observed(batch, joint_obs, true, rng);
+        self.fill_observed(batch, joint_obs, (true, dither), rng);
     }
 
     fn motion(&self, batch: &mut LbfColumns, joint_action: &[Action]) {
@@ -966,9 +969,10 @@ impl Model for LbfScalarModel {
         &self,
         batch: &mut LbfColumns,
         joint_obs: &[f32],
+        dither: f32,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.inner.sample_guided(batch, joint_obs, rng)
+        self.inner.sample_guided(batch, joint_obs, dither, rng)
     }
 
     fn motion(&self, batch: &mut LbfColumns, joint_action: &[Action]) {

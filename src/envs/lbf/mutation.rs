@@ -56,6 +56,9 @@ pub struct MutationParams {
     /// Fire thresholds of the step, attribute and redraw kinds: a kind fires when its
     /// 15-bit draw is below `rate * 32768` (so rate 1 always fires, 0 never).
     pub thresholds: [i32; 3],
+    /// The width of the guided variant's dithered readings ([`super::guide::dither`]; 1
+    /// rounds by proximity). The lane mutation does not read it.
+    pub dither: f32,
 }
 
 /// How lbforaging's spawn rule bounds a food's level beyond the config's range.
@@ -708,6 +711,7 @@ mod tests {
             food_levels: (1, 9),
             food_rule,
             thresholds: [0; 3],
+            dither: 1.0,
         }
     }
 

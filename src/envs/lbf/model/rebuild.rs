@@ -45,7 +45,7 @@ impl LbfModel {
             if (v - base as f32).abs() < keep_within {
                 base
             } else {
-                guide::dither(v, rng)
+                guide::dither(v, rules.dither, rng)
             }
         };
         let origin = |p: &LbfParticle, a: usize| {
@@ -109,7 +109,7 @@ impl LbfModel {
                     if live {
                         stick(o[3 * k + i], hb[i] as i32, rng)
                     } else {
-                        guide::dither(o[3 * k + i], rng)
+                        guide::dither(o[3 * k + i], rules.dither, rng)
                     }
                 };
                 let level = pick(2, rng);
