@@ -76,10 +76,9 @@ pub trait Model: Clone + Send + Sync {
         &self,
         batch: &mut Self::Batch,
         joint_obs: &[f32],
-        dither: f32,
+        _dither: f32,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        let _ = dither;
         self.sample_from_observation(batch, joint_obs, rng);
     }
     /// Motion model: every particle takes the joint action.

@@ -359,12 +359,12 @@ impl LbfModel {
         &self,
         batch: &mut LbfColumns,
         joint_obs: &[f32],
-        start: (bool, f32),
+        placed: Option<f32>,
         rng: &mut Xoshiro256PlusPlus,
     ) {
         kernels::dispatch!(
             self.shape,
-            fill_observed_shaped(self, batch, joint_obs, start, rng)
+            fill_observed_shaped(self, batch, joint_obs, placed, rng)
         )
     }
 
@@ -372,10 +372,10 @@ impl LbfModel {
     /// own level and its position where the view pins it down (near the top/left
     /// edges the local coordinate is the absolute one), then the food each agent
     /// sees placed relative to it; prior food that an agent would see is dropped.
-    /// `placed_together`: an agent an earlier agent sees goes where that one sees it,
-    /// and an agent's own coordinates are drawn by their prior as well as the reading
-    /// ([`guide::dither_own`]; the guided variant's start), both dithered at width
-    /// `dither` ([`crate::filter::Guided::dither`]).
+    /// `placed`, the guided variant's start: an agent an earlier agent sees goes where
+    /// that one sees it, and an agent's own coordinates are drawn by their prior as well
+    /// as the reading ([`guide::dither_own`]), both dithered at the width it holds
+    /// ([`crate::filter::Guided::dither`]); `None` is the paper variant's start.
     ///
     /// `(n, nf)` are the shape's entity counts, given so that a caller specialised to a
     /// shape runs the loops on constants (inlined).
@@ -385,7 +385,7 @@ impl LbfModel {
         (n, nf): (usize, usize),
         spawner: &mut PriorDraws<'_>,
         joint_obs: &[f32],
-        (placed_together, dither): (bool, f32),
+        placed: Option<f32>,
         rng: &mut Xoshiro256PlusPlus,
     ) -> LbfParticle {
         debug_assert_eq!((n, nf), (self.shape.agents, self.shape.foods));
@@ -398,8 +398,9 @@ impl LbfModel {
         let round = |v: f32, hi: usize, rng: &mut Xoshiro256PlusPlus| {
             (v + unit(rng) as f32 - 0.5).round().clamp(0.0, hi as f32) as usize
         };
+        let placed_together = placed.is_some();
         let cell_rules = MutationParams {
-            dither,
+            dither: placed.unwrap_or(1.0),
             ..self.mutation_params(&MutationRates::default())
         };
         let prior = self.prior_particle(spawner, rng);
@@ -552,7 +553,7 @@ fn fill_observed_shaped<const N: usize, const F: usize, const A: usize, const G:
     model: &LbfModel,
     batch: &mut LbfColumns,
     joint_obs: &[f32],
-    start: (bool, f32),
+    placed: Option<f32>,
     rng: &mut Xoshiro256PlusPlus,
 ) {
     let counts = kernels::counts::<N, F>(&model.shape);
@@ -561,7 +562,7 @@ fn fill_observed_shaped<const N: usize, const F: usize, const A: usize, const G:
     // the same draws in the same order.
     let mut stream = rng.clone();
     for i in 0..batch.len() {
-        let p = model.observed_particle(counts, &mut spawner, joint_obs, start, &mut stream);
+        let p = model.observed_particle(counts, &mut spawner, joint_obs, placed, &mut stream);
         batch.set_counted(i, &p, counts);
     }
     *rng = stream;
@@ -784,7 +785,7 @@ impl Model for LbfModel {
         joint_obs: &[f32],
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.fill_observed(batch, joint_obs, (false, 1.0), rng);
+        self.fill_observed(batch, joint_obs, None, rng);
     }
 
     /// As [`Model::sample_from_observation`], and an agent an earlier agent sees is
@@ -796,7 +797,7 @@ impl Model for LbfModel {
         dither: f32,
         rng: &mut Xoshiro256PlusPlus,
     ) {
-        self.fill_observed(batch, joint_obs, (true, dither), rng);
+        self.fill_observed(batch, joint_obs, Some(dither), rng);
     }
 
     fn motion(&self, batch: &mut LbfColumns, joint_action: &[Action]) {
