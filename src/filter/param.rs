@@ -154,6 +154,11 @@ impl Param {
                     g.scale = Guided::for_sigma(x).scale
                         * (g.scale / Guided::for_sigma(noise.sigma).scale);
                     g.keep_within = super::variant::keep_within(x);
+                    // The dither's width follows sigma unless it was set apart from the
+                    // default of the sigma the filter was set for.
+                    if g.dither == super::variant::dither_width(g.sigma) {
+                        g.dither = super::variant::dither_width(x);
+                    }
                     g.sigma = x;
                 }
                 noise.sigma = x;
@@ -315,6 +320,14 @@ mod tests {
         };
         assert!((g.scale - 0.125).abs() < 1e-7, "{}", g.scale);
         assert_eq!(g.copy_weight, 0.1);
+        // The dither's width followed sigma to 2's default, 7; one set apart stays.
+        assert_eq!(g.dither, 7.0);
+        Param::Dither.apply(2.0, &mut noise, &mut filter).unwrap();
+        Param::Sigma.apply(1.0, &mut noise, &mut filter).unwrap();
+        let Variant::Guided(g) = filter.variant else {
+            panic!("not guided")
+        };
+        assert_eq!((g.dither, g.sigma), (2.0, 1.0));
         Param::ProposeEarly
             .apply(4.0, &mut noise, &mut filter)
             .unwrap();

@@ -83,8 +83,10 @@ pub struct Guided {
     /// The width of a dithered reading (LBF: the proposals', the rebuilds' and the
     /// start's, [`Proposal::dither`]): a reading `v` becomes `round(v + dither (u -
     /// 1/2))` for a uniform `u`, so 1 rounds down or up by proximity and a wider dither
-    /// spreads the particles over more of the cells a noisy reading leaves likely. Absent
-    /// in files written before it existed: 1.
+    /// spreads the particles over more of the cells a noisy reading leaves likely.
+    /// [`Guided::for_sigma`] sets [`dither_width`], and a sigma set by a sweep moves it
+    /// unless it was set apart from that default. Absent in files written before it
+    /// existed: 1.
     #[serde(default = "one_f32")]
     pub dither: f32,
 }
@@ -132,6 +134,15 @@ pub fn keep_within(sigma: f32) -> f32 {
     (2.0 * sigma).max(1.0)
 }
 
+/// [`Guided::dither`] for noise `sigma`: `4 sigma - 1`, at least 1 (rounding by
+/// proximity). Past half a cell of noise a reading's own cell is no longer the likely
+/// one, and the width that finds the state most often on Foraging-2s-8x8-2p-2f-v3 and
+/// Foraging-2s-10x10-3p-3f-v3 grows about so from 1 at sigma 0.5 to 7 at sigma 2
+/// (docs/filter.md, Variants).
+pub fn dither_width(sigma: f32) -> f32 {
+    (4.0 * sigma - 1.0).max(1.0)
+}
+
 /// The tempering of [`Guided::for_sigma`] up to sigma 1: the exact likelihood's scale
 /// times this. Measured on Foraging-2s-8x8-2p-2f-v3 at sigma 0.5 (docs/filter.md,
 /// Variants): the exact scale collapses the particle set onto few hypotheses.
@@ -176,7 +187,7 @@ impl Guided {
             misfit: Some(MISFIT),
             sigma,
             miss_prob: 0.0,
-            dither: 1.0,
+            dither: dither_width(sigma),
         }
     }
 
@@ -802,6 +813,14 @@ mod tests {
         }
         assert_eq!(tempering(0.05), TEMPERING);
         assert_eq!(tempering(4.0), 1.0);
+    }
+
+    #[test]
+    fn the_default_dither_widens_past_half_a_cell_of_noise_by_hand() {
+        // 4 sigma - 1, at least 1: sigma 0.5 and below round by proximity.
+        for (sigma, width) in [(0.0, 1.0), (0.5, 1.0), (0.75, 2.0), (1.0, 3.0), (2.0, 7.0)] {
+            assert_eq!(Guided::for_sigma(sigma).dither, width, "sigma {sigma}");
+        }
     }
 
     #[test]
