@@ -240,7 +240,7 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
         String::new()
     };
     println!(
-        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter, J = {}{alpha}, beta {}, estimate {:?}, {} mask, seed {}",
+        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter, J = {}{alpha}, beta {}, estimate {}, {} mask, seed {}",
         report.env,
         report.episodes,
         report.policies.join(","),

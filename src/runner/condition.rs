@@ -101,17 +101,34 @@ impl FromStr for MaskSource {
     }
 }
 
+impl EstimateKind {
+    /// Every estimate, in the order the CLI lists them.
+    pub const ALL: [EstimateKind; 3] = [EstimateKind::Map, EstimateKind::Mode, EstimateKind::Views];
+
+    /// The name the CLI and Python take (`--estimate`, `estimate=`).
+    pub fn name(self) -> &'static str {
+        match self {
+            EstimateKind::Map => "map",
+            EstimateKind::Mode => "mode",
+            EstimateKind::Views => "views",
+        }
+    }
+}
+
+impl fmt::Display for EstimateKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 impl FromStr for EstimateKind {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s.to_ascii_lowercase().as_str() {
-            "map" => Ok(EstimateKind::Map),
-            "mode" => Ok(EstimateKind::Mode),
-            "views" => Ok(EstimateKind::Views),
-            _ => Err(format!(
-                "unknown estimate '{s}': expected map, mode or views"
-            )),
-        }
+        let lower = s.to_ascii_lowercase();
+        EstimateKind::ALL
+            .into_iter()
+            .find(|e| e.name() == lower)
+            .ok_or_else(|| format!("unknown estimate '{s}': expected map, mode or views"))
     }
 }
 
@@ -125,5 +142,21 @@ impl FromStr for Condition {
             .ok_or_else(|| {
                 format!("unknown condition '{s}': expected oracle, noisy, filtered or rounded")
             })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn estimate_names_parse_back_and_match_the_written_files() {
+        for e in EstimateKind::ALL {
+            assert_eq!(e.name().parse::<EstimateKind>(), Ok(e));
+            assert_eq!(e.to_string().to_uppercase().parse::<EstimateKind>(), Ok(e));
+            // results.json writes the estimate by serde's name, which must be the same.
+            assert_eq!(serde_json::to_string(&e).unwrap(), format!("\"{e}\""));
+        }
+        assert!("best".parse::<EstimateKind>().is_err());
     }
 }
