@@ -101,6 +101,23 @@ def mutation_tuple(mutation: Mapping[str, float] | None) -> tuple[float, float, 
     return rates["step"], rates["attribute"], rates["redraw"]
 
 
+def guided_pairs(guided: Mapping[str, float] | None) -> list[tuple[str, float]]:
+    """The guided filter's parameters as (name, value) pairs, in the mapping's order;
+    the names are checked by the native module."""
+    if guided is None:
+        return []
+    if not isinstance(guided, Mapping):
+        raise TypeError(f"guided must be a dict of parameter names to numbers, got {type(guided).__name__}")
+    pairs = []
+    for name, value in guided.items():
+        if not isinstance(name, str):
+            raise TypeError(f"guided: parameter names are strings, got {name!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise TypeError(f"guided: {name} must be a number, got {type(value).__name__}")
+        pairs.append((name, float(value)))
+    return pairs
+
+
 def as_actions(actions: Any, shape: tuple[int, ...], n_actions: int) -> np.ndarray:
     """Actions as a C-contiguous int64 array of `shape`, each in 0..n_actions."""
     try:

@@ -60,6 +60,7 @@ class VectorEnv:
         max_memory: Optional[int] = None,
         variant: str = "guided",
         mask: str = "env",
+        guided: list[tuple[str, float]] = [],
     ) -> None: ...
     def reset(self, seed: Optional[int], buffers: Buffers) -> None: ...
     def step(self, actions: npt.NDArray[np.int64], buffers: Buffers) -> None: ...
@@ -82,6 +83,8 @@ class FilterBank:
         max_memory: Optional[int] = None,
         variant: str = "guided",
         noise_sigma: float = 0.5,
+        miss_prob: float = 0.0,
+        guided: list[tuple[str, float]] = [],
     ) -> None: ...
     def reset(self, obs: npt.NDArray[np.float32]) -> None: ...
     def update(

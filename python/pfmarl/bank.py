@@ -16,6 +16,7 @@ from ._config import (
     check_seed,
     memory_bytes,
     Described,
+    guided_pairs,
     mutation_tuple,
     optional_float,
 )
@@ -47,7 +48,11 @@ class FilterBank(Described):
     Algorithm 1 exactly); ``miss_prob``, the probability that those observations
     report a visible entity as unseen (with misses the guided filter moves copies
     toward the observation at every update, not only where no particle explains
-    it); ``config`` overrides the package's constructor parameters.
+    it); ``guided`` sets the guided filter's own parameters by the names
+    ``pfmarl sweep --param`` takes, ``_`` or ``-`` alike (``tempering``, ``copy_weight``,
+    ``propose``, ``propose_early``, ``propose_burst``, ``rebuild``, ``misfit``,
+    ``dither``; docs/filter.md, Variants), in the dict's order over the defaults for
+    ``noise_sigma``, e.g. ``guided={"dither": 1}``. ``config`` overrides the package's constructor parameters.
 
     A bank that cannot fit is refused here, before anything is allocated:
     ``MemoryError`` when its particles would need more than the machine's available
@@ -73,6 +78,7 @@ class FilterBank(Described):
         variant: str = "guided",
         noise_sigma: float = 0.5,
         miss_prob: float = 0.0,
+        guided: dict[str, float] | None = None,
         **config: Any,
     ) -> None:
         filters = check_positive_int(filters, "filters")
@@ -100,6 +106,7 @@ class FilterBank(Described):
             variant,
             float(noise_sigma),
             check_probability(miss_prob, "miss_prob"),
+            guided_pairs(guided),
         )
         self.filters = filters
         self.particles = particles

@@ -18,6 +18,7 @@ from ._config import (
     check_seed,
     memory_bytes,
     Described,
+    guided_pairs,
     mutation_tuple,
     optional_float,
 )
@@ -40,7 +41,11 @@ class VectorEnv(Described, _GymVectorEnv):
       ``noise_sigma``, resampling and guided copies, or ``"paper"``, the paper's
       Algorithm 1 exactly); ``estimate`` picks the estimate (``"map"``, ``"mode"``,
       or ``"views"``: each agent the view of largest pooled weight among the 64
-      heaviest particles);
+      heaviest particles); ``guided`` sets the guided filter's own parameters by the names
+      ``pfmarl sweep --param`` takes, ``_`` or ``-`` alike (``tempering``, ``copy_weight``,
+      ``propose``, ``propose_early``, ``propose_burst``, ``rebuild``, ``misfit``,
+      ``dither``; docs/filter.md, Variants), in the dict's order over the defaults for
+      ``noise_sigma``, e.g. ``guided={"dither": 1}``.
     - ``"rounded"``: the noisy observation rounded and clipped to the valid range.
 
     Shapes: ``obs`` and ``infos["clean_obs"]`` are float32 ``(num_envs, n_agents,
@@ -93,6 +98,7 @@ class VectorEnv(Described, _GymVectorEnv):
         max_memory: int | str | None = None,
         variant: str = "guided",
         mask: str = "env",
+        guided: dict[str, float] | None = None,
         **config: Any,
     ) -> None:
         num_envs = check_positive_int(num_envs, "num_envs")
@@ -123,6 +129,7 @@ class VectorEnv(Described, _GymVectorEnv):
             memory_bytes(max_memory),
             variant,
             mask,
+            guided_pairs(guided),
         )
         self.condition = condition
         self.mask = mask
@@ -209,6 +216,6 @@ def vector_env(env_id: str, num_envs: int, **kwargs: Any) -> VectorEnv:
     :class:`VectorEnv`'s: ``condition="filtered"``, ``noise_sigma=0.5``,
     ``miss_prob=0.0``, ``flip_prob=0.0``, ``particles=1024``, ``alpha`` (``variant="paper"`` only; 0.5),
     ``beta=0.5``, ``estimate="map"``, ``seed=0``, ``threads=None``, ``mutation``,
-    ``init``, ``copy``, ``max_memory``, ``variant="guided"``, ``mask="env"``, and the
+    ``init``, ``copy``, ``max_memory``, ``variant="guided"``, ``mask="env"``, ``guided``, and the
     package's constructor parameters."""
     return VectorEnv(env_id, num_envs, **kwargs)

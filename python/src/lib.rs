@@ -14,7 +14,7 @@ use pfmarl::budget::{Budget, BudgetError};
 use pfmarl::envs::lbf::LbfModel;
 use pfmarl::filter::{
     FilterBank as CoreBank, FilterConfig, Guided, InitMode, Model, MutationRates, NoiseModel,
-    ObsLayout, Variant,
+    ObsLayout, Param, Variant,
 };
 use pfmarl::rng::stream;
 use pfmarl::runner::{
@@ -181,6 +181,7 @@ fn filter_config(
     seed: u64,
     variant: &str,
     noise: &NoiseModel,
+    guided: &[(String, f64)],
 ) -> PyResult<FilterConfig> {
     let variant = match variant {
         "paper" => Variant::Paper,
@@ -213,7 +214,7 @@ fn filter_config(
             )));
         }
     };
-    let config = FilterConfig {
+    let mut config = FilterConfig {
         particles,
         alpha: alpha.unwrap_or(FilterConfig::default().alpha),
         beta,
@@ -226,8 +227,49 @@ fn filter_config(
         seed,
         variant,
     };
+    set_guided(&mut config, noise, guided)?;
     config.validate().map_err(value_error)?;
     Ok(config)
+}
+
+/// Sets the guided filter's parameters named in `guided` (the CLI's `--param` names,
+/// `_` read as `-`), in order, as a sweep sets them.
+fn set_guided(
+    config: &mut FilterConfig,
+    noise: &NoiseModel,
+    guided: &[(String, f64)],
+) -> PyResult<()> {
+    let names = || {
+        Param::GUIDED
+            .iter()
+            .map(|p| p.name().replace('-', "_"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    if !guided.is_empty() && config.variant == Variant::Paper {
+        return Err(PyValueError::new_err(format!(
+            "guided sets the guided filter's parameters ({}); variant = \"paper\" has none",
+            names()
+        )));
+    }
+    let mut noise = *noise;
+    for (name, value) in guided {
+        let param = name
+            .replace('_', "-")
+            .parse::<Param>()
+            .ok()
+            .filter(|p| p.is_guided())
+            .ok_or_else(|| {
+                PyValueError::new_err(format!(
+                    "guided: unknown parameter '{name}': expected one of {}",
+                    names()
+                ))
+            })?;
+        param
+            .apply(*value, &mut noise, config)
+            .map_err(|e| PyValueError::new_err(format!("guided: {e}")))?;
+    }
+    Ok(())
 }
 
 fn estimate_of(estimate: &str) -> PyResult<EstimateKind> {
@@ -430,7 +472,7 @@ impl Buffers<'_> {
 #[pymethods]
 impl VectorEnv {
     #[new]
-    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None, variant = "guided", mask = "env"))]
+    #[pyo3(signature = (env_id, overrides, num_envs, condition, noise, filter, estimate, seed, threads, max_memory = None, variant = "guided", mask = "env", guided = Vec::new()))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -445,6 +487,7 @@ impl VectorEnv {
         max_memory: Option<u64>,
         variant: &str,
         mask: &str,
+        guided: Vec<(String, f64)>,
     ) -> PyResult<Self> {
         let budget = budget_of(max_memory);
         let mask: MaskSource = mask.parse().map_err(PyValueError::new_err)?;
@@ -461,7 +504,7 @@ impl VectorEnv {
             condition,
             noise,
             filter: filter_config(
-                filter.0, filter.1, filter.2, filter.3, &filter.4, seed, variant, &noise,
+                filter.0, filter.1, filter.2, filter.3, &filter.4, seed, variant, &noise, &guided,
             )?,
             estimate: estimate_of(estimate)?,
             mask,
@@ -618,7 +661,7 @@ struct FilterBank {
 #[pymethods]
 impl FilterBank {
     #[new]
-    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None, variant = "guided", noise_sigma = 0.5, miss_prob = 0.0))]
+    #[pyo3(signature = (env_id, overrides, filters, particles, alpha, beta, mutation, init, seed, threads, estimate, max_memory = None, variant = "guided", noise_sigma = 0.5, miss_prob = 0.0, guided = Vec::new()))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         env_id: &str,
@@ -636,6 +679,7 @@ impl FilterBank {
         variant: &str,
         noise_sigma: f32,
         miss_prob: f32,
+        guided: Vec<(String, f64)>,
     ) -> PyResult<Self> {
         let noise = NoiseModel {
             miss_prob,
@@ -647,7 +691,7 @@ impl FilterBank {
             )));
         }
         let config = filter_config(
-            particles, alpha, beta, mutation, init, seed, variant, &noise,
+            particles, alpha, beta, mutation, init, seed, variant, &noise, &guided,
         )?;
         let budget = budget_of(max_memory);
         let threads = threads_of(threads, filters, &budget)?;

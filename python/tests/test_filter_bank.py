@@ -244,3 +244,50 @@ def test_a_bank_told_of_misses_is_the_vector_envs_filter_with_them():
     assert differs
     with pytest.raises(ValueError, match="miss_prob"):
         pfmarl.FilterBank(LBF, 1, miss_prob=1.5)
+
+
+def test_guided_parameters_reach_the_filter_on_both_paths():
+    """``guided`` sets the guided filter's parameters by their sweep names: the
+    default's own value changes nothing, another one changes the estimates, and the
+    bank and the vector env given it agree step by step."""
+    num, seed, sigma = 2, 7, 1.0
+    frames = noisy_episode(LBF, num, 25, seed=seed, sigma=sigma)
+    kw = dict(particles=200, seed=seed, noise_sigma=sigma)
+    default = pfmarl.FilterBank(LBF, num, copy=True, **kw)
+    # At sigma 1 the default dither's width is 4 sigma - 1 = 3 and the copy weight 0.3.
+    same = pfmarl.FilterBank(LBF, num, copy=True, guided={"dither": 3, "copy-weight": 0.3}, **kw)
+    narrow = pfmarl.FilterBank(LBF, num, copy=True, guided={"dither": 1}, **kw)
+    filtered = pfmarl.vector_env(
+        LBF, num, condition="filtered", copy=True, guided={"dither": 1}, **kw
+    )
+    obs, _ = filtered.reset(seed=seed)
+    first = frames[0][1]
+    want = default.reset(first)
+    np.testing.assert_array_equal(same.reset(first), want)
+    np.testing.assert_array_equal(narrow.reset(first), obs)
+    differs = False
+    for actions, noisy, _ in frames[1:]:
+        obs, *_ = filtered.step(actions)
+        want = default.update(actions, noisy)
+        np.testing.assert_array_equal(same.update(actions, noisy), want)
+        est = narrow.update(actions, noisy)
+        np.testing.assert_array_equal(est, obs)
+        differs |= not np.array_equal(est, want)
+    assert differs, "dither 1 gave the default's estimates at every step"
+
+
+def test_bad_guided_parameters_are_refused_with_the_names():
+    with pytest.raises(ValueError, match="unknown parameter 'alpha'.*copy_weight.*dither"):
+        pfmarl.FilterBank(LBF, 1, guided={"alpha": 0.5})
+    with pytest.raises(ValueError, match="dither"):
+        pfmarl.FilterBank(LBF, 1, guided={"dither": -1})
+    with pytest.raises(ValueError, match="whole number"):
+        pfmarl.FilterBank(LBF, 1, guided={"propose_early": 1.5})
+    with pytest.raises(ValueError, match='variant = "paper" has none'):
+        pfmarl.FilterBank(LBF, 1, variant="paper", guided={"dither": 2})
+    with pytest.raises(ValueError, match="unknown parameter"):
+        pfmarl.vector_env(LBF, 1, guided={"sigma": 1.0})
+    with pytest.raises(TypeError, match="dict"):
+        pfmarl.FilterBank(LBF, 1, guided="dither")
+    with pytest.raises(TypeError, match="number"):
+        pfmarl.FilterBank(LBF, 1, guided={"dither": "wide"})

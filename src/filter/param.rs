@@ -108,6 +108,24 @@ impl Param {
         Param::Dither,
     ];
 
+    /// The guided variant's own parameters, the ones [`Param::apply`] refuses for the
+    /// paper variant.
+    pub const GUIDED: [Param; 8] = [
+        Param::Tempering,
+        Param::CopyWeight,
+        Param::Propose,
+        Param::ProposeEarly,
+        Param::ProposeBurst,
+        Param::Rebuild,
+        Param::Misfit,
+        Param::Dither,
+    ];
+
+    /// Whether this is one of [`Param::GUIDED`].
+    pub fn is_guided(self) -> bool {
+        Param::GUIDED.contains(&self)
+    }
+
     /// Its name on the command line, in plans and in result files.
     pub fn name(self) -> &'static str {
         match self {
@@ -294,6 +312,16 @@ mod tests {
                 vec![Param::ALL.iter().position(|&q| q == p).unwrap()],
                 "{p}"
             );
+        }
+    }
+
+    #[test]
+    fn the_guided_parameters_are_the_ones_the_paper_variant_refuses() {
+        for p in Param::ALL {
+            let (mut noise, mut paper) = (NoiseModel::gaussian(0.5), FilterConfig::default());
+            let refused =
+                p.apply(1.0, &mut noise, &mut paper) == Err(ParamError::NotGuided(p.name()));
+            assert_eq!(p.is_guided(), refused, "{p}");
         }
     }
 
