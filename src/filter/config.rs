@@ -154,8 +154,8 @@ impl FilterConfig {
                 ),
                 (
                     "dither",
-                    g.dither,
-                    g.dither.is_finite() && g.dither >= 0.0,
+                    g.dither_width(),
+                    g.dither_width().is_finite() && g.dither_width() >= 0.0,
                     "finite and >= 0",
                 ),
             ];
@@ -260,12 +260,22 @@ mod tests {
         // The dither's width must be finite and not negative; 0 (plain rounding) is a width.
         for dither in [f32::NAN, f32::INFINITY, -0.5] {
             assert_eq!(
-                guided(Guided { dither, ..g })
-                    .validate()
-                    .map_err(|e| e.to_string().contains("dither")),
+                guided(Guided {
+                    dither: Some(dither),
+                    ..g
+                })
+                .validate()
+                .map_err(|e| e.to_string().contains("dither")),
                 Err(true)
             );
         }
-        assert!(guided(Guided { dither: 0.0, ..g }).validate().is_ok());
+        assert!(
+            guided(Guided {
+                dither: Some(0.0),
+                ..g
+            })
+            .validate()
+            .is_ok()
+        );
     }
 }

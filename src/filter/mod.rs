@@ -38,7 +38,7 @@ pub use select::{select_top, threshold_key};
 pub use twins::{Twins, copy_from_firsts, list_firsts};
 pub use variant::{
     Guided, LogitKernel, Proposal, Proposed, REBUILD, TEMPERING, Variant, accumulate_weights,
-    accumulate_weights_by_ratio, accumulate_weights_keeping, proposal_stride, reweigh_copies,
-    reweigh_listed, subtract_sources, systematic, tempering, weights_of_sources,
+    accumulate_weights_by_ratio, accumulate_weights_keeping, dither_for, proposal_stride,
+    reweigh_copies, reweigh_listed, subtract_sources, systematic, tempering, weights_of_sources,
 };
 pub use weights::{blend_weights, first_max_index};

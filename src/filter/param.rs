@@ -172,11 +172,7 @@ impl Param {
                     g.scale = Guided::for_sigma(x).scale
                         * (g.scale / Guided::for_sigma(noise.sigma).scale);
                     g.keep_within = super::variant::keep_within(x);
-                    // The dither's width follows sigma unless it was set apart from the
-                    // default of the sigma the filter was set for.
-                    if g.dither == super::variant::dither_width(g.sigma) {
-                        g.dither = super::variant::dither_width(x);
-                    }
+                    // A dither's width not set follows `g.sigma` (`Guided::dither`).
                     g.sigma = x;
                 }
                 noise.sigma = x;
@@ -221,7 +217,7 @@ impl Param {
                     Param::Propose => g.propose = x,
                     Param::Rebuild => g.rebuild = x,
                     Param::Misfit => g.misfit = Some(x),
-                    Param::Dither => g.dither = x,
+                    Param::Dither => g.dither = Some(x),
                     Param::ProposeBurst => {
                         if v < 1.0 || v.fract() != 0.0 || v > f64::from(u32::MAX) {
                             return Err(ParamError::ProposeBurst(v));
@@ -303,7 +299,7 @@ mod tests {
                 g.propose_burst as f32,
                 g.rebuild,
                 g.misfit.unwrap_or(0.0),
-                g.dither,
+                g.dither.unwrap_or(0.0),
             ];
             // Exactly the parameter's own field became 3.
             let threes: Vec<usize> = (0..set.len()).filter(|&k| set[k] == 3.0).collect();
@@ -348,14 +344,16 @@ mod tests {
         };
         assert!((g.scale - 0.125).abs() < 1e-7, "{}", g.scale);
         assert_eq!(g.copy_weight, 0.1);
-        // The dither's width followed sigma to 2's default, 7; one set apart stays.
-        assert_eq!(g.dither, 7.0);
-        Param::Dither.apply(2.0, &mut noise, &mut filter).unwrap();
+        // The dither's width followed sigma to 2's default, 7; one set stays, even
+        // one equal to the default of the sigma it was set at (1 at sigma 0.5).
+        assert_eq!(g.dither_width(), 7.0);
+        Param::Sigma.apply(0.5, &mut noise, &mut filter).unwrap();
+        Param::Dither.apply(1.0, &mut noise, &mut filter).unwrap();
         Param::Sigma.apply(1.0, &mut noise, &mut filter).unwrap();
         let Variant::Guided(g) = filter.variant else {
             panic!("not guided")
         };
-        assert_eq!((g.dither, g.sigma), (2.0, 1.0));
+        assert_eq!((g.dither_width(), g.sigma), (1.0, 1.0));
         Param::ProposeEarly
             .apply(4.0, &mut noise, &mut filter)
             .unwrap();

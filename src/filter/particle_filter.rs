@@ -235,7 +235,7 @@ impl<M: Model> ParticleFilter<M> {
             InitMode::Observation => match config.variant {
                 Variant::Paper => model.sample_from_observation(&mut front, first_obs, &mut rng),
                 Variant::Guided(g) => {
-                    model.sample_guided(&mut front, first_obs, g.dither, &mut rng)
+                    model.sample_guided(&mut front, first_obs, g.dither_width(), &mut rng)
                 }
             },
         }

@@ -84,11 +84,11 @@ pub struct Guided {
     /// start's, [`Proposal::dither`]): a reading `v` becomes `round(v + dither (u -
     /// 1/2))` for a uniform `u`, so 1 rounds down or up by proximity and a wider dither
     /// spreads the particles over more of the cells a noisy reading leaves likely.
-    /// [`Guided::for_sigma`] sets [`dither_width`], and a sigma set by a sweep moves it
-    /// unless it was set apart from that default. Absent in files written before it
-    /// existed: 1.
-    #[serde(default = "one_f32")]
-    pub dither: f32,
+    /// `None` (the default, `null` in files): [`dither_for`] the filter's
+    /// [`Guided::sigma`], so that a sigma set later (a sweep's) moves it; a width set
+    /// stays ([`Guided::dither_width`]). Absent in files written before it existed: 1.
+    #[serde(default = "some_one")]
+    pub dither: Option<f32>,
 }
 
 /// [`Guided::propose_early`]'s default (docs/filter.md, Variants).
@@ -104,6 +104,10 @@ fn one() -> u32 {
 
 fn one_f32() -> f32 {
     1.0
+}
+
+fn some_one() -> Option<f32> {
+    Some(1.0)
 }
 
 fn half() -> f32 {
@@ -134,12 +138,12 @@ pub fn keep_within(sigma: f32) -> f32 {
     (2.0 * sigma).max(1.0)
 }
 
-/// [`Guided::dither`] for noise `sigma`: `4 sigma - 1`, at least 1 (rounding by
+/// The dither's width for noise `sigma` ([`Guided::dither`]): `4 sigma - 1`, at least 1 (rounding by
 /// proximity). Past half a cell of noise a reading's own cell is no longer the likely
 /// one, and the width that finds the state most often on Foraging-2s-8x8-2p-2f-v3 and
 /// Foraging-2s-10x10-3p-3f-v3 grows about so from 1 at sigma 0.5 to 7 at sigma 2
 /// (docs/filter.md, Variants).
-pub fn dither_width(sigma: f32) -> f32 {
+pub fn dither_for(sigma: f32) -> f32 {
     (4.0 * sigma - 1.0).max(1.0)
 }
 
@@ -187,8 +191,14 @@ impl Guided {
             misfit: Some(MISFIT),
             sigma,
             miss_prob: 0.0,
-            dither: dither_width(sigma),
+            dither: None,
         }
+    }
+
+    /// The width of the dithered readings: [`Guided::dither`] where set, else
+    /// [`dither_for`] the filter's sigma.
+    pub fn dither_width(&self) -> f32 {
+        self.dither.unwrap_or_else(|| dither_for(self.sigma))
     }
 
     /// Whether the proposal at an update after `updates` earlier ones depends on how
@@ -211,7 +221,7 @@ impl Guided {
             per_copy: self.proposals_per_copy(updates),
             rebuild: self.rebuild,
             keep_within: self.keep_within,
-            dither: self.dither,
+            dither: self.dither_width(),
             readings,
         }
     }
@@ -819,8 +829,24 @@ mod tests {
     fn the_default_dither_widens_past_half_a_cell_of_noise_by_hand() {
         // 4 sigma - 1, at least 1: sigma 0.5 and below round by proximity.
         for (sigma, width) in [(0.0, 1.0), (0.5, 1.0), (0.75, 2.0), (1.0, 3.0), (2.0, 7.0)] {
-            assert_eq!(Guided::for_sigma(sigma).dither, width, "sigma {sigma}");
+            assert_eq!(
+                Guided::for_sigma(sigma).dither_width(),
+                width,
+                "sigma {sigma}"
+            );
         }
+        // The default is written as null and read back as the default; a width set is
+        // kept whatever the sigma.
+        let g = Guided::for_sigma(1.0);
+        let text = serde_json::to_string(&g).unwrap();
+        assert!(text.contains(r#""dither":null"#), "{text}");
+        assert_eq!(serde_json::from_str::<Guided>(&text).unwrap(), g);
+        let set = Guided {
+            dither: Some(1.0),
+            sigma: 2.0,
+            ..g
+        };
+        assert_eq!(set.dither_width(), 1.0);
     }
 
     #[test]
@@ -847,9 +873,12 @@ mod tests {
         assert_eq!(old.proposals_per_copy(0), 1);
         // ... and rebuilds nothing, and dithers by proximity.
         assert_eq!(old.rebuild, 0.0);
-        assert_eq!(old.dither, 1.0);
+        assert_eq!(old.dither, Some(1.0));
         assert_eq!(old.proposal(0, 1, f32::NAN).dither, 1.0);
-        let wide = Guided { dither: 3.0, ..g };
+        let wide = Guided {
+            dither: Some(3.0),
+            ..g
+        };
         assert_eq!(wide.proposal(0, 1, f32::NAN).dither, 3.0);
         assert_eq!(old.proposal(0, 1, f32::NAN).rebuild, 0.0);
         assert_eq!(old.keep_within, 1.0);
