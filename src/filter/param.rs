@@ -109,17 +109,8 @@ impl Param {
     ];
 
     /// The guided variant's own parameters, the ones [`Param::apply`] refuses for the
-    /// paper variant.
-    pub const GUIDED: [Param; 8] = [
-        Param::Tempering,
-        Param::CopyWeight,
-        Param::Propose,
-        Param::ProposeEarly,
-        Param::ProposeBurst,
-        Param::Rebuild,
-        Param::Misfit,
-        Param::Dither,
-    ];
+    /// paper variant: the last of [`Param::ALL`], from `tempering` on.
+    pub const GUIDED: &'static [Param] = Param::ALL.as_slice().split_at(9).1;
 
     /// Whether this is one of [`Param::GUIDED`].
     pub fn is_guided(self) -> bool {
