@@ -56,7 +56,8 @@ enum Command {
     /// guided filter's likelihood tempering, copies' weight, proposal share, early
     /// proposals, proposals per copy at a start, share of proposals that rebuild the
     /// whole particle, the misfit past which a late update proposes, and the width of
-    /// its dithered readings), or with --variant paper alpha, with
+    /// its dithered readings, max(1, 4 sigma - 1) unless set), or with --variant paper
+    /// alpha, with
     /// --values
     /// (comma list); repeat both for a grid of every
     /// combination (--param sigma --values 0.5,1 --param particles --values 256,1024).
