@@ -601,6 +601,12 @@ fn a_config_file_sets_options_and_flags_override_it() {
     ]);
     assert_eq!(code, 0, "{stderr}");
     assert!(stdout.contains("3 episodes per condition"), "{stdout}");
+    // The header says the guided filter's settings for the noise, by hand: at sigma 1.25
+    // the tempering is 0.25 x 1.25 (0.313 to three places) and the dither 4 x 1.25 - 1.
+    assert!(
+        stdout.contains("guided filter (tempering 0.313, dither 4), J = 128"),
+        "{stdout}"
+    );
     let doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
     assert_eq!(doc["config"]["episodes"], 3, "the flag wins");

@@ -233,14 +233,27 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
         Ok(r) => r,
         Err(e) => return fail(e),
     };
-    // alpha is the paper variant's alone.
-    let alpha = if report.variant == pfmarl::filter::Variant::Paper.name() {
-        format!(", alpha {}", report.alpha)
-    } else {
-        String::new()
+    // alpha is the paper variant's alone; the guided one's settings that follow the
+    // noise are said, so that a table says which filter made it.
+    let alpha = match cfg.filter.variant {
+        pfmarl::filter::Variant::Paper => format!(", alpha {}", report.alpha),
+        pfmarl::filter::Variant::Guided(g) => {
+            let s = g.sigma.max(0.05);
+            // Rounded to three places: the scale is stored, the tempering derived.
+            let tempering = (g.scale * 2.0 * s * s * 1000.0).round() / 1000.0;
+            // RWARE's filter does not read the dither's width.
+            let rware =
+                pfmarl::testbed::family_of(&report.env) == Ok(pfmarl::testbed::Family::Rware);
+            let dither = if rware {
+                String::new()
+            } else {
+                format!(", dither {}", g.dither_width())
+            };
+            format!(" (tempering {tempering}{dither})")
+        }
     };
     println!(
-        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter, J = {}{alpha}, beta {}, estimate {}, {} mask, seed {}",
+        "{}: {} episodes per condition, policies {}, noise sigma {}, {} filter{alpha}, J = {}, beta {}, estimate {}, {} mask, seed {}",
         report.env,
         report.episodes,
         report.policies.join(","),
