@@ -238,9 +238,8 @@ pub(crate) fn eval(args: &EvalArgs) -> ExitCode {
     let alpha = match cfg.filter.variant {
         pfmarl::filter::Variant::Paper => format!(", alpha {}", report.alpha),
         pfmarl::filter::Variant::Guided(g) => {
-            let s = g.sigma.max(0.05);
             // Rounded to three places: the scale is stored, the tempering derived.
-            let tempering = (g.scale * 2.0 * s * s * 1000.0).round() / 1000.0;
+            let tempering = (g.tempering_factor() * 1000.0).round() / 1000.0;
             // RWARE's filter does not read the dither's width.
             let rware =
                 pfmarl::testbed::family_of(&report.env) == Ok(pfmarl::testbed::Family::Rware);

@@ -195,6 +195,13 @@ impl Guided {
         }
     }
 
+    /// The tempering the likelihood's scale holds: the inverse of
+    /// [`Guided::with_tempering`] at the filter's sigma (1 is the exact likelihood).
+    pub fn tempering_factor(&self) -> f32 {
+        let s = self.sigma.max(0.05);
+        self.scale * 2.0 * s * s
+    }
+
     /// The width of the dithered readings: [`Guided::dither`] where set, else
     /// [`dither_for`] the filter's sigma.
     pub fn dither_width(&self) -> f32 {
@@ -823,6 +830,11 @@ mod tests {
         }
         assert_eq!(tempering(0.05), TEMPERING);
         assert_eq!(tempering(4.0), 1.0);
+        // The factor read back from the scale is the one it was made with.
+        for (t, sigma) in [(0.25, 0.5), (0.3, 1.0), (0.5, 2.0), (0.7, 0.0)] {
+            let g = Guided::with_tempering(t, sigma);
+            assert!((g.tempering_factor() - t).abs() < 1e-6, "{t} at {sigma}");
+        }
     }
 
     #[test]
