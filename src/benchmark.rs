@@ -276,7 +276,7 @@ impl Spread {
 #[derive(Debug, thiserror::Error)]
 pub enum BenchError {
     /// A count that must be at least 1.
-    #[error("--filters, --particles, --threads and --rounds must be at least 1")]
+    #[error("--filters, --particles, --threads, --rounds and --updates must be at least 1")]
     Empty,
     /// The env id, or its filter model.
     #[error(transparent)]
@@ -600,7 +600,8 @@ fn check_fits<M: Model>(cfg: &BenchConfig, model: &M, steps: usize) -> Result<()
 
 /// Measures the bank. `allocations` reads a process-wide allocation counter (or 0).
 pub fn run(cfg: &BenchConfig, allocations: &dyn Fn() -> usize) -> Result<BenchReport, BenchError> {
-    if cfg.filters == 0 || cfg.particles == 0 || cfg.threads == 0 || cfg.rounds == 0 {
+    let counts = [cfg.filters, cfg.particles, cfg.threads, cfg.rounds];
+    if counts.contains(&0) || cfg.updates == Some(0) {
         return Err(BenchError::Empty);
     }
     let steps = 48;

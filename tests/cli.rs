@@ -230,6 +230,10 @@ fn bench_json_reports_the_workload_and_refuses_a_bad_beta() {
         assert_eq!(code, 2, "beta {bad}");
         assert!(stderr.contains("beta"), "{stderr}");
     }
+    // No update timed would report NaN rates: refused like the other empty counts.
+    let (code, stdout, stderr) = pfmarl(&["bench", "--updates", "0"]);
+    assert_eq!(code, 2, "{stdout}");
+    assert!(stderr.contains("--updates must be at least 1"), "{stderr}");
 }
 
 #[test]
