@@ -570,14 +570,22 @@ fn sweep_runs_every_point_of_a_grid_and_refuses_a_lopsided_one() {
             ][..],
             "propose-early = 1.5: expected a whole number",
         ),
+        // Out of its range (checked by the filter's validation, not the parameter).
+        (
+            &["--param", "dither", "--values", "0.5,-1"][..],
+            "dither = -1: guided variant: dither = -1 must be finite and >= 0",
+        ),
+        // More memory than the machine has.
+        (
+            &["--param", "particles", "--values", "500,2e9"][..],
+            "particles = 2000000000: 2 filters x 2000000000 particles need",
+        ),
     ] {
         let (code, stdout, stderr) = pfmarl(&[&["sweep", "--episodes", "2"][..], args].concat());
         assert_ne!(code, 0, "{args:?}");
         assert!(stderr.contains(want), "{args:?}: {stderr}");
-        assert!(
-            !stdout.contains("| 0.5 |"),
-            "{args:?} ran a point: {stdout}"
-        );
+        // A row holds its rates in percent; the header does not.
+        assert!(!stdout.contains('%'), "{args:?} ran a point: {stdout}");
     }
 }
 

@@ -184,5 +184,31 @@ fn rware_decoding_reads_clean_observations_exactly_and_stays_valid() {
     }
     let mut bad = rware_config(0.5, 1);
     bad.noise.miss_prob = 0.1;
-    assert!(run(&bad).unwrap_err().to_string().contains("flip-prob"));
+    assert!(
+        run(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("no entity slots to drop (RWARE's); use the flip probability")
+    );
+}
+
+/// Flips need binary features, which LBF's observations do not have: refused, as
+/// RWARE refuses misses, rather than run as noise-free in that kind.
+#[test]
+fn a_noise_kind_the_observations_cannot_carry_is_refused() {
+    let mut bad = config(0.5, 1);
+    bad.noise.flip_prob = 0.1;
+    let err = run(&bad).unwrap_err().to_string();
+    assert!(
+        err.contains("no binary features to invert (LBF's); use the miss probability"),
+        "{err}"
+    );
+    // `check` refuses it as `run` does, before any episode.
+    assert_eq!(pfmarl::harness::check(&bad).unwrap_err().to_string(), err);
+    let mut fine = config(0.5, 1);
+    fine.noise.miss_prob = 0.1;
+    assert!(pfmarl::harness::check(&fine).is_ok());
+    let mut rware = rware_config(0.5, 1);
+    rware.noise.flip_prob = 0.1;
+    assert!(pfmarl::harness::check(&rware).is_ok());
 }

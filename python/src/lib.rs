@@ -66,6 +66,21 @@ fn runner_error(e: pfmarl::runner::VecRunnerError) -> PyErr {
     }
 }
 
+/// `noise` checked for observations of `layout` ([`NoiseModel::validate_for`]), its
+/// errors naming the keyword arguments.
+fn noise_fits(noise: &NoiseModel, layout: &ObsLayout) -> PyResult<()> {
+    use pfmarl::filter::noise::NoiseError;
+    match noise.validate_for(layout) {
+        Err(NoiseError::NothingToMiss(p)) => Err(PyValueError::new_err(format!(
+            "miss_prob = {p}, but these observations have no entity slots to drop (RWARE's); use flip_prob"
+        ))),
+        Err(NoiseError::NothingToFlip(p)) => Err(PyValueError::new_err(format!(
+            "flip_prob = {p}, but these observations have no binary features to invert (LBF's); use miss_prob"
+        ))),
+        other => other.map_err(value_error),
+    }
+}
+
 /// The budget of a call: `max_memory` bytes, or the machine's available memory.
 fn budget_of(max_memory: Option<u64>) -> Budget {
     max_memory.map_or_else(Budget::of_machine, Budget::with_memory)
@@ -498,7 +513,8 @@ impl VectorEnv {
             flip_prob: noise.2,
             round: false,
         };
-        noise.validate().map_err(value_error)?;
+        let bed = bed_of(env_id, overrides)?;
+        noise_fits(&noise, &pfmarl::on_testbed!(&bed, b => b.layout()))?;
         let cfg = VecConfig {
             envs: num_envs,
             condition,
@@ -512,16 +528,11 @@ impl VectorEnv {
             threads: threads_of(threads, num_envs, &budget)?,
             max_memory,
         };
-        let inner = match bed_of(env_id, overrides)? {
+        let inner = match bed {
             AnyTestBed::Lbf(bed) => {
                 Family::Lbf(Box::new(VecRunner::new(bed, cfg).map_err(runner_error)?))
             }
             AnyTestBed::Rware(bed) => {
-                if noise.miss_prob > 0.0 {
-                    return Err(PyValueError::new_err(
-                        "miss_prob has no entity slots to drop in RWARE observations; use flip_prob",
-                    ));
-                }
                 Family::Rware(Box::new(VecRunner::new(bed, cfg).map_err(runner_error)?))
             }
         };
@@ -887,14 +898,9 @@ impl Noise {
             flip_prob,
             round: false,
         };
-        model.validate().map_err(value_error)?;
         let bed = bed_of(env_id, overrides)?;
-        if matches!(bed, AnyTestBed::Rware(_)) && miss_prob > 0.0 {
-            return Err(PyValueError::new_err(
-                "miss_prob has no entity slots to drop in RWARE observations; use flip_prob",
-            ));
-        }
         let layout = pfmarl::on_testbed!(&bed, b => b.layout());
+        noise_fits(&model, &layout)?;
         Ok(Self {
             model,
             layout,

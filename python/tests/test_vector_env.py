@@ -159,8 +159,11 @@ def test_bad_input_is_refused_with_the_argument_named():
         pfmarl.vector_env("CartPole-v1", 2)
     with pytest.raises(ValueError, match="num_envs"):
         pfmarl.vector_env(LBF, 0)
-    with pytest.raises(ValueError, match="miss_prob"):
+    # A kind of noise the env's observations cannot carry is refused, not run as 0.
+    with pytest.raises(ValueError, match="miss_prob = 0.1, but these observations have no entity slots"):
         pfmarl.vector_env("rware-tiny-2ag-v2", 2, miss_prob=0.1)
+    with pytest.raises(ValueError, match="flip_prob = 0.1, but these observations have no binary features"):
+        pfmarl.vector_env(LBF, 2, flip_prob=0.1)
 
 
 def _round(x):

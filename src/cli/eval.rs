@@ -316,7 +316,8 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
     };
     let names: Vec<&str> = axes.iter().map(|(p, _)| p.name()).collect();
     let points = grid_points(axes);
-    // Every point's config is made (and its values checked) before the first run.
+    // Every point's config is made and checked (its ranges, the memory it takes)
+    // before the first runs, so that a bad last point does not end a long sweep.
     let mut configs = Vec::with_capacity(points.len());
     for point in &points {
         let mut cfg = base.clone();
@@ -324,6 +325,9 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
             if let Err(e) = param.apply(v, &mut cfg.noise, &mut cfg.filter) {
                 return fail(format!("--values: {e}"));
             }
+        }
+        if let Err(e) = harness::check(&cfg) {
+            return fail(format!("{}: {e}", point_name(&names, point)));
         }
         cfg.progress = false;
         configs.push(cfg);
@@ -347,14 +351,9 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
         "---|".repeat(names.len())
     );
     for (point, cfg) in points.iter().zip(&configs) {
-        let at: Vec<String> = names
-            .iter()
-            .zip(point)
-            .map(|(n, v)| format!("{n} = {v}"))
-            .collect();
         let report = match harness::run(cfg) {
             Ok(r) => r,
-            Err(e) => return fail(format!("{}: {e}", at.join(", "))),
+            Err(e) => return fail(format!("{}: {e}", point_name(&names, point))),
         };
         let cell = |name: &str| {
             report.conditions.get(name).map_or("-".to_string(), |r| {
@@ -407,6 +406,16 @@ pub(crate) fn sweep(axes: &[(Param, Vec<f64>)], args: &EvalArgs) -> ExitCode {
         }
     }
     ExitCode::SUCCESS
+}
+
+/// A sweep point as its errors name it: `sigma = 1, particles = 256`.
+fn point_name(names: &[&str], point: &[f64]) -> String {
+    let at: Vec<String> = names
+        .iter()
+        .zip(point)
+        .map(|(n, v)| format!("{n} = {v}"))
+        .collect();
+    at.join(", ")
 }
 
 /// The evaluation config an `eval`/`sweep` command line asks for.

@@ -26,6 +26,18 @@ pub struct ObsLayout {
     pub binary: Vec<usize>,
 }
 
+impl ObsLayout {
+    /// Whether a miss can drop anything: some group has a slot past its unmissable ones.
+    pub fn can_miss(&self) -> bool {
+        self.groups.iter().any(|g| g.first_missable < g.slots)
+    }
+
+    /// Whether a flip can invert anything: the layout lists a binary feature.
+    pub fn can_flip(&self) -> bool {
+        !self.binary.is_empty()
+    }
+}
+
 /// Noise applied to each agent's clean observation, per step, from a seeded stream.
 #[derive(Clone, Copy, Debug, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct NoiseModel {
@@ -51,6 +63,16 @@ pub enum NoiseError {
     /// flip probability outside [0, 1].
     #[error("flip probability = {0} must be in [0, 1]")]
     Flip(f32),
+    /// A miss probability on observations with no entity slot to drop (RWARE's).
+    #[error(
+        "miss probability = {0}, but these observations have no entity slots to drop (RWARE's); use the flip probability"
+    )]
+    NothingToMiss(f32),
+    /// A flip probability on observations with no binary feature (LBF's).
+    #[error(
+        "flip probability = {0}, but these observations have no binary features to invert (LBF's); use the miss probability"
+    )]
+    NothingToFlip(f32),
 }
 
 impl NoiseModel {
@@ -74,6 +96,21 @@ impl NoiseModel {
         }
         if !(0.0..=1.0).contains(&self.flip_prob) {
             return Err(NoiseError::Flip(self.flip_prob));
+        }
+        Ok(())
+    }
+
+    /// [`NoiseModel::validate`], and that every kind of noise it asks for has something
+    /// to act on in observations of `layout`: a miss probability needs an entity slot
+    /// that can be dropped, a flip probability a binary feature. Otherwise it would
+    /// run as if that kind were 0.
+    pub fn validate_for(&self, layout: &ObsLayout) -> Result<(), NoiseError> {
+        self.validate()?;
+        if self.miss_prob > 0.0 && !layout.can_miss() {
+            return Err(NoiseError::NothingToMiss(self.miss_prob));
+        }
+        if self.flip_prob > 0.0 && !layout.can_flip() {
+            return Err(NoiseError::NothingToFlip(self.flip_prob));
         }
         Ok(())
     }
@@ -219,6 +256,52 @@ mod tests {
             .validate()
             .is_err()
         );
+    }
+
+    /// A miss needs a slot past the unmissable ones, a flip a binary feature; a
+    /// kind at 0 needs nothing.
+    #[test]
+    fn a_kind_of_noise_is_checked_against_what_the_layout_carries() {
+        // Every slot of the group unmissable (as LBF's observer slot is).
+        let unmissable = ObsLayout {
+            groups: vec![EntityGroup {
+                first_missable: 3,
+                ..layout().groups[0].clone()
+            }],
+            binary: Vec::new(),
+        };
+        let misses = NoiseModel {
+            miss_prob: 0.2,
+            ..NoiseModel::gaussian(0.5)
+        };
+        let flips = NoiseModel {
+            flip_prob: 0.2,
+            ..NoiseModel::gaussian(0.5)
+        };
+        assert_eq!(misses.validate_for(&layout()), Ok(()));
+        assert_eq!(
+            misses.validate_for(&unmissable),
+            Err(NoiseError::NothingToMiss(0.2))
+        );
+        assert_eq!(
+            flips.validate_for(&layout()),
+            Err(NoiseError::NothingToFlip(0.2))
+        );
+        let binary = ObsLayout {
+            binary: vec![0],
+            ..ObsLayout::default()
+        };
+        assert_eq!(flips.validate_for(&binary), Ok(()));
+        assert_eq!(
+            NoiseModel::gaussian(0.5).validate_for(&ObsLayout::default()),
+            Ok(())
+        );
+        // The ranges are still checked first.
+        let bad = NoiseModel {
+            miss_prob: 2.0,
+            ..misses
+        };
+        assert_eq!(bad.validate_for(&layout()), Err(NoiseError::Miss(2.0)));
     }
 
     #[test]

@@ -7,7 +7,7 @@ use super::report::{
     progress_bar, run_conditions,
 };
 use crate::envs::lbf::heuristics::LbfView;
-use crate::envs::lbf::{LbfModel, LbfSpec, LbfState, parse_lbf_id};
+use crate::envs::lbf::{LbfModel, LbfSpec, LbfState, lbf_obs_layout, parse_lbf_id};
 use crate::filter::FilterConfig;
 use crate::policy::{BoxedLbfPolicy, LbfHeuristicPolicy};
 pub use crate::runner::{Condition, EstimateKind, MaskSource};
@@ -22,17 +22,41 @@ struct Episode {
     foods_at_reset: usize,
 }
 
+/// Everything [`run`] checks before it runs an episode (the env id, the noise, the
+/// filter, the counts, the policies, and the threads and memory the run would take),
+/// so that a sweep can refuse a bad point before its first point runs.
+pub fn check(cfg: &EvalConfig) -> Result<(), EvalError> {
+    if is_rware(cfg)? {
+        return super::eval_rware::checked(cfg).map(|_| ());
+    }
+    checked(cfg).map(|_| ())
+}
+
 /// Runs every condition of `cfg` and summarises it.
 pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
-    let input = |e: String| EvalError::Input(e);
-    if family_of(&cfg.env).map_err(|e| input(e.to_string()))? == Family::Rware {
+    if is_rware(cfg)? {
         return super::eval_rware::run(cfg);
     }
+    let (spec, filter) = checked(cfg)?;
+    let policies = cfg.policies.iter().map(|k| k.to_string()).collect();
+    run_conditions(cfg, &filter, policies, |condition| {
+        run_condition(cfg, &spec, filter, condition)
+    })
+}
+
+fn is_rware(cfg: &EvalConfig) -> Result<bool, EvalError> {
+    let family = family_of(&cfg.env).map_err(|e| EvalError::Input(e.to_string()))?;
+    Ok(family == Family::Rware)
+}
+
+/// [`check`] on an LBF config: its spec, and the filter to run.
+fn checked(cfg: &EvalConfig) -> Result<(LbfSpec, FilterConfig), EvalError> {
+    let input = |e: String| EvalError::Input(e);
     let spec = parse_lbf_id(&cfg.env)
         .map_err(|e| input(e.to_string()))?
         .validate()
         .map_err(|e| input(e.to_string()))?;
-    let filter = checked_filter(cfg)?;
+    let filter = checked_filter(cfg, &lbf_obs_layout(&spec))?;
     if cfg.policies.is_empty() {
         return Err(input("give at least one policy (H1, H2, H3 or H4)".into()));
     }
@@ -42,10 +66,7 @@ pub fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
         4096 + 8 * spec.rows() * spec.cols() + 16 * spec.players() * spec.vector_obs_len(),
         || LbfModel::new(spec.clone()),
     )?;
-    let policies = cfg.policies.iter().map(|k| k.to_string()).collect();
-    run_conditions(cfg, &filter, policies, |condition| {
-        run_condition(cfg, &spec, filter, condition)
-    })
+    Ok((spec, filter))
 }
 
 fn run_condition(

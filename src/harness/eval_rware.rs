@@ -16,7 +16,7 @@ use super::report::{
 use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
     Action, AgentState, Cell, Direction, RwareEnv, RwareModel, RwareSpec, RwareState,
-    parse_rware_id,
+    parse_rware_id, rware_obs_layout,
 };
 use crate::filter::FilterConfig;
 use crate::rng::{stream, uniform_index};
@@ -40,29 +40,30 @@ struct Episode {
 
 /// Runs every condition of `cfg` on an RWARE id.
 pub(super) fn run(cfg: &EvalConfig) -> Result<EvalReport, EvalError> {
-    let input = |e: String| EvalError::Input(e);
-    let spec = parse_rware_id(&cfg.env)
-        .map_err(|e| input(e.to_string()))?
-        .build()
-        .map_err(|e| input(e.to_string()))?;
-    let filter = checked_filter(cfg)?;
-    if cfg.noise.miss_prob > 0.0 {
-        return Err(input(
-            "--miss-prob has no entity slots to drop in RWARE observations; use --flip-prob".into(),
-        ));
-    }
-    check_budget(
-        cfg,
-        &filter,
-        8192 + 8 * spec.layout.width * spec.layout.height + 16 * spec.n_agents() * spec.obs_len(),
-        || RwareModel::new(spec.clone()),
-    )?;
+    let (spec, filter) = checked(cfg)?;
     // The report names `cfg.mask`, though rware has no invalid actions: either source
     // gives every action.
     let policies = vec!["rware-heuristic".into()];
     run_conditions(cfg, &filter, policies, |condition| {
         run_condition(cfg, &spec, filter, condition)
     })
+}
+
+/// `harness::check` on a warehouse config: its spec, and the filter to run.
+pub(super) fn checked(cfg: &EvalConfig) -> Result<(RwareSpec, FilterConfig), EvalError> {
+    let input = |e: String| EvalError::Input(e);
+    let spec = parse_rware_id(&cfg.env)
+        .map_err(|e| input(e.to_string()))?
+        .build()
+        .map_err(|e| input(e.to_string()))?;
+    let filter = checked_filter(cfg, &rware_obs_layout(&spec))?;
+    check_budget(
+        cfg,
+        &filter,
+        8192 + 8 * spec.layout.width * spec.layout.height + 16 * spec.n_agents() * spec.obs_len(),
+        || RwareModel::new(spec.clone()),
+    )?;
+    Ok((spec, filter))
 }
 
 fn run_condition(

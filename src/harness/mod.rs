@@ -12,7 +12,7 @@ pub mod stats;
 pub use crate::testbed::round_and_clip;
 pub use eval::{
     Condition, ConditionResult, EstimateKind, EstimationStats, EvalConfig, EvalError, EvalReport,
-    MaskSource, run,
+    MaskSource, check, run,
 };
 pub use eval_rware::decode as decode_rware_observation;
 

@@ -4,8 +4,8 @@
 
 use super::stats::MeanCi;
 use crate::envs::lbf::heuristics::HeuristicKind;
-use crate::filter::NoiseModel;
 use crate::filter::{FilterBank, FilterConfig};
+use crate::filter::{NoiseModel, ObsLayout};
 use crate::rng::stream;
 use crate::runner::{Condition, EstimateKind, LockStep, MaskSource};
 use crate::testbed::TestBed;
@@ -152,11 +152,17 @@ pub(super) fn check_budget<M: crate::filter::Model, E: std::fmt::Display>(
     Ok(())
 }
 
-/// The checks every evaluation makes before its family's own (the noise, the filter,
-/// the counts); returns the filter to run, its seed the evaluation's.
-pub(super) fn checked_filter(cfg: &EvalConfig) -> Result<FilterConfig, EvalError> {
+/// The checks every evaluation makes before its family's own (the noise on
+/// observations of `layout`, the filter, the counts); returns the filter to run, its
+/// seed the evaluation's.
+pub(super) fn checked_filter(
+    cfg: &EvalConfig,
+    layout: &ObsLayout,
+) -> Result<FilterConfig, EvalError> {
     let input = |e: String| EvalError::Input(e);
-    cfg.noise.validate().map_err(|e| input(e.to_string()))?;
+    cfg.noise
+        .validate_for(layout)
+        .map_err(|e| input(e.to_string()))?;
     let filter = FilterConfig {
         seed: cfg.seed,
         ..cfg.filter

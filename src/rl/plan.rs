@@ -9,8 +9,8 @@ use thiserror::Error;
 use super::experiment::Arm;
 use super::ppo::PpoConfig;
 use super::train::TrainConfig;
-use crate::filter::{FilterConfig, Guided, NoiseModel, Param, ParamError, Variant};
-use crate::testbed::{Family, family_of};
+use crate::filter::{FilterConfig, Guided, NoiseModel, ObsLayout, Param, ParamError, Variant};
+use crate::testbed::{Family, TestBed, family_of};
 
 /// The `format` of a plan file.
 pub const PLAN_FORMAT: &str = "pfmarl-plan/1";
@@ -250,6 +250,35 @@ impl Plan {
                 filter.validate().map_err(|e| fail(e.to_string()))?;
             }
         }
+        // A kind of noise that none of the envs' observations can carry would run as
+        // if it were 0. A plan of both families may set both kinds, each env taking
+        // the kinds its observations have.
+        let layouts = self
+            .envs
+            .iter()
+            .map(|env| {
+                let bed = crate::testbed::resolve(env).map_err(|e| PlanError::Point {
+                    at: env.clone(),
+                    reason: e.to_string(),
+                })?;
+                Ok(crate::on_testbed!(&bed, b => b.layout()))
+            })
+            .collect::<Result<Vec<ObsLayout>, PlanError>>()?;
+        // Every env's observations at once: each kind needs one env that carries it.
+        let union = ObsLayout {
+            groups: layouts.iter().flat_map(|l| l.groups.clone()).collect(),
+            binary: layouts.iter().flat_map(|l| l.binary.clone()).collect(),
+        };
+        for point in self.points() {
+            let (noise, _) = self.at_point(&point)?;
+            noise.validate_for(&union).map_err(|e| PlanError::Point {
+                at: std::iter::once(self.envs.join(", "))
+                    .chain(point.iter().map(|(p, v)| format!("{p} = {v}")))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                reason: e.to_string(),
+            })?;
+        }
         Ok(())
     }
 
@@ -395,5 +424,33 @@ mod tests {
         bad.seeds = u64::MAX;
         assert_eq!(bad.validate(), Err(PlanError::TooLarge));
         assert!(serde_json::from_str::<Plan>(&json.replace("\"seeds\"", "\"seedz\"")).is_err());
+    }
+
+    /// Each env takes the noise kinds its observations carry: a plan of both families
+    /// may ask for misses (LBF's) and flips (RWARE's) at once, one family alone not
+    /// for the other's kind, fixed or swept.
+    #[test]
+    fn a_noise_kind_needs_an_env_of_the_plan_that_carries_it() {
+        let mut both = plan();
+        (both.noise.miss_prob, both.noise.flip_prob) = (0.1, 0.05);
+        both.validate().unwrap();
+        let mut lbf = both.clone();
+        lbf.envs.truncate(1);
+        let Err(PlanError::Point { at, reason }) = lbf.validate() else {
+            panic!("flips on LBF alone were accepted");
+        };
+        assert_eq!(at, "Foraging-2s-8x8-2p-2f-v3, sigma = 0.5");
+        assert!(reason.contains("no binary features"), "{reason}");
+        let mut rware = plan();
+        rware.envs.remove(0);
+        rware.sweep.push(Axis {
+            param: Param::Miss,
+            values: vec![0.0, 0.1],
+        });
+        let Err(PlanError::Point { at, reason }) = rware.validate() else {
+            panic!("misses on RWARE alone were accepted");
+        };
+        assert_eq!(at, "rware-tiny-2ag-v2, sigma = 0.5, miss = 0.1");
+        assert!(reason.contains("no entity slots"), "{reason}");
     }
 }

@@ -106,7 +106,9 @@ impl<B: TestBed> VecRunner<B> {
         if cfg.threads == 0 {
             return Err(input("threads must be at least 1".into()));
         }
-        cfg.noise.validate().map_err(|e| input(e.to_string()))?;
+        cfg.noise
+            .validate_for(&bed.layout())
+            .map_err(|e| input(e.to_string()))?;
         cfg.filter.validate().map_err(|e| input(e.to_string()))?;
         let budget = Self::budget_of(&cfg);
         budget.check_threads(cfg.threads, "threads")?;
