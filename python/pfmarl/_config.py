@@ -134,7 +134,7 @@ def as_actions(actions: Any, shape: tuple[int, ...], n_actions: int) -> np.ndarr
     if arr.size and (arr.min() < 0 or arr.max() >= n_actions):
         bad = np.argwhere((arr < 0) | (arr >= n_actions))[0]
         raise ValueError(
-            f"actions{list(bad)} = {arr[tuple(bad)]} is not an action: expected 0..{n_actions}"
+            f"actions{_index(bad)} = {arr[tuple(bad)]} is not an action: expected 0 to {n_actions - 1}"
         )
     return np.ascontiguousarray(arr, dtype=np.int64)
 
@@ -146,8 +146,13 @@ def as_observations(obs: Any, shape: tuple[int, ...], name: str = "obs") -> np.n
         raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
         bad = np.argwhere(~np.isfinite(arr))[0]
-        raise ValueError(f"{name}{list(bad)} is {arr[tuple(bad)]}; observations must be finite")
+        raise ValueError(f"{name}{_index(bad)} is {arr[tuple(bad)]}; observations must be finite")
     return np.ascontiguousarray(arr)
+
+
+def _index(at: np.ndarray) -> str:
+    """An array index as Python writes it, `[1, 0]` (not numpy's `np.int64(1)` reprs)."""
+    return str([int(i) for i in at])
 
 
 def memory_bytes(max_memory: Any) -> int | None:

@@ -157,13 +157,13 @@ def test_bad_input_raises_value_errors_naming_the_argument():
         bank.reset(np.zeros((2, 12)))
     bad = np.zeros(shape, np.float32)
     bad[1, 0, 3] = np.nan
-    with pytest.raises(ValueError, match=r"obs\[1, 0, 3\].*finite|obs.*nan.*finite"):
+    with pytest.raises(ValueError, match=r"obs\[1, 0, 3\] is nan; observations must be finite"):
         bank.reset(bad)
     bank.reset(np.zeros(shape, np.float32))
     bad[1, 0, 3] = np.inf
     with pytest.raises(ValueError, match="finite"):
         bank.update(np.zeros((2, 2), np.int64), bad)
-    with pytest.raises(ValueError, match="not an action"):
+    with pytest.raises(ValueError, match=r"actions\[0, 1\] = 9 is not an action: expected 0 to 5"):
         bank.update(np.array([[0, 9], [0, 0]]), np.zeros(shape))
     with pytest.raises(ValueError, match="actions must have shape"):
         bank.update(np.zeros(4, np.int64), np.zeros(shape))

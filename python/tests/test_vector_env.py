@@ -135,7 +135,7 @@ def test_bad_input_is_refused_with_the_argument_named():
     venv.reset()
     with pytest.raises(ValueError, match=r"actions must have shape \(2, 2\)"):
         venv.step(np.zeros((3, 2), np.int64))
-    with pytest.raises(ValueError, match=r"actions\[1, 0\]|actions\[np.int64\(1\), np.int64\(0\)\]|not an action"):
+    with pytest.raises(ValueError, match=r"actions\[1, 0\] = 6 is not an action: expected 0 to 5"):
         venv.step(np.array([[0, 0], [6, 0]]))
     with pytest.raises(ValueError, match="integers"):
         venv.step(np.full((2, 2), 0.5))
