@@ -62,6 +62,9 @@ enum Command {
     /// (comma list); repeat both for a grid of every
     /// combination (--param sigma --values 0.5,1 --param particles --values 256,1024).
     /// Every other option is an `eval` option and stays fixed. Writes sweep.json with --out.
+    #[command(mut_arg("policy", |a| a.help(
+        "Heuristics, assigned to agents in turn (e.g. H1 or H1,H4). A trained policy is evaluated by `pfmarl eval --policy DIR`"
+    )))]
     Sweep(SweepArgs),
     /// Measure particle-updates per second of a filter bank.
     ///

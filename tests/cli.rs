@@ -699,3 +699,34 @@ fn output_into_a_reader_that_stops_early_ends_quietly() {
         std::env::temp_dir().join(format!("pfmarl-pipe-{}", std::process::id())),
     );
 }
+
+#[test]
+fn a_policy_folder_is_named_in_the_error_and_sweep_refuses_a_trained_one() {
+    let dir = std::env::temp_dir().join(format!("pfmarl-policy-dir-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let d = dir.to_str().unwrap();
+    let (code, _, stderr) = pfmarl(&["eval", "--policy", d, "--episodes", "1"]);
+    assert_eq!(code, 2);
+    assert!(
+        stderr.contains("the folder holds no policy.json"),
+        "{stderr}"
+    );
+    // Sweep runs heuristics only; a checkpoint is refused before anything runs, not
+    // read as an unknown heuristic.
+    std::fs::write(dir.join("policy.json"), "{}").unwrap();
+    let args = [
+        "sweep", "--policy", d, "--param", "sigma", "--values", "0.5",
+    ];
+    let (code, stdout, stderr) = pfmarl(&args);
+    assert_eq!(code, 2, "{stdout}");
+    assert!(stderr.contains("sweep runs the heuristics"), "{stderr}");
+    assert!(!stderr.contains("unknown heuristic"), "{stderr}");
+    let (code, _, stderr) = pfmarl(&["eval", "--policy", "H7", "--episodes", "1"]);
+    assert_eq!(code, 2);
+    assert!(
+        stderr.contains("expected one of H1, H2, H3, H4, or the folder of a policy"),
+        "{stderr}"
+    );
+    let _ = std::fs::remove_dir_all(dir);
+}

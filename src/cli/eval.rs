@@ -117,6 +117,13 @@ impl SweepArgs {
                 "--param and --values are required (or `param` and `values` in the --config file)",
             );
         }
+        if let [dir] = self.eval.policy.as_slice()
+            && std::path::Path::new(dir).join("policy.json").exists()
+        {
+            return fail(format!(
+                "--policy {dir}: sweep runs the heuristics; evaluate a trained policy with `pfmarl eval --policy {dir}` at each value, or train and evaluate over a grid with `pfmarl experiment --param`"
+            ));
+        }
         match grid_of(&self.param, &self.values) {
             Ok(axes) => sweep(&axes, &self.eval),
             Err(e) => fail(&e),
@@ -423,7 +430,15 @@ pub(crate) fn eval_config(args: &EvalArgs) -> Result<EvalConfig, CliError> {
     let policies = args
         .policy
         .iter()
-        .map(|p| p.parse::<HeuristicKind>().map_err(CliError::Flag))
+        .map(|p| {
+            p.parse::<HeuristicKind>().map_err(|e| {
+                CliError::Flag(if std::path::Path::new(p).is_dir() {
+                    format!("--policy {p}: the folder holds no policy.json (`pfmarl train --out {p}` writes one)")
+                } else {
+                    format!("{e}, or the folder of a policy trained by `pfmarl train`")
+                })
+            })
+        })
         .collect::<Result<Vec<_>, CliError>>()?;
     let estimate: EstimateKind = args.estimate.parse().map_err(CliError::Flag)?;
     let variant = args.variant.unwrap_or_default();
