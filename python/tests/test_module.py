@@ -43,6 +43,41 @@ def test_stubs_name_every_native_class_and_function():
         assert f"def {name}(" in stub
 
 
+def _stub_parameters(node):
+    """The parameter names of a stub `def`, without `self`."""
+    args = node.args
+    return [a.arg for a in args.posonlyargs + args.args + args.kwonlyargs if a.arg != "self"]
+
+
+def _native_parameters(obj):
+    """The parameter names of a native callable, from PyO3's text signature."""
+    signature = obj.__text_signature__.strip("()")
+    names = [p.strip().split("=")[0].lstrip("*") for p in signature.split(",")]
+    return [n for n in names if n and not n.startswith("$") and n != "/"]
+
+
+def test_stubs_name_every_parameter_as_the_native_layer_does():
+    # A keyword argument named as the stub says must reach the native call.
+    import ast
+
+    tree = ast.parse((pathlib.Path(pfmarl.__file__).parent / "_native.pyi").read_text())
+    checked = 0
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef):
+            assert _stub_parameters(node) == _native_parameters(getattr(_native, node.name)), node.name
+            checked += 1
+        if not isinstance(node, ast.ClassDef):
+            continue
+        cls = getattr(_native, node.name)
+        for method in node.body:
+            if not isinstance(method, ast.FunctionDef):
+                continue
+            native = cls if method.name == "__init__" else getattr(cls, method.name)
+            assert _stub_parameters(method) == _native_parameters(native), f"{node.name}.{method.name}"
+            checked += 1
+    assert checked >= 20, checked
+
+
 def test_wrong_buffers_to_the_native_layer_are_value_errors():
     import numpy as np
 
