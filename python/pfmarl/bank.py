@@ -48,7 +48,7 @@ class FilterBank(Described):
     Algorithm 1 exactly); ``miss_prob``, the probability that those observations
     report a visible entity as unseen (with misses the guided filter moves copies
     toward the observation at every update, not only where no particle explains
-    it); ``guided`` sets the guided filter's own parameters by the names
+    it; LBF only, as RWARE's observations have no entities to miss); ``guided`` sets the guided filter's own parameters by the names
     ``pfmarl sweep --param`` takes, ``_`` or ``-`` alike (``tempering``, ``copy_weight``,
     ``propose``, ``propose_early``, ``propose_burst``, ``rebuild``, ``misfit``,
     ``dither``; docs/filter.md, Variants), in the dict's order over the defaults for

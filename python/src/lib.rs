@@ -701,13 +701,16 @@ impl FilterBank {
                 "miss_prob = {miss_prob} must be in [0, 1]"
             )));
         }
+        // The noise the observations carry: misses only where they can happen.
+        let bed = bed_of(env_id, overrides)?;
+        noise_fits(&noise, &pfmarl::on_testbed!(&bed, b => b.layout()))?;
         let config = filter_config(
             particles, alpha, beta, mutation, init, seed, variant, &noise, &guided,
         )?;
         let budget = budget_of(max_memory);
         let threads = threads_of(threads, filters, &budget)?;
         let estimate = estimate_of(estimate)?;
-        let inner = match bed_of(env_id, overrides)? {
+        let inner = match bed {
             AnyTestBed::Lbf(bed) => Family::Lbf(Box::new(Bank::new(
                 bed, config, filters, threads, estimate, budget,
             )?)),

@@ -244,6 +244,9 @@ def test_a_bank_told_of_misses_is_the_vector_envs_filter_with_them():
     assert differs
     with pytest.raises(ValueError, match="miss_prob"):
         pfmarl.FilterBank(LBF, 1, miss_prob=1.5)
+    # RWARE's observations have no entity slots to miss.
+    with pytest.raises(ValueError, match="miss_prob = 0.1, but these observations have no entity slots"):
+        pfmarl.FilterBank("rware-tiny-2ag-v2", 1, miss_prob=0.1)
 
 
 def test_guided_parameters_reach_the_filter_on_both_paths():
