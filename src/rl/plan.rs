@@ -293,7 +293,24 @@ impl Plan {
 
     /// The training run of `cell`, its filter bank on `threads` threads.
     pub fn train_config(&self, cell: &Cell, threads: usize) -> Result<TrainConfig, PlanError> {
-        let (noise, filter) = self.at_point(&cell.point)?;
+        let (mut noise, mut filter) = self.at_point(&cell.point)?;
+        // Each env takes the kinds of noise its observations carry (`Plan::validate`):
+        // a kind they cannot carry is 0 in the cell, in the noise and in the guided
+        // filter's model of it, so that the cell's config says what it runs.
+        let bed = crate::testbed::resolve(&cell.env).map_err(|e| PlanError::Point {
+            at: cell.env.clone(),
+            reason: e.to_string(),
+        })?;
+        let layout = crate::on_testbed!(&bed, b => b.layout());
+        if !layout.can_miss() {
+            noise.miss_prob = 0.0;
+            if let Variant::Guided(g) = &mut filter.variant {
+                g.miss_prob = 0.0;
+            }
+        }
+        if !layout.can_flip() {
+            noise.flip_prob = 0.0;
+        }
         let steps = if family_of(&cell.env) == Ok(Family::Rware) {
             self.rware_steps
         } else {
@@ -433,7 +450,24 @@ mod tests {
     fn a_noise_kind_needs_an_env_of_the_plan_that_carries_it() {
         let mut both = plan();
         (both.noise.miss_prob, both.noise.flip_prob) = (0.1, 0.05);
+        both.filter.variant = Variant::Guided(Guided::for_noise(&both.noise));
         both.validate().unwrap();
+        // Each cell runs, and records, the kinds its env carries.
+        let kinds = |id: &str| {
+            let cfg = both.train_config(&both.cell(id).unwrap(), 1).unwrap();
+            let Variant::Guided(g) = cfg.filter.variant else {
+                panic!("{id}: not the guided filter");
+            };
+            (cfg.noise.miss_prob, cfg.noise.flip_prob, g.miss_prob)
+        };
+        assert_eq!(
+            kinds("Foraging-2s-8x8-2p-2f-v3.oracle.sigma=0.5.s0"),
+            (0.1, 0.0, 0.1)
+        );
+        assert_eq!(
+            kinds("rware-tiny-2ag-v2.oracle.sigma=0.5.s0"),
+            (0.0, 0.05, 0.0)
+        );
         let mut lbf = both.clone();
         lbf.envs.truncate(1);
         let Err(PlanError::Point { at, reason }) = lbf.validate() else {
