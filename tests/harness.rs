@@ -212,3 +212,17 @@ fn a_noise_kind_the_observations_cannot_carry_is_refused() {
     rware.noise.flip_prob = 0.1;
     assert!(pfmarl::harness::check(&rware).is_ok());
 }
+
+/// RWARE agents run the warehouse heuristic: an LBF heuristic asked for there is
+/// refused, not silently replaced.
+#[test]
+fn an_lbf_heuristic_on_rware_is_refused() {
+    let mut cfg = rware_config(0.5, 1);
+    cfg.policies = vec![HeuristicKind::H1, HeuristicKind::H4];
+    let err = pfmarl::harness::check(&cfg).unwrap_err().to_string();
+    assert!(
+        err.starts_with("--policy H1,H4: H1-H4 are Level-Based Foraging's"),
+        "{err}"
+    );
+    assert!(pfmarl::harness::check(&rware_config(0.5, 1)).is_ok());
+}

@@ -13,6 +13,7 @@ use super::report::{
     ConditionResult, EvalConfig, EvalError, EvalReport, Outcome, POLICY_SALT, check_budget,
     checked_filter, condition_result, end_step, episode_lock, progress_bar, run_conditions,
 };
+use crate::envs::lbf::heuristics::HeuristicKind;
 use crate::envs::rware::heuristic::RwareHeuristic;
 use crate::envs::rware::{
     Action, AgentState, Cell, Direction, RwareEnv, RwareModel, RwareSpec, RwareState,
@@ -57,6 +58,15 @@ pub(super) fn checked(cfg: &EvalConfig) -> Result<(RwareSpec, FilterConfig), Eva
         .build()
         .map_err(|e| input(e.to_string()))?;
     let filter = checked_filter(cfg, &rware_obs_layout(&spec))?;
+    // H1-H4 are LBF's heuristics; the warehouse runs its own. Asking for another one
+    // than the default is refused rather than ignored.
+    if cfg.policies.iter().any(|&k| k != HeuristicKind::H1) {
+        let asked: Vec<String> = cfg.policies.iter().map(|k| k.to_string()).collect();
+        return Err(input(format!(
+            "--policy {}: H1-H4 are Level-Based Foraging's heuristics; on RWARE the agents run the warehouse heuristic, so leave --policy out",
+            asked.join(",")
+        )));
+    }
     check_budget(
         cfg,
         &filter,

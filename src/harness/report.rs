@@ -20,7 +20,8 @@ pub struct EvalConfig {
     /// An LBF id, or an RWARE id (`rware-...`).
     pub env: String,
     /// LBF heuristics assigned to agents in turn (agent i plays `policies[i % len]`);
-    /// RWARE agents always play pfmarl's warehouse heuristic.
+    /// RWARE agents always play pfmarl's warehouse heuristic (any but the default `[H1]`
+    /// is refused there).
     pub policies: Vec<HeuristicKind>,
     /// The observation noise.
     pub noise: NoiseModel,
