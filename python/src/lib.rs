@@ -70,15 +70,20 @@ fn runner_error(e: pfmarl::runner::VecRunnerError) -> PyErr {
 /// errors naming the keyword arguments.
 fn noise_fits(noise: &NoiseModel, layout: &ObsLayout) -> PyResult<()> {
     use pfmarl::filter::noise::NoiseError;
-    match noise.validate_for(layout) {
-        Err(NoiseError::NothingToMiss(p)) => Err(PyValueError::new_err(format!(
+    let Err(e) = noise.validate_for(layout) else {
+        return Ok(());
+    };
+    Err(PyValueError::new_err(match e {
+        NoiseError::Sigma(s) => format!("noise_sigma = {s} must be a finite number >= 0"),
+        NoiseError::Miss(p) => format!("miss_prob = {p} must be in [0, 1]"),
+        NoiseError::Flip(p) => format!("flip_prob = {p} must be in [0, 1]"),
+        NoiseError::NothingToMiss(p) => format!(
             "miss_prob = {p}, but these observations have no entity slots to drop (RWARE's); use flip_prob"
-        ))),
-        Err(NoiseError::NothingToFlip(p)) => Err(PyValueError::new_err(format!(
+        ),
+        NoiseError::NothingToFlip(p) => format!(
             "flip_prob = {p}, but these observations have no binary features to invert (LBF's); use miss_prob"
-        ))),
-        other => other.map_err(value_error),
-    }
+        ),
+    }))
 }
 
 /// The budget of a call: `max_memory` bytes, or the machine's available memory.
@@ -696,11 +701,6 @@ impl FilterBank {
             miss_prob,
             ..NoiseModel::gaussian(noise_sigma)
         };
-        if !(0.0..=1.0).contains(&miss_prob) {
-            return Err(PyValueError::new_err(format!(
-                "miss_prob = {miss_prob} must be in [0, 1]"
-            )));
-        }
         // The noise the observations carry: misses only where they can happen.
         let bed = bed_of(env_id, overrides)?;
         noise_fits(&noise, &pfmarl::on_testbed!(&bed, b => b.layout()))?;

@@ -109,6 +109,7 @@ impl FilterConfig {
             }
         }
         if let Variant::Guided(g) = self.variant {
+            let dither = g.dither_width();
             let checks = [
                 (
                     "scale",
@@ -154,8 +155,8 @@ impl FilterConfig {
                 ),
                 (
                     "dither",
-                    g.dither_width(),
-                    g.dither_width().is_finite() && g.dither_width() >= 0.0,
+                    dither,
+                    dither.is_finite() && dither >= 0.0,
                     "finite and >= 0",
                 ),
             ];

@@ -253,16 +253,7 @@ impl Plan {
         // A kind of noise that none of the envs' observations can carry would run as
         // if it were 0. A plan of both families may set both kinds, each env taking
         // the kinds its observations have.
-        let layouts = self
-            .envs
-            .iter()
-            .map(|env| {
-                let bed = crate::testbed::resolve(env).map_err(|e| PlanError::Point {
-                    at: env.clone(),
-                    reason: e.to_string(),
-                })?;
-                Ok(crate::on_testbed!(&bed, b => b.layout()))
-            })
+        let layouts = (self.envs.iter().map(|env| layout_of(env)))
             .collect::<Result<Vec<ObsLayout>, PlanError>>()?;
         // Every env's observations at once: each kind needs one env that carries it.
         let union = ObsLayout {
@@ -297,11 +288,7 @@ impl Plan {
         // Each env takes the kinds of noise its observations carry (`Plan::validate`):
         // a kind they cannot carry is 0 in the cell, in the noise and in the guided
         // filter's model of it, so that the cell's config says what it runs.
-        let bed = crate::testbed::resolve(&cell.env).map_err(|e| PlanError::Point {
-            at: cell.env.clone(),
-            reason: e.to_string(),
-        })?;
-        let layout = crate::on_testbed!(&bed, b => b.layout());
+        let layout = layout_of(&cell.env)?;
         if !layout.can_miss() {
             noise.miss_prob = 0.0;
             if let Variant::Guided(g) = &mut filter.variant {
@@ -334,6 +321,15 @@ impl Plan {
             progress: false,
         })
     }
+}
+
+/// The observation layout of env `env`: which kinds of noise it can carry.
+fn layout_of(env: &str) -> Result<ObsLayout, PlanError> {
+    let bed = crate::testbed::resolve(env).map_err(|e| PlanError::Point {
+        at: env.to_string(),
+        reason: e.to_string(),
+    })?;
+    Ok(crate::on_testbed!(&bed, b => b.layout()))
 }
 
 /// `id` with every character outside `[A-Za-z0-9._=-]` replaced by `-`, so that it
