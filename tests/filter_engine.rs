@@ -681,6 +681,83 @@ fn update_and_then_is_update_with_every_filter_visited_once_on_its_thread() {
 }
 
 #[test]
+fn filters_restarted_together_are_those_restarted_one_by_one_on_any_thread_count() {
+    let (model, trajs, first) = bank_inputs(6, 12);
+    let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
+    let at = steps / 2;
+    let per = first.len() / 6;
+    let bits =
+        |f: &ParticleFilter<LbfModel>| f.weights().iter().map(|w| w.to_bits()).collect::<Vec<_>>();
+    let guided = Variant::Guided(pfmarl::filter::Guided::for_sigma(0.5));
+    for variant in [Variant::Paper, guided] {
+        let config = FilterConfig {
+            particles: 256,
+            seed: 5,
+            variant,
+            ..FilterConfig::default()
+        };
+        // Filters 1, 4 and 5 start new episodes halfway: one by one on one thread, and
+        // together on 1, 2 and 3 threads.
+        let restarts = [None, Some(3), None, None, Some(1), Some(7)];
+        let mut one_by_one = FilterBank::new(model.clone(), config, 6, 1, &first).unwrap();
+        let mut together: Vec<FilterBank<LbfModel>> = [1, 2, 3]
+            .iter()
+            .map(|&threads| FilterBank::new(model.clone(), config, 6, threads, &first).unwrap())
+            .collect();
+        for k in 0..steps {
+            let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
+            let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+            for bank in together.iter_mut().chain([&mut one_by_one]) {
+                bank.update(&actions, &obs).unwrap();
+            }
+            if k == at {
+                for (b, episode) in restarts.iter().enumerate() {
+                    if let Some(e) = episode {
+                        one_by_one
+                            .reset_filter(b, *e, &obs[b * per..(b + 1) * per])
+                            .unwrap();
+                    }
+                }
+                for bank in &mut together {
+                    // Wrong lengths are refused with no filter changed.
+                    let before: Vec<_> = bank.filters().iter().map(bits).collect();
+                    assert!(matches!(
+                        bank.reset_filters(&restarts[..5], &obs),
+                        Err(BankError::Length {
+                            what: "restarts",
+                            ..
+                        })
+                    ));
+                    assert!(matches!(
+                        bank.reset_filters(&restarts, &obs[1..]),
+                        Err(BankError::Length {
+                            what: "first_obs",
+                            ..
+                        })
+                    ));
+                    let after: Vec<_> = bank.filters().iter().map(bits).collect();
+                    assert_eq!(before, after);
+                    bank.reset_filters(&restarts, &obs).unwrap();
+                }
+                // A restarted filter is a fresh one on stream (episode << 32) | b.
+                let obs5 = &obs[5 * per..6 * per];
+                let fresh =
+                    ParticleFilter::new(model.clone(), config, (7 << 32) | 5, obs5).unwrap();
+                assert_eq!(bits(&one_by_one.filters()[5]), bits(&fresh));
+                assert_eq!(one_by_one.filters()[5].updates(), 0);
+            }
+        }
+        for bank in &together {
+            for (f1, f2) in one_by_one.filters().iter().zip(bank.filters()) {
+                assert_eq!(bits(f1), bits(f2), "{variant:?}");
+                assert_eq!(f1.particles().bytes(), f2.particles().bytes());
+                assert_eq!(f1.updates(), f2.updates());
+            }
+        }
+    }
+}
+
+#[test]
 fn the_guided_variant_gives_identical_banks_on_one_and_two_threads() {
     let (model, trajs, first) = bank_inputs(5, 12);
     let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();

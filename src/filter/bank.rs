@@ -453,11 +453,50 @@ impl<M: Model> FilterBank<M> {
             model.n_agents() * model.obs_len(),
             first_obs.len(),
         )?;
-        let stream_index = (episode << 32) | b as u64;
-        let mut fresh = ParticleFilter::new(model, config, stream_index, first_obs)?;
-        fresh.release_scratch();
-        self.filters[b] = fresh;
+        self.filters[b] = fresh_filter(model, config, b, episode, first_obs)?;
         Ok(())
+    }
+
+    /// Starts afresh, as [`FilterBank::reset_filter`] does one at a time, every filter
+    /// b with `restarts[b] = Some(episode)`, from its first joint observation in
+    /// `first_obs` (every filter's, filter after filter, as [`FilterBank::update`]
+    /// takes them; the others' are not read). The starts run on the bank's threads:
+    /// a start costs dozens of updates, and in a vectorised rollout episodes end
+    /// every step. The filters are the same, bit for bit, as one `reset_filter` each.
+    /// Refused, with no filter changed, if a length is wrong.
+    pub fn reset_filters(
+        &mut self,
+        restarts: &[Option<u64>],
+        first_obs: &[f32],
+    ) -> Result<(), BankError> {
+        let Some(first) = self.filters.first() else {
+            return Ok(());
+        };
+        check_len("restarts", self.filters.len(), restarts.len())?;
+        let per = first.model().n_agents() * first.model().obs_len();
+        check_len("first_obs", self.filters.len() * per, first_obs.len())?;
+        if restarts.iter().all(Option::is_none) {
+            return Ok(());
+        }
+        let mut failed: Vec<Option<FilterConfigError>> = (0..self.threads).map(|_| None).collect();
+        for_each_shared(
+            &mut self.crew,
+            &mut self.filters,
+            &mut failed,
+            &mut vec![(); self.threads],
+            |failed, _, b, f| {
+                let Some(episode) = restarts[b] else { return };
+                let obs = &first_obs[b * per..(b + 1) * per];
+                match fresh_filter(f.model().clone(), *f.config(), b, episode, obs) {
+                    Ok(fresh) => *f = fresh,
+                    Err(e) => *failed = Some(e),
+                }
+            },
+        );
+        match failed.into_iter().flatten().next() {
+            Some(e) => Err(e.into()),
+            None => Ok(()),
+        }
     }
 
     /// Starts (from zero) or stops counting, in every filter, the refilled copies that
@@ -547,6 +586,22 @@ fn for_each_shared<T: Send, A: Send, B: Send>(
         }
     });
     threads
+}
+
+/// Filter `b` of a bank started afresh for episode `episode`, on stream
+/// `(episode << 32) | b`: keyed by both, so a run is bit-identical whatever the
+/// thread count and whichever filters restart when.
+fn fresh_filter<M: Model>(
+    model: M,
+    config: FilterConfig,
+    b: usize,
+    episode: u64,
+    first_obs: &[f32],
+) -> Result<ParticleFilter<M>, FilterConfigError> {
+    let stream_index = (episode << 32) | b as u64;
+    let mut fresh = ParticleFilter::new(model, config, stream_index, first_obs)?;
+    fresh.release_scratch();
+    Ok(fresh)
 }
 
 /// The most parts [`Claims`] splits the items into; more threads share parts.

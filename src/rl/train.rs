@@ -270,6 +270,8 @@ pub struct BankRunner<B: TestBed> {
     /// Per env: the policy input of the final state of an episode truncated at the
     /// last step (what a learner bootstraps from), written before the env resets.
     final_inputs: Vec<f32>,
+    /// The envs whose episode ended at this step, with the episode each starts.
+    restarts: Vec<(usize, u64)>,
 }
 
 impl<B: TestBed> BankRunner<B> {
@@ -310,6 +312,7 @@ impl<B: TestBed> BankRunner<B> {
             running_return: vec![0.0; envs],
             ends: vec![EpisodeEnd::default(); envs],
             keep_final: false,
+            restarts: Vec::with_capacity(envs),
             final_inputs: Vec::new(),
         })
     }
@@ -364,6 +367,7 @@ impl<B: TestBed> BankRunner<B> {
             }
             self.final_inputs = finals;
         }
+        self.restarts.clear();
         for (e, &done) in dones.iter().enumerate().take(self.lock.len()) {
             if done {
                 finished.push(self.running_return[e]);
@@ -373,9 +377,11 @@ impl<B: TestBed> BankRunner<B> {
                 self.lock
                     .reset_env(e, Some(episode_seed(self.seed, episode)));
                 self.lock.observe(e);
-                self.lock.restart_filter(e, episode)?;
+                self.restarts.push((e, episode));
             }
         }
+        // The step's new episodes start their filters together, on the bank's threads.
+        self.lock.restart_filters(self.restarts.iter().copied())?;
         Ok(())
     }
 }

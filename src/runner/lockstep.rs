@@ -33,6 +33,8 @@ pub struct LockStep<B: TestBed> {
     joint: Vec<f32>,
     /// The pooled-views estimate's buffers.
     pooled: super::PooledViews,
+    /// Per env, the episode its filter restarts for ([`LockStep::restart_filters`]).
+    restarts: Vec<Option<u64>>,
 }
 
 impl<B: TestBed> LockStep<B> {
@@ -59,6 +61,7 @@ impl<B: TestBed> LockStep<B> {
             order: Vec::new(),
             joint: vec![0.0; per],
             pooled: super::PooledViews::default(),
+            restarts: vec![None; envs.len()],
             envs,
             noise_rngs,
             bed,
@@ -156,14 +159,25 @@ impl<B: TestBed> LockStep<B> {
         Ok(())
     }
 
-    /// Restarts env `b`'s filter on its current noisy observation, on the bank's
-    /// `(b, episode)` stream (no-op without a bank).
-    pub fn restart_filter(&mut self, b: usize, episode: u64) -> Result<(), BankError> {
-        let per = self.per_env();
-        if let Some(bank) = &mut self.bank {
-            bank.reset_filter(b, episode, &self.noisy[b * per..(b + 1) * per])?;
+    /// Restarts the filter of every env `(b, episode)` in `restarts` names on its
+    /// current noisy observation, on the bank's `(b, episode)` stream, the starts
+    /// spread over the bank's threads ([`FilterBank::reset_filters`]; no-op without a
+    /// bank).
+    ///
+    /// # Panics
+    /// If an env index is out of range (a caller's bug, not input).
+    pub fn restart_filters(
+        &mut self,
+        restarts: impl IntoIterator<Item = (usize, u64)>,
+    ) -> Result<(), BankError> {
+        let Some(bank) = &mut self.bank else {
+            return Ok(());
+        };
+        self.restarts.fill(None);
+        for (b, episode) in restarts {
+            self.restarts[b] = Some(episode);
         }
-        Ok(())
+        bank.reset_filters(&self.restarts, &self.noisy)
     }
 
     /// Replaces env `b`'s noise stream (a new episode's).

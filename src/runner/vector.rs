@@ -228,9 +228,8 @@ impl<B: TestBed> VecRunner<B> {
         if self.cfg.condition == Condition::Filtered {
             let root = self.root.unwrap_or(self.cfg.seed);
             if self.lock.bank().is_some() && self.bank_seed == root {
-                for b in 0..self.cfg.envs {
-                    self.lock.restart_filter(b, self.episode[b])?;
-                }
+                let episodes = self.episode.iter().copied().enumerate();
+                self.lock.restart_filters(episodes)?;
             } else {
                 let model = self.bed().model()?;
                 let filter = FilterConfig {
@@ -242,11 +241,8 @@ impl<B: TestBed> VecRunner<B> {
                 let budget = Self::budget_of(&self.cfg);
                 self.lock
                     .start_filters(model, filter, self.cfg.threads, Some(&budget))?;
-                for b in 0..self.cfg.envs {
-                    if self.episode[b] > 0 {
-                        self.lock.restart_filter(b, self.episode[b])?;
-                    }
-                }
+                let later = self.episode.iter().copied().enumerate();
+                self.lock.restart_filters(later.filter(|&(_, e)| e > 0))?;
                 self.bank_seed = root;
             }
         }
@@ -314,8 +310,11 @@ impl<B: TestBed> VecRunner<B> {
             self.pending_reset[b] = false;
             self.restart_noise(b);
             self.lock.observe(b);
-            self.lock.restart_filter(b, self.episode[b])?;
         }
+        // Every restarting env observed first, so that the starts run together.
+        let episodes = self.episode.iter().copied().enumerate();
+        let restarting = episodes.filter(|&(b, _)| self.resetting[b]);
+        self.lock.restart_filters(restarting)?;
         self.write_observations(out);
         Ok(())
     }
