@@ -274,6 +274,14 @@ fn bank_inputs(filters: usize, steps: usize) -> (LbfModel, Vec<Trajectory>, Vec<
     (LbfModel::new(spec).unwrap(), trajs, first)
 }
 
+/// Every filter's joint action at step `k` and joint observation after it, filter
+/// after filter, as a bank update takes them.
+fn bank_step(trajs: &[Trajectory], k: usize) -> (Vec<Action>, Vec<f32>) {
+    let actions = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
+    let obs = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+    (actions, obs)
+}
+
 #[test]
 fn one_two_and_three_threads_give_identical_banks() {
     let (model, trajs, first) = bank_inputs(6, 12);
@@ -289,8 +297,7 @@ fn one_two_and_three_threads_give_identical_banks() {
         .map(|&threads| FilterBank::new(model.clone(), config, 6, threads, &first).unwrap())
         .collect();
     for k in 0..steps {
-        let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
-        let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+        let (actions, obs) = bank_step(&trajs, k);
         for bank in &mut banks {
             bank.update(&actions, &obs).unwrap();
         }
@@ -336,8 +343,7 @@ fn filters_sharing_one_scratch_match_filters_with_their_own() {
         let mut scratch = Scratch::new(17);
         let mut bank = FilterBank::new(model.clone(), config, 4, 2, &first).unwrap();
         for k in 0..steps {
-            let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
-            let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+            let (actions, obs) = bank_step(&trajs, k);
             for (b, (f, g)) in alone.iter_mut().zip(&mut shared).enumerate() {
                 f.update(&actions[2 * b..2 * b + 2], &obs[b * per..(b + 1) * per])
                     .unwrap();
@@ -585,8 +591,7 @@ fn timed_bank_updates_account_for_every_filter_and_change_nothing() {
     timed.time_updates(true);
     single.time_updates(true);
     for k in 0..steps {
-        let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
-        let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+        let (actions, obs) = bank_step(&trajs, k);
         plain.update(&actions, &obs).unwrap();
         timed.update(&actions, &obs).unwrap();
         single.update(&actions, &obs).unwrap();
@@ -705,8 +710,7 @@ fn filters_restarted_together_are_those_restarted_one_by_one_on_any_thread_count
             .map(|&threads| FilterBank::new(model.clone(), config, 6, threads, &first).unwrap())
             .collect();
         for k in 0..steps {
-            let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
-            let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+            let (actions, obs) = bank_step(&trajs, k);
             for bank in together.iter_mut().chain([&mut one_by_one]) {
                 bank.update(&actions, &obs).unwrap();
             }
@@ -775,8 +779,7 @@ fn the_guided_variant_gives_identical_banks_on_one_and_two_threads() {
             .map(|&threads| FilterBank::new(model.clone(), config, 5, threads, &first).unwrap())
             .collect();
         for k in 0..steps {
-            let actions: Vec<Action> = trajs.iter().flat_map(|t| t.actions[k].clone()).collect();
-            let obs: Vec<f32> = trajs.iter().flat_map(|t| t.obs[k + 1].clone()).collect();
+            let (actions, obs) = bank_step(&trajs, k);
             for bank in &mut banks {
                 bank.update(&actions, &obs).unwrap();
             }
