@@ -106,7 +106,7 @@ pub struct UpdateTiming {
     pub wall_s: f64,
     /// Seconds inside filter updates, summed over the threads.
     pub busy_s: f64,
-    /// Filters updated (all of them).
+    /// Filters updated (all of them but the idle ones, [`FilterBank::update_except`]).
     pub filters: usize,
     /// Threads that could take filters: the caller and the workers woken.
     pub threads: usize,
@@ -285,6 +285,20 @@ impl<M: Model> FilterBank<M> {
         joint_actions: &[M::Action],
         joint_obs: &[f32],
     ) -> Result<(), BankError> {
+        self.update_except(joint_actions, joint_obs, &[])
+    }
+
+    /// [`FilterBank::update`] of every filter but each filter b with `idle[b]` set,
+    /// which is left as it is: a finished episode's filter that nothing reads again,
+    /// or one about to restart, need not pay for an update (a lock-stepped run's
+    /// episodes end at different steps). `idle` may be shorter than the bank (the
+    /// filters past it update); every input is checked as `update` checks it.
+    pub fn update_except(
+        &mut self,
+        joint_actions: &[M::Action],
+        joint_obs: &[f32],
+        idle: &[bool],
+    ) -> Result<(), BankError> {
         let Some((n, per)) = self.check_inputs(joint_actions, joint_obs)? else {
             return Ok(());
         };
@@ -302,6 +316,9 @@ impl<M: Model> FilterBank<M> {
             &mut self.per_thread,
             &mut vec![(); self.threads],
             |t, _, b, f| {
+                if idle.get(b).copied().unwrap_or(false) {
+                    return;
+                }
                 let began = start.is_some().then(Instant::now);
                 f.step(
                     &mut t.scratch,

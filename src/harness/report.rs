@@ -205,9 +205,9 @@ pub(super) fn run_conditions(
     })
 }
 
-/// The end of one lock step, once every running episode has stepped: the finished
-/// episodes take a no-op step on their last observation (their filters are no longer
-/// read), the filters update, and the bar moves to `step` (the steps taken).
+/// The end of one lock step, once every running episode has stepped: the running
+/// episodes' filters update (a finished episode's is no longer read, and is left
+/// idle), and the bar moves to `step` (the steps taken).
 pub(super) fn end_step<B: TestBed>(
     lock: &mut LockStep<B>,
     done: impl Iterator<Item = bool>,

@@ -219,24 +219,17 @@ impl<B: TestBed> LockStep<B> {
     }
 
     /// Updates every filter on the joint action indices `picks` (envs x agents) and
-    /// the current noisy observations; an env with `idle[b]` set takes the no-op
-    /// action (index 0) instead, as a finished or restarting episode does. No-op
-    /// without a bank.
+    /// the current noisy observations, but the filter of an env with `idle[b]` set,
+    /// a finished episode's (no longer read) or a restarting one's, which is left as
+    /// it is ([`FilterBank::update_except`]). No-op without a bank.
     pub fn update_filters(&mut self, picks: &[usize], idle: &[bool]) -> Result<(), BankError> {
         let Some(bank) = &mut self.bank else {
             return Ok(());
         };
-        let n = self.bed.n_agents();
         self.commands.clear();
-        for (b, picks) in picks.chunks_exact(n).enumerate() {
-            let rest = idle.get(b).copied().unwrap_or(false);
-            self.commands.extend(
-                picks
-                    .iter()
-                    .map(|&p| self.bed.command(if rest { 0 } else { p })),
-            );
-        }
-        bank.update(&self.commands, &self.noisy)
+        let bed = &self.bed;
+        self.commands.extend(picks.iter().map(|&p| bed.command(p)));
+        bank.update_except(&self.commands, &self.noisy, idle)
     }
 
     /// Env `b`'s filter estimate.
@@ -405,39 +398,38 @@ mod tests {
         }
     }
 
-    /// An idle env's filter takes exactly the no-op step (action index 0).
+    /// An idle env's filter is left as it was; the others update as without it.
     #[test]
-    fn idle_envs_update_their_filters_with_the_no_op() {
+    fn idle_envs_leave_their_filters_as_they_are() {
         let filter = FilterConfig {
             particles: 64,
             ..FilterConfig::default()
         };
-        let mut locks = [lock_of(&[1, 2]), lock_of(&[1, 2])];
-        for lock in &mut locks {
+        let [mut idle, mut all, fresh] = [0, 1, 2].map(|_| {
+            let mut lock = lock_of(&[1, 2]);
             let model = lock.bed().model().unwrap();
             lock.start_filters(model, filter, 1, None).unwrap();
-        }
-        let n = locks[0].bed().n_agents();
+            lock
+        });
+        let n = idle.bed().n_agents();
         let picks: Vec<usize> = (0..2 * n).map(|k| 1 + k % 5).collect();
-        let mut noop = picks.clone();
-        noop[..n].fill(0);
-        locks[0].update_filters(&picks, &[true, false]).unwrap();
-        locks[1].update_filters(&noop, &[false, false]).unwrap();
-        for b in 0..2 {
-            let [x, y] = &locks;
-            let (fx, fy) = (
-                &x.bank().unwrap().filters()[b],
-                &y.bank().unwrap().filters()[b],
-            );
-            assert_eq!(fx.weights(), fy.weights());
-            assert_eq!(fx.map_estimate(), fy.map_estimate());
-        }
-        // Without the no-op, env 0's filter moves differently.
-        let mut moved = lock_of(&[1, 2]);
-        let model = moved.bed().model().unwrap();
-        moved.start_filters(model, filter, 1, None).unwrap();
-        moved.update_filters(&picks, &[false, false]).unwrap();
-        let f = &moved.bank().unwrap().filters()[0];
-        assert_ne!(f.weights(), locks[1].bank().unwrap().filters()[0].weights());
+        idle.update_filters(&picks, &[true, false]).unwrap();
+        all.update_filters(&picks, &[false, false]).unwrap();
+        let filter_of = |lock: &LockStep<crate::testbed::Lbf>, b: usize| {
+            lock.bank().unwrap().filters()[b].clone()
+        };
+        let (kept, started) = (filter_of(&idle, 0), filter_of(&fresh, 0));
+        assert_eq!(kept.updates(), 0);
+        assert_eq!(kept.weights(), started.weights());
+        assert_eq!(kept.particles().bytes(), started.particles().bytes());
+        let (moved, also) = (filter_of(&idle, 1), filter_of(&all, 1));
+        assert_eq!(moved.updates(), 1);
+        assert_eq!(moved.weights(), also.weights());
+        assert_eq!(moved.particles().bytes(), also.particles().bytes());
+        // Updated, env 0's filter changes.
+        assert_ne!(
+            filter_of(&all, 0).particles().bytes(),
+            started.particles().bytes()
+        );
     }
 }

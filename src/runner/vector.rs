@@ -299,7 +299,7 @@ impl<B: TestBed> VecRunner<B> {
             self.pending_reset[b] = end.done();
             self.lock.observe(b);
         }
-        // A filter about to restart takes a no-op step; it is replaced below.
+        // A filter about to restart is left out of the update; it is replaced below.
         self.lock.update_filters(picks, &self.resetting)?;
         for b in 0..envs {
             if !self.resetting[b] {
