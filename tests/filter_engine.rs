@@ -762,6 +762,38 @@ fn filters_restarted_together_are_those_restarted_one_by_one_on_any_thread_count
 }
 
 #[test]
+fn an_update_except_the_idle_leaves_them_as_they_are_and_updates_the_rest() {
+    let (model, trajs, first) = bank_inputs(4, 3);
+    let config = FilterConfig {
+        particles: 128,
+        seed: 2,
+        ..FilterConfig::default()
+    };
+    let [mut some, mut all, fresh] =
+        [0, 1, 2].map(|_| FilterBank::new(model.clone(), config, 4, 2, &first).unwrap());
+    let (actions, obs) = bank_step(&trajs, 0);
+    // `idle` shorter than the bank: the filters past it update.
+    some.update_except(&actions, &obs, &[true, false]).unwrap();
+    all.update(&actions, &obs).unwrap();
+    let bits =
+        |f: &ParticleFilter<LbfModel>| f.weights().iter().map(|w| w.to_bits()).collect::<Vec<_>>();
+    let (idle, started) = (&some.filters()[0], &fresh.filters()[0]);
+    assert_eq!(idle.updates(), 0);
+    assert_eq!(bits(idle), bits(started));
+    assert_eq!(idle.particles().bytes(), started.particles().bytes());
+    for b in 1..4 {
+        let (f, g) = (&some.filters()[b], &all.filters()[b]);
+        assert_eq!(f.updates(), 1);
+        assert_eq!(bits(f), bits(g));
+        assert_eq!(f.particles().bytes(), g.particles().bytes());
+    }
+    assert_ne!(
+        all.filters()[0].particles().bytes(),
+        started.particles().bytes()
+    );
+}
+
+#[test]
 fn the_guided_variant_gives_identical_banks_on_one_and_two_threads() {
     let (model, trajs, first) = bank_inputs(5, 12);
     let steps = trajs.iter().map(|t| t.actions.len()).min().unwrap();
