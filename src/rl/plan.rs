@@ -253,7 +253,10 @@ impl Plan {
         // A kind of noise that none of the envs' observations can carry would run as
         // if it were 0. A plan of both families may set both kinds, each env taking
         // the kinds its observations have.
-        let layouts = (self.envs.iter().map(|env| layout_of(env)))
+        let layouts = self
+            .envs
+            .iter()
+            .map(|env| layout_of(env))
             .collect::<Result<Vec<ObsLayout>, PlanError>>()?;
         // Every env's observations at once: each kind needs one env that carries it.
         let union = ObsLayout {
